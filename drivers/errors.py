@@ -1,0 +1,71 @@
+"""The device-error hierarchy shared by every back-end, real or simulated.
+
+Each exception carries the device name it came from and, where the hardware gave one, the
+original vendor code and text, so the runner can react uniformly (stop, safe state, report).
+
+    DeviceError
+    ├── ConnectionLost      the device vanished (USB unplugged, port closed, session gone)
+    ├── DeviceTimeout       no (complete) reply within the timeout
+    ├── ProtocolError       a garbled, stale or unexpected reply
+    ├── LimitExceeded       a request outside travel / velocity / pressure / input range
+    ├── NotReady            the device cannot do this now (not referenced, servo off, busy)
+    ├── BufferOverflow      samples were lost because nobody read them in time
+    └── DeviceNotAvailable  the back-end's vendor library or runtime is not installed
+"""
+from __future__ import annotations
+
+
+class DeviceError(Exception):
+    """Base class of every device failure.
+
+    Attributes:
+        device: name of the device (as in the rig configuration) or back-end.
+        code: the vendor's error code (int) when there is one, else None.
+        vendor_text: the vendor's description of ``code`` when known.
+    """
+
+    def __init__(self, message: str, *, device: str = "", code: int | None = None,
+                 vendor_text: str = ""):
+        self.device = device
+        self.code = code
+        self.vendor_text = vendor_text
+        parts = [f"{device}: {message}" if device else message]
+        if code is not None:
+            parts.append(f"(code {code}{': ' + vendor_text if vendor_text else ''})")
+        super().__init__(" ".join(parts))
+
+
+class ConnectionLost(DeviceError):
+    """The device went away: port closed, USB unplugged, SDK session lost."""
+
+
+class DeviceTimeout(DeviceError):
+    """No complete reply or no data within the configured timeout."""
+
+
+class ProtocolError(DeviceError):
+    """A reply that could not be parsed, came from the wrong command, or is stale."""
+
+
+class LimitExceeded(DeviceError):
+    """A request (position, velocity, pressure, voltage) outside the device's limits."""
+
+
+class NotReady(DeviceError):
+    """The device is not in a state to do this (not referenced, servo off, calibrating)."""
+
+
+class BufferOverflow(DeviceError):
+    """Samples were lost because the acquisition buffer overflowed.
+
+    Attributes:
+        samples_kept: how many samples read before the overflow were kept and delivered.
+    """
+
+    def __init__(self, message: str, *, samples_kept: int = 0, **kwargs):
+        self.samples_kept = samples_kept
+        super().__init__(message, **kwargs)
+
+
+class DeviceNotAvailable(DeviceError):
+    """The back-end cannot be used on this machine (vendor library or runtime missing)."""

@@ -1,0 +1,211 @@
+"""Contract test suites for the device interfaces; every back-end must pass them.
+
+Use by subclassing in a back-end's test module and providing two fixtures:
+
+    class TestSimStage(StageContract):
+        @pytest.fixture
+        def device(self):            # a connected device (yield it, close afterwards)
+            ...
+        @pytest.fixture
+        def clock(self):             # the clock the device runs on
+            ...
+
+The suites check behaviour any user of the interface relies on; they never look inside.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from drivers.errors import DeviceError, LimitExceeded
+from drivers.interfaces import DeviceInfo
+
+
+class StageContract:
+    """Behaviour of any ``Stage`` (device fixture: connected; referenced or referenceable)."""
+
+    def _ready(self, device):
+        if not device.referenced:
+            device.reference(timeout=120.0)
+        return device
+
+    def test_connected_and_identity(self, device):
+        assert device.connected
+        lo, hi = device.travel_limits
+        assert math.isfinite(lo) and math.isfinite(hi) and lo < hi
+        assert device.max_velocity > 0
+
+    def test_move_reaches_target(self, device, clock):
+        stage = self._ready(device)
+        lo, hi = stage.travel_limits
+        target = lo + 0.25 * (hi - lo)
+        stage.set_velocity(min(stage.max_velocity, 2e-3))
+        stage.move_to(target)
+        stage.wait_until_still(clock, timeout=(hi - lo) / 1e-3 + 10)
+        assert stage.position() == pytest.approx(target, abs=2e-6)
+        assert not stage.is_moving()
+
+    def test_constant_velocity_ramp(self, device, clock):
+        stage = self._ready(device)
+        lo, hi = stage.travel_limits
+        start = lo + 0.1 * (hi - lo)
+        v = min(stage.max_velocity, 1e-3)
+        stage.set_velocity(stage.max_velocity)
+        stage.move_to(start)
+        stage.wait_until_still(clock, timeout=600)
+        stage.set_velocity(v)
+        stage.move_to(start + 2e-3)
+        clock.sleep(1.0)
+        p1, t1 = stage.position(), clock.now()
+        clock.sleep(0.5)
+        p2, t2 = stage.position(), clock.now()
+        assert stage.is_moving()
+        assert (p2 - p1) / (t2 - t1) == pytest.approx(v, rel=0.05)
+
+    def test_move_beyond_limits_refused(self, device):
+        stage = self._ready(device)
+        lo, hi = stage.travel_limits
+        with pytest.raises(LimitExceeded):
+            stage.move_to(hi + 1e-3)
+        with pytest.raises(LimitExceeded):
+            stage.move_to(lo - 1e-3)
+
+    def test_velocity_beyond_max_refused(self, device):
+        with pytest.raises(LimitExceeded):
+            device.set_velocity(device.max_velocity * 2)
+        with pytest.raises((LimitExceeded, ValueError)):
+            device.set_velocity(-1e-3)
+        with pytest.raises((LimitExceeded, ValueError)):
+            device.set_velocity(float("nan"))
+
+    def test_stop_ends_motion_without_raising(self, device, clock):
+        stage = self._ready(device)
+        lo, hi = stage.travel_limits
+        stage.set_velocity(min(stage.max_velocity, 1e-3))
+        stage.move_to(hi - 0.05 * (hi - lo))
+        clock.sleep(0.2)
+        stage.stop()
+        clock.sleep(0.05)
+        assert not stage.is_moving()
+        p = stage.position()
+        clock.sleep(0.5)
+        assert stage.position() == pytest.approx(p, abs=2e-6)
+
+    def test_halt_ends_motion_without_raising(self, device, clock):
+        stage = self._ready(device)
+        lo, hi = stage.travel_limits
+        stage.set_velocity(min(stage.max_velocity, 1e-3))
+        stage.move_to(lo + 0.05 * (hi - lo))
+        clock.sleep(0.2)
+        stage.halt()
+        stage.wait_until_still(clock, timeout=10)
+        assert not stage.is_moving()
+
+    def test_close_is_idempotent(self, device):
+        device.close()
+        device.close()
+        assert not device.connected
+
+
+class ForceSensorContract:
+    """Behaviour of any ``ForceSensor`` (device fixture: connected, stopped, unloaded)."""
+
+    rate = 1000.0
+    block = 100
+
+    def test_blocks_are_hardware_timed(self, device):
+        device.configure(rate=self.rate, block_size=self.block, v_range=10.0,
+                         calibration=2.0, offset=0.0)
+        device.start()
+        try:
+            b1 = device.read()
+            b2 = device.read()
+        finally:
+            device.stop()
+        assert len(b1) == self.block and len(b2) == self.block
+        t = np.concatenate([b1.t, b2.t])
+        np.testing.assert_allclose(np.diff(t), 1.0 / self.rate, rtol=1e-9)
+        np.testing.assert_allclose(b1.values, 2.0 * b1.raw, rtol=1e-12, atol=1e-12)
+        assert np.all(np.isfinite(b1.raw)) and np.all(np.abs(b1.raw) <= 10.0 + 1e-9)
+
+    def test_tare_zeroes_unloaded_force(self, device):
+        device.configure(rate=self.rate, block_size=self.block, v_range=10.0,
+                         calibration=5.0, offset=0.0)
+        offset = device.tare(duration=0.2)
+        assert device.offset == pytest.approx(offset)
+        device.start()
+        try:
+            block = device.read()
+        finally:
+            device.stop()
+        np.testing.assert_allclose(block.values, 5.0 * (block.raw - offset), rtol=1e-12)
+        assert abs(float(np.mean(block.values))) < 0.05 * 5.0
+
+    def test_bad_configuration_refused(self, device):
+        for bad in (dict(rate=-1.0, block_size=10), dict(rate=float("nan"), block_size=10),
+                    dict(rate=1000.0, block_size=0)):
+            with pytest.raises((ValueError, LimitExceeded)):
+                device.configure(**bad)
+
+    def test_stop_twice_and_close(self, device):
+        device.configure(rate=self.rate, block_size=self.block)
+        device.start()
+        device.read()
+        device.stop()
+        device.stop()
+        device.close()
+        device.close()
+        assert not device.connected
+
+
+class PressureControllerContract:
+    """Behaviour of any ``PressureController`` (device fixture: connected)."""
+
+    def test_range_and_limits(self, device):
+        lo, hi = device.pressure_range
+        llo, lhi = device.limits
+        assert lo <= llo < lhi <= hi
+
+    def test_setpoint_is_reached(self, device, clock):
+        lo, hi = device.limits
+        target = 0.5 * hi
+        device.set_pressure(target)
+        assert device.setpoint == pytest.approx(target)
+        clock.sleep(1.5)
+        t, p = device.pressure()
+        assert math.isfinite(t)
+        assert p == pytest.approx(target, abs=0.02 * (hi - lo))
+
+    def test_outside_limits_refused_and_old_setpoint_kept(self, device):
+        lo, hi = device.limits
+        device.set_pressure(0.25 * hi)
+        with pytest.raises(LimitExceeded):
+            device.set_pressure(hi * 1.5 + 1.0)
+        with pytest.raises((LimitExceeded, ValueError)):
+            device.set_pressure(float("nan"))
+        assert device.setpoint == pytest.approx(0.25 * hi)
+
+    def test_vent_brings_pressure_down(self, device, clock):
+        lo, hi = device.limits
+        device.set_pressure(0.5 * hi)
+        clock.sleep(1.0)
+        device.vent()
+        clock.sleep(1.5)
+        assert device.setpoint == 0.0
+        assert abs(device.pressure()[1]) < 0.02 * (hi - lo)
+
+    def test_close_is_idempotent(self, device):
+        device.close()
+        device.close()
+        assert not device.connected
+
+
+def assert_device_error(exc: BaseException, cls: type[DeviceError]) -> None:
+    """Shared check that a fault surfaced as the documented exception type."""
+    assert isinstance(exc, cls), f"expected {cls.__name__}, got {type(exc).__name__}: {exc}"
+
+
+__all__ = ["StageContract", "ForceSensorContract", "PressureControllerContract",
+           "assert_device_error", "DeviceInfo"]
