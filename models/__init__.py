@@ -1,0 +1,11 @@
+"""Mechanical models of soft granular packings (SI units: m, s, N).
+
+SDVES (the paper's strain-dependent viscoelastic solid) and the classic Kelvin–Voigt, Maxwell
+and standard linear solid models, each exact for piecewise-linear displacement on any time grid.
+Importing this package is cheap: the compiled kernels load on first use.
+"""
+from .params import PRESETS, PROTOCOL_PRESET, SDVESParams, preset
+from .sdves import SDVESStream, sdves_force
+
+__all__ = ["SDVESParams", "PRESETS", "PROTOCOL_PRESET", "preset", "sdves_force",
+           "SDVESStream"]

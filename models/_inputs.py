@@ -1,0 +1,61 @@
+"""Validation of sampled traces shared by every model function."""
+from __future__ import annotations
+
+import numpy as np
+
+#: Largest |w| the SDVES kernel accepts: its internal weights reach e^{2|w|}, and e^{2·300}
+#: is still far from the float64 overflow at e^709.
+W_MAX = 300.0
+
+
+def as_arrays(t, x, *, names=("t", "u")) -> tuple[np.ndarray, np.ndarray]:
+    """Shape checks and conversion of a sampled trace to contiguous float64 arrays.
+
+    Raises ValueError for 0-d or empty arrays, more than one dimension, length mismatch.
+    (Values are checked by :func:`check_values` or inside the compiled kernels.)
+    """
+    tn, xn = names
+    t = np.ascontiguousarray(t, dtype=np.float64)
+    x = np.ascontiguousarray(x, dtype=np.float64)
+    for name, arr in ((tn, t), (xn, x)):
+        if arr.ndim != 1:
+            raise ValueError(f"{name} must be a 1-d array, got shape {arr.shape}")
+        if arr.shape[0] == 0:
+            raise ValueError(f"{name} is empty")
+    if t.shape != x.shape:
+        raise ValueError(f"length mismatch: {tn} has {t.shape[0]} samples, {xn} has "
+                         f"{x.shape[0]}")
+    return t, x
+
+
+def value_error(kind: str, index: int, t: np.ndarray, x: np.ndarray, names=("t", "u"),
+                t_prev: float | None = None) -> ValueError:
+    """The ValueError for a bad sample found at ``index`` (kind 'value' or 'order')."""
+    tn, xn = names
+    if kind == "value":
+        name, arr = (tn, t) if not np.isfinite(t[index]) else (xn, x)
+        return ValueError(f"{name}[{index}] is {arr[index]!r}: all samples must be finite")
+    if index == 0:
+        return ValueError(f"{tn}[0] = {t[0]!r} is not after the previous block's last time "
+                          f"{t_prev!r}: times must be strictly increasing")
+    return ValueError(f"{tn} is not strictly increasing at index {index} "
+                      f"({tn}[{index - 1}] = {t[index - 1]!r}, {tn}[{index}] = {t[index]!r})")
+
+
+def check_values(t: np.ndarray, x: np.ndarray, names=("t", "u")) -> None:
+    """NumPy version of the kernels' checks: finite samples, strictly increasing t."""
+    for arr, kind in ((t, "value"), (x, "value")):
+        bad = ~np.isfinite(arr)
+        if bad.any():
+            raise value_error(kind, int(np.argmax(bad)), t, x, names)
+    if t.shape[0] > 1:
+        bad = ~(np.diff(t) > 0)
+        if bad.any():
+            raise value_error("order", int(np.argmax(bad)) + 1, t, x, names)
+
+
+def finite_scalar(value, name: str) -> float:
+    v = float(value)
+    if not np.isfinite(v):
+        raise ValueError(f"{name} must be finite, got {value!r}")
+    return v

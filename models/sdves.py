@@ -1,0 +1,161 @@
+"""The SDVES model, Eqs. (N1)–(N3) of the paper: force from displacement, batch and streaming.
+
+    F(t) = k u^a + 2 c/τ² (u/u_c)^b ∫_{t−τ}^{t} (u(t) − u(α)) e^{w(α − t + τ)/τ} dα
+
+Contact: the packing cannot pull on the plate. Where u <= 0 the plate does not touch: the
+elastic term and the prefactor use max(u, 0) and the force is 0 (also for b = 0). The memory
+integral itself runs over the interpolated displacement as measured. Where u > 0 the model may
+still predict a small tensile force (b < a, fast unloading): it is returned as is, not clipped.
+
+Both forms are exact (to round-off) for the piecewise-linear interpolant of the samples, on any
+strictly increasing time grid, and cost O(1) per sample whatever the window holds; see
+:mod:`models._sdves_kernel` for the scheme.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from ._inputs import W_MAX, as_arrays, finite_scalar, value_error
+from .params import SDVESParams
+
+
+def _power_form(p: float) -> tuple[int, int]:
+    """(integer part, 1 if a half) when p is a multiple of 1/2 up to 64, else (-1, 0)."""
+    twice = 2.0 * p
+    if twice == round(twice) and 0 <= p <= 64:
+        n = int(round(twice))
+        return n // 2, n % 2
+    return -1, 0
+
+
+def check_params(params: SDVESParams) -> SDVESParams:
+    """Type and range checks beyond SDVESParams' own (the |w| the kernel can carry)."""
+    if not isinstance(params, SDVESParams):
+        raise TypeError(f"params must be SDVESParams, got {type(params).__name__}")
+    if abs(params.w) > W_MAX:
+        raise ValueError(f"|w| = {abs(params.w)!r} is above {W_MAX}: the kernel weight e^w "
+                         "overflows double precision")
+    return params
+
+
+class KernelRun:
+    """Kernel state of one SDVES evaluation (batch or stream, forward or inverse).
+
+    Grows its arrays when a window holds more samples than it has room for; holds at most the
+    knots of about two windows.
+    """
+
+    def __init__(self, params: SDVESParams, *, u_before: float, u_start: float = 0.0,
+                 cap: int = 4096):
+        from . import _sdves_kernel as kern  # numba: loaded on first use
+
+        self.kern = kern
+        self.params = check_params(params)
+        self.f, self.ist = kern.make_state(max(int(cap), 8))
+        p = params
+        self.pf = np.array([p.a, p.k, p.c, p.tau, p.w, p.b, p.u_c, u_before, u_start])
+        self.pi = np.array([*_power_form(p.a), *_power_form(p.b), 0, 0], dtype=np.int64)
+
+    @property
+    def started(self) -> bool:
+        """True once a sample has been processed."""
+        return bool(self.ist[4] == 2)
+
+    @property
+    def last_time(self) -> float | None:
+        return float(self.f[0, self.ist[0] - 1]) if self.started else None
+
+    @property
+    def knots_held(self) -> int:
+        return int(self.ist[0] - self.ist[1])
+
+    def _grow(self) -> None:
+        live = self.knots_held
+        f = np.empty((6, max(2 * self.f.shape[1], 4 * live + 8)))
+        p0 = int(self.ist[1])
+        f[:, :live] = self.f[:, p0:p0 + live]
+        self.ist[0] -= p0
+        self.ist[2] -= p0
+        self.ist[3] -= p0
+        self.ist[1] = 0
+        self.f = f
+
+    def advance(self, mode: int, t: np.ndarray, x: np.ndarray, out: np.ndarray,
+                out_visc: np.ndarray, names=("t", "u")) -> None:
+        """Validate and process one block (mode kern.FORWARD or kern.INVERSE).
+
+        Raises ValueError naming the first bad sample; the state is then unchanged.
+        """
+        self.pi[4] = mode
+        self.pi[5] = 0
+        while True:
+            code, index = self.kern.run(self.f, self.ist, t, x, out, out_visc, self.pf, self.pi)
+            if code == self.kern.OK:
+                return
+            if code == self.kern.NEED_ROOM:
+                self._grow()
+                self.pi[5] = index
+                continue
+            kind = "value" if code == self.kern.BAD_VALUE else "order"
+            raise value_error(kind, index, t, x, names, self.last_time)
+
+
+def sdves_force(t, u, params: SDVESParams, *, u_before: float | None = None,
+                return_viscous: bool = False):
+    """SDVES force at every sample of a displacement trace.
+
+    Args:
+        t: sample times in s, shape (n,), strictly increasing, any spacing.
+        u: displacement in m (compression positive), shape (n,).
+        params: model parameters.
+        u_before: displacement held since forever before t[0] (default u[0]); a different
+            value is a step at t[0].
+        return_viscous: also return the viscous (memory) part of the force.
+    Returns:
+        F in N, shape (n,); with ``return_viscous`` the tuple (F, F_viscous).
+    Raises:
+        ValueError for NaN/inf, non-increasing t, length mismatch, empty or 0-d input (naming
+        the first offending index), or |w| beyond what double precision can carry.
+    """
+    t, u = as_arrays(t, u)
+    ub = float(u[0]) if u_before is None else finite_scalar(u_before, "u_before")
+    run = KernelRun(params, u_before=ub)
+    out = np.empty_like(t)
+    visc = np.empty_like(t) if return_viscous else np.empty(0)
+    run.advance(run.kern.FORWARD, t, u, out, visc)
+    return (out, visc) if return_viscous else out
+
+
+class SDVESStream:
+    """Streaming SDVES: push blocks of (t, u), get the force of each block.
+
+    The result equals :func:`sdves_force` on the concatenated data (with the same
+    ``u_before``) to round-off; the cost of a block does not depend on how long the run has
+    lasted and the memory held is bounded by the samples inside about two windows.
+
+    Args:
+        params: model parameters.
+        u_before: displacement before the first sample (default 0.0: plate not touching).
+    """
+
+    def __init__(self, params: SDVESParams, *, u_before: float = 0.0):
+        self.params = check_params(params)
+        self._run = KernelRun(params, u_before=finite_scalar(u_before, "u_before"))
+        self._empty = np.empty(0)
+
+    @property
+    def samples_held(self) -> int:
+        """Knots currently kept in memory (bounded by about two windows)."""
+        return self._run.knots_held
+
+    def push(self, t_block, u_block, *, return_viscous: bool = False):
+        """Force in N for the next block (same conventions as :func:`sdves_force`).
+
+        Raises ValueError (state unchanged) for bad samples or a block that does not start
+        after the previous one.
+        """
+        t, u = as_arrays(t_block, u_block, names=("t_block", "u_block"))
+        out = np.empty_like(t)
+        visc = np.empty_like(t) if return_viscous else self._empty
+        self._run.advance(self._run.kern.FORWARD, t, u, out, visc, ("t_block", "u_block"))
+        return (out, visc) if return_viscous else out
