@@ -4,8 +4,11 @@ SDVES (the paper's strain-dependent viscoelastic solid) and the classic Kelvinâ€
 and standard linear solid models, each exact for piecewise-linear displacement on any time grid.
 Importing this package is cheap: the compiled kernels load on first use.
 """
+from .classic import kv_force, maxwell_force, sls_force
 from .params import PRESETS, PROTOCOL_PRESET, SDVESParams, preset
+from .inverse import DisplacementStream, displacement_from_force
 from .sdves import SDVESStream, sdves_force
 
 __all__ = ["SDVESParams", "PRESETS", "PROTOCOL_PRESET", "preset", "sdves_force",
-           "SDVESStream"]
+           "SDVESStream", "displacement_from_force", "DisplacementStream",
+           "kv_force", "maxwell_force", "sls_force"]

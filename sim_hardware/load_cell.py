@@ -1,0 +1,179 @@
+"""Simulated load cell + amplifier + NI USB-6211 (hardware-timed, buffered).
+
+Chain per sample k (time t0 + k/rate on the rig clock, t0 one sample period after start):
+    F = packing force at the stage's true position        (N)
+    V = F / calibration + zero_offset                      (V, amplifier output)
+    first-order low-pass (time constant ``filter_tau``)    (exact discrete form)
+    + Gaussian noise (``noise`` V rms)
+    16-bit quantisation of ±v_range, clipped to the range
+A host buffer of ``buffer_size`` samples overflows, like DAQmx, when nobody reads in time: the
+next read raises BufferOverflow and the task stops.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from drivers.clock import Clock
+from drivers.errors import BufferOverflow, LimitExceeded, NotReady
+from drivers.interfaces import DeviceInfo, ForceSensor, SampleBlock
+
+from .faults import FaultInjector
+from .packing import shared_truth
+
+RANGES = (0.2, 1.0, 5.0, 10.0)
+
+
+class SimForceSensor(ForceSensor):
+    """See module docstring. ``truth`` supplies ``packing.force`` and ``stage.true_positions``.
+
+    Args (SI): calibration (N/V, the load cell + amplifier sensitivity the user enters),
+    zero_offset (V, the unloaded amplifier output the tare should find), filter_tau (s),
+    noise (V rms), rate (S/s), block_size, v_range (V), buffer_size (samples).
+    """
+
+    def __init__(self, name: str, clock: Clock, truth, *, seed: int = 0,
+                 calibration: float = 2.0, zero_offset: float = 0.012,
+                 filter_tau: float = 1.0e-3, noise: float = 2e-4, rate: float = 1000.0,
+                 block_size: int = 100, v_range: float = 10.0, buffer_size: int | None = None,
+                 offset: float = 0.0):
+        self.name = name
+        self.clock = clock
+        self.truth = truth
+        self.faults = FaultInjector(name, clock)
+        self._rng = np.random.default_rng([seed, 2])
+        self._true_cal = float(calibration)
+        self._zero = float(zero_offset)
+        self._filter_tau = float(filter_tau)
+        self._noise = float(noise)
+        self._buffer_size = buffer_size
+        self._connected = False
+        self._running = False
+        self._filter_state = None
+        self._cal = float(calibration)
+        self._off = float(offset)
+        self.configure(rate=rate, block_size=block_size, v_range=v_range,
+                       calibration=calibration, offset=offset)
+
+    # -- configuration
+    def configure(self, *, rate: float, block_size: int, v_range: float = 10.0,
+                  calibration: float | None = None, offset: float | None = None) -> None:
+        if self._running:
+            raise NotReady("configure while acquiring", device=self.name)
+        if not (isinstance(rate, (int, float)) and math.isfinite(rate) and 0 < rate <= 250e3):
+            raise LimitExceeded(f"rate {rate!r} S/s outside (0, 250000]", device=self.name)
+        if not (isinstance(block_size, int) and block_size >= 1):
+            raise ValueError(f"{self.name}: block_size must be an int >= 1, got {block_size!r}")
+        if v_range not in RANGES:
+            raise LimitExceeded(f"input range ±{v_range} V not one of {RANGES}", device=self.name)
+        if calibration is not None:
+            if not (math.isfinite(calibration) and calibration != 0):
+                raise ValueError(f"{self.name}: calibration must be finite and non-zero")
+            self._cal = float(calibration)
+        if offset is not None:
+            if not math.isfinite(offset):
+                raise ValueError(f"{self.name}: offset must be finite")
+            self._off = float(offset)
+        self._rate = float(rate)
+        self._block = int(block_size)
+        self._range = float(v_range)
+        self._buffer = int(self._buffer_size or max(10 * self._block, int(10 * self._rate)))
+
+    @property
+    def rate(self) -> float:
+        return self._rate
+
+    @property
+    def block_size(self) -> int:
+        return self._block
+
+    @property
+    def v_range(self) -> float:
+        return self._range
+
+    @property
+    def calibration(self) -> float:
+        return self._cal
+
+    @property
+    def offset(self) -> float:
+        return self._off
+
+    # -- Device
+    def connect(self) -> DeviceInfo:
+        self.faults.check("connect")
+        self._connected = True
+        return DeviceInfo(name=self.name, model="simulated NI USB-6211 + Futek LSB210",
+                          serial="SIM", extra={"range": self._range, "rate": self._rate})
+
+    def close(self) -> None:
+        self._running = False
+        self._connected = False
+
+    @property
+    def connected(self) -> bool:
+        return self._connected
+
+    # -- acquisition
+    def start(self) -> None:
+        if not self._connected:
+            raise NotReady("start: not connected", device=self.name)
+        self.faults.check("start")
+        self._t0 = self.clock.now() + 1.0 / self._rate  # first conversion one period later
+        self._k = 0
+        self._running = True
+
+    def stop(self) -> None:
+        self._running = False
+
+    def read(self, timeout: float = 10.0) -> SampleBlock:
+        if not self._running:
+            raise NotReady("read: acquisition not started", device=self.name)
+        t_end = self._t0 + (self._k + self._block - 1) / self._rate
+        if t_end - self.clock.now() > timeout:
+            from drivers.errors import DeviceTimeout
+
+            raise DeviceTimeout(f"block needs {t_end - self.clock.now():.3g} s > timeout",
+                                device=self.name)
+        self.clock.sleep_until(t_end)
+        self.faults.check("read")
+        available = int(math.floor((self.clock.now() - self._t0) * self._rate + 1e-9)) + 1 - self._k
+        if available > self._buffer:
+            self._running = False
+            raise BufferOverflow(f"{available} samples waiting > buffer of {self._buffer}: "
+                                 "samples lost, acquisition stopped", device=self.name,
+                                 code=-200279, samples_kept=0)
+        k = self._k + np.arange(self._block)
+        t = self._t0 + k / self._rate
+        self._k += self._block
+        volts = self._volts(t)
+        return SampleBlock(t=t, values=self._cal * (volts - self._off), raw=volts)
+
+    def _volts(self, t: np.ndarray) -> np.ndarray:
+        truth = self.truth
+        if truth.stage is not None:
+            force = truth.packing.force(t, truth.stage.true_positions(t))
+        else:
+            force = np.zeros_like(t)
+        v = force / self._true_cal + self._zero
+        alpha = -math.expm1(-1.0 / (self._rate * self._filter_tau))
+        if self._filter_state is None:
+            self._filter_state = v[0]
+        y = _lowpass(v, alpha, self._filter_state)
+        self._filter_state = y[-1]
+        y = y + self._noise * self._rng.standard_normal(y.shape[0])
+        lsb = 2 * self._range / 65536
+        return np.clip(np.round(y / lsb) * lsb, -self._range, self._range - lsb)
+
+
+def _lowpass(x: np.ndarray, alpha: float, y0: float) -> np.ndarray:
+    """y_k = y_{k−1} + alpha (x_k − y_{k−1}), y_{−1} = y0 (exact first-order hold-free form)."""
+    from scipy.signal import lfilter
+
+    y, _ = lfilter([alpha], [1.0, alpha - 1.0], x, zi=[(1.0 - alpha) * y0])
+    return y
+
+
+def build(name: str, settings: dict, ctx) -> SimForceSensor:
+    return SimForceSensor(name, ctx.clock, shared_truth(ctx), seed=ctx.seed, **settings)

@@ -1,0 +1,119 @@
+"""Trapezoidal motion profiles with a history, so positions at past times can be evaluated.
+
+A trajectory is a list of pieces of constant acceleration (t0, x0, v0, acc); a new command
+replaces the pieces after its time. Units: m, m/s, m/s², s.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+
+class Trajectory:
+    """Piecewise-quadratic position x(t) of a stage axis, starting at rest at ``x0``."""
+
+    def __init__(self, x0: float, t0: float = -math.inf):
+        # columns: t_start, x_start, v_start, acceleration
+        self._pieces: list[tuple[float, float, float, float]] = [(t0, x0, 0.0, 0.0)]
+
+    def state(self, t: float) -> tuple[float, float]:
+        """(position, velocity) at time t."""
+        t0, x0, v0, a = self._piece_at(t)
+        dt = t - t0 if math.isfinite(t0) else 0.0
+        return x0 + v0 * dt + 0.5 * a * dt * dt, v0 + a * dt
+
+    def _piece_at(self, t: float):
+        for piece in reversed(self._pieces):
+            if piece[0] <= t:
+                return piece
+        return self._pieces[0]
+
+    def positions(self, times: np.ndarray) -> np.ndarray:
+        """Positions at an array of times (vectorised over the pieces)."""
+        times = np.asarray(times, dtype=float)
+        starts = np.array([p[0] for p in self._pieces])
+        idx = np.clip(np.searchsorted(starts, times, side="right") - 1, 0, None)
+        pieces = np.array(self._pieces)
+        t0 = pieces[idx, 0]
+        dt = np.where(np.isfinite(t0), times - t0, 0.0)
+        return pieces[idx, 1] + pieces[idx, 2] * dt + 0.5 * pieces[idx, 3] * dt * dt
+
+    def end_time(self) -> float:
+        """Time at which the last piece (motion) ends; the last piece is always at rest."""
+        return self._pieces[-1][0]
+
+    def target(self) -> float:
+        return self._pieces[-1][1]
+
+    def moving(self, t: float) -> bool:
+        return t < self._pieces[-1][0]
+
+    def forget_before(self, t: float) -> None:
+        """Drop pieces that ended before t (keeps memory bounded on long runs)."""
+        while len(self._pieces) > 1 and self._pieces[1][0] <= t:
+            self._pieces.pop(0)
+
+    def _truncate(self, t: float) -> tuple[float, float]:
+        x, v = self.state(t)
+        while len(self._pieces) > 1 and self._pieces[-1][0] > t:
+            self._pieces.pop()
+        if self._pieces[-1][0] > t:  # pragma: no cover - first piece is at -inf or past
+            self._pieces[-1] = (t, x, v, 0.0)
+        return x, v
+
+    def stop_now(self, t: float) -> None:
+        """Immediate stop at time t (no deceleration)."""
+        x, _ = self._truncate(t)
+        self._pieces.append((t, x, 0.0, 0.0))
+
+    def halt(self, t: float, decel: float) -> None:
+        """Decelerate to rest from time t."""
+        x, v = self._truncate(t)
+        if v == 0.0:
+            self._pieces.append((t, x, 0.0, 0.0))
+            return
+        a = -math.copysign(decel, v)
+        dt = abs(v) / decel
+        self._pieces.append((t, x, v, a))
+        self._pieces.append((t + dt, x + v * dt + 0.5 * a * dt * dt, 0.0, 0.0))
+
+    def move(self, t: float, target: float, vmax: float, acc: float) -> None:
+        """Re-plan from the state at time t to rest at ``target`` (trapezoid or triangle)."""
+        x, v = self._truncate(t)
+        pieces = []
+        d = target - x
+        # moving away from the target, or too fast to stop in time: brake to rest first
+        if v != 0.0 and (v * d < 0 or v * v / (2 * acc) > abs(d)):
+            dt = abs(v) / acc
+            a = -math.copysign(acc, v)
+            pieces.append((t, x, v, a))
+            x, v, t = x + v * dt + 0.5 * a * dt * dt, 0.0, t + dt
+            d = target - x
+        if d == 0.0:
+            pieces.append((t, x, 0.0, 0.0))
+            self._pieces.extend(pieces)
+            return
+        s = math.copysign(1.0, d)
+        dist = abs(d)
+        speed = abs(v)
+        d_acc = abs(vmax * vmax - speed * speed) / (2 * acc)
+        d_dec = vmax * vmax / (2 * acc)
+        if d_acc + d_dec <= dist:
+            peak = vmax
+        else:
+            peak = math.sqrt(acc * dist + 0.5 * speed * speed)
+        t_acc = abs(peak - speed) / acc
+        a1 = math.copysign(acc, peak - speed) * s
+        x1 = x + s * (speed * t_acc) + 0.5 * a1 * t_acc * t_acc
+        t_dec = peak / acc
+        d_cruise = max(dist - abs(x1 - x) - peak * peak / (2 * acc), 0.0)
+        t_cruise = d_cruise / peak if peak > 0 else 0.0
+        pieces.append((t, x, s * speed, a1))
+        t1 = t + t_acc
+        pieces.append((t1, x1, s * peak, 0.0))
+        t2 = t1 + t_cruise
+        x2 = x1 + s * peak * t_cruise
+        pieces.append((t2, x2, s * peak, -s * acc))
+        pieces.append((t2 + t_dec, target, 0.0, 0.0))
+        self._pieces.extend(pieces)

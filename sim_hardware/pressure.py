@@ -1,0 +1,137 @@
+"""Simulated Fluigent LineUP Flow EZ channel.
+
+The setpoint takes effect at the next 20 ms update tick; the true pressure then follows a
+first-order response (time constant ``response_tau``, default 150 ms) exactly; readings are
+refreshed every 20 ms, quantised and noisy. The true pressure at any past time is available to
+the simulated strain camera.
+"""
+from __future__ import annotations
+
+import bisect
+import math
+
+import numpy as np
+
+from drivers.clock import Clock
+from drivers.errors import LimitExceeded, NotReady
+from drivers.interfaces import DeviceInfo, PressureController
+
+from .faults import FaultInjector
+from .packing import shared_truth
+
+
+class SimPressureController(PressureController):
+    """Args (SI): max_pressure (Pa, range is [0, max]), limits (low, high) Pa,
+    response_tau (s), update_period (s), resolution (Pa), noise (Pa rms)."""
+
+    def __init__(self, name: str, clock: Clock, *, seed: int = 0, max_pressure: float = 34.5e3,
+                 limits: tuple[float, float] | None = None, response_tau: float = 0.15,
+                 update_period: float = 0.02, resolution: float = 1.0, noise: float = 2.0):
+        self.name = name
+        self.clock = clock
+        self.faults = FaultInjector(name, clock)
+        self._range = (0.0, float(max_pressure))
+        self._limits = self._range
+        if limits is not None:
+            self.set_limits(*limits)
+        self._tau = float(response_tau)
+        self._period = float(update_period)
+        self._resolution = float(resolution)
+        self._noise = float(noise)
+        self._rng = np.random.default_rng([seed, 3])
+        # setpoint history: change times and (setpoint, pressure at change)
+        self._t = [-math.inf]
+        self._sp = [0.0]
+        self._p0 = [0.0]
+        self._connected = False
+
+    # -- truth
+    def true_pressures(self, times: np.ndarray) -> np.ndarray:
+        times = np.asarray(times, dtype=float)
+        idx = np.searchsorted(np.asarray(self._t), times, side="right") - 1
+        t0 = np.asarray(self._t)[idx]
+        sp = np.asarray(self._sp)[idx]
+        p0 = np.asarray(self._p0)[idx]
+        dt = np.where(np.isfinite(t0), times - t0, np.inf)
+        return sp + (p0 - sp) * np.exp(-dt / self._tau)
+
+    def _true_at(self, t: float) -> float:
+        return float(self.true_pressures(np.array([t]))[0])
+
+    # -- Device
+    def connect(self) -> DeviceInfo:
+        self.faults.check("connect")
+        self._connected = True
+        return DeviceInfo(name=self.name, model="simulated Fluigent LineUP Flow EZ 345 mbar",
+                          serial="SIM", extra={"range_Pa": self._range})
+
+    def close(self) -> None:
+        self._connected = False
+
+    @property
+    def connected(self) -> bool:
+        return self._connected
+
+    @property
+    def pressure_range(self) -> tuple[float, float]:
+        return self._range
+
+    @property
+    def limits(self) -> tuple[float, float]:
+        return self._limits
+
+    def set_limits(self, low: float, high: float) -> None:
+        lo, hi = self._range
+        if not (math.isfinite(low) and math.isfinite(high) and lo <= low < high <= hi):
+            raise ValueError(f"{self.name}: limits ({low}, {high}) Pa must satisfy "
+                             f"{lo} <= low < high <= {hi}")
+        self._limits = (float(low), float(high))
+
+    def set_pressure(self, p: float) -> None:
+        if not self._connected:
+            raise NotReady("set_pressure: not connected", device=self.name)
+        self.faults.check("set_pressure")
+        lo, hi = self._limits
+        if not (math.isfinite(p) and lo <= p <= hi):
+            raise LimitExceeded(f"setpoint {p!r} Pa outside limits [{lo}, {hi}]",
+                                device=self.name, code=8, vendor_text="Wrong_parameter")
+        tick = math.ceil(self.clock.now() / self._period - 1e-9) * self._period
+        # a newer setpoint before the tick replaces the pending one
+        while self._t[-1] >= tick and len(self._t) > 1:
+            self._t.pop()
+            self._sp.pop()
+            self._p0.pop()
+        p_now = self._true_at(tick)
+        self._t.append(tick)
+        self._sp.append(float(p))
+        self._p0.append(p_now)
+        self._forget_before(tick - 60.0)
+
+    def _forget_before(self, t: float) -> None:
+        i = bisect.bisect_left(self._t, t)
+        if i > 1:
+            del self._t[1:i], self._sp[1:i], self._p0[1:i]
+
+    @property
+    def setpoint(self) -> float:
+        return self._sp[-1]
+
+    def pressure(self) -> tuple[float, float]:
+        if not self._connected:
+            raise NotReady("pressure: not connected", device=self.name)
+        self.faults.check("pressure")
+        tick = math.floor(self.clock.now() / self._period + 1e-9) * self._period
+        p = self._true_at(tick) + self._noise * self._rng.standard_normal()
+        return tick, round(p / self._resolution) * self._resolution
+
+    def vent(self) -> None:
+        if self._connected:
+            self.set_pressure(0.0)
+
+
+def build(name: str, settings: dict, ctx) -> SimPressureController:
+    if "limits" in settings:
+        settings = {**settings, "limits": tuple(settings["limits"])}
+    dev = SimPressureController(name, ctx.clock, seed=ctx.seed, **settings)
+    shared_truth(ctx).pressure = dev
+    return dev

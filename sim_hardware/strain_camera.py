@@ -1,0 +1,85 @@
+"""Simulated particle-tracking camera of the 2D rig: the packing's global strain under the true
+imposed pressure, one value per frame (default 10 Hz), with tracking noise."""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from drivers.clock import Clock
+from drivers.errors import NotReady
+from drivers.interfaces import DeviceInfo, SampleBlock, StrainSensor
+
+from .faults import FaultInjector
+from .packing import shared_truth
+
+
+class SimStrainSensor(StrainSensor):
+    """Args: frame_rate (Hz), noise (strain rms per frame), seed."""
+
+    def __init__(self, name: str, clock: Clock, truth, *, seed: int = 0,
+                 frame_rate: float = 10.0, noise: float = 2e-5):
+        if not (math.isfinite(frame_rate) and frame_rate > 0):
+            raise ValueError(f"{name}: frame_rate must be > 0, got {frame_rate!r}")
+        self.name = name
+        self.clock = clock
+        self.truth = truth
+        self.faults = FaultInjector(name, clock)
+        self._rate = float(frame_rate)
+        self._noise = float(noise)
+        self._rng = np.random.default_rng([seed, 4])
+        self._connected = False
+        self._running = False
+
+    @property
+    def rate(self) -> float:
+        return self._rate
+
+    def set_frame_rate(self, rate: float) -> None:
+        if self._running:
+            raise NotReady("set_frame_rate while running", device=self.name)
+        if not (math.isfinite(rate) and rate > 0):
+            raise ValueError(f"{self.name}: frame_rate must be > 0, got {rate!r}")
+        self._rate = float(rate)
+
+    def connect(self) -> DeviceInfo:
+        self.faults.check("connect")
+        self._connected = True
+        return DeviceInfo(name=self.name, model="simulated particle tracking", serial="SIM",
+                          extra={"frame_rate": self._rate})
+
+    def close(self) -> None:
+        self._running = False
+        self._connected = False
+
+    @property
+    def connected(self) -> bool:
+        return self._connected
+
+    def start(self) -> None:
+        if not self._connected:
+            raise NotReady("start: not connected", device=self.name)
+        self._t0 = self.clock.now() + 1.0 / self._rate  # first frame one period later
+        self._k = 0
+        self._running = True
+
+    def stop(self) -> None:
+        self._running = False
+
+    def read(self, timeout: float = 10.0) -> SampleBlock:
+        if not self._running:
+            raise NotReady("read: not started", device=self.name)
+        self.clock.sleep_until(self._t0 + self._k / self._rate)
+        self.faults.check("read")
+        last = int(math.floor((self.clock.now() - self._t0) * self._rate + 1e-9))
+        k = np.arange(self._k, last + 1)
+        self._k = last + 1
+        t = self._t0 + k / self._rate
+        p = self.truth.pressure.true_pressures(t) if self.truth.pressure is not None else 0 * t
+        strain = self.truth.packing.strain(t, p)
+        strain = strain + self._noise * self._rng.standard_normal(strain.shape[0])
+        return SampleBlock(t=t, values=strain, raw=strain)
+
+
+def build(name: str, settings: dict, ctx) -> SimStrainSensor:
+    return SimStrainSensor(name, ctx.clock, shared_truth(ctx), seed=ctx.seed, **settings)
