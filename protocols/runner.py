@@ -1,0 +1,528 @@
+"""The run engine: executes a protocol on a rig, records every sample, keeps the hardware safe.
+
+Strain control (stage + force sensor): the stage is referenced if needed and brought to the
+start position (plate above the packing), the force sensor is tared there, contact is found if
+asked (else taken from the rig file), then every ramp is "set velocity, absolute move" on the
+stage (the C-863 has no wave generator) and every hold waits, while force blocks are read
+continuously. Each force sample gets the measured stage position interpolated between the
+position polls at block ends; strain for the live model comes from these measured positions.
+
+Stress control (pressure controller + strain sensor): pressure steps are single setpoints,
+sines and ramps are setpoint updates at 50 Hz; strain frames are read as they come.
+
+Safety: force, travel, strain and pressure limits are checked on every block. A limit trip, an
+abort, a device error or any exception in the engine ends in the safe state — stage stopped and
+returned to the start position, pressure vented — within one block, and the run folder's status
+says why. Pause/resume take effect at segment (step) boundaries; abort at any block.
+"""
+from __future__ import annotations
+
+import math
+import threading
+import traceback
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+import models
+from drivers.errors import DeviceError
+from models.geometry import (displacement_from_log_strain, log_strain_from_displacement,
+                             strain_from_displacement_3d)
+
+from .events import Event, EventQueue
+from .recorder import Recorder
+
+STRAIN_COLUMNS = [("time", "s"), ("setpoint_strain", "1"), ("setpoint_position", "m"),
+                  ("position", "m"), ("strain", "1"), ("force", "N"), ("force_raw", "V"),
+                  ("model_force", "N"), ("segment", "index")]
+STRESS_COLUMNS = [("time", "s"), ("setpoint_pressure", "Pa"), ("pressure", "Pa"),
+                  ("strain", "1"), ("model_strain", "1"), ("force", "N"),
+                  ("model_force", "N"), ("segment", "index")]
+SETPOINT_PERIOD = 0.02  # s: pressure setpoint updates at 50 Hz (LineUP refresh)
+
+
+class LimitTripped(Exception):
+    """A safety limit was exceeded (message names the limit and the value)."""
+
+
+class RunAborted(Exception):
+    """The run was aborted by the user (or the GUI's emergency stop)."""
+
+
+@dataclass
+class RunOptions:
+    """How to run. Units SI. ``None`` limits come from the rig file's [experiment] table."""
+
+    out_dir: Path | None = None
+    find_contact: bool = False
+    model_params: models.SDVESParams | None = None
+    max_force: float | None = None
+    max_strain: float | None = None
+    max_pressure: float | None = None
+    seed: int = 0
+    progress_interval: float = 10.0
+    metadata: dict = field(default_factory=dict)
+
+
+@dataclass
+class RunResult:
+    status: str
+    reason: str
+    folder: Path | None
+    summary: dict
+
+
+class _Stats:
+    """Running summary of a run (no data kept in memory)."""
+
+    def __init__(self):
+        self.peak = -math.inf
+        self.minimum = math.inf
+        self.final = math.nan
+        self.sq_err = 0.0
+        self.n = 0
+
+    def add(self, measured: np.ndarray, model: np.ndarray) -> None:
+        self.peak = max(self.peak, float(measured.max()))
+        self.minimum = min(self.minimum, float(measured.min()))
+        self.final = float(measured[-1])
+        self.sq_err += float(np.sum((measured - model) ** 2))
+        self.n += measured.shape[0]
+
+    @property
+    def rms(self) -> float:
+        return math.sqrt(self.sq_err / self.n) if self.n else math.nan
+
+
+def default_model_params(rig, protocol) -> models.SDVESParams:
+    """Model for the live overlay: the rig's simulated packing if any, else the protocol's
+    Table II preset."""
+    sim = rig.config.get("sim", {})
+    if "params" in sim:
+        spec = sim["params"]
+        return models.preset(spec) if isinstance(spec, str) else models.SDVESParams(**spec)
+    number = protocol.params.get("number")
+    name = models.PROTOCOL_PRESET.get(number, "1a" if protocol.control == "strain" else "2d-6d")
+    return models.preset(name)
+
+
+class Runner:
+    """Runs one protocol on one rig. ``run()`` blocks (call it in a thread for the GUI);
+    ``pause``, ``resume`` and ``abort`` may be called from any thread; ``events`` is polled.
+
+    ``block_sinks``: callables ``sink(columns: list[str], block: ndarray)`` called on the
+    engine thread with every recorded block (the GUI's in-memory buffers); they must not block.
+    """
+
+    def __init__(self, rig, protocol, options: RunOptions | None = None, block_sinks=()):
+        self.rig = rig
+        self.protocol = protocol
+        self.options = options or RunOptions()
+        self.events = EventQueue()
+        self.block_sinks = list(block_sinks)
+        self._abort = threading.Event()
+        self._abort_reason = ""
+        self._resume = threading.Event()
+        self._resume.set()
+        self.experiment = dict(rig.config.get("experiment", {}))
+        self.model_params = self.options.model_params or default_model_params(rig, protocol)
+        self.recorder: Recorder | None = None
+        self.status = "created"
+        self.contact_position: float | None = None
+
+    # -- control from other threads
+    def pause(self) -> None:
+        """Pause at the next segment boundary (data keeps being recorded meanwhile)."""
+        self._resume.clear()
+
+    def resume(self) -> None:
+        self._resume.set()
+
+    def abort(self, reason: str = "aborted by user") -> None:
+        """Abort now: the engine goes to the safe state within one block."""
+        self._abort_reason = reason
+        self._abort.set()
+        self._resume.set()
+
+    # -- helpers
+    def _emit(self, kind: str, **data) -> None:
+        self.events.put(Event(kind, self.rig.clock.now(), data))
+
+    def _check_abort(self) -> None:
+        if self._abort.is_set():
+            raise RunAborted(self._abort_reason or "aborted")
+
+    def _limit(self, name: str, default: float) -> float:
+        value = getattr(self.options, name)
+        if value is None:
+            value = self.experiment.get(name, default)
+        return float(value)
+
+    def _record(self, columns, block: np.ndarray) -> None:
+        if self.recorder is not None:
+            self.recorder.append(block)
+        for sink in self.block_sinks:
+            sink([c for c, _ in columns], block)
+
+    # -- the run
+    def run(self) -> RunResult:
+        """Execute the protocol; never raises for device errors, limits or aborts (they end
+        the run with status "failed" or "aborted" and the reason)."""
+        missing = [r for r in self.protocol.required_roles if r not in self.rig.devices]
+        if missing:
+            raise ValueError(f"protocol {self.protocol.name!r} needs {', '.join(missing)} but rig "
+                             f"{self.rig.name!r} has only {', '.join(self.rig.devices) or 'none'}")
+        strain = self.protocol.control == "strain"
+        columns = STRAIN_COLUMNS if strain else STRESS_COLUMNS
+        self.stats = _Stats()
+        status, reason = "completed", ""
+        try:
+            for dev in self.rig.devices.values():
+                if not dev.connected:
+                    dev.connect()
+            if self.options.out_dir is not None:
+                self.recorder = Recorder(self.options.out_dir, columns, self._metadata())
+            self.status = "running"
+            self._emit("started", protocol=self.protocol.name, duration=self.protocol.duration)
+            if strain:
+                self._run_strain(columns)
+            else:
+                self._run_stress(columns)
+        except RunAborted as exc:
+            status, reason = "aborted", str(exc)
+        except LimitTripped as exc:
+            status, reason = "aborted", f"limit tripped: {exc}"
+            self._emit("limit", message=str(exc))
+        except DeviceError as exc:
+            status, reason = "failed", f"device error: {type(exc).__name__}: {exc}"
+            self._emit("error", message=reason)
+        except Exception as exc:  # noqa: BLE001 - any crash must still reach the safe state
+            status, reason = "failed", f"engine error: {type(exc).__name__}: {exc}"
+            self._emit("error", message=reason, traceback=traceback.format_exc())
+        finally:
+            safe_note = self._safe_state(columns)
+            if safe_note:
+                reason = f"{reason}; {safe_note}" if reason else safe_note
+        summary = self.summary()
+        if self.recorder is not None:
+            self.recorder.finish(status, reason, summary=summary,
+                                 contact_position=self.contact_position)
+        self.status = status
+        self._emit("finished", status=status, reason=reason, summary=summary)
+        return RunResult(status, reason, self.options.out_dir, summary)
+
+    def summary(self) -> dict:
+        s = self.stats
+        key = "force" if self.protocol.control == "strain" else "strain"
+        return {f"peak_{key}": s.peak, f"final_{key}": s.final, f"min_{key}": s.minimum,
+                "model_rms_error": s.rms, "samples": s.n,
+                "duration": self.rig.clock.now() - getattr(self, "_t_origin", 0.0)}
+
+    def _metadata(self) -> dict:
+        p = self.protocol
+        sensors = {}
+        for role, dev in self.rig.devices.items():
+            info = {}
+            for attr in ("calibration", "offset", "rate", "v_range", "travel_limits",
+                         "max_velocity", "pressure_range", "limits"):
+                try:
+                    info[attr] = getattr(dev, attr)
+                except Exception:  # noqa: BLE001 - not every device has every attribute
+                    pass
+            sensors[role] = info
+        return {"protocol": {"name": p.name, "title": getattr(p, "title", ""),
+                             "control": p.control, "height": p.height, "params": p.params,
+                             "duration": p.duration,
+                             "source": self.options.metadata.get("protocol_source")},
+                "rig": {"name": self.rig.name, "source": self.rig.source,
+                        "config": self.rig.config},
+                "devices": sensors, "model": self.model_params.as_dict(),
+                "seed": self.options.seed, **{k: v for k, v in self.options.metadata.items()
+                                              if k != "protocol_source"}}
+
+    # ---------------------------------------------------------------- strain control
+    def _run_strain(self, columns) -> None:
+        rig, stage, force = self.rig, self.rig.stage, self.rig.force
+        clock = rig.clock
+        height = float(self.protocol.height)
+        if not stage.referenced:
+            stage.reference()
+        self.start_position = float(self.experiment.get("start_position", stage.position()))
+        self._move_and_wait(self.start_position, stage.max_velocity * 0.5)
+        force.tare(duration=float(self.experiment.get("tare_duration", 1.0)))
+        if self.options.find_contact or "contact_position" not in self.experiment:
+            self.contact_position = self._find_contact()
+        else:
+            self.contact_position = float(self.experiment["contact_position"])
+        contact = self.contact_position
+        lo, hi = stage.travel_limits
+        max_force = self._limit("max_force", math.inf)
+        max_strain = self._limit("max_strain", (hi - contact) / height)
+        self._live = models.SDVESStream(self.model_params, u_before=0.0)
+        force.start()
+        self._force_running = True
+        self._t_origin = clock.now()
+        self._last_poll = (clock.now(), stage.position())
+        self._next_progress = clock.now()
+        for index, step in enumerate(self.protocol.steps):
+            self._segment_boundary(index, step, columns)
+            t_start = clock.now()
+            target = contact + step.end * height
+            if step.kind == "ramp":
+                stage.set_velocity(step.rate * height)
+                stage.move_to(target)
+                while True:
+                    self._strain_block(columns, index, step, t_start, contact, height,
+                                       max_force, max_strain)
+                    if clock.now() >= t_start + step.duration and not stage.is_moving():
+                        break
+            else:  # hold (and any other timed step)
+                while clock.now() < t_start + step.duration:
+                    self._strain_block(columns, index, step, t_start, contact, height,
+                                       max_force, max_strain)
+
+    def _segment_boundary(self, index, step, columns) -> None:
+        if not self._resume.is_set():
+            self._emit("paused", segment=step.name)
+            while not self._resume.wait(0.0):
+                self._check_abort()
+                self._idle_block(columns, index)
+            self._emit("resumed", segment=step.name)
+        self._check_abort()
+        self._emit("segment", index=index, name=step.name, kind=step.kind,
+                   history_only=step.history_only)
+
+    def _idle_block(self, columns, index) -> None:
+        """Keep acquiring while paused (sensor buffers must not overflow)."""
+        if self.protocol.control == "strain":
+            step = self.protocol.steps[index - 1] if index else self.protocol.steps[0]
+            self._strain_block(columns, index, step, -math.inf, self.contact_position,
+                               float(self.protocol.height), self._limit("max_force", math.inf),
+                               math.inf, hold_value=self._last_setpoint)
+        else:
+            self._stress_frames(columns, index, lambda t: np.full_like(t, self._last_setpoint))
+
+    _last_setpoint = 0.0
+
+    def _strain_setpoint(self, step, t_start, t):
+        if step.kind == "ramp":
+            sign = math.copysign(1.0, step.end - step.start)
+            sp = step.start + sign * step.rate * (t - t_start)
+            lo, hi = sorted((step.start, step.end))
+            return np.clip(sp, lo, hi)
+        return np.full_like(t, step.end)
+
+    def _strain_block(self, columns, index, step, t_start, contact, height, max_force,
+                      max_strain, hold_value=None) -> None:
+        self._check_abort()
+        clock, stage = self.rig.clock, self.rig.stage
+        block = self.rig.force.read()
+        t_poll, p_poll = clock.now(), stage.position()
+        t0, p0 = self._last_poll
+        self._last_poll = (t_poll, p_poll)
+        if t_poll > t0:
+            pos = p0 + (p_poll - p0) * np.clip((block.t - t0) / (t_poll - t0), 0.0, 1.0)
+        else:
+            pos = np.full_like(block.t, p_poll)
+        u = pos - contact
+        strain = strain_from_displacement_3d(u, height)
+        model = self._live.push(block.t, u)
+        if hold_value is None:
+            sp = self._strain_setpoint(step, t_start, block.t)
+        else:
+            sp = np.full_like(block.t, hold_value)
+        self._last_setpoint = float(sp[-1])
+        rows = np.column_stack([block.t, sp, contact + sp * height, pos, strain, block.values,
+                                block.raw, model, np.full_like(block.t, index)])
+        self._record(columns, rows)
+        self.stats.add(block.values, model)
+        peak = float(np.max(np.abs(block.values)))
+        if peak > max_force:
+            raise LimitTripped(f"force {peak:.4g} N > limit {max_force:.4g} N")
+        lo, hi = stage.travel_limits
+        if not (lo <= p_poll <= hi):
+            raise LimitTripped(f"position {p_poll:.6g} m outside travel [{lo}, {hi}]")
+        if float(strain.max()) > max_strain:
+            raise LimitTripped(f"strain {float(strain.max()):.4g} > limit {max_strain:.4g}")
+        self._progress(index, step, block.values[-1], strain[-1])
+
+    def _progress(self, index, step, value, strain) -> None:
+        now = self.rig.clock.now()
+        if now >= self._next_progress:
+            self._next_progress = now + self.options.progress_interval
+            elapsed = now - self._t_origin
+            self._emit("progress", index=index, segment=step.name, elapsed=elapsed,
+                       fraction=min(1.0, elapsed / max(self.protocol.duration, 1e-9)),
+                       value=float(value), strain=float(strain))
+
+    def _move_and_wait(self, position: float, velocity: float, timeout: float = 600.0):
+        stage = self.rig.stage
+        stage.set_velocity(min(velocity, stage.max_velocity))
+        stage.move_to(position)
+        stage.wait_until_still(self.rig.clock, timeout=timeout, poll=0.05)
+
+    def _find_contact(self) -> float:
+        """The paper's initialisation: approach slowly until the force exceeds a threshold,
+        record the stage position there as contact, back off to the start position."""
+        stage, force, clock = self.rig.stage, self.rig.force, self.rig.clock
+        threshold = float(self.experiment.get("contact_threshold", 0.002))
+        velocity = float(self.experiment.get("approach_velocity", 2e-5))
+        lo, hi = stage.travel_limits
+        max_travel = float(self.experiment.get("approach_distance", 0.01))
+        stage.set_velocity(velocity)
+        stage.move_to(min(hi, stage.position() + max_travel))
+        force.start()
+        contact = None
+        try:
+            while stage.is_moving():
+                self._check_abort()
+                block = force.read()
+                if float(np.mean(block.values)) > threshold:
+                    contact = stage.position()
+                    stage.stop()
+                    break
+        finally:
+            force.stop()
+        if contact is None:
+            raise LimitTripped(f"no contact within {max_travel * 1e3:.1f} mm of approach "
+                               f"(force never above {threshold} N)")
+        self._emit("contact", position=contact)
+        self._move_and_wait(self.start_position, stage.max_velocity * 0.5)
+        return contact
+
+    # ---------------------------------------------------------------- stress control
+    def _run_stress(self, columns) -> None:
+        rig, pc, ss = self.rig, self.rig.pressure, self.rig.strain
+        clock = rig.clock
+        self.area = float(self.experiment.get("effective_area",
+                                              rig.config.get("sim", {}).get("effective_area", 4e-6)))
+        self.length = float(self.experiment.get("length",
+                                                rig.config.get("sim", {}).get("length", 8e-3)))
+        self.max_pressure = self._limit("max_pressure", pc.limits[1])
+        self.max_strain = self._limit("max_strain", math.inf)
+        frame_rate = getattr(self.protocol, "frame_rate", None)
+        if frame_rate and hasattr(ss, "set_frame_rate"):
+            ss.set_frame_rate(frame_rate)
+        self._live_strain = models.DisplacementStream(self.model_params)
+        self._live_force = models.SDVESStream(self.model_params, u_before=0.0)
+        pc.set_pressure(0.0)
+        ss.start()
+        self._t_origin = clock.now()
+        self._next_progress = clock.now()
+        self._polls_t, self._polls_p = [clock.now()], [pc.pressure()[1]]
+        self._next_frame = clock.now() + 1.0 / ss.rate
+        for index, step in enumerate(self.protocol.steps):
+            self._segment_boundary(index, step, columns)
+            t_start = clock.now()
+            if step.kind == "step":
+                self._set_pressure(step.end)
+                continue
+            if step.kind == "hold":
+                self._set_pressure(step.end)
+                program = lambda t, v=step.end: np.full_like(t, v)  # noqa: E731
+            else:
+                program = self._pressure_program(step, t_start)
+            self._current_program = program
+            while clock.now() < t_start + step.duration - 1e-9:
+                self._check_abort()
+                if step.kind != "hold":
+                    self._set_pressure(float(program(np.array([clock.now()]))[0]))
+                clock.sleep_until(min(clock.now() + SETPOINT_PERIOD, t_start + step.duration))
+                self._poll_pressure()
+                if clock.now() >= self._next_frame:
+                    self._stress_frames(columns, index, program)
+            self._last_setpoint = step.end
+
+    def _pressure_program(self, step, t_start):
+        if step.kind == "sine":
+            return lambda t: step.start + step.amplitude * (
+                1.0 - np.cos(2 * np.pi * step.frequency * (t - t_start)))
+        sign = math.copysign(1.0, step.end - step.start)
+        lo, hi = sorted((step.start, step.end))
+        return lambda t: np.clip(step.start + sign * step.rate * (t - t_start), lo, hi)
+
+    def _set_pressure(self, p: float) -> None:
+        if p > self.max_pressure:
+            raise LimitTripped(f"pressure setpoint {p:.4g} Pa > limit {self.max_pressure:.4g} Pa")
+        self.rig.pressure.set_pressure(p)
+        self._last_setpoint = p
+
+    def _poll_pressure(self) -> None:
+        t, p = self.rig.pressure.pressure()
+        self._polls_t.append(self.rig.clock.now())
+        self._polls_p.append(p)
+        if len(self._polls_t) > 4096:
+            del self._polls_t[:2048], self._polls_p[:2048]
+        if p > self.max_pressure * 1.05 + 100.0:
+            raise LimitTripped(f"pressure {p:.4g} Pa > limit {self.max_pressure:.4g} Pa")
+
+    def _stress_frames(self, columns, index, program) -> None:
+        self._check_abort()
+        block = self.rig.strain.read()
+        self._poll_pressure()
+        self._next_frame = float(block.t[-1]) + 1.0 / self.rig.strain.rate
+        p = np.interp(block.t, self._polls_t, self._polls_p)
+        force = p * self.area
+        model_u = self._live_strain.push(block.t, force)
+        model_strain = log_strain_from_displacement(model_u, self.length)
+        u = displacement_from_log_strain(block.values, self.length)
+        model_force = self._live_force.push(block.t, u)
+        rows = np.column_stack([block.t, program(block.t), p, block.values, model_strain,
+                                force, model_force, np.full_like(block.t, index)])
+        self._record(columns, rows)
+        self.stats.add(block.values, model_strain)
+        if float(block.values.max()) > self.max_strain:
+            raise LimitTripped(f"strain {float(block.values.max()):.4g} > limit "
+                               f"{self.max_strain:.4g}")
+        self._progress(index, self.protocol.steps[index], p[-1], block.values[-1])
+
+    # ---------------------------------------------------------------- safe state
+    def _safe_state(self, columns) -> str:
+        """Stop and retract the stage, vent the pressure, stop sensors. Never raises; returns
+        a note when part of it failed."""
+        notes = []
+        rig = self.rig
+        if "stage" in rig.devices and rig.stage.connected:
+            try:
+                rig.stage.stop()
+                start = getattr(self, "start_position", None)
+                if start is not None and rig.stage.referenced:
+                    self._move_and_wait(start, rig.stage.max_velocity * 0.5, timeout=120.0)
+            except Exception as exc:  # noqa: BLE001
+                notes.append(f"stage safe state incomplete: {exc}")
+        if "pressure" in rig.devices and rig.pressure.connected:
+            try:
+                rig.pressure.vent()
+            except Exception as exc:  # noqa: BLE001
+                notes.append(f"venting failed: {exc}")
+        for role in ("force", "strain"):
+            if role in rig.devices:
+                try:
+                    rig.devices[role].stop()
+                except Exception as exc:  # noqa: BLE001
+                    notes.append(f"{role} stop failed: {exc}")
+        return "; ".join(notes)
+
+
+def run_protocol(rig, protocol, options: RunOptions | None = None) -> RunResult:
+    """Convenience: ``Runner(rig, protocol, options).run()``."""
+    return Runner(rig, protocol, options).run()
+
+
+def dry_run(rig, protocol, options: RunOptions | None = None) -> dict:
+    """Run the protocol on the rig's simulated twin (virtual time, nothing recorded) and report
+    predicted peak/min/final values, duration, and whether a limit would trip."""
+    from drivers.rig import build_rig
+
+    options = options or RunOptions()
+    twin = build_rig(rig.twin_config() if not rig.simulated else rig.config,
+                     seed=options.seed)
+    twin_options = RunOptions(out_dir=None, find_contact=False,
+                              model_params=options.model_params, max_force=options.max_force,
+                              max_strain=options.max_strain, max_pressure=options.max_pressure,
+                              seed=options.seed, progress_interval=math.inf)
+    result = Runner(twin, protocol, twin_options).run()
+    twin.close()
+    return {**result.summary, "status": result.status, "reason": result.reason,
+            "limit_tripped": result.reason.startswith("limit tripped")}

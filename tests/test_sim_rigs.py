@@ -1,0 +1,256 @@
+"""Simulated rigs: contract suites, physics against the model, virtual time, faults, seeds."""
+from __future__ import annotations
+
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+import models
+from drivers.errors import (BufferOverflow, ConnectionLost, DeviceTimeout, LimitExceeded,
+                            NotReady, ProtocolError)
+from drivers.rig import RigConfigError, build_rig
+from tests.contracts import ForceSensorContract, PressureControllerContract, StageContract
+
+
+def _rig(name="sim-3d", seed=0):
+    rig = build_rig(name, seed=seed)
+    rig.connect()
+    return rig
+
+
+class TestSimStage(StageContract):
+    @pytest.fixture
+    def rig(self):
+        rig = _rig()
+        yield rig
+        rig.close()
+
+    @pytest.fixture
+    def device(self, rig):
+        return rig.stage
+
+    @pytest.fixture
+    def clock(self, rig):
+        return rig.clock
+
+
+class TestSimForceSensor(ForceSensorContract):
+    @pytest.fixture
+    def rig(self):
+        rig = _rig()
+        yield rig
+        rig.close()
+
+    @pytest.fixture
+    def device(self, rig):
+        return rig.force
+
+    @pytest.fixture
+    def clock(self, rig):
+        return rig.clock
+
+
+class TestSimPressure(PressureControllerContract):
+    @pytest.fixture
+    def rig(self):
+        rig = _rig("sim-2d")
+        yield rig
+        rig.close()
+
+    @pytest.fixture
+    def device(self, rig):
+        return rig.pressure
+
+    @pytest.fixture
+    def clock(self, rig):
+        return rig.clock
+
+
+def _drive_p1_like(rig, rate=1000.0, depth=2.645e-3, ramp=1000.0, hold=1000.0):
+    """Move in at constant velocity, hold, retract; return (t, F, true u)."""
+    stage, force, clock = rig.stage, rig.force, rig.clock
+    stage.reference()
+    force.configure(rate=rate, block_size=int(rate // 10), calibration=2.0)
+    force.tare(0.5)
+    force.start()
+    contact = rig.config["sim"]["contact_position"]
+    start = stage.position()
+    stage.set_velocity(depth / ramp)
+    stage.move_to(contact + depth)
+    t_back = clock.now() + (contact - start) / (depth / ramp) + ramp + hold
+    ts, fs = [], []
+    back = False
+    t_end = t_back + (contact + depth - start) / (depth / ramp) + 10
+    while clock.now() < t_end:
+        block = force.read()
+        ts.append(block.t)
+        fs.append(block.values)
+        if not back and clock.now() >= t_back:
+            stage.move_to(start)
+            back = True
+    t = np.concatenate(ts)
+    return t, np.concatenate(fs), stage.true_positions(t) - contact
+
+
+def test_sim_3d_reproduces_sdves_within_noise_budget():
+    rig = _rig(seed=3)
+    t, F, u = _drive_p1_like(rig, rate=200.0)
+    params = models.preset(rig.config["sim"]["params"])
+    expected = models.sdves_force(t, u, params, u_before=0.0)
+    force = rig.force
+    # budget: 6 σ of the noise + 1 LSB of quantisation, in N, plus the filter lag
+    lsb = 2 * force.v_range / 65536
+    budget = force.calibration * (6 * force._noise + lsb) + 1e-3 * np.max(np.abs(np.diff(expected)))
+    assert np.max(np.abs(F - expected)) < budget
+    assert np.max(expected) > 50 * budget  # the check is not trivial
+    before = u < 0
+    assert before.sum() > 100
+    assert np.max(np.abs(F[before])) < budget  # no force before contact
+
+
+def test_virtual_time_3000s_at_1khz_is_fast():
+    rig = _rig()
+    t, F, u = _drive_p1_like(rig, rate=1000.0)
+    assert t[-1] - t[0] > 3000
+    assert len(t) > 3_000_000
+
+
+def test_simulated_run_is_reproducible_to_the_bit():
+    a = _drive_p1_like(_rig(seed=7), rate=100.0, ramp=50, hold=20)
+    b = _drive_p1_like(_rig(seed=7), rate=100.0, ramp=50, hold=20)
+    c = _drive_p1_like(_rig(seed=8), rate=100.0, ramp=50, hold=20)
+    assert all(np.array_equal(x, y) for x, y in zip(a, b))
+    assert not np.array_equal(a[1], c[1])
+
+
+def test_stage_errors_like_the_controller():
+    rig = _rig()
+    stage = rig.stage
+    with pytest.raises(NotReady) as exc:
+        stage.move_to(0.02)
+    assert exc.value.code == 5
+    stage.reference()
+    with pytest.raises(LimitExceeded) as exc:
+        stage.move_to(0.06)
+    assert exc.value.code == 7
+    with pytest.raises(LimitExceeded) as exc:
+        stage.set_velocity(1.0)
+    assert exc.value.code == 8
+
+
+def test_force_buffer_overflows_when_nobody_reads():
+    rig = _rig()
+    force = rig.force
+    force.configure(rate=1000.0, block_size=100)
+    force.start()
+    force.read()
+    rig.clock.sleep(60.0)
+    with pytest.raises(BufferOverflow):
+        force.read()
+
+
+@pytest.mark.parametrize("kind,exc", [("disconnect", ConnectionLost), ("timeout", DeviceTimeout),
+                                      ("garbled", ProtocolError), ("stale", ProtocolError),
+                                      ("overflow", BufferOverflow)])
+def test_injected_sensor_faults_surface_as_documented(kind, exc):
+    rig = _rig()
+    force = rig.force
+    force.start()
+    force.read()
+    force.faults.inject(kind, at=rig.clock.now() + 1.0)
+    with pytest.raises(exc):
+        for _ in range(100):
+            force.read()
+
+
+@pytest.mark.parametrize("kind,exc", [("disconnect", ConnectionLost), ("timeout", DeviceTimeout),
+                                      ("garbled", ProtocolError)])
+def test_injected_stage_and_pressure_faults(kind, exc):
+    rig = _rig()
+    rig.stage.faults.inject(kind)
+    with pytest.raises(exc):
+        rig.stage.position()
+    rig2 = _rig("sim-2d")
+    rig2.pressure.faults.inject(kind)
+    with pytest.raises(exc):
+        rig2.pressure.set_pressure(1000.0)
+    rig2.strain.start()
+    rig2.strain.faults.inject(kind)
+    with pytest.raises(exc):
+        rig2.strain.read()
+
+
+def test_disconnect_persists_until_cleared():
+    rig = _rig()
+    rig.stage.faults.inject("disconnect")
+    for _ in range(3):
+        with pytest.raises(ConnectionLost):
+            rig.stage.position()
+    rig.stage.faults.clear()
+    rig.stage.position()
+
+
+def _step_strain(rig, pressure=10e3, hold=180.0):
+    pc, cam, clock = rig.pressure, rig.strain, rig.clock
+    cam.start()
+    pc.set_pressure(pressure)
+    t, e = [], []
+    while clock.now() < hold:
+        b = cam.read()
+        t.append(b.t)
+        e.append(b.values)
+    pc.set_pressure(0.0)
+    while clock.now() < 2 * hold:
+        b = cam.read()
+        t.append(b.t)
+        e.append(b.values)
+    return np.concatenate(t), np.concatenate(e)
+
+
+def test_sim_2d_strain_of_a_few_percent_at_10kPa_with_creep_and_recovery():
+    rig = _rig("sim-2d")
+    t, e = _step_strain(rig)
+    assert np.all(np.diff(t) > 0)
+    assert np.allclose(np.diff(t), 0.1)
+    loaded = e[(t > 170) & (t < 180)].mean()
+    assert 0.02 < loaded < 0.06
+    early = e[(t > 1.0) & (t < 2.0)].mean()
+    assert early < loaded  # creep
+    packing = rig.context.shared["truth"].packing
+    elastic = (10e3 * packing.effective_area / packing.params.k) ** (1 / packing.params.a)
+    assert loaded == pytest.approx(-np.log1p(-elastic / packing.length), rel=0.02)
+    assert e[-10:].mean() < 0.1 * loaded  # recovery
+
+
+def test_pressure_first_order_response():
+    rig = _rig("sim-2d")
+    pc, clock = rig.pressure, rig.clock
+    pc.set_pressure(10e3)
+    clock.sleep(0.15 + 0.02)
+    _, p = pc.pressure()
+    assert p == pytest.approx(10e3 * (1 - np.exp(-1)), rel=0.05)
+    clock.sleep(2.0)
+    assert pc.pressure()[1] == pytest.approx(10e3, abs=20)
+
+
+def test_rig_builds_only_named_devices_and_imports_no_vendor_library():
+    code = ("import sys; from drivers.rig import build_rig; r = build_rig('sim-3d'); "
+            "print(sorted(r.devices)); "
+            "print(any(m.startswith(('nidaqmx', 'Fluigent', 'serial')) for m in sys.modules))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         check=True).stdout.split()
+    assert out == ["['force',", "'stage']", "False"]
+
+
+def test_rig_config_errors_name_the_key(tmp_path):
+    bad = tmp_path / "bad.toml"
+    bad.write_text('[devices.stage]\nbackend = "warp"\n')
+    with pytest.raises(RigConfigError, match=r"devices.stage.*warp"):
+        build_rig(bad)
+    bad.write_text('[devices.laser]\nbackend = "sim"\n')
+    with pytest.raises(RigConfigError, match="laser"):
+        build_rig(bad)
+    with pytest.raises(RigConfigError, match="not found"):
+        build_rig(tmp_path / "missing.toml")
