@@ -16,6 +16,7 @@ class Trajectory:
     def __init__(self, x0: float, t0: float = -math.inf):
         # columns: t_start, x_start, v_start, acceleration
         self._pieces: list[tuple[float, float, float, float]] = [(t0, x0, 0.0, 0.0)]
+        self._array: np.ndarray | None = None  # cache of _pieces as an array
 
     def state(self, t: float) -> tuple[float, float]:
         """(position, velocity) at time t."""
@@ -32,9 +33,10 @@ class Trajectory:
     def positions(self, times: np.ndarray) -> np.ndarray:
         """Positions at an array of times (vectorised over the pieces)."""
         times = np.asarray(times, dtype=float)
-        starts = np.array([p[0] for p in self._pieces])
-        idx = np.clip(np.searchsorted(starts, times, side="right") - 1, 0, None)
-        pieces = np.array(self._pieces)
+        if self._array is None:
+            self._array = np.array(self._pieces)
+        pieces = self._array
+        idx = np.clip(np.searchsorted(pieces[:, 0], times, side="right") - 1, 0, None)
         t0 = pieces[idx, 0]
         dt = np.where(np.isfinite(t0), times - t0, 0.0)
         return pieces[idx, 1] + pieces[idx, 2] * dt + 0.5 * pieces[idx, 3] * dt * dt
@@ -51,10 +53,13 @@ class Trajectory:
 
     def forget_before(self, t: float) -> None:
         """Drop pieces that ended before t (keeps memory bounded on long runs)."""
+        self._array = None
         while len(self._pieces) > 1 and self._pieces[1][0] <= t:
             self._pieces.pop(0)
 
     def _truncate(self, t: float) -> tuple[float, float]:
+        """Drop the plan after t (every command starts here); returns the state at t."""
+        self._array = None
         x, v = self.state(t)
         while len(self._pieces) > 1 and self._pieces[-1][0] > t:
             self._pieces.pop()

@@ -1,0 +1,333 @@
+"""The ``softrig`` command line: scripted and simulated runs, reports, device tools.
+
+Every sub-command imports what it needs when it runs, so ``softrig --help`` is instant and a
+simulated run never imports a vendor library.
+"""
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+import threading
+import time
+from pathlib import Path
+
+
+def _fmt_si(value: float, unit: str) -> str:
+    if value is None or not math.isfinite(value):
+        return f"{value} {unit}"
+    return f"{value:.6g} {unit}"
+
+
+# ------------------------------------------------------------------ model demo
+def cmd_model_demo(args) -> int:
+    import numpy as np
+
+    import models
+
+    params = models.preset(args.preset)
+    height, rate, strain, hold = 0.08815, 3e-5, 0.03, 1000.0
+    ramp = strain / rate
+    t = np.linspace(0.0, 2 * ramp + hold, 30001)
+    eps = np.interp(t, [0, ramp, ramp + hold, 2 * ramp + hold], [0, strain, strain, 0])
+    force = models.sdves_force(t, eps * height, params, u_before=0.0)
+    print(f"SDVES on Protocol 1 (height 88.15 mm, 3e-5 /s to 3 %, hold 1000 s), "
+          f"Table II set {args.preset}:")
+    print(f"  peak force   {force.max():.6g} N at t = {t[np.argmax(force)]:.1f} s")
+    print(f"  final force  {force[-1]:.6g} N")
+    print(f"  min force    {force.min():.6g} N at t = {t[np.argmin(force)]:.1f} s"
+          + ("  (tensile: the model itself predicts it)" if force.min() < 0 else ""))
+    return 0
+
+
+# ------------------------------------------------------------------ protocols
+def cmd_protocols(args) -> int:
+    import protocols
+
+    if args.action == "show":
+        proto = protocols.load_protocol(args.name)
+        print(proto.describe())
+        return 0
+    for item in protocols.list_standard():
+        print(f"{item['name']:4s} {item['title']}")
+        params = ", ".join(f"{k}={v!r}" for k, v in item["params"].items())
+        print(f"     {params}")
+    return 0
+
+
+# ------------------------------------------------------------------ run
+def _parse_sets(pairs: list[str]) -> dict:
+    from protocols.units import parse_override
+
+    out = {}
+    for pair in pairs or []:
+        if "=" not in pair:
+            raise SystemExit(f"--set expects key=value, got {pair!r}")
+        key, value = pair.split("=", 1)
+        out[key.strip()] = parse_override(key.strip(), value.strip())
+    return out
+
+
+class _Progress:
+    """One-line progress bar on stderr from runner events (throttled in wall time)."""
+
+    def __init__(self, protocol, stream=sys.stderr):
+        self.protocol = protocol
+        self.stream = stream
+        self.segment = ""
+        self._last = 0.0
+        self._wall0 = time.monotonic()
+        self.quantity = "F" if protocol.control == "strain" else "P"
+        self.unit = "N" if protocol.control == "strain" else "kPa"
+
+    def handle(self, event) -> None:
+        if event.kind == "segment":
+            self.segment = event.data["name"]
+        elif event.kind == "progress":
+            now = time.monotonic()
+            if now - self._last < 0.2:
+                return
+            self._last = now
+            frac = event.data["fraction"]
+            wall = now - self._wall0
+            eta = wall * (1 - frac) / frac if frac > 0 else math.nan
+            value = event.data["value"] if self.quantity == "F" else event.data["value"] / 1e3
+            bar = "#" * int(30 * frac) + "-" * (30 - int(30 * frac))
+            self.stream.write(f"\r[{bar}] {100 * frac:5.1f}%  t={event.data['elapsed']:8.0f} s  "
+                              f"ETA {eta:6.1f} s  {self.quantity}={value:9.4g} {self.unit}  "
+                              f"ε={100 * event.data['strain']:.3f}%  {self.segment[:28]:28s}")
+            self.stream.flush()
+        elif event.kind in ("limit", "error"):
+            self.stream.write(f"\n{event.kind}: {event.data['message']}\n")
+        elif event.kind == "finished":
+            self.stream.write("\n")
+
+
+def _default_out(protocol_name: str) -> Path:
+    stamp = time.strftime("%Y%m%d-%H%M%S")
+    base = Path("runs") / f"{stamp}-{protocol_name}"
+    out, i = base, 1
+    while out.exists():
+        out, i = Path(f"{base}-{i}"), i + 1
+    return out
+
+
+def cmd_run(args) -> int:
+    import protocols
+    from drivers.clock import VirtualClock
+    from drivers.rig import build_rig
+    from protocols.runner import RunOptions, Runner, dry_run
+
+    proto = protocols.load_protocol(args.protocol, **_parse_sets(args.set))
+    rig = build_rig(args.rig, seed=args.seed)
+    if args.realtime and isinstance(rig.clock, VirtualClock):
+        rig.clock.speed = 1.0
+    proto.validate(protocols.rig_limits(rig, proto))
+    options = RunOptions(find_contact=args.find_contact, seed=args.seed,
+                         metadata={"protocol_source": proto.source()})
+    if args.dry_run:
+        pred = dry_run(rig, proto, options)
+        key = "force" if proto.control == "strain" else "strain"
+        unit = "N" if key == "force" else ""
+        print(f"dry run of {proto.name} on the simulated twin of {rig.name}:")
+        print(f"  predicted peak {key}  {_fmt_si(pred['peak_' + key], unit)}")
+        print(f"  predicted min {key}   {_fmt_si(pred['min_' + key], unit)}")
+        print(f"  duration             {pred['duration']:.1f} s")
+        print(f"  limit trip           {'YES: ' + pred['reason'] if pred['limit_tripped'] else 'no'}")
+        return 1 if pred["limit_tripped"] else 0
+    out = Path(args.out) if args.out else _default_out(proto.name)
+    options.out_dir = out
+    options.progress_interval = max(proto.duration / 500.0, 0.1)
+    runner = Runner(rig, proto, options)
+    progress = _Progress(proto)
+    result = {}
+    thread = threading.Thread(target=lambda: result.setdefault("r", runner.run()), daemon=True)
+    thread.start()
+    try:
+        while thread.is_alive() or runner.events._items:
+            event = runner.events.get(timeout=0.1)
+            if event is not None:
+                progress.handle(event)
+    except KeyboardInterrupt:
+        runner.abort("interrupted (Ctrl-C)")
+        thread.join()
+    thread.join()
+    rig.close()
+    res = result["r"]
+    return _print_summary(proto, res, no_figure=args.no_figure)
+
+
+def _print_summary(proto, res, no_figure=False) -> int:
+    from protocols.recorder import read_run
+
+    s = res.summary
+    print(f"{proto.name}: {res.status}" + (f" ({res.reason})" if res.reason else ""))
+    if proto.control == "strain":
+        print(f"  peak force      {_fmt_si(s['peak_force'], 'N')}")
+        print(f"  final force     {_fmt_si(s['final_force'], 'N')}")
+        print(f"  min force       {_fmt_si(s['min_force'], 'N')}")
+        print(f"  model RMS error {_fmt_si(s['model_rms_error'], 'N')}")
+    else:
+        print(f"  peak strain     {100 * s['peak_strain']:.4g} %")
+        print(f"  final strain    {100 * s['final_strain']:.4g} %")
+        print(f"  min strain      {100 * s['min_strain']:.4g} %")
+        print(f"  model RMS error {100 * s['model_rms_error']:.4g} % strain")
+    print(f"  samples {s['samples']}, duration {s['duration']:.1f} s")
+    if res.folder is not None:
+        print(f"  run folder      {res.folder}")
+        if not no_figure:
+            from app.figures import run_figure
+
+            fig = run_figure(read_run(res.folder), Path(res.folder) / "run.png")
+            print(f"  figure          {fig}")
+    return 0 if res.status == "completed" else 2
+
+
+def cmd_rerun(args) -> int:
+    import protocols
+    from drivers.rig import build_rig
+    from protocols.recorder import read_run
+    from protocols.runner import RunOptions, Runner
+
+    run = read_run(args.run_dir)
+    proto = protocols.protocol_from_source(run.metadata["protocol"]["source"])
+    rig_spec = args.rig or run.metadata["rig"]["config"]
+    rig = build_rig(rig_spec, seed=run.metadata.get("seed", 0) if args.seed is None else args.seed)
+    out = Path(args.out) if args.out else _default_out(proto.name)
+    options = RunOptions(out_dir=out, seed=args.seed or 0,
+                         metadata={"protocol_source": proto.source(),
+                                   "rerun_of": str(run.folder)})
+    res = Runner(rig, proto, options).run()
+    rig.close()
+    return _print_summary(proto, res, no_figure=args.no_figure)
+
+
+# ------------------------------------------------------------------ export / report
+def cmd_export(args) -> int:
+    from protocols.recorder import export_csv
+
+    path = export_csv(args.run_dir, args.output)
+    print(path)
+    return 0
+
+
+def cmd_report(args) -> int:
+    from models.report_numerics import write_numerics_report
+
+    path = write_numerics_report(Path(args.out))
+    print(f"report written: {path}")
+    return 0
+
+
+# ------------------------------------------------------------------ devices
+def cmd_emulate(args) -> int:
+    from sim_hardware.c863_emulator import main as emulator_main
+
+    return emulator_main(args.options)
+
+
+def cmd_rig_check(args) -> int:
+    from drivers.errors import DeviceError
+    from drivers.rig import RigConfigError, build_rig
+
+    try:
+        rig = build_rig(args.config)
+    except RigConfigError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    print(f"rig {rig.name} ({rig.source}): devices {', '.join(rig.devices)}")
+    failures = 0
+    for role, dev in rig.devices.items():
+        try:
+            info = dev.connect()
+            print(f"  {role}: {info.model} serial={info.serial} firmware={info.firmware}")
+            for attr in ("travel_limits", "max_velocity", "pressure_range", "limits", "rate",
+                         "v_range", "calibration"):
+                try:
+                    print(f"      {attr} = {getattr(dev, attr)}")
+                except Exception:  # noqa: BLE001 - attribute not on this device kind
+                    pass
+            for key, value in info.extra.items():
+                print(f"      {key} = {value}")
+        except DeviceError as exc:
+            failures += 1
+            print(f"  {role}: NOT AVAILABLE: {exc}")
+        finally:
+            dev.close()
+    return 1 if failures else 0
+
+
+# ------------------------------------------------------------------ parser
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="softrig", description=__doc__.splitlines()[0])
+    sub = p.add_subparsers(dest="command", required=True)
+
+    run = sub.add_parser("run", help="run a protocol on a rig (simulated rigs in virtual time)")
+    run.add_argument("protocol", help="p1..p8, a protocol .toml file or a .py with protocol()")
+    run.add_argument("--rig", default="sim-3d", help="sim-3d, sim-2d, sim-3d-serial or a .toml")
+    run.add_argument("--out", help="run folder (default runs/<time>-<protocol>)")
+    run.add_argument("--realtime", action="store_true", help="simulated rigs: real-time pace")
+    run.add_argument("--dry-run", action="store_true", help="predict on the simulated twin only")
+    run.add_argument("--set", action="append", metavar="KEY=VALUE",
+                     help="protocol parameter override, e.g. rate=2e-3 or 'hold=500 s'")
+    run.add_argument("--seed", type=int, default=0)
+    run.add_argument("--find-contact", action="store_true", help="find the contact first")
+    run.add_argument("--no-figure", action="store_true")
+    run.set_defaults(func=cmd_run)
+
+    rerun = sub.add_parser("rerun", help="run a recorded run's protocol again")
+    rerun.add_argument("run_dir")
+    rerun.add_argument("--rig", help="rig (default: the recorded rig configuration)")
+    rerun.add_argument("--out")
+    rerun.add_argument("--seed", type=int)
+    rerun.add_argument("--no-figure", action="store_true")
+    rerun.set_defaults(func=cmd_rerun)
+
+    prot = sub.add_parser("protocols", help="list protocols, or show one")
+    prot.add_argument("action", nargs="?", choices=["list", "show"], default="list")
+    prot.add_argument("name", nargs="?", default="p1")
+    prot.set_defaults(func=cmd_protocols)
+
+    model = sub.add_parser("model", help="model tools")
+    model_sub = model.add_subparsers(dest="model_command", required=True)
+    demo = model_sub.add_parser("demo", help="SDVES on Protocol 1 with a Table II set")
+    demo.add_argument("--preset", default="1a")
+    demo.set_defaults(func=cmd_model_demo)
+
+    report = sub.add_parser("report", help="reports")
+    report_sub = report.add_subparsers(dest="report_command", required=True)
+    numerics = report_sub.add_parser("numerics", help="error against run time, stiff cases")
+    numerics.add_argument("--out", default="reports/numerics")
+    numerics.set_defaults(func=cmd_report)
+
+    export = sub.add_parser("export", help="export a run folder")
+    export.add_argument("run_dir")
+    export.add_argument("--csv", action="store_true", required=True)
+    export.add_argument("--output", help="CSV path (default RUN_DIR/data.csv)")
+    export.set_defaults(func=cmd_export)
+
+    emulate = sub.add_parser("emulate", help="device emulators")
+    emulate.add_argument("device", choices=["c863"])
+    emulate.add_argument("options", nargs=argparse.REMAINDER)
+    emulate.set_defaults(func=cmd_emulate)
+
+    rig = sub.add_parser("rig", help="rig configuration tools")
+    rig_sub = rig.add_subparsers(dest="rig_command", required=True)
+    check = rig_sub.add_parser("check", help="connect to each device, print identity, limits")
+    check.add_argument("config")
+    check.set_defaults(func=cmd_rig_check)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return args.func(args)
+    except (ValueError, FileNotFoundError, KeyError) as exc:
+        print(f"softrig: error: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

@@ -1,0 +1,58 @@
+"""PNG figures of runs and fits (matplotlib, Agg backend; display units mm, kPa, %)."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+
+def _plt():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def run_figure(run, out: Path, max_points: int = 20000) -> Path:
+    """Measured vs live-model curves of a run folder (``protocols.recorder.RunData``)."""
+    plt = _plt()
+    d = run.data
+    n = d["time"].shape[0]
+    step = max(1, n // max_points)
+    t = d["time"][::step]
+    fig, axes = plt.subplots(3, 1, figsize=(9, 9), constrained_layout=True)
+    if "force" in d and "position" in d:
+        axes[0].plot(t, d["strain"][::step] * 100, label="measured strain")
+        axes[0].plot(t, d["setpoint_strain"][::step] * 100, "--", label="setpoint")
+        axes[0].set_ylabel("strain [%]")
+        axes[1].plot(t, d["force"][::step], label="measured force")
+        axes[1].plot(t, d["model_force"][::step], label="live SDVES model")
+        axes[1].set_ylabel("force [N]")
+        axes[2].plot(d["strain"][::step] * 100, d["force"][::step], label="measured")
+        axes[2].plot(d["strain"][::step] * 100, d["model_force"][::step], label="model")
+        axes[2].set_xlabel("strain [%]")
+        axes[2].set_ylabel("force [N]")
+    else:
+        axes[0].plot(t, d["pressure"][::step] / 1e3, label="measured pressure")
+        axes[0].plot(t, d["setpoint_pressure"][::step] / 1e3, "--", label="setpoint")
+        axes[0].set_ylabel("pressure [kPa]")
+        axes[1].plot(t, d["strain"][::step] * 100, label="measured strain")
+        axes[1].plot(t, d["model_strain"][::step] * 100, label="live SDVES (inverse)")
+        axes[1].set_ylabel("strain [%]")
+        axes[2].plot(d["strain"][::step] * 100, d["force"][::step], label="imposed force")
+        axes[2].plot(d["strain"][::step] * 100, d["model_force"][::step],
+                     label="SDVES force from measured strain")
+        axes[2].set_xlabel("strain [%]")
+        axes[2].set_ylabel("force [N]")
+    axes[0].set_title(f"{run.metadata['protocol']['name']} on {run.metadata['rig']['name']} "
+                      f"— {run.status}")
+    for ax in axes[:2]:
+        ax.set_xlabel("time [s]")
+    for ax in axes:
+        ax.legend(loc="best", fontsize=8)
+        ax.grid(alpha=0.3)
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
+    return out
