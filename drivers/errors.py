@@ -10,7 +10,8 @@ original vendor code and text, so the runner can react uniformly (stop, safe sta
     ├── LimitExceeded       a request outside travel / velocity / pressure / input range
     ├── NotReady            the device cannot do this now (not referenced, servo off, busy)
     ├── BufferOverflow      samples were lost because nobody read them in time
-    └── DeviceNotAvailable  the back-end's vendor library or runtime is not installed
+    └── DeviceNotAvailable  the vendor library/runtime is missing, or the configured device
+                            or channel does not exist
 """
 from __future__ import annotations
 
@@ -68,4 +69,5 @@ class BufferOverflow(DeviceError):
 
 
 class DeviceNotAvailable(DeviceError):
-    """The back-end cannot be used on this machine (vendor library or runtime missing)."""
+    """The back-end cannot be used here: vendor library or runtime missing, or the configured
+    device/channel does not exist."""

@@ -166,6 +166,7 @@ class ForceSensor(Device):
     @abc.abstractmethod
     def read(self, timeout: float = 10.0) -> SampleBlock:
         """Next block of ``block_size`` samples, waiting (on the rig clock) until it is complete.
+        The block right before a BufferOverflow may be shorter (the data read before the loss).
         Raises BufferOverflow (samples lost; data before the loss was delivered), DeviceTimeout,
         ConnectionLost."""
 
@@ -238,7 +239,7 @@ class PressureController(Device):
         """Last accepted setpoint in Pa."""
 
     def vent(self) -> None:
-        """Safe state: setpoint 0 Pa."""
+        """Safe state: setpoint 0 Pa. Always allowed, whatever the software limits."""
         self.set_pressure(0.0)
 
 

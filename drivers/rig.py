@@ -31,6 +31,7 @@ from pathlib import Path
 from typing import Any
 
 from .clock import Clock, MonotonicClock, VirtualClock
+from .errors import DeviceError
 from .interfaces import Device, ForceSensor, PressureController, Stage, StrainSensor
 
 ROLES: dict[str, type] = {
@@ -194,7 +195,9 @@ def build_rig(spec: str | Path | dict, *, seed: int = 0, clock: Clock | None = N
         opts = {k: v for k, v in settings.items() if k != "backend"}
         try:
             device = builder(role, opts, ctx)
-        except TypeError as exc:
+        except (TypeError, ValueError, DeviceError) as exc:
+            if isinstance(exc, RigConfigError):
+                raise
             raise RigConfigError(f"{source}: [devices.{role}] bad settings: {exc}") from exc
         if not isinstance(device, ROLES[role]):
             raise RigConfigError(f"{source}: back-end {target} did not build a {role} device")

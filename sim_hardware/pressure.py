@@ -125,8 +125,14 @@ class SimPressureController(PressureController):
         return tick, round(p / self._resolution) * self._resolution
 
     def vent(self) -> None:
+        """Setpoint 0 Pa, allowed whatever the software limits."""
         if self._connected:
-            self.set_pressure(0.0)
+            low, high = self._limits
+            self._limits = (min(low, 0.0), high)
+            try:
+                self.set_pressure(0.0)
+            finally:
+                self._limits = (low, high)
 
 
 def build(name: str, settings: dict, ctx) -> SimPressureController:

@@ -1,0 +1,593 @@
+"""Fluigent pressure controller (LineUP Link + Flow EZ) as a ``PressureController``, through
+Fluigent's ``Fluigent.SDK``.
+
+The SDK
+-------
+``Fluigent.SDK`` comes from Fluigent's fgt-SDK release (a zip holding a pip-installable
+``fluigent_sdk-<version>.zip`` with the native ``libfgt_SDK.so``; Apache-2.0). It is **not** the
+``fluigent-sdk`` on the package index (a placeholder that raises NotImplementedError), and it
+imports ``pkg_resources``, so it needs ``setuptools<81``. It is imported only when a device of
+this back-end connects.
+
+The SDK never raises: every function returns an ``fgt_ERROR`` (``set``) or returns it first when
+called with ``get_error=True`` (``get``). The enum compares equal to ints but is truthy even for
+OK, so every code is checked with ``int(err) != 0`` and mapped (with its name) to
+:mod:`drivers.errors`:
+
+====  ==============================  =====================
+code  SDK name                        exception
+====  ==============================  =====================
+1     USB_error                       ConnectionLost
+2     Wrong_command                   ProtocolError
+3     No_module_at_index              ConnectionLost
+4     Wrong_module                    ProtocolError
+5     Module_is_sleep                 NotReady
+6     Master_error                    DeviceError
+7     Failed_init_all_instr           ConnectionLost
+8     Wrong_parameter                 LimitExceeded
+9/10  Overpressure / Underpressure    LimitExceeded
+11    No_instr_found                  ConnectionLost
+12    No_modules_found                ConnectionLost
+13    No_pressure_controller_found    ConnectionLost
+14    Calibrating                     NotReady
+15    Dll_dependency_error            DeviceNotAvailable
+16    Processing                      NotReady
+====  ==============================  =====================
+
+Units and limits
+----------------
+The interface is in Pa. At connect the driver sets the SDK *session* unit explicitly (setting
+``unit``, default ``"mbar"``, Fluigent's native unit), reads back the channel's unit with
+``fgt_get_pressureUnit`` and converts with that, so a unit left over from elsewhere can never
+scale the pressure silently. Software limits (setting ``limits`` = [low, high] in Pa, default the
+channel's range) are enforced by the driver *and* sent to the SDK with ``fgt_set_pressureLimit``.
+A setpoint outside the limits is refused before anything is sent; ``vent()`` (0 Pa) is always
+allowed (the limits given to the SDK are widened to include 0 Pa for that reason).
+
+Timing
+------
+The LineUP refreshes its data every 20 ms. Setpoints are spaced by at least ``min_interval``
+(20 ms) on the rig clock: ``set_pressure`` waits out the remainder instead of flooding the SDK.
+``pressure()`` returns ``(t, p)`` where ``t`` is the rig time of the measurement, derived from the
+device's own 16-bit millisecond timer (``fgt_get_pressure(i, include_timestamp=True)``, wraps
+every 65.536 s) by :class:`DeviceTimestampMap`: the timer is unwrapped with the help of the rig
+time elapsed between calls, and its offset to the rig clock is the smallest observed
+(rig time of the call − device time) over a sliding window — the least-delayed observation, so
+``t`` lies just after the real measurement and (apart from the first readings) before the
+call returned; successive times never decrease. When the timer is
+unusable (not advancing, jumping), the rig time of the call is used instead.
+
+Session
+-------
+The SDK has one session per process. Devices share it through a reference count; the last
+``close()`` calls ``fgt_close()``, and an ``atexit`` hook closes every still-open device (venting
+it, see ``vent_on_close``) and the session, so ``fgt_close`` always runs. ``Device`` is a context
+manager too.
+"""
+from __future__ import annotations
+
+import atexit
+import importlib
+import logging
+import math
+import threading
+import weakref
+from collections import deque
+
+from .clock import Clock
+from .errors import (ConnectionLost, DeviceError, DeviceNotAvailable, DeviceTimeout,
+                     LimitExceeded, NotReady, ProtocolError)
+from .interfaces import DeviceInfo, PressureController
+
+log = logging.getLogger(__name__)
+
+#: Pa per SDK unit (keys lower case).
+UNIT_TO_PA = {"pa": 1.0, "mbar": 100.0, "kpa": 1000.0, "bar": 100_000.0,
+              "psi": 6894.757293168361}
+
+_INSTALL = ("Fluigent.SDK comes from Fluigent's fgt-SDK release (download the release zip, then "
+            "`pip install 'setuptools<81'` and `pip install <release>/Python/fluigent_sdk-"
+            "<version>.zip`); the `fluigent-sdk` on the package index is only a placeholder. On "
+            "Linux install the release's udev rule for non-root USB access. `--rig sim-2d` runs "
+            "without hardware.")
+
+_SDK_ERRORS: dict[int, tuple[str, type[DeviceError], str]] = {
+    1: ("USB_error", ConnectionLost, "USB communication failed (unplugged?)"),
+    2: ("Wrong_command", ProtocolError, "the instrument rejected the command"),
+    3: ("No_module_at_index", ConnectionLost, "no module at this channel index"),
+    4: ("Wrong_module", ProtocolError, "the command does not apply to this module"),
+    5: ("Module_is_sleep", NotReady, "the module is asleep"),
+    6: ("Master_error", DeviceError, "controller (Link) error"),
+    7: ("Failed_init_all_instr", ConnectionLost, "not all instruments could be initialised"),
+    8: ("Wrong_parameter", LimitExceeded, "parameter refused (e.g. setpoint out of range)"),
+    9: ("Overpressure", LimitExceeded, "overpressure"),
+    10: ("Underpressure", LimitExceeded, "underpressure"),
+    11: ("No_instr_found", ConnectionLost, "no Fluigent instrument found (plugged in? udev rule "
+                                           "for non-root access installed?)"),
+    12: ("No_modules_found", ConnectionLost, "no modules found on the controller"),
+    13: ("No_pressure_controller_found", ConnectionLost, "no pressure controller found"),
+    14: ("Calibrating", NotReady, "the channel is calibrating (3-8 s); orders are ignored"),
+    15: ("Dll_dependency_error", DeviceNotAvailable, "the SDK's native library is missing a "
+                                                    "dependency"),
+    16: ("Processing", NotReady, "the instrument is busy processing"),
+}
+
+
+def map_sdk_error(err, what: str, device: str) -> DeviceError | None:
+    """The exception for an SDK return code, or None when it is OK (code 0).
+
+    Args:
+        err: the ``fgt_ERROR`` (or int) the SDK returned.
+        what: what the driver was doing, for the message.
+        device: device name.
+    """
+    code = int(err)
+    if code == 0:
+        return None
+    name, cls, meaning = _SDK_ERRORS.get(code, (str(err), DeviceError, "SDK error"))
+    return cls(f"{meaning} [while {what}]", device=device, code=code, vendor_text=name)
+
+
+def import_sdk(device: str = ""):
+    """Import ``Fluigent.SDK``; DeviceNotAvailable with install instructions when missing."""
+    try:
+        sdk = importlib.import_module("Fluigent.SDK")
+    except ModuleNotFoundError as exc:
+        if exc.name == "pkg_resources":
+            raise DeviceNotAvailable(
+                "Fluigent.SDK is installed but imports pkg_resources, which setuptools>=81 no "
+                "longer has: `pip install 'setuptools<81'`", device=device) from exc
+        raise DeviceNotAvailable(f"Fluigent.SDK is not installed ({exc}). {_INSTALL}",
+                                 device=device) from exc
+    except NotImplementedError as exc:
+        raise DeviceNotAvailable(
+            f"the installed Fluigent package is the package index's placeholder ({exc}): "
+            f"`pip uninstall fluigent-sdk`, then {_INSTALL}", device=device) from exc
+    except OSError as exc:
+        raise DeviceNotAvailable(f"Fluigent.SDK could not load its native library ({exc}). "
+                                 f"{_INSTALL}", device=device) from exc
+    except ImportError as exc:
+        raise DeviceNotAvailable(f"importing Fluigent.SDK failed ({exc}). {_INSTALL}",
+                                 device=device) from exc
+    if not hasattr(sdk, "fgt_set_pressure"):
+        raise DeviceNotAvailable(f"the installed Fluigent.SDK has no fgt_set_pressure: not "
+                                 f"Fluigent's SDK. {_INSTALL}", device=device)
+    return sdk
+
+
+class _Session:
+    """The process-wide SDK session shared by every Fluigent device."""
+
+    def __init__(self):
+        self.lock = threading.RLock()
+        self.sdk = None
+        self.devices: weakref.WeakSet = weakref.WeakSet()
+        self._atexit = False
+
+    def acquire(self, sdk, device) -> None:
+        with self.lock:
+            if self.sdk is not None and self.sdk is not sdk:
+                if len(self.devices):
+                    raise DeviceError("a different Fluigent.SDK module is already in use in "
+                                      "this process", device=device.name)
+            self.sdk = sdk
+            self.devices.add(device)
+            if not self._atexit:
+                atexit.register(self.shutdown)
+                self._atexit = True
+
+    def release(self, device) -> None:
+        """Forget ``device``; the last one out closes the SDK session."""
+        with self.lock:
+            self.devices.discard(device)
+            if not len(self.devices) and self.sdk is not None:
+                sdk, self.sdk = self.sdk, None
+                try:
+                    err = sdk.fgt_close()
+                    if int(err) != 0:
+                        log.warning("fgt_close returned %s", err)
+                except Exception as exc:  # noqa: BLE001 - closing must not fail
+                    log.warning("fgt_close failed: %s", exc)
+
+    def shutdown(self) -> None:
+        """atexit: close (vent) every open device and end the session."""
+        for dev in list(self.devices):
+            try:
+                dev.close()
+            except Exception:  # noqa: BLE001
+                pass
+        with self.lock:
+            if self.sdk is not None:
+                sdk, self.sdk = self.sdk, None
+                try:
+                    sdk.fgt_close()
+                except Exception:  # noqa: BLE001
+                    pass
+
+
+SESSION = _Session()
+
+
+class DeviceTimestampMap:
+    """Maps a device's wrapping millisecond timer onto the rig clock.
+
+    ``map(ms, t_call)`` takes the device timestamp of a reading (ms, modulo ``period_ms``) and the
+    rig time ``t_call`` (s) at which the reading was obtained, and returns the rig time (s) of the
+    measurement. The timer is unwrapped using the rig time elapsed since the previous call (so
+    any gap between calls works, not only gaps shorter than a wrap); the offset rig − device is
+    the minimum of (t_call − device time) over the last ``window`` calls (the least-delayed
+    observation; tracks drift between the two clocks). The result is never earlier than the
+    previous result, and not later than ``t_call`` unless staying non-decreasing requires it
+    (possible right after (re-)anchoring, by at most the latency of the anchoring call). If the device time disagrees with the
+    elapsed rig time by more than ``tolerance`` s (timer stuck, reset, or jumping), the map
+    re-anchors on this call; after ``max_resets`` consecutive disagreements it gives up on the
+    device timer and returns ``t_call`` (``usable`` becomes False).
+    """
+
+    def __init__(self, period_ms: int = 65536, window: int = 64, tolerance: float = 0.5,
+                 max_resets: int = 3):
+        self.period_ms = int(period_ms)
+        self.window = int(window)
+        self.tolerance = float(tolerance)
+        self.max_resets = int(max_resets)
+        self.usable = True
+        self._resets = 0
+        self._last_ms: int | None = None
+        self._last_call = math.nan
+        self._dev_ms = 0.0            # unwrapped device time of the last reading (ms)
+        self._offsets: deque = deque(maxlen=self.window)
+        self._last_t = -math.inf
+
+    def _anchor(self, ms: int, t_call: float) -> None:
+        self._last_ms = ms
+        self._dev_ms = float(ms)
+        self._offsets.clear()
+
+    def map(self, ms: int, t_call: float) -> float:
+        ms = int(ms) % self.period_ms
+        if not self.usable:
+            t = max(t_call, self._last_t)
+            self._last_t = t
+            return t
+        if self._last_ms is None:
+            self._anchor(ms, t_call)
+        else:
+            raw = (ms - self._last_ms) % self.period_ms
+            elapsed_ms = (t_call - self._last_call) * 1000.0
+            wraps = max(0, round((elapsed_ms - raw) / self.period_ms))
+            delta = raw + wraps * self.period_ms
+            slack = 1000.0 * self.tolerance + 0.01 * max(elapsed_ms, 0.0)
+            if abs(delta - elapsed_ms) > slack:
+                self._resets += 1
+                if self._resets >= self.max_resets:
+                    self.usable = False
+                    log.warning("device timestamps disagree with the rig clock; using the rig "
+                                "clock for pressure readings")
+                    self._last_call = t_call
+                    return self.map(ms, t_call)
+                self._anchor(ms, t_call)
+            else:
+                self._resets = 0
+                self._dev_ms += delta
+                self._last_ms = ms
+        self._last_call = t_call
+        dev_s = self._dev_ms / 1000.0
+        self._offsets.append(t_call - dev_s)
+        t = min(dev_s + min(self._offsets), t_call)
+        t = max(t, self._last_t)
+        self._last_t = t
+        return t
+
+
+class FluigentPressureController(PressureController):
+    """One pressure channel of a Fluigent controller (see the module docstring).
+
+    Args:
+        name: device name (rig role).
+        clock: the rig clock.
+        channel: pressure channel index (default 0). With ``controller_serial`` it counts the
+            pressure channels of that controller only; otherwise it is the SDK's global index.
+        channel_id: the channel's unique ID (``indexID``) instead of ``channel``.
+        controller_serial: initialise only this controller (serial number as on its label).
+        unit: SDK session unit to set ("mbar" default, "kPa", "Pa", "bar", "psi"); the interface
+            stays in Pa.
+        limits: software limits [low, high] in Pa (default: the channel's range).
+        min_interval: least time between two setpoints, s (LineUP refresh: 0.020).
+        vent_tolerance: |p| in Pa below which ``vent()`` counts as done (default 1 % of the range
+            span).
+        vent_timeout: how long ``vent()`` waits for the pressure to come down, s.
+        vent_on_close: set 0 Pa (without waiting) before closing the session.
+        use_device_timestamp: time ``pressure()`` readings with the device timer (default True).
+    """
+
+    def __init__(self, name: str, *, clock: Clock, channel: int | None = None,
+                 channel_id: int | None = None, controller_serial: int | None = None,
+                 unit: str = "mbar", limits: list | tuple | None = None,
+                 min_interval: float = 0.020, vent_tolerance: float | None = None,
+                 vent_timeout: float = 3.0, vent_on_close: bool = True,
+                 use_device_timestamp: bool = True):
+        self.name = name
+        self._clock = clock
+        if channel is not None and channel_id is not None:
+            raise ValueError(f"{name}: give channel or channel_id, not both")
+        self._channel = None if channel is None else _nonneg_int(channel, "channel", name)
+        self._channel_id = None if channel_id is None else _nonneg_int(channel_id, "channel_id",
+                                                                      name)
+        if self._channel is None and self._channel_id is None:
+            self._channel = 0
+        self._controller_serial = (None if controller_serial is None
+                                   else _nonneg_int(controller_serial, "controller_serial", name))
+        if str(unit).lower() not in UNIT_TO_PA:
+            raise ValueError(f"{name}: unit must be one of mbar, Pa, kPa, bar, psi; got {unit!r}")
+        self._unit = str(unit)
+        if limits is not None:
+            if len(limits) != 2:
+                raise ValueError(f"{name}: limits must be [low, high] in Pa, got {limits!r}")
+            limits = (_finite(limits[0], "limits[0]", name), _finite(limits[1], "limits[1]", name))
+        self._wanted_limits = limits
+        self._min_interval = _finite(min_interval, "min_interval", name)
+        self._vent_tolerance = (None if vent_tolerance is None
+                                else _finite(vent_tolerance, "vent_tolerance", name))
+        self._vent_timeout = _finite(vent_timeout, "vent_timeout", name)
+        self._vent_on_close = bool(vent_on_close)
+        self._use_timestamp = bool(use_device_timestamp)
+        self._sdk = None
+        self._addr: int | None = None
+        self._factor = math.nan          # Pa per SDK unit
+        self._range = (math.nan, math.nan)
+        self._limits = (math.nan, math.nan)
+        self._setpoint = math.nan
+        self._last_set = -math.inf
+        self._connected = False
+        self._timemap = DeviceTimestampMap()
+        self._info: DeviceInfo | None = None
+
+    # ------------------------------------------------------------------ helpers
+    def _check(self, err, what: str) -> None:
+        exc = map_sdk_error(err, what, self.name)
+        if exc is not None:
+            raise exc
+
+    def _require(self) -> None:
+        if not self._connected:
+            raise NotReady("not connected", device=self.name)
+
+    # ------------------------------------------------------------------ life cycle
+    def connect(self) -> DeviceInfo:
+        """Open the SDK session, select the channel, set the unit, read the range, set the
+        limits and read the pressure once. Returns DeviceInfo: model ``"Fluigent <type>"``,
+        serial = the channel's device (Flow EZ) serial, firmware ``"x.yy"``, extra =
+        controller_serial, channel_index, channel_id, sdk_unit, range_Pa, limits_Pa,
+        pressure_Pa, min_interval_s, sdk_version. Raises DeviceNotAvailable (SDK missing, or no
+        such channel), ConnectionLost (no instrument), and the mapped SDK errors."""
+        if self._connected:
+            return self._info
+        sdk = import_sdk(self.name)
+        with SESSION.lock:
+            SESSION.acquire(sdk, self)
+            self._sdk = sdk
+            try:
+                info = self._open(sdk)
+            except BaseException:
+                self._sdk = None
+                SESSION.release(self)
+                raise
+        self._connected = True
+        self._info = info
+        return info
+
+    def _open(self, sdk) -> DeviceInfo:
+        if self._controller_serial is not None:
+            err = sdk.fgt_init([self._controller_serial])
+        else:
+            err = sdk.fgt_init()
+        self._check(err, "initialising the Fluigent session (fgt_init)")
+        self._check(sdk.fgt_set_sessionPressureUnit(self._unit),
+                    f"setting the session unit to {self._unit}")
+        err, channels = sdk.fgt_get_pressureChannelsInfo(get_error=True)
+        self._check(err, "listing pressure channels")
+        chan = self._select(channels)
+        self._addr = int(chan.indexID) if self._channel_id is not None else int(chan.index)
+        err, unit = sdk.fgt_get_pressureUnit(self._addr, get_error=True)
+        self._check(err, "reading the channel unit")
+        factor = UNIT_TO_PA.get(str(unit).strip().lower())
+        if factor is None:
+            raise ProtocolError(f"channel reports unit {unit!r}, which this driver cannot "
+                                f"convert to Pa", device=self.name)
+        self._factor = factor
+        err, lo, hi = sdk.fgt_get_pressureRange(self._addr, get_error=True)
+        self._check(err, "reading the pressure range")
+        lo, hi = float(lo) * factor, float(hi) * factor
+        if not (math.isfinite(lo) and math.isfinite(hi) and lo < hi):
+            raise ProtocolError(f"implausible pressure range ({lo}, {hi}) Pa", device=self.name)
+        self._range = (lo, hi)
+        self._connected = True          # set_limits needs the channel
+        try:
+            self.set_limits(*(self._wanted_limits or self._range))
+            t, p = self.pressure()
+        finally:
+            self._connected = False
+        fw = int(getattr(chan, "firmware", 0) or 0)
+        return DeviceInfo(
+            name=self.name, model=f"Fluigent {chan.InstrType}", serial=str(chan.DeviceSN),
+            firmware=f"{fw >> 8:x}.{fw & 0xFF:02x}",
+            extra={"controller_serial": int(chan.ControllerSN), "channel_index": int(chan.index),
+                   "channel_id": int(chan.indexID), "sdk_unit": str(unit),
+                   "range_Pa": self._range, "limits_Pa": self._limits, "pressure_Pa": p,
+                   "min_interval_s": self._min_interval,
+                   "sdk_version": str(getattr(sdk, "__version__", ""))})
+
+    def _select(self, channels):
+        listing = ", ".join(f"index {c.index} (ID {c.indexID}, controller {c.ControllerSN}, "
+                            f"device {c.DeviceSN})" for c in channels) or "none"
+        if self._channel_id is not None:
+            found = [c for c in channels if int(c.indexID) == self._channel_id]
+            what = f"channel_id {self._channel_id}"
+        else:
+            pool = channels if self._controller_serial is None else [
+                c for c in channels if int(c.ControllerSN) == self._controller_serial]
+            found = pool[self._channel:self._channel + 1]
+            what = f"channel {self._channel}" + (
+                f" of controller {self._controller_serial}" if self._controller_serial else "")
+        if not found:
+            raise DeviceNotAvailable(f"no pressure {what}; available: {listing}",
+                                     device=self.name)
+        return found[0]
+
+    @property
+    def connected(self) -> bool:
+        return self._connected
+
+    def close(self) -> None:
+        """Vent without waiting (if ``vent_on_close``), release the session (the last device
+        calls ``fgt_close``). Never raises; idempotent."""
+        if not self._connected:
+            return
+        try:
+            if self._vent_on_close and self._setpoint != 0.0:
+                self._send(0.0)
+        except Exception as exc:  # noqa: BLE001 - closing must reach fgt_close
+            log.warning("%s: venting on close failed: %s", self.name, exc)
+        finally:
+            self._connected = False
+            self._sdk = None
+            SESSION.release(self)
+
+    # ------------------------------------------------------------------ ranges and limits
+    @property
+    def pressure_range(self) -> tuple[float, float]:
+        return self._range
+
+    @property
+    def limits(self) -> tuple[float, float]:
+        return self._limits
+
+    @property
+    def setpoint(self) -> float:
+        """Last accepted setpoint in Pa (NaN before the first one: the driver does not change
+        the pressure at connect)."""
+        return self._setpoint
+
+    @property
+    def sdk_address(self) -> int | None:
+        """The index or unique ID the SDK calls use."""
+        return self._addr
+
+    def set_limits(self, low: float, high: float) -> None:
+        """Software limits in Pa, enforced here and in the SDK (``fgt_set_pressureLimit``; the
+        SDK's pair is widened to include 0 Pa so that ``vent()`` always works). ValueError if
+        non-finite, low >= high, or outside ``pressure_range``."""
+        self._require()
+        low, high = _finite(low, "low limit", self.name), _finite(high, "high limit", self.name)
+        lo, hi = self._range
+        eps = 1e-9 * (hi - lo)
+        if not low < high:
+            raise ValueError(f"{self.name}: limits need low < high, got ({low}, {high}) Pa")
+        if low < lo - eps or high > hi + eps:
+            raise ValueError(f"{self.name}: limits ({low}, {high}) Pa outside the channel range "
+                             f"({lo}, {hi}) Pa")
+        low, high = max(low, lo), min(high, hi)
+        # The SDK's limits always include 0 Pa so that vent() can reach the safe state.
+        sdk_low = max(min(low, 0.0), lo)
+        sdk_high = min(max(high, 0.0), hi)
+        with SESSION.lock:
+            err = self._sdk.fgt_set_pressureLimit(self._addr, sdk_low / self._factor,
+                                                  sdk_high / self._factor)
+        self._check(err, "setting the pressure limits")
+        self._limits = (low, high)
+
+    # ------------------------------------------------------------------ pressure
+    def set_pressure(self, p: float) -> None:
+        """New setpoint in Pa. NaN/inf → ValueError; outside ``limits`` → LimitExceeded; in both
+        cases nothing is sent and the old setpoint stays. Waits (rig clock) until
+        ``min_interval`` has passed since the previous setpoint."""
+        self._require()
+        try:
+            p = float(p)
+        except (TypeError, ValueError):
+            raise ValueError(f"{self.name}: setpoint must be a number, got {p!r}") from None
+        if not math.isfinite(p):
+            raise ValueError(f"{self.name}: setpoint must be finite, got {p}")
+        lo, hi = self._limits
+        if not lo <= p <= hi:
+            raise LimitExceeded(f"setpoint {p:g} Pa outside the limits [{lo:g}, {hi:g}] Pa",
+                                device=self.name)
+        self._send(p)
+
+    def _send(self, p: float) -> None:
+        with SESSION.lock:
+            wait = self._last_set + self._min_interval - self._clock.now()
+            if wait > 0:
+                self._clock.sleep(wait)
+            err = self._sdk.fgt_set_pressure(self._addr, p / self._factor)
+            self._last_set = self._clock.now()
+        self._check(err, f"setting {p:g} Pa")
+        self._setpoint = p
+
+    def pressure(self) -> tuple[float, float]:
+        """(rig time of the measurement in s, measured pressure in Pa). Raises the mapped SDK
+        error (e.g. ConnectionLost when the instrument is gone)."""
+        self._require()
+        with SESSION.lock:
+            t_before = self._clock.now()
+            if self._use_timestamp:
+                try:
+                    err, p, ms = self._sdk.fgt_get_pressure(self._addr, include_timestamp=True,
+                                                            get_error=True)
+                except TypeError:        # an SDK without timestamps: use the rig clock
+                    self._use_timestamp = False
+            if not self._use_timestamp:
+                err, p = self._sdk.fgt_get_pressure(self._addr, get_error=True)
+                ms = None
+            t_after = self._clock.now()
+        self._check(err, "reading the pressure")
+        t_call = 0.5 * (t_before + t_after)
+        t = t_call if ms is None else self._timemap.map(ms, t_call)
+        return t, float(p) * self._factor
+
+    def vent(self) -> None:
+        """Safe state: setpoint 0 Pa (allowed whatever the limits), then wait on the rig clock
+        until |p| <= ``vent_tolerance``. DeviceTimeout if it does not come down within
+        ``vent_timeout`` s (the 0 Pa setpoint stays)."""
+        self._require()
+        lo, hi = self._range
+        if not lo <= 0.0 <= hi:
+            raise LimitExceeded(f"0 Pa is outside the channel range ({lo}, {hi}) Pa",
+                                device=self.name)
+        self._send(0.0)
+        tol = self._vent_tolerance if self._vent_tolerance is not None else 0.01 * (hi - lo)
+        deadline = self._clock.now() + self._vent_timeout
+        while True:
+            _, p = self.pressure()
+            if abs(p) <= tol:
+                return
+            if self._clock.now() >= deadline:
+                raise DeviceTimeout(f"pressure still {p:g} Pa {self._vent_timeout:g} s after "
+                                    f"venting (tolerance {tol:g} Pa)", device=self.name)
+            self._clock.sleep(max(self._min_interval, 0.005))
+
+
+def _finite(value, what: str, name: str) -> float:
+    try:
+        v = float(value)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name}: {what} must be a number, got {value!r}") from None
+    if not math.isfinite(v):
+        raise ValueError(f"{name}: {what} must be finite, got {value!r}")
+    return v
+
+
+def _nonneg_int(value, what: str, name: str) -> int:
+    if isinstance(value, bool) or not isinstance(value, int) or value < 0:
+        raise ValueError(f"{name}: {what} must be an integer >= 0, got {value!r}")
+    return value
+
+
+def build(name: str, settings: dict, ctx) -> FluigentPressureController:
+    """Rig builder: ``[devices.pressure] backend = "fluigent"`` with the constructor's keyword
+    settings (unknown ones → TypeError, reported by the rig builder). Needs a wall-time clock."""
+    if getattr(ctx.clock, "virtual", False):
+        from .rig import RigConfigError
+        raise RigConfigError(f"{ctx.source}: [devices.{name}] fluigent is real hardware and needs "
+                             f"a monotonic (wall-time) rig clock, not a virtual one")
+    return FluigentPressureController(name, clock=ctx.clock, **settings)

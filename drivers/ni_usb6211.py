@@ -1,0 +1,635 @@
+"""NI USB-6211 load-cell reader (``ForceSensor``) through NI's ``nidaqmx`` package.
+
+Signal chain (3D rig): Futek LSB210 load cell → CSG110 amplifier (±10 V out) → low-pass filter →
+USB-6211 analog input. Force in N = ``calibration`` (N/V) × (V − ``offset``) (V).
+
+Acquisition design
+------------------
+* One DAQmx task with one voltage channel (``Dev1/ai0``, differential by default, range ±10 V by
+  default), hardware-timed by the device's sample clock in continuous mode.
+* A dedicated **reader thread** calls ``AnalogSingleChannelReader.read_many_sample`` for exactly
+  ``block_size`` samples at a time into a freshly allocated float64 array (allocated *before*
+  the read, so DAQmx writes straight into it; the array then becomes the block's ``raw`` and is
+  never reused, so a consumer may keep blocks as long as it likes). Blocks go to the runner
+  through a bounded ``queue.Queue``.
+
+  Why a blocking reader thread rather than the every-N-samples callback: the callback runs on a
+  DAQmx driver thread, must return quickly, cannot raise to anybody (an error inside it is only
+  printed), must be registered before ``start()`` and needs the buffer to be a multiple of N.
+  With a plain thread that blocks in ``read_many_sample``, every DAQmx error (overflow, timeout,
+  unplugged) arrives as an exception *in our thread* together with ``samps_per_chan_read``, so
+  the samples read before the failure can be delivered and the error handed on, in order, through
+  the same queue. It is also what the test double can drive deterministically.
+* Sample ``k`` (counted from 0 at ``start()``) has time ``t0 + k / rate`` on the rig clock, where
+  ``t0`` is the rig clock reading at the moment ``start_task`` ran (midpoint of the call). The
+  spacing is exact (hardware sample clock); the absolute ``t0`` is uncertain by about half the
+  ``start`` call duration plus one sample period (typically ~1 ms on USB).
+* Sized for 250 kS/s (the device's aggregate maximum): the default block is 0.1 s of samples
+  (10 DAQmx reads per second whatever the rate), the DAQmx buffer holds at least 5 s (and at least
+  DAQmx's own minimum for the rate), and the queue holds about 2 s of blocks. At 250 kS/s that is
+  25 000-sample reads, a 1.25 MS host buffer (2.5 MB of raw 16-bit data) and a few MB of queued
+  float64 blocks.
+* Back-pressure: if the runner stops reading, the queue fills, the reader thread waits on the
+  queue and the DAQmx buffer fills; when it overflows DAQmx reports -200279 at the next read. The
+  runner then receives every block read before the loss (the last one possibly shorter than
+  ``block_size``: the samples DAQmx returned before it failed) and *then* ``BufferOverflow`` with
+  ``samples_kept`` = number of samples delivered since ``start()`` (= index of the first lost
+  sample). Reader-side failures are sticky: every later ``read()`` raises the same error until
+  ``stop()``/``start()``.
+
+Errors (DAQmx code → :mod:`drivers.errors`)
+-------------------------------------------
+``-200279`` samples no longer available, ``-200361`` onboard FIFO overflow, ``-200222``/``-200714``
+acquisition stopped to prevent overwrite / transfer too slow → ``BufferOverflow``;
+``-200284`` read timeout → ``DeviceTimeout``; ``-201003`` device cannot be accessed (unplugged)
+→ ``ConnectionLost``; ``-200170`` physical channel does not exist, ``-200220`` no such device →
+``DeviceNotAvailable``; ``-200022`` resource already reserved → ``NotReady``; ``-200077``
+unsupported value → ``LimitExceeded``; any other DAQmx error → ``DeviceError`` with its code.
+A missing NI-DAQmx C runtime (``nidaqmx.errors.DaqNotFoundError``) or a missing ``nidaqmx``
+package → ``DeviceNotAvailable`` saying what to install.
+
+``nidaqmx`` is imported only inside this back-end's methods (never at module import), so a rig
+without this device never imports it. The version used and tested is pinned in pyproject
+(``nidaqmx==1.7.0``); only its public API is used here.
+
+The rig clock must be wall time (``MonotonicClock``): the sample clock is real hardware.
+"""
+from __future__ import annotations
+
+import logging
+import math
+import queue
+import threading
+from dataclasses import dataclass
+
+import numpy as np
+
+from .clock import Clock
+from .errors import (BufferOverflow, ConnectionLost, DeviceError, DeviceNotAvailable,
+                     DeviceTimeout, LimitExceeded, NotReady)
+from .interfaces import DeviceInfo, ForceSensor, SampleBlock
+
+log = logging.getLogger(__name__)
+
+#: Input ranges of the USB-6211 (±V), smallest first.
+USB6211_RANGES = (0.2, 1.0, 5.0, 10.0)
+#: Aggregate analog-input rate of the USB-6211 (S/s); also the single-channel maximum.
+USB6211_MAX_RATE = 250_000.0
+#: Terminal configurations the USB-6211 supports (names of nidaqmx.constants.TerminalConfiguration).
+TERMINAL_CONFIGS = ("DIFF", "RSE", "NRSE")
+
+_INSTALL_HINT = (
+    "Install NI-DAQmx (the C runtime) for this OS: on Linux `python -m nidaqmx installdriver` "
+    "or NI's ni-daqmx packages from NI's Linux driver repository; on Windows the NI-DAQmx "
+    "installer. `--rig sim-3d` runs everything without hardware.")
+
+# DAQmx error code -> (exception class, what it means for the user)
+_DAQMX_ERRORS: dict[int, tuple[type[DeviceError], str]] = {
+    -200279: (BufferOverflow, "samples lost: the application fell behind and the DAQmx buffer "
+                              "was overwritten (read faster, or enlarge buffer_size)"),
+    -200361: (BufferOverflow, "samples lost: onboard FIFO overflow, the USB transfer could not "
+                              "keep up with the sample rate (lower the rate or the USB load)"),
+    -200222: (BufferOverflow, "samples lost: acquisition stopped to prevent an input buffer "
+                              "overwrite"),
+    -200714: (BufferOverflow, "samples lost: the driver could not transfer data fast enough"),
+    -200284: (DeviceTimeout, "no samples arrived within the read timeout (sample clock running?)"),
+    -201003: (ConnectionLost, "the device cannot be accessed: unplugged or powered off?"),
+    -200170: (DeviceNotAvailable, "the physical channel does not exist on this device (check "
+                                  "`channel` in the rig file)"),
+    -200220: (DeviceNotAvailable, "no DAQmx device of this name (check the device name in NI MAX "
+                                  "or `nidaqmx.system.System.local().devices`)"),
+    -200022: (NotReady, "the device is reserved by another task or program (close NI MAX test "
+                        "panels and other programs using it)"),
+    -200077: (LimitExceeded, "a requested value is not supported by the device"),
+}
+
+
+def map_daqmx_error(exc: BaseException, device: str, *, samples_kept: int = 0) -> DeviceError:
+    """Translate a ``nidaqmx.errors.DaqError`` (or anything else) into :mod:`drivers.errors`.
+
+    Args:
+        exc: the exception raised by nidaqmx.
+        device: device name for the message.
+        samples_kept: for overflow errors, samples delivered before the loss.
+    Returns: the DeviceError to raise (the vendor code and DAQmx error name attached).
+    """
+    code = getattr(exc, "error_code", None)
+    if code is None:
+        return DeviceError(f"unexpected error from nidaqmx: {exc!r}", device=device)
+    code = int(code)
+    etype = getattr(exc, "error_type", None)
+    vendor = getattr(etype, "name", "") if etype is not None else ""
+    cls, meaning = _DAQMX_ERRORS.get(code, (DeviceError, "DAQmx error"))
+    first_line = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
+    msg = f"{meaning}; DAQmx says: {first_line}" if first_line else meaning
+    if cls is BufferOverflow:
+        return BufferOverflow(msg, samples_kept=samples_kept, device=device, code=code,
+                              vendor_text=vendor)
+    return cls(msg, device=device, code=code, vendor_text=vendor)
+
+
+def _daqmx_min_buffer(rate: float) -> int:
+    """DAQmx's minimum continuous input buffer (samples per channel) for a sample rate (S/s)."""
+    if rate <= 100:
+        return 1_000
+    if rate <= 10_000:
+        return 10_000
+    if rate <= 1_000_000:
+        return 100_000
+    return 1_000_000
+
+
+@dataclass(frozen=True)
+class _TaskConfig:
+    channel: str
+    terminal_config: str
+    v_range: float
+    rate: float
+    buffer_size: int
+
+
+class NIUSB6211ForceSensor(ForceSensor):
+    """Load cell on an NI USB-6211 analog input (see the module docstring for the design).
+
+    Args:
+        name: device name (rig role), used in error messages.
+        clock: the rig clock (wall time).
+        channel: physical channel, ``"Dev1/ai0"`` (or ``"ai0"`` together with ``device``).
+        device: DAQmx device name used when ``channel`` has no device part (default ``"Dev1"``).
+        terminal_config: ``"DIFF"`` (default; pair ai0/ai8 is ``ai0``), ``"RSE"`` or ``"NRSE"``.
+        v_range: input range ±V (default 10). The USB-6211 has ±0.2/1/5/10 V; DAQmx uses the
+            smallest of these that covers ±v_range.
+        rate: sample rate in S/s (default 1000; at most 250 000 or the device's reported maximum).
+        block_size: samples per block (default: 0.1 s worth, at least 1).
+        buffer_size: DAQmx input buffer in samples (default: max(5 s, 4 blocks, DAQmx minimum));
+            an explicit value must hold at least 2 blocks.
+        calibration: N/V, required, non-zero (negative flips the sign so that compression is
+            positive).
+        offset: tare offset in V (default 0).
+        amplifier_output: ±V the amplifier can put out (CSG110: 10 V). ``v_range`` must cover
+            it, otherwise large forces would clip silently → LimitExceeded.
+        queue_seconds: how much data (s) the block queue holds before the reader waits.
+        read_timeout: extra seconds the reader thread waits for a block beyond its duration.
+    Raises: ValueError / LimitExceeded for bad settings (at construction, so ``rig check``
+        reports them before touching hardware).
+    """
+
+    def __init__(self, name: str, *, clock: Clock, calibration: float,
+                 channel: str = "Dev1/ai0", device: str = "Dev1", terminal_config: str = "DIFF",
+                 v_range: float = 10.0, rate: float = 1000.0, block_size: int | None = None,
+                 buffer_size: int | None = None, offset: float = 0.0,
+                 amplifier_output: float = 10.0, queue_seconds: float = 2.0,
+                 read_timeout: float = 2.0):
+        self.name = name
+        self._clock = clock
+        # runtime state (set first: configure() checks _thread)
+        self._nidaqmx = None            # the imported modules (SimpleNamespace)
+        self._task = None
+        self._task_config: _TaskConfig | None = None
+        self._connected = False
+        self._thread: threading.Thread | None = None
+        self._stop_event = threading.Event()
+        self._queue: queue.Queue | None = None
+        self._failure: DeviceError | None = None
+        self._t0 = math.nan
+        self._delivered = 0
+        self._clipped = 0
+        self._info: DeviceInfo | None = None
+        channel = str(channel)
+        self._channel = channel if "/" in channel else f"{device}/{channel}"
+        self._device_name = self._channel.split("/", 1)[0]
+        tc = str(terminal_config).upper()
+        if tc in ("DIFFERENTIAL",):
+            tc = "DIFF"
+        if tc not in TERMINAL_CONFIGS:
+            raise ValueError(f"{name}: terminal_config must be one of {', '.join(TERMINAL_CONFIGS)}"
+                             f", got {terminal_config!r}")
+        self._terminal_config = tc
+        self._amplifier_output = _positive(amplifier_output, "amplifier_output", name)
+        self._explicit_buffer = None if buffer_size is None else _int(buffer_size, "buffer_size",
+                                                                       name)
+        self._queue_seconds = _positive(queue_seconds, "queue_seconds", name)
+        self._read_timeout = _positive(read_timeout, "read_timeout", name)
+        self._max_rate = USB6211_MAX_RATE
+        self._ranges = USB6211_RANGES
+        self._rate = self._v_range = self._calibration = self._offset = math.nan
+        self._reader = None
+        self._block_size = 0
+        rate_f = _finite(rate, "rate", name)
+        self.configure(rate=rate_f, block_size=(block_size if block_size is not None
+                                                else max(1, int(round(rate_f / 10)))),
+                       v_range=v_range, calibration=calibration, offset=offset)
+
+    # ------------------------------------------------------------------ configuration
+    def configure(self, *, rate: float, block_size: int, v_range: float = 10.0,
+                  calibration: float | None = None, offset: float | None = None) -> None:
+        """Set rate (S/s), block size (samples), range ±``v_range`` V, calibration (N/V) and tare
+        offset (V); ``None`` keeps the current calibration/offset. Validates everything before
+        changing anything. Raises NotReady while running, ValueError for malformed values,
+        LimitExceeded for values the device or the amplifier cannot honour."""
+        if self._thread is not None:
+            raise NotReady("configure() only while stopped", device=self.name)
+        name = self.name
+        rate = _finite(rate, "rate", name)
+        if rate <= 0:
+            raise ValueError(f"{name}: rate must be > 0 S/s, got {rate}")
+        if rate > self._max_rate:
+            raise LimitExceeded(f"rate {rate:g} S/s above the device maximum "
+                                f"{self._max_rate:g} S/s", device=name)
+        block_size = _int(block_size, "block_size", name)
+        v_range = _positive(v_range, "v_range", name)
+        if v_range > max(self._ranges) * (1 + 1e-12):
+            raise LimitExceeded(f"v_range ±{v_range:g} V beyond the largest input range "
+                                f"±{max(self._ranges):g} V", device=name)
+        if v_range < self._amplifier_output * (1 - 1e-12):
+            raise LimitExceeded(
+                f"input range ±{v_range:g} V does not cover the amplifier output "
+                f"±{self._amplifier_output:g} V: large forces would clip. Use v_range >= "
+                f"{self._amplifier_output:g} or set amplifier_output to the amplifier's actual "
+                f"output range", device=name)
+        cal = self._calibration if calibration is None else _finite(calibration, "calibration",
+                                                                     name)
+        if not math.isfinite(cal) or cal == 0:
+            raise ValueError(f"{name}: calibration (N/V) must be finite and non-zero, got {cal}")
+        off = self._offset if offset is None else _finite(offset, "offset", name)
+        if not math.isfinite(off):
+            off = 0.0
+        if abs(off) > v_range:
+            raise LimitExceeded(f"tare offset {off:g} V outside the input range ±{v_range:g} V",
+                                device=name)
+        if self._explicit_buffer is not None and self._explicit_buffer < 2 * block_size:
+            raise ValueError(f"{name}: buffer_size {self._explicit_buffer} must hold at least two "
+                             f"blocks of {block_size}")
+        self._rate, self._block_size, self._v_range = rate, block_size, v_range
+        self._calibration, self._offset = float(cal), float(off)
+
+    @property
+    def rate(self) -> float:
+        return self._rate
+
+    @property
+    def block_size(self) -> int:
+        return self._block_size
+
+    @property
+    def v_range(self) -> float:
+        return self._v_range
+
+    @property
+    def hardware_range(self) -> float:
+        """The device range (±V) DAQmx selects for ``v_range``."""
+        return min(r for r in self._ranges if r >= self._v_range * (1 - 1e-12))
+
+    @property
+    def calibration(self) -> float:
+        return self._calibration
+
+    @property
+    def offset(self) -> float:
+        return self._offset
+
+    @property
+    def channel(self) -> str:
+        return self._channel
+
+    @property
+    def buffer_size(self) -> int:
+        """DAQmx input buffer size in samples for the current rate and block size."""
+        if self._explicit_buffer is not None:
+            return self._explicit_buffer
+        return max(_daqmx_min_buffer(self._rate), 4 * self._block_size,
+                   int(math.ceil(5.0 * self._rate)))
+
+    @property
+    def queue_blocks(self) -> int:
+        """Capacity of the block queue (blocks)."""
+        return max(4, int(math.ceil(self._queue_seconds * self._rate / self._block_size)))
+
+    @property
+    def connected(self) -> bool:
+        return self._connected
+
+    @property
+    def running(self) -> bool:
+        return self._thread is not None
+
+    @property
+    def t0(self) -> float:
+        """Rig time (s) of sample 0 of the current/last acquisition (NaN before any start)."""
+        return self._t0
+
+    @property
+    def samples_delivered(self) -> int:
+        """Samples handed out by ``read()`` since ``start()``."""
+        return self._delivered
+
+    @property
+    def clipped_samples(self) -> int:
+        """Samples since ``start()`` at or beyond 99.9 % of the hardware range (clipping)."""
+        return self._clipped
+
+    # ------------------------------------------------------------------ life cycle
+    def _import(self):
+        if self._nidaqmx is not None:
+            return self._nidaqmx
+        try:
+            import nidaqmx
+            import nidaqmx.constants
+            import nidaqmx.errors
+            import nidaqmx.stream_readers
+            import nidaqmx.system
+        except ImportError as exc:
+            raise DeviceNotAvailable(
+                f"the nidaqmx Python package is not installed ({exc}); install it with "
+                f"`pip install 'softrig[ni]'` (pins nidaqmx==1.7.0), then NI-DAQmx itself. "
+                f"{_INSTALL_HINT}", device=self.name) from exc
+        from types import SimpleNamespace
+        self._nidaqmx = SimpleNamespace(nidaqmx=nidaqmx, constants=nidaqmx.constants,
+                                        errors=nidaqmx.errors,
+                                        readers=nidaqmx.stream_readers, system=nidaqmx.system)
+        return self._nidaqmx
+
+    def _call(self, what: str, fn, *args, **kwargs):
+        """Run a nidaqmx call, translating its failures."""
+        ni = self._import()
+        try:
+            return fn(*args, **kwargs)
+        except ni.errors.DaqNotFoundError as exc:
+            raise DeviceNotAvailable(f"NI-DAQmx runtime not found ({exc}). {_INSTALL_HINT}",
+                                     device=self.name) from exc
+        except ni.errors.DaqError as exc:
+            err = map_daqmx_error(exc, self.name)
+            err.args = (f"{err.args[0]} [while {what}]",)
+            raise err from exc
+
+    def connect(self) -> DeviceInfo:
+        """Find the device, read its identity and ranges, create, configure and commit the task
+        (which reserves the device). Returns DeviceInfo: model = product type (``USB-6211``),
+        serial = hex serial number, extra = channel, terminal_config, v_range_V,
+        hardware_range_V, device_ranges_V, max_rate_Sps, rate_Sps, block_size, buffer_size,
+        calibration_N_per_V, offset_V, amplifier_output_V, simulated (NI's simulated device).
+        Raises DeviceNotAvailable (no nidaqmx / no runtime / no such device or channel),
+        NotReady (reserved by someone else), ConnectionLost, LimitExceeded."""
+        if self._connected:
+            return self._info
+        ni = self._import()
+        dev = self._call("opening the device", ni.system.Device, self._device_name)
+        product = self._call("reading the product type", lambda: dev.product_type)
+        serial = self._call("reading the serial number", lambda: dev.serial_num)
+        ranges = self._optional(lambda: dev.ai_voltage_rngs)
+        max_rate = self._optional(lambda: dev.ai_max_single_chan_rate)
+        simulated = self._optional(lambda: dev.is_simulated)
+        if ranges:
+            highs = sorted({abs(float(v)) for v in ranges if float(v) > 0})
+            if highs:
+                self._ranges = tuple(highs)
+        if max_rate:
+            self._max_rate = min(USB6211_MAX_RATE, float(max_rate))
+        try:
+            # re-validate the current settings against what the device reports
+            self.configure(rate=self._rate, block_size=self._block_size, v_range=self._v_range,
+                           calibration=self._calibration, offset=self._offset)
+            self._build_task()
+        except BaseException:
+            self._close_task()
+            raise
+        if product and "6211" not in str(product):
+            log.warning("%s: device %s is a %s, not a USB-6211", self.name, self._device_name,
+                        product)
+        self._connected = True
+        self._info = DeviceInfo(
+            name=self.name, model=str(product), serial=f"{int(serial):X}" if serial else "",
+            firmware="",
+            extra={"channel": self._channel, "terminal_config": self._terminal_config,
+                   "v_range_V": self._v_range, "hardware_range_V": self.hardware_range,
+                   "device_ranges_V": list(self._ranges), "max_rate_Sps": self._max_rate,
+                   "rate_Sps": self._rate, "block_size": self._block_size,
+                   "buffer_size": self.buffer_size, "calibration_N_per_V": self._calibration,
+                   "offset_V": self._offset, "amplifier_output_V": self._amplifier_output,
+                   "simulated": bool(simulated)})
+        return self._info
+
+    def _optional(self, fn):
+        """Read an informative device property; unsupported → None, real faults raise."""
+        ni = self._import()
+        try:
+            return fn()
+        except ni.errors.DaqError as exc:
+            err = map_daqmx_error(exc, self.name)
+            if isinstance(err, (ConnectionLost, DeviceNotAvailable)):
+                raise err from exc
+            return None
+
+    def _wanted_config(self) -> _TaskConfig:
+        return _TaskConfig(self._channel, self._terminal_config, self._v_range, self._rate,
+                           self.buffer_size)
+
+    def _build_task(self) -> None:
+        """(Re)create the DAQmx task for the current settings and commit it."""
+        ni = self._import()
+        self._close_task()
+        cfg = self._wanted_config()
+        task = self._call("creating the task", ni.nidaqmx.Task)
+        self._task = task
+        c = ni.constants
+        self._call("creating the channel", task.ai_channels.add_ai_voltage_chan, cfg.channel,
+                   terminal_config=getattr(c.TerminalConfiguration, cfg.terminal_config),
+                   min_val=-cfg.v_range, max_val=cfg.v_range, units=c.VoltageUnits.VOLTS)
+        self._call("configuring the sample clock", task.timing.cfg_samp_clk_timing, cfg.rate,
+                   active_edge=c.Edge.RISING, sample_mode=c.AcquisitionType.CONTINUOUS,
+                   samps_per_chan=cfg.buffer_size)
+        # In continuous mode samps_per_chan only sets a lower bound; set the buffer exactly.
+        self._call("setting the buffer size", setattr, task.in_stream, "input_buf_size",
+                   cfg.buffer_size)
+        self._call("committing the task", task.control, c.TaskMode.TASK_COMMIT)
+        self._reader = ni.readers.AnalogSingleChannelReader(task.in_stream)
+        self._task_config = cfg
+
+    def _close_task(self) -> None:
+        task, self._task, self._task_config = self._task, None, None
+        if task is not None:
+            try:
+                task.close()
+            except Exception as exc:  # noqa: BLE001 - releasing must not fail
+                log.debug("%s: closing the DAQmx task failed: %s", self.name, exc)
+
+    def start(self) -> None:
+        """Start continuous acquisition (reconfiguring the task if settings changed). Sample k
+        has rig time ``t0 + k / rate``. Raises NotReady when not connected or already running,
+        and the mapped DAQmx errors (e.g. NotReady for a reserved device)."""
+        if not self._connected:
+            raise NotReady("start() before connect()", device=self.name)
+        if self._thread is not None:
+            raise NotReady("already running; stop() first", device=self.name)
+        if self._task is None or self._task_config != self._wanted_config():
+            self._build_task()
+        self._queue = queue.Queue(maxsize=self.queue_blocks)
+        self._stop_event = threading.Event()
+        self._failure = None
+        self._delivered = 0
+        self._clipped = 0
+        t_before = self._clock.now()
+        self._call("starting the task", self._task.start)
+        t_after = self._clock.now()
+        self._t0 = 0.5 * (t_before + t_after)
+        self._thread = threading.Thread(target=self._reader_loop, name=f"{self.name}-daqmx-reader",
+                                        args=(self._queue, self._stop_event, self._reader,
+                                              self._t0, self._rate, self._block_size,
+                                              self._calibration, self._offset),
+                                        daemon=True)
+        self._thread.start()
+
+    def _reader_loop(self, q: queue.Queue, stop: threading.Event, reader, t0: float, rate: float,
+                     n: int, cal: float, off: float) -> None:
+        """Reader thread: DAQmx → blocks (and finally at most one error) on ``q``."""
+        ni = self._nidaqmx
+        timeout = n / rate + self._read_timeout
+        clip_level = 0.999 * self.hardware_range
+        k = 0
+        warned = False
+
+        def emit(item) -> bool:
+            while not stop.is_set():
+                try:
+                    q.put(item, timeout=0.05)
+                    return True
+                except queue.Full:
+                    continue
+            return False
+
+        def block(raw: np.ndarray) -> SampleBlock:
+            nonlocal k, warned
+            m = raw.shape[0]
+            t = t0 + (k + np.arange(m, dtype=np.float64)) / rate
+            clipped = int(np.count_nonzero(np.abs(raw) >= clip_level))
+            if clipped:
+                self._clipped += clipped
+                if not warned:
+                    log.warning("%s: %d samples at the ±%g V rail: the signal clips", self.name,
+                                clipped, self.hardware_range)
+                    warned = True
+            k += m
+            return SampleBlock(t=t, values=cal * (raw - off), raw=raw)
+
+        while not stop.is_set():
+            buf = np.empty(n, dtype=np.float64)
+            try:
+                got = reader.read_many_sample(buf, number_of_samples_per_channel=n,
+                                              timeout=timeout)
+            except Exception as exc:  # noqa: BLE001 - every failure goes to the consumer
+                if stop.is_set():
+                    return          # stop() aborted the read: not a failure
+                partial = int(getattr(exc, "samps_per_chan_read", 0) or 0)
+                if 0 < partial <= n:
+                    if not emit(block(buf[:partial].copy())):
+                        return
+                if isinstance(exc, ni.errors.DaqError):
+                    err = map_daqmx_error(exc, self.name, samples_kept=k)
+                else:
+                    err = DeviceError(f"reader thread failed: {exc!r}", device=self.name)
+                err.__cause__ = exc
+                emit(err)
+                return
+            got = int(got)
+            if got <= 0:
+                continue
+            if not emit(block(buf if got == n else buf[:got].copy())):
+                return
+
+    def read(self, timeout: float = 10.0) -> SampleBlock:
+        """Next block (``block_size`` samples; only the block right before a reader failure may
+        be shorter), waiting up to ``timeout`` s. Raises NotReady when not started,
+        DeviceTimeout when no block arrives in time (acquisition continues), and — after all
+        blocks read before it — the reader's failure: BufferOverflow (``samples_kept``),
+        DeviceTimeout, ConnectionLost, … (sticky until ``stop()``)."""
+        q = self._queue
+        if self._thread is None or q is None:
+            raise NotReady("read() while not started", device=self.name)
+        if self._failure is not None and q.empty():
+            raise self._failure
+        try:
+            item = q.get(timeout=max(0.0, float(timeout)))
+        except queue.Empty:
+            raise DeviceTimeout(f"no block within {timeout} s", device=self.name) from None
+        if isinstance(item, DeviceError):
+            self._failure = item
+            raise item
+        self._delivered += len(item)
+        return item
+
+    def stop(self) -> None:
+        """Stop acquisition; safe when stopped. Queued blocks are discarded. Errors of the
+        DAQmx stop call are raised only if the acquisition had not already failed."""
+        thread = self._thread
+        if thread is None:
+            return
+        self._stop_event.set()
+        error = None
+        if self._task is not None:
+            try:
+                self._call("stopping the task", self._task.stop)
+            except DeviceError as exc:
+                error = exc
+        thread.join(timeout=self._block_size / self._rate + self._read_timeout + 1.0)
+        if thread.is_alive():
+            log.warning("%s: reader thread did not end", self.name)
+        self._thread = None
+        failed = self._failure is not None or self._queue_has_error()
+        self._queue = None
+        if error is not None and not failed:
+            raise error
+
+    def _queue_has_error(self) -> bool:
+        q = self._queue
+        if q is None:
+            return False
+        with q.mutex:
+            return any(isinstance(item, DeviceError) for item in q.queue)
+
+    def close(self) -> None:
+        """Stop and release the task; never raises, idempotent."""
+        try:
+            self.stop()
+        except Exception as exc:  # noqa: BLE001
+            log.debug("%s: stop during close failed: %s", self.name, exc)
+        self._close_task()
+        self._connected = False
+
+
+def _finite(value, what: str, name: str) -> float:
+    try:
+        v = float(value)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name}: {what} must be a number, got {value!r}") from None
+    if not math.isfinite(v):
+        raise ValueError(f"{name}: {what} must be finite, got {value!r}")
+    return v
+
+
+def _positive(value, what: str, name: str) -> float:
+    v = _finite(value, what, name)
+    if v <= 0:
+        raise ValueError(f"{name}: {what} must be > 0, got {value!r}")
+    return v
+
+
+def _int(value, what: str, name: str) -> int:
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
+        if isinstance(value, float) and value.is_integer():
+            value = int(value)
+        else:
+            raise ValueError(f"{name}: {what} must be an integer, got {value!r}")
+    if value < 1:
+        raise ValueError(f"{name}: {what} must be >= 1, got {value}")
+    return int(value)
+
+
+def build(name: str, settings: dict, ctx) -> NIUSB6211ForceSensor:
+    """Rig builder: ``[devices.force] backend = "ni_usb6211"`` with the constructor's keyword
+    settings. Unknown settings → TypeError (reported by the rig builder). A virtual rig clock
+    is refused: this is real hardware."""
+    if getattr(ctx.clock, "virtual", False):
+        from .rig import RigConfigError
+        raise RigConfigError(f"{ctx.source}: [devices.{name}] ni_usb6211 is real hardware and "
+                             f"needs a monotonic (wall-time) rig clock, not a virtual one")
+    return NIUSB6211ForceSensor(name, clock=ctx.clock, **settings)
