@@ -290,7 +290,7 @@ class Runner:
                 self._idle_block(columns, index)
             self._emit("resumed", segment=step.name)
         self._check_abort()
-        self._emit("segment", index=index, name=step.name, kind=step.kind,
+        self._emit("segment", index=index, name=step.name, step_kind=step.kind,
                    history_only=step.history_only)
 
     def _idle_block(self, columns, index) -> None:
