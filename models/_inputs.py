@@ -3,6 +3,9 @@ from __future__ import annotations
 
 import numpy as np
 
+#: Range of τ (s) the SDVES kernel accepts: 2c/τ² and τ² must stay finite and non-zero.
+TAU_RANGE = (1e-150, 1e150)
+
 #: Largest |w| the SDVES kernel accepts: its internal weights reach e^{2|w|}, and e^{2·300}
 #: is still far from the float64 overflow at e^709.
 W_MAX = 300.0
@@ -15,6 +18,9 @@ def as_arrays(t, x, *, names=("t", "u")) -> tuple[np.ndarray, np.ndarray]:
     (Values are checked by :func:`check_values` or inside the compiled kernels.)
     """
     tn, xn = names
+    for name, arr in ((tn, t), (xn, x)):
+        if np.ndim(arr) == 0:
+            raise ValueError(f"{name} must be a 1-d array, got a 0-d value {arr!r}")
     t = np.ascontiguousarray(t, dtype=np.float64)
     x = np.ascontiguousarray(x, dtype=np.float64)
     for name, arr in ((tn, t), (xn, x)):

@@ -233,7 +233,9 @@ def run(f, ist, t, x, out, out_visc, pf, pi):
         # ---- affine memory term J = alpha + beta * u_i
         if s >= T[last]:
             case_a = True      # the whole window lies inside the newest segment
-            beta = t2phi2w / h
+            # h == 0 only at the first sample when τ is below the time resolution at t0:
+            # then the window holds u_before only, a step at t0
+            beta = t2phi2w / h if h > 0.0 else tphi1w
             alpha = -beta * U[last]
             p1 = c1 = c2 = en = 0.0
         else:
@@ -274,7 +276,7 @@ def run(f, ist, t, x, out, out_visc, pf, pi):
         # ---- append the knot
         if case_a:
             v = nk
-            us = U[last] + (ui - U[last]) * ((s - T[last]) / h)
+            us = U[last] + (ui - U[last]) * ((s - T[last]) / h) if h > 0.0 else U[last]
             T[v], U[v], SI[v], SK[v], E[v], Q[v] = s, us, 0.0, 0.0, 1.0, 0.0
             p0 = c0 = j = v
             h2 = ti - s

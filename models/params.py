@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import math
+import numbers
 from dataclasses import asdict, dataclass
 
 
@@ -37,7 +38,8 @@ class SDVESParams:
                 "b": ">= 0", "u_c": "> 0"}
         for name, ok in rules.items():
             value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, (int, float)):
+            if isinstance(value, (bool, __import__("numpy").bool_)) or \
+                    not isinstance(value, numbers.Real):
                 raise ValueError(f"SDVESParams.{name} must be a real number, got {value!r}")
             if not math.isfinite(value) or not ok(value):
                 raise ValueError(f"SDVESParams.{name} must be {text[name]}, got {value!r}")

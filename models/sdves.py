@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ._inputs import W_MAX, as_arrays, finite_scalar, value_error
+from ._inputs import TAU_RANGE, W_MAX, as_arrays, finite_scalar, value_error
 from .params import SDVESParams
 
 
@@ -32,6 +32,9 @@ def check_params(params: SDVESParams) -> SDVESParams:
     """Type and range checks beyond SDVESParams' own (the |w| the kernel can carry)."""
     if not isinstance(params, SDVESParams):
         raise TypeError(f"params must be SDVESParams, got {type(params).__name__}")
+    if not TAU_RANGE[0] <= params.tau <= TAU_RANGE[1]:
+        raise ValueError(f"tau = {params.tau!r} s is outside {TAU_RANGE}: 2c/τ² cannot be "
+                         "represented in double precision")
     if abs(params.w) > W_MAX:
         raise ValueError(f"|w| = {abs(params.w)!r} is above {W_MAX}: the kernel weight e^w "
                          "overflows double precision")

@@ -207,7 +207,8 @@ class Runner:
         summary = self.summary()
         if self.recorder is not None:
             self.recorder.finish(status, reason, summary=summary,
-                                 contact_position=self.contact_position)
+                                 contact_position=self.contact_position,
+                                 contact_search=getattr(self, "contact_search", None))
         self.status = status
         self._emit("finished", status=status, reason=reason, summary=summary)
         return RunResult(status, reason, self.options.out_dir, summary)
@@ -252,16 +253,17 @@ class Runner:
         self._move_and_wait(self.start_position, stage.max_velocity * 0.5)
         force.tare(duration=float(self.experiment.get("tare_duration", 1.0)))
         if self.options.find_contact or "contact_position" not in self.experiment:
-            self.contact_position = self._find_contact()
+            self.contact_position = self._find_contact(height)
         else:
             self.contact_position = float(self.experiment["contact_position"])
         contact = self.contact_position
         lo, hi = stage.travel_limits
         max_force = self._limit("max_force", math.inf)
         max_strain = self._limit("max_strain", (hi - contact) / height)
+        # the protocol starts with the plate at the contact point (strain 0)
+        self._move_and_wait(contact, float(self.experiment.get("approach_velocity", 5e-4)))
         self._live = models.SDVESStream(self.model_params, u_before=0.0)
         force.start()
-        self._force_running = True
         self._t_origin = clock.now()
         self._last_poll = (clock.now(), stage.position())
         self._next_progress = clock.now()
@@ -333,8 +335,10 @@ class Runner:
         else:
             sp = np.full_like(block.t, hold_value)
         self._last_setpoint = float(sp[-1])
-        rows = np.column_stack([block.t, sp, contact + sp * height, pos, strain, block.values,
-                                block.raw, model, np.full_like(block.t, index)])
+        rows = np.empty((block.t.shape[0], len(columns)))
+        rows[:, 0], rows[:, 1], rows[:, 2], rows[:, 3] = block.t, sp, contact + sp * height, pos
+        rows[:, 4], rows[:, 5], rows[:, 6], rows[:, 7] = strain, block.values, block.raw, model
+        rows[:, 8] = index
         self._record(columns, rows)
         self.stats.add(block.values, model)
         peak = float(np.max(np.abs(block.values)))
@@ -362,34 +366,55 @@ class Runner:
         stage.move_to(position)
         stage.wait_until_still(self.rig.clock, timeout=timeout, poll=0.05)
 
-    def _find_contact(self) -> float:
-        """The paper's initialisation: approach slowly until the force exceeds a threshold,
-        record the stage position there as contact, back off to the start position."""
-        stage, force, clock = self.rig.stage, self.rig.force, self.rig.clock
-        threshold = float(self.experiment.get("contact_threshold", 0.002))
-        velocity = float(self.experiment.get("approach_velocity", 2e-5))
+    def _find_contact(self, height: float) -> float:
+        """The paper's initialisation (see protocols.plan.ContactSearch): approach at
+        ``rate · height`` until the force exceeds the threshold, indent, dwell, return to the
+        start; ``cycles`` times; then let the packing relax. Each approach's contact is the
+        zero of a power law k (z − z_c)^a fitted to the approach force between the noise
+        floor and the threshold (a threshold crossing alone lies late by the whole soft
+        onset of a granular packing); the contact is the median over cycles."""
+        from .plan import ContactSearch
+
+        search = getattr(self.protocol, "contact", None) or ContactSearch()
+        stage, clock = self.rig.stage, self.rig.clock
+        found = []
+        for cycle in range(search.cycles):
+            z_c = self._approach(search.rate * height, search.threshold, search.max_travel)
+            found.append(z_c)
+            self._emit("contact", cycle=cycle, position=z_c)
+            lo, hi = stage.travel_limits
+            self._move_and_wait(min(hi, z_c + search.indent), search.rate * height)
+            clock.sleep(search.dwell)
+            self._move_and_wait(self.start_position, search.rate * height)
+        clock.sleep(search.relax)
+        self.contact_search = {"positions": found, "settings": search.__dict__}
+        return float(np.median(found))
+
+    def _approach(self, velocity: float, threshold: float, max_travel: float) -> float:
+        stage, force = self.rig.stage, self.rig.force
         lo, hi = stage.travel_limits
-        max_travel = float(self.experiment.get("approach_distance", 0.01))
-        stage.set_velocity(velocity)
+        stage.set_velocity(min(velocity, stage.max_velocity))
         stage.move_to(min(hi, stage.position() + max_travel))
+        z_all, f_all = [], []
         force.start()
-        contact = None
+        last = (self.rig.clock.now(), stage.position())
         try:
-            while stage.is_moving():
+            while True:
                 self._check_abort()
                 block = force.read()
+                now, z = self.rig.clock.now(), stage.position()
+                z_all.append(np.interp(block.t, [last[0], now], [last[1], z]))
+                f_all.append(block.values)
+                last = (now, z)
                 if float(np.mean(block.values)) > threshold:
-                    contact = stage.position()
                     stage.stop()
                     break
+                if not stage.is_moving():
+                    raise LimitTripped(f"no contact within {max_travel * 1e3:.1f} mm of "
+                                       f"approach (force never above {threshold} N)")
         finally:
             force.stop()
-        if contact is None:
-            raise LimitTripped(f"no contact within {max_travel * 1e3:.1f} mm of approach "
-                               f"(force never above {threshold} N)")
-        self._emit("contact", position=contact)
-        self._move_and_wait(self.start_position, stage.max_velocity * 0.5)
-        return contact
+        return contact_from_approach(np.concatenate(z_all), np.concatenate(f_all), threshold)
 
     # ---------------------------------------------------------------- stress control
     def _run_stress(self, columns) -> None:
@@ -503,6 +528,38 @@ class Runner:
                 except Exception as exc:  # noqa: BLE001
                     notes.append(f"{role} stop failed: {exc}")
         return "; ".join(notes)
+
+
+def contact_from_approach(z: np.ndarray, force: np.ndarray, threshold: float) -> float:
+    """Contact position from an approach: fit F = k (z − z_c)^a to the samples between five
+    noise σ (σ from the first quarter of the approach, before contact) and the threshold, and
+    return z_c; falls back to the first threshold crossing when the fit fails."""
+    from scipy.optimize import curve_fit
+
+    crossing = float(z[np.argmax(force > threshold)]) if np.any(force > threshold) else float(z[-1])
+    quarter = max(10, force.shape[0] // 4)
+    sigma = float(np.std(force[:quarter])) or 1e-12
+    floor = float(np.mean(force[:quarter]))
+    sel = force > floor + 5 * sigma
+    if sel.sum() < 10:
+        return crossing
+    zs, fs = z[sel], force[sel] - floor
+    z_first = float(zs[0])
+    span = max(crossing - z_first, 1e-6)
+
+    def law(zz, logk, zc, a):
+        return np.exp(logk) * np.clip(zz - zc, 0.0, None) ** a
+
+    try:
+        a0 = 2.0
+        zc0 = z_first - span
+        k0 = float(fs[-1]) / max(crossing - zc0, 1e-9) ** a0
+        popt, _ = curve_fit(law, zs, fs, p0=[np.log(k0), zc0, a0],
+                            bounds=([-np.inf, z_first - 20 * span, 0.5],
+                                    [np.inf, z_first, 10.0]), maxfev=5000)
+        return float(popt[1])
+    except (RuntimeError, ValueError):
+        return crossing
 
 
 def run_protocol(rig, protocol, options: RunOptions | None = None) -> RunResult:

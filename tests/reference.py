@@ -1,50 +1,219 @@
-"""Independent high-precision references for the model tests: mpmath quadrature on the
-piecewise-linear interpolant, with the interval split at every knot (no closed forms shared
-with the implementation)."""
+"""Independent high-precision references for the model tests.
+
+The SDVES memory integral
+
+    J(t_n) = ∫_{t_n−τ}^{t_n} (u(t_n) − u(α)) e^{w(α − t_n + τ)/τ} dα
+
+is evaluated by mpmath quadrature directly on the piecewise-linear interpolant of the samples
+(u_before held before t[0]), with the interval split at every knot and at the window start.
+Nothing here uses the implementation's closed forms (φ-functions, block sums): the integrand
+is evaluated pointwise, exactly as written in Eq. (N3).
+
+Two quadrature rules are available:
+
+* ``method="gauss"`` (default): Gauss–Legendre on every piece with the node count chosen from
+  the rule's error bound for (linear)·exp on that piece, pieces longer than 2/|λ| subdivided
+  (λ = w/τ). The node count keeps the rule's error bound below 10^-(dps+2) of the piece's
+  scale h·max|u(t_n) − u|·max e^{λ(α−t_n+τ)}; this is the fast reference. (The exponential
+  is still evaluated at every node, factored as e^{λ(mid−lo)}·e^{λ·half·x}.)
+* ``method="quad"``: mpmath's adaptive ``mp.quad`` (tanh–sinh) on every piece; slow, used to
+  cross-check the Gauss rule in the tests.
+
+All inputs are converted exactly from float64 (no rounding of t − τ etc.).
+"""
 from __future__ import annotations
+
+import hashlib
+import math
 
 import mpmath as mp
 import numpy as np
 
+_NODES: dict[tuple[int, int], tuple[list, list]] = {}
+_CACHE: dict[tuple, object] = {}   # J per (trace digest, τ, w, u_before, dps, method, n)
+_NMAX = 24
+
+
+def _legendre(n: int, x):
+    """(P_n(x), P_n'(x)) by the three-term recurrence."""
+    p0, p1 = mp.mpf(1), x
+    for k in range(2, n + 1):
+        p0, p1 = p1, ((2 * k - 1) * x * p1 - (k - 1) * p0) / k
+    return p1, n * (x * p1 - p0) / (x * x - 1)
+
+
+def _gauss_legendre(n: int, dps: int):
+    """Nodes and weights of the n-point Gauss–Legendre rule on [−1, 1] at ``dps`` digits
+    (Newton on P_n from NumPy's float64 nodes)."""
+    key = (n, dps)
+    if key not in _NODES:
+        xs, ws = [], []
+        with mp.workdps(dps + 10):
+            eps = mp.mpf(10) ** (-(dps + 8))
+            for x0 in np.polynomial.legendre.leggauss(n)[0]:
+                x = mp.mpf(float(x0))
+                for _ in range(100):
+                    p, dp = _legendre(n, x)
+                    dx = p / dp
+                    x -= dx
+                    if abs(dx) < eps:
+                        break
+                p, dp = _legendre(n, x)
+                xs.append(x)
+                ws.append(2 / ((1 - x * x) * dp * dp))
+        _NODES[key] = (xs, ws)
+    return _NODES[key]
+
+
+def _error_constant(n: int) -> float:
+    """Gauss–Legendre error constant: ∫ f − Q_n f = C_n h^{2n+1} f^{(2n)}(ξ)."""
+    return math.factorial(n) ** 4 / ((2 * n + 1) * math.factorial(2 * n) ** 3)
+
+
+def _nodes_for(z: float, dps: int) -> int:
+    """Smallest n whose error bound for (A + Bx)e^{λx} on a piece with |λ|h = z ≤ 2 is below
+    10^-(dps+2) relative to h·max|A + Bx|·e^{z} (the 4n·z^{2n−1} term covers the slope)."""
+    target = 10.0 ** (-(dps + 2))
+    for n in range(1, _NMAX + 1):
+        c = _error_constant(n)
+        bound = c * (z ** (2 * n) + 4 * n * z ** (2 * n - 1)) * math.exp(z) if z > 0 else 0.0
+        if bound < target:
+            return n
+    return _NMAX
+
+
+class _Trace:
+    """Piecewise-linear interpolant of (t, u) with u_before before t[0], evaluated in mpmath.
+
+    Samples are converted (exactly) to mpf on demand, so long traces cost only what the
+    windows asked for touch."""
+
+    def __init__(self, t, u, u_before):
+        self.t = np.ascontiguousarray(t, dtype=float)
+        self.u = np.ascontiguousarray(u, dtype=float)
+        self.ub = mp.mpf(float(u_before))
+        self._T: dict[int, object] = {}
+        self._U: dict[int, object] = {}
+
+    def T(self, i):
+        v = self._T.get(i)
+        if v is None:
+            v = self._T[i] = mp.mpf(float(self.t[i]))
+        return v
+
+    def U(self, i):
+        v = self._U.get(i)
+        if v is None:
+            v = self._U[i] = mp.mpf(float(self.u[i]))
+        return v
+
+    def segment(self, alpha):
+        """i with T(i) <= alpha < T(i+1) (clamped to 0 .. n−2), exact comparisons."""
+        n = len(self.t)
+        i = int(np.searchsorted(self.t, float(alpha), side="right")) - 1
+        i = min(max(i, 0), n - 2)
+        while i > 0 and alpha < self.T(i):
+            i -= 1
+        while i < n - 2 and alpha >= self.T(i + 1):
+            i += 1
+        return i
+
+    def __call__(self, alpha):
+        """u(α): u_before for α < t[0], linear between samples, u[-1] after the last one."""
+        if alpha < self.T(0):
+            return self.ub
+        if len(self.t) == 1 or alpha >= self.T(len(self.t) - 1):
+            return self.U(len(self.t) - 1)
+        i = self.segment(alpha)
+        T0, T1, U0, U1 = self.T(i), self.T(i + 1), self.U(i), self.U(i + 1)
+        return U0 + (U1 - U0) * (alpha - T0) / (T1 - T0)
+
+    def window_knots(self, n, lo):
+        """lo, every sample time in (lo, t[n]) , t[n]: the pieces on which u is linear."""
+        first = 0 if lo < self.T(0) else self.segment(lo)
+        inner = [self.T(i) for i in range(first, n) if self.T(i) > lo]
+        return [lo] + inner + [self.T(n)]
+
 
 def interpolant(t, u, u_before):
-    """u(α) as mpmath function: linear between samples, u_before before t[0]."""
-    T = [mp.mpf(float(x)) for x in t]
-    U = [mp.mpf(float(x)) for x in u]
-    ub = mp.mpf(float(u_before))
-
-    def f(alpha):
-        if alpha < T[0]:
-            return ub
-        i = int(np.searchsorted(t, float(alpha), side="right")) - 1
-        i = min(max(i, 0), len(T) - 2)
-        return U[i] + (U[i + 1] - U[i]) * (alpha - T[i]) / (T[i + 1] - T[i])
-
-    return T, U, f
+    """(T, U, f): the samples as mpf lists and u(α) as an mpmath function (see _Trace)."""
+    f = _Trace(t, u, u_before)
+    n = len(f.t)
+    return [f.T(i) for i in range(n)], [f.U(i) for i in range(n)], f
 
 
-def sdves_reference(t, u, params, indices, u_before=None, dps=30):
-    """SDVES force at ``indices`` by adaptive mpmath quadrature (split at knots)."""
-    mp.mp.dps = dps
-    ub = u[0] if u_before is None else u_before
-    T, U, f = interpolant(t, u, ub)
-    a, k, c, tau, w, b, uc = (mp.mpf(x) for x in (params.a, params.k, params.c, params.tau,
-                                                  params.w, params.b, params.u_c))
-    out = []
-    for n in indices:
-        tn, un = T[n], U[n]
-        if un <= 0:
-            out.append(0.0)
-            continue
-        lo = tn - tau
-        knots = [lo] + [x for x in T[:n] if x > lo] + [tn]
-        if T[0] > lo:
-            knots = sorted(set(knots + [T[0]]))
-        integrand = lambda al: (un - f(al)) * mp.exp(w * (al - tn + tau) / tau)
-        J = mp.mpf(0)
-        for p, q in zip(knots[:-1], knots[1:]):
-            if q > p:
-                J += mp.quad(integrand, [p, q])
-        F = k * un ** a + 2 * c / tau ** 2 * (un / uc) ** b * J
-        out.append(float(F))
-    return np.array(out)
+def memory_integrals(t, u, tau, w, indices, u_before=None, dps=30, method="gauss"):
+    """J(t_n) of Eq. (N3) at ``indices`` as mpmath numbers (see module docstring)."""
+    ub = float(u[0]) if u_before is None else float(u_before)
+    t = np.ascontiguousarray(t, dtype=float)
+    u = np.ascontiguousarray(u, dtype=float)
+    key_base = (hashlib.sha1(t.tobytes() + b"|" + u.tobytes()).hexdigest(), len(t),
+                float(tau), float(w), ub, dps, method)
+    todo = [int(n) for n in indices if key_base + (int(n),) not in _CACHE]
+    if todo:
+        with mp.workdps(dps):
+            f = _Trace(t, u, ub)
+            tau_m, w_m = mp.mpf(float(tau)), mp.mpf(float(w))
+            lam = w_m / tau_m
+            lam_f = abs(float(w) / float(tau))
+            for n in todo:
+                tn, un = f.T(n), f.U(n)
+                lo = tn - tau_m
+                knots = f.window_knots(n, lo)
+                J = mp.mpf(0)
+                for p, q in zip(knots[:-1], knots[1:]):
+                    if not q > p:
+                        continue
+                    if method == "quad":
+                        J += mp.quad(lambda al: (un - f(al)) * mp.exp(lam * (al - lo)), [p, q])
+                        continue
+                    # the piece [p, q] lies inside one segment (or before t[0]): u is linear
+                    # on it; before t[0] it is u_before (the left limit at t[0] included)
+                    if q <= f.T(0):
+                        up = uq = f.ub
+                    else:
+                        up, uq = f(p), f(q)
+                    z = lam_f * float(q - p)
+                    m = max(1, int(math.ceil(z / 2.0)))
+                    for s in range(m):
+                        a_ = p + (q - p) * s / m
+                        b_ = p + (q - p) * (s + 1) / m
+                        ua = up + (uq - up) * (a_ - p) / (q - p)
+                        ubb = up + (uq - up) * (b_ - p) / (q - p)
+                        xs, ws = _gauss_legendre(_nodes_for(z / m, dps), dps)
+                        half = (b_ - a_) / 2
+                        mid = (a_ + b_) / 2
+                        # integrand at al = mid + half·x: (A + B x) e^{λ(mid − lo)} e^{λ half x}
+                        A = un - (ua + ubb) / 2
+                        B = -(ubb - ua) / 2
+                        cx = lam * half
+                        acc = mp.mpf(0)
+                        for x, wt in zip(xs, ws):
+                            acc += wt * (A + B * x) * mp.exp(cx * x)
+                        J += half * mp.exp(lam * (mid - lo)) * acc
+                _CACHE[key_base + (n,)] = J
+    return [_CACHE[key_base + (int(n),)] for n in indices]
+
+
+def sdves_reference(t, u, params, indices, u_before=None, dps=30, method="gauss",
+                    viscous=False):
+    """SDVES force (N1)–(N3) at ``indices`` (float array); with ``viscous`` also F_NM.
+
+    Contact: where u(t_n) <= 0 the force is 0; the memory integral runs over u as measured.
+    """
+    Js = memory_integrals(t, u, params.tau, params.w, indices, u_before, dps, method)
+    F, V = [], []
+    with mp.workdps(dps):
+        a, k, c, tau, b, uc = (mp.mpf(float(x)) for x in (params.a, params.k, params.c,
+                                                          params.tau, params.b, params.u_c))
+        for n, J in zip(indices, Js):
+            un = mp.mpf(float(u[int(n)]))
+            if un <= 0:
+                F.append(0.0)
+                V.append(0.0)
+                continue
+            fv = 2 * c / tau ** 2 * (un / uc) ** b * J
+            F.append(float(k * un ** a + fv))
+            V.append(float(fv))
+    F = np.array(F)
+    return (F, np.array(V)) if viscous else F
