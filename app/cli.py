@@ -122,7 +122,13 @@ def cmd_run(args) -> int:
     rig = build_rig(args.rig, seed=args.seed)
     if args.realtime and isinstance(rig.clock, VirtualClock):
         rig.clock.speed = 1.0
-    proto.validate(protocols.rig_limits(rig, proto))
+    rig.connect()
+    try:
+        proto.validate(protocols.rig_limits(
+            rig, proto, contact_position=rig.config.get("experiment", {}).get("contact_position")))
+    except ValueError:
+        rig.close()
+        raise
     options = RunOptions(find_contact=args.find_contact, seed=args.seed,
                          metadata={"protocol_source": proto.source()})
     if args.dry_run:

@@ -44,6 +44,7 @@ ROLES: dict[str, type] = {
 BACKENDS: dict[tuple[str, str], str] = {
     ("stage", "sim"): "sim_hardware.stage:build",
     ("stage", "pi_c863"): "drivers.pi_c863:build",
+    ("stage", "c863_emulated"): "sim_hardware.serial_stage:build",
     ("force", "sim"): "sim_hardware.load_cell:build",
     ("force", "ni_usb6211"): "drivers.ni_usb6211:build",
     ("pressure", "sim"): "sim_hardware.pressure:build",
@@ -53,6 +54,7 @@ BACKENDS: dict[tuple[str, str], str] = {
 }
 
 BUILTIN_RIGS = ("sim-3d", "sim-2d", "sim-3d-serial")
+SIMULATED_BACKENDS = {"sim", "c863_emulated"}
 
 
 class RigConfigError(ValueError):
@@ -84,7 +86,9 @@ class Rig:
 
     @property
     def simulated(self) -> bool:
-        return all(self.config["devices"][r].get("backend") == "sim" for r in self.devices)
+        """True when every device is simulated (its twin is itself)."""
+        return all(self.config["devices"][r].get("backend") in SIMULATED_BACKENDS
+                   for r in self.devices)
 
     def has(self, *roles: str) -> bool:
         return all(r in self.devices for r in roles)
@@ -109,12 +113,14 @@ class Rig:
         return infos
 
     def close(self) -> None:
-        """Close every device, never raising (errors are swallowed after the first device)."""
+        """Close every device (and stop emulators the rig started), never raising."""
         for dev in self.devices.values():
             try:
                 dev.close()
             except Exception:  # noqa: BLE001 - closing must reach every device
                 pass
+        for emulator in self.context.shared.pop("emulators", []):
+            emulator.stop()
 
     def twin_config(self) -> dict:
         """The configuration of this rig's simulated twin: same roles and settings, ``sim``

@@ -40,12 +40,14 @@ def value_error(kind: str, index: int, t: np.ndarray, x: np.ndarray, names=("t",
     tn, xn = names
     if kind == "value":
         name, arr = (tn, t) if not np.isfinite(t[index]) else (xn, x)
-        return ValueError(f"{name}[{index}] is {arr[index]!r}: all samples must be finite")
+        return ValueError(f"{name}[{index}] is {float(arr[index])!r}: all samples must be "
+                          "finite")
     if index == 0:
-        return ValueError(f"{tn}[0] = {t[0]!r} is not after the previous block's last time "
+        return ValueError(f"{tn}[0] = {float(t[0])!r} is not after the previous block's last time "
                           f"{t_prev!r}: times must be strictly increasing")
     return ValueError(f"{tn} is not strictly increasing at index {index} "
-                      f"({tn}[{index - 1}] = {t[index - 1]!r}, {tn}[{index}] = {t[index]!r})")
+                      f"({tn}[{index - 1}] = {float(t[index - 1])!r}, {tn}[{index}] = "
+                      f"{float(t[index])!r})")
 
 
 def check_values(t: np.ndarray, x: np.ndarray, names=("t", "u")) -> None:

@@ -230,13 +230,14 @@ def run(f, ist, t, x, out, out_visc, pf, pi):
         ti = t[i]
         s = ti - tau
         h = ti - T[last]
-        # ---- affine memory term J = alpha + beta * u_i
+        # ---- affine memory term J = alpha0 + beta * (u_i − uref)
         if s >= T[last]:
             case_a = True      # the whole window lies inside the newest segment
             # h == 0 only at the first sample when τ is below the time resolution at t0:
             # then the window holds u_before only, a step at t0
             beta = t2phi2w / h if h > 0.0 else tphi1w
-            alpha = -beta * U[last]
+            alpha0 = 0.0
+            uref = U[last]
             p1 = c1 = c2 = en = 0.0
         else:
             case_a = False
@@ -265,13 +266,15 @@ def run(f, ist, t, x, out, out_visc, pf, pi):
             part = hp * ((up - r) * gs + (U[j] - r) * g2) * E[j] + Q[j]
             hist = Q[last] + part + c1 * (U[last] - r) * en
             beta = tphi1w - ew * c2
-            alpha = -beta * r - (ew / en) * hist
+            alpha0 = -(ew / en) * hist
+            uref = r
         # ---- the newest displacement
         if mode == FORWARD:
             ui = x[i]
         else:
             ui = solve_displacement(x[i], U[last] if started else u_start,
-                                    alpha, beta, k, a, cv, b, a_int, a_half, b_int, b_half)
+                                    alpha0 - beta * uref, beta, k, a, cv, b, a_int, a_half,
+                                    b_int, b_half)
         started = True
         # ---- append the knot
         if case_a:
@@ -300,7 +303,9 @@ def run(f, ist, t, x, out, out_visc, pf, pi):
             nk += 1
         # ---- outputs
         if ui > 0.0:
-            fv = visc_scale * fast_pow(ui * inv_uc, b, b_int, b_half) * (alpha + beta * ui)
+            # J = alpha0 + beta (u − uref): the difference first keeps round-off relative to
+            # the variation of u, not to u itself
+            fv = visc_scale * fast_pow(ui * inv_uc, b, b_int, b_half) * (alpha0 + beta * (ui - uref))
             fe = k * fast_pow(ui, a, a_int, a_half)
         else:
             fv = 0.0

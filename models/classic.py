@@ -127,14 +127,6 @@ def _param(value, name: str) -> float:
     return v
 
 
-def _arrays(t, u) -> tuple[np.ndarray, np.ndarray]:
-    """as_arrays plus an explicit 0-d check (np.ascontiguousarray promotes 0-d to 1-d)."""
-    for name, arr in (("t", t), ("u", u)):
-        if np.ndim(arr) == 0:
-            raise ValueError(f"{name} must be a 1-d array, got a 0-d value {arr!r}")
-    return as_arrays(t, u)
-
-
 def _finish(code: int, index: int, t: np.ndarray, u: np.ndarray) -> None:
     if code == _BAD_VALUE:
         raise value_error("value", index, t, u)
@@ -160,7 +152,7 @@ def kv_force(t, u, k, c) -> np.ndarray:
     """
     k = _param(k, "k")
     c = _param(c, "c")
-    t, u = _arrays(t, u)
+    t, u = as_arrays(t, u)
     out = np.empty_like(t)
     code, index = _kernel("_kv_loop")(t, u, k, c, out)
     _finish(code, index, t, u)
@@ -185,7 +177,7 @@ def maxwell_force(t, u, k, c) -> np.ndarray:
     """
     k = _param(k, "k")
     c = _param(c, "c")
-    t, u = _arrays(t, u)
+    t, u = as_arrays(t, u)
     out = np.empty_like(t)
     code, index = _kernel("_maxwell_loop")(t, u, k, c, 0.0, out)
     _finish(code, index, t, u)
@@ -212,7 +204,7 @@ def sls_force(t, u, k_s, k_m, c_m) -> np.ndarray:
     k_s = _param(k_s, "k_s")
     k_m = _param(k_m, "k_m")
     c_m = _param(c_m, "c_m")
-    t, u = _arrays(t, u)
+    t, u = as_arrays(t, u)
     out = np.empty_like(t)
     code, index = _kernel("_maxwell_loop")(t, u, k_m, c_m, k_s, out)
     _finish(code, index, t, u)

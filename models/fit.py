@@ -216,6 +216,71 @@ def noise_sigma(y) -> float:
     return s if s > 0 else 1.0
 
 
+# ============================================================================ BLAS threads
+class _SingleThreadBLAS:
+    """Context manager: OpenBLAS (numpy's and scipy's copies) limited to one thread.
+
+    The fit's linear algebra is on tall, thin matrices (n × p with p <= 6), memory-bound;
+    multi-threaded OpenBLAS gains nothing there and on a busy 2-core machine its spinning
+    threads made a 11000-element dot product 150 times slower. Best effort: finds the loaded
+    OpenBLAS libraries in /proc/self/maps and calls their set_num_threads; does nothing where
+    that is not possible (other BLAS, other OS).
+    """
+
+    _libs: list | None = None
+
+    @classmethod
+    def _find(cls) -> list:
+        if cls._libs is not None:
+            return cls._libs
+        import ctypes
+
+        libs = []
+        try:
+            with open("/proc/self/maps") as fh:
+                paths = {line.split()[-1] for line in fh if "openblas" in line.lower()
+                         and line.split()[-1].startswith("/")}
+        except OSError:
+            paths = set()
+        for path in sorted(paths):
+            try:
+                lib = ctypes.CDLL(path)
+            except OSError:
+                continue
+            for get, set_ in (("scipy_openblas_get_num_threads64_",
+                               "scipy_openblas_set_num_threads64_"),
+                              ("scipy_openblas_get_num_threads", "scipy_openblas_set_num_threads"),
+                              ("openblas_get_num_threads64_", "openblas_set_num_threads64_"),
+                              ("openblas_get_num_threads", "openblas_set_num_threads")):
+                g, s = getattr(lib, get, None), getattr(lib, set_, None)
+                if g is not None and s is not None:
+                    g.restype = ctypes.c_int
+                    libs.append((g, s))
+                    break
+        cls._libs = libs
+        return libs
+
+    def __enter__(self):
+        import scipy.linalg  # noqa: F401 - make sure scipy's OpenBLAS is loaded too
+
+        self._saved = []
+        for g, s in self._find():
+            try:
+                self._saved.append((s, int(g())))
+                s(1)
+            except Exception:  # noqa: BLE001 - best effort only
+                pass
+        return self
+
+    def __exit__(self, *exc):
+        for s, n in self._saved:
+            try:
+                s(n)
+            except Exception:  # noqa: BLE001
+                pass
+        return False
+
+
 # ============================================================================ model evaluation
 def _sdves_params(p: dict) -> SDVESParams:
     return SDVESParams(a=p["a"], k=p["k"], c=p["c"], tau=p["tau"], w=p["w"], b=p["b"],
@@ -330,8 +395,10 @@ class _Problem:
         free = [n for n in self.names if n not in self.fixed]
         self.free = free
         f_s, u_r, T = self.f_scale, self.u_ref, self.t_span
-        self.L_k = 0.0   # ℓk = ln k + a·L_k (SDVES)
-        self.L_c = 0.0   # ℓc = ln c + b·L_c (SDVES)
+        self.L_k = 0.0       # SDVES ℓk = ln k + a·L_k
+        self.L_c = 0.0       # SDVES ℓc = ln c + b·L_c [+ ln 2φ(w) if c_w]
+        self.c_w = False
+        self.tau_w = False   # SDVES ℓτ = ln τ [+ ln m(w) if tau_w]
         coords = []
         for name in free:
             ub = user_bounds.get(name)
@@ -346,8 +413,13 @@ class _Problem:
                     lo, hi = ub if ub else (-50.0, 50.0)
                     coords.append(_Coord("w", "w", False, lo, hi))
                 elif name == "tau":
-                    lo, hi = ub if ub else (0.5 * self.dt_med, 100.0 * T)
-                    coords.append(_Coord("ln tau", "tau", True, *_log_bounds(lo, hi, name)))
+                    if ub:
+                        coords.append(_Coord("ln tau", "tau", True, *_log_bounds(*ub, name)))
+                    else:
+                        self.tau_w = True
+                        coords.append(_Coord("ln tau_eff (tau_eff = tau·m(w), s)", "tau",
+                                             True, math.log(0.01 * self.dt_med),
+                                             math.log(50.0 * T)))
                 elif name == "k":
                     if ub:
                         coords.append(_Coord("ln k", "k", True, *_log_bounds(*ub, name)))
@@ -364,13 +436,11 @@ class _Problem:
                         coords.append(_Coord("ln c", "c", True, *_log_bounds(*ub, name)))
                     else:
                         uc = self.fixed["u_c"]
+                        self.c_w = True
                         if "b" in free:
                             self.L_c = math.log(u_r / uc)
                         centre = math.log(f_s * T / u_r)
-                        if "b" not in free:
-                            centre -= self.fixed["b"] * math.log(u_r / uc)
-                        label = ("ln C (C = c·(u_ref/u_c)^b, N·s/m)" if "b" in free
-                                 else "ln c")
+                        label = "ln C (C = 2φ(w)·c·(u_ref/u_c)^b, N·s/m)"
                         coords.append(_Coord(label, "c", True, centre - _LOG_SPAN,
                                              centre + _LOG_SPAN))
                 else:  # pragma: no cover - u_c is always fixed
@@ -392,16 +462,26 @@ class _Problem:
         self.hi = np.array([c.hi for c in coords])
         self.index = {c.param: i for i, c in enumerate(coords)}
 
+    def _shift_c(self, p) -> float:
+        """ℓc − ln c (SDVES)."""
+        return p["b"] * self.L_c + (_ln_two_phi(p["w"]) if self.c_w else 0.0)
+
+    def _shift_tau(self, p) -> float:
+        """ℓτ − ln τ (SDVES)."""
+        return _ln_m(p["w"]) if self.tau_w else 0.0
+
     def phys(self, theta) -> dict:
         """Physical parameters (dict, SI) of internal coordinates ``theta``."""
         p = dict(self.fixed)
         for c, v in zip(self.coords, theta):
             p[c.param] = math.exp(v) if c.log else float(v)
         if self.model == "sdves":
+            if "tau" in self.index:
+                p["tau"] = math.exp(theta[self.index["tau"]] - self._shift_tau(p))
             if "k" in self.index:
                 p["k"] = math.exp(theta[self.index["k"]] - p["a"] * self.L_k)
             if "c" in self.index:
-                p["c"] = math.exp(theta[self.index["c"]] - p["b"] * self.L_c)
+                p["c"] = math.exp(theta[self.index["c"]] - self._shift_c(p))
         return p
 
     def theta(self, p: dict) -> np.ndarray:
@@ -416,7 +496,9 @@ class _Problem:
                 if self.model == "sdves" and c.param == "k":
                     v += p["a"] * self.L_k
                 if self.model == "sdves" and c.param == "c":
-                    v += p["b"] * self.L_c
+                    v += self._shift_c(p)
+                if self.model == "sdves" and c.param == "tau":
+                    v += self._shift_tau(p)
             out[i] = v
         return out
 
@@ -426,16 +508,25 @@ class _Problem:
         return np.clip(theta, self.lo + 1e-9 * span, self.hi - 1e-9 * span)
 
     def phys_jacobian(self, theta) -> np.ndarray:
-        """∂(free physical params)/∂theta, rows in ``self.free`` order (delta method)."""
+        """∂(free physical params)/∂theta, rows and columns in ``self.free`` order."""
         p = self.phys(theta)
         D = np.zeros((len(self.coords), len(self.coords)))
         for i, c in enumerate(self.coords):
             D[i, i] = p[c.param] if c.log else 1.0
         if self.model == "sdves":
-            if "k" in self.index and "a" in self.index:
-                D[self.index["k"], self.index["a"]] = -self.L_k * p["k"]
-            if "c" in self.index and "b" in self.index:
-                D[self.index["c"], self.index["b"]] = -self.L_c * p["c"]
+            ix = self.index
+            if "k" in ix and "a" in ix:
+                D[ix["k"], ix["a"]] = -self.L_k * p["k"]
+            if "c" in ix and "b" in ix:
+                D[ix["c"], ix["b"]] = -self.L_c * p["c"]
+            if "w" in ix:
+                h = 1e-5
+                if "c" in ix and self.c_w:
+                    dphi = (_ln_two_phi(p["w"] + h) - _ln_two_phi(p["w"] - h)) / (2 * h)
+                    D[ix["c"], ix["w"]] = -dphi * p["c"]
+                if "tau" in ix and self.tau_w:
+                    dm = (_ln_m(p["w"] + h) - _ln_m(p["w"] - h)) / (2 * h)
+                    D[ix["tau"], ix["w"]] = -dm * p["tau"]
         return D
 
     # ------------------------------------------------------------------ evaluation
@@ -585,6 +676,33 @@ class _Problem:
         if "k_s" in self.index:
             out[self.index["k_s"]] = [p["k_s"] * tr._upos for tr in self.traces]
         return out
+
+
+def _psi_terms(w: float) -> tuple[float, float]:
+    """(ψ(w), ψ₁(w)) with ψ = e^w − 1 − w = w²∫₀¹(1−s)e^{ws}ds and
+    ψ₁ = (e^w − 1)/w − 1 − w/2 = ∫₀¹ψ(wz)dz, by series for small |w|."""
+    if abs(w) < 1e-2:
+        return (w * w / 2 + w ** 3 / 6 + w ** 4 / 24 + w ** 5 / 120,
+                w * w / 6 + w ** 3 / 24 + w ** 4 / 120 + w ** 5 / 720)
+    em = math.expm1(w)
+    return em - w, em / w - 1.0 - w / 2
+
+
+def _ln_two_phi(w: float) -> float:
+    """ln(2φ(w)), φ(w) = ∫₀¹(1−s)e^{ws}ds: during a steady ramp at speed v the SDVES viscous
+    force is 2φ(w)·c·v·(u/u_c)^b (any τ), so 2φ(w)·c is the effective viscosity."""
+    psi, _ = _psi_terms(w)
+    return math.log(2.0 * psi / (w * w)) if w != 0 else 0.0
+
+
+def _ln_m(w: float) -> float:
+    """ln m(w), m = ψ₁(w)/ψ(w): after a ramp stops, the viscous force relaxes to 0 within τ
+    and its integral over the hold is F_v(0)·τ·m(w); τ·m(w) (τ/3 at w = 0, ≈ τ/w for large
+    w) is the effective relaxation time."""
+    psi, psi1 = _psi_terms(w)
+    if w == 0:
+        return math.log(1.0 / 3.0)
+    return math.log(psi1 / psi)
 
 
 def _log_bounds(lo, hi, name) -> tuple[float, float]:
@@ -757,7 +875,9 @@ class FitResult:
         warnings: human-readable problems (bounds, conditioning, correlated residuals...).
         notes: what was held fixed and why, weighting, decimation (none).
         starts: (cost, success) of every start; time: wall time in s.
-        traces: name, target, samples of each trace; coords: internal coordinates.
+        traces: name, target, samples of each trace; coords: internal coordinates;
+        corr_internal: their correlation matrix; linearity: ΔRSS/s² one standard deviation
+        along each principal axis (1 when the model is linear there).
     """
 
     model: str
@@ -792,6 +912,8 @@ class FitResult:
     weighting: str
     u_ref: float
     coords: list
+    corr_internal: list
+    linearity: list
 
     def as_dict(self) -> dict:
         """Plain-JSON-compatible dict (NaN/inf → None)."""
@@ -929,6 +1051,14 @@ def fit_model(model: str, runs, *, fixed: dict | None = None, bounds: dict | Non
         FitError (a ValueError) for an unknown model or parameter, bad traces, bounds or
         start values, or a strain target with a classic model.
     """
+    with _SingleThreadBLAS():
+        return _fit_model(model, runs, fixed=fixed, bounds=bounds, p0=p0,
+                          multistart=multistart, target=target, weights=weights, seed=seed,
+                          max_nfev=max_nfev)
+
+
+def _fit_model(model, runs, *, fixed, bounds, p0, multistart, target, weights, seed,
+               max_nfev) -> FitResult:
     from scipy.optimize import least_squares
 
     t_start = time.perf_counter()
@@ -1054,6 +1184,32 @@ def fit_model(model: str, runs, *, fixed: dict | None = None, bounds: dict | Non
     return result
 
 
+def _linearity_check(prob: _Problem, theta, rss: float, s2: float, cov_theta) -> list[float]:
+    """ΔRSS/s² at θ̂ ± one standard deviation along each principal axis of the covariance
+    (mean of both signs; 1 for a linear model). Steps leaving the bounds are skipped."""
+    out = []
+    if not (math.isfinite(s2) and s2 > 0 and np.all(np.isfinite(cov_theta))):
+        return out
+    lam, vec = np.linalg.eigh(cov_theta)
+    for j in range(len(lam)):
+        if not lam[j] > 0:
+            continue
+        d = math.sqrt(lam[j]) * vec[:, j]
+        rises = []
+        for sign in (1.0, -1.0):
+            x = theta + sign * d
+            if np.any(x < prob.lo) or np.any(x > prob.hi):
+                continue
+            try:
+                r = prob.residuals(x)
+            except ValueError:
+                continue
+            rises.append((float(r @ r) - rss) / s2)
+        if rises:
+            out.append(float(np.mean(rises)))
+    return out
+
+
 def _summarise(prob: _Problem, theta, res, start_log, nfev, njev, notes, elapsed) -> FitResult:
     """Standard errors, diagnostics and the FitResult at the optimum ``theta``."""
     p = prob.phys(theta)
@@ -1100,11 +1256,23 @@ def _summarise(prob: _Problem, theta, res, start_log, nfev, njev, notes, elapsed
     if np.any(norms == 0):
         dead = [free[i] for i in range(k) if norms[i] == 0]
         warnings.append(f"the force does not depend on {', '.join(dead)} at the optimum")
-    big = [(free[i], free[j], corr[i, j]) for i in range(k) for j in range(i + 1, k)
-           if math.isfinite(corr[i, j]) and abs(corr[i, j]) > 0.999]
+    se_t = np.sqrt(np.clip(np.diag(cov_theta), 0, None))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        corr_t = cov_theta / np.outer(se_t, se_t)
+    big = [(prob.coords[i].name, prob.coords[j].name, corr_t[i, j]) for i in range(k)
+           for j in range(i + 1, k) if math.isfinite(corr_t[i, j]) and abs(corr_t[i, j]) > 0.999]
     if big and math.isfinite(cond) and cond <= 1e8:
-        warnings.append("nearly degenerate parameters: " + ", ".join(
-            f"{a}–{b} correlation {c:+.4f}" for a, b, c in big))
+        warnings.append("nearly degenerate parameters (correlation of the fit coordinates "
+                        "above 0.999): " + ", ".join(f"{a} / {b} {c:+.4f}" for a, b, c in big)
+                        + "; standard errors are large and only their combination is fixed")
+    linearity = _linearity_check(prob, theta, rss, s2, cov_theta)
+    bad_lin = [x for x in linearity if not 0.5 <= x <= 2.0]
+    if bad_lin:
+        warnings.append("strongly nonlinear within one standard error: along the principal "
+                        "axes of the covariance the sum of squares rises by "
+                        f"{min(linearity):.2g}…{max(linearity):.2g} × s² instead of 1 × s²; the "
+                        "standard errors are only a linear approximation (use a profile or "
+                        "fix poorly determined parameters)")
     per = prob.per_trace_residuals(theta)
     dws, rhos, rms_tr = [], [], []
     for tr, rr in zip(prob.traces, per):
@@ -1161,7 +1329,8 @@ def _summarise(prob: _Problem, theta, res, start_log, nfev, njev, notes, elapsed
                  "sigma": (prob.sigmas[i] if prob.sigmas else None)}
                 for i, tr in enumerate(prob.traces)],
         units=dict(PARAM_UNITS[prob.model]), weighting=prob.weighting, u_ref=prob.u_ref,
-        coords=[c.name for c in prob.coords])
+        coords=[c.name for c in prob.coords], corr_internal=corr_t.tolist(),
+        linearity=linearity)
 
 
 def fit_models(models: Iterable[str], runs, *, fixed: dict | None = None, **kwargs) -> dict:

@@ -481,11 +481,9 @@ def _cases(quick: bool) -> list[_Case]:
     u = _wiggly(rng, t, 1.5e-3, 1e-9, 1e-4, 1e-10)
     cases.append(_Case("τ ≪ step at 1 MHz sampling, Δu/u ~ 1e-6, w = 6", p, t, u,
                        reference="short", n_ref=400,
-                       notes="a stress case for round-off: when the window lies inside one "
-                       "segment the kernel forms the viscous term as α + β·u_n with "
-                       "α = −β·u_{n−1}, β = τ²φ₂(w)/h, so it loses about log10(u/|Δu|) digits "
-                       "and the absolute error grows like ε·c·u/h as the step h shrinks; "
-                       "forming β·(u_n − u_{n−1}) instead (the difference is exact) removes it"))
+                       notes="a stress case for round-off: the viscous term is formed as "
+                       "β·(u_n − u_{n−1}) with the difference taken first (exact), so the error "
+                       "stays relative to the variation of u, not to u"))
     # τ far above the run length
     p = base.replace(w=6.0)
     t = _random_grid(rng, 1000, 0.02, t0=0.0)
