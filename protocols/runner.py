@@ -207,6 +207,7 @@ class Runner:
         summary = self.summary()
         if self.recorder is not None:
             self.recorder.finish(status, reason, summary=summary,
+                                 protocol_start=getattr(self, "_t_origin", None),
                                  contact_position=self.contact_position,
                                  contact_search=getattr(self, "contact_search", None))
         self.status = status
@@ -265,24 +266,38 @@ class Runner:
         self._live = models.SDVESStream(self.model_params, u_before=0.0)
         force.start()
         self._t_origin = clock.now()
-        self._last_poll = (clock.now(), stage.position())
+        self._block_period = force.block_size / force.rate
+        self._last_block_end = clock.now()
+        self._polls = [(clock.now(), stage.position())]
         self._next_progress = clock.now()
+        limits = (contact, height, max_force, max_strain)
         for index, step in enumerate(self.protocol.steps):
             self._segment_boundary(index, step, columns)
             t_start = clock.now()
-            target = contact + step.end * height
             if step.kind == "ramp":
                 stage.set_velocity(step.rate * height)
-                stage.move_to(target)
-                while True:
-                    self._strain_block(columns, index, step, t_start, contact, height,
-                                       max_force, max_strain)
-                    if clock.now() >= t_start + step.duration and not stage.is_moving():
-                        break
+                stage.move_to(contact + step.end * height)
+                self._poll_stage()
+                self._acquire_until(t_start + step.duration, columns, index, step, t_start,
+                                    limits)
+                while stage.is_moving():  # the acceleration phases add a few ms
+                    self._acquire_until(clock.now() + 0.01, columns, index, step, t_start,
+                                        limits)
+                self._poll_stage()
             else:  # hold (and any other timed step)
-                while clock.now() < t_start + step.duration:
-                    self._strain_block(columns, index, step, t_start, contact, height,
-                                       max_force, max_strain)
+                self._acquire_until(t_start + step.duration, columns, index, step, t_start,
+                                    limits)
+
+    def _poll_stage(self) -> None:
+        self._polls.append((self.rig.clock.now(), self.rig.stage.position()))
+
+    def _acquire_until(self, t_end, columns, index, step, t_start, limits) -> None:
+        """Read every force block that completes before ``t_end``, then wait until ``t_end``
+        exactly, so the next command goes out on time whatever the block length."""
+        while self._last_block_end + self._block_period <= t_end:
+            self._strain_block(columns, index, step, t_start, *limits)
+        self._check_abort()
+        self.rig.clock.sleep_until(t_end)
 
     def _segment_boundary(self, index, step, columns) -> None:
         if not self._resume.is_set():
@@ -320,13 +335,12 @@ class Runner:
         self._check_abort()
         clock, stage = self.rig.clock, self.rig.stage
         block = self.rig.force.read()
-        t_poll, p_poll = clock.now(), stage.position()
-        t0, p0 = self._last_poll
-        self._last_poll = (t_poll, p_poll)
-        if t_poll > t0:
-            pos = p0 + (p_poll - p0) * np.clip((block.t - t0) / (t_poll - t0), 0.0, 1.0)
-        else:
-            pos = np.full_like(block.t, p_poll)
+        self._last_block_end = float(block.t[-1])
+        self._poll_stage()
+        t_poll, p_poll = self._polls[-1]
+        polls = np.array(self._polls)
+        pos = np.interp(block.t, polls[:, 0], polls[:, 1])
+        del self._polls[:-1]
         u = pos - contact
         strain = strain_from_displacement_3d(u, height)
         model = self._live.push(block.t, u)
@@ -452,7 +466,7 @@ class Runner:
             while clock.now() < t_start + step.duration - 1e-9:
                 self._check_abort()
                 if step.kind != "hold":
-                    self._set_pressure(float(program(np.array([clock.now()]))[0]))
+                    self._set_pressure(float(program(clock.now())))
                 clock.sleep_until(min(clock.now() + SETPOINT_PERIOD, t_start + step.duration))
                 self._poll_pressure()
                 if clock.now() >= self._next_frame:
@@ -460,12 +474,14 @@ class Runner:
             self._last_setpoint = step.end
 
     def _pressure_program(self, step, t_start):
+        """Setpoint (Pa) of a sine or ramp step as a function of rig time (scalar or array)."""
         if step.kind == "sine":
             return lambda t: step.start + step.amplitude * (
                 1.0 - np.cos(2 * np.pi * step.frequency * (t - t_start)))
         sign = math.copysign(1.0, step.end - step.start)
         lo, hi = sorted((step.start, step.end))
-        return lambda t: np.clip(step.start + sign * step.rate * (t - t_start), lo, hi)
+        return lambda t: np.minimum(np.maximum(step.start + sign * step.rate * (t - t_start),
+                                               lo), hi)
 
     def _set_pressure(self, p: float) -> None:
         if p > self.max_pressure:

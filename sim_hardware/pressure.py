@@ -56,7 +56,11 @@ class SimPressureController(PressureController):
         return sp + (p0 - sp) * np.exp(-dt / self._tau)
 
     def _true_at(self, t: float) -> float:
-        return float(self.true_pressures(np.array([t]))[0])
+        i = bisect.bisect_right(self._t, t) - 1
+        t0, sp, p0 = self._t[i], self._sp[i], self._p0[i]
+        if not math.isfinite(t0):
+            return sp
+        return sp + (p0 - sp) * math.exp(-(t - t0) / self._tau)
 
     # -- Device
     def connect(self) -> DeviceInfo:
