@@ -50,7 +50,8 @@ class VirtualClock(Clock):
     Args:
         start: initial time in s.
         speed: ``math.inf`` (default) jumps at once; a finite value > 0 paces the jumps so that
-            simulated time runs ``speed`` times faster than wall time (1.0 = real time).
+            simulated time runs ``speed`` times faster than wall time (1.0 = real time),
+            measured from when the speed was set, so work done between waits is absorbed.
     Thread-safe: several threads may wait; time never goes backwards.
     """
 
@@ -59,7 +60,7 @@ class VirtualClock(Clock):
     def __init__(self, start: float = 0.0, speed: float = math.inf) -> None:
         self._t = float(start)
         self._lock = threading.Lock()
-        self.speed = speed
+        self.speed = speed  # also sets the pacing origin
 
     @property
     def speed(self) -> float:
@@ -70,6 +71,15 @@ class VirtualClock(Clock):
         if not (value > 0):
             raise ValueError(f"clock speed must be > 0, got {value!r}")
         self._speed = float(value)
+        # pace against wall time from here on: rig time t is due at wall0 + (t − t0)/speed
+        self._pace_origin = (time.monotonic(), self._t)
+
+    def lag(self) -> float:
+        """How far (wall s) a paced clock is behind its schedule (0 when unpaced)."""
+        if not math.isfinite(self._speed):
+            return 0.0
+        wall0, t0 = self._pace_origin
+        return max(0.0, time.monotonic() - (wall0 + (self._t - t0) / self._speed))
 
     def now(self) -> float:
         return self._t
@@ -78,9 +88,11 @@ class VirtualClock(Clock):
         if not math.isfinite(t):
             raise ValueError(f"cannot sleep until non-finite time {t!r}")
         with self._lock:
-            dt = t - self._t
-            if dt <= 0:
+            if t <= self._t:
                 return
             self._t = t
         if math.isfinite(self._speed):
-            time.sleep(dt / self._speed)
+            wall0, t0 = self._pace_origin
+            delay = wall0 + (t - t0) / self._speed - time.monotonic()
+            if delay > 0:
+                time.sleep(delay)
