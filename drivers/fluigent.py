@@ -78,6 +78,7 @@ from .clock import Clock
 from .errors import (ConnectionLost, DeviceError, DeviceNotAvailable, DeviceTimeout,
                      LimitExceeded, NotReady, ProtocolError)
 from .interfaces import DeviceInfo, PressureController
+from .settings import finite, integer
 
 log = logging.getLogger(__name__)
 
@@ -310,25 +311,26 @@ class FluigentPressureController(PressureController):
         self._clock = clock
         if channel is not None and channel_id is not None:
             raise ValueError(f"{name}: give channel or channel_id, not both")
-        self._channel = None if channel is None else _nonneg_int(channel, "channel", name)
-        self._channel_id = None if channel_id is None else _nonneg_int(channel_id, "channel_id",
-                                                                      name)
+        self._channel = None if channel is None else integer(channel, "channel", name, minimum=0)
+        self._channel_id = None if channel_id is None else integer(channel_id, "channel_id",
+                                                                      name, minimum=0)
         if self._channel is None and self._channel_id is None:
             self._channel = 0
         self._controller_serial = (None if controller_serial is None
-                                   else _nonneg_int(controller_serial, "controller_serial", name))
+                                   else integer(controller_serial, "controller_serial", name,
+                                                minimum=0))
         if str(unit).lower() not in UNIT_TO_PA:
             raise ValueError(f"{name}: unit must be one of mbar, Pa, kPa, bar, psi; got {unit!r}")
         self._unit = str(unit)
         if limits is not None:
             if len(limits) != 2:
                 raise ValueError(f"{name}: limits must be [low, high] in Pa, got {limits!r}")
-            limits = (_finite(limits[0], "limits[0]", name), _finite(limits[1], "limits[1]", name))
+            limits = (finite(limits[0], "limits[0]", name), finite(limits[1], "limits[1]", name))
         self._wanted_limits = limits
-        self._min_interval = _finite(min_interval, "min_interval", name)
+        self._min_interval = finite(min_interval, "min_interval", name)
         self._vent_tolerance = (None if vent_tolerance is None
-                                else _finite(vent_tolerance, "vent_tolerance", name))
-        self._vent_timeout = _finite(vent_timeout, "vent_timeout", name)
+                                else finite(vent_tolerance, "vent_tolerance", name))
+        self._vent_timeout = finite(vent_timeout, "vent_timeout", name)
         self._vent_on_close = bool(vent_on_close)
         self._use_timestamp = bool(use_device_timestamp)
         self._sdk = None
@@ -478,7 +480,7 @@ class FluigentPressureController(PressureController):
         SDK's pair is widened to include 0 Pa so that ``vent()`` always works). ValueError if
         non-finite, low >= high, or outside ``pressure_range``."""
         self._require()
-        low, high = _finite(low, "low limit", self.name), _finite(high, "high limit", self.name)
+        low, high = finite(low, "low limit", self.name), finite(high, "high limit", self.name)
         lo, hi = self._range
         eps = 1e-9 * (hi - lo)
         if not low < high:
@@ -565,22 +567,6 @@ class FluigentPressureController(PressureController):
                 raise DeviceTimeout(f"pressure still {p:g} Pa {self._vent_timeout:g} s after "
                                     f"venting (tolerance {tol:g} Pa)", device=self.name)
             self._clock.sleep(max(self._min_interval, 0.005))
-
-
-def _finite(value, what: str, name: str) -> float:
-    try:
-        v = float(value)
-    except (TypeError, ValueError):
-        raise ValueError(f"{name}: {what} must be a number, got {value!r}") from None
-    if not math.isfinite(v):
-        raise ValueError(f"{name}: {what} must be finite, got {value!r}")
-    return v
-
-
-def _nonneg_int(value, what: str, name: str) -> int:
-    if isinstance(value, bool) or not isinstance(value, int) or value < 0:
-        raise ValueError(f"{name}: {what} must be an integer >= 0, got {value!r}")
-    return value
 
 
 def build(name: str, settings: dict, ctx) -> FluigentPressureController:

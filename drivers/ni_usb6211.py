@@ -68,6 +68,7 @@ from .clock import Clock
 from .errors import (BufferOverflow, ConnectionLost, DeviceError, DeviceNotAvailable,
                      DeviceTimeout, LimitExceeded, NotReady)
 from .interfaces import DeviceInfo, ForceSensor, SampleBlock
+from .settings import finite, integer, positive
 
 log = logging.getLogger(__name__)
 
@@ -205,17 +206,17 @@ class NIUSB6211ForceSensor(ForceSensor):
             raise ValueError(f"{name}: terminal_config must be one of {', '.join(TERMINAL_CONFIGS)}"
                              f", got {terminal_config!r}")
         self._terminal_config = tc
-        self._amplifier_output = _positive(amplifier_output, "amplifier_output", name)
-        self._explicit_buffer = None if buffer_size is None else _int(buffer_size, "buffer_size",
+        self._amplifier_output = positive(amplifier_output, "amplifier_output", name)
+        self._explicit_buffer = None if buffer_size is None else integer(buffer_size, "buffer_size",
                                                                        name)
-        self._queue_seconds = _positive(queue_seconds, "queue_seconds", name)
-        self._read_timeout = _positive(read_timeout, "read_timeout", name)
+        self._queue_seconds = positive(queue_seconds, "queue_seconds", name)
+        self._read_timeout = positive(read_timeout, "read_timeout", name)
         self._max_rate = USB6211_MAX_RATE
         self._ranges = USB6211_RANGES
         self._rate = self._v_range = self._calibration = self._offset = math.nan
         self._reader = None
         self._block_size = 0
-        rate_f = _finite(rate, "rate", name)
+        rate_f = finite(rate, "rate", name)
         self.configure(rate=rate_f, block_size=(block_size if block_size is not None
                                                 else max(1, int(round(rate_f / 10)))),
                        v_range=v_range, calibration=calibration, offset=offset)
@@ -230,14 +231,14 @@ class NIUSB6211ForceSensor(ForceSensor):
         if self._thread is not None:
             raise NotReady("configure() only while stopped", device=self.name)
         name = self.name
-        rate = _finite(rate, "rate", name)
+        rate = finite(rate, "rate", name)
         if rate <= 0:
             raise ValueError(f"{name}: rate must be > 0 S/s, got {rate}")
         if rate > self._max_rate:
             raise LimitExceeded(f"rate {rate:g} S/s above the device maximum "
                                 f"{self._max_rate:g} S/s", device=name)
-        block_size = _int(block_size, "block_size", name)
-        v_range = _positive(v_range, "v_range", name)
+        block_size = integer(block_size, "block_size", name)
+        v_range = positive(v_range, "v_range", name)
         if v_range > max(self._ranges) * (1 + 1e-12):
             raise LimitExceeded(f"v_range ±{v_range:g} V beyond the largest input range "
                                 f"±{max(self._ranges):g} V", device=name)
@@ -247,11 +248,11 @@ class NIUSB6211ForceSensor(ForceSensor):
                 f"±{self._amplifier_output:g} V: large forces would clip. Use v_range >= "
                 f"{self._amplifier_output:g} or set amplifier_output to the amplifier's actual "
                 f"output range", device=name)
-        cal = self._calibration if calibration is None else _finite(calibration, "calibration",
+        cal = self._calibration if calibration is None else finite(calibration, "calibration",
                                                                      name)
         if not math.isfinite(cal) or cal == 0:
             raise ValueError(f"{name}: calibration (N/V) must be finite and non-zero, got {cal}")
-        off = self._offset if offset is None else _finite(offset, "offset", name)
+        off = self._offset if offset is None else finite(offset, "offset", name)
         if not math.isfinite(off):
             off = 0.0
         if abs(off) > v_range:
@@ -594,34 +595,6 @@ class NIUSB6211ForceSensor(ForceSensor):
             log.debug("%s: stop during close failed: %s", self.name, exc)
         self._close_task()
         self._connected = False
-
-
-def _finite(value, what: str, name: str) -> float:
-    try:
-        v = float(value)
-    except (TypeError, ValueError):
-        raise ValueError(f"{name}: {what} must be a number, got {value!r}") from None
-    if not math.isfinite(v):
-        raise ValueError(f"{name}: {what} must be finite, got {value!r}")
-    return v
-
-
-def _positive(value, what: str, name: str) -> float:
-    v = _finite(value, what, name)
-    if v <= 0:
-        raise ValueError(f"{name}: {what} must be > 0, got {value!r}")
-    return v
-
-
-def _int(value, what: str, name: str) -> int:
-    if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
-        if isinstance(value, float) and value.is_integer():
-            value = int(value)
-        else:
-            raise ValueError(f"{name}: {what} must be an integer, got {value!r}")
-    if value < 1:
-        raise ValueError(f"{name}: {what} must be >= 1, got {value}")
-    return int(value)
 
 
 def build(name: str, settings: dict, ctx) -> NIUSB6211ForceSensor:

@@ -247,7 +247,7 @@ class TrackingFileStrainSensor(StrainSensor):
         cut = data.rfind(b"\n") + 1      # an incomplete last line is read again next time
         complete = data[:cut]
         self._pos += cut
-        times, frames, rows = [], [], []
+        times, rows = [], []
         read_time = self._clock.now()
         try:
             for raw in complete.split(b"\n")[:-1]:

@@ -333,7 +333,7 @@ class Runner:
     def _strain_block(self, columns, index, step, t_start, contact, height, max_force,
                       max_strain, hold_value=None) -> None:
         self._check_abort()
-        clock, stage = self.rig.clock, self.rig.stage
+        stage = self.rig.stage
         block = self.rig.force.read()
         self._last_block_end = float(block.t[-1])
         self._poll_stage()

@@ -20,52 +20,38 @@ def _rig(name="sim-3d", seed=0):
     return rig
 
 
-class TestSimStage(StageContract):
+class _SimDevice:
+    """Fixtures for a contract suite: ``device`` is the ``role`` device of a connected
+    built-in rig ``rig_name``, ``clock`` its rig clock."""
+
+    rig_name = "sim-3d"
+    role = ""
+
     @pytest.fixture
     def rig(self):
-        rig = _rig()
+        rig = _rig(self.rig_name)
         yield rig
         rig.close()
 
     @pytest.fixture
     def device(self, rig):
-        return rig.stage
+        return rig.devices[self.role]
 
     @pytest.fixture
     def clock(self, rig):
         return rig.clock
 
 
-class TestSimForceSensor(ForceSensorContract):
-    @pytest.fixture
-    def rig(self):
-        rig = _rig()
-        yield rig
-        rig.close()
-
-    @pytest.fixture
-    def device(self, rig):
-        return rig.force
-
-    @pytest.fixture
-    def clock(self, rig):
-        return rig.clock
+class TestSimStage(_SimDevice, StageContract):
+    role = "stage"
 
 
-class TestSimPressure(PressureControllerContract):
-    @pytest.fixture
-    def rig(self):
-        rig = _rig("sim-2d")
-        yield rig
-        rig.close()
+class TestSimForceSensor(_SimDevice, ForceSensorContract):
+    role = "force"
 
-    @pytest.fixture
-    def device(self, rig):
-        return rig.pressure
 
-    @pytest.fixture
-    def clock(self, rig):
-        return rig.clock
+class TestSimPressure(_SimDevice, PressureControllerContract):
+    rig_name, role = "sim-2d", "pressure"
 
 
 def _drive_p1_like(rig, rate=1000.0, depth=2.645e-3, ramp=1000.0, hold=1000.0):
