@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import math
 import threading
+import time
 import traceback
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -519,19 +520,32 @@ class Runner:
         self._progress(index, self.protocol.steps[index], p[-1], block.values[-1])
 
     # ---------------------------------------------------------------- safe state
+    def _safe_stage(self) -> str:
+        """Stop the stage and return it to the start position, reconnecting and retrying for
+        up to ``safe_state_timeout`` s of wall time (rig file [experiment], default 20 s).
+        Returns a note when that failed."""
+        stage = self.rig.stage
+        start = getattr(self, "start_position", None)
+
+        def attempt():
+            if not stage.connected:
+                stage.connect()
+            stage.stop()
+            if start is not None and stage.referenced:
+                self._move_and_wait(start, stage.max_velocity * 0.5, timeout=120.0)
+
+        exc = _retry(attempt, float(self.experiment.get("safe_state_timeout", 20.0)))
+        return "" if exc is None else f"stage safe state incomplete: {type(exc).__name__}: {exc}"
+
     def _safe_state(self, columns) -> str:
         """Stop and retract the stage, vent the pressure, stop sensors. Never raises; returns
         a note when part of it failed."""
         notes = []
         rig = self.rig
-        if "stage" in rig.devices and rig.stage.connected:
-            try:
-                rig.stage.stop()
-                start = getattr(self, "start_position", None)
-                if start is not None and rig.stage.referenced:
-                    self._move_and_wait(start, rig.stage.max_velocity * 0.5, timeout=120.0)
-            except Exception as exc:  # noqa: BLE001
-                notes.append(f"stage safe state incomplete: {exc}")
+        if "stage" in rig.devices:
+            note = self._safe_stage()
+            if note:
+                notes.append(note)
         if "pressure" in rig.devices and rig.pressure.connected:
             try:
                 rig.pressure.vent()
@@ -544,6 +558,20 @@ class Runner:
                 except Exception as exc:  # noqa: BLE001
                     notes.append(f"{role} stop failed: {exc}")
         return "; ".join(notes)
+
+
+def _retry(action, budget: float, pause: float = 0.5):
+    """Run ``action`` until it succeeds or ``budget`` s of wall time are spent; returns None
+    on success, else the last exception."""
+    deadline = time.monotonic() + budget
+    while True:
+        try:
+            action()
+            return None
+        except Exception as exc:  # noqa: BLE001 - the safe state must try everything
+            if time.monotonic() + pause > deadline:
+                return exc
+            time.sleep(pause)
 
 
 def contact_from_approach(z: np.ndarray, force: np.ndarray, threshold: float) -> float:

@@ -381,3 +381,43 @@ def test_cli_protocols_list_and_show():
     r = _cli("protocols", "show", "p5")
     assert r.returncode == 0
     assert "duration: 1380 s" in r.stdout and "peak: 5.5 %" in r.stdout
+
+
+@pytest.mark.parametrize("fault,exc_name,retracts", [
+    ("drop", "DeviceTimeout", True), ("garble", "ProtocolError", True),
+    ("delay", "DeviceTimeout", True), ("unplug", "ConnectionLost", False),
+    ("motion_error", "MotionError", False)])
+def test_emulator_fault_switches_end_in_safe_state(tmp_path, fault, exc_name, retracts):
+    """Each fault switch of the C-863 emulator during a run on sim-3d-serial: the documented
+    exception, the runner's safe state (retracted when the link still works) and an intact
+    run folder."""
+    rig = build_rig("sim-3d-serial")
+    rig.config["experiment"]["safe_state_timeout"] = 8.0
+    emulator = rig.context.shared["emulators"][0]
+    fired = []
+
+    def sink(cols, block):
+        if block[-1, 0] > 300.0 and not fired:
+            fired.append(True)
+            if fault == "unplug":
+                emulator.unplug()
+            elif fault == "motion_error":
+                emulator.motion_error()
+            else:
+                emulator.inject(fault, count=1, delay=5.0)
+
+    runner = Runner(rig, protocols.standard(1), RunOptions(out_dir=tmp_path / "run"),
+                    block_sinks=[sink])
+    try:
+        res = runner.run()
+    finally:
+        rig.close()
+    assert res.status == "failed" and exc_name in res.reason, res.reason
+    data = read_run(tmp_path / "run")
+    assert data.status == "failed" and len(data["time"]) > 1000
+    assert np.isfinite(np.column_stack(list(data.data.values()))).all()
+    start = rig.config["experiment"]["start_position"]
+    if retracts:
+        assert emulator.true_position() == pytest.approx(start, abs=1e-6)
+    else:
+        assert "safe state incomplete" in res.reason
