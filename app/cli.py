@@ -225,6 +225,160 @@ def cmd_report(args) -> int:
     return 0
 
 
+# ------------------------------------------------------------------ fit / analyze
+def _parse_assignments(pairs, what: str) -> dict:
+    """NAME=VALUE pairs of --fix (values with units, see models.fit.parse_param_value)."""
+    from models.fit import FitError, parse_param_value
+
+    out = {}
+    for pair in pairs or []:
+        if "=" not in pair:
+            raise FitError(f"{what} expects NAME=VALUE (e.g. u_c=2.6mm), got {pair!r}")
+        name, value = (s.strip() for s in pair.split("=", 1))
+        out[name] = parse_param_value(name, value)
+    return out
+
+
+def _parse_bounds(pairs) -> dict:
+    """NAME=LOW:HIGH pairs of --bound."""
+    from models.fit import FitError, parse_param_value
+
+    out = {}
+    for pair in pairs or []:
+        if "=" not in pair or ":" not in pair.split("=", 1)[1]:
+            raise FitError(f"--bound expects NAME=LOW:HIGH (e.g. tau=10s:1e4s), got {pair!r}")
+        name, value = (s.strip() for s in pair.split("=", 1))
+        lo, hi = value.split(":", 1)
+        out[name] = (parse_param_value(name, lo), parse_param_value(name, hi))
+    return out
+
+
+def _write_json(path: Path, data: dict) -> None:
+    import json
+
+    from models.fit import _jsonable
+
+    path.write_text(json.dumps(_jsonable(data), indent=2, allow_nan=False))
+
+
+def cmd_fit(args) -> int:
+    from models.fit import (MODEL_PARAMS, FitError, comparison_table, fit_models,
+                            trace_from_run)
+
+    names = list(MODEL_PARAMS) if args.model == "all" else [args.model]
+    fixed = _parse_assignments(args.fix, "--fix")
+    bounds = _parse_bounds(args.bound)
+    for what, d in (("--fix", fixed), ("--bound", bounds)):
+        unknown = [k for k in d if not any(k in MODEL_PARAMS[m] for m in names)]
+        if unknown:
+            raise FitError(f"{what}: {', '.join(unknown)} is not a parameter of "
+                           f"{', '.join(names)}")
+    folders = [Path(p) for p in args.run_dirs]
+    for folder in folders:
+        if not folder.is_dir():
+            raise FileNotFoundError(f"run folder {folder} does not exist")
+    traces = [trace_from_run(f, target=args.target, use_history=args.use_history)
+              for f in folders]
+    for tr in traces:
+        for key in ("history_note", "length_note"):
+            if key in tr.meta and "history_samples" not in tr.meta:
+                print(f"note: {tr.name}: {tr.meta[key]}")
+        if tr.meta.get("dropped"):
+            print(f"note: {tr.name}: {tr.meta['dropped']} sample(s) with non-increasing time "
+                  "dropped")
+    groups = [(traces, "joint")] if args.joint else [([tr], None) for tr in traces]
+    for group, tag in groups:
+        label = " + ".join(tr.name for tr in group)
+        print(f"=== fit of {label}" + (" (joint: one parameter set)" if tag else ""))
+        kwargs = dict(fixed=fixed, bounds=bounds, multistart=args.multistart, seed=args.seed,
+                      offsets=args.offset)
+        if args.target:
+            kwargs["target"] = args.target
+        results = fit_models(names, group, **kwargs)
+        for name, res in results.items():
+            if name != res.model:
+                print(f"[{name}]")
+            print(res.report())
+            print()
+        print(comparison_table(results))
+        out_dir = Path(args.out) if args.out else Path(group[0].meta["folder"])
+        out_dir.mkdir(parents=True, exist_ok=True)
+        stem = "fit_joint" if tag else "fit"
+        if args.out and not tag and len(groups) > 1:
+            stem = f"fit_{group[0].name}"
+        json_path = out_dir / f"{stem}.json"
+        _write_json(json_path, {"runs": [tr.meta.get("folder") for tr in group],
+                                "traces": [tr.name for tr in group],
+                                "models": {n: r.as_dict() for n, r in results.items()}})
+        print(f"parameters written: {json_path}")
+        if not args.no_figure:
+            from app.fit_figures import fit_figure
+
+            png = fit_figure(group, results, out_dir / f"{stem}.png", title=label)
+            print(f"figure written:     {png}")
+        print()
+    return 0
+
+
+def _analysis_params(args, run):
+    """(SDVES params dict, description) for softrig analyze."""
+    import json
+
+    import models
+    from models.fit import FitError, MODEL_PARAMS
+
+    if args.params:
+        path = Path(args.params)
+        data = json.loads(path.read_text())
+        if "models" in data:
+            if "sdves" not in data["models"]:
+                raise FitError(f"{path} holds no SDVES fit")
+            return data["models"]["sdves"]["params"], f"SDVES fit from {path}"
+        if all(k in data for k in MODEL_PARAMS["sdves"]):
+            return {k: float(data[k]) for k in MODEL_PARAMS["sdves"]}, f"parameters from {path}"
+        raise FitError(f"{path}: neither a softrig fit file nor SDVES parameters")
+    if args.preset:
+        return models.preset(args.preset).as_dict(), f"Table II set {args.preset}"
+    fit_file = Path(run.folder) / "fit.json"
+    if fit_file.exists():
+        data = json.loads(fit_file.read_text())
+        if "sdves" in data.get("models", {}):
+            return data["models"]["sdves"]["params"], f"SDVES fit from {fit_file}"
+    model = run.metadata.get("model")
+    if isinstance(model, dict) and all(k in model for k in MODEL_PARAMS["sdves"]):
+        return ({k: float(model[k]) for k in MODEL_PARAMS["sdves"]},
+                "the run's live-model parameters (metadata; run `softrig fit` for fitted ones)")
+    return None, "no model parameters"
+
+
+def cmd_analyze(args) -> int:
+    from models.analysis import analyze
+    from models.fit import trace_from_run
+    from protocols.recorder import read_run
+
+    folder = Path(args.run_dir)
+    if not folder.is_dir():
+        raise FileNotFoundError(f"run folder {folder} does not exist")
+    run = read_run(folder)
+    tr = trace_from_run(run, use_history=args.use_history)
+    params, source = _analysis_params(args, run)
+    control = tr.meta.get("control", "strain")
+    print(f"model: {source}")
+    rep = analyze(tr.t, tr.u, tr.F, params=params, height=tr.meta.get("height"),
+                  mask=tr.mask, name=tr.name, u_before=tr.u_before, control=control)
+    print(rep.report())
+    out_dir = Path(args.out) if args.out else folder
+    out_dir.mkdir(parents=True, exist_ok=True)
+    _write_json(out_dir / "analysis.json", {"model_source": source, **rep.as_dict()})
+    print(f"analysis written: {out_dir / 'analysis.json'}")
+    if not args.no_figure:
+        from app.fit_figures import analysis_figure
+
+        png = analysis_figure(rep, tr.t, tr.u, tr.F, out_dir / "analysis.png")
+        print(f"figure written:   {png}")
+    return 0
+
+
 # ------------------------------------------------------------------ devices
 def cmd_emulate(args) -> int:
     from sim_hardware.c863_emulator import main as emulator_main
@@ -261,6 +415,21 @@ def cmd_rig_check(args) -> int:
         finally:
             dev.close()
     return 1 if failures else 0
+
+
+# ------------------------------------------------------------------ gui
+def cmd_gui(args) -> int:
+    """Open the experiment window (PyQt6 + pyqtgraph, imported only here)."""
+    try:
+        import pyqtgraph  # noqa: F401
+        from PyQt6 import QtWidgets  # noqa: F401
+    except ImportError as exc:
+        print(f"softrig: error: the GUI needs PyQt6 and pyqtgraph (pip install "
+              f"'softrig[gui]'): {exc}", file=sys.stderr)
+        return 2
+    from app.gui import run_app
+
+    return run_app(args.rig, seed=args.seed, runs_dir=args.runs_dir)
 
 
 # ------------------------------------------------------------------ parser
@@ -312,10 +481,52 @@ def build_parser() -> argparse.ArgumentParser:
     export.add_argument("--output", help="CSV path (default RUN_DIR/data.csv)")
     export.set_defaults(func=cmd_export)
 
+    fit = sub.add_parser("fit", help="fit SDVES and the classic models to run folders")
+    fit.add_argument("run_dirs", nargs="+", metavar="RUN_DIR")
+    fit.add_argument("--model", default="all", choices=["sdves", "kv", "maxwell", "sls", "all"])
+    fit.add_argument("--fix", action="append", metavar="NAME=VALUE",
+                     help="hold a parameter, e.g. u_c=2.6mm, tau=1500s, w=6, k=2.73G")
+    fit.add_argument("--bound", action="append", metavar="NAME=LOW:HIGH",
+                     help="bounds of a parameter, e.g. tau=10s:1e4s")
+    fit.add_argument("--joint", action="store_true",
+                     help="one parameter set for all runs (default: each run on its own)")
+    fit.add_argument("--target", choices=["force", "strain"],
+                     help="stress-controlled runs: fit the force from the measured strain "
+                          "(default) or the strain through the inverse SDVES")
+    fit.add_argument("--offset", action="store_true",
+                     help="also fit a constant offset of the measured signal per run "
+                          "(force-sensor tare error)")
+    fit.add_argument("--multistart", type=int, default=0, help="extra starts (seeded)")
+    fit.add_argument("--seed", type=int, default=0)
+    fit.add_argument("--use-history", action="store_true",
+                     help="also fit the samples of history-only steps")
+    fit.add_argument("--out", help="folder for fit.json / fit.png (default: the run folder)")
+    fit.add_argument("--no-figure", action="store_true")
+    fit.set_defaults(func=cmd_fit)
+
+    analyze = sub.add_parser("analyze", help="dissipation, rate, relaxation, tensile force, "
+                                             "elastic/viscous decomposition of a run")
+    analyze.add_argument("run_dir", metavar="RUN_DIR")
+    src_group = analyze.add_mutually_exclusive_group()
+    src_group.add_argument("--params", help="fit.json of softrig fit, or a JSON of SDVES "
+                                            "parameters (default RUN_DIR/fit.json, else the "
+                                            "run's live model)")
+    src_group.add_argument("--preset", help="Table II parameter set, e.g. 1a")
+    analyze.add_argument("--use-history", action="store_true")
+    analyze.add_argument("--out", help="folder for analysis.json / .png (default RUN_DIR)")
+    analyze.add_argument("--no-figure", action="store_true")
+    analyze.set_defaults(func=cmd_analyze)
+
     emulate = sub.add_parser("emulate", help="device emulators")
     emulate.add_argument("device", choices=["c863"])
     emulate.add_argument("options", nargs=argparse.REMAINDER)
     emulate.set_defaults(func=cmd_emulate)
+
+    gui = sub.add_parser("gui", help="the experiment window: rig, protocol, live plots, fit")
+    gui.add_argument("--rig", default="sim-3d", help="sim-3d, sim-2d, sim-3d-serial or a .toml")
+    gui.add_argument("--seed", type=int, default=0, help="seed of simulated rigs")
+    gui.add_argument("--runs-dir", default="runs", help="where run folders are created")
+    gui.set_defaults(func=cmd_gui)
 
     rig = sub.add_parser("rig", help="rig configuration tools")
     rig_sub = rig.add_subparsers(dest="rig_command", required=True)

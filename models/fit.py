@@ -59,6 +59,13 @@ variance counted as a parameter); compare them only between fits of the same dat
 
 Contact convention of the classic models: they see the compression max(u, 0) (a plate off the
 packing does not stretch it); SDVES gets u as measured (its kernel handles u <= 0 itself).
+
+Options: ``offsets=True`` adds a constant offset of the measured signal per trace (the force
+sensor's tare error; on 3·10^5 samples a 50 µN offset is many standard errors); strain
+targets set imposed forces within 5 noise σ̂ of zero to 0 (``Trace.force_floor``), because the
+inverse displacement (F/k)^(1/a) reacts violently to pressure noise around a zero setpoint.
+Run folders are read with :func:`trace_from_run` (history-only steps masked out of the
+residual but kept in the memory).
 """
 from __future__ import annotations
 
@@ -66,7 +73,7 @@ import json
 import math
 import time
 from dataclasses import dataclass, field
-from typing import Iterable, Sequence
+from typing import Iterable
 
 import numpy as np
 
@@ -77,7 +84,7 @@ from .params import SDVESParams
 from .sdves import sdves_force
 
 __all__ = ["Trace", "FitResult", "FitError", "fit_model", "fit_models", "comparison_table",
-           "model_force", "model_displacement", "MODEL_PARAMS", "PARAM_UNITS",
+           "model_force", "model_displacement", "MODEL_PARAMS", "PARAM_UNITS", "force_floor",
            "DEFAULT_U_C", "parse_param_value", "noise_sigma", "trace_from_run"]
 
 #: Physical parameters of every model, in report order.
@@ -129,6 +136,11 @@ class Trace:
         sigma: noise level of the fitted signal (N or m) for ``weights="noise"``; default
             estimated by :func:`noise_sigma`.
         meta: free-form information (run folder, height, notes).
+        force_floor: strain targets only: imposed forces with |F| <= force_floor (N) are set
+            to 0 before the inverse (default :func:`force_floor`, 5 noise σ̂). Near F = 0 the
+            inverse displacement (F/k)^(1/a) is very sensitive: pressure-sensor noise of a few
+            Pa around a zero setpoint would otherwise make the packing detach and re-touch
+            at random, dominating the strain residual.
     """
 
     t: np.ndarray
@@ -140,6 +152,7 @@ class Trace:
     name: str = ""
     sigma: float | None = None
     meta: dict = field(default_factory=dict)
+    force_floor: float | None = None
 
     def __post_init__(self):
         self.t = np.ascontiguousarray(self.t, dtype=np.float64)
@@ -189,12 +202,17 @@ def _as_trace(run, index: int, target: str | None) -> Trace:
         if target is not None and run.target != target:
             return Trace(run.t, run.u, run.F, target=target, mask=run.mask,
                          u_before=run.u_before, name=run.name, sigma=run.sigma,
-                         meta=run.meta)
+                         meta=run.meta, force_floor=run.force_floor)
         return run
     if isinstance(run, (tuple, list)) and len(run) == 3:
         return Trace(*run, target=target or "force", name=f"trace {index}")
     raise FitError(f"runs[{index}]: expected a Trace or a (t, u, F) tuple, got "
                    f"{type(run).__name__}")
+
+
+def force_floor(F) -> float:
+    """Default zero band of an imposed force (N): 5 × :func:`noise_sigma` of F."""
+    return 5.0 * noise_sigma(F)
 
 
 def noise_sigma(y) -> float:
@@ -347,8 +365,9 @@ class _Problem:
     """A fit set up: model, traces, internal coordinates, bounds, weights and counters."""
 
     def __init__(self, model: str, traces: list[Trace], fixed: dict, bounds: dict,
-                 weights: str):
+                 weights: str, offsets: bool = False):
         self.model = model
+        self.with_offsets = bool(offsets)
         self.traces = traces
         self.names = MODEL_PARAMS[model]
         self.fixed = dict(fixed)
@@ -387,6 +406,14 @@ class _Problem:
                 self.weights.append(1.0)
         self.sigmas = [1.0 / w for w in self.weights] if self.weighting == "noise" else None
         self.n = sum(tr.n for tr in traces)
+        # strain targets: imposed forces within the noise of 0 are 0 (see force_floor)
+        self.force_floors = []
+        for tr in traces:
+            floor = 0.0
+            if tr.target == "strain":
+                floor = force_floor(tr.F) if tr.force_floor is None else float(tr.force_floor)
+                tr._F_inv = np.where(np.abs(tr.F) <= floor, 0.0, tr.F)
+            self.force_floors.append(floor)
         self._build_coords(bounds)
 
     # ------------------------------------------------------------------ coordinates
@@ -457,6 +484,13 @@ class _Problem:
             if not c.lo < c.hi:
                 raise FitError(f"bounds of {c.param}: lower {c.lo!r} must be below upper "
                                f"{c.hi!r}")
+        self.n_model = len(coords)
+        if self.with_offsets:
+            for j, tr in enumerate(self.traces):
+                scale = float(np.max(np.abs(tr.observed)))
+                coords.append(_Coord(f"offset[{tr.name or j}]", f"offset[{tr.name or j}]",
+                                     False, -scale, scale))
+                self.free.append(f"offset[{tr.name or j}]")
         self.coords = coords
         self.lo = np.array([c.lo for c in coords])
         self.hi = np.array([c.hi for c in coords])
@@ -473,7 +507,7 @@ class _Problem:
     def phys(self, theta) -> dict:
         """Physical parameters (dict, SI) of internal coordinates ``theta``."""
         p = dict(self.fixed)
-        for c, v in zip(self.coords, theta):
+        for c, v in zip(self.coords[:self.n_model], theta):
             p[c.param] = math.exp(v) if c.log else float(v)
         if self.model == "sdves":
             if "tau" in self.index:
@@ -488,6 +522,9 @@ class _Problem:
         """Internal coordinates of physical parameters ``p`` (free ones)."""
         out = np.empty(len(self.coords))
         for i, c in enumerate(self.coords):
+            if i >= self.n_model:
+                out[i] = float(p.get(c.param, 0.0))
+                continue
             v = p[c.param]
             if c.log:
                 if not v > 0:
@@ -534,7 +571,7 @@ class _Problem:
         """(prediction of the observed signal, viscous part or None) for one trace."""
         if tr.target == "strain":
             u0 = 0.0 if tr.u_before is None else max(float(tr.u_before), 0.0)
-            return model_displacement(p, tr.t, tr.F, u0=u0, u_before=tr.u_before), None
+            return model_displacement(p, tr.t, tr._F_inv, u0=u0, u_before=tr.u_before), None
         if self.model == "sdves":
             return sdves_force(tr.t, tr.u, _sdves_params(p), u_before=tr.u_before,
                                return_viscous=True)
@@ -545,9 +582,15 @@ class _Problem:
             return maxwell_force(tr.t, up, p["k"], p["c"]), None
         return sls_force(tr.t, up, p["k_s"], p["k_m"], p["c_m"]), None
 
+    def offsets(self, theta) -> list[float]:
+        """Per-trace offset of the measured signal (0 without offsets)."""
+        if not self.with_offsets:
+            return [0.0] * len(self.traces)
+        return [float(v) for v in theta[self.n_model:]]
+
     def evaluate(self, theta) -> list:
         """Per-trace (prediction, viscous part) at theta (cached for the last point)."""
-        key = np.asarray(theta, dtype=float).tobytes()
+        key = np.asarray(theta[:self.n_model], dtype=float).tobytes()
         if key == self._cache_key:
             return self._cache_val
         p = self.phys(theta)
@@ -559,13 +602,15 @@ class _Problem:
     def residuals(self, theta) -> np.ndarray:
         """Weighted residual vector (model − data) over every trace's masked samples."""
         preds = self.evaluate(theta)
-        return np.concatenate([w * (pr[0] - tr.observed)[tr.mask]
-                               for (pr, tr, w) in zip(preds, self.traces, self.weights)])
+        return np.concatenate([w * (pr[0] + off - tr.observed)[tr.mask]
+                               for (pr, tr, w, off) in zip(preds, self.traces, self.weights,
+                                                           self.offsets(theta))])
 
     def per_trace_residuals(self, theta) -> list[np.ndarray]:
         """Unweighted residuals per trace (masked samples), in N or m."""
         preds = self.evaluate(theta)
-        return [(pr[0] - tr.observed)[tr.mask] for pr, tr in zip(preds, self.traces)]
+        return [(pr[0] + off - tr.observed)[tr.mask]
+                for pr, tr, off in zip(preds, self.traces, self.offsets(theta))]
 
     def jacobian(self, theta, central: bool = False) -> np.ndarray:
         """Weighted Jacobian of :meth:`residuals`.
@@ -578,7 +623,7 @@ class _Problem:
         theta = np.asarray(theta, dtype=float)
         base = self.evaluate(theta)
         p = self.phys(theta)
-        ncol = len(self.coords)
+        ncol = self.n_model
         m = self.model
         analytic: dict[int, list] = {}
         if m == "sdves":
@@ -603,7 +648,7 @@ class _Problem:
                     per[i].append(col)
             analytic = per
         elif m == "kv":
-            for i, c in enumerate(self.coords):
+            for i, c in enumerate(self.coords[:ncol]):
                 if c.param == "k":
                     analytic[i] = [p["k"] * tr._upos for tr in self.traces]
                 else:
@@ -615,7 +660,7 @@ class _Problem:
         for i in range(ncol):
             if i not in analytic or (any_strain and m == "sdves"):
                 fd[i] = self._fd_column(theta, i, base, central)
-        J = np.empty((self.n, ncol))
+        J = np.zeros((self.n, len(self.coords)))
         row = 0
         for j, tr in enumerate(self.traces):
             nj = tr.n
@@ -624,6 +669,8 @@ class _Problem:
                 col = analytic[i][j] if (i in analytic and analytic[i][j] is not None
                                          and tr.target == "force") else fd[i][j]
                 J[row:row + nj, i] = w * col[tr.mask]
+            if self.with_offsets:
+                J[row:row + nj, self.n_model + j] = w
             row += nj
         return J
 
@@ -878,6 +925,8 @@ class FitResult:
         traces: name, target, samples of each trace; coords: internal coordinates;
         corr_internal: their correlation matrix; linearity: ΔRSS/s² one standard deviation
         along each principal axis (1 when the model is linear there).
+        offsets: fitted offsets of the measured signal per trace (``offsets=True``), each
+        {trace, value, stderr, unit}; their names "offset[trace]" are also in ``free``.
     """
 
     model: str
@@ -914,6 +963,7 @@ class FitResult:
     coords: list
     corr_internal: list
     linearity: list
+    offsets: list
 
     def as_dict(self) -> dict:
         """Plain-JSON-compatible dict (NaN/inf → None)."""
@@ -956,6 +1006,10 @@ class FitResult:
             else:
                 rel = f"({100 * se / abs(v):.2g} %)" if v != 0 else ""
                 lines.append(f"  {name:5s} = {v:<12.6g} {units[name]:8s} ± {se:.3g} {rel}")
+        for off in self.offsets:
+            se = off["stderr"]
+            lines.append(f"  offset of {off['trace'] or 'trace'} = {off['value']:.4g} "
+                         f"{off['unit']}" + (f" ± {se:.3g}" if se is not None else ""))
         for name, d in self.derived.items():
             se = d.get("stderr")
             se_txt = f"± {se:.3g}" if se is not None and math.isfinite(se) else ""
@@ -1027,7 +1081,8 @@ def _normalise_dict(d, model, what) -> dict:
 
 def fit_model(model: str, runs, *, fixed: dict | None = None, bounds: dict | None = None,
               p0: dict | None = None, multistart: int = 0, target: str | None = None,
-              weights: str = "auto", seed: int = 0, max_nfev: int | None = None) -> FitResult:
+              weights: str = "auto", seed: int = 0, max_nfev: int | None = None,
+              offsets: bool = False) -> FitResult:
     """Least-squares fit of one model to one or several traces (one shared parameter set).
 
     Args:
@@ -1045,23 +1100,26 @@ def fit_model(model: str, runs, *, fixed: dict | None = None, bounds: dict | Non
             "none" or "noise".
         seed: seed of the multistart jitter.
         max_nfev: cap on residual evaluations per start (default 50 × (p + 1)).
+        offsets: also fit a constant offset of the measured signal per trace (a tare error of
+            the force sensor, N, or a zero error of the strain, m): reported in ``offsets``,
+            counted in p.
     Returns:
         :class:`FitResult`.
     Raises:
         FitError (a ValueError) for an unknown model or parameter, bad traces, bounds or
         start values, or a strain target with a classic model.
     """
+    t_start = time.perf_counter()
     with _SingleThreadBLAS():
         return _fit_model(model, runs, fixed=fixed, bounds=bounds, p0=p0,
                           multistart=multistart, target=target, weights=weights, seed=seed,
-                          max_nfev=max_nfev)
+                          max_nfev=max_nfev, offsets=offsets, t_start=t_start)
 
 
 def _fit_model(model, runs, *, fixed, bounds, p0, multistart, target, weights, seed,
-               max_nfev) -> FitResult:
+               max_nfev, offsets, t_start) -> FitResult:
     from scipy.optimize import least_squares
 
-    t_start = time.perf_counter()
     _check_model(model)
     if target is not None and target not in _TARGETS:
         raise FitError(f"target must be 'force' or 'strain', got {target!r}")
@@ -1118,7 +1176,7 @@ def _fit_model(model, runs, *, fixed, bounds, p0, multistart, target, weights, s
             raise FitError(f"bounds of {name} must be a (lower, upper) pair, got {b!r}") \
                 from None
         bounds[name] = (lo, hi)
-    prob = _Problem(model, traces, fixed, bounds, weights)
+    prob = _Problem(model, traces, fixed, bounds, weights, offsets)
     free = prob.free
     if not free:
         raise FitError("every parameter is fixed: nothing to fit")
@@ -1129,7 +1187,9 @@ def _fit_model(model, runs, *, fixed, bounds, p0, multistart, target, weights, s
                      "are in units of σ̂")
     if any(tr.target == "strain" for tr in traces):
         notes.append("strain target: residuals are displacements (m) through the inverse "
-                     "SDVES; Jacobian by finite differences")
+                     "SDVES; Jacobian by finite differences; imposed |F| <= "
+                     + ", ".join(f"{f:.3g}" for f in prob.force_floors if f > 0)
+                     + " N (5 noise σ̂) taken as 0")
     if model != "sdves":
         notes.append("classic model sees the compression max(u, 0)")
     notes.append("no decimation: every sample enters the fit")
@@ -1137,10 +1197,23 @@ def _fit_model(model, runs, *, fixed, bounds, p0, multistart, target, weights, s
     # ---- starts
     start_given = {k: float(v) for k, v in p0.items() if k not in fixed}
     grid = _grid_candidates(prob, {**fixed, **start_given})
+    if any(tr.target == "strain" for tr in traces) and len(grid) > 1:
+        # the grid ranks by the force residual of the measured displacement; re-rank its
+        # best candidates by the actual (strain) objective
+        head = []
+        for cand in grid[:12]:
+            try:
+                rr = prob.residuals(prob.clip(prob.theta(cand)))
+                head.append((float(rr @ rr), cand))
+            except ValueError:
+                continue
+        head.sort(key=lambda x: x[0])
+        grid = [c for _, c in head] + grid[12:]
     starts = [prob.theta(grid[0])]
     rng = np.random.default_rng(seed)
     jitter = np.array([1.0 if c.log else (1.5 if c.param == "w" else 0.5)
-                       for c in prob.coords])
+                       for c in prob.coords[:prob.n_model]] + [0.0] * (len(prob.coords)
+                                                                     - prob.n_model))
     pick = 1
     for s in range(multistart):
         if s % 2 == 0 and pick < len(grid):
@@ -1326,16 +1399,27 @@ def _summarise(prob: _Problem, theta, res, start_log, nfev, njev, notes, elapsed
         success=bool(res.success), message=str(res.message), warnings=warnings,
         notes=notes, starts=start_log, time=elapsed,
         traces=[{"name": tr.name, "target": tr.target, "n": tr.n,
-                 "sigma": (prob.sigmas[i] if prob.sigmas else None)}
+                 "sigma": (prob.sigmas[i] if prob.sigmas else None),
+                 "force_floor": prob.force_floors[i]}
                 for i, tr in enumerate(prob.traces)],
         units=dict(PARAM_UNITS[prob.model]), weighting=prob.weighting, u_ref=prob.u_ref,
         coords=[c.name for c in prob.coords], corr_internal=corr_t.tolist(),
-        linearity=linearity)
+        linearity=linearity,
+        offsets=[{"trace": tr.name, "value": off,
+                  "stderr": stderr.get(prob.coords[prob.n_model + j].param),
+                  "unit": "N" if tr.target == "force" else "m"}
+                 for j, (tr, off) in enumerate(zip(prob.traces, prob.offsets(theta)))]
+        if prob.with_offsets else [])
 
 
 def fit_models(models: Iterable[str], runs, *, fixed: dict | None = None, **kwargs) -> dict:
     """Fit several models to the same traces; ``fixed`` entries apply to the models that
-    have the parameter (an entry no model has raises FitError). Returns {model: FitResult}."""
+    have the parameter (an entry no model has raises FitError). Returns {model: FitResult}.
+
+    With ``target="strain"`` the classic models (no inverse) are fitted in force; SDVES is
+    then fitted in strain (key "sdves") and also in force (key "sdves (force)") so that the
+    force comparison holds all models.
+    """
     models = list(models)
     for m in models:
         _check_model(m)
@@ -1354,31 +1438,51 @@ def fit_models(models: Iterable[str], runs, *, fixed: dict | None = None, **kwar
             if kw.get(key):
                 kw[key] = {k: v for k, v in kw[key].items() if k in MODEL_PARAMS[m]}
         out[m] = fit_model(m, runs, fixed=fx, **kw)
+    if kwargs.get("target") == "strain" and "sdves" in models and \
+            any(m != "sdves" for m in models):
+        kw = dict(kwargs, target="force")
+        if kw.get("bounds"):
+            kw["bounds"] = {k: v for k, v in kw["bounds"].items() if k in MODEL_PARAMS["sdves"]}
+        if kw.get("p0"):
+            kw["p0"] = {k: v for k, v in kw["p0"].items() if k in MODEL_PARAMS["sdves"]}
+        out["sdves (force)"] = fit_model(
+            "sdves", runs, fixed={k: v for k, v in fixed.items() if k in MODEL_PARAMS["sdves"]},
+            **kw)
     return out
 
 
 def comparison_table(results: dict) -> str:
-    """Model-comparison table (RMS, AIC, BIC, ΔAIC, ΔBIC, warnings) of {model: FitResult}."""
+    """Model-comparison table (RMS, AIC, BIC, ΔAIC, ΔBIC, Durbin–Watson, number of warnings)
+    of {name: FitResult}; fits of different targets or weights get separate tables (their
+    sums of squares are not comparable)."""
     if not results:
         return "(no fits)"
-    aic0 = min(r.aic for r in results.values())
-    bic0 = min(r.bic for r in results.values())
-    lines = [f"{'model':8s} {'p':>2s} {'RMS':>11s} {'AIC':>14s} {'ΔAIC':>11s} {'BIC':>14s} "
-             f"{'ΔBIC':>11s} {'DW':>6s} warn",
-             "-" * 86]
-    for name, r in sorted(results.items(), key=lambda kv: kv[1].aic):
-        dw = min((d for d in r.durbin_watson if d is not None and math.isfinite(d)),
-                 default=math.nan)
-        lines.append(f"{name:8s} {len(r.free):2d} {r.rms:11.4g} {r.aic:14.1f} "
-                     f"{r.aic - aic0:11.1f} {r.bic:14.1f} {r.bic - bic0:11.1f} "
-                     f"{_fmt(dw, '6.3f'):>6s} {len(r.warnings)}")
-    targets = {t["target"] for r in results.values() for t in r.traces}
-    weighting = {r.weighting for r in results.values()}
-    unit = "N" if targets == {"force"} and weighting == {"none"} else \
-        ("m" if targets == {"strain"} and weighting == {"none"} else "σ̂ units")
-    lines.append(f"RMS in {unit}; lower AIC/BIC is better (same data and weights); DW = "
-                 "smallest Durbin–Watson over the traces (2 for white residuals)")
-    return "\n".join(lines)
+    groups: dict[tuple, dict] = {}
+    for name, r in results.items():
+        key = (tuple(t["target"] for t in r.traces), r.weighting)
+        groups.setdefault(key, {})[name] = r
+    out = []
+    for (targets, weighting), group in groups.items():
+        aic0 = min(r.aic for r in group.values())
+        bic0 = min(r.bic for r in group.values())
+        tset = set(targets)
+        unit = "σ̂ units" if weighting == "noise" else ("N" if tset == {"force"} else
+                                                       ("m" if tset == {"strain"} else "mixed"))
+        what = "force" if tset == {"force"} else ("strain" if tset == {"strain"} else "mixed")
+        if len(groups) > 1:
+            out.append(f"fits in {what}:")
+        out.append(f"{'model':14s} {'p':>2s} {'RMS':>11s} {'AIC':>14s} {'ΔAIC':>11s} "
+                   f"{'BIC':>14s} {'ΔBIC':>11s} {'DW':>6s} warn")
+        out.append("-" * 92)
+        for name, r in sorted(group.items(), key=lambda kv: kv[1].aic):
+            dw = min((d for d in r.durbin_watson if d is not None and math.isfinite(d)),
+                     default=math.nan)
+            out.append(f"{name:14s} {len(r.free):2d} {r.rms:11.4g} {r.aic:14.1f} "
+                       f"{r.aic - aic0:11.1f} {r.bic:14.1f} {r.bic - bic0:11.1f} "
+                       f"{_fmt(dw, '6.3f'):>6s} {len(r.warnings)}")
+        out.append(f"RMS in {unit}; lower AIC/BIC is better (same data and weights); DW = "
+                   "smallest Durbin–Watson over the traces (2 for white residuals)")
+    return "\n".join(out)
 
 
 # ============================================================================ CLI helpers

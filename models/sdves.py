@@ -4,7 +4,9 @@
 
 Contact: the packing cannot pull on the plate. Where u <= 0 the plate does not touch: the
 elastic term and the prefactor use max(u, 0) and the force is 0 (also for b = 0). The memory
-integral itself runs over the interpolated displacement as measured. Where u > 0 the model may
+integral itself runs over the interpolated displacement as given; callers modelling a packing
+that a plate may leave pass the packing's deformation max(u, 0) (the simulated packing and the
+run engine's live model do). Where u > 0 the model may
 still predict a small tensile force (b < a, fast unloading): it is returned as is, not clipped.
 
 Both forms are exact (to round-off) for the piecewise-linear interpolant of the samples, on any
@@ -103,6 +105,13 @@ class KernelRun:
             raise value_error(kind, index, t, x, names, self.last_time)
 
 
+def _initial_capacity(t: np.ndarray, tau: float) -> int:
+    """Knot capacity for a batch call: four times the samples in the first window (the
+    kernel holds about two windows), so dense windows do not regrow the state repeatedly."""
+    in_window = int(np.searchsorted(t, t[0] + tau))
+    return min(t.shape[0] + 8, max(4096, 4 * in_window + 64))
+
+
 def sdves_force(t, u, params: SDVESParams, *, u_before: float | None = None,
                 return_viscous: bool = False):
     """SDVES force at every sample of a displacement trace.
@@ -122,7 +131,7 @@ def sdves_force(t, u, params: SDVESParams, *, u_before: float | None = None,
     """
     t, u = as_arrays(t, u)
     ub = float(u[0]) if u_before is None else finite_scalar(u_before, "u_before")
-    run = KernelRun(params, u_before=ub)
+    run = KernelRun(params, u_before=ub, cap=_initial_capacity(t, params.tau))
     out = np.empty_like(t)
     visc = np.empty_like(t) if return_viscous else np.empty(0)
     run.advance(run.kern.FORWARD, t, u, out, visc)

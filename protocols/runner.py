@@ -344,7 +344,7 @@ class Runner:
         del self._polls[:-1]
         u = pos - contact
         strain = strain_from_displacement_3d(u, height)
-        model = self._live.push(block.t, u)
+        model = self._live.push(block.t, np.maximum(u, 0.0))  # the packing's deformation
         if hold_value is None:
             sp = self._strain_setpoint(step, t_start, block.t)
         else:
@@ -506,7 +506,8 @@ class Runner:
         self._next_frame = float(block.t[-1]) + 1.0 / self.rig.strain.rate
         p = np.interp(block.t, self._polls_t, self._polls_p)
         force = p * self.area
-        model_u = self._live_strain.push(block.t, force)
+        # a hydraulic pressure cannot pull: readings below 0 are noise around a vented channel
+        model_u = self._live_strain.push(block.t, np.maximum(force, 0.0))
         model_strain = log_strain_from_displacement(model_u, self.length)
         u = displacement_from_log_strain(block.values, self.length)
         model_force = self._live_force.push(block.t, u)

@@ -45,8 +45,11 @@ class Packing3D:
         self._stream = models.SDVESStream(self.params, u_before=0.0)
 
     def force(self, times: np.ndarray, positions: np.ndarray) -> np.ndarray:
-        """Force (N) at strictly increasing ``times`` (continuing earlier calls)."""
-        return self._stream.push(times, positions - self.contact_position)
+        """Force (N) at strictly increasing ``times`` (continuing earlier calls).
+
+        The packing's deformation is max(position − contact, 0): when the plate is above
+        the packing, the packing is not stretched, so its memory holds zero deformation."""
+        return self._stream.push(times, np.maximum(positions - self.contact_position, 0.0))
 
 
 class Packing2D:
