@@ -1,0 +1,50 @@
+"""The softrig experiment GUI (PyQt6 + pyqtgraph): ``softrig gui [--rig sim-3d]``.
+
+Rig panel (the devices the rig names, their identity, connection, live reading and buttons),
+protocol panel (Protocols 1–8 or a file, parameters with units and inline validation, a
+preview of the setpoint with the SDVES prediction and a dry run on the simulated twin), run
+control (Start, Pause/Resume, Abort, an always-visible emergency Stop, progress and ETA, the
+simulation speed of virtual rigs), live plots with the SDVES overlay and residual, the model
+panel (Table II sets; fitting when ``models.fit`` is installed) and the run history.
+
+The GUI never blocks: devices, runs and computations live on worker threads
+(:mod:`app.gui.workers`); the run reaches the GUI only through Qt signals, and the plots are
+drawn from in-memory buffers (:mod:`app.gui.buffers`) at most 30 times a second.
+"""
+from __future__ import annotations
+
+import sys
+
+__all__ = ["run_app", "make_app", "MainWindow"]
+
+
+def make_app(argv: list[str] | None = None):
+    """The QApplication (created once) with softrig's pyqtgraph look (light background)."""
+    import pyqtgraph as pg
+    from PyQt6 import QtWidgets
+
+    app = QtWidgets.QApplication.instance()
+    if app is None:
+        app = QtWidgets.QApplication(list(argv) if argv is not None else sys.argv[:1])
+    app.setApplicationName("softrig")
+    pg.setConfigOptions(background="w", foreground="k", antialias=False)
+    return app
+
+
+def run_app(rig: str = "sim-3d", seed: int = 0, runs_dir: str = "runs",
+            argv: list[str] | None = None) -> int:
+    """Open the main window on ``rig`` and run the Qt event loop; returns the exit code."""
+    app = make_app(argv)
+    from .main_window import MainWindow
+
+    window = MainWindow(rig=rig, seed=seed, runs_dir=runs_dir)
+    window.show()
+    return app.exec()
+
+
+def __getattr__(name):
+    if name == "MainWindow":
+        from .main_window import MainWindow
+
+        return MainWindow
+    raise AttributeError(name)

@@ -1,0 +1,93 @@
+"""Run history: open a finished or interrupted run folder, list the runs of this session,
+show a run's metadata; the main window plots it and can re-run its protocol."""
+from __future__ import annotations
+
+from pathlib import Path
+
+from PyQt6 import QtCore, QtWidgets
+
+__all__ = ["HistoryPanel", "describe_run"]
+
+_STATUS_COLOUR = {"completed": "#2a8a2a", "aborted": "#a65c00", "failed": "#c81e3c",
+                  "interrupted": "#c81e3c"}
+
+
+def describe_run(run) -> str:
+    """A few lines about a run folder read back (``protocols.recorder.RunData``)."""
+    meta = run.metadata
+    proto = meta.get("protocol", {})
+    rig = meta.get("rig", {})
+    rows = len(next(iter(run.data.values()))) if run.data else 0
+    lines = [f"{proto.get('name', '?')} — {proto.get('title', '')}",
+             f"status: {run.status}" + (f" ({meta.get('reason')})" if meta.get("reason") else ""),
+             f"rig: {rig.get('name', '?')}   samples: {rows}",
+             f"started {meta.get('started_at', '?')}   ended {meta.get('ended_at', '—')}",
+             f"folder: {run.folder}"]
+    return "\n".join(lines)
+
+
+class HistoryPanel(QtWidgets.QGroupBox):
+    """Signals: openRequested(folder) — show that run; rerunRequested(folder) — load its
+    protocol into the protocol panel."""
+
+    openRequested = QtCore.pyqtSignal(str)
+    rerunRequested = QtCore.pyqtSignal(str)
+
+    def __init__(self, parent=None):
+        super().__init__("Run history", parent)
+        layout = QtWidgets.QVBoxLayout(self)
+        row = QtWidgets.QHBoxLayout()
+        self.open_button = QtWidgets.QPushButton("Open run folder…")
+        self.open_button.clicked.connect(self._browse)
+        self.rerun_button = QtWidgets.QPushButton("Re-run its protocol")
+        self.rerun_button.setToolTip("load the protocol this run recorded into the protocol "
+                                     "panel (check the preview, then Start)")
+        self.rerun_button.setEnabled(False)
+        self.rerun_button.clicked.connect(self._rerun)
+        row.addWidget(self.open_button)
+        row.addWidget(self.rerun_button)
+        row.addStretch(1)
+        layout.addLayout(row)
+        self.runs = QtWidgets.QListWidget()
+        self.runs.itemActivated.connect(lambda item: self.openRequested.emit(item.data(
+            QtCore.Qt.ItemDataRole.UserRole)))
+        layout.addWidget(self.runs, 1)
+        self.info = QtWidgets.QPlainTextEdit()
+        self.info.setReadOnly(True)
+        self.info.setMaximumHeight(110)
+        layout.addWidget(self.info)
+        self.shown: str | None = None
+
+    def add_run(self, folder: str, status: str, label: str) -> None:
+        """List a run (newest first); an already listed folder is updated."""
+        folder = str(folder)
+        for i in range(self.runs.count()):
+            if self.runs.item(i).data(QtCore.Qt.ItemDataRole.UserRole) == folder:
+                self.runs.takeItem(i)
+                break
+        item = QtWidgets.QListWidgetItem(f"{status:<11s} {label}  —  {Path(folder).name}")
+        item.setData(QtCore.Qt.ItemDataRole.UserRole, folder)
+        item.setForeground(QtCore.Qt.GlobalColor.black)
+        colour = _STATUS_COLOUR.get(status)
+        if colour:
+            from PyQt6 import QtGui
+
+            item.setForeground(QtGui.QColor(colour))
+        self.runs.insertItem(0, item)
+
+    def show_run(self, run) -> None:
+        """Show the metadata of the run the plots now display."""
+        self.shown = str(run.folder)
+        self.info.setPlainText(describe_run(run))
+        self.rerun_button.setEnabled(True)
+        self.add_run(str(run.folder), run.status,
+                     run.metadata.get("protocol", {}).get("name", "?"))
+
+    def _browse(self) -> None:
+        path = QtWidgets.QFileDialog.getExistingDirectory(self, "Open run folder", "runs")
+        if path:
+            self.openRequested.emit(path)
+
+    def _rerun(self) -> None:
+        if self.shown:
+            self.rerunRequested.emit(self.shown)

@@ -1,0 +1,640 @@
+"""The softrig main window: wires the panels, the worker threads and the live plots.
+
+Threads (see :mod:`app.gui.workers`): the GUI thread only draws and reacts; the device
+worker does every device call outside runs; a run owns the devices on its own thread and
+reaches the GUI only through Qt signals; previews, dry runs, run folders and overlays are
+computed on a background pool. Redraws are throttled by a 30 Hz timer and only happen when
+data arrived or the view changed.
+"""
+from __future__ import annotations
+
+import math
+import threading
+import time
+from collections import deque
+from pathlib import Path
+
+import numpy as np
+from PyQt6 import QtCore, QtGui, QtWidgets
+
+from drivers.clock import VirtualClock
+from drivers.rig import build_rig
+
+from .buffers import ColumnStore
+from .formatting import fmt_value
+from .history_panel import HistoryPanel
+from .model_panel import ModelPanel
+from .modeling import (expected_rows, fit_snapshot, limits_rig, model_overlay,
+                       model_params_for, protocol_of_run)
+from .plots import FIT_COLUMNS, RESIDUALS, LivePlots
+from .protocol_panel import ProtocolPanel
+from .rig_panel import RigPanel
+from .run_panel import EtaEstimator, RunPanel
+from .workers import BackgroundTasks, DeviceWorker, RunController
+
+__all__ = ["MainWindow", "REDRAW_HZ", "POLL_INTERVAL_MS"]
+
+REDRAW_HZ = 30
+POLL_INTERVAL_MS = 500
+
+#: live reading per control mode: rig role → recorded column
+_LIVE_READINGS = {"strain": {"stage": "position", "force": "force"},
+                  "stress": {"pressure": "pressure", "strain": "strain"}}
+_MODEL_COLUMN = {"strain": "model_force", "stress": "model_strain"}
+
+
+def unique_run_folder(base: str | Path, protocol_name: str) -> Path:
+    """``base/<date-time>-<protocol>`` that does not exist yet (``-1``, ``-2``… appended)."""
+    stamp = time.strftime("%Y%m%d-%H%M%S")
+    first = Path(base) / f"{stamp}-{protocol_name}"
+    out, i = first, 1
+    while out.exists():
+        out, i = Path(f"{first}-{i}"), i + 1
+    return out
+
+
+class MainWindow(QtWidgets.QMainWindow):
+    """The experiment window (``softrig gui``).
+
+    Args:
+        rig: a built-in rig name, a rig .toml path, or a built :class:`drivers.rig.Rig`.
+        seed: seed of simulated rigs and runs.
+        runs_dir: where run folders are created.
+        auto_connect: connect simulated rigs' devices at once (hardware waits for Connect).
+    """
+
+    def __init__(self, rig="sim-3d", seed: int = 0, runs_dir: str | Path = "runs",
+                 auto_connect: bool = True):
+        super().__init__()
+        self.seed = int(seed)
+        self.auto_connect = auto_connect
+        self.rig = None
+        self.rig_lock = threading.Lock()
+        self.devices: DeviceWorker | None = None
+        self.reported: dict[str, dict] = {}
+        self.controller: RunController | None = None
+        self.store: ColumnStore | None = None
+        self.store_control: str | None = None
+        self.store_height: float | None = None
+        self.store_config: dict = {}
+        self.store_protocol = None
+        self.last_fit: dict | None = None
+        self.run_state = "idle"
+        self.last_result = None
+        self.last_folder: Path | None = None
+        self.segment = ""
+        #: (kind, rig time, data) of every runner event of the last runs, newest last
+        self.event_log: deque[tuple[str, float, dict]] = deque(maxlen=20000)
+        self._eta: EtaEstimator | None = None
+        self._close_pending = False
+        self._closed = False
+        self._readings_version = -1
+        self.tasks = BackgroundTasks(workers=2, parent=self)
+        self.tasks.done.connect(self._task_done)
+        self._build_ui(runs_dir)
+        self.redraw_timer = QtCore.QTimer(self)
+        self.redraw_timer.setInterval(int(1000 / REDRAW_HZ))
+        self.redraw_timer.timeout.connect(self.redraw)
+        self.redraw_timer.start()
+        self.poll_timer = QtCore.QTimer(self)
+        self.poll_timer.setInterval(POLL_INTERVAL_MS)
+        self.poll_timer.timeout.connect(self._poll_devices)
+        self.poll_timer.start()
+        self.fit_timer = QtCore.QTimer(self)
+        self.fit_timer.timeout.connect(lambda: self.fit_now(auto=True))
+        self.set_rig(rig)
+
+    # ------------------------------------------------------------------ layout
+    def _build_ui(self, runs_dir) -> None:
+        self.setWindowTitle("softrig")
+        self.resize(1600, 1000)
+        toolbar = QtWidgets.QToolBar("Safety")
+        toolbar.setMovable(False)
+        toolbar.setFloatable(False)
+        self.addToolBar(QtCore.Qt.ToolBarArea.TopToolBarArea, toolbar)
+        self.stop_button = QtWidgets.QPushButton("EMERGENCY STOP")
+        self.stop_button.setObjectName("emergency_stop")
+        self.stop_button.setMinimumHeight(44)
+        self.stop_button.setStyleSheet("QPushButton { background: #c81e3c; color: white; "
+                                       "font-weight: bold; font-size: 16px; padding: 4px 24px;}")
+        self.stop_button.setToolTip("abort the run now and bring the rig to the safe state "
+                                    "(stage stopped and retracted, pressure vented); Esc")
+        self.stop_button.clicked.connect(self.emergency_stop)
+        QtGui.QShortcut(QtGui.QKeySequence("Esc"), self, activated=self.emergency_stop)
+        toolbar.addWidget(self.stop_button)
+        self.status_label = QtWidgets.QLabel()
+        toolbar.addWidget(self.status_label)
+
+        self.rig_panel = RigPanel()
+        self.protocol_panel = ProtocolPanel(self.tasks)
+        self.run_panel = RunPanel()
+        self.run_panel.out_dir.setText(str(runs_dir))
+        self.model_panel = ModelPanel()
+        self.history_panel = HistoryPanel()
+        self.plots = LivePlots()
+
+        left = QtWidgets.QWidget()
+        lv = QtWidgets.QVBoxLayout(left)
+        lv.addWidget(self.rig_panel)
+        lv.addWidget(self.protocol_panel, 1)
+        right = QtWidgets.QWidget()
+        rv = QtWidgets.QVBoxLayout(right)
+        rv.addWidget(self.run_panel, 1)
+        rv.addWidget(self.model_panel)
+        rv.addWidget(self.history_panel)
+        splitter = QtWidgets.QSplitter(QtCore.Qt.Orientation.Horizontal)
+        for w, width in ((left, 470), (self.plots, 800), (right, 340)):
+            if w is self.plots:
+                splitter.addWidget(w)
+            else:
+                scroll = QtWidgets.QScrollArea()
+                scroll.setWidgetResizable(True)
+                scroll.setHorizontalScrollBarPolicy(
+                    QtCore.Qt.ScrollBarPolicy.ScrollBarAlwaysOff)
+                scroll.setWidget(w)
+                scroll.setMinimumWidth(width // 2)
+                splitter.addWidget(scroll)
+        splitter.setSizes([470, 800, 340])
+        splitter.setStretchFactor(1, 1)
+        self.setCentralWidget(splitter)
+
+        self.rig_panel.rigRequested.connect(self.set_rig)
+        self.rig_panel.action.connect(self._device_action)
+        self.protocol_panel.changed.connect(self._update_start)
+        self.run_panel.startRequested.connect(self.start_run)
+        self.run_panel.pauseRequested.connect(self.pause_run)
+        self.run_panel.resumeRequested.connect(self.resume_run)
+        self.run_panel.abortRequested.connect(self.abort_run)
+        self.run_panel.speedChanged.connect(self.set_speed)
+        self.model_panel.presetChanged.connect(self._preset_changed)
+        self.model_panel.overlayRequested.connect(self.recompute_overlay)
+        self.model_panel.fitRequested.connect(self.fit_now)
+        self.model_panel.auto_fit.toggled.connect(self._auto_fit_changed)
+        self.model_panel.auto_interval.valueChanged.connect(
+            lambda _v: self._auto_fit_changed(self.model_panel.auto_fit.isChecked()))
+        self.history_panel.openRequested.connect(self.open_run)
+        self.history_panel.rerunRequested.connect(self.rerun)
+
+    # ------------------------------------------------------------------ rig
+    def set_rig(self, spec) -> None:
+        """Use another rig (built-in name, .toml path or Rig); only while no run goes."""
+        if self.running:
+            self.run_panel.add_log("the rig cannot change during a run")
+            return
+        try:
+            rig = spec if hasattr(spec, "devices") else build_rig(spec, seed=self.seed)
+        except (ValueError, OSError) as exc:
+            self._error(f"cannot use rig {spec}: {exc}")
+            return
+        if self.devices is not None:
+            self.devices.shutdown(close_devices=True, timeout=10.0)
+        self.rig = rig
+        self.reported = {}
+        self.rig_lock = threading.Lock()
+        worker = DeviceWorker(rig, self.rig_lock, parent=self)
+        # a late status of the previous rig's worker must not reach the new rig's rows
+        worker.status.connect(
+            lambda role, st, w=worker: self._device_status(role, st) if w is self.devices
+            else None)
+        worker.failed.connect(
+            lambda role, action, msg, w=worker: self._device_failed(role, action, msg)
+            if w is self.devices else None)
+        self.devices = worker
+        worker.start()
+        self.rig_panel.set_rig(rig)
+        virtual = isinstance(rig.clock, VirtualClock)
+        self.run_panel.set_speed_available(virtual, rig.clock.speed if virtual else None)
+        self.protocol_panel.set_rig(rig)
+        self._show_model_params()
+        self.setWindowTitle(f"softrig — {rig.name}")
+        self.run_panel.add_log(f"rig {rig.name}: {', '.join(rig.devices)}")
+        if self.auto_connect and rig.simulated:
+            self.devices.submit("connect")
+
+    def _device_action(self, action: str, role: str) -> None:
+        if self.running or self.devices is None:
+            return
+        self.devices.submit(action, role or None)
+
+    def _device_status(self, role: str, st: dict) -> None:
+        self.rig_panel.update_status(role, st)
+        if st.get("connected") and st.get("limits"):
+            self.reported[role] = st["limits"]
+        elif not st.get("connected"):
+            self.reported.pop(role, None)
+        self.protocol_panel.set_limits_rig(limits_rig(self.rig, self.reported))
+
+    def _device_failed(self, role: str, action: str, message: str) -> None:
+        if action == "poll":
+            return  # shown in the device's row
+        self.run_panel.add_log(f"{role}: {action} failed: {message}")
+        self.run_panel.show_banner(f"{role}: {action} failed — {message}")
+
+    def _poll_devices(self) -> None:
+        if self.devices is not None and not self.running and self.devices.pending() == 0:
+            self.devices.submit("poll")
+
+    # ------------------------------------------------------------------ run control
+    @property
+    def running(self) -> bool:
+        """True while a run is in progress (until its thread has ended)."""
+        return self.controller is not None
+
+    def _update_start(self) -> None:
+        ready = self.protocol_panel.ready
+        why = self.protocol_panel.error or (
+            "" if ready else "the protocol is not checked against the rig yet")
+        if not self.running:
+            self.run_panel.set_state("idle", can_start=ready, why_not=why)
+
+    def start_run(self) -> None:
+        """Start the protocol shown in the protocol panel (when it is ready)."""
+        from protocols.runner import STRAIN_COLUMNS, STRESS_COLUMNS, RunOptions
+
+        if self.running or not self.protocol_panel.ready:
+            return
+        proto, rig = self.protocol_panel.protocol, self.rig
+        preset = self.model_panel.preset
+        out = unique_run_folder(self.run_panel.out_dir.text() or "runs", proto.name)
+        options = RunOptions(
+            out_dir=out, seed=self.seed,
+            model_params=model_params_for(rig.config, proto, preset) if preset else None,
+            progress_interval=max(proto.duration / 1000.0, 0.05),
+            metadata={"protocol_source": proto.source(), "started_from": "softrig gui",
+                      "model_preset": preset or "rig default"})
+        columns = STRAIN_COLUMNS if proto.control == "strain" else STRESS_COLUMNS
+        self._set_store(ColumnStore([c for c, _ in columns],
+                                    capacity=expected_rows(proto, rig.config),
+                                    differences=RESIDUALS[proto.control]),
+                        proto.control, proto.height, rig.config, proto)
+        try:
+            controller = RunController(rig, proto, options, self.rig_lock, parent=self)
+        except Exception as exc:  # noqa: BLE001 - e.g. a bad model preset for this rig
+            self._error(f"cannot start: {type(exc).__name__}: {exc}")
+            return
+        controller.event.connect(self._run_event)
+        controller.dataReady.connect(self._take_data)
+        controller.finished.connect(self._run_finished)
+        self.controller = controller
+        self.last_folder = out
+        self.segment = ""
+        self._eta = EtaEstimator(proto.duration)
+        self.run_panel.clear_banner()
+        self.run_panel.progress.setValue(0)
+        self.run_panel.add_log(f"start {proto.name} on {rig.name} → {out}")
+        self._set_running_ui(True)
+        self.run_panel.set_state("running")
+        controller.start()
+
+    def pause_run(self) -> None:
+        """Pause at the next segment boundary (Pause button)."""
+        if self.controller is not None:
+            self.controller.pause()
+            self.run_panel.set_state("pausing")
+
+    def resume_run(self) -> None:
+        """Resume a paused (or pausing) run."""
+        if self.controller is not None:
+            self.controller.resume()
+            if self._eta is not None:
+                self._eta.reset()
+            self.run_panel.set_state("running")
+
+    def abort_run(self, reason: str = "aborted by user") -> None:
+        """Abort the run: safe state within one block, the data are kept."""
+        if self.controller is not None:
+            self.controller.abort(reason)
+            self.run_panel.set_state("stopping")
+            self.run_panel.add_log(f"abort requested: {reason}")
+
+    def emergency_stop(self) -> None:
+        """Abort the run at once (safe state within one block); without a run, bring every
+        device to its safe state on the device thread."""
+        if self.controller is not None:
+            self.abort_run("EMERGENCY STOP")
+            self.run_panel.show_banner("EMERGENCY STOP: going to the safe state (stage "
+                                       "stopped and retracted, pressure vented)")
+        elif self.devices is not None:
+            self.devices.submit("safe")
+            self.run_panel.show_banner("EMERGENCY STOP: devices sent to the safe state")
+        self.run_panel.add_log("EMERGENCY STOP pressed")
+
+    def set_speed(self, speed: float) -> None:
+        """Simulation speed of a virtual rig clock (``math.inf`` = as fast as possible)."""
+        if isinstance(getattr(self.rig, "clock", None), VirtualClock):
+            self.rig.clock.speed = speed
+            if self._eta is not None:
+                self._eta.reset()
+            label = "as fast as possible" if math.isinf(speed) else f"×{speed:g}"
+            self.run_panel.add_log(f"simulation speed {label}")
+
+    def _set_running_ui(self, running: bool) -> None:
+        self.rig_panel.set_running(running)
+        self.protocol_panel.setEnabled(not running)
+        self.model_panel.set_running(running)
+        self.history_panel.open_button.setEnabled(not running)
+        self.history_panel.rerun_button.setEnabled(not running
+                                                   and self.history_panel.shown is not None)
+
+    # ------------------------------------------------------------------ run signals
+    def _run_event(self, kind: str, t: float, data: dict) -> None:
+        self.event_log.append((kind, t, data))
+        panel = self.run_panel
+        if kind == "started":
+            panel.add_log(f"[{t:9.1f} s] started {data.get('protocol')} "
+                          f"({data.get('duration', 0):.0f} s of protocol)")
+        elif kind == "contact":
+            panel.add_log(f"[{t:9.1f} s] contact at {fmt_value(data.get('position'), 'mm', 6)}")
+        elif kind == "segment":
+            self.segment = data.get("name", "")
+            panel.segment_label.setText(f"segment: {self.segment}")
+            panel.add_log(f"[{t:9.1f} s] segment {data.get('index')}: {self.segment}")
+        elif kind == "progress":
+            frac = float(data.get("fraction", 0.0))
+            speed = self.rig.clock.speed if isinstance(self.rig.clock, VirtualClock) else 1.0
+            eta = self._eta.update(frac, speed) if self._eta else None
+            left = (1.0 - frac) * (self._eta.duration if self._eta else 0.0)
+            panel.show_progress(frac, data.get("segment", self.segment), eta, left)
+        elif kind == "paused":
+            panel.set_state("paused")
+            panel.add_log(f"[{t:9.1f} s] paused before {data.get('segment')}")
+        elif kind == "resumed":
+            panel.set_state("running")
+            panel.add_log(f"[{t:9.1f} s] resumed")
+        elif kind == "limit":
+            panel.show_banner(f"LIMIT TRIPPED: {data.get('message')} — rig sent to the safe "
+                              f"state")
+            panel.add_log(f"[{t:9.1f} s] limit: {data.get('message')}")
+        elif kind == "error":
+            panel.show_banner(f"RUN STOPPED: {data.get('message')} — rig sent to the safe "
+                              f"state, data kept")
+            panel.add_log(f"[{t:9.1f} s] error: {data.get('message')}")
+        elif kind == "finished":
+            status, reason = data.get("status"), data.get("reason")
+            panel.state_label.setText(f"finished: {status}" + (f" ({reason})" if reason else ""))
+            panel.add_log(f"[{t:9.1f} s] finished: {status}" + (f" — {reason}" if reason
+                                                                 else ""))
+            if status == "completed":
+                panel.progress.setValue(1000)
+        else:
+            panel.add_log(f"[{t:9.1f} s] {kind}: {data}")
+
+    def _take_data(self) -> None:
+        if self.controller is None or self.store is None:
+            return
+        blocks = self.controller.take_blocks()
+        if blocks:
+            self.store.extend(blocks)
+
+    def _run_finished(self, result) -> None:
+        controller = self.controller
+        if controller is not None and self.store is not None:
+            blocks = controller.take_blocks()
+            if blocks:
+                self.store.extend(blocks)
+        self.controller = None
+        self.last_result = result
+        self._set_running_ui(False)
+        if isinstance(result, BaseException):
+            self._error(f"the run could not start: {type(result).__name__}: {result}")
+        else:
+            if result.folder is not None:
+                self.history_panel.add_run(str(result.folder), result.status,
+                                           controller.protocol.name if controller else "")
+        self.plots.refresh(force=True)
+        self._update_start()
+        if self.devices is not None:
+            self.devices.submit("poll")
+        if self._close_pending:
+            self.close()
+
+    # ------------------------------------------------------------------ drawing
+    def _set_store(self, store: ColumnStore, control: str, height, config: dict,
+                   protocol=None) -> None:
+        self.store, self.store_control = store, control
+        self.store_height, self.store_config = height, config
+        self.store_protocol = protocol
+        self.last_fit = None
+        self.model_panel.fit_status.clear()
+        self.plots.attach(store, control)
+
+    def redraw(self) -> None:
+        """One throttled frame: plots (if anything changed) and the live readings."""
+        self.plots.refresh()
+        store = self.store
+        if self.running and store is not None and len(store) and \
+                store.version != self._readings_version:
+            self._readings_version = store.version
+            for role, col in _LIVE_READINGS[self.store_control].items():
+                self.rig_panel.show_reading(role, store.last(col))
+        clock = getattr(self.rig, "clock", None)
+        if clock is not None:
+            self.status_label.setText(f"   rig time {clock.now():10.1f} s   "
+                                      f"{len(store) if store is not None else 0} samples shown")
+
+    # ------------------------------------------------------------------ model
+    def _preset_changed(self, preset) -> None:
+        self.protocol_panel.set_model_preset(preset)
+        self._show_model_params()
+
+    def _show_model_params(self) -> None:
+        proto = self.protocol_panel.protocol
+        preset = self.model_panel.preset
+        if self.rig is None:
+            return
+        try:
+            if proto is None and not preset:
+                spec = self.rig.config.get("sim", {}).get("params")
+                if not isinstance(spec, str):
+                    return
+                preset = spec
+            params = model_params_for(self.rig.config, proto, preset)
+        except (KeyError, ValueError, TypeError) as exc:
+            self.model_panel.source_label.setText(f"no model: {exc}")
+            return
+        source = f"Table II set {preset}" if preset else "rig default (live overlay)"
+        self.model_panel.show_params(params, source)
+
+    def recompute_overlay(self) -> None:
+        """Overlay the chosen parameter set on the run shown (finished or from history)."""
+        store = self.store
+        if self.running or store is None or not len(store):
+            self.run_panel.add_log("overlay: no finished run shown")
+            return
+        preset = self.model_panel.preset
+        proto = self.protocol_panel.protocol
+        try:
+            params = model_params_for(self.store_config or self.rig.config, proto, preset)
+        except (KeyError, ValueError) as exc:
+            self._error(f"overlay: {exc}")
+            return
+        data = {c: store.column(c) for c in ("time", "strain", "force")}
+        self._overlay_store = store
+        self.tasks.submit("overlay", model_overlay, data, self.store_control, params,
+                          self.store_height, self.store_config)
+        self.run_panel.add_log(f"overlay with {preset or 'the rig default'}…")
+
+    # ------------------------------------------------------------------ live fit
+    def _auto_fit_changed(self, on: bool) -> None:
+        if on and self.model_panel.fitting:
+            self.fit_timer.start(1000 * self.model_panel.auto_interval.value())
+        else:
+            self.fit_timer.stop()
+
+    def fit_now(self, auto: bool = False) -> bool:
+        """Fit SDVES to the data shown, off the GUI thread (also during a run, on a snapshot);
+        False when no fit was started (no fitting module, too few data, a fit running)."""
+        store = self.store
+        if not self.model_panel.fitting or store is None or len(store) < 20:
+            if not auto:
+                self.run_panel.add_log("fit: no data to fit")
+            return False
+        if self.tasks.busy("fit"):
+            return False
+        try:
+            start = model_params_for(self.store_config or self.rig.config, self.store_protocol,
+                                     self.model_panel.preset)
+        except (KeyError, ValueError, TypeError) as exc:
+            self._error(f"fit: no starting parameters: {exc}")
+            return False
+        cols = ["time", "strain", "force", "segment"] + (
+            ["pressure"] if self.store_control == "stress" else [])
+        data = {c: store.column(c) for c in cols if store.has(c)}
+        proto = self.store_protocol
+        flags = (np.array([s.history_only for s in proto.steps]) if proto is not None
+                 else None)
+        self._fit_store_source = store
+        self.tasks.submit("fit", fit_snapshot, data, self.store_control, start,
+                          self.store_height, self.store_config, flags,
+                          self.model_panel.hold_tau_w.isChecked())
+        self.model_panel.fit_status.setText(f"fitting {len(store)} samples…")
+        return True
+
+    def _fit_done(self, out: dict) -> None:
+        control = self.store_control
+        names, diffs = FIT_COLUMNS[control]
+        n = out["overlay"].shape[0]
+        src = self._fit_store_source
+        cols = {c: np.asarray(src.column(c))[:n] for c in names if c != names[-1]}
+        cols[names[-1]] = out["overlay"]
+        self.last_fit = out
+        self.plots.set_fit(ColumnStore.from_columns(cols, names, differences=diffs))
+        self.model_panel.show_fit(out)
+        self.run_panel.add_log(f"fit: RMS {out['result'].rms:.3g} over {out['samples']} "
+                               f"samples")
+
+    # ------------------------------------------------------------------ history
+    def open_run(self, folder: str) -> None:
+        """Read a run folder in the background and show it (not during a run)."""
+        if self.running:
+            self.run_panel.add_log("a run folder can be opened after the run")
+            return
+        from protocols.recorder import read_run
+
+        self.tasks.submit("history", read_run, folder)
+        self.run_panel.add_log(f"opening {folder}…")
+
+    def show_run(self, run) -> None:
+        """Plot a run folder read back (RunData)."""
+        meta = run.metadata
+        proto = meta.get("protocol", {})
+        control = proto.get("control") or ("strain" if "setpoint_strain" in run.data
+                                           else "stress")
+        store = ColumnStore.from_columns(run.data, list(run.data),
+                                         differences=RESIDUALS[control])
+        config = meta.get("rig", {}).get("config") or (self.rig.config if self.rig else {})
+        try:
+            recorded = protocol_of_run(meta)
+        except (ValueError, KeyError, TypeError):
+            recorded = None  # shown all the same; fits then use every sample
+        self._set_store(store, control, proto.get("height"), config, recorded)
+        self.history_panel.show_run(run)
+        self.history_panel.rerun_button.setEnabled(True)
+        self.run_panel.add_log(f"showing {run.folder} ({run.status}, {len(store)} samples)")
+
+    def rerun(self, folder: str) -> None:
+        """Load the protocol a run recorded into the protocol panel (from its metadata.json:
+        the data are not read again)."""
+        import json
+
+        try:
+            metadata = json.loads((Path(folder) / "metadata.json").read_text())
+            proto = protocol_of_run(metadata)
+        except (OSError, ValueError, KeyError, TypeError) as exc:
+            self._error(f"cannot re-run {folder}: {exc}")
+            return
+        self.protocol_panel.set_external(proto, f"re-run: {proto.name} ({Path(folder).name})")
+        self.run_panel.add_log(f"protocol of {folder} loaded: check the preview, then Start")
+
+    # ------------------------------------------------------------------ background results
+    def _task_done(self, kind: str, tag: int, result, error) -> None:
+        if kind == "fit":
+            if error is not None:
+                self.model_panel.fit_status.setText(
+                    f"fit failed: {type(error).__name__}: {error}")
+            elif getattr(self, "_fit_store_source", None) is self.store:
+                self._fit_done(result)
+        elif kind == "history":
+            if error is not None:
+                self._error(f"cannot open the run folder: {error}")
+            elif not self.running:
+                self.show_run(result)
+        elif kind == "overlay":
+            if error is not None:
+                self._error(f"overlay failed: {type(error).__name__}: {error}")
+            elif getattr(self, "_overlay_store", None) is self.store and not self.running:
+                self.store.replace_column(_MODEL_COLUMN[self.store_control],
+                                          np.asarray(result))
+                self.plots.attach(self.store, self.store_control)
+                self.run_panel.add_log("overlay updated")
+
+    def _error(self, message: str) -> None:
+        self.run_panel.show_banner(message)
+        self.run_panel.add_log(message)
+
+    # ------------------------------------------------------------------ closing
+    def save_screenshot(self, path: str | Path) -> Path:
+        """Write the window as a PNG (works offscreen)."""
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        if not self.grab().save(str(path), "PNG"):
+            raise OSError(f"could not write {path}")
+        return path
+
+    def _confirm_close(self) -> bool:
+        """Ask before closing during a run; True = abort the run and close."""
+        answer = QtWidgets.QMessageBox.question(
+            self, "A run is in progress",
+            "Abort the run and close? The rig goes to the safe state and the data recorded "
+            "so far are kept in the run folder.",
+            QtWidgets.QMessageBox.StandardButton.Yes | QtWidgets.QMessageBox.StandardButton.No,
+            QtWidgets.QMessageBox.StandardButton.No)
+        return answer == QtWidgets.QMessageBox.StandardButton.Yes
+
+    def closeEvent(self, event: QtGui.QCloseEvent) -> None:
+        """During a run: ask, then abort and close once the engine reached the safe state
+        (the window stays responsive meanwhile). Otherwise stop the workers and close the
+        devices on the device thread."""
+        if self.controller is not None:
+            event.ignore()
+            if self._close_pending:
+                return
+            if self._confirm_close():
+                self._close_pending = True
+                self.abort_run("window closed during the run")
+            return
+        self.shutdown()
+        event.accept()
+
+    def shutdown(self) -> None:
+        """Stop timers and workers, close the devices (idempotent)."""
+        if self._closed:
+            return
+        self._closed = True
+        self.redraw_timer.stop()
+        self.poll_timer.stop()
+        self.fit_timer.stop()
+        self.protocol_panel.stop_timers()
+        self.tasks.shutdown(wait=False)
+        if self.devices is not None:
+            self.devices.shutdown(close_devices=True, timeout=10.0)

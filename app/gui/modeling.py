@@ -1,0 +1,229 @@
+"""Model computations the GUI runs off its thread: the protocol preview (setpoint and the
+SDVES prediction on the planned input), its warnings, the model overlay of a recorded run,
+and the rig limits from what the devices reported. Pure functions of their arguments
+(no device I/O), SI units in and out.
+"""
+from __future__ import annotations
+
+import math
+from types import SimpleNamespace
+
+import numpy as np
+
+import models
+from models.geometry import displacement_from_log_strain, log_strain_from_displacement
+
+__all__ = ["model_params_for", "stress_geometry", "predict", "prediction_warnings",
+           "model_overlay", "protocol_of_run", "limits_rig", "expected_rows", "fit_snapshot",
+           "LIVE_FIT_MAX_SAMPLES"]
+
+#: A live fit uses at most this many samples (evenly strided; the model is exact on any
+#: grid, so striding only drops noise samples) to stay within seconds while a run goes.
+LIVE_FIT_MAX_SAMPLES = 60_000
+
+
+def model_params_for(rig_config: dict, protocol, preset: str | None = None):
+    """SDVES parameters for overlays and previews: the Table II set ``preset`` if given,
+    else what the runner uses by default (the rig's simulated packing, or the protocol's
+    preset)."""
+    if preset:
+        return models.preset(preset)
+    from protocols.runner import default_model_params
+
+    return default_model_params(SimpleNamespace(config=rig_config), protocol)
+
+
+def stress_geometry(rig_config: dict) -> tuple[float, float]:
+    """(effective area in m², packing length in m) of a stress-controlled rig, looked up
+    like the runner does: [experiment], then [sim], then the simulated rig's defaults."""
+    exp, sim = rig_config.get("experiment", {}), rig_config.get("sim", {})
+    area = float(exp.get("effective_area", sim.get("effective_area", 4e-6)))
+    length = float(exp.get("length", sim.get("length", 8e-3)))
+    return area, length
+
+
+def _grid(protocol, n: int) -> np.ndarray:
+    """Strictly increasing times covering the plan: ``n`` even samples plus every step
+    boundary (and a point just before each pressure step, so a step stays a step)."""
+    dur = float(protocol.duration)
+    pts = [np.linspace(0.0, dur, max(int(n), 2))]
+    bounds = np.array([s.t0 for s in protocol.steps] + [dur])
+    pts.append(bounds)
+    jumps = np.array([s.t0 for s in protocol.steps if s.kind == "step" and s.t0 > 0])
+    if jumps.size:
+        pts.append(jumps - max(dur, 1.0) * 1e-9)
+    t = np.unique(np.concatenate(pts))
+    return t[(t >= 0) & (t <= dur)]
+
+
+def predict(protocol, params, rig_config: dict, n: int = 4000) -> dict:
+    """The SDVES response to the planned setpoint (what the preview shows).
+
+    Strain control: force (N) for u = setpoint strain × height (no contact search, the
+    packing at rest before t = 0). Stress control: global strain for the force pressure ×
+    effective area through the inverse model.
+
+    Returns: dict with ``t`` (s), ``setpoint`` (strain or Pa), ``response`` (N or strain),
+    ``quantity`` ("force" / "strain"), ``peak``, ``minimum``, ``final``, ``duration`` (s).
+    """
+    t = _grid(protocol, n)
+    sp = np.asarray(protocol.setpoint(t), dtype=float)
+    if protocol.control == "strain":
+        height = protocol.height or rig_config.get("sim", {}).get("height")
+        if height is None:
+            raise ValueError("the protocol has no packing height and the rig file gives none")
+        response = models.sdves_force(t, sp * float(height), params, u_before=0.0)
+        quantity = "force"
+    else:
+        area, length = stress_geometry(rig_config)
+        u = models.displacement_from_force(t, sp * area, params)
+        response = log_strain_from_displacement(u, length)
+        quantity = "strain"
+    return {"t": t, "setpoint": sp, "response": response, "quantity": quantity,
+            "peak": float(np.max(response)), "minimum": float(np.min(response)),
+            "final": float(response[-1]), "duration": float(protocol.duration)}
+
+
+def prediction_warnings(pred: dict, protocol, rig_config: dict,
+                        max_force: float | None = None,
+                        max_strain: float | None = None) -> list[str]:
+    """Plain-language warnings about a prediction: a safety limit the run would trip, a
+    tensile force (the plate may lose contact), a strain beyond the rig's limit."""
+    exp = rig_config.get("experiment", {})
+    out = []
+    if pred["quantity"] == "force":
+        limit = max_force if max_force is not None else exp.get("max_force")
+        if limit is not None and pred["peak"] > float(limit):
+            out.append(f"predicted peak force {pred['peak']:.4g} N exceeds the rig's "
+                       f"max_force {float(limit):.4g} N: the run would trip")
+        elif limit is not None and pred["peak"] > 0.8 * float(limit):
+            out.append(f"predicted peak force {pred['peak']:.4g} N is within 20 % of "
+                       f"max_force {float(limit):.4g} N")
+        if pred["minimum"] < 0:
+            out.append(f"the model predicts a tensile force ({pred['minimum']:.3g} N) while "
+                       f"unloading: the plate may lose contact")
+    else:
+        limit = max_strain if max_strain is not None else exp.get("max_strain")
+        if limit is not None and pred["peak"] > float(limit):
+            out.append(f"predicted peak strain {100 * pred['peak']:.4g} % exceeds the rig's "
+                       f"max_strain {100 * float(limit):.4g} %: the run would trip")
+    return out
+
+
+def model_overlay(data: dict, control: str, params, height: float | None,
+                  rig_config: dict) -> np.ndarray:
+    """The SDVES overlay of recorded data with other parameters (history, fits).
+
+    Strain control: model force (N) for u = measured strain × height. Stress control: model
+    strain for the recorded force (pressure × area) through the inverse model.
+    ``data`` maps column names to arrays (``time``, ``strain``, ``force``).
+    """
+    t = np.asarray(data["time"], dtype=float)
+    if control == "strain":
+        if height is None:
+            raise ValueError("the run has no packing height")
+        return models.sdves_force(t, np.asarray(data["strain"]) * float(height), params,
+                                  u_before=0.0)
+    _, length = stress_geometry(rig_config)
+    u = models.displacement_from_force(t, np.asarray(data["force"], dtype=float), params)
+    return log_strain_from_displacement(u, length)
+
+
+def protocol_of_run(metadata: dict):
+    """The protocol a run folder recorded, rebuilt exactly from its source when the run
+    recorded one, else from the standard protocol's name and parameters."""
+    import protocols
+
+    proto = metadata.get("protocol", {})
+    source = proto.get("source")
+    if source is not None:
+        return protocols.protocol_from_source(source)
+    name = proto.get("name", "")
+    if name in protocols.STANDARD_NAMES:
+        allowed = protocols.standard_parameters(name)
+        params = {k: (tuple(v) if isinstance(v, list) else v)
+                  for k, v in proto.get("params", {}).items() if k in allowed}
+        return protocols.standard(name, **params)
+    raise ValueError(f"the run recorded no protocol source and {name!r} is not a standard "
+                     f"protocol: it cannot be re-run")
+
+
+def limits_rig(rig, reported: dict[str, dict]):
+    """A stand-in for ``rig`` whose devices answer with the limits they reported on the
+    device thread (:class:`~app.gui.workers.DeviceWorker` status ``limits``), so that
+    ``protocols.rig_limits`` runs on the GUI thread without touching a device. Returns None
+    when a device the limits need has not reported yet (not connected)."""
+    devices = {}
+    for role in rig.devices:
+        lim = reported.get(role) or {}
+        if role == "stage" and not {"travel_limits", "max_velocity"} <= set(lim):
+            return None
+        if role == "pressure" and "limits" not in lim:
+            return None
+        devices[role] = SimpleNamespace(**lim)
+    return SimpleNamespace(devices=devices, config=rig.config, name=rig.name)
+
+
+def expected_rows(protocol, rig_config: dict) -> int:
+    """Rows to preallocate for a run's in-memory buffers: about what the run records, at most
+    2**21 (the buffers grow by doubling beyond)."""
+    dev = rig_config.get("devices", {})
+    if protocol.control == "strain":
+        rate = float(dev.get("force", {}).get("rate", 1000.0))
+    else:
+        rate = float(protocol.frame_rate or dev.get("strain", {}).get("frame_rate", 10.0))
+    rows = protocol.duration * rate * 1.3 + 10_000
+    return int(min(rows, 1 << 21)) if math.isfinite(rows) else 1 << 16
+
+
+def fit_snapshot(data: dict, control: str, start, height: float | None, rig_config: dict,
+                 history_flags: np.ndarray | None = None, hold_tau_w: bool = True,
+                 max_samples: int = LIVE_FIT_MAX_SAMPLES) -> dict:
+    """Fit SDVES to a snapshot of recorded data (``models.fit.fit_model``, off the GUI
+    thread) and evaluate the fitted model on every sample for the overlay.
+
+    Strain control fits the force (u = strain × height); stress control fits the strain
+    through the inverse model (u from the global strain and the packing length, F = the
+    recorded force = pressure × area). Samples of history-only steps (``history_flags``
+    indexed by the ``segment`` column) build the model's memory but are not fitted.
+
+    Args:
+        data: column name → array (``time``, ``strain``, ``force``, ``segment``).
+        start: SDVESParams to start from (a Table II set); u_c is held at its value, and τ
+            and w too when ``hold_tau_w`` (the paper holds them across its sets).
+    Returns: dict with ``result`` (FitResult), ``params`` (SDVESParams), ``overlay`` (model
+        force in N or strain, one per sample of ``data``), ``samples`` fitted, ``stride``.
+    """
+    from models.fit import Trace, fit_model
+
+    t = np.asarray(data["time"], dtype=float)
+    n = t.shape[0]
+    if n < 20:
+        raise ValueError("too few samples to fit (fewer than 20)")
+    stride = max(1, int(math.ceil(n / max(int(max_samples), 20))))
+    sl = slice(None, None, stride)
+    mask = None
+    if history_flags is not None and "segment" in data and len(history_flags):
+        seg = np.clip(np.asarray(data["segment"])[sl].astype(int), 0, len(history_flags) - 1)
+        mask = ~np.asarray(history_flags, dtype=bool)[seg]
+        if mask.sum() < 10:
+            mask = None
+    strain = np.asarray(data["strain"], dtype=float)
+    force = np.asarray(data["force"], dtype=float)
+    if control == "strain":
+        if height is None:
+            raise ValueError("the run has no packing height")
+        u, target = strain * float(height), "force"
+    else:
+        _, length = stress_geometry(rig_config)
+        u, target = displacement_from_log_strain(strain, length), "strain"
+    fixed = {"u_c": start.u_c}
+    if hold_tau_w:
+        fixed.update(tau=start.tau, w=start.w)
+    p0 = {k: v for k, v in start.as_dict().items() if k not in fixed}
+    trace = Trace(t[sl], u[sl], force[sl], target=target, mask=mask, u_before=0.0, name="live")
+    result = fit_model("sdves", trace, fixed=fixed, p0=p0)
+    params = models.SDVESParams(**{k: float(v) for k, v in result.params.items()})
+    overlay = model_overlay(data, control, params, height, rig_config)
+    return {"result": result, "params": params, "overlay": overlay,
+            "samples": int(trace.n), "stride": stride}

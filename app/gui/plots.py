@@ -1,0 +1,408 @@
+"""Plot widgets: the live run plots (with the SDVES overlay and residual) and the protocol
+preview. pyqtgraph; every time curve has auto-downsampling ("peak") and clip-to-view on, and
+every curve is fed decimated data from :mod:`app.gui.buffers`, so the cost of a frame does
+not grow with the length of the run.
+
+Display units (the GUI's business, see DESIGN.md): strain in %; force, pressure and time in
+their SI unit with the prefix pyqtgraph picks (mN, kPa, ks). The stored data stay SI.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import pyqtgraph as pg
+from PyQt6 import QtCore, QtWidgets
+
+from .buffers import ColumnStore, Envelope, plan_decimation
+
+__all__ = ["LivePlots", "PreviewPlot", "LAYOUTS", "RESIDUALS", "FIT_COLUMNS", "Trace", "Panel"]
+
+# colours chosen to stay distinguishable in print and for the common colour-vision deficiencies
+_PENS = {
+    "data": dict(color=(31, 119, 180), width=1),
+    "model": dict(color=(230, 120, 0), width=2, style=QtCore.Qt.PenStyle.DashLine),
+    "setpoint": dict(color=(110, 110, 110), width=1, style=QtCore.Qt.PenStyle.DashLine),
+    "residual": dict(color=(200, 30, 60), width=1),
+    "strain": dict(color=(44, 160, 44), width=1),
+    "fit": dict(color=(148, 60, 189), width=2, style=QtCore.Qt.PenStyle.DashDotLine),
+    "fitres": dict(color=(148, 60, 189), width=1),
+}
+
+
+@dataclass(frozen=True)
+class Trace:
+    """One curve: ``column`` (× ``scale``) against time, or against ``x`` (× ``x_scale``).
+    ``source`` is "run" (the run's data) or "fit" (the last fit's overlay, see
+    :meth:`LivePlots.set_fit`)."""
+
+    column: str
+    label: str
+    style: str = "data"
+    scale: float = 1.0
+    x: str | None = None
+    x_scale: float = 1.0
+    source: str = "run"
+
+
+@dataclass(frozen=True)
+class Panel:
+    """One plot of the live layout. ``xy`` plots draw against another column, not time.
+    ``yunits`` is an SI unit pyqtgraph may prefix (N → mN, Pa → kPa); None keeps the axis
+    unprefixed (strains in %)."""
+
+    key: str
+    title: str
+    ylabel: str
+    traces: tuple[Trace, ...]
+    xy: bool = False
+    xlabel: str = ""
+    yunits: str | None = None
+
+
+#: Derived residual column per control mode: name → (measured, model).
+RESIDUALS = {"strain": {"residual": ("force", "model_force")},
+             "stress": {"residual": ("strain", "model_strain")}}
+
+#: Columns of a fit overlay (:meth:`LivePlots.set_fit`) and its derived residual.
+FIT_COLUMNS = {"strain": (["time", "strain", "force", "fit_force"],
+                          {"fit_residual": ("force", "fit_force")}),
+               "stress": (["time", "pressure", "strain", "fit_strain"],
+                          {"fit_residual": ("strain", "fit_strain")})}
+
+#: The live plots per control mode (strain control: stage + force; stress: pressure + strain).
+LAYOUTS: dict[str, tuple[Panel, ...]] = {
+    "strain": (
+        Panel("force", "Force", "force",
+              (Trace("force", "measured"), Trace("model_force", "SDVES (live)", "model"),
+               Trace("fit_force", "SDVES (fit)", "fit", source="fit")),
+              yunits="N"),
+        Panel("residual", "Residual", "measured − SDVES",
+              (Trace("residual", "residual", "residual"),
+               Trace("fit_residual", "measured − fit", "fitres", source="fit")), yunits="N"),
+        Panel("strain", "Strain", "strain (%)",
+              (Trace("strain", "measured", "strain", 100.0),
+               Trace("setpoint_strain", "setpoint", "setpoint", 100.0))),
+        Panel("loop", "Force against strain", "force",
+              (Trace("force", "measured", "data", 1.0, "strain", 100.0),
+               Trace("model_force", "SDVES", "model", 1.0, "strain", 100.0),
+               Trace("fit_force", "SDVES (fit)", "fit", 1.0, "strain", 100.0, "fit")),
+              xy=True, xlabel="strain (%)", yunits="N"),
+    ),
+    "stress": (
+        Panel("pressure", "Pressure", "pressure",
+              (Trace("pressure", "measured", "data"),
+               Trace("setpoint_pressure", "setpoint", "setpoint")), yunits="Pa"),
+        Panel("strain", "Strain", "strain (%)",
+              (Trace("strain", "measured", "strain", 100.0),
+               Trace("model_strain", "SDVES (live)", "model", 100.0),
+               Trace("fit_strain", "SDVES (fit)", "fit", 100.0, source="fit"))),
+        Panel("residual", "Residual", "measured − SDVES (% strain)",
+              (Trace("residual", "residual", "residual", 100.0),
+               Trace("fit_residual", "measured − fit", "fitres", 100.0, source="fit"))),
+        Panel("loop", "Pressure against strain", "pressure",
+              (Trace("pressure", "measured", "data", 1.0, "strain", 100.0),
+               Trace("pressure", "SDVES", "model", 1.0, "model_strain", 100.0),
+               Trace("pressure", "SDVES (fit)", "fit", 1.0, "fit_strain", 100.0, "fit")),
+              xy=True, xlabel="strain (%)", yunits="Pa"),
+    ),
+}
+
+
+_Z = {"setpoint": -2, "fitres": -1, "model": 1, "fit": 2}
+
+
+def _pen(style: str):
+    return pg.mkPen(**_PENS[style])
+
+
+def _configure_curve(curve: pg.PlotDataItem, time_axis: bool = True) -> None:
+    """Time curves: pyqtgraph's auto-downsampling ("peak") and clip-to-view on (they act on
+    what the decimation hands over, e.g. raw samples when zoomed in). Both presume x in
+    increasing order with even spacing, so x–y curves (loops) get neither: their x goes
+    back and forth, and their decimation is the chunk means of :mod:`app.gui.buffers`."""
+    if time_axis:
+        curve.setDownsampling(auto=True, method="peak")
+        curve.setClipToView(True)
+    curve.setDynamicRangeLimit(None)
+
+
+class LivePlots(QtWidgets.QWidget):
+    """Force (or pressure) and strain against time, the residual, and the x–y loop plot.
+
+    Call :meth:`attach` with a :class:`ColumnStore` and the control mode, then
+    :meth:`refresh` from a redraw timer; it only draws when the data or the view changed.
+    The three time plots share their x axis; zooming or panning one of them stops following
+    the run until the "A" button (auto-range) is pressed.
+    """
+
+    def __init__(self, parent=None):
+        super().__init__(parent)
+        layout = QtWidgets.QHBoxLayout(self)
+        layout.setContentsMargins(0, 0, 0, 0)
+        self.splitter = QtWidgets.QSplitter(QtCore.Qt.Orientation.Horizontal)
+        self.time_widget = pg.GraphicsLayoutWidget()
+        self.loop_widget = pg.GraphicsLayoutWidget()
+        for w in (self.time_widget, self.loop_widget):
+            w.setBackground("w")
+            self.splitter.addWidget(w)
+        self.splitter.setStretchFactor(0, 3)
+        self.splitter.setStretchFactor(1, 2)
+        self.splitter.setSizes([600, 400])
+        layout.addWidget(self.splitter)
+        self.stores: dict[str, ColumnStore | None] = {"run": None, "fit": None}
+        self.control: str | None = None
+        self.plots: dict[str, pg.PlotItem] = {}
+        self.curves: dict[str, list[tuple[Trace, pg.PlotDataItem]]] = {}
+        self.envelopes: dict[tuple[str, str], Envelope] = {}
+        self._drawn_version = None
+        self._view_dirty = False
+        self.frames = 0
+
+    # ------------------------------------------------------------------ set-up
+    def attach(self, store: ColumnStore | None, control: str) -> None:
+        """Show ``store`` (None: empty plots) laid out for ``control`` ("strain"/"stress");
+        the fit overlay is cleared."""
+        if control != self.control:
+            self._build(control)
+        self.stores = {"run": store, "fit": None}
+        self._index_envelopes()
+        for items in self.curves.values():
+            for _, curve in items:
+                curve.setData([], [])
+        for plot in self.plots.values():
+            plot.enableAutoRange()
+        self._drawn_version = None
+        self.refresh()
+
+    def set_fit(self, fit_store: ColumnStore | None) -> None:
+        """Show (or with None, remove) a fit overlay: a store with :data:`FIT_COLUMNS`."""
+        self.stores["fit"] = fit_store
+        self._index_envelopes()
+        self._drawn_version = None
+        self.refresh()
+
+    @property
+    def store(self) -> ColumnStore | None:
+        """The run's data shown."""
+        return self.stores.get("run")
+
+    def _index_envelopes(self) -> None:
+        self.envelopes = {}
+        for panel in LAYOUTS.get(self.control, ()):
+            for tr in panel.traces:
+                st = self.stores.get(tr.source)
+                if st is None:
+                    continue
+                for col in (tr.column, tr.x):
+                    key = (tr.source, col)
+                    if col and key not in self.envelopes and st.has(col):
+                        self.envelopes[key] = Envelope(st, col)
+
+    def _build(self, control: str) -> None:
+        self.time_widget.clear()
+        self.loop_widget.clear()
+        self.plots, self.curves = {}, {}
+        self._in_legend: set = set()
+        self.control = control
+        first_time_plot = None
+        row = 0
+        for panel in LAYOUTS[control]:
+            if panel.xy:
+                plot = self.loop_widget.addPlot(row=0, col=0)
+                plot.setLabel("bottom", panel.xlabel)
+                plot.getAxis("bottom").enableAutoSIPrefix(False)
+            else:
+                plot = self.time_widget.addPlot(row=row, col=0)
+                row += 1
+                plot.setLabel("bottom", "time", units="s")
+                if first_time_plot is None:
+                    first_time_plot = plot
+                else:
+                    plot.setXLink(first_time_plot)
+                plot.getViewBox().sigXRangeChanged.connect(self._mark_view_dirty)
+                plot.setAutoVisible(y=True)
+            plot.setTitle(panel.title)
+            plot.setLabel("left", panel.ylabel, units=panel.yunits)
+            plot.getAxis("left").enableAutoSIPrefix(panel.yunits is not None)
+            plot.showGrid(x=True, y=True, alpha=0.25)
+            plot.addLegend(offset=(-10, 10))
+            items = []
+            for tr in panel.traces:
+                # fit curves join the legend when a fit is shown (see _draw_panel)
+                curve = plot.plot(pen=_pen(tr.style),
+                                  name=tr.label if tr.source == "run" else None)
+                _configure_curve(curve, time_axis=not panel.xy)
+                # dashed models over the data (the data show through the gaps), the
+                # setpoint and the fit's residual below
+                curve.setZValue(_Z.get(tr.style, 0))
+                items.append((tr, curve))
+            self.plots[panel.key] = plot
+            self.curves[panel.key] = items
+
+    def repaint_now(self) -> None:
+        """Paint both plot views synchronously (benchmarks, screenshots)."""
+        self.time_widget.viewport().repaint()
+        self.loop_widget.viewport().repaint()
+
+    def _mark_view_dirty(self, *args) -> None:
+        self._view_dirty = True
+
+    # ------------------------------------------------------------------ drawing
+    def time_view(self) -> pg.ViewBox | None:
+        """The view box the time plots share (None before ``attach``)."""
+        for panel in LAYOUTS.get(self.control, ()):
+            if not panel.xy:
+                return self.plots[panel.key].getViewBox()
+        return None
+
+    def refresh(self, force: bool = False) -> bool:
+        """Redraw if the data or the visible range changed (or ``force``); True if drawn."""
+        if self.control is None or self.stores.get("run") is None:
+            return False
+        version = tuple(None if st is None else (id(st), st.version)
+                        for st in self.stores.values())
+        if not force and version == self._drawn_version and not self._view_dirty:
+            return False
+        self._drawn_version = version
+        self._view_dirty = False
+        for env in self.envelopes.values():
+            env.update()
+        vb = self.time_view()
+        view = None
+        if vb is not None and not vb.autoRangeEnabled()[0]:
+            view = vb.viewRange()[0]
+        pixels = int(vb.width()) if vb is not None else 800
+        plans = {}
+        for source, st in self.stores.items():
+            if st is None or not len(st):
+                continue
+            n = len(st)
+            i0, i1 = 0, n
+            if view is not None:
+                t = st.column("time")
+                i0 = max(0, int(np.searchsorted(t, view[0])) - 1)
+                i1 = min(n, int(np.searchsorted(t, view[1])) + 1)
+            plans[source] = (i0, i1)
+        for panel in LAYOUTS[self.control]:
+            self._draw_panel(panel, plans, pixels)
+        self.frames += 1
+        return True
+
+    def _draw_panel(self, panel: Panel, plans: dict, pixels: int) -> None:
+        items = self.curves[panel.key]
+        for source in ("run", "fit"):
+            mine = [(tr, c) for tr, c in items if tr.source == source]
+            if not mine:
+                continue
+            st = self.stores.get(source)
+            legend = self.plots[panel.key].legend
+            if st is None or source not in plans:
+                for tr, curve in mine:
+                    curve.setData([], [])
+                    if source == "fit" and curve in self._in_legend:
+                        legend.removeItem(curve)
+                        self._in_legend.discard(curve)
+                continue
+            for tr, curve in mine:
+                if source == "fit" and curve not in self._in_legend:
+                    legend.addItem(curve, tr.label)
+                    self._in_legend.add(curve)
+            n = len(st)
+            envs = [self.envelopes[(source, col)] for tr, _ in mine
+                    for col in (tr.column, tr.x) if col]
+            if panel.xy:
+                px = int(self.plots[panel.key].getViewBox().width())
+                d = plan_decimation(n, 0, n, 2 * px, envs)
+                for tr, curve in mine:
+                    x = d.means(self.envelopes[(source, tr.x)], st.column(tr.x)) * tr.x_scale
+                    y = d.means(self.envelopes[(source, tr.column)],
+                                st.column(tr.column)) * tr.scale
+                    curve.setData(x, y)
+            else:
+                i0, i1 = plans[source]
+                d = plan_decimation(n, i0, i1, pixels, envs)
+                x = d.times(st.column("time"))
+                for tr, curve in mine:
+                    y = d.envelope(self.envelopes[(source, tr.column)], st.column(tr.column))
+                    curve.setData(x, y * tr.scale)
+
+    def curve_data(self, panel: str, label: str) -> tuple[np.ndarray, np.ndarray]:
+        """The (x, y) arrays a curve currently shows (for tests and exports)."""
+        for tr, curve in self.curves[panel]:
+            if tr.label == label:
+                x, y = curve.getData()
+                return (np.asarray(x) if x is not None else np.empty(0),
+                        np.asarray(y) if y is not None else np.empty(0))
+        raise KeyError(f"no curve {label!r} in plot {panel!r}")
+
+
+class PreviewPlot(pg.GraphicsLayoutWidget):
+    """The protocol preview: the setpoint and the predicted response, sharing time.
+
+    ``show_preview(t, setpoint, response, control, limit)`` with SI arrays; ``limit`` draws
+    the rig's safety limit on the response plot (max force or max strain) when finite.
+    """
+
+    def __init__(self, parent=None):
+        super().__init__(parent=parent)
+        self.setBackground("w")
+        self.setMinimumHeight(220)
+        self.top = self.addPlot(row=0, col=0)
+        self.bottom = self.addPlot(row=1, col=0)
+        self.bottom.setXLink(self.top)
+        self.top.showGrid(x=True, y=True, alpha=0.25)
+        self.bottom.showGrid(x=True, y=True, alpha=0.25)
+        self.bottom.setLabel("bottom", "time", units="s")
+        self.setpoint_curve = self.top.plot(pen=_pen("setpoint"))
+        self.response_curve = self.bottom.plot(pen=_pen("model"))
+        self.limit_line = pg.InfiniteLine(angle=0, movable=False,
+                                          pen=pg.mkPen((200, 30, 60), width=1,
+                                                       style=QtCore.Qt.PenStyle.DotLine))
+        self.bottom.addItem(self.limit_line)
+        self.limit_line.hide()
+        for c in (self.setpoint_curve, self.response_curve):
+            _configure_curve(c)
+
+    def clear_preview(self) -> None:
+        """Remove the setpoint, the prediction and the limit line."""
+        self.setpoint_curve.setData([], [])
+        self.response_curve.setData([], [])
+        self.limit_line.hide()
+
+    def show_setpoint(self, t: np.ndarray, setpoint: np.ndarray, control: str) -> None:
+        """Draw the planned setpoint (strain or Pa, SI) against time."""
+        axis = self.top.getAxis("left")
+        if control == "strain":
+            axis.enableAutoSIPrefix(False)
+            self.top.setLabel("left", "setpoint strain (%)")
+            self.setpoint_curve.setData(t, setpoint * 100.0)
+        else:
+            axis.enableAutoSIPrefix(True)
+            self.top.setLabel("left", "setpoint pressure", units="Pa")
+            self.setpoint_curve.setData(t, setpoint)
+        self.top.enableAutoRange()
+
+    def show_response(self, t: np.ndarray | None, response: np.ndarray | None, control: str,
+                      limit: float | None = None) -> None:
+        """Draw the predicted force (N, strain control) or strain (stress control); ``limit``
+        in the same SI unit draws the rig's safety limit."""
+        axis = self.bottom.getAxis("left")
+        if control == "strain":
+            scale = 1.0
+            axis.enableAutoSIPrefix(True)
+            self.bottom.setLabel("left", "predicted force", units="N")
+        else:
+            scale = 100.0
+            axis.enableAutoSIPrefix(False)
+            self.bottom.setLabel("left", "predicted strain (%)")
+        if response is None or t is None:
+            self.response_curve.setData([], [])
+        else:
+            self.response_curve.setData(t, response * scale)
+        if limit is not None and np.isfinite(limit):
+            self.limit_line.setValue(limit * scale)
+            self.limit_line.show()
+        else:
+            self.limit_line.hide()
+        self.bottom.enableAutoRange()

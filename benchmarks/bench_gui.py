@@ -1,0 +1,252 @@
+"""Frame time of the live plots with 10^6 samples per curve and data arriving at 1 kHz.
+
+The main window (offscreen) shows a strain-controlled run of 10^6 samples (a Protocol-1-like
+force with noise, its SDVES overlay, the residual, strain and setpoint, the force–strain
+loop: 8 curves of 10^6 points). Each frame then does what a 30 Hz redraw tick does while a
+run goes: 33 new samples (1 kHz for 1/30 s) arrive through the block inbox into the in-memory
+buffer, the plots are redrawn from it, and the plot views are painted synchronously.
+
+Printed: the frame-time distribution (median, p95, max) of
+  * baseline      — painting the same scene without new data (an empty repaint),
+  * live, full    — following the whole run (auto-range),
+  * live, zoomed  — the user zoomed to the last 20 s (clip-to-view),
+  * engine        — end to end: the real runner on sim-3d with the load cell at 1 kS/s in
+                    real time (virtual clock at speed 1 once the protocol starts) feeding the
+                    window through the RunController's sink and signals, on top of the same
+                    10^6-sample history; frames from the GUI's own 30 Hz loop,
+  * naive         — for comparison, handing pyqtgraph the full 10^6-point arrays every
+                    frame (its own downsampling and clip-to-view only; fewer frames).
+Target (issue 8): a frame update takes at most 33 ms.
+
+    python benchmarks/bench_gui.py [--frames 300] [--screenshot docs/bench_gui.png]
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+from pathlib import Path
+
+os.environ.setdefault("QT_QPA_PLATFORM", "offscreen")
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import numpy as np  # noqa: E402
+
+from app.gui import make_app  # noqa: E402
+from app.gui.buffers import BlockInbox, ColumnStore  # noqa: E402
+from app.gui.plots import RESIDUALS  # noqa: E402
+
+N = 1_000_000
+RATE = 1000.0          # S/s arriving
+FPS = 30.0
+COLUMNS = ["time", "setpoint_strain", "setpoint_position", "position", "strain", "force",
+           "force_raw", "model_force", "segment"]
+
+
+def synthetic(n: int, t0: float = 0.0, seed: int = 0) -> np.ndarray:
+    """Rows of a Protocol-1-like run at 1 kHz: ramp, hold, ramp back (period 1000 s)."""
+    rng = np.random.default_rng(seed)
+    t = t0 + np.arange(n) / RATE
+    phase = (t % 1000.0) / 1000.0
+    strain = 0.03 * np.interp(phase, [0, 1 / 3, 2 / 3, 1], [0, 1, 1, 0])
+    model = 0.16 * (strain / 0.03) ** 4
+    force = model + 1e-3 * rng.standard_normal(n)
+    return np.column_stack([t, strain, 0.02 + strain * 0.088, 0.02 + strain * 0.088, strain,
+                            force, force / 2.0, model, np.floor(phase * 3)])
+
+
+def stats(times: list[float]) -> str:
+    """median, p95 and max of frame times (s) as text in ms."""
+    a = np.asarray(times) * 1e3
+    return (f"median {np.median(a):6.2f} ms   p95 {np.percentile(a, 95):6.2f} ms   "
+            f"max {a.max():6.2f} ms   ({a.size} frames)")
+
+
+def engine_phase(window, app, seconds: float) -> tuple[list[float], float]:
+    """Frames while the real runner streams 1 kS/s in real time into a 10^6-sample store;
+    returns the frame times (s) and the arrival rate measured meanwhile (S/s)."""
+    import math
+    import threading
+
+    import protocols
+    from app.gui.workers import RunController
+    from drivers.rig import build_rig
+    from protocols.runner import RunOptions
+
+    rig = build_rig("sim-3d", seed=0, overrides={"force": {"rate": RATE, "block_size": 33}})
+    store = ColumnStore(COLUMNS, capacity=N + int(seconds * RATE * 2) + 10_000,
+                        differences=RESIDUALS["strain"])
+    store.append(synthetic(N, t0=-N / RATE - 10.0))   # history that ends before t = 0
+    window._set_store(store, "strain", 0.08815, rig.config)
+    controller = RunController(rig, protocols.standard(1), RunOptions(progress_interval=1.0),
+                               threading.Lock())
+    started = threading.Event()
+    rows_at_start = [0]
+
+    def on_event(kind, t, data):
+        """Switch to real time when the protocol itself starts (runs on the pump thread)."""
+        if kind == "segment" and not started.is_set():
+            rig.clock.speed = 1.0                       # the protocol itself in real time
+            started.set()
+
+    from PyQt6 import QtCore
+
+    controller.event.connect(on_event, QtCore.Qt.ConnectionType.DirectConnection)
+    controller.dataReady.connect(lambda: store.extend(controller.take_blocks()))
+    rig.clock.speed = math.inf                          # contact search and relax: instant
+    controller.start()
+    deadline = time.monotonic() + 60.0
+    while not started.is_set() and time.monotonic() < deadline:
+        app.processEvents()
+        time.sleep(0.005)
+    settle = time.monotonic() + 0.5                     # absorb the blocks of the switch
+    while time.monotonic() < settle:
+        app.processEvents()
+        time.sleep(0.005)
+    rows_at_start[0] = len(store)
+    frames: list[float] = []
+    end = time.monotonic() + seconds
+    next_frame = time.monotonic()
+    while time.monotonic() < end:
+        app.processEvents()                             # delivers dataReady and events
+        if time.monotonic() >= next_frame:
+            next_frame += 1.0 / FPS
+            t0 = time.perf_counter()
+            window.redraw()
+            window.plots.repaint_now()
+            frames.append(time.perf_counter() - t0)
+        time.sleep(0.001)
+    arrived = (len(store) - rows_at_start[0]) / seconds
+    controller.abort("benchmark over")
+    controller.wait(30)
+    for _ in range(20):
+        app.processEvents()
+    rig.close()
+    return frames, arrived
+
+
+def main() -> int:
+    """Run the phases and print the distributions; exit code 1 if the target is missed."""
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--frames", type=int, default=300)
+    ap.add_argument("--engine-seconds", type=float, default=8.0,
+                    help="wall time of the end-to-end phase")
+    ap.add_argument("--screenshot", help="write the window after the run (PNG)")
+    args = ap.parse_args()
+
+    app = make_app([])
+    from app.gui.main_window import MainWindow
+
+    window = MainWindow(rig="sim-3d", auto_connect=False, runs_dir="/tmp/softrig-bench-runs")
+    window.poll_timer.stop()
+    window.redraw_timer.stop()     # the benchmark drives the frames itself
+    window.resize(1600, 1000)
+    window.show()
+    store = ColumnStore(COLUMNS, capacity=N + args.frames * 40 + 10,
+                        differences=RESIDUALS["strain"])
+    store.append(synthetic(N))
+    window._set_store(store, "strain", 0.088, window.rig.config)
+    plots = window.plots
+    for _ in range(5):
+        app.processEvents()
+    plots.refresh(force=True)
+    plots.repaint_now()
+    per_frame = int(round(RATE / FPS))
+    inbox = BlockInbox()
+    next_t = [float(store.last("time")) + 1.0 / RATE]
+
+    cpu: dict[str, list[float]] = {"live": [], "zoomed": [], "base": []}
+
+    def frame(kind: str = "live") -> float:
+        """One frame with 33 new samples; returns its wall time (s)."""
+        block = synthetic(per_frame, next_t[0], seed=len(store))
+        next_t[0] += per_frame / RATE
+        t0, c0 = time.perf_counter(), time.thread_time()
+        inbox.put(block)                       # engine thread side (here: same thread)
+        store.extend(inbox.take())             # GUI: the dataReady slot
+        window.redraw()                        # GUI: the 30 Hz tick
+        plots.repaint_now()                    # paint now instead of at the next event
+        dt = time.perf_counter() - t0
+        cpu[kind].append(time.thread_time() - c0)
+        app.processEvents()
+        return dt
+
+    def baseline() -> float:
+        """One frame without new data (an empty repaint)."""
+        t0, c0 = time.perf_counter(), time.thread_time()
+        window.redraw()                        # nothing changed: no redraw of the data
+        plots.repaint_now()
+        dt = time.perf_counter() - t0
+        cpu["base"].append(time.thread_time() - c0)
+        app.processEvents()
+        return dt
+
+    for _ in range(10):
+        frame()                                # warm-up
+    cpu["live"].clear()
+    base = [baseline() for _ in range(args.frames)]
+    live = [frame() for _ in range(args.frames)]
+    points = {panel: len(plots.curve_data(panel, "measured")[0]) for panel in ("force", "loop")}
+    vb = plots.time_view()
+    t_end = float(store.last("time"))
+    vb.setXRange(t_end - 20.0, t_end, padding=0)
+    app.processEvents()
+    zoomed = [frame("zoomed") for _ in range(args.frames // 2)]
+    vb.enableAutoRange()
+
+    # the naive way, for comparison: full arrays to pyqtgraph every frame
+    from app.gui.plots import LAYOUTS
+
+    def naive() -> float:
+        """One frame handing pyqtgraph the full arrays."""
+        block = synthetic(per_frame, next_t[0], seed=len(store))
+        next_t[0] += per_frame / RATE
+        t0 = time.perf_counter()
+        store.append(block)
+        for panel in LAYOUTS["strain"]:
+            for tr, curve in plots.curves[panel.key]:
+                if tr.source != "run":
+                    continue
+                x = store.column(tr.x) * tr.x_scale if tr.x else store.column("time")
+                curve.setData(x, store.column(tr.column) * tr.scale)
+        plots.repaint_now()
+        dt = time.perf_counter() - t0
+        app.processEvents()
+        return dt
+
+    naive_times = [naive() for _ in range(20)]
+    engine, engine_rows = engine_phase(window, app, args.engine_seconds)
+    print(f"softrig GUI frame benchmark: {len(store):,} samples per curve "
+          f"(8 curves), {RATE:.0f} S/s arriving, {per_frame} samples per frame, "
+          f"window 1600x1000 offscreen, load average {os.getloadavg()[0]:.1f} on "
+          f"{os.cpu_count()} CPUs")
+    print("  wall time per frame:")
+    print(f"    baseline (empty repaint)  {stats(base)}")
+    print(f"    live, following the run   {stats(live)}")
+    print(f"    live, zoomed to 20 s      {stats(zoomed)}")
+    print(f"    engine, 1 kS/s real time  {stats(engine)}  [{engine_rows:.0f} S/s arrived]")
+    print(f"    naive full setData        {stats(naive_times)}")
+    print("  CPU time of the GUI thread per frame (excludes time the OS gave to others):")
+    print(f"    baseline (empty repaint)  {stats(cpu['base'])}")
+    print(f"    live, following the run   {stats(cpu['live'])}")
+    print(f"    live, zoomed to 20 s      {stats(cpu['zoomed'])}")
+    print(f"  points handed to pyqtgraph per curve: {points['force']:,} (time plots), "
+          f"{points['loop']:,} (force–strain loop)")
+    p95 = max(np.percentile(live, 95), np.percentile(zoomed, 95),
+              np.percentile(engine, 95)) * 1e3
+    worst = max(max(live), max(zoomed), max(engine)) * 1e3
+    worst_cpu = max(max(cpu["live"]), max(cpu["zoomed"])) * 1e3
+    verdict = "PASS" if worst_cpu <= 33.0 and p95 <= 33.0 else "FAIL"
+    print(f"  target: frame update <= 33 ms → {verdict}: p95 {p95:.1f} ms, worst wall "
+          f"{worst:.1f} ms, worst CPU {worst_cpu:.1f} ms; live median "
+          f"{np.median(live) / max(np.median(base), 1e-9):.1f}× the empty repaint")
+    if args.screenshot:
+        window.save_screenshot(args.screenshot)
+        print(f"  screenshot {args.screenshot}")
+    window.shutdown()
+    return 0 if verdict == "PASS" else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

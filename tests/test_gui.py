@@ -1,0 +1,478 @@
+"""GUI tests (pytest-qt, offscreen): runs started from the window on the simulated rigs,
+pause/resume/abort, inline validation, device faults, closing during a run, history and
+re-run, the live fit, and the in-memory buffers and decimation behind the plots.
+
+The window is driven the way a user drives it (buttons, text fields, the speed choice); the
+checks read the window's widgets and, for the rig state, the devices under the rig lock.
+"""
+from __future__ import annotations
+
+import os
+
+os.environ["QT_QPA_PLATFORM"] = "offscreen"
+
+import math  # noqa: E402
+import time  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import numpy as np  # noqa: E402
+import pytest  # noqa: E402
+
+pytest.importorskip("PyQt6")
+pytest.importorskip("pyqtgraph")
+pytest.importorskip("pytestqt")
+
+from PyQt6 import QtWidgets  # noqa: E402
+
+from app.gui import make_app  # noqa: E402
+from app.gui.buffers import (BlockInbox, ColumnStore, Envelope, chunk_size,  # noqa: E402
+                             plan_decimation)
+from app.gui.main_window import MainWindow  # noqa: E402
+from app.gui.model_panel import FIT_UNAVAILABLE, fit_available  # noqa: E402
+from app.gui.run_panel import EtaEstimator  # noqa: E402
+from protocols.recorder import read_run  # noqa: E402
+
+SCREENSHOT = Path(__file__).resolve().parents[1] / "docs" / "screenshot.png"
+START_POSITION = 0.0175  # sim-3d: [experiment] start_position, the safe state's position
+
+
+@pytest.fixture(scope="session")
+def qapp():
+    """The QApplication with softrig's look (pytest-qt uses this fixture)."""
+    return make_app([])
+
+
+@pytest.fixture(autouse=True)
+def no_modal_dialogs(monkeypatch):
+    """A modal question would hang an offscreen test: fail instead, unless a test answers."""
+    def refuse(*args, **kwargs):
+        """Stand-in for QMessageBox.question."""
+        raise AssertionError(f"unexpected QMessageBox.question: {args[1:3]}")
+
+    monkeypatch.setattr(QtWidgets.QMessageBox, "question", refuse)
+
+
+@pytest.fixture
+def open_window(qtbot, tmp_path):
+    """Factory: a main window on a rig, runs written under tmp_path; torn down safely."""
+    windows = []
+
+    def make(rig="sim-3d"):
+        """A shown window on ``rig`` with its devices connected."""
+        w = MainWindow(rig=rig, seed=1, runs_dir=tmp_path / "runs")
+        qtbot.addWidget(w)
+        w.show()
+        windows.append(w)
+        qtbot.waitUntil(lambda: all(row.state.text().startswith("connected")
+                                    for row in w.rig_panel.rows.values()), timeout=10000)
+        return w
+
+    yield make
+    for w in windows:
+        if w.controller is not None:
+            w.controller.abort("test teardown")
+            assert w.controller.wait(30)
+            qtbot.waitUntil(lambda: w.controller is None, timeout=10000)
+        w.shutdown()
+
+
+def wait_ready(qtbot, w, timeout=10000):
+    """Wait until Start is enabled (protocol valid and checked against the rig)."""
+    qtbot.waitUntil(lambda: w.run_panel.start_button.isEnabled(), timeout=timeout)
+
+
+def kinds(w):
+    """Kinds of the runner events the window received, in order."""
+    return [k for k, _, _ in w.event_log]
+
+
+def stage_state(w):
+    """(position in m, moving) of the stage, read under the rig lock (no run, no poll)."""
+    with w.rig_lock:
+        return w.rig.stage.position(), w.rig.stage.is_moving()
+
+
+def wait_finished(qtbot, w, timeout=30000):
+    """Wait until the run thread ended and the window took the result; return it."""
+    qtbot.waitUntil(lambda: w.controller is None, timeout=timeout)
+    return w.last_result
+
+
+# ============================================================================ runs
+def test_p1_full_speed_pause_resume_abort_and_screenshot(qtbot, open_window):
+    w = open_window("sim-3d")
+    assert set(w.rig_panel.rows) == {"stage", "force"}
+    pp = w.protocol_panel
+    pp.choose_standard("p1")            # 3000 s of rig time, 3 segments of ~2 s at full speed
+    wait_ready(qtbot, w)
+    qtbot.waitUntil(lambda: pp.prediction is not None, timeout=10000)
+    assert pp.prediction["peak"] > 0.05          # N: the preview predicts the relaxation peak
+    assert "peak force" in pp.prediction_label.text()
+    assert w.run_panel.speed.currentText() == "as fast as possible"
+
+    w.run_panel.start_button.click()
+    assert w.running and not w.run_panel.start_button.isEnabled()
+    assert w.run_panel.abort_button.isEnabled() and w.stop_button.isVisible()
+    qtbot.waitUntil(lambda: "segment" in kinds(w), timeout=20000)
+    w.run_panel.pause_button.click()            # takes effect at the next segment boundary
+    assert "pausing" in w.run_panel.state_label.text()
+    qtbot.waitUntil(lambda: "paused" in kinds(w), timeout=20000)
+    assert w.run_panel.pause_button.text() == "Resume"
+    paused_segment = [d for k, _, d in w.event_log if k == "paused"][-1]["segment"]
+    assert paused_segment in ("relax", "unload")
+    # the plots fill from the in-memory buffer and the live SDVES overlay follows the data
+    qtbot.waitUntil(lambda: len(w.plots.curve_data("force", "measured")[0]) > 100,
+                    timeout=5000)
+    store = w.store
+    force, model = store.column("force"), store.column("model_force")
+    loaded = force > 0.5 * force.max()
+    assert force.max() > 0.1 and np.all(np.isfinite(model))
+    assert np.corrcoef(force, model)[0, 1] > 0.95
+    assert np.max(np.abs(force[loaded] - model[loaded])) < 0.2 * force.max()
+    x_meas, _ = w.plots.curve_data("force", "measured")
+    x_model, _ = w.plots.curve_data("force", "SDVES (live)")
+    assert len(x_meas) == len(x_model) > 100
+    assert len(w.plots.curve_data("loop", "measured")[0]) > 100
+    rows_paused = len(store)
+    qtbot.waitUntil(lambda: len(w.store) > rows_paused, timeout=5000)  # still recording
+
+    w.run_panel.pause_button.click()            # resume
+    qtbot.waitUntil(lambda: "resumed" in kinds(w), timeout=10000)
+    w.run_panel.select_speed("×100")
+    assert w.rig.clock.speed == 100.0
+    n_progress = kinds(w).count("progress")
+    qtbot.waitUntil(lambda: kinds(w).count("progress") > n_progress + 2, timeout=20000)
+    assert paused_segment in w.run_panel.segment_label.text()
+    assert w.run_panel.eta_label.text().startswith("ETA ")
+    assert w.run_panel.progress.value() > 0
+    qtbot.wait(300)
+    w.redraw()
+    w.save_screenshot(SCREENSHOT)
+    assert SCREENSHOT.stat().st_size > 20_000
+
+    w.run_panel.abort_button.click()
+    result = wait_finished(qtbot, w)
+    assert result.status == "aborted"
+    run = read_run(result.folder)
+    assert run.status == "aborted" and len(run["time"]) == len(w.store) > 0
+    position, moving = stage_state(w)
+    assert abs(position - START_POSITION) < 1e-5 and not moving
+    assert not w.rig.force._running
+    assert w.run_panel.start_button.isEnabled()
+    assert "finished: aborted" in w.run_panel.state_label.text()
+
+
+def test_p8_on_sim_2d(qtbot, open_window):
+    w = open_window("sim-2d")
+    assert set(w.rig_panel.rows) == {"pressure", "strain"}
+    assert w.protocol_panel.protocol.control == "stress"  # a protocol the rig can run
+    w.protocol_panel.choose_standard("p8")
+    wait_ready(qtbot, w)
+    w.run_panel.start_button.click()
+    result = wait_finished(qtbot, w, timeout=40000)
+    assert result.status == "completed", result.reason
+    assert read_run(result.folder).status == "completed"
+    store = w.store
+    pressure, strain = store.column("pressure"), store.column("strain")
+    assert 18e3 < pressure.max() < 22e3         # P(t) = Pa (1 − cos 2πft), Pa = 10 kPa
+    assert strain.max() > 0.01
+    model = store.column("model_strain")
+    assert np.corrcoef(strain, model)[0, 1] > 0.95
+    assert len(w.plots.curve_data("strain", "SDVES (live)")[0]) > 50
+    assert len(w.plots.curve_data("loop", "measured")[0]) > 50
+    with w.rig_lock:
+        assert w.rig.pressure.setpoint == 0.0   # vented at the end
+    assert w.run_panel.progress.value() == 1000
+
+
+def test_bad_parameters_show_inline_errors_and_disable_start(qtbot, open_window):
+    w = open_window("sim-3d")
+    pp = w.protocol_panel
+    pp.choose_standard("p1")
+    wait_ready(qtbot, w)
+    pp.set_param("rate", "-2e-3 /s")
+    rate = pp.field("rate")
+    assert rate.error.isVisibleTo(pp) and "must be > 0" in rate.error.text()
+    assert not w.run_panel.start_button.isEnabled()
+    assert "rate" in w.run_panel.start_button.toolTip()
+    pp.set_param("strain", "3 kPa")             # wrong kind of unit, a second inline error
+    assert pp.field("strain").error.isVisibleTo(pp)
+    assert "kPa" in pp.field("strain").error.text()
+    assert pp.field("rate").error.isVisibleTo(pp)
+    pp.set_param("rate", "3e-5 /s")
+    pp.set_param("strain", "3 %")
+    wait_ready(qtbot, w)
+    assert not rate.error.isVisibleTo(pp)
+    # beyond the rig: 60 % strain is more than the stage can travel below the contact
+    pp.set_param("strain", "60 %")
+    assert pp.protocol is not None and not pp.ready
+    assert "limits" in pp.message.text() and not w.run_panel.start_button.isEnabled()
+    # parameters that are fine alone but not together (P3: lower strain above the upper)
+    pp.choose_standard("p3")
+    pp.set_param("strain_low", "5 %")
+    assert pp.field("strain_low").error.isVisibleTo(pp)
+    assert not w.run_panel.start_button.isEnabled()
+    w.run_panel.start_button.click()            # disabled: nothing starts
+    assert not w.running
+    # a stress protocol on the strain rig names what is missing
+    pp.choose_standard("p7")
+    assert "pressure" in pp.message.text() and not w.run_panel.start_button.isEnabled()
+
+
+def test_protocol_files(qtbot, open_window, tmp_path):
+    import protocols
+
+    w = open_window("sim-3d")
+    pp = w.protocol_panel
+    example = Path(protocols.__file__).parent / "examples" / "two_step_relaxation.toml"
+    pp.open_file(str(example))
+    assert pp.protocol.name == "two-step-relaxation"
+    assert pp.chooser.currentText() == "file: two_step_relaxation.toml"
+    assert not pp.fields                        # parameters of a file are shown read-only
+    wait_ready(qtbot, w)
+    qtbot.waitUntil(lambda: pp.prediction is not None, timeout=10000)
+    assert "peak force" in pp.prediction_label.text()
+    bad = tmp_path / "bad.toml"
+    bad.write_text('[protocol]\ncontrol = "strain"\nheight = "88 mm"\n\n[[segment]]\n'
+                   'type = "ramp"\nto = "2 %"\nrate = "-1e-3 /s"\n')
+    pp.open_file(str(bad))
+    assert pp.protocol is None and not w.run_panel.start_button.isEnabled()
+    assert "bad.toml:8" in pp.message.text() and "rate" in pp.message.text()
+
+
+def test_device_fault_mid_run_gives_message_and_safe_state(qtbot, open_window):
+    w = open_window("sim-3d")
+    w.protocol_panel.choose_standard("p1")
+    w.protocol_panel.set_param("rate", "3e-4 /s")
+    wait_ready(qtbot, w)
+    w.run_panel.select_speed("×100")
+    w.run_panel.start_button.click()
+    qtbot.waitUntil(lambda: w.store is not None and len(w.store) > 2000, timeout=30000)
+    w.rig.force.faults.inject("disconnect")     # the USB cable of the DAQ comes out
+    result = wait_finished(qtbot, w)
+    assert result.status == "failed" and "ConnectionLost" in result.reason
+    banner = w.run_panel.banner
+    assert banner.isVisibleTo(w.run_panel) and "ConnectionLost" in banner.text()
+    assert "safe state" in banner.text()
+    position, moving = stage_state(w)
+    assert abs(position - START_POSITION) < 1e-5 and not moving
+    run = read_run(result.folder)
+    assert run.status == "failed" and len(run["time"]) >= 2000   # the data are kept
+    qtbot.waitUntil(lambda: "ConnectionLost" in w.rig_panel.rows["force"].state.text(),
+                    timeout=5000)                # the row says what is wrong with the DAQ
+
+
+def test_emergency_stop_and_close_during_run(qtbot, open_window, monkeypatch):
+    w = open_window("sim-3d")
+    w.protocol_panel.choose_standard("p1")
+    w.protocol_panel.set_param("rate", "3e-4 /s")
+    wait_ready(qtbot, w)
+    w.run_panel.select_speed("×10")
+    w.run_panel.start_button.click()
+    qtbot.waitUntil(lambda: "segment" in kinds(w), timeout=30000)
+    w.stop_button.click()
+    result = wait_finished(qtbot, w)
+    assert result.status == "aborted" and "EMERGENCY STOP" in result.reason
+    assert "EMERGENCY STOP" in w.run_panel.banner.text()
+
+    # closing during a run: "No" keeps it going, "Yes" aborts, keeps the data, then closes
+    w.run_panel.select_speed("×10")
+    w.run_panel.start_button.click()
+    qtbot.waitUntil(lambda: w.store is not None and len(w.store) > 500, timeout=30000)
+    answers = []
+    monkeypatch.setattr(QtWidgets.QMessageBox, "question",
+                        lambda *a, **k: answers.pop(0))
+    answers.append(QtWidgets.QMessageBox.StandardButton.No)
+    w.close()
+    assert w.running and w.isVisible()
+    answers.append(QtWidgets.QMessageBox.StandardButton.Yes)
+    w.close()
+    assert w.isVisible()                        # still open until the safe state is reached
+    qtbot.waitUntil(lambda: not w.isVisible(), timeout=30000)
+    result = w.last_result
+    assert result.status == "aborted" and "window closed" in result.reason
+    assert read_run(result.folder).status == "aborted"
+    assert len(read_run(result.folder)["time"]) > 0
+
+
+def test_history_rerun_overlay_and_fit(qtbot, open_window):
+    w = open_window("sim-3d")
+    pp = w.protocol_panel
+    pp.choose_standard("p1")
+    pp.set_param("rate", "1e-3 /s")
+    pp.set_param("hold", "100 s")
+    wait_ready(qtbot, w)
+    w.run_panel.start_button.click()
+    result = wait_finished(qtbot, w)
+    assert result.status == "completed"
+    folder = str(result.folder)
+    assert w.history_panel.runs.count() == 1
+
+    # history: open the folder, its plots come from the file once, then from memory
+    w.set_rig("sim-2d")                         # another rig: the plots switch layouts
+    assert set(w.rig_panel.rows) == {"pressure", "strain"}
+    w.open_run(folder)
+    qtbot.waitUntil(lambda: w.history_panel.shown == folder, timeout=10000)
+    assert w.plots.control == "strain" and len(w.store) == len(read_run(folder)["time"])
+    assert "completed" in w.history_panel.info.toPlainText()
+    assert len(w.plots.curve_data("force", "measured")[0]) > 100
+
+    # overlay another Table II set on the recorded run
+    before = w.store.column("model_force").copy()
+    w.model_panel.select_preset("1a-alt")
+    w.model_panel.overlay_button.click()
+    qtbot.waitUntil(lambda: not np.array_equal(w.store.column("model_force"), before),
+                    timeout=10000)
+
+    # live fit (when the fitting module is there) from the chosen set
+    if fit_available():
+        w.model_panel.select_preset("1a")
+        w.model_panel.fit_button.click()
+        qtbot.waitUntil(lambda: w.last_fit is not None, timeout=30000)
+        res = w.last_fit["result"]
+        assert res.rms < 0.01                   # N: the simulated packing is SDVES 1a
+        assert abs(w.last_fit["params"].a - 4.0) < 0.2
+        assert w.model_panel.table.item(0, 1).text() not in ("—", "")
+        assert len(w.plots.curve_data("force", "SDVES (fit)")[0]) > 100
+        first = w.last_fit
+        w.model_panel.auto_interval.setValue(5)
+        w.model_panel.auto_fit.setChecked(True)     # automatic refit every 5 s
+        assert w.fit_timer.isActive() and w.fit_timer.interval() == 5000
+        w.fit_timer.timeout.emit()                  # (instead of waiting 5 s)
+        qtbot.waitUntil(lambda: w.last_fit is not first, timeout=30000)
+        w.model_panel.auto_fit.setChecked(False)
+        assert not w.fit_timer.isActive()
+    else:
+        assert not w.model_panel.fit_button.isEnabled()
+        assert w.model_panel.fit_button.toolTip() == FIT_UNAVAILABLE
+
+    # re-run its protocol: back on the 3D rig the recorded protocol is loaded and startable
+    w.set_rig("sim-3d")
+    qtbot.waitUntil(lambda: w.rig_panel.rows["force"].state.text() == "connected",
+                    timeout=10000)
+    w.history_panel.rerun_button.click()
+    proto = pp.protocol
+    assert proto is not None and proto.params["hold"] == 100.0 and proto.params["rate"] == 1e-3
+    assert pp.chooser.currentText().startswith("re-run")
+    wait_ready(qtbot, w)
+
+
+def test_rig_panel_buttons_run_on_the_device_thread(qtbot, open_window):
+    w = open_window("sim-3d")
+    row = w.rig_panel.rows["stage"]
+    assert "simulated C-863" in row.identity.text()
+    assert row.extra_button.text() == "Reference"
+    assert w.rig_panel.rows["force"].extra_button.text() == "Tare"
+    row.extra_button.click()
+    qtbot.waitUntil(lambda: "referenced" in row.state.text()
+                    and "not referenced" not in row.state.text(), timeout=10000)
+    w.rig_panel.rows["force"].extra_button.click()
+    qtbot.waitUntil(lambda: w.devices.snapshot("force").get("offset") not in (None, 0.0),
+                    timeout=10000)
+    assert abs(w.devices.snapshot("force")["offset"] - 0.012) < 1e-3   # the zero offset
+    qtbot.waitUntil(lambda: w.rig_panel.rows["force"].reading.text().startswith("force "),
+                    timeout=5000)
+    assert w.rig_panel.rows["stage"].reading.text().endswith("mm")
+    w.stop_button.click()                       # without a run: devices to the safe state
+    assert "safe state" in w.run_panel.banner.text()
+
+
+# ============================================================================ buffers
+def test_column_store_grows_and_derives_the_residual():
+    store = ColumnStore(["time", "force", "model_force"], capacity=16,
+                        differences={"residual": ("force", "model_force")})
+    rng = np.random.default_rng(0)
+    blocks = [rng.standard_normal((int(k), 3)) for k in rng.integers(1, 500, 40)]
+    for b in blocks:
+        store.append(b)
+    allrows = np.vstack(blocks)
+    assert len(store) == allrows.shape[0] and store.capacity >= len(store)
+    np.testing.assert_array_equal(store.column("force"), allrows[:, 1])
+    np.testing.assert_array_equal(store.column("residual"), allrows[:, 1] - allrows[:, 2])
+    assert store.column("time").flags.c_contiguous and not store.column("time").flags.writeable
+    with pytest.raises(ValueError):
+        store.append(np.zeros((3, 2)))
+    store.replace_column("model_force", np.zeros(len(store)))
+    np.testing.assert_array_equal(store.column("residual"), allrows[:, 1])
+
+
+def test_inbox_notifies_once_per_drain():
+    inbox = BlockInbox()
+    assert inbox.put(np.zeros((2, 3))) is True
+    assert inbox.put(np.zeros((4, 3))) is False
+    assert [b.shape[0] for b in inbox.take()] == [2, 4]
+    assert inbox.put(np.zeros((1, 3))) is True and inbox.rows_in == 7
+
+
+@pytest.mark.parametrize("span", [(0, None), (1234, 250_001), (5, 900), (-100_000, None)])
+def test_envelope_keeps_every_extreme_in_view(span):
+    rng = np.random.default_rng(3)
+    store = ColumnStore(["time", "y"])
+    env = Envelope(store, "y")
+    n = 0
+    while n < 300_000:                          # data arriving in uneven blocks
+        k = int(rng.integers(1, 5000))
+        store.append(np.column_stack([np.arange(n, n + k) * 1e-3, rng.standard_normal(k)]))
+        n += k
+        env.update()
+    y, t = store.column("y"), store.column("time")
+    i0 = span[0] % n
+    i1 = n if span[1] is None else span[1]
+    d = plan_decimation(n, i0, i1, 1000, [env])
+    ys, xs = d.envelope(env, y), d.times(t)
+    assert xs.shape == ys.shape
+    assert ys.max() == y[d.i0:d.i1].max() and ys.min() == y[d.i0:d.i1].min()
+    assert d.i0 <= i0 and d.i1 == i1
+    if i1 - i0 > 4000:
+        assert d.level >= 0 and xs.shape[0] <= 2 * 4 * 1000 + 2
+        means = d.means(env, y)
+        assert abs(means.mean() - y[d.i0:d.i1].mean()) < 1e-3
+    assert np.all(np.diff(xs) >= 0)
+    assert chunk_size(2) == 256
+
+
+def test_eta_from_paced_and_unpaced_progress():
+    eta = EtaEstimator(duration=1000.0)
+    assert eta.update(0.25, speed=10.0, wall=0.0) == pytest.approx(75.0)
+    eta.reset()
+    assert eta.update(0.5, speed=math.inf, wall=0.0) is None
+    assert eta.update(0.6, speed=math.inf, wall=1.0) == pytest.approx(4.0)
+
+
+def test_gui_subcommand_is_registered():
+    from app.cli import build_parser
+
+    args = build_parser().parse_args(["gui", "--rig", "sim-2d"])
+    assert args.rig == "sim-2d" and args.func.__name__ == "cmd_gui"
+
+
+def test_frame_is_fast_with_a_million_points(qtbot, qapp):
+    """A smoke version of benchmarks/bench_gui.py: 10^6 samples on screen, one frame."""
+    from app.gui.plots import LivePlots
+
+    plots = LivePlots()
+    qtbot.addWidget(plots)
+    plots.resize(1200, 800)
+    plots.show()
+    n = 1_000_000
+    store = ColumnStore(["time", "setpoint_strain", "setpoint_position", "position",
+                         "strain", "force", "force_raw", "model_force", "segment"],
+                        capacity=n + 10_000, differences={"residual": ("force", "model_force")})
+    t = np.arange(n) * 1e-3
+    strain = 0.03 * np.sin(t / 200.0) ** 2
+    block = np.column_stack([t, strain, strain, strain, strain, 3 * strain ** 2,
+                             strain, 3 * strain ** 2 * 1.01, np.zeros(n)])
+    store.append(block)
+    plots.attach(store, "strain")
+    plots.repaint_now()
+    times = []
+    for k in range(10):
+        t0 = time.perf_counter()
+        new = block[-33:].copy()               # 33 samples: one frame of 1 kHz data
+        new[:, 0] = t[-1] + (33 * k + np.arange(1, 34)) * 1e-3
+        store.append(new)
+        plots.refresh()
+        plots.repaint_now()
+        times.append(time.perf_counter() - t0)
+    assert len(plots.curve_data("force", "measured")[0]) < 20_000
+    assert np.median(times) < 0.2               # generous: the benchmark holds the 33 ms
