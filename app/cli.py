@@ -81,7 +81,9 @@ class _Progress:
         self.unit = "N" if protocol.control == "strain" else "kPa"
 
     def handle(self, event) -> None:
-        if event.kind == "segment":
+        if event.kind == "setup":
+            self.stream.write(f"setup: {event.data['phase']}\n")
+        elif event.kind == "segment":
             self.segment = event.data["name"]
         elif event.kind == "progress":
             now = time.monotonic()

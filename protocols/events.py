@@ -9,8 +9,9 @@ from dataclasses import dataclass, field
 
 @dataclass(frozen=True)
 class Event:
-    """kind: "started", "segment", "progress", "paused", "resumed", "limit", "error",
-    "finished"; t: rig time in s; data: details (segment name, progress fraction, values)."""
+    """kind: "started", "setup" (phase before the protocol: referencing, tare, contact search),
+    "segment", "progress", "paused", "resumed", "contact", "limit", "error", "finished";
+    t: rig time in s; data: details (segment name, progress fraction, values)."""
 
     kind: str
     t: float

@@ -250,11 +250,15 @@ class Runner:
         clock = rig.clock
         height = float(self.protocol.height)
         if not stage.referenced:
+            self._emit("setup", phase="referencing the stage")
             stage.reference()
         self.start_position = float(self.experiment.get("start_position", stage.position()))
+        self._emit("setup", phase="moving to the start position")
         self._move_and_wait(self.start_position, stage.max_velocity * 0.5)
+        self._emit("setup", phase="taring the force sensor")
         force.tare(duration=float(self.experiment.get("tare_duration", 1.0)))
         if self.options.find_contact or "contact_position" not in self.experiment:
+            self._emit("setup", phase="contact search (approach, indent, relax)")
             self.contact_position = self._find_contact(height)
         else:
             self.contact_position = float(self.experiment["contact_position"])
@@ -263,6 +267,7 @@ class Runner:
         max_force = self._limit("max_force", math.inf)
         max_strain = self._limit("max_strain", (hi - contact) / height)
         # the protocol starts with the plate at the contact point (strain 0)
+        self._emit("setup", phase="moving to the contact point")
         self._move_and_wait(contact, float(self.experiment.get("approach_velocity", 5e-4)))
         self._live = models.SDVESStream(self.model_params, u_before=0.0)
         force.start()
