@@ -131,6 +131,7 @@ class Runner:
         self.recorder: Recorder | None = None
         self.status = "created"
         self.contact_position: float | None = None
+        self._last_setpoint = 0.0  # strain or Pa: what a pause holds
 
     # -- control from other threads
     def pause(self) -> None:
@@ -325,8 +326,6 @@ class Runner:
                                math.inf, hold_value=self._last_setpoint)
         else:
             self._stress_frames(columns, index, lambda t: np.full_like(t, self._last_setpoint))
-
-    _last_setpoint = 0.0
 
     def _strain_setpoint(self, step, t_start, t):
         if step.kind == "ramp":
