@@ -19,13 +19,13 @@ from drivers.clock import Clock
 from drivers.errors import BufferOverflow, LimitExceeded, NotReady
 from drivers.interfaces import DeviceInfo, ForceSensor, SampleBlock
 
-from .faults import FaultInjector
+from .device import SimDevice
 from .packing import shared_truth
 
 RANGES = (0.2, 1.0, 5.0, 10.0)
 
 
-class SimForceSensor(ForceSensor):
+class SimForceSensor(SimDevice, ForceSensor):
     """See module docstring. ``truth`` supplies ``packing.force`` and ``stage.true_positions``.
 
     Args (SI): calibration (N/V, the load cell + amplifier sensitivity the user enters),
@@ -38,17 +38,14 @@ class SimForceSensor(ForceSensor):
                  filter_tau: float = 1.0e-3, noise: float = 2e-4, rate: float = 1000.0,
                  block_size: int = 100, v_range: float = 10.0, buffer_size: int | None = None,
                  offset: float = 0.0):
-        self.name = name
-        self.clock = clock
+        self._init_sim(name, clock)
         self.truth = truth
-        self.faults = FaultInjector(name, clock)
         self._rng = np.random.default_rng([seed, 2])
         self._true_cal = float(calibration)
         self._zero = float(zero_offset)
         self._filter_tau = float(filter_tau)
         self._noise = float(noise)
         self._buffer_size = buffer_size
-        self._connected = False
         self._running = False
         self._filter_state = None
         self._cal = float(calibration)
@@ -102,24 +99,17 @@ class SimForceSensor(ForceSensor):
 
     # -- Device
     def connect(self) -> DeviceInfo:
-        self.faults.check("connect")
-        self._connected = True
-        return DeviceInfo(name=self.name, model="simulated NI USB-6211 + Futek LSB210",
-                          serial="SIM", extra={"range": self._range, "rate": self._rate})
+        return self._connect(DeviceInfo(name=self.name, model="simulated NI USB-6211 + Futek "
+                                        "LSB210", serial="SIM",
+                                        extra={"range": self._range, "rate": self._rate}))
 
     def close(self) -> None:
         self._running = False
         self._connected = False
 
-    @property
-    def connected(self) -> bool:
-        return self._connected
-
     # -- acquisition
     def start(self) -> None:
-        if not self._connected:
-            raise NotReady("start: not connected", device=self.name)
-        self.faults.check("start")
+        self._require("start")
         self._t0 = self.clock.now() + 1.0 / self._rate  # first conversion one period later
         self._k = 0
         self._running = True

@@ -13,23 +13,21 @@ import math
 import numpy as np
 
 from drivers.clock import Clock
-from drivers.errors import LimitExceeded, NotReady
+from drivers.errors import LimitExceeded
 from drivers.interfaces import DeviceInfo, PressureController
 
-from .faults import FaultInjector
+from .device import SimDevice
 from .packing import shared_truth
 
 
-class SimPressureController(PressureController):
+class SimPressureController(SimDevice, PressureController):
     """Args (SI): max_pressure (Pa, range is [0, max]), limits (low, high) Pa,
     response_tau (s), update_period (s), resolution (Pa), noise (Pa rms)."""
 
     def __init__(self, name: str, clock: Clock, *, seed: int = 0, max_pressure: float = 34.5e3,
                  limits: tuple[float, float] | None = None, response_tau: float = 0.15,
                  update_period: float = 0.02, resolution: float = 1.0, noise: float = 2.0):
-        self.name = name
-        self.clock = clock
-        self.faults = FaultInjector(name, clock)
+        self._init_sim(name, clock)
         self._range = (0.0, float(max_pressure))
         self._limits = self._range
         if limits is not None:
@@ -43,7 +41,6 @@ class SimPressureController(PressureController):
         self._t = [-math.inf]
         self._sp = [0.0]
         self._p0 = [0.0]
-        self._connected = False
 
     # -- truth
     def true_pressures(self, times: np.ndarray) -> np.ndarray:
@@ -64,17 +61,12 @@ class SimPressureController(PressureController):
 
     # -- Device
     def connect(self) -> DeviceInfo:
-        self.faults.check("connect")
-        self._connected = True
-        return DeviceInfo(name=self.name, model="simulated Fluigent LineUP Flow EZ 345 mbar",
-                          serial="SIM", extra={"range_Pa": self._range})
+        return self._connect(DeviceInfo(name=self.name, model="simulated Fluigent LineUP Flow "
+                                        "EZ 345 mbar", serial="SIM",
+                                        extra={"range_Pa": self._range}))
 
     def close(self) -> None:
         self._connected = False
-
-    @property
-    def connected(self) -> bool:
-        return self._connected
 
     @property
     def pressure_range(self) -> tuple[float, float]:
@@ -92,9 +84,7 @@ class SimPressureController(PressureController):
         self._limits = (float(low), float(high))
 
     def set_pressure(self, p: float) -> None:
-        if not self._connected:
-            raise NotReady("set_pressure: not connected", device=self.name)
-        self.faults.check("set_pressure")
+        self._require("set_pressure")
         lo, hi = self._limits
         if not (math.isfinite(p) and lo <= p <= hi):
             raise LimitExceeded(f"setpoint {p!r} Pa outside limits [{lo}, {hi}]",
@@ -121,9 +111,7 @@ class SimPressureController(PressureController):
         return self._sp[-1]
 
     def pressure(self) -> tuple[float, float]:
-        if not self._connected:
-            raise NotReady("pressure: not connected", device=self.name)
-        self.faults.check("pressure")
+        self._require("pressure")
         tick = math.floor(self.clock.now() / self._period + 1e-9) * self._period
         p = self._true_at(tick) + self._noise * self._rng.standard_normal()
         return tick, round(p / self._resolution) * self._resolution

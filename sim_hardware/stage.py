@@ -10,12 +10,12 @@ from drivers.clock import Clock
 from drivers.errors import LimitExceeded, NotReady
 from drivers.interfaces import DeviceInfo, Stage
 
-from .faults import FaultInjector
+from .device import SimDevice
 from .motion import Trajectory
 from .packing import shared_truth
 
 
-class SimStage(Stage):
+class SimStage(SimDevice, Stage):
     """A stage whose true motion is a trapezoidal profile in rig time.
 
     Args (all SI): name, clock, seed; min_position/max_position (soft travel limits, m),
@@ -32,9 +32,7 @@ class SimStage(Stage):
                  reference_velocity: float = 0.002, referenced: bool = False):
         if not (min_position < max_position and max_velocity > 0 and acceleration > 0):
             raise ValueError(f"{name}: inconsistent stage limits")
-        self.name = name
-        self.clock = clock
-        self.faults = FaultInjector(name, clock)
+        self._init_sim(name, clock)
         self._limits = (float(min_position), float(max_position))
         self._vmax = float(max_velocity)
         self._acc = float(acceleration)
@@ -46,7 +44,6 @@ class SimStage(Stage):
         self._velocity = min(self._vmax, 1e-3)
         self._rng = np.random.default_rng([seed, 1])
         self.trajectory = Trajectory(float(start_position))
-        self._connected = False
 
     # -- truth for the other simulated devices
     def true_positions(self, times: np.ndarray) -> np.ndarray:
@@ -54,11 +51,10 @@ class SimStage(Stage):
 
     # -- Device
     def connect(self) -> DeviceInfo:
-        self.faults.check("connect")
-        self._connected = True
-        return DeviceInfo(name=self.name, model="simulated C-863.11 + M-451", serial="SIM",
-                          firmware="sim", extra={"travel": self._limits,
-                                                 "max_velocity": self._vmax})
+        return self._connect(DeviceInfo(name=self.name, model="simulated C-863.11 + M-451",
+                                        serial="SIM", firmware="sim",
+                                        extra={"travel": self._limits,
+                                               "max_velocity": self._vmax}))
 
     def close(self) -> None:
         if self._connected:
@@ -67,18 +63,9 @@ class SimStage(Stage):
                 self.trajectory.halt(now, self._acc)
         self._connected = False
 
-    @property
-    def connected(self) -> bool:
-        return self._connected
-
-    def _check(self, op: str) -> None:
-        if not self._connected:
-            raise NotReady(f"{op}: not connected", device=self.name)
-        self.faults.check(op)
-
     # -- Stage
     def reference(self, timeout: float = 60.0) -> None:
-        self._check("reference")
+        self._require("reference")
         now = self.clock.now()
         x, _ = self.trajectory.state(now)
         duration = abs(x - self._ref_pos) / self._ref_vel
@@ -104,14 +91,14 @@ class SimStage(Stage):
         return self._vmax
 
     def set_velocity(self, v: float) -> None:
-        self._check("set_velocity")
+        self._require("set_velocity")
         if not (math.isfinite(v) and 0 < v <= self._vmax):
             raise LimitExceeded(f"velocity {v!r} m/s outside (0, {self._vmax}]", device=self.name,
                                 code=8, vendor_text="velocity out of limits")
         self._velocity = float(v)
 
     def move_to(self, position: float) -> None:
-        self._check("move_to")
+        self._require("move_to")
         if not self._referenced:
             raise NotReady("move on an unreferenced axis", device=self.name, code=5,
                            vendor_text="not referenced or servo off")
@@ -122,13 +109,13 @@ class SimStage(Stage):
         self.trajectory.move(self.clock.now(), float(position), self._velocity, self._acc)
 
     def position(self) -> float:
-        self._check("position")
+        self._require("position")
         x, _ = self.trajectory.state(self.clock.now())
         x += self._noise * self._rng.standard_normal()
         return round(x / self._resolution) * self._resolution
 
     def is_moving(self) -> bool:
-        self._check("is_moving")
+        self._require("is_moving")
         return self.trajectory.moving(self.clock.now())
 
     def stop(self) -> None:

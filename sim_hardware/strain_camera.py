@@ -10,25 +10,22 @@ from drivers.clock import Clock
 from drivers.errors import NotReady
 from drivers.interfaces import DeviceInfo, SampleBlock, StrainSensor
 
-from .faults import FaultInjector
+from .device import SimDevice
 from .packing import shared_truth
 
 
-class SimStrainSensor(StrainSensor):
+class SimStrainSensor(SimDevice, StrainSensor):
     """Args: frame_rate (Hz), noise (strain rms per frame), seed."""
 
     def __init__(self, name: str, clock: Clock, truth, *, seed: int = 0,
                  frame_rate: float = 10.0, noise: float = 2e-5):
         if not (math.isfinite(frame_rate) and frame_rate > 0):
             raise ValueError(f"{name}: frame_rate must be > 0, got {frame_rate!r}")
-        self.name = name
-        self.clock = clock
+        self._init_sim(name, clock)
         self.truth = truth
-        self.faults = FaultInjector(name, clock)
         self._rate = float(frame_rate)
         self._noise = float(noise)
         self._rng = np.random.default_rng([seed, 4])
-        self._connected = False
         self._running = False
 
     @property
@@ -43,22 +40,15 @@ class SimStrainSensor(StrainSensor):
         self._rate = float(rate)
 
     def connect(self) -> DeviceInfo:
-        self.faults.check("connect")
-        self._connected = True
-        return DeviceInfo(name=self.name, model="simulated particle tracking", serial="SIM",
-                          extra={"frame_rate": self._rate})
+        return self._connect(DeviceInfo(name=self.name, model="simulated particle tracking",
+                                        serial="SIM", extra={"frame_rate": self._rate}))
 
     def close(self) -> None:
         self._running = False
         self._connected = False
 
-    @property
-    def connected(self) -> bool:
-        return self._connected
-
     def start(self) -> None:
-        if not self._connected:
-            raise NotReady("start: not connected", device=self.name)
+        self._require("start")
         self._t0 = self.clock.now() + 1.0 / self._rate  # first frame one period later
         self._k = 0
         self._running = True
