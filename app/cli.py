@@ -149,7 +149,14 @@ def cmd_run(args) -> int:
     runner = Runner(rig, proto, options)
     progress = _Progress(proto)
     result = {}
-    thread = threading.Thread(target=lambda: result.setdefault("r", runner.run()), daemon=True)
+
+    def engine():
+        try:
+            result["r"] = runner.run()
+        except BaseException as exc:  # noqa: BLE001 - re-raised on the main thread below
+            result["error"] = exc
+
+    thread = threading.Thread(target=engine, daemon=True)
     thread.start()
     try:
         while thread.is_alive() or runner.events._items:
@@ -161,6 +168,8 @@ def cmd_run(args) -> int:
         thread.join()
     thread.join()
     rig.close()
+    if "error" in result:
+        raise result["error"]
     res = result["r"]
     return _print_summary(proto, res, no_figure=args.no_figure)
 

@@ -170,7 +170,9 @@ class Runner:
     # -- the run
     def run(self) -> RunResult:
         """Execute the protocol; never raises for device errors, limits or aborts (they end
-        the run with status "failed" or "aborted" and the reason)."""
+        the run with status "failed" or "aborted" and the reason). Raises before anything
+        moves for a missing device (ValueError) or a folder that holds a run already
+        (FileExistsError)."""
         missing = [r for r in self.protocol.required_roles if r not in self.rig.devices]
         if missing:
             raise ValueError(f"protocol {self.protocol.name!r} needs {', '.join(missing)} but rig "
@@ -179,12 +181,12 @@ class Runner:
         columns = STRAIN_COLUMNS if strain else STRESS_COLUMNS
         self.stats = _Stats()
         status, reason = "completed", ""
+        if self.options.out_dir is not None:  # before any device moves: a bad folder raises
+            self.recorder = Recorder(self.options.out_dir, columns, self._metadata())
         try:
             for dev in self.rig.devices.values():
                 if not dev.connected:
                     dev.connect()
-            if self.options.out_dir is not None:
-                self.recorder = Recorder(self.options.out_dir, columns, self._metadata())
             self.status = "running"
             self._emit("started", protocol=self.protocol.name, duration=self.protocol.duration)
             if strain:
@@ -208,7 +210,7 @@ class Runner:
                 reason = f"{reason}; {safe_note}" if reason else safe_note
         summary = self.summary()
         if self.recorder is not None:
-            self.recorder.finish(status, reason, summary=summary,
+            self.recorder.finish(status, reason, summary=summary, devices=self._device_info(),
                                  protocol_start=getattr(self, "_t_origin", None),
                                  contact_position=self.contact_position,
                                  contact_search=getattr(self, "contact_search", None))
@@ -223,8 +225,8 @@ class Runner:
                 "model_rms_error": s.rms, "samples": s.n,
                 "duration": self.rig.clock.now() - getattr(self, "_t_origin", 0.0)}
 
-    def _metadata(self) -> dict:
-        p = self.protocol
+    def _device_info(self) -> dict:
+        """Calibrations, ranges and limits each device reports now (role → dict)."""
         sensors = {}
         for role, dev in self.rig.devices.items():
             info = {}
@@ -235,6 +237,11 @@ class Runner:
                 except Exception:  # noqa: BLE001 - not every device has every attribute
                     pass
             sensors[role] = info
+        return sensors
+
+    def _metadata(self) -> dict:
+        p = self.protocol
+        sensors = self._device_info()
         return {"protocol": {"name": p.name, "title": getattr(p, "title", ""),
                              "control": p.control, "height": p.height, "params": p.params,
                              "duration": p.duration,

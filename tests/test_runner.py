@@ -421,3 +421,14 @@ def test_emulator_fault_switches_end_in_safe_state(tmp_path, fault, exc_name, re
         assert emulator.true_position() == pytest.approx(start, abs=1e-6)
     else:
         assert "safe state incomplete" in res.reason
+
+
+def test_cli_refuses_a_folder_that_holds_a_run(tmp_path):
+    out = tmp_path / "r"
+    assert _cli("run", "p3", "--out", str(out), "--no-figure").returncode == 0
+    before = (out / "data.bin").read_bytes()
+    r = _cli("run", "p3", "--out", str(out), "--no-figure")
+    assert r.returncode == 2 and "already holds a run" in r.stderr
+    assert (out / "data.bin").read_bytes() == before
+    meta = json.loads((out / "metadata.json").read_text())
+    assert meta["devices"]["force"]["offset"] != 0.0   # the tare's offset, recorded at the end
