@@ -32,7 +32,8 @@ from app.gui.model_panel import FIT_UNAVAILABLE, fit_available  # noqa: E402
 from app.gui.run_panel import EtaEstimator  # noqa: E402
 from protocols.recorder import read_run  # noqa: E402
 
-SCREENSHOT = Path(__file__).resolve().parents[1] / "docs" / "screenshot.png"
+# the README's picture; tests write to a temporary folder unless SOFTRIG_UPDATE_SCREENSHOT=1
+README_SCREENSHOT = Path(__file__).resolve().parents[1] / "docs" / "screenshot.png"
 START_POSITION = 0.0175  # sim-3d: [experiment] start_position, the safe state's position
 
 
@@ -99,7 +100,9 @@ def wait_finished(qtbot, w, timeout=30000):
 
 
 # ============================================================================ runs
-def test_p1_full_speed_pause_resume_abort_and_screenshot(qtbot, open_window):
+def test_p1_full_speed_pause_resume_abort_and_screenshot(qtbot, open_window, tmp_path):
+    shot = (README_SCREENSHOT if os.environ.get("SOFTRIG_UPDATE_SCREENSHOT") == "1"
+            else tmp_path / "screenshot.png")
     w = open_window("sim-3d")
     assert set(w.rig_panel.rows) == {"stage", "force"}
     pp = w.protocol_panel
@@ -147,8 +150,8 @@ def test_p1_full_speed_pause_resume_abort_and_screenshot(qtbot, open_window):
     assert w.run_panel.progress.value() > 0
     qtbot.wait(300)
     w.redraw()
-    w.save_screenshot(SCREENSHOT)
-    assert SCREENSHOT.stat().st_size > 20_000
+    w.save_screenshot(shot)
+    assert shot.stat().st_size > 20_000
 
     w.run_panel.abort_button.click()
     result = wait_finished(qtbot, w)
