@@ -130,8 +130,12 @@ class Runner:
         self.model_params = self.options.model_params or default_model_params(rig, protocol)
         self.recorder: Recorder | None = None
         self.status = "created"
-        self.contact_position: float | None = None
+        self.contact_position: float | None = None   # m, stage coordinate
+        self.contact_search: dict | None = None        # the contact search's findings
+        self.start_position: float | None = None       # m: where the safe state returns
+        self._t_origin: float | None = None            # rig time the protocol started
         self._last_setpoint = 0.0  # strain or Pa: what a pause holds
+        self._column_names: list[str] = []
 
     # -- control from other threads
     def pause(self) -> None:
@@ -165,7 +169,7 @@ class Runner:
         if self.recorder is not None:
             self.recorder.append(block)
         for sink in self.block_sinks:
-            sink([c for c, _ in columns], block)
+            sink(self._column_names, block)
 
     # -- the run
     def run(self) -> RunResult:
@@ -179,6 +183,7 @@ class Runner:
                              f"{self.rig.name!r} has only {', '.join(self.rig.devices) or 'none'}")
         strain = self.protocol.control == "strain"
         columns = STRAIN_COLUMNS if strain else STRESS_COLUMNS
+        self._column_names = [name for name, _ in columns]
         self.stats = _Stats()
         status, reason = "completed", ""
         if self.options.out_dir is not None:  # before any device moves: a bad folder raises
@@ -211,9 +216,9 @@ class Runner:
         summary = self.summary()
         if self.recorder is not None:
             self.recorder.finish(status, reason, summary=summary, devices=self._device_info(),
-                                 protocol_start=getattr(self, "_t_origin", None),
+                                 protocol_start=self._t_origin,
                                  contact_position=self.contact_position,
-                                 contact_search=getattr(self, "contact_search", None))
+                                 contact_search=self.contact_search)
         self.status = status
         self._emit("finished", status=status, reason=reason, summary=summary)
         return RunResult(status, reason, self.options.out_dir, summary)
@@ -223,7 +228,8 @@ class Runner:
         key = "force" if self.protocol.control == "strain" else "strain"
         return {f"peak_{key}": s.peak, f"final_{key}": s.final, f"min_{key}": s.minimum,
                 "model_rms_error": s.rms, "samples": s.n,
-                "duration": self.rig.clock.now() - getattr(self, "_t_origin", 0.0)}
+                "duration": 0.0 if self._t_origin is None
+                else self.rig.clock.now() - self._t_origin}
 
     def _device_info(self) -> dict:
         """Calibrations, ranges and limits each device reports now (role → dict)."""
@@ -245,7 +251,8 @@ class Runner:
         return {"protocol": {"name": p.name, "title": getattr(p, "title", ""),
                              "control": p.control, "height": p.height, "params": p.params,
                              "duration": p.duration,
-                             "source": self.options.metadata.get("protocol_source")},
+                             "source": self.options.metadata.get("protocol_source")
+                             or p.source()},
                 "rig": {"name": self.rig.name, "source": self.rig.source,
                         "config": self.rig.config},
                 "devices": sensors, "model": self.model_params.as_dict(),
@@ -537,7 +544,7 @@ class Runner:
         up to ``safe_state_timeout`` s of wall time (rig file [experiment], default 20 s).
         Returns a note when that failed."""
         stage = self.rig.stage
-        start = getattr(self, "start_position", None)
+        start = self.start_position
 
         def attempt():
             if not stage.connected:
