@@ -5,10 +5,10 @@ and standard linear solid models, each exact for piecewise-linear displacement o
 Importing this package is cheap: the compiled kernels load on first use.
 """
 from .classic import kv_force, maxwell_force, sls_force
-from .params import PRESETS, PROTOCOL_PRESET, SDVESParams, preset
+from .params import PRESETS, PROTOCOL_PRESET, SDVESParams, params_from_spec, preset
 from .inverse import DisplacementStream, displacement_from_force
 from .sdves import SDVESStream, sdves_force
 
-__all__ = ["SDVESParams", "PRESETS", "PROTOCOL_PRESET", "preset", "sdves_force",
-           "SDVESStream", "displacement_from_force", "DisplacementStream",
+__all__ = ["SDVESParams", "PRESETS", "PROTOCOL_PRESET", "preset", "params_from_spec",
+           "sdves_force", "SDVESStream", "displacement_from_force", "DisplacementStream",
            "kv_force", "maxwell_force", "sls_force"]

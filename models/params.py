@@ -85,3 +85,13 @@ def preset(name: str) -> SDVESParams:
         return PRESETS[name]
     except KeyError:
         raise KeyError(f"unknown SDVES preset {name!r}; known: {', '.join(PRESETS)}") from None
+
+
+def params_from_spec(spec) -> SDVESParams:
+    """SDVESParams from a configuration value: an SDVESParams, a Table II preset name, or a
+    dict of fields (SI). Raises KeyError for an unknown preset, ValueError for bad fields."""
+    if isinstance(spec, SDVESParams):
+        return spec
+    if isinstance(spec, str):
+        return preset(spec)
+    return SDVESParams(**spec)

@@ -101,8 +101,7 @@ def default_model_params(rig, protocol) -> models.SDVESParams:
     Table II preset."""
     sim = rig.config.get("sim", {})
     if "params" in sim:
-        spec = sim["params"]
-        return models.preset(spec) if isinstance(spec, str) else models.SDVESParams(**spec)
+        return models.params_from_spec(sim["params"])
     number = protocol.params.get("number")
     name = models.PROTOCOL_PRESET.get(number, "1a" if protocol.control == "strain" else "2d-6d")
     return models.preset(name)

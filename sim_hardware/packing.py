@@ -21,14 +21,6 @@ import models
 from models.geometry import log_strain_from_displacement
 
 
-def _params(spec) -> models.SDVESParams:
-    if isinstance(spec, models.SDVESParams):
-        return spec
-    if isinstance(spec, str):
-        return models.preset(spec)
-    return models.SDVESParams(**spec)
-
-
 class Packing3D:
     """SDVES packing under a compression plate.
 
@@ -39,7 +31,7 @@ class Packing3D:
     """
 
     def __init__(self, params="1a", height: float = 0.08815, contact_position: float = 0.020):
-        self.params = _params(params)
+        self.params = models.params_from_spec(params)
         self.height = float(height)
         self.contact_position = float(contact_position)
         self._stream = models.SDVESStream(self.params, u_before=0.0)
@@ -62,7 +54,7 @@ class Packing2D:
     """
 
     def __init__(self, params="2d-6d", effective_area: float = 4e-6, length: float = 8e-3):
-        self.params = _params(params)
+        self.params = models.params_from_spec(params)
         if not (effective_area > 0 and length > 0):
             raise ValueError("effective_area and length must be > 0")
         self.effective_area = float(effective_area)
