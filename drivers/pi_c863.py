@@ -47,6 +47,7 @@ from .clock import Clock, MonotonicClock
 from .errors import (ConnectionLost, DeviceError, DeviceTimeout, LimitExceeded, NotReady,
                      ProtocolError)
 from .interfaces import DeviceInfo, Stage
+from .settings import integer, positive
 
 try:  # termios.error is raised by pyserial's flush calls on a vanished port (POSIX only)
     import termios as _termios
@@ -128,8 +129,9 @@ def error_for_code(code: int, *, device: str = "", context: str = "") -> DeviceE
 # Reply parsing (pure functions; every malformed input raises ProtocolError, nothing else)
 # --------------------------------------------------------------------------------------------
 
-_FLOAT_RE = re.compile(r"[+-]?(?:[0-9]+(?:\.[0-9]*)?|\.[0-9]+)(?:[eE][+-]?[0-9]+)?")
-_INT_RE = re.compile(r"[+-]?[0-9]+")
+#: GCS number grammar (also used by the emulator in :mod:`sim_hardware.c863_emulator`).
+FLOAT_RE = re.compile(r"[+-]?(?:[0-9]+(?:\.[0-9]*)?|\.[0-9]+)(?:[eE][+-]?[0-9]+)?")
+INT_RE = re.compile(r"[+-]?[0-9]+")
 _HEX_RE = re.compile(r"(?:0[xX])?[0-9A-Fa-f]+")
 
 
@@ -187,7 +189,7 @@ def single_line(lines: list[str]) -> str:
 def parse_float(text: str) -> float:
     """A GCS number (sign and zero padding allowed, e.g. ``+0001.2500``) as a finite float."""
     s = text.strip()
-    if not _FLOAT_RE.fullmatch(s):
+    if not FLOAT_RE.fullmatch(s):
         raise ProtocolError(f"not a number: {text[:80]!r}")
     value = float(s)
     if not math.isfinite(value):
@@ -198,7 +200,7 @@ def parse_float(text: str) -> float:
 def parse_int(text: str) -> int:
     """A decimal integer such as the reply to ``ERR?``."""
     s = text.strip()
-    if not _INT_RE.fullmatch(s):
+    if not INT_RE.fullmatch(s):
         raise ProtocolError(f"not an integer: {text[:80]!r}")
     return int(s)
 
@@ -298,10 +300,8 @@ class C863Stage(Stage):
                  serial_factory: Callable[..., Any] | None = None) -> None:
         if not isinstance(port, str) or not port:
             raise ValueError("port must be a non-empty string (e.g. '/dev/ttyUSB0')")
-        if not (isinstance(baudrate, int) and baudrate > 0):
-            raise ValueError(f"baudrate must be a positive integer, got {baudrate!r}")
-        if not (isinstance(timeout, (int, float)) and math.isfinite(timeout) and timeout > 0):
-            raise ValueError(f"timeout must be > 0 s, got {timeout!r}")
+        baudrate = integer(baudrate, "baudrate", name)
+        timeout = positive(timeout, "timeout", name)
         if address is not None and not (isinstance(address, int) and 1 <= address <= 16):
             raise ValueError(f"address must be 1..16 or None, got {address!r}")
         axis = str(axis)
@@ -313,19 +313,18 @@ class C863Stage(Stage):
         if reference_method not in REFERENCE_METHODS:
             raise ValueError(f"reference_method must be one of {REFERENCE_METHODS}, "
                              f"got {reference_method!r}")
-        if not (isinstance(poll_interval, (int, float)) and poll_interval > 0):
-            raise ValueError(f"poll_interval must be > 0 s, got {poll_interval!r}")
+        poll_interval = positive(poll_interval, "poll_interval", name)
         self.name = name
         self.port = port
         self.baudrate = baudrate
         self.rtscts = bool(rtscts)
-        self.timeout = float(timeout)
+        self.timeout = timeout
         self.address = address
         self.axis = axis
         self.axis_sign = int(axis_sign)
         self.reference_method = reference_method
         self.check_errors = bool(check_errors)
-        self.poll_interval = float(poll_interval)
+        self.poll_interval = poll_interval
         self.exclusive = bool(exclusive)
         self._clock = clock if clock is not None else MonotonicClock()
         self._factory = serial_factory if serial_factory is not None else serial.serial_for_url
@@ -461,7 +460,7 @@ class C863Stage(Stage):
                                     f"within {timeout} s; axis stopped", device=self.name)
             self._clock.sleep(self.poll_interval)
         code = self.error_code()
-        if code not in (0,):
+        if code != 0:
             raise error_for_code(code, device=self.name,
                                  context=f"during reference move {self.reference_method}")
         done = self._query_value("FRF?", self.axis, _parse_bool)
@@ -481,8 +480,7 @@ class C863Stage(Stage):
     @property
     def travel_limits(self) -> tuple[float, float]:
         """Soft travel limits (min, max) in m, from ``TMN?``/``TMX?`` at connect."""
-        lo, hi = self._require_limits()
-        return (lo, hi)
+        return self._require_limits()
 
     @property
     def max_velocity(self) -> float:

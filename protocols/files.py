@@ -182,10 +182,16 @@ def _line_for(lines: dict[str, int], key: str | None) -> int | None:
 # --------------------------------------------------------------------------------------------
 # reading
 # --------------------------------------------------------------------------------------------
-def _converter(control: str):
-    value_dim = "strain" if control == "strain" else "pressure"
-    rate_dim = "rate" if control == "strain" else "pressure_rate"
+def _dimension(kind: str, control: str) -> str:
+    """The units dimension of a SEGMENT_FIELDS quantity kind under ``control``."""
+    if kind == "value":
+        return "strain" if control == "strain" else "pressure"
+    if kind == "value_rate":
+        return "rate" if control == "strain" else "pressure_rate"
+    return kind
 
+
+def _converter(control: str):
     def convert(kind: str, raw: Any, key: str) -> Any:
         param = key.rsplit(".", 1)[-1]
         if kind == "count":
@@ -201,8 +207,7 @@ def _converter(control: str):
             if not isinstance(raw, str):
                 raise ProtocolError(f"must be a string, got {raw!r}", key=key, param=param)
             return raw
-        dim = {"value": value_dim, "value_rate": rate_dim}.get(kind, kind)
-        return parse_quantity(raw, dim, key=key)
+        return parse_quantity(raw, _dimension(kind, control), key=key)
 
     return convert
 
@@ -449,9 +454,7 @@ def _toml_value(kind: str, value: Any, control: str) -> str:
         return "true" if value else "false"
     if kind == "str":
         return json.dumps(value)
-    dim = {"value": "strain" if control == "strain" else "pressure",
-           "value_rate": "rate" if control == "strain" else "pressure_rate"}.get(kind, kind)
-    return json.dumps(format_quantity(float(value), dim))
+    return json.dumps(format_quantity(float(value), _dimension(kind, control)))
 
 
 def _write_segment(d: dict, header: str, control: str, out: list[str]) -> None:

@@ -949,9 +949,11 @@ class Protocol:
     def step_index(self, t: float | np.ndarray) -> int | np.ndarray:
         """Index into ``steps`` of the step running at time(s) ``t`` (s). At a boundary the
         later step is chosen; before 0 it is 0 and after the end the last step."""
-        idx = np.searchsorted(self._t0, np.asarray(t, dtype=float), side="right") - 1
-        idx = np.clip(idx, 0, len(self.steps) - 1)
+        idx = self._index(np.asarray(t, dtype=float))
         return int(idx) if np.ndim(t) == 0 else idx
+
+    def _index(self, t: np.ndarray) -> np.ndarray:
+        return np.clip(np.searchsorted(self._t0, t, side="right") - 1, 0, len(self.steps) - 1)
 
     def setpoint(self, t: float | np.ndarray) -> float | np.ndarray:
         """Planned setpoint at time(s) ``t`` in s (vectorised; any shape).
@@ -960,8 +962,7 @@ class Protocol:
         Right-continuous at pressure steps; 0 before the start; the final value after the end.
         """
         t_arr = np.asarray(t, dtype=float)
-        idx = np.clip(np.searchsorted(self._t0, t_arr, side="right") - 1, 0,
-                      len(self.steps) - 1)
+        idx = self._index(t_arr)
         dur = self._dur[idx]
         tau = np.clip(t_arr - self._t0[idx], 0.0, dur)
         start, end, kind = self._start[idx], self._end[idx], self._kind[idx]
@@ -975,7 +976,7 @@ class Protocol:
 
     def history_mask(self, t: float | np.ndarray) -> bool | np.ndarray:
         """True where time(s) ``t`` (s) fall in a history-only step."""
-        mask = self._hist[self.step_index(np.asarray(t, dtype=float))]
+        mask = self._hist[self._index(np.asarray(t, dtype=float))]
         return bool(mask) if np.ndim(t) == 0 else mask
 
     def preview(self, n: int = 2000) -> tuple[np.ndarray, np.ndarray]:
@@ -996,14 +997,15 @@ class Protocol:
 
     def segment_times(self) -> list[tuple[float, float]]:
         """(start, end) in s of every top-level segment (both equal if it left no step)."""
+        spans: dict[int, tuple[float, float]] = {}
+        for s in self.steps:  # steps are in time order, grouped by segment
+            spans[s.segment] = (spans.get(s.segment, (s.t0,))[0], s.t1)
         out = []
         t = 0.0
         for i in range(len(self.segments)):
-            own = [s for s in self.steps if s.segment == i]
-            if own:
-                t = own[0].t0
-                out.append((own[0].t0, own[-1].t1))
-                t = own[-1].t1
+            if i in spans:
+                out.append(spans[i])
+                t = spans[i][1]
             else:
                 out.append((t, t))
         return out

@@ -47,13 +47,15 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from drivers.clock import Clock, MonotonicClock
+from drivers.pi_c863 import BUSY_BYTE, ERROR_TEXTS, FLOAT_RE, INT_RE, READY_BYTE
 
 # ------------------------------------------------------------------------------ error codes
 E_OK, E_SYNTAX, E_UNKNOWN, E_TOO_LONG = 0, 1, 2, 3
 E_NOT_ALLOWED, E_POS_LIMIT, E_VEL_LIMIT, E_STOPPED = 5, 7, 8, 10
 E_AXIS, E_RANGE, E_NPARAMS, E_FLOAT, E_MISSING = 15, 17, 24, 25, 26
 E_PARAM, E_TIMEOUT, E_MOTION = 54, 307, 1024
-KNOWN_ERROR_CODES = frozenset({0, 1, 2, 3, 5, 7, 8, 10, 15, 17, 24, 25, 26, 54, 307, 1024})
+#: every code the emulator can report: the driver's table (GCS 2.0, HARDWARE.md)
+KNOWN_ERROR_CODES = frozenset(ERROR_TEXTS)
 
 CONTROL_BYTES = frozenset({0x04, 0x05, 0x07, 0x18})
 PARAM_MAX_VELOCITY = 0xA
@@ -63,8 +65,6 @@ MAX_VELOCITY_PARAM = 1000.0  # mm/s; largest SPA 0xA accepted
 MIN_ACCELERATION = 1e-3      # mm/s²
 MAX_POSITION_SET = 1e6       # mm; largest |POS| accepted
 
-_FLOAT_RE = re.compile(r"[+-]?(?:[0-9]+(?:\.[0-9]*)?|\.[0-9]+)(?:[eE][+-]?[0-9]+)?")
-_INT_RE = re.compile(r"[+-]?[0-9]+")
 _ADDR_RE = re.compile(r"[0-9]{1,3}")
 
 
@@ -472,7 +472,7 @@ class C863Model:
         if b == 0x05:
             return b"1\n" if self._traj.moving(t) else b"0\n"
         if b == 0x07:
-            return bytes((0xB0 if self.referencing is not None else 0xB1, 0x0A))
+            return bytes((BUSY_BYTE if self.referencing is not None else READY_BYTE, 0x0A))
         self._stop_now(t)  # 0x18, #24
         self.error = E_STOPPED
         return None
@@ -534,7 +534,7 @@ class C863Model:
 
     @staticmethod
     def _float(tok: str) -> float:
-        if not _FLOAT_RE.fullmatch(tok):
+        if not FLOAT_RE.fullmatch(tok):
             raise _GCSError(E_FLOAT)
         x = float(tok)
         if not math.isfinite(x):
@@ -543,7 +543,7 @@ class C863Model:
 
     @staticmethod
     def _flag(tok: str) -> bool:
-        if not _INT_RE.fullmatch(tok):
+        if not INT_RE.fullmatch(tok):
             raise _GCSError(E_SYNTAX)
         v = int(tok)
         if v not in (0, 1):
