@@ -12,11 +12,13 @@ import threading
 import time
 from pathlib import Path
 
+from app.runs import unique_run_folder
+from app.units import SCALE, fmt_value
 
-def _fmt_si(value: float, unit: str) -> str:
-    if value is None or not math.isfinite(value):
-        return f"{value} {unit}"
-    return f"{value:.6g} {unit}"
+
+def _fmt_si(value: float, unit: str, digits: int = 6) -> str:
+    """``value`` (SI) in display ``unit``; NaN and ±inf printed as they are."""
+    return fmt_value(value, unit, digits, missing=None)
 
 
 # ------------------------------------------------------------------ model demo
@@ -24,13 +26,15 @@ def cmd_model_demo(args) -> int:
     import numpy as np
 
     import models
+    from models.geometry import displacement_from_strain_3d
 
     params = models.preset(args.preset)
     height, rate, strain, hold = 0.08815, 3e-5, 0.03, 1000.0
     ramp = strain / rate
     t = np.linspace(0.0, 2 * ramp + hold, 30001)
     eps = np.interp(t, [0, ramp, ramp + hold, 2 * ramp + hold], [0, strain, strain, 0])
-    force = models.sdves_force(t, eps * height, params, u_before=0.0)
+    force = models.sdves_force(t, displacement_from_strain_3d(eps, height), params,
+                               u_before=0.0)
     print(f"SDVES on Protocol 1 (height 88.15 mm, 3e-5 /s to 3 %, hold 1000 s), "
           f"Table II set {args.preset}:")
     print(f"  peak force   {force.max():.6g} N at t = {t[np.argmax(force)]:.1f} s")
@@ -93,7 +97,7 @@ class _Progress:
             frac = event.data["fraction"]
             wall = now - self._wall0
             eta = wall * (1 - frac) / frac if frac > 0 else math.nan
-            value = event.data["value"] if self.quantity == "F" else event.data["value"] / 1e3
+            value = event.data["value"] * SCALE[self.unit]
             bar = "#" * int(30 * frac) + "-" * (30 - int(30 * frac))
             self.stream.write(f"\r[{bar}] {100 * frac:5.1f}%  t={event.data['elapsed']:8.0f} s  "
                               f"ETA {eta:6.1f} s  {self.quantity}={value:9.4g} {self.unit}  "
@@ -106,12 +110,7 @@ class _Progress:
 
 
 def _default_out(protocol_name: str) -> Path:
-    stamp = time.strftime("%Y%m%d-%H%M%S")
-    base = Path("runs") / f"{stamp}-{protocol_name}"
-    out, i = base, 1
-    while out.exists():
-        out, i = Path(f"{base}-{i}"), i + 1
-    return out
+    return unique_run_folder("runs", protocol_name)
 
 
 def cmd_run(args) -> int:
@@ -134,7 +133,10 @@ def cmd_run(args) -> int:
     options = RunOptions(find_contact=args.find_contact, seed=args.seed,
                          metadata={"protocol_source": proto.source()})
     if args.dry_run:
-        pred = dry_run(rig, proto, options)
+        try:
+            pred = dry_run(rig, proto, options)
+        finally:
+            rig.close()
         key = "force" if proto.control == "strain" else "strain"
         unit = "N" if key == "force" else ""
         print(f"dry run of {proto.name} on the simulated twin of {rig.name}:")
@@ -185,10 +187,10 @@ def _print_summary(proto, res, no_figure=False) -> int:
         print(f"  min force       {_fmt_si(s['min_force'], 'N')}")
         print(f"  model RMS error {_fmt_si(s['model_rms_error'], 'N')}")
     else:
-        print(f"  peak strain     {100 * s['peak_strain']:.4g} %")
-        print(f"  final strain    {100 * s['final_strain']:.4g} %")
-        print(f"  min strain      {100 * s['min_strain']:.4g} %")
-        print(f"  model RMS error {100 * s['model_rms_error']:.4g} % strain")
+        print(f"  peak strain     {_fmt_si(s['peak_strain'], '%', 4)}")
+        print(f"  final strain    {_fmt_si(s['final_strain'], '%', 4)}")
+        print(f"  min strain      {_fmt_si(s['min_strain'], '%', 4)}")
+        print(f"  model RMS error {_fmt_si(s['model_rms_error'], '%', 4)} strain")
     print(f"  samples {s['samples']}, duration {s['duration']:.1f} s")
     if res.folder is not None:
         print(f"  run folder      {res.folder}")

@@ -3,6 +3,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from app.units import SCALE
+
 
 def _plt():
     import matplotlib
@@ -20,30 +22,30 @@ def run_figure(run, out: Path, max_points: int = 20000) -> Path:
     n = d["time"].shape[0]
     step = max(1, n // max_points)
     t = d["time"][::step]
+    pct, kpa = SCALE["%"], SCALE["kPa"]
+    strain = d["strain"][::step] * pct
+    force, model_force = d["force"][::step], d["model_force"][::step]
     fig, axes = plt.subplots(3, 1, figsize=(9, 9), constrained_layout=True)
-    if "force" in d and "position" in d:
-        axes[0].plot(t, d["strain"][::step] * 100, label="measured strain")
-        axes[0].plot(t, d["setpoint_strain"][::step] * 100, "--", label="setpoint")
+    if "position" in d:  # strain control (stage + force sensor)
+        axes[0].plot(t, strain, label="measured strain")
+        axes[0].plot(t, d["setpoint_strain"][::step] * pct, "--", label="setpoint")
         axes[0].set_ylabel("strain [%]")
-        axes[1].plot(t, d["force"][::step], label="measured force")
-        axes[1].plot(t, d["model_force"][::step], label="live SDVES model")
+        axes[1].plot(t, force, label="measured force")
+        axes[1].plot(t, model_force, label="live SDVES model")
         axes[1].set_ylabel("force [N]")
-        axes[2].plot(d["strain"][::step] * 100, d["force"][::step], label="measured")
-        axes[2].plot(d["strain"][::step] * 100, d["model_force"][::step], label="model")
-        axes[2].set_xlabel("strain [%]")
-        axes[2].set_ylabel("force [N]")
+        axes[2].plot(strain, force, label="measured")
+        axes[2].plot(strain, model_force, label="model")
     else:
-        axes[0].plot(t, d["pressure"][::step] / 1e3, label="measured pressure")
-        axes[0].plot(t, d["setpoint_pressure"][::step] / 1e3, "--", label="setpoint")
+        axes[0].plot(t, d["pressure"][::step] * kpa, label="measured pressure")
+        axes[0].plot(t, d["setpoint_pressure"][::step] * kpa, "--", label="setpoint")
         axes[0].set_ylabel("pressure [kPa]")
-        axes[1].plot(t, d["strain"][::step] * 100, label="measured strain")
-        axes[1].plot(t, d["model_strain"][::step] * 100, label="live SDVES (inverse)")
+        axes[1].plot(t, strain, label="measured strain")
+        axes[1].plot(t, d["model_strain"][::step] * pct, label="live SDVES (inverse)")
         axes[1].set_ylabel("strain [%]")
-        axes[2].plot(d["strain"][::step] * 100, d["force"][::step], label="imposed force")
-        axes[2].plot(d["strain"][::step] * 100, d["model_force"][::step],
-                     label="SDVES force from measured strain")
-        axes[2].set_xlabel("strain [%]")
-        axes[2].set_ylabel("force [N]")
+        axes[2].plot(strain, force, label="imposed force")
+        axes[2].plot(strain, model_force, label="SDVES force from measured strain")
+    axes[2].set_xlabel("strain [%]")
+    axes[2].set_ylabel("force [N]")
     axes[0].set_title(f"{run.metadata['protocol']['name']} on {run.metadata['rig']['name']} "
                       f"— {run.status}")
     for ax in axes[:2]:

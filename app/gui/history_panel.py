@@ -4,12 +4,14 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from PyQt6 import QtCore, QtWidgets
+from PyQt6 import QtCore, QtGui, QtWidgets
+
+from .widgets import ERROR_COLOUR, OK_COLOUR, WARN_COLOUR
 
 __all__ = ["HistoryPanel", "describe_run"]
 
-_STATUS_COLOUR = {"completed": "#2a8a2a", "aborted": "#a65c00", "failed": "#c81e3c",
-                  "interrupted": "#c81e3c"}
+_STATUS_COLOUR = {"completed": OK_COLOUR, "aborted": WARN_COLOUR, "failed": ERROR_COLOUR,
+                  "interrupted": ERROR_COLOUR}
 
 
 def describe_run(run) -> str:
@@ -67,12 +69,7 @@ class HistoryPanel(QtWidgets.QGroupBox):
                 break
         item = QtWidgets.QListWidgetItem(f"{status:<11s} {label}  —  {Path(folder).name}")
         item.setData(QtCore.Qt.ItemDataRole.UserRole, folder)
-        item.setForeground(QtCore.Qt.GlobalColor.black)
-        colour = _STATUS_COLOUR.get(status)
-        if colour:
-            from PyQt6 import QtGui
-
-            item.setForeground(QtGui.QColor(colour))
+        item.setForeground(QtGui.QColor(_STATUS_COLOUR.get(status, "black")))
         self.runs.insertItem(0, item)
 
     def show_run(self, run) -> None:

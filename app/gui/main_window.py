@@ -10,13 +10,13 @@ from __future__ import annotations
 
 import math
 import threading
-import time
 from collections import deque
 from pathlib import Path
 
 import numpy as np
 from PyQt6 import QtCore, QtGui, QtWidgets
 
+from app.runs import unique_run_folder
 from drivers.clock import VirtualClock
 from drivers.rig import build_rig
 
@@ -41,16 +41,6 @@ POLL_INTERVAL_MS = 500
 _LIVE_READINGS = {"strain": {"stage": "position", "force": "force"},
                   "stress": {"pressure": "pressure", "strain": "strain"}}
 _MODEL_COLUMN = {"strain": "model_force", "stress": "model_strain"}
-
-
-def unique_run_folder(base: str | Path, protocol_name: str) -> Path:
-    """``base/<date-time>-<protocol>`` that does not exist yet (``-1``, ``-2``… appended)."""
-    stamp = time.strftime("%Y%m%d-%H%M%S")
-    first = Path(base) / f"{stamp}-{protocol_name}"
-    out, i = first, 1
-    while out.exists():
-        out, i = Path(f"{first}-{i}"), i + 1
-    return out
 
 
 class MainWindow(QtWidgets.QMainWindow):
@@ -388,10 +378,7 @@ class MainWindow(QtWidgets.QMainWindow):
 
     def _run_finished(self, result) -> None:
         controller = self.controller
-        if controller is not None and self.store is not None:
-            blocks = controller.take_blocks()
-            if blocks:
-                self.store.extend(blocks)
+        self._take_data()
         self.controller = None
         self.last_result = result
         self._set_running_ui(False)
@@ -549,7 +536,6 @@ class MainWindow(QtWidgets.QMainWindow):
             recorded = None  # shown all the same; fits then use every sample
         self._set_store(store, control, proto.get("height"), config, recorded)
         self.history_panel.show_run(run)
-        self.history_panel.rerun_button.setEnabled(True)
         self.run_panel.add_log(f"showing {run.folder} ({run.status}, {len(store)} samples)")
 
     def rerun(self, folder: str) -> None:

@@ -11,7 +11,8 @@ from types import SimpleNamespace
 import numpy as np
 
 import models
-from models.geometry import displacement_from_log_strain, log_strain_from_displacement
+from models.geometry import (displacement_from_log_strain, displacement_from_strain_3d,
+                             log_strain_from_displacement)
 
 __all__ = ["model_params_for", "stress_geometry", "predict", "prediction_warnings",
            "model_overlay", "protocol_of_run", "limits_rig", "expected_rows", "fit_snapshot",
@@ -72,7 +73,8 @@ def predict(protocol, params, rig_config: dict, n: int = 4000) -> dict:
         height = protocol.height or rig_config.get("sim", {}).get("height")
         if height is None:
             raise ValueError("the protocol has no packing height and the rig file gives none")
-        response = models.sdves_force(t, sp * float(height), params, u_before=0.0)
+        response = models.sdves_force(t, displacement_from_strain_3d(sp, float(height)),
+                                      params, u_before=0.0)
         quantity = "force"
     else:
         area, length = stress_geometry(rig_config)
@@ -122,8 +124,8 @@ def model_overlay(data: dict, control: str, params, height: float | None,
     if control == "strain":
         if height is None:
             raise ValueError("the run has no packing height")
-        return models.sdves_force(t, np.asarray(data["strain"]) * float(height), params,
-                                  u_before=0.0)
+        return models.sdves_force(t, displacement_from_strain_3d(data["strain"], float(height)),
+                                  params, u_before=0.0)
     _, length = stress_geometry(rig_config)
     u = models.displacement_from_force(t, np.asarray(data["force"], dtype=float), params)
     return log_strain_from_displacement(u, length)
@@ -213,7 +215,7 @@ def fit_snapshot(data: dict, control: str, start, height: float | None, rig_conf
     if control == "strain":
         if height is None:
             raise ValueError("the run has no packing height")
-        u, target = strain * float(height), "force"
+        u, target = displacement_from_strain_3d(strain, float(height)), "force"
     else:
         _, length = stress_geometry(rig_config)
         u, target = displacement_from_log_strain(strain, length), "strain"

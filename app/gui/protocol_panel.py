@@ -22,9 +22,12 @@ from PyQt6 import QtCore, QtWidgets
 import protocols
 from protocols import ProtocolError
 
-from .formatting import fmt_duration
+from models.geometry import displacement_from_strain_3d
+
+from .formatting import fmt_duration, fmt_value
 from .modeling import expected_rows, model_params_for, predict, prediction_warnings
 from .plots import PreviewPlot
+from .widgets import ERROR_COLOUR, WARN_COLOUR, clear_layout
 
 __all__ = ["ProtocolPanel", "ParamField", "field_text", "AUTO_DRY_RUN_ROWS"]
 
@@ -37,8 +40,8 @@ _UNIT_HINT = {"strain": "%, or a fraction", "length": "mm, m, …", "time": "s, 
               "frequency": "Hz, mHz, 1/600 Hz", "count": "whole number",
               "rate_list": "/s each, comma-separated, slowest first"}
 
-_ERROR_STYLE = "color: #c81e3c"
-_WARN_STYLE = "color: #a65c00"
+_ERROR_STYLE = f"color: {ERROR_COLOUR}"
+_WARN_STYLE = f"color: {WARN_COLOUR}"
 
 
 def field_text(value, dim: str) -> str:
@@ -71,7 +74,6 @@ class ParamField:
         grid.addWidget(self.edit, row, 1)
         grid.addWidget(self.hint, row, 2)
         grid.addWidget(self.error, row + 1, 1, 1, 2)
-        self.widgets = [self.label, self.edit, self.hint, self.error]
 
     def value(self):
         """What ``protocols.standard`` gets for this parameter: the text with its unit (a
@@ -86,7 +88,7 @@ class ParamField:
         if message:
             self.error.setText(message)
             self.error.show()
-            self.edit.setStyleSheet("border: 1px solid #c81e3c")
+            self.edit.setStyleSheet(f"border: 1px solid {ERROR_COLOUR}")
         else:
             self.error.clear()
             self.error.hide()
@@ -268,21 +270,14 @@ class ProtocolPanel(QtWidgets.QGroupBox):
 
     # ------------------------------------------------------------------ the form
     def _clear_form(self) -> None:
-        for f in self.fields.values():
-            for w in f.widgets:
-                self._grid.removeWidget(w)
-                w.deleteLater()
+        clear_layout(self._grid)
         self.fields = {}
-        while self._grid.count():
-            item = self._grid.takeAt(0)
-            if item.widget() is not None:
-                item.widget().deleteLater()
 
     def _build_form(self, name: str) -> None:
         self._clear_form()
         for i, (key, spec) in enumerate(protocols.standard_parameters(name).items()):
             self.fields[key] = ParamField(key, spec.dim, spec.doc, spec.default, self._grid,
-                                          2 * i, self._edited)
+                                          2 * i, self._rebuild)
 
     def _build_readonly(self, protocol) -> None:
         self._clear_form()
@@ -299,9 +294,6 @@ class ProtocolPanel(QtWidgets.QGroupBox):
     def set_param(self, name: str, text: str) -> None:
         """Type ``text`` into a parameter field (as the user would) and re-validate."""
         self.fields[name].edit.setText(text)
-        self._edited()
-
-    def _edited(self) -> None:
         self._rebuild()
 
     # ------------------------------------------------------------------ validation
@@ -394,10 +386,11 @@ class ProtocolPanel(QtWidgets.QGroupBox):
         roles = " + ".join(proto.required_roles)
         extra = ""
         if proto.control == "strain" and proto.height:
-            extra = (f", peak {100 * proto.peak:.4g} % = {proto.peak * proto.height * 1e3:.4g} "
-                     f"mm")
+            depth = displacement_from_strain_3d(proto.peak, proto.height)
+            extra = f", peak {fmt_value(proto.peak, '%', 4)} = {fmt_value(depth, 'mm', 4)}"
         elif proto.control == "stress":
-            extra = f", peak {proto.peak / 1e3:.4g} kPa, camera {proto.frame_rate:.3g} Hz"
+            extra = (f", peak {fmt_value(proto.peak, 'kPa', 4)}, camera "
+                     f"{proto.frame_rate:.3g} Hz")
         self.description.setText(
             f"<b>{proto.title}</b><br>{proto.control} control ({roles}); "
             f"{len(proto.steps)} steps, {fmt_duration(proto.duration)} of rig time{extra}")

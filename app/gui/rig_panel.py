@@ -17,6 +17,7 @@ from drivers.clock import VirtualClock
 from drivers.rig import BUILTIN_RIGS, builtin_rig_path
 
 from .formatting import fmt_reading
+from .widgets import ERROR_COLOUR, OK_COLOUR, clear_layout
 
 __all__ = ["RigPanel", "DeviceRow", "available_rigs"]
 
@@ -64,8 +65,6 @@ class DeviceRow:
         if self.extra_button is not None:
             grid.addWidget(self.extra_button, row + 1, 3)
         grid.addWidget(self.identity, row + 2, 0, 1, 4)
-        self.widgets = [self.title, self.identity, self.state, self.reading,
-                        self.connect_button] + ([self.extra_button] if self.extra_button else [])
         self._set_state("not connected", "gray")
 
     def _set_state(self, text: str, colour: str) -> None:
@@ -90,14 +89,14 @@ class DeviceRow:
                 text = f"connection lost: {kind}"
             else:
                 text = f"not available: {kind}"
-            self._set_state(text, "#c81e3c")
+            self._set_state(text, ERROR_COLOUR)
             self.identity.setToolTip(st["error"])
             self.state.setToolTip(st["error"])
         elif st.get("connected"):
             text = "connected"
             if self.role == "stage":
                 text += ", referenced" if st.get("referenced") else ", not referenced"
-            self._set_state(text, "#2a8a2a")
+            self._set_state(text, OK_COLOUR)
             self.state.setToolTip("")
         else:
             self._set_state("not connected", "gray")
@@ -154,10 +153,7 @@ class RigPanel(QtWidgets.QGroupBox):
     def set_rig(self, rig) -> None:
         """Show ``rig``: its name, clock and exactly the devices it names."""
         self.rig = rig
-        for row in self.rows.values():
-            for w in row.widgets:
-                self._grid.removeWidget(w)
-                w.deleteLater()
+        clear_layout(self._grid)
         self.rows = {}
         for i, role in enumerate(rig.devices):
             self.rows[role] = DeviceRow(role, self._grid, DeviceRow.ROWS * i, self.action.emit)

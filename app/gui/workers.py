@@ -162,8 +162,6 @@ class DeviceWorker(QtCore.QObject):
     failed = QtCore.pyqtSignal(str, str, str)
     idle = QtCore.pyqtSignal()
 
-    POLL_SKIPPED = "skipped"
-
     def __init__(self, rig, rig_lock: threading.Lock, parent=None):
         super().__init__(parent)
         self.rig = rig
@@ -174,7 +172,6 @@ class DeviceWorker(QtCore.QObject):
                                                "reading": None, "error": None, "limits": {}}
                                         for role in rig.devices}
         self._poll_pending = threading.Event()
-        self._stopped = threading.Event()
 
     # ------------------------------------------------------------------ GUI thread
     def start(self) -> None:
@@ -232,7 +229,6 @@ class DeviceWorker(QtCore.QObject):
                         self._do(action, r)
             if self._jobs.empty():
                 self.idle.emit()
-        self._stopped.set()
 
     def _do(self, action: str, role: str) -> None:
         dev = self.rig.devices[role]
@@ -242,7 +238,6 @@ class DeviceWorker(QtCore.QObject):
                 if not dev.connected:
                     st["identity"] = dev.connect()
                 st["limits"] = _device_limits(dev)
-                st["error"] = None
                 self._read(role, dev, st)
             elif action == "close":
                 dev.close()
@@ -283,24 +278,22 @@ class DeviceWorker(QtCore.QObject):
             st["reading"] = float(dev.position())
             st["referenced"] = bool(dev.referenced)
         elif role == "force":
-            dev.start()
-            try:
-                block = dev.read()
-            finally:
-                dev.stop()
-            st["reading"] = float(np.mean(block.values))
+            st["reading"] = float(np.mean(_one_block(dev).values))
             st["offset"] = float(dev.offset)
         elif role == "pressure":
             st["reading"] = float(dev.pressure()[1])
             st["setpoint"] = float(dev.setpoint)
         elif role == "strain":
-            dev.start()
-            try:
-                block = dev.read()
-            finally:
-                dev.stop()
-            st["reading"] = float(block.values[-1])
-        st["error"] = None
+            st["reading"] = float(_one_block(dev).values[-1])
+
+
+def _one_block(dev):
+    """One block of an acquisition device started and stopped around it (device thread)."""
+    dev.start()
+    try:
+        return dev.read()
+    finally:
+        dev.stop()
 
 
 def _device_limits(dev) -> dict:
