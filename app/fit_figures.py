@@ -5,6 +5,7 @@ thinned by a stride for drawing only (the fits and analyses use every sample).
 """
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 import numpy as np
@@ -22,17 +23,16 @@ def _stride(n: int, max_points: int) -> int:
 def _curves(trace, result, index: int = 0):
     """(observed, predicted) of one trace for a FitResult, in display units, and the label
     of the quantity. A fitted offset of the measured signal is added to the prediction."""
-    from models.fit import model_displacement, model_force
+    from models.fit import _inverse_prediction, model_force
 
     offset = 0.0
     if result.offsets and index < len(result.offsets):
         offset = result.offsets[index]["value"]
     if trace.target == "strain" and result.model == "sdves":
-        u0 = 0.0 if trace.u_before is None else max(float(trace.u_before), 0.0)
-        floor = result.traces[index].get("force_floor") or 0.0 \
-            if index < len(result.traces) else 0.0
-        F = np.where(np.abs(trace.F) <= floor, 0.0, trace.F)
-        pred = model_displacement(result.params, trace.t, F, u0=u0, u_before=trace.u_before)
+        floor = (result.traces[index].get("force_floor") or 0.0
+                 if index < len(result.traces) else 0.0)
+        pred = _inverse_prediction(result.params, trace.t, trace.F, u_before=trace.u_before,
+                                   floor=floor)
         return trace.u * 1e3, (pred + offset) * 1e3, "displacement [mm]"
     pred = model_force(result.model, result.params, trace.t, trace.u,
                        u_before=trace.u_before)
@@ -59,18 +59,18 @@ def fit_figure(traces, results: dict, out: str | Path, *, title: str = "",
             target = res.traces[i]["target"] if i < len(res.traces) else tr.target
             groups.setdefault(target, []).append(name)
         for target, names in groups.items():
-            rows.append((tr, target, names))
+            rows.append((i, tr, target, names))
     fig, axes = plt.subplots(len(rows), 3, figsize=(15, 3.6 * len(rows)), squeeze=False,
                              constrained_layout=True)
-    for r, (tr, target, names) in enumerate(rows):
+    for r, (i, tr, target, names) in enumerate(rows):
         step = _stride(tr.t.shape[0], max_points)
         ts = tr.t[::step]
         ax_sig, ax_res, ax_fu = axes[r]
         obs_label = None
+        view = tr if target == tr.target else dataclasses.replace(tr, target=target)
         for name in names:
             res = results[name]
-            view = tr if target == tr.target else _retarget(tr, target)
-            idx = _index(res, tr, traces)
+            idx = min(i, len(res.rms_per_trace) - 1)
             obs, pred, obs_label = _curves(view, res, idx)
             ax_sig.plot(ts, pred[::step], color=COLORS.get(name), lw=1.2,
                         label=f"{LABELS.get(name, name)} (RMS {res.rms_per_trace[idx]:.3g})")
@@ -89,16 +89,10 @@ def fit_figure(traces, results: dict, out: str | Path, *, title: str = "",
         if excluded.any():
             ax_sig.plot(ts[excluded], obs[::step][excluded], ".", ms=1.5, color="0.7",
                         label="history only (not fitted)", zorder=0)
-        if target == "force":
-            ax_fu.plot(tr.u[::step] * 1e3, tr.F[::step], ".", ms=1.5, color="tab:orange",
-                       alpha=0.5, label="data", zorder=0)
-            ax_fu.set_xlabel("displacement [mm]")
-            ax_fu.set_ylabel("force [N]")
-        else:
-            ax_fu.plot(tr.u[::step] * 1e3, tr.F[::step], ".", ms=1.5, color="tab:orange",
-                       alpha=0.5, label="data", zorder=0)
-            ax_fu.set_xlabel("displacement [mm]")
-            ax_fu.set_ylabel("imposed force [N]")
+        ax_fu.plot(tr.u[::step] * 1e3, tr.F[::step], ".", ms=1.5, color="tab:orange",
+                   alpha=0.5, label="data", zorder=0)
+        ax_fu.set_xlabel("displacement [mm]")
+        ax_fu.set_ylabel("force [N]" if target == "force" else "imposed force [N]")
         ax_sig.set_ylabel(obs_label or "")
         ax_res.set_ylabel("model − data" + (" [N]" if target == "force" else " [mm]"))
         ax_res.axhline(0.0, color="k", lw=0.5)
@@ -113,20 +107,6 @@ def fit_figure(traces, results: dict, out: str | Path, *, title: str = "",
     fig.savefig(out, dpi=100)
     plt.close(fig)
     return out
-
-
-def _index(res, tr, traces) -> int:
-    for i, other in enumerate(traces):
-        if other is tr:
-            return min(i, len(res.rms_per_trace) - 1)
-    return 0
-
-
-def _retarget(tr, target):
-    from models.fit import Trace
-
-    return Trace(tr.t, tr.u, tr.F, target=target, mask=tr.mask, u_before=tr.u_before,
-                 name=tr.name, meta=tr.meta)
 
 
 def analysis_figure(report, t, u, F, out: str | Path, *, max_points: int = 20000) -> Path:

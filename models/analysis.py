@@ -33,7 +33,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .fit import model_force, noise_sigma
+from .fit import _inverse_prediction, _jsonable, force_floor, model_force, noise_sigma
 
 __all__ = ["turning_points", "split_cycles", "cycle_energies", "dissipation_power_law",
            "loading_legs", "peak_force_vs_rate", "find_holds", "relaxation_analysis",
@@ -51,9 +51,10 @@ def _threshold(u: np.ndarray, fraction: float, n_sigma: float = 5.0) -> float:
 def turning_points(u, *, threshold: float | None = None) -> list[tuple[int, str]]:
     """Alternating extremes of a sampled displacement: [(index, "min" | "max"), ...].
 
-    An extreme is confirmed once u has moved back by more than ``threshold`` (default 2 % of
-    the range of u, at least 5 noise σ); the first and last samples close the list. Within a
-    plateau the first sample reaching the extreme value is taken.
+    An extreme is confirmed once u has moved back by more than ``threshold`` (same unit as u,
+    default 2 % of the range of u, at least 5 noise σ); the first and last samples close the
+    list. Within a plateau the first sample reaching the extreme value is taken. u: shape (n,),
+    any unit (m for displacement; also used on forces, see :func:`creep_analysis`).
     """
     u = np.asarray(u, dtype=float)
     n = u.shape[0]
@@ -113,7 +114,8 @@ def turning_points(u, *, threshold: float | None = None) -> list[tuple[int, str]
 
 
 def split_cycles(u, *, threshold: float | None = None) -> list[tuple[int, int, int]]:
-    """Loading/unloading cycles as (start, peak, end) indices: min → max → min."""
+    """Loading/unloading cycles as (start, peak, end) sample indices of u (shape (n,)):
+    min → max → min; ``threshold`` as :func:`turning_points`."""
     tp = turning_points(u, threshold=threshold)
     cycles = []
     for k in range(1, len(tp) - 1):
@@ -124,7 +126,8 @@ def split_cycles(u, *, threshold: float | None = None) -> list[tuple[int, int, i
 
 
 def loading_legs(u, *, threshold: float | None = None) -> list[tuple[int, int]]:
-    """(start, end) indices of every rising leg (min → max)."""
+    """(start, end) sample indices of every rising leg (min → max) of u (shape (n,));
+    ``threshold`` as :func:`turning_points`."""
     tp = turning_points(u, threshold=threshold)
     return [(tp[k][0], tp[k + 1][0]) for k in range(len(tp) - 1)
             if tp[k][1] == "min" and tp[k + 1][1] == "max"]
@@ -213,10 +216,10 @@ def power_law(x, y, *, min_log_span: float = math.log(1.2)) -> dict:
     n = int(ok.sum())
     res = {"exponent": math.nan, "stderr": math.nan, "prefactor": math.nan, "r2": math.nan,
            "n": n}
-    if n < 2 or np.ptp(np.log(x[ok])) == 0:
+    if n < 2:
         return res
     lx, ly = np.log(x[ok]), np.log(y[ok])
-    if np.ptp(lx) < min_log_span:
+    if np.ptp(lx) == 0 or np.ptp(lx) < min_log_span:
         return res
     A = np.column_stack([lx, np.ones(n)])
     coef, *_ = np.linalg.lstsq(A, ly, rcond=None)
@@ -527,10 +530,12 @@ def decompose_force(t, u, params: dict, *, F_measured=None, u_before: float | No
         err = total - Fm
         out["rms"] = float(np.sqrt(np.mean(err ** 2)))
         out["max_abs_error"] = float(np.max(np.abs(err)))
-        jumps = np.nonzero(np.abs(np.diff(Fm)) > step_fraction * np.max(np.abs(Fm)))[0] + 1 \
-            if step_fraction is not None else np.empty(0, dtype=int)
-        if step_fraction is not None and abs(Fm[0]) > step_fraction * np.max(np.abs(Fm)):
-            jumps = np.concatenate([[0], jumps])   # the trace starts right after a step from 0
+        jumps = np.empty(0, dtype=int)
+        if step_fraction is not None:
+            jump_min = step_fraction * np.max(np.abs(Fm))
+            jumps = np.nonzero(np.abs(np.diff(Fm)) > jump_min)[0] + 1
+            if abs(Fm[0]) > jump_min:
+                jumps = np.concatenate([[0], jumps])   # the trace starts right after a step from 0
         # a step spread over consecutive samples (finite controller response) counts once
         if jumps.size:
             jumps = jumps[np.concatenate([[True], np.diff(jumps) > 1])]
@@ -582,8 +587,6 @@ class AnalysisReport:
 
     def as_dict(self) -> dict:
         """JSON-compatible summary (decomposition arrays omitted)."""
-        from .fit import _jsonable
-
         d = {k: getattr(self, k) for k in self.__dataclass_fields__}
         d["decomposition"] = {k: v for k, v in self.decomposition.items()
                               if not isinstance(v, np.ndarray)}
@@ -717,11 +720,7 @@ def analyze(t, u, F, *, params: dict | None = None, height: float | None = None,
     else:
         rep.creep = creep_analysis(t, u, F)
         if params is not None:
-            from .fit import force_floor, model_displacement
-
-            Fz = np.where(np.abs(F) <= force_floor(F), 0.0, F)
-            ub = 0.0 if u_before is None else u_before
-            um = model_displacement(params, t, Fz, u0=max(ub, 0.0), u_before=ub)
+            um = _inverse_prediction(params, t, F, u_before=u_before, floor=force_floor(F))
             rep.creep_model = creep_analysis(t, um, F)
     rep.min_force = minimum_force(t, u, F, mask=mask)
     if Fm is not None:

@@ -69,8 +69,10 @@ residual but kept in the memory).
 """
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
+import re
 import time
 from dataclasses import dataclass, field
 from typing import Iterable
@@ -79,6 +81,7 @@ import numpy as np
 
 from ._inputs import check_values
 from .classic import kv_force, maxwell_force, sls_force
+from .geometry import displacement_from_log_strain, displacement_from_strain_3d
 from .inverse import displacement_from_force
 from .params import SDVESParams
 from .sdves import sdves_force
@@ -200,9 +203,7 @@ class Trace:
 def _as_trace(run, index: int, target: str | None) -> Trace:
     if isinstance(run, Trace):
         if target is not None and run.target != target:
-            return Trace(run.t, run.u, run.F, target=target, mask=run.mask,
-                         u_before=run.u_before, name=run.name, sigma=run.sigma,
-                         meta=run.meta, force_floor=run.force_floor)
+            return dataclasses.replace(run, target=target)
         return run
     if isinstance(run, (tuple, list)) and len(run) == 3:
         return Trace(*run, target=target or "force", name=f"trace {index}")
@@ -312,6 +313,10 @@ def model_force(model: str, params: dict, t, u, *, u_before: float | None = None
     SDVES gets u as measured (``u_before`` as :func:`models.sdves_force`); the classic models
     see max(u, 0) with u[0] held before t[0]. ``return_parts``: also return the viscous part
     (SDVES: the memory term; KV: c·u̇; Maxwell: all; SLS: the Maxwell arm).
+
+    Returns F, shape (n,) (with ``return_parts`` the tuple (F, F_viscous)). Raises FitError for
+    an unknown model or a missing parameter, ValueError (from the model functions) for bad
+    samples or parameter values.
     """
     _check_model(model)
     missing = [n for n in MODEL_PARAMS[model] if n not in params]
@@ -338,9 +343,21 @@ def model_force(model: str, params: dict, t, u, *, u_before: float | None = None
 
 def model_displacement(params: dict, t, F, *, u0: float = 0.0,
                        u_before: float | None = None) -> np.ndarray:
-    """SDVES displacement in m under an imposed force F (N) at times t (s); see
+    """SDVES displacement in m, shape (n,), under an imposed force F (N) at times t (s),
+    shape (n,); ``u0``/``u_before`` in m and the errors (ValueError) as
     :func:`models.displacement_from_force`."""
     return displacement_from_force(t, F, _sdves_params(params), u0=u0, u_before=u_before)
+
+
+def _inverse_prediction(params: dict, t, F, *, u_before: float | None,
+                        floor: float = 0.0) -> np.ndarray:
+    """SDVES displacement in m under an imposed force F (N) at times t (s) as strain targets
+    are fitted: imposed |F| <= ``floor`` (N) taken as 0 (see :attr:`Trace.force_floor`), the
+    branch continued from u0 = max(u_before, 0) (0 when ``u_before`` is None)."""
+    if floor > 0:
+        F = np.where(np.abs(F) <= floor, 0.0, F)
+    u0 = 0.0 if u_before is None else max(float(u_before), 0.0)
+    return model_displacement(params, t, F, u0=u0, u_before=u_before)
 
 
 def _check_model(model) -> None:
@@ -569,9 +586,8 @@ class _Problem:
     # ------------------------------------------------------------------ evaluation
     def _predict(self, p: dict, tr: Trace):
         """(prediction of the observed signal, viscous part or None) for one trace."""
-        if tr.target == "strain":
-            u0 = 0.0 if tr.u_before is None else max(float(tr.u_before), 0.0)
-            return model_displacement(p, tr.t, tr._F_inv, u0=u0, u_before=tr.u_before), None
+        if tr.target == "strain":   # _F_inv: the imposed force with its floor applied
+            return _inverse_prediction(p, tr.t, tr._F_inv, u_before=tr.u_before), None
         if self.model == "sdves":
             return sdves_force(tr.t, tr.u, _sdves_params(p), u_before=tr.u_before,
                                return_viscous=True)
@@ -700,10 +716,12 @@ class _Problem:
         kn, cn = ("k", "c") if self.model == "maxwell" else ("k_m", "c_m")
         out: dict[int, list] = {}
         h = _FD_STEP_CENTRAL if central else _FD_STEP
-        need_d = kn in self.index or cn in self.index
-        if need_d:
+        if kn in self.index or cn in self.index:
             def arm(cval):
                 return [maxwell_force(tr.t, tr._upos, p[kn], cval) for tr in self.traces]
+            # the Maxwell arm's force at theta (the whole force minus the SLS spring)
+            fm_arm = [pr[0] - (p["k_s"] * tr._upos if self.model == "sls" else 0.0)
+                      for pr, tr in zip(base, self.traces)]
             if central:
                 fp, fm = arm(p[cn] * math.exp(h)), arm(p[cn] * math.exp(-h))
                 self.n_fd_evals += 2
@@ -711,11 +729,7 @@ class _Problem:
             else:
                 fp = arm(p[cn] * math.exp(h))
                 self.n_fd_evals += 1
-                f0 = [pr[0] - (p["k_s"] * tr._upos if self.model == "sls" else 0.0)
-                      for pr, tr in zip(base, self.traces)]
-                D = [(a - b) / h for a, b in zip(fp, f0)]
-            fm_arm = [pr[0] - (p["k_s"] * tr._upos if self.model == "sls" else 0.0)
-                      for pr, tr in zip(base, self.traces)]
+                D = [(a - b) / h for a, b in zip(fp, fm_arm)]
             if cn in self.index:
                 out[self.index[cn]] = D
             if kn in self.index:
@@ -726,8 +740,8 @@ class _Problem:
 
 
 def _psi_terms(w: float) -> tuple[float, float]:
-    """(ψ(w), ψ₁(w)) with ψ = e^w − 1 − w = w²∫₀¹(1−s)e^{ws}ds and
-    ψ₁ = (e^w − 1)/w − 1 − w/2 = ∫₀¹ψ(wz)dz, by series for small |w|."""
+    """(ψ(w), ψ₁(w)) with ψ = e^w − 1 − w = w²φ₂(w) and ψ₁ = (e^w − 1)/w − 1 − w/2 =
+    ∫₀¹ψ(wz)dz, by series for small |w| (only their ratio is used, by :func:`_ln_m`)."""
     if abs(w) < 1e-2:
         return (w * w / 2 + w ** 3 / 6 + w ** 4 / 24 + w ** 5 / 120,
                 w * w / 6 + w ** 3 / 24 + w ** 4 / 120 + w ** 5 / 720)
@@ -736,10 +750,12 @@ def _psi_terms(w: float) -> tuple[float, float]:
 
 
 def _ln_two_phi(w: float) -> float:
-    """ln(2φ(w)), φ(w) = ∫₀¹(1−s)e^{ws}ds: during a steady ramp at speed v the SDVES viscous
-    force is 2φ(w)·c·v·(u/u_c)^b (any τ), so 2φ(w)·c is the effective viscosity."""
-    psi, _ = _psi_terms(w)
-    return math.log(2.0 * psi / (w * w)) if w != 0 else 0.0
+    """ln(2φ₂(w)), φ₂(w) = ∫₀¹(1−s)e^{ws}ds = (e^w − 1 − w)/w² (:func:`models._phi.phi2`):
+    during a steady ramp at speed v the SDVES viscous force is 2φ₂(w)·c·v·(u/u_c)^b (any τ),
+    so 2φ₂(w)·c is the effective viscosity."""
+    from ._phi import phi2  # numba: loaded on first use, keeps `import models.fit` cheap
+
+    return math.log(2.0 * phi2(w))
 
 
 def _ln_m(w: float) -> float:
@@ -1251,10 +1267,8 @@ def _fit_model(model, runs, *, fixed, bounds, p0, multistart, target, weights, s
             best = res
     if best is None:
         raise FitError("every start failed: " + "; ".join(s["message"] for s in start_log))
-    theta = best.x
-    result = _summarise(prob, theta, best, start_log, nfev, njev, notes,
-                        time.perf_counter() - t_start)
-    return result
+    return _summarise(prob, best.x, best, start_log, nfev, njev, notes,
+                      time.perf_counter() - t_start)
 
 
 def _linearity_check(prob: _Problem, theta, rss: float, s2: float, cov_theta) -> list[float]:
@@ -1295,12 +1309,11 @@ def _summarise(prob: _Problem, theta, res, start_log, nfev, njev, notes, elapsed
     norms = np.sqrt(np.sum(J * J, axis=0))
     warnings = []
     safe = np.where(norms > 0, norms, 1.0)
-    s_vals = np.linalg.svd(J / safe, compute_uv=False)
-    cond = float(s_vals[0] / s_vals[-1]) if s_vals[-1] > 0 else math.inf
+    _, sv, vt = np.linalg.svd(J / safe, full_matrices=False)   # once: cond and covariance
+    cond = float(sv[0] / sv[-1]) if sv[-1] > 0 else math.inf
     s2 = rss / dof if dof > 0 else math.nan
     cov_theta = np.full((k, k), math.nan)
     if np.all(norms > 0) and math.isfinite(cond):
-        _, sv, vt = np.linalg.svd(J / safe, full_matrices=False)
         inv = (vt.T / sv ** 2) @ vt
         cov_theta = s2 * inv / np.outer(safe, safe)
     D = prob.phys_jacobian(theta)
@@ -1428,26 +1441,22 @@ def fit_models(models: Iterable[str], runs, *, fixed: dict | None = None, **kwar
     if unknown:
         raise FitError(f"fixed: no model among {', '.join(models)} has parameter(s) "
                        f"{', '.join(unknown)}")
-    out = {}
-    for m in models:
-        fx = {k: v for k, v in fixed.items() if k in MODEL_PARAMS[m]}
-        kw = dict(kwargs)
-        if m != "sdves":
-            kw["target"] = "force" if kwargs.get("target") == "strain" else kwargs.get("target")
+    target = kwargs.pop("target", None)
+
+    def fit_one(m, tgt):
+        # fixed, bounds and p0 restricted to the parameters model m has
+        kw = dict(kwargs, target=tgt)
         for key in ("bounds", "p0"):
             if kw.get(key):
                 kw[key] = {k: v for k, v in kw[key].items() if k in MODEL_PARAMS[m]}
-        out[m] = fit_model(m, runs, fixed=fx, **kw)
-    if kwargs.get("target") == "strain" and "sdves" in models and \
-            any(m != "sdves" for m in models):
-        kw = dict(kwargs, target="force")
-        if kw.get("bounds"):
-            kw["bounds"] = {k: v for k, v in kw["bounds"].items() if k in MODEL_PARAMS["sdves"]}
-        if kw.get("p0"):
-            kw["p0"] = {k: v for k, v in kw["p0"].items() if k in MODEL_PARAMS["sdves"]}
-        out["sdves (force)"] = fit_model(
-            "sdves", runs, fixed={k: v for k, v in fixed.items() if k in MODEL_PARAMS["sdves"]},
-            **kw)
+        return fit_model(m, runs, fixed={k: v for k, v in fixed.items()
+                                          if k in MODEL_PARAMS[m]}, **kw)
+
+    out = {}
+    for m in models:
+        out[m] = fit_one(m, "force" if target == "strain" and m != "sdves" else target)
+    if target == "strain" and "sdves" in models and any(m != "sdves" for m in models):
+        out["sdves (force)"] = fit_one("sdves", "force")
     return out
 
 
@@ -1502,8 +1511,6 @@ def parse_param_value(name: str, text: str) -> float:
 
     Raises FitError naming the parameter and the accepted units.
     """
-    import re
-
     kind = _PARAM_KIND.get(name)
     if kind is None:
         raise FitError(f"unknown parameter {name!r}; known: {', '.join(_PARAM_KIND)}")
@@ -1543,10 +1550,8 @@ def _history_mask_from_run(run) -> tuple[np.ndarray | None, str]:
         params = dict(proto_meta.get("params") or {})
         if not (name.startswith("p") and name[1:].isdigit()):
             return None, f"protocol {name!r} is not a standard one"
-        known = protocols.standard_parameters(int(name[1:])) \
-            if hasattr(protocols, "standard_parameters") else None
-        if isinstance(known, dict):
-            params = {k: v for k, v in params.items() if k in known}
+        known = protocols.standard_parameters(int(name[1:]))
+        params = {k: v for k, v in params.items() if k in known}
         proto = protocols.standard(int(name[1:]), **params)
     except Exception as exc:  # noqa: BLE001 - best effort: fit everything instead
         return None, f"protocol not rebuilt ({type(exc).__name__}: {exc})"
@@ -1567,11 +1572,18 @@ def trace_from_run(run, *, target: str | None = None, use_history: bool = False)
     dropped (counted in ``meta['dropped']``).
 
     Args:
+        run: run folder (str or Path) or a ``RunData`` already read.
         target: "force" (default) or "strain" (stress control only).
+        use_history: also fit the samples of history-only steps.
+    Returns:
+        :class:`Trace` (t in s, u in m, F in N) named after the folder; ``meta`` holds the
+        folder, control, protocol, status and what was assumed or dropped.
+    Raises:
+        FileNotFoundError / ValueError from ``read_run`` for a folder that is not a run;
+        FitError for fewer than 3 samples, no packing height or contact position (strain
+        control), or target "strain" on a strain-controlled run.
     """
     from protocols.recorder import RunData, read_run
-
-    from .geometry import displacement_from_log_strain
 
     if not isinstance(run, RunData):
         run = read_run(run)
@@ -1590,7 +1602,7 @@ def trace_from_run(run, *, target: str | None = None, use_history: bool = False)
             raise FitError(f"{run.folder}: target 'strain' is for stress-controlled runs")
         height = proto.get("height")
         if height:
-            u = d["strain"] * float(height)
+            u = displacement_from_strain_3d(d["strain"], float(height))
             meta["height"] = float(height)
         else:
             contact = run.metadata.get("contact_position")
@@ -1616,9 +1628,6 @@ def trace_from_run(run, *, target: str | None = None, use_history: bool = False)
             meta["history_samples"] = int(hist.sum())
         else:
             meta["history_note"] = why
-    name = f"{run.folder.name}"
-    u_before = None
-    if control == "stress":
-        u_before = 0.0
     return Trace(t[keep], u[keep], F[keep], target=target or "force", mask=mask[keep],
-                 u_before=u_before, name=name, meta=meta)
+                 u_before=0.0 if control == "stress" else None, name=run.folder.name,
+                 meta=meta)

@@ -466,18 +466,15 @@ def _cases(quick: bool) -> list[_Case]:
 
     # τ far below the sample step: the window lies inside one segment
     for w in (-50.0, 0.0, 6.0, 50.0):
-        p = base.replace(tau=1e-6, w=w)
         t = _random_grid(rng, 2000, 0.05, t0=1.0)
-        t_min_step = float(np.min(np.diff(t)))
-        p = p.replace(tau=1e-6 * t_min_step)
+        p = base.replace(tau=1e-6 * float(np.min(np.diff(t))), w=w)
         u = _wiggly(rng, t, 1.5e-3, 0.4e-3, 20.0, 2e-6)
         cases.append(_Case(f"τ ≪ step (τ = 1e-6·min step), w = {w:g}", p, t, u,
                            reference="short", n_ref=400))
     # the same at 1 MHz sampling with u nearly constant between samples (Δu/u ~ 1e-6): the
     # viscous term 2cφ₂(w)u̇(u/u_c)^b has u̇ = Δu/h with h ~ 1e-6 s
-    p = base.replace(tau=1e-6, w=6.0)
     t = _random_grid(rng, 2000, 1e-6, t0=1.0)
-    p = p.replace(tau=1e-6 * float(np.min(np.diff(t))))
+    p = base.replace(tau=1e-6 * float(np.min(np.diff(t))), w=6.0)
     u = _wiggly(rng, t, 1.5e-3, 1e-9, 1e-4, 1e-10)
     cases.append(_Case("τ ≪ step at 1 MHz sampling, Δu/u ~ 1e-6, w = 6", p, t, u,
                        reference="short", n_ref=400,
@@ -570,7 +567,7 @@ def extreme_cases(quick: bool = False) -> list[dict]:
         p = case.params
         row = {
             "case": case.name,
-            "params": {k: v for k, v in p.as_dict().items()},
+            "params": p.as_dict(),
             "samples": int(case.t.shape[0]),
             "samples_per_window": float(p.tau / gaps.mean()),
             "step_ratio": float(gaps.max() / gaps.min()),
