@@ -203,21 +203,24 @@ def _print_summary(proto, res, no_figure=False) -> int:
 
 
 def cmd_rerun(args) -> int:
-    import protocols
     from drivers.rig import build_rig
     from protocols.recorder import read_run
     from protocols.runner import RunOptions, Runner
+    from protocols.runs import protocol_of_run
 
     run = read_run(args.run_dir)
-    proto = protocols.protocol_from_source(run.metadata["protocol"]["source"])
+    proto = protocol_of_run(run.metadata)
     rig_spec = args.rig or run.metadata["rig"]["config"]
-    rig = build_rig(rig_spec, seed=run.metadata.get("seed", 0) if args.seed is None else args.seed)
+    seed = run.metadata.get("seed", 0) if args.seed is None else args.seed
+    rig = build_rig(rig_spec, seed=seed)
     out = Path(args.out) if args.out else _default_out(proto.name)
-    options = RunOptions(out_dir=out, seed=args.seed or 0,
+    options = RunOptions(out_dir=out, seed=seed,
                          metadata={"protocol_source": proto.source(),
                                    "rerun_of": str(run.folder)})
-    res = Runner(rig, proto, options).run()
-    rig.close()
+    try:
+        res = Runner(rig, proto, options).run()
+    finally:
+        rig.close()
     return _print_summary(proto, res, no_figure=args.no_figure)
 
 
@@ -275,8 +278,8 @@ def _write_json(path: Path, data: dict) -> None:
 
 
 def cmd_fit(args) -> int:
-    from models.fit import (MODEL_PARAMS, FitError, comparison_table, fit_models,
-                            trace_from_run)
+    from models.fit import MODEL_PARAMS, FitError, comparison_table, fit_models
+    from protocols.runs import trace_from_run
 
     names = list(MODEL_PARAMS) if args.model == "all" else [args.model]
     fixed = _parse_assignments(args.fix, "--fix")
@@ -366,7 +369,7 @@ def _analysis_params(args, run):
 
 def cmd_analyze(args) -> int:
     from models.analysis import analyze
-    from models.fit import trace_from_run
+    from protocols.runs import trace_from_run
     from protocols.recorder import read_run
 
     folder = Path(args.run_dir)

@@ -34,7 +34,8 @@ except ImportError:  # not installed: run from the checkout
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
     import models
 
-from models.fit import Trace, fit_model, fit_models, trace_from_run  # noqa: E402
+from models.fit import Trace, fit_model, fit_models  # noqa: E402
+from protocols.runs import trace_from_run  # noqa: E402
 
 
 def p1_trace(rate: float, seed: int, params) -> tuple[Trace, np.ndarray]:

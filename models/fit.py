@@ -64,7 +64,7 @@ Options: ``offsets=True`` adds a constant offset of the measured signal per trac
 sensor's tare error; on 3·10^5 samples a 50 µN offset is many standard errors); strain
 targets set imposed forces within 5 noise σ̂ of zero to 0 (``Trace.force_floor``), because the
 inverse displacement (F/k)^(1/a) reacts violently to pressure noise around a zero setpoint.
-Run folders are read with :func:`trace_from_run` (history-only steps masked out of the
+Run folders are read with :func:`protocols.runs.trace_from_run` (history-only steps masked out of the
 residual but kept in the memory).
 """
 from __future__ import annotations
@@ -81,14 +81,13 @@ import numpy as np
 
 from ._inputs import check_values
 from .classic import kv_force, maxwell_force, sls_force
-from .geometry import displacement_from_log_strain, displacement_from_strain_3d
 from .inverse import displacement_from_force
 from .params import SDVESParams
 from .sdves import sdves_force
 
 __all__ = ["Trace", "FitResult", "FitError", "fit_model", "fit_models", "comparison_table",
            "model_force", "model_displacement", "MODEL_PARAMS", "PARAM_UNITS", "force_floor",
-           "DEFAULT_U_C", "parse_param_value", "noise_sigma", "trace_from_run"]
+           "DEFAULT_U_C", "parse_param_value", "noise_sigma"]
 
 #: Physical parameters of every model, in report order.
 MODEL_PARAMS: dict[str, tuple[str, ...]] = {
@@ -1537,97 +1536,3 @@ def parse_param_value(name: str, text: str) -> float:
     return out
 
 
-def _history_mask_from_run(run) -> tuple[np.ndarray | None, str]:
-    """History-only samples of a run (from its protocol), or (None, why not)."""
-    seg = run.data.get("segment")
-    proto_meta = run.metadata.get("protocol", {})
-    if seg is None:
-        return None, "no segment column"
-    try:
-        import protocols
-
-        name = str(proto_meta.get("name", ""))
-        params = dict(proto_meta.get("params") or {})
-        if not (name.startswith("p") and name[1:].isdigit()):
-            return None, f"protocol {name!r} is not a standard one"
-        known = protocols.standard_parameters(int(name[1:]))
-        params = {k: v for k, v in params.items() if k in known}
-        proto = protocols.standard(int(name[1:]), **params)
-    except Exception as exc:  # noqa: BLE001 - best effort: fit everything instead
-        return None, f"protocol not rebuilt ({type(exc).__name__}: {exc})"
-    flags = np.array([s.history_only for s in proto.steps], dtype=bool)
-    idx = np.clip(seg.astype(int), 0, len(flags) - 1)
-    return flags[idx], ""
-
-
-def trace_from_run(run, *, target: str | None = None, use_history: bool = False) -> Trace:
-    """A :class:`Trace` from a run folder (path or ``protocols.recorder.RunData``).
-
-    Strain control: u = strain · height (protocol height), F = measured force. Stress
-    control: u = L·(1 − e^{−ε_g}) from the global strain with the packing length L of the rig
-    configuration (experiment.length or sim.length, default 8 mm), F = imposed force
-    (pressure × effective area as recorded). Samples of history-only steps (e.g. the first
-    cycle of Protocol 8, the preparatory cycles of Protocol 5) are masked out of the residual
-    (they still build the memory) unless ``use_history``. Non-increasing time stamps are
-    dropped (counted in ``meta['dropped']``).
-
-    Args:
-        run: run folder (str or Path) or a ``RunData`` already read.
-        target: "force" (default) or "strain" (stress control only).
-        use_history: also fit the samples of history-only steps.
-    Returns:
-        :class:`Trace` (t in s, u in m, F in N) named after the folder; ``meta`` holds the
-        folder, control, protocol, status and what was assumed or dropped.
-    Raises:
-        FileNotFoundError / ValueError from ``read_run`` for a folder that is not a run;
-        FitError for fewer than 3 samples, no packing height or contact position (strain
-        control), or target "strain" on a strain-controlled run.
-    """
-    from protocols.recorder import RunData, read_run
-
-    if not isinstance(run, RunData):
-        run = read_run(run)
-    d = run.data
-    proto = run.metadata.get("protocol", {})
-    control = proto.get("control") or ("strain" if "position" in d else "stress")
-    if "time" not in d or d["time"].shape[0] < 3:
-        raise FitError(f"{run.folder}: run holds fewer than 3 samples")
-    t = d["time"]
-    keep = np.concatenate([[True], np.diff(t) > 0])
-    keep &= np.isfinite(t)
-    meta = {"folder": str(run.folder), "control": control, "protocol": proto.get("name"),
-            "dropped": int((~keep).sum()), "status": run.status}
-    if control == "strain":
-        if target == "strain":
-            raise FitError(f"{run.folder}: target 'strain' is for stress-controlled runs")
-        height = proto.get("height")
-        if height:
-            u = displacement_from_strain_3d(d["strain"], float(height))
-            meta["height"] = float(height)
-        else:
-            contact = run.metadata.get("contact_position")
-            if contact is None:
-                raise FitError(f"{run.folder}: no packing height or contact position")
-            u = d["position"] - float(contact)
-        F = d["force"]
-    else:
-        cfg = run.metadata.get("rig", {}).get("config", {}) or {}
-        length = cfg.get("experiment", {}).get("length") or cfg.get("sim", {}).get("length")
-        if length is None:
-            length = 8e-3
-            meta["length_note"] = "packing length not recorded: 8 mm assumed"
-        meta["length"] = float(length)
-        u = displacement_from_log_strain(d["strain"], float(length))
-        F = d["force"]
-    keep &= np.isfinite(u) & np.isfinite(F)
-    mask = np.ones(t.shape[0], dtype=bool)
-    if not use_history:
-        hist, why = _history_mask_from_run(run)
-        if hist is not None:
-            mask = ~hist
-            meta["history_samples"] = int(hist.sum())
-        else:
-            meta["history_note"] = why
-    return Trace(t[keep], u[keep], F[keep], target=target or "force", mask=mask[keep],
-                 u_before=0.0 if control == "stress" else None, name=run.folder.name,
-                 meta=meta)

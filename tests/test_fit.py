@@ -18,8 +18,9 @@ import models
 import protocols
 from models.fit import (DEFAULT_U_C, FitError, FitResult, Trace, comparison_table, fit_model,
                         fit_models, model_displacement, model_force, noise_sigma,
-                        parse_param_value, trace_from_run)
+                        parse_param_value)
 from models.geometry import displacement_from_log_strain, log_strain_from_displacement
+from protocols.runs import trace_from_run
 
 
 # --------------------------------------------------------------------------- synthetic data

@@ -13,6 +13,7 @@ import numpy as np
 import models
 from models.geometry import (displacement_from_log_strain, displacement_from_strain_3d,
                              log_strain_from_displacement)
+from protocols.runs import protocol_of_run
 
 __all__ = ["model_params_for", "stress_geometry", "predict", "prediction_warnings",
            "model_overlay", "protocol_of_run", "limits_rig", "expected_rows", "fit_snapshot",
@@ -129,25 +130,6 @@ def model_overlay(data: dict, control: str, params, height: float | None,
     _, length = stress_geometry(rig_config)
     u = models.displacement_from_force(t, np.asarray(data["force"], dtype=float), params)
     return log_strain_from_displacement(u, length)
-
-
-def protocol_of_run(metadata: dict):
-    """The protocol a run folder recorded, rebuilt exactly from its source when the run
-    recorded one, else from the standard protocol's name and parameters."""
-    import protocols
-
-    proto = metadata.get("protocol", {})
-    source = proto.get("source")
-    if source is not None:
-        return protocols.protocol_from_source(source)
-    name = proto.get("name", "")
-    if name in protocols.STANDARD_NAMES:
-        allowed = protocols.standard_parameters(name)
-        params = {k: (tuple(v) if isinstance(v, list) else v)
-                  for k, v in proto.get("params", {}).items() if k in allowed}
-        return protocols.standard(name, **params)
-    raise ValueError(f"the run recorded no protocol source and {name!r} is not a standard "
-                     f"protocol: it cannot be re-run")
 
 
 def limits_rig(rig, reported: dict[str, dict]):
