@@ -161,7 +161,7 @@ def cmd_run(args) -> int:
     thread = threading.Thread(target=engine, daemon=True)
     thread.start()
     try:
-        while thread.is_alive() or runner.events._items:
+        while thread.is_alive() or len(runner.events):
             event = runner.events.get(timeout=0.1)
             if event is not None:
                 progress.handle(event)
@@ -404,6 +404,7 @@ def cmd_emulate(args) -> int:
 
 def cmd_rig_check(args) -> int:
     from drivers.errors import DeviceError
+    from drivers.interfaces import device_report
     from drivers.rig import RigConfigError, build_rig
 
     try:
@@ -417,13 +418,7 @@ def cmd_rig_check(args) -> int:
         try:
             info = dev.connect()
             print(f"  {role}: {info.model} serial={info.serial} firmware={info.firmware}")
-            for attr in ("travel_limits", "max_velocity", "pressure_range", "limits", "rate",
-                         "v_range", "calibration"):
-                try:
-                    print(f"      {attr} = {getattr(dev, attr)}")
-                except Exception:  # noqa: BLE001 - attribute not on this device kind
-                    pass
-            for key, value in info.extra.items():
+            for key, value in {**device_report(dev), **info.extra}.items():
                 print(f"      {key} = {value}")
         except DeviceError as exc:
             failures += 1

@@ -265,6 +265,23 @@ class StrainSensor(Device):
         """Stop producing frames."""
 
 
+#: Attributes a device of some kind reports about its calibration, ranges and limits.
+REPORTED_ATTRIBUTES = ("travel_limits", "max_velocity", "referenced", "pressure_range",
+                       "limits", "rate", "v_range", "calibration", "offset")
+
+
+def device_report(device: Device) -> dict:
+    """The :data:`REPORTED_ATTRIBUTES` this device has and can answer now (name → value);
+    an attribute whose reading raises (e.g. not connected) is left out. Never raises."""
+    out = {}
+    for attr in REPORTED_ATTRIBUTES:
+        try:
+            out[attr] = getattr(device, attr)
+        except Exception:  # noqa: BLE001 - not every device kind has every attribute
+            pass
+    return out
+
+
 def global_strain(x: np.ndarray, x0: np.ndarray) -> np.ndarray:
     """The paper's global strain ε_g = (1/N) Σ_i −ln(x_i / x_i(0)).
 

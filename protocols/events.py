@@ -39,6 +39,10 @@ class EventQueue:
                 self._cond.wait(timeout)
             return self._items.popleft() if self._items else None
 
+    def __len__(self) -> int:
+        with self._cond:
+            return len(self._items)
+
     def drain(self) -> list[Event]:
         with self._cond:
             items = list(self._items)

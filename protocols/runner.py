@@ -28,6 +28,7 @@ import numpy as np
 
 import models
 from drivers.errors import DeviceError
+from drivers.interfaces import device_report
 from models.geometry import (displacement_from_log_strain, log_strain_from_displacement,
                              strain_from_displacement_3d)
 
@@ -232,17 +233,7 @@ class Runner:
 
     def _device_info(self) -> dict:
         """Calibrations, ranges and limits each device reports now (role → dict)."""
-        sensors = {}
-        for role, dev in self.rig.devices.items():
-            info = {}
-            for attr in ("calibration", "offset", "rate", "v_range", "travel_limits",
-                         "max_velocity", "pressure_range", "limits"):
-                try:
-                    info[attr] = getattr(dev, attr)
-                except Exception:  # noqa: BLE001 - not every device has every attribute
-                    pass
-            sensors[role] = info
-        return sensors
+        return {role: device_report(dev) for role, dev in self.rig.devices.items()}
 
     def _metadata(self) -> dict:
         p = self.protocol

@@ -25,6 +25,7 @@ import numpy as np
 from PyQt6 import QtCore
 
 from drivers.errors import DeviceError
+from drivers.interfaces import device_report
 
 from .buffers import BlockInbox
 
@@ -298,14 +299,7 @@ def _one_block(dev):
 
 def _device_limits(dev) -> dict:
     """What a connected device reports about its limits (read on the device thread)."""
-    out = {}
-    for attr in ("travel_limits", "max_velocity", "pressure_range", "limits", "rate",
-                 "calibration", "offset", "v_range", "referenced"):
-        try:
-            out[attr] = getattr(dev, attr)
-        except Exception:  # noqa: BLE001 - not every device kind has every attribute
-            pass
-    return out
+    return device_report(dev)
 
 
 def _safe(role: str, dev) -> None:
