@@ -33,3 +33,27 @@ class SimDevice:
         if not self._connected:
             raise NotReady(f"{operation}: not connected", device=self.name)
         self.faults.check(operation)
+
+
+class SimSampler(SimDevice):
+    """A simulated sensor sampled on the rig clock at ``self.rate`` Hz: sample k is at
+    t0 + k/rate, with t0 one period after ``start`` (a first conversion takes a period)."""
+
+    _running = False
+
+    def close(self) -> None:
+        self._running = False
+        self._connected = False
+
+    def start(self) -> None:
+        self._require("start")
+        self._t0 = self.clock.now() + 1.0 / self.rate
+        self._k = 0
+        self._running = True
+
+    def stop(self) -> None:
+        self._running = False
+
+    def _require_running(self, operation: str) -> None:
+        if not self._running:
+            raise NotReady(f"{operation}: acquisition not started", device=self.name)

@@ -16,16 +16,16 @@ import math
 import numpy as np
 
 from drivers.clock import Clock
-from drivers.errors import BufferOverflow, LimitExceeded, NotReady
+from drivers.errors import BufferOverflow, DeviceTimeout, LimitExceeded, NotReady
 from drivers.interfaces import DeviceInfo, ForceSensor, SampleBlock
 
-from .device import SimDevice
+from .device import SimSampler
 from .packing import shared_truth
 
 RANGES = (0.2, 1.0, 5.0, 10.0)
 
 
-class SimForceSensor(SimDevice, ForceSensor):
+class SimForceSensor(SimSampler, ForceSensor):
     """See module docstring. ``truth`` supplies ``packing.force`` and ``stage.true_positions``.
 
     Args (SI): calibration (N/V, the load cell + amplifier sensitivity the user enters),
@@ -46,7 +46,6 @@ class SimForceSensor(SimDevice, ForceSensor):
         self._filter_tau = float(filter_tau)
         self._noise = float(noise)
         self._buffer_size = buffer_size
-        self._running = False
         self._filter_state = None
         self._cal = float(calibration)
         self._off = float(offset)
@@ -103,27 +102,11 @@ class SimForceSensor(SimDevice, ForceSensor):
                                         "LSB210", serial="SIM",
                                         extra={"range": self._range, "rate": self._rate}))
 
-    def close(self) -> None:
-        self._running = False
-        self._connected = False
-
-    # -- acquisition
-    def start(self) -> None:
-        self._require("start")
-        self._t0 = self.clock.now() + 1.0 / self._rate  # first conversion one period later
-        self._k = 0
-        self._running = True
-
-    def stop(self) -> None:
-        self._running = False
-
+    # -- acquisition (start/stop/close: SimSampler)
     def read(self, timeout: float = 10.0) -> SampleBlock:
-        if not self._running:
-            raise NotReady("read: acquisition not started", device=self.name)
+        self._require_running("read")
         t_end = self._t0 + (self._k + self._block - 1) / self._rate
         if t_end - self.clock.now() > timeout:
-            from drivers.errors import DeviceTimeout
-
             raise DeviceTimeout(f"block needs {t_end - self.clock.now():.3g} s > timeout",
                                 device=self.name)
         self.clock.sleep_until(t_end)

@@ -10,11 +10,11 @@ from drivers.clock import Clock
 from drivers.errors import NotReady
 from drivers.interfaces import DeviceInfo, SampleBlock, StrainSensor
 
-from .device import SimDevice
+from .device import SimSampler
 from .packing import shared_truth
 
 
-class SimStrainSensor(SimDevice, StrainSensor):
+class SimStrainSensor(SimSampler, StrainSensor):
     """Args: frame_rate (Hz), noise (strain rms per frame), seed."""
 
     def __init__(self, name: str, clock: Clock, truth, *, seed: int = 0,
@@ -26,7 +26,6 @@ class SimStrainSensor(SimDevice, StrainSensor):
         self._rate = float(frame_rate)
         self._noise = float(noise)
         self._rng = np.random.default_rng([seed, 4])
-        self._running = False
 
     @property
     def rate(self) -> float:
@@ -43,22 +42,8 @@ class SimStrainSensor(SimDevice, StrainSensor):
         return self._connect(DeviceInfo(name=self.name, model="simulated particle tracking",
                                         serial="SIM", extra={"frame_rate": self._rate}))
 
-    def close(self) -> None:
-        self._running = False
-        self._connected = False
-
-    def start(self) -> None:
-        self._require("start")
-        self._t0 = self.clock.now() + 1.0 / self._rate  # first frame one period later
-        self._k = 0
-        self._running = True
-
-    def stop(self) -> None:
-        self._running = False
-
     def read(self, timeout: float = 10.0) -> SampleBlock:
-        if not self._running:
-            raise NotReady("read: not started", device=self.name)
+        self._require_running("read")
         self.clock.sleep_until(self._t0 + self._k / self._rate)
         self.faults.check("read")
         last = int(math.floor((self.clock.now() - self._t0) * self._rate + 1e-9))
