@@ -66,7 +66,13 @@ allowed (the limits given to the SDK are widened to include 0 Pa for that reason
 
 Timing
 ------
-The LineUP refreshes its data every 20 ms. Setpoints are spaced by at least ``min_interval``
+The LineUP refreshes its data every 20 ms (:data:`REFRESH_PERIOD`): a read sooner than that
+returns the same reading again. The run engine therefore reads a channel at most 50 times a
+second; setting ``rate`` (readings/s, default 50) may ask for fewer, and a higher one is
+refused with ValueError at construction (a block mean of repeated readings would not lower the
+noise as the σ/√N of independent ones; see :mod:`protocols.oversample`). Fluigent's
+*simulated* LineUP refreshes every 5 ms, but the rate allowed is the real instrument's.
+Setpoints are spaced by at least ``min_interval``
 (20 ms) on the rig clock: ``set_pressure`` waits out the remainder instead of flooding the SDK.
 ``pressure()`` returns ``(t, p)`` where ``t`` is the rig time of the measurement, derived from the
 device's own 16-bit millisecond timer (``fgt_get_pressure(i, include_timestamp=True)``, wraps
@@ -99,7 +105,7 @@ from typing import Any
 from .clock import Clock
 from .errors import (ConnectionLost, DeviceError, DeviceNotAvailable, DeviceTimeout,
                      LimitExceeded, NotReady, ProtocolError)
-from .interfaces import DeviceInfo, PressureController
+from .interfaces import DeviceInfo, PressureController, check_reading_rate
 from .settings import finite, integer
 
 log = logging.getLogger(__name__)
@@ -111,6 +117,9 @@ log = logging.getLogger(__name__)
 UNIT_TO_PA = {"pa": 1.0, "hpa": 100.0, "mbar": 100.0, "kpa": 1000.0, "bar": 100_000.0,
               "psi": 6894.757293168361, "atm": 101_325.0, "mmhg": 133.322387415,
               "inhg": 3386.388640341, "mmh2o": 9.80665, "inh2o": 248.84}
+#: s: the LineUP refreshes its data this often (Fluigent's documentation); readings per
+#: second are at most its inverse.
+REFRESH_PERIOD = 0.020
 #: Relative disagreement allowed between the driver's and the SDK's unit conversion (the SDK
 #: returns float32 values).
 _UNIT_CHECK_RTOL = 1e-4
@@ -396,6 +405,8 @@ class FluigentPressureController(PressureController):
         vent_timeout: how long ``vent()`` waits for the pressure to come down, s.
         vent_on_close: set 0 Pa (without waiting) before closing the session.
         use_device_timestamp: time ``pressure()`` readings with the device timer (default True).
+        rate: readings per second the run engine takes (default and at most
+            ``1 / REFRESH_PERIOD`` = 50; ValueError above).
     """
 
     def __init__(self, name: str, *, clock: Clock, channel: int | None = None,
@@ -403,8 +414,9 @@ class FluigentPressureController(PressureController):
                  unit: str = "mbar", limits: list | tuple | None = None,
                  min_interval: float = 0.020, vent_tolerance: float | None = None,
                  vent_timeout: float = 3.0, vent_on_close: bool = True,
-                 use_device_timestamp: bool = True):
+                 use_device_timestamp: bool = True, rate: float = 1.0 / REFRESH_PERIOD):
         self.name = name
+        self._rate = check_reading_rate(rate, REFRESH_PERIOD, name)
         self._clock = clock
         if channel is not None and channel_id is not None:
             raise ValueError(f"{name}: give channel or channel_id, not both")
@@ -604,6 +616,10 @@ class FluigentPressureController(PressureController):
         """Last accepted setpoint in Pa (NaN before the first one: the driver does not change
         the pressure at connect)."""
         return self._setpoint
+
+    @property
+    def rate(self) -> float:
+        return self._rate
 
     @property
     def sdk_address(self) -> int | None:

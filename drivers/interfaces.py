@@ -164,6 +164,26 @@ def check_limit_pair(low: float, high: float, allowed: tuple[float, float], what
     return max(lo_v, a), min(hi_v, b)
 
 
+def check_reading_rate(rate: Any, refresh_period: float, device: str = "") -> float:
+    """``rate`` (readings/s) as a float if positive, finite and at most ``1 / refresh_period``
+    (the controller's data refresh, s): reading faster returns the same reading again, which
+    averaging would count as independent. ValueError naming the device, the rate, the
+    refresh and the highest rate allowed."""
+    prefix = f"{device}: " if device else ""
+    try:
+        x = float(rate)
+    except (TypeError, ValueError):
+        raise ValueError(f"{prefix}rate must be a number of readings/s, got {rate!r}") from None
+    if not (math.isfinite(x) and x > 0):
+        raise ValueError(f"{prefix}rate must be a positive number of readings/s, got {rate!r}")
+    top = 1.0 / refresh_period
+    if x > top * (1 + 1e-9):
+        raise ValueError(f"{prefix}rate {x:g} readings/s is above what the controller delivers: "
+                         f"it refreshes its data every {refresh_period * 1e3:g} ms, so at most "
+                         f"{top:g} readings/s (faster reads return the same reading again)")
+    return x
+
+
 # ---------------------------------------------------------------------- one-job protocols
 @runtime_checkable
 class Connectable(Protocol):
@@ -282,6 +302,9 @@ class PressureSource(Protocol):
 
     @property
     def setpoint(self) -> float: ...
+
+    @property
+    def rate(self) -> float: ...
 
     def vent(self) -> None: ...
 
@@ -641,6 +664,13 @@ class PressureController(Device):
     @abc.abstractmethod
     def setpoint(self) -> float:
         """Last accepted setpoint in Pa."""
+
+    @property
+    @abc.abstractmethod
+    def rate(self) -> float:
+        """Pressure readings per second the run engine takes (S/s): the controller's refresh
+        rate unless the setting ``rate`` asks for fewer (never more, see
+        :func:`check_reading_rate`)."""
 
     def checked_limits(self, low: float, high: float) -> tuple[float, float]:
         """The validated (low, high) software limits in Pa for :meth:`set_limits`."""

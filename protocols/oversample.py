@@ -1,18 +1,22 @@
-"""Oversampled acquisition: acquire the force at the DAQ's rate, record block summaries.
+"""Oversampled acquisition: acquire a sensor at its full rate, record block summaries.
 
 A 16-bit DAQ sampled at 250 kS/s and recorded at 100 S/s lowers the white noise of the
 recorded force by √2500 = 50; recording every sample instead would cost 990 MB per minute.
-With ``record_rate`` below the force sensor's ``rate`` every recorded row summarises
+The same holds for the pressure read-back of a stress-controlled run. With ``record_rate``
+below the oversampled sensor's ``rate`` every recorded row summarises
 ``N = rate / record_rate`` consecutive full-rate rows: every column is the block's mean, and
-``force_std`` (ddof 0), ``force_min``, ``force_max`` (N) and ``samples`` (the block's size)
-are appended. Blocks never straddle two protocol steps (a step's last block may be shorter),
+``<q>_std`` (ddof 0), ``<q>_min``, ``<q>_max`` (in the quantity's unit) and ``samples`` (the
+block's size) are appended, where ``<q>`` is the oversampled quantity: ``force`` in strain
+control (the load cell), ``pressure`` in stress control (the pressure controller's
+read-back). Blocks never straddle two protocol steps (a step's last block may be shorter),
 so every row belongs to one segment. Limit trips and the live model see the full-rate rows
 before they reach this reduction; optionally the full-rate rows of chosen steps are kept in
 a separate file (``fullrate.bin``, see ``docs/run-format.md``).
 
-Rates come from the rig file (``[devices.force] rate``, ``[experiment] record_rate`` and
-``full_rate_segments``) or the run options (``softrig run --record-rate``,
-``--full-rate-segments``); the run's metadata and data header record them.
+Rates come from the rig file (``[devices.force] rate`` or ``[devices.pressure] rate``,
+``[experiment] record_rate`` and ``full_rate_segments``) or the run options
+(``softrig run --record-rate``, ``--full-rate-segments``); the run's metadata and data
+header record them.
 """
 from __future__ import annotations
 
@@ -21,11 +25,19 @@ from dataclasses import dataclass
 
 import numpy as np
 
-STAT_COLUMNS = [("force_std", "N"), ("force_min", "N"), ("force_max", "N"), ("samples", "1")]
+#: The quantity each control mode oversamples, with its SI unit.
+OVERSAMPLED = {"strain": ("force", "N"), "stress": ("pressure", "Pa")}
 
 
-def oversample_factor(acquire_rate: float, record_rate: float) -> int:
-    """N = acquire_rate / record_rate as an integer >= 1 (S/s both).
+def stat_columns(quantity: str = "force", unit: str = "N") -> list[tuple[str, str]]:
+    """[(name, unit)] of the block statistics appended to the recorded rows."""
+    return [(f"{quantity}_std", unit), (f"{quantity}_min", unit), (f"{quantity}_max", unit),
+            ("samples", "1")]
+
+
+def oversample_factor(acquire_rate: float, record_rate: float, quantity: str = "force") -> int:
+    """N = acquire_rate / record_rate as an integer >= 1 (S/s both) for the ``quantity``'s
+    sensor.
 
     Raises ValueError naming both rates when record_rate is not positive and finite, above
     the acquisition rate, or does not divide it (to 1 ppm)."""
@@ -34,8 +46,8 @@ def oversample_factor(acquire_rate: float, record_rate: float) -> int:
         raise ValueError(f"record_rate must be a positive number of samples/s, got "
                          f"{record_rate!r}")
     if record_rate > acquire_rate * (1 + 1e-9):
-        raise ValueError(f"record_rate {record_rate:g} S/s is above the force acquisition "
-                         f"rate {acquire_rate:g} S/s: record at most every sample")
+        raise ValueError(f"record_rate {record_rate:g} S/s is above the {quantity} "
+                         f"acquisition rate {acquire_rate:g} S/s: record at most every sample")
     n = round(acquire_rate / record_rate)
     if abs(n * record_rate - acquire_rate) > 1e-6 * acquire_rate:
         raise ValueError(f"record_rate {record_rate:g} S/s does not divide the acquisition "
@@ -51,25 +63,27 @@ class Oversampler:
 
     Args:
         factor: N, full-rate rows per recorded row (>= 2).
-        columns: names of the full-rate columns; must include ``force`` and ``segment``.
+        columns: names of the full-rate columns; must include ``quantity`` and ``segment``.
+        quantity: the column whose std, min and max are recorded (``force``, ``pressure``).
     """
 
     factor: int
     columns: list[str]
+    quantity: str = "force"
 
     def __post_init__(self) -> None:
         if not (isinstance(self.factor, int) and self.factor >= 2):
             raise ValueError(f"oversampling factor must be an int >= 2, got {self.factor!r}")
-        for name in ("force", "segment"):
+        for name in (self.quantity, "segment"):
             if name not in self.columns:
                 raise ValueError(f"oversampling needs a {name!r} column")
-        self._force = self.columns.index("force")
+        self._value = self.columns.index(self.quantity)
         self._segment = self.columns.index("segment")
         self._pending = np.empty((0, len(self.columns)))
 
     @property
     def out_columns(self) -> list[str]:
-        return [*self.columns, *(n for n, _ in STAT_COLUMNS)]
+        return [*self.columns, *(n for n, _ in stat_columns(self.quantity))]
 
     def push(self, rows: np.ndarray) -> np.ndarray:
         """Summaries of every block completed by ``rows``; shape (m, len(out_columns))."""
@@ -101,9 +115,9 @@ class Oversampler:
 
     def _summarise(self, rows: np.ndarray, n: int) -> np.ndarray:
         blocks = rows.reshape(-1, n, rows.shape[1])
-        force = blocks[:, :, self._force]
-        return np.column_stack([blocks.mean(axis=1), force.std(axis=1), force.min(axis=1),
-                                force.max(axis=1), np.full(blocks.shape[0], float(n))])
+        value = blocks[:, :, self._value]
+        return np.column_stack([blocks.mean(axis=1), value.std(axis=1), value.min(axis=1),
+                                value.max(axis=1), np.full(blocks.shape[0], float(n))])
 
 
 @dataclass
@@ -111,42 +125,53 @@ class RecordingPlan:
     """What the recorder gets from the runner's full-rate rows.
 
     ``oversampler`` None: rows recorded as they are. ``full_rate_segments``: step indices
-    whose full-rate rows also go to ``fullrate.bin``."""
+    whose full-rate rows also go to ``fullrate.bin``. ``quantity``/``unit``: what is
+    oversampled (``force`` N or ``pressure`` Pa)."""
 
     oversampler: Oversampler | None
     acquire_rate: float | None
     record_rate: float | None
     full_rate_segments: tuple[int, ...]
+    quantity: str = "force"
+    unit: str = "N"
+
+    @property
+    def stat_columns(self) -> list[tuple[str, str]]:
+        """The statistics columns the recorded rows get (none without oversampling)."""
+        return stat_columns(self.quantity, self.unit) if self.oversampler else []
 
     def describe(self) -> dict:
         """JSON for metadata.json and the data header (``acquisition``)."""
-        return {"force_rate": self.acquire_rate, "record_rate": self.record_rate,
+        return {f"{self.quantity}_rate": self.acquire_rate, "record_rate": self.record_rate,
                 "oversample": self.oversampler.factor if self.oversampler else 1,
                 "full_rate_segments": list(self.full_rate_segments)}
 
 
 def recording_plan(columns: list[str], acquire_rate: float | None,
-                   record_rate: float | None, full_rate_segments=()) -> RecordingPlan:
-    """The plan for a run recording ``columns`` with the force acquired at ``acquire_rate``
-    (S/s; None: no force sensor) and recorded at ``record_rate`` (None: every sample).
+                   record_rate: float | None, full_rate_segments=(), *,
+                   quantity: str = "force", unit: str = "N") -> RecordingPlan:
+    """The plan for a run recording ``columns`` with the ``quantity`` (in ``unit``) acquired
+    at ``acquire_rate`` (S/s; None: no such sensor) and recorded at ``record_rate`` (None:
+    every sample).
 
-    Raises ValueError for a bad rate (see :func:`oversample_factor`), a record rate without a
-    force sensor, or full-rate segments that are not non-negative step indices."""
+    Raises ValueError for a bad rate (see :func:`oversample_factor`), a record rate without
+    the sensor, or full-rate segments that are not non-negative step indices."""
     segs = tuple(full_rate_segments or ())
     if any(not (isinstance(s, int) and not isinstance(s, bool) and s >= 0) for s in segs):
         raise ValueError(f"full_rate_segments must be protocol step indices (0, 1, …), got "
                          f"{list(segs)!r}")
     if record_rate is None:
         if segs:
-            raise ValueError("full_rate_segments needs a record_rate below the force "
+            raise ValueError(f"full_rate_segments needs a record_rate below the {quantity} "
                              "acquisition rate (otherwise every sample is recorded anyway)")
-        return RecordingPlan(None, acquire_rate, None, ())
+        return RecordingPlan(None, acquire_rate, None, (), quantity, unit)
     if acquire_rate is None:
-        raise ValueError("record_rate applies to the force sensor, and this rig records no "
-                         "force stream")
-    factor = oversample_factor(acquire_rate, float(record_rate))
-    over = Oversampler(factor, columns) if factor > 1 else None
-    return RecordingPlan(over, acquire_rate, float(record_rate), segs if over else ())
+        raise ValueError(f"record_rate applies to the {quantity} sensor, and this rig records "
+                         f"no {quantity} stream")
+    factor = oversample_factor(acquire_rate, float(record_rate), quantity)
+    over = Oversampler(factor, columns, quantity) if factor > 1 else None
+    return RecordingPlan(over, acquire_rate, float(record_rate), segs if over else (),
+                         quantity, unit)
 
 
 class RecordingPipeline:
@@ -169,7 +194,7 @@ class RecordingPipeline:
         from .recorder import Recorder
 
         self.plan = plan
-        self.columns = list(columns) + (STAT_COLUMNS if plan.oversampler else [])
+        self.columns = list(columns) + plan.stat_columns
         self.names = [name for name, _ in self.columns]
         self._segment = [name for name, _ in columns].index("segment")
         self.recorder: Recorder | None = None

@@ -8,7 +8,12 @@ continuously. Each force sample gets the measured stage position interpolated be
 position polls at block ends; strain for the live model comes from these measured positions.
 
 Stress control (pressure controller + strain sensor): pressure steps are single setpoints,
-sines and ramps are setpoint updates at 50 Hz; strain frames are read as they come.
+sines and ramps are setpoint updates at 50 Hz; the pressure is read ``rate`` times a second
+(the controller's ``rate``) and strain frames are read as they come. Rows are the camera's
+frames (pressure interpolated between readings), or, when the pressure is recorded at a
+``record_rate`` (:mod:`protocols.oversample`), the pressure readings themselves (strain
+interpolated between the frames around them; readings before the first or after the last
+frame of the run have no measured strain and are not recorded).
 
 Safety: the force is checked in chunks of ``TRIP_CHUNK`` s as it arrives (not at the end of a
 recording block): the stage is stopped at once when a sample is beyond ``max_force`` or when a
@@ -43,7 +48,7 @@ from drivers.interfaces import SafeOutcome, SampleBlock, device_report
 
 from .events import Event, EventQueue
 from .live import MODEL_COLUMNS, LiveModel, no_model_block
-from .oversample import RecordingPipeline, recording_plan
+from .oversample import OVERSAMPLED, RecordingPipeline, recording_plan
 from .preflight import plan_travel_problem, preflight
 from .recorder import Recorder
 
@@ -80,7 +85,8 @@ class RunOptions:
     seed: int = 0
     progress_interval: float = 10.0
     metadata: dict = field(default_factory=dict)
-    record_rate: float | None = None   # S/s: record force block means (protocols.oversample)
+    record_rate: float | None = None   # S/s: record force (strain control) or pressure
+    #                                    (stress control) block means (protocols.oversample)
     full_rate_segments: tuple[int, ...] = ()  # steps also kept at full rate (fullrate.bin)
 
 
@@ -168,6 +174,12 @@ class Runner:
         self._polls_t: list[float] = []
         self._polls_p: list[float] = []
         self._next_frame = 0.0
+        self._poll_period = SETPOINT_PERIOD             # s between two pressure readings
+        self._next_poll = 0.0
+        self._next_setpoint = -math.inf
+        self._pressure_clock = False                    # rows are the pressure readings
+        self._pending: list[tuple[float, float, float, int]] = []  # (t, p, setpoint, step)
+        self._last_frame: tuple[float, float] | None = None        # (t, strain)
         self._recording: RecordingPipeline | None = None
 
     # -- control from other threads
@@ -252,11 +264,14 @@ class Runner:
         self.stats = _Stats()
         self.phase = ""
         status, reason = "completed", ""
-        force = self.rig.devices.get("force") if strain else None
+        quantity, unit = OVERSAMPLED[self.protocol.control]
+        sensor = self.rig.devices.get(quantity)
         plan = recording_plan(  # before any device moves: a bad rate or folder raises
-            [name for name, _ in columns], getattr(force, "rate", None),
+            [name for name, _ in columns], getattr(sensor, "rate", None),
             self.options.record_rate or self.experiment.get("record_rate"),
-            self.options.full_rate_segments or self.experiment.get("full_rate_segments", ()))
+            self.options.full_rate_segments or self.experiment.get("full_rate_segments", ()),
+            quantity=quantity, unit=unit)
+        self._pressure_clock = not strain and plan.record_rate is not None
         self._recording = RecordingPipeline(columns, plan, self.options.out_dir,
                                             self._metadata())
         self.recorder = self._recording.recorder
@@ -424,7 +439,9 @@ class Runner:
                                float(self.protocol.height), self._limit("max_force", math.inf),
                                math.inf, hold_value=self._last_setpoint)
         else:
-            self._stress_frames(columns, index, lambda t: np.full_like(t, self._last_setpoint))
+            hold = self._last_setpoint
+            self._stress_tick(columns, index, lambda t: np.full_like(t, hold),
+                              self.rig.clock.now() + self._poll_period, update_setpoint=False)
 
     def _strain_setpoint(self, step, t_start, t):
         if step.kind == "ramp":
@@ -650,10 +667,14 @@ class Runner:
         self._t_origin = clock.now()
         self._next_progress = clock.now()
         self._polls_t, self._polls_p = [clock.now()], [pc.pressure()[1]]
+        self._poll_period = 1.0 / pc.rate
+        self._next_poll = clock.now() + self._poll_period
+        self._pending, self._last_frame = [], None
         self._next_frame = clock.now() + 1.0 / ss.rate
         for index, step in enumerate(self.protocol.steps):
             self._segment_boundary(index, step, columns)
             t_start = clock.now()
+            t_end = t_start + step.duration
             if step.kind == "step":
                 self._set_pressure(step.end)
                 continue
@@ -662,15 +683,29 @@ class Runner:
                 program = lambda t, v=step.end: np.full_like(t, v)  # noqa: E731
             else:
                 program = self._pressure_program(step, t_start)
-            while clock.now() < t_start + step.duration - 1e-9:
-                self._check_abort()
-                if step.kind != "hold":
-                    self._set_pressure(float(program(clock.now())))
-                clock.sleep_until(min(clock.now() + SETPOINT_PERIOD, t_start + step.duration))
-                self._poll_pressure()
-                if clock.now() >= self._next_frame:
-                    self._stress_frames(columns, index, program)
+            self._next_setpoint = -math.inf
+            while clock.now() < t_end - 1e-9:
+                self._stress_tick(columns, index, program, t_end,
+                                  update_setpoint=step.kind != "hold")
             self._last_setpoint = step.end
+
+    def _stress_tick(self, columns, index, program, t_end, *, update_setpoint) -> None:
+        """One wait of the stress loop: send the setpoint when ``SETPOINT_PERIOD`` has passed
+        (if ``update_setpoint``), sleep until the next setpoint, reading or ``t_end``
+        (rig time, s), read the pressure when due (and at ``t_end``), read frames when due."""
+        clock = self.rig.clock
+        self._check_abort()
+        if update_setpoint and clock.now() >= self._next_setpoint - 1e-9:
+            self._set_pressure(float(program(clock.now())))
+            self._next_setpoint = clock.now() + SETPOINT_PERIOD
+        wake = min(self._next_poll, t_end)
+        clock.sleep_until(min(wake, self._next_setpoint) if update_setpoint else wake)
+        now = clock.now()
+        if now >= self._next_poll - 1e-9 or now >= t_end - 1e-9:
+            self._poll_pressure(index, program)
+            self._next_poll = now + self._poll_period
+        if now >= self._next_frame:
+            self._stress_frames(columns, index, program)
 
     def _pressure_program(self, step, t_start):
         """Setpoint (Pa) of a sine or ramp step as a function of rig time (scalar or array)."""
@@ -688,37 +723,68 @@ class Runner:
         self.rig.pressure.set_pressure(p)
         self._last_setpoint = p
 
-    def _poll_pressure(self) -> None:
+    def _poll_pressure(self, index: int, program) -> None:
+        """One pressure reading: kept for interpolation (and, on the pressure clock, as a
+        full-rate row pending the next frame), then checked against the limit at once."""
         t, p = self.rig.pressure.pressure()
         self._polls_t.append(self.rig.clock.now())
         self._polls_p.append(p)
         if len(self._polls_t) > 4096:
             del self._polls_t[:2048], self._polls_p[:2048]
+        if self._pressure_clock:
+            self._pending.append((t, p, float(program(t)), index))
         if p > self.max_pressure * 1.05 + 100.0:
             raise LimitTripped(f"pressure {p:.4g} Pa > limit {self.max_pressure:.4g} Pa")
 
     def _stress_frames(self, columns, index, program) -> None:
         self._check_abort()
         block = self.rig.strain.read()
-        self._poll_pressure()
         self._next_frame = float(block.t[-1]) + 1.0 / self.rig.strain.rate
-        p = np.interp(block.t, self._polls_t, self._polls_p)
-        force = p * self.area
-        # a hydraulic pressure cannot pull: readings below 0 are noise around a vented channel
-        u = displacement_from_log_strain(block.values, self.length)
-        pred = self._predict(block.t, {"force": np.maximum(force, 0.0), "displacement": u,
-                                       "strain": block.values})
-        rows = np.empty((block.t.shape[0], len(columns)))
-        rows[:, 0], rows[:, 1], rows[:, 2] = block.t, program(block.t), p
-        rows[:, 3], rows[:, 4] = block.values, force
-        self._fill_model(rows, pred)
-        rows[:, -1] = index
-        self._record(columns, rows)
-        self.stats.add(block.values, pred["model_strain"])
+        if self._pressure_clock:
+            p_last = self._pressure_rows(columns, block)
+        else:
+            self._poll_pressure(index, program)
+            p = np.interp(block.t, self._polls_t, self._polls_p)
+            self._stress_rows(columns, block.t, program(block.t), p, block.values, index)
+            p_last = p[-1]
         if float(block.values.max()) > self.max_strain:
             raise LimitTripped(f"strain {float(block.values.max()):.4g} > limit "
                                f"{self.max_strain:.4g}")
-        self._progress(index, self.protocol.steps[index], p[-1], block.values[-1])
+        self._progress(index, self.protocol.steps[index], p_last, block.values[-1])
+
+    def _pressure_rows(self, columns, frames: SampleBlock) -> float:
+        """Record the pending pressure readings up to the last of ``frames``, each with the
+        strain interpolated between the frames around it (readings before the run's first
+        frame are dropped: no strain was measured yet). Returns the last pressure read (Pa)."""
+        t_f, s_f = frames.t, frames.values
+        if self._last_frame is not None:
+            t_f, s_f = np.r_[self._last_frame[0], t_f], np.r_[self._last_frame[1], s_f]
+        self._last_frame = (float(frames.t[-1]), float(frames.values[-1]))
+        if not self._pending:
+            return self._polls_p[-1]
+        pend = np.array(self._pending)
+        done = pend[:, 0] <= t_f[-1]
+        self._pending = [r for r, d in zip(self._pending, done) if not d]
+        take = pend[done & (pend[:, 0] >= t_f[0])]
+        if take.shape[0]:
+            self._stress_rows(columns, take[:, 0], take[:, 2], take[:, 1],
+                              np.interp(take[:, 0], t_f, s_f), take[:, 3])
+        return float(pend[-1, 1])
+
+    def _stress_rows(self, columns, t, setpoint, p, strain, segment) -> None:
+        """Build, model and record stress-control rows (arrays of one length; SI units)."""
+        force = p * self.area
+        # a hydraulic pressure cannot pull: readings below 0 are noise around a vented channel
+        u = displacement_from_log_strain(strain, self.length)
+        pred = self._predict(t, {"force": np.maximum(force, 0.0), "displacement": u,
+                                 "strain": strain})
+        rows = np.empty((t.shape[0], len(columns)))
+        rows[:, 0], rows[:, 1], rows[:, 2] = t, setpoint, p
+        rows[:, 3], rows[:, 4] = strain, force
+        self._fill_model(rows, pred)
+        rows[:, -1] = segment
+        self._record(columns, rows)
+        self.stats.add(strain, pred["model_strain"])
 
     # ---------------------------------------------------------------- live model
     def _predict(self, t: np.ndarray, measured: dict) -> dict:

@@ -203,8 +203,10 @@ TABLES: dict[str, dict[str, Setting]] = {
         "tare_duration": Setting(_positive("time"), "force tare averaging time, s"),
         "effective_area": Setting(_positive("area"), "2D: force = pressure × area, m^2"),
         "length": Setting(_positive("length"), "2D packing length, m"),
-        "record_rate": Setting(_positive("frequency"), "force recording rate, S/s: each row "
-                                                       "the mean of rate/record_rate samples"),
+        "record_rate": Setting(_positive("frequency"), "recording rate, S/s, of the force "
+                                                       "(strain control) or the pressure "
+                                                       "(stress control): each row the mean "
+                                                       "of rate/record_rate samples"),
         "full_rate_segments": Setting(_step_indices, "with record_rate: steps also kept at "
                                                      "the full rate in fullrate.bin"),
     },
@@ -308,6 +310,8 @@ DEVICE_SETTINGS: dict[tuple[str, str], dict[str, Setting]] = {
         "vent_timeout": Setting(_positive("time"), "time for venting, s"),
         "vent_on_close": Setting(_boolean, "vent when the rig closes"),
         "use_device_timestamp": Setting(_boolean, "time-stamp readings with the device clock"),
+        "rate": Setting(_positive("frequency"), "pressure readings per second, S/s (at most "
+                                                "50: the LineUP refreshes every 20 ms)"),
     },
     ("pressure", "sim"): {
         "max_pressure": Setting(_positive("pressure"), "channel range (0 to this), Pa"),
@@ -316,6 +320,8 @@ DEVICE_SETTINGS: dict[tuple[str, str], dict[str, Setting]] = {
         "update_period": Setting(_positive("time"), "controller update period, s"),
         "resolution": Setting(_positive("pressure"), "pressure resolution, Pa"),
         "noise": Setting(_non_negative("pressure"), "pressure noise (σ), Pa"),
+        "rate": Setting(_positive("frequency"), "pressure readings per second, S/s (at most "
+                                                "1 / update_period)"),
     },
     ("strain", "tracking_file"): {
         "path": Setting(_text, "tracking CSV written by the particle tracker", required=True),

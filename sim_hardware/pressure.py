@@ -2,8 +2,9 @@
 
 The setpoint takes effect at the next 20 ms update tick; the true pressure then follows a
 first-order response (time constant ``response_tau``, default 150 ms) exactly; readings are
-refreshed every 20 ms, quantised and noisy. The true pressure at any past time is available to
-the simulated strain camera.
+refreshed every 20 ms (``update_period``), quantised and noisy, and read ``rate`` times a
+second by the run engine (default and at most once per refresh, as the real controller). The
+true pressure at any past time is available to the simulated strain camera.
 """
 from __future__ import annotations
 
@@ -13,7 +14,7 @@ import math
 import numpy as np
 
 from drivers.clock import Clock
-from drivers.interfaces import DeviceInfo, PressureController
+from drivers.interfaces import DeviceInfo, PressureController, check_reading_rate
 
 from .device import SimDevice
 from .packing import shared_truth
@@ -21,11 +22,13 @@ from .packing import shared_truth
 
 class SimPressureController(SimDevice, PressureController):
     """Args (SI): max_pressure (Pa, range is [0, max]), limits (low, high) Pa,
-    response_tau (s), update_period (s), resolution (Pa), noise (Pa rms)."""
+    response_tau (s), update_period (s), resolution (Pa), noise (Pa rms), rate (readings/s
+    the engine takes, default ``1 / update_period``; ValueError above it)."""
 
     def __init__(self, name: str, clock: Clock, *, seed: int = 0, max_pressure: float = 34.5e3,
                  limits: tuple[float, float] | None = None, response_tau: float = 0.15,
-                 update_period: float = 0.02, resolution: float = 1.0, noise: float = 2.0):
+                 update_period: float = 0.02, resolution: float = 1.0, noise: float = 2.0,
+                 rate: float | None = None):
         self._init_sim(name, clock)
         self._range = (0.0, float(max_pressure))
         self._limits = self._range
@@ -33,6 +36,8 @@ class SimPressureController(SimDevice, PressureController):
             self.set_limits(*limits)
         self._tau = float(response_tau)
         self._period = float(update_period)
+        self._rate = check_reading_rate(1.0 / self._period if rate is None else rate,
+                                        self._period, name)
         self._resolution = float(resolution)
         self._noise = float(noise)
         self._rng = np.random.default_rng([seed, 3])
@@ -104,6 +109,10 @@ class SimPressureController(SimDevice, PressureController):
     @property
     def setpoint(self) -> float:
         return self._sp[-1]
+
+    @property
+    def rate(self) -> float:
+        return self._rate
 
     def pressure(self) -> tuple[float, float]:
         self._require("pressure")
