@@ -125,6 +125,16 @@ class _Progress:
             self.stream.write("\n")
 
 
+def _acquire_override(proto, args) -> dict | None:
+    """--acquire-rate as a rig override of the oversampled sensor's ``rate`` (the force in
+    strain control, the pressure in stress control); None without the option."""
+    from protocols.oversample import OVERSAMPLED
+
+    if args.acquire_rate is None:
+        return None
+    return {OVERSAMPLED[proto.control][0]: {"rate": args.acquire_rate}}
+
+
 def _default_out(protocol_name: str) -> Path:
     return unique_run_folder("runs", protocol_name)
 
@@ -143,7 +153,7 @@ def cmd_run(args) -> int:
                                "run folder")
     runs_dir = out.parent if out is not None else (Path(args.out).parent if args.out
                                                    else Path("runs"))
-    rig = build_rig(args.rig, seed=args.seed)
+    rig = build_rig(args.rig, seed=args.seed, overrides=_acquire_override(proto, args))
     if args.realtime and isinstance(rig.clock, VirtualClock):
         rig.clock.speed = 1.0
     try:
@@ -320,16 +330,24 @@ def cmd_rerun(args) -> int:
 
 # ------------------------------------------------------------------ export / report
 def cmd_export(args) -> int:
-    from protocols.export import default_output, export_run
-    from protocols.runfile import open_run, print_warnings
+    from protocols.export import default_output, export_run, fullrate_csv_path
+    from protocols.runfile import FULLRATE, open_extra, open_run, print_warnings
 
     fmt = "hdf5" if args.hdf5 else "csv"
     run = open_run(args.run_dir)
     target = Path(args.output) if args.output else default_output(run, fmt)
     check_output_file(target, force=args.force, what=f"{fmt.upper()} file")
-    path = export_run(run, fmt, target, force=args.force)
+    full = None if args.no_fullrate else open_extra(run, FULLRATE)
+    if full is not None and fmt == "csv":
+        check_output_file(fullrate_csv_path(run, target), force=args.force,
+                          what="full-rate CSV file")
+    paths = export_run(run, fmt, target, force=args.force,
+                       include_fullrate=not args.no_fullrate)
     print_warnings(run)
-    print(path)
+    if full is not None:
+        print_warnings(full)
+    for path in paths:
+        print(path)
     return 0
 
 
@@ -658,10 +676,15 @@ def build_parser() -> argparse.ArgumentParser:
                      help="protocol parameter override, e.g. rate=2e-3 or 'hold=500 s'")
     run.add_argument("--seed", type=_count(), default=0)
     run.add_argument("--find-contact", action="store_true", help="find the contact first")
+    run.add_argument("--acquire-rate", type=float, metavar="S/s",
+                     help="acquire the force (strain control) or the pressure (stress "
+                          "control) at this rate (default: the rig file's [devices.force] or "
+                          "[devices.pressure] rate)")
     run.add_argument("--record-rate", type=float, metavar="S/s",
-                     help="record the force at this rate, each row the mean (with std, min, "
-                          "max) of the full-rate samples (default: the rig file's "
-                          "[experiment] record_rate, else every sample)")
+                     help="record the force (strain control) or the pressure (stress "
+                          "control) at this rate, each row the mean (with std, min, max) of "
+                          "the full-rate samples (default: the rig file's [experiment] "
+                          "record_rate, else every sample)")
     run.add_argument("--full-rate-segments", metavar="I,J,…",
                      help="with --record-rate: also keep these protocol steps' full-rate "
                           "samples in fullrate.bin")
@@ -710,6 +733,9 @@ def build_parser() -> argparse.ArgumentParser:
                      help="HDF5 in the NeXus layout (needs h5py: softrig[hdf5])")
     export.add_argument("--output", help="file (default RUN_DIR/data.csv or data.h5)")
     export.add_argument("--force", action="store_true", help="overwrite an existing file")
+    export.add_argument("--no-fullrate", action="store_true",
+                        help="leave out the run's fullrate.bin (exported by default: HDF5 "
+                             "/entry/fullrate, CSV a second file NAME.fullrate.csv)")
     export.set_defaults(func=cmd_export)
 
     fit = _add(sub, "fit", help="fit SDVES and the classic models to run folders")

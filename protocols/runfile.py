@@ -377,29 +377,13 @@ def open_run(folder: str | Path) -> RunFile:
     metadata, notes = load_metadata(folder / "metadata.json")
     data_path = folder / "data.bin"
     try:
-        with open(data_path, "rb") as fh:
-            head = fh.read(HEADER_SIZE)
-            size = os.fstat(fh.fileno()).st_size
+        header, rows = _open_data_file(data_path, metadata.get("rows"), notes)
     except FileNotFoundError:
         raise RunFileError(f"{folder}: no data.bin (the run recorded no data file)") from None
-    except OSError as exc:
-        raise RunFileError(f"{data_path}: cannot be read ({exc.strerror or exc})") from None
-    header = decode_header(data_path, head)
     names, units = header["columns"], header["units"]
-    row_bytes = 8 * len(names)
-    payload = size - HEADER_SIZE
-    rows, partial = divmod(payload, row_bytes)
-    if partial:
-        notes.append(f"{data_path}: partial trailing record of {partial} bytes dropped "
-                     f"({rows} whole rows kept)")
     recorded = metadata.get("rows")
     if recorded is not None and not (isinstance(recorded, int) and recorded >= 0):
-        notes.append(f"{folder / 'metadata.json'}: 'rows' {recorded!r} is not a count: ignored")
         recorded = None
-    if recorded is not None and recorded != rows:
-        what = "truncated" if rows < recorded else "longer than recorded"
-        notes.append(f"{data_path} holds {rows} rows but metadata.json records {recorded}: "
-                     f"the file is {what}")
     meta_cols = metadata.get("columns")
     if isinstance(meta_cols, list):
         meta_names = [c.get("name") if isinstance(c, dict) else c for c in meta_cols]
@@ -416,6 +400,60 @@ def open_run(folder: str | Path) -> RunFile:
     return RunFile(folder=folder, metadata=metadata, header=header, columns=list(names),
                    units=dict(zip(names, units)), rows=int(rows), recorded_rows=recorded,
                    data_path=data_path, _notes=notes)
+
+
+def _open_data_file(data_path: Path, recorded, notes: list[str], key: str = "rows"
+                    ) -> tuple[dict, int]:
+    """(checked header, whole records) of one data file; appends to ``notes`` what is wrong
+    but readable (a partial trailing record, a record count other than ``recorded``, the
+    value of metadata's ``key``).
+    Raises FileNotFoundError, RunFileError naming the file."""
+    try:
+        with open(data_path, "rb") as fh:
+            head = fh.read(HEADER_SIZE)
+            size = os.fstat(fh.fileno()).st_size
+    except FileNotFoundError:
+        raise
+    except OSError as exc:
+        raise RunFileError(f"{data_path}: cannot be read ({exc.strerror or exc})") from None
+    header = decode_header(data_path, head)
+    row_bytes = 8 * len(header["columns"])
+    rows, partial = divmod(size - HEADER_SIZE, row_bytes)
+    if partial:
+        notes.append(f"{data_path}: partial trailing record of {partial} bytes dropped "
+                     f"({rows} whole rows kept)")
+    if recorded is not None and not (isinstance(recorded, int) and recorded >= 0):
+        notes.append(f"{data_path.parent / 'metadata.json'}: {key!r} {recorded!r} is not a "
+                     "count: ignored")
+    elif recorded is not None and recorded != rows:
+        what = "truncated" if rows < recorded else "longer than recorded"
+        notes.append(f"{data_path} holds {rows} rows but metadata.json records {recorded}: "
+                     f"the file is {what}")
+    return header, int(rows)
+
+
+#: The optional file of full-rate records (see :mod:`protocols.oversample`).
+FULLRATE = "fullrate.bin"
+
+
+def open_extra(run: RunFile, name: str = FULLRATE) -> RunFile | None:
+    """A further data file of ``run``'s folder (``fullrate.bin``) opened and checked like
+    data.bin, as a RunFile sharing the run's metadata (its ``rows`` are the file's, checked
+    against metadata's ``extra_files`` count); None when the folder has no such file.
+    Raises RunFileError naming the file when its header is damaged or it cannot be read."""
+    path = run.folder / name
+    notes: list[str] = []
+    extra = run.metadata.get("extra_files")
+    recorded = extra.get(name) if isinstance(extra, dict) else None
+    try:
+        header, rows = _open_data_file(path, recorded, notes, f"extra_files.{name}")
+    except FileNotFoundError:
+        return None
+    names = list(header["columns"])
+    return RunFile(folder=run.folder, metadata=run.metadata, header=header, columns=names,
+                   units=dict(zip(names, header["units"])), rows=rows,
+                   recorded_rows=recorded if isinstance(recorded, int) else None,
+                   data_path=path, _notes=notes)
 
 
 def print_warnings(run: RunFile, emit: Callable[[str], object] = print) -> list[str]:

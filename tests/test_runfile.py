@@ -194,11 +194,11 @@ def test_csv_and_hdf5_exports_hold_every_row_and_refuse_to_overwrite(tmp_path):
     h5py = pytest.importorskip("h5py")
     data = make_run(tmp_path / "r", rows=3000)
     run = open_run(tmp_path / "r")
-    csv = export_run(run, "csv")
+    [csv] = export_run(run, "csv")
     back = np.loadtxt(csv, delimiter=",", skiprows=1)
     assert csv.read_text().splitlines()[0] == "time [s],strain [1],force [N],segment [index]"
     assert np.allclose(back, data, rtol=1e-9, atol=0)
-    h5 = export_run(run, "hdf5", tmp_path / "x.h5")
+    [h5] = export_run(run, "hdf5", tmp_path / "x.h5")
     with h5py.File(h5) as f:
         grp = f["entry/data"]
         assert f["entry"].attrs["NX_class"] == "NXentry" and grp.attrs["signal"] == "force"

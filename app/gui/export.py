@@ -41,7 +41,7 @@ def export_csv(folder: str, out: str) -> str:
     from protocols.export import export_run
     from protocols.runfile import open_run
 
-    return str(export_run(open_run(folder), "csv", out, force=True))
+    return str(export_run(open_run(folder), "csv", out, force=True)[0])
 
 
 def read_runs(folders: list[str]) -> list:
