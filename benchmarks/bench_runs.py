@@ -9,7 +9,10 @@ kernels (the interpreter's baseline), and reports its wall time, its CPU time (u
 on a shared machine the steadier figure) and its peak resident memory above that baseline
 (VmHWM, reset after the imports):
 
-    read once   the file read in 8 MB chunks into one buffer (the baseline of time)
+    read once   the file read once as every reader reads it, doing nothing with the data
+                (RunFile.scan: ~8 MB chunks into one numpy buffer; the baseline of time. A
+                read into an exactly 8 MiB bytearray measured up to 3× slower here, which
+                would flatter every ratio)
     figure      app.figures.run_figure (streaming min/max decimation)
     history     what the GUI's history gets (read_run with its max_rows: the envelope)
     analyze     softrig analyze RUN --no-figure (block means, then models.analysis)
@@ -18,10 +21,15 @@ on a shared machine the steadier figure) and its peak resident memory above that
     export csv  softrig export RUN --csv (10⁶ rows only: 10⁸ rows of text are ~12 GB)
 
 Then the Protocol 2 run of the issue (``softrig run p2 --rig sim-3d``, 5.6 M rows; made here
-unless ``--p2 RUN`` names one) is analysed against reading it once. The 10⁸-row file
-(7.2 GB) and everything else are written to a temporary folder deleted at the end.
+unless ``--p2 RUN`` names one) is analysed against reading it once: ``--repeat`` pairs of
+(read once, analyze), interleaved so that both see the same load, each pair's ratio printed
+and the median ratios at the end, with the load average before and after (on a shared
+machine the load changes both figures; the CPU-time ratio is the steadier one). The
+10⁸-row file (7.2 GB) and everything else are written to a temporary folder deleted at the
+end.
 
 Usage: python benchmarks/bench_runs.py [--sizes 1e6,1e7,1e8] [--p2 RUN] [--skip-p2]
+                                       [--repeat 3]
 """
 from __future__ import annotations
 
@@ -60,6 +68,7 @@ import numpy as np
 if op != "read_once":
     import h5py, matplotlib, scipy.optimize, models, app.cli, app.figures, app.fit_figures
     import models.analysis, protocols.runs, protocols.export
+    import app.calibrate, app.commission, app.lab_commands   # what build_parser imports
     from app.gui.main_window import HISTORY_MAX_ROWS
     matplotlib.use("Agg")
     import matplotlib.pyplot
@@ -72,10 +81,11 @@ base = rss()
 cpu0 = cpu()
 wall = time.perf_counter()
 if op == "read_once":
-    buf = bytearray(8 << 20)
-    with open(folder + "/data.bin", "rb", buffering=0) as fh:
-        while fh.readinto(buf):
-            pass
+    # the file read once exactly as every reader reads it (RunFile.scan: chunks of whole
+    # records, about 8 MB, into one numpy buffer), doing nothing with the data
+    from protocols.runfile import open_run
+    for _ in open_run(folder).scan(count_nonfinite=False):
+        pass
 elif op == "figure":
     from protocols.runfile import open_run
     app.figures.run_figure(open_run(folder), folder + "/bench.png")
@@ -153,11 +163,36 @@ def p2_run(tmp: Path) -> Path:
     return out
 
 
+def bench_p2(folder: Path, repeat: int) -> None:
+    """``repeat`` interleaved (read once, analyze) pairs on the run ``folder``: each pair's
+    times and ratios, then the medians, with the load average before and after."""
+    import os
+
+    from protocols.runfile import open_run
+
+    run = open_run(folder)
+    print(f"Protocol 2 run {folder} ({run.rows / 1e6:.2f} M rows, "
+          f"{run.data_path.stat().st_size / 1e6:.0f} MB); load average before "
+          f"{os.getloadavg()[0]:.2f} on {os.cpu_count()} CPUs")
+    walls, cpus = [], []
+    for _ in range(repeat):
+        base = measure("read_once", folder)
+        r = measure("analyze", folder)
+        walls.append(r["wall"] / base["wall"])
+        cpus.append(r["cpu"] / max(base["cpu"], 1e-3))
+        print(f"   read once {base['wall']:5.2f} s wall {base['cpu']:5.2f} s cpu | analyze "
+              f"{r['wall']:5.2f} s wall = {walls[-1]:.2f} × read, {r['cpu']:5.2f} s cpu = "
+              f"{cpus[-1]:.2f} × read; peak {r['extra_mb']:.0f} MB above baseline", flush=True)
+    print(f"   median: analyze = {np.median(walls):.2f} × read once (wall), "
+          f"{np.median(cpus):.2f} × (cpu); load average after {os.getloadavg()[0]:.2f}")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--sizes", default="1e6,1e7,1e8")
     ap.add_argument("--p2", help="an existing Protocol 2 run folder")
     ap.add_argument("--skip-p2", action="store_true")
+    ap.add_argument("--repeat", type=int, default=3, help="(read once, analyze) pairs on P2")
     ap.add_argument("--tmp", help="scratch folder (default: a temporary one)")
     args = ap.parse_args()
     sizes = [int(float(s)) for s in args.sizes.split(",") if s]
@@ -189,18 +224,7 @@ def main() -> None:
             shutil.rmtree(folder)
         if not args.skip_p2:
             folder = Path(args.p2) if args.p2 else p2_run(tmp)
-            rows = (folder / "data.bin").stat().st_size // 72
-            print(f"Protocol 2 run {folder} ({rows / 1e6:.2f} M rows):")
-            for op in ("read_once", "analyze", "read_once", "analyze"):
-                r = measure(op, folder)
-                if op == "read_once":
-                    base = r
-                    print(f"   read once {r['wall']:6.2f} s wall, {r['cpu']:6.2f} s cpu")
-                else:
-                    print(f"   analyze   {r['wall']:6.2f} s wall = {r['wall'] / base['wall']:.2f}"
-                          f" × read once; {r['cpu']:6.2f} s cpu = "
-                          f"{r['cpu'] / max(base['cpu'], 1e-3):.2f} × read once; peak "
-                          f"{r['extra_mb']:.0f} MB above baseline", flush=True)
+            bench_p2(folder, args.repeat)
             shutil.rmtree(folder / "an", ignore_errors=True)
     finally:
         shutil.rmtree(tmp, ignore_errors=True)

@@ -401,23 +401,31 @@ def _local_log_slopes(rows: list[dict]) -> None:
 
 
 # ============================================================================ relaxation
+def _block_means(t: np.ndarray, F: np.ndarray, most: int) -> tuple[np.ndarray, np.ndarray]:
+    """Means of ``t`` and ``F`` over consecutive blocks of ``max(1, n // most)`` samples (the
+    last block may be shorter)."""
+    k = max(1, t.shape[0] // most)
+    starts = np.arange(0, t.shape[0], k)
+    sizes = np.diff(np.append(starts, t.shape[0]))
+    return np.add.reduceat(t, starts) / sizes, np.add.reduceat(F, starts) / sizes
+
+
 def fit_exponential_relaxation(t, F) -> dict:
     """F(t) ≈ F_inf + A·exp(−(t − t[0])/τ_r) by least squares (A, F_inf linear, τ_r by a
     log-grid then a bounded scalar search). Returns tau (s), F_inf, A (N), rms (N).
 
-    The τ_r search runs on means of consecutive blocks (at most 2000 of them: the
-    exponential is smooth within one); F_inf, A and rms are then solved on every sample."""
+    The τ_r search runs on means of consecutive blocks: the log-grid on at most 500 of them,
+    the bounded search on at most 2000 (the block means of uniformly sampled
+    A·exp(−t/τ) + F_inf are again such an exponential in the block mean times, with the same
+    τ); F_inf, A and rms are then solved on every sample."""
     from scipy.optimize import minimize_scalar
 
     t = np.asarray(t, dtype=float) - float(t[0])
     F = np.asarray(F, dtype=float)
     span = float(t[-1]) if t[-1] > 0 else 1.0
     dt = float(np.median(np.diff(t))) if t.shape[0] > 1 else 1.0
-    k = max(1, t.shape[0] // 2000)
-    starts = np.arange(0, t.shape[0], k)
-    sizes = np.diff(np.append(starts, t.shape[0]))
-    tb = np.add.reduceat(t, starts) / sizes
-    Fb = np.add.reduceat(F, starts) / sizes
+    tb, Fb = _block_means(t, F, 2000)
+    tg, Fg = _block_means(t, F, 500)
 
     def solve(ltau, tt, FF):
         # linear least squares in (F_inf, A), centred 2x2 normal equations: O(n), no SVD
@@ -430,14 +438,15 @@ def fit_exponential_relaxation(t, F) -> dict:
         return float(r @ r), (F_mean - amp * e_mean, amp)
 
     grid = np.linspace(math.log(max(dt, span * 1e-4)), math.log(span * 100), 60)
-    # the whole grid at once: the same centred normal equations, one row per τ
-    E = np.exp(np.maximum(-tb[None, :] / np.exp(grid)[:, None], -700.0))
+    # the whole grid at once: the same centred normal equations, one row per τ; the residual
+    # sum of squares of the best (F_inf, A) is |dF|² − (dE·dF)²/|dE|²
+    E = np.exp(np.maximum(-tg[None, :] / np.exp(grid)[:, None], -700.0))
     dE = E - E.mean(axis=1, keepdims=True)
-    dFb = Fb - Fb.mean()
+    dFg = Fg - Fg.mean()
     see = np.einsum("ij,ij->i", dE, dE)
-    amp = np.divide(dE @ dFb, see, out=np.zeros_like(see), where=see > 0)
-    resid = dFb[None, :] - amp[:, None] * dE
-    costs = np.einsum("ij,ij->i", resid, resid)
+    proj = dE @ dFg
+    explained = np.divide(proj * proj, see, out=np.zeros_like(see), where=see > 0)
+    costs = float(dFg @ dFg) - explained
     j = int(np.argmin(costs))
     lo, hi = grid[max(j - 1, 0)], grid[min(j + 1, len(grid) - 1)]
     if hi > lo:
@@ -452,24 +461,26 @@ def fit_exponential_relaxation(t, F) -> dict:
             "at_grid_edge": j in (0, len(grid) - 1)}
 
 
-def _time_to_fraction(t, F, frac) -> float:
-    """Time from t[0] until the (running-median smoothed) force has covered ``frac`` of its
-    change from start to end."""
+def _times_to_fractions(t, F, fracs) -> list[float]:
+    """Time from t[0] until the force, smoothed by a running mean over 1 % of the samples,
+    has covered each fraction in ``fracs`` of its change from start to end (NaN if never)."""
     n = F.shape[0]
     w = max(1, n // 100)
-    if w > 1:
-        kernel = np.ones(w) / w
-        Fs = np.convolve(F, kernel, mode="valid")
+    if w > 1:   # the running mean over w samples in O(n), centred as the times ts
+        c = np.concatenate([[0.0], np.cumsum(F)])
+        Fs = (c[w:] - c[:-w]) / w
         ts = t[w // 2: w // 2 + Fs.shape[0]]
     else:
         Fs, ts = F, t
     start, end = Fs[0], Fs[-1]
     if start == end:
-        return math.nan
-    target = start + frac * (end - start)
-    crossed = (Fs - target) * np.sign(end - start) >= 0
-    idx = np.nonzero(crossed)[0]
-    return float(ts[idx[0]] - t[0]) if idx.size else math.nan
+        return [math.nan] * len(fracs)
+    out = []
+    for frac in fracs:
+        target = start + frac * (end - start)
+        idx = np.nonzero((Fs - target) * np.sign(end - start) >= 0)[0]
+        out.append(float(ts[idx[0]] - t[0]) if idx.size else math.nan)
+    return out
 
 
 def relaxation_analysis(t, u, F, *, holds=None, mask=None, min_force: float | None = None
@@ -502,8 +513,7 @@ def relaxation_analysis(t, u, F, *, holds=None, mask=None, min_force: float | No
                     "F_end": f1, "relaxed_fraction": (f0 - f1) / f0 if f0 else math.nan,
                     "tau": fit["tau"], "F_inf": fit["F_inf"], "A": fit["A"],
                     "fit_rms": fit["rms"], "tau_at_grid_edge": fit["at_grid_edge"],
-                    "t50": _time_to_fraction(ts, Fs, 0.5),
-                    "t90": _time_to_fraction(ts, Fs, 0.9)})
+                    **dict(zip(("t50", "t90"), _times_to_fractions(ts, Fs, (0.5, 0.9))))})
     return out
 
 
@@ -527,8 +537,8 @@ def creep_analysis(t, u, F, *, min_force: float | None = None) -> list[dict]:
         out.append({"start": int(s), "end": int(e), "t_start": float(ts[0]),
                     "t_end": float(ts[-1]), "F": float(np.mean(F[seg])), "u_start": u0,
                     "u_end": u1, "tau": fit["tau"], "u_inf": fit["F_inf"],
-                    "fit_rms": fit["rms"], "t50": _time_to_fraction(ts, us, 0.5),
-                    "t90": _time_to_fraction(ts, us, 0.9)})
+                    "fit_rms": fit["rms"],
+                    **dict(zip(("t50", "t90"), _times_to_fractions(ts, us, (0.5, 0.9))))})
     return out
 
 

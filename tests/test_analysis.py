@@ -146,6 +146,18 @@ def test_exponential_relaxation_recovered():
     assert fit["A"] == pytest.approx(0.25, rel=1e-5)
 
 
+@pytest.mark.parametrize("tau", [3.0, 25.0, 4000.0])
+def test_exponential_relaxation_recovered_whatever_tau_against_the_grid_blocks(tau):
+    """The log-grid runs on 500 block means (20 s each here): a τ of a fraction of a block,
+    of about one block, or of a fraction of the hold is still recovered exactly (the block
+    means of an exponential are an exponential of the same τ)."""
+    t = np.linspace(0.0, 10_000.0, 200_001)
+    F = 0.3 + 0.2 * np.exp(-t / tau)
+    fit = fit_exponential_relaxation(t, F)
+    assert fit["tau"] == pytest.approx(tau, rel=1e-5)
+    assert fit["F_inf"] == pytest.approx(0.3, rel=1e-6) and not fit["at_grid_edge"]
+
+
 def test_relaxation_reaches_the_elastic_force_after_one_window():
     par = models.preset("2d-6d")   # τ = 50 s
     t = np.linspace(0.0, 300.0, 30001)

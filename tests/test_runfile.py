@@ -75,6 +75,55 @@ def test_chunked_scan_and_reduce_match_numpy(tmp_path):
     assert red.envelope()["force"].max() == data[:, 2].max()
 
 
+def _reader_threads() -> list:
+    import threading
+
+    return [t for t in threading.enumerate() if t.name.startswith("runfile-read")]
+
+
+def test_scan_reads_ahead_yet_each_chunk_holds_its_rows_until_the_next_is_asked(tmp_path):
+    data = make_run(tmp_path / "r", rows=1003)
+    run = open_run(tmp_path / "r")
+    seen = []
+    for row, block in run.scan(chunk_rows=100):
+        assert np.array_equal(block, data[row:row + block.shape[0]])   # not yet overwritten
+        seen.append(row)
+    assert seen == list(range(0, 1003, 100)) and not _reader_threads()
+    # a caller that stops early leaves no reader thread and no open file behind
+    gen = run.scan(chunk_rows=100)
+    next(gen), next(gen)
+    gen.close()
+    assert not _reader_threads()
+
+
+def test_a_file_that_shrinks_while_scanned_is_an_error_naming_it(tmp_path):
+    make_run(tmp_path / "r", rows=1000)
+    run = open_run(tmp_path / "r")
+    gen = run.scan(chunk_rows=100)
+    next(gen)
+    with open(run.data_path, "r+b") as fh:         # another process truncates the file
+        fh.truncate(HEADER_SIZE + 450 * 32)
+    with pytest.raises(RunFileError, match=r"data.bin: ended at row 450 .*changed while read"):
+        for _ in gen:
+            pass
+    assert not _reader_threads()
+
+
+@pytest.mark.parametrize("n, k", [(1003, 11), (1000, 10), (7, 1), (5, 9)])
+def test_block_sums_equal_reduceat_and_propagate_nan_and_inf(n, k):
+    from protocols.runfile import _block_sums
+
+    block = np.random.default_rng(n).normal(size=(n, 4))
+    block[3, 1] = np.nan
+    block[min(n - 1, 4), 2] = np.inf
+    block[n - 1, 3] = -np.inf
+    ref = np.add.reduceat(block, np.arange(0, n, k), axis=0)
+    got = _block_sums(block, k)
+    assert got.shape == ref.shape
+    assert np.allclose(got, ref, rtol=1e-14, atol=1e-14, equal_nan=True)
+    assert np.array_equal(np.isnan(got), np.isnan(ref))
+
+
 def test_truncated_file_reports_both_counts_and_drops_the_partial_record(tmp_path):
     make_run(tmp_path / "r", rows=1000)
     path = tmp_path / "r" / "data.bin"
