@@ -275,3 +275,21 @@ def test_rig_file_chooses_the_pressure_rates(tmp_path):
     run = open_run(tmp_path / "run")
     assert run.header["acquisition"]["pressure_rate"] == 200.0
     assert run.header["acquisition"]["oversample"] == 20
+
+
+def test_cli_acquire_and_record_rates_reach_the_run_and_a_too_fast_rate_is_refused(tmp_path,
+                                                                                  capsys):
+    from app.cli import main
+
+    out = tmp_path / "run"
+    code = main(["run", "p7", "--rig", "sim-2d", "--out", str(out), "--no-figure",
+                 "--set", "hold=10 s", "--set", "recovery=5 s",
+                 "--acquire-rate", "25", "--record-rate", "5"])
+    assert code == 0, capsys.readouterr().err
+    acq = open_run(out).header["acquisition"]
+    assert acq["pressure_rate"] == 25.0 and acq["oversample"] == 5
+    code = main(["run", "p7", "--rig", "sim-2d", "--out", str(tmp_path / "fast"),
+                 "--no-figure", "--acquire-rate", "100"])
+    err = capsys.readouterr().err
+    assert code == 2 and "at most 50 readings/s" in err
+    assert not (tmp_path / "fast" / "data.bin").exists()
