@@ -68,10 +68,10 @@ import numpy as np
 if op != "read_once":
     import h5py, matplotlib, scipy.optimize, models, app.cli, app.figures, app.fit_figures
     import models.analysis, protocols.runs, protocols.export
-    import app.calibrate, app.commission, app.lab_commands   # what build_parser imports
     from app.gui.main_window import HISTORY_MAX_ROWS
     matplotlib.use("Agg")
     import matplotlib.pyplot
+    import app.calibrate, app.commission, app.lab_commands   # what build_parser imports
     t = np.linspace(0, 10, 100); u = 1e-4 * t
     models.sdves_force(t, u, models.preset("1a"), u_before=0.0)      # numba kernels warm
     models.fit.fit_model("sdves", [models.fit.Trace(t, u, 1e3 * u)], fixed={{"u_c": 2.6e-3}})
