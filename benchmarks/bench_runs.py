@@ -1,7 +1,7 @@
 """Long runs at scale (issue 12): memory and time of every reader of run folders against the
 file's size and against reading the file once, measured in the same benchmark run.
 
-For each size (10⁶, 10⁷, 10⁸ rows of the 9 strain-control columns, 72 B a row) a synthetic
+For each size (10⁶, 10⁷, 10⁸ rows of the 10 strain-control columns, 80 B a row) a synthetic
 run folder is written in chunks (Protocol 2's shape — relaxation cycles between 3.5 % and
 4 % strain — with the force of the live SDVES stream plus noise), then each operation runs
 in a fresh interpreter that first imports what the operation needs and warms the numba
@@ -25,7 +25,7 @@ unless ``--p2 RUN`` names one) is analysed against reading it once: ``--repeat``
 (read once, analyze), interleaved so that both see the same load, each pair's ratio printed
 and the median ratios at the end, with the load average before and after (on a shared
 machine the load changes both figures; the CPU-time ratio is the steadier one). The
-10⁸-row file (7.2 GB) and everything else are written to a temporary folder deleted at the
+10⁸-row file (8 GB) and everything else are written to a temporary folder deleted at the
 end.
 
 Usage: python benchmarks/bench_runs.py [--sizes 1e6,1e7,1e8] [--p2 RUN] [--skip-p2]
@@ -150,7 +150,7 @@ def synthetic_run(folder: Path, rows: int, chunk: int = 1_000_000) -> None:
         noisy = force + rng.normal(0.0, 1e-4, n)
         seg = t // (period / 4)  # non-decreasing, like step indices
         rows_ = np.column_stack([t, eps, 0.02 + u, 0.02 + u, eps, noisy, noisy / 2.0, force,
-                                 seg])
+                                 np.full(n, 1e-4), seg])   # model_force_sd: the noise σ
         rec.append(rows_)
     rec.finish("completed")
 
