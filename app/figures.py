@@ -9,7 +9,8 @@ from app.units import SCALE
 FIGURE_BLOCKS = 10000
 
 
-def _plt():
+def pyplot():
+    """matplotlib.pyplot on the Agg backend (no display needed), imported on first use."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -42,7 +43,7 @@ def run_figure(run, out: Path, max_blocks: int = FIGURE_BLOCKS) -> Path:
     The file is read once in chunks: time series are drawn from the min/max decimation of
     every column over at most ``max_blocks`` blocks (no peak or spike of the full data is
     lost), the force–strain loop and the model's band from the block means."""
-    plt = _plt()
+    plt = pyplot()
     strain_control = "position" in run.columns
     drawn = (["time", "strain", "setpoint_strain", "force", "model_force"] if strain_control
              else ["time", "pressure", "setpoint_pressure", "strain", "model_strain", "force",

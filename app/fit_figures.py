@@ -10,7 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
-from app.figures import _plt
+from app.figures import pyplot
 
 COLORS = {"sdves": "tab:purple", "kv": "tab:olive", "maxwell": "tab:red", "sls": "tab:green"}
 LABELS = {"sdves": "SDVES", "kv": "Kelvin–Voigt", "maxwell": "Maxwell", "sls": "SLS"}
@@ -50,7 +50,7 @@ def fit_figure(traces, results: dict, out: str | Path, *, title: str = "",
     Returns:
         the PNG path.
     """
-    plt = _plt()
+    plt = pyplot()
     out = Path(out)
     rows = []
     for i, tr in enumerate(traces):
@@ -113,7 +113,7 @@ def analysis_figure(report, t, u, F, out: str | Path, *, max_points: int = 20000
     """The analyses of :func:`models.analysis.analyze` as one PNG: dissipation per cycle
     against maximum strain (log-log, with the power laws), peak force against strain rate,
     force with the relaxation fits at every hold, and the elastic/viscous decomposition."""
-    plt = _plt()
+    plt = pyplot()
     out = Path(out)
     t = np.asarray(t, dtype=float)
     u = np.asarray(u, dtype=float)

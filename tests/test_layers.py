@@ -41,9 +41,7 @@ INTERFACE_MODULES = {"drivers", "drivers.interfaces", "drivers.errors", "drivers
 
 # KNOWN BACK-ARROWS (module, what it names), removed by the branch in the comment.
 KNOWN_STRING_REFERENCES: set[tuple[str, str]] = set()   # none left (rig composition: rigs/)
-KNOWN_PRIVATE_NAMES = {
-    ("app.fit_figures", "app.figures._plt"),       # still to be removed
-}
+KNOWN_PRIVATE_NAMES: set[tuple[str, str]] = set()   # none left
 
 
 @dataclass(frozen=True)
