@@ -202,11 +202,27 @@ class SimForceSensor(SimSampler, ForceSensor):
         self._filter_state = float(y[-1])
         y = y + self._noise * self._rng.standard_normal(y.shape[0])
         lsb = 2 * self._range / 65536
-        return np.clip(np.round(y / lsb) * lsb, -self._range, self._range - lsb)
+        codes = np.round(y / lsb, out=y)
+        # the ADC's range: minimum/maximum, not np.clip (whose wrapper costs more than a
+        # one-sample block's whole arithmetic)
+        np.maximum(codes * lsb, -self._range, out=y)
+        return np.minimum(y, self._range - lsb, out=y)
+
+
+#: Blocks up to this length are filtered by a plain loop: scipy's lfilter costs about 100 µs
+#: of set-up per call, which dominates the small chunks the runner's force trip reads.
+_LOOP_FILTER_MAX = 32
 
 
 def _lowpass(x: np.ndarray, alpha: float, y0: float) -> np.ndarray:
     """y_k = y_{k−1} + alpha (x_k − y_{k−1}), y_{−1} = y0 (exact first-order hold-free form)."""
+    if x.shape[0] <= _LOOP_FILTER_MAX:
+        y = np.empty(x.shape[0])
+        prev = y0
+        for k, xk in enumerate(x.tolist()):
+            prev += alpha * (xk - prev)
+            y[k] = prev
+        return y
     from scipy.signal import lfilter
 
     y, _ = lfilter([alpha], [1.0, alpha - 1.0], x, zi=[(1.0 - alpha) * y0])

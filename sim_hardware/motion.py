@@ -36,10 +36,10 @@ class Trajectory:
         if self._array is None:
             self._array = np.array(self._pieces)
         pieces = self._array
-        idx = np.clip(np.searchsorted(pieces[:, 0], times, side="right") - 1, 0, None)
-        t0 = pieces[idx, 0]
+        idx = np.maximum(pieces[:, 0].searchsorted(times, side="right") - 1, 0)
+        t0, x0, v0, acc = pieces[idx].T
         dt = np.where(np.isfinite(t0), times - t0, 0.0)
-        return pieces[idx, 1] + pieces[idx, 2] * dt + 0.5 * pieces[idx, 3] * dt * dt
+        return x0 + v0 * dt + 0.5 * acc * dt * dt
 
     def end_time(self) -> float:
         """Time at which the last piece (motion) ends; the last piece is always at rest."""

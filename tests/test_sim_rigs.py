@@ -252,3 +252,20 @@ def test_rig_config_errors_name_the_key(tmp_path):
         build_rig(bad)
     with pytest.raises(RigConfigError, match="not found"):
         build_rig(tmp_path / "missing.toml")
+
+
+@pytest.mark.parametrize("n", [1, 5, 32, 33, 400])
+def test_load_cell_filter_is_the_first_order_step_response_for_any_block(n):
+    """The simulated cell's low-pass y_k = y_{k-1} + α(x_k − y_{k-1}): a step from y0 to x
+    is x + (y0 − x)(1 − α)^(k+1) exactly, by the loop (small blocks) and by lfilter alike."""
+    from sim_hardware.load_cell import _lowpass
+
+    alpha, y0, x = 0.37, -2.0, 3.0
+    y = _lowpass(np.full(n, x), alpha, y0)
+    k = np.arange(n)
+    np.testing.assert_allclose(y, x + (y0 - x) * (1 - alpha) ** (k + 1), rtol=0, atol=1e-14)
+    # continuing a block from its last value is the same as filtering in one go
+    whole = _lowpass(np.sin(np.arange(2 * n)), alpha, y0)
+    first = _lowpass(np.sin(np.arange(n)), alpha, y0)
+    second = _lowpass(np.sin(np.arange(n, 2 * n)), alpha, float(first[-1]))
+    np.testing.assert_allclose(np.concatenate([first, second]), whole, rtol=0, atol=1e-14)
