@@ -390,7 +390,7 @@ def cmd_fit(args) -> int:
     from core.jsonio import write_json
     from models.fit import MODEL_PARAMS, FitError, comparison_table, fit_models
     from protocols.runfile import open_run, print_warnings
-    from protocols.runs import reduction_note, trace_from_run
+    from app.run_traces import reduction_note, trace_from_run
 
     names = list(MODEL_PARAMS) if args.model == "all" else [args.model]
     fixed = _parse_assignments(args.fix, "--fix")
@@ -519,7 +519,7 @@ def cmd_analyze(args) -> int:
     from core.jsonio import write_json
     from models.analysis import analyze
     from protocols.runfile import open_run, print_warnings
-    from protocols.runs import ANALYSIS_MAX_SAMPLES, reduction_note, trace_from_run
+    from app.run_traces import ANALYSIS_MAX_SAMPLES, reduction_note, trace_from_run
 
     run = open_run(args.run_dir)
     folder = run.folder

@@ -59,7 +59,7 @@ def cpu():
 import numpy as np
 if op != "read_once":
     import h5py, matplotlib, scipy.optimize, models, app.cli, app.figures, app.fit_figures
-    import models.analysis, protocols.runs, protocols.export
+    import models.analysis, app.run_traces, protocols.export
     from app.gui.main_window import HISTORY_MAX_ROWS
     matplotlib.use("Agg")
     import matplotlib.pyplot

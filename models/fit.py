@@ -42,7 +42,7 @@ force are returned by the kernel) and by finite differences only for τ and w (S
 evaluations per Jacobian) and τ_M (Maxwell, SLS: 1); strain targets use finite differences
 throughout. Standard errors use a central-difference Jacobian at the optimum.
 The fit decimates nothing: every sample of a Trace enters it (run folders longer than
-``--max-samples`` reach it as block means, see :mod:`protocols.runs`).
+``--max-samples`` reach it as block means, see the run-trace reader of the app).
 
 Initial values come from a grid over the nonlinear parameters (a, b, τ, w for SDVES; τ_M for
 Maxwell and SLS) on which the amplitudes (k, c) are solved exactly by non-negative linear least
@@ -65,8 +65,8 @@ Options: ``offsets=True`` adds a constant offset of the measured signal per trac
 sensor's tare error; on 3·10^5 samples a 50 µN offset is many standard errors); strain
 targets set imposed forces within 5 noise σ̂ of zero to 0 (``Trace.force_floor``), because the
 inverse displacement (F/k)^(1/a) reacts violently to pressure noise around a zero setpoint.
-Run folders are read with :func:`protocols.runs.trace_from_run` (history-only steps masked out of the
-residual but kept in the memory).
+Run folders are read as traces by the app (``softrig fit``; history-only steps masked out of
+the residual but kept in the memory).
 
 The implementation lives in :mod:`models.fitting`, one module per job: ``spec`` (models,
 parameters, units of parameter values), ``traces`` (Trace, noise level), ``evaluate`` (model

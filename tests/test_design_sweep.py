@@ -20,7 +20,7 @@ from rigs import build_rig
 from models.design import predicted_precision
 from models.fit import fit_model
 from protocols.runner import RunOptions, Runner
-from protocols.runs import trace_from_run
+from app.run_traces import trace_from_run
 
 REPO = Path(__file__).resolve().parents[1]
 SIGMA = 2.0 * math.sqrt(2e-4 ** 2 + (20 / 65536) ** 2 / 12)  # sim-3d load cell, N

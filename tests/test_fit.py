@@ -20,7 +20,7 @@ from models.fit import (DEFAULT_U_C, FitError, FitResult, Trace, comparison_tabl
                         fit_models, model_displacement, model_force, noise_sigma,
                         parse_param_value)
 from core.geometry import displacement_from_log_strain, log_strain_from_displacement
-from protocols.runs import trace_from_run
+from app.run_traces import trace_from_run
 
 
 # --------------------------------------------------------------------------- synthetic data

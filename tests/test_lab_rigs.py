@@ -23,7 +23,7 @@ from models import analysis
 from models.fit import fit_model
 from protocols.recorder import read_run
 from protocols.runner import RunOptions, Runner
-from protocols.runs import trace_from_run
+from app.run_traces import trace_from_run
 
 pytestmark = pytest.mark.slow  # whole protocols (Protocol 6: 8.8 h of rig time); CI runs them
 

@@ -21,7 +21,7 @@ from models.fit import fit_model
 from models.sensitivities import covariance_matrix, sensitivity
 from protocols.recorder import read_run
 from protocols.runner import RunOptions, Runner
-from protocols.runs import trace_from_run
+from app.run_traces import trace_from_run
 
 REPO = Path(__file__).resolve().parents[1]
 SHORT_P1 = ["--set", "rate=1e-3/s", "--set", "hold=50s"]

@@ -322,11 +322,11 @@ def _sdves_run(folder: Path, n: int, sigma: float, seed: int = 4) -> None:
 
 
 def test_block_means_keep_the_estimates_and_standard_errors_of_every_sample(tmp_path):
-    """The reduction protocols.runs documents: fitting means of k = 20 samples gives the
+    """The reduction app.run_traces documents: fitting means of k = 20 samples gives the
     parameters and standard errors of the fit of every sample (white noise): estimates
     within 0.3 standard errors, standard errors within 10 %."""
     from models.fit import fit_model
-    from protocols.runs import reduction_note, trace_from_run
+    from app.run_traces import reduction_note, trace_from_run
 
     _sdves_run(tmp_path / "r", 200_000, 2e-3)
     full = trace_from_run(tmp_path / "r", max_samples=0)
