@@ -159,6 +159,9 @@ class Runner:
         self._trip_f: list[np.ndarray] = []             # the crossing prediction
         self._last_block_end = 0.0
         self._polls: list[tuple[float, float]] = []
+        #: (index, step, start time) of the step before the current one: the samples of a
+        #: block read after a step boundary but taken before it belong to that step
+        self._previous_step: tuple[int, Any, float] | None = None
         self._next_progress = 0.0
         # stress control
         self.area = 0.0
@@ -379,6 +382,8 @@ class Runner:
         limits = (contact, height, max_force, max_strain)
         for index, step in enumerate(self.protocol.steps):
             self._segment_boundary(index, step, columns)
+            if index:
+                self._previous_step = (index - 1, self.protocol.steps[index - 1], t_start)
             t_start = clock.now()
             if step.kind == "ramp":
                 stage.set_velocity(step.rate * height)
@@ -529,8 +534,16 @@ class Runner:
         # the model sees the packing's deformation max(u, 0)
         pred = self._predict(block.t, {"displacement": np.maximum(u, 0.0),
                                        "force": block.values})
+        segment = np.full(block.t.shape[0], float(index))
         if hold_value is None:
             sp = self._strain_setpoint(step, t_start, block.t)
+            # a block that straddles the step boundary: its samples taken before this step
+            # started carry the previous step's setpoint and index
+            before = block.t < t_start
+            if before.any() and self._previous_step is not None:
+                p_index, p_step, p_start = self._previous_step
+                sp[before] = self._strain_setpoint(p_step, p_start, block.t[before])
+                segment[before] = p_index
         else:
             sp = np.full_like(block.t, hold_value)
         self._last_setpoint = float(sp[-1])
@@ -538,7 +551,7 @@ class Runner:
         rows[:, 0], rows[:, 1], rows[:, 2], rows[:, 3] = block.t, sp, contact + sp * height, pos
         rows[:, 4], rows[:, 5], rows[:, 6] = strain, block.values, block.raw
         self._fill_model(rows, pred)
-        rows[:, -1] = index
+        rows[:, -1] = segment
         self._record(columns, rows)
         self.stats.add(block.values, pred["model_force"])
         if trip:

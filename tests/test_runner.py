@@ -71,12 +71,16 @@ def test_protocol_1_records_the_papers_numbers(tmp_path):
 
 
 SHORT_P2 = {"cycles": 2, "stages": 1, "hold": 300.0, "hold_low": 300.0}
+#: Protocol 6 at its slowest and fastest rates only, with short waits (47 min of rig time
+#: instead of the paper's 8.8 h; the whole protocol runs in the slow set)
+SHORT_P6 = {"rates": (3e-5, 2.03e-3, 1.67e-2), "hold": 100.0, "recovery": 300.0}
 
 
 @pytest.mark.parametrize("n,strains,params", [
     (2, (0.035, 0.04), SHORT_P2), (3, (0.035, 0.04), {}), (4, (0.0, 0.055), {}),
-    (5, (0.005, 0.055), {}), (6, (0.0, 0.03), {}),
-    pytest.param(2, (0.035, 0.04), {}, marks=pytest.mark.slow)])     # the paper's 15.6 h
+    (5, (0.005, 0.055), {}), (6, (0.0, 0.03), SHORT_P6),
+    pytest.param(2, (0.035, 0.04), {}, marks=pytest.mark.slow),      # the paper's 15.6 h
+    pytest.param(6, (0.0, 0.03), {}, marks=pytest.mark.slow)])       # the paper's 8.8 h
 def test_strain_protocols_end_to_end(tmp_path, n, strains, params):
     proto = protocols.standard(n, **params)
     rig, runner, res, data = run(proto, tmp=tmp_path, overrides=SLOW_RATE)
@@ -108,6 +112,12 @@ def test_strain_protocols_end_to_end(tmp_path, n, strains, params):
         assert rates[0] == pytest.approx(3e-5) and max(rates) == pytest.approx(1.67e-2)
         ramps = [s for s in proto.steps if s.kind == "ramp"]
         assert all(a.rate <= b.rate for a, b in zip(ramps[::2], ramps[2::2]))
+        # each sample carries the setpoint of the step in force when it was taken, also in
+        # a 1 s recording block that straddles the end of a 1.8 s ramp: no jump larger than
+        # one sample's ramp increment, and the segment index never goes back
+        dt = np.diff(d["time"])
+        assert np.all(np.abs(np.diff(sp)) <= max(rates) * dt * (1 + 1e-6) + 1e-12)
+        assert np.all(np.diff(d["segment"]) >= 0)
     assert np.max(np.abs(d["strain"] - sp)) < 2e-3
 
 
