@@ -183,13 +183,13 @@ def test_damaged_parameter_file_for_analyze(tmp_path, capsys, content):
 
 def test_dry_run_of_a_real_rig_needs_no_hardware(tmp_path, capsys):
     """The dry run uses the rig file's one check and the simulated twin only."""
-    code, out, err = _call(capsys, "run", "p1", "--rig", LAB_3D, "--dry-run")
+    code, out, err = _call(capsys, "run", "p3", "--rig", LAB_3D, "--dry-run")
     assert code == 0, err
-    assert "dry run of p1 on the simulated twin of lab-3d" in out and "limit trip           no" \
+    assert "dry run of p3 on the simulated twin of lab-3d" in out and "limit trip           no" \
         in out
     bad = tmp_path / "lab.toml"
     bad.write_text(Path(LAB_3D).read_text().replace("travel_max", "travel_mx"))
-    code, _, err = _call(capsys, "run", "p1", "--rig", str(bad), "--dry-run")
+    code, _, err = _call(capsys, "run", "p3", "--rig", str(bad), "--dry-run")
     assert code == 2 and "travel_mx: unknown key; did you mean `travel_max`?" in err
 
 
@@ -197,7 +197,7 @@ def test_rerun_of_a_run_recorded_with_old_style_limits(tmp_path, capsys):
     """A configuration recorded before [limits] existed is refused with the fix, naming the
     run's metadata.json."""
     run = tmp_path / "run"
-    assert _call(capsys, "run", "p1", "--out", str(run), "--no-figure")[0] == 0
+    assert _call(capsys, "run", "p3", "--out", str(run), "--no-figure")[0] == 0
     meta = json.loads((run / "metadata.json").read_text())
     config = meta["rig"]["config"]
     config["experiment"]["max_force"] = config.pop("limits")["max_force"]

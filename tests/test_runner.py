@@ -394,7 +394,7 @@ def test_cli_run_summary_figure_and_export(tmp_path, capsys):
 
 
 def test_cli_dry_run_and_stress_run(tmp_path, capsys):
-    r = _cli(capsys, "run", "p1", "--dry-run")
+    r = _cli(capsys, "run", "p3", "--dry-run")
     assert r.returncode == 0, r.stderr
     assert "predicted peak force" in r.stdout and "limit trip           no" in r.stdout
     r = _cli(capsys, "run", "p7", "--rig", "sim-2d", "--out", tmp_path / "p7", "--no-figure")
