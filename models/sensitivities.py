@@ -1,4 +1,5 @@
-"""Exact parameter sensitivities of the SDVES force and the prediction band they give.
+"""Exact parameter sensitivities of the SDVES force (and of the inverse model's displacement)
+and the prediction band they give.
 
 For a displacement trace u(t) the force F(t; θ) with θ = (a, k, c, τ, w, b, u_c) has the
 sensitivities S = ∂F/∂θ (shape (n, 7), column order :data:`SENSITIVITY_PARAMS`), exact for the
@@ -11,6 +12,14 @@ force, σ_F = √(Sᵀ Σ S) (N); the prediction band is F ± 2σ_F.
 
     F, S = sensitivity(t, u, params)
     F, S, sd = sensitivity(t, u, params, cov=covariance_matrix(fit.free, fit.cov))
+
+Under stress control the model runs inverted: the displacement u_n solves F(u; θ) = F_n at
+every sample (:mod:`models.inverse`). Its sensitivities V = du/dθ (shape (n, 7), m per SI
+unit of each parameter) follow exactly from the implicit function theorem applied to the
+discrete step equation, carrying the sensitivity of the memory (the earlier u_m depend on θ
+too) along — see :mod:`models._sens_kernel`; σ_u = √(Vᵀ Σ V) (m):
+
+    u, V, sd_u = inverse_sensitivity(t, F, params, cov=cov)
 """
 from __future__ import annotations
 
@@ -25,8 +34,8 @@ from .sdves import KernelRun, initial_capacity
 #: Column order of the sensitivities and of the 7×7 covariance (SDVESParams' fields).
 SENSITIVITY_PARAMS: tuple[str, ...] = ("a", "k", "c", "tau", "w", "b", "u_c")
 
-__all__ = ["SENSITIVITY_PARAMS", "sensitivity", "SensitivityStream", "covariance_matrix",
-           "prediction_sd"]
+__all__ = ["SENSITIVITY_PARAMS", "sensitivity", "SensitivityStream", "inverse_sensitivity",
+           "InverseSensitivityStream", "covariance_matrix", "prediction_sd"]
 
 
 def covariance_matrix(names: Sequence[str], cov) -> np.ndarray:
@@ -67,30 +76,38 @@ def prediction_sd(S, cov) -> np.ndarray:
 
 
 class _SensRun(KernelRun):
-    """Kernel state of one sensitivity evaluation (the force kernel's, with moment sums)."""
+    """Kernel state of one sensitivity evaluation (the force kernel's, with moment sums; for
+    the inverse also the memory of every parameter's displacement sensitivity)."""
 
-    def __init__(self, params: SDVESParams, *, u_before: float, cap: int = 4096):
-        super().__init__(params, u_before=u_before, cap=8)
+    def __init__(self, params: SDVESParams, *, u_before: float, u_start: float = 0.0,
+                 inverse: bool = False, cap: int = 4096):
+        super().__init__(params, u_before=u_before, u_start=u_start, cap=8)
         from . import _sens_kernel as sk  # numba: loaded on first use
 
         self.kern = sk
-        self.f, self.ist = sk.make_state(max(int(cap), 8))
-        self.pf = self.pf[:8].copy()
+        rows = sk.ROWS_INVERSE if inverse else sk.ROWS
+        self.f, self.ist = sk.make_state(max(int(cap), 8), rows)
+        self.pi[4] = sk.INVERSE if inverse else sk.FORWARD
 
-    def advance_sens(self, t: np.ndarray, u: np.ndarray, out: np.ndarray, sens: np.ndarray,
+    def advance_sens(self, t: np.ndarray, x: np.ndarray, out: np.ndarray, sens: np.ndarray,
                      cov: np.ndarray, sd: np.ndarray, names=("t", "u")) -> None:
         """Validate and process one block; ValueError (state unchanged) for bad samples."""
-        self.drive(lambda: self.kern.run(self.f, self.ist, t, u, out, sens, cov, sd, self.pf,
-                                         self.pi), t, u, names)
+        self.drive(lambda: self.kern.run(self.f, self.ist, t, x, out, sens, cov, sd, self.pf,
+                                         self.pi), t, x, names)
 
 
 def _cov_arg(cov) -> np.ndarray:
+    """The kernel's 7×7 covariance (zeros without one); ValueError for a wrong shape or a
+    non-finite entry (the band would be NaN everywhere)."""
     if cov is None:
         return np.zeros((7, 7))
     c = np.ascontiguousarray(cov, dtype=np.float64)
     if c.shape != (7, 7):
         raise ValueError(f"cov must be 7×7 in the order {SENSITIVITY_PARAMS} (see "
                          f"covariance_matrix), got shape {c.shape}")
+    if not np.isfinite(c).all():
+        raise ValueError("cov has non-finite (NaN/inf) entries: the fit did not determine "
+                         "its standard errors (see covariance_matrix)")
     return c
 
 
@@ -144,4 +161,67 @@ class SensitivityStream:
         sens = np.empty((t.shape[0], 7))
         sd = np.empty_like(t) if self._with_sd else np.empty(0)
         self._run.advance_sens(t, u, out, sens, self._cov, sd, ("t_block", "u_block"))
+        return (out, sens, sd) if self._with_sd else (out, sens)
+
+
+def inverse_sensitivity(t, F, params: SDVESParams, *, u0: float = 0.0,
+                        u_before: float | None = None, cov=None):
+    """Inverse SDVES displacement under an imposed force and its exact sensitivities.
+
+    Args:
+        t: sample times in s, shape (n,), strictly increasing.
+        F: imposed force in N, shape (n,).
+        params: the parameters θ at which the derivatives are taken.
+        u0, u_before: as for :func:`models.displacement_from_force` (the branch's start and
+            the displacement held before t[0]; u_before defaults to u0); neither depends on θ.
+        cov: optional 7×7 covariance of θ (SI, order :data:`SENSITIVITY_PARAMS`).
+    Returns:
+        (u, V): u in m shape (n,) (equal to :func:`models.displacement_from_force` to
+        round-off), V = du/dθ shape (n, 7) in m per SI unit of each parameter (0 where u = 0,
+        NaN at a fold of the branch where no derivative exists); with ``cov`` the triple
+        (u, V, sd), sd = √(Vᵀ Σ V) in m.
+    Raises:
+        ValueError for bad samples (as :func:`models.displacement_from_force`) or a
+        covariance of the wrong shape or with non-finite entries.
+    """
+    t, F = as_arrays(t, F, names=("t", "F"))
+    u0 = finite_scalar(u0, "u0")
+    ub = u0 if u_before is None else finite_scalar(u_before, "u_before")
+    covk = _cov_arg(cov)
+    run = _SensRun(params, u_before=ub, u_start=u0, inverse=True,
+                   cap=initial_capacity(t, params.tau))
+    out = np.empty_like(t)
+    sens = np.empty((t.shape[0], 7))
+    sd = np.empty_like(t) if cov is not None else np.empty(0)
+    run.advance_sens(t, F, out, sens, covk, sd, ("t", "F"))
+    return (out, sens, sd) if cov is not None else (out, sens)
+
+
+class InverseSensitivityStream:
+    """Streaming inverse SDVES with the displacement's sensitivities and (with a covariance)
+    its σ_u.
+
+    ``push`` on consecutive blocks equals :func:`inverse_sensitivity` on the concatenated
+    force trace (same ``u0``) to round-off, at O(1) cost per sample and bounded memory.
+
+    Args:
+        params: parameters θ; cov: optional 7×7 covariance (order :data:`SENSITIVITY_PARAMS`);
+        u0: displacement before the first sample (default 0: no contact).
+    """
+
+    def __init__(self, params: SDVESParams, *, cov=None, u0: float = 0.0):
+        self.params = params
+        self._cov = _cov_arg(cov)
+        self._with_sd = cov is not None
+        u0 = finite_scalar(u0, "u0")
+        self._run = _SensRun(params, u_before=u0, u_start=u0, inverse=True)
+
+    def push(self, t_block, F_block):
+        """(u, V) or, with a covariance, (u, V, sd) for the next block; ValueError (state
+        unchanged) for bad samples or a block that does not start after the previous one."""
+        t, F = as_arrays(t_block, F_block, names=("t_block", "F_block"))
+        out = np.empty_like(t)
+        sens = np.empty((t.shape[0], 7))
+        sd = np.empty_like(t) if self._with_sd else np.empty(0)
+        self._run.advance_sens(t, F, out, sens, self._cov, sd, ("t_block", "F_block"))
         return (out, sens, sd) if self._with_sd else (out, sens)

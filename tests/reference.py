@@ -142,6 +142,31 @@ def interpolant(t, u, u_before):
     return [f.T(i) for i in range(n)], [f.U(i) for i in range(n)], f
 
 
+def _piece(p, q, up, uq, un, lam, lo, lam_f: float, dps: int):
+    """∫_p^q (un − u(α)) e^{λ(α − lo)} dα for u linear on [p, q] from up to uq (mpmath),
+    Gauss–Legendre on sub-pieces with |λ|·length <= 2 (node count from the error bound)."""
+    z = lam_f * float(q - p)
+    m = max(1, int(math.ceil(z / 2.0)))
+    out = mp.mpf(0)
+    for s in range(m):
+        a_ = p + (q - p) * s / m
+        b_ = p + (q - p) * (s + 1) / m
+        ua = up + (uq - up) * (a_ - p) / (q - p)
+        ubb = up + (uq - up) * (b_ - p) / (q - p)
+        xs, ws = _gauss_legendre(_nodes_for(z / m, dps), dps)
+        half = (b_ - a_) / 2
+        mid = (a_ + b_) / 2
+        # integrand at al = mid + half·x: (A + B x) e^{λ(mid − lo)} e^{λ half x}
+        A = un - (ua + ubb) / 2
+        B = -(ubb - ua) / 2
+        cx = lam * half
+        acc = mp.mpf(0)
+        for x, wt in zip(xs, ws):
+            acc += wt * (A + B * x) * mp.exp(cx * x)
+        out += half * mp.exp(lam * (mid - lo)) * acc
+    return out
+
+
 def memory_integrals(t, u, tau, w, indices, u_before=None, dps=30, method="gauss"):
     """J(t_n) of Eq. (N3) at ``indices`` as mpmath numbers (see module docstring)."""
     ub = float(u[0]) if u_before is None else float(u_before)
@@ -176,24 +201,7 @@ def memory_integrals(t, u, tau, w, indices, u_before=None, dps=30, method="gauss
                         up = uq = f.ub
                     else:
                         up, uq = f(p), f(q)
-                    z = lam_f * float(q - p)
-                    m = max(1, int(math.ceil(z / 2.0)))
-                    for s in range(m):
-                        a_ = p + (q - p) * s / m
-                        b_ = p + (q - p) * (s + 1) / m
-                        ua = up + (uq - up) * (a_ - p) / (q - p)
-                        ubb = up + (uq - up) * (b_ - p) / (q - p)
-                        xs, ws = _gauss_legendre(_nodes_for(z / m, dps), dps)
-                        half = (b_ - a_) / 2
-                        mid = (a_ + b_) / 2
-                        # integrand at al = mid + half·x: (A + B x) e^{λ(mid − lo)} e^{λ half x}
-                        A = un - (ua + ubb) / 2
-                        B = -(ubb - ua) / 2
-                        cx = lam * half
-                        acc = mp.mpf(0)
-                        for x, wt in zip(xs, ws):
-                            acc += wt * (A + B * x) * mp.exp(cx * x)
-                        J += half * mp.exp(lam * (mid - lo)) * acc
+                    J += _piece(p, q, up, uq, un, lam, lo, lam_f, dps)
                 _CACHE[key_base + (n,)] = J
     return [_CACHE[key_base + (int(n),)] for n in indices]
 
@@ -220,3 +228,59 @@ def sdves_reference(t, u, params, indices, u_before=None, dps=30, method="gauss"
             V.append(float(fv))
     F = np.array(F)
     return (F, np.array(V)) if viscous else F
+
+
+def _window_integral(T, U, ub, n, tau, lam, lam_f: float, dps: int):
+    """J(t_n) of Eq. (N3) for a trace given as mpmath lists T[0..n], U[0..n] (u_before ``ub``
+    held before T[0]), by :func:`_piece` on every piece where u is linear."""
+    tn, un = T[n], U[n]
+    lo = tn - tau
+    J = mp.mpf(0)
+    if lo < T[0]:
+        J += _piece(lo, T[0], ub, ub, un, lam, lo, lam_f, dps)
+    for i in range(1, n + 1):
+        p, q = T[i - 1], T[i]
+        if q <= lo:
+            continue
+        up = U[i - 1]
+        if p < lo:
+            up = U[i - 1] + (U[i] - U[i - 1]) * (lo - p) / (q - p)
+            p = lo
+        J += _piece(p, q, up, U[i], un, lam, lo, lam_f, dps)
+    return J
+
+
+def inverse_reference(t, F, params: dict, guess, u_before=0.0, dps=30):
+    """Inverse SDVES in mpmath: at every sample the u_n > 0 with
+    k u^a + 2c/τ² (u/u_c)^b J_n(u) = F_n, J_n by quadrature of the interpolant of the earlier
+    (mpmath) solutions — affine in u_n, so taken at u_n = 0 and 1 — solved by Newton from
+    ``guess[n]`` (the float solution: it picks the branch).
+
+    ``params`` maps a, k, c, tau, w, b, u_c to numbers (mpmath numbers for finite
+    differences); returns the list of u_n as mpmath numbers."""
+    with mp.workdps(dps):
+        p = {name: mp.mpf(v) for name, v in params.items()}
+        T = [mp.mpf(float(x)) for x in t]
+        ub = mp.mpf(float(u_before))
+        lam = p["w"] / p["tau"]
+        lam_f = abs(float(lam))
+        eps = mp.mpf(10) ** (-dps + 3)
+        U = []
+        for n in range(len(T)):
+            U.append(mp.mpf(0))
+            J0 = _window_integral(T, U, ub, n, p["tau"], lam, lam_f, dps)
+            U[n] = mp.mpf(1)
+            slope = _window_integral(T, U, ub, n, p["tau"], lam, lam_f, dps) - J0
+            target = mp.mpf(float(F[n]))
+            x = mp.mpf(float(guess[n]))
+            for _ in range(100):
+                J = J0 + slope * x
+                pv = 2 * p["c"] / p["tau"] ** 2 * (x / p["u_c"]) ** p["b"]
+                g = p["k"] * x ** p["a"] + pv * J - target
+                dg = p["a"] * p["k"] * x ** (p["a"] - 1) + p["b"] * pv * J / x + pv * slope
+                dx = g / dg
+                x -= dx
+                if abs(dx) <= eps * abs(x):
+                    break
+            U[n] = x
+        return U
