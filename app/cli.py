@@ -275,6 +275,10 @@ def _print_summary(proto, res, no_figure=False) -> int:
         print(f"  outside ±2σ band {_fmt_si(s['band_outside_fraction'], '%', 3)} of "
               f"{s['model_band_samples']} samples (σ² = σ_model² + σ_noise², force); "
               f"largest |residual|/σ {s['max_standardised_residual']:.3g}")
+    if s.get("model_strain_band_samples"):     # stress control: the inverse model's band
+        print(f"  outside ±2σ band {_fmt_si(s['strain_band_outside_fraction'], '%', 3)} of "
+              f"{s['model_strain_band_samples']} samples (σ² = σ_model² + σ_noise², strain); "
+              f"largest |residual|/σ {s['strain_max_standardised_residual']:.3g}")
     print(f"  samples {s['samples']}, duration {s['duration']:.1f} s")
     if res.folder is not None:
         print(f"  run folder      {res.folder}")

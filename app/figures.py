@@ -3,6 +3,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import numpy as np
+
 from app.units import SCALE
 
 #: Blocks of a run's min/max decimation: 2 points each per curve, whatever the run's length.
@@ -18,17 +20,19 @@ def _plt():
     return plt
 
 
-def draw_band(ax, x, model, data, step: int, fill: bool = True) -> None:
-    """The live model's ±2σ band (column ``model_force_sd``, N) around ``model`` on ``ax``,
-    filled over a monotonic x (time), as two thin lines otherwise; nothing when the run has
-    no band (older runs, or a model without covariance)."""
-    if "model_force_sd" not in data:
+def draw_band(ax, x, model, data, step: int, fill: bool = True, column: str = "model_force_sd",
+              scale: float = 1.0, unit: str = "N") -> None:
+    """The live model's ±2σ band around ``model`` (already × ``scale``) on ``ax``: σ from
+    ``column`` (``model_force_sd`` in N, or ``model_strain_sd``), drawn × ``scale`` (display
+    ``unit``); filled over a monotonic x (time), as two thin lines otherwise; nothing when the
+    run has no band (older runs, or a model without covariance)."""
+    if column not in data:
         return
-    sd = data["model_force_sd"][::step]
+    sd = data[column][::step] * scale
     if not (sd > 0).any():
         return
     lo, hi = model - 2 * sd, model + 2 * sd
-    label = f"model ±2σ (fit covariance; 2σ ≤ {2 * float(sd.max()):.2g} N)"
+    label = f"model ±2σ (fit covariance; 2σ ≤ {2 * float(np.nanmax(sd)):.2g} {unit})"
     if fill:
         ax.fill_between(x, lo, hi, alpha=0.3, linewidth=0, label=label)
     else:
@@ -47,7 +51,8 @@ def run_figure(run, out: Path, max_blocks: int = FIGURE_BLOCKS) -> Path:
     drawn = (["time", "strain", "setpoint_strain", "force", "model_force"] if strain_control
              else ["time", "pressure", "setpoint_pressure", "strain", "model_strain", "force",
                    "model_force"])
-    drawn += [c for c in ("model_force_sd",) if c in run.columns]  # the live model's band
+    # the live model's bands (force; under stress control also strain)
+    drawn += [c for c in ("model_force_sd", "model_strain_sd") if c in run.columns]
     red = run.reduce(max_blocks, columns=drawn)
     env, mean = red.envelope(), red.mean
     t = env["time"]
@@ -70,6 +75,8 @@ def run_figure(run, out: Path, max_blocks: int = FIGURE_BLOCKS) -> Path:
         axes[0].set_ylabel("pressure [kPa]")
         axes[1].plot(t, env["strain"] * pct, label="measured strain")
         axes[1].plot(t, env["model_strain"] * pct, label="live SDVES (inverse)")
+        draw_band(axes[1], mean["time"], mean["model_strain"] * pct, mean, 1,
+                  column="model_strain_sd", scale=pct, unit="% strain")
         axes[1].set_ylabel("strain [%]")
         axes[2].plot(mean["strain"] * pct, mean["force"], label="imposed force")
         axes[2].plot(mean["strain"] * pct, mean["model_force"],

@@ -11,7 +11,8 @@ the band is ±2 of it).
 
 Stress control — ``measured`` holds ``"force"`` (N, imposed: pressure × area, clipped at 0),
 ``"displacement"`` (m, from the measured strain) and ``"strain"`` (1, measured); the model
-returns ``"model_strain"`` (1, inverse model from the imposed force), ``"model_force"`` (N,
+returns ``"model_strain"`` (1, inverse model from the imposed force), ``"model_strain_sd"``
+(1, one standard deviation of that strain; the band is ±2 of it), ``"model_force"`` (N,
 forward model on the measured displacement) and ``"model_force_sd"`` (N, its σ).
 """
 from __future__ import annotations
@@ -23,7 +24,8 @@ import numpy as np
 #: Model columns of the run data, (name, SI unit), per control mode, in file order.
 MODEL_COLUMNS: dict[str, list[tuple[str, str]]] = {
     "strain": [("model_force", "N"), ("model_force_sd", "N")],
-    "stress": [("model_strain", "1"), ("model_force", "N"), ("model_force_sd", "N")],
+    "stress": [("model_strain", "1"), ("model_strain_sd", "1"), ("model_force", "N"),
+               ("model_force_sd", "N")],
 }
 
 

@@ -1018,3 +1018,40 @@ def test_column_store_from_recorded_columns():
     with pytest.raises(ValueError, match="values"):
         ColumnStore.from_columns({"time": np.arange(3.0), "force": np.arange(2.0)})
     assert len(ColumnStore.from_columns({"time": np.empty(0)})) == 0
+
+
+def test_stress_plots_draw_the_inverse_models_strain_band(qtbot):
+    """Stress control: model_strain ± 2·model_strain_sd in the strain plot, ±2σ around 0 in
+    the residual plot; a run recorded before the column existed still shows."""
+    from app.gui.plots import LivePlots, derived_columns
+
+    plots = LivePlots()
+    qtbot.addWidget(plots)
+    plots.resize(1000, 700)
+    plots.show()
+    names = ["time", "setpoint_pressure", "pressure", "strain", "force", "model_strain",
+             "model_strain_sd", "model_force", "model_force_sd", "segment"]
+    n = 500
+    t = np.arange(n, dtype=float)
+    model = 0.05 * np.sin(t / 80.0) ** 2
+    sd = 1e-4 * (1 + t / n)
+    data = {c: np.zeros(n) for c in names}
+    data.update(time=t, strain=model + 3e-5, model_strain=model, model_strain_sd=sd)
+    store = ColumnStore.from_columns(data, names, differences=derived_columns("stress", names))
+    plots.attach(store, "stress")
+    plots.repaint_now()
+    _, hi = plots.curve_data("strain", "model ±2σ")
+    _, lo = plots.curve_data("strain", "model −2σ")
+    assert len(hi) == n                         # few samples: drawn as they are
+    np.testing.assert_allclose(hi, 100 * (model + 2 * sd), rtol=1e-12, atol=1e-15)
+    np.testing.assert_allclose(lo, 100 * (model - 2 * sd), rtol=1e-12, atol=1e-15)
+    _, res_hi = plots.curve_data("residual", "model ±2σ")
+    np.testing.assert_allclose(res_hi, 200 * sd, rtol=1e-12)
+    assert plots.title_text("strain").count("model ±2σ") == 1   # one legend key per band
+    old = [c for c in names if c != "model_strain_sd"]
+    assert set(derived_columns("stress", old)) == {"residual"}
+    store = ColumnStore.from_columns({c: data[c] for c in old}, old,
+                                     differences=derived_columns("stress", old))
+    plots.attach(store, "stress")
+    assert len(plots.curve_data("strain", "model ±2σ")[1]) == 0
+    assert len(plots.curve_data("strain", "SDVES (live)")[1]) == n

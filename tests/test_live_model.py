@@ -16,9 +16,9 @@ from app.cli import main
 from app.live_fit import read_live_fits
 from app.model_source import ModelSourceError, resolve_model
 from rigs import build_rig
-from models import SDVESParams, preset, sdves_force
+from models import SDVESParams, displacement_from_force, preset, sdves_force
 from models.fit import fit_model
-from models.sensitivities import covariance_matrix, sensitivity
+from models.sensitivities import covariance_matrix, inverse_sensitivity, sensitivity
 from protocols.recorder import read_run
 from protocols.runner import RunOptions, Runner
 from protocols.runs import trace_from_run
@@ -179,3 +179,79 @@ def test_live_fit_records_each_fit_as_it_comes(tmp_path, capsys):
     assert f"{len(recs)} fit(s) recorded" in capsys.readouterr().out
     assert main(["run", "p1", "--out", str(tmp_path / "x"), "--live-fit", "0s"]) == 2
     assert "--live-fit" in capsys.readouterr().err
+
+
+SHORT_P8 = ["--rig", "sim-2d", "--set", "cycles=1", "--set", "frames_per_cycle=300"]
+
+
+def test_strain_band_covers_the_truth_with_fits_of_other_runs(tmp_path):
+    """Stress control (sim-2d, Protocol 8): fit each of 8 simulated runs (seeds differ:
+    camera and pressure noise), then predict ANOTHER run's strain from its imposed force by
+    the inverse model with that fit's ±2σ band, and compare with the noise-free truth (the
+    packing's own parameters, inverted on the same imposed force)."""
+    truth = preset("2d-6d")
+    proto = protocols.standard(8, cycles=2, frames_per_cycle=600)
+    traces = []
+    for seed in range(8):
+        rig = build_rig("sim-2d", seed=seed)
+        out = tmp_path / f"r{seed}"
+        try:
+            Runner(rig, proto, RunOptions(out_dir=out, seed=seed)).run()
+        finally:
+            rig.close()
+        traces.append(trace_from_run(out))
+    inside, z_mid = [], []
+    for i, tr in enumerate(traces):
+        fit = fit_model("sdves", tr, fixed={"u_c": truth.u_c, "tau": truth.tau, "w": truth.w})
+        other = traces[(i + 1) % len(traces)]
+        cov = covariance_matrix(fit.free, fit.cov)
+        u, _, sd = inverse_sensitivity(other.t, other.F, SDVESParams(**fit.params), cov=cov)
+        u_true = displacement_from_force(other.t, other.F, truth)
+        sel = u_true > 0.1 * u_true.max()   # in contact: u is not 0 by construction
+        z = (u_true - u)[sel] / sd[sel]
+        inside.append(np.mean(np.abs(z) <= 2.0))
+        z_mid.append(z[z.shape[0] // 2])
+    coverage = float(np.mean(inside))
+    rms_z = float(np.sqrt(np.mean(np.square(z_mid))))
+    assert 0.85 <= coverage <= 1.0, coverage
+    # the band's width is right, not just wide: standardised errors have unit spread
+    assert 0.55 < rms_z < 1.6, rms_z
+
+
+def test_stress_run_records_the_strain_band_and_its_summary(tmp_path, capsys):
+    a, b = tmp_path / "a", tmp_path / "b"
+    assert main(["run", "p8", "--out", str(a), "--no-figure", *SHORT_P8]) == 0
+    truth_run = read_run(a)
+    assert np.all(truth_run["model_strain_sd"] == 0)        # the packing's truth: no σ
+    s = truth_run.metadata["summary"]
+    assert s["model_strain_band_samples"] > 0 and 0 <= s["strain_band_outside_fraction"] <= 1
+    assert main(["fit", str(a), "--model", "sdves", "--fix", "tau=50s", "--fix", "w=4",
+                 "--no-figure"]) == 0
+    fit = json.loads((a / "fit.json").read_text())["models"]["sdves"]
+    capsys.readouterr()
+    assert main(["run", "p8", "--out", str(b), "--model", str(a / "fit.json"), "--seed", "3",
+                 *SHORT_P8]) == 0
+    run = read_run(b)
+    assert run.units["model_strain_sd"] == "1"
+    # the band is the inverse model's, from the imposed force the live model was given
+    cov = covariance_matrix(fit["free"], fit["cov"])
+    length = run.metadata["rig"]["config"]["sim"]["length"]
+    u, _, sd_u = inverse_sensitivity(run["time"], np.maximum(run["force"], 0.0),
+                                     SDVESParams(**fit["params"]), cov=cov)
+    assert np.allclose(run["model_strain"], -np.log1p(-u / length), rtol=1e-9, atol=1e-15)
+    assert np.allclose(run["model_strain_sd"], sd_u / (length - u), rtol=1e-9, atol=1e-18)
+    contact = run["model_strain"] > 0.005
+    assert np.all(run["model_strain_sd"][contact] > 0)
+    s = run.metadata["summary"]
+    assert s["model_strain_band_samples"] == run["time"].shape[0]
+    # the figures by hand: |measured − model| against 2√(σ_model² + σ_noise²)
+    sigma = np.sqrt(run["model_strain_sd"] ** 2 + s["strain_noise_sigma"] ** 2)
+    z = np.abs(run["strain"] - run["model_strain"]) / sigma
+    assert s["strain_band_outside_fraction"] == pytest.approx(np.mean(z > 2), abs=0.02)
+    assert s["strain_max_standardised_residual"] == pytest.approx(z.max(), rel=0.05)
+    assert 1e-5 < s["strain_noise_sigma"] < 4e-5       # the camera's 2e-5 per frame
+    assert "model_strain_sd" in run.metadata["model"]["band"]
+    out = capsys.readouterr().out
+    assert "of {} samples (σ² = σ_model² + σ_noise², strain)".format(
+        s["model_strain_band_samples"]) in out
+    assert (b / "run.png").stat().st_size > 10_000

@@ -37,8 +37,10 @@ class ColumnStore:
     Args:
         columns: names of the recorded columns, in the order of the blocks' columns.
         capacity: rows preallocated (grows by doubling).
-        differences: derived columns ``name → (a, b)`` holding ``a − b``, computed on append
-            (the residual of the live model: ``{"residual": ("force", "model_force")}``).
+        differences: derived columns ``name → (a, b)`` holding ``a − b``, or
+            ``name → (a, b, f)`` holding ``a − f·b``, computed on append (the residual of the
+            live model: ``{"residual": ("force", "model_force")}``; the edge of its ±2σ band:
+            ``("model_strain", "model_strain_sd", -2.0)``).
     Not thread-safe: confine it to one thread (the GUI thread).
     """
 
@@ -46,13 +48,15 @@ class ColumnStore:
     GROW_AT = 0.75
 
     def __init__(self, columns: Sequence[str], capacity: int = 1 << 16,
-                 differences: dict[str, tuple[str, str]] | None = None,
+                 differences: dict[str, tuple] | None = None,
                  background_growth: bool = True):
         self.recorded = list(columns)
-        self.differences = dict(differences or {})
-        for name, (a, b) in self.differences.items():
+        self.differences: dict[str, tuple[str, str, float]] = {}
+        for name, spec in (differences or {}).items():
+            a, b, f = (*spec, 1.0) if len(spec) == 2 else spec
             if a not in self.recorded or b not in self.recorded:
                 raise ValueError(f"derived column {name!r} needs recorded columns {a!r}, {b!r}")
+            self.differences[name] = (a, b, float(f))
         self.columns = self.recorded + [n for n in self.differences if n not in self.recorded]
         self._index = {c: i for i, c in enumerate(self.columns)}
         self._data = np.empty((len(self.columns), max(int(capacity), 16)))
@@ -129,9 +133,8 @@ class ColumnStore:
         n = self._n
         self._reserve(n + k)
         self._data[:len(self.recorded), n:n + k] = block.T
-        for name, (a, b) in self.differences.items():
-            np.subtract(self._data[self._index[a], n:n + k], self._data[self._index[b], n:n + k],
-                        out=self._data[self._index[name], n:n + k])
+        for name in self.differences:
+            self._derive(name, n, n + k)
         self._n = n + k
         self.version += 1
 
@@ -154,11 +157,21 @@ class ColumnStore:
             self._finish_growth(self._growth)  # old rows change: the background copy must be complete
         i = self._index[name]
         self._data[i, :self._n] = values
-        for dname, (a, b) in self.differences.items():
+        for dname, (a, b, _) in self.differences.items():
             if name in (a, b):
-                np.subtract(self.column(a), self.column(b),
-                            out=self._data[self._index[dname], :self._n])
+                self._derive(dname, 0, self._n)
         self.version += 1
+
+    def _derive(self, name: str, lo: int, hi: int) -> None:
+        """Rows lo:hi of the derived column ``name``: a − f·b."""
+        a, b, f = self.differences[name]
+        out = self._data[self._index[name], lo:hi]
+        if f == 1.0:
+            np.subtract(self._data[self._index[a], lo:hi], self._data[self._index[b], lo:hi],
+                        out=out)
+        else:
+            np.multiply(self._data[self._index[b], lo:hi], -f, out=out)
+            out += self._data[self._index[a], lo:hi]
 
     # ------------------------------------------------------------------ reading
     def column(self, name: str) -> np.ndarray:
@@ -173,7 +186,7 @@ class ColumnStore:
 
     @classmethod
     def from_columns(cls, data: dict[str, np.ndarray], columns: Sequence[str] | None = None,
-                     differences: dict[str, tuple[str, str]] | None = None) -> "ColumnStore":
+                     differences: dict[str, tuple] | None = None) -> "ColumnStore":
         """A store holding already-recorded columns (a run folder read back)."""
         columns = list(columns or data)
         n = len(data[columns[0]]) if columns else 0
@@ -184,9 +197,8 @@ class ColumnStore:
         if n:  # one copy per column straight into the column-major table (no transposes)
             for c in columns:
                 store._data[store._index[c], :n] = np.asarray(data[c], dtype=float)
-            for name, (a, b) in store.differences.items():
-                np.subtract(store._data[store._index[a], :n], store._data[store._index[b], :n],
-                            out=store._data[store._index[name], :n])
+            for name in store.differences:
+                store._derive(name, 0, n)
             store._n = n
             store.version += 1
         return store

@@ -36,7 +36,7 @@ from .model_panel import ModelPanel
 from .modeling import (LIVE_FIT_MAX_SAMPLES, close_live_fitter, expected_rows,
                        fit_snapshot, gui_live_fitter, limits_rig, live_model_for,
                        model_overlay, model_params_for, protocol_of_run)
-from .plots import FIT_COLUMNS, RESIDUALS, LivePlots
+from .plots import FIT_COLUMNS, LivePlots, derived_columns
 from .protocol_panel import ProtocolPanel
 from .rig_panel import RigPanel
 from .run_panel import RunPanel
@@ -490,7 +490,8 @@ class MainWindow(QtWidgets.QMainWindow):
             return
         self._set_store(ColumnStore([c for c, _ in columns],
                                     capacity=expected_rows(proto, rig.config),
-                                    differences=RESIDUALS[proto.control]),
+                                    differences=derived_columns(proto.control,
+                                                                [c for c, _ in columns])),
                         proto.control, proto.height, rig.config, proto, folder=out)
         controller.runEvent.connect(self._run_event)
         controller.dataReady.connect(self._take_data)
@@ -791,7 +792,7 @@ class MainWindow(QtWidgets.QMainWindow):
         control = proto.get("control") or ("strain" if "setpoint_strain" in run.data
                                            else "stress")
         store = ColumnStore.from_columns(run.data, list(run.data),
-                                         differences=RESIDUALS[control])
+                                         differences=derived_columns(control, run.data))
         config = meta.get("rig", {}).get("config") or (self.rig.config if self.rig else {})
         try:
             recorded = protocol_of_run(meta)

@@ -18,7 +18,8 @@ from PyQt6 import QtCore, QtWidgets
 
 from .buffers import ColumnStore, Envelope, plan_decimation
 
-__all__ = ["LivePlots", "PreviewPlot", "LAYOUTS", "RESIDUALS", "FIT_COLUMNS", "Trace", "Panel"]
+__all__ = ["LivePlots", "PreviewPlot", "LAYOUTS", "RESIDUALS", "FIT_COLUMNS", "Trace", "Panel",
+           "derived_columns"]
 
 # colours chosen to stay distinguishable in print and for the common colour-vision deficiencies
 _PENS = {
@@ -63,9 +64,20 @@ class Panel:
     yunits: str | None = None
 
 
-#: Derived residual column per control mode: name → (measured, model).
+#: Derived columns per control mode: the residual, name → (measured, model), and under stress
+#: control the edges of the strain band, name → (model, σ column, −2 or 2): model ± 2σ.
 RESIDUALS = {"strain": {"residual": ("force", "model_force")},
-             "stress": {"residual": ("strain", "model_strain")}}
+             "stress": {"residual": ("strain", "model_strain"),
+                        "model_strain_hi": ("model_strain", "model_strain_sd", -2.0),
+                        "model_strain_lo": ("model_strain", "model_strain_sd", 2.0)}}
+
+
+def derived_columns(control: str, columns) -> dict[str, tuple]:
+    """The :data:`RESIDUALS` of ``control`` whose inputs are among ``columns`` (a run
+    recorded before a column existed, e.g. ``model_strain_sd``, gets the others)."""
+    have = set(columns)
+    return {name: spec for name, spec in RESIDUALS[control].items()
+            if spec[0] in have and spec[1] in have}
 
 #: Columns of a fit overlay (:meth:`LivePlots.set_fit`) and its derived residual.
 FIT_COLUMNS = {"strain": (["time", "strain", "force", "fit_force"],
@@ -102,9 +114,14 @@ LAYOUTS: dict[str, tuple[Panel, ...]] = {
         Panel("strain", "Strain", "strain (%)",
               (Trace("strain", "measured", "strain", 100.0),
                Trace("model_strain", "SDVES (live)", "model", 100.0),
+               # the inverse model's ±2σ band (parameter uncertainty of the chosen fit)
+               Trace("model_strain_hi", "model ±2σ", "band", 100.0),
+               Trace("model_strain_lo", "model −2σ", "band", 100.0),
                Trace("fit_strain", "SDVES (fit)", "fit", 100.0, source="fit"))),
         Panel("residual", "Residual", "measured − SDVES (% strain)",
               (Trace("residual", "residual", "residual", 100.0),
+               Trace("model_strain_sd", "model ±2σ", "band", 200.0),
+               Trace("model_strain_sd", "model −2σ", "band", -200.0),
                Trace("fit_residual", "measured − fit", "fitres", 100.0, source="fit"))),
         Panel("loop", "Pressure against strain", "pressure",
               (Trace("pressure", "measured", "data", 1.0, "strain", 100.0),
@@ -357,9 +374,10 @@ class LivePlots(QtWidgets.QWidget):
             keys, listed = [], set()
             for tr in panel.traces:
                 st = self.stores.get(tr.source)
-                if st is None or not st.has(tr.column) or (tr.column, tr.style) in listed:
+                key = "band" if tr.style == "band" else (tr.column, tr.style)
+                if st is None or not st.has(tr.column) or key in listed:
                     continue  # (the ±2σ band's two curves are one key)
-                listed.add((tr.column, tr.style))
+                listed.add(key)
                 r, g, b = _PENS[tr.style]["color"]
                 dash = "┅" if "style" in _PENS[tr.style] else "━"
                 keys.append(f'<span style="color: rgb({r},{g},{b})">{dash}</span> {tr.label}')
@@ -396,7 +414,7 @@ class LivePlots(QtWidgets.QWidget):
                 if tr.source != "run" or not st.has(tr.column):
                     continue
                 value = float(st.column(tr.column)[i]) * tr.scale
-                unit = panel.yunits or ("%" if tr.scale == 100.0 else "")
+                unit = panel.yunits or ("%" if "%" in panel.ylabel else "")
                 parts.append(f"{panel.title.lower()} {tr.label}: {_fmt_display(value, unit)}")
         return "   ".join(parts)
 
