@@ -1,12 +1,19 @@
-"""Cost of the live prediction band: streaming force + exact sensitivities + σ_F against the
-streaming force alone, on the same data in the same run.
+"""Cost of the live prediction band, each against its baseline on the same data in the same
+run:
+
+* strain control: streaming force + exact sensitivities + σ_F against the streaming force
+  alone (``SensitivityStream`` vs ``SDVESStream``);
+* stress control: streaming inverse + exact displacement sensitivities + σ_u against the
+  streaming inverse alone (``InverseSensitivityStream`` vs ``DisplacementStream``), on the
+  force the forward model gives for the same displacement trace.
 
     python benchmarks/bench_band.py [--samples N] [--block B]
 
-Both are pushed in blocks of B samples (default 1000, 4 ms at 250 kS/s) of a non-uniform trace
-with about 1500 samples per memory window; each is warmed up first (compilation excluded),
-median of 3. Targets (issue 11): prediction with band <= 10x the force alone per sample, and
->= 250 kS/s on one core.
+Everything is pushed in blocks of B samples (default 1000, 4 ms at 250 kS/s) of a non-uniform
+trace with about 1500 samples per memory window; each is warmed up first (compilation
+excluded), median of 3. Targets (issue 11): prediction with band <= 10x its baseline per
+sample, and >= 250 kS/s on one core (the force sensor's DAQ rate; the strain camera of stress
+control delivers 10 frames/s, far below it).
 """
 from __future__ import annotations
 
@@ -23,8 +30,8 @@ except ImportError:  # not installed: run from the checkout
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from benchmarks.bench_models import median_time, trace  # noqa: E402
-from models import SDVESStream, preset  # noqa: E402
-from models.sensitivities import SensitivityStream  # noqa: E402
+from models import DisplacementStream, SDVESStream, preset, sdves_force  # noqa: E402
+from models.sensitivities import InverseSensitivityStream, SensitivityStream  # noqa: E402
 
 TARGET_RATIO = 10.0
 TARGET_RATE = 250e3
@@ -41,6 +48,8 @@ def main() -> int:
     cov = np.diag([1e-4, (0.01 * params.k) ** 2, (0.01 * params.c) ** 2, 1.0, 1e-3, 0.0, 0.0])
     cuts = list(range(0, args.samples, args.block)) + [args.samples]
     blocks = [(t[a:b], u[a:b]) for a, b in zip(cuts[:-1], cuts[1:])]
+    F = sdves_force(t, u, params, u_before=0.0)   # the imposed force of the stress case
+    fblocks = [(t[a:b], F[a:b]) for a, b in zip(cuts[:-1], cuts[1:])]
 
     def force_only():
         s = SDVESStream(params, u_before=float(u[0]))
@@ -52,20 +61,38 @@ def main() -> int:
         for tb, ub in blocks:
             s.push(tb, ub)
 
-    force_only()
-    with_band()
-    t_force = median_time(force_only)
-    t_band = median_time(with_band)
+    def inverse_only():
+        s = DisplacementStream(params)
+        for tb, fb in fblocks:
+            s.push(tb, fb)
+
+    def inverse_with_band():
+        s = InverseSensitivityStream(params, cov=cov)
+        for tb, fb in fblocks:
+            s.push(tb, fb)
+
     n = args.samples
-    ratio = t_band / t_force
-    rate = n / t_band
-    print(f"{n} samples in blocks of {args.block}, ~1500 samples per window")
-    print(f"  streaming force alone        {1e9 * t_force / n:8.1f} ns/sample "
-          f"({n / t_force:,.0f} S/s)")
-    print(f"  force + sensitivities + σ_F  {1e9 * t_band / n:8.1f} ns/sample ({rate:,.0f} S/s)")
-    print(f"  ratio band/force             {ratio:8.2f}  (target <= {TARGET_RATIO:g})")
-    print(f"  headroom at 250 kS/s          {rate / TARGET_RATE:8.1f}x  (target >= 1)")
-    ok = ratio <= TARGET_RATIO and rate >= TARGET_RATE
+    print(f"{n} samples in blocks of {args.block}, ~1500 samples per window, "
+          f"load average {os.getloadavg()[0]:.2f}")
+    ok = True
+    for title, base, band, base_name, band_name in (
+            ("strain control (forward)", force_only, with_band, "streaming force alone",
+             "force + sensitivities + σ_F"),
+            ("stress control (inverse)", inverse_only, inverse_with_band,
+             "streaming inverse alone", "inverse + du/dθ + σ_u")):
+        base()
+        band()
+        t_base = median_time(base)
+        t_band = median_time(band)
+        ratio = t_band / t_base
+        rate = n / t_band
+        print(title)
+        print(f"  {base_name:28s} {1e9 * t_base / n:8.1f} ns/sample ({n / t_base:,.0f} S/s)")
+        print(f"  {band_name:28s} {1e9 * t_band / n:8.1f} ns/sample ({rate:,.0f} S/s)")
+        print(f"  ratio band/baseline          {ratio:8.2f}  (target <= {TARGET_RATIO:g})")
+        print(f"  headroom at 250 kS/s         {rate / TARGET_RATE:8.1f}x  (target >= 1)")
+        ok = ok and ratio <= TARGET_RATIO and rate >= TARGET_RATE
+    print(f"load average after {os.getloadavg()[0]:.2f}")
     print("PASS" if ok else "FAIL")
     return 0 if ok else 1
 
