@@ -255,3 +255,29 @@ def test_stress_run_records_the_strain_band_and_its_summary(tmp_path, capsys):
     assert "of {} samples (σ² = σ_model² + σ_noise², strain)".format(
         s["model_strain_band_samples"]) in out
     assert (b / "run.png").stat().st_size > 10_000
+
+
+def test_band_score_counts_gaussian_exceedances_whatever_the_block_size():
+    """White noise of σ = 1e-5 around the model, no model σ: about 4.55 % of the samples lie
+    outside ±2σ (the Gaussian tail), the noise estimate is σ — fed in blocks of 1000 samples
+    or one frame at a time (blocks shorter than a noise chunk are held, not dropped)."""
+    from app.band_score import BandScore
+
+    rng = np.random.default_rng(5)
+    n = 40_000
+    model = 0.02 * np.sin(np.arange(n) / 500.0)
+    y = model + 1e-5 * rng.standard_normal(n)
+    results = []
+    for block in (1000, 1, 3):
+        score = BandScore()
+        for a in range(0, n, block):
+            score.add(y[a:a + block], model[a:a + block], np.zeros(min(block, n - a)))
+        results.append(score.result())
+    for fraction, max_z, noise, scored in results:
+        assert scored == n
+        assert fraction == pytest.approx(0.0455, abs=0.004)
+        assert noise == pytest.approx(1e-5, rel=0.03)
+        assert 3.5 < max_z < 5.5
+    score = BandScore()
+    score.add(np.array([np.nan, 1.0]), np.array([0.0, np.nan]), np.zeros(2))
+    assert score.result()[3] == 0 and np.isnan(score.result()[0])
