@@ -518,8 +518,10 @@ def test_trace_from_stress_run(tmp_path):
     rec = Recorder(tmp_path / "s", STRESS_COLUMNS,
                    {"protocol": {"name": "p7", "control": "stress", "params": {"number": 7}},
                     "rig": {"name": "sim-2d", "config": {"sim": {"length": 8e-3}}}})
-    rec.append(np.column_stack([tr.t, P, P, eps, tr.F, eps, tr.F, np.zeros_like(tr.t),
-                                np.zeros_like(tr.t)]))
+    values = {"time": tr.t, "setpoint_pressure": P, "pressure": P, "strain": eps,
+              "force": tr.F, "model_strain": eps, "model_force": tr.F}
+    rec.append(np.column_stack([values.get(name, np.zeros_like(tr.t))
+                                for name, _ in STRESS_COLUMNS]))
     rec.finish("completed")
     back = trace_from_run(tmp_path / "s", target="strain")
     assert back.target == "strain" and back.u_before == 0.0
