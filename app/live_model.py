@@ -80,8 +80,12 @@ class SDVESLiveModel:
             names = ["model_force", "model_force_sd"] + (
                 ["model_strain", "model_strain_sd"] if self.control == "stress" else [])
             return {k: np.full(n, np.nan) for k in names}
-        self._force_score.add(np.asarray(measured["force"], dtype=float), F, sd)
-        if self.control == "stress":
+        if self.control == "strain":
+            self._force_score.add(np.asarray(measured["force"], dtype=float), F, sd)
+        else:
+            # the force is the imposed input here and its band leaves out the strain
+            # camera's noise pushed through the stiff elastic term: only the predicted
+            # strain is scored against its band
             self._strain_score.add(np.asarray(measured["strain"], dtype=float),
                                    out["model_strain"], out["model_strain_sd"])
         return out

@@ -184,6 +184,7 @@ def test_live_fit_records_each_fit_as_it_comes(tmp_path, capsys):
 SHORT_P8 = ["--rig", "sim-2d", "--set", "cycles=1", "--set", "frames_per_cycle=300"]
 
 
+@pytest.mark.slow   # 8 simulated runs and 8 fits (about 80 s)
 def test_strain_band_covers_the_truth_with_fits_of_other_runs(tmp_path):
     """Stress control (sim-2d, Protocol 8): fit each of 8 simulated runs (seeds differ:
     camera and pressure noise), then predict ANOTHER run's strain from its imposed force by
