@@ -2,8 +2,9 @@
 plus ψ(y) = φ1(y) − φ2(y) = ∫₀¹ s e^{ys} ds, evaluated to round-off for every real y.
 
 Closed forms cancel at small |y|; there a Taylor series is used (two tiers so the common tiny
-arguments cost few terms). Compiled with numba (``cache=True``); importing this module imports
-numba, so :mod:`models` imports it lazily.
+arguments cost few terms). Compiled with numba (``cache=True``) and inlined into the kernels;
+importing this module imports numba, so Python code calls ``phi12_psi`` through
+:func:`models._kernels.kernel` (ahead-of-time compiled when available).
 """
 from __future__ import annotations
 
@@ -38,16 +39,6 @@ def phi12_psi(y):
     p1 = 1.0 + y * p2
     ps = 1.0 + (y - 1.0) * p2
     return p1, p2, ps
-
-
-def phi1(y: float) -> float:
-    """φ1(y) = (e^y − 1)/y (1 at y = 0), to round-off."""
-    return phi12_psi(float(y))[0]
-
-
-def phi2(y: float) -> float:
-    """φ2(y) = (e^y − 1 − y)/y² (1/2 at y = 0), to round-off."""
-    return phi12_psi(float(y))[1]
 
 
 # χ(y) = Σ_k y^k / (k! (k+3))  — coefficients for k = 0..27

@@ -12,9 +12,7 @@ import math
 import numpy as np
 from numba import njit
 
-OK = 0
-BAD_VALUE = 1
-BAD_ORDER = 2
+from ._codes import BAD_VALUE, NOT_INCREASING, OK
 
 
 @njit(cache=True)
@@ -23,9 +21,9 @@ def _check(t, x, last):
         if not (math.isfinite(t[n]) and math.isfinite(x[n])):
             return BAD_VALUE, n
         if n > 0 and not t[n] > t[n - 1]:
-            return BAD_ORDER, n
+            return NOT_INCREASING, n
     if last[2] != 0.0 and not t[0] > last[0]:
-        return BAD_ORDER, 0
+        return NOT_INCREASING, 0
     return OK, 0
 
 

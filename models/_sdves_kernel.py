@@ -40,12 +40,8 @@ import math
 import numba as nb
 import numpy as np
 
+from ._codes import BAD_VALUE, FORWARD, NEED_ROOM, NOT_INCREASING, OK
 from ._phi import phi12_psi
-
-
-# return codes of the kernels
-OK, BAD_VALUE, NOT_INCREASING, NEED_ROOM = 0, 1, 2, 3
-FORWARD, INVERSE = 0, 1
 
 
 @nb.njit(cache=True)

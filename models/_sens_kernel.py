@@ -35,8 +35,9 @@ import math
 import numba as nb
 import numpy as np
 
+from ._codes import BAD_VALUE, NEED_ROOM, NOT_INCREASING, OK
 from ._phi import chi, phi12_psi
-from ._sdves_kernel import BAD_VALUE, NEED_ROOM, NOT_INCREASING, OK, fast_pow
+from ._sdves_kernel import fast_pow
 
 ROWS = 9
 #: Order of the sensitivity columns (SDVESParams' fields).

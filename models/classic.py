@@ -28,7 +28,8 @@ Errors (same as :func:`models.sdves_force`): NaN or inf samples, non-increasing 
 mismatch, empty, 0-d or multi-dimensional arrays raise ``ValueError`` naming the first offending
 index; a negative or non-finite parameter raises ``ValueError`` naming the parameter.
 
-The loops are compiled with numba (cached on disk) on the first call, so importing this module
+The loops (:func:`kv_loop`, :func:`maxwell_loop`) are compiled kernels of
+:mod:`models._kernels` (ahead of time, or by numba on the first call), so importing this module
 stays cheap.
 """
 from __future__ import annotations
@@ -38,15 +39,13 @@ import numbers
 
 import numpy as np
 
+from ._codes import BAD_VALUE, NOT_INCREASING, OK
 from ._inputs import as_arrays, value_error
+from ._kernels import kernel
 
 __all__ = ["kv_force", "maxwell_force", "sls_force"]
 
-# return codes of the compiled loops (same meaning as in models._sdves_kernel)
-_OK, _BAD_VALUE, _NOT_INCREASING = 0, 1, 2
-
-
-def _kv_loop(t, u, k, c, out):
+def kv_loop(t, u, k, c, out):
     """F = k u + c·(backward slope); validates while it goes. Returns (code, index)."""
     n = t.shape[0]
     prev_t = -math.inf
@@ -55,19 +54,19 @@ def _kv_loop(t, u, k, c, out):
         ti = t[i]
         ui = u[i]
         if not (math.isfinite(ti) and math.isfinite(ui)):
-            return _BAD_VALUE, i
+            return BAD_VALUE, i
         if not ti > prev_t:
-            return _NOT_INCREASING, i
+            return NOT_INCREASING, i
         f = k * ui
         if i > 0 and c != 0.0:
             f += c * ((ui - prev_u) / (ti - prev_t))
         out[i] = f
         prev_t = ti
         prev_u = ui
-    return _OK, n
+    return OK, n
 
 
-def _maxwell_loop(t, u, k, c, k_par, out):
+def maxwell_loop(t, u, k, c, k_par, out):
     """F = k_par u + F_M with the exact exponential step of the Maxwell ODE per segment.
 
     Validates while it goes. Returns (code, index).
@@ -82,9 +81,9 @@ def _maxwell_loop(t, u, k, c, k_par, out):
         ti = t[i]
         ui = u[i]
         if not (math.isfinite(ti) and math.isfinite(ui)):
-            return _BAD_VALUE, i
+            return BAD_VALUE, i
         if not ti > prev_t:
-            return _NOT_INCREASING, i
+            return NOT_INCREASING, i
         if i > 0 and active:
             h = ti - prev_t
             du = ui - prev_u
@@ -100,21 +99,7 @@ def _maxwell_loop(t, u, k, c, k_par, out):
         out[i] = k_par * ui + fm
         prev_t = ti
         prev_u = ui
-    return _OK, n
-
-
-_compiled: dict[str, object] = {}
-
-
-def _kernel(name: str):
-    """The numba-compiled version of a loop (compiled or loaded from the disk cache once)."""
-    fn = _compiled.get(name)
-    if fn is None:
-        import numba  # loaded on first use, keeps `import models` cheap
-
-        fn = numba.njit(cache=True, error_model="numpy")(globals()[name])
-        _compiled[name] = fn
-    return fn
+    return OK, n
 
 
 def _param(value, name: str) -> float:
@@ -128,9 +113,9 @@ def _param(value, name: str) -> float:
 
 
 def _finish(code: int, index: int, t: np.ndarray, u: np.ndarray) -> None:
-    if code == _BAD_VALUE:
+    if code == BAD_VALUE:
         raise value_error("value", index, t, u)
-    if code == _NOT_INCREASING:
+    if code == NOT_INCREASING:
         raise value_error("order", index, t, u)
 
 
@@ -154,7 +139,7 @@ def kv_force(t, u, k, c) -> np.ndarray:
     c = _param(c, "c")
     t, u = as_arrays(t, u)
     out = np.empty_like(t)
-    code, index = _kernel("_kv_loop")(t, u, k, c, out)
+    code, index = kernel("kv_loop")(t, u, k, c, out)
     _finish(code, index, t, u)
     return out
 
@@ -179,7 +164,7 @@ def maxwell_force(t, u, k, c) -> np.ndarray:
     c = _param(c, "c")
     t, u = as_arrays(t, u)
     out = np.empty_like(t)
-    code, index = _kernel("_maxwell_loop")(t, u, k, c, 0.0, out)
+    code, index = kernel("maxwell_loop")(t, u, k, c, 0.0, out)
     _finish(code, index, t, u)
     return out
 
@@ -206,6 +191,6 @@ def sls_force(t, u, k_s, k_m, c_m) -> np.ndarray:
     c_m = _param(c_m, "c_m")
     t, u = as_arrays(t, u)
     out = np.empty_like(t)
-    code, index = _kernel("_maxwell_loop")(t, u, k_m, c_m, k_s, out)
+    code, index = kernel("maxwell_loop")(t, u, k_m, c_m, k_s, out)
     _finish(code, index, t, u)
     return out

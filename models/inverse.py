@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from ._codes import INVERSE
 from ._inputs import as_arrays, finite_scalar
 from .params import SDVESParams
 from .sdves import KernelRun, initial_capacity
@@ -48,7 +49,7 @@ def displacement_from_force(t, F, params: SDVESParams, *, u0: float = 0.0,
     run = KernelRun(params, u_before=ub, u_start=u0, cap=initial_capacity(t, params.tau))
     out = np.empty_like(t)
     visc = np.empty_like(t) if return_viscous else np.empty(0)
-    run.advance(run.kern.INVERSE, t, F, out, visc, ("t", "F"))
+    run.advance(INVERSE, t, F, out, visc, ("t", "F"))
     return (out, visc) if return_viscous else out
 
 
@@ -77,5 +78,5 @@ class DisplacementStream:
         t, F = as_arrays(t_block, F_block, names=("t_block", "F_block"))
         out = np.empty_like(t)
         visc = np.empty_like(t) if return_viscous else self._empty
-        self._run.advance(self._run.kern.INVERSE, t, F, out, visc, ("t_block", "F_block"))
+        self._run.advance(INVERSE, t, F, out, visc, ("t_block", "F_block"))
         return (out, visc) if return_viscous else out

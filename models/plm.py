@@ -44,7 +44,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ._codes import BAD_VALUE, OK
 from ._inputs import as_arrays, finite_scalar, value_error
+from ._kernels import kernel
 
 
 @dataclass(frozen=True)
@@ -181,19 +183,17 @@ class _State:
 
 
 def _run(kind: str, state: _State, t: np.ndarray, x: np.ndarray, names) -> np.ndarray:
-    from . import _plm_kernel as kern  # numba: compiled on first use
-
     out = np.empty_like(t)
     if kind == "forward":
         u0 = float(x[0]) if np.isfinite(x[0]) else 0.0
         state.start_value(max(u0, 0.0) if state.contact else u0)
-        code, index = kern.forward(t, x, out, state.m, state.g, state.theta, state.last,
-                                   state.pf, 1 if state.contact else 0)
+        code, index = kernel("plm_forward")(t, x, out, state.m, state.g, state.theta,
+                                            state.last, state.pf, 1 if state.contact else 0)
     else:
-        code, index = kern.inverse(t, x, out, state.m, state.g, state.theta, state.last,
-                                   state.pf)
-    if code != kern.OK:
-        kind_ = "value" if code == kern.BAD_VALUE else "order"
+        code, index = kernel("plm_inverse")(t, x, out, state.m, state.g, state.theta,
+                                            state.last, state.pf)
+    if code != OK:
+        kind_ = "value" if code == BAD_VALUE else "order"
         t_prev = None if math.isnan(state.last[0]) else float(state.last[0])
         raise value_error(kind_, index, t, x, names, t_prev)
     return out

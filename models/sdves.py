@@ -17,7 +17,9 @@ from __future__ import annotations
 
 import numpy as np
 
+from ._codes import BAD_VALUE, FORWARD, NEED_ROOM, OK
 from ._inputs import TAU_RANGE, W_MAX, as_arrays, finite_scalar, value_error
+from ._kernels import kernel
 from .params import SDVESParams
 
 
@@ -47,16 +49,17 @@ class KernelRun:
     """Kernel state of one SDVES evaluation (batch or stream, forward or inverse).
 
     Grows its arrays when a window holds more samples than it has room for; holds at most the
-    knots of about two windows.
+    knots of about two windows. ``kind`` names the kernels (``{kind}_make_state``,
+    ``{kind}_run`` of :mod:`models._kernels`): "sdves" here, "sens" for the sensitivities.
     """
+
+    kind = "sdves"
 
     def __init__(self, params: SDVESParams, *, u_before: float, u_start: float = 0.0,
                  cap: int = 4096):
-        from . import _sdves_kernel as kern  # numba: loaded on first use
-
-        self.kern = kern
         self.params = check_params(params)
-        self.f, self.ist = kern.make_state(max(int(cap), 8))
+        self.kernel = kernel(f"{self.kind}_run")
+        self.f, self.ist = kernel(f"{self.kind}_make_state")(max(int(cap), 8))
         p = params
         self.pf = np.array([p.a, p.k, p.c, p.tau, p.w, p.b, p.u_c, u_before, u_start])
         self.pi = np.array([*_power_form(p.a), *_power_form(p.b), 0, 0], dtype=np.int64)
@@ -87,13 +90,13 @@ class KernelRun:
 
     def advance(self, mode: int, t: np.ndarray, x: np.ndarray, out: np.ndarray,
                 out_visc: np.ndarray, names=("t", "u")) -> None:
-        """Validate and process one block (mode kern.FORWARD or kern.INVERSE).
+        """Validate and process one block (mode FORWARD or INVERSE of :mod:`models._codes`).
 
         Raises ValueError naming the first bad sample; the state is then unchanged.
         """
         self.pi[4] = mode
-        self.drive(lambda: self.kern.run(self.f, self.ist, t, x, out, out_visc, self.pf,
-                                         self.pi), t, x, names)
+        self.drive(lambda: self.kernel(self.f, self.ist, t, x, out, out_visc, self.pf, self.pi),
+                   t, x, names)
 
     def drive(self, call, t: np.ndarray, x: np.ndarray, names=("t", "u")) -> None:
         """Run a kernel call ``call() -> (code, index)`` over a block until it is done:
@@ -102,13 +105,13 @@ class KernelRun:
         self.pi[5] = 0
         while True:
             code, index = call()
-            if code == self.kern.OK:
+            if code == OK:
                 return
-            if code == self.kern.NEED_ROOM:
+            if code == NEED_ROOM:
                 self._grow()
                 self.pi[5] = index
                 continue
-            kind = "value" if code == self.kern.BAD_VALUE else "order"
+            kind = "value" if code == BAD_VALUE else "order"
             raise value_error(kind, index, t, x, names, self.last_time)
 
 
@@ -141,7 +144,7 @@ def sdves_force(t, u, params: SDVESParams, *, u_before: float | None = None,
     run = KernelRun(params, u_before=ub, cap=initial_capacity(t, params.tau))
     out = np.empty_like(t)
     visc = np.empty_like(t) if return_viscous else np.empty(0)
-    run.advance(run.kern.FORWARD, t, u, out, visc)
+    run.advance(FORWARD, t, u, out, visc)
     return (out, visc) if return_viscous else out
 
 
@@ -176,5 +179,5 @@ class SDVESStream:
         t, u = as_arrays(t_block, u_block, names=("t_block", "u_block"))
         out = np.empty_like(t)
         visc = np.empty_like(t) if return_viscous else self._empty
-        self._run.advance(self._run.kern.FORWARD, t, u, out, visc, ("t_block", "u_block"))
+        self._run.advance(FORWARD, t, u, out, visc, ("t_block", "u_block"))
         return (out, visc) if return_viscous else out

@@ -69,19 +69,17 @@ def prediction_sd(S, cov) -> np.ndarray:
 class _SensRun(KernelRun):
     """Kernel state of one sensitivity evaluation (the force kernel's, with moment sums)."""
 
-    def __init__(self, params: SDVESParams, *, u_before: float, cap: int = 4096):
-        super().__init__(params, u_before=u_before, cap=8)
-        from . import _sens_kernel as sk  # numba: loaded on first use
+    kind = "sens"
 
-        self.kern = sk
-        self.f, self.ist = sk.make_state(max(int(cap), 8))
+    def __init__(self, params: SDVESParams, *, u_before: float, cap: int = 4096):
+        super().__init__(params, u_before=u_before, cap=cap)
         self.pf = self.pf[:8].copy()
 
     def advance_sens(self, t: np.ndarray, u: np.ndarray, out: np.ndarray, sens: np.ndarray,
                      cov: np.ndarray, sd: np.ndarray, names=("t", "u")) -> None:
         """Validate and process one block; ValueError (state unchanged) for bad samples."""
-        self.drive(lambda: self.kern.run(self.f, self.ist, t, u, out, sens, cov, sd, self.pf,
-                                         self.pi), t, u, names)
+        self.drive(lambda: self.kernel(self.f, self.ist, t, u, out, sens, cov, sd, self.pf,
+                                    self.pi), t, u, names)
 
 
 def _cov_arg(cov) -> np.ndarray:

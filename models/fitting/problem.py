@@ -7,6 +7,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .._kernels import kernel
 from ..classic import kv_force, maxwell_force, sls_force
 from ..sdves import sdves_force
 from .evaluate import inverse_prediction, sdves_params
@@ -404,12 +405,10 @@ def psi_terms(w: float) -> tuple[float, float]:
 
 
 def ln_two_phi(w: float) -> float:
-    """ln(2φ₂(w)), φ₂(w) = ∫₀¹(1−s)e^{ws}ds = (e^w − 1 − w)/w² (:func:`models._phi.phi2`):
+    """ln(2φ₂(w)), φ₂(w) = ∫₀¹(1−s)e^{ws}ds = (e^w − 1 − w)/w² (``models._phi.phi12_psi``):
     during a steady ramp at speed v the SDVES viscous force is 2φ₂(w)·c·v·(u/u_c)^b (any τ),
     so 2φ₂(w)·c is the effective viscosity."""
-    from .._phi import phi2  # numba: loaded on first use, keeps `import models.fit` cheap
-
-    return math.log(2.0 * phi2(w))
+    return math.log(2.0 * kernel("phi12_psi")(float(w))[1])
 
 
 def ln_m(w: float) -> float:

@@ -1,0 +1,214 @@
+"""The one loader of the compiled model kernels: ahead-of-time when possible, numba JIT otherwise.
+
+Every caller gets its kernels from :func:`kernel` (``kernel("sdves_run")(...)``). The kernels
+are listed once, in :data:`EXPORTS`, with the exact numba signature callers must pass
+(C-contiguous float64 / int64 arrays, float64 and int64 scalars); adding a kernel is one line.
+
+Two back-ends, chosen once per process at the first :func:`kernel` call (see :func:`backend`):
+
+* **aot** — the extension module ``models._kernels_aot``, compiled ahead of time from the same
+  Python sources by ``python -m models.build_kernels`` (also run by ``pip install``). It needs
+  no numba at run time, so a process that calls a kernel skips numba's import and its one-time
+  target set-up (seconds).
+* **jit** — the numba dispatchers of the kernel modules (disk-cached), used when the AOT module
+  is missing or fails to import, when it is *stale* (it carries the hash of the sources it was
+  built from, :func:`source_hash`, and an edited kernel no longer matches), or when the
+  environment sets ``SOFTRIG_NO_AOT=1``.
+
+Both back-ends check the arguments against the exported types and raise the same TypeError
+(:func:`kernel`); the AOT module itself would misread an array of another dtype or layout.
+
+Importing this module does not import numba.
+"""
+from __future__ import annotations
+
+import hashlib
+import importlib
+import os
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+
+#: the AOT extension module (a sibling of this file)
+AOT_MODULE = "_kernels_aot"
+#: environment variable that forces the JIT back-end when set to anything but "" or "0"
+NO_AOT_ENV = "SOFTRIG_NO_AOT"
+#: numba options for exports whose source is a plain Python function (not yet a dispatcher)
+JIT_OPTIONS = {"cache": True, "error_model": "numpy"}
+
+
+#: the argument types a kernel may take: numba spelling -> (dtype, ndim) of a C-contiguous
+#: array, or the Python type of a scalar
+ARG_TYPES: dict[str, tuple[type, int] | type] = {
+    "float64[::1]": (np.float64, 1),
+    "float64[:, ::1]": (np.float64, 2),
+    "int64[::1]": (np.int64, 1),
+    "float64": float,
+    "int64": int,
+}
+
+
+@dataclass(frozen=True)
+class Export:
+    """One exported kernel: ``name`` (in the AOT module and for :func:`kernel`), the models
+    submodule ``module`` and function ``attr`` holding its Python source, the numba type it
+    ``returns`` and its argument types ``args`` (keys of :data:`ARG_TYPES`)."""
+
+    name: str
+    module: str
+    attr: str
+    returns: str
+    args: tuple[str, ...]
+
+    @property
+    def signature(self) -> str:
+        """The numba signature, e.g. ``UniTuple(int64, 2)(float64[::1], int64)``."""
+        return f"{self.returns}({', '.join(self.args)})"
+
+
+_F, _F2, _I = "float64[::1]", "float64[:, ::1]", "int64[::1]"
+_CODE = "UniTuple(int64, 2)"   # (code, index), see models._codes
+_STATE = f"Tuple(({_F2}, {_I}))"
+
+EXPORTS: tuple[Export, ...] = (
+    Export("phi12_psi", "_phi", "phi12_psi", "UniTuple(float64, 3)", ("float64",)),
+    Export("sdves_make_state", "_sdves_kernel", "make_state", _STATE, ("int64",)),
+    Export("sdves_run", "_sdves_kernel", "run", _CODE, (_F2, _I, _F, _F, _F, _F, _F, _I)),
+    Export("sens_make_state", "_sens_kernel", "make_state", _STATE, ("int64",)),
+    Export("sens_run", "_sens_kernel", "run", _CODE, (_F2, _I, _F, _F, _F, _F2, _F2, _F, _F, _I)),
+    Export("plm_forward", "_plm_kernel", "forward", _CODE, (_F,) * 8 + ("int64",)),
+    Export("plm_inverse", "_plm_kernel", "inverse", _CODE, (_F,) * 8),
+    Export("kv_loop", "classic", "kv_loop", _CODE, (_F, _F, "float64", "float64", _F)),
+    Export("maxwell_loop", "classic", "maxwell_loop", _CODE,
+           (_F, _F, "float64", "float64", "float64", _F)),
+)
+
+#: source files the compiled code depends on besides the exports' own modules (inlined
+#: helpers, return codes, the build script that sets the compiler options)
+DEPENDS = ("_phi.py", "_codes.py", "build_kernels.py")
+
+_HERE = Path(__file__).resolve().parent
+
+
+def source_files() -> list[Path]:
+    """The files whose content :func:`source_hash` covers, sorted."""
+    names = {e.module + ".py" for e in EXPORTS} | set(DEPENDS)
+    return [_HERE / n for n in sorted(names)]
+
+
+def source_hash() -> tuple[int, int, int, int]:
+    """SHA-256 of the kernel sources, the export list and the JIT options, as four signed
+    64-bit integers (the form the AOT module returns it in)."""
+    h = hashlib.sha256()
+    for path in source_files():
+        h.update(path.name.encode() + b"\0" + path.read_bytes() + b"\0")
+    h.update(repr((EXPORTS, sorted(JIT_OPTIONS.items()))).encode())
+    d = h.digest()
+    return tuple(int.from_bytes(d[i:i + 8], "little", signed=True)  # type: ignore[return-value]
+                 for i in range(0, 32, 8))
+
+
+@dataclass(frozen=True)
+class Backend:
+    """The back-end in use: ``name`` "aot" or "jit", ``reason`` why (one line), and the AOT
+    module when ``name`` is "aot"."""
+
+    name: str
+    reason: str
+    module: Any = None
+
+
+_backend: Backend | None = None
+_loaded: dict[str, Callable[..., Any]] = {}
+
+
+def _choose() -> Backend:
+    if os.environ.get(NO_AOT_ENV, "") not in ("", "0"):
+        return Backend("jit", f"{NO_AOT_ENV} is set")
+    hint = "build it with: python -m models.build_kernels"
+    try:
+        mod = importlib.import_module(f"{__package__}.{AOT_MODULE}")
+    except ModuleNotFoundError:
+        return Backend("jit", f"no AOT module ({hint})")
+    except ImportError as exc:   # built for another Python / numpy, or damaged
+        return Backend("jit", f"the AOT module does not load ({exc}); re{hint}")
+    if tuple(mod.source_hash()) != source_hash():
+        return Backend("jit", f"the AOT module is stale (built from other kernel sources); "
+                              f"re{hint}")
+    return Backend("aot", f"AOT module {mod.__file__}", mod)
+
+
+def backend() -> Backend:
+    """The back-end of this process, chosen at the first call (see the module docstring)."""
+    global _backend
+    if _backend is None:
+        _backend = _choose()
+    return _backend
+
+
+def dispatcher(export: Export) -> Any:
+    """The numba dispatcher of an export (imports numba): the module's own when the function
+    is already one, else the function compiled with :data:`JIT_OPTIONS`."""
+    fn = getattr(importlib.import_module(f"{__package__}.{export.module}"), export.attr)
+    if hasattr(fn, "py_func"):
+        return fn
+    import numba
+
+    return numba.njit(**JIT_OPTIONS)(fn)
+
+
+def _export(name: str) -> Export:
+    for e in EXPORTS:
+        if e.name == name:
+            return e
+    raise KeyError(f"no kernel {name!r}; the kernels are {', '.join(e.name for e in EXPORTS)}")
+
+
+def _describe(value: Any) -> str:
+    if isinstance(value, np.ndarray):
+        layout = "" if value.flags.c_contiguous else ", not C-contiguous"
+        return f"a {value.ndim}-d {value.dtype} array{layout}"
+    return type(value).__name__
+
+
+def _checked(export: Export, fn: Callable[..., Any]) -> Callable[..., Any]:
+    """``fn`` behind a check that every argument has its exported type: the AOT module does
+    not check (another dtype or layout is misread, or crashes the process)."""
+    want = [ARG_TYPES[a] for a in export.args]
+    ints = (int, np.integer)
+
+    def call(*args: Any) -> Any:
+        if len(args) != len(want):
+            raise TypeError(f"kernel {export.name} takes {len(want)} arguments, got "
+                            f"{len(args)}")
+        for i, (a, w) in enumerate(zip(args, want)):
+            if isinstance(w, tuple):
+                ok = (type(a) is np.ndarray and a.dtype == w[0] and a.ndim == w[1]
+                      and a.flags.c_contiguous)
+            else:
+                ok = isinstance(a, ints if w is int else w)
+            if not ok:
+                raise TypeError(f"kernel {export.name}: argument {i} must be "
+                                f"{export.args[i]}, got {_describe(a)}")
+        return fn(*args)
+
+    call.__name__ = call.__qualname__ = export.name
+    return call
+
+
+def kernel(name: str) -> Callable[..., Any]:
+    """The compiled kernel ``name`` of :data:`EXPORTS`, from the back-end of this process.
+
+    Raises KeyError for an unknown name; the kernel raises TypeError for arguments of other
+    types than its signature (arrays: exactly the dtype and number of dimensions, C-contiguous;
+    float64 scalars: float; int64 scalars: int).
+    """
+    fn = _loaded.get(name)
+    if fn is None:
+        e = _export(name)
+        b = backend()
+        fn = _checked(e, getattr(b.module, e.name) if b.name == "aot" else dispatcher(e))
+        _loaded[name] = fn
+    return fn
