@@ -148,6 +148,15 @@ def backend() -> Backend:
     return _backend
 
 
+def set_backend(chosen: Backend | None) -> None:
+    """Use ``chosen`` for the kernels looked up from now on (None: choose again at the next
+    :func:`kernel` call). For tests and benchmarks that compare the back-ends in one process;
+    objects that already hold a kernel (a stream) keep theirs."""
+    global _backend
+    _backend = chosen
+    _loaded.clear()
+
+
 def dispatcher(export: Export) -> Any:
     """The numba dispatcher of an export (imports numba): the module's own when the function
     is already one, else the function compiled with :data:`JIT_OPTIONS`."""
