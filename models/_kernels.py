@@ -36,7 +36,7 @@ AOT_MODULE = "_kernels_aot"
 #: environment variable that forces the JIT back-end when set to anything but "" or "0"
 NO_AOT_ENV = "SOFTRIG_NO_AOT"
 #: numba options for exports whose source is a plain Python function (not yet a dispatcher)
-JIT_OPTIONS = {"cache": True, "error_model": "numpy"}
+JIT_OPTIONS: dict[str, Any] = {"cache": True, "error_model": "numpy"}
 
 
 #: the argument types a kernel may take: numba spelling -> (dtype, ndim) of a C-contiguous

@@ -2,6 +2,7 @@
 
     python -m models.build_kernels            # build next to models/_kernels.py (~1 min)
     python -m models.build_kernels --status   # which back-end a process would use, and why
+                                              # (exit status 0 only for the AOT module)
 
 ``pip install`` runs :func:`build` too (``setup.py``); this command is for developers, after
 editing a kernel (the loader then reports the module stale and falls back to JIT until it is
@@ -75,11 +76,13 @@ def _jit_options_in_pycc(options: dict[Any, dict[str, Any]]) -> Iterator[None]:
 
     original = pycc_compiler.compile_extra
 
-    def compile_extra(typingctx, targetctx, func, args, return_type, flags, locals, **kw):
+    def compile_extra(typingctx, targetctx, func, args, return_type, flags, locals, *rest,
+                      **kw):
         flags = flags.copy()
         for name, value in options.get(func, {}).items():
             setattr(flags, name, value)
-        return original(typingctx, targetctx, func, args, return_type, flags, locals, **kw)
+        return original(typingctx, targetctx, func, args, return_type, flags, locals, *rest,
+                        **kw)
 
     pycc_compiler.compile_extra = compile_extra
     try:
@@ -119,12 +122,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--output", type=Path, default=None,
                     help=f"module file to write (default {default_output()})")
     ap.add_argument("--status", action="store_true",
-                    help="print the back-end a process would use now, and why; build nothing")
+                    help="print the back-end a process would use now, and why; build nothing; "
+                         "exit status 1 unless it is the AOT module")
     args = ap.parse_args(argv)
     if args.status:
         b = _kernels.backend()
         print(f"{b.name}: {b.reason}")
-        return 0
+        return 0 if b.name == "aot" else 1
     t0 = time.perf_counter()
     try:
         path = build(args.output)
