@@ -134,7 +134,8 @@ def _choose() -> Backend:
         return Backend("jit", f"no AOT module ({hint})")
     except ImportError as exc:   # built for another Python / numpy, or damaged
         return Backend("jit", f"the AOT module does not load ({exc}); re{hint}")
-    if tuple(mod.source_hash()) != source_hash():
+    built_from = getattr(mod, "source_hash", None)
+    if built_from is None or tuple(built_from()) != source_hash():
         return Backend("jit", f"the AOT module is stale (built from other kernel sources); "
                               f"re{hint}")
     return Backend("aot", f"AOT module {mod.__file__}", mod)

@@ -356,12 +356,26 @@ def test_export_list_matches_the_aot_module(backends):
 
 
 # ------------------------------------------------------------------ the loader's choice
+#: model calls of the probe: every kernel family, or one small kernel (a JIT probe compiles it
+#: into an empty numba cache)
+EVERY_KERNEL = """
+from models.plm import PLMParams, plm_force
+from models.sensitivities import sensitivity
+t, u = np.linspace(0, 1, 5), np.linspace(0, 1e-3, 5)
+F = models.sdves_force(t, u, models.preset("1a"))
+models.displacement_from_force(t, F, models.preset("1a"))
+sensitivity(t, u, models.preset("1a"))
+plm_force(t, u, PLMParams(a=2.0, k=1.0, b=0.0, u_c=1e-3, g=(1.0,), theta=(1.0,)))
+models.sls_force(t, u, 1.0, 1.0, 1.0)
+"""
+ONE_KERNEL = "models.kv_force(np.linspace(0, 1, 5), np.zeros(5), 1.0, 1.0)"
+
 PROBE = r"""
 import sys
 import numpy as np
 import models
 from models import _kernels
-models.sdves_force(np.linspace(0, 1, 5), np.linspace(0, 1e-3, 5), models.preset("1a"))
+{calls}
 b = _kernels.backend()
 print(b.name, "numba" in sys.modules)
 print(b.reason)
@@ -379,10 +393,10 @@ def package_copy(tmp_path_factory, aot_path):
     return root
 
 
-def _probe(root: Path, **env) -> tuple[str, bool, str]:
+def _probe(root: Path, calls: str = ONE_KERNEL, **env) -> tuple[str, bool, str]:
     e = {k: v for k, v in os.environ.items() if k != _kernels.NO_AOT_ENV}
     e.update(PYTHONPATH=str(root), NUMBA_CACHE_DIR=str(root / ".numba"), **env)
-    r = subprocess.run([sys.executable, "-c", PROBE], cwd=root, env=e, capture_output=True,
+    r = subprocess.run([sys.executable, "-c", PROBE.format(calls=calls)], cwd=root, env=e, capture_output=True,
                        text=True, timeout=600)
     assert r.returncode == 0, r.stderr
     first, reason = r.stdout.splitlines()[:2]
@@ -391,7 +405,7 @@ def _probe(root: Path, **env) -> tuple[str, bool, str]:
 
 
 def test_current_aot_module_is_used_without_numba(package_copy):
-    assert _probe(package_copy)[:2] == ("aot", False)
+    assert _probe(package_copy, EVERY_KERNEL)[:2] == ("aot", False)
 
 
 def test_no_aot_env_forces_jit(package_copy):
@@ -423,3 +437,12 @@ def test_source_hash_covers_every_kernel_source():
     names = {p.name for p in _kernels.source_files()}
     assert {"_sdves_kernel.py", "_sens_kernel.py", "_plm_kernel.py", "_phi.py", "classic.py",
             "_codes.py", "build_kernels.py"} <= names
+
+
+def test_damaged_aot_module_falls_back_to_jit(tmp_path, package_copy):
+    root = tmp_path / "damaged"
+    shutil.copytree(package_copy, root)
+    (root / "models" / build_kernels.default_output().name).write_bytes(b"not a shared object")
+    name, numba_loaded, reason = _probe(root)
+    assert (name, numba_loaded) == ("jit", True)
+    assert "does not load" in reason
