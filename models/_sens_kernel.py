@@ -45,8 +45,8 @@ sums; the weights SK, E are the displacement's). Where u_n = 0 (no contact, deta
 solution is pinned at 0 and v_n = 0; where G' is infinite (a < 1 at u → 0) v_n = 0; at a fold
 of the branch (G' = 0, the root vanishes) the derivative does not exist and v_n is NaN.
 
-State: f has rows T, U, SI, SK, E, Q, SM, SN, R (ROWS), and for the inverse 3 more per
-parameter (ROWS_INVERSE); ist as in the force kernel.
+State: f has rows T, U, SI, SK, E, Q, SM, SN, R (SENS_ROWS of :mod:`models._codes`), and for
+the inverse 3 more per parameter (SENS_ROWS_INVERSE); ist as in the force kernel.
 """
 from __future__ import annotations
 
@@ -55,24 +55,22 @@ import math
 import numba as nb
 import numpy as np
 
+from ._codes import (BAD_VALUE, FORWARD, INVERSE, NEED_ROOM, NOT_INCREASING, OK, SENS_ROWS,
+                     SENS_ROWS_INVERSE)
 from ._phi import chi, phi12_psi
-from ._sdves_kernel import (BAD_VALUE, FORWARD, INVERSE, NEED_ROOM, NOT_INCREASING, OK,
-                            fast_pow, solve_displacement)
+from ._sdves_kernel import fast_pow, solve_displacement
 
-ROWS = 9
-#: Rows of the inverse's state: ROWS plus (V, SIV, QV) for each parameter.
-ROWS_INVERSE = ROWS + 3 * 7
 #: Order of the sensitivity columns (SDVESParams' fields).
 PARAMS = ("a", "k", "c", "tau", "w", "b", "u_c")
 
-__all__ = ["ROWS", "ROWS_INVERSE", "PARAMS", "FORWARD", "INVERSE", "OK", "BAD_VALUE",
+__all__ = ["SENS_ROWS", "SENS_ROWS_INVERSE", "PARAMS", "FORWARD", "INVERSE", "OK", "BAD_VALUE",
            "NOT_INCREASING", "NEED_ROOM", "make_state", "run"]
 
 
 @nb.njit(cache=True)
 def make_state(cap, rows):
-    """Fresh state: knot arrays (rows, cap) (ROWS forward, ROWS_INVERSE inverse) and the
-    integer state ist."""
+    """Fresh state: knot arrays (rows, cap) (SENS_ROWS forward, SENS_ROWS_INVERSE inverse)
+    and the integer state ist."""
     return np.empty((rows, cap)), np.zeros(5, dtype=np.int64)
 
 
@@ -84,7 +82,7 @@ def run(f, ist, t, x, out, sens, cov, sd, pf, pi):
     the order of PARAMS (N per SI unit of each parameter).
     mode INVERSE: x is the imposed force (N); out ← displacement (m), sens[i, :] ← du/dθ
     (m per SI unit of each parameter); ``u_start`` is where the branch continues from
-    before the very first sample; f must have ROWS_INVERSE rows.
+    before the very first sample; f must have SENS_ROWS_INVERSE rows.
     When sd is as long as out, sd ← √(sᵀ·cov·s) (N or m), the linearly propagated standard
     deviation of the output (cov: 7×7 in the order of PARAMS).
 
@@ -127,7 +125,7 @@ def run(f, ist, t, x, out, sens, cov, sd, pf, pi):
                                                                      0.0)
         T[1], U[1], SI[1], SK[1], E[1], Q[1] = t[0], u_before, 0.0, tau * w1, ew, 0.0
         SM[1], SN[1], R[1] = 0.0, tau * tau * ws, 0.0
-        for row in range(ROWS, rows):   # v = 0 before the first sample
+        for row in range(SENS_ROWS, rows):   # v = 0 before the first sample
             f[row, 0] = 0.0
             f[row, 1] = 0.0
         ist[0], ist[1], ist[2], ist[3], ist[4] = 2, 0, 0, 1, 1
@@ -161,7 +159,7 @@ def run(f, ist, t, x, out, sens, cov, sd, pf, pi):
             A = g0 = up = si_p = sm_p = hist = 0.0
             if inverse:
                 for p in range(7):
-                    jh[p] = -ew * bK * f[ROWS + 3 * p, last]
+                    jh[p] = -ew * bK * f[SENS_ROWS + 3 * p, last]
         else:
             if s >= T[c0]:
                 # close the current block; it becomes the previous one, anchored at T[last]
@@ -173,7 +171,7 @@ def run(f, ist, t, x, out, sens, cov, sd, pf, pi):
                 R[last] = 0.0
                 if inverse:
                     for p in range(7):
-                        base = ROWS + 3 * p
+                        base = SENS_ROWS + 3 * p
                         dv[p] = f[base, last] - f[base, c0]
                         f[base + 2, last] = 0.0
                 for m in range(last - 1, c0 - 1, -1):
@@ -183,7 +181,7 @@ def run(f, ist, t, x, out, sens, cov, sd, pf, pi):
                     R[m] = R[m + 1] + ((A2 - T[m + 1]) * si + sm) * E[m + 1]
                     if inverse:
                         for p in range(7):
-                            base = ROWS + 3 * p
+                            base = SENS_ROWS + 3 * p
                             f[base + 2, m] = (f[base + 2, m + 1]
                                               + (f[base + 1, m + 1] - dv[p] * SK[m + 1])
                                               * E[m + 1])
@@ -214,7 +212,7 @@ def run(f, ist, t, x, out, sens, cov, sd, pf, pi):
             Kh = -hist / en - h * g0 * ps
             if inverse:
                 for p in range(7):
-                    base = ROWS + 3 * p
+                    base = SENS_ROWS + 3 * p
                     rv = f[base, c0]
                     vp = f[base, j] - (f[base, j] - f[base, j - 1]) * frac
                     histv = (hp * ((vp - rv) * qs + (f[base, j] - rv) * q2) * E[j]
@@ -309,7 +307,7 @@ def run(f, ist, t, x, out, sens, cov, sd, pf, pi):
                 else:
                     vn = math.nan   # a fold: the root vanishes, no derivative
                 sens[i, p] = vn
-                base = ROWS + 3 * p
+                base = SENS_ROWS + 3 * p
                 if case_a:
                     vl = f[base, last]
                     vs = vl + (vn - vl) * frac if h > 0.0 else vl

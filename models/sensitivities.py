@@ -29,6 +29,8 @@ import numpy as np
 
 from ._inputs import as_arrays, finite_scalar
 from .params import SDVESParams
+from ._codes import FORWARD, INVERSE, SENS_ROWS, SENS_ROWS_INVERSE
+from ._kernels import kernel
 from .sdves import KernelRun, initial_capacity
 
 #: Column order of the sensitivities and of the 7×7 covariance (SDVESParams' fields).
@@ -79,21 +81,22 @@ class _SensRun(KernelRun):
     """Kernel state of one sensitivity evaluation (the force kernel's, with moment sums; for
     the inverse also the memory of every parameter's displacement sensitivity)."""
 
+    kind = "sens"
+
     def __init__(self, params: SDVESParams, *, u_before: float, u_start: float = 0.0,
                  inverse: bool = False, cap: int = 4096):
-        super().__init__(params, u_before=u_before, u_start=u_start, cap=8)
-        from . import _sens_kernel as sk  # numba: loaded on first use
+        self._rows = SENS_ROWS_INVERSE if inverse else SENS_ROWS
+        super().__init__(params, u_before=u_before, u_start=u_start, cap=cap)
+        self.pi[4] = INVERSE if inverse else FORWARD
 
-        self.kern = sk
-        rows = sk.ROWS_INVERSE if inverse else sk.ROWS
-        self.f, self.ist = sk.make_state(max(int(cap), 8), rows)
-        self.pi[4] = sk.INVERSE if inverse else sk.FORWARD
+    def _make_state(self, cap: int) -> tuple[np.ndarray, np.ndarray]:
+        return kernel("sens_make_state")(cap, self._rows)
 
     def advance_sens(self, t: np.ndarray, x: np.ndarray, out: np.ndarray, sens: np.ndarray,
                      cov: np.ndarray, sd: np.ndarray, names=("t", "u")) -> None:
         """Validate and process one block; ValueError (state unchanged) for bad samples."""
-        self.drive(lambda: self.kern.run(self.f, self.ist, t, x, out, sens, cov, sd, self.pf,
-                                         self.pi), t, x, names)
+        self.drive(lambda: self.kernel(self.f, self.ist, t, x, out, sens, cov, sd, self.pf,
+                                       self.pi), t, x, names)
 
 
 def _cov_arg(cov) -> np.ndarray:

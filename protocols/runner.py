@@ -380,6 +380,7 @@ class Runner:
         self._polls = [(clock.now(), stage.position())]
         self._next_progress = clock.now()
         limits = (contact, height, max_force, max_strain)
+        t_start = clock.now()
         for index, step in enumerate(self.protocol.steps):
             self._segment_boundary(index, step, columns)
             if index:
