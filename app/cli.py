@@ -285,6 +285,10 @@ def _print_summary(proto, res, no_figure=False) -> int:
         print(f"  outside ±2σ band {_fmt_si(s['band_outside_fraction'], '%', 3)} of "
               f"{s['model_band_samples']} samples (σ² = σ_model² + σ_noise², force); "
               f"largest |residual|/σ {s['max_standardised_residual']:.3g}")
+    if s.get("model_strain_band_samples"):     # stress control: the inverse model's band
+        print(f"  outside ±2σ band {_fmt_si(s['strain_band_outside_fraction'], '%', 3)} of "
+              f"{s['model_strain_band_samples']} samples (σ² = σ_model² + σ_noise², strain); "
+              f"largest |residual|/σ {s['strain_max_standardised_residual']:.3g}")
     print(f"  samples {s['samples']}, duration {s['duration']:.1f} s")
     if res.folder is not None:
         print(f"  run folder      {res.folder}")
@@ -408,7 +412,7 @@ def cmd_fit(args) -> int:
     from core.jsonio import write_json
     from models.fit import MODEL_PARAMS, FitError, comparison_table, fit_models
     from protocols.runfile import open_run, print_warnings
-    from protocols.runs import reduction_note, trace_from_run
+    from app.run_traces import reduction_note, trace_from_run
 
     names = list(MODEL_PARAMS) if args.model == "all" else [args.model]
     fixed = _parse_assignments(args.fix, "--fix")
@@ -537,7 +541,7 @@ def cmd_analyze(args) -> int:
     from core.jsonio import write_json
     from models.analysis import analyze
     from protocols.runfile import open_run, print_warnings
-    from protocols.runs import ANALYSIS_MAX_SAMPLES, reduction_note, trace_from_run
+    from app.run_traces import ANALYSIS_MAX_SAMPLES, reduction_note, trace_from_run
 
     run = open_run(args.run_dir)
     folder = run.folder
