@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import json
 import math
-import shutil
 
 import numpy as np
 import pytest
@@ -557,15 +556,14 @@ def test_standard_error_coverage_over_seeds(case):
 
 
 @pytest.mark.slow
-def test_recover_protocol1_and_2_through_simulated_rig(tmp_path):
-    for number, preset_name, rate in ((1, "1a", 100.0), (2, "2b", 5.0)):
-        par = models.preset(preset_name)
-        out = run_on_sim_rig(tmp_path, number, preset_name, seed=3, rate=rate)
-        tr = trace_from_run(out)
-        tr.F = noisy(tr.F, 12)
-        res = fit_model("sdves", tr, fixed={"u_c": par.u_c}, offsets=True)
-        assert_recovered(res, par.as_dict())
-        shutil.rmtree(out)
+@pytest.mark.parametrize("number, preset_name, rate", [(1, "1a", 100.0), (2, "2b", 5.0)])
+def test_recover_protocol1_and_2_through_simulated_rig(tmp_path, number, preset_name, rate):
+    par = models.preset(preset_name)
+    out = run_on_sim_rig(tmp_path, number, preset_name, seed=3, rate=rate)
+    tr = trace_from_run(out)
+    tr.F = noisy(tr.F, 12)
+    res = fit_model("sdves", tr, fixed={"u_c": par.u_c}, offsets=True)
+    assert_recovered(res, par.as_dict())
 
 
 def test_recover_protocol7_through_simulated_2d_rig_in_strain(tmp_path):
