@@ -6,9 +6,9 @@ from __future__ import annotations
 from drivers.limits import RigLimits
 from drivers.rig import Rig, RigConfigError
 
-from .compose import (BUILTIN_RIGS, build_rig, builtin_rig_path, load_rig_config,
-                      read_rig_file, twin_config, twin_factory)
+from .compose import (BUILTIN_RIGS, RigDescription, build_rig, builtin_rig_path,
+                      describe_rig, load_rig_config, read_rig_file, twin_config, twin_factory)
 
-__all__ = ["BUILTIN_RIGS", "Rig", "RigConfigError", "RigLimits", "build_rig",
-           "builtin_rig_path", "load_rig_config", "read_rig_file", "twin_config",
-           "twin_factory"]
+__all__ = ["BUILTIN_RIGS", "Rig", "RigConfigError", "RigDescription", "RigLimits",
+           "build_rig", "builtin_rig_path", "describe_rig", "load_rig_config", "read_rig_file",
+           "twin_config", "twin_factory"]

@@ -10,6 +10,7 @@ import importlib.resources
 import math
 import tomllib
 from collections.abc import Callable, Mapping
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -17,13 +18,14 @@ from core.tomllines import syntax_error
 from drivers.clock import Clock, MonotonicClock, VirtualClock
 from drivers.errors import DeviceError
 from drivers.interfaces import Device
+from drivers.limits import RigLimits
 from drivers.rig import ROLES, Rig, RigConfigError, RigContext
 
 from . import registry
 from .schema import DEVICE_SETTINGS, check_config, limits_of
 
 __all__ = ["BUILTIN_RIGS", "builtin_rig_path", "read_rig_file", "load_rig_config",
-           "build_rig", "twin_config", "twin_factory"]
+           "build_rig", "describe_rig", "RigDescription", "twin_config", "twin_factory"]
 
 BUILTIN_RIGS = ("sim-3d", "sim-2d", "sim-3d-serial", "sim-3d-lab", "sim-2d-lab")
 
@@ -78,6 +80,61 @@ def _clock(config: Mapping[str, Any]) -> Clock:
     return MonotonicClock()
 
 
+@dataclass
+class RigDescription:
+    """What a rig configuration says, without building a device (nothing opened, no
+    simulation started): for a process that shows a rig whose devices live elsewhere.
+
+    ``devices`` maps role → back-end name (the roles in the file's order); ``clock`` is a
+    fresh clock of the kind the configuration asks for (its type and speed, never read
+    as the rig's time); ``config`` is the checked configuration.
+    """
+
+    name: str
+    source: str
+    config: dict[str, Any]
+    devices: dict[str, str]
+    clock: Clock
+    limits: RigLimits
+    simulated: bool
+
+
+def _checked(spec: str | Path | Mapping[str, Any], source: str,
+             overrides: Mapping[str, Mapping[str, Any]] | None) -> tuple[dict[str, Any], str]:
+    """(checked configuration, source) of a rig name, path or dict with ``overrides``."""
+    if isinstance(spec, Mapping):
+        raw: dict[str, Any] = dict(spec)
+        if overrides:
+            raw["devices"] = {r: dict(s) for r, s in raw.get("devices", {}).items()}
+            for role, extra in overrides.items():
+                raw["devices"].setdefault(role, {}).update(extra)
+        return check_config(raw, source), source
+    config, source = load_rig_config(spec)
+    if overrides:
+        merged = {**config, "devices": {r: dict(s) for r, s in config["devices"].items()}}
+        for role, extra in overrides.items():
+            merged["devices"].setdefault(role, {}).update(extra)
+        config = check_config(merged, source)
+    return config, source
+
+
+def _name(config: Mapping[str, Any], source: str) -> str:
+    return str(config.get("name", Path(source).stem))
+
+
+def describe_rig(spec: str | Path | Mapping[str, Any], *,
+                 source: str = "<dict>") -> RigDescription:
+    """Describe a rig (built-in name, TOML path or parsed configuration) without building
+    it. Raises RigConfigError naming the file, line and key of every problem."""
+    config, source = _checked(spec, source, None)
+    backends = {role: str(settings["backend"]) for role, settings in config["devices"].items()}
+    simulated = all(getattr(registry.backend(role, name), "simulated", False)
+                    for role, name in backends.items())
+    return RigDescription(name=_name(config, source), source=source, config=config,
+                          devices=backends, clock=_clock(config), limits=limits_of(config),
+                          simulated=simulated)
+
+
 def build_rig(spec: str | Path | Mapping[str, Any], *, seed: int = 0,
               clock: Clock | None = None,
               overrides: Mapping[str, Mapping[str, Any]] | None = None,
@@ -96,20 +153,7 @@ def build_rig(spec: str | Path | Mapping[str, Any], *, seed: int = 0,
         source: where a configuration given as a dict came from, for messages.
     Raises: RigConfigError naming the file, line and key of every problem.
     """
-    if isinstance(spec, Mapping):
-        raw: dict[str, Any] = dict(spec)
-        if overrides:
-            raw["devices"] = {r: dict(s) for r, s in raw.get("devices", {}).items()}
-            for role, extra in overrides.items():
-                raw["devices"].setdefault(role, {}).update(extra)
-        config = check_config(raw, source)
-    else:
-        config, source = load_rig_config(spec)
-        if overrides:
-            merged = {**config, "devices": {r: dict(s) for r, s in config["devices"].items()}}
-            for role, extra in overrides.items():
-                merged["devices"].setdefault(role, {}).update(extra)
-            config = check_config(merged, source)
+    config, source = _checked(spec, source, overrides)
     clock = _clock(config) if clock is None else clock
     ctx = RigContext(clock=clock, seed=seed, config=config, source=source)
     devices: dict[str, Device] = {}
@@ -133,8 +177,7 @@ def build_rig(spec: str | Path | Mapping[str, Any], *, seed: int = 0,
             raise RigConfigError(f"{source}: back-end {backend.target} did not build a "
                                  f"{role} device")
         devices[role] = device
-    name = str(config.get("name", Path(source).stem))
-    return Rig(name=name, clock=clock, devices=devices, config=config, source=source,
+    return Rig(name=_name(config, source), clock=clock, devices=devices, config=config, source=source,
                context=ctx, limits=limits_of(config), simulated=simulated)
 
 
@@ -158,7 +201,7 @@ def twin_config(config: Mapping[str, Any]) -> dict[str, Any]:
     return twin
 
 
-def twin_factory(rig: Rig) -> Callable[[int], Rig]:
+def twin_factory(rig: Rig | RigDescription) -> Callable[[int], Rig]:
     """A function ``seed → Rig`` building ``rig``'s simulated twin (a simulated rig is its own
     twin: a fresh copy), for dry runs."""
     config = rig.config if rig.simulated else twin_config(rig.config)
