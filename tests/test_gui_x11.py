@@ -65,6 +65,10 @@ def test_gui_driven_with_real_input_on_x(x_display, tmp_path):
         status, reason = result[key]
         assert status == "aborted" and "EMERGENCY STOP" in reason, key
     assert "EMERGENCY STOP" in result["banner"] and "pressure" not in result["banner"]
+    # the cursor readout under the real pointer, in every plot
+    assert result["readout_loop"].startswith("strain ") and "nearest sample: t = " in \
+        result["readout_loop"]
+    assert result["readout_time"].startswith("t = ") and " %" in result["readout_time"]
     for name in ("idle", "mid-run", "close-question", "after-stop"):
         assert png_size(out / f"{name}.png") == (1366, 768)
     if os.environ.get("SOFTRIG_UPDATE_SCREENSHOT") == "1":

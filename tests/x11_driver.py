@@ -126,6 +126,19 @@ def main(out: Path) -> int:
     result["banner"] = w.run_panel.banner.text()
     shot(app, out / "after-stop.png")
 
+    # the cursor readout follows the real pointer: over the force–strain loop, then a time plot
+    for key, name in (("loop", "readout_loop"), ("force", "readout_time")):
+        plot = w.plots.plots[key]
+        view = plot.getViewBox()
+        widget = w.plots.loop_widget if key == "loop" else w.plots.time_widget
+        scene_point = view.mapViewToScene(view.viewRect().center())
+        centre = widget.mapToGlobal(widget.mapFromScene(scene_point))
+        w.plots.readout.clear()
+        xdotool("mousemove", "--sync", str(centre.x() + 3), str(centre.y() + 3))
+        xdotool("mousemove", "--sync", str(centre.x()), str(centre.y()))
+        wait_until(app, lambda: w.plots.readout.text() != "", 10, f"the readout over {key}")
+        result[name] = w.plots.readout.text()
+
     # a second run; File ▸ Save figure dialog open; EMERGENCY STOP clicked with the mouse
     for notice in list(w.notices):
         notice.close()

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import pyqtgraph as pg
@@ -21,7 +22,7 @@ from .buffers import ColumnStore, Envelope, plan_decimation
 __all__ = ["LivePlots", "PreviewPlot", "LAYOUTS", "RESIDUALS", "FIT_COLUMNS", "Trace", "Panel"]
 
 # colours chosen to stay distinguishable in print and for the common colour-vision deficiencies
-_PENS = {
+_PENS: dict[str, dict[str, Any]] = {
     "data": dict(color=(31, 119, 180), width=1),
     "model": dict(color=(230, 120, 0), width=2, style=QtCore.Qt.PenStyle.DashLine),
     "setpoint": dict(color=(110, 110, 110), width=1, style=QtCore.Qt.PenStyle.DashLine),
@@ -195,7 +196,8 @@ class LivePlots(QtWidgets.QWidget):
         self.hint.setStyleSheet("color: #555; padding: 4px")
         self.hint.setWordWrap(True)
         outer.addWidget(self.hint)
-        #: cursor readout: time and the values of every curve under the mouse
+        #: cursor readout: under the mouse in a time plot, the time and the values of every
+        #: curve; in the x–y plot, the cursor's coordinates and the nearest sample
         self.readout = QtWidgets.QLabel("")
         self.readout.setStyleSheet("color: #222; padding: 2px 4px; font-family: monospace")
         self.readout.setTextInteractionFlags(QtCore.Qt.TextInteractionFlag.TextSelectableByMouse)
@@ -223,7 +225,9 @@ class LivePlots(QtWidgets.QWidget):
         self.frames = 0
         #: unit of the time axes now ("s", "min" or "h")
         self.time_unit = "s"
-        self.time_widget.scene().sigMouseMoved.connect(self._mouse_moved)
+        self.time_widget.scene().sigMouseMoved.connect(lambda pos: self._mouse_moved(pos))
+        self.loop_widget.scene().sigMouseMoved.connect(
+            lambda pos: self._mouse_moved(pos, xy=True))
         #: other runs overlaid: (label, store, [(plot, curve)])
         self.overlays: list[tuple[str, ColumnStore, list]] = []
 
@@ -353,7 +357,7 @@ class LivePlots(QtWidgets.QWidget):
     def _update_titles(self) -> None:
         """Each plot's title is its legend (outside the data, so it never covers a curve):
         the name, then a coloured line and label per curve shown."""
-        for panel in LAYOUTS.get(self.control, ()):
+        for panel in self._panels():
             keys, listed = [], set()
             for tr in panel.traces:
                 st = self.stores.get(tr.source)
@@ -400,17 +404,49 @@ class LivePlots(QtWidgets.QWidget):
                 parts.append(f"{panel.title.lower()} {tr.label}: {_fmt_display(value, unit)}")
         return "   ".join(parts)
 
-    def _mouse_moved(self, pos) -> None:
-        vb = self.time_view()
-        if vb is None or self.stores.get("run") is None:
+    def readout_xy(self, key: str, x: float, y: float) -> str:
+        """The cursor readout of the x–y plot ``key`` at (``x``, ``y``) in its display units
+        (e.g. strain in %, force in N): the cursor's coordinates, then the recorded sample
+        nearest to it on screen (distances in fractions of the visible ranges) with its
+        time since the run started."""
+        panel = next((p for p in self._panels() if p.key == key and p.xy), None)
+        st = self.stores.get("run")
+        if panel is None:
+            raise ValueError(f"{key!r} is not an x–y plot of the layout shown")
+        tr = panel.traces[0]                    # the measured curve
+        xname, yname = panel.xlabel.split(" (")[0], panel.ylabel
+        xunit = "%" if tr.x_scale == 100.0 else ""
+        yunit = panel.yunits or ("%" if tr.scale == 100.0 else "")
+        cursor = f"{xname} {_fmt_display(x, xunit)}, {yname} {_fmt_display(y, yunit)}"
+        if st is None or not len(st) or tr.x is None or not (st.has(tr.x) and st.has(tr.column)):
+            return cursor
+        xs = st.column(tr.x) * tr.x_scale
+        ys = st.column(tr.column) * tr.scale
+        (x0, x1), (y0, y1) = self.plots[key].getViewBox().viewRange()
+        dist = ((xs - x) / max(x1 - x0, 1e-300)) ** 2 + ((ys - y) / max(y1 - y0, 1e-300)) ** 2
+        if not np.isfinite(dist).any():
+            return cursor
+        i = int(np.nanargmin(dist))
+        t = float(st.column("time")[i]) - self.t0
+        return (f"{cursor}   nearest sample: t = {t:.4g} s, {xname} "
+                f"{_fmt_display(float(xs[i]), xunit)}, {yname} "
+                f"{_fmt_display(float(ys[i]), yunit)}")
+
+    def _mouse_moved(self, pos, xy: bool = False) -> None:
+        """Mouse moved over the time plots' scene (or, ``xy``, the x–y plot's)."""
+        if self.stores.get("run") is None:
             return
-        for panel in LAYOUTS.get(self.control, ()):
+        for panel in self._panels():
             plot = self.plots[panel.key]
-            if not panel.xy and plot.sceneBoundingRect().contains(pos):
-                # view x is in s since the start, whatever unit the axis labels show
-                x = plot.getViewBox().mapSceneToView(pos).x()
-                self.readout.setText(self.readout_at(float(x)))
-                return
+            if panel.xy != xy or not plot.sceneBoundingRect().contains(pos):
+                continue
+            point = plot.getViewBox().mapSceneToView(pos)
+            if panel.xy:
+                self.readout.setText(self.readout_xy(panel.key, float(point.x()),
+                                                     float(point.y())))
+            else:   # view x is in s since the start, whatever unit the axis labels show
+                self.readout.setText(self.readout_at(float(point.x())))
+            return
 
     def repaint_now(self) -> None:
         """Paint both plot views synchronously (benchmarks, screenshots)."""
@@ -434,7 +470,7 @@ class LivePlots(QtWidgets.QWidget):
         if unit == self.time_unit:
             return
         self.time_unit = unit
-        for panel in LAYOUTS.get(self.control, ()):
+        for panel in self._panels():
             if not panel.xy:
                 plot = self.plots[panel.key]
                 plot.getAxis("bottom").setScale(1.0 / factor)
@@ -555,12 +591,39 @@ class PreviewPlot(pg.GraphicsLayoutWidget):
         self.limit_line.hide()
         for c in (self.setpoint_curve, self.response_curve):
             _configure_curve(c)
+        #: cursor readout: time, setpoint and prediction under the mouse
+        self.readout = self.addLabel("", row=2, col=0, justify="left", size="8pt")
+        self._units = ("", "")
+        self.scene().sigMouseMoved.connect(self._mouse_moved)
+
+    def readout_at(self, t: float) -> str:
+        """The readout at ``t`` s of the plan: the setpoint and the prediction there (linear
+        between the points drawn), in the axes' units; "" before a preview."""
+        parts = [f"t = {t:.4g} s"]
+        for name, curve, unit in (("setpoint", self.setpoint_curve, self._units[0]),
+                                  ("predicted", self.response_curve, self._units[1])):
+            x, y = curve.getData()
+            if x is None or not len(x):
+                continue
+            if t < x[0] or t > x[-1]:
+                parts.append(f"{name} —")
+            else:
+                parts.append(f"{name} {_fmt_display(float(np.interp(t, x, y)), unit)}")
+        return "   ".join(parts) if len(parts) > 1 else ""
+
+    def _mouse_moved(self, pos) -> None:
+        for plot in (self.top, self.bottom):
+            if plot.sceneBoundingRect().contains(pos):
+                t = float(plot.getViewBox().mapSceneToView(pos).x())
+                self.readout.setText(self.readout_at(t))
+                return
 
     def clear_preview(self) -> None:
         """Remove the setpoint, the prediction and the limit line."""
         self.setpoint_curve.setData([], [])
         self.response_curve.setData([], [])
         self.limit_line.hide()
+        self.readout.setText("")
 
     def show_setpoint(self, t: np.ndarray, setpoint: np.ndarray, control: str) -> None:
         """Draw the planned setpoint (strain or Pa, SI) against time."""
@@ -570,6 +633,7 @@ class PreviewPlot(pg.GraphicsLayoutWidget):
         else:
             label_axis(self.top, "left", "setpoint pressure", "Pa")
             self.setpoint_curve.setData(t, setpoint)
+        self._units = ("%" if control == "strain" else "Pa", self._units[1])
         self.top.enableAutoRange()
 
     def show_response(self, t: np.ndarray | None, response: np.ndarray | None, control: str,
@@ -582,6 +646,7 @@ class PreviewPlot(pg.GraphicsLayoutWidget):
         else:
             scale = 100.0
             label_axis(self.bottom, "left", "predicted strain (%)")
+        self._units = (self._units[0], "N" if control == "strain" else "%")
         if response is None or t is None:
             self.response_curve.setData([], [])
         else:
