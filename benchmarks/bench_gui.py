@@ -12,7 +12,7 @@ Printed: the frame-time distribution (median, p95, max) of
   * live, zoomed  — the user zoomed to the last 20 s (clip-to-view),
   * engine        — end to end: the real runner on sim-3d with the load cell at 1 kS/s in
                     real time (virtual clock at speed 1 once the protocol starts) feeding the
-                    window through the RunController's sink and signals, on top of the same
+                    window through the rig process's pipe and signals, on top of the same
                     10^6-sample history; frames from the GUI's own 30 Hz loop,
   * naive         — for comparison, handing pyqtgraph the full 10^6-point arrays every
                     frame (its own downsampling and clip-to-view only; fewer frames).
@@ -70,46 +70,48 @@ def stats(times: list[float]) -> str:
 
 def engine_phase(window, app, seconds: float) -> tuple[list[float], float]:
     """Frames while the real runner streams 1 kS/s in real time into a 10^6-sample store;
-    returns the frame times (s) and the arrival rate measured meanwhile (S/s)."""
+    the run goes in a rig process as the GUI runs it (:class:`app.gui.rig_host.RigHost`).
+    Returns the frame times (s) and the arrival rate measured meanwhile (S/s)."""
     import math
-    import threading
 
     import protocols
-    from app.gui.workers import RunController
-    from rigs import build_rig
-    from protocols.runner import RunOptions
+    from app.gui.rig_host import RigHost, RunSpec
+    from rigs import describe_rig
 
-    rig = build_rig("sim-3d", seed=0, overrides={"force": {"rate": RATE, "block_size": 33}})
+    desc = describe_rig("sim-3d")
+    config = dict(desc.config, devices={**desc.config["devices"], "force": {
+        **desc.config["devices"]["force"], "rate": RATE, "block_size": 33}})
     store = ColumnStore(COLUMNS, capacity=N + int(seconds * RATE * 2) + 10_000,
                         differences=RESIDUALS["strain"])
     store.append(synthetic(N, t0=-N / RATE - 10.0))   # history that ends before t = 0
-    window._set_store(store, "strain", 0.08815, rig.config)
-    controller = RunController(rig, protocols.standard(1), RunOptions(progress_interval=1.0),
-                               threading.Lock())
-    started = threading.Event()
-    rows_at_start = [0]
+    window._set_store(store, "strain", 0.08815, config)
+    # contact search and relax in no time, then the protocol itself in real time
+    host = RigHost((config, desc.source), seed=0, speed=math.inf)
+    host.start()
+    deadline = time.monotonic() + 120.0
+    while not host.is_ready and time.monotonic() < deadline:
+        app.processEvents()
+        time.sleep(0.005)
+    run = host.start_run(RunSpec(protocol=protocols.standard(1), out_dir=None,
+                                 progress_interval=1.0))
+    started = []
 
     def on_event(kind, t, data):
-        """Switch to real time when the protocol itself starts (runs on the pump thread)."""
-        if kind == "segment" and not started.is_set():
-            rig.clock.speed = 1.0                       # the protocol itself in real time
-            started.set()
+        """Switch to real time when the protocol itself starts."""
+        if kind == "segment" and not started:
+            host.set_speed(1.0)
+            started.append(t)
 
-    from PyQt6 import QtCore
-
-    controller.event.connect(on_event, QtCore.Qt.ConnectionType.DirectConnection)
-    controller.dataReady.connect(lambda: store.extend(controller.take_blocks()))
-    rig.clock.speed = math.inf                          # contact search and relax: instant
-    controller.start()
-    deadline = time.monotonic() + 60.0
-    while not started.is_set() and time.monotonic() < deadline:
+    run.runEvent.connect(on_event)
+    run.dataReady.connect(lambda: store.extend(run.take_blocks()))
+    while not started and time.monotonic() < deadline:
         app.processEvents()
         time.sleep(0.005)
     settle = time.monotonic() + 0.5                     # absorb the blocks of the switch
     while time.monotonic() < settle:
         app.processEvents()
         time.sleep(0.005)
-    rows_at_start[0] = len(store)
+    rows_at_start = len(store)
     frames: list[float] = []
     end = time.monotonic() + seconds
     next_frame = time.monotonic()
@@ -122,12 +124,12 @@ def engine_phase(window, app, seconds: float) -> tuple[list[float], float]:
             window.plots.repaint_now()
             frames.append(time.perf_counter() - t0)
         time.sleep(0.001)
-    arrived = (len(store) - rows_at_start[0]) / seconds
-    controller.abort("benchmark over")
-    controller.wait(30)
+    arrived = (len(store) - rows_at_start) / seconds
+    run.abort("benchmark over")
+    run.wait(30)
     for _ in range(20):
         app.processEvents()
-    rig.close()
+    host.shutdown()
     return frames, arrived
 
 

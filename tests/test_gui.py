@@ -3,7 +3,8 @@ pause/resume/abort, inline validation, device faults, closing during a run, hist
 re-run, the live fit, and the in-memory buffers and decimation behind the plots.
 
 The window is driven the way a user drives it (buttons, text fields, the speed choice); the
-checks read the window's widgets and, for the rig state, the devices under the rig lock.
+checks read the window's widgets and, for the rig state, what the rig process (where the
+devices live) answers to a poll and what the run recorded about its safe state.
 """
 from __future__ import annotations
 
@@ -96,10 +97,30 @@ def kinds(w):
     return [k for k, _, _ in w.event_log]
 
 
-def stage_state(w):
-    """(position in m, moving) of the stage, read under the rig lock (no run, no poll)."""
-    with w.rig_lock:
-        return w.rig.stage.position(), w.rig.stage.is_moving()
+def device_state(qtbot, w, role):
+    """The rig process's answer to a fresh poll of ``role`` (no run going): its status."""
+    w.devices.submit("poll", role)
+    qtbot.waitUntil(lambda: w.devices.pending() == 0, timeout=10000)
+    return w.devices.snapshot(role)
+
+
+def stage_state(qtbot, w):
+    """(position in m, moving) of the stage, polled now in the rig process."""
+    st = device_state(qtbot, w, "stage")
+    return st["reading"], st["moving"]
+
+
+def stage_now(w):
+    """(position in m, moving) of the stage as last reported (polls every 0.5 s, and after
+    every job), for conditions waited on."""
+    st = w.devices.snapshot("stage")
+    return st.get("reading", math.nan), st.get("moving", True)
+
+
+def acquisition_stopped(folder):
+    """The run's safe state stopped the force acquisition (its recorded outcome)."""
+    outcome = {o["device"]: o for o in read_run(folder).metadata["safe_state"]}["force"]
+    return outcome["completed"] and "stop acquisition" in outcome["actions"]
 
 
 def wait_finished(qtbot, w, timeout=30000):
@@ -170,9 +191,9 @@ def test_p1_full_speed_pause_resume_abort_and_screenshot(qtbot, open_window, tmp
     assert result.status == "aborted"
     run = read_run(result.folder)
     assert run.status == "aborted" and len(run["time"]) == len(w.store) > 0
-    position, moving = stage_state(w)
+    position, moving = stage_state(qtbot, w)
     assert abs(position - START_POSITION) < 1e-5 and not moving
-    assert not w.rig.force._running
+    assert acquisition_stopped(result.folder)
     assert w.run_panel.start_button.isEnabled()
     assert "finished: aborted" in w.run_panel.state_label.text()
 
@@ -195,8 +216,7 @@ def test_p8_on_sim_2d(qtbot, open_window):
     assert np.corrcoef(strain, model)[0, 1] > 0.95
     assert len(w.plots.curve_data("strain", "SDVES (live)")[0]) > 50
     assert len(w.plots.curve_data("loop", "measured")[0]) > 50
-    with w.rig_lock:
-        assert w.rig.pressure.setpoint == 0.0   # vented at the end
+    assert device_state(qtbot, w, "pressure")["setpoint"] == 0.0   # vented at the end
     assert w.run_panel.progress.value() == 1000
 
 
@@ -263,13 +283,13 @@ def test_device_fault_mid_run_gives_message_and_safe_state(qtbot, open_window):
     w.run_panel.select_speed("×100")
     w.run_panel.start_button.click()
     qtbot.waitUntil(lambda: w.store is not None and len(w.store) > 2000, timeout=30000)
-    w.rig.force.faults.inject("disconnect")     # the USB cable of the DAQ comes out
+    w.devices.submit("fault", "force", "disconnect")   # the USB cable of the DAQ comes out
     result = wait_finished(qtbot, w)
     assert result.status == "failed" and "ConnectionLost" in result.reason
     banner = w.run_panel.banner
     assert banner.isVisibleTo(w.run_panel) and "ConnectionLost" in banner.text()
     assert "safe state" in banner.text()
-    position, moving = stage_state(w)
+    position, moving = stage_state(qtbot, w)
     assert abs(position - START_POSITION) < 1e-5 and not moving
     run = read_run(result.folder)
     assert run.status == "failed" and len(run["time"]) >= 2000   # the data are kept
@@ -292,7 +312,7 @@ def assert_stopped_safely(qtbot, w):
     result = wait_finished(qtbot, w)
     assert result.status == "aborted" and "EMERGENCY STOP" in result.reason
     assert read_run(result.folder).status == "aborted"
-    position, moving = stage_state(w)
+    position, moving = stage_state(qtbot, w)
     assert abs(position - START_POSITION) < 1e-5 and not moving
 
 
@@ -886,7 +906,7 @@ def test_manual_control_enforces_the_rigs_limits(qtbot, open_window):
                     and m.position is not None, timeout=10000)
     lo, hi = m.limits["stage"]["travel_limits"]
     vmax = m.limits["stage"]["max_velocity"]
-    start, _ = stage_state(w)
+    start, _ = stage_state(qtbot, w)
     target = round(start - 1e-3, 6)             # 1 mm up from where it is
     m.target.setText(f"{target * 1e3:g} mm")
     m.target.returnPressed.emit()
@@ -895,8 +915,8 @@ def test_manual_control_enforces_the_rigs_limits(qtbot, open_window):
     qtbot.waitUntil(lambda: m.limits["stage"].get("referenced") is True, timeout=30000)
     m.velocity.setText(f"{0.5 * vmax * 1e3:g} mm/s")
     m.target.returnPressed.emit()
-    qtbot.waitUntil(lambda: abs(stage_state(w)[0] - target) < 1e-6
-                    and not stage_state(w)[1], timeout=30000)
+    qtbot.waitUntil(lambda: abs(stage_now(w)[0] - target) < 1e-6 and not stage_now(w)[1],
+                    timeout=30000)
     m.target.setText(f"{(hi + 1e-3) * 1e3:g} mm")            # beyond the travel
     m.target.returnPressed.emit()
     assert "outside the stage's travel" in m.message.text()
@@ -910,18 +930,18 @@ def test_manual_control_enforces_the_rigs_limits(qtbot, open_window):
     m.target.setText("12 kPa")                               # not a length
     m.target.returnPressed.emit()
     assert "length" in m.message.text()
-    assert abs(stage_state(w)[0] - target) < 1e-6            # none of those moved it
+    assert abs(stage_state(qtbot, w)[0] - target) < 1e-6            # none of those moved it
     m.velocity.setText(f"{0.5 * vmax * 1e3:g} mm/s")
     m.jog_step.setText("0.2 mm")
     qtbot.waitUntil(lambda: m.position is not None and abs(m.position - target) < 1e-6,
                     timeout=10000)
     m.jog_down.click()                          # down = into the packing = +0.2 mm
-    qtbot.waitUntil(lambda: abs(stage_state(w)[0] - (target + 2e-4)) < 1e-6
-                    and not stage_state(w)[1], timeout=30000)
+    qtbot.waitUntil(lambda: abs(stage_now(w)[0] - (target + 2e-4)) < 1e-6
+                    and not stage_now(w)[1], timeout=30000)
     # the worker checks again, whatever the panel let through
     w.devices.submit("move", "stage", (hi + 1.0, 1e-4))
     qtbot.waitUntil(lambda: "not moved" in w.run_panel.log.toPlainText(), timeout=10000)
-    assert abs(stage_state(w)[0] - (target + 2e-4)) < 1e-6
+    assert abs(stage_state(qtbot, w)[0] - (target + 2e-4)) < 1e-6
     assert not {"pressure", "vent"} & {b.text().lower() for b in m.widgets
                                        if isinstance(b, QtWidgets.QPushButton)}
     # disabled during a run
@@ -939,13 +959,15 @@ def test_manual_pressure_on_the_2d_rig(qtbot, open_window):
     qtbot.waitUntil(lambda: "pressure_range" in m.limits.get("pressure", {}), timeout=10000)
     m.setpoint.setText("5 kPa")
     m.setpoint.returnPressed.emit()
-    qtbot.waitUntil(lambda: w.rig.pressure.setpoint == 5000.0, timeout=10000)
+    qtbot.waitUntil(lambda: w.devices.snapshot("pressure").get("setpoint") == 5000.0,
+                    timeout=10000)
     lo, hi = m.limits["pressure"]["pressure_range"]
     m.setpoint.setText(f"{(hi + 1000.0) / 1e3:g} kPa")
     m.setpoint.returnPressed.emit()
     assert "outside the controller's range" in m.message.text()
     m.vent.click()
-    qtbot.waitUntil(lambda: w.rig.pressure.setpoint == 0.0, timeout=10000)
+    qtbot.waitUntil(lambda: w.devices.snapshot("pressure").get("setpoint") == 0.0,
+                    timeout=10000)
     assert not hasattr(m, "jog_up") or m.jog_up not in m.widgets   # no stage on this rig
 
 
@@ -981,28 +1003,23 @@ def test_overlay_of_several_runs(qtbot, open_window):
 
 
 def test_rig_switch_does_not_wait_for_the_old_rig_to_close(qtbot, open_window):
-    import threading
+    import signal
 
     w = open_window("sim-3d")
-    old_stage = w.rig.stage
-    release, closing = threading.Event(), threading.Event()
-    real_close = old_stage.close
-
-    def slow_close():
-        """The old stage takes as long as we say to close (a slow serial port)."""
-        closing.set()
-        release.wait(60)
-        real_close()
-
-    old_stage.close = slow_close
-    w.set_rig("sim-2d")                         # returns while the old stage still closes
-    assert set(w.rig_panel.rows) == {"pressure", "strain"}
-    qtbot.waitUntil(closing.is_set, timeout=10000)
-    assert not release.is_set()                 # the GUI thread did not wait for it
-    release.set()
+    old = w.devices
+    os.kill(old.pid, signal.SIGSTOP)            # the old rig cannot close (a hung port)
+    try:
+        w.set_rig("sim-2d")                     # returns while the old rig still closes
+        assert set(w.rig_panel.rows) == {"pressure", "strain"}
+        new = w.devices
+        assert new is not old and new.pid is None     # waits for the old one, not the GUI
+        assert not old.join(0)
+    finally:
+        os.kill(old.pid, signal.SIGCONT)
     qtbot.waitUntil(lambda: all(row.state.text().startswith("connected")
                                 for row in w.rig_panel.rows.values()), timeout=30000)
-    assert not old_stage.connected
+    assert old.join(0) and old.exitcode == 0    # it closed its devices and ended by itself
+    assert new.pid is not None and new.pid != old.pid
 
 
 def test_column_store_from_recorded_columns():
@@ -1018,3 +1035,92 @@ def test_column_store_from_recorded_columns():
     with pytest.raises(ValueError, match="values"):
         ColumnStore.from_columns({"time": np.arange(3.0), "force": np.arange(2.0)})
     assert len(ColumnStore.from_columns({"time": np.empty(0)})) == 0
+
+
+# ============================================================================ processes
+def test_a_killed_rig_process_is_shown_and_replaced(qtbot, open_window):
+    """The rig process dies mid-run (kill -9): the run ends at once as failed with a banner
+    and a notification saying the safe state is not confirmed, never a hang; a new rig
+    process takes the rig and runs again."""
+    import signal
+
+    from app.gui.rig_host import RigProcessDied
+
+    w = open_window("sim-3d")
+    start_paced_run(qtbot, w)
+    old = w.devices
+    os.kill(old.pid, signal.SIGKILL)
+    result = wait_finished(qtbot, w)
+    assert isinstance(result, RigProcessDied) and "killed by signal 9" in str(result)
+    assert "RIG PROCESS LOST" in w.run_panel.banner.text()
+    assert "not confirmed" in w.run_panel.banner.text()
+    assert w.run_panel.state_label.text().startswith("finished: failed")
+    assert any("RIG PROCESS LOST" in box.windowTitle() for box in w.notices)
+    assert w.devices is not old and w.run_panel.eta_label.text() == "—"
+    qtbot.waitUntil(lambda: all(row.state.text().startswith("connected")
+                                for row in w.rig_panel.rows.values()), timeout=30000)
+    start_paced_run(qtbot, w)                   # the new rig process runs
+    w.stop_button.click()
+    assert_stopped_safely(qtbot, w)
+
+
+def slow_fit(*args, **kwargs):
+    """Stands in for the fit in the cancellation test: it never ends by itself."""
+    import time
+
+    time.sleep(600)
+
+
+def test_fit_now_runs_in_a_process_cancelled_when_the_data_shown_change(qtbot, open_window,
+                                                                        monkeypatch):
+    import app.gui.main_window as main_window
+
+    assert fit_available()
+    w = open_window("sim-3d")
+    pp = w.protocol_panel
+    pp.choose_standard("p1")
+    pp.set_param("rate", "1e-3 /s")
+    pp.set_param("hold", "10 s")
+    wait_ready(qtbot, w)
+    w.run_panel.start_button.click()
+    result = wait_finished(qtbot, w)
+    monkeypatch.setattr(main_window, "fit_snapshot", slow_fit)
+    w.model_panel.fit_button.click()
+    assert f"samples of run {result.folder.name}" in w.model_panel.fit_status.text()
+    qtbot.waitUntil(lambda: w.tasks.busy("fit"), timeout=30000)
+    w.set_rig("sim-2d")                         # another rig: the fit is not wanted any more
+    assert f"fit of run {result.folder.name} cancelled" in w.run_panel.log.toPlainText()
+    qtbot.waitUntil(lambda: not w.tasks.busy("fit"), timeout=30000)   # its process ended
+    assert w.last_fit is None and w.model_panel.fit_status.text() == ""
+
+
+def test_cursor_readout_in_the_xy_plot_and_the_preview(qtbot):
+    from app.gui.plots import LivePlots, PreviewPlot
+
+    plots = LivePlots()
+    qtbot.addWidget(plots)
+    n = 1000
+    t = 5.0 + 0.01 * np.arange(n)
+    strain = 0.03 * np.arange(n) / n
+    force = 2.0 * strain ** 2
+    store = ColumnStore.from_columns({"time": t, "strain": strain, "force": force,
+                                      "model_force": force, "setpoint_strain": strain},
+                                     ["time", "strain", "force", "model_force",
+                                      "setpoint_strain"])
+    plots.attach(store, "strain")
+    plots.refresh(force=True)
+    i = 700
+    text = plots.readout_xy("loop", 100 * strain[i], force[i] + 1e-6)
+    assert text.startswith(f"strain {100 * strain[i]:.4g} %, force ")
+    assert f"nearest sample: t = {t[i] - t[0]:.4g} s, strain {100 * strain[i]:.4g} %" in text
+    with pytest.raises(ValueError, match="not an x–y plot"):
+        plots.readout_xy("force", 0.0, 0.0)
+
+    preview = PreviewPlot()
+    qtbot.addWidget(preview)
+    assert preview.readout_at(1.0) == ""
+    times = np.array([0.0, 10.0, 20.0])
+    preview.show_setpoint(times, np.array([0.0, 0.02, 0.02]), "strain")
+    preview.show_response(times, np.array([0.0, 1.0, 0.5]), "strain")
+    assert preview.readout_at(5.0) == "t = 5 s   setpoint 1 %   predicted 500 mN"
+    assert preview.readout_at(25.0) == "t = 25 s   setpoint —   predicted —"

@@ -104,7 +104,7 @@ def test_gui_run_with_automatic_refit_fits_in_a_worker_process(qtbot, tmp_path):
         w.model_panel.auto_fit.setChecked(True)
         qtbot.waitUntil(lambda: w.run_panel.start_button.isEnabled(), timeout=20000)
         w.run_panel.start_button.click()
-        assert w.live_fitter is not None and w.live_fitter.folder == w.last_folder
+        assert w.live_fit_folder is not None and w.live_fit_folder == w.last_folder
         qtbot.waitUntil(lambda: w.controller is None, timeout=60000)
         folder = w.last_result.folder
         qtbot.waitUntil(lambda: "(worker process)" in w.model_panel.fit_status.text(),

@@ -7,9 +7,10 @@ control (Start, Pause/Resume, Abort, an always-visible emergency Stop, progress 
 simulation speed of virtual rigs), live plots with the SDVES overlay and residual, the model
 panel (Table II sets; fitting when ``models.fit`` is installed) and the run history.
 
-The GUI never blocks: devices and runs live on worker threads, long computations (fits,
-reading run folders) in worker processes (:mod:`app.gui.workers`); the run reaches the GUI
-only through Qt signals, and the plots are drawn from in-memory buffers
+The GUI never blocks: the rig's devices and runs live in a rig process
+(:mod:`app.gui.rig_host`), long computations (fits, reading run folders) in worker processes
+(:mod:`app.gui.workers`); the run reaches the GUI only through Qt signals, and the plots are
+drawn from in-memory buffers
 (:mod:`app.gui.buffers`). Panels are docks (layout and choices kept in QSettings), the File
 menu saves figures and CSV from a run folder's full data, a manual-control dock moves the
 stage or sets a pressure within the rig's limits, and no dialog is modal.

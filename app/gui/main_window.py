@@ -1,11 +1,12 @@
 """The softrig main window: wires the docks (rig, manual control, protocol, run, model,
-history), the menus, the worker threads and processes, and the live plots.
+history), the menus, the rig process and the worker processes, and the live plots.
 
-Threads and processes (see :mod:`app.gui.workers`): the GUI thread only draws and reacts;
-the device worker does every device call outside runs; a run owns the devices on its own
-thread (resting regularly so it never holds the interpreter for long) and reaches the GUI
-only through Qt signals; fits, run folders, overlays, figures and CSV exports are computed
-in worker processes, previews and dry runs on a background thread pool. Every run display
+Processes and threads: the GUI thread only draws and reacts. The rig's devices live in the
+rig process (:mod:`app.gui.rig_host`), which builds the rig and does every device call and
+every run; it reaches the GUI only through Qt signals. Fits (in a process of their own,
+cancelled when the data shown change), run folders, overlays, figures and CSV exports are
+computed in worker processes, previews and dry runs on a background thread pool
+(:mod:`app.gui.workers`). Every run display
 renders from one :class:`~app.gui.run_state.RunModel`. No dialog is modal, so EMERGENCY STOP
 (button and Esc) acts whatever is open. Redraws are throttled by a timer and only happen
 when data arrived or the view changed.
@@ -13,7 +14,6 @@ when data arrived or the view changed.
 from __future__ import annotations
 
 import math
-import threading
 import time
 from collections import deque
 from pathlib import Path
@@ -23,8 +23,7 @@ from PyQt6 import QtCore, QtGui, QtWidgets
 
 from app.runs import unique_run_folder
 from drivers.clock import VirtualClock
-from drivers.rig import Rig
-from rigs import build_rig
+from rigs import RigConfigError, RigDescription
 
 from .buffers import ColumnStore
 from .dialogs import ask, choose_path, notify
@@ -33,15 +32,15 @@ from .fit_text import display_rms
 from .history_panel import HistoryPanel, scan_runs
 from .manual_panel import ManualPanel
 from .model_panel import ModelPanel
-from .modeling import (LIVE_FIT_MAX_SAMPLES, close_live_fitter, expected_rows,
-                       fit_snapshot, gui_live_fitter, limits_rig, live_model_for,
-                       model_overlay, model_params_for, protocol_of_run)
+from .modeling import (LIVE_FIT_MAX_SAMPLES, expected_rows, fit_snapshot, limits_rig,
+                       live_fit_settings, model_overlay, model_params_for, protocol_of_run)
 from .plots import FIT_COLUMNS, RESIDUALS, LivePlots
 from .protocol_panel import ProtocolPanel
 from .rig_panel import RigPanel
 from .run_panel import RunPanel
 from .run_state import RunModel, safe_state_text
-from .workers import BackgroundTasks, DeviceWorker, RunController
+from .rig_host import RigHost, RigProcessDied, RigRun, RunSpec, describe
+from .workers import BackgroundTasks
 
 __all__ = ["MainWindow", "REDRAW_HZ", "POLL_INTERVAL_MS"]
 
@@ -76,11 +75,15 @@ class MainWindow(QtWidgets.QMainWindow):
         #: wall time source (s) for durations shown, e.g. how long a fit took
         self.wall = time.monotonic
         self.auto_connect = auto_connect
-        self.rig: Rig | None = None
-        self.rig_lock = threading.Lock()
-        self.devices: DeviceWorker | None = None
+        #: the rig shown (what its configuration says; its devices live in the rig process)
+        self.rig: RigDescription | None = None
+        self._rig_spec = None                # what the rig process builds the rig from
+        #: the rig process (devices, device jobs, runs)
+        self.devices: RigHost | None = None
         self.reported: dict[str, dict] = {}
-        self.controller: RunController | None = None
+        self.controller: RigRun | None = None
+        #: s: the latest rig time reported (device statuses, run events and data)
+        self.rig_time: float | None = None
         self.store: ColumnStore | None = None
         self.store_control = ""          # "strain"/"stress" of the run shown ("" before one)
         self.store_height: float | None = None
@@ -88,7 +91,9 @@ class MainWindow(QtWidgets.QMainWindow):
         self.store_protocol = None
         self.store_folder: Path | None = None
         self.last_fit: dict | None = None
-        self.live_fitter = None  # app.live_fit.LiveFitter of the run (auto refit on)
+        #: the run folder whose automatic refit (live-fit worker) is going, if any
+        self.live_fit_folder: Path | None = None
+        self._fit_run: Path | None = None    # the run the fit going on belongs to
         #: the one source of truth for the run's state; every run display renders from it
         self.run_state = RunModel()
         self.last_result = None
@@ -100,6 +105,7 @@ class MainWindow(QtWidgets.QMainWindow):
         self.close_question: QtWidgets.QMessageBox | None = None
         self._closed = False
         self._readings_version = -1
+        self._fit_store_source: ColumnStore | None = None   # the data the fit going on is of
         self.tasks = BackgroundTasks(workers=2, parent=self)
         self.tasks.done.connect(self._task_done)
         self.tasks.warm_up()
@@ -145,10 +151,9 @@ class MainWindow(QtWidgets.QMainWindow):
                                     "(stage stopped and retracted, pressure vented); Esc")
         self.stop_button.clicked.connect(self.emergency_stop)
         # application-wide: Esc stops while any window of the GUI (a dialog too) is active
-        self.stop_shortcut = QtGui.QShortcut(
-            QtGui.QKeySequence(QtCore.Qt.Key.Key_Escape), self,
-            context=QtCore.Qt.ShortcutContext.ApplicationShortcut,
-            activated=self.emergency_stop)
+        self.stop_shortcut = QtGui.QShortcut(QtGui.QKeySequence(QtCore.Qt.Key.Key_Escape), self)
+        self.stop_shortcut.setContext(QtCore.Qt.ShortcutContext.ApplicationShortcut)
+        self.stop_shortcut.activated.connect(self.emergency_stop)
         toolbar.addWidget(self.stop_button)
         self.status_label = QtWidgets.QLabel()
         toolbar.addWidget(self.status_label)
@@ -247,29 +252,31 @@ class MainWindow(QtWidgets.QMainWindow):
         """File, Run and View menus; the run shortcuts (F5 start, F6 pause/resume, F8 abort;
         Esc is the emergency stop, application-wide)."""
         bar = self.menuBar()
-        file_menu = bar.addMenu("&File")
-        self.save_figure_action = file_menu.addAction("Save figure…", self.save_figure_dialog)
-        self.export_csv_action = file_menu.addAction("Export CSV…", self.export_csv_dialog)
-        self.open_folder_action = file_menu.addAction("Open run folder",
-                                                      self.open_run_folder)
+        file_menu = _add_menu(bar, "&File")
+        self.save_figure_action = _add_action(file_menu, "Save figure…", self.save_figure_dialog)
+        self.export_csv_action = _add_action(file_menu, "Export CSV…", self.export_csv_dialog)
+        self.open_folder_action = _add_action(file_menu, "Open run folder",
+                                              self.open_run_folder)
         file_menu.addSeparator()
-        file_menu.addAction("Quit", QtGui.QKeySequence.StandardKey.Quit, self.close)
-        run_menu = bar.addMenu("&Run")
-        self.start_action = run_menu.addAction("Start", QtGui.QKeySequence("F5"),
-                                               self.start_run)
-        self.pause_action = run_menu.addAction("Pause / resume", QtGui.QKeySequence("F6"),
-                                               self.toggle_pause)
-        self.abort_action = run_menu.addAction("Abort", QtGui.QKeySequence("F8"),
-                                               lambda: self.abort_run("aborted by user"))
-        run_menu.addAction("EMERGENCY STOP (Esc)", self.emergency_stop)
+        _add_action(file_menu, "Quit", self.close,
+                    QtGui.QKeySequence(QtGui.QKeySequence.StandardKey.Quit))
+        run_menu = _add_menu(bar, "&Run")
+        self.start_action = _add_action(run_menu, "Start", self.start_run,
+                                        QtGui.QKeySequence("F5"))
+        self.pause_action = _add_action(run_menu, "Pause / resume", self.toggle_pause,
+                                        QtGui.QKeySequence("F6"))
+        self.abort_action = _add_action(run_menu, "Abort",
+                                        lambda: self.abort_run("aborted by user"),
+                                        QtGui.QKeySequence("F8"))
+        _add_action(run_menu, "EMERGENCY STOP (Esc)", self.emergency_stop)
         for action in (self.start_action, self.pause_action, self.abort_action):
             # also while a notification or another of the GUI's windows is active
             action.setShortcutContext(QtCore.Qt.ShortcutContext.ApplicationShortcut)
-        view = bar.addMenu("&View")
+        view = _add_menu(bar, "&View")
         for dock in self.docks.values():
             view.addAction(dock.toggleViewAction())
         view.addSeparator()
-        view.addAction("Restore default layout", self._default_layout)
+        _add_action(view, "Restore default layout", self._default_layout)
 
     # ------------------------------------------------------------------ settings
     def _restore_settings(self) -> None:
@@ -373,42 +380,67 @@ class MainWindow(QtWidgets.QMainWindow):
 
     # ------------------------------------------------------------------ rig
     def set_rig(self, spec) -> None:
-        """Use another rig (built-in name, .toml path or Rig); only while no run goes."""
+        """Use another rig (built-in name, .toml path or Rig); only while no run goes. The
+        rig is built in its own process (:class:`~app.gui.rig_host.RigHost`): the GUI thread
+        only reads the configuration."""
         if self.running:
             self.run_panel.add_log("the rig cannot change during a run")
             return
         try:
-            rig = spec if hasattr(spec, "devices") else build_rig(spec, seed=self.seed)
-        except (ValueError, OSError) as exc:
+            rig, build_spec = describe(spec)
+        except (ValueError, OSError, RigConfigError) as exc:
             self._error(f"cannot use rig {spec}: {exc}")
             return
-        previous = self.devices
-        if previous is not None:
-            previous.retire()   # closes its devices on its own thread: the GUI never waits
-        self.rig = rig
-        self.reported = {}
-        self.rig_lock = threading.Lock()
-        worker = DeviceWorker(rig, self.rig_lock, parent=self, after=previous)
-        # a late status of the previous rig's worker must not reach the new rig's rows
-        worker.status.connect(
-            lambda role, st, w=worker: self._device_status(role, st) if w is self.devices
-            else None)
-        worker.failed.connect(
-            lambda role, action, msg, w=worker: self._device_failed(role, action, msg)
-            if w is self.devices else None)
-        self.devices = worker
-        worker.start()
+        self.rig, self._rig_spec = rig, build_spec
+        self.rig_time = None
+        self._start_host()
         self.rig_panel.set_rig(rig)
         self.manual_panel.set_rig(rig)
-        virtual = isinstance(rig.clock, VirtualClock)
-        self.run_panel.set_speed_available(virtual, rig.clock.speed if virtual else None)
+        clock = rig.clock
+        speed = clock.speed if isinstance(clock, VirtualClock) else None
+        self.run_panel.set_speed_available(speed is not None, speed)
         self.protocol_panel.set_rig(rig)
         self.model_panel.set_rig(rig.name, self.run_panel.out_dir.text() or "runs")
+        self._cancel_fit(f"rig {rig.name} chosen")
         self._reset_fit()
         self.setWindowTitle(f"softrig — {rig.name}")
         self.run_panel.add_log(f"rig {rig.name}: {', '.join(rig.devices)}")
+
+    def _start_host(self) -> None:
+        """A rig process for the rig shown; the previous one closes its devices first, on
+        its own (the GUI never waits for it)."""
+        rig = self.rig
+        assert rig is not None
+        previous = self.devices
+        if previous is not None:
+            previous.retire()
+        self.reported = {}
+        speed = rig.clock.speed if isinstance(rig.clock, VirtualClock) else None
+        host = RigHost(self._rig_spec, seed=self.seed, speed=speed, parent=self,
+                       after=previous)
+        # a late message of a previous rig's process must not reach the new rig's rows
+        host.status.connect(
+            lambda role, st, h=host: self._device_status(role, st) if h is self.devices
+            else None)
+        host.failed.connect(
+            lambda role, action, msg, h=host: self._device_failed(role, action, msg)
+            if h is self.devices else None)
+        host.died.connect(lambda msg, h=host: self._host_died(msg) if h is self.devices
+                          else None)
+        host.liveFit.connect(self._live_fit_done)
+        self.devices = host
+        host.start()
         if self.auto_connect and rig.simulated:
-            self.devices.submit("connect")
+            host.submit("connect")
+
+    def _host_died(self, message: str) -> None:
+        """The rig process ended unexpectedly: say so and start a new one (a run going on
+        ends through its ``finished``)."""
+        self._error(message)
+        if self.controller is None and not self._closed and self.rig is not None:
+            self.run_panel.add_log("starting a new rig process")
+            self._start_host()
+            self._render_run()
 
     def _device_action(self, action: str, role: str) -> None:
         if self.running or self.devices is None:
@@ -423,6 +455,8 @@ class MainWindow(QtWidgets.QMainWindow):
                                + (f" {value}" if value is not None else ""))
 
     def _device_status(self, role: str, st: dict) -> None:
+        if st.get("time") is not None:
+            self.rig_time = float(st["time"])
         self.rig_panel.update_status(role, st)
         self.manual_panel.set_limits(role, st.get("limits") or {})
         if role == "stage":
@@ -446,7 +480,7 @@ class MainWindow(QtWidgets.QMainWindow):
     # ------------------------------------------------------------------ run control
     @property
     def running(self) -> bool:
-        """True while a run is in progress (until its thread has ended)."""
+        """True while a run is in progress (until its result came back)."""
         return self.controller is not None
 
     def _update_start(self) -> None:
@@ -457,41 +491,37 @@ class MainWindow(QtWidgets.QMainWindow):
         ready = self.protocol_panel.ready
         why = self.protocol_panel.error or (
             "" if ready else "the protocol is not checked against the rig yet")
-        self.run_panel.render(self.run_state, can_start=ready, why_not=why)
+        self.run_panel.show_state(self.run_state, can_start=ready, why_not=why)
 
     def _speed(self) -> float:
         clock = getattr(self.rig, "clock", None)
         return clock.speed if isinstance(clock, VirtualClock) else 1.0
 
     def start_run(self) -> None:
-        """Start the protocol shown in the protocol panel (when it is ready)."""
-        from protocols.runner import STRAIN_COLUMNS, STRESS_COLUMNS, RunOptions
+        """Start the protocol shown in the protocol panel (when it is ready) in the rig
+        process."""
+        from protocols.runner import STRAIN_COLUMNS, STRESS_COLUMNS
 
-        rig = self.rig
-        if self.running or not self.protocol_panel.ready or rig is None:
+        rig, host = self.rig, self.devices
+        if self.running or not self.protocol_panel.ready or rig is None or host is None:
             return
         proto = self.protocol_panel.protocol
         out = unique_run_folder(self.run_panel.out_dir.text() or "runs", proto.name)
-        options = RunOptions(
-            out_dir=out, seed=self.seed,
-            live_model=live_model_for(rig, proto, self.model_panel.source, out.parent),
+        live_fit = live_fit_settings(self.model_panel)
+        spec = RunSpec(
+            protocol=proto, out_dir=out, seed=self.seed,
             progress_interval=max(proto.duration / 1000.0, 0.05),
             metadata={"protocol_source": proto.source(), "started_from": "softrig gui",
                       "model_choice": self.model_panel.source or "rig default",
-                      **self.run_panel.notes_metadata()})
+                      **self.run_panel.notes_metadata()},
+            model_source=self.model_panel.source, runs_dir=str(out.parent), live_fit=live_fit)
         columns = STRAIN_COLUMNS if proto.control == "strain" else STRESS_COLUMNS
-        try:
-            self.live_fitter = gui_live_fitter(self.model_panel, rig, proto, out)
-            controller = RunController(rig, proto, options, self.rig_lock, parent=self,
-                                       extra_sinks=[self.live_fitter.sink]
-                                       if self.live_fitter else ())
-        except Exception as exc:  # noqa: BLE001 - e.g. a bad model preset for this rig
-            self._error(f"cannot start: {type(exc).__name__}: {exc}")
-            return
         self._set_store(ColumnStore([c for c, _ in columns],
                                     capacity=expected_rows(proto, rig.config),
                                     differences=RESIDUALS[proto.control]),
                         proto.control, proto.height, rig.config, proto, folder=out)
+        self.live_fit_folder = out if live_fit is not None else None
+        controller = host.start_run(spec, parent=self)
         controller.runEvent.connect(self._run_event)
         controller.dataReady.connect(self._take_data)
         controller.finished.connect(self._run_finished)
@@ -506,7 +536,6 @@ class MainWindow(QtWidgets.QMainWindow):
                                f"start {proto.name} on {rig.name} → {out}")
         self._set_running_ui(True)
         self._render_run()
-        controller.start()
 
     def pause_run(self) -> None:
         """Pause at the next segment boundary (Pause button)."""
@@ -539,11 +568,11 @@ class MainWindow(QtWidgets.QMainWindow):
 
     def emergency_stop(self) -> None:
         """Abort the run at once (safe state within one block), whatever the run's state and
-        whatever dialog is open; without a run, bring every device to its safe state on
-        the device thread."""
+        whatever dialog is open; without a run, bring every device to its safe state in
+        the rig process."""
         if self.controller is not None:
             self.abort_run("EMERGENCY STOP")
-        elif self.devices is not None:
+        elif self.devices is not None and self.rig is not None:
             self.devices.submit("safe")
             self.run_panel.show_banner(f"EMERGENCY STOP: devices sent to the safe state "
                                        f"({safe_state_text(self.rig.devices)})")
@@ -551,8 +580,11 @@ class MainWindow(QtWidgets.QMainWindow):
 
     def set_speed(self, speed: float) -> None:
         """Simulation speed of a virtual rig clock (``math.inf`` = as fast as possible)."""
-        if isinstance(getattr(self.rig, "clock", None), VirtualClock):
-            self.rig.clock.speed = speed
+        clock = self.rig.clock if self.rig is not None else None
+        if isinstance(clock, VirtualClock):
+            clock.speed = speed
+            if self.devices is not None:
+                self.devices.set_speed(speed)
             self.run_state.set_speed(speed)
             label = "as fast as possible" if math.isinf(speed) else f"×{speed:g}"
             self.run_panel.add_log(f"simulation speed {label}")
@@ -592,18 +624,24 @@ class MainWindow(QtWidgets.QMainWindow):
         blocks = self.controller.take_blocks()
         if blocks:
             self.store.extend(blocks)
+            self.rig_time = self.store.last("time")
 
     def _run_finished(self, result) -> None:
         controller = self.controller
         self._take_data()
         self.controller = None
-        if self.live_fitter is not None:  # its last fit comes in the background
-            self.tasks.submit("livefit", close_live_fitter, self.live_fitter)
-            self.live_fitter = None
         self.last_result = result
         self._set_running_ui(False)
-        self.run_state.thread_ended(result if isinstance(result, BaseException) else None)
+        if isinstance(result, RigProcessDied):
+            self.run_state.engine_lost(str(result))
+        else:
+            self.run_state.thread_ended(result if isinstance(result, BaseException) else None)
         self._render_run()
+        if isinstance(result, RigProcessDied):
+            self._notify("softrig: RIG PROCESS LOST", str(result), warning=True)
+            if not self._closed and self.rig is not None and not self._close_pending:
+                self.run_panel.add_log("starting a new rig process")
+                self._start_host()
         if isinstance(result, BaseException):
             self.run_panel.add_log(self.run_state.banner)
         else:
@@ -632,6 +670,8 @@ class MainWindow(QtWidgets.QMainWindow):
     # ------------------------------------------------------------------ drawing
     def _set_store(self, store: ColumnStore, control: str, height, config: dict,
                    protocol=None, folder=None) -> None:
+        if store is not self.store:
+            self._cancel_fit(f"now showing {self._run_name(folder)}")
         self.store, self.store_control = store, control
         self.store_folder = folder  # the run the data shown belong to (fits say so)
         self.store_height, self.store_config = height, config
@@ -658,10 +698,9 @@ class MainWindow(QtWidgets.QMainWindow):
             self._readings_version = store.version
             for role, col in _LIVE_READINGS[self.store_control].items():
                 self.rig_panel.show_reading(role, store.last(col))
-        clock = getattr(self.rig, "clock", None)
-        if clock is not None:
-            self.status_label.setText(f"   rig time {clock.now():10.1f} s   "
-                                      f"{len(store) if store is not None else 0} samples shown")
+        rig_time = "—" if self.rig_time is None else f"{self.rig_time:10.1f} s"
+        self.status_label.setText(f"   rig time {rig_time}   "
+                                  f"{len(store) if store is not None else 0} samples shown")
 
     # ------------------------------------------------------------------ model
     def _preset_changed(self, preset) -> None:
@@ -712,23 +751,27 @@ class MainWindow(QtWidgets.QMainWindow):
             self.fit_timer.stop()
 
     def fit_now(self, auto: bool = False) -> bool:
-        """Fit SDVES to the data shown, off the GUI thread (also during a run, on a snapshot);
-        False when no fit was started (no fitting module, too few data, a fit running)."""
+        """Fit SDVES to the data shown in a process of its own (also during a run, on a
+        snapshot); False when no fit was started (no fitting module, too few data, an
+        automatic refit while a fit is still going). "Fit now" supersedes a fit going on:
+        that one is cancelled."""
         store = self.store
-        if auto and self.live_fitter is not None:  # the worker process fits: show its records
-            n = self.model_panel.load_live_fits(self.live_fitter.folder)
+        if auto and self.live_fit_folder is not None:  # the live-fit worker fits: its records
+            n = self.model_panel.load_live_fits(self.live_fit_folder)
             self.model_panel.fit_status.setText(f"live fit in a worker process: {n} fit(s) of "
-                                                f"run {self.live_fitter.folder.name}")
+                                                f"run {self.live_fit_folder.name}")
             return False
         if not self.model_panel.fitting or store is None or len(store) < 20:
             if not auto:
                 self.run_panel.add_log("fit: no data to fit")
             return False
         if self.tasks.busy("fit"):
-            return False
+            if auto:
+                return False
+            self.tasks.cancel("fit")
+        config = self.store_config or (self.rig.config if self.rig else {})
         try:
-            start = model_params_for(self.store_config or (self.rig.config if self.rig else {}), self.store_protocol,
-                                     self.model_panel.preset)
+            start = model_params_for(config, self.store_protocol, self.model_panel.preset)
         except (KeyError, ValueError, TypeError) as exc:
             self._error(f"fit: no starting parameters: {exc}")
             return False
@@ -743,12 +786,24 @@ class MainWindow(QtWidgets.QMainWindow):
         flags = (np.array([s.history_only for s in proto.steps]) if proto is not None
                  else None)
         self._fit_store_source = store
+        self._fit_run = self.store_folder
         self._fit_started = self.wall()
         self.tasks.submit("fit", fit_snapshot, data, self.store_control, start,
-                          self.store_height, self.store_config, flags,
-                          self.model_panel.hold_tau_w.isChecked(), process=True)
-        self.model_panel.fit_status.setText(f"fitting {len(store)} samples…")
+                          self.store_height, config, flags,
+                          self.model_panel.hold_tau_w.isChecked(), cancellable=True)
+        self.model_panel.fit_status.setText(f"fitting {len(store)} samples of "
+                                            f"{self._run_name(self.store_folder)}…")
         return True
+
+    @staticmethod
+    def _run_name(folder) -> str:
+        """"run NAME" of a run folder (or "the data shown" without one)."""
+        return f"run {Path(folder).name}" if folder is not None else "the data shown"
+
+    def _cancel_fit(self, why: str) -> None:
+        """End a fit going on (its data are no longer shown) and say so in the fit panel."""
+        if self.tasks.busy("fit") and self.tasks.cancel("fit"):
+            self.run_panel.add_log(f"fit of {self._run_name(self._fit_run)} cancelled: {why}")
 
     def _fit_done(self, out: dict) -> None:
         control = self.store_control
@@ -762,7 +817,7 @@ class MainWindow(QtWidgets.QMainWindow):
         measured = names[2]                     # force (strain control) or strain (stress)
         rms = display_rms(cols[measured], out["overlay"], control)
         seconds = self.wall() - self._fit_started
-        self.model_panel.show_fit(out, run=self.store_folder, seconds=seconds, rms=rms)
+        self.model_panel.show_fit(out, run=self._fit_run, seconds=seconds, rms=rms)
         self.run_panel.add_log(f"fit: RMS {rms[0]:.3g} {rms[1]} over {out['samples']} "
                                f"samples in {seconds:.1f} s")
 
@@ -846,6 +901,8 @@ class MainWindow(QtWidgets.QMainWindow):
     # ------------------------------------------------------------------ background results
     def _task_done(self, kind: str, tag: int, result, error) -> None:
         if kind == "fit":
+            if not self.tasks.is_current(kind, tag):
+                return                  # cancelled or superseded: not the data shown
             if error is not None:
                 self.model_panel.fit_status.setText(
                     f"fit failed: {type(error).__name__}: {error}")
@@ -872,10 +929,6 @@ class MainWindow(QtWidgets.QMainWindow):
                 self._error(f"cannot open the run folder: {error}")
             elif not self.running:
                 self.show_run(result)
-        elif kind == "livefit" and error is None:
-            n = self.model_panel.load_live_fits(result)
-            self.model_panel.fit_status.setText(f"live fit: {n} fit(s) of run {result.name} "
-                                                "(worker process)")
         elif kind == "overlay":
             if error is not None:
                 self._error(f"overlay failed: {type(error).__name__}: {error}")
@@ -884,6 +937,16 @@ class MainWindow(QtWidgets.QMainWindow):
                 store.replace_column(_MODEL_COLUMN[self.store_control], np.asarray(result))
                 self.plots.attach(store, self.store_control)
                 self.run_panel.add_log("overlay updated")
+
+    def _live_fit_done(self, folder: Path) -> None:
+        """The last automatic refit of a run is written: show its records (when that run is
+        still the one shown)."""
+        if self.live_fit_folder == folder:
+            self.live_fit_folder = None
+        if self.store_folder is not None and Path(self.store_folder) == Path(folder):
+            n = self.model_panel.load_live_fits(folder)
+            self.model_panel.fit_status.setText(f"live fit: {n} fit(s) of run {folder.name} "
+                                                "(worker process)")
 
     def _error(self, message: str) -> None:
         self.run_panel.show_banner(message)
@@ -913,7 +976,7 @@ class MainWindow(QtWidgets.QMainWindow):
     def closeEvent(self, event: QtGui.QCloseEvent | None) -> None:
         """During a run: ask (a non-modal question: the window, EMERGENCY STOP included,
         keeps working meanwhile), then abort and close once the engine reached the safe
-        state. Otherwise stop the workers and close the devices on the device thread."""
+        state. Otherwise stop the workers and close the devices in the rig process."""
         if event is None:                # Qt always passes one (the stub allows None)
             return
         if self.controller is not None:
@@ -945,3 +1008,22 @@ class MainWindow(QtWidgets.QMainWindow):
         self.tasks.shutdown(wait=False)
         if self.devices is not None:
             self.devices.shutdown(close_devices=True, timeout=10.0)
+
+
+def _add_menu(bar: QtWidgets.QMenuBar | None, title: str) -> QtWidgets.QMenu:
+    """A menu of the window's menu bar (Qt always makes both; its stub allows None)."""
+    menu = bar.addMenu(title) if bar is not None else None
+    if menu is None:
+        raise RuntimeError(f"Qt made no {title!r} menu")
+    return menu
+
+
+def _add_action(menu: QtWidgets.QMenu, text: str, slot,
+                shortcut: QtGui.QKeySequence | None = None) -> QtGui.QAction:
+    """An action of ``menu`` calling ``slot()`` (with ``shortcut`` if given)."""
+    action = QtGui.QAction(text, menu)
+    if shortcut is not None:
+        action.setShortcut(shortcut)
+    action.triggered.connect(lambda _checked=False: slot())
+    menu.addAction(action)
+    return action

@@ -104,7 +104,7 @@ class ManualPanel(QtWidgets.QGroupBox):
 
     # ------------------------------------------------------------------ state
     def set_limits(self, role: str, limits: dict) -> None:
-        """What ``role`` reported (DeviceWorker status ``limits``)."""
+        """What ``role`` reported (device status ``limits``)."""
         self.limits[role] = dict(limits)
 
     def set_position(self, position: float | None) -> None:

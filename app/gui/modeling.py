@@ -20,7 +20,7 @@ from ..live_fit import LIVE_FIT_MAX_SAMPLES, fit_snapshot
 from ..live_model import SDVESLiveModel
 from ..model_source import default_preset, packing_params, resolve_model
 
-__all__ = ["model_params_for", "live_model_for", "gui_live_fitter", "close_live_fitter",
+__all__ = ["model_params_for", "live_model_for", "live_fit_settings", "start_live_fitter",
            "stress_geometry", "predict", "prediction_warnings", "model_overlay",
            "protocol_of_run", "limits_rig", "expected_rows", "fit_snapshot",
            "LIVE_FIT_MAX_SAMPLES"]
@@ -43,25 +43,26 @@ def live_model_for(rig, protocol, source: str | None,
     return SDVESLiveModel(resolve_model(source, rig.name, rig.config, protocol, runs_dir))
 
 
-def gui_live_fitter(panel, rig, protocol, folder):
-    """A :class:`app.live_fit.LiveFitter` for a GUI run when the model panel's automatic
-    refit is on (every ``auto_interval`` s of run time, starting from the panel's set), else
-    None."""
+def live_fit_settings(panel) -> dict | None:
+    """The automatic refit the model panel asks for: ``{"every": s of run time,
+    "hold_tau_w": bool}`` (the keyword arguments of :func:`start_live_fitter`), or None when
+    it is off or fitting is not available."""
     if not (panel.fitting and panel.auto_fit.isChecked()):
         return None
+    return {"every": float(panel.auto_interval.value()),
+            "hold_tau_w": bool(panel.hold_tau_w.isChecked())}
+
+
+def start_live_fitter(rig, protocol, folder, source: str | None, every: float,
+                      hold_tau_w: bool):
+    """A :class:`app.live_fit.LiveFitter` for a run (in the process that runs it): a fit
+    every ``every`` s of run time, starting from the parameters of the model ``source``
+    (see :func:`model_params_for`)."""
     from ..live_fit import LiveFitter
 
-    start = model_params_for(rig.config, protocol, panel.source)
-    return LiveFitter(folder, protocol, start, every=float(panel.auto_interval.value()),
-                      control=protocol.control, height=protocol.height, rig_config=rig.config,
-                      hold_tau_w=panel.hold_tau_w.isChecked())
-
-
-def close_live_fitter(fitter):
-    """End a LiveFitter (waits for its final fit; run it off the GUI thread); returns its
-    run folder."""
-    fitter.close()
-    return fitter.folder
+    start = model_params_for(rig.config, protocol, source)
+    return LiveFitter(folder, protocol, start, every=float(every), control=protocol.control,
+                      height=protocol.height, rig_config=rig.config, hold_tau_w=hold_tau_w)
 
 
 def stress_geometry(rig_config: dict) -> tuple[float, float]:
@@ -163,7 +164,7 @@ def model_overlay(data: dict, control: str, params, height: float | None,
 
 def limits_rig(rig, reported: dict[str, dict]):
     """A stand-in for ``rig`` whose devices answer with the limits they reported on the
-    device thread (:class:`~app.gui.workers.DeviceWorker` status ``limits``), so that
+    rig process (:class:`~app.gui.rig_host.RigHost` status ``limits``), so that
     ``protocols.rig_limits`` runs on the GUI thread without touching a device. Returns None
     when a device the limits need has not reported yet (not connected)."""
     devices = {}

@@ -3,7 +3,8 @@ names — and only those — with identity, connection state, live reading and t
 buttons (connect; reference for the stage; tare for the force sensor).
 
 The panel never calls a device: its buttons emit ``action(action, role)``, which the main
-window hands to the :class:`~app.gui.workers.DeviceWorker`; statuses come back through
+window hands to the rig process (:class:`~app.gui.rig_host.RigHost`); statuses come back
+through
 :meth:`RigPanel.update_status` and, during a run, live readings through
 :meth:`RigPanel.show_reading`.
 """
@@ -73,7 +74,7 @@ class DeviceRow:
         self.state.setStyleSheet(f"color: {colour}; font-weight: bold")
 
     def update(self, st: dict) -> None:
-        """Show a DeviceWorker status dict."""
+        """Show a device status dict (:class:`~app.gui.device_jobs.DeviceJobs`)."""
         info = st.get("identity")
         if info is not None:
             parts = [info.model or info.name]

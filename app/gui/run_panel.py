@@ -114,10 +114,10 @@ class RunPanel(QtWidgets.QGroupBox):
         layout.addWidget(self.log, 1)
 
         self.paused = False
-        self.render(RunModel())
+        self.show_state(RunModel())
 
     # ------------------------------------------------------------------ state
-    def render(self, model: RunModel, can_start: bool = False, why_not: str = "") -> None:
+    def show_state(self, model: RunModel, can_start: bool = False, why_not: str = "") -> None:
         """Show ``model`` (the run state every widget renders from): buttons, state line,
         progress, segment, ETA and banner."""
         active = model.active

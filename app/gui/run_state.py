@@ -3,7 +3,7 @@
 :class:`RunModel` takes the user's requests (start, pause, resume, abort, emergency stop) and
 the runner's events, in order, and keeps everything the widgets show: the state, the progress
 of the protocol (paused time excluded), the segment, the ETA, the banner and readable log
-lines. Every widget renders from it (:meth:`app.gui.run_panel.RunPanel.render`), so no
+lines. Every widget renders from it (:meth:`app.gui.run_panel.RunPanel.show_state`), so no
 display can lag another or keep a previous run's values. No Qt here: the model is tested on
 its own, with the rig times of the events and explicit wall times.
 
@@ -201,8 +201,9 @@ class RunModel:
     # ------------------------------------------------------------------ requests (GUI)
     def begin(self, protocol: str, duration: float, roles, speed: float) -> None:
         """A new run was started: everything of the previous one is forgotten."""
-        self.__init__(name="set-up", protocol=protocol, duration=float(duration),
-                      roles=tuple(roles), speed=float(speed), version=self.version + 1)
+        fresh = RunModel(name="set-up", protocol=protocol, duration=float(duration),
+                         roles=tuple(roles), speed=float(speed), version=self.version + 1)
+        vars(self).update(vars(fresh))
         self._eta = EtaEstimator(self.duration)
 
     def request_pause(self) -> None:
@@ -233,13 +234,22 @@ class RunModel:
         self.version += 1
 
     def thread_ended(self, error: BaseException | None = None) -> None:
-        """The run thread ended (after its last event); ``error`` kept it from starting."""
+        """The run ended (after its last event); ``error`` kept it from starting."""
         if error is not None:
             self.status, self.reason = "failed", f"{type(error).__name__}: {error}"
             self.banner = f"the run could not start: {self.reason}"
         if self.name != "finished":
             self.name = "finished"
             self.status = self.status or "interrupted"
+        self.eta = None
+        self.version += 1
+
+    def engine_lost(self, message: str) -> None:
+        """The process running the engine died during the run: the run failed and nothing
+        about its safe state is known (the banner says to check the rig)."""
+        self.status, self.reason = "failed", message
+        self.banner = f"RIG PROCESS LOST: {message}"
+        self.name = "finished"
         self.eta = None
         self.version += 1
 

@@ -1,0 +1,195 @@
+"""Device jobs outside runs, executed where the rig's devices live (the rig process, see
+:mod:`app.gui.rig_process`): connect, close, reference, tare, the live readings, the safe
+state and manual control. No Qt here: results go to the ``report`` callback.
+
+Every job but ``fault`` takes the rig lock (a run holds it for its whole duration); a
+``poll`` skips when the lock is taken (during a run the readings come from its data).
+"""
+from __future__ import annotations
+
+import threading
+from typing import Any, Callable
+
+import numpy as np
+
+from drivers.errors import DeviceError
+from drivers.interfaces import device_report
+
+from .manual_checks import check_move, check_pressure, check_velocity
+
+__all__ = ["DeviceJobs", "ACTIONS"]
+
+#: every job a :class:`DeviceJobs` knows (see its docstring)
+ACTIONS = ("connect", "close", "reference", "tare", "poll", "safe", "move", "stop",
+           "pressure", "vent", "fault")
+
+
+class DeviceJobs:
+    """Runs device jobs on one rig, one at a time, and reports each device's state.
+
+    Jobs (``run(action, role, value)``; ``role=None`` = every device of the rig):
+        "connect", "close", "reference" (stage), "tare" (force), "poll" (live readings),
+        "safe" (stage stop, pressure vented, acquisition stopped); manual control:
+        "move" (stage, value = (position m, velocity m/s), checked against the travel range
+        and maximum velocity the stage reports), "stop" (stage), "pressure" (value Pa,
+        checked against the controller's range and limits), "vent"; "fault" (value = a
+        fault name, e.g. "disconnect": injected into a *simulated* device, also during a
+        run — the fault campaign's and the tests' cable pulled out; ValueError for a
+        hardware device).
+
+    ``report(kind, *args)`` receives ("status", role, dict) after every job touching
+    ``role`` — ``connected`` (bool), ``identity`` (DeviceInfo or None), ``reading`` (SI float
+    or None), ``referenced`` and ``moving`` (stage), ``offset`` (force tare, V),
+    ``setpoint`` (Pa), ``limits`` (what the device reported: travel_limits, max_velocity,
+    pressure_range, ...), ``error`` (text or None) — and ("failed", role, action, message)
+    when a job raised.
+    """
+
+    def __init__(self, rig, lock: threading.Lock, report: Callable[..., None]):
+        self.rig = rig
+        self.lock = lock
+        self.report = report
+        self.state: dict[str, dict] = {role: {"connected": False, "identity": None,
+                                              "reading": None, "error": None, "limits": {}}
+                                       for role in rig.devices}
+
+    def run(self, action: str, role: str | None = None, value: Any = None) -> None:
+        """Execute one job (the caller's thread); failures are reported, never raised."""
+        if action not in ACTIONS:
+            self.report("failed", role or "", action, f"unknown device action {action!r}")
+            return
+        roles = [role] if role is not None else list(self.rig.devices)
+        if action == "fault":
+            for r in roles:
+                self._do(action, r, value)
+        elif action == "poll":
+            if not self.lock.acquire(blocking=False):
+                return  # a run owns the devices; readings come from its data
+            try:
+                for r in roles:
+                    self._do(action, r, value)
+            finally:
+                self.lock.release()
+        else:
+            with self.lock:
+                for r in roles:
+                    self._do(action, r, value)
+
+    def _do(self, action: str, role: str, value: Any = None) -> None:
+        st = self.state.get(role)
+        if st is None:
+            self.report("failed", role, action, f"rig {self.rig.name!r} has no {role} device")
+            return
+        dev = self.rig.devices[role]
+        try:
+            if action == "connect":
+                if not dev.connected:
+                    st["identity"] = dev.connect()
+                st["limits"] = device_report(dev)
+                _read(role, dev, st)
+            elif action == "close":
+                dev.close()
+            elif action == "reference":
+                if role != "stage":
+                    raise ValueError(f"{role} has no reference move")
+                _require(dev, role)
+                dev.reference()
+                _read(role, dev, st)
+            elif action == "tare":
+                if role != "force":
+                    raise ValueError(f"{role} cannot be tared")
+                _require(dev, role)
+                st["offset"] = dev.tare()
+                _read(role, dev, st)
+            elif action == "poll":
+                if dev.connected:
+                    _read(role, dev, st)
+            elif action == "safe":
+                _safe(role, dev)
+            elif action == "fault":
+                faults = getattr(dev, "faults", None)
+                if faults is None:
+                    raise ValueError(f"{role} is not a simulated device: no fault to inject")
+                faults.inject(str(value))
+            else:  # manual control: move, stop, pressure, vent
+                _require(dev, role)
+                _manual(action, role, dev, value)
+                _read(role, dev, st)
+            if action not in ("poll", "close", "connect", "fault") and dev.connected:
+                st["limits"] = device_report(dev)  # e.g. referenced after a reference move
+            st["error"] = None
+        except Exception as exc:  # noqa: BLE001 - every failure is reported in the row
+            message = f"{type(exc).__name__}: {exc}"
+            st["error"] = message
+            self.report("failed", role, action, message)
+        st["connected"] = bool(dev.connected)
+        self.report("status", role, dict(st))
+
+
+def _require(dev, role: str) -> None:
+    if not dev.connected:
+        raise DeviceError("not connected (press Connect first)", device=role)
+
+
+def _read(role: str, dev, st: dict) -> None:
+    """One live reading (SI) into ``st``."""
+    if role == "stage":
+        st["reading"] = float(dev.position())
+        st["referenced"] = bool(dev.referenced)
+        st["moving"] = bool(dev.is_moving())
+    elif role == "force":
+        st["reading"] = float(np.mean(_one_block(dev).values))
+        st["offset"] = float(dev.offset)
+    elif role == "pressure":
+        st["reading"] = float(dev.pressure()[1])
+        st["setpoint"] = float(dev.setpoint)
+    elif role == "strain":
+        st["reading"] = float(_one_block(dev).values[-1])
+
+
+def _manual(action: str, role: str, dev, value: Any) -> None:
+    """One manual-control command, checked again against what the device reports now;
+    raises ValueError with the reason for a value outside its limits."""
+    if action in ("move", "stop") and role != "stage":
+        raise ValueError(f"{role} is not a stage")
+    if action in ("pressure", "vent") and role != "pressure":
+        raise ValueError(f"{role} is not a pressure controller")
+    if action == "move":
+        position, velocity = (float(v) for v in value)
+        report = device_report(dev)
+        why = check_move(position, report) or check_velocity(velocity, report)
+        if why:
+            raise ValueError(f"not moved: {why}")
+        dev.set_velocity(velocity)
+        dev.move_to(position)
+    elif action == "stop":
+        dev.stop()
+    elif action == "pressure":
+        why = check_pressure(float(value), device_report(dev))
+        if why:
+            raise ValueError(f"not set: {why}")
+        dev.set_pressure(float(value))
+    else:
+        dev.vent()
+
+
+def _one_block(dev):
+    """One block of an acquisition device started and stopped around it."""
+    dev.start()
+    try:
+        return dev.read()
+    finally:
+        dev.stop()
+
+
+def _safe(role: str, dev) -> None:
+    """The safe state of one device, outside a run: stage stopped, pressure vented,
+    acquisition stopped. Never raises for a device that is not connected."""
+    if not dev.connected:
+        return
+    if role == "stage":
+        dev.stop()
+    elif role == "pressure":
+        dev.vent()
+    elif role in ("force", "strain"):
+        dev.stop()

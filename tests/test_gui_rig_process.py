@@ -1,0 +1,144 @@
+"""The GUI's child processes without a window: the rig process (devices and runs out of the
+GUI process) reaches the safe state on its own when the GUI goes away, a rig is described
+without building it, and a fit in a process of its own is cancelled at once.
+"""
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("QT_QPA_PLATFORM", "offscreen")
+
+import time  # noqa: E402
+
+import pytest  # noqa: E402
+
+import protocols  # noqa: E402
+from protocols.recorder import read_run  # noqa: E402
+from rigs import build_rig, describe_rig  # noqa: E402
+
+START_POSITION = 0.0175  # sim-3d: [experiment] start_position, the safe state's position
+
+
+def next_message(conn, kind: str, what: str | None = None, timeout: float = 120.0):
+    """The next message of ``kind`` (and, for events, of kind ``what``) from the rig
+    process; fails when none comes (the process would hang the GUI)."""
+    while True:
+        assert conn.poll(timeout), f"no {kind} {what or ''} message from the rig process"
+        msg = conn.recv()
+        if msg[0] == kind and (what is None or msg[1] == what):
+            return msg
+
+
+def test_rig_process_runs_and_reaches_the_safe_state_when_the_gui_goes_away(tmp_path):
+    """The GUI process dies mid-run (its end of the pipe closes): the rig process aborts the
+    run, the engine brings the rig to its safe state, the devices are closed and the run
+    folder says why."""
+    from app.gui.rig_process import RunSpec, serve
+    from app.gui.workers import process_context
+
+    ctx = process_context()
+    gui, child = ctx.Pipe()
+    proc = ctx.Process(target=serve, args=(child, "sim-3d", 1, 10.0), daemon=True)
+    proc.start()
+    child.close()
+    try:
+        assert next_message(gui, "ready") == ("ready", ["stage", "force"])
+        gui.send(("job", "poll", "stage", None))
+        status = next_message(gui, "status")
+        assert status[1] == "stage" and status[2]["connected"] is False
+        folder = tmp_path / "run"
+        gui.send(("run", RunSpec(protocol=protocols.standard("p1", rate=3e-4), out_dir=folder,
+                                 seed=1, progress_interval=1.0)))
+        assert next_message(gui, "columns")[1][0] == "time"
+        next_message(gui, "event", "segment")          # the protocol itself goes
+        assert next_message(gui, "blocks")[1].shape[0] > 0
+        gui.close()                                    # the GUI process is gone
+        proc.join(120)
+        assert proc.exitcode == 0
+    finally:
+        if proc.is_alive():
+            proc.kill()
+    run = read_run(folder)
+    assert run.status == "aborted" and "the GUI process ended" in run.metadata["reason"]
+    safe = {o["device"]: o for o in run.metadata["safe_state"]}
+    assert safe["stage"]["completed"] and safe["force"]["completed"]
+    assert abs(safe["stage"]["readback"]["position"] - START_POSITION) < 1e-5
+    assert safe["stage"]["readback"]["moving"] is False
+
+
+def test_rig_process_reports_a_rig_it_cannot_build():
+    from app.gui.rig_process import serve
+    from app.gui.workers import process_context
+
+    ctx = process_context()
+    gui, child = ctx.Pipe()
+    bad = ({"name": "bad", "devices": {"stage": {"backend": "sim", "travel": "far"}}},
+           "bad.toml")
+    proc = ctx.Process(target=serve, args=(child, bad, 0, None), daemon=True)
+    proc.start()
+    child.close()
+    kind, message = next_message(gui, "build_failed")
+    proc.join(30)
+    assert "bad.toml" in message and "RigConfigError" in message
+    assert proc.exitcode == 0
+
+
+@pytest.mark.parametrize("spec", ["sim-3d", "sim-2d", "sim-3d-serial",
+                                  "drivers/rigs/lab-3d.toml", "drivers/rigs/lab-2d.toml"])
+def test_a_rig_described_without_building_it_is_the_rig_built(spec):
+    desc = describe_rig(spec)
+    rig = build_rig(spec)
+    try:
+        assert (desc.name, desc.source, desc.config) == (rig.name, rig.source, rig.config)
+        assert list(desc.devices) == list(rig.devices)
+        assert desc.simulated == rig.simulated and desc.limits == rig.limits
+        assert type(desc.clock) is type(rig.clock)
+        assert getattr(desc.clock, "speed", None) == getattr(rig.clock, "speed", None)
+    finally:
+        rig.close()
+
+
+def test_device_jobs_name_what_they_cannot_do():
+    import threading
+
+    from app.gui.device_jobs import DeviceJobs
+
+    rig = build_rig("sim-2d", seed=0)
+    reports = []
+    jobs = DeviceJobs(rig, threading.Lock(), lambda *msg: reports.append(msg))
+    jobs.run("tare", "pressure")
+    jobs.run("reference", "stage")
+    jobs.run("dance", None)
+    failed = [m for m in reports if m[0] == "failed"]
+    assert failed[0][1:3] == ("pressure", "tare") and "cannot be tared" in failed[0][3]
+    assert failed[1][1] == "stage" and "has no stage device" in failed[1][3]
+    assert "unknown device action 'dance'" in failed[2][3]
+    jobs.run("connect", None)
+    jobs.run("pressure", "pressure", 5000.0)
+    status = [m for m in reports if m[0] == "status" and m[1] == "pressure"][-1][2]
+    assert status["connected"] and status["setpoint"] == 5000.0 and status["error"] is None
+    jobs.run("fault", "pressure", "disconnect")        # a simulated cable pulled out
+    jobs.run("poll", "pressure")
+    assert "ConnectionLost" in (reports[-1][2]["error"] or "")
+    rig.close()
+
+
+def test_a_fit_in_its_own_process_is_cancelled_at_once(qtbot):
+    from app.gui.workers import BackgroundTasks, TaskCancelled
+
+    tasks = BackgroundTasks()
+    try:
+        with qtbot.waitSignal(tasks.done, timeout=60000) as blocker:
+            tasks.submit("fit", os.getpid, cancellable=True)
+        kind, tag, result, error = blocker.args
+        assert error is None and result != os.getpid()     # another process
+        with qtbot.waitSignal(tasks.done, timeout=60000) as blocker:
+            tag = tasks.submit("fit", time.sleep, 600, cancellable=True)
+            qtbot.waitUntil(lambda: tasks.busy("fit"), timeout=30000)
+            tasks.cancel("fit")
+        kind, done_tag, result, error = blocker.args
+        assert done_tag == tag and isinstance(error, TaskCancelled)
+        assert not tasks.is_current("fit", tag)
+        qtbot.waitUntil(lambda: not tasks.busy("fit"), timeout=10000)
+    finally:
+        tasks.shutdown(wait=True)
