@@ -34,7 +34,7 @@ def test_rig_process_runs_and_reaches_the_safe_state_when_the_gui_goes_away(tmp_
     run, the engine brings the rig to its safe state, the devices are closed and the run
     folder says why."""
     from app.gui.rig_process import RunSpec, serve
-    from app.gui.workers import process_context
+    from app.gui.processes import process_context
 
     ctx = process_context()
     gui, child = ctx.Pipe()
@@ -68,7 +68,7 @@ def test_rig_process_runs_and_reaches_the_safe_state_when_the_gui_goes_away(tmp_
 
 def test_rig_process_reports_a_rig_it_cannot_build():
     from app.gui.rig_process import serve
-    from app.gui.workers import process_context
+    from app.gui.processes import process_context
 
     ctx = process_context()
     gui, child = ctx.Pipe()

@@ -26,7 +26,7 @@ from rigs import RigDescription, describe_rig
 from .buffers import BlockInbox
 from .device_jobs import ACTIONS
 from .rig_process import RunSpec, serve
-from .workers import process_context
+from .processes import process_context
 
 __all__ = ["RigHost", "RigRun", "RigProcessDied", "RunSpec", "describe"]
 

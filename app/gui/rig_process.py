@@ -286,7 +286,10 @@ def serve(conn, spec, seed: int, speed: float | None) -> None:
     # started as a daemon (the GUI's exit never waits for it: it gets SIGTERM, aborts and
     # closes), it still starts the live-fit worker of a run, which it ends itself
     multiprocessing.current_process().daemon = False
+    from drivers.clock import VirtualClock
     from rigs import build_rig
+
+    from .processes import lower_priority
 
     try:
         if isinstance(spec, tuple):
@@ -294,8 +297,10 @@ def serve(conn, spec, seed: int, speed: float | None) -> None:
             rig = build_rig(config, seed=seed, source=source)
         else:
             rig = build_rig(spec, seed=seed)
-        if speed is not None and hasattr(rig.clock, "speed"):
-            rig.clock.speed = float(speed)
+        if isinstance(rig.clock, VirtualClock):   # virtual time: no deadline to miss
+            lower_priority()
+            if speed is not None:
+                rig.clock.speed = float(speed)
     except Exception as exc:  # noqa: BLE001 - the GUI shows why the rig is not usable
         conn.send(("build_failed", f"{type(exc).__name__}: {exc}"))
         conn.close()

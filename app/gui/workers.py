@@ -1,6 +1,6 @@
-"""Computations off the GUI thread (:class:`BackgroundTasks`) and the multiprocessing
-context of every GUI child process (:func:`process_context`). Devices and runs live in the
-rig process (:mod:`app.gui.rig_host`).
+"""Computations off the GUI thread (:class:`BackgroundTasks`). Devices and runs live in the
+rig process (:mod:`app.gui.rig_host`); every child process comes from
+:func:`app.gui.processes.process_context`.
 
 :class:`BackgroundTasks` runs computations and reports through the ``done`` signal, tagged so
 a stale result can be recognised and dropped. Long pure computations (reading a run folder,
@@ -16,27 +16,14 @@ from __future__ import annotations
 import concurrent.futures
 import itertools
 import multiprocessing
-import multiprocessing.context
 import threading
 from typing import Callable
 
 from PyQt6 import QtCore
 
-__all__ = ["BackgroundTasks", "TaskCancelled", "process_context", "PRELOAD"]
+from .processes import lower_priority, process_context
 
-
-#: modules the worker processes' fork server imports once (each worker then starts with them)
-PRELOAD = ["numpy", "models", "protocols.recorder", "protocols.runner", "rigs",
-           "app.gui.rig_process"]
-
-
-def process_context() -> multiprocessing.context.ForkServerContext:
-    """The multiprocessing context of every GUI child process (rig process, worker
-    processes): a fork server (a fresh interpreter: nothing of Qt or of the GUI process's
-    threads is inherited) with :data:`PRELOAD` imported."""
-    ctx = multiprocessing.get_context("forkserver")
-    ctx.set_forkserver_preload(PRELOAD)
-    return ctx
+__all__ = ["BackgroundTasks", "TaskCancelled"]
 
 
 class TaskCancelled(Exception):
@@ -93,7 +80,8 @@ class BackgroundTasks(QtCore.QObject):
         """The worker processes, started on first use (:func:`process_context`)."""
         if self._process_pool is None:
             self._process_pool = concurrent.futures.ProcessPoolExecutor(
-                max_workers=self._processes, mp_context=process_context())
+                max_workers=self._processes, mp_context=process_context(),
+                initializer=lower_priority)
         return self._process_pool
 
     def _own_process(self, kind: str, tag: int, fn: Callable, args, kwargs):
@@ -188,6 +176,7 @@ def _in_process(pool: concurrent.futures.ProcessPoolExecutor, fn: Callable, args
 
 def _send_result(conn, fn: Callable, args, kwargs) -> None:
     """Body of a cancellable job's process: ``(True, result)`` or ``(False, exception)``."""
+    lower_priority()
     try:
         out = (True, fn(*args, **kwargs))
     except Exception as exc:  # noqa: BLE001 - handed to the GUI
