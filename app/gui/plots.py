@@ -289,7 +289,7 @@ class LivePlots(QtWidgets.QWidget):
         self.loop_widget.clear()
         self.plots, self.curves = {}, {}
         self.control = control
-        first_time_plot = None
+        first_time_plot = last_time_plot = None
         row = 0
         for panel in LAYOUTS[control]:
             if panel.xy:
@@ -305,6 +305,7 @@ class LivePlots(QtWidgets.QWidget):
                     plot.setXLink(first_time_plot)
                 plot.getViewBox().sigXRangeChanged.connect(self._mark_view_dirty)
                 plot.setAutoVisible(y=True)
+                last_time_plot = plot
             label_axis(plot, "left", panel.ylabel, panel.yunits)
             plot.showGrid(x=True, y=True, alpha=0.25)
             items = []
@@ -317,6 +318,11 @@ class LivePlots(QtWidgets.QWidget):
                 items.append((tr, curve))
             self.plots[panel.key] = plot
             self.curves[panel.key] = items
+        # the time plots share their x axis: only the lowest draws it (one axis to redraw
+        # per frame instead of three while the run is followed)
+        for panel in LAYOUTS[control]:
+            if not panel.xy and self.plots[panel.key] is not last_time_plot:
+                self.plots[panel.key].hideAxis("bottom")
 
     def set_overlays(self, runs: list[tuple[str, ColumnStore]]) -> None:
         """Overlay other runs (label, store with the same control mode's columns) on the
@@ -514,6 +520,10 @@ class LivePlots(QtWidgets.QWidget):
             plans[source] = (i0, i1)
         for panel in LAYOUTS[self.control]:
             self._draw_panel(panel, plans, pixels, t0)
+        # the views' auto-range now, not while painting: a range changed inside a paint
+        # asks for another paint (two paints per view and frame, each redrawing axes)
+        for plot in self.plots.values():
+            plot.getViewBox().prepareForPaint()
         if vb is not None:
             self._update_time_unit(vb)
         self.frames += 1
