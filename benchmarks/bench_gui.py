@@ -46,7 +46,7 @@ N = 1_000_000
 RATE = 1000.0          # S/s arriving
 FPS = 30.0
 COLUMNS = ["time", "setpoint_strain", "setpoint_position", "position", "strain", "force",
-           "force_raw", "model_force", "segment"]
+           "force_raw", "model_force", "model_force_sd", "segment"]   # the runner's, in order
 
 
 def synthetic(n: int, t0: float = 0.0, seed: int = 0) -> np.ndarray:
@@ -58,7 +58,7 @@ def synthetic(n: int, t0: float = 0.0, seed: int = 0) -> np.ndarray:
     model = 0.16 * (strain / 0.03) ** 4
     force = model + 1e-3 * rng.standard_normal(n)
     return np.column_stack([t, strain, 0.02 + strain * 0.088, 0.02 + strain * 0.088, strain,
-                            force, force / 2.0, model, np.floor(phase * 3)])
+                            force, force / 2.0, model, np.full(n, 1e-4), np.floor(phase * 3)])
 
 
 def stats(times: list[float]) -> str:
@@ -222,7 +222,7 @@ def main() -> int:
         store.append(block)
         for panel in LAYOUTS["strain"]:
             for tr, curve in plots.curves[panel.key]:
-                if tr.source != "run":
+                if tr.source != "run" or not store.has(tr.column):
                     continue
                 x = store.column(tr.x) * tr.x_scale if tr.x else store.column("time")
                 curve.setData(x, store.column(tr.column) * tr.scale)

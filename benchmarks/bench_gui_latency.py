@@ -7,7 +7,11 @@ Measured in the window's own event loop (``QEventLoop.exec``, nothing driven by 
   * click-to-effect    — every 150 ms a mouse press + release is posted to a button of the
                          window; latency = posting → the button's ``clicked`` slot running;
   * frames/s           — ticks of the window's redraw timer per second (each draws when data
-                         arrived).
+                         arrived);
+  * GUI CPU            — CPU time of the GUI thread over wall time: a latency with a low
+                         GUI CPU share is time the thread waited (for the CPU, on a loaded
+                         machine), not work it did; "ms/frame" is that CPU time per frame
+                         (at most 33 ms sustains 30 frames/s on a free core).
 Baseline: the idle case measured in the same run; the table prints each case's p99 as a
 ratio to it. Target (issue 13): p99 ≤ 100 ms for both latencies and ≥ 30 frames/s in every
 case.
@@ -103,9 +107,10 @@ class Probe(QtCore.QObject):
         self.clicker.start()
         if during is not None:
             QtCore.QTimer.singleShot(0, during)
-        t0 = time.perf_counter()
+        t0, cpu0 = time.perf_counter(), time.thread_time()
         loop.exec()
         wall = time.perf_counter() - t0
+        gui_cpu = (time.thread_time() - cpu0) / wall
         self.tick.stop()
         self.clicker.stop()
         gaps = np.asarray(self.gaps or [math.nan]) * 1e3
@@ -114,7 +119,8 @@ class Probe(QtCore.QObject):
                 "loop_max": float(np.max(gaps)), "click_p50": float(np.median(clicks)),
                 "click_p99": float(np.percentile(clicks, 99)),
                 "click_max": float(np.max(clicks)), "clicks": len(self.clicks),
-                "fps": self.frames / wall}
+                "fps": self.frames / wall, "gui_cpu": gui_cpu,
+                "cpu_per_frame": gui_cpu * wall / max(self.frames, 1) * 1e3}
 
 
 def wait_for(app, condition, timeout: float = 60.0) -> None:
@@ -142,9 +148,13 @@ def write_long_run(folder: Path, rows: int) -> Path:
     strain = 0.03 * np.interp(t % 3000.0, [0, 1000, 2000, 3000], [0, 1, 1, 0])
     force = 0.16 * (strain / 0.03) ** 4
     rng = np.random.default_rng(0)
-    block = np.column_stack([t, strain, 0.02 + strain * 0.088, 0.02 + strain * 0.088, strain,
-                             force + 1e-3 * rng.standard_normal(rows), force / 2, force,
-                             np.floor((t % 3000.0) / 1000.0)])
+    values = {"time": t, "setpoint_strain": strain, "setpoint_position": 0.02 + strain * 0.088,
+              "position": 0.02 + strain * 0.088, "strain": strain,
+              "force": force + 1e-3 * rng.standard_normal(rows), "force_raw": force / 2,
+              "model_force": force, "model_force_sd": np.full(rows, 1e-4),
+              "segment": np.floor((t % 3000.0) / 1000.0)}
+    block = np.column_stack([values[name] for name, _ in STRAIN_COLUMNS])  # KeyError: a new
+    # column of the runner this synthetic run does not know yet
     for part in np.array_split(block, 30):
         rec.append(part)
     rec.finish("completed")
@@ -208,7 +218,7 @@ def main() -> int:
           f"{args.seconds:g} s per case, load average {os.getloadavg()[0]:.1f} on "
           f"{os.cpu_count()} CPUs")
     print(f"  {'case':38s} {'loop p50/p99/max ms':>22s} {'click p50/p99/max ms':>22s} "
-          f"{'fps':>5s}  {'p99 / idle p99':>14s}")
+          f"{'fps':>5s} {'GUI CPU':>8s} {'ms/frame':>8s}  {'p99 / idle p99':>14s}")
     ok = True
     for label, r in rows:
         good = (r["loop_p99"] <= TARGET_MS and r["click_p99"] <= TARGET_MS
@@ -218,7 +228,9 @@ def main() -> int:
                     r["click_p99"] / max(base["click_p99"], 0.1))
         print(f"  {label:38s} {r['loop_p50']:6.1f}/{r['loop_p99']:6.1f}/{r['loop_max']:6.1f}"
               f"   {r['click_p50']:6.1f}/{r['click_p99']:6.1f}/{r['click_max']:6.1f}"
-              f"   {r['fps']:5.1f}  {ratio:12.1f}×  {'ok' if good else 'MISSED'}")
+              f"   {r['fps']:5.1f} {100 * r['gui_cpu']:7.0f}% {r['cpu_per_frame']:8.1f}"
+              f"  {ratio:12.1f}×  "
+              f"{'ok' if good else 'MISSED'}")
     print(f"  target: p99 <= {TARGET_MS:.0f} ms (loop and click), >= {TARGET_FPS:.0f} "
           f"frames/s → {'PASS' if ok else 'FAIL'}")
     window.shutdown()
