@@ -1,5 +1,5 @@
-"""How the GUI starts its child processes (rig process, worker processes) and how they yield
-the CPU to it. No Qt here (the children import this module).
+"""How the GUI starts its child processes (rig process, worker processes) and how the
+computation processes yield the CPU to it. No Qt here (the children import this module).
 """
 from __future__ import annotations
 
@@ -15,10 +15,11 @@ PRELOAD = ["numpy", "models", "protocols.recorder", "protocols.runner", "rigs",
            "app.gui.rig_process"]
 
 
-#: niceness added to computation processes and to the rig process of a virtual-clock rig:
-#: on a busy machine the OS gives the CPU to the GUI first (virtual time cannot miss a
-#: deadline; a hardware rig's process keeps the normal priority)
-BACKGROUND_NICE = 10
+#: niceness added to computation processes (fits, run folders, figures): the OS gives the
+#: CPU to the GUI and the rig process first. Mild, so that on a machine shared with other
+#: work a fit is slowed, not starved. The rig process keeps the normal priority (a paced
+#: virtual run must keep its speed; a hardware rig its deadlines).
+BACKGROUND_NICE = 5
 
 
 def lower_priority() -> None:

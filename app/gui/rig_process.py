@@ -289,18 +289,14 @@ def serve(conn, spec, seed: int, speed: float | None) -> None:
     from drivers.clock import VirtualClock
     from rigs import build_rig
 
-    from .processes import lower_priority
-
     try:
         if isinstance(spec, tuple):
             config, source = spec
             rig = build_rig(config, seed=seed, source=source)
         else:
             rig = build_rig(spec, seed=seed)
-        if isinstance(rig.clock, VirtualClock):   # virtual time: no deadline to miss
-            lower_priority()
-            if speed is not None:
-                rig.clock.speed = float(speed)
+        if isinstance(rig.clock, VirtualClock) and speed is not None:
+            rig.clock.speed = float(speed)
     except Exception as exc:  # noqa: BLE001 - the GUI shows why the rig is not usable
         conn.send(("build_failed", f"{type(exc).__name__}: {exc}"))
         conn.close()
