@@ -69,6 +69,7 @@ def test_gui_driven_with_real_input_on_x(x_display, tmp_path):
     assert result["readout_loop"].startswith("strain ") and "nearest sample: t = " in \
         result["readout_loop"]
     assert result["readout_time"].startswith("t = ") and " %" in result["readout_time"]
+    assert result["window_after_readouts"] == result["window"]   # long readouts never widen it
     for name in ("idle", "mid-run", "close-question", "after-stop"):
         assert png_size(out / f"{name}.png") == (1366, 768)
     if os.environ.get("SOFTRIG_UPDATE_SCREENSHOT") == "1":

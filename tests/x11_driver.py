@@ -138,6 +138,8 @@ def main(out: Path) -> int:
         xdotool("mousemove", "--sync", str(centre.x()), str(centre.y()))
         wait_until(app, lambda: w.plots.readout.text() != "", 10, f"the readout over {key}")
         result[name] = w.plots.readout.text()
+    frame = w.frameGeometry()
+    result["window_after_readouts"] = [frame.width(), frame.height()]
 
     # a second run; File ▸ Save figure dialog open; EMERGENCY STOP clicked with the mouse
     for notice in list(w.notices):

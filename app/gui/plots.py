@@ -201,6 +201,9 @@ class LivePlots(QtWidgets.QWidget):
         self.readout = QtWidgets.QLabel("")
         self.readout.setStyleSheet("color: #222; padding: 2px 4px; font-family: monospace")
         self.readout.setTextInteractionFlags(QtCore.Qt.TextInteractionFlag.TextSelectableByMouse)
+        # a long readout is cut at the window's edge, never widens the window
+        self.readout.setSizePolicy(QtWidgets.QSizePolicy.Policy.Ignored,
+                                   QtWidgets.QSizePolicy.Policy.Preferred)
         outer.addWidget(self.readout)
         layout = QtWidgets.QHBoxLayout()
         layout.setContentsMargins(0, 0, 0, 0)
