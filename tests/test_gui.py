@@ -68,8 +68,9 @@ def open_window(qtbot, tmp_path):
         qtbot.addWidget(w)
         w.show()
         windows.append(w)
+        # the rig is built in the rig process (a fresh one per window): a timeout only
         qtbot.waitUntil(lambda: all(row.state.text().startswith("connected")
-                                    for row in w.rig_panel.rows.values()), timeout=10000)
+                                    for row in w.rig_panel.rows.values()), timeout=60000)
         return w
 
     yield make
@@ -456,7 +457,7 @@ def test_history_rerun_overlay_and_fit(qtbot, open_window):
     assert all(w.model_panel.table.item(i, 1).text() == "—" for i in range(7))
     assert len(w.plots.curve_data("force", "SDVES (fit)")[0]) == 0
     qtbot.waitUntil(lambda: w.rig_panel.rows["force"].state.text() == "connected",
-                    timeout=10000)
+                    timeout=60000)              # a new rig process builds the rig
     w.history_panel.rerun_button.click()
     proto = pp.protocol
     assert proto is not None and proto.params["hold"] == 100.0 and proto.params["rate"] == 1e-3
@@ -1124,3 +1125,27 @@ def test_cursor_readout_in_the_xy_plot_and_the_preview(qtbot):
     preview.show_response(times, np.array([0.0, 1.0, 0.5]), "strain")
     assert preview.readout_at(5.0) == "t = 5 s   setpoint 1 %   predicted 500 mN"
     assert preview.readout_at(25.0) == "t = 25 s   setpoint —   predicted —"
+
+
+def test_dry_run_on_the_twin_runs_in_a_worker_process(qtbot, open_window):
+    """The dry run (a fast virtual run) goes to a worker process; its report is the one the
+    runner gives for the same twin and live model run here."""
+    from app.gui.modeling import live_model_for
+    from protocols.runner import RunOptions, dry_run
+    from rigs import twin_factory
+
+    w = open_window("sim-3d")
+    pp = w.protocol_panel
+    pp.choose_standard("p1")
+    pp.set_param("rate", "1e-3 /s")
+    pp.set_param("hold", "10 s")
+    wait_ready(qtbot, w)
+    pp.dry_button.click()
+    assert pp.dry_label.text() == "dry run on the simulated twin…"
+    qtbot.waitUntil(lambda: pp.dry_run_result is not None, timeout=120000)
+    assert pp.dry_label.text().startswith("twin: peak force ")
+    ref = dry_run(pp.protocol, RunOptions(live_model=live_model_for(w.rig, pp.protocol, None)),
+                  twin_factory=twin_factory(w.rig))
+    got = pp.dry_run_result
+    assert (got["status"], got["peak_force"], got["samples"]) == (
+        ref["status"], ref["peak_force"], ref["samples"])

@@ -95,7 +95,7 @@ def test_gui_run_with_automatic_refit_fits_in_a_worker_process(qtbot, tmp_path):
     w.show()
     try:
         qtbot.waitUntil(lambda: all(row.state.text().startswith("connected")
-                                    for row in w.rig_panel.rows.values()), timeout=20000)
+                                    for row in w.rig_panel.rows.values()), timeout=60000)
         pp = w.protocol_panel
         pp.choose_standard("p1")
         pp.set_param("rate", "1e-3 /s")

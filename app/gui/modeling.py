@@ -21,6 +21,7 @@ from ..live_model import SDVESLiveModel
 from ..model_source import default_preset, packing_params, resolve_model
 
 __all__ = ["model_params_for", "live_model_for", "live_fit_settings", "start_live_fitter",
+           "twin_dry_run",
            "stress_geometry", "predict", "prediction_warnings", "model_overlay",
            "protocol_of_run", "limits_rig", "expected_rows", "fit_snapshot",
            "LIVE_FIT_MAX_SAMPLES"]
@@ -63,6 +64,22 @@ def start_live_fitter(rig, protocol, folder, source: str | None, every: float,
     start = model_params_for(rig.config, protocol, source)
     return LiveFitter(folder, protocol, start, every=float(every), control=protocol.control,
                       height=protocol.height, rig_config=rig.config, hold_tau_w=hold_tau_w)
+
+
+def twin_dry_run(protocol, rig_config: dict, source: str, preset: str | None) -> dict:
+    """``protocols.runner.dry_run`` of ``protocol`` on the simulated twin of the rig with
+    this (checked) configuration, with the live model of ``preset`` (the rig's default when
+    None; none when it cannot be resolved). Arguments and result are picklable: the GUI
+    runs it in a worker process."""
+    from protocols.runner import RunOptions, dry_run
+    from rigs import describe_rig, twin_factory
+
+    rig = describe_rig(rig_config, source=source)
+    try:
+        live = live_model_for(rig, protocol, preset)
+    except (KeyError, ValueError):
+        live = None
+    return dry_run(protocol, RunOptions(live_model=live), twin_factory=twin_factory(rig))
 
 
 def stress_geometry(rig_config: dict) -> tuple[float, float]:

@@ -26,8 +26,8 @@ from core.geometry import displacement_from_strain_3d
 
 from .dialogs import choose_path
 from .formatting import fmt_duration, fmt_value
-from .modeling import (expected_rows, live_model_for, model_params_for, predict,
-                       prediction_warnings)
+from .modeling import (expected_rows, model_params_for, predict, prediction_warnings,
+                       twin_dry_run)
 from .plots import PreviewPlot
 from .widgets import ERROR_COLOUR, WARN_COLOUR, clear_layout
 
@@ -422,21 +422,14 @@ class ProtocolPanel(QtWidgets.QGroupBox):
             self.start_dry_run()
 
     def start_dry_run(self) -> None:
-        """Run the protocol on the rig's simulated twin (background thread)."""
+        """Run the protocol on the rig's simulated twin (in a worker process: a fast virtual
+        run never competes with the GUI thread)."""
         proto, rig = self.protocol, self.rig
         if proto is None or rig is None:
             return
-        from protocols.runner import RunOptions, dry_run
-        from rigs import twin_factory
-
-        try:
-            live = live_model_for(rig, proto, self.preset)
-        except (KeyError, ValueError):
-            live = None
         self.dry_label.setText("dry run on the simulated twin…")
-        self._dry_tag = self.tasks.submit("dryrun", dry_run, proto,
-                                          RunOptions(live_model=live),
-                                          twin_factory=twin_factory(rig))
+        self._dry_tag = self.tasks.submit("dryrun", twin_dry_run, proto, rig.config,
+                                          rig.source, self.preset, process=True)
 
     def _task_done(self, kind: str, tag: int, result, error) -> None:
         if kind == "preview" and tag == self._preview_tag:
