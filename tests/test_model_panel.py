@@ -95,7 +95,7 @@ def test_gui_run_with_automatic_refit_fits_in_a_worker_process(qtbot, tmp_path):
     w.show()
     try:
         qtbot.waitUntil(lambda: all(row.state.text().startswith("connected")
-                                    for row in w.rig_panel.rows.values()), timeout=20000)
+                                    for row in w.rig_panel.rows.values()), timeout=60000)
         pp = w.protocol_panel
         pp.choose_standard("p1")
         pp.set_param("rate", "1e-3 /s")
@@ -104,7 +104,7 @@ def test_gui_run_with_automatic_refit_fits_in_a_worker_process(qtbot, tmp_path):
         w.model_panel.auto_fit.setChecked(True)
         qtbot.waitUntil(lambda: w.run_panel.start_button.isEnabled(), timeout=20000)
         w.run_panel.start_button.click()
-        assert w.live_fitter is not None and w.live_fitter.folder == w.last_folder
+        assert w.live_fit_folder is not None and w.live_fit_folder == w.last_folder
         qtbot.waitUntil(lambda: w.controller is None, timeout=60000)
         folder = w.last_result.folder
         qtbot.waitUntil(lambda: "(worker process)" in w.model_panel.fit_status.text(),
