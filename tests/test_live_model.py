@@ -35,6 +35,7 @@ def test_runner_does_not_import_models():
     assert out == "[]"
 
 
+@pytest.mark.slow   # 8 simulated runs and 8 fits
 def test_band_covers_the_truth_with_fits_of_other_runs(tmp_path):
     """Fit each of 8 simulated runs (seeds differ: noise, tare), then predict ANOTHER run's
     force with that fit's ±2σ band and compare with the noise-free truth (the packing's own
