@@ -1,7 +1,9 @@
 """Plot widgets: the live run plots (with the SDVES overlay and residual) and the protocol
 preview. pyqtgraph; every time curve has auto-downsampling ("peak") and clip-to-view on, and
 every curve is fed decimated data from :mod:`app.gui.buffers`, so the cost of a frame does
-not grow with the length of the run.
+not grow with the length of the run. The views' ranges come from the bounds of those
+decimated data (:mod:`app.gui.ranges`), not from pyqtgraph's auto-range: they change only
+when the data leave them, so a frame of a followed run seldom regenerates the axes.
 
 Display units (the GUI's business, see DESIGN.md): strain in %; force and pressure in their
 SI unit with the prefix pyqtgraph picks (mN, kPa); time since the run started (its first
@@ -18,6 +20,8 @@ import pyqtgraph as pg
 from PyQt6 import QtCore, QtWidgets
 
 from .buffers import ColumnStore, Envelope, plan_decimation
+from .ranges import (TIME_HEADROOM, VALUE_HEADROOM, Bounds, HoldingViewBox, data_bounds,
+                     merge_bounds)
 
 __all__ = ["LivePlots", "PreviewPlot", "LAYOUTS", "RESIDUALS", "FIT_COLUMNS", "Trace", "Panel",
            "derived_columns"]
@@ -252,13 +256,15 @@ class LivePlots(QtWidgets.QWidget):
             lambda pos: self._mouse_moved(pos, xy=True))
         #: other runs overlaid: (label, store, [(plot, curve)])
         self.overlays: list[tuple[str, ColumnStore, list]] = []
+        #: per plot key, the (x, y) bounds of the overlays' curves (display units)
+        self.overlay_bounds: dict[str, tuple[Bounds | None, Bounds | None]] = {}
 
     # ------------------------------------------------------------------ set-up
     def attach(self, store: ColumnStore | None, control: str) -> None:
         """Show ``store`` (None: empty plots) laid out for ``control`` ("strain"/"stress");
         the fit overlay is cleared."""
         if control != self.control:
-            self.overlays = []
+            self.overlays, self.overlay_bounds = [], {}
             self._build(control)
         else:
             self.set_overlays([])
@@ -315,10 +321,12 @@ class LivePlots(QtWidgets.QWidget):
         row = 0
         for panel in LAYOUTS[control]:
             if panel.xy:
-                plot = self.loop_widget.addPlot(row=0, col=0)
+                vb = HoldingViewBox((VALUE_HEADROOM, VALUE_HEADROOM), self._mark_view_dirty)
+                plot = self.loop_widget.addPlot(row=0, col=0, viewBox=vb)
                 label_axis(plot, "bottom", panel.xlabel)
             else:
-                plot = self.time_widget.addPlot(row=row, col=0)
+                vb = HoldingViewBox((TIME_HEADROOM, VALUE_HEADROOM), self._mark_view_dirty)
+                plot = self.time_widget.addPlot(row=row, col=0, viewBox=vb)
                 row += 1
                 label_axis(plot, "bottom", "time since start (s)")
                 if first_time_plot is None:
@@ -326,7 +334,6 @@ class LivePlots(QtWidgets.QWidget):
                 else:
                     plot.setXLink(first_time_plot)
                 plot.getViewBox().sigXRangeChanged.connect(self._mark_view_dirty)
-                plot.setAutoVisible(y=True)
                 last_time_plot = plot
             label_axis(plot, "left", panel.ylabel, panel.yunits)
             plot.showGrid(x=True, y=True, alpha=0.25)
@@ -354,6 +361,7 @@ class LivePlots(QtWidgets.QWidget):
             for plot, curve in curves:
                 plot.removeItem(curve)
         self.overlays = []
+        self.overlay_bounds = {}
         if self.control is None:
             return
         (tkey, tcol), (lkey, lx, ly) = OVERLAY_TRACES[self.control]
@@ -380,6 +388,12 @@ class LivePlots(QtWidgets.QWidget):
                 c.setDynamicRangeLimit(None)
             self.overlays.append((label, st, [(self.plots[tkey], curve),
                                               (self.plots[lkey], loop)]))
+            for key, item in ((tkey, curve), (lkey, loop)):
+                x, y = item.getData()
+                have = self.overlay_bounds.get(key, (None, None))
+                self.overlay_bounds[key] = (merge_bounds(have[0], data_bounds([x])),
+                                            merge_bounds(have[1], data_bounds([y])))
+        self._drawn_version = None   # the views' ranges take them in at the next refresh
         self._update_titles()
 
     def _update_titles(self) -> None:
@@ -541,8 +555,9 @@ class LivePlots(QtWidgets.QWidget):
                 i0 = max(0, int(np.searchsorted(t, t0 + view[0])) - 1)
                 i1 = min(n, int(np.searchsorted(t, t0 + view[1])) + 1)
             plans[source] = (i0, i1)
-        for panel in LAYOUTS[self.control]:
-            self._draw_panel(panel, plans, pixels, t0)
+        drawn = {panel.key: self._draw_panel(panel, plans, pixels, t0)
+                 for panel in LAYOUTS[self.control]}
+        self._hold_ranges(drawn)
         # the views' auto-range now, not while painting: a range changed inside a paint
         # asks for another paint (two paints per view and frame, each redrawing axes)
         for plot in self.plots.values():
@@ -552,8 +567,26 @@ class LivePlots(QtWidgets.QWidget):
         self.frames += 1
         return True
 
-    def _draw_panel(self, panel: Panel, plans: dict, pixels: int, t0: float) -> None:
+    def _hold_ranges(self, drawn: dict[str, tuple[Bounds | None, Bounds | None]]) -> None:
+        """Hand each view the bounds of what it draws (the run, the fit, the overlays):
+        the time plots' shared x to the view the others link to, each plot's own y."""
+        drawn = dict(drawn)
+        for key, bounds in self.overlay_bounds.items():
+            drawn[key] = (merge_bounds(drawn[key][0], bounds[0]),
+                          merge_bounds(drawn[key][1], bounds[1]))
+        master = self.time_view()
+        time_x = merge_bounds(*(drawn[p.key][0] for p in self._panels() if not p.xy))
+        for panel in self._panels():
+            vb = self.plots[panel.key].getViewBox()
+            x = drawn[panel.key][0] if panel.xy else (time_x if vb is master else None)
+            vb.hold(x, drawn[panel.key][1])
+
+    def _draw_panel(self, panel: Panel, plans: dict, pixels: int,
+                    t0: float) -> tuple[Bounds | None, Bounds | None]:
+        """Draw one panel's curves; returns the (x, y) bounds of the data drawn."""
         items = self.curves[panel.key]
+        xs: list[np.ndarray] = []
+        ys: list[np.ndarray] = []
         for source in ("run", "fit"):
             mine = [(tr, c) for tr, c in items if tr.source == source]
             st = self.stores.get(source)
@@ -580,13 +613,19 @@ class LivePlots(QtWidgets.QWidget):
                     y = d.means(self.envelopes[(source, tr.column)],
                                 st.column(tr.column)) * tr.scale
                     curve.setData(x, y)
+                    xs.append(x)
+                    ys.append(y)
             else:
                 i0, i1 = plans[source]
                 d = plan_decimation(n, i0, i1, pixels, envs)
                 x = d.times(st.column("time")) - t0
+                xs.append(x)
                 for tr, curve in mine:
-                    y = d.envelope(self.envelopes[(source, tr.column)], st.column(tr.column))
-                    curve.setData(x, y * tr.scale)
+                    y = d.envelope(self.envelopes[(source, tr.column)],
+                                   st.column(tr.column)) * tr.scale
+                    curve.setData(x, y)
+                    ys.append(y)
+        return data_bounds(xs), data_bounds(ys)
 
     def curve_data(self, panel: str, label: str) -> tuple[np.ndarray, np.ndarray]:
         """The (x, y) arrays a curve currently shows (for tests and exports)."""
