@@ -142,3 +142,62 @@ def test_a_fit_in_its_own_process_is_cancelled_at_once(qtbot):
         qtbot.waitUntil(lambda: not tasks.busy("fit"), timeout=10000)
     finally:
         tasks.shutdown(wait=True)
+
+
+class _SlowStart:
+    """A process context whose processes start only when ``go`` is set (a fork server
+    busy for a while), recording whether they were terminated."""
+
+    def __init__(self):
+        import multiprocessing
+        import threading
+
+        self.go = threading.Event()
+        self.started = threading.Event()
+        self.terminated = False
+        self._mp = multiprocessing.get_context("spawn")
+
+    def Pipe(self, duplex=True):                # noqa: N802 - multiprocessing's name
+        return self._mp.Pipe(duplex=duplex)
+
+    def Process(self, target, args, daemon, name):  # noqa: N802
+        ctx, (send, _fn, _args, _kwargs) = self, args
+
+        class Proc:
+            exitcode = -15
+
+            def start(self):
+                ctx.started.set()
+                assert ctx.go.wait(60), "the test never let the process start"
+
+            def terminate(self):
+                ctx.terminated = True
+                send.close()                    # the job's end: its pipe closes
+
+            def join(self, timeout=None):
+                pass
+
+        return Proc()
+
+
+def test_busy_and_cancel_do_not_wait_for_a_process_start(qtbot, monkeypatch):
+    """While a cancellable job's process is starting, busy() and cancel() answer (they
+    used to wait for the start: the GUI thread stalled tens of ms per fit); a cancel that
+    came during the start still ends the process."""
+    import app.gui.workers as workers
+
+    slow = _SlowStart()
+    monkeypatch.setattr(workers, "process_context", lambda: slow)
+    tasks = workers.BackgroundTasks()
+    try:
+        with qtbot.waitSignal(tasks.done, timeout=60000) as blocker:
+            tag = tasks.submit("fit", os.getpid, cancellable=True)
+            assert slow.started.wait(60)
+            assert tasks.busy("fit")            # answered while the start is under way
+            assert not tasks.cancel("fit")      # not registered yet: nothing to terminate
+            slow.go.set()
+        kind, done_tag, result, error = blocker.args
+        assert done_tag == tag and isinstance(error, workers.TaskCancelled)
+        assert slow.terminated                  # ended by the job itself after its start
+    finally:
+        tasks.shutdown(wait=True)

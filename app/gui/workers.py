@@ -94,8 +94,14 @@ class BackgroundTasks(QtCore.QObject):
         with self._lock:
             if self._latest.get(kind) != tag or self._closed:
                 raise TaskCancelled(f"{kind} cancelled before it started")
-            proc.start()
+        # started outside the lock: a fork-server start takes tens of ms, and the GUI
+        # thread takes the lock for busy() and cancel()
+        proc.start()
+        with self._lock:
             self._own[tag] = (kind, proc)
+            stale = self._latest.get(kind) != tag or self._closed
+        if stale:                     # cancelled while starting: cancel() did not see it
+            proc.terminate()
         send.close()
         try:
             ok, value = receive.recv()
