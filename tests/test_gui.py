@@ -1186,3 +1186,24 @@ def test_dry_run_on_the_twin_runs_in_a_worker_process(qtbot, open_window):
     got = pp.dry_run_result
     assert (got["status"], got["peak_force"], got["samples"]) == (
         ref["status"], ref["peak_force"], ref["samples"])
+
+
+def test_status_line_is_rewritten_at_most_every_text_interval(open_window):
+    """Frames come at REDRAW_HZ; the status line (and the live readings) are rewritten only
+    when TEXT_INTERVAL has passed on the window's clock (here a virtual one), and then
+    show the newest value."""
+    from app.gui.main_window import TEXT_INTERVAL
+
+    w = open_window()
+    clock = [w.wall() + 10.0]                  # after every frame the timer drew
+    w.wall = lambda: clock[0]
+    w.rig_time = 1.0
+    w.redraw()
+    assert "rig time        1.0 s" in w.status_label.text()
+    w.rig_time = 2.0
+    clock[0] += 0.5 * TEXT_INTERVAL
+    w.redraw()                                   # a frame, too soon for the text
+    assert "rig time        1.0 s" in w.status_label.text()
+    clock[0] += 0.6 * TEXT_INTERVAL
+    w.redraw()
+    assert "rig time        2.0 s" in w.status_label.text()

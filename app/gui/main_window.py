@@ -46,6 +46,9 @@ __all__ = ["MainWindow", "REDRAW_HZ", "POLL_INTERVAL_MS"]
 
 #: redraw timer rate: above the 30 frames/s target so a late tick does not drop below it
 REDRAW_HZ = 40
+#: the live readings and the status line are numbers to read: rewritten at most this often
+#: (s), not every frame (each rewrite relays out and repaints its widgets)
+TEXT_INTERVAL = 0.2
 POLL_INTERVAL_MS = 500
 HISTORY_MAX_ROWS = 400_000  # a longer run folder is shown as its min/max envelope
 
@@ -105,6 +108,7 @@ class MainWindow(QtWidgets.QMainWindow):
         self.close_question: QtWidgets.QMessageBox | None = None
         self._closed = False
         self._readings_version = -1
+        self._text_shown_at = -math.inf      # wall time the readings were last rewritten
         self._fit_store_source: ColumnStore | None = None   # the data the fit going on is of
         self.tasks = BackgroundTasks(workers=2, parent=self)
         self.tasks.done.connect(self._task_done)
@@ -691,8 +695,13 @@ class MainWindow(QtWidgets.QMainWindow):
         self._show_model_params()
 
     def redraw(self) -> None:
-        """One throttled frame: plots (if anything changed) and the live readings."""
+        """One throttled frame: plots (if anything changed) and, at most every
+        :data:`TEXT_INTERVAL`, the live readings and the status line."""
         self.plots.refresh()
+        now = self.wall()
+        if now - self._text_shown_at < TEXT_INTERVAL:
+            return
+        self._text_shown_at = now
         store = self.store
         if self.running and store is not None and len(store) and \
                 store.version != self._readings_version:
@@ -700,8 +709,10 @@ class MainWindow(QtWidgets.QMainWindow):
             for role, col in _LIVE_READINGS[self.store_control].items():
                 self.rig_panel.show_reading(role, store.last(col))
         rig_time = "—" if self.rig_time is None else f"{self.rig_time:10.1f} s"
-        self.status_label.setText(f"   rig time {rig_time}   "
-                                  f"{len(store) if store is not None else 0} samples shown")
+        text = (f"   rig time {rig_time}   "
+                f"{len(store) if store is not None else 0} samples shown")
+        if text != self.status_label.text():
+            self.status_label.setText(text)
 
     # ------------------------------------------------------------------ model
     def _preset_changed(self, preset) -> None:
