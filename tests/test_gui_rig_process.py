@@ -194,7 +194,7 @@ def test_busy_and_cancel_do_not_wait_for_a_process_start(qtbot, monkeypatch):
             tag = tasks.submit("fit", os.getpid, cancellable=True)
             assert slow.started.wait(60)
             assert tasks.busy("fit")            # answered while the start is under way
-            assert not tasks.cancel("fit")      # not registered yet: nothing to terminate
+            assert tasks.cancel("fit")          # a job was starting: it is cancelled
             slow.go.set()
         kind, done_tag, result, error = blocker.args
         assert done_tag == tag and isinstance(error, workers.TaskCancelled)

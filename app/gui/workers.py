@@ -52,6 +52,8 @@ class BackgroundTasks(QtCore.QObject):
         self._running: dict[int, str] = {}
         #: tag → (kind, process) of the cancellable jobs' own processes while they run
         self._own: dict[int, tuple[str, multiprocessing.process.BaseProcess]] = {}
+        #: tag → kind of the cancellable jobs whose process is being started
+        self._starting: dict[int, str] = {}
         self._closed = False
 
     def submit(self, kind: str, fn: Callable, *args, process: bool = False,
@@ -94,9 +96,14 @@ class BackgroundTasks(QtCore.QObject):
         with self._lock:
             if self._latest.get(kind) != tag or self._closed:
                 raise TaskCancelled(f"{kind} cancelled before it started")
+            self._starting[tag] = kind
         # started outside the lock: a fork-server start takes tens of ms, and the GUI
         # thread takes the lock for busy() and cancel()
-        proc.start()
+        try:
+            proc.start()
+        finally:
+            with self._lock:
+                self._starting.pop(tag, None)
         with self._lock:
             self._own[tag] = (kind, proc)
             stale = self._latest.get(kind) != tag or self._closed
@@ -122,13 +129,15 @@ class BackgroundTasks(QtCore.QObject):
 
     def cancel(self, kind: str) -> bool:
         """Make every job of ``kind`` stale and end those running in their own process at
-        once; True when one was running."""
+        once (one whose process is still starting ends itself once started); True when one
+        was running or starting."""
         with self._lock:
             self._latest[kind] = next(self._tags)
             procs = [p for k, p in self._own.values() if k == kind]
+            starting = kind in self._starting.values()
         for proc in procs:
             proc.terminate()
-        return bool(procs)
+        return bool(procs) or starting
 
     def warm_up(self) -> None:
         """Start the worker processes now (in the background), so the first fit or run
