@@ -1195,8 +1195,8 @@ def test_status_line_is_rewritten_at_most_every_text_interval(open_window):
     from app.gui.main_window import TEXT_INTERVAL
 
     w = open_window()
-    clock = [w.wall() + 10.0]                  # after every frame the timer drew
-    w.wall = lambda: clock[0]
+    clock = [w.text_clock() + 10.0]            # after every frame the timer drew
+    w.text_clock = lambda: clock[0]
     w.rig_time = 1.0
     w.redraw()
     assert "rig time        1.0 s" in w.status_label.text()

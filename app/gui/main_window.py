@@ -77,6 +77,8 @@ class MainWindow(QtWidgets.QMainWindow):
         self.seed = int(seed)
         #: wall time source (s) for durations shown, e.g. how long a fit took
         self.wall = time.monotonic
+        #: clock (s) of the live readings' rewrites (:data:`TEXT_INTERVAL`)
+        self.text_clock = time.monotonic
         self.auto_connect = auto_connect
         #: the rig shown (what its configuration says; its devices live in the rig process)
         self.rig: RigDescription | None = None
@@ -698,7 +700,7 @@ class MainWindow(QtWidgets.QMainWindow):
         """One throttled frame: plots (if anything changed) and, at most every
         :data:`TEXT_INTERVAL`, the live readings and the status line."""
         self.plots.refresh()
-        now = self.wall()
+        now = self.text_clock()
         if now - self._text_shown_at < TEXT_INTERVAL:
             return
         self._text_shown_at = now
