@@ -92,11 +92,17 @@ class _SensRun(KernelRun):
     def _make_state(self, cap: int) -> tuple[np.ndarray, np.ndarray]:
         return kernel("sens_make_state")(cap, self._rows)
 
-    def advance_sens(self, t: np.ndarray, x: np.ndarray, out: np.ndarray, sens: np.ndarray,
-                     cov: np.ndarray, sd: np.ndarray, names=("t", "u")) -> None:
-        """Validate and process one block; ValueError (state unchanged) for bad samples."""
+    def block(self, t: np.ndarray, x: np.ndarray, cov: np.ndarray, with_sd: bool,
+              names=("t", "u")) -> tuple[np.ndarray, ...]:
+        """Process one block (t, x of shape (n,), as :func:`as_arrays` returns them): (y, S) with y shape (n,) and S shape
+        (n, 7), and with ``with_sd`` the triple (y, S, sd); ValueError (state unchanged) for
+        bad samples."""
+        out = np.empty_like(t)
+        sens = np.empty((t.shape[0], 7))
+        sd = np.empty_like(t) if with_sd else np.empty(0)
         self.drive(lambda: self.kernel(self.f, self.ist, t, x, out, sens, cov, sd, self.pf,
                                        self.pi), t, x, names)
+        return (out, sens, sd) if with_sd else (out, sens)
 
 
 def _cov_arg(cov) -> np.ndarray:
@@ -132,11 +138,7 @@ def sensitivity(t, u, params: SDVESParams, *, u_before: float | None = None, cov
     t, u = as_arrays(t, u)
     ub = float(u[0]) if u_before is None else finite_scalar(u_before, "u_before")
     run = _SensRun(params, u_before=ub, cap=initial_capacity(t, params.tau))
-    out = np.empty_like(t)
-    sens = np.empty((t.shape[0], 7))
-    sd = np.empty_like(t) if cov is not None else np.empty(0)
-    run.advance_sens(t, u, out, sens, _cov_arg(cov), sd)
-    return (out, sens, sd) if cov is not None else (out, sens)
+    return run.block(t, u, _cov_arg(cov), cov is not None)
 
 
 class SensitivityStream:
@@ -160,11 +162,7 @@ class SensitivityStream:
         """(F, S) or, with a covariance, (F, S, sd) for the next block; ValueError (state
         unchanged) for bad samples or a block that does not start after the previous one."""
         t, u = as_arrays(t_block, u_block, names=("t_block", "u_block"))
-        out = np.empty_like(t)
-        sens = np.empty((t.shape[0], 7))
-        sd = np.empty_like(t) if self._with_sd else np.empty(0)
-        self._run.advance_sens(t, u, out, sens, self._cov, sd, ("t_block", "u_block"))
-        return (out, sens, sd) if self._with_sd else (out, sens)
+        return self._run.block(t, u, self._cov, self._with_sd, ("t_block", "u_block"))
 
 
 def inverse_sensitivity(t, F, params: SDVESParams, *, u0: float = 0.0,
@@ -193,11 +191,7 @@ def inverse_sensitivity(t, F, params: SDVESParams, *, u0: float = 0.0,
     covk = _cov_arg(cov)
     run = _SensRun(params, u_before=ub, u_start=u0, inverse=True,
                    cap=initial_capacity(t, params.tau))
-    out = np.empty_like(t)
-    sens = np.empty((t.shape[0], 7))
-    sd = np.empty_like(t) if cov is not None else np.empty(0)
-    run.advance_sens(t, F, out, sens, covk, sd, ("t", "F"))
-    return (out, sens, sd) if cov is not None else (out, sens)
+    return run.block(t, F, covk, cov is not None, ("t", "F"))
 
 
 class InverseSensitivityStream:
@@ -223,8 +217,4 @@ class InverseSensitivityStream:
         """(u, V) or, with a covariance, (u, V, sd) for the next block; ValueError (state
         unchanged) for bad samples or a block that does not start after the previous one."""
         t, F = as_arrays(t_block, F_block, names=("t_block", "F_block"))
-        out = np.empty_like(t)
-        sens = np.empty((t.shape[0], 7))
-        sd = np.empty_like(t) if self._with_sd else np.empty(0)
-        self._run.advance_sens(t, F, out, sens, self._cov, sd, ("t_block", "F_block"))
-        return (out, sens, sd) if self._with_sd else (out, sens)
+        return self._run.block(t, F, self._cov, self._with_sd, ("t_block", "F_block"))
