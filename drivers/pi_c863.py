@@ -52,7 +52,8 @@ import math
 import re
 import threading
 import time
-from typing import Any, Callable, TypeVar
+from contextlib import contextmanager
+from typing import Any, Callable, Iterator, TypeVar
 
 import serial
 
@@ -856,16 +857,8 @@ class C863Stage(Stage):
             ser = self._ser
             if ser is None:
                 raise NotReady(f"not connected (cannot send {what})", device=self.name)
-            try:
+            with self._port_errors(what):
                 ser.write((b"\n" if self._resync_needed else b"") + payload)
-            except serial.SerialTimeoutException as exc:
-                self._resync_needed = True
-                raise DeviceTimeout(f"{what}: write timed out after {self.timeout} s",
-                                    device=self.name) from exc
-            except _SERIAL_ERRORS as exc:
-                self._lost()
-                raise ConnectionLost(f"{what}: serial port {self.port!r} failed: {exc}",
-                                     device=self.name) from exc
             self.stats["exchanges"] += 1
 
     def _probe(self, command: str, key: str | None, parse: Callable[[Any], T], *,
@@ -952,15 +945,16 @@ class C863Stage(Stage):
                 raise NotReady(f"not connected (cannot send {what})", device=self.name)
             self._resync_code = None
             try:
-                if self._resync_needed:
-                    self._resync(ser, deadline)
-                if self._rx or ser.in_waiting:
-                    self._discard_input(ser)
-                ser.write(payload)
-                self.stats["exchanges"] += 1
-                if read is None:
-                    return None  # type: ignore[return-value]
-                return read(ser, deadline, what)
+                with self._port_errors(what):
+                    if self._resync_needed:
+                        self._resync(ser, deadline)
+                    if self._rx or ser.in_waiting:
+                        self._discard_input(ser)
+                    ser.write(payload)
+                    self.stats["exchanges"] += 1
+                    if read is None:
+                        return None  # type: ignore[return-value]
+                    return read(ser, deadline, what)
             except ProtocolError as exc:
                 self._resync_needed = True
                 if exc.device:
@@ -969,14 +963,22 @@ class C863Stage(Stage):
             except DeviceTimeout:
                 self._resync_needed = True
                 raise
-            except serial.SerialTimeoutException as exc:
-                self._resync_needed = True
-                raise DeviceTimeout(f"{what}: write timed out after {self.timeout} s",
-                                    device=self.name) from exc
-            except _SERIAL_ERRORS as exc:
-                self._lost()
-                raise ConnectionLost(f"{what}: serial port {self.port!r} failed: {exc}",
-                                     device=self.name) from exc
+
+    @contextmanager
+    def _port_errors(self, what: str) -> Iterator[None]:
+        """Serial-port failures inside the block as device errors: a write timeout is a
+        DeviceTimeout (the line is resynchronised before the next exchange), any other port
+        error a ConnectionLost (the port is given up)."""
+        try:
+            yield
+        except serial.SerialTimeoutException as exc:
+            self._resync_needed = True
+            raise DeviceTimeout(f"{what}: write timed out after {self.timeout} s",
+                                device=self.name) from exc
+        except _SERIAL_ERRORS as exc:
+            self._lost()
+            raise ConnectionLost(f"{what}: serial port {self.port!r} failed: {exc}",
+                                 device=self.name) from exc
 
     def _read_reply(self, ser: Any, deadline: float, what: str) -> bytes:
         rx = self._rx
