@@ -8,7 +8,7 @@ Only device interfaces and the rig's limits are used.
 """
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, Callable
 
 from .plan import Protocol
 
@@ -28,6 +28,17 @@ class PreflightError(ValueError):
 
 def _mm(x: float) -> str:
     return f"{x * 1e3:.4g} mm"
+
+
+def _outside(limits: Any, keys: tuple[str, ...], lo: float, hi: float, what: str,
+             fmt: Callable[[float], str], unit: str) -> list[str]:
+    """One problem per set limit among ``keys`` that lies outside the device's [lo, hi]
+    (``what`` names that range; ``fmt`` writes a value, ``unit`` follows the value and the
+    range)."""
+    return [f"[limits] {key} = {fmt(value)}{unit} lies outside {what} [{fmt(lo)}, "
+            f"{fmt(hi)}]{unit}"
+            for key in keys
+            if (value := getattr(limits, key)) is not None and not lo <= value <= hi]
 
 
 def plan_travel_problem(limits: Any, protocol: Protocol, contact: float | None) -> str | None:
@@ -68,11 +79,8 @@ def preflight(rig: Any, protocol: Protocol, *, contact_position: float | None = 
     stage = devices.get("stage")
     if stage is not None and stage.connected:
         smin, smax = stage.travel_limits
-        for key in ("travel_min", "travel_max"):
-            value = getattr(limits, key)
-            if value is not None and not smin <= value <= smax:
-                problems.append(f"[limits] {key} = {_mm(value)} lies outside the stage's "
-                                f"travel [{_mm(smin)}, {_mm(smax)}]")
+        problems += _outside(limits, ("travel_min", "travel_max"), smin, smax,
+                             "the stage's travel", _mm, "")
     if stage is not None and start_position is not None:
         why = limits.travel_problem(start_position)
         if why:
@@ -80,11 +88,8 @@ def preflight(rig: Any, protocol: Protocol, *, contact_position: float | None = 
     pressure = devices.get("pressure")
     if pressure is not None and pressure.connected:
         plo, phi = pressure.pressure_range
-        for key in ("min_pressure", "max_pressure"):
-            value = getattr(limits, key)
-            if value is not None and not plo <= value <= phi:
-                problems.append(f"[limits] {key} = {value:g} Pa lies outside the pressure "
-                                f"channel's range [{plo:g}, {phi:g}] Pa")
+        problems += _outside(limits, ("min_pressure", "max_pressure"), plo, phi,
+                             "the pressure channel's range", lambda v: f"{v:g}", " Pa")
     if protocol.control == "stress":
         for i, step in enumerate(protocol.steps):
             if limits.max_pressure is not None and step.high > limits.max_pressure:
