@@ -244,3 +244,36 @@ class LoadCellSettings:
         if not report.get("serial_matches", True):
             log.warning("%s: calibration %s was made with device %s, this is %s", name,
                         report["calibration_file"], report["serial"], report["device_serial"])
+
+
+class LoadCellCalibration:
+    """What a force sensor knows of its load cell, shared by the real and the simulated
+    sensor: the settings (:class:`LoadCellSettings`), the calibration record in use and the
+    report of where its N/V comes from."""
+
+    name: str
+
+    def _setup_load_cell(self, name: str, **settings: Any) -> float:
+        """Resolve the load-cell settings of sensor ``name`` (the keywords of
+        :meth:`LoadCellSettings.from_settings`); returns the calibration in N/V. Raises
+        ValueError naming the bad setting."""
+        self._load_cell = LoadCellSettings.from_settings(name, **settings)
+        cal, self._cal_record = self._load_cell.resolve(name)
+        self._calibration_source = self._load_cell.calibration_report(self._cal_record)
+        return cal
+
+    def _report_calibration(self, serial: str) -> None:
+        """At connect: the calibration's source with the device's serial number; a warning
+        when the calibration is older than its allowed age."""
+        self._calibration_source = self._load_cell.calibration_report(self._cal_record, serial)
+        self._load_cell.warn_if_stale(self.name, self._calibration_source)
+
+    @property
+    def capacity(self) -> float | None:
+        """The load cell's rated capacity in N (None when not configured)."""
+        return self._load_cell.capacity
+
+    @property
+    def calibration_source(self) -> dict:
+        """Where the N/V in use comes from (see ``LoadCellSettings.calibration_report``)."""
+        return dict(self._calibration_source)

@@ -76,7 +76,7 @@ from .clock import Clock
 from .errors import (BufferOverflow, ConnectionLost, DeviceError, DeviceNotAvailable,
                      DeviceTimeout, LimitExceeded, NotReady)
 from .interfaces import DeviceInfo, ForceSensor, SampleBlock
-from .load_cell import LoadCellSettings
+from .load_cell import LoadCellCalibration
 from .settings import finite, integer, positive
 
 log = logging.getLogger(__name__)
@@ -158,7 +158,7 @@ class _TaskConfig:
     buffer_size: int
 
 
-class NIUSB6211ForceSensor(ForceSensor):
+class NIUSB6211ForceSensor(LoadCellCalibration, ForceSensor):
     """Load cell on an NI USB-6211 analog input (see the module docstring for the design).
 
     Args:
@@ -237,12 +237,10 @@ class NIUSB6211ForceSensor(ForceSensor):
         self._rate = self._v_range = self._calibration = self._offset = math.nan
         self._reader = None
         self._block_size = 0
-        self._load_cell = LoadCellSettings.from_settings(
+        cal = self._setup_load_cell(
             name, capacity=capacity, sensitivity=sensitivity, sensitivity_unit=sensitivity_unit,
             excitation=excitation, amplifier_gain=amplifier_gain, calibration=calibration,
             calibration_file=calibration_file, calibration_max_age=calibration_max_age)
-        cal, self._cal_record = self._load_cell.resolve(name)
-        self._calibration_source = self._load_cell.calibration_report(self._cal_record)
         rate_f = finite(rate, "rate", name)
         self.configure(rate=rate_f, block_size=(block_size if block_size is not None
                                                 else max(1, int(round(rate_f / 10)))),
@@ -332,16 +330,6 @@ class NIUSB6211ForceSensor(ForceSensor):
     @property
     def offset(self) -> float:
         return self._offset
-
-    @property
-    def capacity(self) -> float | None:
-        """The load cell's rated capacity in N (None when not configured)."""
-        return self._load_cell.capacity
-
-    @property
-    def calibration_source(self) -> dict:
-        """Where the N/V in use comes from (see ``LoadCellSettings.calibration_report``)."""
-        return dict(self._calibration_source)
 
     @property
     def channel(self) -> str:
@@ -450,9 +438,7 @@ class NIUSB6211ForceSensor(ForceSensor):
             self._close_task()
             raise
         serial_text = f"{int(serial):X}" if serial else ""
-        self._calibration_source = self._load_cell.calibration_report(self._cal_record,
-                                                                      serial_text)
-        self._load_cell.warn_if_stale(self.name, self._calibration_source)
+        self._report_calibration(serial_text)
         if product and "6211" not in str(product):
             log.warning("%s: device %s is a %s, not a USB-6211", self.name, self._device_name,
                         product)

@@ -27,7 +27,7 @@ import numpy as np
 from drivers.clock import Clock
 from drivers.errors import BufferOverflow, DeviceTimeout, LimitExceeded, NotReady
 from drivers.interfaces import DeviceInfo, ForceSensor, SampleBlock
-from drivers.load_cell import LoadCellSettings
+from drivers.load_cell import LoadCellCalibration
 from drivers.settings import finite
 
 from .device import SimSampler
@@ -36,7 +36,7 @@ from .packing import shared_truth
 RANGES = (0.2, 1.0, 5.0, 10.0)
 
 
-class SimForceSensor(SimSampler, ForceSensor):
+class SimForceSensor(SimSampler, LoadCellCalibration, ForceSensor):
     """See module docstring. ``truth`` supplies ``packing.force`` and ``stage.true_positions``.
 
     Args (SI): the load-cell settings of :mod:`drivers.load_cell` (``calibration`` or
@@ -64,11 +64,10 @@ class SimForceSensor(SimSampler, ForceSensor):
         self._rng = np.random.default_rng([seed, 2])
         if calibration is None and sensitivity is None and calibration_file is None:
             calibration = 2.0
-        self._load_cell = LoadCellSettings.from_settings(
+        cal = self._setup_load_cell(
             name, capacity=capacity, sensitivity=sensitivity, sensitivity_unit=sensitivity_unit,
             excitation=excitation, amplifier_gain=amplifier_gain, calibration=calibration,
             calibration_file=calibration_file, calibration_max_age=calibration_max_age)
-        cal, self._cal_record = self._load_cell.resolve(name)
         nominal = self._load_cell.nominal if self._load_cell.nominal is not None else cal
         if true_sensitivity is None:
             true_sensitivity = nominal * (1.0 + finite(true_sensitivity_error,
@@ -77,7 +76,6 @@ class SimForceSensor(SimSampler, ForceSensor):
         if self._true_cal == 0:
             raise ValueError(f"{name}: true_sensitivity must be non-zero")
         self._terminal_config = str(terminal_config)
-        self._calibration_source = self._load_cell.calibration_report(self._cal_record)
         self._load = 0.0
         self._zero = float(zero_offset)
         self._filter_tau = float(filter_tau)
@@ -139,16 +137,6 @@ class SimForceSensor(SimSampler, ForceSensor):
         return self._off
 
     @property
-    def capacity(self) -> float | None:
-        """The load cell's rated capacity in N (None when not configured)."""
-        return self._load_cell.capacity
-
-    @property
-    def calibration_source(self) -> dict:
-        """Where the N/V in use comes from (see ``LoadCellSettings.calibration_report``)."""
-        return dict(self._calibration_source)
-
-    @property
     def true_sensitivity(self) -> float:
         """The simulated cell's true sensitivity, N/V (what a calibration should find)."""
         return self._true_cal
@@ -164,8 +152,7 @@ class SimForceSensor(SimSampler, ForceSensor):
                                         "LSB210", serial="SIM",
                                         extra={"range": self._range, "rate": self._rate,
                                                "terminal_config": self._terminal_config}))
-        self._calibration_source = self._load_cell.calibration_report(self._cal_record, "SIM")
-        self._load_cell.warn_if_stale(self.name, self._calibration_source)
+        self._report_calibration("SIM")
         return info
 
     # -- acquisition (start/stop/close: SimSampler)
