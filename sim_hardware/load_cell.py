@@ -196,13 +196,20 @@ class SimForceSensor(SimSampler, LoadCellCalibration, ForceSensor):
         return np.minimum(y, self._range - lsb, out=y)
 
 
-#: Blocks up to this length are filtered by a plain loop: scipy's lfilter costs about 100 µs
-#: of set-up per call, which dominates the small chunks the runner's force trip reads.
+#: Blocks up to this length are filtered by a plain loop, longer ones by a vectorised scan.
 _LOOP_FILTER_MAX = 32
 
 
 def _lowpass(x: np.ndarray, alpha: float, y0: float) -> np.ndarray:
-    """y_k = y_{k−1} + alpha (x_k − y_{k−1}), y_{−1} = y0 (exact first-order hold-free form)."""
+    """y_k = y_{k−1} + alpha (x_k − y_{k−1}), y_{−1} = y0 (exact first-order hold-free form).
+
+    ``x``: shape (n,), volts; returns shape (n,). Long blocks use a doubling scan of the
+    linear recursion y_k = β y_{k−1} + α x_k (β = 1 − α): after the pass with shift s every
+    y_k holds the terms β^i α x_{k−i} for i < 2s, so log2(n) numpy passes give the whole
+    sum; it stops once β^s is below round-off. (scipy.signal's lfilter would do the same
+    but its import costs about 1.5 s in every process that simulates a load cell.)
+    """
+    beta = 1.0 - alpha
     if x.shape[0] <= _LOOP_FILTER_MAX:
         y = np.empty(x.shape[0])
         prev = y0
@@ -210,9 +217,12 @@ def _lowpass(x: np.ndarray, alpha: float, y0: float) -> np.ndarray:
             prev += alpha * (xk - prev)
             y[k] = prev
         return y
-    from scipy.signal import lfilter
-
-    y, _ = lfilter([alpha], [1.0, alpha - 1.0], x, zi=[(1.0 - alpha) * y0])
+    y = alpha * x
+    y[0] += beta * y0
+    shift, weight = 1, beta
+    while shift < y.shape[0] and weight > 1e-18:
+        y[shift:] = y[shift:] + weight * y[:-shift]
+        shift, weight = 2 * shift, weight * weight
     return y
 
 

@@ -257,7 +257,7 @@ def test_rig_config_errors_name_the_key(tmp_path):
 @pytest.mark.parametrize("n", [1, 5, 32, 33, 400])
 def test_load_cell_filter_is_the_first_order_step_response_for_any_block(n):
     """The simulated cell's low-pass y_k = y_{k-1} + α(x_k − y_{k-1}): a step from y0 to x
-    is x + (y0 − x)(1 − α)^(k+1) exactly, by the loop (small blocks) and by lfilter alike."""
+    is x + (y0 − x)(1 − α)^(k+1) exactly, by the loop (small blocks) and by the doubling scan alike."""
     from sim_hardware.load_cell import _lowpass
 
     alpha, y0, x = 0.37, -2.0, 3.0
