@@ -38,7 +38,7 @@ def test_rig_process_runs_and_reaches_the_safe_state_when_the_gui_goes_away(tmp_
 
     ctx = process_context()
     gui, child = ctx.Pipe()
-    proc = ctx.Process(target=serve, args=(child, "sim-3d", 1, 10.0), daemon=True)
+    proc = ctx.Process(target=serve, args=(child, "sim-3d", 1, 100.0), daemon=True)
     proc.start()
     child.close()
     try:
