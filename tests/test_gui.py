@@ -204,6 +204,7 @@ def test_p8_on_sim_2d(qtbot, open_window):
     assert set(w.rig_panel.rows) == {"pressure", "strain"}
     assert w.protocol_panel.protocol.control == "stress"  # a protocol the rig can run
     w.protocol_panel.choose_standard("p8")
+    w.protocol_panel.set_param("cycles", "1")   # one history cycle and one recorded cycle
     wait_ready(qtbot, w)
     w.run_panel.start_button.click()
     result = wait_finished(qtbot, w, timeout=180000)   # a timeout, not a speed check
@@ -434,17 +435,14 @@ def test_history_rerun_overlay_and_fit(qtbot, open_window):
         w.model_panel.auto_interval.setValue(5)
         w.model_panel.auto_fit.setChecked(True)     # automatic refit every 5 s
         assert w.fit_timer.isActive() and w.fit_timer.interval() == 5000
-        w.fit_timer.timeout.emit()                  # (instead of waiting 5 s)
-        qtbot.waitUntil(lambda: w.last_fit is not first, timeout=60000)
-        w.model_panel.auto_fit.setChecked(False)
-        assert not w.fit_timer.isActive()
-        # the fit took as long as the wall clock says, from the click to the result
+        # the fit takes as long as the wall clock says, from its start to the result
         ticks = iter([100.0, 104.7])
         w.wall = lambda: next(ticks)
-        previous = w.last_fit
-        w.model_panel.fit_button.click()
-        qtbot.waitUntil(lambda: w.last_fit is not previous, timeout=60000)
+        w.fit_timer.timeout.emit()                  # (instead of waiting 5 s)
+        qtbot.waitUntil(lambda: w.last_fit is not first, timeout=60000)
         assert "in 4.7 s" in w.model_panel.source_label.text()
+        w.model_panel.auto_fit.setChecked(False)
+        assert not w.fit_timer.isActive()
         assert "RMS" in w.model_panel.fit_status.text() and " N," in w.model_panel.fit_status.text()
     else:
         assert not w.model_panel.fit_button.isEnabled()

@@ -14,6 +14,9 @@ from pathlib import Path
 
 import pytest
 
+#: one GUI session of about 10 s of CPU: in the slow set, which .ci/run runs (-m slow)
+pytestmark = pytest.mark.slow
+
 ROOT = Path(__file__).resolve().parents[1]
 README_SCREENSHOT = ROOT / "docs" / "screenshot.png"
 

@@ -273,7 +273,7 @@ def test_dry_run_predicts_and_flags_limits():
 def test_contact_search_finds_the_packing():
     rig = build_rig("sim-3d", overrides=SLOW_RATE)
     rig.config["experiment"].pop("contact_position")
-    proto = protocols.standard(1)
+    proto = protocols.standard(1, rate=3e-4, hold=100.0)   # the search is the point here
     runner = Runner(rig, proto, RunOptions(find_contact=True))
     res = runner.run()
     assert res.status == "completed", res.reason
