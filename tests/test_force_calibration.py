@@ -235,7 +235,8 @@ def test_runs_record_the_calibration_they_used_and_warn_when_it_is_old(tmp_path,
     assert rig.force.calibration == 2.04
     out = tmp_path / "run"
     with caplog.at_level("WARNING"):
-        res = Runner(rig, protocols.standard(1), RunOptions(out_dir=out)).run()
+        res = Runner(rig, protocols.standard(1, rate=3e-4, hold=100.0),   # a short P1
+                     RunOptions(out_dir=out)).run()
     assert res.status == "completed", res.reason
     assert "200.0 days old" in caplog.text
     src = read_run(out).metadata["devices"]["force"]["calibration_source"]
@@ -252,12 +253,12 @@ def test_the_force_trip_defaults_to_the_capacity(tmp_path):
                                     "rate": 10.0, "block_size": 10}}}
     rig = build_rig(config)
     assert device_report(rig.force)["capacity"] == 0.05
-    res = Runner(rig, protocols.standard(1), RunOptions(out_dir=tmp_path / "r")).run()
+    short_p1 = protocols.standard(1, rate=3e-4, hold=100.0)   # 3 % in 100 s: past 0.05 N
+    res = Runner(rig, short_p1, RunOptions(out_dir=tmp_path / "r")).run()
     assert res.status == "aborted" and "limit 0.05 N" in res.reason
     # an explicit, larger trip is still bounded by the capacity
     rig = build_rig(config)
-    res = Runner(rig, protocols.standard(1),
-                 RunOptions(out_dir=tmp_path / "r2", max_force=1000.0)).run()
+    res = Runner(rig, short_p1, RunOptions(out_dir=tmp_path / "r2", max_force=1000.0)).run()
     assert res.status == "aborted" and "limit 0.05 N" in res.reason
 
 
