@@ -5,9 +5,27 @@ replaces the pieces after its time. Units: m, m/s, m/s², s.
 """
 from __future__ import annotations
 
+import bisect
 import math
 
 import numpy as np
+
+#: Arrays up to this size find their extremes as Python floats (numpy's reductions cost
+#: more than the whole evaluation of a short block).
+_LIST_SPAN_MAX = 64
+
+
+def _span(times: np.ndarray) -> tuple[float, float] | None:
+    """(earliest, latest) of ``times`` (s); None when empty or when one of them is NaN."""
+    if times.size == 0:
+        return None
+    if times.size <= _LIST_SPAN_MAX:
+        values = times.ravel().tolist()
+        if math.isnan(sum(values)):
+            return None
+        return min(values), max(values)
+    first, last = float(times.min()), float(times.max())
+    return (first, last) if first <= last else None
 
 
 class Trajectory:
@@ -17,6 +35,7 @@ class Trajectory:
         # columns: t_start, x_start, v_start, acceleration
         self._pieces: list[tuple[float, float, float, float]] = [(t0, x0, 0.0, 0.0)]
         self._array: np.ndarray | None = None  # cache of _pieces as an array
+        self._starts: list[float] | None = None  # cache of the pieces' start times
 
     def state(self, t: float) -> tuple[float, float]:
         """(position, velocity) at time t."""
@@ -31,15 +50,38 @@ class Trajectory:
         return self._pieces[0]
 
     def positions(self, times: np.ndarray) -> np.ndarray:
-        """Positions at an array of times (vectorised over the pieces)."""
+        """Positions (m) at an array of times (s), any shape and order.
+
+        Times that all lie in one piece (a sampler's block, nearly always) are evaluated with
+        that piece's scalars; otherwise each time looks its piece up (vectorised). Both give
+        the same numbers: the same formula on the same values."""
         times = np.asarray(times, dtype=float)
-        if self._array is None:
-            self._array = np.array(self._pieces)
-        pieces = self._array
-        idx = np.maximum(pieces[:, 0].searchsorted(times, side="right") - 1, 0)
-        t0, x0, v0, acc = pieces[idx].T
-        dt = np.where(np.isfinite(t0), times - t0, 0.0)
+        piece = self._common_piece(times)
+        if piece is not None:
+            t0, x0, v0, acc = piece
+            dt = times - t0 if math.isfinite(t0) else np.zeros_like(times)
+        else:
+            if self._array is None:
+                self._array = np.array(self._pieces)
+            pieces = self._array
+            idx = np.maximum(pieces[:, 0].searchsorted(times, side="right") - 1, 0)
+            t0, x0, v0, acc = pieces[idx].T
+            dt = np.where(np.isfinite(t0), times - t0, 0.0)
         return x0 + v0 * dt + 0.5 * acc * dt * dt
+
+    def _common_piece(self, times: np.ndarray) -> tuple[float, float, float, float] | None:
+        """The piece every one of ``times`` (s) lies in; None when they span several pieces,
+        hold a NaN or are empty."""
+        span = _span(times)
+        if span is None:
+            return None
+        first, last = span
+        if self._starts is None:
+            self._starts = [piece[0] for piece in self._pieces]
+        i = max(bisect.bisect_right(self._starts, first) - 1, 0)
+        if i + 1 < len(self._starts) and last >= self._starts[i + 1]:
+            return None
+        return self._pieces[i]
 
     def end_time(self) -> float:
         """Time at which the last piece (motion) ends; the last piece is always at rest."""
@@ -53,13 +95,13 @@ class Trajectory:
 
     def forget_before(self, t: float) -> None:
         """Drop pieces that ended before t (keeps memory bounded on long runs)."""
-        self._array = None
+        self._array = self._starts = None
         while len(self._pieces) > 1 and self._pieces[1][0] <= t:
             self._pieces.pop(0)
 
     def _truncate(self, t: float) -> tuple[float, float]:
         """Drop the plan after t (every command starts here); returns the state at t."""
-        self._array = None
+        self._array = self._starts = None
         x, v = self.state(t)
         while len(self._pieces) > 1 and self._pieces[-1][0] > t:
             self._pieces.pop()

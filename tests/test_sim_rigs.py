@@ -269,3 +269,26 @@ def test_load_cell_filter_is_the_first_order_step_response_for_any_block(n):
     first = _lowpass(np.sin(np.arange(n)), alpha, y0)
     second = _lowpass(np.sin(np.arange(n, 2 * n)), alpha, float(first[-1]))
     np.testing.assert_allclose(np.concatenate([first, second]), whole, rtol=0, atol=1e-14)
+
+
+@pytest.mark.parametrize("times", [
+    np.linspace(3.0, 3.09, 10),                 # one piece (the fast path)
+    np.linspace(0.0, 12.0, 500),                # every piece, longer than a list scan
+    np.array([9.0, 0.05, 4.0, 0.3, 11.0]),      # several pieces, unordered
+    np.array([-5.0, -4.0]),                      # before the first motion (-inf piece)
+    np.array([-1.0, 0.01]),                      # the -inf piece and the first ramp
+    np.array([[2.0, 2.5], [3.0, 3.5]]),          # 2-d, one piece
+    np.array([2.0, np.nan, 3.0]),                # a NaN among times of one piece
+])
+def test_trajectory_positions_equal_the_state_at_each_time(times):
+    """positions() of a block is state() at each of its times to the bit, whether the block
+    lies in one piece (scalar path) or spans several (per-time lookup); NaN at a NaN time."""
+    from sim_hardware.motion import Trajectory
+
+    for start in (-np.inf, 1.0):   # a trajectory starting at rest forever, or at t = 1 s
+        tr = Trajectory(0.02, t0=start)
+        tr.move(0.0, 0.021, 2e-4, 0.05)
+        tr.move(6.0, 0.0195, 1e-3, 0.05)
+        expected = np.array([tr.state(t)[0] if t == t else np.nan
+                             for t in times.ravel()]).reshape(times.shape)
+        np.testing.assert_array_equal(tr.positions(times), expected)
