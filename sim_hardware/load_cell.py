@@ -110,6 +110,9 @@ class SimForceSensor(SimSampler, LoadCellCalibration, ForceSensor):
         self._block = int(block_size)
         self._range = float(v_range)
         self._buffer = int(self._buffer_size or max(10 * self._block, int(10 * self._rate)))
+        self._sample_index = np.arange(self._block)   # k − first k of a block, shape (block,)
+        self._alpha = -math.expm1(-1.0 / (self._rate * self._filter_tau))  # low-pass gain
+        self._lsb = 2 * self._range / 65536           # V per ADC code
 
     @property
     def rate(self) -> float:
@@ -170,25 +173,25 @@ class SimForceSensor(SimSampler, LoadCellCalibration, ForceSensor):
             raise BufferOverflow(f"{available} samples waiting > buffer of {self._buffer}: "
                                  "samples lost, acquisition stopped", device=self.name,
                                  code=-200279, samples_kept=0)
-        k = self._k + np.arange(self._block)
+        k = self._k + self._sample_index
         t = self._t0 + k / self._rate
         self._k += self._block
         volts = self._volts(t)
         return SampleBlock(t=t, values=self._cal * (volts - self._off), raw=volts)
 
     def _volts(self, t: np.ndarray) -> np.ndarray:
+        """The ADC's readings (V) at sample times ``t`` (s, shape (n,)), in order."""
         truth = self.truth
         if truth.stage is not None:
             force = truth.packing.force(t, truth.stage.true_positions(t))
         else:
             force = np.zeros_like(t)
         v = (force + self._load) / self._true_cal + self._zero
-        alpha = -math.expm1(-1.0 / (self._rate * self._filter_tau))
         y0 = float(v[0]) if self._filter_state is None else self._filter_state
-        y = _lowpass(v, alpha, y0)
+        y = _lowpass(v, self._alpha, y0)
         self._filter_state = float(y[-1])
-        y = y + self._noise * self._rng.standard_normal(y.shape[0])
-        lsb = 2 * self._range / 65536
+        y += self._noise * self._rng.standard_normal(y.shape[0])
+        lsb = self._lsb
         codes = np.round(y / lsb, out=y)
         # the ADC's range: minimum/maximum, not np.clip (whose wrapper costs more than a
         # one-sample block's whole arithmetic)
