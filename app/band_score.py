@@ -39,11 +39,12 @@ class BandScore:
         """One block: measured and predicted values and the prediction's σ, same unit, same
         length. Non-finite samples (a block the model refused) are not scored."""
         ok = np.isfinite(measured) & np.isfinite(model) & np.isfinite(model_sd)
-        if not ok.any():
+        n_ok = int(np.count_nonzero(ok))
+        if not n_ok:
             return
         self._held.append((np.asarray(measured, float)[ok], np.asarray(model, float)[ok],
                            np.asarray(model_sd, float)[ok]))
-        self._held_n += int(np.count_nonzero(ok))
+        self._held_n += n_ok
         if self._held_n >= CHUNK:
             self._flush()
 
@@ -52,7 +53,8 @@ class BandScore:
         self._held, self._held_n = [], 0
         if y.shape[0] >= 5:
             # noise_sigma falls back to 1 for noise-free data: that is 0 noise here
-            noisy = bool(np.ptp(np.diff(y, 2)) > 0)
+            d2 = np.diff(y, 2)
+            noisy = bool(d2.max() > d2.min())   # np.ptp(d2) > 0, without np.ptp's wrapper
             self._noise_sum += noise_sigma(y) ** 2 if noisy else 0.0
             self._noise_n += 1
         if self._noise_n == 0:

@@ -394,6 +394,22 @@ def test_noise_sigma_estimates_white_noise():
     assert noise_sigma(y) == pytest.approx(0.01, rel=0.05)
 
 
+@pytest.mark.parametrize("n", [1, 2, 3, 4, 63, 64, 65, 1000])
+def test_noise_sigma_median_is_np_median_to_the_bit(n):
+    """noise_sigma's own median equals np.median exactly: odd and even counts, ties
+    (quantised data), a NaN anywhere, ±inf."""
+    from models.fitting.traces import _median
+
+    rng = np.random.default_rng(n)
+    cases = [rng.standard_normal(n), np.round(3 * rng.standard_normal(n)) / 3, np.ones(n)]
+    with_nan = rng.standard_normal(n)
+    with_nan[rng.integers(n)] = np.nan
+    with_inf = rng.standard_normal(n)
+    with_inf[0], with_inf[-1] = np.inf, -np.inf
+    for x in [*cases, with_nan, with_inf]:
+        np.testing.assert_array_equal(_median(x), np.median(x))
+
+
 def test_bad_input_raises_clear_errors():
     t, u = p4_path(2.0)
     F = models.kv_force(t, u, 1.0, 1.0)

@@ -122,9 +122,25 @@ def noise_sigma(y) -> float:
     if y.shape[0] < 5:
         return 1.0
     d2 = np.diff(y, 2)
-    mad = float(np.median(np.abs(d2 - np.median(d2))))
+    mad = _median(np.abs(d2 - _median(d2)))
     s = 1.4826 * mad / math.sqrt(6.0)
     if s > 0:
         return s
     s = float(np.std(d2)) / math.sqrt(6.0)
     return s if s > 0 else 1.0
+
+
+def _median(x: np.ndarray) -> float:
+    """``np.median(x)`` to the bit for a non-empty 1-d float array (NaN when x holds one),
+    without its generic machinery, which costs more than the partition itself on the short
+    chunks the live band score estimates the noise of: the middle order statistics by one
+    partition (which also puts the largest value, a NaN if any, last), their mean."""
+    n = x.shape[0]
+    half = n // 2
+    middle = [half - 1, half] if n % 2 == 0 else [half]
+    part = np.partition(x, [*middle, -1])
+    if math.isnan(part[-1]):
+        return math.nan
+    if n % 2:
+        return float(part[half])
+    return float((part[half - 1] + part[half]) / 2)
