@@ -84,6 +84,8 @@ class FaultInjector:
             if operation != "connect":
                 raise ConnectionLost(f"{operation}: device disconnected", device=self.device)
             self.disconnected = False
+        if not self._armed:   # nothing armed (nearly always): no clock read, no search
+            return
         kind = self.due()
         if kind is None:
             return

@@ -20,6 +20,11 @@ from .device import SimDevice
 from .packing import shared_truth
 
 
+#: s of setpoint history kept for :meth:`SimPressureController.true_pressures` (the strain
+#: camera looks back one frame); older changes are forgotten in batches of as much again.
+HISTORY = 60.0
+
+
 class SimPressureController(SimDevice, PressureController):
     """Args (SI): max_pressure (Pa, range is [0, max]), limits (low, high) Pa,
     response_tau (s), update_period (s), resolution (Pa), noise (Pa rms), rate (readings/s
@@ -41,20 +46,32 @@ class SimPressureController(SimDevice, PressureController):
         self._resolution = float(resolution)
         self._noise = float(noise)
         self._rng = np.random.default_rng([seed, 3])
-        # setpoint history: change times and (setpoint, pressure at change)
+        # setpoint history: change times and (setpoint, pressure at change); the first
+        # entry (time -inf: at rest at 0 Pa forever before) is never forgotten
         self._t = [-math.inf]
         self._sp = [0.0]
         self._p0 = [0.0]
 
     # -- truth
     def true_pressures(self, times: np.ndarray) -> np.ndarray:
+        """True pressures (Pa) at ``times`` (s, any shape, within the last ``HISTORY`` s)."""
         times = np.asarray(times, dtype=float)
-        idx = np.searchsorted(np.asarray(self._t), times, side="right") - 1
-        t0 = np.asarray(self._t)[idx]
-        sp = np.asarray(self._sp)[idx]
-        p0 = np.asarray(self._p0)[idx]
+        first = self._entry_before(times)   # only the history from there on is looked at
+        history_t = np.asarray(self._t[first:])
+        idx = np.searchsorted(history_t, times, side="right") - 1
+        t0 = history_t[idx]
+        sp = np.asarray(self._sp[first:])[idx]
+        p0 = np.asarray(self._p0[first:])[idx]
         dt = np.where(np.isfinite(t0), times - t0, np.inf)
         return sp + (p0 - sp) * np.exp(-dt / self._tau)
+
+    def _entry_before(self, times: np.ndarray) -> int:
+        """Index of the history entry in force at the earliest of ``times`` (s); 0 when
+        ``times`` is empty or holds a NaN."""
+        if times.size == 0:
+            return 0
+        earliest = float(times.min())
+        return bisect.bisect_right(self._t, earliest) - 1 if earliest == earliest else 0
 
     def _true_at(self, t: float) -> float:
         i = bisect.bisect_right(self._t, t) - 1
@@ -99,7 +116,8 @@ class SimPressureController(SimDevice, PressureController):
         self._t.append(tick)
         self._sp.append(p)
         self._p0.append(p_now)
-        self._forget_before(tick - 60.0)
+        if tick - self._t[1] > 2 * HISTORY:   # one list shift per HISTORY s, not per setpoint
+            self._forget_before(tick - HISTORY)
 
     def _forget_before(self, t: float) -> None:
         i = bisect.bisect_left(self._t, t)
