@@ -62,13 +62,30 @@ class Rig:
     def has(self, *roles: str) -> bool:
         return all(r in self.devices for r in roles)
 
-    def __getattr__(self, role: str) -> Any:
-        devices = self.__dict__.get("devices", {})
-        if role in ROLES:
-            if role not in devices:
-                raise AttributeError(f"rig {self.name!r} has no {role} device")
-            return devices[role]
-        raise AttributeError(role)
+    # the devices by role (``rig.stage`` …): properties, not a __getattr__ fallback, because
+    # the run loops look them up on every block (a failed normal lookup first costs µs)
+    @property
+    def stage(self) -> Any:
+        return self._device("stage")
+
+    @property
+    def force(self) -> Any:
+        return self._device("force")
+
+    @property
+    def pressure(self) -> Any:
+        return self._device("pressure")
+
+    @property
+    def strain(self) -> Any:
+        return self._device("strain")
+
+    def _device(self, role: str) -> Any:
+        """The device playing ``role`` (a key of :data:`ROLES`); AttributeError if none."""
+        device = self.devices.get(role)
+        if device is None:
+            raise AttributeError(f"rig {self.name!r} has no {role} device")
+        return device
 
     def connect(self) -> dict[str, Any]:
         """Connect every device; returns role → DeviceInfo. On failure closes what was opened."""

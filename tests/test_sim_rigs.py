@@ -292,3 +292,16 @@ def test_trajectory_positions_equal_the_state_at_each_time(times):
         expected = np.array([tr.state(t)[0] if t == t else np.nan
                              for t in times.ravel()]).reshape(times.shape)
         np.testing.assert_array_equal(tr.positions(times), expected)
+
+
+def test_every_rig_role_is_a_property_of_the_rig():
+    """rig.<role> for each of drivers.rig.ROLES, AttributeError naming it when missing."""
+    from drivers.rig import ROLES
+
+    rig = _rig("sim-2d")
+    for role in ROLES:
+        if role in rig.devices:
+            assert getattr(rig, role) is rig.devices[role]
+        else:
+            with pytest.raises(AttributeError, match=f"no {role} device"):
+                getattr(rig, role)
