@@ -31,6 +31,7 @@ abort at any block.
 """
 from __future__ import annotations
 
+import bisect
 import math
 import threading
 import time
@@ -758,13 +759,20 @@ class Runner:
             p_last = self._pressure_rows(columns, block)
         else:
             self._poll_pressure(index, program)
-            p = np.interp(block.t, self._polls_t, self._polls_p)
+            p = self._interpolated_pressure(block.t)
             self._stress_rows(columns, block.t, program(block.t), p, block.values, index)
             p_last = p[-1]
         if float(block.values.max()) > self.max_strain:
             raise LimitTripped(f"strain {float(block.values.max()):.4g} > limit "
                                f"{self.max_strain:.4g}")
         self._progress(index, self.protocol.steps[index], p_last, block.values[-1])
+
+    def _interpolated_pressure(self, t: np.ndarray) -> np.ndarray:
+        """The pressure readings (Pa) interpolated at increasing times ``t`` (s): only the
+        readings from the last one at or before ``t[0]`` on are handed to np.interp (the same
+        numbers, without converting the whole list of recent readings on every frame)."""
+        first = max(bisect.bisect_right(self._polls_t, float(t[0])) - 1, 0)
+        return np.interp(t, self._polls_t[first:], self._polls_p[first:])
 
     def _pressure_rows(self, columns, frames: SampleBlock) -> float:
         """Record the pending pressure readings up to the last of ``frames``, each with the
