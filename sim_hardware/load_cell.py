@@ -192,7 +192,7 @@ class SimForceSensor(SimSampler, LoadCellCalibration, ForceSensor):
         self._filter_state = float(y[-1])
         y += self._noise * self._rng.standard_normal(y.shape[0])
         lsb = self._lsb
-        codes = np.round(y / lsb, out=y)
+        codes = np.rint(y / lsb, out=y)   # np.round to 0 decimals, without its wrapper
         # the ADC's range: minimum/maximum, not np.clip (whose wrapper costs more than a
         # one-sample block's whole arithmetic)
         np.maximum(codes * lsb, -self._range, out=y)
