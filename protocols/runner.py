@@ -113,7 +113,7 @@ class _Stats:
         self.peak = max(self.peak, float(measured.max()))
         self.minimum = min(self.minimum, float(measured.min()))
         self.final = float(measured[-1])
-        self.sq_err += float(np.sum((measured - model) ** 2))
+        self.sq_err += float(((measured - model) ** 2).sum())
         self.n += measured.shape[0]
 
     @property
@@ -455,7 +455,7 @@ class Runner:
             sign = math.copysign(1.0, step.end - step.start)
             sp = step.start + sign * step.rate * (t - t_start)
             lo, hi = sorted((step.start, step.end))
-            return np.clip(sp, lo, hi)
+            return np.minimum(np.maximum(sp, lo), hi)   # np.clip, without its wrapper
         return np.full_like(t, step.end)
 
     def _read_in_chunks(self, force) -> None:
@@ -483,11 +483,12 @@ class Runner:
         ended it: what was read is kept for the recording) and the trip message ("" when
         none); on a trip the stage was told to stop at once (a refused stop is left to the
         safe state, which retries it)."""
+        force = self.rig.force
         parts = []
         got = 0
         trip = ""
         while got < self._record_size:
-            chunk = self.rig.force.read()
+            chunk = force.read()
             parts.append(chunk)
             got += len(chunk)
             trip = self._force_trip(chunk, max_force)
@@ -510,7 +511,7 @@ class Runner:
         ``TRIP_WINDOW`` s predicts before the next chunk is in (one chunk period ahead)."""
         if not math.isfinite(max_force):
             return ""
-        peak = float(np.max(np.abs(chunk.values)))
+        peak = float(np.abs(chunk.values).max())
         if peak > max_force:
             return f"force {peak:.4g} N > limit {max_force:.4g} N"
         self._trip_t.append(chunk.t)
@@ -545,8 +546,8 @@ class Runner:
         self._last_block_end = float(block.t[-1])
         self._poll_stage()
         t_poll, p_poll = self._polls[-1]
-        polls = np.array(self._polls)
-        pos = np.interp(block.t, polls[:, 0], polls[:, 1])
+        poll_t, poll_p = zip(*self._polls)
+        pos = np.interp(block.t, poll_t, poll_p)
         del self._polls[:-1]
         u = pos - contact
         strain = strain_from_displacement_3d(u, height)
@@ -556,10 +557,11 @@ class Runner:
         segment = np.full(block.t.shape[0], float(index))
         if hold_value is None:
             sp = self._strain_setpoint(step, t_start, block.t)
-            # a block that straddles the step boundary: its samples taken before this step
-            # started carry the previous step's setpoint and index
-            before = block.t < t_start
-            if before.any() and self._previous_step is not None:
+            # a block that straddles the step boundary (its first sample is older than the
+            # step): its samples taken before this step started carry the previous step's
+            # setpoint and index
+            if block.t[0] < t_start and self._previous_step is not None:
+                before = block.t < t_start
                 p_index, p_step, p_start = self._previous_step
                 sp[before] = self._strain_setpoint(p_step, p_start, block.t[before])
                 segment[before] = p_index
