@@ -406,8 +406,9 @@ def test_noise_sigma_median_is_np_median_to_the_bit(n):
     with_nan[rng.integers(n)] = np.nan
     with_inf = rng.standard_normal(n)
     with_inf[0], with_inf[-1] = np.inf, -np.inf
-    for x in [*cases, with_nan, with_inf]:
-        np.testing.assert_array_equal(_median(x), np.median(x))
+    with np.errstate(invalid="ignore"):   # inf + -inf in the middle of two: NaN, both ways
+        for x in [*cases, with_nan, with_inf]:
+            np.testing.assert_array_equal(_median(x), np.median(x))
 
 
 def test_bad_input_raises_clear_errors():
