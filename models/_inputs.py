@@ -17,6 +17,8 @@ def as_arrays(t, x, *, names=("t", "u")) -> tuple[np.ndarray, np.ndarray]:
     Raises ValueError for 0-d or empty arrays, more than one dimension, length mismatch.
     (Values are checked by :func:`check_values` or inside the compiled kernels.)
     """
+    if _is_vector(t) and _is_vector(x) and t.shape == x.shape and t.shape[0]:
+        return t, x   # already what the kernels take (a stream's blocks nearly always are)
     tn, xn = names
     for name, arr in ((tn, t), (xn, x)):
         if np.ndim(arr) == 0:
@@ -32,6 +34,12 @@ def as_arrays(t, x, *, names=("t", "u")) -> tuple[np.ndarray, np.ndarray]:
         raise ValueError(f"length mismatch: {tn} has {t.shape[0]} samples, {xn} has "
                          f"{x.shape[0]}")
     return t, x
+
+
+def _is_vector(arr) -> bool:
+    """True for a 1-d C-contiguous float64 ndarray (which as_arrays returns as it is)."""
+    return (type(arr) is np.ndarray and arr.dtype == np.float64 and arr.ndim == 1
+            and arr.flags.c_contiguous)
 
 
 def value_error(kind: str, index: int, t: np.ndarray, x: np.ndarray, names=("t", "u"),
