@@ -516,8 +516,8 @@ class Runner:
             return f"force {peak:.4g} N > limit {max_force:.4g} N"
         self._trip_t.append(chunk.t)
         self._trip_f.append(chunk.values)
-        while (len(self._trip_t) > 1
-               and float(chunk.t[-1]) - float(self._trip_t[1][0]) >= TRIP_WINDOW):
+        newest = float(chunk.t[-1])
+        while len(self._trip_t) > 1 and newest - float(self._trip_t[1][0]) >= TRIP_WINDOW:
             del self._trip_t[0], self._trip_f[0]
         if peak < 0.5 * max_force:  # far from the limit: no prediction needed (cheap path)
             return ""
@@ -527,7 +527,7 @@ class Runner:
         stride = max(1, n // 512)   # a line needs few points: bounded cost at 250 kS/s
         t = np.concatenate([c[::stride] for c in self._trip_t])
         f = np.concatenate([c[::stride] for c in self._trip_f])
-        x = t - float(chunk.t[-1])
+        x = t - newest
         dx = x - x.mean()
         slope = float(np.dot(dx, f - f.mean()) / np.dot(dx, dx))
         level = float(f.mean()) - slope * float(x.mean())   # the line at the last sample

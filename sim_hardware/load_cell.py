@@ -162,9 +162,9 @@ class SimForceSensor(SimSampler, LoadCellCalibration, ForceSensor):
     def read(self, timeout: float = 10.0) -> SampleBlock:
         self._require_running("read")
         t_end = self._t0 + (self._k + self._block - 1) / self._rate
-        if t_end - self.clock.now() > timeout:
-            raise DeviceTimeout(f"block needs {t_end - self.clock.now():.3g} s > timeout",
-                                device=self.name)
+        wait = t_end - self.clock.now()
+        if wait > timeout:
+            raise DeviceTimeout(f"block needs {wait:.3g} s > timeout", device=self.name)
         self.clock.sleep_until(t_end)
         self.faults.check("read")
         available = int(math.floor((self.clock.now() - self._t0) * self._rate + 1e-9)) + 1 - self._k
