@@ -67,6 +67,10 @@ def test_live_fits_become_parameter_traces_with_error_bars(qtbot, tmp_path):
     assert run.name in panel.trace_plot.getPlotItem().getAxis("left").labelText
     x, y = panel._trace_curve.getData()
     assert list(x) == [100.0, 200.0, 300.0]
+    # the bars' path is built with the data, never lazily by a bounding-rect query that may
+    # come while the scene is torn down (ModelPanel._set_trace_bars)
+    assert panel._trace_bars.path is not None
+    assert panel._trace_bars.path.boundingRect().width() == 200.0
 
 
 def test_a_fit_says_which_run_and_which_data(qtbot):

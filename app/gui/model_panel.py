@@ -151,7 +151,8 @@ class ModelPanel(QtWidgets.QGroupBox):
         self.trace_plot.setMinimumHeight(120)
         self.trace_plot.setLabel("bottom", "data up to (s)")
         self._trace_curve = self.trace_plot.plot([], [], pen=None, symbol="o", symbolSize=5)
-        self._trace_bars = pg.ErrorBarItem(x=np.zeros(0), y=np.zeros(0), height=np.zeros(0))
+        self._trace_bars = pg.ErrorBarItem()
+        self._set_trace_bars(np.zeros(0), np.zeros(0), np.zeros(0))
         self.trace_plot.addItem(self._trace_bars)
         layout.addWidget(self.trace_plot)
         #: (time of the last sample fitted in s, params dict SI, stderr dict SI) per fit
@@ -317,13 +318,22 @@ class ModelPanel(QtWidgets.QGroupBox):
         e = np.array([p[2].get(name, math.nan) for p in self.fit_points])
         return t, v, e
 
+    def _set_trace_bars(self, x: np.ndarray, y: np.ndarray, height: np.ndarray) -> None:
+        """Error bars at (x, y), ``height`` tall, with their path built now: pyqtgraph's
+        ErrorBarItem otherwise builds it lazily in ``boundingRect``, which then calls
+        ``prepareGeometryChange`` — on an item whose scene is being destroyed that raised
+        "wrapped C/C++ object … has been deleted" and aborted the process (seen once in
+        the test suite, a panel torn down before it was ever painted)."""
+        self._trace_bars.setData(x=x, y=y, height=height)
+        self._trace_bars.drawPath()
+
     def _draw_traces(self) -> None:
         name = self.trace_param.currentData()
         factor = {n: f for n, _, _, f in PARAM_ROWS}[name]
         t, v, e = self.trace_data(name)
         v, e = v * factor, np.nan_to_num(e * factor)
         self._trace_curve.setData(t, v)
-        self._trace_bars.setData(x=t, y=v, height=2 * e)
+        self._set_trace_bars(t, v, 2 * e)
         run = f" — run {self._fits_of.name}" if self._fits_of is not None else ""
         unit = {n: u for n, _, u, _ in PARAM_ROWS}[name]
         self.trace_plot.setLabel("left", f"{self.trace_param.currentText()} ± 1σ"
