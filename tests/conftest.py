@@ -9,12 +9,19 @@ on some CI images and this project's own machine): the suite starts many Python 
 (pytest-xdist workers, CLI runs, rig and worker processes), and without ``__pycache__`` each
 of them compiles every module it imports again, and each worker rewrites the assertions of
 every test module again — about 10 s per worker and 0.3 s per subprocess here.
+
+``-n auto`` starts one pytest-xdist worker more than there are CPUs: a good part of the
+suite waits rather than computes (emulators and Fluigent's SDK in real time, GUI tests
+waiting on their rig and worker processes), and on this 2-CPU machine 3 workers finish the
+default suite in about 120 s where 2 take about 150 s.
 """
 from __future__ import annotations
 
 import os
 import sys
 import tempfile
+
+import pytest
 
 sys.dont_write_bytecode = False                    # test modules' rewritten asserts
 os.environ.pop("PYTHONDONTWRITEBYTECODE", None)    # the subprocesses the tests start
@@ -23,3 +30,10 @@ os.environ.pop("PYTHONDONTWRITEBYTECODE", None)    # the subprocesses the tests 
 def pytest_configure(config) -> None:
     """Point XDG_CONFIG_HOME at a fresh folder before any test imports Qt."""
     os.environ["XDG_CONFIG_HOME"] = tempfile.mkdtemp(prefix="softrig-test-config-")
+
+
+@pytest.hookimpl(optionalhook=True)
+def pytest_xdist_auto_num_workers(config) -> int:
+    """Workers for ``-n auto``: the CPUs this process may use, plus one (see above)."""
+    cpus = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+    return (cpus or 1) + 1
