@@ -129,10 +129,14 @@ class _Trace:
         return U0 + (U1 - U0) * (alpha - T0) / (T1 - T0)
 
     def window_knots(self, n, lo):
-        """lo, every sample time in (lo, t[n]) , t[n]: the pieces on which u is linear."""
+        """(knots, values): lo, every sample time in (lo, t[n]), t[n] — the pieces on which
+        u is linear — and u at each knot (u(lo) interpolated, the samples' own values at
+        the sample times: exactly what __call__ gives there)."""
         first = 0 if lo < self.T(0) else self.segment(lo)
-        inner = [self.T(i) for i in range(first, n) if self.T(i) > lo]
-        return [lo] + inner + [self.T(n)]
+        inner = [i for i in range(first, n) if self.T(i) > lo]
+        knots = [lo] + [self.T(i) for i in inner] + [self.T(n)]
+        values = [self(lo)] + [self.U(i) for i in inner] + [self.U(n)]
+        return knots, values
 
 
 def interpolant(t, u, u_before):
@@ -187,9 +191,9 @@ def memory_integrals(t, u, tau, w, indices, u_before=None, dps=30, method="gauss
             for n in todo:
                 tn, un = f.T(n), f.U(n)
                 lo = tn - tau_m
-                knots = f.window_knots(n, lo)
+                knots, values = f.window_knots(n, lo)
                 J = mp.mpf(0)
-                for p, q in zip(knots[:-1], knots[1:]):
+                for p, q, up, uq in zip(knots[:-1], knots[1:], values[:-1], values[1:]):
                     if not q > p:
                         continue
                     if method == "quad":
@@ -199,8 +203,6 @@ def memory_integrals(t, u, tau, w, indices, u_before=None, dps=30, method="gauss
                     # on it; before t[0] it is u_before (the left limit at t[0] included)
                     if q <= f.T(0):
                         up = uq = f.ub
-                    else:
-                        up, uq = f(p), f(q)
                     J += _piece(p, q, up, uq, un, lam, lo, lam_f, dps)
                 _CACHE[key_base + (n,)] = J
     return [_CACHE[key_base + (int(n),)] for n in indices]
