@@ -242,6 +242,31 @@ def test_rig_builds_only_named_devices_and_imports_no_vendor_library():
     assert out == ["['force',", "'stage']", "False"]
 
 
+@pytest.mark.parametrize("alpha", [1.0, 0.999999, 0.63, 0.05, 1e-3, 1e-6])
+def test_load_cell_filter_scan_is_the_recurrence(alpha):
+    """On noise, for fast and very slow filters: the doubling scan of a long block equals
+    the recurrence y_k = y_{k-1} + α(x_k − y_{k-1}) run sample by sample."""
+    from sim_hardware.load_cell import _lowpass
+
+    x = np.random.default_rng(5).standard_normal(5000) + 3.0
+    expected, prev = np.empty_like(x), -2.0
+    for k, xk in enumerate(x):
+        prev += alpha * (xk - prev)
+        expected[k] = prev
+    np.testing.assert_allclose(_lowpass(x, alpha, -2.0), expected, rtol=0, atol=1e-12)
+
+
+def test_a_simulated_load_cell_does_not_import_scipy_signal():
+    """scipy.signal's import takes about 1.5 s: the rig process of the GUI and every CLI run
+    on a simulated rig would pay it before their first reading."""
+    code = ("import sys; from rigs import build_rig; r = build_rig('sim-3d'); r.connect(); "
+            "f = r.force; f.start(); b = f.read(); f.stop(); "
+            "print(len(b.values), 'scipy.signal' in sys.modules)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         check=True).stdout.split()
+    assert int(out[0]) > 32 and out[1] == "False"       # a block long enough for the scan
+
+
 def test_rig_config_errors_name_the_key(tmp_path):
     bad = tmp_path / "bad.toml"
     bad.write_text('[devices.stage]\nbackend = "warp"\n')
@@ -257,7 +282,8 @@ def test_rig_config_errors_name_the_key(tmp_path):
 @pytest.mark.parametrize("n", [1, 5, 32, 33, 400])
 def test_load_cell_filter_is_the_first_order_step_response_for_any_block(n):
     """The simulated cell's low-pass y_k = y_{k-1} + α(x_k − y_{k-1}): a step from y0 to x
-    is x + (y0 − x)(1 − α)^(k+1) exactly, by the loop (small blocks) and by the doubling scan alike."""
+    is x + (y0 − x)(1 − α)^(k+1) exactly, by the loop (small blocks) and by the doubling
+    scan (long ones) alike."""
     from sim_hardware.load_cell import _lowpass
 
     alpha, y0, x = 0.37, -2.0, 3.0
