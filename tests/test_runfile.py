@@ -370,6 +370,7 @@ def _sdves_run(folder: Path, n: int, sigma: float, seed: int = 4) -> None:
     rec.finish("completed")
 
 
+@pytest.mark.slow   # a statistical check: two SDVES fits, one of 200 000 samples
 def test_block_means_keep_the_estimates_and_standard_errors_of_every_sample(tmp_path):
     """The reduction app.run_traces documents: fitting means of k = 20 samples gives the
     parameters and standard errors of the fit of every sample (white noise): estimates

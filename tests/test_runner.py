@@ -260,6 +260,7 @@ def test_engine_crash_reaches_safe_state(tmp_path):
                                                  abs=1e-6)
 
 
+@pytest.mark.slow   # two twin runs of the paper's P1 (the default suite dry-runs P3: CLI, GUI)
 def test_dry_run_predicts_and_flags_limits():
     twin = twin_factory(build_rig("sim-3d"))
     pred = dry_run(protocols.standard(1), twin_factory=twin)
