@@ -46,6 +46,20 @@ class RigContext:
     shared: dict = field(default_factory=dict)
 
 
+def _role(role: str) -> Any:
+    """The property ``rig.<role>``: the device playing ``role`` (a key of :data:`ROLES`),
+    AttributeError naming the rig when it has none. Properties, not a ``__getattr__``
+    fallback: the run loops look the devices up on every block, and a failed normal lookup
+    first costs microseconds."""
+    def device(rig: "Rig") -> Any:
+        found = rig.devices.get(role)
+        if found is None:
+            raise AttributeError(f"rig {rig.name!r} has no {role} device")
+        return found
+
+    return property(device, doc=f"The rig's {role} device (AttributeError if it has none).")
+
+
 @dataclass
 class Rig:
     """A built rig. ``devices`` maps role → device; the clock is shared by all of them."""
@@ -62,30 +76,10 @@ class Rig:
     def has(self, *roles: str) -> bool:
         return all(r in self.devices for r in roles)
 
-    # the devices by role (``rig.stage`` …): properties, not a __getattr__ fallback, because
-    # the run loops look them up on every block (a failed normal lookup first costs µs)
-    @property
-    def stage(self) -> Any:
-        return self._device("stage")
-
-    @property
-    def force(self) -> Any:
-        return self._device("force")
-
-    @property
-    def pressure(self) -> Any:
-        return self._device("pressure")
-
-    @property
-    def strain(self) -> Any:
-        return self._device("strain")
-
-    def _device(self, role: str) -> Any:
-        """The device playing ``role`` (a key of :data:`ROLES`); AttributeError if none."""
-        device = self.devices.get(role)
-        if device is None:
-            raise AttributeError(f"rig {self.name!r} has no {role} device")
-        return device
+    stage = _role("stage")
+    force = _role("force")
+    pressure = _role("pressure")
+    strain = _role("strain")
 
     def connect(self) -> dict[str, Any]:
         """Connect every device; returns role → DeviceInfo. On failure closes what was opened."""

@@ -212,7 +212,6 @@ def _lowpass(x: np.ndarray, alpha: float, y0: float) -> np.ndarray:
     sum; it stops once β^s is below round-off. (scipy.signal's lfilter would do the same
     but its import costs about 1.5 s in every process that simulates a load cell.)
     """
-    beta = 1.0 - alpha
     if x.shape[0] <= _LOOP_FILTER_MAX:
         y = np.empty(x.shape[0])
         prev = y0
@@ -220,6 +219,7 @@ def _lowpass(x: np.ndarray, alpha: float, y0: float) -> np.ndarray:
             prev += alpha * (xk - prev)
             y[k] = prev
         return y
+    beta = 1.0 - alpha
     y = alpha * x
     y[0] += beta * y0
     shift, weight = 1, beta

@@ -130,6 +130,22 @@ def wait_finished(qtbot, w, timeout=30000):
     return w.last_result
 
 
+def choose_short_p1(qtbot, w, rate="1e-3 /s", hold="10 s"):
+    """P1 with a faster ramp and a shorter hold chosen, and checked against the rig."""
+    pp = w.protocol_panel
+    pp.choose_standard("p1")
+    pp.set_param("rate", rate)
+    pp.set_param("hold", hold)
+    wait_ready(qtbot, w)
+
+
+def run_short_p1(qtbot, w, rate="1e-3 /s", hold="10 s"):
+    """Run :func:`choose_short_p1`'s protocol from the Start button; return its result."""
+    choose_short_p1(qtbot, w, rate, hold)
+    w.run_panel.start_button.click()
+    return wait_finished(qtbot, w)
+
+
 # ============================================================================ runs
 def test_p1_full_speed_pause_resume_abort_and_screenshot(qtbot, open_window, tmp_path):
     shot = tmp_path / "screenshot.png"       # (the README's comes from tests/test_gui_x11.py)
@@ -393,12 +409,7 @@ def test_close_during_run_asks_without_blocking(qtbot, open_window):
 def test_history_rerun_overlay_and_fit(qtbot, open_window):
     w = open_window("sim-3d")
     pp = w.protocol_panel
-    pp.choose_standard("p1")
-    pp.set_param("rate", "1e-3 /s")
-    pp.set_param("hold", "100 s")
-    wait_ready(qtbot, w)
-    w.run_panel.start_button.click()
-    result = wait_finished(qtbot, w)
+    result = run_short_p1(qtbot, w, hold="100 s")
     assert result.status == "completed"
     folder = str(result.folder)
     assert w.history_panel.runs.count() == 1
@@ -781,11 +792,7 @@ def test_bench_features_of_a_run(qtbot, open_window, tmp_path):
     from PyQt6 import QtGui
 
     w = open_window("sim-3d")
-    pp = w.protocol_panel
-    pp.choose_standard("p1")
-    pp.set_param("rate", "1e-3 /s")
-    pp.set_param("hold", "20 s")
-    wait_ready(qtbot, w)
+    choose_short_p1(qtbot, w, hold="20 s")
     w.run_panel.sample.setText("batch 7, 2 mm beads")
     w.run_panel.operator.setText("A. Person")
     w.run_panel.notes.setText("fresh packing")
@@ -866,12 +873,7 @@ def test_usable_at_1366x768_with_legends_outside_the_data(qtbot, open_window):
         assert button.isVisible()
         assert w.rect().contains(QtCore.QRect(top_left, button.size())), button.text()
     assert w.plots.hint.isVisible()                         # idle: a hint, not a blank
-    w.protocol_panel.choose_standard("p1")
-    w.protocol_panel.set_param("rate", "1e-3 /s")
-    w.protocol_panel.set_param("hold", "10 s")
-    wait_ready(qtbot, w)
-    w.run_panel.start_button.click()
-    wait_finished(qtbot, w)
+    run_short_p1(qtbot, w)
     assert not w.plots.hint.isVisible()
     for key, plot in w.plots.plots.items():
         assert plot.legend is None                          # no legend box inside a plot
@@ -1113,13 +1115,7 @@ def test_fit_now_runs_in_a_process_cancelled_when_the_data_shown_change(qtbot, o
 
     assert fit_available()
     w = open_window("sim-3d")
-    pp = w.protocol_panel
-    pp.choose_standard("p1")
-    pp.set_param("rate", "1e-3 /s")
-    pp.set_param("hold", "10 s")
-    wait_ready(qtbot, w)
-    w.run_panel.start_button.click()
-    result = wait_finished(qtbot, w)
+    result = run_short_p1(qtbot, w)
     monkeypatch.setattr(main_window, "fit_snapshot", slow_fit)
     w.model_panel.fit_button.click()
     assert f"samples of run {result.folder.name}" in w.model_panel.fit_status.text()
@@ -1171,10 +1167,7 @@ def test_dry_run_on_the_twin_runs_in_a_worker_process(qtbot, open_window):
 
     w = open_window("sim-3d")
     pp = w.protocol_panel
-    pp.choose_standard("p1")
-    pp.set_param("rate", "1e-3 /s")
-    pp.set_param("hold", "10 s")
-    wait_ready(qtbot, w)
+    choose_short_p1(qtbot, w)
     pp.dry_button.click()
     assert pp.dry_label.text() == "dry run on the simulated twin…"
     qtbot.waitUntil(lambda: pp.dry_run_result is not None, timeout=120000)

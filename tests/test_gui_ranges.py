@@ -117,14 +117,19 @@ def _assert_views_hold_curves(plots) -> None:
                 assert x0 <= x[ok].min() and x[ok].max() <= x1, (key, tr.label)
 
 
-def test_the_plots_follow_a_growing_run_and_change_their_ranges_only_when_needed(qtbot, qapp):
+def shown_plots(qtbot):
+    """(plots, store): the run plots shown at 1200×800 and an empty store of COLUMNS."""
     from app.gui.plots import LivePlots
 
     plots = LivePlots()
     qtbot.addWidget(plots)
     plots.resize(1200, 800)
     plots.show()
-    store = ColumnStore(COLUMNS, differences={"residual": ("force", "model_force")})
+    return plots, ColumnStore(COLUMNS, differences={"residual": ("force", "model_force")})
+
+
+def test_the_plots_follow_a_growing_run_and_change_their_ranges_only_when_needed(qtbot, qapp):
+    plots, store = shown_plots(qtbot)
     rate, per_frame = 1000.0, 50
     store.append(_block(np.arange(per_frame) / rate))
     plots.attach(store, "strain")
@@ -145,13 +150,7 @@ def test_the_plots_follow_a_growing_run_and_change_their_ranges_only_when_needed
 
 
 def test_a_zoom_stops_following_and_the_a_button_brings_every_sample_back(qtbot, qapp):
-    from app.gui.plots import LivePlots
-
-    plots = LivePlots()
-    qtbot.addWidget(plots)
-    plots.resize(1200, 800)
-    plots.show()
-    store = ColumnStore(COLUMNS, differences={"residual": ("force", "model_force")})
+    plots, store = shown_plots(qtbot)
     store.append(_block(np.arange(20_000) / 1000.0))
     plots.attach(store, "strain")
     vb = plots.time_view()

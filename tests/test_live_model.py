@@ -35,6 +35,31 @@ def test_runner_does_not_import_models():
     assert out == "[]"
 
 
+def traces_of_seeded_runs(tmp_path, rig_name, proto, overrides=None, seeds=range(8)):
+    """Run ``proto`` on ``rig_name`` once per seed (noise, tare differ) into tmp_path/r<seed>;
+    the fit traces of those runs, in seed order."""
+    traces = []
+    for seed in seeds:
+        rig = build_rig(rig_name, seed=seed, overrides=overrides)
+        out = tmp_path / f"r{seed}"
+        try:
+            Runner(rig, proto, RunOptions(out_dir=out, seed=seed)).run()
+        finally:
+            rig.close()
+        traces.append(trace_from_run(out))
+    return traces
+
+
+def assert_band_covers(zs):
+    """``zs``: per fit, the standardised errors (truth − prediction)/σ of its prediction of
+    another run. About 95 % lie inside ±2σ, and the band's width is right, not just wide:
+    the errors mid-run (one per fit, nearly independent) have unit spread."""
+    coverage = float(np.mean([np.mean(np.abs(z) <= 2.0) for z in zs]))
+    rms_z = float(np.sqrt(np.mean([z[z.shape[0] // 2] ** 2 for z in zs])))
+    assert 0.85 <= coverage <= 1.0, coverage
+    assert 0.55 < rms_z < 1.6, rms_z
+
+
 @pytest.mark.slow   # 8 simulated runs and 8 fits
 def test_band_covers_the_truth_with_fits_of_other_runs(tmp_path):
     """Fit each of 8 simulated runs (seeds differ: noise, tare), then predict ANOTHER run's
@@ -42,17 +67,9 @@ def test_band_covers_the_truth_with_fits_of_other_runs(tmp_path):
     parameters on that run's measured displacement)."""
     truth = preset("1a")
     proto = protocols.standard(1, rate=1e-4, hold=300.0)
-    traces = []
-    for seed in range(8):
-        rig = build_rig("sim-3d", seed=seed, overrides={"force": {"rate": 10.0,
-                                                                  "block_size": 10}})
-        out = tmp_path / f"r{seed}"
-        try:
-            Runner(rig, proto, RunOptions(out_dir=out, seed=seed)).run()
-        finally:
-            rig.close()
-        traces.append(trace_from_run(out))
-    inside, z_mid = [], []
+    traces = traces_of_seeded_runs(tmp_path, "sim-3d", proto,
+                                   overrides={"force": {"rate": 10.0, "block_size": 10}})
+    zs = []
     for i, tr in enumerate(traces):
         fit = fit_model("sdves", tr, fixed={"u_c": truth.u_c, "tau": truth.tau, "w": truth.w},
                         offsets=True)
@@ -62,14 +79,8 @@ def test_band_covers_the_truth_with_fits_of_other_runs(tmp_path):
                                u_before=other.u_before, cov=cov)
         F_true = sdves_force(other.t, other.u, truth, u_before=other.u_before)
         sel = other.u > 0.2e-3  # in contact: the force is not 0 by construction
-        z = (F_true - F)[sel] / sd[sel]
-        inside.append(np.mean(np.abs(z) <= 2.0))
-        z_mid.append(z[z.shape[0] // 2])
-    coverage = float(np.mean(inside))
-    rms_z = float(np.sqrt(np.mean(np.square(z_mid))))
-    assert 0.85 <= coverage <= 1.0, coverage
-    # the band's width is right, not just wide: standardised errors have unit spread
-    assert 0.55 < rms_z < 1.6, rms_z
+        zs.append((F_true - F)[sel] / sd[sel])
+    assert_band_covers(zs)
 
 
 def test_model_round_trips_through_fit_file_and_run_folder(tmp_path, capsys):
@@ -193,16 +204,8 @@ def test_strain_band_covers_the_truth_with_fits_of_other_runs(tmp_path):
     packing's own parameters, inverted on the same imposed force)."""
     truth = preset("2d-6d")
     proto = protocols.standard(8, cycles=2, frames_per_cycle=600)
-    traces = []
-    for seed in range(8):
-        rig = build_rig("sim-2d", seed=seed)
-        out = tmp_path / f"r{seed}"
-        try:
-            Runner(rig, proto, RunOptions(out_dir=out, seed=seed)).run()
-        finally:
-            rig.close()
-        traces.append(trace_from_run(out))
-    inside, z_mid = [], []
+    traces = traces_of_seeded_runs(tmp_path, "sim-2d", proto)
+    zs = []
     for i, tr in enumerate(traces):
         fit = fit_model("sdves", tr, fixed={"u_c": truth.u_c, "tau": truth.tau, "w": truth.w})
         other = traces[(i + 1) % len(traces)]
@@ -210,14 +213,8 @@ def test_strain_band_covers_the_truth_with_fits_of_other_runs(tmp_path):
         u, _, sd = inverse_sensitivity(other.t, other.F, SDVESParams(**fit.params), cov=cov)
         u_true = displacement_from_force(other.t, other.F, truth)
         sel = u_true > 0.1 * u_true.max()   # in contact: u is not 0 by construction
-        z = (u_true - u)[sel] / sd[sel]
-        inside.append(np.mean(np.abs(z) <= 2.0))
-        z_mid.append(z[z.shape[0] // 2])
-    coverage = float(np.mean(inside))
-    rms_z = float(np.sqrt(np.mean(np.square(z_mid))))
-    assert 0.85 <= coverage <= 1.0, coverage
-    # the band's width is right, not just wide: standardised errors have unit spread
-    assert 0.55 < rms_z < 1.6, rms_z
+        zs.append((u_true - u)[sel] / sd[sel])
+    assert_band_covers(zs)
 
 
 def test_stress_run_records_the_strain_band_and_its_summary(tmp_path, capsys):
