@@ -41,7 +41,7 @@ import numpy as np  # noqa: E402
 import protocols  # noqa: E402
 from rigs import build_rig  # noqa: E402
 from protocols.live import MODEL_COLUMNS  # noqa: E402
-from protocols.recorder import read_run  # noqa: E402
+from rundata.recorder import read_run  # noqa: E402
 from protocols.runner import RunOptions, Runner  # noqa: E402
 
 RIGS = ("sim-3d", "sim-3d-serial", "sim-2d")

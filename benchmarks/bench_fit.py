@@ -35,7 +35,7 @@ except ImportError:  # not installed: run from the checkout
     import models
 
 from models.fit import Trace, fit_model, fit_models  # noqa: E402
-from app.run_traces import trace_from_run  # noqa: E402
+from app.services.run_traces import trace_from_run  # noqa: E402
 
 
 def p1_trace(rate: float, seed: int, params) -> tuple[Trace, np.ndarray]:

@@ -135,7 +135,7 @@ def wait_for(app, condition, timeout: float = 60.0) -> None:
 def write_long_run(folder: Path, rows: int) -> Path:
     """A strain-controlled run folder of ``rows`` samples (synthetic Protocol-1-like data)."""
     import protocols
-    from protocols.recorder import Recorder
+    from rundata.recorder import Recorder
     from protocols.runner import STRAIN_COLUMNS
 
     proto = protocols.standard("p1")

@@ -13,7 +13,7 @@ on a shared machine the steadier figure) and its peak resident memory above that
                 (RunFile.scan: ~8 MB chunks into one numpy buffer; the baseline of time. A
                 read into an exactly 8 MiB bytearray measured up to 3× slower here, which
                 would flatter every ratio)
-    figure      app.figures.run_figure (streaming min/max decimation)
+    figure      app.services.figures.run_figure (streaming min/max decimation)
     history     what the GUI's history gets (read_run with its max_rows: the envelope)
     analyze     softrig analyze RUN --no-figure (block means, then models.analysis)
     fit         softrig fit RUN --model sdves --no-figure (block means, every parameter free)
@@ -66,12 +66,12 @@ def cpu():
 
 import numpy as np
 if op != "read_once":
-    import h5py, matplotlib, scipy.optimize, models, app.cli, app.figures, app.fit_figures
-    import models.analysis, app.run_traces, protocols.export
+    import h5py, matplotlib, scipy.optimize, models, app.cli, app.services.figures, app.services.fit_figures
+    import models.analysis, app.services.run_traces, rundata.export
     from app.gui.main_window import HISTORY_MAX_ROWS
     matplotlib.use("Agg")
     import matplotlib.pyplot
-    import app.calibrate, app.commission, app.lab_commands   # what build_parser imports
+    import app.services.calibrate, app.services.commission, app.cli.lab   # what build_parser imports
     t = np.linspace(0, 10, 100); u = 1e-4 * t
     models.sdves_force(t, u, models.preset("1a"), u_before=0.0)      # numba kernels warm
     models.fit.fit_model("sdves", [models.fit.Trace(t, u, 1e3 * u)], fixed={{"u_c": 2.6e-3}})
@@ -83,14 +83,14 @@ wall = time.perf_counter()
 if op == "read_once":
     # the file read once exactly as every reader reads it (RunFile.scan: chunks of whole
     # records, about 8 MB, into one numpy buffer), doing nothing with the data
-    from protocols.runfile import open_run
+    from rundata.runfile import open_run
     for _ in open_run(folder).scan(count_nonfinite=False):
         pass
 elif op == "figure":
-    from protocols.runfile import open_run
-    app.figures.run_figure(open_run(folder), folder + "/bench.png")
+    from rundata.runfile import open_run
+    app.services.figures.run_figure(open_run(folder), folder + "/bench.png")
 elif op == "history":
-    from protocols.recorder import read_run
+    from rundata.recorder import read_run
     read_run(folder, max_rows=HISTORY_MAX_ROWS)
 else:
     argv = {{"analyze": ["analyze", folder, "--no-figure", "--out", folder + "/an"],
@@ -122,7 +122,7 @@ def synthetic_run(folder: Path, rows: int, chunk: int = 1_000_000) -> None:
     """A Protocol-2-like strain-control run of ``rows`` samples at 100 Hz, written in
     chunks (bounded memory whatever ``rows``)."""
     import models
-    from protocols.recorder import Recorder
+    from rundata.recorder import Recorder
     from protocols.runner import STRAIN_COLUMNS
 
     height, rate, hz = 0.0912, 2e-3, 100.0
@@ -168,7 +168,7 @@ def bench_p2(folder: Path, repeat: int) -> None:
     times and ratios, then the medians, with the load average before and after."""
     import os
 
-    from protocols.runfile import open_run
+    from rundata.runfile import open_run
 
     run = open_run(folder)
     print(f"Protocol 2 run {folder} ({run.rows / 1e6:.2f} M rows, "

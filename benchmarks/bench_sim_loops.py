@@ -26,8 +26,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import numpy as np  # noqa: E402
 
 import protocols  # noqa: E402
-from app.live_model import SDVESLiveModel  # noqa: E402
-from app.model_source import resolve_model  # noqa: E402
+from app.services.live_model import SDVESLiveModel  # noqa: E402
+from app.services.model_source import resolve_model  # noqa: E402
 from protocols.runner import TRIP_CHUNK, RunOptions, Runner  # noqa: E402
 from rigs import build_rig  # noqa: E402
 

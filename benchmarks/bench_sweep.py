@@ -17,7 +17,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from app.sweep import plan_sweep, run_point, run_sweep  # noqa: E402
+from app.services.sweep import plan_sweep, run_point, run_sweep  # noqa: E402
 
 STRAINS = "0.01,0.015,0.02,0.025,0.03,0.035,0.04,0.045"
 

@@ -35,7 +35,7 @@ import protocols  # noqa: E402
 import protocols.runner as runner_mod  # noqa: E402
 from drivers.pi_c863 import CTRL_STOP  # noqa: E402
 from rigs import build_rig  # noqa: E402
-from protocols.recorder import read_run  # noqa: E402
+from rundata.recorder import read_run  # noqa: E402
 from protocols.runner import RunOptions, Runner  # noqa: E402
 
 LIMIT = 0.05  # N

@@ -37,7 +37,7 @@ from typing import Any
 from .validate import ValidationError
 
 __all__ = ["UNITS", "DIMENSIONS", "UnitError", "parse_quantity", "format_quantity",
-           "unit_factor", "display_scale"]
+           "unit_factor", "display_scale", "SCALE", "fmt_value", "fmt_duration"]
 
 
 class UnitError(ValidationError):
@@ -216,3 +216,32 @@ def format_quantity(value: float, unit: str, digits: int = 4) -> str:
             factor = Fraction(1)
         v = v / float(factor) if factor.numerator != 1 else v * factor.denominator
     return f"{v:.{digits}g} {unit}".rstrip()
+
+
+# ------------------------------------------------------------------ display (CLI and GUI)
+#: display unit → factor from SI, for the units the CLI and GUI show (derived from core)
+SCALE = {u: display_scale(u) for u in ("mm", "N", "kPa", "%", "s", "m", "Pa", "um", "mN")}
+
+
+def fmt_value(value: float | None, unit: str, digits: int = 5,
+              missing: str | None = "—") -> str:
+    """``value`` (SI) in ``unit`` ("mm", "kPa", "%", "N", ...) with ``digits`` significant
+    digits; ``missing`` for None or NaN (``missing=None``: printed as is, like ±inf)."""
+    if value is None or not math.isfinite(value):
+        if missing is not None and (value is None or math.isnan(value)):
+            return missing
+        return f"{value} {unit}"
+    return format_quantity(value, unit, digits)
+
+
+def fmt_duration(seconds: float | None) -> str:
+    """A duration as ``1 h 02 min``, ``3 min 20 s`` or ``12.3 s``; "—" when unknown."""
+    if seconds is None or not math.isfinite(seconds) or seconds < 0:
+        return "—"
+    if seconds >= 3600:
+        h, rest = divmod(int(round(seconds)), 3600)
+        return f"{h} h {rest // 60:02d} min"
+    if seconds >= 60:
+        m, s = divmod(int(round(seconds)), 60)
+        return f"{m} min {s:02d} s"
+    return f"{seconds:.1f} s"

@@ -70,7 +70,7 @@ The LineUP refreshes its data every 20 ms (:data:`REFRESH_PERIOD`): a read soone
 returns the same reading again. The run engine therefore reads a channel at most 50 times a
 second; setting ``rate`` (readings/s, default 50) may ask for fewer, and a higher one is
 refused with ValueError at construction (a block mean of repeated readings would not lower the
-noise as the σ/√N of independent ones; see :mod:`protocols.oversample`). Fluigent's
+noise as the σ/√N of independent ones; see :mod:`rundata.oversample`). Fluigent's
 *simulated* LineUP refreshes every 5 ms, but the rate allowed is the real instrument's.
 Setpoints are spaced by at least ``min_interval``
 (20 ms) on the rig clock: ``set_pressure`` waits out the remainder instead of flooding the SDK.

@@ -11,7 +11,7 @@ Stress control (pressure controller + strain sensor): pressure steps are single 
 sines and ramps are setpoint updates at 50 Hz; the pressure is read ``rate`` times a second
 (the controller's ``rate``) and strain frames are read as they come. Rows are the camera's
 frames (pressure interpolated between readings), or, when the pressure is recorded at a
-``record_rate`` (:mod:`protocols.oversample`), the pressure readings themselves (strain
+``record_rate`` (:mod:`rundata.oversample`), the pressure readings themselves (strain
 interpolated between the frames around them; readings before the first or after the last
 frame of the run have no measured strain and are not recorded).
 
@@ -42,16 +42,15 @@ from typing import Any
 
 import numpy as np
 
-from core.geometry import (displacement_from_log_strain, log_strain_from_displacement,
-                           strain_from_displacement_3d)
+from core.geometry import (displacement_from_log_strain, strain_from_displacement_3d)
 from drivers.errors import DeviceError, DeviceTimeout
 from drivers.interfaces import SafeOutcome, SampleBlock, device_report
 
 from .events import Event, EventQueue
 from .live import MODEL_COLUMNS, LiveModel, no_model_block
-from .oversample import OVERSAMPLED, RecordingPipeline, recording_plan
+from rundata.oversample import OVERSAMPLED, RecordingPipeline, recording_plan
 from .preflight import plan_travel_problem, preflight
-from .recorder import Recorder
+from rundata.recorder import Recorder
 
 STRAIN_COLUMNS = [("time", "s"), ("setpoint_strain", "1"), ("setpoint_position", "m"),
                   ("position", "m"), ("strain", "1"), ("force", "N"), ("force_raw", "V"),
@@ -87,7 +86,7 @@ class RunOptions:
     progress_interval: float = 10.0
     metadata: dict = field(default_factory=dict)
     record_rate: float | None = None   # S/s: record force (strain control) or pressure
-    #                                    (stress control) block means (protocols.oversample)
+    #                                    (stress control) block means (rundata.oversample)
     full_rate_segments: tuple[int, ...] = ()  # steps also kept at full rate (fullrate.bin)
 
 

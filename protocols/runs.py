@@ -1,7 +1,7 @@
 """Recorded runs as inputs: the protocol a run folder recorded (to re-run it, or to know which
 of its samples belong to history-only steps).
 
-The fit trace of a recorded run is built above, in :mod:`app.run_traces`, which knows both
+The fit trace of a recorded run is built above, in :mod:`app.services.run_traces`, which knows both
 the run folders and the models.
 """
 from __future__ import annotations

@@ -6,7 +6,6 @@ the motion in progress going on (nobody can stop it); a motion error stops the a
 and switches the servo off, so moves are refused (code 5) until :meth:`SimStage.recover`."""
 from __future__ import annotations
 
-import math
 
 import numpy as np
 

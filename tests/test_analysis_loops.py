@@ -12,7 +12,7 @@ import protocols
 from rigs import build_rig
 from models.analysis import AnalysisReport, analyze, peak_force_vs_rate
 from protocols.runner import RunOptions, Runner
-from app.run_traces import trace_from_run
+from app.services.run_traces import trace_from_run
 
 
 @pytest.fixture(scope="module")

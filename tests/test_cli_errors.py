@@ -69,7 +69,7 @@ def test_unwritable_output_is_refused_before_work(tmp_path, capsys, monkeypatch)
     locked = tmp_path / "locked"
     locked.mkdir()
     real = os.access
-    monkeypatch.setattr("app.outputs.os.access",
+    monkeypatch.setattr("app.services.outputs.os.access",
                         lambda p, mode: False if Path(p) == locked else real(p, mode))
     code, _, err = _call(capsys, "run", "p1", "--out", str(locked / "run"))
     (line,) = _short(err, code, 2)

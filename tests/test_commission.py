@@ -6,7 +6,7 @@ import json
 
 import pytest
 
-from app import commission as cm
+from app.services import commission as cm
 from app.cli import main
 from rigs import build_rig, load_rig_config
 

@@ -9,9 +9,9 @@ import pytest
 
 import protocols
 from app.cli import main
-from protocols import export as export_mod
-from protocols.export import export_run, fullrate_csv_path
-from protocols.runfile import HEADER_SIZE, RunFileError, decode_header, open_extra, open_run
+from rundata import export as export_mod
+from rundata.export import export_run, fullrate_csv_path
+from rundata.runfile import HEADER_SIZE, RunFileError, decode_header, open_extra, open_run
 from protocols.runner import RunOptions, Runner
 from rigs import build_rig
 

@@ -19,7 +19,7 @@ from models.fit import (DEFAULT_U_C, FitError, FitResult, Trace, comparison_tabl
                         fit_models, model_displacement, model_force, noise_sigma,
                         parse_param_value)
 from core.geometry import displacement_from_log_strain, log_strain_from_displacement
-from app.run_traces import trace_from_run
+from app.services.run_traces import trace_from_run
 
 
 # --------------------------------------------------------------------------- synthetic data
@@ -452,7 +452,7 @@ def test_parse_param_value():
 # --------------------------------------------------------------------------- CLI
 def _write_strain_run(folder, seed=0, preset_name="1a"):
     """A run folder as the recorder writes it (Protocol 1 at 5 Hz, SDVES + 1 % noise)."""
-    from protocols.recorder import Recorder
+    from rundata.recorder import Recorder
     from protocols.runner import STRAIN_COLUMNS
 
     par = models.preset(preset_name)
@@ -525,7 +525,7 @@ def test_cli_bad_input_exits_2(tmp_path, capsys):
 
 
 def test_trace_from_stress_run(tmp_path):
-    from protocols.recorder import Recorder
+    from rundata.recorder import Recorder
     from protocols.runner import STRESS_COLUMNS
 
     par, tr = _p7_trace(seed=0, target="strain")

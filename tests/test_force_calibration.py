@@ -12,12 +12,12 @@ import numpy as np
 import pytest
 
 import protocols
-from app import calibrate as cal
+from app.services import calibrate as cal
 from app.cli import main
 from core.units import UnitError
 from drivers.interfaces import device_report
 from drivers.load_cell import read_calibration
-from protocols.recorder import read_run
+from rundata.recorder import read_run
 from protocols.runner import RunOptions, Runner
 from rigs import build_rig, load_rig_config
 

@@ -30,7 +30,7 @@ from app.gui.buffers import (BlockInbox, ColumnStore, Envelope, chunk_size,  # n
 from app.gui.main_window import MainWindow  # noqa: E402
 from app.gui.model_panel import FIT_UNAVAILABLE, fit_available  # noqa: E402
 from app.gui.run_state import EtaEstimator, RunModel  # noqa: E402
-from protocols.recorder import read_run  # noqa: E402
+from rundata.recorder import read_run  # noqa: E402
 
 START_POSITION = 0.0175  # sim-3d: [experiment] start_position, the safe state's position
 
@@ -775,7 +775,7 @@ def test_long_work_runs_in_a_worker_process(qtbot):
         assert kind == "pid" and error is None and result != os.getpid()
         with qtbot.waitSignal(tasks.done, timeout=60000) as blocker:
             tasks.submit("bad", read_run, "/nonexistent/run", process=True)
-        from protocols.runfile import RunFileError
+        from rundata.runfile import RunFileError
 
         assert isinstance(blocker.args[3], RunFileError)        # errors come back too
         assert "does not exist" in str(blocker.args[3])
@@ -1161,7 +1161,7 @@ def test_cursor_readout_in_the_xy_plot_and_the_preview(qtbot):
 def test_dry_run_on_the_twin_runs_in_a_worker_process(qtbot, open_window):
     """The dry run (a fast virtual run) goes to a worker process; its report is the one the
     runner gives for the same twin and live model run here."""
-    from app.gui.modeling import live_model_for
+    from app.services.modeling import live_model_for
     from protocols.runner import RunOptions, dry_run
     from rigs import twin_factory
 

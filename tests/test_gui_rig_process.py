@@ -13,7 +13,7 @@ import time  # noqa: E402
 import pytest  # noqa: E402
 
 import protocols  # noqa: E402
-from protocols.recorder import read_run  # noqa: E402
+from rundata.recorder import read_run  # noqa: E402
 from rigs import build_rig, describe_rig  # noqa: E402
 
 START_POSITION = 0.0175  # sim-3d: [experiment] start_position, the safe state's position

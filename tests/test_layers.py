@@ -34,7 +34,8 @@ PACKAGES: list[str] = CONTRACTS["root_packages"]
 #: packages whose text never names another package, not even in prose (DESIGN.md)
 NEVER_NAMED = {"drivers": ("sim_hardware",)}
 #: third-party packages each low layer may import (besides the standard library and itself)
-EXTERNAL_ALLOWED = {"core": {"numpy"}, "models": {"numpy", "scipy", "numba", "core"}}
+EXTERNAL_ALLOWED = {"core": {"numpy"}, "models": {"numpy", "scipy", "numba", "core"},
+                    "rundata": {"numpy", "core", "h5py"}}
 #: modules of ``drivers`` that ``protocols`` may import: the device contracts
 INTERFACE_MODULES = {"drivers", "drivers.interfaces", "drivers.errors", "drivers.clock",
                      "drivers.rig", "drivers.limits"}

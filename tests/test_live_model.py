@@ -13,15 +13,15 @@ import pytest
 import models
 import protocols
 from app.cli import main
-from app.live_fit import read_live_fits
-from app.model_source import ModelSourceError, resolve_model
+from app.services.live_fit import read_live_fits
+from app.services.model_source import ModelSourceError, resolve_model
 from rigs import build_rig
 from models import SDVESParams, displacement_from_force, preset, sdves_force
 from models.fit import fit_model
 from models.sensitivities import covariance_matrix, inverse_sensitivity, sensitivity
-from protocols.recorder import read_run
+from rundata.recorder import read_run
 from protocols.runner import RunOptions, Runner
-from app.run_traces import trace_from_run
+from app.services.run_traces import trace_from_run
 
 REPO = Path(__file__).resolve().parents[1]
 SHORT_P1 = ["--set", "rate=1e-3/s", "--set", "hold=50s"]
@@ -260,7 +260,7 @@ def test_band_score_counts_gaussian_exceedances_whatever_the_block_size():
     """White noise of σ = 1e-5 around the model, no model σ: about 4.55 % of the samples lie
     outside ±2σ (the Gaussian tail), the noise estimate is σ — fed in blocks of 1000 samples
     or one frame at a time (blocks shorter than a noise chunk are held, not dropped)."""
-    from app.band_score import BandScore
+    from app.services.band_score import BandScore
 
     rng = np.random.default_rng(5)
     n = 40_000

@@ -92,7 +92,7 @@ def test_gui_run_with_automatic_refit_fits_in_a_worker_process(qtbot, tmp_path):
     """'refit every' on during a run: the fits come from a LiveFitter process (a block sink
     of the run), land in the run's live_fits.jsonl and become the panel's traces."""
     from app.gui.main_window import MainWindow
-    from app.live_fit import read_live_fits
+    from app.services.live_fit import read_live_fits
 
     w = MainWindow(rig="sim-3d", seed=1, runs_dir=tmp_path / "runs")
     qtbot.addWidget(w)

@@ -10,8 +10,8 @@ import pytest
 
 import protocols
 from rigs import build_rig
-from protocols.oversample import Oversampler, oversample_factor, recording_plan
-from protocols.runfile import decode_header, open_run
+from rundata.oversample import Oversampler, oversample_factor, recording_plan
+from rundata.runfile import decode_header, open_run
 from protocols.runner import STRAIN_COLUMNS, STRESS_COLUMNS, RunOptions, Runner
 
 NAMES = [n for n, _ in STRAIN_COLUMNS]
@@ -113,7 +113,7 @@ def test_oversampled_run_records_documented_columns_and_rates(tmp_path):
     assert d["samples"].sum() == res.summary["samples"]
     # the hold's full-rate rows are kept, and their block means are the recorded rows
     full = open_run(tmp_path / "run")
-    from protocols.runfile import decode_header
+    from rundata.runfile import decode_header
     path = tmp_path / "run" / "fullrate.bin"
     header = decode_header(path, path.read_bytes()[:1024])
     raw = np.fromfile(path, dtype="<f8", offset=1024).reshape(-1, len(header["columns"]))

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from models import SDVESParams
-from app.reports.numerics import (CONV_PARAMS, COS_AMPLITUDE, COS_OMEGA,
+from app.services.reports.numerics import (CONV_PARAMS, COS_AMPLITUDE, COS_OMEGA,
                               cosine_input_reference, direct_quadrature, fft_convolution,
                               sdves_reference_mp, write_numerics_report)
 
@@ -171,7 +171,7 @@ def test_report_without_mpmath_names_the_extra(tmp_path, monkeypatch, capsys):
     from app.cli import main
 
     monkeypatch.setitem(sys.modules, "mpmath", None)      # import mpmath -> ImportError
-    monkeypatch.delitem(sys.modules, "app.reports.numerics", raising=False)
+    monkeypatch.delitem(sys.modules, "app.services.reports.numerics", raising=False)
     assert main(["report", "numerics", "--out", str(tmp_path / "r")]) == 2
     err = capsys.readouterr().err
     assert "mpmath" in err and "softrig[report]" in err

@@ -9,7 +9,7 @@ import pytest
 
 import protocols
 from rigs import build_rig
-from protocols.recorder import read_run
+from rundata.recorder import read_run
 from protocols.runner import RunOptions, Runner
 
 QUIET_FORCE = {"noise": 0.0, "v_range": 0.2}  # noise-free, 12 µN quantisation

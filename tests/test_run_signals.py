@@ -12,8 +12,8 @@ from pathlib import Path
 
 import pytest
 
-from app.interrupts import EXIT_CODES
-from protocols.recorder import read_run
+from app.cli.interrupts import EXIT_CODES
+from rundata.recorder import read_run
 
 REPO = Path(__file__).resolve().parents[1]
 LONG = ["--set", "hold=100000"]  # the hold outlasts any test: the signal always lands mid-run

@@ -15,9 +15,9 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from protocols.export import export_run
-from protocols.recorder import HEADER_SIZE, Recorder, read_run
-from protocols.runfile import FORMAT_VERSION, RunFileError, open_run
+from rundata.export import export_run
+from rundata.recorder import HEADER_SIZE, Recorder, read_run
+from rundata.runfile import FORMAT_VERSION, RunFileError, open_run
 
 REPO = Path(__file__).resolve().parents[1]
 COLUMNS = [("time", "s"), ("strain", "1"), ("force", "N"), ("segment", "index")]
@@ -111,7 +111,7 @@ def test_a_file_that_shrinks_while_scanned_is_an_error_naming_it(tmp_path):
 
 @pytest.mark.parametrize("n, k", [(1003, 11), (1000, 10), (7, 1), (5, 9)])
 def test_block_sums_equal_reduceat_and_propagate_nan_and_inf(n, k):
-    from protocols.runfile import _block_sums
+    from rundata.runfile import _block_sums
 
     block = np.random.default_rng(n).normal(size=(n, 4))
     block[3, 1] = np.nan
@@ -372,11 +372,11 @@ def _sdves_run(folder: Path, n: int, sigma: float, seed: int = 4) -> None:
 
 @pytest.mark.slow   # a statistical check: two SDVES fits, one of 200 000 samples
 def test_block_means_keep_the_estimates_and_standard_errors_of_every_sample(tmp_path):
-    """The reduction app.run_traces documents: fitting means of k = 20 samples gives the
+    """The reduction app.services.run_traces documents: fitting means of k = 20 samples gives the
     parameters and standard errors of the fit of every sample (white noise): estimates
     within 0.3 standard errors, standard errors within 10 %."""
     from models.fit import fit_model
-    from app.run_traces import reduction_note, trace_from_run
+    from app.services.run_traces import reduction_note, trace_from_run
 
     _sdves_run(tmp_path / "r", 200_000, 2e-3)
     full = trace_from_run(tmp_path / "r", max_samples=0)

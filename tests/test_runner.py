@@ -7,7 +7,6 @@ import os
 import signal
 import subprocess
 import sys
-import threading
 import time
 from pathlib import Path
 from types import SimpleNamespace
@@ -17,8 +16,8 @@ import pytest
 
 import protocols
 from rigs import build_rig, twin_factory
-from protocols.recorder import HEADER_SIZE, read_run
-from app.gui.modeling import live_model_for
+from rundata.recorder import HEADER_SIZE, read_run
+from app.services.modeling import live_model_for
 from protocols.runner import RunOptions, Runner, contact_from_approach, dry_run
 
 REPO = Path(__file__).resolve().parents[1]
@@ -312,7 +311,7 @@ from rigs import build_rig
 from drivers.clock import VirtualClock
 import protocols
 from protocols.runner import Runner, RunOptions
-from app.gui.modeling import live_model_for
+from app.services.modeling import live_model_for
 rig = build_rig("sim-3d")
 rig.clock.speed = 50.0
 def sink(cols, block):

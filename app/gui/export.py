@@ -18,8 +18,8 @@ def save_figure(folder: str, out: str) -> str:
         ValueError: a suffix other than .png / .svg.
         FileNotFoundError: ``folder`` is not a run folder.
     """
-    from app.figures import run_figure
-    from protocols.runfile import open_run
+    from app.services.figures import run_figure
+    from rundata.runfile import open_run
 
     suffix = Path(out).suffix.lower().lstrip(".")
     if suffix not in FIGURE_FORMATS:
@@ -30,22 +30,22 @@ def save_figure(folder: str, out: str) -> str:
 
 def write_run_png(folder: str) -> str:
     """``run.png`` in the run folder, as ``softrig run`` writes it."""
-    from app.figures import run_figure
-    from protocols.runfile import open_run
+    from app.services.figures import run_figure
+    from rundata.runfile import open_run
 
     return str(run_figure(open_run(folder), Path(folder) / "run.png"))
 
 
 def export_csv(folder: str, out: str) -> str:
     """The run's data as CSV (header "name [unit]"), as ``softrig export --csv``."""
-    from protocols.export import export_run
-    from protocols.runfile import open_run
+    from rundata.export import export_run
+    from rundata.runfile import open_run
 
     return str(export_run(open_run(folder), "csv", out, force=True)[0])
 
 
 def read_runs(folders: list[str]) -> list:
-    """Several run folders read back (``protocols.recorder.RunData``), for an overlay."""
-    from protocols.recorder import read_run
+    """Several run folders read back (``rundata.recorder.RunData``), for an overlay."""
+    from rundata.recorder import read_run
 
     return [read_run(f) for f in folders]

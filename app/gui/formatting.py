@@ -1,8 +1,8 @@
-"""Display formatting of the GUI: the shared display units of :mod:`app.units` (mm, kPa, %,
+"""Display formatting of the GUI: the shared display units of :mod:`core.units` (mm, kPa, %,
 N) plus the device status rows' live readings."""
 from __future__ import annotations
 
-from app.units import fmt_duration, fmt_value
+from core.units import fmt_duration, fmt_value
 
 __all__ = ["fmt_value", "fmt_duration", "fmt_reading", "READING_QUANTITY"]
 

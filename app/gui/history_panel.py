@@ -56,7 +56,7 @@ def scan_runs(folder: str | Path) -> list[RunEntry]:
 
 
 def describe_run(run) -> str:
-    """A few lines about a run folder read back (``protocols.recorder.RunData``)."""
+    """A few lines about a run folder read back (``rundata.recorder.RunData``)."""
     meta = run.metadata
     proto = meta.get("protocol", {})
     rig = meta.get("rig", {})

@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 from PyQt6 import QtCore, QtGui, QtWidgets
 
-from app.runs import unique_run_folder
+from app.services.run_folders import unique_run_folder
 from drivers.clock import VirtualClock
 from rigs import RigConfigError, RigDescription
 
@@ -31,9 +31,9 @@ from .export import FIGURE_FORMATS, export_csv, read_runs, save_figure, write_ru
 from .fit_text import display_rms
 from .history_panel import HistoryPanel, scan_runs
 from .manual_panel import ManualPanel
-from .model_panel import ModelPanel
-from .modeling import (LIVE_FIT_MAX_SAMPLES, expected_rows, fit_snapshot, limits_rig,
-                       live_fit_settings, model_overlay, model_params_for, protocol_of_run)
+from .model_panel import ModelPanel, live_fit_settings
+from ..services.modeling import (LIVE_FIT_MAX_SAMPLES, expected_rows, fit_snapshot, limits_rig,
+                       model_overlay, model_params_for, protocol_of_run)
 from .plots import FIT_COLUMNS, LivePlots, derived_columns
 from .protocol_panel import ProtocolPanel
 from .rig_panel import RigPanel
@@ -847,7 +847,7 @@ class MainWindow(QtWidgets.QMainWindow):
             return
         from functools import partial
 
-        from protocols.recorder import read_run
+        from rundata.recorder import read_run
 
         self.tasks.submit("history", partial(read_run, max_rows=HISTORY_MAX_ROWS), folder,
                           process=True)
@@ -901,7 +901,7 @@ class MainWindow(QtWidgets.QMainWindow):
     def rerun(self, folder: str) -> None:
         """Load the protocol a run recorded into the protocol panel (from its metadata.json:
         the data are not read again)."""
-        from protocols.runfile import load_metadata
+        from rundata.runfile import load_metadata
 
         try:
             metadata, _ = load_metadata(Path(folder) / "metadata.json")

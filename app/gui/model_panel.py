@@ -21,7 +21,7 @@ from PyQt6 import QtCore, QtGui, QtWidgets
 
 import models
 
-from ..model_source import recent_fits
+from ..services.model_source import recent_fits
 from .fit_text import fit_source_text, stderr_undetermined
 from .widgets import ERROR_COLOUR
 
@@ -176,7 +176,7 @@ class ModelPanel(QtWidgets.QGroupBox):
         rig's default model)."""
         return self.preset_box.currentData()
 
-    #: the same: what ``app.model_source.resolve_model`` takes
+    #: the same: what ``app.services.model_source.resolve_model`` takes
     source = preset
 
     def describe_choice(self) -> str:
@@ -254,7 +254,7 @@ class ModelPanel(QtWidgets.QGroupBox):
 
     def show_fit(self, fit: dict, run: str | Path | None = None,
                  seconds: float | None = None, rms: tuple[float, str] | None = None) -> None:
-        """Show a live-fit outcome (:func:`app.live_fit.fit_snapshot`): which run and which
+        """Show a live-fit outcome (:func:`app.services.live_fit.fit_snapshot`): which run and which
         data it belongs to, the parameters with their standard errors (flagged when larger
         than the value), the RMS in the unit of the residual plot (``rms`` = (value, unit);
         by default the fit's own RMS), how long the fit took (``seconds``, from the click to
@@ -300,7 +300,7 @@ class ModelPanel(QtWidgets.QGroupBox):
     def load_live_fits(self, folder: str | Path) -> int:
         """Show the fits a run recorded (``live_fits.jsonl`` of ``softrig run --live-fit``);
         returns how many."""
-        from ..live_fit import read_live_fits
+        from ..services.live_fit import read_live_fits
 
         self.clear_traces(folder)
         for rec in read_live_fits(Path(folder) / "live_fits.jsonl"):
@@ -345,3 +345,13 @@ class ModelPanel(QtWidgets.QGroupBox):
         self.overlay_button.setEnabled(not running)
         self.preset_box.setEnabled(not running)
         self.file_button.setEnabled(not running)
+
+
+def live_fit_settings(panel) -> dict | None:
+    """The automatic refit the model panel asks for: ``{"every": s of run time,
+    "hold_tau_w": bool}`` (the keyword arguments of :func:`start_live_fitter`), or None when
+    it is off or fitting is not available."""
+    if not (panel.fitting and panel.auto_fit.isChecked()):
+        return None
+    return {"every": float(panel.auto_interval.value()),
+            "hold_tau_w": bool(panel.hold_tau_w.isChecked())}

@@ -26,7 +26,7 @@ from core.geometry import displacement_from_strain_3d
 
 from .dialogs import choose_path
 from .formatting import fmt_duration, fmt_value
-from .modeling import (expected_rows, model_params_for, predict, prediction_warnings,
+from ..services.modeling import (expected_rows, model_params_for, predict, prediction_warnings,
                        twin_dry_run)
 from .plots import PreviewPlot
 from .widgets import ERROR_COLOUR, WARN_COLOUR, clear_layout

@@ -142,7 +142,7 @@ class _Server:
     def _run(self, spec: RunSpec) -> None:
         from protocols.runner import Runner, RunOptions
 
-        from .modeling import live_model_for, start_live_fitter
+        from ..services.modeling import live_model_for, start_live_fitter
 
         fitter = None
         done = threading.Event()

@@ -194,7 +194,7 @@ def run_point(spec: PointSpec) -> dict:
 
 def _fit_row(model: str, run: Path) -> dict:
     from models.fit import fit_model
-    from app.run_traces import trace_from_run
+    from app.services.run_traces import trace_from_run
 
     fit = fit_model(model, trace_from_run(run), offsets=model != "none")
     row = {f"fit_{k}": v for k, v in fit.params.items()}

@@ -5,7 +5,7 @@ from pathlib import Path
 
 import numpy as np
 
-from app.units import SCALE
+from core.units import SCALE
 
 #: Blocks of a run's min/max decimation: 2 points each per curve, whatever the run's length.
 FIGURE_BLOCKS = 10000
@@ -42,7 +42,7 @@ def draw_band(ax, x, model, data, step: int, fill: bool = True, column: str = "m
 
 
 def run_figure(run, out: Path, max_blocks: int = FIGURE_BLOCKS) -> Path:
-    """Measured vs live-model curves of a run folder (``protocols.runfile.RunFile``).
+    """Measured vs live-model curves of a run folder (``rundata.runfile.RunFile``).
 
     The file is read once in chunks: time series are drawn from the min/max decimation of
     every column over at most ``max_blocks`` blocks (no peak or spike of the full data is

@@ -7,7 +7,7 @@ its own band: the displacement's exact sensitivities du/dθ (implicit function t
 inverse's step equation) give σ_u = √(Vᵀ Σ V), and the strain ε = −ln(1 − u/L) has
 σ_ε = σ_u / (L − u) (column ``model_strain_sd``).
 
-Agreement with the data, reported in the run summary (``app.band_score``: σ² = σ_model² +
+Agreement with the data, reported in the run summary (``app.services.band_score``: σ² = σ_model² +
 σ_noise², σ_noise estimated from the measured signal, independent of the model):
   * force: ``band_outside_fraction``, ``max_standardised_residual``, ``force_noise_sigma``
     (N), ``model_band_samples``;

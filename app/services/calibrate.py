@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import datetime as dt
 import math
-import sys
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -290,126 +289,6 @@ def default_path(rig: str, now: dt.datetime | None = None) -> Path:
             / f"{rig}-force-{now.strftime('%Y%m%d-%H%M%S')}.json")
 
 
-# ------------------------------------------------------------------ the command
-def cmd_calibrate_force(args: Any) -> int:
-    """``softrig calibrate force``: see the module docstring. Exit 0 written, 1 refused or a
-    device failure, 2 bad input."""
-    from app.errors import EXIT_FAILURE, EXIT_OK, EXIT_USAGE
-    from app.outputs import check_output_file
-    from drivers.load_cell import write_calibration
-    from rigs import RigConfigError, build_rig, load_rig_config
-
-    try:
-        gravity = parse_quantity(args.gravity, "acceleration", name="--gravity", bare_si=True)
-        settle = parse_quantity(args.settle, "time", name="--settle", bare_si=True)
-        average = parse_quantity(args.average, "time", name="--average", bare_si=True)
-        if not (gravity > 0 and settle >= 0 and average > 0):
-            raise UnitError("", "--gravity and --average must be > 0, --settle >= 0")
-        loads: Iterable[Load] = (loads_from_text(args.points, gravity) if args.points
-                                 else ask_loads(gravity))
-    except UnitError as exc:
-        print(f"softrig: error: {exc}", file=sys.stderr)
-        return EXIT_USAGE
-    overrides: dict[str, dict[str, Any]] = {}
-    if args.simulate_masses:
-        try:
-            config, _ = load_rig_config(args.rig)
-        except RigConfigError as exc:
-            print(f"softrig: error: {exc}", file=sys.stderr)
-            return EXIT_USAGE
-        force_cfg = config.get("devices", {}).get("force", {})
-        if force_cfg.get("backend") != "sim":
-            print(f"softrig: error: --simulate-masses places simulated masses and works on "
-                  f"simulated rigs only; {args.rig} has a real force sensor "
-                  f"({force_cfg.get('backend')!r}): place real masses and leave the option "
-                  f"out", file=sys.stderr)
-            return EXIT_USAGE
-        if "true_sensitivity" not in force_cfg and "true_sensitivity_error" not in force_cfg:
-            overrides["force"] = {"true_sensitivity_error": args.sim_true_error}
-    rig = build_rig(args.rig, seed=args.seed, overrides=overrides)
-    if "force" not in rig.devices:
-        print(f"softrig: error: rig {rig.name} has no force sensor to calibrate",
-              file=sys.stderr)
-        return EXIT_USAGE
-    sensor = rig.force
-    out = check_output_file(Path(args.out) if args.out else default_path(rig.name),
-                            force=args.force, what="calibration file")
-    try:
-        info = sensor.connect()
-        previous = sensor.calibration
-        print(f"calibrating {info.model} (serial {info.serial or '?'}) of rig {rig.name}; "
-              f"sensitivity in use {previous:.6g} N/V")
-        place = None
-        if args.simulate_masses:
-            place = lambda load: sensor.place_load(load.force)  # noqa: E731
-        points = calibrate(sensor, loads, settle=settle, average=average, place=place,
-                           ask=None if args.simulate_masses else input,
-                           placed_on_entry=not args.points)
-    finally:
-        if args.simulate_masses:
-            try:
-                sensor.place_load(0.0)
-            except Exception:  # noqa: BLE001 - the rig closes anyway
-                pass
-        rig.close()
-    fit = fit_points(points)
-    print(f"sensitivity {fit.sensitivity:.6g} N/V ± {fit.uncertainty:.2g} N/V (standard), "
-          f"± {fit.expanded:.2g} N/V (95 %, {fit.dof} dof); zero {fit.zero:+.6f} V")
-    print(f"residuals: rms {fit.rms_residual:.3g} N, largest {fit.max_residual:.3g} N "
-          f"(non-linearity {fit.nonlinearity:.3g} % of {fit.full_scale:.4g} N); repeatability "
-          f"{fit.repeatability:.3g} N ({fit.repeatability_pct:.3g} %)")
-    issues = problems(fit, args.max_nonlinearity, args.max_repeatability)
-    if issues:
-        for issue in issues:
-            print(f"refused: {issue}", file=sys.stderr)
-        print("softrig: error: calibration refused, nothing written", file=sys.stderr)
-        return EXIT_FAILURE
-    settings = {"settle_s": settle, "average_s": average, "gravity_m_per_s2": gravity,
-                "max_nonlinearity_percent": args.max_nonlinearity,
-                "max_repeatability_percent": args.max_repeatability,
-                "simulated_masses": bool(args.simulate_masses)}
-    data = record(points, fit, rig=rig.name, rig_source=rig.source, info=info,
-                  previous=previous, settings=settings)
-    write_calibration(out, data)
-    print(f"wrote {out}\n  use it: calibration_file = \"{out}\" in [devices.force] of "
-          f"{rig.source}")
-    return EXIT_OK
-
-
-def add_parser(sub: Any, add: Callable[..., Any]) -> None:
-    """Register ``calibrate force`` on the CLI's sub-command group ``sub`` (``add`` is the
-    CLI's parser factory)."""
-    cal = add(sub, "calibrate", help="calibrate a rig's sensors")
-    cal_sub = cal.add_subparsers(dest="calibrate_command", required=True)
-    force = add(cal_sub, "force", help="multi-point load-cell calibration: zero, known "
-                                       "masses or forces, linear fit, calibration file")
-    force.add_argument("--rig", required=True, help="rig file or built-in simulated rig")
-    force.add_argument("--points", help="the loads, comma-separated, instead of asking one by "
-                                        "one, e.g. '100 g, 200 g, 500 g, 1 kg' (zero is "
-                                        "measured before and after)")
-    force.add_argument("--settle", default="2 s", help="wait after placing a load (default 2 s)")
-    force.add_argument("--average", default="5 s",
-                       help="averaging time per point (default 5 s)")
-    force.add_argument("--gravity", default=str(STANDARD_GRAVITY),
-                       help="local gravity for masses, m/s^2 (default standard 9.80665)")
-    force.add_argument("--max-nonlinearity", type=float, default=0.5,
-                       help="refuse above this largest residual, %% of the largest load "
-                            "(default 0.5)")
-    force.add_argument("--max-repeatability", type=float, default=0.5,
-                       help="refuse above this spread at a repeated load, %% of the largest "
-                            "load (default 0.5)")
-    force.add_argument("--out", help="calibration file to write (default "
-                                     "~/softrig-data/calibrations/RIG-force-DATE.json)")
-    force.add_argument("--force", action="store_true", help="overwrite --out")
-    force.add_argument("--simulate-masses", action="store_true",
-                       help="simulated rigs only: place each load on the simulated cell")
-    force.add_argument("--sim-true-error", type=float, default=0.02,
-                       help="with --simulate-masses: the simulated cell's true sensitivity "
-                            "relative to its nominal one, minus 1 (default 0.02)")
-    force.add_argument("--seed", type=int, default=0, help="seed of a simulated rig")
-    force.set_defaults(func=cmd_calibrate_force)
-
-
 __all__ = ["Load", "Point", "Fit", "parse_load", "measure", "fit_points", "problems",
-           "calibrate", "record", "loads_from_text", "ask_loads", "cmd_calibrate_force",
-           "add_parser", "STANDARD_GRAVITY"]
+           "calibrate", "record", "loads_from_text", "ask_loads", "default_path",
+           "STANDARD_GRAVITY"]

@@ -461,7 +461,7 @@ def _open_data_file(data_path: Path, recorded, notes: list[str], key: str = "row
     return header, int(rows)
 
 
-#: The optional file of full-rate records (see :mod:`protocols.oversample`).
+#: The optional file of full-rate records (see :mod:`rundata.oversample`).
 FULLRATE = "fullrate.bin"
 
 

@@ -37,7 +37,7 @@ import numpy as np
 
 from models import SDVESParams, preset, sdves_force
 
-from app.reports import require
+from app.services.reports import require
 
 mp = require("mpmath", extra="report", needed_by="the numerics report")
 
@@ -642,7 +642,7 @@ def _markdown(conv: dict, cases: list[dict], png_name: str, elapsed: float, quic
         f"a = {p['a']:g}, k = {p['k']:.6g} N/m^a, c = {p['c']:g} N·s/m, τ = {p['tau']:g} s, "
         f"w = {p['w']:g}, b = {p['b']:g}, u_c = {p['u_c'] * 1e3:g} mm; run length "
         f"{conv['run_windows']} τ. Exact answer: the closed form of the window integral "
-        "(see `app.reports.numerics.cosine_input_reference`), evaluated with mpmath at 40 "
+        "(see `app.services.reports.numerics.cosine_input_reference`), evaluated with mpmath at 40 "
         f"digits at {conv['checks']} check times t = jτ/16 (sample times of every grid). "
         "Error = max |F − F_exact| / max |F_exact| over the check times; run time = best of "
         "repeated calls.",

@@ -9,7 +9,7 @@
   convention: 130 for SIGINT, 143 for SIGTERM, 129 for SIGHUP), see :data:`EXIT_CODES`.
 
 ``kill -9`` cannot be caught: the run folder then keeps the status ``running`` and its data up
-to the last block (readable, see :mod:`protocols.recorder`).
+to the last block (readable, see :mod:`rundata.recorder`).
 """
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Model computations the GUI runs off its thread: the protocol preview (setpoint and the
+"""Model computations the GUI runs off its thread (and the rig process and the live fit use): the protocol preview (setpoint and the
 SDVES prediction on the planned input), its warnings, the model overlay of a recorded run,
 and the rig limits from what the devices reported. Pure functions of their arguments
 (no device I/O), SI units in and out.
@@ -12,15 +12,15 @@ from types import SimpleNamespace
 import numpy as np
 
 import models
-from core.geometry import (displacement_from_log_strain, displacement_from_strain_3d,
+from core.geometry import (displacement_from_strain_3d,
                              log_strain_from_displacement)
 from protocols.runs import protocol_of_run
 
-from ..live_fit import LIVE_FIT_MAX_SAMPLES, fit_snapshot
-from ..live_model import SDVESLiveModel
-from ..model_source import default_preset, packing_params, resolve_model
+from .live_fit import LIVE_FIT_MAX_SAMPLES, fit_snapshot
+from .live_model import SDVESLiveModel
+from .model_source import default_preset, packing_params, resolve_model
 
-__all__ = ["model_params_for", "live_model_for", "live_fit_settings", "start_live_fitter",
+__all__ = ["model_params_for", "live_model_for", "start_live_fitter",
            "twin_dry_run",
            "stress_geometry", "predict", "prediction_warnings", "model_overlay",
            "protocol_of_run", "limits_rig", "expected_rows", "fit_snapshot",
@@ -39,27 +39,17 @@ def model_params_for(rig_config: dict, protocol, preset: str | None = None):
 
 def live_model_for(rig, protocol, source: str | None,
                    runs_dir: str | Path = "runs") -> SDVESLiveModel:
-    """The live overlay for a run (see :func:`app.model_source.resolve_model` for
+    """The live overlay for a run (see :func:`app.services.model_source.resolve_model` for
     ``source``: a preset name, a fit.json, a run folder, or None for the rig's default)."""
     return SDVESLiveModel(resolve_model(source, rig.name, rig.config, protocol, runs_dir))
 
 
-def live_fit_settings(panel) -> dict | None:
-    """The automatic refit the model panel asks for: ``{"every": s of run time,
-    "hold_tau_w": bool}`` (the keyword arguments of :func:`start_live_fitter`), or None when
-    it is off or fitting is not available."""
-    if not (panel.fitting and panel.auto_fit.isChecked()):
-        return None
-    return {"every": float(panel.auto_interval.value()),
-            "hold_tau_w": bool(panel.hold_tau_w.isChecked())}
-
-
 def start_live_fitter(rig, protocol, folder, source: str | None, every: float,
                       hold_tau_w: bool):
-    """A :class:`app.live_fit.LiveFitter` for a run (in the process that runs it): a fit
+    """A :class:`app.services.live_fit.LiveFitter` for a run (in the process that runs it): a fit
     every ``every`` s of run time, starting from the parameters of the model ``source``
     (see :func:`model_params_for`)."""
-    from ..live_fit import LiveFitter
+    from .live_fit import LiveFitter
 
     start = model_params_for(rig.config, protocol, source)
     return LiveFitter(folder, protocol, start, every=float(every), control=protocol.control,

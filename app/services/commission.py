@@ -21,10 +21,8 @@ from __future__ import annotations
 
 import datetime as dt
 import math
-import sys
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 if TYPE_CHECKING:
@@ -366,67 +364,3 @@ def _flatten(d: Any, prefix: str = "") -> list[tuple[str, Any]]:
     if isinstance(d, list) and d and all(isinstance(x, dict) for x in d):
         return [item for i, v in enumerate(d) for item in _flatten(v, f"{prefix}{i}.")]
     return [(prefix.rstrip("."), d)]
-
-
-def cmd_rig_commission(args: Any) -> int:
-    """``softrig rig commission``; exit 0 all passed, 1 a step failed, 2 bad input."""
-    from app.errors import EXIT_FAILURE, EXIT_OK, EXIT_USAGE
-    from app.outputs import check_output_dir
-    from core.jsonio import write_json
-    from core.units import UnitError, parse_quantity
-    from rigs import build_rig
-
-    unknown = [s for s in args.skip if s not in STEPS]
-    if unknown:
-        print(f"softrig: error: unknown step(s) {', '.join(unknown)} for --skip; steps: "
-              f"{', '.join(STEPS)}", file=sys.stderr)
-        return EXIT_USAGE
-    try:
-        s = Settings(
-            noise_time=parse_quantity(args.noise_time, "time", name="--noise-time",
-                                      bare_si=True),
-            drift_time=parse_quantity(args.drift_time, "time", name="--drift-time",
-                                      bare_si=True),
-            move=parse_quantity(args.move, "length", name="--move", bare_si=True),
-            position_tolerance=parse_quantity(args.position_tolerance, "length",
-                                              name="--position-tolerance", bare_si=True),
-            pressure_step=None if args.pressure_step is None else parse_quantity(
-                args.pressure_step, "pressure", name="--pressure-step", bare_si=True))
-        for what, v in (("--noise-time", s.noise_time), ("--drift-time", s.drift_time),
-                        ("--move", s.move), ("--position-tolerance", s.position_tolerance)):
-            if not v > 0:
-                raise UnitError(what, f"must be > 0, got {v:g}")
-    except UnitError as exc:
-        print(f"softrig: error: {exc}", file=sys.stderr)
-        return EXIT_USAGE
-    rig = build_rig(args.rig, seed=args.seed)
-    now = dt.datetime.now(dt.timezone.utc)
-    out = Path(args.out) if args.out else Path("commissioning") / (
-        f"{rig.name}-{now.strftime('%Y%m%d-%H%M%S')}")
-    check_output_dir(out, "commissioning folder")
-    print(f"commissioning rig {rig.name} ({rig.source}): devices {', '.join(rig.devices)}")
-    report = commission(rig, s, set(args.skip))
-    out.mkdir(parents=True, exist_ok=True)
-    write_json(out / "commissioning.json", report)
-    (out / "commissioning.txt").write_text(report_text(report))
-    print(f"report: {out / 'commissioning.txt'} and commissioning.json; "
-          f"{'all steps passed' if report['passed'] else 'a step FAILED (see the report)'}")
-    return EXIT_OK if report["passed"] else EXIT_FAILURE
-
-
-def add_parser(rig_sub: Any, add: Callable[..., Any]) -> None:
-    """Register ``rig commission`` on the CLI's ``rig`` sub-command group."""
-    p = add(rig_sub, "commission", help="first contact: identity, stage, force sensor, "
-                                        "pressure controller; writes a report")
-    p.add_argument("rig", help="rig file or built-in simulated rig")
-    p.add_argument("--out", help="report folder (default commissioning/RIG-DATE)")
-    p.add_argument("--skip", nargs="+", default=[], metavar="STEP",
-                   help=f"steps to skip: {', '.join(STEPS)}")
-    p.add_argument("--noise-time", default="2 s", help="noise-floor window (default 2 s)")
-    p.add_argument("--drift-time", default="10 s", help="drift window (default 10 s)")
-    p.add_argument("--move", default="0.5 mm", help="small test move (default 0.5 mm)")
-    p.add_argument("--position-tolerance", default="20 um",
-                   help="largest position error accepted after the move (default 20 um)")
-    p.add_argument("--pressure-step", help="pressure step (default 5 %% of the limits)")
-    p.add_argument("--seed", type=int, default=0, help="seed of a simulated rig")
-    p.set_defaults(func=cmd_rig_commission)

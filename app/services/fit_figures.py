@@ -10,7 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
-from app.figures import pyplot
+from app.services.figures import pyplot
 
 COLORS = {"sdves": "tab:purple", "kv": "tab:olive", "maxwell": "tab:red", "sls": "tab:green"}
 LABELS = {"sdves": "SDVES", "kv": "Kelvin–Voigt", "maxwell": "Maxwell", "sls": "SLS"}

@@ -1,5 +1,5 @@
 """The ``softrig sweep`` and ``softrig design`` commands (argument parsing and printing; the
-work is in :mod:`app.sweep` and :mod:`app.design`)."""
+work is in :mod:`app.services.sweep` and :mod:`app.services.design`)."""
 from __future__ import annotations
 
 import argparse
@@ -7,14 +7,14 @@ import math
 import sys
 import time
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 from core.units import parse_quantity
 
 
-def register(sub: Any) -> None:
+def register(sub: Any, add: Callable[..., argparse.ArgumentParser]) -> None:
     """Add the ``sweep`` and ``design`` sub-commands to the CLI's sub-parsers."""
-    sweep = sub.add_parser("sweep", help="run a protocol over a grid of settings and/or "
+    sweep = add(sub, "sweep", help="run a protocol over a grid of settings and/or "
                                          "packing truths on virtual rigs, optionally fitting")
     sweep.add_argument("protocol", help="p1..p8, a protocol .toml file or a .py")
     sweep.add_argument("--rig", default="sim-3d", help="a simulated rig (sim-3d, sim-3d-lab, "
@@ -33,7 +33,7 @@ def register(sub: Any) -> None:
     sweep.add_argument("--seed", type=int, default=0, help="base seed (point i: seed + i)")
     sweep.set_defaults(func=cmd_sweep)
 
-    design = sub.add_parser("design", help="protocol settings that minimise the predicted "
+    design = add(sub, "design", help="protocol settings that minimise the predicted "
                                            "standard errors of an SDVES fit")
     design.add_argument("--model", required=True,
                         help="preset name, fit.json or run folder with a fit")
@@ -54,7 +54,7 @@ def register(sub: Any) -> None:
 
 
 def cmd_sweep(args: argparse.Namespace) -> int:
-    from .sweep import make_executor, plan_sweep, run_sweep
+    from app.services.sweep import make_executor, plan_sweep, run_sweep
 
     out = Path(args.out) if args.out else \
         Path("runs") / f"{time.strftime('%Y%m%d-%H%M%S')}-sweep-{Path(args.protocol).stem}"
@@ -93,8 +93,8 @@ def cmd_design(args: argparse.Namespace) -> int:
     from rigs import build_rig
     from protocols.files import save_toml
 
-    from .design import DesignError, design, design_table
-    from .model_source import resolve_model
+    from app.services.design import DesignError, design, design_table
+    from app.services.model_source import resolve_model
 
     out = Path(args.out)
     if out.exists() and not args.force:

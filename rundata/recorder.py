@@ -13,9 +13,9 @@ Layout of a run folder (``docs/run-format.md`` documents every byte):
                     the file ends on a whole record unless the machine dies inside a write
                     (readers drop and report a partial trailing record).
     fullrate.bin    optional, the same format: the full-rate records of chosen segments when
-                    the force is oversampled (see :mod:`protocols.oversample`).
+                    the force is oversampled (see :mod:`rundata.oversample`).
 
-Read with :func:`protocols.runfile.open_run` (checked, bounded memory), :func:`read_run` (a
+Read with :func:`rundata.runfile.open_run` (checked, bounded memory), :func:`read_run` (a
 whole short run in memory) or directly::
 
     np.fromfile("data.bin", dtype="<f8", offset=1024).reshape(-1, ncols)
@@ -169,7 +169,7 @@ class Recorder:
 @dataclass
 class RunData:
     """A run folder read whole: ``data`` maps column name → array; ``units`` name → unit;
-    ``warnings`` what the checks of :func:`protocols.runfile.open_run` found."""
+    ``warnings`` what the checks of :func:`rundata.runfile.open_run` found."""
 
     folder: Path
     metadata: dict
@@ -192,7 +192,7 @@ def read_run(folder: str | Path | RunFile, *, max_rows: int | None = None) -> Ru
 
     With ``max_rows``, a longer run is read as the min/max envelope of at most
     ``max_rows // 2`` blocks (2 rows per block, see
-    :meth:`protocols.runfile.Reduced.envelope`: every peak kept, memory bounded); a warning
+    :meth:`rundata.runfile.Reduced.envelope`: every peak kept, memory bounded); a warning
     says so. Raises RunFileError (a ValueError) naming the file for a damaged or missing
     run, and for a run longer than ``READ_RUN_MAX_ROWS`` read whole."""
     run = folder if isinstance(folder, RunFile) else open_run(folder)

@@ -1,7 +1,7 @@
 """A recorded run's data as a fit trace (:class:`models.fit.Trace`).
 
 Sits in ``app`` because it joins the two layers below it: run folders and protocols
-(:mod:`protocols.runfile`, :mod:`protocols.runs`) and the models' traces.
+(:mod:`rundata.runfile`, :mod:`protocols.runs`) and the models' traces.
 
 Long runs reach the fit and the analyses in bounded memory: with ``max_samples`` (default
 :data:`DEFAULT_MAX_SAMPLES`) a run of more rows is read in one pass as means of blocks of
@@ -24,8 +24,8 @@ import numpy as np
 
 from core.geometry import displacement_from_log_strain, displacement_from_strain_3d
 from models.fit import FitError, Trace
-from protocols.recorder import RunData
-from protocols.runfile import Reduced, RunFile, open_run
+from rundata.recorder import RunData
+from rundata.runfile import Reduced, RunFile, open_run
 from protocols.runs import history_flags
 
 #: Samples a fit or an analysis reads at most before it reduces to block means (see above):
@@ -56,7 +56,7 @@ def reduction_note(meta: dict) -> str:
     return (f"{red['rows']} samples read as {red['points']} means of {red['block']} "
             f"consecutive samples ({red['block_span']:.3g} s each; bounded memory): for white "
             "noise the estimates and standard errors equal those of every sample to first "
-            "order, peaks read low by up to half a block's change (see app.run_traces); "
+            "order, peaks read low by up to half a block's change (see app.services.run_traces); "
             "--max-samples 0 uses every sample")
 
 
@@ -86,7 +86,7 @@ def _columns_of(run: RunFile | RunData, max_samples: int | None):
 
 def trace_from_run(run, *, target: str | None = None, use_history: bool = False,
                    max_samples: int | None = None) -> Trace:
-    """A :class:`Trace` from a run folder (path, :class:`~protocols.runfile.RunFile` or a
+    """A :class:`Trace` from a run folder (path, :class:`~rundata.runfile.RunFile` or a
     ``RunData`` read whole).
 
     Strain control: u = strain · height (protocol height), F = measured force. Stress

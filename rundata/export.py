@@ -1,6 +1,6 @@
 """Exports of a run folder to formats other tools open: CSV and HDF5 (NeXus layout).
 
-Both are written chunk by chunk from :meth:`protocols.runfile.RunFile.scan`, so they work on
+Both are written chunk by chunk from :meth:`rundata.runfile.RunFile.scan`, so they work on
 runs larger than memory, into a temporary file renamed at the end (an interrupted export
 leaves no half file behind; a device or pipe is written in place, never replaced). Neither
 overwrites an existing file unless asked.

@@ -61,7 +61,7 @@ def fit_snapshot(data: dict, control: str, start, height: float | None, rig_conf
     from core.geometry import displacement_from_log_strain, displacement_from_strain_3d
     from models.fit import Trace, fit_model
 
-    from .gui.modeling import model_overlay, stress_geometry
+    from .modeling import model_overlay, stress_geometry
 
     t = np.asarray(data["time"], dtype=float)
     n = t.shape[0]

@@ -1,0 +1,49 @@
+"""The ``softrig`` command line: scripted and simulated runs, reports, device tools.
+
+Every sub-command imports what it needs when it runs, so ``softrig --help`` is instant and a
+simulated run never imports a vendor library.
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+
+from app.cli import basics, data, devices, lab, run
+from app.cli.errors import describe_error
+from app.cli.options import add_command
+
+#: the modules whose ``register(sub, add)`` adds their sub-commands, in the order of ``--help``
+COMMANDS = (run, basics, data, devices, lab)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="softrig", description=__doc__.splitlines()[0],
+                                epilog="exit codes: 0 success, 1 failure at run time (device, "
+                                       "aborted or failed run, disk), 2 bad input or usage, "
+                                       "128+N a run ended by signal N (130 SIGINT, 143 SIGTERM, "
+                                       "129 SIGHUP)")
+    p.add_argument("--debug", action="store_true", help="show the traceback of an error")
+    sub = p.add_subparsers(dest="command", required=True)
+    for module in COMMANDS:
+        module.register(sub, add_command)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return int(args.func(args))
+    except Exception as exc:  # noqa: BLE001 - the user sees a message, not a traceback
+        if args.debug:
+            import traceback
+
+            traceback.print_exc()
+        code, message = describe_error(exc, rig=getattr(args, "rig", None)
+                                       or getattr(args, "config", None))
+        print(f"softrig: error: {message}", file=sys.stderr)
+        return code
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

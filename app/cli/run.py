@@ -1,0 +1,338 @@
+"""``softrig run`` and ``softrig rerun``: a protocol on a rig, with the progress bar, the
+signals of :mod:`app.cli.interrupts`, the summary and the run figure."""
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+import threading
+import time
+from pathlib import Path
+from typing import Any, Callable
+
+from app.cli.errors import EXIT_FAILURE, EXIT_OK
+from app.cli.options import whole_number
+from app.services.outputs import check_output_dir
+from app.services.run_folders import unique_run_folder
+from core.units import SCALE, fmt_value
+
+
+def _fmt_si(value: float, unit: str, digits: int = 6) -> str:
+    """``value`` (SI) in display ``unit``; NaN and ±inf printed as they are."""
+    return fmt_value(value, unit, digits, missing=None)
+
+
+def _parse_sets(pairs: list[str]) -> dict:
+    from protocols.units import parse_override
+
+    out = {}
+    for pair in pairs or []:
+        if "=" not in pair:
+            raise ValueError(f"--set expects key=value, got {pair!r}")
+        key, value = pair.split("=", 1)
+        out[key.strip()] = parse_override(key.strip(), value.strip())
+    return out
+
+
+def _parse_segments(text: str | None) -> tuple[int, ...]:
+    """--full-rate-segments "0,2,5" → (0, 2, 5)."""
+    if not text:
+        return ()
+    try:
+        return tuple(int(s) for s in text.split(",") if s.strip())
+    except ValueError:
+        raise SystemExit(f"--full-rate-segments expects step indices like 0,2,5, got "
+                         f"{text!r}") from None
+
+
+class _Progress:
+    """One-line progress bar on stderr from runner events (throttled in wall time)."""
+
+    def __init__(self, protocol, stream=None):
+        self.protocol = protocol
+        self.stream = sys.stderr if stream is None else stream   # the stderr of now, not of import
+        self.segment = ""
+        self._last = 0.0
+        self._wall0 = time.monotonic()
+        self.quantity = "F" if protocol.control == "strain" else "P"
+        self.unit = "N" if protocol.control == "strain" else "kPa"
+
+    def handle(self, event) -> None:
+        if event.kind == "setup":
+            self.stream.write(f"setup: {event.data['phase']}\n")
+        elif event.kind == "segment":
+            self.segment = event.data["name"]
+        elif event.kind == "progress":
+            now = time.monotonic()
+            if now - self._last < 0.2:
+                return
+            self._last = now
+            frac = event.data["fraction"]
+            wall = now - self._wall0
+            eta = wall * (1 - frac) / frac if frac > 0 else math.nan
+            value = event.data["value"] * SCALE[self.unit]
+            bar = "#" * int(30 * frac) + "-" * (30 - int(30 * frac))
+            self.stream.write(f"\r[{bar}] {100 * frac:5.1f}%  t={event.data['elapsed']:8.0f} s  "
+                              f"ETA {eta:6.1f} s  {self.quantity}={value:9.4g} {self.unit}  "
+                              f"ε={100 * event.data['strain']:.3f}%  {self.segment[:28]:28s}")
+            self.stream.flush()
+        elif event.kind == "safe_state":
+            self.stream.write("\nsafe state: stopping and retracting the stage, venting, "
+                              "stopping the sensors\n")
+        elif event.kind in ("limit", "error"):
+            self.stream.write(f"\n{event.kind}: {event.data['message']}\n")
+        elif event.kind == "finished":
+            self.stream.write("\n")
+
+
+def _acquire_override(proto, args) -> dict | None:
+    """--acquire-rate as a rig override of the oversampled sensor's ``rate`` (the force in
+    strain control, the pressure in stress control); None without the option."""
+    from rundata.oversample import OVERSAMPLED
+
+    if args.acquire_rate is None:
+        return None
+    return {OVERSAMPLED[proto.control][0]: {"rate": args.acquire_rate}}
+
+
+def _default_out(protocol_name: str) -> Path:
+    return unique_run_folder("runs", protocol_name)
+
+
+def cmd_run(args) -> int:
+    import protocols
+    from drivers.clock import VirtualClock
+    from protocols.runner import RunOptions, Runner
+    from rigs import build_rig
+
+    proto = protocols.load_protocol(args.protocol, **_parse_sets(args.set))
+    every = None if args.live_fit is None else _live_fit_every(args.live_fit)  # before any I/O
+    out = None
+    if not args.dry_run:  # before anything connects: the folder must be writable
+        out = check_output_dir(Path(args.out) if args.out else _default_out(proto.name),
+                               "run folder")
+    runs_dir = out.parent if out is not None else (Path(args.out).parent if args.out
+                                                   else Path("runs"))
+    rig = build_rig(args.rig, seed=args.seed, overrides=_acquire_override(proto, args))
+    if args.realtime and isinstance(rig.clock, VirtualClock):
+        rig.clock.speed = 1.0
+    try:
+        live = _live_model(args.model, rig, proto, runs_dir)
+    except ValueError:
+        rig.close()
+        raise
+    print(f"model: {live.choice.note}")
+    options = RunOptions(find_contact=args.find_contact, seed=args.seed, live_model=live,
+                         metadata={"protocol_source": proto.source()},
+                         record_rate=args.record_rate,
+                         full_rate_segments=_parse_segments(args.full_rate_segments))
+    if args.dry_run and not rig.simulated:     # the twin only: the hardware is not touched
+        return _dry_run(proto, rig, options)
+    rig.connect()
+    try:
+        proto.validate(protocols.rig_limits(
+            rig, proto, contact_position=rig.config.get("experiment", {}).get("contact_position")))
+    except ValueError:
+        rig.close()
+        raise
+    if args.dry_run:
+        return _dry_run(proto, rig, options)
+    options.out_dir = out
+    options.progress_interval = max(proto.duration / 500.0, 0.1)
+    fitter = None
+    if every is not None and out is not None:     # out is None only for a dry run
+        from app.services.live_fit import LiveFitter
+
+        fitter = LiveFitter(out, proto, live.choice.params, every=every,
+                            control=proto.control, height=proto.height, rig_config=rig.config)
+    runner = Runner(rig, proto, options, block_sinks=[fitter.sink] if fitter else ())
+    try:
+        res, signal_code = _execute(runner, proto)
+    finally:
+        rig.close()
+        if fitter is not None:
+            n = fitter.close()
+            print(f"live fit: {n} fit(s) recorded in {fitter.path}")
+    code = _print_summary(proto, res, no_figure=args.no_figure)
+    return signal_code if signal_code and res.status != "completed" else code
+
+
+def _execute(runner, proto):
+    """Run ``runner`` on an engine thread with the progress bar on stderr and the signals of
+    :mod:`app.cli.interrupts` routed to it. Returns (RunResult, exit code of the signal that ended
+    the run or None); re-raises what ``run()`` raised before anything moved."""
+    from app.cli.interrupts import RunInterrupts
+
+    progress = _Progress(proto)
+    result = {}
+
+    def engine():
+        try:
+            result["r"] = runner.run()
+        except BaseException as exc:  # noqa: BLE001 - re-raised on the main thread below
+            result["error"] = exc
+
+    thread = threading.Thread(target=engine, daemon=True)
+    with RunInterrupts(runner.abort, runner.stop_now) as interrupts:
+        thread.start()
+        while thread.is_alive() or len(runner.events):
+            event = runner.events.get(timeout=0.1)
+            if event is not None:
+                progress.handle(event)
+        thread.join()
+    if "error" in result:
+        raise result["error"]
+    return result["r"], interrupts.exit_code
+
+
+def _live_model(source, rig, proto, runs_dir):
+    from app.services.live_model import SDVESLiveModel
+    from app.services.model_source import resolve_model
+
+    return SDVESLiveModel(resolve_model(source, rig.name, rig.config, proto, runs_dir))
+
+
+def _live_fit_every(text: str) -> float:
+    from core.units import parse_quantity
+
+    every = parse_quantity(text if any(c.isalpha() for c in text) else f"{text} s", "time",
+                           name="--live-fit")
+    if not every > 0:
+        raise ValueError(f"--live-fit must be a positive time (e.g. 30s, 2min), got {text!r}")
+    return every
+
+
+def _dry_run(proto, rig, options) -> int:
+    """Predict ``proto`` on ``rig``'s simulated twin and print it; closes ``rig``."""
+    from protocols.runner import dry_run
+    from rigs import twin_factory
+
+    try:
+        pred = dry_run(proto, options, twin_factory=twin_factory(rig))
+    finally:
+        rig.close()
+    key = "force" if proto.control == "strain" else "strain"
+    unit = "N" if key == "force" else ""
+    print(f"dry run of {proto.name} on the simulated twin of {rig.name}:")
+    print(f"  predicted peak {key}  {_fmt_si(pred['peak_' + key], unit)}")
+    print(f"  predicted min {key}   {_fmt_si(pred['min_' + key], unit)}")
+    print(f"  duration             {pred['duration']:.1f} s")
+    print(f"  limit trip           {'YES: ' + pred['reason'] if pred['limit_tripped'] else 'no'}")
+    missing = [] if rig.simulated else rig.limits.missing(rig.devices)
+    if missing:
+        print(f"  note: the real rig needs [limits] {'; '.join(missing)} before a run")
+    return EXIT_FAILURE if pred["limit_tripped"] else EXIT_OK
+
+
+def _print_summary(proto, res, no_figure=False) -> int:
+    from rundata.runfile import open_run
+
+    s = res.summary
+    print(f"{proto.name}: {res.status}" + (f" ({res.reason})" if res.reason else ""))
+    if not s["samples"]:
+        print("  no samples recorded")
+    elif proto.control == "strain":
+        print(f"  peak force      {_fmt_si(s['peak_force'], 'N')}")
+        print(f"  final force     {_fmt_si(s['final_force'], 'N')}")
+        print(f"  min force       {_fmt_si(s['min_force'], 'N')}")
+        print(f"  model RMS error {_fmt_si(s['model_rms_error'], 'N')}")
+    else:
+        print(f"  peak strain     {_fmt_si(s['peak_strain'], '%', 4)}")
+        print(f"  final strain    {_fmt_si(s['final_strain'], '%', 4)}")
+        print(f"  min strain      {_fmt_si(s['min_strain'], '%', 4)}")
+        print(f"  model RMS error {_fmt_si(s['model_rms_error'], '%', 4)} strain")
+    if s.get("model_band_samples"):    # no band line for a run without samples
+        print(f"  outside ±2σ band {_fmt_si(s['band_outside_fraction'], '%', 3)} of "
+              f"{s['model_band_samples']} samples (σ² = σ_model² + σ_noise², force); "
+              f"largest |residual|/σ {s['max_standardised_residual']:.3g}")
+    if s.get("model_strain_band_samples"):     # stress control: the inverse model's band
+        print(f"  outside ±2σ band {_fmt_si(s['strain_band_outside_fraction'], '%', 3)} of "
+              f"{s['model_strain_band_samples']} samples (σ² = σ_model² + σ_noise², strain); "
+              f"largest |residual|/σ {s['strain_max_standardised_residual']:.3g}")
+    print(f"  samples {s['samples']}, duration {s['duration']:.1f} s")
+    if res.folder is not None:
+        print(f"  run folder      {res.folder}")
+        if not no_figure and s["samples"]:
+            from app.services.figures import run_figure
+
+            fig = run_figure(open_run(res.folder), Path(res.folder) / "run.png")
+            print(f"  figure          {fig}")
+    return EXIT_OK if res.status == "completed" else EXIT_FAILURE
+
+
+def cmd_rerun(args) -> int:
+    from rundata.runfile import open_run, print_warnings
+    from protocols.runner import RunOptions, Runner
+    from protocols.runs import protocol_of_run
+    from rigs import build_rig
+
+    run = open_run(args.run_dir)
+    print_warnings(run)
+    proto = protocol_of_run(run.metadata)
+    rig_spec = args.rig or run.metadata["rig"]["config"]
+    seed = run.metadata.get("seed", 0) if args.seed is None else args.seed
+    out = check_output_dir(Path(args.out) if args.out else _default_out(proto.name),
+                           "run folder")
+    rig = build_rig(rig_spec, seed=seed,
+                    source=f"{Path(run.folder) / 'metadata.json'} (the recorded rig)")
+    try:
+        live = _live_model(args.model, rig, proto, out.parent)
+    except ValueError:
+        rig.close()
+        raise
+    print(f"model: {live.choice.note}")
+    options = RunOptions(out_dir=out, seed=seed, live_model=live,
+                         metadata={"protocol_source": proto.source(),
+                                   "rerun_of": str(run.folder)})
+    try:
+        res, signal_code = _execute(Runner(rig, proto, options), proto)
+    finally:
+        rig.close()
+    code = _print_summary(proto, res, no_figure=args.no_figure)
+    return signal_code if signal_code and res.status != "completed" else code
+
+
+def register(sub: Any, add: Callable[..., argparse.ArgumentParser]) -> None:
+    """Add ``run`` and ``rerun`` to the CLI's sub-commands (``add`` is the parser factory with
+    the common options)."""
+    run = add(sub, "run", help="run a protocol on a rig (simulated rigs in virtual time)")
+    run.add_argument("protocol", help="p1..p8, a protocol .toml file or a .py with protocol()")
+    run.add_argument("--rig", default="sim-3d", help="sim-3d, sim-2d, sim-3d-serial or a .toml")
+    run.add_argument("--out", help="run folder (default runs/<time>-<protocol>)")
+    run.add_argument("--realtime", action="store_true", help="simulated rigs: real-time pace")
+    run.add_argument("--dry-run", action="store_true", help="predict on the simulated twin only")
+    run.add_argument("--set", action="append", metavar="KEY=VALUE",
+                     help="protocol parameter override, e.g. rate=2e-3 or 'hold=500 s'")
+    run.add_argument("--seed", type=whole_number(), default=0)
+    run.add_argument("--find-contact", action="store_true", help="find the contact first")
+    run.add_argument("--acquire-rate", type=float, metavar="S/s",
+                     help="acquire the force (strain control) or the pressure (stress "
+                          "control) at this rate (default: the rig file's [devices.force] or "
+                          "[devices.pressure] rate)")
+    run.add_argument("--record-rate", type=float, metavar="S/s",
+                     help="record the force (strain control) or the pressure (stress "
+                          "control) at this rate, each row the mean (with std, min, max) of "
+                          "the full-rate samples (default: the rig file's [experiment] "
+                          "record_rate, else every sample)")
+    run.add_argument("--full-rate-segments", metavar="I,J,…",
+                     help="with --record-rate: also keep these protocol steps' full-rate "
+                          "samples in fullrate.bin")
+    run.add_argument("--no-figure", action="store_true")
+    run.add_argument("--model", metavar="SOURCE",
+                     help="parameters of the live overlay: a preset (e.g. 3c), a fit.json, a "
+                          "run folder holding a fit, or 'packing' (simulated rigs; default: "
+                          "the simulated packing, or on a real rig the latest fit of the rig, "
+                          "else the protocol's literature preset)")
+    run.add_argument("--live-fit", metavar="EVERY",
+                     help="refit SDVES every EVERY of run time (e.g. 30s) in a worker process; "
+                          "fits go to RUN/live_fits.jsonl")
+    run.set_defaults(func=cmd_run)
+
+    rerun = add(sub, "rerun", help="run a recorded run's protocol again")
+    rerun.add_argument("run_dir")
+    rerun.add_argument("--rig", help="rig (default: the recorded rig configuration)")
+    rerun.add_argument("--out")
+    rerun.add_argument("--seed", type=whole_number())
+    rerun.add_argument("--no-figure", action="store_true")
+    rerun.add_argument("--model", metavar="SOURCE", help="as for run")
+    rerun.set_defaults(func=cmd_rerun)
