@@ -36,7 +36,7 @@ if str(ROOT) not in sys.path:
 import serial  # noqa: E402
 
 from drivers.clock import MonotonicClock  # noqa: E402
-from drivers.errors import DeviceTimeout, ProtocolError  # noqa: E402
+from drivers.errors import DeviceTimeout, ReplyError  # noqa: E402
 from drivers.pi_c863 import C863Stage  # noqa: E402
 from sim_hardware.c863_emulator import C863Emulator  # noqa: E402
 
@@ -166,7 +166,7 @@ def fault_timings(round_trip: float, timeout: float = 0.2, repeats: int = 5) -> 
             emu.inject("drop")
             dropped.append(_seconds(stage.position, DeviceTimeout))
             resync.append(_seconds(stage.position))
-            refused.append(_seconds(lambda: stage.query("XYZ?"), ProtocolError))
+            refused.append(_seconds(lambda: stage.query("XYZ?"), ReplyError))
     finally:
         stage.close()
         emu.stop()

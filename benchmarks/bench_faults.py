@@ -52,7 +52,7 @@ SIM_KINDS = {"stage": ("disconnect", "unplug", "timeout", "garbled", "stale", "m
              "pressure": ("disconnect", "unplug", "timeout", "garbled", "stale"),
              "strain": ("disconnect", "unplug", "timeout", "garbled", "stale", "overflow")}
 EMULATOR_KINDS = ("drop", "garble", "delay", "unplug", "motion_error")
-ERROR_NAMES = ("ConnectionLost", "DeviceTimeout", "ProtocolError", "BufferOverflow",
+ERROR_NAMES = ("ConnectionLost", "DeviceTimeout", "ReplyError", "BufferOverflow",
                "NotReady", "MotionError", "LimitExceeded")
 
 

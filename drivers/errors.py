@@ -6,7 +6,7 @@ original vendor code and text, so the runner can react uniformly (stop, safe sta
     DeviceError
     ├── ConnectionLost      the device vanished (USB unplugged, port closed, session gone)
     ├── DeviceTimeout       no (complete) reply within the timeout
-    ├── ProtocolError       a garbled, stale or unexpected reply
+    ├── ReplyError       a garbled, stale or unexpected reply
     ├── LimitExceeded       a request outside travel / velocity / pressure / input range
     ├── NotReady            the device cannot do this now (not referenced, servo off, busy)
     ├── BufferOverflow      samples were lost because nobody read them in time
@@ -46,7 +46,7 @@ class DeviceTimeout(DeviceError):
     """No complete reply or no data within the configured timeout."""
 
 
-class ProtocolError(DeviceError):
+class ReplyError(DeviceError):
     """A reply that could not be parsed, came from the wrong command, or is stale."""
 
 

@@ -18,9 +18,9 @@ OK, so every code is checked with ``int(err) != 0`` and mapped (with its name) t
 code  SDK name                        exception
 ====  ==============================  =====================
 1     USB_error                       ConnectionLost
-2     Wrong_command                   ProtocolError
+2     Wrong_command                   ReplyError
 3     No_module_at_index              ConnectionLost
-4     Wrong_module                    ProtocolError
+4     Wrong_module                    ReplyError
 5     Module_is_sleep                 NotReady
 6     Master_error                    DeviceError
 7     Failed_init_all_instr           ConnectionLost
@@ -104,7 +104,7 @@ from typing import Any
 
 from .clock import Clock
 from .errors import (ConnectionLost, DeviceError, DeviceNotAvailable, DeviceTimeout,
-                     LimitExceeded, NotReady, ProtocolError)
+                     LimitExceeded, NotReady, ReplyError)
 from .interfaces import DeviceInfo, PressureController, check_reading_rate
 from .settings import finite, integer
 
@@ -132,9 +132,9 @@ _INSTALL = ("Fluigent.SDK comes from Fluigent's fgt-SDK release (download the re
 
 _SDK_ERRORS: dict[int, tuple[str, type[DeviceError], str]] = {
     1: ("USB_error", ConnectionLost, "USB communication failed (unplugged?)"),
-    2: ("Wrong_command", ProtocolError, "the instrument rejected the command"),
+    2: ("Wrong_command", ReplyError, "the instrument rejected the command"),
     3: ("No_module_at_index", ConnectionLost, "no module at this channel index"),
-    4: ("Wrong_module", ProtocolError, "the command does not apply to this module"),
+    4: ("Wrong_module", ReplyError, "the command does not apply to this module"),
     5: ("Module_is_sleep", NotReady, "the module is asleep"),
     6: ("Master_error", DeviceError, "controller (Link) error"),
     7: ("Failed_init_all_instr", ConnectionLost, "not all instruments could be initialised"),
@@ -556,7 +556,7 @@ class FluigentPressureController(PressureController):
         unit = str(unit).strip()
         factor = UNIT_TO_PA.get(unit.lower())
         if factor is None:
-            raise ProtocolError(f"channel reports unit {unit!r}, which this driver cannot "
+            raise ReplyError(f"channel reports unit {unit!r}, which this driver cannot "
                                 f"convert to Pa (known: {', '.join(UNIT_TO_PA)})",
                                 device=self.name)
         if self._connected and unit.lower() != self._unit_in_force.lower():

@@ -1,6 +1,6 @@
 """Explicit safety limits of a rig (the rig file's ``[limits]`` table), in SI units.
 
-``None`` means "not set". What a rig must set depends on its devices (:meth:`RigLimits.missing`):
+``None`` means "not set". What a rig must set depends on its devices (:meth:`SafetyLimits.missing`):
 a stage with a force sensor needs ``max_force``, a stage needs the travel window
 ``travel_min``/``travel_max`` (stage coordinate, m), a pressure controller ``max_pressure``.
 """
@@ -9,7 +9,7 @@ from __future__ import annotations
 from collections.abc import Iterable
 from dataclasses import asdict, dataclass
 
-__all__ = ["RigLimits", "LIMIT_UNITS"]
+__all__ = ["SafetyLimits", "LIMIT_UNITS"]
 
 #: limit → SI unit (for messages)
 LIMIT_UNITS = {"max_force": "N", "travel_min": "m", "travel_max": "m", "min_pressure": "Pa",
@@ -17,7 +17,7 @@ LIMIT_UNITS = {"max_force": "N", "travel_min": "m", "travel_max": "m", "min_pres
 
 
 @dataclass(frozen=True)
-class RigLimits:
+class SafetyLimits:
     """Safety limits. Attributes (all SI, None = not set):
 
     max_force: force trip, N (at most the load cell's capacity).

@@ -32,7 +32,7 @@ from a fault as the manual documents (read the error, ``SVO 1 1`` after 1024, ``
 216 where offered).
 
 Faults never hang the caller: every exchange has one deadline (``timeout`` seconds, wall time)
-and raises :class:`DeviceTimeout` (no complete reply), :class:`ProtocolError` (garbled or
+and raises :class:`DeviceTimeout` (no complete reply), :class:`ReplyError` (garbled or
 unexpected reply) or :class:`ConnectionLost` (the port vanished: read/write raised; the port is
 closed and ``connect()`` may be called again). After a timeout or a garbled reply the next
 exchange first resynchronises (flush, ``*IDN?``, discard stale replies until the identity
@@ -59,7 +59,7 @@ import serial
 
 from .clock import Clock, MonotonicClock
 from .errors import (ConnectionLost, DeviceError, DeviceTimeout, LimitExceeded, NotReady,
-                     ProtocolError, WrongDevice)
+                     ReplyError, WrongDevice)
 from .gcs_errors import error_text
 from .interfaces import DeviceInfo, Stage
 from .settings import integer, positive
@@ -120,7 +120,7 @@ def error_for_code(code: int, *, device: str = "", context: str = "") -> DeviceE
     Mapping: 1024 → MotionError; 216 → LimitSwitchError; 5 and other "not now" codes (84
     motor off, 88, 63, 1005 busy, 50) → NotReady; 7, 8, 17 and other out-of-range codes →
     LimitExceeded; syntax and framing codes (1, 2, 3, 15, 24, 25, 26, 54, 307, ...) →
-    ProtocolError; anything else (incl. 10 outside stop/halt) → DeviceError.
+    ReplyError; anything else (incl. 10 outside stop/halt) → DeviceError.
     """
     if code == MOTION_ERROR:
         cls: type[DeviceError] = MotionError
@@ -131,7 +131,7 @@ def error_for_code(code: int, *, device: str = "", context: str = "") -> DeviceE
     elif code in _LIMIT_CODES:
         cls = LimitExceeded
     elif code in _PROTOCOL_CODES:
-        cls = ProtocolError
+        cls = ReplyError
     else:
         cls = DeviceError
     msg = f"{context}: controller reports an error" if context else "controller reports an error"
@@ -139,7 +139,7 @@ def error_for_code(code: int, *, device: str = "", context: str = "") -> DeviceE
 
 
 # --------------------------------------------------------------------------------------------
-# Reply parsing (pure functions; every malformed input raises ProtocolError, nothing else)
+# Reply parsing (pure functions; every malformed input raises ReplyError, nothing else)
 # --------------------------------------------------------------------------------------------
 
 #: GCS number grammar of replies.
@@ -167,13 +167,13 @@ def decode_reply(raw: bytes, prefix: str = "") -> list[str]:
 
     Leading ``\\x00`` bytes are stripped (from the reply and from each line). With a daisy-chain
     ``prefix`` (e.g. ``"0 1 "``) the first line must start with it; it is removed.
-    Raises ProtocolError for an incomplete reply, bytes that are not cp1252, control
+    Raises ReplyError for an incomplete reply, bytes that are not cp1252, control
     characters other than TAB (``HPA?`` separates its fields with TABs) inside a line, or a
     missing/wrong prefix.
     """
     raw = bytes(raw).lstrip(b"\x00")
     if not raw.endswith(b"\n") or find_reply_end(raw) != len(raw):
-        raise ProtocolError(f"incomplete or run-on reply {raw[:80]!r}")
+        raise ReplyError(f"incomplete or run-on reply {raw[:80]!r}")
     body = raw[:-1]
     parts = body.split(b" \n")
     lines = []
@@ -182,21 +182,21 @@ def decode_reply(raw: bytes, prefix: str = "") -> list[str]:
         try:
             text = part.decode("cp1252")
         except UnicodeDecodeError as exc:
-            raise ProtocolError(f"reply is not cp1252 text: {raw[:80]!r}") from exc
+            raise ReplyError(f"reply is not cp1252 text: {raw[:80]!r}") from exc
         if any((ord(c) < 0x20 and c != "\t") or ord(c) == 0x7F for c in text):
-            raise ProtocolError(f"control character in reply line {part[:80]!r}")
+            raise ReplyError(f"control character in reply line {part[:80]!r}")
         lines.append(text)
     if prefix:
         if not lines[0].startswith(prefix):
-            raise ProtocolError(f"reply {lines[0][:80]!r} lacks the daisy-chain prefix {prefix!r}")
+            raise ReplyError(f"reply {lines[0][:80]!r} lacks the daisy-chain prefix {prefix!r}")
         lines[0] = lines[0][len(prefix):]
     return lines
 
 
 def single_line(lines: list[str]) -> str:
-    """The only line of a reply; ProtocolError if there are several."""
+    """The only line of a reply; ReplyError if there are several."""
     if len(lines) != 1:
-        raise ProtocolError(f"expected a one-line reply, got {len(lines)} lines: {lines[:3]!r}")
+        raise ReplyError(f"expected a one-line reply, got {len(lines)} lines: {lines[:3]!r}")
     return lines[0]
 
 
@@ -204,10 +204,10 @@ def parse_float(text: str) -> float:
     """A GCS number (sign and zero padding allowed, e.g. ``+0001.2500``) as a finite float."""
     s = text.strip()
     if not FLOAT_RE.fullmatch(s):
-        raise ProtocolError(f"not a number: {text[:80]!r}")
+        raise ReplyError(f"not a number: {text[:80]!r}")
     value = float(s)
     if not math.isfinite(value):
-        raise ProtocolError(f"number out of range: {text[:80]!r}")
+        raise ReplyError(f"number out of range: {text[:80]!r}")
     return value
 
 
@@ -215,7 +215,7 @@ def parse_int(text: str) -> int:
     """A decimal integer such as the reply to ``ERR?``."""
     s = text.strip()
     if not INT_RE.fullmatch(s):
-        raise ProtocolError(f"not an integer: {text[:80]!r}")
+        raise ReplyError(f"not an integer: {text[:80]!r}")
     return int(s)
 
 
@@ -223,7 +223,7 @@ def parse_hex(text: str) -> int:
     """A hexadecimal value with or without ``0x`` (replies to ``#4`` and ``#5``)."""
     s = text.strip()
     if not _HEX_RE.fullmatch(s):
-        raise ProtocolError(f"not a hexadecimal value: {text[:80]!r}")
+        raise ReplyError(f"not a hexadecimal value: {text[:80]!r}")
     return int(s, 16)
 
 
@@ -235,9 +235,9 @@ def parse_keyed(line: str, key: str) -> str:
     """
     head, sep, value = line.partition("=")
     if not sep:
-        raise ProtocolError(f"reply {line[:80]!r} is not of the form {key}=<value>")
+        raise ReplyError(f"reply {line[:80]!r} is not of the form {key}=<value>")
     if not _same_key(head, key):
-        raise ProtocolError(f"reply {line[:80]!r} answers {head.strip()!r}, expected {key!r}")
+        raise ReplyError(f"reply {line[:80]!r} answers {head.strip()!r}, expected {key!r}")
     return value
 
 
@@ -257,13 +257,13 @@ def _same_key(got: str, want: str) -> bool:
 
 
 def parse_ready(raw: bytes) -> bool:
-    """Reply to ``#7``: True for 0xB1 (ready), False for 0xB0 (busy); else ProtocolError."""
+    """Reply to ``#7``: True for 0xB1 (ready), False for 0xB0 (busy); else ReplyError."""
     data = bytes(raw).lstrip(b"\x00")
     if data == bytes((READY_BYTE, 0x0A)):
         return True
     if data == bytes((BUSY_BYTE, 0x0A)):
         return False
-    raise ProtocolError(f"unexpected reply to #7: {bytes(raw)[:80]!r}")
+    raise ReplyError(f"unexpected reply to #7: {bytes(raw)[:80]!r}")
 
 
 def looks_like_idn(line: str) -> bool:
@@ -393,7 +393,7 @@ class C863Stage(Stage):
         ``info.extra["unsupported"]`` (query → reason).
 
         Raises: ConnectionLost (port cannot be opened or vanished), WrongDevice (reconnect to
-        another controller; nothing else is sent to it), DeviceTimeout / ProtocolError (not a
+        another controller; nothing else is sent to it), DeviceTimeout / ReplyError (not a
         C-863, not GCS 2, a mandatory query unanswered or malformed). The port is closed
         again on any failure; ``connect`` may be called again (also after a fault).
         """
@@ -445,7 +445,7 @@ class C863Stage(Stage):
         model = fields[1] if len(fields) > 1 else ""
         serial_no = fields[2] if len(fields) > 2 else ""
         if not model.upper().startswith("C-863"):
-            raise ProtocolError(f"*IDN? reply {idn!r} is not a C-863 (model field {model!r})",
+            raise ReplyError(f"*IDN? reply {idn!r} is not a C-863 (model field {model!r})",
                                 device=self.name)
         self._verify_same_device(model, serial_no)
         return model, serial_no, fields[3] if len(fields) > 3 else ""
@@ -477,19 +477,19 @@ class C863Stage(Stage):
                       why: str) -> T:
             value, reason = self._probe(command, key, parse)
             if value is None:
-                raise ProtocolError(f"{command} unanswered ({reason}): {why}", device=self.name)
+                raise ReplyError(f"{command} unanswered ({reason}): {why}", device=self.name)
             return value
 
         extra: dict[str, Any] = {"unsupported": unsupported}
         gcs = optional("CSV?", None, parse_float)
         if gcs is not None and not 2.0 <= gcs < 3.0:
-            raise ProtocolError(f"GCS version {gcs} is not 2.x", device=self.name)
+            raise ReplyError(f"GCS version {gcs} is not 2.x", device=self.name)
         extra["gcs_version"] = gcs
         need = "the travel window is needed to check every move"
         tmn = mandatory("TMN?", a, parse_float, need)
         tmx = mandatory("TMX?", a, parse_float, need)
         if not tmn < tmx:
-            raise ProtocolError(f"travel limits TMN={tmn} mm, TMX={tmx} mm are not ordered",
+            raise ReplyError(f"travel limits TMN={tmn} mm, TMX={tmx} mm are not ordered",
                                 device=self.name)
         extra["travel_limits_mm"] = (tmn, tmx)
         vmax = optional("SPA?", f"{a} 0xA", parse_float)
@@ -499,7 +499,7 @@ class C863Stage(Stage):
                              "velocity is the only known velocity limit")
             extra["max_velocity_source"] = "VEL? (SPA? 1 0xA unanswered)"
         if not vmax > 0:
-            raise ProtocolError(f"maximum velocity {vmax} mm/s is not > 0", device=self.name)
+            raise ReplyError(f"maximum velocity {vmax} mm/s is not > 0", device=self.name)
         extra["max_velocity_mm_s"] = vmax
         for key, command, parse in (("servo", "SVO?", _parse_bool),
                                     ("referenced", "FRF?", _parse_bool),
@@ -656,7 +656,7 @@ class C863Stage(Stage):
         without first resynchronising the line — and confirmed again.
 
         Raises: NotReady (not connected: nothing can be sent), ConnectionLost (port gone),
-        DeviceTimeout / ProtocolError if no stop could be confirmed (the stop bytes were
+        DeviceTimeout / ReplyError if no stop could be confirmed (the stop bytes were
         nevertheless sent), the mapped error for an unexpected code after ``STP``. Never
         raises for error 10."""
         ser = self._ser
@@ -671,7 +671,7 @@ class C863Stage(Stage):
         try:
             code = self._exchange(self._line("ERR?"), self._reader(self._parse_int_reply),
                                   "ERR? after #24")
-        except (DeviceTimeout, ProtocolError) as exc:
+        except (DeviceTimeout, ReplyError) as exc:
             log.warning("%s: #24 not confirmed (%s); sending STP", self.name, exc)
             code = None
         if code == STOPPED_BY_COMMAND or self._resync_code == STOPPED_BY_COMMAND:
@@ -686,7 +686,7 @@ class C863Stage(Stage):
         when the line needs resynchronising (an LF first ends any partial line) — then
         confirmed with ``ERR?`` (10 or 0 expected and cleared).
 
-        Raises: DeviceTimeout / ProtocolError if the confirmation fails (``HLT`` was sent),
+        Raises: DeviceTimeout / ReplyError if the confirmation fails (``HLT`` was sent),
         the mapped error for any other code, NotReady / ConnectionLost."""
         self._write_now(self._line(f"HLT {self.axis}"), "HLT")
         self._confirm_stopped("HLT")
@@ -785,12 +785,12 @@ class C863Stage(Stage):
         """Send any GCS query line (e.g. ``"HLP?"``) followed by ``ERR?``; return the reply
         lines (address prefix and terminators removed).
 
-        Raises: the mapped error (e.g. ProtocolError code 2) if the controller refuses the
+        Raises: the mapped error (e.g. ReplyError code 2) if the controller refuses the
         query — it then sends no reply, and the line stays in sync; DeviceTimeout if nothing
         answers; ValueError for CR/LF in ``command``."""
         lines, reason = self._probe(command, None, _lines, strict=True)
         if lines is None:  # pragma: no cover - strict probes raise instead
-            raise ProtocolError(f"{command}: {reason}", device=self.name)
+            raise ReplyError(f"{command}: {reason}", device=self.name)
         return lines
 
     def command(self, command: str) -> None:
@@ -887,7 +887,7 @@ class C863Stage(Stage):
             if strict:
                 raise
             return None, f"no reply within {self.timeout} s ({exc})"
-        except ProtocolError as exc:  # the next exchange resynchronises
+        except ReplyError as exc:  # the next exchange resynchronises
             if strict:
                 raise
             return None, f"unexpected reply ({exc})"
@@ -955,11 +955,11 @@ class C863Stage(Stage):
                     if read is None:
                         return None  # type: ignore[return-value]
                     return read(ser, deadline, what)
-            except ProtocolError as exc:
+            except ReplyError as exc:
                 self._resync_needed = True
                 if exc.device:
                     raise
-                raise ProtocolError(f"{what}: {exc}", device=self.name) from exc
+                raise ReplyError(f"{what}: {exc}", device=self.name) from exc
             except DeviceTimeout:
                 self._resync_needed = True
                 raise
@@ -990,7 +990,7 @@ class C863Stage(Stage):
                 return raw
             if len(rx) > MAX_REPLY_BYTES:
                 rx.clear()
-                raise ProtocolError(f"{what}: reply longer than {MAX_REPLY_BYTES} bytes",
+                raise ReplyError(f"{what}: reply longer than {MAX_REPLY_BYTES} bytes",
                                     device=self.name)
             n = ser.in_waiting
             if n > 0:  # what has arrived is always taken, even after the deadline
@@ -1010,7 +1010,7 @@ class C863Stage(Stage):
             raw = self._read_reply(ser, deadline, what)
             try:
                 line = decode_reply(raw, self._prefix)[-1]
-            except ProtocolError:
+            except ReplyError:
                 self.stats["discarded_bytes"] += len(raw)
                 continue
             if looks_like_idn(line):
@@ -1087,7 +1087,7 @@ def _mnemonics(help_lines: list[str]) -> list[str]:
 def _parse_bool(text: str) -> bool:
     value = parse_int(text)
     if value not in (0, 1):
-        raise ProtocolError(f"expected 0 or 1, got {text[:80]!r}")
+        raise ReplyError(f"expected 0 or 1, got {text[:80]!r}")
     return value == 1
 
 

@@ -12,7 +12,7 @@ from typing import Any
 
 from .clock import Clock
 from .interfaces import Device, ForceSensor, PressureController, Stage, StrainSensor
-from .limits import RigLimits
+from .limits import SafetyLimits
 
 ROLES: dict[str, type] = {
     "stage": Stage,
@@ -70,7 +70,7 @@ class Rig:
     config: dict
     source: str
     context: RigContext
-    limits: RigLimits = field(default_factory=RigLimits)
+    limits: SafetyLimits = field(default_factory=SafetyLimits)
     simulated: bool = False   # True when every device is simulated (its twin is itself)
 
     def has(self, *roles: str) -> bool:

@@ -29,7 +29,7 @@ lines (ending in a newline) are used, a half-written last line waits for the nex
 may not exist yet at ``start()`` (the tracker starts later). By default ``read()`` delivers the
 frames appended after ``start()`` (``replay = true`` delivers the whole file from its first
 frame — for re-analysing a finished file). A file that vanishes, shrinks or is replaced while
-being read is ConnectionLost; a malformed row is a ProtocolError naming the line (the good frames
+being read is ConnectionLost; a malformed row is a ReplyError naming the line (the good frames
 before it are delivered first; the error then repeats on every read until ``start()``).
 
 Times on the rig clock: ``"unix"`` frame times are mapped with the offset rig clock − Unix time
@@ -52,7 +52,7 @@ from typing import BinaryIO
 import numpy as np
 
 from .clock import Clock
-from .errors import ConnectionLost, DeviceNotAvailable, DeviceTimeout, NotReady, ProtocolError
+from .errors import ConnectionLost, DeviceNotAvailable, DeviceTimeout, NotReady, ReplyError
 from .interfaces import DeviceInfo, SampleBlock, StrainSensor, global_strain
 
 _XCOL = re.compile(r"^x_(\d+)$")
@@ -119,7 +119,7 @@ class TrackingFileStrainSensor(StrainSensor):
         self._deliver_from: int | None = None    # first frame number to deliver
         self._anchor: float | None = None        # rig − file time offset
         self._last_t = -math.inf
-        self._failure: ProtocolError | None = None
+        self._failure: ReplyError | None = None
 
     # ------------------------------------------------------------------ life cycle
     @property
@@ -143,7 +143,7 @@ class TrackingFileStrainSensor(StrainSensor):
         """Check the file's directory exists; read the header if the file is there. Returns
         DeviceInfo: model "particle-tracking file", serial = path, extra = path, exists,
         particles (N or None), frames_in_file, frame_rate_Hz, time_base. Raises
-        DeviceNotAvailable when the directory does not exist, ProtocolError for a malformed
+        DeviceNotAvailable when the directory does not exist, ReplyError for a malformed
         header."""
         if not self._path.parent.is_dir():
             raise DeviceNotAvailable(f"directory of the tracking file {self._path} does not "
@@ -201,7 +201,7 @@ class TrackingFileStrainSensor(StrainSensor):
     def read(self, timeout: float = 10.0) -> SampleBlock:
         """All complete frames appended since the last read (at least one), waiting up to
         ``timeout`` s on the rig clock. ``values`` (= ``raw``) is ε_g, ``t`` the frames' rig
-        times. Raises NotReady (not started), DeviceTimeout (no new frame), ProtocolError
+        times. Raises NotReady (not started), DeviceTimeout (no new frame), ReplyError
         (malformed file), ConnectionLost (file vanished or shrank)."""
         if not self._running:
             raise NotReady("read() while not started", device=self.name)
@@ -269,14 +269,14 @@ class TrackingFileStrainSensor(StrainSensor):
                 if self._skip_existing:
                     continue
                 if self._x0 is None:
-                    raise ProtocolError(f"{self._path}:{self._line_no}: reference frame "
+                    raise ReplyError(f"{self._path}:{self._line_no}: reference frame "
                                         f"{self._reference_frame} not found before frame "
                                         f"{frame}", device=self.name)
                 eps = self._strain(self._direction * (x[None, :] - self._origin), self._x0,
                                    [frame])
                 times.append(ftime)
                 rows.append(eps[0])
-        except ProtocolError as exc:
+        except ReplyError as exc:
             self._failure = exc              # sticky; deliver the good frames first
             if not rows:
                 raise
@@ -288,11 +288,11 @@ class TrackingFileStrainSensor(StrainSensor):
     def _parse_header(self, line: str, line_no: int) -> None:
         cols = [c.strip() for c in line.split(",")]
         if "frame" not in cols:
-            raise ProtocolError(f"{self._path}:{line_no}: header must contain a 'frame' column, "
+            raise ReplyError(f"{self._path}:{line_no}: header must contain a 'frame' column, "
                                 f"got {line!r}", device=self.name)
         xs = {int(m.group(1)): i for i, c in enumerate(cols) if (m := _XCOL.match(c))}
         if not xs or sorted(xs) != list(range(len(xs))):
-            raise ProtocolError(f"{self._path}:{line_no}: header needs particle columns x_0 … "
+            raise ReplyError(f"{self._path}:{line_no}: header needs particle columns x_0 … "
                                 f"x_(N-1) without gaps, got {line!r}", device=self.name)
         self._columns = cols
         self._i_frame = cols.index("frame")
@@ -304,7 +304,7 @@ class TrackingFileStrainSensor(StrainSensor):
         assert columns is not None, "rows are parsed after the header"
         cells = line.split(",")
         if len(cells) != len(columns):
-            raise ProtocolError(f"{self._path}:{line_no}: {len(cells)} fields, header has "
+            raise ReplyError(f"{self._path}:{line_no}: {len(cells)} fields, header has "
                                 f"{len(columns)}", device=self.name)
         try:
             frame = int(cells[self._i_frame])
@@ -315,13 +315,13 @@ class TrackingFileStrainSensor(StrainSensor):
             x = np.array([float(cells[i]) if cells[i].strip() else math.nan
                           for i in self._i_x])
         except ValueError as exc:
-            raise ProtocolError(f"{self._path}:{line_no}: malformed row ({exc})",
+            raise ReplyError(f"{self._path}:{line_no}: malformed row ({exc})",
                                 device=self.name) from None
         if self._last_frame is not None and frame <= self._last_frame:
-            raise ProtocolError(f"{self._path}:{line_no}: frame {frame} not after frame "
+            raise ReplyError(f"{self._path}:{line_no}: frame {frame} not after frame "
                                 f"{self._last_frame}", device=self.name)
         if not math.isfinite(ftime) or ftime <= self._last_time:
-            raise ProtocolError(f"{self._path}:{line_no}: frame time {ftime} not after "
+            raise ReplyError(f"{self._path}:{line_no}: frame time {ftime} not after "
                                 f"{self._last_time}", device=self.name)
         self._last_frame, self._last_time = frame, ftime
         return frame, ftime, x
@@ -330,11 +330,11 @@ class TrackingFileStrainSensor(StrainSensor):
         d0 = self._direction * (x - self._origin)
         ok = np.isfinite(d0)
         if np.any(d0[ok] <= 0):
-            raise ProtocolError(f"{self._path}:{line_no}: reference positions must lie on the "
+            raise ReplyError(f"{self._path}:{line_no}: reference positions must lie on the "
                                 f"positive side of the membrane (origin {self._origin}, direction "
                                 f"{self._direction})", device=self.name)
         if np.count_nonzero(ok) < self._min_particles:
-            raise ProtocolError(f"{self._path}:{line_no}: reference frame has fewer than "
+            raise ReplyError(f"{self._path}:{line_no}: reference frame has fewer than "
                                 f"{self._min_particles} particles", device=self.name)
         self._x0 = d0
 
@@ -350,12 +350,12 @@ class TrackingFileStrainSensor(StrainSensor):
             for i in np.flatnonzero(~full):
                 m = present[i]
                 if np.count_nonzero(m) < self._min_particles:
-                    raise ProtocolError(f"{self._path}: frame {frames[i]} has "
+                    raise ReplyError(f"{self._path}: frame {frames[i]} has "
                                         f"{np.count_nonzero(m)} tracked particles, fewer than "
                                         f"{self._min_particles}", device=self.name)
                 eps[i] = global_strain(d[i, m], d0[m])
         except ValueError as exc:      # non-positive distance from the membrane
-            raise ProtocolError(f"{self._path}: {exc}", device=self.name) from None
+            raise ReplyError(f"{self._path}: {exc}", device=self.name) from None
         return eps
 
     def _rig_times(self, ftimes: np.ndarray, read_time: float) -> np.ndarray:
@@ -366,7 +366,7 @@ class TrackingFileStrainSensor(StrainSensor):
                 self._anchor = read_time - ftimes[0]
             t = ftimes + self._anchor
         if t[0] <= self._last_t:          # keep blocks strictly increasing across reads
-            raise ProtocolError(f"{self._path}: frame times go backwards", device=self.name)
+            raise ReplyError(f"{self._path}: frame times go backwards", device=self.name)
         self._last_t = float(t[-1])
         return t
 

@@ -39,7 +39,7 @@ import numpy as np
 from core.validate import ValidationError, count, finite, non_negative, positive
 
 __all__ = [
-    "ProtocolError", "Step", "Protocol", "RigLimits", "ContactSearch", "rig_limits",
+    "ProtocolError", "Step", "Protocol", "RigCapabilities", "ContactSearch", "rig_capabilities",
     "Segment", "Ramp", "Hold", "Cycle", "PressureStep", "Sine", "Repeat",
     "ramp", "hold", "cycle", "pressure_step", "pressure_hold", "sine", "repeat",
     "strain_protocol", "stress_protocol", "protocol_from_dict", "segment_from_dict",
@@ -676,7 +676,7 @@ def repeat(segments: Segment | Sequence, n: int, wait: float = 0.0,
 # rig limits and contact finding
 # --------------------------------------------------------------------------------------------
 @dataclass(frozen=True)
-class RigLimits:
+class RigCapabilities:
     """What the rig can do, for :meth:`Protocol.validate`. ``None`` = not checked.
 
     Attributes:
@@ -711,7 +711,7 @@ class RigLimits:
 
     @classmethod
     def for_stage(cls, travel: float, max_velocity: float, height: float,
-                  pressure_range: tuple[float, float] | None = None) -> "RigLimits":
+                  pressure_range: tuple[float, float] | None = None) -> "RigCapabilities":
         """Limits of a strain rig: ``travel`` m available below the contact point,
         ``max_velocity`` m/s, packing ``height`` m."""
         height = _positive("limits", "height", height, "m")
@@ -720,8 +720,8 @@ class RigLimits:
                    pressure_range=pressure_range)
 
 
-def rig_limits(rig: Any, protocol: "Protocol", *, contact_position: float | None = None
-               ) -> RigLimits:
+def rig_capabilities(rig: Any, protocol: "Protocol", *, contact_position: float | None = None
+               ) -> RigCapabilities:
     """The limits of ``rig`` (a connected ``drivers.rig.Rig`` or anything with a ``devices``
     role → device mapping) that matter for ``protocol``, read through the device interfaces.
 
@@ -741,16 +741,16 @@ def rig_limits(rig: Any, protocol: "Protocol", *, contact_position: float | None
                             f" but the rig has no {', '.join(missing)} device")
     if protocol.control == "strain":
         if protocol.height is None:
-            return RigLimits()
+            return RigCapabilities()
         stage = devices["stage"]
         lo, hi = stage.travel_limits
         travel = hi - (lo if contact_position is None else contact_position)
         if travel <= 0:
             raise ProtocolError(f"no stage travel left below the contact (travel limits "
                                 f"{lo:g}..{hi:g} m, contact at {contact_position} m)")
-        return RigLimits.for_stage(travel, float(stage.max_velocity), protocol.height)
+        return RigCapabilities.for_stage(travel, float(stage.max_velocity), protocol.height)
     lo, hi = devices["pressure"].limits
-    return RigLimits(pressure_range=(float(lo), float(hi)))
+    return RigCapabilities(pressure_range=(float(lo), float(hi)))
 
 
 @dataclass(frozen=True)
@@ -1018,7 +1018,7 @@ class Protocol:
         return out
 
     # ---------------------------------------------------------------- validation
-    def validate(self, limits: RigLimits) -> "Protocol":
+    def validate(self, limits: RigCapabilities) -> "Protocol":
         """Check the plan against what the rig can do before anything moves.
 
         Strain control: every strain <= ``limits.max_strain`` and every ramp rate <=

@@ -43,7 +43,7 @@ def _outside(limits: Any, keys: tuple[str, ...], lo: float, hi: float, what: str
 
 def plan_travel_problem(limits: Any, protocol: Protocol, contact: float | None) -> str | None:
     """Why the strain plan on a packing touching at ``contact`` (m, stage coordinate) would
-    leave the travel window of ``limits`` (a :class:`drivers.limits.RigLimits`), or None."""
+    leave the travel window of ``limits`` (a :class:`drivers.limits.SafetyLimits`), or None."""
     if protocol.control != "strain" or contact is None or not protocol.height:
         return None
     lo, hi = limits.travel_min, limits.travel_max

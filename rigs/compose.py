@@ -18,7 +18,7 @@ from core.tomllines import syntax_error
 from drivers.clock import Clock, MonotonicClock, VirtualClock
 from drivers.errors import DeviceError
 from drivers.interfaces import Device
-from drivers.limits import RigLimits
+from drivers.limits import SafetyLimits
 from drivers.rig import ROLES, Rig, RigConfigError, RigContext
 
 from . import registry
@@ -95,7 +95,7 @@ class RigDescription:
     config: dict[str, Any]
     devices: dict[str, str]
     clock: Clock
-    limits: RigLimits
+    limits: SafetyLimits
     simulated: bool
 
 

@@ -17,7 +17,7 @@ from typing import Any
 from core.tomllines import key_lines, line_for
 from core.units import DIMENSIONS, parse_quantity
 from core.validate import ValidationError, closest, count, finite
-from drivers.limits import RigLimits
+from drivers.limits import SafetyLimits
 from drivers.rig import ROLES, RigConfigError
 
 from . import registry
@@ -400,9 +400,9 @@ def _check_table(problems: _Problems, path: tuple[str, ...], table: Any,
     return out
 
 
-def limits_of(config: Mapping[str, Any]) -> RigLimits:
-    """The RigLimits of a checked configuration."""
-    return RigLimits(**config.get("limits", {}))
+def limits_of(config: Mapping[str, Any]) -> SafetyLimits:
+    """The SafetyLimits of a checked configuration."""
+    return SafetyLimits(**config.get("limits", {}))
 
 
 def _cross_checks(problems: _Problems, config: dict[str, Any]) -> None:

@@ -10,8 +10,8 @@ Kinds and the exception they surface as:
     "unplug"       → ConnectionLost for good: every later call and every ``connect`` fails
                      (the device is gone; a stage's motion in progress goes on)
     "timeout"      → DeviceTimeout
-    "garbled"      → ProtocolError (a reply that cannot be parsed)
-    "stale"        → ProtocolError (the same data again)
+    "garbled"      → ReplyError (a reply that cannot be parsed)
+    "stale"        → ReplyError (the same data again)
     "overflow"     → BufferOverflow (sensors only)
     "motion_error" → NotReady with code 1024 (stages only: the servo switches off; moves are
                      refused with code 5 until the stage's ``recover``)
@@ -22,7 +22,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from drivers.clock import Clock
-from drivers.errors import BufferOverflow, ConnectionLost, DeviceTimeout, NotReady, ProtocolError
+from drivers.errors import BufferOverflow, ConnectionLost, DeviceTimeout, NotReady, ReplyError
 
 FAULT_KINDS = ("disconnect", "unplug", "timeout", "garbled", "stale", "overflow",
                "motion_error")
@@ -101,8 +101,8 @@ class FaultInjector:
         if kind == "timeout":
             raise DeviceTimeout(f"{operation}: no reply (injected timeout)", device=self.device)
         if kind == "garbled":
-            raise ProtocolError(f"{operation}: garbled reply (injected)", device=self.device)
+            raise ReplyError(f"{operation}: garbled reply (injected)", device=self.device)
         if kind == "stale":
-            raise ProtocolError(f"{operation}: stale data (injected)", device=self.device)
+            raise ReplyError(f"{operation}: stale data (injected)", device=self.device)
         raise BufferOverflow(f"{operation}: acquisition buffer overflowed (injected)",
                              device=self.device)

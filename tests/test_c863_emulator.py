@@ -24,7 +24,7 @@ from hypothesis import strategies as st
 
 from drivers.clock import MonotonicClock, VirtualClock
 from drivers.errors import (ConnectionLost, DeviceTimeout, LimitExceeded, NotReady,
-                            ProtocolError, WrongDevice)
+                            ReplyError, WrongDevice)
 from drivers.gcs_errors import CONTROLLER_ERRORS
 from drivers.pi_c863 import (C863Stage, LimitSwitchError, MotionError, decode_reply,
                              find_reply_end)
@@ -480,7 +480,7 @@ def test_reply_parser_only_raises_protocol_error(raw, prefix):
     assert end == -1 or (raw[end - 1:end] == b"\n" and (end == 1 or raw[end - 2] != 0x20))
     try:
         lines = decode_reply(raw, prefix)
-    except ProtocolError:
+    except ReplyError:
         return
     assert all("\n" not in line for line in lines)
 
@@ -489,7 +489,7 @@ def test_reply_parser_only_raises_protocol_error(raw, prefix):
 @given(reply=st.one_of(st.binary(max_size=40), st.binary(max_size=40).map(lambda b: b + b"\n"),
                        st.from_regex(rb"\A\x00?1=[+-]?[0-9.]{0,8}[ \n]{0,3}\Z")))
 def test_driver_survives_arbitrary_reply_bytes(reply):
-    """Whatever comes back to POS?, the driver returns a float or raises ProtocolError /
+    """Whatever comes back to POS?, the driver returns a float or raises ReplyError /
     DeviceTimeout within its timeout."""
     fake = ScriptedSerial()
     fake.expect(*connect_script(), (b"POS? 1\n", reply))
@@ -497,7 +497,7 @@ def test_driver_survives_arbitrary_reply_bytes(reply):
     stage.connect()
     try:
         value = stage.position()
-    except (ProtocolError, DeviceTimeout):
+    except (ReplyError, DeviceTimeout):
         pass
     else:
         assert math.isfinite(value)
@@ -533,7 +533,7 @@ def test_garble_keeps_reply_framing():
     for reply in (b"1=12.5\n", b"0\n", b"\xb1\n", b"I=4 \nO=4\n"):
         g = garble(reply)
         assert find_reply_end(g) == len(g) and g != reply
-        with pytest.raises(ProtocolError):
+        with pytest.raises(ReplyError):
             lines = decode_reply(g)
             float(lines[0].split("=")[-1])
 
@@ -564,7 +564,7 @@ def test_drop_reply_is_a_timeout_then_recovers(rig):
 def test_garbled_reply_is_a_protocol_error_then_recovers(rig):
     emu, stage, _ = rig
     emu.inject("garble")
-    with pytest.raises(ProtocolError):
+    with pytest.raises(ReplyError):
         stage.position()
     assert stage.position() == pytest.approx(0.01)
 

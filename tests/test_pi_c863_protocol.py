@@ -11,7 +11,7 @@ import serial
 
 from drivers.clock import VirtualClock
 from drivers.errors import (ConnectionLost, DeviceError, DeviceTimeout, LimitExceeded, NotReady,
-                            ProtocolError)
+                            ReplyError)
 from drivers.pi_c863 import (C863Stage, MotionError, build, decode_reply, error_for_code,
                              find_reply_end, format_number, parse_float, parse_keyed)
 
@@ -197,7 +197,7 @@ def test_negative_axis_sign_maps_limits(fake):
 def test_connect_rejects_another_controller(fake):
     fake.expect((b"*IDN?\n", b"(c)2020 Physik Instrumente (PI), C-884.4DC, 118, 2.0\n"))
     stage = make_stage(fake, connect=False)
-    with pytest.raises(ProtocolError, match="not a C-863"):
+    with pytest.raises(ReplyError, match="not a C-863"):
         stage.connect()
     assert not stage.connected and not fake.is_open
 
@@ -205,7 +205,7 @@ def test_connect_rejects_another_controller(fake):
 def test_connect_rejects_gcs_1(fake):
     fake.expect(*connect_script()[:2], probe(b"", b"", b"CSV?", b"1.0\n"))
     stage = make_stage(fake, connect=False)
-    with pytest.raises(ProtocolError, match="GCS version"):
+    with pytest.raises(ReplyError, match="GCS version"):
         stage.connect()
     assert not stage.connected
 
@@ -264,7 +264,7 @@ def test_position_with_negative_axis_sign(fake):
 ])
 def test_garbled_position_reply_is_a_protocol_error(stage, fake, reply):
     fake.expect((b"POS? 1\n", reply))
-    with pytest.raises(ProtocolError) as info:
+    with pytest.raises(ReplyError) as info:
         stage.position()
     assert info.value.device == "z"
 
@@ -300,7 +300,7 @@ def test_multi_line_reply(stage, fake):
 def test_query_refused_by_the_controller_is_its_error_not_a_timeout(stage, fake):
     """An unknown query gets no reply; the ERR? sent behind it answers 2 at once."""
     fake.expect((b"XYZ?\nERR?\n", b"2\n"), (b"POS? 1\n", b"1=1\n"))
-    with pytest.raises(ProtocolError) as info:
+    with pytest.raises(ReplyError) as info:
         stage.query("XYZ?")
     assert info.value.code == 2 and info.value.vendor_text == "Unknown command"
     assert stage.position() == pytest.approx(0.001)   # in sync: no resynchronisation
@@ -330,7 +330,7 @@ def test_motion_ready_and_status_control_bytes(stage, fake):
 @pytest.mark.parametrize("reply", [b"\xb2\n", b"1\n", b"\xb1\xb1\n"])
 def test_bad_ready_reply(stage, fake, reply):
     fake.expect((b"\x07", reply))
-    with pytest.raises(ProtocolError):
+    with pytest.raises(ReplyError):
         stage.ready()
 
 
@@ -383,11 +383,11 @@ def test_wrong_or_missing_prefix_is_a_protocol_error():
     fake = ScriptedSerial()
     fake.expect(*connect_script(b"3 ", b"0 3 "), (b"3 POS? 1\n", b"0 2 1=1.5\n"))
     stage = make_stage(fake, address=3)
-    with pytest.raises(ProtocolError, match="prefix"):
+    with pytest.raises(ReplyError, match="prefix"):
         stage.position()
     fake.expect((b"3 *IDN?\n", b"0 3 " + IDN), (b"3 ERR?\n", b"0 3 0\n"),
                 (b"3 POS? 1\n", b"1=1.5\n"))
-    with pytest.raises(ProtocolError, match="prefix"):
+    with pytest.raises(ReplyError, match="prefix"):
         stage.position()
 
 
@@ -429,7 +429,7 @@ def test_move_outside_limits_is_refused_before_sending(stage, fake, x):
 
 @pytest.mark.parametrize("code, cls", [
     (5, NotReady), (7, LimitExceeded), (8, LimitExceeded), (1024, MotionError),
-    (2, ProtocolError), (307, ProtocolError), (10, DeviceError), (999, DeviceError),
+    (2, ReplyError), (307, ReplyError), (10, DeviceError), (999, DeviceError),
 ])
 def test_controller_error_after_move_maps_to_exception(stage, fake, code, cls):
     fake.expect((b"MOV 1 10\nERR?\n", f"{code}\n".encode()))
@@ -600,7 +600,7 @@ def test_timeout_then_resynchronisation(stage, fake):
 
 def test_garbled_reply_then_resynchronisation(stage, fake):
     fake.expect((b"\x05", b"\x1bG\n"))
-    with pytest.raises(ProtocolError):
+    with pytest.raises(ReplyError):
         stage.is_moving()
     fake.expect((b"*IDN?\n", IDN), (b"ERR?\n", b"0\n"), (b"\x05", b"0\n"))
     assert stage.is_moving() is False
@@ -609,7 +609,7 @@ def test_garbled_reply_then_resynchronisation(stage, fake):
 
 def test_resync_reports_motion_error(stage, fake):
     fake.expect((b"POS? 1\n", b"garbage\n"))
-    with pytest.raises(ProtocolError):
+    with pytest.raises(ReplyError):
         stage.position()
     fake.expect((b"*IDN?\n", IDN), (b"ERR?\n", b"1024\n"))
     with pytest.raises(MotionError):
@@ -742,14 +742,14 @@ def test_find_reply_end_and_decode():
     assert find_reply_end(b"a \nb \n") == -1
     assert find_reply_end(b"\n") == 1
     assert decode_reply(b"0 1 x \ny\n", "0 1 ") == ["x", "y"]
-    with pytest.raises(ProtocolError):
+    with pytest.raises(ReplyError):
         decode_reply(b"x \n")
     assert parse_keyed("1 0XA=5", "1 0xA") == "5"
     assert parse_keyed("1 10=5", "1 0xA") == "5"
-    with pytest.raises(ProtocolError):
+    with pytest.raises(ReplyError):
         parse_keyed("1 0x49=5", "1 0xA")
     assert parse_float("+0001.2500") == 1.25
-    with pytest.raises(ProtocolError):
+    with pytest.raises(ReplyError):
         parse_float("١٢")  # non-ASCII digits are not GCS numbers
 
 
@@ -762,7 +762,7 @@ def test_format_number(x, s):
 
 @pytest.mark.parametrize("code, cls", [(5, NotReady), (7, LimitExceeded), (8, LimitExceeded),
                                        (17, LimitExceeded), (1024, MotionError),
-                                       (1, ProtocolError), (15, ProtocolError),
+                                       (1, ReplyError), (15, ReplyError),
                                        (10, DeviceError)])
 def test_error_mapping(code, cls):
     exc = error_for_code(code, device="z", context="MOV 1 1")
@@ -926,7 +926,7 @@ def test_silent_optional_query_times_out_resyncs_and_connect_goes_on(fake):
 def test_unanswered_travel_window_is_a_clear_connect_error(fake):
     fake.expect(*connect_script()[:3], probe(b"", b"", b"TMN? 1", None, b"2"))
     stage = make_stage(fake, connect=False)
-    with pytest.raises(ProtocolError, match="TMN.*travel window"):
+    with pytest.raises(ReplyError, match="TMN.*travel window"):
         stage.connect()
     assert not stage.connected
 
@@ -970,7 +970,7 @@ def test_reconnect_to_the_same_controller_is_accepted(fake):
 def test_recover_on_a_line_that_needs_resynchronising(stage, fake):
     """The resync finds the motion error (and so clears it); recover goes on from there."""
     fake.expect((b"POS? 1\n", b"garbage\n"))
-    with pytest.raises(ProtocolError):
+    with pytest.raises(ReplyError):
         stage.position()
     fake.expect((b"*IDN?\n", IDN), (b"ERR?\n", b"1024\n"), (b"SVO? 1\n", b"1=0\n"),
                 (b"SVO 1 1\nERR?\n", b"0\n"), (b"SVO? 1\n", b"1=1\n"),

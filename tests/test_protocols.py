@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 import protocols as P
-from protocols import ProtocolError, RigLimits
+from protocols import ProtocolError, RigCapabilities
 from protocols.files import key_lines
 
 EXAMPLES = Path(P.__file__).parent / "examples"
@@ -356,7 +356,7 @@ class TestValidate:
     def test_strain_beyond_travel(self):
         p = P.standard(4)
         with pytest.raises(ProtocolError) as info:
-            p.validate(RigLimits(max_strain=0.05))
+            p.validate(RigCapabilities(max_strain=0.05))
         msg = str(info.value)
         assert "step[0] 'cycles: cycle 1/10: ramp 0 to 5.5 %'" in msg
         assert "strain 0.055" in msg and "exceeds the rig's maximum 0.05" in msg
@@ -366,33 +366,33 @@ class TestValidate:
 
     def test_for_stage_and_passing_limits(self):
         p = P.standard(4)
-        limits = RigLimits.for_stage(travel=5e-3, max_velocity=1.5e-3, height=p.height)
+        limits = RigCapabilities.for_stage(travel=5e-3, max_velocity=1.5e-3, height=p.height)
         assert limits.max_strain == pytest.approx(5e-3 / 0.0903)
         assert p.validate(limits) is p
-        assert P.standard(1).validate(RigLimits()) is not None
+        assert P.standard(1).validate(RigCapabilities()) is not None
 
     def test_rate_beyond_velocity(self):
         p = P.standard(6)
         with pytest.raises(ProtocolError, match=r"strain rate 0.0167 /s exceeds the rig's "
                                                 r"maximum 0.01 /s"):
-            p.validate(RigLimits(max_rate=1e-2))
+            p.validate(RigCapabilities(max_rate=1e-2))
 
     def test_pressure_range(self):
         with pytest.raises(ProtocolError, match=r"step\[0\] 'compress'.*pressure 10000 Pa is "
                                                 r"outside the controller's range \[0, 5000\]"):
-            P.standard(7).validate(RigLimits(pressure_range=(0.0, 5e3)))
+            P.standard(7).validate(RigCapabilities(pressure_range=(0.0, 5e3)))
         with pytest.raises(ProtocolError, match=r"pressure 20000 Pa"):
-            P.standard(8).validate(RigLimits(pressure_range=(0.0, 15e3)))
-        assert P.standard(8).validate(RigLimits(pressure_range=(-1e3, 2e4)))
+            P.standard(8).validate(RigCapabilities(pressure_range=(0.0, 15e3)))
+        assert P.standard(8).validate(RigCapabilities(pressure_range=(-1e3, 2e4)))
         with pytest.raises(ProtocolError, match="outside"):
             P.stress_protocol("neg", [P.pressure_step(-2e3), P.pressure_hold(1.0)]).validate(
-                RigLimits(pressure_range=(0.0, 1e4)))
+                RigCapabilities(pressure_range=(0.0, 1e4)))
 
     def test_bad_limits(self):
         with pytest.raises(ProtocolError, match="limits.max_strain"):
-            RigLimits(max_strain=-1)
+            RigCapabilities(max_strain=-1)
         with pytest.raises(ProtocolError, match="limits.pressure_range"):
-            RigLimits(pressure_range=(5.0, 1.0))
+            RigCapabilities(pressure_range=(5.0, 1.0))
 
 
 # ============================================================================ units
@@ -825,23 +825,23 @@ class _Rig:
         self.devices = devices
 
 
-def test_rig_limits_from_device_interfaces():
+def test_rig_capabilities_from_device_interfaces():
     p4 = P.standard(4)
     rig = _Rig(stage=_Dev(travel_limits=(0.0, 0.025), max_velocity=1.5e-3), force=_Dev())
-    lim = P.rig_limits(rig, p4)
+    lim = P.rig_capabilities(rig, p4)
     assert lim.max_strain == pytest.approx(0.025 / 0.0903)
     assert lim.max_rate == pytest.approx(1.5e-3 / 0.0903)
-    near = P.rig_limits(rig, p4, contact_position=0.021)      # 4 mm left below contact
+    near = P.rig_capabilities(rig, p4, contact_position=0.021)      # 4 mm left below contact
     with pytest.raises(ProtocolError, match="exceeds the rig's maximum"):
         p4.validate(near)
     p7 = P.standard(7)
     stress_rig = _Rig(pressure=_Dev(limits=(0.0, 8e3)), strain=_Dev())
-    assert P.rig_limits(stress_rig, p7).pressure_range == (0.0, 8e3)
+    assert P.rig_capabilities(stress_rig, p7).pressure_range == (0.0, 8e3)
     with pytest.raises(ProtocolError, match="outside the controller's range"):
-        p7.validate(P.rig_limits(stress_rig, p7))
+        p7.validate(P.rig_capabilities(stress_rig, p7))
     with pytest.raises(ProtocolError, match="needs pressure \\+ strain but the rig has no "
                                             "pressure, strain device"):
-        P.rig_limits(rig, p7)
+        P.rig_capabilities(rig, p7)
 
 
 @pytest.mark.parametrize("text, value", [

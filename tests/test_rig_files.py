@@ -10,7 +10,7 @@ from pathlib import Path
 import pytest
 
 import protocols
-from drivers.limits import RigLimits
+from drivers.limits import SafetyLimits
 from protocols.preflight import PreflightError, plan_travel_problem, preflight
 from protocols.runner import RunOptions, Runner
 from rigs import (BUILTIN_RIGS, RigConfigError, build_rig, builtin_rig_path, load_rig_config,
@@ -175,7 +175,7 @@ def test_missing_file_and_folder(tmp_path):
 def test_shipped_rigs_pass_and_carry_every_limit_their_devices_need(spec):
     config, _ = load_rig_config(spec)
     roles = set(config["devices"])
-    limits = RigLimits(**config["limits"])
+    limits = SafetyLimits(**config["limits"])
     assert limits.missing(roles) == []
     if "force" in roles:
         assert limits.max_force <= config["devices"]["force"]["capacity"]
@@ -355,12 +355,12 @@ def test_stress_plan_above_max_pressure_is_refused():
 
 
 def test_travel_problem_and_missing():
-    lim = RigLimits(travel_min=0.005, travel_max=0.045)
+    lim = SafetyLimits(travel_min=0.005, travel_max=0.045)
     assert lim.travel_problem(0.02) is None and lim.travel_problem(0.045) is None
     assert "46 mm outside" in lim.travel_problem(0.046)
     assert lim.missing({"stage", "force"}) == ["max_force = <N>"]
-    assert RigLimits().missing({"pressure", "strain"}) == ["max_pressure = <Pa>"]
-    assert RigLimits().travel_problem(-math.inf) is None
+    assert SafetyLimits().missing({"pressure", "strain"}) == ["max_pressure = <Pa>"]
+    assert SafetyLimits().travel_problem(-math.inf) is None
 
 
 # ------------------------------------------------------------------------ twin

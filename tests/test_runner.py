@@ -224,7 +224,7 @@ def test_force_limit_trips_to_safe_state(tmp_path):
 @pytest.mark.parametrize("role,kind,exc_name", [("force", "disconnect", "ConnectionLost"),
                                                 ("force", "overflow", "BufferOverflow"),
                                                 ("stage", "timeout", "DeviceTimeout"),
-                                                ("stage", "garbled", "ProtocolError")])
+                                                ("stage", "garbled", "ReplyError")])
 def test_injected_faults_end_in_safe_state(tmp_path, role, kind, exc_name):
     rig = build_rig("sim-3d")
     runner = Runner(rig, protocols.standard(1), RunOptions(out_dir=tmp_path / "run"))
@@ -243,7 +243,7 @@ def test_pressure_fault_vents(tmp_path):
     runner = Runner(rig, protocols.standard(7), RunOptions(out_dir=tmp_path / "run"))
     rig.strain.faults.inject("garbled", at=60.0)
     res = runner.run()
-    assert res.status == "failed" and "ProtocolError" in res.reason
+    assert res.status == "failed" and "ReplyError" in res.reason
     assert rig.pressure.setpoint == 0.0
     rig.clock.sleep(2.0)
     assert abs(rig.pressure.pressure()[1]) < 50.0
@@ -428,7 +428,7 @@ def test_cli_protocols_list_and_show(capsys):
 
 
 @pytest.mark.parametrize("fault,exc_name,retracts", [
-    ("drop", "DeviceTimeout", True), ("garble", "ProtocolError", True),
+    ("drop", "DeviceTimeout", True), ("garble", "ReplyError", True),
     ("unplug", "ConnectionLost", False),
     pytest.param("delay", "DeviceTimeout", True, marks=pytest.mark.slow),
     pytest.param("motion_error", "MotionError", True, marks=pytest.mark.slow)])

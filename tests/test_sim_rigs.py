@@ -9,7 +9,7 @@ import pytest
 
 import models
 from drivers.errors import (BufferOverflow, ConnectionLost, DeviceTimeout, LimitExceeded,
-                            NotReady, ProtocolError)
+                            NotReady, ReplyError)
 from rigs import RigConfigError, build_rig
 from tests.contracts import (ForceSensorContract, PressureControllerContract, StageContract,
                              StrainSensorContract)
@@ -150,7 +150,7 @@ def test_force_buffer_overflows_when_nobody_reads():
 
 
 @pytest.mark.parametrize("kind,exc", [("disconnect", ConnectionLost), ("timeout", DeviceTimeout),
-                                      ("garbled", ProtocolError), ("stale", ProtocolError),
+                                      ("garbled", ReplyError), ("stale", ReplyError),
                                       ("overflow", BufferOverflow)])
 def test_injected_sensor_faults_surface_as_documented(kind, exc):
     rig = _rig()
@@ -164,7 +164,7 @@ def test_injected_sensor_faults_surface_as_documented(kind, exc):
 
 
 @pytest.mark.parametrize("kind,exc", [("disconnect", ConnectionLost), ("timeout", DeviceTimeout),
-                                      ("garbled", ProtocolError)])
+                                      ("garbled", ReplyError)])
 def test_injected_stage_and_pressure_faults(kind, exc):
     rig = _rig()
     rig.stage.faults.inject(kind)

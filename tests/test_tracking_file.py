@@ -8,7 +8,7 @@ import pytest
 
 from drivers.clock import MonotonicClock, VirtualClock
 from drivers.errors import ConnectionLost, DeviceNotAvailable, DeviceTimeout, NotReady, \
-    ProtocolError
+    ReplyError
 from drivers.interfaces import global_strain
 from rigs import RigConfigError, build_rig
 from drivers.tracking_file import TrackingFileStrainSensor
@@ -128,7 +128,7 @@ def test_reference_frame_setting(tmp_path):
     dev = make(f, replay=True, reference_frame=2)
     dev.connect()
     dev.start()
-    with pytest.raises(ProtocolError, match="reference frame 2 not found"):
+    with pytest.raises(ReplyError, match="reference frame 2 not found"):
         dev.read(timeout=0.1)
 
 
@@ -146,7 +146,7 @@ def test_lost_particle_averages_over_the_tracked_ones(tmp_path):
     dev2.connect()
     dev2.start()
     assert len(dev2.read(timeout=0.1)) == 1       # frame 0 is complete
-    with pytest.raises(ProtocolError, match="fewer than 3"):
+    with pytest.raises(ReplyError, match="fewer than 3"):
         dev2.read(timeout=0.1)
 
 
@@ -187,9 +187,9 @@ def test_malformed_row_delivers_good_frames_first_then_sticks(tmp_path):
     dev.connect()
     dev.start()
     assert len(dev.read(timeout=0.1)) == 2
-    with pytest.raises(ProtocolError, match=r"t\.csv:4"):
+    with pytest.raises(ReplyError, match=r"t\.csv:4"):
         dev.read(timeout=0.1)
-    with pytest.raises(ProtocolError):
+    with pytest.raises(ReplyError):
         dev.read(timeout=0.1)
 
 
@@ -203,7 +203,7 @@ def test_bad_rows(tmp_path, bad):
     dev.connect()
     dev.start()
     assert len(dev.read(timeout=0.1)) == 1        # the good frame first
-    with pytest.raises(ProtocolError, match=r"t\.csv:3"):
+    with pytest.raises(ReplyError, match=r"t\.csv:3"):
         dev.read(timeout=0.1)
 
 
@@ -214,14 +214,14 @@ def test_negative_distance_is_a_protocol_error(tmp_path):
     dev.connect()
     dev.start()
     assert len(dev.read(timeout=0.1)) == 1
-    with pytest.raises(ProtocolError, match="> 0"):
+    with pytest.raises(ReplyError, match="> 0"):
         dev.read(timeout=0.1)
     bad_ref = tmp_path / "r.csv"
     write(bad_ref, HEADER + row(0, x=np.array([1.0, 0.0, 3.0])), "w")
     dev = make(bad_ref, replay=True)
     dev.connect()
     dev.start()
-    with pytest.raises(ProtocolError, match="positive side"):
+    with pytest.raises(ReplyError, match="positive side"):
         dev.read(timeout=0.1)
 
 
@@ -229,7 +229,7 @@ def test_negative_distance_is_a_protocol_error(tmp_path):
 def test_bad_header(tmp_path, header):
     f = tmp_path / "t.csv"
     write(f, header, "w")
-    with pytest.raises(ProtocolError):
+    with pytest.raises(ReplyError):
         make(f).connect()
 
 

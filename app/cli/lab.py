@@ -119,7 +119,7 @@ def cmd_design(args: argparse.Namespace) -> int:
         result = design(args.protocol, choice.params, vary=vary, sigma=sigma,
                         sample_rate=rate, budget=budget, criterion=args.criterion,
                         max_force=None if max_force is None else float(max_force),
-                        limits=lambda p: protocols.rig_limits(rig, p,
+                        limits=lambda p: protocols.rig_capabilities(rig, p,
                                                               contact_position=contact))
     finally:
         rig.close()

@@ -130,7 +130,7 @@ def cmd_run(args) -> int:
         return _dry_run(proto, rig, options)
     rig.connect()
     try:
-        proto.validate(protocols.rig_limits(
+        proto.validate(protocols.rig_capabilities(
             rig, proto, contact_position=rig.config.get("experiment", {}).get("contact_position")))
     except ValueError:
         rig.close()

@@ -8,7 +8,7 @@ Validation has three layers, each shown where it belongs:
      line under that field;
   2. the parameters together (e.g. a lower strain above the upper one) → under the field the
      error names, else the panel's message line;
-  3. the plan against the rig (``protocols.rig_limits`` from the limits the devices
+  3. the plan against the rig (``protocols.rig_capabilities`` from the limits the devices
      reported, and the devices the protocol needs) → the panel's message line.
 Any of them disables Start (:attr:`ProtocolPanel.ready` is False).
 """
@@ -365,7 +365,7 @@ class ProtocolPanel(QtWidgets.QGroupBox):
             return
         contact = rig.config.get("experiment", {}).get("contact_position")
         try:
-            proto.validate(protocols.rig_limits(self._limits_rig, proto,
+            proto.validate(protocols.rig_capabilities(self._limits_rig, proto,
                                                 contact_position=contact))
         except ProtocolError as exc:
             self._fail(f"beyond the rig's limits: {exc.reason}")

@@ -123,7 +123,7 @@ def design(protocol: str, params: models.SDVESParams, *, vary: Sequence[str],
         vary: entries for :func:`candidate_values` (default Table I, no variation).
         sigma: force noise in N; sample_rate: the force sampling rate in samples/s.
         budget: longest duration allowed in s (None: no limit).
-        limits: protocol → ``protocols.RigLimits`` of the rig (the pre-flight check), or None.
+        limits: protocol → ``protocols.RigCapabilities`` of the rig (the pre-flight check), or None.
         max_force: the rig's force limit in N: candidates whose predicted peak force reaches
             it are not admissible.
         free: fitted SDVES parameters; criterion: "D" or "A".

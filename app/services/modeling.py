@@ -172,7 +172,7 @@ def model_overlay(data: dict, control: str, params, height: float | None,
 def limits_rig(rig, reported: dict[str, dict]):
     """A stand-in for ``rig`` whose devices answer with the limits they reported on the
     rig process (:class:`~app.gui.rig_host.RigHost` status ``limits``), so that
-    ``protocols.rig_limits`` runs on the GUI thread without touching a device. Returns None
+    ``protocols.rig_capabilities`` runs on the GUI thread without touching a device. Returns None
     when a device the limits need has not reported yet (not connected)."""
     devices = {}
     for role in rig.devices:
