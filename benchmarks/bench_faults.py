@@ -42,7 +42,7 @@ import protocols  # noqa: E402
 from rigs import build_rig  # noqa: E402
 from protocols.live import MODEL_COLUMNS  # noqa: E402
 from rundata.recorder import read_run  # noqa: E402
-from protocols.runner import RunOptions, Runner  # noqa: E402
+from protocols.engine import RunOptions, Runner  # noqa: E402
 
 RIGS = ("sim-3d", "sim-3d-serial", "sim-2d")
 HANG_S = 240.0                 # wall s: a run still going after this counts as a hang

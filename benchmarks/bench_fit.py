@@ -56,7 +56,7 @@ def speed(no_rig: bool) -> None:
         else:
             from rigs import build_rig
             from protocols import standard
-            from protocols.runner import RunOptions, Runner
+            from protocols.engine import RunOptions, Runner
 
             rig = build_rig("sim-3d", seed=1)
             t0 = time.perf_counter()

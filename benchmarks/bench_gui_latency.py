@@ -136,7 +136,7 @@ def write_long_run(folder: Path, rows: int) -> Path:
     """A strain-controlled run folder of ``rows`` samples (synthetic Protocol-1-like data)."""
     import protocols
     from rundata.recorder import Recorder
-    from protocols.runner import STRAIN_COLUMNS
+    from protocols.engine import STRAIN_COLUMNS
 
     proto = protocols.standard("p1")
     rec = Recorder(folder, STRAIN_COLUMNS,

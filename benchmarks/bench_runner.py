@@ -25,7 +25,7 @@ import numpy as np  # noqa: E402
 
 import protocols  # noqa: E402
 from rigs import build_rig  # noqa: E402
-from protocols.runner import RunOptions, Runner  # noqa: E402
+from protocols.engine import RunOptions, Runner  # noqa: E402
 
 
 def bare_samples(n: int, block: int) -> float:
@@ -44,13 +44,13 @@ def protocol2(tmp: Path) -> None:
     wall0 = time.perf_counter()
     res = runner.run()
     wall = time.perf_counter() - wall0
-    base = bare_samples(res.summary["samples"], rig.force.block_size)
-    simulated = res.summary["duration"]
+    base = bare_samples(res.summary.samples, rig.force.block_size)
+    simulated = res.summary.duration
     print("## Protocol 2 on sim-3d, 100 Hz, virtual time\n")
     print("| quantity | value |\n|---|---|")
     print(f"| status | {res.status} |")
     print(f"| simulated time | {simulated:.0f} s |")
-    print(f"| samples recorded | {res.summary['samples']} |")
+    print(f"| samples recorded | {res.summary.samples} |")
     print(f"| wall time | {wall:.2f} s |")
     print(f"| simulated s per wall s | {simulated / wall:.0f} (target ≥ 2000) |")
     print(f"| baseline: bare numpy samples | {base:.3f} s |")
@@ -75,7 +75,7 @@ def realtime(tmp: Path) -> None:
     print("| quantity | value |\n|---|---|")
     print(f"| status | {res.status} {res.reason} |")
     print(f"| wall time | {wall:.1f} s |")
-    print(f"| samples recorded | {res.summary['samples']} |")
+    print(f"| samples recorded | {res.summary.samples} |")
     print(f"| CPU share of one core | {100 * cpu / wall:.0f} % (target ≤ 50 %) |")
     print(f"| largest lag behind real time | {1e3 * max(lags):.0f} ms "
           f"(buffer {buffer_s:.0f} s: {'no overflow' if max(lags) < buffer_s else 'OVERFLOW'}) |")

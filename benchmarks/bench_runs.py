@@ -123,7 +123,7 @@ def synthetic_run(folder: Path, rows: int, chunk: int = 1_000_000) -> None:
     chunks (bounded memory whatever ``rows``)."""
     import models
     from rundata.recorder import Recorder
-    from protocols.runner import STRAIN_COLUMNS
+    from protocols.engine import STRAIN_COLUMNS
 
     height, rate, hz = 0.0912, 2e-3, 100.0
     hold = 3000.0

@@ -28,7 +28,7 @@ import numpy as np  # noqa: E402
 import protocols  # noqa: E402
 from app.services.live_model import SDVESLiveModel  # noqa: E402
 from app.services.model_source import resolve_model  # noqa: E402
-from protocols.runner import TRIP_CHUNK, RunOptions, Runner  # noqa: E402
+from protocols.engine import TRIP_CHUNK, RunOptions, Runner  # noqa: E402
 from rigs import build_rig  # noqa: E402
 
 RUNS = (("p1", "sim-3d"), ("p8", "sim-2d"))
@@ -96,7 +96,7 @@ def main() -> None:
             for protocol, rig_name in RUNS:
                 c, summary = run_cpu(protocol, rig_name, Path(d) / f"{protocol}-{i}")
                 cpu[protocol].append(c)
-                samples[protocol] = summary["samples"]
+                samples[protocol] = summary.samples
             chunk.append(chunk_cpu())
             base.append(bare_numpy(30_000 * 10))
     b = min(base)

@@ -32,11 +32,11 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import numpy as np  # noqa: E402
 
 import protocols  # noqa: E402
-import protocols.runner as runner_mod  # noqa: E402
+import protocols.engine as runner_mod  # noqa: E402
 from drivers.pi_c863 import CTRL_STOP  # noqa: E402
 from rigs import build_rig  # noqa: E402
 from rundata.recorder import read_run  # noqa: E402
-from protocols.runner import RunOptions, Runner  # noqa: E402
+from protocols.engine import RunOptions, Runner  # noqa: E402
 
 LIMIT = 0.05  # N
 
@@ -48,7 +48,8 @@ def _block_end_only(self, chunk, max_force):  # the baseline: reactive check, no
 
 def one_case(rate: float, block: int, baseline: bool) -> dict:
     rig = build_rig("sim-3d-serial", overrides={"force": {"rate": rate, "block_size": block,
-                                                          "noise": 0.0, "v_range": 0.2}})
+                                                          "noise": 0.0, "v_range": 0.2}},
+                    limits={"max_force": LIMIT})
     emulator = rig.context.shared["emulators"][0]
     clock = rig.clock
     wire: list[tuple[float, float]] = []
@@ -75,7 +76,7 @@ def one_case(rate: float, block: int, baseline: bool) -> dict:
     try:
         with tempfile.TemporaryDirectory() as tmp:
             proto = protocols.standard(3, cycles=1)
-            res = Runner(rig, proto, RunOptions(out_dir=Path(tmp) / "r", max_force=LIMIT)).run()
+            res = Runner(rig, proto, RunOptions(out_dir=Path(tmp) / "r")).run()
             data = read_run(Path(tmp) / "r")
             t, f = data["time"], data["force"]
     finally:

@@ -9,6 +9,9 @@ original vendor code and text, so the runner can react uniformly (stop, safe sta
     ├── ReplyError       a garbled, stale or unexpected reply
     ├── LimitExceeded       a request outside travel / velocity / pressure / input range
     ├── NotReady            the device cannot do this now (not referenced, servo off, busy)
+    ├── StageFault          a stage stopped or lost control without being told to
+    │   ├── MotionError         position error too large: the servo switched off (1024)
+    │   └── LimitSwitchError    the stage drove into a limit switch and stopped there (216)
     ├── BufferOverflow      samples were lost because nobody read them in time
     ├── DeviceNotAvailable  the vendor library/runtime is missing, or the configured device
     │                       or channel does not exist
@@ -56,6 +59,22 @@ class LimitExceeded(DeviceError):
 
 class NotReady(DeviceError):
     """The device is not in a state to do this (not referenced, servo off, calibrating)."""
+
+
+class StageFault(DeviceError):
+    """A stage stopped, or lost closed-loop control, without being told to (the controller
+    found it during a move). The first one of a motion is its cause: later errors (e.g. a
+    refused move) are consequences and never replace it."""
+
+
+class MotionError(StageFault):
+    """Position error too large: the servo was switched off (PI error 1024). A recovery
+    switches the servo on again (the axis stays referenced)."""
+
+
+class LimitSwitchError(StageFault):
+    """The stage drove into a limit switch; motion stopped there (PI error 216). A recovery
+    clears it; then move away from the switch."""
 
 
 class BufferOverflow(DeviceError):

@@ -103,6 +103,8 @@ from collections import deque
 from typing import Any
 
 from .clock import Clock
+from core import settings as kinds
+from core.settings import Setting
 from .errors import (ConnectionLost, DeviceError, DeviceNotAvailable, DeviceTimeout,
                      LimitExceeded, NotReady, ReplyError)
 from .interfaces import DeviceInfo, PressureController, check_reading_rate
@@ -725,6 +727,23 @@ class FluigentPressureController(PressureController):
                 raise DeviceTimeout(f"pressure still {p:g} Pa {self._vent_timeout:g} s after "
                                     f"venting (tolerance {tol:g} Pa)", device=self.name)
             self._clock.sleep(max(self._min_interval, 0.005))
+
+
+#: rig-file settings of the ``fluigent`` back-end
+SETTINGS: dict[str, Setting] = {
+    "channel": Setting(kinds.whole(0), "pressure channel index"),
+    "channel_id": Setting(kinds.whole(0), "pressure channel unique ID (instead of channel)"),
+    "controller_serial": Setting(kinds.whole(0), "serial number of the Link to use"),
+    "unit": Setting(kinds.text, "the channel's unit inside the SDK ('mbar', 'kPa', 'psi')"),
+    "limits": Setting(kinds.window("pressure"), "software limits [low, high], Pa"),
+    "min_interval": Setting(kinds.non_negative("time"), "time between setpoints, s"),
+    "vent_tolerance": Setting(kinds.non_negative("pressure"), "vented when below, Pa"),
+    "vent_timeout": Setting(kinds.positive("time"), "time for venting, s"),
+    "vent_on_close": Setting(kinds.boolean, "vent when the rig closes"),
+    "use_device_timestamp": Setting(kinds.boolean, "time-stamp readings with the device clock"),
+    "rate": Setting(kinds.positive("frequency"), "pressure readings per second, S/s (at most "
+                                            "50: the LineUP refreshes every 20 ms)"),
+}
 
 
 def build(name: str, settings: dict, ctx) -> FluigentPressureController:

@@ -1,16 +1,13 @@
 """Device contracts of softrig. SI units everywhere: m, m/s, s, N, V, Pa.
 
-Two layers:
-- small one-job ``typing.Protocol`` classes (:class:`Connectable`, :class:`MakesSafe`,
-  :class:`Checkable`, :class:`Movable`, :class:`Locatable`, :class:`Stoppable`,
-  :class:`Referenceable`, :class:`Recoverable`, :class:`Streaming`, :class:`PressureSource`),
-  composed per device kind (:class:`StageLike`, :class:`ForceSensorLike`,
-  :class:`PressureControllerLike`, :class:`StrainSensorLike`); code that *uses* a device types
-  against these;
-- the abstract base classes :class:`Stage`, :class:`ForceSensor`, :class:`PressureController`,
-  :class:`StrainSensor` that back-ends subclass for the code they share: the uniform safe-state
-  operation ``make_safe``, the setpoint check ``check_value``, the limit validation of
-  ``set_limits``, ``wait_until_still`` and ``tare``.
+One contract layer: the abstract base classes :class:`Stage`, :class:`ForceSensor`,
+:class:`PressureController` and :class:`StrainSensor`. Every back-end (real or simulated)
+subclasses one of them, and code that uses a device (the run engine, the GUI's device jobs)
+types against them. They also hold the code back-ends share: the uniform safe-state operation
+``make_safe``, the setpoint check ``check_value``, the limit validation of ``set_limits``,
+``wait_until_still``, ``tare``, and what the safety monitor reads — each sensor's
+``measurable_range`` (a limit beyond it could never trip), the load cell's clipped samples
+(:meth:`ForceSensor.clipped`) and the stage controller's :meth:`Stage.health`.
 
 The safe-state contract: ``make_safe(clock, immediate=..., retract_to=...)`` makes one attempt
 to bring the device to its safe state (stage stopped and, unless ``immediate``, moved to
@@ -35,14 +32,13 @@ import abc
 import math
 from dataclasses import dataclass, field
 from collections.abc import Callable
-from typing import Any, Protocol, TypeVar, runtime_checkable
+from typing import Any
 
 import numpy as np
 
 from .clock import Clock
-from .errors import ConnectionLost, DeviceTimeout, LimitExceeded, NotReady
-
-T_contra = TypeVar("T_contra", contravariant=True)
+from .errors import (ConnectionLost, DeviceError, DeviceTimeout, LimitExceeded, NotReady,
+                     ReplyError)
 
 #: a read-back value in a SafeOutcome: a position (m), a pressure (Pa), a flag, or None when
 #: it could not be read
@@ -80,13 +76,44 @@ class SampleBlock:
 
 
 @dataclass(frozen=True)
+class StageHealth:
+    """What a stage controller reports about itself while it works (:meth:`Stage.health`).
+
+    Attributes:
+        servo_on: the closed loop is on (False after a motion error switched it off).
+        fault: the *first* fault since the last move, reference or recovery (a motion error,
+            a limit switch, ...), with the controller's code and text; None when there is
+            none. A later error never replaces it.
+        negative_limit, positive_limit: the stage sits on a limit switch.
+    """
+
+    servo_on: bool
+    fault: DeviceError | None = None
+    negative_limit: bool = False
+    positive_limit: bool = False
+
+    def problem(self) -> str | None:
+        """Why the stage cannot go on moving under control (None when it can)."""
+        if self.fault is not None:
+            return f"controller fault {type(self.fault).__name__}: {self.fault}"
+        if not self.servo_on:
+            return "the servo (closed loop) is off"
+        if self.negative_limit or self.positive_limit:
+            side = "negative" if self.negative_limit else "positive"
+            return f"the stage is on its {side} limit switch"
+        return None
+
+
+@dataclass(frozen=True)
 class SafeOutcome:
     """The result of one or more ``make_safe`` attempts on one device.
 
     Attributes:
         device: the device's name.
-        actions: what was done, in order ("reconnect", "stop", "recover", "retract to … m",
-            "vent", ...).
+        actions: what was commanded, in order ("reconnect", "stop", "recover", "retract to
+            … m", "vent", ...), whether or not it got to its end.
+        confirmed: the actions a read-back showed done (a retract cut short by an immediate
+            stop is commanded, not confirmed).
         completed: True only when a read-back after the actions showed the safe state.
         readback: what was read back afterwards, e.g. ``{"position": m, "moving": False,
             "retracted": True}`` for a stage, ``{"setpoint": 0.0, "pressure": Pa}`` for a
@@ -101,18 +128,21 @@ class SafeOutcome:
     readback: dict[str, Readback]
     error: str = ""
     attempts: int = 1
+    confirmed: tuple[str, ...] = ()
 
     def after(self, earlier: SafeOutcome) -> SafeOutcome:
         """This outcome as the last of a series of attempts whose previous one is ``earlier``:
-        actions accumulate, the read-back and completion are this attempt's."""
+        actions accumulate, the read-back, confirmation and completion are this attempt's."""
         return SafeOutcome(self.device, earlier.actions + self.actions, self.completed,
-                           self.readback, self.error, earlier.attempts + self.attempts)
+                           self.readback, self.error, earlier.attempts + self.attempts,
+                           self.confirmed)
 
     def as_dict(self) -> dict[str, Any]:
         """JSON-ready form (the run metadata's ``safe_state`` entries)."""
         return {"device": self.device, "actions": list(self.actions),
-                "completed": self.completed, "readback": dict(self.readback),
-                "error": self.error, "attempts": self.attempts}
+                "confirmed": list(self.confirmed), "completed": self.completed,
+                "readback": dict(self.readback), "error": self.error,
+                "attempts": self.attempts}
 
 
 def _describe(exc: BaseException) -> str:
@@ -184,180 +214,6 @@ def check_reading_rate(rate: Any, refresh_period: float, device: str = "") -> fl
     return x
 
 
-# ---------------------------------------------------------------------- one-job protocols
-@runtime_checkable
-class Connectable(Protocol):
-    """Life cycle: ``connect`` → use → ``close``."""
-
-    name: str
-
-    def connect(self) -> DeviceInfo:
-        """Open the device and read its identity. Raises ConnectionLost / DeviceNotAvailable."""
-        ...
-
-    def close(self) -> None:
-        """Release the device; always safe to call, also after a fault or twice."""
-        ...
-
-    @property
-    def connected(self) -> bool:
-        """True between a successful ``connect`` and ``close`` (or a lost connection)."""
-        ...
-
-
-@runtime_checkable
-class MakesSafe(Protocol):
-    """The one safe-state operation every device offers (see the module docstring)."""
-
-    def make_safe(self, clock: Clock, *, immediate: bool = False,
-                  retract_to: float | None = None) -> SafeOutcome:
-        """One attempt at the safe state; never raises. ``immediate``: act without waiting
-        (stage stopped where it is, vent without waiting for the pressure to fall);
-        ``retract_to``: where a stage goes (m; None: stop only; other kinds ignore it)."""
-        ...
-
-
-@runtime_checkable
-class Checkable(Protocol[T_contra]):
-    """Test a setpoint without acting."""
-
-    def check_value(self, value: T_contra) -> None:
-        """Raise (LimitExceeded, ValueError) if ``value`` would be refused; never acts."""
-        ...
-
-
-@runtime_checkable
-class Movable(Protocol):
-    """A positioner: velocity, then a non-blocking absolute move (m, m/s)."""
-
-    def set_velocity(self, v: float) -> None: ...
-
-    def move_to(self, position: float) -> None: ...
-
-
-@runtime_checkable
-class Locatable(Protocol):
-    """Where a positioner is (read-back) and whether it still moves."""
-
-    def position(self) -> float: ...
-
-    def is_moving(self) -> bool: ...
-
-
-@runtime_checkable
-class Stoppable(Protocol):
-    """Stop motion: ``stop`` at once, ``halt`` with the deceleration ramp."""
-
-    def stop(self) -> None: ...
-
-    def halt(self) -> None: ...
-
-
-@runtime_checkable
-class Referenceable(Protocol):
-    """An axis that must find its absolute position first."""
-
-    def reference(self, timeout: float = 60.0) -> None: ...
-
-    @property
-    def referenced(self) -> bool: ...
-
-
-@runtime_checkable
-class Recoverable(Protocol):
-    """A controller that can be brought back from a fault."""
-
-    def recover(self) -> None: ...
-
-
-@runtime_checkable
-class Streaming(Protocol):
-    """A hardware-timed sample source on the rig clock."""
-
-    @property
-    def rate(self) -> float: ...
-
-    def start(self) -> None: ...
-
-    def read(self, timeout: float = 10.0) -> SampleBlock: ...
-
-    def stop(self) -> None: ...
-
-
-@runtime_checkable
-class PressureSource(Protocol):
-    """A pressure channel: setpoint and read-back in Pa."""
-
-    @property
-    def pressure_range(self) -> tuple[float, float]: ...
-
-    @property
-    def limits(self) -> tuple[float, float]: ...
-
-    def set_limits(self, low: float, high: float) -> None: ...
-
-    def set_pressure(self, p: float) -> None: ...
-
-    def pressure(self) -> tuple[float, float]: ...
-
-    @property
-    def setpoint(self) -> float: ...
-
-    @property
-    def rate(self) -> float: ...
-
-    def vent(self) -> None: ...
-
-
-# ---------------------------------------------------------------------- per device kind
-@runtime_checkable
-class StageLike(Connectable, MakesSafe, Checkable[float], Movable, Locatable, Stoppable,
-                Referenceable, Recoverable, Protocol):
-    """What the runner needs of a stage."""
-
-    @property
-    def travel_limits(self) -> tuple[float, float]: ...
-
-    @property
-    def max_velocity(self) -> float: ...
-
-    def wait_until_still(self, clock: Clock, timeout: float = 60.0,
-                         poll: float = 0.01) -> None: ...
-
-
-@runtime_checkable
-class ForceSensorLike(Connectable, MakesSafe, Streaming, Protocol):
-    """What the runner needs of a force sensor."""
-
-    @property
-    def block_size(self) -> int: ...
-
-    @property
-    def v_range(self) -> float: ...
-
-    @property
-    def calibration(self) -> float: ...
-
-    @property
-    def offset(self) -> float: ...
-
-    def configure(self, *, rate: float, block_size: int, v_range: float = 10.0,
-                  calibration: float | None = None, offset: float | None = None) -> None: ...
-
-    def tare(self, duration: float = 1.0) -> float: ...
-
-
-@runtime_checkable
-class PressureControllerLike(Connectable, MakesSafe, Checkable[float], PressureSource,
-                             Protocol):
-    """What the runner needs of a pressure controller."""
-
-
-@runtime_checkable
-class StrainSensorLike(Connectable, MakesSafe, Streaming, Protocol):
-    """What the runner needs of a strain sensor."""
-
-
 # ---------------------------------------------------------------------- shared code (ABCs)
 class Device(abc.ABC):
     """Common life cycle of the back-ends: ``connect`` → use → ``close``; a context manager."""
@@ -376,6 +232,14 @@ class Device(abc.ABC):
     @abc.abstractmethod
     def connected(self) -> bool:
         """True between a successful ``connect`` and ``close``."""
+
+    @abc.abstractmethod
+    def make_safe(self, clock: Clock, *, immediate: bool = False,
+                  retract_to: float | None = None) -> SafeOutcome:
+        """One attempt to bring the device to its safe state (stage stopped and, unless
+        ``immediate``, moved to ``retract_to``; pressure vented; acquisition stopped). Never
+        raises: the outcome says what was done, what a read-back confirmed and what failed.
+        Whoever calls it retries it within a time budget."""
 
     def __enter__(self) -> Device:
         self.connect()
@@ -448,6 +312,21 @@ class Stage(Device):
         """True while the axis is in motion."""
 
     @abc.abstractmethod
+    def health(self) -> StageHealth:
+        """The controller's own state now: servo, the first fault since the last move (a
+        motion error, a limit switch, ...) and the limit switches. Cheap enough to call
+        several times a second while the stage moves; reading it never clears a fault for
+        the caller (the first fault stays reported until a move, reference or recovery).
+        Raises ConnectionLost / DeviceTimeout / ReplyError when the controller cannot be
+        asked."""
+
+    @property
+    def acceleration(self) -> float | None:
+        """Acceleration and deceleration of moves in m/s² when known (None otherwise): the
+        lag a move's start and end may show against a constant-velocity path."""
+        return None
+
+    @abc.abstractmethod
     def stop(self) -> None:
         """Immediate stop (no deceleration ramp). Never raises for 'stopped' status codes."""
 
@@ -502,27 +381,34 @@ class Stage(Device):
                 self.halt()
                 actions.append("halt")
 
+        retract = "" if retract_to is None else f"retract to {retract_to:.6g} m"
         try:
             self._with_reconnect(actions, stop)
             if not immediate and retract_to is not None:
                 if not self.referenced:
                     raise NotReady("axis not referenced: its position is unknown, no retract",
                                    device=self.name)
+                actions.append(retract)
                 try:
                     self._retract(clock, retract_to, timeout)
                 except ConnectionLost:
                     raise
                 except Exception:  # noqa: BLE001 - e.g. servo off after a motion error
                     self.recover()
-                    actions.append("recover")
+                    actions += ["recover", retract]
                     self._retract(clock, retract_to, timeout)
-                actions.append(f"retract to {retract_to:.6g} m")
         except Exception as exc:  # noqa: BLE001 - the outcome says what failed
             error = _describe(exc)
         readback = self._stage_readback(retract_to)
-        done = readback["moving"] is False and (
-            retract_to is None or immediate or readback["retracted"] is True)
-        return SafeOutcome(self.name, tuple(actions), bool(done and not error), readback, error)
+        still = readback["moving"] is False
+        retracted = readback["retracted"] is True
+        confirmed = tuple(a for a in dict.fromkeys(actions)
+                          if (a in ("stop", "halt") and still)
+                          or (a == retract and still and retracted)
+                          or a in ("reconnect", "recover"))
+        done = still and (retract_to is None or immediate or retracted)
+        return SafeOutcome(self.name, tuple(actions), bool(done and not error), readback, error,
+                           confirmed=confirmed)
 
     def _retract(self, clock: Clock, target: float, timeout: float) -> None:
         self.set_velocity(min(self.max_velocity, self.max_velocity * 0.5))
@@ -560,8 +446,9 @@ class _Acquisition(Device):
         try:
             self.stop()
         except Exception as exc:  # noqa: BLE001
-            return SafeOutcome(self.name, (), False, {}, _describe(exc))
-        return SafeOutcome(self.name, ("stop acquisition",), True, {})
+            return SafeOutcome(self.name, ("stop acquisition",), False, {}, _describe(exc))
+        return SafeOutcome(self.name, ("stop acquisition",), True, {},
+                           confirmed=("stop acquisition",))
 
 
 class ForceSensor(_Acquisition):
@@ -587,6 +474,42 @@ class ForceSensor(_Acquisition):
     @abc.abstractmethod
     def offset(self) -> float:
         """Tare offset in V."""
+
+    #: fraction of the input range at and beyond which a sample counts as clipped
+    CLIP_FRACTION = 0.999
+
+    @property
+    def capacity(self) -> float | None:
+        """Rated capacity of the load cell in N, when known."""
+        return None
+
+    def clip_level(self) -> float:
+        """|raw| in V at and beyond which the input clips (``CLIP_FRACTION`` of the range)."""
+        return self.CLIP_FRACTION * self.v_range
+
+    def clipped(self, block: SampleBlock) -> np.ndarray:
+        """Which samples of ``block`` are clipped by the input range (bool, shape (n,)): the
+        force may have been anything beyond them."""
+        return np.abs(block.raw) >= self.clip_level()
+
+    @property
+    def input_range(self) -> tuple[float, float]:
+        """(low, high) force in N the input reads before it clips: ± the clip level times the
+        calibration, from the tare offset (it moves with the offset)."""
+        clip = self.clip_level()
+        low, high = sorted((self.calibration * (-clip - self.offset),
+                            self.calibration * (clip - self.offset)))
+        return float(low), float(high)
+
+    @property
+    def measurable_range(self) -> tuple[float, float]:
+        """(low, high) force in N this sensor can measure now: the :attr:`input_range`, and
+        at most ± the rated capacity."""
+        low, high = self.input_range
+        cap = self.capacity
+        if cap is not None:
+            low, high = max(low, -cap), min(high, cap)
+        return low, high
 
     @abc.abstractmethod
     def start(self) -> None:
@@ -615,10 +538,20 @@ class ForceSensor(_Acquisition):
                 got += len(block)
         finally:
             self.stop()
-        offset = float(np.mean(np.concatenate(volts)[:need]))
+        samples = np.concatenate(volts)[:need]
+        if not np.all(np.isfinite(samples)):
+            raise ReplyError(f"tare: {int(np.count_nonzero(~np.isfinite(samples)))} of "
+                             f"{need} unloaded readings are NaN or infinite: the sensor or "
+                             f"its wiring is faulty", device=self.name)
+        offset = float(np.mean(samples))
         self.configure(rate=self.rate, block_size=self.block_size, v_range=self.v_range,
                        calibration=self.calibration, offset=offset)
+        self.tare_samples = samples
         return offset
+
+    #: the raw unloaded readings (V) of the last :meth:`tare` (their noise tells a frozen
+    #: reading from a live one: the run engine's check of frozen readings uses them)
+    tare_samples: np.ndarray | None = None
 
     @property
     @abc.abstractmethod
@@ -672,6 +605,11 @@ class PressureController(Device):
         rate unless the setting ``rate`` asks for fewer (never more, see
         :func:`check_reading_rate`)."""
 
+    @property
+    def measurable_range(self) -> tuple[float, float]:
+        """(low, high) pressure in Pa the channel can measure: its range."""
+        return self.pressure_range
+
     def checked_limits(self, low: float, high: float) -> tuple[float, float]:
         """The validated (low, high) software limits in Pa for :meth:`set_limits`."""
         return check_limit_pair(low, high, self.pressure_range, "pressure limits", "Pa",
@@ -721,8 +659,10 @@ class PressureController(Device):
         vented = readback["setpoint"] == 0.0 and (
             immediate or (readback["pressure"] is not None
                           and abs(float(readback["pressure"])) <= self.vent_tolerance_pa()))
+        confirmed = tuple(a for a in actions if a == "reconnect" or (a.startswith("vent")
+                                                                    and vented))
         return SafeOutcome(self.name, tuple(actions), bool(vented and not error), readback,
-                           error)
+                           error, confirmed=confirmed)
 
 
 class StrainSensor(_Acquisition):
@@ -740,13 +680,25 @@ class StrainSensor(_Acquisition):
     @abc.abstractmethod
     def read(self, timeout: float = 10.0) -> SampleBlock:
         """All frames since the last read (at least one, waiting on the rig clock).
-        ``values`` is the global strain ε_g (positive in compression)."""
+        ``values`` is the global strain ε_g (positive in compression); NaN for a frame whose
+        strain could not be measured."""
+
+    @property
+    @abc.abstractmethod
+    def measurable_range(self) -> tuple[float, float]:
+        """(low, high) global strain the sensor can measure (the camera's field: beyond it
+        particles leave the view or cannot be told apart)."""
+
+    def set_frame_rate(self, rate: float) -> None:
+        """Frames per second (Hz) for the next acquisition, where softrig runs the camera;
+        a sensor whose frames come from elsewhere (a tracker writing a file) keeps its own
+        rate. Only while stopped."""
 
 
 #: Attributes a device of some kind reports about its calibration, ranges and limits.
 REPORTED_ATTRIBUTES = ("travel_limits", "max_velocity", "referenced", "pressure_range",
                        "limits", "rate", "requested_rate", "v_range", "calibration", "offset",
-                       "capacity", "calibration_source")
+                       "capacity", "calibration_source", "measurable_range")
 
 
 def device_report(device: object) -> dict:

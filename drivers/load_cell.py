@@ -45,6 +45,8 @@ from typing import Any
 from core.jsonio import write_json
 
 from .settings import finite, positive
+from core import settings as kinds
+from core.settings import Setting
 
 log = logging.getLogger(__name__)
 
@@ -277,3 +279,24 @@ class LoadCellCalibration:
     def calibration_source(self) -> dict:
         """Where the N/V in use comes from (see ``LoadCellSettings.calibration_report``)."""
         return dict(self._calibration_source)
+
+
+#: the load-cell settings every force back-end takes (their meaning: the module docstring)
+LOAD_CELL_SETTINGS: dict[str, Setting] = {
+    "calibration": Setting(kinds.quantity("sensitivity", lo=0.0, lo_open=True),
+                           "force per volt, N/V"),
+    "capacity": Setting(kinds.positive("force"), "load-cell rated capacity, N (the force limit "
+                                            "must not exceed it; a mV/V sensitivity needs "
+                                            "it)"),
+    "sensitivity": Setting(kinds.positive("number"), "load-cell sensitivity, in sensitivity_unit"),
+    "sensitivity_unit": Setting(kinds.choice("N/V", "mV/V"), "'N/V' or 'mV/V' (bridge output)"),
+    "excitation": Setting(kinds.positive("voltage"), "bridge excitation, V"),
+    "amplifier_gain": Setting(kinds.positive("number"), "amplifier gain (V/V)"),
+    "calibration_file": Setting(kinds.text, "calibration record written by commissioning"),
+    "calibration_max_age": Setting(kinds.positive("time"), "oldest calibration accepted, s"),
+    "rate": Setting(kinds.positive("frequency"), "sample rate, S/s"),
+    "block_size": Setting(kinds.whole(1), "samples per block handed to the runner"),
+    "buffer_size": Setting(kinds.whole(1), "acquisition buffer, samples"),
+    "v_range": Setting(kinds.positive("voltage"), "± input range, V"),
+    "offset": Setting(kinds.quantity("voltage"), "zero offset, V (tare measures it)"),
+}

@@ -73,6 +73,9 @@ from typing import Any
 import numpy as np
 
 from .clock import Clock
+from core import settings as kinds
+from core.settings import Setting
+from .load_cell import LOAD_CELL_SETTINGS
 from .errors import (BufferOverflow, ConnectionLost, DeviceError, DeviceNotAvailable,
                      DeviceTimeout, LimitExceeded, NotReady)
 from .interfaces import DeviceInfo, ForceSensor, SampleBlock
@@ -652,6 +655,23 @@ class NIUSB6211ForceSensor(LoadCellCalibration, ForceSensor):
             log.debug("%s: stop during close failed: %s", self.name, exc)
         self._close_task()
         self._connected = False
+
+
+#: rig-file settings of the ``ni_usb6211`` back-end (a real cell must state its capacity)
+SETTINGS: dict[str, Setting] = {
+    **LOAD_CELL_SETTINGS,
+    "capacity": Setting(kinds.positive("force"), "load-cell rated capacity, N: what a real cell "
+                                           "can measure (required)", required=True),
+    "channel": Setting(kinds.text, "physical channel ('Dev1/ai0')"),
+    "device": Setting(kinds.text, "device name as in NI MAX ('Dev1')"),
+    "terminal_config": Setting(kinds.choice("DIFF", "RSE", "NRSE", "PSEUDO_DIFF"),
+                               "DIFF, RSE, NRSE or PSEUDO_DIFF"),
+    "amplifier_output": Setting(kinds.positive("voltage"), "± full-scale amplifier output, V"),
+    "queue_seconds": Setting(kinds.positive("time"), "reader queue length, s"),
+    "read_timeout": Setting(kinds.positive("time"), "DAQ read timeout, s"),
+    "rate_tolerance": Setting(kinds.positive("number"), "accepted relative difference between "
+                                                   "the requested and the achievable rate"),
+}
 
 
 def build(name: str, settings: dict, ctx) -> NIUSB6211ForceSensor:

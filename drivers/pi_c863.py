@@ -58,11 +58,13 @@ from typing import Any, Callable, Iterator, TypeVar
 import serial
 
 from .clock import Clock, MonotonicClock
-from .errors import (ConnectionLost, DeviceError, DeviceTimeout, LimitExceeded, NotReady,
-                     ReplyError, WrongDevice)
+from .errors import (ConnectionLost, DeviceError, DeviceTimeout, LimitExceeded,
+                     LimitSwitchError, MotionError, NotReady, ReplyError, WrongDevice)
 from .gcs_errors import error_text
-from .interfaces import DeviceInfo, Stage
+from .interfaces import DeviceInfo, Stage, StageHealth
 from .settings import integer, positive
+from core import settings as kinds
+from core.settings import Setting
 
 try:  # termios.error is raised by pyserial's flush calls on a vanished port (POSIX only)
     import termios as _termios
@@ -90,6 +92,9 @@ _LIMIT_CODES = frozenset({7, 8, 17, 27, 42, 66, 302})
 _PROTOCOL_CODES = frozenset({1, 2, 3, 15, 16, 22, 23, 24, 25, 26, 54, 76, 301, 304, 307})
 
 CTRL_STATUS = b"\x04"   # #4 status register
+#: bits of the status register (#4, SRG?), MS249E p. 126
+STATUS_NEGATIVE_LIMIT, STATUS_POSITIVE_LIMIT = 1 << 0, 1 << 2
+STATUS_ERROR, STATUS_SERVO = 1 << 8, 1 << 12
 CTRL_MOTION = b"\x05"   # #5 motion status
 CTRL_READY = b"\x07"    # #7 controller ready
 CTRL_STOP = b"\x18"     # #24 stop all axes
@@ -98,19 +103,6 @@ BUSY_BYTE = 0xB0
 
 REFERENCE_METHODS = ("FRF", "FNL", "FPL")
 MAX_REPLY_BYTES = 65536
-
-
-class MotionError(DeviceError):
-    """Controller error 1024: position error too large, the servo was switched off.
-
-    ``recover()`` switches the servo on again (the axis stays referenced)."""
-
-
-class LimitSwitchError(DeviceError):
-    """Controller error 216: the stage drove into a limit switch; motion stopped there.
-
-    ``recover()`` clears it (with ``CLR`` where the controller offers it); then move away
-    from the switch."""
 
 
 def error_for_code(code: int, *, device: str = "", context: str = "") -> DeviceError:
@@ -365,6 +357,8 @@ class C863Stage(Stage):
         self._identity: tuple[str, str] | None = None  # (model, serial) of the first connect
         self._commands: frozenset[str] = frozenset()   # from HLP? (empty if unanswered)
         self._fault: DeviceError | None = None         # first fault since recover()/a move
+        self._accel_mm: float | None = None            # min(ACC?, DEC?) at connect, mm/s²
+        self._target_mm: float | None = None           # the last MOV target, mm
         #: counters for diagnostics: exchanges, resyncs, discarded stale bytes
         self.stats = {"exchanges": 0, "resyncs": 0, "discarded_bytes": 0}
         #: ERR? value read during the last resynchronisation (None if none happened)
@@ -432,6 +426,9 @@ class C863Stage(Stage):
             self._limits_mm = extra["travel_limits_mm"]
             self._vmax_mm = extra["max_velocity_mm_s"]
             self._referenced = bool(extra.get("referenced", False))
+            ramps = [extra[k] for k in ("acceleration_mm_s2", "deceleration_mm_s2")
+                     if isinstance(extra.get(k), float) and extra[k] > 0]
+            self._accel_mm = min(ramps) if ramps else None
             self._velocity = None
             extra.update({"idn": idn, "port": self.port, "address": self.address,
                           "axis_sign": self.axis_sign, "error_at_connect": stale_error,
@@ -502,6 +499,8 @@ class C863Stage(Stage):
             raise ReplyError(f"maximum velocity {vmax} mm/s is not > 0", device=self.name)
         extra["max_velocity_mm_s"] = vmax
         for key, command, parse in (("servo", "SVO?", _parse_bool),
+                                    ("acceleration_mm_s2", "ACC?", parse_float),
+                                    ("deceleration_mm_s2", "DEC?", parse_float),
                                     ("referenced", "FRF?", _parse_bool),
                                     ("reference_mode", "RON?", _parse_bool),
                                     ("limit_switches", "LIM?", _parse_bool),
@@ -538,9 +537,41 @@ class C863Stage(Stage):
         return self._commands
 
     @property
+    def acceleration(self) -> float | None:
+        """The smaller of ``ACC?`` and ``DEC?`` read at connect, in m/s² (None if not
+        answered)."""
+        return None if self._accel_mm is None else self._accel_mm / 1000.0
+
+    def health(self) -> StageHealth:
+        """``#4`` (the status register, usable while the controller moves); when its error
+        flag (bit 8) is set, ``ERR?`` too, so that the error is read (and latched as the
+        motion's first fault when it is one: MS249E p. 126 and the error table). Servo from
+        bit 12, limit switches from bits 0 and 2.
+
+        Raises: NotReady (not connected), ConnectionLost, DeviceTimeout, ReplyError."""
+        bits = self.status_register()
+        if bits & STATUS_ERROR:
+            self._read_error("status register error flag")
+        return StageHealth(servo_on=bool(bits & STATUS_SERVO), fault=self._fault,
+                           negative_limit=bool(bits & STATUS_NEGATIVE_LIMIT),
+                           positive_limit=bool(bits & STATUS_POSITIVE_LIMIT))
+
+    def _raise_pending_fault(self, what: str) -> None:
+        """Before a motion command: a fault the controller latched since it was last asked
+        (e.g. 1024 during a hold) is read now and raised, so that the command's own refusal
+        (error 5) can never hide it."""
+        if self._fault is None:
+            self.health()
+        if self._fault is not None:
+            first = self._fault
+            raise type(first)(f"{what} not sent: {first}", device=self.name, code=first.code,
+                              vendor_text=first.vendor_text)
+
+    @property
     def first_fault(self) -> DeviceError | None:
         """The first fault (a code of :data:`FAULT_CODES`) since the last successful
-        ``recover()``, move or reference, or None."""
+        ``recover()`` or reference, or None: a later error (e.g. error 5 for the next move)
+        never replaces it."""
         return self._fault
 
     # ---------------------------------------------------------------- Stage interface
@@ -636,9 +667,9 @@ class C863Stage(Stage):
                                 device=self.name)
         if not self._referenced and not self.check_errors:
             raise NotReady("axis not referenced: call reference() first", device=self.name)
+        self._raise_pending_fault("MOV")
         self._command(f"MOV {self.axis} {format_number(c_mm)}", check=self.check_errors)
-        if self.check_errors:
-            self._fault = None
+        self._target_mm = c_mm
 
     def position(self) -> float:
         """Measured position in m (``POS?``)."""
@@ -742,12 +773,17 @@ class C863Stage(Stage):
 
         Raises: DeviceTimeout after ``timeout`` s; MotionError (1024), LimitSwitchError (216)
         or another mapped error if the controller reports one when motion ends (error 10 is
-        accepted)."""
+        accepted), or the first fault latched during the move (read by :meth:`health`)."""
         super().wait_until_still(clock, timeout=timeout, poll=poll)
-        context = "when the move ended"
+        self._raise_if_faulted("when the move ended")
+
+    def _raise_if_faulted(self, context: str) -> None:
+        """``ERR?``; raise its mapped error (10 accepted) or the latched first fault."""
         code = self._read_error(context)
         if code not in (0, STOPPED_BY_COMMAND):
             raise self._error(code, context)
+        if self._fault is not None:
+            raise self._error(self._fault.code or 0, context)
 
     # ---------------------------------------------------------------- more of the controller
 
@@ -756,12 +792,25 @@ class C863Stage(Stage):
         return self._query_value("ONT?", self.axis, _parse_bool)
 
     def wait_on_target(self, timeout: float = 60.0) -> None:
-        """Poll ``ONT?`` on the rig clock until on target; DeviceTimeout after ``timeout`` s."""
+        """Poll ``ONT?`` on the rig clock until on target, then check that the target is the
+        one commanded: a stop (a limit switch, a fault, a stop command) sets the controller's
+        target to where the axis stopped, so "on target" alone does not mean "arrived".
+
+        Raises: DeviceTimeout after ``timeout`` s; the controller's error or the latched first
+        fault (e.g. LimitSwitchError 216 after a stop short of the target); NotReady when the
+        axis settled away from the last commanded target without a fault (it was stopped)."""
         deadline = self._clock.now() + timeout
         while not self.on_target():
             if self._clock.now() >= deadline:
                 raise DeviceTimeout(f"not on target within {timeout} s", device=self.name)
             self._clock.sleep(self.poll_interval)
+        self._raise_if_faulted("on target")
+        if self._target_mm is not None:
+            target = self._query_value("MOV?", self.axis, parse_float)
+            if abs(target - self._target_mm) > 1e-6:
+                raise NotReady(f"settled at {target:g} mm, not at the commanded target "
+                               f"{self._target_mm:g} mm: the move was stopped",
+                               device=self.name)
 
     def ready(self) -> bool:
         """``#7``: True when the controller is ready, False while busy (e.g. referencing)."""
@@ -1093,6 +1142,29 @@ def _parse_bool(text: str) -> bool:
 
 _SETTINGS = ("port", "baudrate", "rtscts", "timeout", "address", "axis", "axis_sign",
              "reference_method", "check_errors", "poll_interval", "exclusive")
+
+
+#: what the C-863 driver's rig-file settings are (also the emulated controller's)
+DRIVER_SETTINGS: dict[str, Setting] = {
+    "baudrate": Setting(kinds.whole(1), "serial baud rate (115200)"),
+    "rtscts": Setting(kinds.boolean, "hardware handshake"),
+    "timeout": Setting(kinds.positive("time"), "reply timeout, s"),
+    "address": Setting(kinds.whole(1, 16), "daisy-chain device number 1..16"),
+    "axis": Setting(kinds.text, "axis identifier ('1')"),
+    "axis_sign": Setting(kinds.choice(1, -1), "+1: controller counts into the packing, -1: away"),
+    "reference_method": Setting(kinds.choice("FRF", "FNL", "FPL"), "homing: FRF, FNL or FPL"),
+    "check_errors": Setting(kinds.boolean, "query ERR? after commands"),
+    "poll_interval": Setting(kinds.positive("time"), "motion poll interval, s"),
+    "exclusive": Setting(kinds.boolean, "open the port exclusively"),
+}
+
+
+#: rig-file settings of the ``pi_c863`` back-end
+SETTINGS: dict[str, Setting] = {
+    "port": Setting(kinds.text, "serial port or pyserial URL ('/dev/ttyUSB0', 'COM3', "
+                           "'socket://host:port')", required=True),
+    **DRIVER_SETTINGS,
+}
 
 
 def build(name: str, settings: dict, ctx) -> C863Stage:

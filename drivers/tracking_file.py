@@ -52,6 +52,8 @@ from typing import BinaryIO
 import numpy as np
 
 from .clock import Clock
+from core import settings as kinds
+from core.settings import Setting
 from .errors import ConnectionLost, DeviceNotAvailable, DeviceTimeout, NotReady, ReplyError
 from .interfaces import DeviceInfo, SampleBlock, StrainSensor, global_strain
 
@@ -79,8 +81,14 @@ class TrackingFileStrainSensor(StrainSensor):
     def __init__(self, name: str, *, clock: Clock, path: str, frame_rate: float = 10.0,
                  time_base: str = "unix", origin: float = 0.0, direction: int = 1,
                  reference_frame: int | None = None, replay: bool = False,
-                 min_particles: int = 1, poll: float = 0.02):
+                 min_particles: int = 1, poll: float = 0.02,
+                 measurable_range: tuple[float, float] = (-0.1, 0.5)):
         self.name = name
+        lo, hi = (float(v) for v in measurable_range)
+        if not (math.isfinite(lo) and math.isfinite(hi) and lo < hi):
+            raise ValueError(f"{name}: measurable_range must be [low, high] with low < high, "
+                             f"got {measurable_range!r}")
+        self._field = (lo, hi)
         self._clock = clock
         self._path = Path(path).expanduser()
         self._frame_rate = float(frame_rate)
@@ -125,6 +133,11 @@ class TrackingFileStrainSensor(StrainSensor):
     @property
     def rate(self) -> float:
         return self._frame_rate
+
+    @property
+    def measurable_range(self) -> tuple[float, float]:
+        """The global strains the tracking can follow (setting ``measurable_range``)."""
+        return self._field
 
     @property
     def connected(self) -> bool:
@@ -369,6 +382,22 @@ class TrackingFileStrainSensor(StrainSensor):
             raise ReplyError(f"{self._path}: frame times go backwards", device=self.name)
         self._last_t = float(t[-1])
         return t
+
+
+#: rig-file settings of the ``tracking_file`` back-end
+SETTINGS: dict[str, Setting] = {
+    "path": Setting(kinds.text, "tracking CSV written by the particle tracker", required=True),
+    "frame_rate": Setting(kinds.positive("frequency"), "camera frame rate, Hz"),
+    "time_base": Setting(kinds.choice("unix", "relative"), "'unix' or 'relative' time column"),
+    "origin": Setting(kinds.quantity("number"), "membrane position, file length unit"),
+    "direction": Setting(kinds.choice(1, -1), "+1: positions grow away from the membrane"),
+    "reference_frame": Setting(kinds.whole(0), "frame whose positions define zero strain"),
+    "replay": Setting(kinds.boolean, "replay a finished file at its frame rate"),
+    "min_particles": Setting(kinds.whole(1), "fewest particles per frame"),
+    "poll": Setting(kinds.positive("time"), "file poll interval, s"),
+    "measurable_range": Setting(kinds.window("strain"), "strains the tracking can follow "
+                                                  "[low, high] (the camera's field)"),
+}
 
 
 def build(name: str, settings: dict, ctx) -> TrackingFileStrainSensor:

@@ -7,7 +7,6 @@ schema from :mod:`rigs.schema`. Built-in rig names (``sim-3d``, ``sim-2d``,
 from __future__ import annotations
 
 import importlib.resources
-import math
 import tomllib
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
@@ -19,10 +18,10 @@ from drivers.clock import Clock, MonotonicClock, VirtualClock
 from drivers.errors import DeviceError
 from drivers.interfaces import Device
 from drivers.limits import SafetyLimits
-from drivers.rig import ROLES, Rig, RigConfigError, RigContext
+from drivers.rig import ROLES, ClockSettings, Rig, RigConfigError, RigContext, RigSettings
 
 from . import registry
-from .schema import DEVICE_SETTINGS, check_config, limits_of
+from .schema import check_config, device_settings, settings_of
 
 __all__ = ["BUILTIN_RIGS", "builtin_rig_path", "read_rig_file", "load_rig_config",
            "build_rig", "describe_rig", "RigDescription", "twin_config", "twin_factory"]
@@ -73,10 +72,9 @@ def load_rig_config(spec: str | Path) -> tuple[dict[str, Any], str]:
     return config, str(path)
 
 
-def _clock(config: Mapping[str, Any]) -> Clock:
-    settings = config.get("clock", {})
-    if settings.get("type", "monotonic") == "virtual":
-        return VirtualClock(speed=float(settings.get("speed", math.inf)))
+def _clock(settings: ClockSettings) -> Clock:
+    if settings.kind == "virtual":
+        return VirtualClock(speed=settings.speed)
     return MonotonicClock()
 
 
@@ -95,27 +93,32 @@ class RigDescription:
     config: dict[str, Any]
     devices: dict[str, str]
     clock: Clock
-    limits: SafetyLimits
+    settings: RigSettings
     simulated: bool
+
+    @property
+    def limits(self) -> SafetyLimits:
+        return self.settings.limits
 
 
 def _checked(spec: str | Path | Mapping[str, Any], source: str,
-             overrides: Mapping[str, Mapping[str, Any]] | None) -> tuple[dict[str, Any], str]:
-    """(checked configuration, source) of a rig name, path or dict with ``overrides``."""
+             overrides: Mapping[str, Mapping[str, Any]] | None,
+             limits: Mapping[str, Any] | None = None) -> tuple[dict[str, Any], str]:
+    """(checked configuration, source) of a rig name, path or dict with ``overrides`` (role
+    → device settings) and ``limits`` (``[limits]`` keys) merged over it."""
     if isinstance(spec, Mapping):
         raw: dict[str, Any] = dict(spec)
-        if overrides:
-            raw["devices"] = {r: dict(s) for r, s in raw.get("devices", {}).items()}
-            for role, extra in overrides.items():
-                raw["devices"].setdefault(role, {}).update(extra)
-        return check_config(raw, source), source
-    config, source = load_rig_config(spec)
+    elif overrides or limits:
+        raw, source = load_rig_config(spec)
+    else:
+        return load_rig_config(spec)
     if overrides:
-        merged = {**config, "devices": {r: dict(s) for r, s in config["devices"].items()}}
+        raw["devices"] = {r: dict(s) for r, s in raw.get("devices", {}).items()}
         for role, extra in overrides.items():
-            merged["devices"].setdefault(role, {}).update(extra)
-        config = check_config(merged, source)
-    return config, source
+            raw["devices"].setdefault(role, {}).update(extra)
+    if limits:
+        raw["limits"] = {**raw.get("limits", {}), **limits}
+    return check_config(raw, source), source
 
 
 def _name(config: Mapping[str, Any], source: str) -> str:
@@ -130,39 +133,44 @@ def describe_rig(spec: str | Path | Mapping[str, Any], *,
     backends = {role: str(settings["backend"]) for role, settings in config["devices"].items()}
     simulated = all(getattr(registry.backend(role, name), "simulated", False)
                     for role, name in backends.items())
+    settings = settings_of(config)
     return RigDescription(name=_name(config, source), source=source, config=config,
-                          devices=backends, clock=_clock(config), limits=limits_of(config),
+                          devices=backends, clock=_clock(settings.clock), settings=settings,
                           simulated=simulated)
 
 
 def build_rig(spec: str | Path | Mapping[str, Any], *, seed: int = 0,
               clock: Clock | None = None,
               overrides: Mapping[str, Mapping[str, Any]] | None = None,
+              limits: Mapping[str, Any] | None = None,
               source: str = "<dict>") -> Rig:
     """Build a rig from a built-in name, a TOML path or an already-parsed configuration.
 
-    The configuration (with ``overrides``: role → settings merged over the file's) is checked
-    against the schema first; nothing is built when it has a problem. Devices are built but
-    not connected.
+    The configuration (with ``overrides``: role → settings merged over the file's, and
+    ``limits`` over its ``[limits]``) is checked against the schema first; nothing is built
+    when it has a problem. Devices are built but not connected.
 
     Args:
         spec: rig name/path/dict.
         seed: seed for every simulated device (a simulated run is reproducible to the bit).
         clock: use this clock instead of the one the configuration asks for.
         overrides: role → settings merged over the file's device settings.
+        limits: ``[limits]`` keys merged over the file's (a lower trip for this rig, say).
         source: where a configuration given as a dict came from, for messages.
     Raises: RigConfigError naming the file, line and key of every problem.
     """
-    config, source = _checked(spec, source, overrides)
-    clock = _clock(config) if clock is None else clock
-    ctx = RigContext(clock=clock, seed=seed, config=config, source=source)
+    config, source = _checked(spec, source, overrides, limits)
+    rig_settings = settings_of(config)
+    clock = _clock(rig_settings.clock) if clock is None else clock
+    ctx = RigContext(clock=clock, seed=seed, config=config, source=source,
+                     settings=rig_settings)
     devices: dict[str, Device] = {}
     simulated = True
     for role, settings in config["devices"].items():
         backend = registry.backend(role, settings["backend"])
         assert backend is not None          # check_config refused unknown back-ends
         simulated = simulated and backend.simulated
-        schema = DEVICE_SETTINGS[role, backend.name]
+        schema = device_settings(role, backend.name)
         opts = {k: v for k, v in settings.items() if k != "backend" and schema[k].to_device}
         try:
             device = backend.builder()(role, opts, ctx)
@@ -177,8 +185,8 @@ def build_rig(spec: str | Path | Mapping[str, Any], *, seed: int = 0,
             raise RigConfigError(f"{source}: back-end {backend.target} did not build a "
                                  f"{role} device")
         devices[role] = device
-    return Rig(name=_name(config, source), clock=clock, devices=devices, config=config, source=source,
-               context=ctx, limits=limits_of(config), simulated=simulated)
+    return Rig(name=_name(config, source), clock=clock, devices=devices, config=config,
+               source=source, context=ctx, settings=rig_settings, simulated=simulated)
 
 
 def _close_all(devices: Mapping[str, Device], ctx: RigContext) -> None:
@@ -195,7 +203,7 @@ def twin_config(config: Mapping[str, Any]) -> dict[str, Any]:
     twin["clock"] = {"type": "virtual"}
     twin["devices"] = {}
     for role, spec in config["devices"].items():
-        sim_keys = DEVICE_SETTINGS[role, "sim"]
+        sim_keys = device_settings(role, "sim")
         twin["devices"][role] = {**{k: v for k, v in spec.items() if k in sim_keys},
                                  "backend": "sim"}
     return twin

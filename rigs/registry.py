@@ -9,7 +9,10 @@ from __future__ import annotations
 import importlib
 from dataclasses import dataclass
 from functools import cache
+from collections.abc import Mapping
 from typing import Any, Callable
+
+from core.settings import Setting
 
 __all__ = ["Backend", "PROVIDERS", "backends", "backend", "known_backends"]
 
@@ -32,6 +35,12 @@ class Backend:
         builder ``function(role, settings, ctx) -> Device``."""
         module_name, func_name = self.target.split(":")
         return getattr(importlib.import_module(module_name), func_name)
+
+    def settings(self) -> Mapping[str, Setting]:
+        """The rig-file settings the back-end declares beside its builder (``SETTINGS`` of
+        its module; importing it imports no vendor library)."""
+        module_name, _ = self.target.split(":")
+        return getattr(importlib.import_module(module_name), "SETTINGS")
 
 
 @cache

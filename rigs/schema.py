@@ -1,133 +1,35 @@
-"""The schema of rig files: every table, every key, every back-end's settings — in one place.
+"""The schema of rig files: every table and every key, checked in one place.
 
 :func:`check_config` checks a parsed rig file before anything is built or connected and
 returns it with every value converted to SI (a quantity may be written as a number in SI
-units or as a string with its unit: ``max_force = 20.0`` or ``max_force = "20 N"``). Every
-problem is reported — unknown key (with the closest valid key), wrong type, wrong unit, value
-out of range, limit above what the hardware tolerates — each naming the file, the line and the
-key, in one :class:`drivers.rig.RigConfigError`.
+units or as a string with its unit: ``max_force = 20.0`` or ``max_force = "20 N"``);
+:func:`settings_of` makes the typed :class:`drivers.rig.RigSettings` of a checked file. The
+rig-level tables (``[clock]``, ``[sim]``, ``[experiment]``, ``[limits]``) are described here;
+each device back-end declares its own settings (``SETTINGS``) beside its builder, gathered
+through the registry (:func:`device_settings`). Every problem is reported — unknown key (with
+the closest valid key), wrong type, wrong unit, value out of range, a limit above what the
+hardware tolerates or can measure — each naming the file, the line and the key, in one
+:class:`drivers.rig.RigConfigError`.
 """
 from __future__ import annotations
 
 import math
-from collections.abc import Callable, Mapping
-from dataclasses import dataclass
+from collections.abc import Mapping
 from typing import Any
 
+from core import settings as kinds
+from core.settings import Setting
 from core.tomllines import key_lines, line_for
-from core.units import DIMENSIONS, parse_quantity
-from core.validate import ValidationError, closest, count, finite
+from core.validate import ValidationError, closest, finite
 from drivers.limits import SafetyLimits
-from drivers.rig import ROLES, RigConfigError
+from drivers.load_cell import LoadCellSettings
+from drivers.rig import (ROLES, ClockSettings, DeviceSpec, ExperimentSettings, RigConfigError,
+                         RigSettings, SimSettings)
 
 from . import registry
 
-__all__ = ["Setting", "TABLES", "DEVICE_SETTINGS", "MOVED", "check_config", "limits_of"]
-
-
-# ------------------------------------------------------------------------ value kinds
-@dataclass(frozen=True)
-class Setting:
-    """One key: how its value is read, and what it means.
-
-    Attributes:
-        read: value → converted value; raises ValidationError (reason) for a bad one.
-        doc: what the key is, with its unit (shown in messages and ``rig check``).
-        required: the table must have it.
-        to_device: handed to the back-end builder (False: read by the rig layer itself).
-    """
-
-    read: Callable[[Any], Any]
-    doc: str
-    required: bool = False
-    to_device: bool = True
-
-
-def _quantity(dimension: str, *, lo: float = -math.inf, lo_open: bool = False
-              ) -> Callable[[Any], float]:
-    si = DIMENSIONS[dimension][0]
-    unit = "" if si == "1" else f" {si}"
-
-    def read(value: Any) -> float:
-        if isinstance(value, str):
-            v = parse_quantity(value, dimension)
-        else:
-            v = finite(value, "", unit=si if unit else "")
-        if (v <= lo) if lo_open else (v < lo):
-            raise ValidationError("", f"must be {'>' if lo_open else '>='} {lo:g}{unit}, "
-                                      f"got {v:g}{unit}")
-        return v
-    return read
-
-
-def _positive(dimension: str) -> Callable[[Any], float]:
-    return _quantity(dimension, lo=0.0, lo_open=True)
-
-
-def _non_negative(dimension: str) -> Callable[[Any], float]:
-    return _quantity(dimension, lo=0.0)
-
-
-def _integer(minimum: int = 0, maximum: int | None = None) -> Callable[[Any], int]:
-    def read(value: Any) -> int:
-        if isinstance(value, float):        # TOML 3.0 is a float: refuse, an int is meant
-            raise ValidationError("", f"must be a whole number, got {value!r}")
-        n = count(value, "", minimum)
-        if maximum is not None and n > maximum:
-            raise ValidationError("", f"must be <= {maximum}, got {n}")
-        return n
-    return read
-
-
-def _speed(value: Any) -> float:
-    """A virtual clock's speed: > 0, ``inf`` allowed (as fast as possible)."""
-    if isinstance(value, (int, float)) and not isinstance(value, bool) and value == math.inf:
-        return math.inf
-    return _positive("number")(value)
-
-
-def _boolean(value: Any) -> bool:
-    if not isinstance(value, bool):
-        raise ValidationError("", f"must be true or false, got {value!r}")
-    return value
-
-
-def _text(value: Any) -> str:
-    if not isinstance(value, str) or not value.strip():
-        raise ValidationError("", f"must be a non-empty string, got {value!r}")
-    return value
-
-
-def _choice(*options: Any) -> Callable[[Any], Any]:
-    def read(value: Any) -> Any:
-        if isinstance(value, bool) or value not in options:
-            hint = closest(str(value), [str(o) for o in options]) if isinstance(value, str) \
-                else None
-            extra = f" (did you mean `{hint}`?)" if hint else ""
-            raise ValidationError("", f"must be one of {', '.join(repr(o) for o in options)}, "
-                                      f"got {value!r}{extra}")
-        return value
-    return read
-
-
-def _window(dimension: str) -> Callable[[Any], list[float]]:
-    one = _quantity(dimension)
-
-    def read(value: Any) -> list[float]:
-        if not isinstance(value, list) or len(value) != 2:
-            raise ValidationError("", f"must be a pair [low, high], got {value!r}")
-        lo, hi = one(value[0]), one(value[1])
-        if not lo < hi:
-            raise ValidationError("", f"low {lo:g} must be below high {hi:g}")
-        return [lo, hi]
-    return read
-
-
-def _step_indices(value: Any) -> list[int]:
-    """A list of protocol step indices (0, 1, …)."""
-    if not isinstance(value, list):
-        raise ValidationError("", f"must be a list of step indices like [0, 2], got {value!r}")
-    return [_integer(0)(v) for v in value]
+__all__ = ["TABLES", "device_settings", "MOVED", "check_config", "limits_of", "settings_of",
+           "force_input_range"]
 
 
 def _model_params(value: Any) -> Any:
@@ -180,165 +82,59 @@ MOVED = {("experiment", "max_force"): "limits", ("experiment", "max_strain"): "l
 
 TABLES: dict[str, dict[str, Setting]] = {
     "clock": {
-        "type": Setting(_choice("monotonic", "virtual"),
+        "type": Setting(kinds.choice("monotonic", "virtual"),
                         "'monotonic' (wall time, real hardware) or 'virtual' (simulated)"),
-        "speed": Setting(_speed, "virtual clock: simulated seconds per wall second (inf = "
+        "speed": Setting(kinds.speed, "virtual clock: simulated seconds per wall second (inf = "
                                  "as fast as possible)"),
     },
     "sim": {
-        "kind": Setting(_choice("3d", "2d"), "simulated packing: '3d' (stage) or '2d'"),
-        "truth": Setting(_choice("sdves", "plm"), "packing truth: 'sdves' (default) or "
+        "kind": Setting(kinds.choice("3d", "2d"), "simulated packing: '3d' (stage) or '2d'"),
+        "truth": Setting(kinds.choice("sdves", "plm"), "packing truth: 'sdves' (default) or "
                                                   "'plm' (power-law memory, docs/lab-rigs.md)"),
         "params": Setting(_model_params, "truth parameters: Table II preset or a table"),
-        "height": Setting(_positive("length"), "3D packing height, m"),
-        "contact_position": Setting(_quantity("length"), "3D contact, stage coordinate, m"),
-        "effective_area": Setting(_positive("area"), "2D: force = pressure × area, m^2"),
-        "length": Setting(_positive("length"), "2D packing length, m"),
+        "height": Setting(kinds.positive("length"), "3D packing height, m"),
+        "contact_position": Setting(kinds.quantity("length"), "3D contact, stage coordinate, m"),
+        "effective_area": Setting(kinds.positive("area"), "2D: force = pressure × area, m^2"),
+        "length": Setting(kinds.positive("length"), "2D packing length, m"),
     },
     "experiment": {
-        "start_position": Setting(_quantity("length"), "stage coordinate of the start, m"),
-        "contact_position": Setting(_quantity("length"), "known contact, stage coordinate, m"),
-        "approach_velocity": Setting(_positive("velocity"), "start → contact velocity, m/s"),
-        "safe_state_timeout": Setting(_positive("time"), "safe-state retry budget, s"),
-        "tare_duration": Setting(_positive("time"), "force tare averaging time, s"),
-        "effective_area": Setting(_positive("area"), "2D: force = pressure × area, m^2"),
-        "length": Setting(_positive("length"), "2D packing length, m"),
-        "record_rate": Setting(_positive("frequency"), "recording rate, S/s, of the force "
+        "start_position": Setting(kinds.quantity("length"), "stage coordinate of the start, m"),
+        "contact_position": Setting(kinds.quantity("length"), "known contact, stage coordinate, m"),
+        "approach_velocity": Setting(kinds.positive("velocity"), "start → contact velocity, m/s"),
+        "safe_state_timeout": Setting(kinds.positive("time"), "safe-state retry budget, s"),
+        "tare_duration": Setting(kinds.positive("time"), "force tare averaging time, s"),
+        "effective_area": Setting(kinds.positive("area"), "2D: force = pressure × area, m^2"),
+        "length": Setting(kinds.positive("length"), "2D packing length, m"),
+        "record_rate": Setting(kinds.positive("frequency"), "recording rate, S/s, of the force "
                                                        "(strain control) or the pressure "
                                                        "(stress control): each row the mean "
                                                        "of rate/record_rate samples"),
-        "full_rate_segments": Setting(_step_indices, "with record_rate: steps also kept at "
+        "full_rate_segments": Setting(kinds.step_indices, "with record_rate: steps also kept at "
                                                      "the full rate in fullrate.bin"),
     },
     "limits": {
-        "max_force": Setting(_positive("force"), "force trip, N (<= load-cell capacity)"),
-        "travel_min": Setting(_quantity("length"), "lowest stage position allowed, m"),
-        "travel_max": Setting(_quantity("length"), "highest stage position allowed, m"),
-        "min_pressure": Setting(_quantity("pressure"), "lowest pressure setpoint, Pa"),
-        "max_pressure": Setting(_quantity("pressure"), "highest pressure setpoint, Pa"),
-        "max_strain": Setting(_positive("strain"), "strain trip (1, or '25 %')"),
+        "max_force": Setting(kinds.positive("force"), "force trip, N (<= load-cell capacity)"),
+        "travel_min": Setting(kinds.quantity("length"), "lowest stage position allowed, m"),
+        "travel_max": Setting(kinds.quantity("length"), "highest stage position allowed, m"),
+        "min_pressure": Setting(kinds.quantity("pressure"), "lowest pressure setpoint, Pa"),
+        "max_pressure": Setting(kinds.quantity("pressure"), "highest pressure setpoint, Pa"),
+        "max_strain": Setting(kinds.positive("strain"), "strain trip (1, or '25 %')"),
+        "max_following_error": Setting(kinds.positive("length"), "largest distance between "
+                                       "the stage and its commanded path, m (default "
+                                       "0.1 mm)"),
+        "bad_samples": Setting(kinds.whole(0, 100), "isolated NaN/infinite readings "
+                               "tolerated per quantity and run (default 0, at most 100)"),
     },
 }
 
-_C863_DRIVER: dict[str, Setting] = {
-    "baudrate": Setting(_integer(1), "serial baud rate (115200)"),
-    "rtscts": Setting(_boolean, "hardware handshake"),
-    "timeout": Setting(_positive("time"), "reply timeout, s"),
-    "address": Setting(_integer(1, 16), "daisy-chain device number 1..16"),
-    "axis": Setting(_text, "axis identifier ('1')"),
-    "axis_sign": Setting(_choice(1, -1), "+1: controller counts into the packing, -1: away"),
-    "reference_method": Setting(_choice("FRF", "FNL", "FPL"), "homing: FRF, FNL or FPL"),
-    "check_errors": Setting(_boolean, "query ERR? after commands"),
-    "poll_interval": Setting(_positive("time"), "motion poll interval, s"),
-    "exclusive": Setting(_boolean, "open the port exclusively"),
-}
-_SIM_STAGE: dict[str, Setting] = {
-    "min_position": Setting(_quantity("length"), "lower end of travel, m"),
-    "max_position": Setting(_quantity("length"), "upper end of travel, m"),
-    "max_velocity": Setting(_positive("velocity"), "maximum velocity, m/s"),
-    "acceleration": Setting(_positive("acceleration"), "acceleration, m/s^2"),
-    "start_position": Setting(_quantity("length"), "position at power-on, m"),
-    "reference_position": Setting(_quantity("length"), "position of the reference switch, m"),
-    "resolution": Setting(_positive("length"), "position resolution, m"),
-}
-_FORCE_COMMON: dict[str, Setting] = {
-    "calibration": Setting(_quantity("sensitivity", lo=0.0, lo_open=True),
-                           "force per volt, N/V"),
-    "capacity": Setting(_positive("force"), "load-cell rated capacity, N (the force limit "
-                                            "must not exceed it; a mV/V sensitivity needs "
-                                            "it)"),
-    "sensitivity": Setting(_positive("number"), "load-cell sensitivity, in sensitivity_unit"),
-    "sensitivity_unit": Setting(_choice("N/V", "mV/V"), "'N/V' or 'mV/V' (bridge output)"),
-    "excitation": Setting(_positive("voltage"), "bridge excitation, V"),
-    "amplifier_gain": Setting(_positive("number"), "amplifier gain (V/V)"),
-    "calibration_file": Setting(_text, "calibration record written by commissioning"),
-    "calibration_max_age": Setting(_positive("time"), "oldest calibration accepted, s"),
-    "rate": Setting(_positive("frequency"), "sample rate, S/s"),
-    "block_size": Setting(_integer(1), "samples per block handed to the runner"),
-    "buffer_size": Setting(_integer(1), "acquisition buffer, samples"),
-    "v_range": Setting(_positive("voltage"), "± input range, V"),
-    "offset": Setting(_quantity("voltage"), "zero offset, V (tare measures it)"),
-}
 
-#: (role, back-end) → its settings (besides ``backend``). Keys the back-end takes that are
-#: not listed here are refused, so a typo cannot drop a setting.
-DEVICE_SETTINGS: dict[tuple[str, str], dict[str, Setting]] = {
-    ("stage", "pi_c863"): {
-        "port": Setting(_text, "serial port or pyserial URL ('/dev/ttyUSB0', 'COM3', "
-                               "'socket://host:port')", required=True),
-        **_C863_DRIVER,
-    },
-    ("stage", "c863_emulated"): {**_SIM_STAGE, **_C863_DRIVER},
-    ("stage", "sim"): {
-        **_SIM_STAGE,
-        "noise": Setting(_non_negative("length"), "position noise (σ), m"),
-        "reference_velocity": Setting(_positive("velocity"), "referencing velocity, m/s"),
-        "referenced": Setting(_boolean, "start already referenced"),
-    },
-    ("force", "ni_usb6211"): {
-        **_FORCE_COMMON,
-        "channel": Setting(_text, "physical channel ('Dev1/ai0')"),
-        "device": Setting(_text, "device name as in NI MAX ('Dev1')"),
-        "terminal_config": Setting(_choice("DIFF", "RSE", "NRSE", "PSEUDO_DIFF"),
-                                   "DIFF, RSE, NRSE or PSEUDO_DIFF"),
-        "amplifier_output": Setting(_positive("voltage"), "± full-scale amplifier output, V"),
-        "queue_seconds": Setting(_positive("time"), "reader queue length, s"),
-        "read_timeout": Setting(_positive("time"), "DAQ read timeout, s"),
-        "rate_tolerance": Setting(_positive("number"), "accepted relative difference between "
-                                                       "the requested and the achievable rate"),
-    },
-    ("force", "sim"): {
-        **_FORCE_COMMON,
-        "zero_offset": Setting(_quantity("voltage"), "simulated amplifier zero, V"),
-        "filter_tau": Setting(_non_negative("time"), "simulated low-pass time constant, s"),
-        "noise": Setting(_non_negative("voltage"), "simulated voltage noise (σ), V"),
-        "terminal_config": Setting(_choice("DIFF", "RSE", "NRSE", "PSEUDO_DIFF"),
-                                   "recorded only (the simulated DAQ channel)"),
-        "true_sensitivity": Setting(_quantity("sensitivity", lo=0.0, lo_open=True),
-                                    "simulated cell's true sensitivity, N/V"),
-        "true_sensitivity_error": Setting(_quantity("number"), "simulated cell's true "
-                                          "sensitivity relative to the nominal one, minus 1"),
-    },
-    ("pressure", "fluigent"): {
-        "channel": Setting(_integer(0), "pressure channel index"),
-        "channel_id": Setting(_integer(0), "pressure channel unique ID (instead of channel)"),
-        "controller_serial": Setting(_integer(0), "serial number of the Link to use"),
-        "unit": Setting(_text, "the channel's unit inside the SDK ('mbar', 'kPa', 'psi')"),
-        "limits": Setting(_window("pressure"), "software limits [low, high], Pa"),
-        "min_interval": Setting(_non_negative("time"), "time between setpoints, s"),
-        "vent_tolerance": Setting(_non_negative("pressure"), "vented when below, Pa"),
-        "vent_timeout": Setting(_positive("time"), "time for venting, s"),
-        "vent_on_close": Setting(_boolean, "vent when the rig closes"),
-        "use_device_timestamp": Setting(_boolean, "time-stamp readings with the device clock"),
-        "rate": Setting(_positive("frequency"), "pressure readings per second, S/s (at most "
-                                                "50: the LineUP refreshes every 20 ms)"),
-    },
-    ("pressure", "sim"): {
-        "max_pressure": Setting(_positive("pressure"), "channel range (0 to this), Pa"),
-        "limits": Setting(_window("pressure"), "software limits [low, high], Pa"),
-        "response_tau": Setting(_positive("time"), "pressure response time constant, s"),
-        "update_period": Setting(_positive("time"), "controller update period, s"),
-        "resolution": Setting(_positive("pressure"), "pressure resolution, Pa"),
-        "noise": Setting(_non_negative("pressure"), "pressure noise (σ), Pa"),
-        "rate": Setting(_positive("frequency"), "pressure readings per second, S/s (at most "
-                                                "1 / update_period)"),
-    },
-    ("strain", "tracking_file"): {
-        "path": Setting(_text, "tracking CSV written by the particle tracker", required=True),
-        "frame_rate": Setting(_positive("frequency"), "camera frame rate, Hz"),
-        "time_base": Setting(_choice("unix", "relative"), "'unix' or 'relative' time column"),
-        "origin": Setting(_quantity("number"), "membrane position, file length unit"),
-        "direction": Setting(_choice(1, -1), "+1: positions grow away from the membrane"),
-        "reference_frame": Setting(_integer(0), "frame whose positions define zero strain"),
-        "replay": Setting(_boolean, "replay a finished file at its frame rate"),
-        "min_particles": Setting(_integer(1), "fewest particles per frame"),
-        "poll": Setting(_positive("time"), "file poll interval, s"),
-    },
-    ("strain", "sim"): {
-        "frame_rate": Setting(_positive("frequency"), "camera frame rate, Hz"),
-        "noise": Setting(_non_negative("strain"), "strain noise (σ)"),
-    },
-}
+def device_settings(role: str, backend: str) -> Mapping[str, Setting]:
+    """The settings the back-end ``backend`` of ``role`` declares (its module's
+    ``SETTINGS``, read through the registry)."""
+    found = registry.backend(role, backend)
+    if found is None:
+        raise KeyError(f"no back-end {backend!r} for {role}")
+    return found.settings()
 
 _TOP = {"name": "rig name", "clock": "[clock]", "sim": "[sim]", "experiment": "[experiment]",
         "limits": "[limits]", "devices": "[devices.ROLE]"}
@@ -405,6 +201,44 @@ def limits_of(config: Mapping[str, Any]) -> SafetyLimits:
     return SafetyLimits(**config.get("limits", {}))
 
 
+def settings_of(config: Mapping[str, Any]) -> RigSettings:
+    """The typed settings of a checked configuration (:func:`check_config`'s result)."""
+    experiment = dict(config.get("experiment", {}))
+    if "full_rate_segments" in experiment:
+        experiment["full_rate_segments"] = tuple(experiment["full_rate_segments"])
+    clock = config.get("clock", {})
+    return RigSettings(
+        experiment=ExperimentSettings(**experiment),
+        clock=ClockSettings(kind=clock.get("type", "monotonic"),
+                            speed=float(clock.get("speed", math.inf))),
+        sim=SimSettings(**config["sim"]) if "sim" in config else None,
+        limits=limits_of(config),
+        devices={role: DeviceSpec(spec["backend"],
+                                  {k: v for k, v in spec.items() if k != "backend"})
+                 for role, spec in config.get("devices", {}).items()})
+
+
+def force_input_range(force: Mapping[str, Any]) -> tuple[float, float] | None:
+    """(low, high) force in N a load cell with these ``[devices.force]`` settings reads before
+    its input clips: the input range (``v_range``, default 10 V; clipping at 99.9 % of it)
+    times its nominal N/V from the offset set; None when the N/V is known only after
+    connecting (a calibration file)."""
+    try:
+        cell = LoadCellSettings.from_settings(
+            "force", **{k: force[k] for k in ("capacity", "sensitivity", "sensitivity_unit",
+                                              "excitation", "amplifier_gain", "calibration",
+                                              "calibration_file", "calibration_max_age")
+                        if k in force})
+    except ValueError:
+        return None          # the back-end's own checks report it when the rig is built
+    if cell.nominal is None:
+        return None
+    clip = 0.999 * float(force.get("v_range", 10.0))
+    offset = float(force.get("offset", 0.0))
+    lo, hi = sorted((cell.nominal * (-clip - offset), cell.nominal * (clip - offset)))
+    return lo, hi
+
+
 def _cross_checks(problems: _Problems, config: dict[str, Any]) -> None:
     limits = config.get("limits", {})
     lo, hi = limits.get("travel_min"), limits.get("travel_max")
@@ -422,6 +256,22 @@ def _cross_checks(problems: _Problems, config: dict[str, Any]) -> None:
         problems.add(("limits", "max_force"),
                      f"max_force {max_force:g} N exceeds the load cell's capacity "
                      f"{force['capacity']:g} N ([devices.force] capacity)")
+    elif max_force is not None and force:
+        reach = force_input_range(force)
+        if reach is not None and max_force >= reach[1]:
+            problems.add(("limits", "max_force"),
+                         f"max_force {max_force:g} N is beyond what the load cell can measure, "
+                         f"{reach[1]:.4g} N (±{force.get('v_range', 10.0):g} V input range × "
+                         f"its N/V, [devices.force]): a force beyond it reads clipped and the "
+                         f"limit could never trip; lower max_force or widen the range")
+    strain = devices.get("strain", {})
+    max_strain = limits.get("max_strain")
+    if max_strain is not None and "measurable_range" in strain \
+            and max_strain >= strain["measurable_range"][1]:
+        problems.add(("limits", "max_strain"),
+                     f"max_strain {max_strain:g} is beyond what the strain sensor can measure, "
+                     f"{strain['measurable_range'][1]:g} ([devices.strain] measurable_range): "
+                     f"the limit could never trip")
     stage = devices.get("stage", {})
     if "min_position" in stage and "max_position" in stage:
         smin, smax = stage["min_position"], stage["max_position"]
@@ -487,7 +337,7 @@ def check_config(config: Any, source: str, text: str | None = None) -> dict[str,
                              + f" (known: {', '.join(known)})")
                 continue
             settings = {k: v for k, v in spec.items() if k != "backend"}
-            checked = _check_table(problems, path, settings, DEVICE_SETTINGS[role, name],
+            checked = _check_table(problems, path, settings, device_settings(role, name),
                                    f"setting for back-end {name}")
             out["devices"][role] = {"backend": name, **checked}
     if not problems.items:

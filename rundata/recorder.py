@@ -39,6 +39,20 @@ from core.jsonio import to_jsonable, write_json
 from .runfile import (FINAL_STATUSES, HEADER_SIZE, MAGIC, RunFile, encode_header,  # noqa: F401
                       open_run)
 
+#: bytes kept free in a run folder from its start for the final metadata.json (a run that
+#: fills the disk can still write how it ended); released just before that write
+RESERVE_BYTES = 1 << 18
+RESERVE_NAME = ".final-status-reserve"
+
+
+def _reserve_space(path: Path, size: int) -> None:
+    """Write ``size`` bytes to ``path`` (really allocated, not a sparse hole)."""
+    with open(path, "wb") as fh:
+        fh.write(b"\0" * size)
+        fh.flush()
+        os.fsync(fh.fileno())
+
+
 #: Rows of a run read whole by :func:`read_run` before it refuses (8 GB of 9-column records
 #: would not fit); longer runs are read with :meth:`RunFile.reduce` / :meth:`RunFile.scan`.
 READ_RUN_MAX_ROWS = 50_000_000
@@ -113,8 +127,9 @@ class Recorder:
         columns: [(name, unit)] of the data records.
         metadata: everything known at start (protocol, rig, calibrations, model, seed).
         header_extra: further keys of data.bin's header (acquisition and recording rates).
-    Raises FileExistsError for a folder holding a run before any data is written. Metadata
-    values with no JSON form are recorded as their text.
+    Raises FileExistsError for a folder holding a run before any data is written, OSError
+    when the folder has no room for the :data:`RESERVE_BYTES` kept for the final status.
+    Metadata values with no JSON form are recorded as their text.
     """
 
     def __init__(self, folder: str | Path, columns: list[tuple[str, str]], metadata: dict,
@@ -123,6 +138,8 @@ class Recorder:
         self.folder.mkdir(parents=True, exist_ok=True)
         if (self.folder / "metadata.json").exists():
             raise FileExistsError(f"{self.folder} already holds a run")
+        self._reserve = self.folder / RESERVE_NAME
+        _reserve_space(self._reserve, RESERVE_BYTES)
         self.columns = list(columns)
         self.metadata = _jsonable_lenient(
             {**metadata, "status": "running", "reason": "",
@@ -157,7 +174,11 @@ class Recorder:
             return
         self.closed = True
         for writer in (self._data, *self.extra_files.values()):
-            writer.close()
+            try:
+                writer.close()
+            except OSError:   # a full disk: what was written stays; the status must follow
+                pass
+        self._reserve.unlink(missing_ok=True)   # the room kept for this final write
         self.metadata.update(_jsonable_lenient({
             "status": status, "reason": reason, "rows": self.rows,
             "ended_at": time.strftime("%Y-%m-%dT%H:%M:%S%z"),

@@ -13,8 +13,16 @@ Kinds and the exception they surface as:
     "garbled"      → ReplyError (a reply that cannot be parsed)
     "stale"        → ReplyError (the same data again)
     "overflow"     → BufferOverflow (sensors only)
-    "motion_error" → NotReady with code 1024 (stages only: the servo switches off; moves are
-                     refused with code 5 until the stage's ``recover``)
+    "nan"          → the next ``count`` samples read are NaN (sensors: a dropped conversion,
+                     a lost frame)
+    "stuck"        → every reading from then on repeats the last one (a frozen ADC/tracker)
+    "saturate"     → from then on the input reads at the end of its range (a short circuit)
+State faults of a stage (``STAGE_FAULTS``) raise nothing: like on the controller, the axis
+changes state at time ``at`` and only the controller's status tells (``Stage.health``):
+    "motion_error" → the axis stops, the servo switches off, fault 1024; moves are refused
+                     (code 5) until the stage's ``recover``
+    "limit_switch" → the axis stops where it is (on a limit switch), fault 216
+    "servo_off"    → the servo drops (no fault code): the axis stops, moves are refused
 A fault armed with ``count`` n fires on n operations (a ``connect`` counts as one).
 """
 from __future__ import annotations
@@ -22,10 +30,14 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from drivers.clock import Clock
-from drivers.errors import BufferOverflow, ConnectionLost, DeviceTimeout, NotReady, ReplyError
+from drivers.errors import BufferOverflow, ConnectionLost, DeviceTimeout, ReplyError
 
+#: faults that change a stage's state at a time instead of failing an operation
+STAGE_FAULTS = ("motion_error", "limit_switch", "servo_off")
+#: faults that corrupt a sensor's readings instead of failing an operation
+READING_FAULTS = ("nan", "stuck", "saturate")
 FAULT_KINDS = ("disconnect", "unplug", "timeout", "garbled", "stale", "overflow",
-               "motion_error")
+               *READING_FAULTS, *STAGE_FAULTS)
 
 
 @dataclass
@@ -44,7 +56,6 @@ class FaultInjector:
         self._armed: list[_Armed] = []
         self.disconnected = False   # until the next successful connect
         self.unplugged = False      # for good
-        self.motion_error = False   # until the device recovers
 
     def inject(self, kind: str, at: float | None = None, count: int = 1) -> None:
         """Arm ``kind`` to fire at rig time ``at`` (None: the next operation) on ``count``
@@ -53,12 +64,13 @@ class FaultInjector:
             raise ValueError(f"fault count must be >= 1, got {count!r}")
         if kind not in FAULT_KINDS:
             raise ValueError(f"unknown fault {kind!r}; known: {', '.join(FAULT_KINDS)}")
-        self._armed.append(_Armed(kind, at, int(count)))
+        self._armed.append(_Armed(kind, self.clock.now() if at is None and kind in
+                                  (*STAGE_FAULTS, *READING_FAULTS) else at, int(count)))
 
     def clear(self) -> None:
         """Disarm every fault and end their effects (reconnected, plugged in, recovered)."""
         self._armed.clear()
-        self.disconnected = self.unplugged = self.motion_error = False
+        self.disconnected = self.unplugged = False
 
     @property
     def link_down(self) -> bool:
@@ -66,15 +78,31 @@ class FaultInjector:
         return self.disconnected or self.unplugged
 
     def due(self) -> str | None:
-        """The kind of the first fault due now (consuming one count), else None."""
+        """The kind of the first operation fault due now (consuming one count), else None."""
         now = self.clock.now()
         for armed in self._armed:
+            if armed.kind in STAGE_FAULTS or armed.kind in READING_FAULTS:
+                continue
             if armed.at is None or now >= armed.at:
                 armed.count -= 1
                 if armed.count <= 0:
                     self._armed.remove(armed)
                 return armed.kind
         return None
+
+    def take(self, kinds: tuple[str, ...], until: float) -> list[tuple[str, float, int]]:
+        """The armed faults among ``kinds`` due at or before rig time ``until``, as (kind,
+        time, count), in the order of their times; they are disarmed."""
+        found = [(a.at, a) for a in self._armed if a.kind in kinds and a.at is not None
+                 and a.at <= until]
+        for _, armed in found:
+            self._armed.remove(armed)
+        return [(a.kind, float(at), a.count) for at, a in sorted(found, key=lambda x: x[0])]
+
+    @property
+    def armed(self) -> bool:
+        """True while any fault is armed (cheap; the devices skip fault work otherwise)."""
+        return bool(self._armed)
 
     def check(self, operation: str) -> None:
         """Raise the due fault's exception for ``operation`` (see module docstring)."""
@@ -94,10 +122,6 @@ class FaultInjector:
             self.unplugged = kind == "unplug"
             gone = "unplugged" if self.unplugged else "disconnected"
             raise ConnectionLost(f"{operation}: device {gone} (injected)", device=self.device)
-        if kind == "motion_error":
-            self.motion_error = True
-            raise NotReady(f"{operation}: motion error, servo switched off (injected)",
-                           device=self.device, code=1024, vendor_text="position error too large")
         if kind == "timeout":
             raise DeviceTimeout(f"{operation}: no reply (injected timeout)", device=self.device)
         if kind == "garbled":

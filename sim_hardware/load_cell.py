@@ -27,10 +27,12 @@ import numpy as np
 from drivers.clock import Clock
 from drivers.errors import BufferOverflow, DeviceTimeout, LimitExceeded, NotReady
 from drivers.interfaces import DeviceInfo, ForceSensor, SampleBlock
-from drivers.load_cell import LoadCellCalibration
+from drivers.load_cell import LOAD_CELL_SETTINGS, LoadCellCalibration
+from core import settings as kinds
+from core.settings import Setting
 from drivers.settings import finite
 
-from .device import SimSampler
+from .device import ReadingFaults, SimSampler
 from .packing import shared_truth
 
 RANGES = (0.2, 1.0, 5.0, 10.0)
@@ -82,6 +84,7 @@ class SimForceSensor(SimSampler, LoadCellCalibration, ForceSensor):
         self._noise = float(noise)
         self._buffer_size = buffer_size
         self._filter_state: float | None = None
+        self._reading_faults = ReadingFaults()
         self._cal = float(cal)
         self._off = float(offset)
         self.configure(rate=rate, block_size=block_size, v_range=v_range,
@@ -176,7 +179,8 @@ class SimForceSensor(SimSampler, LoadCellCalibration, ForceSensor):
         k = self._k + self._sample_index
         t = self._t0 + k / self._rate
         self._k += self._block
-        volts = self._volts(t)
+        volts = self._reading_faults.apply(self.faults, t, self._volts(t),
+                                           self._range - self._lsb)
         return SampleBlock(t=t, values=self._cal * (volts - self._off), raw=volts)
 
     def _volts(self, t: np.ndarray) -> np.ndarray:
@@ -227,6 +231,21 @@ def _lowpass(x: np.ndarray, alpha: float, y0: float) -> np.ndarray:
         y[shift:] = y[shift:] + weight * y[:-shift]
         shift, weight = 2 * shift, weight * weight
     return y
+
+
+#: rig-file settings of the ``sim`` force sensor
+SETTINGS: dict[str, Setting] = {
+    **LOAD_CELL_SETTINGS,
+    "zero_offset": Setting(kinds.quantity("voltage"), "simulated amplifier zero, V"),
+    "filter_tau": Setting(kinds.non_negative("time"), "simulated low-pass time constant, s"),
+    "noise": Setting(kinds.non_negative("voltage"), "simulated voltage noise (σ), V"),
+    "terminal_config": Setting(kinds.choice("DIFF", "RSE", "NRSE", "PSEUDO_DIFF"),
+                               "recorded only (the simulated DAQ channel)"),
+    "true_sensitivity": Setting(kinds.quantity("sensitivity", lo=0.0, lo_open=True),
+                                "simulated cell's true sensitivity, N/V"),
+    "true_sensitivity_error": Setting(kinds.quantity("number"), "simulated cell's true "
+                                      "sensitivity relative to the nominal one, minus 1"),
+}
 
 
 def build(name: str, settings: dict, ctx) -> SimForceSensor:

@@ -36,6 +36,8 @@ class Trajectory:
         self._pieces: list[tuple[float, float, float, float]] = [(t0, x0, 0.0, 0.0)]
         self._array: np.ndarray | None = None  # cache of _pieces as an array
         self._starts: list[float] | None = None  # cache of the pieces' start times
+        #: times before this were forgotten (:meth:`forget_before`): asking for them raises
+        self.forgotten_before = -math.inf
 
     def state(self, t: float) -> tuple[float, float]:
         """(position, velocity) at time t."""
@@ -56,6 +58,10 @@ class Trajectory:
         that piece's scalars; otherwise each time looks its piece up (vectorised). Both give
         the same numbers: the same formula on the same values."""
         times = np.asarray(times, dtype=float)
+        if self.forgotten_before > -math.inf and times.size and \
+                float(times.min()) < self.forgotten_before:
+            raise ValueError(f"positions before t = {self.forgotten_before:g} s were "
+                             f"forgotten (keep the history to ask for them)")
         piece = self._common_piece(times)
         if piece is not None:
             t0, x0, v0, acc = piece
@@ -94,10 +100,12 @@ class Trajectory:
         return t < self._pieces[-1][0]
 
     def forget_before(self, t: float) -> None:
-        """Drop pieces that ended before t (keeps memory bounded on long runs)."""
+        """Drop pieces that ended before t (keeps memory bounded on long runs); positions
+        before t can no longer be asked for."""
         self._array = self._starts = None
         while len(self._pieces) > 1 and self._pieces[1][0] <= t:
             self._pieces.pop(0)
+        self.forgotten_before = max(self.forgotten_before, t)
 
     def _truncate(self, t: float) -> tuple[float, float]:
         """Drop the plan after t (every command starts here); returns the state at t."""

@@ -19,6 +19,7 @@ import numpy as np
 
 import models
 from core.geometry import log_strain_from_displacement
+from drivers.rig import SimSettings
 from models.plm import (PLMDisplacementStream, PLMParams, PLMStream, plm_params_from_spec)
 
 #: The packing truths a rig file's [sim] table can choose with ``truth``.
@@ -106,8 +107,14 @@ def shared_truth(ctx) -> Truth:
     """The rig's simulated packing, built once from the rig file's [sim] table."""
     truth = ctx.shared.get("truth")
     if truth is None:
-        sim = dict(ctx.config.get("sim", {}))
-        kind = sim.pop("kind", "3d" if "stage" in ctx.config["devices"] else "2d")
-        packing = Packing3D(**sim) if kind == "3d" else Packing2D(**sim)
+        sim = ctx.settings.sim or SimSettings()
+        kind = sim.kind or ("3d" if "stage" in ctx.settings.devices else "2d")
+        given = sim.packing_arguments()
+        if kind == "3d":
+            packing: Packing3D | Packing2D = Packing3D(**{
+                k: v for k, v in given.items() if k not in ("effective_area", "length")})
+        else:
+            packing = Packing2D(**{k: v for k, v in given.items()
+                                   if k not in ("height", "contact_position")})
         truth = ctx.shared["truth"] = Truth(packing=packing)
     return truth

@@ -14,9 +14,11 @@ import math
 import numpy as np
 
 from drivers.clock import Clock
+from core import settings as kinds
+from core.settings import Setting
 from drivers.interfaces import DeviceInfo, PressureController, check_reading_rate
 
-from .device import SimDevice
+from .device import ReadingFaults, SimDevice
 from .packing import shared_truth
 
 
@@ -46,6 +48,7 @@ class SimPressureController(SimDevice, PressureController):
         self._resolution = float(resolution)
         self._noise = float(noise)
         self._rng = np.random.default_rng([seed, 3])
+        self._reading_faults = ReadingFaults()
         # setpoint history: change times and (setpoint, pressure at change); the first
         # entry (time -inf: at rest at 0 Pa forever before) is never forgotten
         self._t = [-math.inf]
@@ -136,13 +139,30 @@ class SimPressureController(SimDevice, PressureController):
         self._require("pressure")
         tick = math.floor(self.clock.now() / self._period + 1e-9) * self._period
         p = self._true_at(tick) + self._noise * self._rng.standard_normal()
-        return tick, round(p / self._resolution) * self._resolution
+        p = round(p / self._resolution) * self._resolution
+        if self.faults.armed:
+            p = float(self._reading_faults.apply(self.faults, np.array([tick]), np.array([p]),
+                                                 self._range[1])[0])
+        return tick, p
 
     def vent(self) -> None:
         """Setpoint 0 Pa, allowed whatever the software limits; faults apply as to any
         command (a disconnected channel cannot be vented until it is reconnected)."""
         self._require("vent")
         self._send(0.0)
+
+
+#: rig-file settings of the ``sim`` pressure controller
+SETTINGS: dict[str, Setting] = {
+    "max_pressure": Setting(kinds.positive("pressure"), "channel range (0 to this), Pa"),
+    "limits": Setting(kinds.window("pressure"), "software limits [low, high], Pa"),
+    "response_tau": Setting(kinds.positive("time"), "pressure response time constant, s"),
+    "update_period": Setting(kinds.positive("time"), "controller update period, s"),
+    "resolution": Setting(kinds.positive("pressure"), "pressure resolution, Pa"),
+    "noise": Setting(kinds.non_negative("pressure"), "pressure noise (σ), Pa"),
+    "rate": Setting(kinds.positive("frequency"), "pressure readings per second, S/s (at most "
+                                            "1 / update_period)"),
+}
 
 
 def build(name: str, settings: dict, ctx) -> SimPressureController:

@@ -10,10 +10,12 @@ from typing import Any
 
 import numpy as np
 
-from drivers.pi_c863 import C863Stage
+from drivers.pi_c863 import DRIVER_SETTINGS, C863Stage
+from core.settings import Setting
 
 from .c863_emulator import C863Emulator
 from .packing import shared_truth
+from .stage import STAGE_GEOMETRY
 
 #: rig-file settings (SI) of the emulated controller → C863Model arguments (mm); the travel
 #: comes from min_position/max_position
@@ -40,6 +42,12 @@ class EmulatorTruth:
     def true_positions(self, times: np.ndarray) -> np.ndarray:
         return np.fromiter((self.emulator.true_position(float(t)) for t in times),
                            dtype=float, count=len(times))
+
+
+#: rig-file settings of the ``c863_emulated`` stage: the emulated axis and the driver
+SETTINGS: dict[str, Setting] = {
+    **STAGE_GEOMETRY, **DRIVER_SETTINGS,
+}
 
 
 def build(name: str, settings: dict[str, Any], ctx: Any) -> EmulatedC863Stage:

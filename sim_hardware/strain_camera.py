@@ -7,21 +7,31 @@ import math
 import numpy as np
 
 from drivers.clock import Clock
+from core import settings as kinds
+from core.settings import Setting
 from drivers.errors import NotReady
 from drivers.interfaces import DeviceInfo, SampleBlock, StrainSensor
 
-from .device import SimSampler
+from .device import ReadingFaults, SimSampler
 from .packing import shared_truth
 
 
 class SimStrainSensor(SimSampler, StrainSensor):
-    """Args: frame_rate (Hz), noise (strain rms per frame), seed."""
+    """Args: frame_rate (Hz), noise (strain rms per frame), measurable_range (the strains
+    the camera's field can follow: a strain beyond them reads as the range's end), seed."""
 
     def __init__(self, name: str, clock: Clock, truth, *, seed: int = 0,
-                 frame_rate: float = 10.0, noise: float = 2e-5):
+                 frame_rate: float = 10.0, noise: float = 2e-5,
+                 measurable_range: tuple[float, float] = (-0.1, 0.5)):
         if not (math.isfinite(frame_rate) and frame_rate > 0):
             raise ValueError(f"{name}: frame_rate must be > 0, got {frame_rate!r}")
+        lo, hi = (float(v) for v in measurable_range)
+        if not (math.isfinite(lo) and math.isfinite(hi) and lo < hi):
+            raise ValueError(f"{name}: measurable_range must be [low, high] with low < high, "
+                             f"got {measurable_range!r}")
         self._init_sim(name, clock)
+        self._field = (lo, hi)
+        self._reading_faults = ReadingFaults()
         self.truth = truth
         self._rate = float(frame_rate)
         self._noise = float(noise)
@@ -30,6 +40,10 @@ class SimStrainSensor(SimSampler, StrainSensor):
     @property
     def rate(self) -> float:
         return self._rate
+
+    @property
+    def measurable_range(self) -> tuple[float, float]:
+        return self._field
 
     def set_frame_rate(self, rate: float) -> None:
         if self._running:
@@ -53,7 +67,18 @@ class SimStrainSensor(SimSampler, StrainSensor):
         p = self.truth.pressure.true_pressures(t) if self.truth.pressure is not None else 0 * t
         strain = self.truth.packing.strain(t, p)
         strain = strain + self._noise * self._rng.standard_normal(strain.shape[0])
+        strain = np.clip(strain, *self._field)   # beyond its field the tracking saturates
+        strain = self._reading_faults.apply(self.faults, t, strain, self._field[1])
         return SampleBlock(t=t, values=strain, raw=strain)
+
+
+#: rig-file settings of the ``sim`` strain camera
+SETTINGS: dict[str, Setting] = {
+    "frame_rate": Setting(kinds.positive("frequency"), "camera frame rate, Hz"),
+    "noise": Setting(kinds.non_negative("strain"), "strain noise (σ)"),
+    "measurable_range": Setting(kinds.window("strain"), "strains the tracking can follow "
+                                                  "[low, high] (the camera's field)"),
+}
 
 
 def build(name: str, settings: dict, ctx) -> SimStrainSensor:

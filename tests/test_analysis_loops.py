@@ -11,7 +11,7 @@ import models
 import protocols
 from rigs import build_rig
 from models.analysis import AnalysisReport, analyze, peak_force_vs_rate
-from protocols.runner import RunOptions, Runner
+from protocols.engine import RunOptions, Runner
 from app.services.run_traces import trace_from_run
 
 

@@ -649,9 +649,9 @@ def test_motion_error_surfaces_when_the_move_ends_and_recover_resumes(rig):
     with pytest.raises(MotionError) as info:
         stage.wait_until_still(clock, timeout=5)
     assert info.value.code == 1024
-    with pytest.raises(MotionError) as info:  # the controller says 5 (servo off) ...
+    with pytest.raises(MotionError) as info:  # the move is not even sent: the cause is kept
         stage.move_to(0.015)
-    assert info.value.code == 1024 and info.value.later_code == 5  # ... the cause is kept
+    assert info.value.code == 1024 and "MOV not sent" in str(info.value)
     stage.recover()
     assert stage.last_recovery["first_error"] == 1024 and stage.last_recovery["can_move"]
     assert emu.model.servo and emu.model.referenced

@@ -159,7 +159,7 @@ def test_damaged_protocol_and_rig_files(tmp_path, capsys, content):
 
 def test_rig_check_reports_limits_and_schema_errors(tmp_path, capsys):
     code, out, _ = _call(capsys, "rig", "check", "sim-3d")
-    assert code == 0 and "limits: max_force = 50 N, travel_min = 5 mm, travel_max = 45 mm" in out
+    assert code == 0 and "limits: max_force = 15 N, travel_min = 5 mm, travel_max = 45 mm" in out
     bad = tmp_path / "bad.toml"
     bad.write_text(Path(REPO / "sim_hardware" / "rigs" / "sim-3d.toml").read_text()
                    .replace("max_force", "max_froce"))

@@ -19,7 +19,7 @@ from app.services.sweep import SweepError, plan_sweep, run_sweep
 from rigs import build_rig
 from models.design import predicted_precision
 from models.fit import fit_model
-from protocols.runner import RunOptions, Runner
+from protocols.engine import RunOptions, Runner
 from app.services.run_traces import trace_from_run
 
 REPO = Path(__file__).resolve().parents[1]

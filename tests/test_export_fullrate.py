@@ -12,7 +12,7 @@ from app.cli import main
 from rundata import export as export_mod
 from rundata.export import export_run, fullrate_csv_path
 from rundata.runfile import HEADER_SIZE, RunFileError, decode_header, open_extra, open_run
-from protocols.runner import RunOptions, Runner
+from protocols.engine import RunOptions, Runner
 from rigs import build_rig
 
 

@@ -141,7 +141,7 @@ def _rig_config(preset_name: str, height: float) -> dict:
 
 def run_on_sim_rig(tmp_path, number: int, preset_name: str, seed: int, rate: float = 100.0):
     from rigs import build_rig
-    from protocols.runner import RunOptions, Runner
+    from protocols.engine import RunOptions, Runner
 
     proto = protocols.standard(number)
     rig = build_rig(_rig_config(preset_name, proto.height), seed=seed,
@@ -453,7 +453,7 @@ def test_parse_param_value():
 def _write_strain_run(folder, seed=0, preset_name="1a"):
     """A run folder as the recorder writes it (Protocol 1 at 5 Hz, SDVES + 1 % noise)."""
     from rundata.recorder import Recorder
-    from protocols.runner import STRAIN_COLUMNS
+    from protocols.engine import STRAIN_COLUMNS
 
     par = models.preset(preset_name)
     height = 0.08815
@@ -526,7 +526,7 @@ def test_cli_bad_input_exits_2(tmp_path, capsys):
 
 def test_trace_from_stress_run(tmp_path):
     from rundata.recorder import Recorder
-    from protocols.runner import STRESS_COLUMNS
+    from protocols.engine import STRESS_COLUMNS
 
     par, tr = _p7_trace(seed=0, target="strain")
     eps = log_strain_from_displacement(tr.u, 8e-3)
@@ -589,7 +589,7 @@ def test_recover_protocol7_through_simulated_2d_rig_in_strain(tmp_path):
     packing's parameters. The pressure noise around the zero setpoint would make the inverse
     detach at random; the force floor (5 σ̂) removes it."""
     from rigs import build_rig
-    from protocols.runner import RunOptions, Runner
+    from protocols.engine import RunOptions, Runner
 
     par = models.preset("2d-6d")
     rig = build_rig("sim-2d", seed=2)

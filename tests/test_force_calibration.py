@@ -12,13 +12,14 @@ import numpy as np
 import pytest
 
 import protocols
+from drivers.limits import SafetyLimits
 from app.services import calibrate as cal
 from app.cli import main
 from core.units import UnitError
 from drivers.interfaces import device_report
 from drivers.load_cell import read_calibration
 from rundata.recorder import read_run
-from protocols.runner import RunOptions, Runner
+from protocols.engine import PreflightError, RunOptions, Runner
 from rigs import build_rig, load_rig_config
 
 G = 9.80665
@@ -255,11 +256,14 @@ def test_the_force_trip_defaults_to_the_capacity(tmp_path):
     assert device_report(rig.force)["capacity"] == 0.05
     short_p1 = protocols.standard(1, rate=3e-4, hold=100.0)   # 3 % in 100 s: past 0.05 N
     res = Runner(rig, short_p1, RunOptions(out_dir=tmp_path / "r")).run()
-    assert res.status == "aborted" and "limit 0.05 N" in res.reason
-    # an explicit, larger trip is still bounded by the capacity
+    assert res.status == "aborted" and "limit 0.05 N ([limits] capacity)" in res.reason
+    # an explicit trip above the capacity is refused before anything moves, naming both
     rig = build_rig(config)
-    res = Runner(rig, short_p1, RunOptions(out_dir=tmp_path / "r2", max_force=1000.0)).run()
-    assert res.status == "aborted" and "limit 0.05 N" in res.reason
+    with pytest.raises(PreflightError, match=r"max_force = 1000 N exceeds the load cell's "
+                                             r"rated capacity 0.05 N"):
+        Runner(rig, short_p1, RunOptions(out_dir=tmp_path / "r2",
+                                         limits=SafetyLimits(max_force=1000.0))).run()
+    assert not (tmp_path / "r2").exists()
 
 
 def test_sim_load_cell_settings_mean_what_the_real_ones_mean():

@@ -1162,7 +1162,7 @@ def test_dry_run_on_the_twin_runs_in_a_worker_process(qtbot, open_window):
     """The dry run (a fast virtual run) goes to a worker process; its report is the one the
     runner gives for the same twin and live model run here."""
     from app.services.modeling import live_model_for
-    from protocols.runner import RunOptions, dry_run
+    from protocols.engine import RunOptions, dry_run
     from rigs import twin_factory
 
     w = open_window("sim-3d")
@@ -1175,8 +1175,8 @@ def test_dry_run_on_the_twin_runs_in_a_worker_process(qtbot, open_window):
     ref = dry_run(pp.protocol, RunOptions(live_model=live_model_for(w.rig, pp.protocol, None)),
                   twin_factory=twin_factory(w.rig))
     got = pp.dry_run_result
-    assert (got["status"], got["peak_force"], got["samples"]) == (
-        ref["status"], ref["peak_force"], ref["samples"])
+    assert (got.status, got.summary.peak, got.summary.samples) == (
+        ref.status, ref.summary.peak, ref.summary.samples)
 
 
 def test_status_line_is_rewritten_at_most_every_text_interval(open_window):

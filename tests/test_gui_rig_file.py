@@ -24,7 +24,7 @@ def test_open_rig_file_uses_the_schema_check(qtbot, tmp_path):
     try:
         text = builtin_rig_path("sim-3d").read_text()
         bad = tmp_path / "bad.toml"
-        bad.write_text(text.replace("max_force = 50.0", "max_froce = 50.0"))
+        bad.write_text(text.replace("max_force = 15.0", "max_froce = 15.0"))
         line = next(n for n, s in enumerate(bad.read_text().splitlines(), 1) if "max_froce" in s)
         w.rig_panel.rigRequested.emit(str(bad))
         message = w.run_panel.banner.text()

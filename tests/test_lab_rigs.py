@@ -22,7 +22,7 @@ from rigs import build_rig
 from models import analysis
 from models.fit import fit_model
 from rundata.recorder import read_run
-from protocols.runner import RunOptions, Runner
+from protocols.engine import RunOptions, Runner
 from app.services.run_traces import trace_from_run
 
 pytestmark = pytest.mark.slow  # whole protocols (Protocol 6: 8.8 h of rig time); CI runs them

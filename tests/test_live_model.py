@@ -20,7 +20,7 @@ from models import SDVESParams, displacement_from_force, preset, sdves_force
 from models.fit import fit_model
 from models.sensitivities import covariance_matrix, inverse_sensitivity, sensitivity
 from rundata.recorder import read_run
-from protocols.runner import RunOptions, Runner
+from protocols.engine import RunOptions, Runner
 from app.services.run_traces import trace_from_run
 
 REPO = Path(__file__).resolve().parents[1]
@@ -28,7 +28,7 @@ SHORT_P1 = ["--set", "rate=1e-3/s", "--set", "hold=50s"]
 
 
 def test_runner_does_not_import_models():
-    code = "import sys, protocols.runner; print(sorted(m for m in sys.modules if m == 'models' " \
+    code = "import sys, protocols.engine; print(sorted(m for m in sys.modules if m == 'models' " \
            "or m.startswith('models.')))"
     out = subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True,
                          text=True, check=True).stdout.strip()

@@ -529,7 +529,8 @@ def test_sustains_250_kSps():
 # ---------------------------------------------------------------------- rig builder
 def _rig_dict(**force):
     return {"name": "t", "clock": {"type": "monotonic"},
-            "devices": {"force": {"backend": "ni_usb6211", "calibration": 4.448, **force}}}
+            "devices": {"force": {"backend": "ni_usb6211", "calibration": 4.448,
+                                  "capacity": 44.48, **force}}}
 
 
 def test_builder_from_rig_configuration(fake):
@@ -542,6 +543,10 @@ def test_builder_from_rig_configuration(fake):
         build_rig(_rig_dict(chanel="Dev1/ai0"))
     with pytest.raises(RigConfigError, match="virtual"):
         build_rig(_rig_dict(), clock=VirtualClock())
+    no_capacity = _rig_dict()
+    del no_capacity["devices"]["force"]["capacity"]
+    with pytest.raises(RigConfigError, match=r"missing required setting .*`capacity`"):
+        build_rig(no_capacity)          # a real cell states what it can measure
 
 
 # ---------------------------------------------------------------------- contract

@@ -9,10 +9,11 @@ import numpy as np
 import pytest
 
 import protocols
+from drivers.limits import SafetyLimits
 from rigs import build_rig
 from rundata.oversample import Oversampler, oversample_factor, recording_plan
 from rundata.runfile import decode_header, open_run
-from protocols.runner import STRAIN_COLUMNS, STRESS_COLUMNS, RunOptions, Runner
+from protocols.engine import STRAIN_COLUMNS, STRESS_COLUMNS, RunOptions, Runner
 
 NAMES = [n for n, _ in STRAIN_COLUMNS]
 
@@ -110,7 +111,7 @@ def test_oversampled_run_records_documented_columns_and_rates(tmp_path):
     assert np.all(d["force_min"] <= d["force"]) and np.all(d["force"] <= d["force_max"])
     # every recorded row belongs to one step; the rows cover every full-rate sample
     assert np.array_equal(d["segment"], np.round(d["segment"]))
-    assert d["samples"].sum() == res.summary["samples"]
+    assert d["samples"].sum() == res.summary.samples
     # the hold's full-rate rows are kept, and their block means are the recorded rows
     full = open_run(tmp_path / "run")
     from rundata.runfile import decode_header
@@ -129,11 +130,12 @@ def test_force_trip_uses_full_rate_samples_not_block_means(tmp_path):
     full-rate sample trips it (same seed, same data) as without oversampling."""
     _, ref = _short_run(tmp_path / "a")
     limit = 0.999 * float(np.max(ref.read(["force"])["force"]))
-    plain, _ = _short_run(tmp_path / "b", max_force=limit)
-    over, run = _short_run(tmp_path / "c", record_rate=1.0, max_force=limit)
+    plain, _ = _short_run(tmp_path / "b", limits=SafetyLimits(max_force=limit))
+    over, run = _short_run(tmp_path / "c", record_rate=1.0,
+                           limits=SafetyLimits(max_force=limit))
     assert plain.status == over.status == "aborted" and "force" in over.reason
     assert over.reason == plain.reason
-    assert over.summary["samples"] == plain.summary["samples"]
+    assert over.summary.samples == plain.summary.samples
     # the trip (a sample beyond the limit, or a crossing the full-rate force predicts) acted on
     # full-rate samples: its recorded extreme is above every block mean the run recorded
     rows = run.read(["force", "force_max"])
@@ -195,7 +197,7 @@ def test_oversampled_pressure_records_documented_columns_rates_and_full_rate_row
     d = run.read()
     assert np.median(d["samples"]) == 50 and np.all(d["samples"] <= 50)
     assert np.all(d["pressure_min"] <= d["pressure"]) and np.all(d["pressure"] <= d["pressure_max"])
-    assert d["samples"].sum() == res.summary["samples"]
+    assert d["samples"].sum() == res.summary.samples
     header, raw = _fullrate(tmp_path / "run")
     assert header["columns"] == STRESS and np.all(raw[:, -1] == 3)
     rec = d["segment"] == 3
@@ -228,12 +230,12 @@ def test_pressure_trip_acts_on_a_single_reading_not_on_block_means(tmp_path):
     changes nothing: the same reading trips at the same time as when every reading is
     recorded."""
     noisy = {"pressure": {"update_period": 0.001, "noise": 400.0}}
-    args = dict(overrides=noisy, max_pressure=10e3)
+    args = dict(overrides=noisy, limits=SafetyLimits(max_pressure=10e3))
     every, _ = _stress_run(tmp_path / "a", record_rate=1000.0, **args)
     blocks, run = _stress_run(tmp_path / "b", record_rate=10.0, **args)
     assert every.status == blocks.status == "aborted"
     assert blocks.reason == every.reason and "pressure" in blocks.reason
-    assert blocks.summary["duration"] == every.summary["duration"]
+    assert blocks.summary.duration == every.summary.duration
     tripped = float(blocks.reason.split("pressure ")[1].split(" Pa")[0])
     assert tripped > 10e3 * 1.05 + 100.0 > run.read(["pressure"])["pressure"].max()
 

@@ -111,6 +111,8 @@ class ScriptedSerial:
 
 
 HELP = b"The following commands are valid: \nMOV Set Target Position \nend of help\n"
+#: the status register (#4) the driver reads before a move: servo on, no error flag
+STATUS_OK = (b"\x04", b"0x1000\n")
 #: the last bytes ``connect`` writes (tests check that nothing was sent after it)
 CONNECT_END = b"VER?\nERR?\n"
 
@@ -128,7 +130,8 @@ def connect_script(p: bytes = b"", r: bytes = b"", *, tmn=b"0.0000", tmx=b"50.00
     such as ``RON=b"2"`` makes that query refused with that error code."""
     queries = [(b"CSV?", b"2.0\n"), (b"TMN? 1", b"1=" + tmn + b"\n"),
                (b"TMX? 1", b"1=" + tmx + b"\n"), (b"SPA? 1 0xA", b"1 0xA=" + vmax + b"\n"),
-               (b"SVO? 1", b"1=" + servo + b"\n"), (b"FRF? 1", b"1=" + ref + b"\n"),
+               (b"SVO? 1", b"1=" + servo + b"\n"), (b"ACC? 1", b"1=50.0000\n"),
+               (b"DEC? 1", b"1=50.0000\n"), (b"FRF? 1", b"1=" + ref + b"\n"),
                (b"RON? 1", b"1=1\n"), (b"LIM? 1", b"1=1\n"), (b"TRS? 1", b"1=1\n"),
                (b"HLP?", help), (b"VER?", b"FW_ARM: V01.100\n")]
     script = [(p + b"*IDN?\n", r + idn), (p + b"ERR?\n", r + b"0\n")]
@@ -345,7 +348,8 @@ def test_wait_on_target_polls_ont_on_the_rig_clock(fake):
     clock = VirtualClock()
     fake.expect(*connect_script())
     stage = make_stage(fake, clock=clock, poll_interval=0.25)
-    fake.expect((b"ONT? 1\n", b"1=0\n"), (b"ONT? 1\n", b"1=0\n"), (b"ONT? 1\n", b"1=1\n"))
+    fake.expect((b"ONT? 1\n", b"1=0\n"), (b"ONT? 1\n", b"1=0\n"), (b"ONT? 1\n", b"1=1\n"),
+                (b"ERR?\n", b"0\n"))
     stage.wait_on_target(timeout=5)
     assert clock.now() == 0.5
     fake.expect(*[(b"ONT? 1\n", b"1=0\n")] * 5)
@@ -366,6 +370,7 @@ def test_daisy_chain_address_prefix():
     fake = ScriptedSerial()
     fake.expect(*connect_script(b"3 ", b"0 3 "),
                 (b"3 POS? 1\n", b"0 3 1=1.5\n"),
+                STATUS_OK,                          # control bytes are not addressed
                 (b"3 MOV 1 2.5\n3 ERR?\n", b"0 3 0\n"),
                 (b"3 HLP?\n3 ERR?\n", b"0 3 a \nb\n0 3 0\n"),  # prefix: first line only
                 (b"\x05", b"0\n"),                  # control bytes are not addressed
@@ -394,8 +399,9 @@ def test_wrong_or_missing_prefix_is_a_protocol_error():
 # ----------------------------------------------------------------------------- motion
 
 def test_set_velocity_and_move_exact_bytes(stage, fake):
-    fake.expect((b"VEL 1 2\nERR?\n", b"0\n"), (b"MOV 1 12.5\nERR?\n", b"0\n"),
-                (b"MOV 1 0.000001\nERR?\n", b"0\n"), (b"MOV 1 50\nERR?\n", b"0\n"))
+    fake.expect((b"VEL 1 2\nERR?\n", b"0\n"), STATUS_OK, (b"MOV 1 12.5\nERR?\n", b"0\n"),
+                STATUS_OK, (b"MOV 1 0.000001\nERR?\n", b"0\n"),
+                STATUS_OK, (b"MOV 1 50\nERR?\n", b"0\n"))
     stage.set_velocity(2e-3)
     stage.move_to(0.0125)
     stage.move_to(1e-9)
@@ -404,7 +410,7 @@ def test_set_velocity_and_move_exact_bytes(stage, fake):
 
 
 def test_move_with_negative_axis_sign(fake):
-    fake.expect(*connect_script(), (b"MOV 1 12.5\nERR?\n", b"0\n"))
+    fake.expect(*connect_script(), STATUS_OK, (b"MOV 1 12.5\nERR?\n", b"0\n"))
     stage = make_stage(fake, axis_sign=-1)
     stage.move_to(-0.0125)
     with pytest.raises(LimitExceeded):
@@ -432,7 +438,7 @@ def test_move_outside_limits_is_refused_before_sending(stage, fake, x):
     (2, ReplyError), (307, ReplyError), (10, DeviceError), (999, DeviceError),
 ])
 def test_controller_error_after_move_maps_to_exception(stage, fake, code, cls):
-    fake.expect((b"MOV 1 10\nERR?\n", f"{code}\n".encode()))
+    fake.expect(STATUS_OK, (b"MOV 1 10\nERR?\n", f"{code}\n".encode()))
     with pytest.raises(cls) as info:
         stage.move_to(0.01)
     assert info.value.code == code and info.value.device == "z"
@@ -448,7 +454,7 @@ def test_velocity_error_8_from_controller(stage, fake):
 
 
 def test_check_errors_off_sends_no_err_query(fake):
-    fake.expect(*connect_script(), (b"VEL 1 1\n", None), (b"MOV 1 20\n", None))
+    fake.expect(*connect_script(), (b"VEL 1 1\n", None), STATUS_OK, (b"MOV 1 20\n", None))
     stage = make_stage(fake, check_errors=False)
     stage.set_velocity(1e-3)
     stage.move_to(0.02)
@@ -709,6 +715,7 @@ def test_concurrent_callers_each_get_their_own_reply():
         answers = {b"ERR?": b"0\n", b"CSV?": b"2.0\n", b"TMN? 1": b"1=0\n",
                    b"TMX? 1": b"1=50\n", b"SPA? 1 0xA": b"1 0xA=10\n", b"SVO? 1": b"1=1\n",
                    b"FRF? 1": b"1=1\n", b"POS? 1": b"1=12.25\n", b"ONT? 1": b"1=0\n",
+                   b"ACC? 1": b"1=50\n", b"DEC? 1": b"1=50\n",
                    b"RON? 1": b"1=1\n", b"LIM? 1": b"1=1\n", b"TRS? 1": b"1=1\n",
                    b"HLP?": HELP, b"VER?": b"FW_ARM: V1\n"}
         return answers[line]
@@ -829,16 +836,44 @@ def test_limit_switch_error_is_reported_with_its_code(stage, fake):
 
 
 def test_first_error_of_a_motion_is_not_masked_by_the_next_move(stage, fake):
-    """After 1024 the controller answers the next MOV with 5 (servo off): the driver reports
-    the motion error, naming the later code too."""
-    fake.expect((b"\x05", b"0\n"), (b"ERR?\n", b"1024\n"), (b"MOV 1 15\nERR?\n", b"5\n"))
+    """After 1024 a move is not even sent (the controller would answer it with 5, servo off):
+    the driver reports the motion error."""
+    fake.expect((b"\x05", b"0\n"), (b"ERR?\n", b"1024\n"))
     with pytest.raises(MotionError):
         stage.wait_until_still(VirtualClock())
     with pytest.raises(MotionError) as info:
         stage.move_to(0.015)
+    assert info.value.code == 1024 and "MOV not sent" in str(info.value)
+    assert [c for c, _, _ in stage.errors_seen] == [1024]
+    fake.assert_done()
+
+
+def test_a_fault_latched_during_a_hold_is_read_before_the_next_move(stage, fake):
+    """The controller latched 1024 while nobody asked (a hold): the status register's error
+    flag makes the driver read ERR? before MOV, and the move is refused with the fault, not
+    with the 5 the MOV would get (MS249E: ERR? keeps only the last error)."""
+    fake.expect((b"\x04", b"0x0100\n"), (b"ERR?\n", b"1024\n"))
+    with pytest.raises(MotionError) as info:
+        stage.move_to(0.015)
+    assert info.value.code == 1024
+    health = stage.health
+    fake.expect((b"\x04", b"0x0000\n"))
+    h = health()
+    assert h.fault is not None and h.fault.code == 1024 and not h.servo_on
+    fake.assert_done()
+
+
+def test_the_error_code_of_a_refused_command_after_a_fault_names_both(stage, fake):
+    """A command refused with 5 after a latched fault reports the first fault with the later
+    code (the consequence)."""
+    fake.expect((b"\x05", b"0\n"), (b"ERR?\n", b"1024\n"), (b"VEL 1 1\nERR?\n", b"5\n"))
+    with pytest.raises(MotionError):
+        stage.wait_until_still(VirtualClock())
+    with pytest.raises(MotionError) as info:
+        stage.set_velocity(1e-3)
     assert info.value.code == 1024 and info.value.later_code == 5
     assert "error 5" in str(info.value) and "1024" in str(info.value)
-    assert [c for c, _, _ in stage.errors_seen] == [1024, 5]
+    fake.assert_done()
 
 
 def test_recover_after_motion_error_switches_the_servo_on(stage, fake):
@@ -847,7 +882,7 @@ def test_recover_after_motion_error_switches_the_servo_on(stage, fake):
         stage.wait_until_still(VirtualClock())
     fake.expect((b"ERR?\n", b"0\n"), (b"SVO? 1\n", b"1=0\n"), (b"SVO 1 1\nERR?\n", b"0\n"),
                 (b"SVO? 1\n", b"1=1\n"), (b"FRF? 1\n", b"1=1\n"),
-                (b"RON? 1\nERR?\n", b"1=1\n0\n"), (b"MOV 1 15\nERR?\n", b"0\n"))
+                (b"RON? 1\nERR?\n", b"1=1\n0\n"), STATUS_OK, (b"MOV 1 15\nERR?\n", b"0\n"))
     stage.recover()
     assert stage.last_recovery == {"first_error": 1024, "error_read": 0,
                        "actions": ["ERR? -> 0 (No error)", "SVO 1 1 (the servo was off)"],

@@ -11,12 +11,13 @@ import pytest
 
 import protocols
 from drivers.limits import SafetyLimits
-from protocols.preflight import PreflightError, plan_travel_problem, preflight
-from protocols.runner import RunOptions, Runner
+from protocols.engine.limits import (PreflightError, plan_travel_problem, preflight,
+                                     preflight_devices)
+from protocols.engine import RunOptions, Runner
 from rigs import (BUILTIN_RIGS, RigConfigError, build_rig, builtin_rig_path, load_rig_config,
                   read_rig_file, twin_config, twin_factory)
 from rigs import registry
-from rigs.schema import DEVICE_SETTINGS, check_config
+from rigs.schema import check_config, device_settings
 
 REPO = Path(__file__).resolve().parents[1]
 LAB_3D = REPO / "drivers" / "rigs" / "lab-3d.toml"
@@ -43,7 +44,7 @@ def _mutated(tmp_path, source: Path, old: str, new: str) -> tuple[Path, str]:
 
 # (file, text to replace, replacement, line marker, expected message) — each is one bad input
 BAD_EDITS = [
-    (SIM_3D, "max_force = 50.0", "max_froce = 50.0", "max_froce",
+    (SIM_3D, "max_force = 15.0", "max_froce = 50.0", "max_froce",
      r"\[limits\] max_froce: unknown key; did you mean `max_force`\?"),
     (SIM_3D, "start_position = 0.0175     # m: plate", "start_positon = 0.0175 #", "start_positon",
      r"\[experiment\] start_positon: unknown key; did you mean `start_position`\?"),
@@ -53,23 +54,25 @@ BAD_EDITS = [
     (SIM_3D, 'type = "virtual"', 'type = "virtula"', "virtula",
      r"\[clock\] type: must be one of 'monotonic', 'virtual', got 'virtula' \(did you mean "
      r"`virtual`\?\)"),
-    (SIM_3D, "[experiment]\n", "[experiment]\nmax_force = 50.0\n", "max_force = 50.0",
+    (SIM_3D, "[experiment]\n", "[experiment]\nmax_force = 15.0\n", "max_force = 15.0",
      r"\[experiment\] max_force: moved to \[limits\]"),
     (SIM_3D, "[experiment]\n", "[experiment]\nmax_froce = 0.1\n", "max_froce",
      r"\[experiment\] max_froce: unknown key; did you mean `max_force`\? \(it belongs in "
      r"\[limits\]\)"),
-    (SIM_3D, "max_force = 50.0", 'max_force = "50 mm"', "max_force",
+    (SIM_3D, "max_force = 15.0", 'max_force = "50 mm"', "max_force",
      r"\[limits\] max_force: unit 'mm' in '50 mm' is a length, but a force is expected"),
-    (SIM_3D, "max_force = 50.0", "max_force = nan", "max_force", r"max_force: is NaN"),
-    (SIM_3D, "max_force = 50.0", "max_force = -1.0", "max_force",
+    (SIM_3D, "max_force = 15.0", "max_force = nan", "max_force", r"max_force: is NaN"),
+    (SIM_3D, "max_force = 15.0", "max_force = -1.0", "max_force",
      r"max_force: must be > 0 N, got -1 N"),
-    (SIM_3D, "max_force = 50.0", 'max_force = "lots"', "max_force",
+    (SIM_3D, "max_force = 15.0", 'max_force = "lots"', "max_force",
      r"max_force: cannot read a number in 'lots'"),
-    (SIM_3D, "max_force = 50.0", "max_force = true", "max_force", r"must be a number in N"),
-    (SIM_3D, "max_force = 50.0", "max_force = 150.0", "max_force",
+    (SIM_3D, "max_force = 15.0", "max_force = true", "max_force", r"must be a number in N"),
+    (SIM_3D, "max_force = 15.0", "max_force = 150.0", "max_force",
      r"max_force 150 N exceeds the load cell's capacity 100 N"),
+    (SIM_3D, "max_force = 15.0", "max_force = 25.0", "max_force",
+     r"max_force 25 N is beyond what the load cell can measure, 19.98 N \(±10 V input range"),
     (SIM_3D, "block_size = 50", "block_size = 2.5", "block_size",
-     r"\[devices.force\] block_size: must be a whole number, got 2.5"),
+     r"\[devices.force\] block_size: must be a whole number >= 1, got 2.5"),
     (SIM_3D, "block_size = 50", "block_size = 0", "block_size", r"block_size: must be >= 1"),
     (SIM_3D, 'backend = "sim"\nmin_position', 'backend = "sin"\nmin_position', '"sin"',
      r"\[devices.stage\] backend: unknown back-end 'sin' for stage; did you mean `sim`\?"),
@@ -124,7 +127,7 @@ def test_a_bad_rig_file_names_file_line_key_and_the_fix(tmp_path, source, old, n
 
 def test_every_problem_is_reported_at_once(tmp_path):
     path, _ = _mutated(tmp_path, SIM_3D, "calibration = 2.0", "calibraton = 2.0\nrte = 10.0")
-    text = path.read_text().replace("max_force = 50.0", "max_froce = 50.0")
+    text = path.read_text().replace("max_force = 15.0", "max_froce = 15.0")
     path.write_text(text)
     with pytest.raises(RigConfigError) as err:
         build_rig(path)
@@ -135,12 +138,12 @@ def test_every_problem_is_reported_at_once(tmp_path):
 
 
 def test_quantities_may_carry_their_unit(tmp_path):
-    path, _ = _mutated(tmp_path, SIM_3D, "max_force = 50.0", 'max_force = "50 N"')
+    path, _ = _mutated(tmp_path, SIM_3D, "max_force = 15.0", 'max_force = "15 N"')
     text = path.read_text().replace("travel_max = 0.045", 'travel_max = "45 mm"')
     text = text.replace("rate = 100.0", 'rate = "1 kHz"')
     path.write_text(text)
     rig = build_rig(path)
-    assert rig.limits.max_force == 50.0 and rig.limits.travel_max == 0.045
+    assert rig.limits.max_force == 15.0 and rig.limits.travel_max == 0.045
     assert rig.force.rate == 1000.0
     rig.close()
 
@@ -212,9 +215,10 @@ def test_schema_lists_every_keyword_the_back_ends_take():
         ("strain", "tracking_file"): keywords(TrackingFileStrainSensor),
         ("strain", "sim"): keywords(SimStrainSensor),
     }
-    assert set(DEVICE_SETTINGS) == set(registry.backends()) == set(expected)
+    assert set(registry.backends()) == set(expected)
     for key, kws in expected.items():
-        assert kws <= set(DEVICE_SETTINGS[key]), (key, kws - set(DEVICE_SETTINGS[key]))
+        declared = set(device_settings(*key))   # the SETTINGS beside the back-end's builder
+        assert kws <= declared, (key, kws - declared)
 
 
 def test_drivers_never_name_sim_hardware():
@@ -252,13 +256,13 @@ def test_a_real_pressure_rig_needs_max_pressure():
     config, _ = load_rig_config(LAB_2D)
     rig = build_rig({**config, "limits": {"max_strain": 0.25}})
     with pytest.raises(PreflightError, match=r"max_pressure = <Pa>"):
-        preflight(rig, protocols.standard(7))
+        preflight(rig, protocols.standard(7), rig.limits)
 
 
 def test_simulated_rigs_without_limits_still_run_preflight():
     config, _ = load_rig_config("sim-3d")
     rig = build_rig({**config, "limits": {}})
-    preflight(rig, protocols.standard(1), contact_position=0.02)   # no error: simulated
+    preflight(rig, protocols.standard(1), rig.limits)   # no error: simulated
     rig.close()
 
 
@@ -284,7 +288,7 @@ def test_travel_window_checked_after_a_contact_search(tmp_path):
     res = Runner(rig, protocols.standard(1), RunOptions(out_dir=tmp_path / "r")).run()
     assert res.status == "aborted"
     assert "outside the travel window" in res.reason
-    assert res.summary["samples"] == 0
+    assert res.summary.samples == 0
     rig.close()
 
 
@@ -292,7 +296,7 @@ def test_start_position_outside_the_window_is_refused():
     config, _ = load_rig_config("sim-3d")
     rig = build_rig({**config, "limits": {**config["limits"], "travel_min": 0.018}})
     with pytest.raises(PreflightError, match=r"start position: target position 17.5 mm outside"):
-        preflight(rig, protocols.standard(1), start_position=0.0175)
+        preflight(rig, protocols.standard(1), rig.limits)
     rig.close()
 
 
@@ -321,7 +325,7 @@ def test_force_trip_comes_from_the_limits_table(tmp_path):
     res = Runner(rig, protocols.standard(3), RunOptions(out_dir=tmp_path / "r")).run()
     assert res.status == "aborted" and "limit tripped: force" in res.reason
     # at most 2 % beyond the limit; the runner may stop just before a predicted crossing
-    assert 0.097 < res.summary["peak_force"] <= 0.102
+    assert 0.097 < res.summary.peak <= 0.102
     rig.close()
 
 
@@ -334,7 +338,7 @@ def test_pressure_limit_beyond_the_channel_range_is_refused_at_connect():
     rig.connect()
     with pytest.raises(PreflightError, match=r"max_pressure = 40000 Pa lies outside the "
                                              r"pressure channel's range \[0, 34500\] Pa"):
-        preflight(rig, protocols.standard(7))
+        preflight_devices(rig, protocols.standard(7), rig.limits)
     rig.close()
 
 
@@ -350,7 +354,7 @@ def test_stress_plan_above_max_pressure_is_refused():
     rig = build_rig({**config, "limits": {**config["limits"], "max_pressure": 15_000.0}})
     with pytest.raises(PreflightError, match=r"pressure 20000 Pa above \[limits\] max_pressure "
                                              r"= 15000 Pa"):
-        preflight(rig, protocols.standard(8))
+        preflight(rig, protocols.standard(8), rig.limits)
     rig.close()
 
 

@@ -3,6 +3,7 @@ safe state after injected faults — retried, read back, recorded in strict-JSON
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -10,7 +11,7 @@ import pytest
 import protocols
 from rigs import build_rig
 from rundata.recorder import read_run
-from protocols.runner import RunOptions, Runner
+from protocols.engine import RunOptions, Runner
 
 QUIET_FORCE = {"noise": 0.0, "v_range": 0.2}  # noise-free, 12 µN quantisation
 
@@ -27,15 +28,23 @@ def test_force_trip_overshoot_within_2_percent_whatever_the_block(tmp_path, bloc
     force never exceeds the limit by more than 2 % (the issue measured 11 % with 0.5 s
     blocks checked at their end), with 0.5 s and 5 s recording blocks alike."""
     limit = 0.05
-    rig = build_rig("sim-3d", overrides={"force": {**QUIET_FORCE, "block_size": block_size}})
+    rig = build_rig("sim-3d", overrides={"force": {**QUIET_FORCE, "block_size": block_size}},
+                    limits={"max_force": limit})
     proto = protocols.standard(3, cycles=1)
-    res = Runner(rig, proto, RunOptions(out_dir=tmp_path / "r", max_force=limit)).run()
+    res = Runner(rig, proto, RunOptions(out_dir=tmp_path / "r")).run()
     data = read_run(tmp_path / "r")
     assert res.status == "aborted" and "limit tripped: force" in res.reason
     peak = float(data["force"].max())
     assert 0.97 * limit < peak <= 1.02 * limit
     assert rig.force.block_size == block_size          # the sensor's own setting is restored
     assert data.metadata["rows"] == len(data["time"])  # the partial block was recorded too
+
+
+def _with_safe_state_budget(rig, seconds):
+    """``rig`` with another ``[experiment] safe_state_timeout``."""
+    rig.settings = replace(rig.settings, experiment=replace(rig.experiment,
+                                                            safe_state_timeout=seconds))
+    return rig
 
 
 def _short_p1():
@@ -50,7 +59,7 @@ def _true_stage(rig):
 @pytest.mark.parametrize("kind,count,action", [
     ("disconnect", 1, "reconnect"),     # a USB reset: reconnect, then retract
     ("motion_error", 1, "recover"),     # servo off: recover() before the retract
-    ("timeout", 3, "stop"),             # the fault outlasts the first safe-state attempt
+    ("timeout", 4, "stop"),             # the fault outlasts the first safe-state attempt
 ])
 def test_stage_fault_still_retracts(tmp_path, kind, count, action):
     rig = build_rig("sim-3d")
@@ -71,8 +80,7 @@ def test_stage_fault_still_retracts(tmp_path, kind, count, action):
 
 def test_unplugged_stage_is_reported_not_safe(tmp_path):
     """Nobody can reach an unplugged controller: the run says so, with what is unknown."""
-    rig = build_rig("sim-3d")
-    rig.config.setdefault("experiment", {})["safe_state_timeout"] = 2.0
+    rig = _with_safe_state_budget(build_rig("sim-3d"), 2.0)
     rig.stage.faults.inject("unplug", at=30.0)
     res = Runner(rig, _short_p1(), RunOptions(out_dir=tmp_path / "r")).run()
     assert res.status == "failed" and "stage safe state incomplete" in res.reason
@@ -88,8 +96,7 @@ def test_unplugged_stage_is_reported_not_safe(tmp_path):
 def test_pressure_fault_vents_when_reachable(tmp_path, kind, count, completed):
     """Protocol 7 on sim-2d with a pressure fault at 10 s (setpoint 10 kPa by then): the
     channel is vented, retrying within the budget, unless it is unplugged."""
-    rig = build_rig("sim-2d")
-    rig.config.setdefault("experiment", {})["safe_state_timeout"] = 5.0
+    rig = _with_safe_state_budget(build_rig("sim-2d"), 5.0)
     rig.pressure.faults.inject(kind, at=10.0, count=count)
     res = Runner(rig, protocols.standard(7), RunOptions(out_dir=tmp_path / "r")).run()
     assert res.status == "failed"

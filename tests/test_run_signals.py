@@ -82,7 +82,7 @@ start_position = 0.0175
 contact_position = 0.020
 approach_velocity = 2e-4
 [limits]
-max_force = 50.0
+max_force = 15.0
 travel_min = 0.005
 travel_max = 0.045
 [sim]
@@ -93,8 +93,8 @@ contact_position = 0.020
 [devices.stage]
 backend = "sim"
 max_velocity = 4e-4       # m/s: the retract (at half of it) takes tens of seconds
-start_position = 0.030    # m: powered up 12.5 mm below the start position
-reference_position = 0.030
+start_position = 0.005    # m: powered up 12.5 mm above the start position (off the packing)
+reference_position = 0.005
 referenced = true
 [devices.force]
 backend = "sim"
@@ -124,7 +124,10 @@ def test_second_sigint_during_the_safe_state_stops_at_once(tmp_path):
     stage = next(o for o in meta["safe_state"] if o["device"] == "stage")
     assert stage["completed"] and stage["readback"]["moving"] is False
     assert stage["readback"]["retracted"] is False       # stopped on the way, not retracted
-    assert 0.0175 < stage["readback"]["position"] < 0.030
+    assert 0.005 < stage["readback"]["position"] < 0.0175
+    # the retract was commanded, and the action list says it did not complete
+    assert "retract to 0.0175 m" in stage["actions"]
+    assert "retract to 0.0175 m" not in stage["confirmed"] and "stop" in stage["confirmed"]
     assert "during set-up (moving to the start position)" in stdout
     assert "no samples recorded" in stdout
     for bad in ("inf", "nan", "None"):

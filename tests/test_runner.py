@@ -1,6 +1,8 @@
 """The run engine end to end on simulated rigs: every protocol, safety, faults, recording."""
 from __future__ import annotations
 
+from dataclasses import replace
+
 import csv
 import json
 import os
@@ -15,10 +17,11 @@ import numpy as np
 import pytest
 
 import protocols
+from drivers.limits import SafetyLimits
 from rigs import build_rig, twin_factory
 from rundata.recorder import HEADER_SIZE, read_run
 from app.services.modeling import live_model_for
-from protocols.runner import RunOptions, Runner, contact_from_approach, dry_run
+from protocols.engine import RunOptions, Runner, contact_from_approach, dry_run
 
 REPO = Path(__file__).resolve().parents[1]
 SLOW_RATE = {"force": {"rate": 10.0, "block_size": 10}}  # long protocols: fewer samples
@@ -56,8 +59,8 @@ def test_protocol_1_records_the_papers_numbers(tmp_path):
     assert d["setpoint_strain"][d["segment"] == 1] == pytest.approx(0.03)
     # measured strain follows the setpoint; the live model follows the measured force
     assert np.max(np.abs(d["strain"] - d["setpoint_strain"])) < 2e-4
-    assert res.summary["model_rms_error"] < 0.01 * res.summary["peak_force"]
-    assert res.summary["min_force"] < 0  # the noise floor and the model's tensile tail
+    assert res.summary.model_rms_error < 0.01 * res.summary.peak
+    assert res.summary.minimum < 0  # the noise floor and the model's tensile tail
     # safe state at the end: back at the start position
     assert rig.stage.position() == pytest.approx(rig.config["experiment"]["start_position"],
                                                  abs=1e-6)
@@ -213,10 +216,11 @@ def test_pause_and_resume_at_segment_boundaries(tmp_path):
 
 
 def test_force_limit_trips_to_safe_state(tmp_path):
-    rig, runner, res, data = run(protocols.standard(1), tmp=tmp_path, max_force=0.05)
+    rig, runner, res, data = run(protocols.standard(1), tmp=tmp_path,
+                                 limits=SafetyLimits(max_force=0.05))
     assert res.status == "aborted" and "limit tripped" in res.reason and "force" in res.reason
     assert data.status == "aborted"
-    assert data["force"].max() > 0.05
+    assert 0.97 * 0.05 < data["force"].max() <= 1.02 * 0.05   # stopped at the crossing
     assert rig.stage.position() == pytest.approx(rig.config["experiment"]["start_position"],
                                                  abs=1e-6)
 
@@ -263,11 +267,12 @@ def test_engine_crash_reaches_safe_state(tmp_path):
 def test_dry_run_predicts_and_flags_limits():
     twin = twin_factory(build_rig("sim-3d"))
     pred = dry_run(protocols.standard(1), twin_factory=twin)
-    assert pred["status"] == "completed" and not pred["limit_tripped"]
-    assert pred["peak_force"] == pytest.approx(0.158, rel=0.02)
-    assert pred["duration"] == pytest.approx(3000, rel=0.01)
-    pred = dry_run(protocols.standard(1), RunOptions(max_force=0.05), twin_factory=twin)
-    assert pred["limit_tripped"]
+    assert pred.status == "completed" and not pred.would_trip
+    assert pred.summary.peak == pytest.approx(0.158, rel=0.02)
+    assert pred.summary.duration == pytest.approx(3000, rel=0.01)
+    pred = dry_run(protocols.standard(1), RunOptions(limits=SafetyLimits(max_force=0.05)),
+                   twin_factory=twin)
+    assert pred.would_trip and pred.trip.check in ("max_force", "predicted_force")
 
 
 def test_contact_search_finds_the_packing():
@@ -310,7 +315,7 @@ import sys
 from rigs import build_rig
 from drivers.clock import VirtualClock
 import protocols
-from protocols.runner import Runner, RunOptions
+from protocols.engine import Runner, RunOptions
 from app.services.modeling import live_model_for
 rig = build_rig("sim-3d")
 rig.clock.speed = 50.0
@@ -415,8 +420,8 @@ def test_cli_bad_protocol_file_and_options(tmp_path, capsys):
     assert r.returncode == 2 and "colour" in r.stderr
     r = _cli(capsys, "run", "p1", "--rig", tmp_path / "nope.toml")
     assert r.returncode == 2 and "not found" in r.stderr
-    r = _cli(capsys, "run", "p1", "--set", "strain=0.9")
-    assert r.returncode == 2 and "strain" in r.stderr
+    r = _cli(capsys, "run", "p1", "--set", "strain=0.9")    # 79 mm: far beyond the travel
+    assert r.returncode == 2 and "outside the travel window" in r.stderr
 
 
 def test_cli_protocols_list_and_show(capsys):
@@ -437,7 +442,8 @@ def test_emulator_fault_switches_end_in_safe_state(tmp_path, fault, exc_name, re
     exception, the runner's safe state (retracted when the link still works) and an intact
     run folder."""
     rig = build_rig("sim-3d-serial")
-    rig.config["experiment"]["safe_state_timeout"] = 8.0
+    rig.settings = replace(rig.settings, experiment=replace(rig.experiment,
+                                                            safe_state_timeout=8.0))
     emulator = rig.context.shared["emulators"][0]
     fired = []
 

@@ -66,6 +66,7 @@ class TestSimStrainSensor(_SimDevice, StrainSensorContract):
 def _drive_p1_like(rig, rate=1000.0, depth=2.645e-3, ramp=1000.0, hold=1000.0):
     """Move in at constant velocity, hold, retract; return (t, F, true u)."""
     stage, force, clock = rig.stage, rig.force, rig.clock
+    stage.keep_history = True            # the true path of the whole run is asked for below
     stage.reference()
     force.configure(rate=rate, block_size=int(rate // 10), calibration=2.0)
     force.tare(0.5)

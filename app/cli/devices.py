@@ -177,7 +177,7 @@ def cmd_calibrate_force(args: Any) -> int:
         print(f"softrig: error: rig {rig.name} has no force sensor to calibrate",
               file=sys.stderr)
         return EXIT_USAGE
-    sensor = rig.force
+    sensor: Any = rig.force     # place_load: the simulated cell's (--simulate-masses)
     out = check_output_file(Path(args.out) if args.out else default_path(rig.name),
                             force=args.force, what="calibration file")
     try:

@@ -10,11 +10,20 @@ import time
 from pathlib import Path
 from typing import Any, Callable
 
+from typing import TYPE_CHECKING, TextIO
+
 from app.cli.errors import EXIT_FAILURE, EXIT_OK
 from app.cli.options import whole_number
 from app.services.outputs import check_output_dir
 from app.services.run_folders import unique_run_folder
 from core.units import SCALE, fmt_value
+
+if TYPE_CHECKING:   # the engine is imported when a run starts: --help stays instant
+    from app.services.live_model import SDVESLiveModel
+    from drivers.rig import Rig
+    from protocols.engine import RunOptions, Runner, RunResult
+    from protocols.engine.events import Event
+    from protocols.plan import Protocol
 
 
 def _fmt_si(value: float, unit: str, digits: int = 6) -> str:
@@ -48,7 +57,10 @@ def _parse_segments(text: str | None) -> tuple[int, ...]:
 class _Progress:
     """One-line progress bar on stderr from runner events (throttled in wall time)."""
 
-    def __init__(self, protocol, stream=None):
+    #: no time estimate before this share of the protocol is done (the first ones mislead)
+    ETA_AFTER = 0.01
+
+    def __init__(self, protocol: Protocol, stream: TextIO | None = None) -> None:
         self.protocol = protocol
         self.stream = sys.stderr if stream is None else stream   # the stderr of now, not of import
         self.segment = ""
@@ -57,35 +69,39 @@ class _Progress:
         self.quantity = "F" if protocol.control == "strain" else "P"
         self.unit = "N" if protocol.control == "strain" else "kPa"
 
-    def handle(self, event) -> None:
-        if event.kind == "setup":
-            self.stream.write(f"setup: {event.data['phase']}\n")
-        elif event.kind == "segment":
-            self.segment = event.data["name"]
-        elif event.kind == "progress":
+    def handle(self, event: Event) -> None:
+        from protocols.engine.events import (Failure, Finished, LimitTrip, Progress,
+                                             SafeStateStarted, SegmentStarted, SetupPhase)
+
+        if isinstance(event, SetupPhase):
+            self.stream.write(f"setup: {event.phase}\n")
+        elif isinstance(event, SegmentStarted):
+            self.segment = event.name
+        elif isinstance(event, Progress):
             now = time.monotonic()
             if now - self._last < 0.2:
                 return
             self._last = now
-            frac = event.data["fraction"]
+            frac = event.fraction
             wall = now - self._wall0
-            eta = wall * (1 - frac) / frac if frac > 0 else math.nan
-            value = event.data["value"] * SCALE[self.unit]
+            eta = (f"{wall * (1 - frac) / frac:6.1f} s" if frac >= self.ETA_AFTER
+                   else "   … s")
+            value = event.value * SCALE[self.unit]
             bar = "#" * int(30 * frac) + "-" * (30 - int(30 * frac))
-            self.stream.write(f"\r[{bar}] {100 * frac:5.1f}%  t={event.data['elapsed']:8.0f} s  "
-                              f"ETA {eta:6.1f} s  {self.quantity}={value:9.4g} {self.unit}  "
-                              f"ε={100 * event.data['strain']:.3f}%  {self.segment[:28]:28s}")
+            self.stream.write(f"\r[{bar}] {100 * frac:5.1f}%  t={event.elapsed:8.0f} s  "
+                              f"ETA {eta}  {self.quantity}={value:9.4g} {self.unit}  "
+                              f"ε={100 * event.strain:.3f}%  {self.segment[:28]:28s}")
             self.stream.flush()
-        elif event.kind == "safe_state":
+        elif isinstance(event, SafeStateStarted):
             self.stream.write("\nsafe state: stopping and retracting the stage, venting, "
                               "stopping the sensors\n")
-        elif event.kind in ("limit", "error"):
-            self.stream.write(f"\n{event.kind}: {event.data['message']}\n")
-        elif event.kind == "finished":
+        elif isinstance(event, (LimitTrip, Failure)):
+            self.stream.write(f"\n{event.kind}: {event.message}\n")
+        elif isinstance(event, Finished):
             self.stream.write("\n")
 
 
-def _acquire_override(proto, args) -> dict | None:
+def _acquire_override(proto: Protocol, args: argparse.Namespace) -> dict[str, Any] | None:
     """--acquire-rate as a rig override of the oversampled sensor's ``rate`` (the force in
     strain control, the pressure in stress control); None without the option."""
     from rundata.oversample import OVERSAMPLED
@@ -99,14 +115,15 @@ def _default_out(protocol_name: str) -> Path:
     return unique_run_folder("runs", protocol_name)
 
 
-def cmd_run(args) -> int:
+def cmd_run(args: argparse.Namespace) -> int:
+    """``softrig run``: a protocol on a rig (or, with --dry-run, on its simulated twin)."""
     import protocols
     from drivers.clock import VirtualClock
-    from protocols.runner import RunOptions, Runner
     from rigs import build_rig
 
     proto = protocols.load_protocol(args.protocol, **_parse_sets(args.set))
     every = None if args.live_fit is None else _live_fit_every(args.live_fit)  # before any I/O
+    segments = _parse_segments(args.full_rate_segments)
     out = None
     if not args.dry_run:  # before anything connects: the folder must be writable
         out = check_output_dir(Path(args.out) if args.out else _default_out(proto.name),
@@ -116,57 +133,75 @@ def cmd_run(args) -> int:
     rig = build_rig(args.rig, seed=args.seed, overrides=_acquire_override(proto, args))
     if args.realtime and isinstance(rig.clock, VirtualClock):
         rig.clock.speed = 1.0
-    try:
+    return _run_on(rig, proto, args, out=out, runs_dir=runs_dir, seed=args.seed,
+                   metadata={"protocol_source": proto.source()}, live_fit_every=every,
+                   find_contact=args.find_contact, record_rate=args.record_rate,
+                   full_rate_segments=segments, dry_run=args.dry_run)
+
+
+def cmd_rerun(args: argparse.Namespace) -> int:
+    """``softrig rerun``: a recorded run's protocol again, on its recorded rig by default."""
+    from protocols.runs import protocol_of_run
+    from rigs import build_rig
+    from rundata.runfile import open_run, print_warnings
+
+    run = open_run(args.run_dir)
+    print_warnings(run)
+    proto = protocol_of_run(run.metadata)
+    rig_spec = args.rig or run.metadata["rig"]["config"]
+    seed = run.metadata.get("seed", 0) if args.seed is None else args.seed
+    out = check_output_dir(Path(args.out) if args.out else _default_out(proto.name),
+                           "run folder")
+    rig = build_rig(rig_spec, seed=seed,
+                    source=f"{Path(run.folder) / 'metadata.json'} (the recorded rig)")
+    return _run_on(rig, proto, args, out=out, runs_dir=out.parent, seed=seed,
+                   metadata={"protocol_source": proto.source(), "rerun_of": str(run.folder)})
+
+
+def _run_on(rig: Rig, proto: Protocol, args: argparse.Namespace, *, out: Path | None,
+            runs_dir: Path, seed: int, metadata: dict[str, Any],
+            live_fit_every: float | None = None, dry_run: bool = False,
+            **options: Any) -> int:
+    """The one path of ``run`` and ``rerun``: the live model, the engine on a thread with
+    the progress bar and the signals, the live fit, the summary; closes ``rig``."""
+    from protocols.engine import RunOptions, Runner, RunStatus
+
+    with rig:
         live = _live_model(args.model, rig, proto, runs_dir)
-    except ValueError:
-        rig.close()
-        raise
-    print(f"model: {live.choice.note}")
-    options = RunOptions(find_contact=args.find_contact, seed=args.seed, live_model=live,
-                         metadata={"protocol_source": proto.source()},
-                         record_rate=args.record_rate,
-                         full_rate_segments=_parse_segments(args.full_rate_segments))
-    if args.dry_run and not rig.simulated:     # the twin only: the hardware is not touched
-        return _dry_run(proto, rig, options)
-    rig.connect()
-    try:
-        proto.validate(protocols.rig_capabilities(
-            rig, proto, contact_position=rig.config.get("experiment", {}).get("contact_position")))
-    except ValueError:
-        rig.close()
-        raise
-    if args.dry_run:
-        return _dry_run(proto, rig, options)
-    options.out_dir = out
-    options.progress_interval = max(proto.duration / 500.0, 0.1)
-    fitter = None
-    if every is not None and out is not None:     # out is None only for a dry run
-        from app.services.live_fit import LiveFitter
+        print(f"model: {live.choice.note}")
+        run_options = RunOptions(out_dir=out, seed=seed, live_model=live, metadata=metadata,
+                                 progress_interval=max(proto.duration / 500.0, 0.1),
+                                 **options)
+        if dry_run:
+            return _dry_run(proto, rig, run_options)
+        fitter = None
+        if live_fit_every is not None and out is not None:
+            from app.services.live_fit import LiveFitter
 
-        fitter = LiveFitter(out, proto, live.choice.params, every=every,
-                            control=proto.control, height=proto.height, rig_config=rig.config)
-    runner = Runner(rig, proto, options, block_sinks=[fitter.sink] if fitter else ())
-    try:
-        res, signal_code = _execute(runner, proto)
-    finally:
-        rig.close()
-        if fitter is not None:
-            n = fitter.close()
-            print(f"live fit: {n} fit(s) recorded in {fitter.path}")
+            fitter = LiveFitter(out, proto, live.choice.params, every=live_fit_every,
+                                control=proto.control, height=proto.height,
+                                rig_config=rig.config)
+        runner = Runner(rig, proto, run_options, block_sinks=[fitter.sink] if fitter else ())
+        try:
+            res, signal_code = _execute(runner, proto)
+        finally:
+            if fitter is not None:
+                n = fitter.close()
+                print(f"live fit: {n} fit(s) recorded in {fitter.path}")
     code = _print_summary(proto, res, no_figure=args.no_figure)
-    return signal_code if signal_code and res.status != "completed" else code
+    return signal_code if signal_code and res.status is not RunStatus.COMPLETED else code
 
 
-def _execute(runner, proto):
+def _execute(runner: Runner, proto: Protocol) -> tuple[RunResult, int | None]:
     """Run ``runner`` on an engine thread with the progress bar on stderr and the signals of
-    :mod:`app.cli.interrupts` routed to it. Returns (RunResult, exit code of the signal that ended
-    the run or None); re-raises what ``run()`` raised before anything moved."""
+    :mod:`app.cli.interrupts` routed to it. Returns (RunResult, exit code of the signal that
+    ended the run or None); re-raises what ``run()`` raised before anything moved."""
     from app.cli.interrupts import RunInterrupts
 
     progress = _Progress(proto)
-    result = {}
+    result: dict[str, Any] = {}
 
-    def engine():
+    def engine() -> None:
         try:
             result["r"] = runner.run()
         except BaseException as exc:  # noqa: BLE001 - re-raised on the main thread below
@@ -185,7 +220,8 @@ def _execute(runner, proto):
     return result["r"], interrupts.exit_code
 
 
-def _live_model(source, rig, proto, runs_dir):
+def _live_model(source: str | None, rig: Rig, proto: Protocol,
+                runs_dir: Path) -> SDVESLiveModel:
     from app.services.live_model import SDVESLiveModel
     from app.services.model_source import resolve_model
 
@@ -202,94 +238,71 @@ def _live_fit_every(text: str) -> float:
     return every
 
 
-def _dry_run(proto, rig, options) -> int:
-    """Predict ``proto`` on ``rig``'s simulated twin and print it; closes ``rig``."""
-    from protocols.runner import dry_run
+def _quantity_unit(control: str) -> tuple[str, str, int]:
+    """(what peak/final/minimum are of, its display unit, digits) for a control mode."""
+    return ("force", "N", 6) if control == "strain" else ("strain", "%", 4)
+
+
+def _dry_run(proto: Protocol, rig: Rig, options: RunOptions) -> int:
+    """Predict ``proto`` on ``rig``'s simulated twin and print it."""
+    from protocols.engine import dry_run
     from rigs import twin_factory
 
-    try:
-        pred = dry_run(proto, options, twin_factory=twin_factory(rig))
-    finally:
-        rig.close()
-    key = "force" if proto.control == "strain" else "strain"
-    unit = "N" if key == "force" else ""
+    pred = dry_run(proto, options, twin_factory=twin_factory(rig))
+    key, unit, digits = _quantity_unit(proto.control)
+    s = pred.summary
     print(f"dry run of {proto.name} on the simulated twin of {rig.name}:")
-    print(f"  predicted peak {key}  {_fmt_si(pred['peak_' + key], unit)}")
-    print(f"  predicted min {key}   {_fmt_si(pred['min_' + key], unit)}")
-    print(f"  duration             {pred['duration']:.1f} s")
-    print(f"  limit trip           {'YES: ' + pred['reason'] if pred['limit_tripped'] else 'no'}")
+    print(f"  predicted peak {key}  {_fmt_si(_nan(s.peak), unit, digits)}")
+    print(f"  predicted min {key}   {_fmt_si(_nan(s.minimum), unit, digits)}")
+    print(f"  duration             {s.duration:.1f} s")
+    print(f"  limit trip           {'YES: ' + pred.reason if pred.would_trip else 'no'}")
     missing = [] if rig.simulated else rig.limits.missing(rig.devices)
     if missing:
         print(f"  note: the real rig needs [limits] {'; '.join(missing)} before a run")
-    return EXIT_FAILURE if pred["limit_tripped"] else EXIT_OK
+    return EXIT_FAILURE if pred.would_trip else EXIT_OK
 
 
-def _print_summary(proto, res, no_figure=False) -> int:
+def _nan(x: float | None) -> float:
+    return math.nan if x is None else x
+
+
+def _print_summary(proto: Protocol, res: RunResult, no_figure: bool = False) -> int:
+    from protocols.engine import RunStatus
     from rundata.runfile import open_run
 
     s = res.summary
     print(f"{proto.name}: {res.status}" + (f" ({res.reason})" if res.reason else ""))
-    if not s["samples"]:
+    key, unit, digits = _quantity_unit(proto.control)
+    if not s.samples:
         print("  no samples recorded")
-    elif proto.control == "strain":
-        print(f"  peak force      {_fmt_si(s['peak_force'], 'N')}")
-        print(f"  final force     {_fmt_si(s['final_force'], 'N')}")
-        print(f"  min force       {_fmt_si(s['min_force'], 'N')}")
-        print(f"  model RMS error {_fmt_si(s['model_rms_error'], 'N')}")
     else:
-        print(f"  peak strain     {_fmt_si(s['peak_strain'], '%', 4)}")
-        print(f"  final strain    {_fmt_si(s['final_strain'], '%', 4)}")
-        print(f"  min strain      {_fmt_si(s['min_strain'], '%', 4)}")
-        print(f"  model RMS error {_fmt_si(s['model_rms_error'], '%', 4)} strain")
-    if s.get("model_band_samples"):    # no band line for a run without samples
-        print(f"  outside ±2σ band {_fmt_si(s['band_outside_fraction'], '%', 3)} of "
-              f"{s['model_band_samples']} samples (σ² = σ_model² + σ_noise², force); "
-              f"largest |residual|/σ {s['max_standardised_residual']:.3g}")
-    if s.get("model_strain_band_samples"):     # stress control: the inverse model's band
-        print(f"  outside ±2σ band {_fmt_si(s['strain_band_outside_fraction'], '%', 3)} of "
-              f"{s['model_strain_band_samples']} samples (σ² = σ_model² + σ_noise², strain); "
-              f"largest |residual|/σ {s['strain_max_standardised_residual']:.3g}")
-    print(f"  samples {s['samples']}, duration {s['duration']:.1f} s")
+        print(f"  peak {key:11s}{_fmt_si(_nan(s.peak), unit, digits)}")
+        print(f"  final {key:10s}{_fmt_si(_nan(s.final), unit, digits)}")
+        print(f"  min {key:12s}{_fmt_si(_nan(s.minimum), unit, digits)}")
+        print(f"  model RMS error {_fmt_si(_nan(s.model_rms_error), unit, digits)}"
+              + (" strain" if key == "strain" else ""))
+    m = s.model
+    if m.get("model_band_samples"):    # no band line for a run without samples
+        print(f"  outside ±2σ band {_fmt_si(m['band_outside_fraction'], '%', 3)} of "
+              f"{m['model_band_samples']} samples (σ² = σ_model² + σ_noise², force); "
+              f"largest |residual|/σ {m['max_standardised_residual']:.3g}")
+    if m.get("model_strain_band_samples"):     # stress control: the inverse model's band
+        print(f"  outside ±2σ band {_fmt_si(m['strain_band_outside_fraction'], '%', 3)} of "
+              f"{m['model_strain_band_samples']} samples (σ² = σ_model² + σ_noise², strain); "
+              f"largest |residual|/σ {m['strain_max_standardised_residual']:.3g}")
+    if s.coverage:
+        print("  checked         " + ", ".join(
+            f"{q} {100 * c.fraction:.4g} %" for q, c in s.coverage.items()
+            if c.watched > 0) + " of the watched time (safety monitor)")
+    print(f"  samples {s.samples}, duration {s.duration:.1f} s")
     if res.folder is not None:
         print(f"  run folder      {res.folder}")
-        if not no_figure and s["samples"]:
+        if not no_figure and s.samples:
             from app.services.figures import run_figure
 
             fig = run_figure(open_run(res.folder), Path(res.folder) / "run.png")
             print(f"  figure          {fig}")
-    return EXIT_OK if res.status == "completed" else EXIT_FAILURE
-
-
-def cmd_rerun(args) -> int:
-    from rundata.runfile import open_run, print_warnings
-    from protocols.runner import RunOptions, Runner
-    from protocols.runs import protocol_of_run
-    from rigs import build_rig
-
-    run = open_run(args.run_dir)
-    print_warnings(run)
-    proto = protocol_of_run(run.metadata)
-    rig_spec = args.rig or run.metadata["rig"]["config"]
-    seed = run.metadata.get("seed", 0) if args.seed is None else args.seed
-    out = check_output_dir(Path(args.out) if args.out else _default_out(proto.name),
-                           "run folder")
-    rig = build_rig(rig_spec, seed=seed,
-                    source=f"{Path(run.folder) / 'metadata.json'} (the recorded rig)")
-    try:
-        live = _live_model(args.model, rig, proto, out.parent)
-    except ValueError:
-        rig.close()
-        raise
-    print(f"model: {live.choice.note}")
-    options = RunOptions(out_dir=out, seed=seed, live_model=live,
-                         metadata={"protocol_source": proto.source(),
-                                   "rerun_of": str(run.folder)})
-    try:
-        res, signal_code = _execute(Runner(rig, proto, options), proto)
-    finally:
-        rig.close()
-    code = _print_summary(proto, res, no_figure=args.no_figure)
-    return signal_code if signal_code and res.status != "completed" else code
+    return EXIT_OK if res.status is RunStatus.COMPLETED else EXIT_FAILURE
 
 
 def register(sub: Any, add: Callable[..., argparse.ArgumentParser]) -> None:

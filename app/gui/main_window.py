@@ -506,7 +506,7 @@ class MainWindow(QtWidgets.QMainWindow):
     def start_run(self) -> None:
         """Start the protocol shown in the protocol panel (when it is ready) in the rig
         process."""
-        from protocols.runner import STRAIN_COLUMNS, STRESS_COLUMNS
+        from protocols.engine.recording import STRAIN_COLUMNS, STRESS_COLUMNS
 
         rig, host = self.rig, self.devices
         if self.running or not self.protocol_panel.ready or rig is None or host is None:

@@ -11,7 +11,7 @@ __all__ = ["PRELOAD", "BACKGROUND_NICE", "process_context", "lower_priority"]
 
 
 #: modules the worker processes' fork server imports once (each worker then starts with them)
-PRELOAD = ["numpy", "models", "rundata.recorder", "protocols.runner", "rigs",
+PRELOAD = ["numpy", "models", "rundata.recorder", "protocols.engine", "rigs",
            "app.gui.rig_process"]
 
 

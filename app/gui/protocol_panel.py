@@ -468,14 +468,14 @@ class ProtocolPanel(QtWidgets.QGroupBox):
             self.dry_label.setStyleSheet(_ERROR_STYLE)
             return
         self.dry_run_result = result
-        key = "force" if self.protocol is None or self.protocol.control == "strain" else "strain"
-        peak, low = result.get(f"peak_{key}", math.nan), result.get(f"min_{key}", math.nan)
-        if key == "force":
+        s = result.summary
+        peak = math.nan if s.peak is None else s.peak
+        low = math.nan if s.minimum is None else s.minimum
+        if s.quantity == "force":
             vals = f"peak force {peak:.4g} N, min {low:.3g} N"
         else:
             vals = f"peak strain {100 * peak:.4g} %, min {100 * low:.3g} %"
-        trip = (f"LIMIT TRIP: {result.get('reason', '')}" if result.get("limit_tripped")
-                else f"no limit trip ({result.get('status')})")
-        self.dry_label.setStyleSheet(_ERROR_STYLE if result.get("limit_tripped") else "")
-        self.dry_label.setText(f"twin: {vals}, {fmt_duration(result.get('duration'))} "
-                               f"incl. set-up; {trip}")
+        trip = (f"LIMIT TRIP: {result.reason}" if result.would_trip
+                else f"no limit trip ({result.status})")
+        self.dry_label.setStyleSheet(_ERROR_STYLE if result.would_trip else "")
+        self.dry_label.setText(f"twin: {vals}, {fmt_duration(s.duration)} incl. set-up; {trip}")

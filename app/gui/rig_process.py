@@ -140,7 +140,7 @@ class _Server:
         self.run_thread.start()
 
     def _run(self, spec: RunSpec) -> None:
-        from protocols.runner import Runner, RunOptions
+        from protocols.engine import RunOptions, Runner
 
         from ..services.modeling import live_model_for, start_live_fitter
 

@@ -14,6 +14,7 @@ import numpy as np
 import models
 from core.geometry import (displacement_from_strain_3d,
                              log_strain_from_displacement)
+from protocols.engine import DryRunResult
 from protocols.runs import protocol_of_run
 
 from .live_fit import LIVE_FIT_MAX_SAMPLES, fit_snapshot
@@ -56,12 +57,13 @@ def start_live_fitter(rig, protocol, folder, source: str | None, every: float,
                       height=protocol.height, rig_config=rig.config, hold_tau_w=hold_tau_w)
 
 
-def twin_dry_run(protocol, rig_config: dict, source: str, preset: str | None) -> dict:
-    """``protocols.runner.dry_run`` of ``protocol`` on the simulated twin of the rig with
+def twin_dry_run(protocol, rig_config: dict, source: str,
+                 preset: str | None) -> DryRunResult:
+    """``protocols.engine.dry_run`` of ``protocol`` on the simulated twin of the rig with
     this (checked) configuration, with the live model of ``preset`` (the rig's default when
     None; none when it cannot be resolved). Arguments and result are picklable: the GUI
     runs it in a worker process."""
-    from protocols.runner import RunOptions, dry_run
+    from protocols.engine import RunOptions, dry_run
     from rigs import describe_rig, twin_factory
 
     rig = describe_rig(rig_config, source=source)
@@ -73,12 +75,11 @@ def twin_dry_run(protocol, rig_config: dict, source: str, preset: str | None) ->
 
 
 def stress_geometry(rig_config: dict) -> tuple[float, float]:
-    """(effective area in m², packing length in m) of a stress-controlled rig, looked up
-    like the runner does: [experiment], then [sim], then the simulated rig's defaults."""
-    exp, sim = rig_config.get("experiment", {}), rig_config.get("sim", {})
-    area = float(exp.get("effective_area", sim.get("effective_area", 4e-6)))
-    length = float(exp.get("length", sim.get("length", 8e-3)))
-    return area, length
+    """(effective area in m², packing length in m) of a stress-controlled rig with this
+    checked configuration, as the run engine takes them (:meth:`RigSettings.stress_geometry`)."""
+    from rigs.schema import settings_of
+
+    return settings_of(rig_config).stress_geometry()
 
 
 def _grid(protocol, n: int) -> np.ndarray:

@@ -165,26 +165,25 @@ def run_point(spec: PointSpec) -> dict:
     ``<folder>/point.json`` before returning.
     """
     import protocols
+    from protocols.engine import RunOptions, Runner
     from rigs import build_rig, load_rig_config
-    from protocols.runner import RunOptions, Runner
 
     folder = Path(spec.folder)
     if folder.exists():
         shutil.rmtree(folder)  # an interrupted earlier attempt: start the point afresh
     folder.mkdir(parents=True)
     config, _ = load_rig_config(spec.rig)
-    rig = build_rig(_apply_truth(config, spec.truth), seed=spec.seed + spec.index)
     proto = protocols.load_protocol(spec.protocol, dict(spec.settings))
     t0 = time.perf_counter()
-    try:
+    with build_rig(_apply_truth(config, spec.truth), seed=spec.seed + spec.index) as rig:
         result = Runner(rig, proto, RunOptions(out_dir=folder / "run",
                                                seed=spec.seed + spec.index)).run()
-    finally:
-        rig.close()
+    summary = result.summary.as_dict()
+    summary.pop("coverage", None)      # a table of its own in the run's metadata
     row: dict[str, Any] = {"index": spec.index, "key": spec.key,
                            "settings": dict(spec.settings), "truth": dict(spec.truth),
-                           "status": result.status, "reason": result.reason,
-                           "run": str(folder / "run"), **result.summary,
+                           "status": result.status.value, "reason": result.reason,
+                           "run": str(folder / "run"), **summary,
                            "wall_time": time.perf_counter() - t0}
     if spec.fit and result.status == "completed":
         row.update(_fit_row(spec.fit, folder / "run"))

@@ -1,0 +1,543 @@
+"""The safety monitor: every limit of a run in one place, checked on every reading.
+
+Everything the engine acquires while a run (or a manual move) can move or load the sample
+passes :meth:`SafetyMonitor.observe` before the engine goes on. A check is a small object
+with one job (:class:`Check`: a :class:`Reading` in, ``None`` or a :class:`Trip` out), in the
+spirit of bluesky's suspenders: a new limit is one class. The monitor
+
+- **fails closed**: a NaN, infinite or missing reading is a sensor fault
+  (:class:`FiniteReadings`; ``[limits] bad_samples`` may allow a bounded number of isolated
+  ones), and so are readings that stop changing where noise would make them change
+  (:class:`StuckReadings`);
+- **knows each sensor's measurable range**: a reading at its end is clipped — the value may
+  be anything beyond — and trips as "sensor saturated" (:class:`MeasurableRange`);
+- holds the **limits**: force (:class:`UpperLimit`, with :class:`PredictedForce` stopping the
+  stage at the time a line through the recent force crosses the limit, never beyond the end
+  of the commanded motion), strain, pressure (both ends), the travel window
+  (:class:`TravelWindow`);
+- watches the **stage controller's health** (:class:`StageHealthy`: the first motion error,
+  limit switch or servo drop) and the **following error** (:class:`FollowingError`:
+  measured position against the commanded path);
+- **accounts for coverage**: for every watched quantity, which stretches of the watched
+  time its samples covered (:class:`~protocols.engine.result.Coverage`); a gap is a failure.
+
+:func:`preflight` is the part that runs before anything moves, on the connected devices:
+missing limits, limits beyond what the hardware can do or measure, the plan against the
+rig's capabilities and travel, the disk space for the data. Units SI throughout.
+"""
+from __future__ import annotations
+
+import math
+from collections.abc import Iterable, Mapping, Sequence
+from dataclasses import dataclass
+from typing import Protocol as TypingProtocol
+
+import numpy as np
+
+from drivers.interfaces import StageHealth
+from drivers.limits import SafetyLimits
+
+from .result import Coverage, Trip
+
+__all__ = ["Reading", "CommandedMotion", "Check", "LimitTripped", "FiniteReadings",
+           "MeasurableRange", "UpperLimit", "LowerLimit", "StuckReadings", "PredictedForce",
+           "TravelWindow", "StageHealthy", "FollowingError", "SafetyMonitor", "UNITS",
+           "stuck_run_length"]
+
+#: quantity → SI unit (messages)
+UNITS = {"force": "N", "pressure": "Pa", "strain": "", "position": "m", "stage": ""}
+#: the largest isolated bad samples a rig file may allow per quantity and run
+MAX_BAD_SAMPLES = 100
+#: probability of a false "stuck" alarm for one run of equal readings
+STUCK_FALSE_ALARM = 1e-9
+
+
+class LimitTripped(Exception):
+    """The safety monitor stopped the run; ``trip`` says which check, value, limit and when."""
+
+    def __init__(self, trip: Trip) -> None:
+        self.trip = trip
+        super().__init__(trip.message)
+
+
+@dataclass
+class Reading:
+    """Readings of one quantity: ``values`` (SI) at increasing rig times ``t`` (s), both shape
+    (n,); ``clipped`` marks samples the sensor itself saw clip (None: not known); ``health``
+    the stage controller's status for ``quantity == "stage"``."""
+
+    quantity: str
+    t: np.ndarray
+    values: np.ndarray
+    clipped: np.ndarray | None = None
+    health: StageHealth | None = None
+    sensor: str = ""
+
+
+@dataclass(frozen=True)
+class CommandedMotion:
+    """What the stage was told last: from rig time ``t0`` at ``x0`` (m) towards ``target``
+    (m) at ``velocity`` (m/s, > 0); a hold is ``x0 == target``."""
+
+    t0: float
+    x0: float
+    target: float
+    velocity: float
+
+    @property
+    def end(self) -> float:
+        """Rig time the motion reaches its target at the commanded velocity (s)."""
+        return self.t0 + abs(self.target - self.x0) / self.velocity
+
+    def position(self, t: np.ndarray) -> np.ndarray:
+        """Where the plate should be at times ``t`` on a constant-velocity path (m)."""
+        step = np.clip((t - self.t0) * self.velocity, 0.0, abs(self.target - self.x0))
+        return self.x0 + math.copysign(1.0, self.target - self.x0) * step
+
+
+class Check(TypingProtocol):
+    """One safety check. ``quantity`` names the readings it looks at; ``check`` returns why
+    they trip (a :class:`Trip`) or None. ``commanded`` hears about every new motion."""
+
+    quantity: str
+
+    def check(self, reading: Reading) -> Trip | None: ...
+
+    def commanded(self, motion: CommandedMotion | None) -> None: ...
+
+
+def _fmt(value: float, quantity: str) -> str:
+    unit = UNITS.get(quantity, "")
+    if quantity == "position":
+        return f"{value * 1e3:.6g} mm"
+    if quantity == "strain":
+        return f"{value * 100:.4g} %"
+    return f"{value:.4g} {unit}".rstrip()
+
+
+class _Passive:
+    """Checks that ignore commanded motions."""
+
+    def commanded(self, motion: CommandedMotion | None) -> None:
+        return None
+
+
+# ------------------------------------------------------------------------------ sensor checks
+class FiniteReadings(_Passive):
+    """Fail closed: NaN and infinite readings are a sensor fault. Up to ``allowed`` isolated
+    ones per run (each between two good readings) are tolerated and counted; two in a row,
+    or one more than allowed, trip."""
+
+    def __init__(self, quantity: str, sensor: str, allowed: int = 0) -> None:
+        if not (isinstance(allowed, int) and 0 <= allowed <= MAX_BAD_SAMPLES):
+            raise ValueError(f"bad_samples must be a whole number from 0 to "
+                             f"{MAX_BAD_SAMPLES}, got {allowed!r}")
+        self.quantity, self.sensor, self.allowed = quantity, sensor, allowed
+        self.tolerated = 0
+        self._last_bad = False
+
+    def check(self, reading: Reading) -> Trip | None:
+        bad = ~np.isfinite(reading.values)
+        if not bad.any():
+            self._last_bad = False
+            return None
+        run = bad[1:] & bad[:-1]
+        first_bad = int(np.flatnonzero(bad)[0])
+        if (self._last_bad and bad[0]) or run.any() or \
+                self.tolerated + int(bad.sum()) > self.allowed:
+            t = float(reading.t[first_bad])
+            what = "NaN" if np.isnan(reading.values[first_bad]) else "infinite"
+            return Trip("sensor_fault", self.quantity,
+                        f"sensor fault: {self.sensor} read {int(bad.sum())} {what} "
+                        f"{self.quantity} value(s) from t = {t:.6g} s "
+                        f"({self.tolerated} isolated bad sample(s) tolerated before, "
+                        f"[limits] bad_samples = {self.allowed})", t)
+        self.tolerated += int(bad.sum())
+        self._last_bad = bool(bad[-1])
+        return None
+
+
+class MeasurableRange(_Passive):
+    """A reading at or beyond the end of the sensor's measurable range ``[low, high]`` (or
+    one the sensor marks as clipped) is saturated: the true value may be anything beyond."""
+
+    def __init__(self, quantity: str, sensor: str, low: float, high: float) -> None:
+        self.quantity, self.sensor, self.low, self.high = quantity, sensor, low, high
+
+    def check(self, reading: Reading) -> Trip | None:
+        v = reading.values
+        out = (v >= self.high) | (v <= self.low)
+        if reading.clipped is not None:
+            out = out | reading.clipped
+        if not out.any():
+            return None
+        i = int(np.flatnonzero(out)[0])
+        t, value = float(reading.t[i]), float(v[i])
+        return Trip("saturated", self.quantity,
+                    f"sensor saturated: {self.sensor} reads {_fmt(value, self.quantity)} at "
+                    f"t = {t:.6g} s, at the end of its measurable range "
+                    f"[{_fmt(self.low, self.quantity)}, {_fmt(self.high, self.quantity)}]: "
+                    f"the true {self.quantity} may be anything beyond", t, value=value,
+                    limit=self.high if value > 0 else self.low)
+
+
+class UpperLimit(_Passive):
+    """``values`` (their magnitude with ``magnitude``) above ``limit`` + ``tolerance`` trip as
+    ``name`` (the ``[limits]`` key)."""
+
+    def __init__(self, name: str, quantity: str, limit: float, *, magnitude: bool = False,
+                 tolerance: float = 0.0) -> None:
+        self.name, self.quantity, self.limit = name, quantity, limit
+        self.magnitude, self.tolerance = magnitude, tolerance
+
+    def check(self, reading: Reading) -> Trip | None:
+        v = np.abs(reading.values) if self.magnitude else reading.values
+        over = v > self.limit + self.tolerance
+        if not over.any():
+            return None
+        i = int(np.flatnonzero(over)[0])
+        t, value = float(reading.t[i]), float(reading.values[i])
+        return Trip(self.name, self.quantity,
+                    f"{self.quantity} {_fmt(value, self.quantity)} > limit "
+                    f"{_fmt(self.limit, self.quantity)} ([limits] {self.name}) at "
+                    f"t = {t:.6g} s", t, value=value, limit=self.limit)
+
+
+class LowerLimit(_Passive):
+    """``values`` below ``limit`` − ``tolerance`` trip as ``name``."""
+
+    def __init__(self, name: str, quantity: str, limit: float, *,
+                 tolerance: float = 0.0) -> None:
+        self.name, self.quantity, self.limit, self.tolerance = name, quantity, limit, tolerance
+
+    def check(self, reading: Reading) -> Trip | None:
+        under = reading.values < self.limit - self.tolerance
+        if not under.any():
+            return None
+        i = int(np.flatnonzero(under)[0])
+        t, value = float(reading.t[i]), float(reading.values[i])
+        return Trip(self.name, self.quantity,
+                    f"{self.quantity} {_fmt(value, self.quantity)} < limit "
+                    f"{_fmt(self.limit, self.quantity)} ([limits] {self.name}) at "
+                    f"t = {t:.6g} s", t, value=value, limit=self.limit)
+
+
+def stuck_run_length(samples: np.ndarray) -> int | None:
+    """How many equal readings in a row betray a frozen sensor, from ``samples`` of its noise
+    at rest (raw, consecutive): the run length L with p^(L−1) < :data:`STUCK_FALSE_ALARM`,
+    p the (Laplace-smoothed) probability that two consecutive readings are equal. None when
+    the noise does not move the readings (a noise-free signal cannot show a freeze), or
+    when fewer than 20 samples were given."""
+    x = np.asarray(samples, dtype=float)
+    x = x[np.isfinite(x)]
+    if x.shape[0] < 20:
+        return None
+    equal = int(np.count_nonzero(x[1:] == x[:-1]))
+    p = (equal + 1) / (x.shape[0] - 1 + 2)
+    if p >= 0.5:
+        return None
+    return max(5, 1 + math.ceil(math.log(STUCK_FALSE_ALARM) / math.log(p)))
+
+
+class StuckReadings(_Passive):
+    """``run_length`` equal readings in a row (see :func:`stuck_run_length`) trip as a frozen
+    sensor: a frozen reading hides what the sample really does."""
+
+    def __init__(self, quantity: str, sensor: str, run_length: int) -> None:
+        self.quantity, self.sensor, self.run_length = quantity, sensor, run_length
+        self._run = 0
+        self._last = math.nan
+
+    def check(self, reading: Reading) -> Trip | None:
+        v = reading.values
+        if v.shape[0] == 0:
+            return None
+        n = v.shape[0]
+        changes = np.flatnonzero(v[1:] != v[:-1])   # reading i+1 differs from reading i
+        if float(v[0]) != self._last:
+            self._run = 0
+        self._last = float(v[-1])
+        if changes.shape[0] == 0:
+            self._run += n
+            longest = self._run
+        else:
+            longest = self._run + int(changes[0]) + 1     # the run the block continues
+            if n > self.run_length and changes.shape[0] > 1:
+                longest = max(longest, int((changes[1:] - changes[:-1]).max()))
+            self._run = n - 1 - int(changes[-1])
+        if longest < self.run_length:
+            return None
+        t = float(reading.t[-1])
+        return Trip("stuck", self.quantity,
+                    f"sensor fault: {self.sensor} read the same {self.quantity} "
+                    f"({_fmt(float(v[-1]), self.quantity)}) {longest} times in a row up to "
+                    f"t = {t:.6g} s, where its noise makes that improbable "
+                    f"(< {STUCK_FALSE_ALARM:g}): the reading is frozen", t)
+
+
+class PredictedForce:
+    """Stop the stage when the force will cross ``limit`` before the next check can act.
+
+    A least-squares line through the last ``window`` s of force predicts when it crosses the
+    limit (in magnitude). When that is within ``horizon`` s of the newest sample (the next
+    reading's time) and before the commanded motion ends (after it the plate stands still
+    and the force only relaxes), the trip is scheduled at the predicted crossing (``at``):
+    the engine stops the stage then, so the trip's margin does not grow with the rate."""
+
+    quantity = "force"
+
+    def __init__(self, limit: float, horizon: float, window: float = 0.2,
+                 name: str = "max_force") -> None:
+        self.limit, self.horizon, self.window, self.name = limit, horizon, window, name
+        self._t: list[np.ndarray] = []
+        self._f: list[np.ndarray] = []
+        self._motion_end = -math.inf
+
+    def commanded(self, motion: CommandedMotion | None) -> None:
+        self._motion_end = -math.inf if motion is None else motion.end
+
+    def check(self, reading: Reading) -> Trip | None:
+        good = np.isfinite(reading.values)
+        t, f = reading.t[good], reading.values[good]
+        if t.shape[0] == 0:
+            return None
+        self._t.append(t)
+        self._f.append(f)
+        newest = float(t[-1])
+        while len(self._t) > 1 and newest - float(self._t[1][0]) >= self.window:
+            del self._t[0], self._f[0]
+        if float(np.abs(f).max()) < 0.5 * self.limit:   # far from the limit: nothing to fit
+            return None
+        n = sum(c.shape[0] for c in self._t)
+        if n < 3:
+            return None
+        stride = max(1, n // 512)      # a line needs few points: bounded cost at 250 kS/s
+        tt = np.concatenate([c[::stride] for c in self._t]) - newest
+        ff = np.concatenate([c[::stride] for c in self._f])
+        dt = tt - tt.mean()
+        denom = float(np.dot(dt, dt))
+        if denom <= 0:
+            return None
+        slope = float(np.dot(dt, ff - ff.mean())) / denom
+        level = float(ff.mean()) - slope * float(tt.mean())     # the line at the newest sample
+        sign = math.copysign(1.0, level)
+        if sign * slope <= 0:
+            return None
+        crossing = newest + (sign * self.limit - level) / slope
+        if crossing > min(newest + self.horizon, self._motion_end):
+            return None
+        at = max(crossing, newest)
+        return Trip("predicted_force", "force",
+                    f"force {level:.4g} N rising at {slope:.4g} N/s crosses the limit "
+                    f"{self.limit:.4g} N ([limits] {self.name}) at t = {crossing:.6g} s: "
+                    f"stage stopped then", newest, at=at, value=level, limit=self.limit)
+
+
+# ------------------------------------------------------------------------------ stage checks
+class TravelWindow(_Passive):
+    """Measured positions outside ``[low, high]`` (m, stage coordinate) trip as ``travel``."""
+
+    quantity = "position"
+
+    def __init__(self, low: float, high: float) -> None:
+        self.low, self.high = low, high
+
+    def check(self, reading: Reading) -> Trip | None:
+        v = reading.values
+        out = (v < self.low) | (v > self.high)
+        if not out.any():
+            return None
+        i = int(np.flatnonzero(out)[0])
+        t, value = float(reading.t[i]), float(v[i])
+        return Trip("travel", "position",
+                    f"position {value * 1e3:.6g} mm outside the travel window "
+                    f"[{self.low * 1e3:.6g}, {self.high * 1e3:.6g}] mm at t = {t:.6g} s",
+                    t, value=value, limit=self.high if value > self.high else self.low)
+
+
+class StageHealthy(_Passive):
+    """The stage controller's first fault (motion error, limit switch) or a servo drop."""
+
+    quantity = "stage"
+
+    def __init__(self, stage: str) -> None:
+        self.stage = stage
+
+    def check(self, reading: Reading) -> Trip | None:
+        health = reading.health
+        problem = None if health is None else health.problem()
+        if problem is None:
+            return None
+        t = float(reading.t[-1])
+        return Trip("stage_fault", "stage", f"stage fault: {self.stage}: {problem} "
+                                            f"(seen at t = {t:.6g} s)", t)
+
+
+class FollowingError:
+    """The measured position against the commanded path: more than ``tolerance`` m off
+    (plus the lag a trapezoid with ``acceleration`` m/s² shows against a constant-velocity
+    path, v²/2a) trips as ``following_error``."""
+
+    quantity = "position"
+
+    def __init__(self, tolerance: float, acceleration: float | None = None) -> None:
+        self.tolerance, self.acceleration = tolerance, acceleration
+        self._motion: CommandedMotion | None = None
+        self._allowance = tolerance
+
+    def commanded(self, motion: CommandedMotion | None) -> None:
+        self._motion = motion
+        lag = 0.0
+        if motion is not None and self.acceleration:
+            lag = motion.velocity ** 2 / (2 * self.acceleration)
+        self._allowance = self.tolerance + lag
+
+    def check(self, reading: Reading) -> Trip | None:
+        motion = self._motion
+        if motion is None:
+            return None
+        err = np.abs(reading.values - motion.position(reading.t))
+        off = err > self._allowance
+        if not off.any():
+            return None
+        i = int(np.flatnonzero(off)[0])
+        t = float(reading.t[i])
+        return Trip("following_error", "position",
+                    f"following error {err[i] * 1e3:.4g} mm > {self._allowance * 1e3:.4g} mm "
+                    f"([limits] max_following_error {self.tolerance * 1e3:.4g} mm) at "
+                    f"t = {t:.6g} s: the stage at {reading.values[i] * 1e3:.6g} mm, the "
+                    f"commanded path at {float(motion.position(reading.t[i:i + 1])[0]) * 1e3:.6g}"
+                    f" mm", t, value=float(err[i]), limit=self._allowance)
+
+
+# ------------------------------------------------------------------------------ coverage
+class _Track:
+    """Coverage of one quantity: readings count as covering the time since the previous
+    one when they come at most ``max_interval`` s apart."""
+
+    def __init__(self, quantity: str, max_interval: float) -> None:
+        self.quantity, self.max_interval = quantity, max_interval
+        self.watched = self.checked = 0.0
+        self.samples = 0
+        self.gaps: list[tuple[float, float]] = []
+        self._since: float | None = None
+        self._last: float | None = None
+
+    def watch(self, t: float) -> None:
+        if self._since is None:
+            self._since = self._last = t
+
+    def add(self, times: np.ndarray) -> None:
+        self.samples += int(times.shape[0])
+        if self._last is None or times.shape[0] == 0:
+            return
+        first, newest = float(times[0]), float(times[-1])
+        if newest <= self._last:
+            return
+        gap = first - self._last
+        if gap > self.max_interval:
+            self.gaps.append((self._last, first))
+            self.checked += newest - first
+        else:
+            self.checked += newest - self._last
+        self._last = newest
+
+    def unwatch(self, t: float) -> None:
+        if self._since is None or self._last is None:
+            return
+        tail = t - self._last
+        if tail > self.max_interval:
+            self.gaps.append((self._last, t))
+        elif tail > 0:
+            self.checked += tail
+        self.watched += max(t - self._since, 0.0)
+        self._since = self._last = None
+
+    def report(self, bad: int) -> Coverage:
+        return Coverage(self.quantity, self.watched, min(self.checked, self.watched),
+                        self.samples, bad, tuple(self.gaps))
+
+
+# ------------------------------------------------------------------------------ the monitor
+class SafetyMonitor:
+    """The checks of one run (or manual move) and the coverage of what they watched.
+
+    Args:
+        checks: the checks (:class:`Check`), in the order they run on each reading.
+        intervals: watched quantity → the largest spacing (s) of its readings that still
+            counts as covered (about 1.5 sample periods for a sampled sensor).
+    """
+
+    def __init__(self, checks: Iterable[Check], intervals: Mapping[str, float]) -> None:
+        self.checks = list(checks)
+        self._by_quantity: dict[str, list[Check]] = {}
+        for check in self.checks:
+            self._by_quantity.setdefault(check.quantity, []).append(check)
+        self._tracks = {q: _Track(q, dt) for q, dt in intervals.items()}
+
+    def add(self, check: Check) -> None:
+        """One more check from now on (e.g. a frozen-reading check once a tare has measured
+        the sensor's noise)."""
+        self.checks.append(check)
+        self._by_quantity.setdefault(check.quantity, []).append(check)
+
+    def observe(self, reading: Reading) -> Trip | None:
+        """Run the checks of ``reading.quantity`` on it (every one, in order) and count it as
+        checked; returns the first trip (None: go on). A trip with ``at`` in the future is a
+        scheduled stop (a predicted crossing)."""
+        first: Trip | None = None
+        for check in self._by_quantity.get(reading.quantity, ()):
+            trip = check.check(reading)
+            if trip is not None and (first is None or (first.at is not None
+                                                       and trip.at is None)):
+                first = trip
+        track = self._tracks.get(reading.quantity)
+        if track is not None:
+            track.add(reading.t)
+        return first
+
+    def commanded(self, motion: CommandedMotion | None) -> None:
+        """Tell every check about the stage's new motion (None: stopped, nothing commanded)."""
+        for check in self.checks:
+            check.commanded(motion)
+
+    def watch(self, quantities: Sequence[str], t: float) -> None:
+        """From rig time ``t`` on, ``quantities`` must be read without gaps."""
+        for q in quantities:
+            if q in self._tracks:
+                self._tracks[q].watch(t)
+
+    def unwatch(self, quantities: Sequence[str], t: float) -> None:
+        """``quantities`` are no longer watched after ``t`` (the data up to ``t`` must have
+        been read: what was not is a gap)."""
+        for q in quantities:
+            if q in self._tracks:
+                self._tracks[q].unwatch(t)
+
+    def coverage(self) -> dict[str, Coverage]:
+        """Every watched quantity's coverage so far (unwatch first to close a stretch)."""
+        bad: dict[str, int] = {}
+        for check in self.checks:
+            if isinstance(check, FiniteReadings):
+                bad[check.quantity] = bad.get(check.quantity, 0) + check.tolerated
+        return {q: track.report(bad.get(q, 0)) for q, track in self._tracks.items()}
+
+    @staticmethod
+    def unchecked(coverage: Mapping[str, Coverage]) -> Trip | None:
+        """The first gap of ``coverage`` as a failure (None when every watched second was
+        checked)."""
+        for c in coverage.values():
+            if c.gaps:
+                t0, t1 = c.gaps[0]
+                return Trip("unchecked", c.quantity,
+                            f"unchecked time: no {c.quantity} reading passed the safety "
+                            f"monitor from t = {t0:.6g} s to {t1:.6g} s "
+                            f"({len(c.gaps)} gap(s), {100 * c.fraction:.4g} % of "
+                            f"{c.watched:.6g} s checked)", t0)
+        return None
+
+
+def limit_or_none(limits: SafetyLimits, name: str) -> float | None:
+    """``limits.<name>`` (None when not set)."""
+    value = getattr(limits, name)
+    return None if value is None else float(value)
