@@ -46,8 +46,11 @@ Acquisition design
 
 Errors (DAQmx code → :mod:`drivers.errors`)
 -------------------------------------------
-``-200279`` samples no longer available, ``-200361`` onboard FIFO overflow, ``-200222``/``-200714``
-acquisition stopped to prevent overwrite / transfer too slow → ``BufferOverflow``;
+``-200279`` samples no longer available, ``-200010``/``-200361``/``-209829`` input FIFO overflow
+(the three codes DAQmx versions have used for it), ``-200222``/``-200613``/``-200283``/``-200714``
+acquisition stopped to prevent an input or intermediate buffer overwrite / transfer too slow →
+``BufferOverflow`` (every acquisition code of ``nidaqmx.error_codes.DAQmxErrors`` that means
+samples were lost; the tests check the list against that enum);
 ``-200284`` read timeout → ``DeviceTimeout``; ``-201003`` device cannot be accessed (unplugged)
 → ``ConnectionLost``; ``-200170`` physical channel does not exist, ``-200220`` no such device →
 ``DeviceNotAvailable``; ``-200022`` resource already reserved → ``NotReady``; ``-200077``
@@ -93,14 +96,23 @@ _INSTALL_HINT = (
     "or NI's ni-daqmx packages from NI's Linux driver repository; on Windows the NI-DAQmx "
     "installer. `--rig sim-3d` runs everything without hardware.")
 
-# DAQmx error code -> (exception class, what it means for the user)
-_DAQMX_ERRORS: dict[int, tuple[type[DeviceError], str]] = {
+_FIFO_OVERFLOW = ("samples lost: input FIFO overflow, the USB transfer could not keep up with "
+                  "the sample rate (lower the rate or the USB load)")
+_STOPPED_TO_PREVENT_OVERWRITE = ("samples lost: acquisition stopped to prevent an input buffer "
+                                 "overwrite")
+
+#: DAQmx error code -> (exception class, what it means for the user); every code is a member of
+#: ``nidaqmx.error_codes.DAQmxErrors`` (tests/test_ni_usb6211.py checks it)
+DAQMX_ERRORS: dict[int, tuple[type[DeviceError], str]] = {
     -200279: (BufferOverflow, "samples lost: the application fell behind and the DAQmx buffer "
                               "was overwritten (read faster, or enlarge buffer_size)"),
-    -200361: (BufferOverflow, "samples lost: onboard FIFO overflow, the USB transfer could not "
-                              "keep up with the sample rate (lower the rate or the USB load)"),
-    -200222: (BufferOverflow, "samples lost: acquisition stopped to prevent an input buffer "
-                              "overwrite"),
+    -200010: (BufferOverflow, _FIFO_OVERFLOW),        # INPUT_FIFO_OVERFLOW (older DAQmx)
+    -200361: (BufferOverflow, _FIFO_OVERFLOW),        # INPUT_FIFO_OVERFLOW_2
+    -209829: (BufferOverflow, _FIFO_OVERFLOW),        # INPUT_FIFO_OVERFLOW_3
+    -200222: (BufferOverflow, _STOPPED_TO_PREVENT_OVERWRITE),
+    -200613: (BufferOverflow, _STOPPED_TO_PREVENT_OVERWRITE),  # ..._ONE_DATA_XFER_MECH
+    -200283: (BufferOverflow, "samples lost: acquisition stopped to prevent an intermediate "
+                              "buffer overflow"),
     -200714: (BufferOverflow, "samples lost: the driver could not transfer data fast enough"),
     -200284: (DeviceTimeout, "no samples arrived within the read timeout (sample clock running?)"),
     -201003: (ConnectionLost, "the device cannot be accessed: unplugged or powered off?"),
@@ -129,7 +141,7 @@ def map_daqmx_error(exc: BaseException, device: str, *, samples_kept: int = 0) -
     code = int(code)
     etype = getattr(exc, "error_type", None)
     vendor = getattr(etype, "name", "") if etype is not None else ""
-    cls, meaning = _DAQMX_ERRORS.get(code, (DeviceError, "DAQmx error"))
+    cls, meaning = DAQMX_ERRORS.get(code, (DeviceError, "DAQmx error"))
     first_line = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
     msg = f"{meaning}; DAQmx says: {first_line}" if first_line else meaning
     if cls is BufferOverflow:

@@ -2,14 +2,16 @@
 (tests/nidaqmx_fake.py)."""
 from __future__ import annotations
 
+import re
+
 import numpy as np
 import pytest
 
 from drivers.clock import MonotonicClock, VirtualClock
-from drivers.errors import (BufferOverflow, ConnectionLost, DeviceNotAvailable, DeviceTimeout,
-                            LimitExceeded, NotReady)
+from drivers.errors import (BufferOverflow, ConnectionLost, DeviceError, DeviceNotAvailable,
+                            DeviceTimeout, LimitExceeded, NotReady)
 from drivers.interfaces import device_report
-from drivers.ni_usb6211 import NIUSB6211ForceSensor
+from drivers.ni_usb6211 import DAQMX_ERRORS, NIUSB6211ForceSensor, map_daqmx_error
 from rigs import RigConfigError, build_rig
 from tests.contracts import ForceSensorContract
 from tests import nidaqmx_fake as nf
@@ -195,7 +197,8 @@ def test_restart_begins_a_new_timeline(fake, clock):
 
 
 # ---------------------------------------------------------------------- faults
-@pytest.mark.parametrize("code", [nf.ERR_SAMPLES_NO_LONGER_AVAILABLE, nf.ERR_FIFO_OVERFLOW])
+@pytest.mark.parametrize("code", [nf.ERR_SAMPLES_NO_LONGER_AVAILABLE, nf.ERR_FIFO_OVERFLOW,
+                                  -200010])   # -200010: the older DAQmx code for a FIFO overflow
 def test_overflow_keeps_data_read_so_far_then_tells_runner(fake, clock, code):
     fake.signal = ramp
     fake.fail_at_sample(250, code)
@@ -217,6 +220,33 @@ def test_overflow_keeps_data_read_so_far_then_tells_runner(fake, clock, code):
     dev.start()                                   # and the sensor is usable again
     assert len(dev.read()) == 100
     dev.close()
+
+
+#: DAQmx's names (nidaqmx.error_codes.DAQmxErrors) of the acquisition errors that mean input
+#: samples were lost (not the calibration-time FIFO overflows, -201188/-201189)
+_SAMPLES_LOST = re.compile(r"INPUT_FIFO_OVERFLOW(_\d+)?|SAMPLES_NO_LONGER_AVAILABLE|"
+                           r"ACQ_STOPPED_TO_PREVENT_(INPUT|INTERMEDIATE)_BUFFER_\w+|"
+                           r"ACQ_STOPPED_DRIVER_CANT_XFER_DATA_FAST_ENOUGH")
+
+
+def test_mapped_daqmx_codes_are_nidaqmx_codes_and_every_sample_loss_is_an_overflow():
+    from nidaqmx.error_codes import DAQmxErrors
+    from nidaqmx.errors import DaqError
+
+    known = {e.value: e.name for e in DAQmxErrors}
+    assert set(DAQMX_ERRORS) <= set(known), set(DAQMX_ERRORS) - set(known)
+    lost = {code for code, name in known.items() if _SAMPLES_LOST.fullmatch(name)}
+    assert {-200010, -200279, -200361, -200222, -200714} <= lost      # the pattern's sanity
+    overflow = {code for code, (cls, _) in DAQMX_ERRORS.items() if cls is BufferOverflow}
+    assert overflow == lost
+    for code in DAQMX_ERRORS:           # as nidaqmx raises it: the enum name is the vendor text
+        err = map_daqmx_error(DaqError("DAQmx says so", code), "force", samples_kept=7)
+        assert (err.code, err.vendor_text) == (code, known[code])
+        assert type(err) is DAQMX_ERRORS[code][0]
+        assert "DAQmx says so" in str(err)
+    assert map_daqmx_error(DaqError("x", -200010), "force", samples_kept=7).samples_kept == 7
+    other = map_daqmx_error(DaqError("x", -200141), "force")          # COUNTER_OVERFLOW
+    assert type(other) is DeviceError and other.vendor_text == "COUNTER_OVERFLOW"
 
 
 def test_overflow_when_the_runner_falls_behind():
