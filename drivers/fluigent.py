@@ -54,10 +54,13 @@ plugged in after the session opened is seen once every device has closed (the ne
 Other behaviour of Fluigent's library (23.0, seen with its simulated instruments) the driver
 allows for: ``fgt_set_pressure`` accepts NaN and infinity with OK (the driver refuses them
 first); ``fgt_set_pressureLimit`` compares a pair given in another unit after converting it
-back with float32 rounding, so a range end is refused unless kept a hair inside; a removed
-instrument is noticed a moment later (then every call returns 1); ``fgt_calibratePressure``
-returns OK and starts refusing orders (14) shortly after; removing an unknown instrument
-returns 11.
+back with float32 rounding, so a range end is refused unless kept a hair inside (the driver
+keeps a non-zero range end 1 ppm of the span inside); ``fgt_set_pressure`` refuses (8) a value
+beyond those limits and, in some units (bar, atm, mmHg, inHg, mmH2O), the very range end it
+reports itself (one float32 step inside is accepted), so a setpoint at an end of the advertised
+range is sent as the SDK's limit there, 1 ppm of the span inside its range end; a removed instrument is
+noticed a moment later (then every call returns 1); ``fgt_calibratePressure`` returns OK and
+starts refusing orders (14) shortly after; removing an unknown instrument returns 11.
 
 Software limits (setting ``limits`` = [low, high] in Pa, default the
 channel's range) are enforced by the driver *and* sent to the SDK with ``fgt_set_pressureLimit``.
@@ -449,6 +452,7 @@ class FluigentPressureController(PressureController):
         self._unit_in_force = ""         # as last read back from the SDK
         self._range = (math.nan, math.nan)
         self._limits = (math.nan, math.nan)
+        self._sdk_limits = (math.nan, math.nan)  # Pa: the pair fgt_set_pressureLimit accepted
         self._setpoint = math.nan
         self._last_set = -math.inf
         self._connected = False
@@ -649,11 +653,12 @@ class FluigentPressureController(PressureController):
             self._check(err, "reading the pressure range")
             rlo, rhi = float(rlo), float(rhi)
             eps = 1e-6 * (rhi - rlo)
-            err = self._sdk.fgt_set_pressureLimit(
-                self._addr, max(sdk_low / factor, rlo + (eps if rlo else 0.0)),
-                min(sdk_high / factor, rhi - (eps if rhi else 0.0)))
+            pair = (max(sdk_low / factor, rlo + (eps if rlo else 0.0)),
+                    min(sdk_high / factor, rhi - (eps if rhi else 0.0)))
+            err = self._sdk.fgt_set_pressureLimit(self._addr, *pair)
         self._check(err, "setting the pressure limits")
         self._limits = (low, high)
+        self._sdk_limits = (pair[0] * factor, pair[1] * factor)
 
     # ------------------------------------------------------------------ pressure
     def set_pressure(self, p: float) -> None:
@@ -674,11 +679,16 @@ class FluigentPressureController(PressureController):
         self._send(p)
 
     def _send(self, p: float) -> None:
+        """Send setpoint ``p`` (Pa, inside the limits). Within 1 ppm of the span of a range end
+        it is sent as the SDK's limit there (kept that much inside, see :meth:`set_limits`):
+        the SDK refuses its own range end in some units and anything beyond its limit."""
+        lo, hi = self._sdk_limits
+        sent = min(max(p, lo), hi)
         with SESSION.lock:
             wait = self._last_set + self._min_interval - self._clock.now()
             if wait > 0:
                 self._clock.sleep(wait)
-            err = self._sdk.fgt_set_pressure(self._addr, p / self._factor())
+            err = self._sdk.fgt_set_pressure(self._addr, sent / self._factor())
             self._last_set = self._clock.now()
         self._check(err, f"setting {p:g} Pa")
         self._setpoint = p

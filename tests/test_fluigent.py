@@ -281,6 +281,45 @@ def test_one_channel_one_device(backend):
         assert b.connected
 
 
+#: the ends (mbar) of the simulated Flow EZ ranges: code -> (low, high)
+RANGE_ENDS_MBAR = {10: (-800.0, 0.0), 11: (-1000.0, 1000.0), 4: (0.0, 1000.0),
+                   5: (0.0, 2000.0), 6: (0.0, 7000.0)}
+#: the units of UNIT_TO_PA that Fluigent's SDK accepts (it refuses hPa and inH2O)
+SDK_UNITS = ("mbar", "Pa", "kPa", "psi", "bar", "atm", "mmHg", "inHg", "mmH2O")
+
+
+@pytest.mark.parametrize("unit", SDK_UNITS)
+def test_a_setpoint_at_either_end_of_the_range_is_accepted_mid_run(backend, unit):
+    """Issue 23: a range end lies inside the advertised limits, so it must be accepted while
+    the channel runs (the driver's SDK limit, 1 ppm inside the range, used to make the SDK
+    refuse it with 8; in some units the SDK also refuses the range end it reports)."""
+    codes = tuple(RANGE_ENDS_MBAR)
+    backend.add_lineup(4001, codes)
+    devs = [make(backend, name=f"p{pos}", controller_serial=4001, channel=pos, unit=unit)
+            for pos in range(len(codes))]
+    try:
+        for d in devs:
+            d.connect()
+        for d, code in zip(devs, codes):
+            ends = tuple(100.0 * x for x in RANGE_ENDS_MBAR[code])
+            assert d.pressure_range == pytest.approx(ends, abs=1e-3)
+            assert d.limits == d.pressure_range           # the advertised limits: the range
+            span = ends[1] - ends[0]
+            d.set_pressure(0.5 * (ends[0] + ends[1]))     # mid-run: a setpoint in force first
+            for end in (*d.limits, d.limits[0]):          # low, high and back, as requested
+                d.set_pressure(end)
+                assert d.setpoint == end
+                sent = [a[1] for a in sdk_calls(backend, "fgt_set_pressure")
+                        if a[0] == d.sdk_address][-1] * fl.UNIT_TO_PA[unit.lower()]
+                # 1 ppm of the span inside the SDK's float32 range end in the unit, which
+                # differs from the end in Pa by the SDK's own rounding and unit factor
+                assert abs(sent - end) <= 2e-6 * span
+            settle(backend, d, d.limits[0], 0.005 * span)  # the instrument got there
+    finally:
+        for d in devs:
+            d.close()
+
+
 def test_limits_are_enforced_and_sent_to_the_sdk(backend):
     backend.add_lineup(1001, (4,))
     with make(backend, limits=[0.0, 50_000.0]) as dev:
