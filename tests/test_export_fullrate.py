@@ -62,7 +62,7 @@ def test_hdf5_export_holds_the_full_rate_records_in_their_own_nxdata(oversampled
         for j, name in enumerate(dnames):
             assert np.array_equal(main_grp[name][:], data[:, j], equal_nan=True)
         # no live model: the model columns are NaN by design, counted for both files
-        notes = [w.decode() for w in f["entry/warnings"][()]]
+        notes = [w.decode() for w in f["entry/run/warnings"][()]]
         assert len(notes) == 2 and all("NaN/inf values per column: model_force" in w
                                        for w in notes)
         assert "fullrate.bin" in notes[1]

@@ -252,8 +252,10 @@ def test_csv_and_hdf5_exports_hold_every_row_and_refuse_to_overwrite(tmp_path):
         grp = f["entry/data"]
         assert f["entry"].attrs["NX_class"] == "NXentry" and grp.attrs["signal"] == "force"
         for j, (name, unit) in enumerate(COLUMNS):
-            assert np.array_equal(grp[name][:], data[:, j]) and grp[name].attrs["units"] == unit
-        meta = json.loads(f["entry/metadata_json"][()])
+            assert np.array_equal(grp[name][:], data[:, j])
+            # the protocol step is a count: stored as an integer, without a unit
+            assert grp[name].attrs.get("units") == (None if name == "segment" else unit)
+        meta = json.loads(f["entry/notes/data"][()])
         assert meta["status"] == "completed"
     with pytest.raises(FileExistsError, match="--force"):
         export_run(run, "csv")
