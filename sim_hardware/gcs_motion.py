@@ -56,6 +56,15 @@ class Trajectory:
                 return s.x0 + s.v0 * dt + 0.5 * s.a * dt * dt, s.v0 + s.a * dt
         return self.x_end, 0.0  # pragma: no cover - t < t_end guarantees a segment
 
+    def acceleration(self, t: float) -> float:
+        """The commanded acceleration at t (mm/s²; 0 at rest and outside the motion)."""
+        if not self.segments or t >= self.t_end or t < self.t_start:
+            return 0.0
+        for s in self.segments:
+            if t < s.t1:
+                return s.a
+        return 0.0  # pragma: no cover - t < t_end guarantees a segment
+
 
 def _add(segs: list[_Segment], t: float, x: float, v: float, a: float,
          dt: float) -> tuple[float, float, float]:

@@ -204,7 +204,7 @@ def test_nul_prefix_on_multi_line_replies(make_emu, client_of):
 # ----------------------------------------------------------------------------- error codes
 
 ERROR_CASES = [
-    ("fresh", b"FOO 1\n", 2), ("fresh", b"pos? 1\n", 2), ("fresh", b"*IDN?\r\n", 2),
+    ("fresh", b"FOO 1\n", 2), ("fresh", b"*IDN?\r\n", 2),
     ("fresh", b"POS? 1\r\n", 15), ("fresh", b"MOV 1 10\n", 5),
     ("fresh", b"SVO 1 1\nMOV 1 10\n", 5), ("fresh", b"FRF 1\n", 5),
     ("ready", b"MOV 1 50.001\n", 7), ("ready", b"MOV 1 -0.1\n", 7), ("ready", b"MVR 1 45\n", 7),
@@ -862,7 +862,10 @@ COMMAND_BYTES = [
     (b"DIO 3 1\nDIO? 3\n", [b"3=0\n"]),                # outputs are not wired to inputs
     (b"\x18", [], 10), (b"STP\n", [], 10), (b"HLT 1\n", [], 10), (b"HLT\n", [], 10),
     # refused: no reply at all, the code in ERR?
-    (b"FOO?\n", [], 2), (b"CLR 1\n", [], 2), (b"pos? 1\n", [], 2),
+    (b"FOO?\n", [], 2), (b"CLR 1\n", [], 2),
+    # mnemonics are not case-sensitive (MS249E p. 115)
+    (b"pos? 1\n", [b"1=10.0000\n"]), (b"Vel? 1\n", [b"1=5.000000\n"]),
+    (b"mov 1 20\nmov? 1\n", [b"1=20.0000\n"]), (b"csv?\n", [b"2.0\n"]),
     (b"SPA 1 0x15 60\n", [], 60), (b"SPA 1 0x3C X\n", [], 60),
     (b"SPA? 1 0x99\n", [], 54), (b"SPA? 1 0xQ\n", [], 54), (b"SRG? 1 2\n", [], 17),
     (b"LIM? 2\n", [], 15), (b"TRS? 1 1\n", [], 24), (b"VER? 1\n", [], 24),
@@ -887,7 +890,7 @@ def test_help_lists_every_command_the_model_answers():
     assert lines[0] == b"The following commands are valid:" and lines[-1] == b"end of help\n"
     listed = {line.split(b" ")[0].decode() for line in lines[1:-1]}
     assert listed == {m for m, _ in COMMAND_HELP}
-    for mnemonic in sorted(listed - {"#4", "#5", "#7", "#24", "RBT"}):
+    for mnemonic in sorted(m for m in listed if not m.startswith("#") and m != "RBT"):
         model.feed(f"{mnemonic}\n".encode(), wall=0.0)
         assert model.feed(b"ERR?\n", wall=0.0) != [b"2\n"], mnemonic  # known, even if refused
 
