@@ -325,25 +325,34 @@ class C863Emulator:
 
     def _flush_out(self, wall: float) -> None:
         while self._outq and self._outq[0][0] <= wall:
-            _, data = self._outq.popleft()
-            self._write(data)
+            due, data = self._outq.popleft()
+            rest = self._write(data)
+            if rest:                     # the client reads slower than the reply comes
+                self._outq.appendleft((due, rest))
+                return
 
-    def _write(self, data: bytes) -> None:
+    def _write(self, data: bytes) -> bytes:
+        """Write what the link takes now; returns the rest (b"" when all is written or
+        lost). A long reply (``DRR?``: tens of kB) fills the pty buffer: the rest waits
+        until the client has read (the serve loop waits for the link to be writable)."""
         try:
             if self._client is not None:
-                self._client.sendall(data)
+                n = self._client.send(data)
             elif self._master is not None:
-                while data:
-                    n = os.write(self._master, data)
-                    data = data[n:]
+                n = os.write(self._master, data)
             else:
                 self.stats["lost_writes"] += 1
-                return
-            self.stats["replies"] += 1
+                return b""
+        except BlockingIOError:
+            return data
         except OSError:
-            # nobody reads (buffer full) or the client side is gone: the bytes are lost,
-            # as on a serial line without a listener
+            # the client side is gone: the bytes are lost, as on a serial line without a
+            # listener
             self.stats["lost_writes"] += 1
+            return b""
+        if n == len(data):
+            self.stats["replies"] += 1
+        return data[n:]
 
     def _read_link(self, ready: list) -> bytes:
         """Accept a TCP client or read what arrived on the pty/socket (b"" if nothing)."""
@@ -392,12 +401,16 @@ class C863Emulator:
             pending = self.model.partial_deadline()
             if pending is not None:
                 timeout = min(timeout, max(0.0, pending - wall) + 1e-3)
-            if self._outq:
-                timeout = min(timeout, max(0.0, self._outq[0][0] - wall))
+            if self._outq and self._outq[0][0] > wall:    # a delayed reply
+                timeout = min(timeout, self._outq[0][0] - wall)
             fds: list = [self._wake_r]
             fds += [x for x in (self._master, self._listener, self._client) if x is not None]
+            link = self._client if self._client is not None else self._master
+            # a reply that is due but did not fit: wait until the link takes more
+            waiting = [link] if link is not None and self._outq and \
+                self._outq[0][0] <= wall else []
             try:
-                ready, _, _ = select.select(fds, [], [], timeout)
+                ready, _, _ = select.select(fds, waiting, [], timeout)
             except (OSError, ValueError):  # fd closed under us (should not happen)
                 ready = []
             if self._wake_r in ready:
