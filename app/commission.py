@@ -6,7 +6,9 @@ says what to check, and every device is left in its safe state):
 ``identity``         connect every device; model, serial, firmware and what it reports
 ``stage-servo``      the servo state the stage reports (C-863: ``SVO?`` at connect)
 ``stage-reference``  reference the axis with the rig file's ``reference_method``
-``stage-move``       a small move and back at low speed; the position error after each
+``stage-move``       a small move and back at low speed; the position error after each; on
+                     a controller with a data recorder (C-863) the move is recorded at the
+                     controller's own rate: the following error and the settling time
 ``stage-travel``     the travel window: the controller's soft limits and the rig's [limits]
 ``force-noise``      noise floor of the force sensor over ``--noise-time`` (unloaded)
 ``force-rate``       the sample rate measured on the rig clock against the requested one
@@ -42,7 +44,8 @@ class StepFailed(Exception):
 @dataclass
 class Settings:
     """Amounts of the walk (SI): noise_time, drift_time (s); move (m), move_velocity (m/s,
-    None: 10 % of the stage's maximum), position_tolerance (m); rate_tolerance (relative);
+    None: 10 % of the stage's maximum), position_tolerance (m), settle_window (m: the band
+    the settling time of a recorded move refers to); rate_tolerance (relative);
     pressure_step (Pa, None: 5 % of the limits' span), pressure_timeout (s), reference_timeout
     (s)."""
 
@@ -51,6 +54,7 @@ class Settings:
     move: float = 0.5e-3
     move_velocity: float | None = None
     position_tolerance: float = 20e-6
+    settle_window: float = 1e-6
     rate_tolerance: float = 0.02
     pressure_step: float | None = None
     pressure_timeout: float = 5.0
@@ -116,21 +120,50 @@ def step_stage_move(w: Walk) -> dict[str, Any]:
                          _CHECKS["stage-travel"])
     v = s.move_velocity if s.move_velocity is not None else 0.1 * stage.max_velocity
     stage.set_velocity(v)
+    recorder = bool(getattr(stage, "recorder_available", False))
     legs = []
     for goal in (target, p0):
         t0 = clock.now()
+        if recorder:   # the controller records the move at its own rate
+            span = stage.arm_recorder(s.move / v + RECORD_MARGIN) * 1024
         stage.move_to(goal)
         stage.wait_until_still(clock, timeout=10.0 + 2.0 * s.move / v)
         pos = stage.position()
-        legs.append({"target_m": goal, "position_m": pos, "error_m": pos - goal,
-                     "duration_s": clock.now() - t0})
+        leg: dict[str, Any] = {"target_m": goal, "position_m": pos, "error_m": pos - goal,
+                               "duration_s": clock.now() - t0}
+        if recorder:
+            clock.sleep(max(0.0, t0 + span - clock.now()))      # the recording's end
+            leg.update(_recorded_response(stage.read_recording(), s.settle_window))
+        legs.append(leg)
     worst = max(abs(leg["error_m"]) for leg in legs)
-    result = {"velocity_m_per_s": v, "legs": legs, "max_error_m": worst,
-              "tolerance_m": s.position_tolerance}
+    result: dict[str, Any] = {"velocity_m_per_s": v, "legs": legs, "max_error_m": worst,
+                              "tolerance_m": s.position_tolerance,
+                              "recorded": "by the controller's data recorder" if recorder
+                              else "not available (no data recorder)"}
+    if recorder:
+        result["following_error_max_m"] = max(leg["following_error_max_m"] for leg in legs)
+        settle = [leg["settling_time_s"] for leg in legs]
+        result["settling_time_s"] = None if None in settle else max(settle)
+        result["settle_window_m"] = s.settle_window
     if worst > s.position_tolerance:
         raise StepFailed(f"position error {worst * 1e6:.3g} µm > {s.position_tolerance * 1e6:g} "
                          f"µm after a {s.move * 1e3:g} mm move", _CHECKS["stage-move"])
     return result
+
+
+#: s recorded beyond the move's duration at constant velocity: acceleration and settling
+RECORD_MARGIN = 0.5
+
+
+def _recorded_response(rec: Any, window: float) -> dict[str, Any]:
+    """What a recorded leg shows: the largest following error, when the profile ended and
+    how long the stage then took to stay within ``window`` of it."""
+    from drivers.gcs_recording import move_response
+
+    r = move_response(rec, window)
+    return {"following_error_max_m": r.following_error_max, "profile_end_s": r.profile_end,
+            "settling_time_s": r.settling_time, "recorded_points": rec.points,
+            "sample_time_s": rec.sample_time}
 
 
 def _travel_window(w: Walk) -> tuple[float, float]:
@@ -390,10 +423,13 @@ def cmd_rig_commission(args: Any) -> int:
             move=parse_quantity(args.move, "length", name="--move", bare_si=True),
             position_tolerance=parse_quantity(args.position_tolerance, "length",
                                               name="--position-tolerance", bare_si=True),
+            settle_window=parse_quantity(args.settle_window, "length",
+                                         name="--settle-window", bare_si=True),
             pressure_step=None if args.pressure_step is None else parse_quantity(
                 args.pressure_step, "pressure", name="--pressure-step", bare_si=True))
         for what, v in (("--noise-time", s.noise_time), ("--drift-time", s.drift_time),
-                        ("--move", s.move), ("--position-tolerance", s.position_tolerance)):
+                        ("--move", s.move), ("--position-tolerance", s.position_tolerance),
+                        ("--settle-window", s.settle_window)):
             if not v > 0:
                 raise UnitError(what, f"must be > 0, got {v:g}")
     except UnitError as exc:
@@ -427,6 +463,8 @@ def add_parser(rig_sub: Any, add: Callable[..., Any]) -> None:
     p.add_argument("--move", default="0.5 mm", help="small test move (default 0.5 mm)")
     p.add_argument("--position-tolerance", default="20 um",
                    help="largest position error accepted after the move (default 20 um)")
+    p.add_argument("--settle-window", default="1 um",
+                   help="band the settling time of a recorded move refers to (default 1 um)")
     p.add_argument("--pressure-step", help="pressure step (default 5 %% of the limits)")
     p.add_argument("--seed", type=int, default=0, help="seed of a simulated rig")
     p.set_defaults(func=cmd_rig_commission)

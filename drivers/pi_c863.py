@@ -55,8 +55,10 @@ import time
 from contextlib import contextmanager
 from typing import Any, Callable, Iterator, TypeVar
 
+import numpy as np
 import serial
 
+from . import gcs_recording
 from .clock import Clock, MonotonicClock
 from .errors import (ConnectionLost, DeviceError, DeviceTimeout, LimitExceeded, NotReady,
                      ProtocolError, WrongDevice)
@@ -365,6 +367,7 @@ class C863Stage(Stage):
         self._identity: tuple[str, str] | None = None  # (model, serial) of the first connect
         self._commands: frozenset[str] = frozenset()   # from HLP? (empty if unanswered)
         self._fault: DeviceError | None = None         # first fault since recover()/a move
+        self._recording: tuple[int, ...] = ()          # options armed by arm_recorder()
         #: counters for diagnostics: exchanges, resyncs, discarded stale bytes
         self.stats = {"exchanges": 0, "resyncs": 0, "discarded_bytes": 0}
         #: ERR? value read during the last resynchronisation (None if none happened)
@@ -797,6 +800,66 @@ class C863Stage(Stage):
         """Send any GCS command line without reply; with ``check_errors`` then ``ERR?`` and
         raise the mapped error. ValueError for CR/LF in ``command``."""
         self._command(command, check=self.check_errors)
+
+    # ---------------------------------------------------------------- data recorder
+
+    @property
+    def recorder_available(self) -> bool:
+        """True when the controller listed the data recorder (``DRR?``, ``DRC``, ``DRT``,
+        ``RTR``, ``DRL?``) in ``HLP?`` at connect."""
+        return {"DRR?", "DRC", "DRT", "RTR", "DRL?"} <= self._commands
+
+    def arm_recorder(self, duration: float, options: tuple[int, ...] = (
+            gcs_recording.COMMANDED_POSITION, gcs_recording.CURRENT_POSITION,
+            gcs_recording.POSITION_ERROR)) -> float:
+        """Have the controller record ``options`` (record tables 1.., axis 1) at its own
+        rate, starting with the next command that changes the target (``move_to``), for at
+        least ``duration`` s: ``RTR`` (the smallest rate whose 1024 points cover it),
+        ``DRC`` per table, ``DRT 0 1``. Returns the s between two points.
+
+        Raises: NotReady when the controller has no data recorder, ValueError for a bad
+        duration or more options than tables, the mapped controller error."""
+        if not self.recorder_available:
+            raise NotReady("the controller lists no data recorder (DRR?, DRC, DRT, RTR) in "
+                           "HLP?", device=self.name)
+        if not 1 <= len(options) <= 4:
+            raise ValueError(f"1 to 4 record options (tables), got {options!r}")
+        rate = gcs_recording.record_rate(duration)
+        self._command(f"RTR {rate}", check=True)
+        for table, option in enumerate(options, start=1):
+            self._command(f"DRC {table} {self.axis} {int(option)}", check=True)
+        self._command(f"DRT 0 {gcs_recording.TRIGGER_ON_MOVE} 0", check=True)
+        self._recording = tuple(int(o) for o in options)
+        return rate * gcs_recording.SERVO_CYCLE
+
+    def recorded_points(self) -> int:
+        """``DRL? 1``: points recorded since the trigger."""
+        return int(self._query_value("DRL?", "1", parse_int))
+
+    def read_recording(self, block: int = 128) -> gcs_recording.Recording:
+        """Read what the recorder armed with :meth:`arm_recorder` holds (``DRR?`` in blocks
+        of ``block`` points, each one exchange within ``timeout``). Raises NotReady when not
+        armed, ProtocolError for a malformed reply, the mapped controller error."""
+        options = self._recording
+        if not options:
+            raise NotReady("the data recorder was not armed (arm_recorder)", device=self.name)
+        total = self.recorded_points()
+        tables = " ".join(str(i) for i in range(1, len(options) + 1))
+        chunks, dt = [], None
+        for start in range(1, total + 1, block):
+            count = min(block, total - start + 1)
+            header, data = gcs_recording.parse_drr(
+                self.query(f"DRR? {start} {count} {tables}"), len(options))
+            dt = gcs_recording.sample_time_of(header)
+            chunks.append(data)
+        values = np.concatenate(chunks) if chunks else np.empty((0, len(options)))
+        out = {}
+        for j, option in enumerate(options):
+            column = values[:, j]
+            if option in gcs_recording.LENGTH_OPTIONS:
+                column = self.axis_sign * column / 1000.0
+            out[option] = column
+        return gcs_recording.Recording(dt if dt is not None else 0.0, out)
 
     # ---------------------------------------------------------------- internals
 

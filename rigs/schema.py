@@ -268,7 +268,11 @@ DEVICE_SETTINGS: dict[tuple[str, str], dict[str, Setting]] = {
                                "'socket://host:port')", required=True),
         **_C863_DRIVER,
     },
-    ("stage", "c863_emulated"): {**_SIM_STAGE, **_C863_DRIVER},
+    ("stage", "c863_emulated"): {
+        **_SIM_STAGE, **_C863_DRIVER,
+        "servo_bandwidth": Setting(_positive("frequency"), "the emulated servo's closed-loop "
+                                   "bandwidth, Hz (its following error; default: none)"),
+    },
     ("stage", "sim"): {
         **_SIM_STAGE,
         "noise": Setting(_non_negative("length"), "position noise (σ), m"),

@@ -21,6 +21,8 @@ _TRAVEL_KEYS = ("min_position", "max_position")
 _EMULATOR_KEYS = {"max_velocity": "max_velocity", "acceleration": "acceleration",
                   "start_position": "initial_position",
                   "reference_position": "reference_position", "resolution": "resolution"}
+#: rig-file settings passed to the emulator as they are (Hz)
+_EMULATOR_PLAIN_KEYS = ("servo_bandwidth",)
 
 
 class EmulatedC863Stage(C863Stage):
@@ -49,14 +51,17 @@ def build(name: str, settings: dict[str, Any], ctx: Any) -> EmulatedC863Stage:
     emu_args: dict[str, Any] = {}
     driver: dict[str, Any] = {}
     for key, value in settings.items():
-        if key in _EMULATOR_KEYS or key in _TRAVEL_KEYS:
+        if key in _EMULATOR_KEYS or key in _TRAVEL_KEYS or key in _EMULATOR_PLAIN_KEYS:
             emu_args[key] = value
         else:
             driver[key] = value
     model: dict[str, Any] = {"travel": (1e3 * emu_args.pop("min_position", 0.0),
                                         1e3 * emu_args.pop("max_position", 0.05))}
     for key, value in emu_args.items():
-        model[_EMULATOR_KEYS[key]] = 1e3 * float(value)
+        if key in _EMULATOR_PLAIN_KEYS:
+            model[key] = float(value)
+        else:
+            model[_EMULATOR_KEYS[key]] = 1e3 * float(value)
     emulator = C863Emulator(ctx.clock, **model)
     emulator.start()
     ctx.shared.setdefault("emulators", []).append(emulator)

@@ -3,6 +3,9 @@ stopping at the first failure with what to check, and the safe state it leaves."
 from __future__ import annotations
 
 import json
+import math
+
+import numpy as np
 
 import pytest
 
@@ -178,3 +181,37 @@ def test_lab_3d_commissions_through_the_real_drivers():
     assert steps["stage-move"]["result"]["max_error_m"] <= 20e-6
     assert steps["stage-travel"]["result"]["window_used_m"] == [0.005, 0.045]
     assert fake.tasks == {}                                      # the task was released
+
+
+def test_the_c863_records_the_small_move_following_error_and_settling():
+    """sim-3d-serial: the C-863 (emulated, 20 Hz servo) records each leg of the small move at
+    its own rate; the report's following error is the closed-loop lag of a critically damped
+    servo accelerating at A for T = v/A, A/ω²·(1 − (1 + ωT)·e^(−ωT)) (quantised by the
+    0.1 µm POS? resolution), and its settling time is when the emulated stage stays within
+    the window."""
+    rig = build_rig("sim-3d-serial")
+    model = rig.stage.emulator.model
+    settings = cm.Settings(settle_window=1e-6)
+    report = cm.commission(rig, settings, skip=set(FORCE_STEPS), say=lambda _: None)
+    move = {s["step"]: s for s in report["steps"]}["stage-move"]
+    assert move["status"] == "passed", move
+    result = move["result"]
+    assert result["recorded"] == "by the controller's data recorder"
+    v = result["velocity_m_per_s"] * 1e3                 # mm/s
+    accel = 50.0                                         # mm/s² (rig file: 0.05 m/s²)
+    omega, duration = 2 * math.pi * 20.0, v / accel
+    lag = accel / omega ** 2 * (1 - (1 + omega * duration) * math.exp(-omega * duration))
+    for leg in result["legs"]:
+        assert leg["following_error_max_m"] == pytest.approx(lag * 1e-3, abs=0.11e-6)
+        assert leg["recorded_points"] == 1024 and leg["sample_time_s"] == pytest.approx(1e-3)
+        assert 0 < leg["settling_time_s"] < 0.2
+    # the last leg against the emulator's stage: first time it stays within the window
+    last = result["legs"][-1]
+    t_end = model.recorder.t0 + last["profile_end_s"]
+    goal = last["target_m"] * 1e3
+    dt = last["sample_time_s"]
+    times = t_end + dt * np.arange(0, 200)
+    inside = np.array([abs(model.physical_position(t) - goal) <= 1e-3 for t in times])
+    first = int(np.flatnonzero(~inside)[-1]) + 1
+    assert last["settling_time_s"] == pytest.approx(first * dt, abs=1.01 * dt)
+    assert result["settling_time_s"] == max(leg["settling_time_s"] for leg in result["legs"])
