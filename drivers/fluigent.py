@@ -58,9 +58,10 @@ back with float32 rounding, so a range end is refused unless kept a hair inside 
 keeps a non-zero range end 1 ppm of the span inside); ``fgt_set_pressure`` refuses (8) a value
 beyond those limits and, in some units (bar, atm, mmHg, inHg, mmH2O), the very range end it
 reports itself (one float32 step inside is accepted), so a setpoint at an end of the advertised
-range is sent as the SDK's limit there, 1 ppm of the span inside its range end; a removed instrument is
-noticed a moment later (then every call returns 1); ``fgt_calibratePressure`` returns OK and
-starts refusing orders (14) shortly after; removing an unknown instrument returns 11.
+range is sent as the SDK's limit there, 1 ppm of the span inside its range end; a removed
+instrument is noticed a moment later (then every call returns 1); ``fgt_calibratePressure``
+returns OK and starts refusing orders (14) shortly after; removing an unknown instrument
+returns 11.
 
 Software limits (setting ``limits`` = [low, high] in Pa, default the
 channel's range) are enforced by the driver *and* sent to the SDK with ``fgt_set_pressureLimit``.

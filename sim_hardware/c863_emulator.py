@@ -509,6 +509,9 @@ def main(argv: list[str] | None = None) -> int:
                    help="s before a partial line latches error 307")
     p.add_argument("--nul-prefix", action="store_true",
                    help="start multi-line replies with a NUL byte, like some real units")
+    p.add_argument("--servo-bandwidth", type=float, default=None, metavar="HZ",
+                   help="closed-loop bandwidth of the emulated servo (a following error the "
+                        "data recorder records); default: the stage follows the profile")
     p.add_argument("--link", default=None, help="also create this symlink to the pty")
     p.add_argument("--tcp", type=int, default=None, metavar="PORT",
                    help="serve on 127.0.0.1:PORT instead of a pty (0: a free port); clients "
@@ -525,7 +528,8 @@ def main(argv: list[str] | None = None) -> int:
                            initial_position=args.initial_position,
                            reference_position=args.reference_position,
                            referenced=args.referenced, servo=args.referenced,
-                           line_timeout=args.line_timeout, nul_prefix=args.nul_prefix)
+                           line_timeout=args.line_timeout, nul_prefix=args.nul_prefix,
+                           servo_bandwidth=args.servo_bandwidth)
     except ValueError as exc:
         p.error(str(exc))
     print(emu.start(), flush=True)

@@ -5,21 +5,41 @@ Commands", and ``HARDWARE.md``) as an independent witness for GCS clients.
 It shares no code with any client (no import from ``drivers``): its own line framing, number
 grammar, error table and parameter table. Units on the wire are mm, mm/s, mm/s² and s.
 
-Framing: LF-terminated lines (cp1252); the single-character commands ``#4`` ``#5`` ``#7``
-``#24`` (bytes 0x04 0x05 0x07 0x18) are picked out wherever they appear; a line that never
-gets its LF latches error 307, an over-long line error 3. Daisy-chain addressing: ``"1 POS?
-1"`` / ``"1 0 POS? 1"``; a line for another device is ignored; the reply to an addressed line
-starts ``"<sender> <own> "``. Multi-line replies end every line but the last with space + LF.
+Framing: LF-terminated lines (cp1252); mnemonics are not case-sensitive (MS249E p. 115:
+``pos? 1`` is ``POS? 1``). The single-character commands ``#4`` ``#5`` ``#7`` ``#8``
+``#24`` (bytes 0x04 0x05 0x07 0x08 0x18; pp. 126-128) are picked out wherever they appear;
+any other control byte (e.g. 0x06, ``#6``, which the C-863 does not have) is ignored without
+touching the line around it (TAB and CR stay part of the line). A line that never gets its
+LF latches error 307, an over-long line error 3. Daisy-chain addressing: ``"1 POS? 1"`` /
+``"1 0 POS? 1"``; a line for another device is ignored; the reply to an addressed line starts
+``"<sender> <own> "``. Multi-line replies end every line but the last with space + LF.
+
+What the C-863.12 answers besides motion (MS249E chapter 8): command levels (``CCL`` with
+the password of level 1, ``CCL?``; p. 133): parameters of level 1 (``HPA?`` gives each
+one's level) need ``CCL 1`` for ``SPA``/``SEP``; volatile and non-volatile parameters
+(``SPA``/``SPA?`` the working values, ``SEP``/``SEP?`` the non-volatile memory with its
+password, ``WPA`` saves the working values there, ``RPA`` loads them back, power-on and
+``RBT`` load them); the data recorder (:mod:`sim_hardware.c863_recorder`: ``DRC``,
+``DRC?``, ``DRT``, ``DRT?``, ``RTR``, ``RTR?``, ``TNR?``, ``DRL?``, ``DRR?`` with the GCS
+array header, ``HDR?``, ``STE``; pp. 145-157 and 185), ``TCV?``. Commands the C-863 does not
+have (e.g. ``CLR``) are unknown (error 2). Not emulated: macros (``MAC``, ``VAR``, ... ;
+``#8`` reports that none runs), joystick, trigger output and analog input commands.
+
+Motion: the profile generator (:mod:`sim_hardware.gcs_motion`) and, with a
+``servo_bandwidth``, the servo's following error (:mod:`sim_hardware.servo_loop`); ``POS?``
+and the recorder's current position are the stage's, the commanded position the profile's.
 
 Errors (set on failure; a query that fails gives no reply; ``ERR?`` reads and clears; a new
 error overwrites an unread one, as the manual's "last error" says): unknown command → 2 (no
 reply, the line stays in sync); bad axis → 15; too many parameters → 24; missing parameter →
 26; bad number → 25; bad integer/flag → 1, flag not 0/1 → 17; move while unreferenced, with
 servo off or while referencing → 5; target outside ``TMN?``..``TMX?`` → 7; velocity outside
-(0, ``SPA 0xA``] → 8; ``STP``/``HLT``/``#24`` → 10; unknown parameter → 54; write to a
-protected parameter → 60; driving into a limit switch → 216 (the motion stops at the switch,
-the servo stays on); :meth:`C863Model.inject_motion_error` → 1024 (servo off, axis stays
-referenced). Choices the documents leave open are marked *unconfirmed* where they are made.
+(0, ``SPA 0xA``] → 8; ``STP``/``HLT``/``#24`` → 10; unknown parameter → 54; wrong password
+→ 56; no such record table → 57, record option → 58, record source → 59; a level-1
+parameter below ``CCL 1`` → 60; fewer points recorded than asked → 77, a table that records
+nothing → 78; driving into a limit switch → 216 (the motion stops at the switch, the servo
+stays on); :meth:`C863Model.inject_motion_error` → 1024 (servo off, axis stays referenced).
+Choices the documents leave open are marked *unconfirmed* where they are made.
 
 Time: motion uses any clock object with ``now() -> float`` (s); with a virtual clock,
 positions follow the clock, so time advances when the client sleeps on the same clock.
@@ -1095,15 +1115,16 @@ class C863Model:
 
     def _param_lines(self, args: list[str], memory: dict[int, Value] | None) -> list[str]:
         """``SPA?`` (memory None: the volatile values) / ``SEP?`` reply lines."""
+        def value(p: _Param) -> str:
+            return self._param_value(p, None if memory is None else memory[p.pid])
+
         self._nargs(args, 0, 2)
         if len(args) < 2:
             if args:
                 self._axis(args[0])
-            return [f"1 0x{p.pid:X}={self._param_value(p, None if memory is None else memory[p.pid])}"
-                    for p in PARAMETERS.values()]
+            return [f"1 0x{p.pid:X}={value(p)}" for p in PARAMETERS.values()]
         self._axis(args[0])
-        p = self._param(args[1])
-        return [f"1 {args[1]}={self._param_value(p, None if memory is None else memory[p.pid])}"]
+        return [f"1 {args[1]}={value(self._param(args[1]))}"]
 
     def _c_spa_q(self, args, t, wall):
         return self._param_lines(args, None)

@@ -20,21 +20,34 @@ from sim_hardware.c863_emulator import C863Emulator
 
 
 
-@pytest.fixture
-def emu():
+def _emulator(**extra):
+    """The emulator on a 5 mm travel with fast moves, started; stopped at the end."""
     emulator = C863Emulator(travel=(0.0, 5.0), initial_position=1.0, reference_position=2.5,
                             max_velocity=50.0, velocity=25.0, acceleration=500.0,
-                            reference_velocity=50.0)
+                            reference_velocity=50.0, **extra)
     emulator.start()
-    yield emulator
-    emulator.stop()
+    try:
+        yield emulator
+    finally:
+        emulator.stop()
+
+
+def _pipython(emulator, timeout_ms=None):
+    """PIPython's GCSDevice on the emulator's pty (leaving unregisters its callback)."""
+    with GCSDevice(gateway=PISerial(emulator.port, 115200)) as device:
+        if timeout_ms is not None:
+            device.timeout = timeout_ms
+        yield device
+
+
+@pytest.fixture
+def emu():
+    yield from _emulator()
 
 
 @pytest.fixture
 def pidevice(emu):
-    gateway = PISerial(emu.port, 115200)
-    with GCSDevice(gateway=gateway) as device:  # leaving unregisters PIPython's callback
-        yield device
+    yield from _pipython(emu)
 
 
 def test_connect_identifies_a_gcs2_c863(emu, pidevice):
@@ -156,22 +169,13 @@ def test_pipython_over_tcp_like_a_serial_to_network_adapter():
 
 @pytest.fixture
 def manual_emu():
-    """A referenced-on-request axis with a finite servo bandwidth (a following error to
-    record) and a short reboot."""
-    emulator = C863Emulator(travel=(0.0, 5.0), initial_position=1.0, reference_position=2.5,
-                            max_velocity=50.0, velocity=25.0, acceleration=500.0,
-                            reference_velocity=50.0, servo_bandwidth=20.0, reboot_time=0.2)
-    emulator.start()
-    yield emulator
-    emulator.stop()
+    """With a finite servo bandwidth (a following error to record) and a short reboot."""
+    yield from _emulator(servo_bandwidth=20.0, reboot_time=0.2)
 
 
 @pytest.fixture
 def pi(manual_emu):
-    gateway = PISerial(manual_emu.port, 115200)
-    with GCSDevice(gateway=gateway) as device:
-        device.timeout = 1000                            # ms: nothing may take longer
-        yield device
+    yield from _pipython(manual_emu, timeout_ms=1000)    # nothing may take longer than 1 s
 
 
 def _in_sync(device, emu):
