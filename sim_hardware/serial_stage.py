@@ -11,6 +11,7 @@ from typing import Any
 import numpy as np
 
 from drivers.pi_c863 import DRIVER_SETTINGS, C863Stage
+from core import settings as kinds
 from core.settings import Setting
 
 from .c863_emulator import C863Emulator
@@ -23,6 +24,8 @@ _TRAVEL_KEYS = ("min_position", "max_position")
 _EMULATOR_KEYS = {"max_velocity": "max_velocity", "acceleration": "acceleration",
                   "start_position": "initial_position",
                   "reference_position": "reference_position", "resolution": "resolution"}
+#: rig-file settings passed to the emulator as they are (Hz)
+_EMULATOR_PLAIN_KEYS = ("servo_bandwidth",)
 
 
 class EmulatedC863Stage(C863Stage):
@@ -47,6 +50,8 @@ class EmulatorTruth:
 #: rig-file settings of the ``c863_emulated`` stage: the emulated axis and the driver
 SETTINGS: dict[str, Setting] = {
     **STAGE_GEOMETRY, **DRIVER_SETTINGS,
+    "servo_bandwidth": Setting(kinds.positive("frequency"), "the emulated servo's closed-loop "
+                               "bandwidth, Hz (its following error; default: none)"),
 }
 
 
@@ -57,14 +62,17 @@ def build(name: str, settings: dict[str, Any], ctx: Any) -> EmulatedC863Stage:
     emu_args: dict[str, Any] = {}
     driver: dict[str, Any] = {}
     for key, value in settings.items():
-        if key in _EMULATOR_KEYS or key in _TRAVEL_KEYS:
+        if key in _EMULATOR_KEYS or key in _TRAVEL_KEYS or key in _EMULATOR_PLAIN_KEYS:
             emu_args[key] = value
         else:
             driver[key] = value
     model: dict[str, Any] = {"travel": (1e3 * emu_args.pop("min_position", 0.0),
                                         1e3 * emu_args.pop("max_position", 0.05))}
     for key, value in emu_args.items():
-        model[_EMULATOR_KEYS[key]] = 1e3 * float(value)
+        if key in _EMULATOR_PLAIN_KEYS:
+            model[key] = float(value)
+        else:
+            model[_EMULATOR_KEYS[key]] = 1e3 * float(value)
     emulator = C863Emulator(ctx.clock, **model)
     emulator.start()
     ctx.shared.setdefault("emulators", []).append(emulator)

@@ -95,10 +95,13 @@ def cmd_rig_commission(args: Any) -> int:
             move=parse_quantity(args.move, "length", name="--move", bare_si=True),
             position_tolerance=parse_quantity(args.position_tolerance, "length",
                                               name="--position-tolerance", bare_si=True),
+            settle_window=parse_quantity(args.settle_window, "length",
+                                         name="--settle-window", bare_si=True),
             pressure_step=None if args.pressure_step is None else parse_quantity(
                 args.pressure_step, "pressure", name="--pressure-step", bare_si=True))
         for what, v in (("--noise-time", s.noise_time), ("--drift-time", s.drift_time),
-                        ("--move", s.move), ("--position-tolerance", s.position_tolerance)):
+                        ("--move", s.move), ("--position-tolerance", s.position_tolerance),
+                        ("--settle-window", s.settle_window)):
             if not v > 0:
                 raise UnitError(what, f"must be > 0, got {v:g}")
     except UnitError as exc:
@@ -132,6 +135,8 @@ def register_commission(rig_sub: Any, add: Callable[..., argparse.ArgumentParser
     p.add_argument("--move", default="0.5 mm", help="small test move (default 0.5 mm)")
     p.add_argument("--position-tolerance", default="20 um",
                    help="largest position error accepted after the move (default 20 um)")
+    p.add_argument("--settle-window", default="1 um",
+                   help="band the settling time of a recorded move refers to (default 1 um)")
     p.add_argument("--pressure-step", help="pressure step (default 5 %% of the limits)")
     p.add_argument("--seed", type=int, default=0, help="seed of a simulated rig")
     p.set_defaults(func=cmd_rig_commission)

@@ -28,7 +28,7 @@ from typing import Any
 
 from drivers.errors import DeviceError
 from drivers.interfaces import SafeOutcome, device_report
-from drivers.limits import SafetyLimits
+from drivers.limits import LIMIT_UNITS, SafetyLimits
 from drivers.rig import Rig
 from rundata.oversample import OVERSAMPLED, RecordingPlan, recording_plan
 
@@ -356,7 +356,7 @@ class Runner:
                              or p.source()},
                 "rig": {"name": self.rig.name, "source": self.rig.source,
                         "config": self.rig.config},
-                "limits": self.limits.as_dict(),
+                "limits": self.limits.as_dict(), "limit_units": dict(LIMIT_UNITS),
                 "devices": self._device_info(),
                 "model": None if self.live_model is None else self.live_model.metadata(),
                 "seed": self.options.seed, **{k: v for k, v in self.options.metadata.items()
