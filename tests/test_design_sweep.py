@@ -148,3 +148,50 @@ def test_bad_sweeps_are_refused_before_running(tmp_path, kw, match):
 def test_sweep_refuses_a_real_rig(tmp_path):
     with pytest.raises(SweepError, match="simulated rigs"):
         plan_sweep("p1", str(REPO / "drivers/rigs/lab-3d.toml"), out=tmp_path)
+
+
+def test_sweep_out_is_absolute_before_points_go_to_workers(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    sweep = plan_sweep("p4", "sim-3d", vary=["cycles=1,2"], out="rel")
+    assert sweep.out == tmp_path / "rel"
+    assert all(Path(p.folder).is_absolute() and Path(p.folder).parent.parent == tmp_path / "rel"
+               for p in sweep.points)
+
+
+def test_sweep_without_a_scheduler_or_a_worker_fails_with_what_to_do(monkeypatch):
+    distributed = pytest.importorskip("distributed")
+    from app.services import sweep as sweep_mod
+
+    with pytest.raises(SweepError, match=r"no dask scheduler answered within 5 s"):
+        sweep_mod.make_executor(scheduler="tcp://127.0.0.1:9")      # nothing listens there
+    monkeypatch.setattr(sweep_mod, "WORKER_TIMEOUT", 1.0)
+    with distributed.LocalCluster(n_workers=0, processes=False, protocol="tcp",
+                                  host="127.0.0.1", dashboard_address=None) as cluster:
+        with pytest.raises(SweepError, match=r"no worker joined within 1 s; start workers"):
+            sweep_mod.make_executor(scheduler=cluster.scheduler_address)
+
+
+@pytest.mark.parametrize("twice", [False, True])
+def test_ctrl_c_stops_a_sweep_cleanly_and_it_resumes(tmp_path, twice):
+    """SIGINT while points run: queued points are cancelled, running ones stopped, exit 130,
+    no traceback, no worker left; a second SIGINT ends it at once (also 130). The same
+    command then resumes and completes every point."""
+    import os
+    import signal
+
+    args = [sys.executable, "-m", "app.entry", "sweep", "p1", "--rig", "sim-3d", "--vary",
+            "rate=1e-4,2e-4,3e-4,4e-4", "--jobs", "2", "--out", str(tmp_path / "s")]
+    proc = subprocess.Popen(args, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True)
+    assert "points →" in proc.stdout.readline()          # planned: workers are starting
+    os.kill(proc.pid, signal.SIGINT)
+    if twice:
+        os.kill(proc.pid, signal.SIGINT)
+    out, err = proc.communicate(timeout=60)
+    assert proc.returncode == 130 and "Traceback" not in err, err
+    children = subprocess.run(["pgrep", "-P", str(proc.pid)], capture_output=True, text=True)
+    assert children.stdout == ""
+    done = subprocess.run(args, cwd=REPO, capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stderr
+    rows = json.loads((tmp_path / "s/sweep.json").read_text())["points"]
+    assert [r["status"] for r in rows] == ["completed"] * 4

@@ -145,3 +145,21 @@ def test_kill_9_of_a_serial_run_leaves_readable_data(tmp_path):
     assert meta["status"] == "running"            # nobody could write the end
     data = read_run(out)
     assert data.status == "interrupted" and len(data["time"]) > 0
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM, signal.SIGHUP])
+@pytest.mark.parametrize("delay", [0.3, 0.9])
+def test_a_signal_before_the_run_starts_ends_the_command_quietly(tmp_path, sig, delay):
+    """The console command (app.entry, what ``softrig`` runs) answers signals from its first
+    instant: while it still imports and builds the rig, a signal ends it with 128 + n and
+    no traceback (the issue saw tracebacks and outright kills in the first 0.5-2.5 s)."""
+    proc = subprocess.Popen([sys.executable, "-m", "app.entry", "run", "p1", "--out",
+                             str(tmp_path / "run"), "--no-figure"], cwd=REPO,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    try:
+        proc.wait(timeout=delay)
+    except subprocess.TimeoutExpired:
+        os.kill(proc.pid, sig)
+    out, err = proc.communicate(timeout=120)
+    assert proc.returncode == 128 + int(sig), err.decode()
+    assert b"Traceback" not in err

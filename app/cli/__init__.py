@@ -30,6 +30,23 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Run one ``softrig`` command; returns its exit code (see the README). A signal before a
+    run starts ends the command quietly (:mod:`app.entry`); the caller's handlers are back
+    afterwards."""
+    import signal
+    import threading
+
+    from app.entry import install
+
+    previous = install() if threading.current_thread() is threading.main_thread() else {}
+    try:
+        return _main(argv)
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)  # type: ignore[arg-type]
+
+
+def _main(argv: list[str] | None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     try:

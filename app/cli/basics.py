@@ -60,7 +60,11 @@ def cmd_gui(args) -> int:
     if problem:
         print(f"softrig: error: {problem}", file=sys.stderr)
         return 2
+    import signal
+
     from app.gui import run_app
+
+    signal.signal(signal.SIGINT, signal.default_int_handler)   # the window handles Ctrl-C
 
     return run_app(args.rig, seed=args.seed, runs_dir=args.runs_dir)
 

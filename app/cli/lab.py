@@ -54,7 +54,13 @@ def register(sub: Any, add: Callable[..., argparse.ArgumentParser]) -> None:
 
 
 def cmd_sweep(args: argparse.Namespace) -> int:
-    from app.services.sweep import make_executor, plan_sweep, run_sweep
+    """``softrig sweep``. The first SIGINT/SIGTERM/SIGHUP cancels the queued points, stops
+    the running ones and writes the table of those done (a re-run resumes), exit
+    128 + signal; a second one ends the command at once."""
+    import os
+    import signal
+
+    from app.services.sweep import SweepInterrupted, make_executor, plan_sweep, run_sweep
 
     out = Path(args.out) if args.out else \
         Path("runs") / f"{time.strftime('%Y%m%d-%H%M%S')}-sweep-{Path(args.protocol).stem}"
@@ -67,8 +73,26 @@ def cmd_sweep(args: argparse.Namespace) -> int:
         what = "done earlier" if skipped else f"{row['status']} in {row['wall_time']:.1f} s"
         print(f"  [{done}/{total}] point {row['index']:04d} {what}", flush=True)
 
-    with make_executor(args.jobs, args.scheduler) as executor:
-        rows = run_sweep(sweep, executor, progress)
+    def interrupted(signum: int, frame: Any) -> None:
+        for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):   # a second one: at once
+            signal.signal(sig, lambda n, f: os._exit(128 + n))
+        raise SweepInterrupted(signum, 0, len(sweep.points))
+
+    previous = {sig: signal.signal(sig, interrupted)
+                for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)}
+    try:
+        executor = make_executor(args.jobs, args.scheduler)
+        try:
+            rows = run_sweep(sweep, executor, progress)
+        finally:
+            executor.shutdown(wait=False)   # queued points were cancelled on an interrupt
+    except SweepInterrupted as exc:
+        print(f"sweep {exc}; the table of the points done is in {out / 'sweep.csv'}; run the "
+              f"same command again to resume", file=sys.stderr)
+        return 128 + exc.signum
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
     bad = [r for r in rows if r["status"] != "completed"]
     print(f"{len(rows)} points in {time.perf_counter() - t0:.1f} s; table in "
           f"{out / 'sweep.csv'} and {out / 'sweep.json'}")

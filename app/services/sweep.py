@@ -123,7 +123,7 @@ def plan_sweep(protocol: str, rig: str, *, vary: Sequence[str] = (),
     names = [f"{kind}:{key}" for kind, key, _ in axes]
     if len(set(names)) != len(names):
         raise SweepError(f"an axis is given twice: {', '.join(names)}")
-    out = Path(out)
+    out = Path(out).absolute()     # workers may run in another folder
     points = []
     for index, combo in enumerate(itertools.product(*[vals for _, _, vals in axes])):
         settings = tuple((key, value) for (kind, key, _), value in zip(axes, combo)
@@ -212,19 +212,55 @@ def _done(spec: PointSpec) -> dict | None:
     return row if isinstance(row, dict) and row.get("key") == spec.key else None
 
 
+#: s to reach a dask scheduler, and for a first worker to join it
+SCHEDULER_TIMEOUT = 5.0
+WORKER_TIMEOUT = 30.0
+
+
+class SweepInterrupted(Exception):
+    """A signal stopped the sweep (``signum``): queued points were cancelled, running ones
+    stopped; the points done are in the table and a re-run resumes from there."""
+
+    def __init__(self, signum: int, done: int, total: int) -> None:
+        self.signum, self.done, self.total = signum, done, total
+        super().__init__(f"interrupted: {done} of {total} points done")
+
+
+def _ignore_interrupts() -> None:
+    """A local worker leaves Ctrl-C to the sweep (which stops it), never a traceback."""
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
 def make_executor(jobs: int = 1, scheduler: str | None = None) -> cf.Executor:
     """A local process pool of ``jobs`` workers, or the executor of the dask.distributed
-    scheduler at ``scheduler`` (``tcp://host:port``). SweepError when dask is missing."""
+    scheduler at ``scheduler`` (``tcp://host:port``). SweepError when dask is missing, the
+    scheduler does not answer within :data:`SCHEDULER_TIMEOUT` s or no worker joins it
+    within :data:`WORKER_TIMEOUT` s."""
     if scheduler:
         try:
             from distributed import Client
         except ImportError:
             raise SweepError("--scheduler needs dask.distributed: pip install "
                              "'softrig[dask]'") from None
-        return Client(scheduler).get_executor()
+        try:
+            client = Client(scheduler, timeout=SCHEDULER_TIMEOUT)
+        except (OSError, TimeoutError) as exc:
+            raise SweepError(f"--scheduler {scheduler}: no dask scheduler answered within "
+                             f"{SCHEDULER_TIMEOUT:g} s ({type(exc).__name__}); start one "
+                             f"(dask scheduler) or leave --scheduler out") from None
+        try:
+            client.wait_for_workers(1, timeout=WORKER_TIMEOUT)
+        except TimeoutError:
+            client.close()
+            raise SweepError(f"--scheduler {scheduler}: no worker joined within "
+                             f"{WORKER_TIMEOUT:g} s; start workers (dask worker {scheduler}) "
+                             f"or leave --scheduler out") from None
+        return client.get_executor()
     if jobs < 1:
         raise SweepError(f"--jobs must be at least 1, got {jobs}")
-    return cf.ProcessPoolExecutor(max_workers=jobs)
+    return cf.ProcessPoolExecutor(max_workers=jobs, initializer=_ignore_interrupts)
 
 
 def run_sweep(sweep: Sweep, executor: cf.Executor,
@@ -244,14 +280,30 @@ def run_sweep(sweep: Sweep, executor: cf.Executor,
             if progress:
                 progress(len(rows), len(sweep.points), row, True)
     futures = {executor.submit(run_point, spec): spec for spec in todo}
-    for future in cf.as_completed(futures):
-        row = future.result()
-        rows[row["index"]] = row
-        if progress:
-            progress(len(rows), len(sweep.points), row, False)
+    try:
+        for future in cf.as_completed(futures):
+            row = future.result()
+            rows[row["index"]] = row
+            if progress:
+                progress(len(rows), len(sweep.points), row, False)
+    except SweepInterrupted as exc:
+        for future in futures:
+            future.cancel()
+        _stop_local_workers()
+        write_table(sweep.out, [rows[i] for i in sorted(rows)])
+        raise SweepInterrupted(exc.signum, len(rows), len(sweep.points)) from None
     ordered = [rows[i] for i in sorted(rows)]
     write_table(sweep.out, ordered)
     return ordered
+
+
+def _stop_local_workers() -> None:
+    """Stop the local worker processes now: killed, as sweeps run on virtual rigs only (no
+    hardware waits for a safe state); their points are not done and a re-run does them."""
+    import multiprocessing
+
+    for child in multiprocessing.active_children():
+        child.kill()
 
 
 def write_table(out: Path, rows: list[dict]) -> None:
