@@ -61,6 +61,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from collections.abc import Sequence
 from typing import Any, Callable
 
 import numpy as np
@@ -70,7 +71,7 @@ from .plan import (Protocol, ProtocolError, cycle, hold, pressure_hold, pressure
 from .units import DIMENSIONS, parse_quantity
 
 __all__ = ["standard", "list_standard", "standard_parameters", "STANDARD_NAMES", "Param",
-           "DEFAULT_P6_RATES"]
+           "DEFAULT_P6_RATES", "TESTED_STRAIN", "TESTED_RATES", "beyond_the_paper"]
 
 
 @dataclass(frozen=True)
@@ -91,6 +92,26 @@ class Param:
     minimum: float | None = None
     strict: bool = True
     maximum: float | None = None
+
+
+#: the largest strain the paper's experiments reached (Table I: Protocols 4 and 5, 5.5 %)
+TESTED_STRAIN = 0.055
+#: the strain rates (1/s) the paper's experiments used (Table I: Protocol 6, 3e-5 to 1.67e-2)
+TESTED_RATES = (3e-5, 1.67e-2)
+
+
+def beyond_the_paper(peak_strain: float, rates: Sequence[float]) -> str:
+    """Why a strain-controlled plan reaching ``peak_strain`` at ``rates`` (1/s) goes beyond
+    what the paper tested (the SDVES parameters come from there): "" when it does not."""
+    notes = []
+    if peak_strain > TESTED_STRAIN * (1 + 1e-9):
+        notes.append(f"strain {100 * peak_strain:.3g} % > {100 * TESTED_STRAIN:.3g} %")
+    lo, hi = TESTED_RATES
+    outside = [r for r in rates if not lo * (1 - 1e-9) <= r <= hi * (1 + 1e-9)]
+    if outside:
+        notes.append(f"rate {max(outside, key=lambda r: abs(math.log(r / lo))):.3g} /s outside "
+                     f"{lo:g}..{hi:g} /s")
+    return "" if not notes else "extrapolation: " + ", ".join(notes) + " (the paper's tests)"
 
 
 #: Protocol 6 default rates (1/s): 7 log-spaced rates from 3e-5 to 1.67e-2, 3 digits.

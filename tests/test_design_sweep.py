@@ -195,3 +195,19 @@ def test_ctrl_c_stops_a_sweep_cleanly_and_it_resumes(tmp_path, twice):
     assert done.returncode == 0, done.stderr
     rows = json.loads((tmp_path / "s/sweep.json").read_text())["points"]
     assert [r["status"] for r in rows] == ["completed"] * 4
+
+
+def test_design_drops_candidates_near_the_force_limit_and_marks_extrapolation():
+    """12 % strain on P1 is predicted to reach ~36 N: beyond 80 % of sim-3d's 15 N trip, it
+    is no candidate; 6 % stays, marked as beyond the paper's largest strain (5.5 %), and
+    ranks after the strains the paper tested."""
+    params = models.preset("1a")
+    kw = dict(sigma=4e-4, sample_rate=10.0, force_ceiling=0.8 * 15.0)
+    d = design("p1", params, vary=["strain=0.03,0.12"], **kw)
+    assert [c.settings["strain"] for c in d.candidates] == [0.03]
+    assert any("1 rejected: predicted peak force above 12 N" in n for n in d.notes)
+    d = design("p1", params, vary=["strain=0.06,0.03"], **kw)
+    assert [c.settings["strain"] for c in d.candidates] == [0.03, 0.06]
+    assert d.candidates[0].extrapolation == ""
+    assert d.candidates[1].extrapolation.startswith("extrapolation: strain 6 % > 5.5 %")
+    assert d.candidates[1].peak_force > d.candidates[0].peak_force

@@ -276,3 +276,32 @@ def test_sim_load_cell_settings_mean_what_the_real_ones_mean():
     assert rig.force.calibration == pytest.approx(44.48 / (2e-3 * 10.0 * 500.0))
     assert rig.force.true_sensitivity == rig.force.calibration     # unless asked otherwise
     assert rig.force.capacity == 44.48
+
+
+def test_a_load_beyond_the_cell_is_refused_before_anything_is_asked(tmp_path, capsys,
+                                                                     monkeypatch):
+    """sim-3d's cell reads ±20 N (±10 V × 2 N/V; its rated capacity is 100 N): 3 kg (29.4 N)
+    is refused, naming both numbers, before the zero is measured or any load asked for."""
+    def no_questions(prompt=""):
+        raise AssertionError(f"asked {prompt!r}")
+    monkeypatch.setattr("builtins.input", no_questions)
+    rc = main(["calibrate", "force", "--rig", "sim-3d", "--points", "1 kg, 3 kg",
+               "--out", str(tmp_path / "cal.json")])
+    err = capsys.readouterr().err
+    assert rc == 2 and not (tmp_path / "cal.json").exists()
+    assert "'3 kg' = 29.42 N is beyond what the cell may carry: 19.98 N (2037.4 g" in err
+    prompts = []
+    answers = iter(["3 kg", "1 kg", ""])
+
+    def answer(prompt=""):
+        prompts.append(prompt)
+        return next(answers)
+    monkeypatch.setattr("builtins.input", answer)
+    out = tmp_path / "cal2.json"
+    rc = main(["calibrate", "force", "--rig", "sim-3d", "--simulate-masses", "--average", "1 s",
+               "--out", str(out)])
+    text = capsys.readouterr()
+    assert rc == 0, text.err
+    assert "at most 19.98 N (2037 g)" in prompts[0]
+    assert "is beyond what the cell may carry" in text.out
+    assert [p["load"] for p in json.loads(out.read_text())["points"]] == ["0", "1 kg", "0"]

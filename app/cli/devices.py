@@ -11,9 +11,10 @@ from pathlib import Path
 from typing import Any, Callable
 
 from app.cli.errors import EXIT_FAILURE, EXIT_OK, EXIT_USAGE
-from app.services.calibrate import (STANDARD_GRAVITY, Load, ask_loads, calibrate, default_path,
-                                    fit_points, loads_from_text, problems, record)
-from app.services.commission import STEPS, Settings, commission, report_text
+from app.services.calibrate import (STANDARD_GRAVITY, Load, ask_loads, calibrate, check_load,
+                                    default_path, fit_points, load_limit, loads_from_text,
+                                    problems, record)
+from app.services.commission import MEASURED_UNITS, STEPS, Settings, commission, report_text
 from core.units import UnitError, fmt_value, parse_quantity
 
 
@@ -49,7 +50,13 @@ def cmd_rig_check(args) -> int:
         try:
             info = dev.connect()
             print(f"  {role}: {info.model} serial={info.serial} firmware={info.firmware}")
-            for key, value in {**device_report(dev), **info.extra}.items():
+            report = device_report(dev)
+            if "measurable_range" in report:
+                lo, hi = report["measurable_range"]
+                unit = MEASURED_UNITS[role]
+                print(f"      measures {fmt_value(lo, unit)} … {fmt_value(hi, unit)} "
+                      f"(a limit beyond it could never trip)")
+            for key, value in {**report, **info.extra}.items():
                 print(f"      {key} = {value}")
         except DeviceError as exc:
             failures += 1
@@ -156,8 +163,7 @@ def cmd_calibrate_force(args: Any) -> int:
         average = parse_quantity(args.average, "time", name="--average", bare_si=True)
         if not (gravity > 0 and settle >= 0 and average > 0):
             raise UnitError("", "--gravity and --average must be > 0, --settle >= 0")
-        loads: Iterable[Load] = (loads_from_text(args.points, gravity) if args.points
-                                 else ask_loads(gravity))
+        listed = loads_from_text(args.points, gravity) if args.points else None
     except UnitError as exc:
         print(f"softrig: error: {exc}", file=sys.stderr)
         return EXIT_USAGE
@@ -185,6 +191,15 @@ def cmd_calibrate_force(args: Any) -> int:
     sensor: Any = rig.force     # place_load: the simulated cell's (--simulate-masses)
     out = check_output_file(Path(args.out) if args.out else default_path(rig.name),
                             force=args.force, what="calibration file")
+    limit = load_limit(sensor)
+    try:     # every listed load is checked before anything is asked of the user
+        loads: Iterable[Load] = ([check_load(x, limit, gravity) for x in listed]
+                                 if listed is not None
+                                 else ask_loads(gravity, max_force=limit))
+    except UnitError as exc:
+        rig.close()
+        print(f"softrig: error: {exc}", file=sys.stderr)
+        return EXIT_USAGE
     try:
         info = sensor.connect()
         previous = sensor.calibration

@@ -117,7 +117,8 @@ def cmd_design(args: argparse.Namespace) -> int:
     from rigs import build_rig
     from protocols.files import save_toml
 
-    from app.services.design import DesignError, design, design_table
+    from app.services.design import FORCE_MARGIN, DesignError, design, design_table
+    from protocols.engine.limits import force_limit
     from app.services.model_source import resolve_model
 
     out = Path(args.out)
@@ -137,14 +138,16 @@ def cmd_design(args: argparse.Namespace) -> int:
         if sigma is None:
             raise DesignError("give the force noise with --sigma (e.g. '0.5 mN'): the rig's "
                               "force sensor is not simulated")
-        rate = float(rig.config["devices"].get("force", {}).get("rate", 100.0))
-        contact = rig.config.get("experiment", {}).get("contact_position")
-        max_force = rig.config.get("limits", rig.config.get("experiment", {})).get("max_force")
+        rate = rig.force.rate
+        contact = rig.experiment.contact_position
+        trip = force_limit(rig.force, rig.limits)
+        reach = rig.force.input_range[1]
+        ceiling = FORCE_MARGIN * (reach if trip is None else min(trip[1], reach))
         result = design(args.protocol, choice.params, vary=vary, sigma=sigma,
                         sample_rate=rate, budget=budget, criterion=args.criterion,
-                        max_force=None if max_force is None else float(max_force),
+                        force_ceiling=ceiling,
                         limits=lambda p: protocols.rig_capabilities(rig, p,
-                                                              contact_position=contact))
+                                                                    contact_position=contact))
     finally:
         rig.close()
     print(f"design of {args.protocol} for {choice.note or args.model}")
@@ -154,6 +157,7 @@ def cmd_design(args: argparse.Namespace) -> int:
     best = result.best
     save_toml(best.protocol, out)
     settings = ", ".join(f"{k}={v:.4g}" for k, v in best.settings.items())
-    print(f"chosen: {settings} ({best.duration:.0f} s) → {out}  (softrig run {out} "
-          f"--rig {args.rig})")
+    print(f"chosen: {settings} ({best.duration:.0f} s, predicted peak {best.peak_force:.3g} N) "
+          f"→ {out}  (softrig run {out} --rig {args.rig})"
+          + (f"\n  NOTE: {best.extrapolation}" if best.extrapolation else ""))
     return 0

@@ -202,18 +202,43 @@ def loads_from_text(text: str, gravity: float) -> list[Load]:
     return [parse_load(t, gravity) for t in items]
 
 
+def load_limit(sensor: "ForceSensor") -> float:
+    """The largest load in N the cell of ``sensor`` may carry in a calibration: its rated
+    capacity, and no more than its input reads unclipped (from a zero offset)."""
+    clip = sensor.clip_level() * abs(sensor.calibration)
+    return min(clip, sensor.capacity) if sensor.capacity is not None else clip
+
+
+def check_load(load: Load, limit: float, gravity: float = STANDARD_GRAVITY) -> Load:
+    """``load`` if it is at most ``limit`` N (:func:`load_limit`); else UnitError naming
+    both, in N and as a mass."""
+    if load.force > limit:
+        raise UnitError("load", f"{load.text!r} = {load.force:.5g} N is beyond what the cell "
+                                f"may carry: {limit:.5g} N ({1e3 * limit / gravity:.5g} g; its "
+                                f"rated capacity and input range); do not place it")
+    return load
+
+
 def ask_loads(gravity: float, ask: Callable[[str], str] | None = None,
-              say: Callable[[str], None] = print) -> Iterator[Load]:
+              say: Callable[[str], None] = print,
+              max_force: float | None = None) -> Iterator[Load]:
     """Loads entered one by one (interactive, ``ask`` default ``input``); an empty answer
-    ends the list."""
+    (or closed input) ends the list. With ``max_force`` (N) the prompt says the largest
+    load allowed and a larger one is refused."""
     ask = ask or input
+    most = "" if max_force is None else (f" at most {max_force:.4g} N "
+                                         f"({1e3 * max_force / gravity:.4g} g);")
     while True:
-        answer = ask("place the next load and enter it (e.g. '500 g', '4.9 N'); "
-                     "Enter alone when done: ").strip()
+        try:
+            answer = ask(f"place the next load and enter it (e.g. '500 g', '4.9 N');{most} "
+                         "Enter alone when done: ").strip()
+        except EOFError:
+            return
         if not answer:
             return
         try:
-            yield parse_load(answer, gravity)
+            load = parse_load(answer, gravity)
+            yield load if max_force is None else check_load(load, max_force, gravity)
         except UnitError as exc:
             say(f"  {exc}; try again")
 

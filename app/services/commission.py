@@ -27,6 +27,8 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
+from core.units import fmt_value
+
 if TYPE_CHECKING:
     from drivers.rig import Rig
 
@@ -374,10 +376,24 @@ def commission(rig: "Rig", settings: Settings, skip: frozenset[str] | set[str] =
             "passed": not failed, "safe_state_problems": problems}
 
 
+#: the display unit of what each role measures
+MEASURED_UNITS = {"force": "N", "pressure": "kPa", "strain": "%", "stage": "mm"}
+
+
 def report_text(report: dict[str, Any]) -> str:
     """The human-readable report."""
     lines = [f"Commissioning of rig {report['rig']} ({report['source']}), {report['date']}",
-             f"result: {'PASSED' if report['passed'] else 'FAILED'}", ""]
+             f"result: {'PASSED' if report['passed'] else 'FAILED'}"]
+    identity = next((e for e in report["steps"] if e["step"] == "identity"), {})
+    for role, found in identity.get("result", {}).items():
+        reach = (found.get("report") or {}).get("measurable_range") if isinstance(found, dict) \
+            else None
+        if reach is not None:
+            lo, hi = reach
+            lines.append(f"{role} measures {fmt_value(lo, MEASURED_UNITS[role])} … "
+                         f"{fmt_value(hi, MEASURED_UNITS[role])}: a limit beyond it could "
+                         f"never trip")
+    lines.append("")
     for entry in report["steps"]:
         lines.append(f"[{entry['status']}] {entry['step']}")
         if "error" in entry:

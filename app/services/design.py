@@ -21,6 +21,11 @@ import numpy as np
 
 import models
 from models.design import DEFAULT_FREE, Precision, predicted_precision
+from protocols.standard import beyond_the_paper
+
+#: share of the smaller of the force trip and the load cell's measurable force a designed
+#: protocol's predicted peak may reach
+FORCE_MARGIN = 0.8
 
 #: Multiples of a parameter's default value tried when no values are given.
 DEFAULT_FACTORS: tuple[float, ...] = (0.25, 0.5, 1.0, 2.0, 4.0)
@@ -35,12 +40,16 @@ class DesignError(ValueError):
 
 @dataclass
 class Candidate:
-    """One admissible setting: its overrides (SI), protocol, duration (s) and precision."""
+    """One admissible setting: its overrides (SI), protocol, duration (s), precision, the
+    predicted peak force (N) and, when the plan goes beyond what the paper tested (strain,
+    rates), why (``extrapolation``; "" when it does not)."""
 
     settings: dict[str, Any]
     protocol: Any
     duration: float
     precision: Precision
+    peak_force: float = math.nan
+    extrapolation: str = ""
 
 
 @dataclass
@@ -112,7 +121,7 @@ def _planned_trace(protocol, rate: float) -> tuple[np.ndarray, np.ndarray, np.nd
 
 def design(protocol: str, params: models.SDVESParams, *, vary: Sequence[str],
            sigma: float, sample_rate: float, budget: float | None = None,
-           limits: Callable[[Any], Any] | None = None, max_force: float | None = None,
+           limits: Callable[[Any], Any] | None = None, force_ceiling: float | None = None,
            free: Sequence[str] = DEFAULT_FREE, criterion: str = "D",
            max_candidates: int = 2000) -> Design:
     """Rank the admissible settings of a standard protocol by the predicted fit precision.
@@ -124,9 +133,12 @@ def design(protocol: str, params: models.SDVESParams, *, vary: Sequence[str],
         sigma: force noise in N; sample_rate: the force sampling rate in samples/s.
         budget: longest duration allowed in s (None: no limit).
         limits: protocol → ``protocols.RigCapabilities`` of the rig (the pre-flight check), or None.
-        max_force: the rig's force limit in N: candidates whose predicted peak force reaches
-            it are not admissible.
+        force_ceiling: N: candidates whose predicted peak force exceeds it are not admissible
+            (``softrig design`` gives 80 % of the smaller of the force trip and what the load
+            cell can measure, :data:`FORCE_MARGIN`).
         free: fitted SDVES parameters; criterion: "D" or "A".
+    Candidates beyond the strains and rates the paper tested stay, marked
+    (``extrapolation``), and rank after the others.
     Raises:
         DesignError when no candidate is admissible (says why the candidates failed).
     """
@@ -162,21 +174,27 @@ def design(protocol: str, params: models.SDVESParams, *, vary: Sequence[str],
                                                                     0) + 1
                 continue
         t, u, mask = _planned_trace(proto, sample_rate)
-        if max_force is not None and float(np.max(models.sdves_force(t, u, params))) >= \
-                max_force:
-            rejected["predicted force above the rig's force limit"] = rejected.get(
-                "predicted force above the rig's force limit", 0) + 1
+        peak = float(np.max(models.sdves_force(t, u, params)))
+        if force_ceiling is not None and peak > force_ceiling:
+            why = (f"predicted peak force above {force_ceiling:.4g} N (80 % of the force "
+                   "trip or of what the load cell measures)")
+            rejected[why] = rejected.get(why, 0) + 1
             continue
         prec = predicted_precision(t, u, params, sigma=sigma, free=free, mask=mask,
                                    criterion=criterion)
-        found.append(Candidate(settings, proto, proto.duration, prec))
+        rates = [s.rate for s in proto.steps if s.kind == "ramp"]
+        found.append(Candidate(settings, proto, proto.duration, prec, peak,
+                               beyond_the_paper(proto.peak, rates)))
     if not found:
         why = ", ".join(f"{n} {reason}" for reason, n in rejected.items()) or "none generated"
         raise DesignError(f"no admissible candidate for {protocol}: {why}"
                           + (f" (e.g. {last})" if "not a valid protocol" in rejected else ""))
-    found.sort(key=lambda c: (c.precision.criterion, c.duration))
+    found.sort(key=lambda c: (bool(c.extrapolation), c.precision.criterion, c.duration))
+    marked = sum(bool(c.extrapolation) for c in found)
     notes = [f"{len(found)} admissible candidates of {len(combos)}"] + \
-        [f"{n} rejected: {reason}" for reason, n in rejected.items()]
+        [f"{n} rejected: {reason}" for reason, n in rejected.items()] + \
+        ([f"{marked} marked as extrapolation beyond the paper's tests (ranked last)"]
+         if marked else [])
     return Design(found, sigma, sample_rate, params, tuple(free), notes)
 
 
@@ -185,8 +203,8 @@ def design_table(d: Design, limit: int = 15) -> str:
     errors (%) of each fitted parameter and the criterion."""
     free = list(d.free)
     setting_names = list(d.candidates[0].settings)
-    head = ["#"] + setting_names + ["duration"] + [f"se({p})" for p in free] + \
-        [d.candidates[0].precision.kind]
+    head = ["#"] + setting_names + ["duration", "peak F"] + [f"se({p})" for p in free] + \
+        [d.candidates[0].precision.kind, "note"]
     rows = [head]
     values = d.params.as_dict()
     for i, c in enumerate(d.candidates[:limit], 1):
@@ -196,6 +214,8 @@ def design_table(d: Design, limit: int = 15) -> str:
             ref = abs(values[p]) if p != "w" else max(abs(values[p]), 1.0)
             rel.append(f"{100 * se[p] / ref:.3g}%" if math.isfinite(se[p]) else "n/a")
         rows.append([str(i)] + [f"{c.settings[n]:.4g}" for n in setting_names] +
-                    [f"{c.duration:.0f} s"] + rel + [f"{c.precision.criterion:.4g}"])
+                    [f"{c.duration:.0f} s", f"{c.peak_force:.3g} N"] + rel +
+                    [f"{c.precision.criterion:.4g}", c.extrapolation])
     widths = [max(len(r[j]) for r in rows) for j in range(len(head))]
-    return "\n".join("  ".join(cell.rjust(w) for cell, w in zip(r, widths)) for r in rows)
+    return "\n".join("  ".join(cell.rjust(w) for cell, w in zip(r[:-1], widths))
+                     + ("  " + r[-1] if r[-1] else "") for r in rows)
