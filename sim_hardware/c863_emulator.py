@@ -219,6 +219,12 @@ class C863Emulator:
         """The stage trips a limit switch now: motion stops, error 216, servo stays on."""
         self.model.inject_limit_switch()
 
+    def schedule_fault(self, kind: str, at: float) -> None:
+        """``"motion_error"`` or ``"limit_switch"`` happens at clock time ``at`` (s): the
+        stage stops then, whatever the client asks meanwhile (the fault campaign's and the
+        tests' controller faults at random times)."""
+        self.model.schedule_fault(kind, at)
+
     # ------------------------------------------------------------ internals
     def _wake(self) -> None:
         try:

@@ -501,6 +501,8 @@ class C863Model:
                 raise ValueError(f"{nm} must be in [{MIN_ACCELERATION}, max_acceleration]")
         self._lock = threading.RLock()
         self._spans: collections.deque[ServoSpan] = collections.deque(maxlen=512)
+        #: faults that happen at a clock time (schedule_fault), in time order
+        self._scheduled: list[tuple[float, str]] = []
         self._factory_settings()
         #: the non-volatile parameter memory (pid → value), loaded at power-on
         self._eeprom: dict[int, Value] = {pid: par.get(self) for pid, par in
@@ -581,9 +583,33 @@ class C863Model:
         self._spans.append(span)
 
     def _update(self, t: float) -> None:
-        """Apply events due by time t (end of a reference move, arrival at a limit switch)
-        and record the data recorder's points due by then, each with the state it was
-        taken in."""
+        """Apply events due by time t (faults scheduled by then, at their own times; end of a
+        reference move, arrival at a limit switch) and record the data recorder's points due
+        by then, each with the state it was taken in."""
+        while self._scheduled and self._scheduled[0][0] <= t:
+            at, kind = self._scheduled.pop(0)
+            self._advance(at)
+            if kind == "motion_error":
+                self._release(at)
+                self.error = E_MOTION
+            else:
+                self._stop_now(at)
+                self.error = E_LIMIT_SWITCH
+        self._advance(t)
+
+    def schedule_fault(self, kind: str, at: float) -> None:
+        """Let a fault happen at clock time ``at`` (s), whoever asks the controller then, as on
+        the real controller during a move: ``"motion_error"`` (servo off, error 1024) or
+        ``"limit_switch"`` (stop, error 216). ValueError for another kind."""
+        if kind not in ("motion_error", "limit_switch"):
+            raise ValueError(f"fault kind must be 'motion_error' or 'limit_switch', got "
+                             f"{kind!r}")
+        with self._lock:
+            self._scheduled.append((float(at), kind))
+            self._scheduled.sort()
+
+    def _advance(self, t: float) -> None:
+        """The events of the motion itself due by time t (see :meth:`_update`)."""
         moving = self._traj.moving(t)
         if not moving and (self.referencing is not None or self._into_switch):
             self.recorder.sample_until(self._traj.t_end, self._recorded_values)
@@ -624,7 +650,10 @@ class C863Model:
 
         Exact for any t covered by the recent trajectory history (last 512 changes)."""
         with self._lock:
-            t = self.clock.now() if t is None else t
+            now = self.clock.now()
+            if self._scheduled:
+                self._update(now)          # faults that happened by now changed the path
+            t = now if t is None else t
             for span in reversed(self._spans):
                 if span.traj.t_start <= t:
                     return span.actual(t)[0]
@@ -704,20 +733,16 @@ class C863Model:
     def inject_motion_error(self) -> None:
         """Servo switches off, motion stops, error 1024 (position error too large). The axis
         stays referenced (the encoder still counts)."""
+        self.schedule_fault("motion_error", self.clock.now())
         with self._lock:
-            t = self.clock.now()
-            self._update(t)
-            self._release(t)
-            self.error = E_MOTION
+            self._update(self.clock.now())
 
     def inject_limit_switch(self) -> None:
         """The stage trips a limit switch now (e.g. a misplaced switch or soft limit): motion
         stops where it is, error 216, the servo stays on."""
+        self.schedule_fault("limit_switch", self.clock.now())
         with self._lock:
-            t = self.clock.now()
-            self._update(t)
-            self._stop_now(t)
-            self.error = E_LIMIT_SWITCH
+            self._update(self.clock.now())
 
     # ------------------------------------------------------------ framing
     def feed(self, data: bytes, wall: float | None = None) -> list[bytes]:

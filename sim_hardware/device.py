@@ -78,6 +78,12 @@ class ReadingFaults:
         self._saturate_from = math.inf
         self._last = math.nan                   # the last reading handed out
 
+    @property
+    def active(self) -> bool:
+        """True once a reading fault acts (or waits for its samples)."""
+        return bool(self._nan) or math.isfinite(self._stuck_from) or \
+            math.isfinite(self._saturate_from)
+
     def apply(self, faults: FaultInjector, t: np.ndarray, readings: np.ndarray,
               end: float) -> np.ndarray:
         """``readings`` (shape (n,), at increasing times ``t`` s) as the faulty sensor gives

@@ -23,6 +23,8 @@ changes state at time ``at`` and only the controller's status tells (``Stage.hea
                      (code 5) until the stage's ``recover``
     "limit_switch" → the axis stops where it is (on a limit switch), fault 216
     "servo_off"    → the servo drops (no fault code): the axis stops, moves are refused
+    "stall"        → the axis jams: it stops and moves no more, while the controller reports
+                     nothing wrong (only the following error shows it)
 A fault armed with ``count`` n fires on n operations (a ``connect`` counts as one).
 """
 from __future__ import annotations
@@ -33,7 +35,7 @@ from drivers.clock import Clock
 from drivers.errors import BufferOverflow, ConnectionLost, DeviceTimeout, ReplyError
 
 #: faults that change a stage's state at a time instead of failing an operation
-STAGE_FAULTS = ("motion_error", "limit_switch", "servo_off")
+STAGE_FAULTS = ("motion_error", "limit_switch", "servo_off", "stall")
 #: faults that corrupt a sensor's readings instead of failing an operation
 READING_FAULTS = ("nan", "stuck", "saturate")
 FAULT_KINDS = ("disconnect", "unplug", "timeout", "garbled", "stale", "overflow",

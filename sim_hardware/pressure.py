@@ -140,7 +140,7 @@ class SimPressureController(SimDevice, PressureController):
         tick = math.floor(self.clock.now() / self._period + 1e-9) * self._period
         p = self._true_at(tick) + self._noise * self._rng.standard_normal()
         p = round(p / self._resolution) * self._resolution
-        if self.faults.armed:
+        if self.faults.armed or self._reading_faults.active:
             p = float(self._reading_faults.apply(self.faults, np.array([tick]), np.array([p]),
                                                  self._range[1])[0])
         return tick, p

@@ -5,7 +5,7 @@ Faults (:mod:`sim_hardware.faults`) act like on the controller: a disconnect or 
 the motion in progress going on (nobody can stop it). A motion error, a limit switch or a servo
 drop happens at its rig time whatever the host does: the axis stops there, and only the
 controller's status says so (:meth:`SimStage.health`, the first fault kept until a move,
-reference or recovery); after a motion error or a servo drop moves are refused (code 5) until
+reference or recovery); after a fault or a servo drop moves are refused until
 :meth:`SimStage.recover`. The true path keeps the last :data:`HISTORY` s (the truth the other
 simulated devices and the tests read)."""
 from __future__ import annotations
@@ -60,6 +60,7 @@ class SimStage(SimDevice, Stage):
         self._velocity = min(self._vmax, 1e-3)
         self._rng = np.random.default_rng([seed, 1])
         self._servo = True
+        self._jammed = False                # a mechanical jam: commanded moves do not happen
         self._fault: DeviceError | None = None
         self._forget_at = HISTORY
         self.trajectory = Trajectory(float(start_position))
@@ -82,6 +83,9 @@ class SimStage(SimDevice, Stage):
                 fault: DeviceError = LimitSwitchError(
                     "the stage drove into a limit switch and stopped (injected)",
                     device=self.name, code=216, vendor_text="stage on limit switch")
+            elif kind == "stall":
+                self._jammed = True
+                continue
             elif kind == "motion_error":
                 self._servo = False
                 fault = MotionError("position error too large, servo switched off (injected)",
@@ -158,14 +162,14 @@ class SimStage(SimDevice, Stage):
         one, never masking it."""
         self._require("move_to")
         now = self._tick()
+        if self._fault is not None:       # the controller refuses to move until recovered
+            raise self._fault
         if not self._referenced or not self._servo:
-            if self._fault is not None:
-                raise self._fault
             raise NotReady("move on an unreferenced axis or with the servo off",
                            device=self.name, code=5, vendor_text="not referenced or servo off")
         self.check_value(position)
-        self._fault = None
-        self.trajectory.move(now, float(position), self._velocity, self._acc)
+        if not self._jammed:
+            self.trajectory.move(now, float(position), self._velocity, self._acc)
 
     def recover(self) -> None:
         """Clear the fault and switch the servo on again (the position stays referenced)."""

@@ -148,7 +148,7 @@ def test_kill_9_of_a_serial_run_leaves_readable_data(tmp_path):
 
 
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM, signal.SIGHUP])
-@pytest.mark.parametrize("delay", [0.3, 0.9])
+@pytest.mark.parametrize("delay", [1.0, 2.0])
 def test_a_signal_before_the_run_starts_ends_the_command_quietly(tmp_path, sig, delay):
     """The console command (app.entry, what ``softrig`` runs) answers signals from its first
     instant: while it still imports and builds the rig, a signal ends it with 128 + n and

@@ -275,29 +275,66 @@ class StuckReadings(_Passive):
                     f"(< {STUCK_FALSE_ALARM:g}): the reading is frozen", t)
 
 
+def _quadratic(t: np.ndarray, f: np.ndarray) -> tuple[float, float, float]:
+    """(value, slope, curvature/2) at t = 0 of the least-squares parabola through (t, f);
+    the curvature is 0 for fewer than 5 points (then a line)."""
+    if t.shape[0] < 5:
+        slope, value = np.polyfit(t, f, 1)
+        return float(value), float(slope), 0.0
+    curve, slope, value = np.polyfit(t, f, 2)
+    return float(value), float(slope), float(curve)
+
+
+def _first_crossing(value: float, slope: float, curve: float, limit: float) -> float | None:
+    """The first τ >= 0 at which value + slope·τ + curve·τ² reaches ``limit`` — the earlier
+    of the parabola's crossing and its tangent line's (a conservative guess where the force
+    is bending down) — or None when neither rises to it. The roots are taken in the form
+    2q / (slope ± √(slope² + 4·curve·q)), q = limit − value, exact also for a tiny curvature."""
+    q = limit - value
+    if q <= 0:
+        return 0.0
+    found = [q / slope] if slope > 0 else []
+    disc = slope * slope + 4.0 * curve * q
+    if disc >= 0:
+        root = math.sqrt(disc)
+        for denom in (slope + root, slope - root):
+            if denom > 0:
+                found.append(2.0 * q / denom)
+    return min(found) if found else None
+
+
 class PredictedForce:
     """Stop the stage when the force will cross ``limit`` before the next check can act.
 
-    A least-squares line through the last ``window`` s of force predicts when it crosses the
-    limit (in magnitude). When that is within ``horizon`` s of the newest sample (the next
-    reading's time) and before the commanded motion ends (after it the plate stands still
-    and the force only relaxes), the trip is scheduled at the predicted crossing (``at``):
-    the engine stops the stage then, so the trip's margin does not grow with the rate."""
+    A least-squares parabola through the last ``window`` s of force (a line for fewer than 5
+    samples) predicts when it crosses the limit (in magnitude); the earlier of the parabola's
+    crossing and its tangent's is taken. When that is within ``horizon`` s of the newest
+    sample (the next reading's time) and before the commanded motion ends (after it the
+    plate stands still and the force only relaxes), the trip is scheduled at the predicted
+    crossing (``at``): the engine stops the stage then, so the trip's margin does not grow
+    with the rate, and the curvature of a packing's rising force does not make it late."""
 
     quantity = "force"
+    #: the stop aims at this share below the limit: the readings lag the true force (the
+    #: sensor's filter) and a parabola underestimates a stiffening packing's rise
+    AIM_BELOW = 0.01
 
-    def __init__(self, limit: float, horizon: float, window: float = 0.2,
+    def __init__(self, limit: float, horizon: float, window: float = 0.3,
                  name: str = "max_force") -> None:
         self.limit, self.horizon, self.window, self.name = limit, horizon, window, name
         self._t: list[np.ndarray] = []
         self._f: list[np.ndarray] = []
         self._motion_end = -math.inf
+        self._since = -math.inf
 
     def commanded(self, motion: CommandedMotion | None) -> None:
         self._motion_end = -math.inf if motion is None else motion.end
+        # the force before a new motion started says nothing of its rise
+        self._since = math.inf if motion is None else motion.t0
+        self._t, self._f = [], []
 
     def check(self, reading: Reading) -> Trip | None:
-        good = np.isfinite(reading.values)
+        good = np.isfinite(reading.values) & (reading.t >= self._since)
         t, f = reading.t[good], reading.values[good]
         if t.shape[0] == 0:
             return None
@@ -309,21 +346,18 @@ class PredictedForce:
         if float(np.abs(f).max()) < 0.5 * self.limit:   # far from the limit: nothing to fit
             return None
         n = sum(c.shape[0] for c in self._t)
-        if n < 3:
+        if n < 4:
             return None
-        stride = max(1, n // 512)      # a line needs few points: bounded cost at 250 kS/s
+        stride = max(1, n // 512)      # a curve needs few points: bounded cost at 250 kS/s
         tt = np.concatenate([c[::stride] for c in self._t]) - newest
         ff = np.concatenate([c[::stride] for c in self._f])
-        dt = tt - tt.mean()
-        denom = float(np.dot(dt, dt))
-        if denom <= 0:
-            return None
-        slope = float(np.dot(dt, ff - ff.mean())) / denom
-        level = float(ff.mean()) - slope * float(tt.mean())     # the line at the newest sample
+        level, slope, curve = _quadratic(tt, ff)      # the force near the newest sample
         sign = math.copysign(1.0, level)
-        if sign * slope <= 0:
+        ahead = _first_crossing(sign * level, sign * slope, sign * curve,
+                                (1.0 - self.AIM_BELOW) * self.limit)
+        if ahead is None:
             return None
-        crossing = newest + (sign * self.limit - level) / slope
+        crossing = newest + ahead
         if crossing > min(newest + self.horizon, self._motion_end):
             return None
         at = max(crossing, newest)

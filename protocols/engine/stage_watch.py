@@ -172,13 +172,13 @@ class StageWatch:
                                             clipped=self.force.clipped(chunk),
                                             sensor=self.force.name))
         self.pending.append(chunk)
+        if self.clock.now() >= self._next_poll:
+            self.poll()            # due before any wait: the stage is watched to the stop
         if trip is not None:
             if trip.at is not None and trip.at > self.clock.now():
                 self.clock.sleep_until(trip.at)
             self.stop_stage()
             raise LimitTripped(trip)
-        if self.clock.now() >= self._next_poll:
-            self.poll()
         return chunk
 
     def poll(self) -> None:
@@ -233,9 +233,7 @@ class StageWatch:
         (checked; a later trip is moot); make the last rows; stop watching. Never raises."""
         if not self.acquiring:
             return
-        steps = (lambda: self.read_to(self.clock.now()),
-                 lambda: self.polls.append((self.clock.now(), self.stage.position())))
-        for step in steps if drain else ():
+        for step in (lambda: self.read_to(self.clock.now()), self.poll) if drain else ():
             try:
                 step()
             except (LimitTripped, DeviceError, ValueError):
@@ -244,5 +242,5 @@ class StageWatch:
             self._on_poll()
         except Exception:  # noqa: BLE001 - what could be recorded is; the status follows
             pass
-        self.monitor.unwatch(("force", "position", "stage"), self.last_t)
+        self.monitor.unwatch(("force", "position", "stage"), self.clock.now())
         self.acquiring = False

@@ -1,0 +1,318 @@
+"""The safety monitor (protocols.engine.safety) judged by the truth, not by the record.
+
+On simulated rigs the tests read what the simulated hardware really did — the stage's true
+path (kept whole with ``keep_history``), the packing's force computed on that path on a 1 ms
+grid with the SDVES model directly (not through the load cell's chain), the emulator's own
+state — and compare it with the limit and with what the run reports. The checks themselves
+are tested against hand-computed cases.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+import models
+import protocols
+from drivers.interfaces import StageHealth
+from drivers.errors import MotionError
+from protocols.engine import RunOptions, Runner
+from protocols.engine.safety import (CommandedMotion, FiniteReadings, FollowingError,
+                                     MeasurableRange, PredictedForce, Reading, SafetyMonitor,
+                                     StageHealthy, StuckReadings, UpperLimit, stuck_run_length)
+from rigs import build_rig
+from rundata.recorder import read_run
+
+
+def _reading(values, t0=0.0, dt=0.01, quantity="force", **kw):
+    values = np.asarray(values, dtype=float)
+    return Reading(quantity, t0 + dt * np.arange(values.size), values, **kw)
+
+
+# ------------------------------------------------------------------------------ the checks
+def test_bad_readings_fail_closed_with_a_bounded_tolerance():
+    strict = FiniteReadings("force", "load cell")
+    assert strict.check(_reading([0.1, 0.2])) is None
+    trip = strict.check(_reading([0.1, math.nan, 0.2], t0=5.0))
+    assert trip.check == "sensor_fault" and trip.t == pytest.approx(5.01)
+    assert "load cell read 1 NaN force value(s) from t = 5.01 s" in trip.message
+    lenient = FiniteReadings("force", "load cell", allowed=2)
+    assert lenient.check(_reading([0.1, math.nan, 0.2])) is None          # isolated: counted
+    assert lenient.check(_reading([0.3, 0.4, math.inf])) is None
+    assert lenient.tolerated == 2
+    assert lenient.check(_reading([math.nan, 0.5])).check == "sensor_fault"  # two in a row
+    assert FiniteReadings("f", "x", allowed=3).check(_reading([1, math.nan, math.nan])) \
+        .check == "sensor_fault"
+    assert FiniteReadings("f", "x", allowed=1).check(
+        _reading([math.nan, 1, math.nan])).check == "sensor_fault"          # 2 > 1 allowed
+    with pytest.raises(ValueError, match="from 0 to 100"):
+        FiniteReadings("force", "x", allowed=101)
+
+
+def test_a_reading_at_the_end_of_the_range_is_saturated():
+    check = MeasurableRange("force", "cell", -19.98, 19.98)
+    assert check.check(_reading([0.0, 19.97])) is None
+    trip = check.check(_reading([1.0, 19.98, 25.0], t0=2.0))
+    assert trip.check == "saturated" and trip.t == pytest.approx(2.01) and trip.limit == 19.98
+    assert "the true force may be anything beyond" in trip.message
+    clipped = np.array([False, True])
+    assert check.check(_reading([0.0, 1.0], clipped=clipped)).check == "saturated"
+
+
+def test_limits_on_magnitudes_and_their_names():
+    check = UpperLimit("max_force", "force", 0.05, magnitude=True)
+    assert check.check(_reading([0.049, -0.049])) is None
+    trip = check.check(_reading([0.0, -0.051]))
+    assert trip.value == -0.051 and "([limits] max_force)" in trip.message
+
+
+@pytest.mark.parametrize("noise_levels, expected", [(2, 5), (0, None)])
+def test_the_frozen_reading_run_length_follows_from_the_noise(noise_levels, expected):
+    """p = P(two consecutive equal readings), Laplace-smoothed; L with p^(L-1) < 1e-9."""
+    rng = np.random.default_rng(1)
+    if noise_levels:
+        x = rng.integers(0, 10 ** 6, 1000).astype(float)        # practically never equal
+        p = (0 + 1) / (999 + 2)
+        assert stuck_run_length(x) == max(5, 1 + math.ceil(math.log(1e-9) / math.log(p)))
+    else:
+        assert stuck_run_length(np.zeros(1000)) is expected   # a noise-free signal: no test
+    coarse = rng.integers(0, 2, 1000).astype(float)              # p about 1/2: no test either
+    assert stuck_run_length(coarse) is None or stuck_run_length(coarse) > 25
+
+
+def test_a_frozen_reading_trips_across_block_boundaries():
+    check = StuckReadings("force", "cell", run_length=6)
+    assert check.check(_reading([1, 2, 3, 3, 3])) is None        # a run of 3
+    assert check.check(_reading([3, 3])) is None                  # 5
+    trip = check.check(_reading([3, 4]))                          # 6
+    assert trip.check == "stuck" and "6 times in a row" in trip.message
+    check = StuckReadings("force", "cell", run_length=6)
+    assert check.check(_reading([1, 2, 2, 2, 2, 2, 2, 3])).check == "stuck"   # inside a block
+
+
+def test_the_predicted_crossing_is_scheduled_and_never_past_the_motion():
+    """A line rising at 1 N/s through 0.9 N at t = 1 s reaches 0.99 N (the stop aims 1 %
+    below the limit) at t = 1.09 s: within the 0.15 s horizon the stop is scheduled then; a
+    motion that ends at 1.05 s never gets there (after it the force only relaxes)."""
+    t = np.arange(0.8, 1.0001, 0.01)
+    f = 0.9 + (t - 1.0)
+    check = PredictedForce(1.0, horizon=0.15)
+    check.commanded(CommandedMotion(0.0, 0.0, 10.0, 1.0))           # moving for 10 s
+    trip = check.check(Reading("force", t, f))
+    assert trip.check == "predicted_force" and trip.at == pytest.approx(1.09, abs=1e-9)
+    check = PredictedForce(1.0, horizon=0.15)
+    check.commanded(CommandedMotion(0.0, 0.0, 1.05, 1.0))           # the ramp ends at 1.05 s
+    assert check.check(Reading("force", t, f)) is None
+    check = PredictedForce(1.0, horizon=0.08)                         # next check before it
+    check.commanded(CommandedMotion(0.0, 0.0, 10.0, 1.0))
+    assert check.check(Reading("force", t, f)) is None
+
+
+def test_stage_faults_and_following_error():
+    healthy = StageHealthy("stage")
+    ok = StageHealth(servo_on=True)
+    assert healthy.check(Reading("stage", np.array([1.0]), np.zeros(1), health=ok)) is None
+    fault = MotionError("position error too large", device="stage", code=1024)
+    trip = healthy.check(Reading("stage", np.array([2.0]), np.zeros(1),
+                                 health=StageHealth(servo_on=False, fault=fault)))
+    assert trip.check == "stage_fault" and "MotionError" in trip.message and "1024" in \
+        trip.message
+    follow = FollowingError(1e-4, acceleration=0.05)
+    follow.commanded(CommandedMotion(10.0, 0.020, 0.021, 1e-3))      # 1 mm at 1 mm/s
+    assert follow.check(Reading("position", np.array([10.5]), np.array([0.0205]))) is None
+    trip = follow.check(Reading("position", np.array([10.5]), np.array([0.0200])))
+    assert trip.check == "following_error" and trip.value == pytest.approx(5e-4)
+
+
+def test_coverage_counts_gaps_and_tails():
+    monitor = SafetyMonitor([], {"force": 0.015})
+    monitor.watch(["force"], 0.0)
+    monitor.observe(_reading(np.zeros(100), t0=0.01))               # 0.01 .. 1.00
+    monitor.observe(_reading(np.zeros(100), t0=1.51))               # a 0.5 s gap
+    monitor.unwatch(["force"], 3.0)                                  # and a 0.5 s tail
+    c = monitor.coverage()["force"]
+    assert c.watched == pytest.approx(3.0) and c.samples == 200
+    assert [tuple(round(x, 9) for x in g) for g in c.gaps] == [(1.0, 1.51), (2.5, 3.0)]
+    assert c.fraction == pytest.approx((1.0 + 0.99) / 3.0, abs=1e-9)
+    assert SafetyMonitor.unchecked(monitor.coverage()).check == "unchecked"
+
+
+# ------------------------------------------------------------------------------ the truth
+def _true_force(rig, t0: float, t1: float, dt: float = 1e-3) -> tuple[np.ndarray, np.ndarray]:
+    """(t, force N) the packing exerts on the plate's true path from ``t0`` to ``t1`` on a
+    ``dt`` grid, with the SDVES model of the rig's [sim] table (the plate above the packing
+    until ``t0``)."""
+    sim = rig.settings.sim
+    t = np.arange(t0, t1, dt)
+    u = np.maximum(rig.stage.trajectory.positions(t) - sim.contact_position, 0.0)
+    return t, models.sdves_force(t, u, models.preset(sim.params), u_before=0.0)
+
+
+def _sim3d(limit=0.05, rate=100.0, block=50, **force):
+    rig = build_rig("sim-3d", overrides={"force": {"rate": rate, "block_size": block,
+                                                   "v_range": 0.2, **force}},
+                    limits={"max_force": limit})
+    rig.stage.keep_history = True
+    return rig
+
+
+def _ramps(rate: float, holds: list[float], to: float = 0.04):
+    """Ramps at ``rate`` (1/s) to ``to`` in len(holds)+1 equal steps, the holds between."""
+    steps = len(holds) + 1
+    segs = []
+    for i in range(steps):
+        segs.append(protocols.ramp((i + 1) * to / steps, rate))
+        if i < len(holds):
+            segs.append(protocols.hold(holds[i]))
+    return protocols.strain_protocol("ramps", segs, height=0.08815)
+
+
+def _check_the_truth(rig, res, limit, out):
+    """The run tripped on the force, every watched second was checked, the recorded rows
+    have no gap, and the true force stayed within 2 % of the limit (and no more than 3 %
+    below it, the early margin)."""
+    assert res.status == "aborted" and res.trip.check in ("max_force", "predicted_force"), \
+        res.reason
+    for q, c in res.summary.coverage.items():
+        assert c.fraction == 1.0 and c.gaps == (), (q, c)
+    data = read_run(out)
+    assert np.diff(data["time"]).max() <= 1.5 / rig.force.rate    # no step ends unread
+    t, f = _true_force(rig, float(data["time"][0]) - 1.0, rig.clock.now())
+    peak = float(f.max())
+    assert peak <= 1.02 * limit, (peak, limit)
+    return peak
+
+
+@pytest.mark.parametrize("rate", [2e-3, 1e-2, 1.67e-2])
+@pytest.mark.parametrize("block", [10, 500])
+def test_the_true_force_stays_within_2_percent_at_every_rate(tmp_path, rate, block):
+    """Protocol-like ramps at the rates of Protocols 1-6 into a 50 mN trip, recording blocks
+    of 0.1 s and 5 s: the packing's true force on the stage's true path stays within 2 % of
+    the limit, and the trip is never more than 3 % early."""
+    limit = 0.05
+    rig = _sim3d(limit, block=block)
+    res = Runner(rig, _ramps(rate, [1.3, 0.7]), RunOptions(out_dir=tmp_path / "r")).run()
+    peak = _check_the_truth(rig, res, limit, tmp_path / "r")
+    assert peak >= 0.97 * limit, (peak, limit)
+
+
+def test_a_ramp_that_ends_just_below_the_limit_does_not_trip(tmp_path):
+    """The force of a ramp to 2.6 % peaks about 2 % below a limit set there: the prediction
+    knows the ramp ends and lets it complete."""
+    probe = _sim3d(0.3)
+    Runner(probe, _ramps(1e-2, [], to=0.026), RunOptions()).run()
+    _, f = _true_force(probe, 0.0, probe.clock.now())
+    limit = float(f.max()) / 0.98
+    rig = _sim3d(limit)
+    res = Runner(rig, _ramps(1e-2, [], to=0.026), RunOptions()).run()
+    assert res.status == "completed", res.reason
+
+
+@settings(max_examples=12, deadline=None, suppress_health_check=[HealthCheck.too_slow,
+                                                                   HealthCheck.function_scoped_fixture])
+@given(rate=st.sampled_from([20.0, 50.0, 100.0, 200.0]),
+       block_s=st.sampled_from([0.1, 0.3, 1.0, 2.5, 5.0]),
+       strain_rate=st.floats(2e-3, 1.67e-2),
+       holds=st.lists(st.floats(0.05, 4.0), min_size=0, max_size=3))
+def test_property_every_instant_checked_and_true_overshoot_within_2_percent(
+        tmp_path_factory, rate, block_s, strain_rate, holds):
+    limit = 0.05
+    block = max(1, int(round(block_s * rate)))
+    rig = _sim3d(limit, rate=rate, block=block)
+    out = tmp_path_factory.mktemp("prop") / "r"
+    res = Runner(rig, _ramps(strain_rate, holds), RunOptions(out_dir=out)).run()
+    _check_the_truth(rig, res, limit, out)
+
+
+# ------------------------------------------------------------------------------ bad readings
+@pytest.mark.parametrize("kind, check", [("nan", "sensor_fault"), ("stuck", "stuck"),
+                                         ("saturate", "saturated")])
+def test_force_reading_faults_end_the_run(tmp_path, kind, check):
+    """A NaN, a frozen or a saturated force reading during a ramp ends the run (failed for a
+    faulty sensor, aborted for a saturated one), naming the sensor and the time."""
+    rig = _sim3d(0.3)
+    rig.force.faults.inject(kind, at=20.0, count=1)
+    res = Runner(rig, _ramps(1e-3, []), RunOptions(out_dir=tmp_path / "r")).run()
+    assert res.trip is not None and res.trip.check == check, res.reason
+    assert res.trip.t >= 20.0 and res.trip.t - 20.0 < 1.0
+    assert res.status == ("aborted" if check == "saturated" else "failed")
+    assert "force" in res.reason
+    meta = read_run(tmp_path / "r").metadata
+    assert meta["trip"]["check"] == check and meta["summary"]["coverage"]["force"]
+
+
+def test_isolated_nan_readings_may_be_tolerated_and_are_counted(tmp_path):
+    rig = build_rig("sim-3d", limits={"bad_samples": 3})
+    for at in (30.0, 40.0, 50.0):
+        rig.force.faults.inject("nan", at=at, count=1)
+    res = Runner(rig, protocols.standard(1, rate=1e-3, hold=20.0),
+                 RunOptions(out_dir=tmp_path / "r")).run()
+    assert res.status == "completed", res.reason
+    assert res.summary.coverage["force"].bad_samples == 3
+    data = read_run(tmp_path / "r")
+    assert int(np.isnan(data["force"]).sum()) == 3                   # kept, as they were
+
+
+@pytest.mark.parametrize("role, kind, check", [("pressure", "nan", "sensor_fault"),
+                                               ("pressure", "stuck", "stuck"),
+                                               ("pressure", "saturate", "saturated"),
+                                               ("strain", "nan", "sensor_fault"),
+                                               ("strain", "saturate", "saturated")])
+def test_stress_rig_reading_faults_end_the_run(tmp_path, role, kind, check):
+    rig = build_rig("sim-2d")
+    rig.devices[role].faults.inject(kind, at=20.0, count=1)
+    res = Runner(rig, protocols.standard(7), RunOptions(out_dir=tmp_path / "r")).run()
+    assert res.trip is not None and res.trip.check == check, res.reason
+    assert res.trip.quantity == role and res.trip.t - 20.0 < 1.0
+    truth = rig.pressure.true_pressures(np.array([rig.clock.now()]))[0]
+    assert abs(truth) <= 0.01 * rig.pressure.pressure_range[1]      # vented
+
+
+# ------------------------------------------------------------------------------ stage faults
+_SEGMENT_TIMES = {"approach": None, "ramp": 150.0, "hold": 1500.0, "retract": 2500.0}
+
+
+@pytest.mark.parametrize("rig_name", ["sim-3d", "sim-3d-serial"])
+@pytest.mark.parametrize("segment", list(_SEGMENT_TIMES))
+@pytest.mark.parametrize("kind", ["motion_error", "limit_switch"])
+def test_a_stage_fault_ends_the_run_within_a_second_naming_the_first_fault(
+        tmp_path, rig_name, segment, kind):
+    """A motion error or a limit switch at a random time in a ramp, a hold, the unloading
+    ramp or the set-up's approach to the contact: the run ends within 1 s of simulated time,
+    failed, naming the fault's code — the first fault, not what a later command got."""
+    rng = np.random.default_rng(hash((rig_name, segment, kind)) % 2 ** 32)
+    rig = build_rig(rig_name)
+    # the set-up's move to the contact runs from 1.1 s to 6.2 s of rig time
+    at = (rng.uniform(1.5, 5.5) if segment == "approach"
+          else _SEGMENT_TIMES[segment] + rng.uniform(0.0, 30.0))
+    if rig_name == "sim-3d-serial":
+        rig.context.shared["emulators"][0].schedule_fault(kind, at)
+    else:
+        rig.stage.faults.inject(kind, at=at)
+    res = Runner(rig, protocols.standard(1), RunOptions(out_dir=tmp_path / "r")).run()
+    rig.close()
+    assert res.status == "failed" and res.trip is not None, res.reason
+    assert res.trip.check == "stage_fault"
+    code = "1024" if kind == "motion_error" else "216"
+    assert code in res.reason and "MotionError" in res.reason if code == "1024" else \
+        "LimitSwitchError" in res.reason
+    assert 0.0 <= res.trip.t - at <= 1.0, (res.trip.t, at)
+    stage = next(o for o in res.safe_state if o.device == rig.stage.name)
+    assert stage.completed and "recover" in stage.actions
+
+
+@pytest.mark.parametrize("rate", [2e-3, 1.67e-2])
+def test_a_stage_that_stops_following_its_path_is_stopped(tmp_path, rate):
+    """The axis jams mid-ramp while the controller reports nothing wrong: the following
+    error (measured position against the commanded path) ends the run once it passes the
+    default 0.1 mm (plus the trapezoid's lag) — after 0.1 mm / v plus one stage poll."""
+    rig = build_rig("sim-3d")
+    rig.stage.faults.inject("stall", at=8.0)
+    res = Runner(rig, _ramps(rate, []), RunOptions(out_dir=tmp_path / "r")).run()
+    assert res.status == "failed" and res.trip.check == "following_error", res.reason
+    v = rate * 0.08815
+    assert res.trip.t - 8.0 <= 1e-4 / v + 0.3 + 1e-9
+    assert res.trip.value > 1e-4
