@@ -104,10 +104,21 @@ class DataWriter:
         if data.ndim != 2 or data.shape[1] != self.ncols:
             raise ValueError(f"block must have shape (n, {self.ncols}), got {data.shape}")
         buf = data.tobytes()
-        written = os.write(self._fd, buf)
-        while written < len(buf):  # pragma: no cover - only on a full disk / odd file systems
-            written += os.write(self._fd, buf[written:])
+        written = 0
+        try:
+            while written < len(buf):   # a short write happens on a full disk
+                written += os.write(self._fd, buf[written:])
+        except OSError:
+            self._keep_whole_rows(written)
+            raise
         self.rows += data.shape[0]
+
+    def _keep_whole_rows(self, written: int) -> None:
+        """After a write that failed part-way: keep and count the whole records it wrote and
+        cut the partial one, so the file ends on a record boundary."""
+        whole = written // (8 * self.ncols)
+        self.rows += whole
+        os.ftruncate(self._fd, HEADER_SIZE + 8 * self.ncols * self.rows)
 
     def close(self) -> None:
         """Flush to disk and close (idempotent)."""
