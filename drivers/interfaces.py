@@ -526,6 +526,8 @@ class ForceSensor(_Acquisition):
         """Average the unloaded signal for ``duration`` s and store it as the offset (V).
 
         The sensor must be stopped; it is started and stopped again. Returns the offset in V.
+        Raises ReplyError when a reading is NaN or infinite and LimitExceeded when one is at
+        the input range's end (the offset would be wrong); the old offset stays.
         """
         self.start()
         try:
@@ -543,6 +545,13 @@ class ForceSensor(_Acquisition):
             raise ReplyError(f"tare: {int(np.count_nonzero(~np.isfinite(samples)))} of "
                              f"{need} unloaded readings are NaN or infinite: the sensor or "
                              f"its wiring is faulty", device=self.name)
+        clipped = int(np.count_nonzero(np.abs(samples) >= self.clip_level()))
+        if clipped:
+            raise LimitExceeded(f"tare: {clipped} of {need} unloaded readings are at the end "
+                                f"of the ±{self.v_range:g} V input range: the cell is loaded "
+                                f"beyond what it can measure, or its wiring is faulty; unload "
+                                f"it (or choose a larger v_range) and tare again",
+                                device=self.name)
         offset = float(np.mean(samples))
         self.configure(rate=self.rate, block_size=self.block_size, v_range=self.v_range,
                        calibration=self.calibration, offset=offset)

@@ -26,11 +26,20 @@ changes state at time ``at`` and only the controller's status tells (``Stage.hea
     "stall"        → the axis jams: it stops and moves no more, while the controller reports
                      nothing wrong (only the following error shows it)
 A fault armed with ``count`` n fires on n operations (a ``connect`` counts as one).
+
+A rig file may plan faults for a rehearsal (what does my protocol do when the DAQ drops out
+40 s in?): ``faults = ["disconnect at 40 s", "nan at 20 s x 3", "garbled"]`` in a simulated
+device's table (:data:`FAULT_PLAN`, armed by :func:`arm_plan` when the rig is built).
 """
 from __future__ import annotations
 
+import re
+from collections.abc import Iterable
 from dataclasses import dataclass
+from typing import Any
 
+from core.settings import Setting, quantity
+from core.validate import ValidationError, closest
 from drivers.clock import Clock
 from drivers.errors import BufferOverflow, ConnectionLost, DeviceTimeout, ReplyError
 
@@ -132,3 +141,44 @@ class FaultInjector:
             raise ReplyError(f"{operation}: stale data (injected)", device=self.device)
         raise BufferOverflow(f"{operation}: acquisition buffer overflowed (injected)",
                              device=self.device)
+
+
+_PLANNED = re.compile(r"^\s*(?P<kind>[a-z_]+)(?:\s+at\s+(?P<at>.+?))?"
+                      r"(?:\s+x\s*(?P<count>\d+))?\s*$")
+_time = quantity("time", lo=0.0)
+
+
+def planned_fault(text: Any) -> tuple[str, float | None, int]:
+    """One planned fault, ``"kind [at TIME] [x COUNT]"`` (``"nan at 20 s x 3"``), as
+    (kind, rig time s or None for the next operation, count). ValidationError saying the
+    form and the known kinds for anything else."""
+    match = _PLANNED.match(text) if isinstance(text, str) else None
+    if match is None or match["kind"] not in FAULT_KINDS:
+        guess = closest(match["kind"], FAULT_KINDS) if match is not None else None
+        hint = f" (did you mean {guess!r}?)" if guess else ""
+        raise ValidationError("", f"a planned fault is \"KIND [at TIME] [x COUNT]\" with KIND "
+                                  f"one of {', '.join(FAULT_KINDS)}, got {text!r}{hint}")
+    at = None if match["at"] is None else _time(match["at"])
+    count = 1 if match["count"] is None else int(match["count"])
+    if count < 1:
+        raise ValidationError("", f"a planned fault's count must be >= 1, got {text!r}")
+    return match["kind"], at, count
+
+
+def fault_plan(value: Any) -> list[tuple[str, float | None, int]]:
+    """A list of :func:`planned_fault` strings."""
+    if not isinstance(value, list):
+        raise ValidationError("", f"must be a list of planned faults such as "
+                                  f"[\"disconnect at 40 s\"], got {value!r}")
+    return [planned_fault(item) for item in value]
+
+
+#: the rig-file setting every simulated device accepts
+FAULT_PLAN = Setting(fault_plan, "faults to rehearse, e.g. [\"disconnect at 40 s\", "
+                                 "\"nan at 20 s x 3\"] (simulated devices only)")
+
+
+def arm_plan(faults: FaultInjector, plan: Iterable[tuple[str, float | None, int]]) -> None:
+    """Arm every planned (kind, at, count) on ``faults``."""
+    for kind, at, count in plan:
+        faults.inject(kind, at=at, count=count)

@@ -32,6 +32,7 @@ from core import settings as kinds
 from core.settings import Setting
 from drivers.settings import finite
 
+from .faults import FAULT_PLAN, arm_plan
 from .device import ReadingFaults, SimSampler
 from .packing import shared_truth
 
@@ -235,6 +236,7 @@ def _lowpass(x: np.ndarray, alpha: float, y0: float) -> np.ndarray:
 
 #: rig-file settings of the ``sim`` force sensor
 SETTINGS: dict[str, Setting] = {
+    "faults": FAULT_PLAN,
     **LOAD_CELL_SETTINGS,
     "zero_offset": Setting(kinds.quantity("voltage"), "simulated amplifier zero, V"),
     "filter_tau": Setting(kinds.non_negative("time"), "simulated low-pass time constant, s"),
@@ -249,4 +251,8 @@ SETTINGS: dict[str, Setting] = {
 
 
 def build(name: str, settings: dict, ctx) -> SimForceSensor:
-    return SimForceSensor(name, ctx.clock, shared_truth(ctx), seed=ctx.seed, **settings)
+    settings = dict(settings)
+    plan = settings.pop("faults", ())
+    cell = SimForceSensor(name, ctx.clock, shared_truth(ctx), seed=ctx.seed, **settings)
+    arm_plan(cell.faults, plan)
+    return cell

@@ -18,6 +18,7 @@ from core import settings as kinds
 from core.settings import Setting
 from drivers.interfaces import DeviceInfo, PressureController, check_reading_rate
 
+from .faults import FAULT_PLAN, arm_plan
 from .device import ReadingFaults, SimDevice
 from .packing import shared_truth
 
@@ -154,6 +155,7 @@ class SimPressureController(SimDevice, PressureController):
 
 #: rig-file settings of the ``sim`` pressure controller
 SETTINGS: dict[str, Setting] = {
+    "faults": FAULT_PLAN,
     "max_pressure": Setting(kinds.positive("pressure"), "channel range (0 to this), Pa"),
     "limits": Setting(kinds.window("pressure"), "software limits [low, high], Pa"),
     "response_tau": Setting(kinds.positive("time"), "pressure response time constant, s"),
@@ -166,8 +168,11 @@ SETTINGS: dict[str, Setting] = {
 
 
 def build(name: str, settings: dict, ctx) -> SimPressureController:
+    settings = dict(settings)
+    plan = settings.pop("faults", ())
     if "limits" in settings:
-        settings = {**settings, "limits": tuple(settings["limits"])}
+        settings["limits"] = tuple(settings["limits"])
     dev = SimPressureController(name, ctx.clock, seed=ctx.seed, **settings)
+    arm_plan(dev.faults, plan)
     shared_truth(ctx).pressure = dev
     return dev

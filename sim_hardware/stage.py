@@ -20,7 +20,7 @@ from drivers.errors import DeviceError, LimitSwitchError, MotionError, NotReady
 from drivers.interfaces import DeviceInfo, Stage, StageHealth
 
 from .device import SimDevice
-from .faults import STAGE_FAULTS
+from .faults import STAGE_FAULTS, FAULT_PLAN, arm_plan
 from .motion import Trajectory
 from .packing import shared_truth
 
@@ -224,6 +224,7 @@ STAGE_GEOMETRY: dict[str, Setting] = {
 
 #: rig-file settings of the ``sim`` stage
 SETTINGS: dict[str, Setting] = {
+    "faults": FAULT_PLAN,
     **STAGE_GEOMETRY,
     "noise": Setting(kinds.non_negative("length"), "position noise (σ), m"),
     "reference_velocity": Setting(kinds.positive("velocity"), "referencing velocity, m/s"),
@@ -233,6 +234,9 @@ SETTINGS: dict[str, Setting] = {
 
 def build(name: str, settings: dict, ctx) -> SimStage:
     """Rig back-end ``sim`` for the stage role; registers itself as the truth of positions."""
+    settings = dict(settings)
+    plan = settings.pop("faults", ())
     stage = SimStage(name, ctx.clock, seed=ctx.seed, **settings)
+    arm_plan(stage.faults, plan)
     shared_truth(ctx).stage = stage
     return stage

@@ -12,6 +12,7 @@ from core.settings import Setting
 from drivers.errors import NotReady
 from drivers.interfaces import DeviceInfo, SampleBlock, StrainSensor
 
+from .faults import FAULT_PLAN, arm_plan
 from .device import ReadingFaults, SimSampler
 from .packing import shared_truth
 
@@ -74,6 +75,7 @@ class SimStrainSensor(SimSampler, StrainSensor):
 
 #: rig-file settings of the ``sim`` strain camera
 SETTINGS: dict[str, Setting] = {
+    "faults": FAULT_PLAN,
     "frame_rate": Setting(kinds.positive("frequency"), "camera frame rate, Hz"),
     "noise": Setting(kinds.non_negative("strain"), "strain noise (σ)"),
     "measurable_range": Setting(kinds.window("strain"), "strains the tracking can follow "
@@ -82,4 +84,8 @@ SETTINGS: dict[str, Setting] = {
 
 
 def build(name: str, settings: dict, ctx) -> SimStrainSensor:
-    return SimStrainSensor(name, ctx.clock, shared_truth(ctx), seed=ctx.seed, **settings)
+    settings = dict(settings)
+    plan = settings.pop("faults", ())
+    camera = SimStrainSensor(name, ctx.clock, shared_truth(ctx), seed=ctx.seed, **settings)
+    arm_plan(camera.faults, plan)
+    return camera

@@ -12,7 +12,9 @@ import os
 
 os.environ["QT_QPA_PLATFORM"] = "offscreen"
 
+import json  # noqa: E402
 import math  # noqa: E402
+import tomllib  # noqa: E402
 from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
@@ -30,6 +32,7 @@ from app.gui.buffers import (BlockInbox, ColumnStore, Envelope, chunk_size,  # n
 from app.gui.main_window import MainWindow  # noqa: E402
 from app.gui.model_panel import FIT_UNAVAILABLE, fit_available  # noqa: E402
 from app.gui.run_state import EtaEstimator, RunModel  # noqa: E402
+from rigs import builtin_rig_path  # noqa: E402
 from rundata.recorder import read_run  # noqa: E402
 
 START_POSITION = 0.0175  # sim-3d: [experiment] start_position, the safe state's position
@@ -293,15 +296,23 @@ def test_protocol_files(qtbot, open_window, tmp_path):
     assert "bad.toml:8" in pp.message.text() and "rate" in pp.message.text()
 
 
-def test_device_fault_mid_run_gives_message_and_safe_state(qtbot, open_window):
-    w = open_window("sim-3d")
+def sim3d_with_faults(folder: Path, role: str, faults: list[str]) -> Path:
+    """A copy of the sim-3d rig file whose simulated ``role`` device has ``faults`` planned
+    (its table is the file's last)."""
+    path = folder / "sim-3d-faults.toml"
+    path.write_text(builtin_rig_path("sim-3d").read_text() + f"faults = {json.dumps(faults)}\n")
+    assert tomllib.loads(path.read_text())["devices"][role]["faults"] == faults
+    return path
+
+
+def test_device_fault_mid_run_gives_message_and_safe_state(qtbot, open_window, tmp_path):
+    # the USB cable of the DAQ comes out 60 s into the run (the set-up takes about 10 s)
+    w = open_window(str(sim3d_with_faults(tmp_path, "force", ["disconnect at 60 s"])))
     w.protocol_panel.choose_standard("p1")
     w.protocol_panel.set_param("rate", "3e-4 /s")
     wait_ready(qtbot, w)
     w.run_panel.select_speed("×100")
     w.run_panel.start_button.click()
-    qtbot.waitUntil(lambda: w.store is not None and len(w.store) > 2000, timeout=30000)
-    w.devices.submit("fault", "force", "disconnect")   # the USB cable of the DAQ comes out
     result = wait_finished(qtbot, w)
     assert result.status == "failed" and "ConnectionLost" in result.reason
     banner = w.run_panel.banner
@@ -921,6 +932,9 @@ def test_manual_control_enforces_the_rigs_limits(qtbot, open_window):
     m.target.setText(f"{(hi + 1e-3) * 1e3:g} mm")            # beyond the travel
     m.target.returnPressed.emit()
     assert "outside the stage's travel" in m.message.text()
+    m.target.setText("47 mm")                    # inside the stage's travel, beyond [limits]
+    m.target.returnPressed.emit()
+    assert "outside the stage's travel window 5 mm … 45 mm" in m.message.text()
     m.target.setText(f"{target * 1e3:g} mm")
     m.velocity.setText(f"{2 * vmax * 1e3:g} mm/s")           # faster than the stage can
     m.target.returnPressed.emit()

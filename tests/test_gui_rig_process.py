@@ -117,9 +117,8 @@ def test_device_jobs_name_what_they_cannot_do():
     jobs.run("pressure", "pressure", 5000.0)
     status = [m for m in reports if m[0] == "status" and m[1] == "pressure"][-1][2]
     assert status["connected"] and status["setpoint"] == 5000.0 and status["error"] is None
-    jobs.run("fault", "pressure", "disconnect")        # a simulated cable pulled out
-    jobs.run("poll", "pressure")
-    assert "ConnectionLost" in (reports[-1][2]["error"] or "")
+    jobs.run("fault", "pressure", "disconnect")        # tests plan faults in the rig file
+    assert "unknown device action 'fault'" in reports[-1][3]
     rig.close()
 
 

@@ -2,26 +2,40 @@
 :mod:`app.gui.rig_process`): connect, close, reference, tare, the live readings, the safe
 state and manual control. No Qt here: results go to the ``report`` callback.
 
-Every job but ``fault`` takes the rig lock (a run holds it for its whole duration); a
-``poll`` skips when the lock is taken (during a run the readings come from its data).
+A manual move or jog is a run without a protocol: it goes through the run engine's
+:func:`protocols.engine.manual.manual_move` — the travel window, the force limit, the
+sensors' ranges and the controller's health, watched until the stage is still.
+
+Every job takes the rig lock (a run holds it for its whole duration); a ``poll`` skips when
+the lock is taken (during a run the readings come from its data). A stop stops the moves
+queued before it as soon as it is queued (:meth:`DeviceJobs.queued`), not after them.
 """
 from __future__ import annotations
 
+import math
 import threading
+import time
 from typing import Any, Callable
 
 import numpy as np
 
 from drivers.errors import DeviceError
 from drivers.interfaces import device_report
+from drivers.rig import Rig
+from protocols.engine.limits import travel_window
+from protocols.engine.manual import manual_move
 
 from .manual_checks import check_move, check_pressure, check_velocity
 
-__all__ = ["DeviceJobs", "ACTIONS"]
+__all__ = ["DeviceJobs", "ACTIONS", "MoveStopped"]
 
 #: every job a :class:`DeviceJobs` knows (see its docstring)
 ACTIONS = ("connect", "close", "reference", "tare", "poll", "safe", "move", "stop",
-           "pressure", "vent", "fault")
+           "pressure", "vent")
+
+
+class MoveStopped(Exception):
+    """The safety monitor stopped a manual move (its message says where and why)."""
 
 
 class DeviceJobs:
@@ -30,25 +44,30 @@ class DeviceJobs:
     Jobs (``run(action, role, value)``; ``role=None`` = every device of the rig):
         "connect", "close", "reference" (stage), "tare" (force), "poll" (live readings),
         "safe" (stage stop, pressure vented, acquisition stopped); manual control:
-        "move" (stage, value = (position m, velocity m/s), checked against the travel range
-        and maximum velocity the stage reports), "stop" (stage), "pressure" (value Pa,
-        checked against the controller's range and limits), "vent"; "fault" (value = a
-        fault name, e.g. "disconnect": injected into a *simulated* device, also during a
-        run — the fault campaign's and the tests' cable pulled out; ValueError for a
-        hardware device).
+        "move" (stage, value = (position m, velocity m/s): checked against the maximum
+        velocity the stage reports, then moved under the safety monitor; a trip is reported
+        as a failed move with its reason), "stop" (stage), "pressure" (value Pa, checked
+        against the controller's range and limits), "vent".
 
     ``report(kind, *args)`` receives ("status", role, dict) after every job touching
     ``role`` — ``connected`` (bool), ``identity`` (DeviceInfo or None), ``reading`` (SI float
     or None), ``referenced`` and ``moving`` (stage), ``offset`` (force tare, V),
     ``setpoint`` (Pa), ``limits`` (what the device reported: travel_limits, max_velocity,
     pressure_range, ...), ``error`` (text or None) — and ("failed", role, action, message)
-    when a job raised.
+    when a job raised; during a manual move also ("status", "stage", dict) with the position
+    on the way, at most every ``report_interval`` wall s.
     """
 
-    def __init__(self, rig, lock: threading.Lock, report: Callable[..., None]):
+    def __init__(self, rig: Rig, lock: threading.Lock, report: Callable[..., None], *,
+                 report_interval: float = 0.1):
         self.rig = rig
+        #: wall s between the position reports of a manual move on its way
+        self.report_interval = report_interval
         self.lock = lock
         self.report = report
+        self._moves_queued = 0      # manual moves queued so far
+        self._moves_started = 0     # ... and started
+        self._stopped_upto = 0      # every move queued up to this one is to stop
         self.state: dict[str, dict] = {role: {"connected": False, "identity": None,
                                               "reading": None, "error": None, "limits": {}}
                                        for role in rig.devices}
@@ -59,10 +78,7 @@ class DeviceJobs:
             self.report("failed", role or "", action, f"unknown device action {action!r}")
             return
         roles = [role] if role is not None else list(self.rig.devices)
-        if action == "fault":
-            for r in roles:
-                self._do(action, r, value)
-        elif action == "poll":
+        if action == "poll":
             if not self.lock.acquire(blocking=False):
                 return  # a run owns the devices; readings come from its data
             try:
@@ -75,6 +91,52 @@ class DeviceJobs:
                 for r in roles:
                     self._do(action, r, value)
 
+    def queued(self, action: str) -> None:
+        """Tell of a job as it is queued (the thread that queues, before its turn comes): a
+        "stop" stops every move queued before it — the one going on at its next reading,
+        within the engine's check interval, and those still waiting before they start."""
+        if action == "move":
+            self._moves_queued += 1
+        elif action == "stop":
+            self._stopped_upto = self._moves_queued
+
+    def _move(self, role: str, value: Any) -> None:
+        """A manual move of the stage under the safety monitor. ValueError for a role that
+        is not the stage or a velocity beyond the stage's; LimitTripped for a target
+        outside the travel window (nothing moved); the trip's reason for
+        a move the monitor stopped (MoveStopped)."""
+        if role != "stage":
+            raise ValueError(f"{role} is not a stage")
+        position, velocity = (float(v) for v in value)
+        report = self._limits_of("stage")
+        why = check_move(position, report) or check_velocity(velocity, report)
+        if why:
+            raise ValueError(f"not moved: {why}")
+        self._moves_started += 1
+        number = self._moves_started
+        st = self.state[role]
+        shown = [-math.inf]
+
+        def show(t: float, x: float) -> None:   # the position on the way
+            if time.monotonic() - shown[0] >= self.report_interval:
+                shown[0] = time.monotonic()
+                st.update(reading=x, moving=True)
+                self.report("status", role, dict(st))
+
+        done = manual_move(self.rig, position, velocity,
+                           should_stop=lambda: self._stopped_upto >= number, on_position=show)
+        if done.trip is not None:
+            raise MoveStopped(done.message)
+
+    def _limits_of(self, role: str) -> dict[str, Any]:
+        """What the device reports, and for the stage the travel window a move may reach
+        (its travel narrowed by the rig file's limits), m."""
+        dev = self.rig.devices[role]
+        report = device_report(dev)
+        if role == "stage":
+            report["travel_window"] = travel_window(self.rig, self.rig.limits)
+        return report
+
     def _do(self, action: str, role: str, value: Any = None) -> None:
         st = self.state.get(role)
         if st is None:
@@ -85,7 +147,7 @@ class DeviceJobs:
             if action == "connect":
                 if not dev.connected:
                     st["identity"] = dev.connect()
-                st["limits"] = device_report(dev)
+                st["limits"] = self._limits_of(role)
                 _read(role, dev, st)
             elif action == "close":
                 dev.close()
@@ -106,17 +168,21 @@ class DeviceJobs:
                     _read(role, dev, st)
             elif action == "safe":
                 _safe(role, dev)
-            elif action == "fault":
-                faults = getattr(dev, "faults", None)
-                if faults is None:
-                    raise ValueError(f"{role} is not a simulated device: no fault to inject")
-                faults.inject(str(value))
-            else:  # manual control: move, stop, pressure, vent
+            elif action == "move":
+                _require(dev, role)
+                try:
+                    self._move(role, value)
+                finally:               # where the plate is, also after a stop or a trip
+                    try:
+                        _read(role, dev, st)
+                    except DeviceError:
+                        pass
+            else:  # manual control: stop, pressure, vent
                 _require(dev, role)
                 _manual(action, role, dev, value)
                 _read(role, dev, st)
-            if action not in ("poll", "close", "connect", "fault") and dev.connected:
-                st["limits"] = device_report(dev)  # e.g. referenced after a reference move
+            if action not in ("poll", "close", "connect") and dev.connected:
+                st["limits"] = self._limits_of(role)  # e.g. referenced after a reference move
             st["error"] = None
         except Exception as exc:  # noqa: BLE001 - every failure is reported in the row
             message = f"{type(exc).__name__}: {exc}"
@@ -150,19 +216,11 @@ def _read(role: str, dev, st: dict) -> None:
 def _manual(action: str, role: str, dev, value: Any) -> None:
     """One manual-control command, checked again against what the device reports now;
     raises ValueError with the reason for a value outside its limits."""
-    if action in ("move", "stop") and role != "stage":
+    if action == "stop" and role != "stage":
         raise ValueError(f"{role} is not a stage")
     if action in ("pressure", "vent") and role != "pressure":
         raise ValueError(f"{role} is not a pressure controller")
-    if action == "move":
-        position, velocity = (float(v) for v in value)
-        report = device_report(dev)
-        why = check_move(position, report) or check_velocity(velocity, report)
-        if why:
-            raise ValueError(f"not moved: {why}")
-        dev.set_velocity(velocity)
-        dev.move_to(position)
-    elif action == "stop":
+    if action == "stop":
         dev.stop()
     elif action == "pressure":
         why = check_pressure(float(value), device_report(dev))

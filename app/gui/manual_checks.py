@@ -14,8 +14,10 @@ __all__ = ["check_move", "check_velocity", "check_pressure"]
 
 def check_move(target: float, limits: dict) -> str | None:
     """Why the stage must not go to ``target`` (m), or None. ``limits`` is what the stage
-    reported (``travel_limits``); unknown travel (not connected) refuses the move."""
-    travel = limits.get("travel_limits")
+    reported (``travel_window``: its travel narrowed by the rig file's limits, else
+    ``travel_limits``); unknown travel (not connected) refuses the move."""
+    window = limits.get("travel_window")
+    travel = window if window is not None else limits.get("travel_limits")
     if travel is None:
         return "the stage has not reported its travel range (connect it first)"
     if limits.get("referenced") is False:
@@ -24,7 +26,8 @@ def check_move(target: float, limits: dict) -> str | None:
     if not math.isfinite(target):
         return "the position is not a finite number"
     if not lo <= target <= hi:
-        return (f"{format_quantity(target, 'length')} is outside the stage's travel "
+        what = "travel window" if window is not None else "travel"
+        return (f"{format_quantity(target, 'length')} is outside the stage's {what} "
                 f"{format_quantity(lo, 'length')} … {format_quantity(hi, 'length')}")
     return None
 

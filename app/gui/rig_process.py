@@ -222,6 +222,7 @@ class _Server:
                     break
                 kind = msg[0]
                 if kind == "job":
+                    self.device_jobs.queued(msg[1])   # a stop acts on a move at once
                     self.jobs.put(tuple(msg[1:]))
                 elif kind == "run":
                     self.start_run(msg[1])

@@ -54,10 +54,13 @@ class ManualMove:
 
 def manual_move(rig: Rig, target: float, velocity: float, *,
                 limits: SafetyLimits | None = None,
-                should_stop: Callable[[], bool] = lambda: False) -> ManualMove:
+                should_stop: Callable[[], bool] = lambda: False,
+                on_position: Callable[[float, float], None] = lambda t, x: None
+                ) -> ManualMove:
     """Move ``rig``'s stage to ``target`` (m) at ``velocity`` (m/s) under the safety monitor
     and wait until it is still (see the module docstring). ``limits`` replace the rig
-    file's where set; ``should_stop()`` is asked between readings (True stops the stage).
+    file's where set; ``should_stop()`` is asked between readings (True stops the stage);
+    ``on_position(t s, x m)`` gets every position polled on the way.
 
     Raises: LimitTripped before anything moves for a target outside the travel window;
     DeviceError when a device fails (the stage is told to stop first)."""
@@ -68,8 +71,12 @@ def manual_move(rig: Rig, target: float, velocity: float, *,
         if should_stop():
             raise ManualStop()
 
-    watch = StageWatch(rig, monitor, limits, check_abort=check_stop,
-                       on_poll=lambda: watch.pending.clear())
+    def polled() -> None:
+        watch.pending.clear()           # nothing is recorded: the chunks were checked
+        if watch.polls:
+            on_position(*watch.polls[-1])
+
+    watch = StageWatch(rig, monitor, limits, check_abort=check_stop, on_poll=polled)
     watch.check_target(target)
     trip, stopped = None, False
     watch.start()
