@@ -28,6 +28,8 @@ from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
 from core.units import fmt_value
+from protocols.engine.limits import travel_window
+from protocols.engine.manual import manual_move
 
 if TYPE_CHECKING:
     from drivers.rig import Rig
@@ -110,7 +112,7 @@ def step_stage_reference(w: Walk) -> dict[str, Any]:
 
 def step_stage_move(w: Walk) -> dict[str, Any]:
     stage, clock, s = w.rig.stage, w.rig.clock, w.settings
-    lo, hi = _travel_window(w)
+    lo, hi = travel_window(w.rig, w.rig.limits)
     p0 = stage.position()
     # move up (away from the packing) when there is room, else down
     target = p0 - s.move if p0 - s.move >= lo else p0 + s.move
@@ -119,7 +121,6 @@ def step_stage_move(w: Walk) -> dict[str, Any]:
                          f"[{lo * 1e3:g}, {hi * 1e3:g}] mm from {p0 * 1e3:g} mm",
                          _CHECKS["stage-travel"])
     v = s.move_velocity if s.move_velocity is not None else 0.1 * stage.max_velocity
-    stage.set_velocity(v)
     recorder = bool(getattr(stage, "recorder_available", False))
     recording_stage: Any = stage      # a controller with a data recorder (the C-863 driver)
     legs = []
@@ -127,8 +128,9 @@ def step_stage_move(w: Walk) -> dict[str, Any]:
         t0 = clock.now()
         if recorder:   # the controller records the move at its own rate
             span = recording_stage.arm_recorder(s.move / v + RECORD_MARGIN) * 1024
-        stage.move_to(goal)
-        stage.wait_until_still(clock, timeout=10.0 + 2.0 * s.move / v)
+        moved = manual_move(w.rig, goal, v)     # under the safety monitor, like any move
+        if moved.trip is not None:
+            raise StepFailed(moved.message, _CHECKS["stage-travel"])
         pos = stage.position()
         leg: dict[str, Any] = {"target_m": goal, "position_m": pos, "error_m": pos - goal,
                                "duration_s": clock.now() - t0}
@@ -167,22 +169,12 @@ def _recorded_response(rec: Any, window: float) -> dict[str, Any]:
             "sample_time_s": rec.sample_time}
 
 
-def _travel_window(w: Walk) -> tuple[float, float]:
-    lo, hi = w.rig.stage.travel_limits
-    limits = w.rig.limits
-    if limits.travel_min is not None:
-        lo = max(lo, limits.travel_min)
-    if limits.travel_max is not None:
-        hi = min(hi, limits.travel_max)
-    return lo, hi
-
-
 def step_stage_travel(w: Walk) -> dict[str, Any]:
     dlo, dhi = w.rig.stage.travel_limits
     limits = w.rig.limits
     out = {"controller_limits_m": [dlo, dhi],
            "rig_window_m": [limits.travel_min, limits.travel_max],
-           "window_used_m": list(_travel_window(w))}
+           "window_used_m": list(travel_window(w.rig, w.rig.limits))}
     for key, value in (("travel_min", limits.travel_min), ("travel_max", limits.travel_max)):
         if value is not None and not dlo <= value <= dhi:
             raise StepFailed(f"[limits] {key} = {value * 1e3:g} mm lies outside the "
