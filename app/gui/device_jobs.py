@@ -155,13 +155,13 @@ class DeviceJobs:
                 if role != "stage":
                     raise ValueError(f"{role} has no reference move")
                 _require(dev, role)
-                dev.reference()
+                self.rig.stage.reference()
                 _read(role, dev, st)
             elif action == "tare":
                 if role != "force":
                     raise ValueError(f"{role} cannot be tared")
                 _require(dev, role)
-                st["offset"] = dev.tare()
+                st["offset"] = self.rig.force.tare()
                 _read(role, dev, st)
             elif action == "poll":
                 if dev.connected:

@@ -376,7 +376,8 @@ def report_text(report: dict[str, Any]) -> str:
     """The human-readable report."""
     lines = [f"Commissioning of rig {report['rig']} ({report['source']}), {report['date']}",
              f"result: {'PASSED' if report['passed'] else 'FAILED'}"]
-    identity = next((e for e in report["steps"] if e["step"] == "identity"), {})
+    identity: dict[str, Any] = next(
+        (e for e in report["steps"] if e["step"] == "identity"), {})
     for role, found in identity.get("result", {}).items():
         reach = (found.get("report") or {}).get("measurable_range") if isinstance(found, dict) \
             else None
