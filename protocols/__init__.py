@@ -9,10 +9,10 @@ device back-end; the runner executes a :class:`Protocol`'s ``steps`` on a rig.
     >>> p.duration, p.peak * p.height          # 3000 s, 2.645 mm compression depth
     (3000.0, 0.0026445)
 """
-from .plan import (CONTROLS, STEP_KINDS, ContactSearch, Cycle, Hold, PressureStep, Protocol,
-                   ProtocolError, Ramp, Repeat, RigCapabilities, Segment, Sine, Step, cycle, hold,
-                   pressure_hold, pressure_step, protocol_from_dict, ramp, repeat, rig_capabilities,
-                   segment_from_dict, sine, strain_protocol, stress_protocol)
+from .plan import (CONTROLS, STEP_KINDS, ContactSearch, Cycle, DeviceRanges, Hold, PressureStep,
+                   Protocol, ProtocolError, Ramp, Repeat, RigCapabilities, Segment, Sine, Step,
+                   cycle, hold, pressure_hold, pressure_step, protocol_from_dict, ramp, repeat,
+                   rig_capabilities, segment_from_dict, sine, strain_protocol, stress_protocol)
 from .standard import (DEFAULT_P6_RATES, STANDARD_NAMES, Param, list_standard, standard,
                        standard_parameters)
 from .units import UnitError, as_si, format_quantity, parse_override, parse_quantity
@@ -22,7 +22,8 @@ from .script import load_script
 
 __all__ = [
     "Protocol", "Step", "Segment", "Ramp", "Hold", "Cycle", "PressureStep", "Sine", "Repeat",
-    "RigCapabilities", "rig_capabilities", "ContactSearch", "ProtocolError", "UnitError", "CONTROLS", "STEP_KINDS",
+    "RigCapabilities", "rig_capabilities", "DeviceRanges", "ContactSearch", "ProtocolError",
+    "UnitError", "CONTROLS", "STEP_KINDS",
     "ramp", "hold", "cycle", "pressure_step", "pressure_hold", "sine", "repeat",
     "strain_protocol", "stress_protocol", "protocol_from_dict", "segment_from_dict",
     "standard", "list_standard", "standard_parameters", "STANDARD_NAMES", "DEFAULT_P6_RATES",

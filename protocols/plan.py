@@ -32,11 +32,14 @@ parameter and the reason.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Any, Callable, Iterable, Sequence
+from typing import TYPE_CHECKING, Any, Callable, Iterable, Sequence
 
 import numpy as np
 
 from core.validate import ValidationError, count, finite, non_negative, positive
+
+if TYPE_CHECKING:
+    from drivers.rig import Rig
 
 __all__ = [
     "ProtocolError", "Step", "Protocol", "RigCapabilities", "ContactSearch", "rig_capabilities",
@@ -720,10 +723,42 @@ class RigCapabilities:
                    pressure_range=pressure_range)
 
 
-def rig_capabilities(rig: Any, protocol: "Protocol", *, contact_position: float | None = None
-               ) -> RigCapabilities:
-    """The limits of ``rig`` (a connected ``drivers.rig.Rig`` or anything with a ``devices``
-    role → device mapping) that matter for ``protocol``, read through the device interfaces.
+@dataclass(frozen=True)
+class DeviceRanges:
+    """What a rig's devices report that bounds a protocol (SI; None = not reported).
+
+    Attributes:
+        roles: the rig's device roles.
+        travel_limits: the stage's (min, max) position, m.
+        max_velocity: the stage's maximum velocity, m/s.
+        pressure_limits: the pressure controller's software (low, high) limits, Pa.
+    """
+
+    roles: frozenset[str]
+    travel_limits: tuple[float, float] | None = None
+    max_velocity: float | None = None
+    pressure_limits: tuple[float, float] | None = None
+
+    @classmethod
+    def read(cls, rig: "Rig", control: str) -> "DeviceRanges":
+        """Read from a connected rig the ranges a protocol of ``control`` needs (the stage's
+        for strain control, the pressure controller's for stress control). Device errors
+        propagate."""
+        roles = frozenset(rig.devices)
+        if control == "strain" and "stage" in roles:
+            lo, hi = rig.stage.travel_limits
+            return cls(roles, travel_limits=(float(lo), float(hi)),
+                       max_velocity=float(rig.stage.max_velocity))
+        if control == "stress" and "pressure" in roles:
+            lo, hi = rig.pressure.limits
+            return cls(roles, pressure_limits=(float(lo), float(hi)))
+        return cls(roles)
+
+
+def rig_capabilities(rig: "Rig | DeviceRanges", protocol: "Protocol", *,
+                     contact_position: float | None = None) -> RigCapabilities:
+    """What ``rig`` (a connected rig, or the :class:`DeviceRanges` its devices reported) can
+    do for ``protocol``.
 
     Strain control: ``max_strain`` = travel below the contact / packing height, where the
     travel is ``max - contact_position`` of the stage's travel limits when the contact is
@@ -731,26 +766,32 @@ def rig_capabilities(rig: Any, protocol: "Protocol", *, contact_position: float 
     measured contact); ``max_rate`` = stage max velocity / height. Without a packing height
     both stay ``None``. Stress control: ``pressure_range`` = the controller's software limits.
 
-    Raises: ProtocolError when the rig lacks a device the protocol needs; device errors
-    propagate (read the limits after ``rig.connect()``).
+    Raises: ProtocolError when the rig lacks a device the protocol needs, or ValueError when
+    ``DeviceRanges`` lack what it needs; device errors propagate (read the limits after
+    ``rig.connect()``).
     """
-    devices = getattr(rig, "devices", {})
-    missing = [r for r in protocol.required_roles if r not in devices]
+    roles = rig.roles if isinstance(rig, DeviceRanges) else frozenset(rig.devices)
+    missing = [r for r in protocol.required_roles if r not in roles]
     if missing:
-        raise ProtocolError(f"protocol {protocol.name!r} needs {' + '.join(protocol.required_roles)}"
-                            f" but the rig has no {', '.join(missing)} device")
-    if protocol.control == "strain":
-        if protocol.height is None:
-            return RigCapabilities()
-        stage = devices["stage"]
-        lo, hi = stage.travel_limits
+        raise ProtocolError(f"protocol {protocol.name!r} needs "
+                            f"{' + '.join(protocol.required_roles)} but the rig has no "
+                            f"{', '.join(missing)} device")
+    height = protocol.height
+    if protocol.control == "strain" and height is None:
+        return RigCapabilities()
+    ranges = rig if isinstance(rig, DeviceRanges) else DeviceRanges.read(rig, protocol.control)
+    if protocol.control == "strain" and height is not None:
+        if ranges.travel_limits is None or ranges.max_velocity is None:
+            raise ValueError("the stage's travel limits and maximum velocity are not known")
+        lo, hi = ranges.travel_limits
         travel = hi - (lo if contact_position is None else contact_position)
         if travel <= 0:
             raise ProtocolError(f"no stage travel left below the contact (travel limits "
                                 f"{lo:g}..{hi:g} m, contact at {contact_position} m)")
-        return RigCapabilities.for_stage(travel, float(stage.max_velocity), protocol.height)
-    lo, hi = devices["pressure"].limits
-    return RigCapabilities(pressure_range=(float(lo), float(hi)))
+        return RigCapabilities.for_stage(travel, ranges.max_velocity, height)
+    if ranges.pressure_limits is None:
+        raise ValueError("the pressure controller's limits are not known")
+    return RigCapabilities(pressure_range=ranges.pressure_limits)
 
 
 @dataclass(frozen=True)

@@ -32,6 +32,10 @@ from app.gui.buffers import (BlockInbox, ColumnStore, Envelope, chunk_size,  # n
 from app.gui.main_window import MainWindow  # noqa: E402
 from app.gui.model_panel import FIT_UNAVAILABLE, fit_available  # noqa: E402
 from app.gui.run_state import EtaEstimator, RunModel  # noqa: E402
+from protocols.engine.events import (ContactFound, Failure, Finished, LimitTrip,  # noqa: E402
+                                     Paused, Progress, Resumed, SafeStateStarted,
+                                     SegmentStarted, SetupPhase, Started)
+from protocols.engine.result import RunStatus  # noqa: E402
 from rigs import builtin_rig_path  # noqa: E402
 from rundata.recorder import read_run  # noqa: E402
 
@@ -98,7 +102,7 @@ def wait_ready(qtbot, w, timeout=10000):
 
 def kinds(w):
     """Kinds of the runner events the window received, in order."""
-    return [k for k, _, _ in w.event_log]
+    return [e.kind for e in w.event_log]
 
 
 def device_state(qtbot, w, role):
@@ -170,7 +174,7 @@ def test_p1_full_speed_pause_resume_abort_and_screenshot(qtbot, open_window, tmp
     assert "pausing" in w.run_panel.state_label.text()
     qtbot.waitUntil(lambda: "paused" in kinds(w), timeout=120000)
     assert w.run_panel.pause_button.text() == "Resume"
-    paused_segment = [d for k, _, d in w.event_log if k == "paused"][-1]["segment"]
+    paused_segment = [e for e in w.event_log if e.kind == "paused"][-1].segment
     assert paused_segment in ("relax", "unload")
     # the plots fill from the in-memory buffer and the live SDVES overlay follows the data
     qtbot.waitUntil(lambda: len(w.plots.curve_data("force", "measured")[0]) > 100,
@@ -612,23 +616,23 @@ def test_run_model_freezes_progress_and_eta_while_paused():
     m = RunModel()
     m.begin("p1", duration=1000.0, roles=("stage", "force"), speed=10.0)
     assert m.name == "set-up" and m.fraction == 0.0
-    m.on_event("setup", 10.0, {"phase": "taring the force sensor"})
+    m.on_event(SetupPhase(10.0, phase="taring the force sensor"))
     assert m.state_text() == "set-up: taring the force sensor"
-    m.on_event("segment", 100.0, {"index": 0, "name": "load"})
-    m.on_event("progress", 250.0, {"elapsed": 150.0, "segment": "load"})
+    m.on_event(SegmentStarted(100.0, index=0, name="load"))
+    m.on_event(Progress(250.0, elapsed=150.0, segment="load"))
     assert m.name == "running" and m.fraction == pytest.approx(0.15)
     assert m.eta == pytest.approx(85.0)         # (1000 − 150) s of rig time at ×10
     m.request_pause()
     assert m.name == "pausing"
-    m.on_event("paused", 250.0, {"segment": "relax"})
+    m.on_event(Paused(250.0, segment="relax"))
     assert m.segment_text() == "paused before segment relax"
     for t in (300.0, 340.0):                    # the rig keeps time, the protocol does not
-        m.on_event("progress", t, {"elapsed": t - 100.0, "segment": "load"})
+        m.on_event(Progress(t, elapsed=t - 100.0, segment="load"))
         assert m.fraction == pytest.approx(0.15) and m.eta_text().startswith("paused")
         assert m.rig_time_left == pytest.approx(850.0)
-    m.on_event("resumed", 350.0, {"segment": "relax"})
-    m.on_event("segment", 350.0, {"index": 1, "name": "relax"})
-    m.on_event("progress", 400.0, {"elapsed": 300.0, "segment": "relax"})
+    m.on_event(Resumed(350.0, segment="relax"))
+    m.on_event(SegmentStarted(350.0, index=1, name="relax"))
+    m.on_event(Progress(400.0, elapsed=300.0, segment="relax"))
     assert m.paused_total == pytest.approx(100.0)
     assert m.fraction == pytest.approx(0.2) and m.eta == pytest.approx(80.0)
     assert m.segment_text() == "segment: relax"
@@ -637,19 +641,19 @@ def test_run_model_freezes_progress_and_eta_while_paused():
 def test_run_model_banner_names_only_the_rigs_devices_and_nothing_stays_stale():
     m = RunModel()
     m.begin("p7", duration=600.0, roles=("pressure", "strain"), speed=100.0)
-    m.on_event("segment", 5.0, {"index": 0, "name": "step"})
-    m.on_event("progress", 65.0, {"elapsed": 60.0})
+    m.on_event(SegmentStarted(5.0, index=0, name="step"))
+    m.on_event(Progress(65.0, elapsed=60.0))
     m.request_abort(emergency=True)
     assert m.name == "aborting" and "pressure vented" in m.banner
     assert "stage" not in m.banner
-    m.on_event("finished", 66.0, {"status": "aborted", "reason": "EMERGENCY STOP"})
+    m.on_event(Finished(66.0, status=RunStatus.ABORTED, reason="EMERGENCY STOP"))
     assert m.name == "finished" and not m.active
     assert "in the safe state" in m.banner and "stage" not in m.banner
     assert m.eta_text() == "—" and m.state_text() == "finished: aborted (EMERGENCY STOP)"
     m.begin("p7", duration=600.0, roles=("pressure", "strain"), speed=100.0)
     assert m.banner == "" and m.fraction == 0.0 and m.segment == "" and m.t_origin is None
     m.request_abort()
-    m.on_event("limit", 1.0, {"message": "strain 0.3 > limit 0.25"})
+    m.on_event(LimitTrip(1.0, message="strain 0.3 > limit 0.25"))
     assert m.name == "safe state" and "LIMIT TRIPPED" in m.banner
     assert "stage" not in m.banner
 
@@ -659,20 +663,23 @@ def test_log_lines_are_sentences_with_times():
 
     m = RunModel()
     m.begin("p1", 100.0, ("stage", "force"), 1.0)
-    line = m.log_line("setup", 3.0, {"phase": "referencing the stage"})
+    line = m.log_line(SetupPhase(3.0, phase="referencing the stage"))
     assert line.endswith("set-up: referencing the stage") and "{" not in line
     assert line[2] == ":" and line[5] == ":"    # HH:MM:SS first
-    m.on_event("segment", 40.0, {"index": 0, "name": "load"})
-    assert "+      2.5 s" in m.log_line("segment", 42.5, {"index": 1, "name": "relax"})
-    for kind, data in (("started", {"protocol": "p1", "duration": 3000.0}),
-                       ("contact", {"cycle": 1, "position": 0.0182}),
-                       ("limit", {"message": "force 3 N > limit 2 N"}),
-                       ("finished", {"status": "completed", "reason": ""}),
-                       ("brand-new-kind", {"value": 0.5, "traceback": "..."})):
-        text = event_text(kind, data)
-        assert "{" not in text and "'" not in text and "traceback" not in text
-    assert event_text("contact", {"cycle": 1, "position": 0.0182}) == \
+    m.on_event(SegmentStarted(40.0, index=0, name="load"))
+    assert "+      2.5 s" in m.log_line(SegmentStarted(42.5, index=1, name="relax"))
+    for event in (Started(0.0, protocol="p1", duration=3000.0),
+                  ContactFound(1.0, cycle=1, position=0.0182),
+                  LimitTrip(2.0, message="force 3 N > limit 2 N"),
+                  Failure(2.0, message="device error", traceback="Traceback ..."),
+                  SafeStateStarted(2.5), Progress(3.0, segment="load", fraction=0.5),
+                  Finished(4.0, status=RunStatus.COMPLETED)):
+        text = event_text(event)
+        assert "{" not in text and "'" not in text and "Traceback" not in text, text
+    assert event_text(ContactFound(1.0, cycle=1, position=0.0182)) == \
         "contact found at 18.2000 mm (cycle 1)"
+    assert event_text(Finished(4.0, status=RunStatus.ABORTED, reason="limit tripped: x")) == \
+        "finished: aborted — limit tripped: x"
 
 
 def test_fit_texts():

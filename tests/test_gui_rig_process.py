@@ -25,7 +25,7 @@ def next_message(conn, kind: str, what: str | None = None, timeout: float = 120.
     while True:
         assert conn.poll(timeout), f"no {kind} {what or ''} message from the rig process"
         msg = conn.recv()
-        if msg[0] == kind and (what is None or msg[1] == what):
+        if msg[0] == kind and (what is None or getattr(msg[1], "kind", msg[1]) == what):
             return msg
 
 

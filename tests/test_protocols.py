@@ -823,6 +823,8 @@ class _Dev:
 class _Rig:
     def __init__(self, **devices):
         self.devices = devices
+        for role, dev in devices.items():
+            setattr(self, role, dev)
 
 
 def test_rig_capabilities_from_device_interfaces():
@@ -842,6 +844,11 @@ def test_rig_capabilities_from_device_interfaces():
     with pytest.raises(ProtocolError, match="needs pressure \\+ strain but the rig has no "
                                             "pressure, strain device"):
         P.rig_capabilities(rig, p7)
+    ranges = P.DeviceRanges(frozenset({"stage", "force"}), travel_limits=(0.0, 0.025),
+                            max_velocity=1.5e-3)               # as the GUI's devices report
+    assert P.rig_capabilities(ranges, p4) == lim
+    with pytest.raises(ValueError, match="pressure controller's limits are not known"):
+        P.rig_capabilities(P.DeviceRanges(frozenset({"pressure", "strain"})), p7)
 
 
 @pytest.mark.parametrize("text, value", [

@@ -23,6 +23,7 @@ from PyQt6 import QtCore, QtGui, QtWidgets
 
 from app.services.run_folders import unique_run_folder
 from drivers.clock import VirtualClock
+from protocols.engine.events import Event, LimitTrip, Progress
 from rigs import RigConfigError, RigDescription
 
 from .buffers import ColumnStore
@@ -32,8 +33,9 @@ from .fit_text import display_rms
 from .history_panel import HistoryPanel, scan_runs
 from .manual_panel import ManualPanel
 from .model_panel import ModelPanel, live_fit_settings
-from ..services.modeling import (LIVE_FIT_MAX_SAMPLES, expected_rows, fit_snapshot, limits_rig,
-                       model_overlay, model_params_for, protocol_of_run)
+from ..services.modeling import (LIVE_FIT_MAX_SAMPLES, expected_rows, fit_snapshot,
+                                 model_overlay, model_params_for, protocol_of_run,
+                                 reported_ranges)
 from .plots import FIT_COLUMNS, LivePlots, derived_columns
 from .protocol_panel import ProtocolPanel
 from .rig_panel import RigPanel
@@ -104,7 +106,7 @@ class MainWindow(QtWidgets.QMainWindow):
         self.last_result = None
         self.last_folder: Path | None = None
         #: (kind, rig time, data) of every runner event of the last runs, newest last
-        self.event_log: deque[tuple[str, float, dict]] = deque(maxlen=20000)
+        self.event_log: deque[Event] = deque(maxlen=20000)
         self._close_pending = False
         #: the non-modal "abort the run and close?" question while it is open
         self.close_question: QtWidgets.QMessageBox | None = None
@@ -471,7 +473,9 @@ class MainWindow(QtWidgets.QMainWindow):
             self.reported[role] = st["limits"]
         elif not st.get("connected"):
             self.reported.pop(role, None)
-        self.protocol_panel.set_limits_rig(limits_rig(self.rig, self.reported))
+        if self.rig is not None:
+            self.protocol_panel.set_device_ranges(reported_ranges(self.rig.devices,
+                                                                  self.reported))
 
     def _device_failed(self, role: str, action: str, message: str) -> None:
         if action == "poll":
@@ -615,13 +619,13 @@ class MainWindow(QtWidgets.QMainWindow):
                 ("export CSV", self.export_csv_dialog)]
 
     # ------------------------------------------------------------------ run signals
-    def _run_event(self, kind: str, t: float, data: dict) -> None:
-        self.event_log.append((kind, t, data))
-        line = self.run_state.on_event(kind, t, data)
-        if kind != "progress":
+    def _run_event(self, event: Event) -> None:
+        self.event_log.append(event)
+        line = self.run_state.on_event(event)
+        if not isinstance(event, Progress):
             self.run_panel.add_log(line)
-        if kind == "limit":
-            self._notify("softrig: LIMIT TRIPPED", f"{data.get('message', '')}\n\nThe rig "
+        if isinstance(event, LimitTrip):
+            self._notify("softrig: LIMIT TRIPPED", f"{event.message}\n\nThe rig "
                          f"goes to the safe state; the data are kept.", warning=True)
         self._render_run()
 

@@ -20,7 +20,7 @@ from pathlib import Path
 from PyQt6 import QtCore, QtWidgets
 
 import protocols
-from protocols import ProtocolError
+from protocols import DeviceRanges, ProtocolError
 
 from core.geometry import displacement_from_strain_3d
 
@@ -123,7 +123,7 @@ class ProtocolPanel(QtWidgets.QGroupBox):
         self.preset: str | None = None
         self.prediction: dict | None = None
         self.dry_run_result: dict | None = None
-        self._limits_rig = None
+        self._ranges = None
         self._standard: str | None = None
         self._external = None  # a Protocol from a file or a recorded run
         self._preview_tag = 0
@@ -182,7 +182,7 @@ class ProtocolPanel(QtWidgets.QGroupBox):
     def set_rig(self, rig) -> None:
         """A new rig: re-check and pick a protocol it can run if the current one cannot."""
         self.rig = rig
-        self._limits_rig = None
+        self._ranges = None
         current = self.protocol
         if current is None or any(r not in rig.devices for r in current.required_roles):
             for item in protocols.list_standard():
@@ -191,9 +191,9 @@ class ProtocolPanel(QtWidgets.QGroupBox):
                     return
         self._rebuild()
 
-    def set_limits_rig(self, limits_rig) -> None:
+    def set_device_ranges(self, ranges: DeviceRanges | None) -> None:
         """Device-reported limits are in (or gone: None); re-check the plan."""
-        self._limits_rig = limits_rig
+        self._ranges = ranges
         self._check_rig()
         self.changed.emit()
 
@@ -359,13 +359,13 @@ class ProtocolPanel(QtWidgets.QGroupBox):
             self._fail(f"{proto.name} needs {' + '.join(proto.required_roles)}; rig "
                        f"{rig.name} has {', '.join(rig.devices)} (no {', '.join(missing)})")
             return
-        if self._limits_rig is None:
+        if self._ranges is None:
             self._show_message("connect the rig's devices to check the protocol against "
                                "their limits (Start needs that check)", warn=True)
             return
-        contact = rig.config.get("experiment", {}).get("contact_position")
+        contact = rig.settings.experiment.contact_position
         try:
-            proto.validate(protocols.rig_capabilities(self._limits_rig, proto,
+            proto.validate(protocols.rig_capabilities(self._ranges, proto,
                                                 contact_position=contact))
         except ProtocolError as exc:
             self._fail(f"beyond the rig's limits: {exc.reason}")

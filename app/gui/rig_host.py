@@ -50,15 +50,16 @@ class RigRun(QtCore.QObject):
     """One protocol run in the rig process.
 
     Signals:
-        runEvent(kind, t, data): every runner event (setup, started, segment, progress,
-            paused, resumed, limit, error, contact, finished), in order, on the GUI thread.
+        runEvent(event): every runner event (a :mod:`protocols.engine.events` object:
+            set-up, started, segment, progress, paused, resumed, limit, error, contact,
+            safe state, finished), in order, on the GUI thread.
         dataReady(): rows are waiting in :attr:`inbox` (one signal per :meth:`take_blocks`).
         finished(result): the run ended; ``result`` is the RunResult, or the exception that
             kept it from starting or :class:`RigProcessDied`. Emitted after the last
             ``runEvent``.
     """
 
-    runEvent = QtCore.pyqtSignal(str, float, object)
+    runEvent = QtCore.pyqtSignal(object)
     dataReady = QtCore.pyqtSignal()
     finished = QtCore.pyqtSignal(object)
 
@@ -294,7 +295,7 @@ class RigHost(QtCore.QObject):
                 _emit(run.dataReady)
         elif kind == "event":
             if run is not None:
-                _emit(run.runEvent, msg[1], msg[2], msg[3])
+                _emit(run.runEvent, msg[1])
         elif kind == "columns":
             if run is not None:
                 run.columns = list(msg[1])

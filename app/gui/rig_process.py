@@ -195,10 +195,10 @@ class _Server:
         while True:
             ev = events.get(timeout=0.05)
             if ev is not None:
-                self.send("event", ev.kind, float(ev.t), dict(ev.data))
+                self.send("event", ev)
             elif done.is_set():
                 for ev in events.drain():
-                    self.send("event", ev.kind, float(ev.t), dict(ev.data))
+                    self.send("event", ev)
                 return
 
     def abort(self, reason: str) -> None:

@@ -22,6 +22,10 @@ import time
 from collections import deque
 from dataclasses import dataclass, field
 
+from protocols.engine.events import (ContactFound, Event, Failure, Finished, LimitTrip,
+                                     Paused, Progress, Resumed, SafeStateStarted,
+                                     SegmentStarted, SetupPhase, Started)
+
 from .formatting import fmt_duration
 
 __all__ = ["STATES", "ACTIVE", "RunModel", "EtaEstimator", "SAFE_ACTIONS", "safe_state_text",
@@ -76,39 +80,33 @@ class EtaEstimator:
         return max(0.0, 1.0 - fraction) * (w1 - w0) / (f1 - f0)
 
 
-def _value_text(value) -> str:
-    if isinstance(value, float):
-        return f"{value:.6g}"
-    return str(value)
-
-
-def event_text(kind: str, data: dict) -> str:
+def event_text(event: Event) -> str:
     """A runner event as a sentence for the log (never a Python dict)."""
-    if kind == "started":
-        return (f"started {data.get('protocol', '?')} "
-                f"({fmt_duration(data.get('duration'))} of protocol)")
-    if kind == "setup":
-        return f"set-up: {data.get('phase', '')}"
-    if kind == "segment":
-        return f"segment {data.get('index', '?')}: {data.get('name', '')}"
-    if kind == "paused":
-        return f"paused before segment {data.get('segment', '')}"
-    if kind == "resumed":
-        return f"resumed with segment {data.get('segment', '')}"
-    if kind == "contact":
-        pos = data.get("position")
-        where = f"{1e3 * pos:.4f} mm" if isinstance(pos, (int, float)) else "?"
-        return f"contact found at {where} (cycle {data.get('cycle', '?')})"
-    if kind == "limit":
-        return f"LIMIT TRIPPED: {data.get('message', '')}"
-    if kind == "error":
-        return f"ERROR: {data.get('message', '')}"
-    if kind == "finished":
-        reason = data.get("reason")
-        return f"finished: {data.get('status', '?')}" + (f" — {reason}" if reason else "")
-    details = ", ".join(f"{k} {_value_text(v)}" for k, v in data.items()
-                        if k != "traceback")
-    return f"{kind}" + (f": {details}" if details else "")
+    match event:
+        case Started():
+            return f"started {event.protocol} ({fmt_duration(event.duration)} of protocol)"
+        case SetupPhase():
+            return f"set-up: {event.phase}"
+        case SegmentStarted():
+            return f"segment {event.index}: {event.name}"
+        case Paused():
+            return f"paused before segment {event.segment}"
+        case Resumed():
+            return f"resumed with segment {event.segment}"
+        case ContactFound():
+            return f"contact found at {1e3 * event.position:.4f} mm (cycle {event.cycle})"
+        case LimitTrip():
+            return f"LIMIT TRIPPED: {event.message}"
+        case Failure():
+            return f"ERROR: {event.message}"
+        case SafeStateStarted():
+            return "going to the safe state"
+        case Finished():
+            return f"finished: {event.status}" + (f" — {event.reason}" if event.reason else "")
+        case Progress():
+            return (f"{event.segment}: {100 * event.fraction:.1f} % "
+                    f"({fmt_duration(event.elapsed)} of protocol)")
+    return event.kind
 
 
 @dataclass
@@ -254,66 +252,65 @@ class RunModel:
         self.version += 1
 
     # ------------------------------------------------------------------ runner events
-    def on_event(self, kind: str, t: float, data: dict, wall: float | None = None) -> str:
+    def on_event(self, event: Event, wall: float | None = None) -> str:
         """Fold one runner event in (in order); returns its log line."""
-        if kind == "setup":
-            self.setup_phase = str(data.get("phase", ""))
-        elif kind == "segment":
-            if self.t_origin is None:
-                self.t_origin = float(t)
-            self.segment = str(data.get("name", ""))
-            if self.name in ("set-up", "paused"):
-                self._set("running")
-        elif kind == "progress":
-            self._progress(float(t), data, wall)
-        elif kind == "paused":
-            self._paused_at = float(t)
-            self.segment = str(data.get("segment", self.segment))
-            if self.name in ("pausing", "running"):
-                self._set("paused")
-            self.eta = None
-        elif kind == "resumed":
-            if self._paused_at is not None:
-                self.paused_total += float(t) - self._paused_at
-                self._paused_at = None
-            if self._eta is not None:
-                self._eta.reset()
-            if self.name in ("paused", "pausing"):
-                self._set("running")
-        elif kind in ("limit", "error"):
-            self.banner = (f"{'LIMIT TRIPPED' if kind == 'limit' else 'RUN STOPPED'}: "
-                           f"{data.get('message', '')} — going to the safe state "
-                           f"({safe_state_text(self.roles)}); the data are kept")
-            self._set("safe state")
-        elif kind == "finished":
-            self.status = str(data.get("status", "?"))
-            self.reason = str(data.get("reason") or "")
-            self.eta = None
-            if self.emergency:
-                self.banner = (f"EMERGENCY STOP: the rig is in the safe state "
+        t = float(event.t)
+        match event:
+            case SetupPhase():
+                self.setup_phase = event.phase
+            case SegmentStarted():
+                if self.t_origin is None:
+                    self.t_origin = t
+                self.segment = event.name
+                if self.name in ("set-up", "paused"):
+                    self._set("running")
+            case Progress():
+                self._progress(event, wall)
+            case Paused():
+                self._paused_at = t
+                self.segment = event.segment or self.segment
+                if self.name in ("pausing", "running"):
+                    self._set("paused")
+                self.eta = None
+            case Resumed():
+                if self._paused_at is not None:
+                    self.paused_total += t - self._paused_at
+                    self._paused_at = None
+                if self._eta is not None:
+                    self._eta.reset()
+                if self.name in ("paused", "pausing"):
+                    self._set("running")
+            case LimitTrip() | Failure():
+                what = "LIMIT TRIPPED" if isinstance(event, LimitTrip) else "RUN STOPPED"
+                self.banner = (f"{what}: {event.message} — going to the safe state "
                                f"({safe_state_text(self.roles)}); the data are kept")
-            elif self.name == "safe state" and self.banner:
-                self.banner = self.banner.replace("going to the safe state",
-                                                  "the rig is in the safe state")
-            self._set("finished")
+                self._set("safe state")
+            case Finished():
+                self.status = str(event.status)
+                self.reason = event.reason
+                self.eta = None
+                if self.emergency:
+                    self.banner = (f"EMERGENCY STOP: the rig is in the safe state "
+                                   f"({safe_state_text(self.roles)}); the data are kept")
+                elif self.name == "safe state" and self.banner:
+                    self.banner = self.banner.replace("going to the safe state",
+                                                      "the rig is in the safe state")
+                self._set("finished")
         self.version += 1
-        return self.log_line(kind, t, data)
+        return self.log_line(event)
 
-    def log_line(self, kind: str, t: float, data: dict) -> str:
+    def log_line(self, event: Event) -> str:
         """``HH:MM:SS  +rig s  sentence``: wall clock, rig time since the protocol started
         (blank before it), then :func:`event_text`."""
         clock = time.strftime("%H:%M:%S")
-        since = (f"+{float(t) - self.t_origin:9.1f} s" if self.t_origin is not None
+        since = (f"+{float(event.t) - self.t_origin:9.1f} s" if self.t_origin is not None
                  else " " * 12)
-        return f"{clock}  {since}  {event_text(kind, data)}"
+        return f"{clock}  {since}  {event_text(event)}"
 
-    def _progress(self, t: float, data: dict, wall: float | None) -> None:
+    def _progress(self, event: Progress, wall: float | None) -> None:
         if self.name == "paused" or self._paused_at is not None:
             return  # frozen: the rig keeps time while paused, the protocol does not
-        if "elapsed" in data:
-            self.elapsed = float(data["elapsed"]) - self.paused_total
-        elif self.duration:
-            self.elapsed = float(data.get("fraction", 0.0)) * self.duration
+        self.elapsed = float(event.elapsed) - self.paused_total
         if self._eta is not None and self.name in ("running", "pausing"):
             self.eta = self._eta.update(self.fraction, self.speed, wall)
 

@@ -1,19 +1,20 @@
-"""Model computations the GUI runs off its thread (and the rig process and the live fit use): the protocol preview (setpoint and the
-SDVES prediction on the planned input), its warnings, the model overlay of a recorded run,
-and the rig limits from what the devices reported. Pure functions of their arguments
-(no device I/O), SI units in and out.
+"""Model computations the GUI runs off its thread (and the rig process and the live fit
+use): the protocol preview (setpoint and the SDVES prediction on the planned input), its
+warnings, the model overlay of a recorded run, and the rig's ranges from what the devices
+reported. Pure functions of their arguments (no device I/O), SI units in and out.
 """
 from __future__ import annotations
 
 import math
+from collections.abc import Iterable, Mapping
 from pathlib import Path
-from types import SimpleNamespace
+from typing import Any
 
 import numpy as np
 
 import models
-from core.geometry import (displacement_from_strain_3d,
-                             log_strain_from_displacement)
+from core.geometry import displacement_from_strain_3d, log_strain_from_displacement
+from protocols import DeviceRanges
 from protocols.engine import DryRunResult
 from protocols.runs import protocol_of_run
 
@@ -24,9 +25,8 @@ from .model_source import default_preset, packing_params, resolve_model
 __all__ = ["model_params_for", "live_model_for", "start_live_fitter",
            "twin_dry_run",
            "stress_geometry", "predict", "prediction_warnings", "model_overlay",
-           "protocol_of_run", "limits_rig", "expected_rows", "fit_snapshot",
+           "protocol_of_run", "reported_ranges", "expected_rows", "fit_snapshot",
            "LIVE_FIT_MAX_SAMPLES"]
-
 
 
 def model_params_for(rig_config: dict, protocol, preset: str | None = None):
@@ -170,20 +170,26 @@ def model_overlay(data: dict, control: str, params, height: float | None,
     return log_strain_from_displacement(u, length)
 
 
-def limits_rig(rig, reported: dict[str, dict]):
-    """A stand-in for ``rig`` whose devices answer with the limits they reported on the
-    rig process (:class:`~app.gui.rig_host.RigHost` status ``limits``), so that
-    ``protocols.rig_capabilities`` runs on the GUI thread without touching a device. Returns None
-    when a device the limits need has not reported yet (not connected)."""
-    devices = {}
-    for role in rig.devices:
-        lim = reported.get(role) or {}
-        if role == "stage" and not {"travel_limits", "max_velocity"} <= set(lim):
-            return None
-        if role == "pressure" and "limits" not in lim:
-            return None
-        devices[role] = SimpleNamespace(**lim)
-    return SimpleNamespace(devices=devices, config=rig.config, name=rig.name)
+def reported_ranges(roles: Iterable[str], reported: Mapping[str, Mapping[str, Any]]
+                    ) -> DeviceRanges | None:
+    """The :class:`protocols.DeviceRanges` of a rig whose devices live elsewhere, from what
+    they reported on the rig process (:class:`~app.gui.rig_host.RigHost` status ``limits``),
+    so that ``protocols.rig_capabilities`` runs without touching a device. None when a device
+    the ranges need has not reported yet (not connected)."""
+    roles = frozenset(roles)
+    stage = reported.get("stage") or {}
+    pressure = reported.get("pressure") or {}
+    if "stage" in roles and not {"travel_limits", "max_velocity"} <= set(stage):
+        return None
+    if "pressure" in roles and "limits" not in pressure:
+        return None
+    travel = stage.get("travel_limits")
+    limits = pressure.get("limits")
+    return DeviceRanges(
+        roles,
+        travel_limits=None if travel is None else (float(travel[0]), float(travel[1])),
+        max_velocity=None if "max_velocity" not in stage else float(stage["max_velocity"]),
+        pressure_limits=None if limits is None else (float(limits[0]), float(limits[1])))
 
 
 def expected_rows(protocol, rig_config: dict) -> int:
