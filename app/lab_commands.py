@@ -26,7 +26,8 @@ def register(sub: Any) -> None:
                             "e.g. params.G=100,300 or params=1a,2b (repeatable)")
     sweep.add_argument("--fit", choices=("sdves", "kv", "maxwell", "sls"),
                        help="fit this model to every run")
-    sweep.add_argument("--jobs", type=int, default=1, help="local worker processes")
+    sweep.add_argument("--jobs", type=int, default=None,
+                       help="local worker processes (default: the number of cores)")
     sweep.add_argument("--scheduler", help="dask.distributed scheduler address tcp://host:port")
     sweep.add_argument("--out", help="sweep folder (default runs/<time>-sweep-<protocol>); "
                                      "an existing sweep folder resumes")
@@ -54,20 +55,23 @@ def register(sub: Any) -> None:
 
 
 def cmd_sweep(args: argparse.Namespace) -> int:
-    from .sweep import make_executor, plan_sweep, run_sweep
+    from .sweep import default_jobs, make_executor, plan_sweep, run_sweep
 
     out = Path(args.out) if args.out else \
         Path("runs") / f"{time.strftime('%Y%m%d-%H%M%S')}-sweep-{Path(args.protocol).stem}"
     sweep = plan_sweep(args.protocol, args.rig, vary=args.vary, truth=args.truth,
                        seed=args.seed, out=out, fit=args.fit)
+    jobs = default_jobs() if args.jobs is None else args.jobs
     t0 = time.perf_counter()
-    print(f"sweep of {args.protocol} on {args.rig}: {len(sweep.points)} points → {out}")
+    where = args.scheduler or f"{jobs} local worker process{'es' if jobs > 1 else ''}"
+    print(f"sweep of {args.protocol} on {args.rig}: {len(sweep.points)} points on {where} "
+          f"→ {out}")
 
     def progress(done: int, total: int, row: dict, skipped: bool) -> None:
         what = "done earlier" if skipped else f"{row['status']} in {row['wall_time']:.1f} s"
         print(f"  [{done}/{total}] point {row['index']:04d} {what}", flush=True)
 
-    with make_executor(args.jobs, args.scheduler) as executor:
+    with make_executor(jobs, args.scheduler) as executor:
         rows = run_sweep(sweep, executor, progress)
     bad = [r for r in rows if r["status"] != "completed"]
     print(f"{len(rows)} points in {time.perf_counter() - t0:.1f} s; table in "

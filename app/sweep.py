@@ -24,6 +24,7 @@ import hashlib
 import itertools
 import json
 import math
+import os
 import shutil
 import time
 from dataclasses import asdict, dataclass, field
@@ -211,6 +212,15 @@ def _done(spec: PointSpec) -> dict | None:
     except (OSError, ValueError):
         return None
     return row if isinstance(row, dict) and row.get("key") == spec.key else None
+
+
+def default_jobs() -> int:
+    """Local worker processes of a sweep when none are asked for: the cores this process may
+    run on (its CPU affinity where the platform tells it, else the machine's core count)."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:   # no sched_getaffinity (macOS, Windows)
+        return max(1, os.cpu_count() or 1)
 
 
 def make_executor(jobs: int = 1, scheduler: str | None = None) -> cf.Executor:

@@ -148,3 +148,31 @@ def test_bad_sweeps_are_refused_before_running(tmp_path, kw, match):
 def test_sweep_refuses_a_real_rig(tmp_path):
     with pytest.raises(SweepError, match="simulated rigs"):
         plan_sweep("p1", str(REPO / "drivers/rigs/lab-3d.toml"), out=tmp_path)
+
+
+@pytest.mark.parametrize("argv,expected", [([], None), (["--jobs", "1"], 1)])
+def test_sweep_jobs_default_to_the_cores_of_this_process(monkeypatch, tmp_path, capsys, argv,
+                                                          expected):
+    """`softrig sweep` without --jobs runs one worker process per core this process may use
+    (its CPU affinity), and says so; --jobs N still wins."""
+    import os
+
+    from app import cli
+    from app import sweep as sweep_module
+
+    cores = len(os.sched_getaffinity(0))
+    seen = []
+
+    def make_executor(jobs, scheduler=None):   # records the size asked for, runs nothing
+        seen.append(jobs)
+        return cf.ThreadPoolExecutor(max_workers=1)
+
+    monkeypatch.setattr(sweep_module, "make_executor", make_executor)
+    monkeypatch.setattr(sweep_module, "run_sweep", lambda sweep, executor, progress: [])
+    assert cli.main(["sweep", "p4", "--rig", "sim-3d", "--out", str(tmp_path / "s")]
+                    + argv) == 0
+    want = cores if expected is None else expected
+    assert seen == [want]
+    assert sweep_module.default_jobs() == cores
+    plural = "es" if want > 1 else ""
+    assert f"on {want} local worker process{plural} " in capsys.readouterr().out
