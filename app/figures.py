@@ -1,7 +1,13 @@
-"""PNG figures of runs and fits (matplotlib, Agg backend; display units mm, kPa, %)."""
+"""PNG figures of runs and fits (matplotlib, Agg backend; display units mm, kPa, %).
+
+A run's figure (:func:`run_figure`) is drawn on a bare ``Figure`` with the Agg canvas: no
+pyplot (no global figure manager, no interactive back-end chosen) and fixed margins (a
+layout engine measures every label several times and costs more than the drawing).
+"""
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -9,6 +15,11 @@ from app.units import SCALE
 
 #: Blocks of a run's min/max decimation: 2 points each per curve, whatever the run's length.
 FIGURE_BLOCKS = 10000
+#: A run figure's size (inches) and resolution (dots per inch)
+RUN_FIGURE_SIZE = (9.0, 9.0)
+RUN_FIGURE_DPI = 110
+#: Its fixed margins and spacing (fractions of the figure), room for the tick labels and titles
+RUN_FIGURE_MARGINS = dict(left=0.085, right=0.985, bottom=0.06, top=0.965, hspace=0.3)
 
 
 def pyplot():
@@ -19,6 +30,17 @@ def pyplot():
     import matplotlib.pyplot as plt
 
     return plt
+
+
+def agg_figure(figsize: tuple[float, float], dpi: float) -> Any:
+    """A matplotlib ``Figure`` of ``figsize`` inches at ``dpi`` on an Agg canvas (PNG without a
+    display, and without importing pyplot)."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=figsize, dpi=dpi)
+    FigureCanvasAgg(fig)
+    return fig
 
 
 def draw_band(ax, x, model, data, step: int, fill: bool = True, column: str = "model_force_sd",
@@ -42,12 +64,23 @@ def draw_band(ax, x, model, data, step: int, fill: bool = True, column: str = "m
 
 
 def run_figure(run, out: Path, max_blocks: int = FIGURE_BLOCKS) -> Path:
-    """Measured vs live-model curves of a run folder (``protocols.runfile.RunFile``).
+    """Measured vs live-model curves of a run folder (``protocols.runfile.RunFile``), written
+    as a PNG to ``out`` (:data:`RUN_FIGURE_SIZE` at :data:`RUN_FIGURE_DPI`); returns ``out``."""
+    fig = agg_figure(RUN_FIGURE_SIZE, RUN_FIGURE_DPI)
+    draw_run(fig, run, max_blocks)
+    # fast zlib level: a third of the encoding time, a somewhat larger file
+    fig.savefig(out, pil_kwargs={"compress_level": 1})
+    return out
+
+
+def draw_run(fig: Any, run, max_blocks: int = FIGURE_BLOCKS) -> None:
+    """Draw a run's three panels on the empty figure ``fig``: setpoint and measured strain
+    (pressure), measured and live-model force (strain) with the model's band, and the
+    force–strain loop.
 
     The file is read once in chunks: time series are drawn from the min/max decimation of
     every column over at most ``max_blocks`` blocks (no peak or spike of the full data is
     lost), the force–strain loop and the model's band from the block means."""
-    plt = pyplot()
     strain_control = "position" in run.columns
     drawn = (["time", "strain", "setpoint_strain", "force", "model_force"] if strain_control
              else ["time", "pressure", "setpoint_pressure", "strain", "model_strain", "force",
@@ -59,7 +92,8 @@ def run_figure(run, out: Path, max_blocks: int = FIGURE_BLOCKS) -> Path:
     t = env["time"]
     pct, kpa = SCALE["%"], SCALE["kPa"]
     note = f" (min/max of {red.block}-sample blocks)" if red.block > 1 else ""
-    fig, axes = plt.subplots(3, 1, figsize=(9, 9), constrained_layout=True)
+    axes = fig.subplots(3, 1)
+    fig.subplots_adjust(**RUN_FIGURE_MARGINS)
     if strain_control:  # stage + force sensor
         axes[0].plot(t, env["strain"] * pct, label="measured strain")
         axes[0].plot(t, env["setpoint_strain"] * pct, "--", label="setpoint")
@@ -93,6 +127,3 @@ def run_figure(run, out: Path, max_blocks: int = FIGURE_BLOCKS) -> Path:
     for ax in axes:
         ax.legend(loc="best", fontsize=8)
         ax.grid(alpha=0.3)
-    fig.savefig(out, dpi=110)
-    plt.close(fig)
-    return out
