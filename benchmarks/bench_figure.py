@@ -76,7 +76,8 @@ def main(argv: list[str] | None = None) -> int:
             agg_figure(RUN_FIGURE_SIZE, RUN_FIGURE_DPI).savefig(Path(tmp) / "empty.png")
 
         first = timed(lambda: run_figure(run, out))
-        rows = {"figure": [], "read + decimate": [], "empty figure": []}
+        rows: dict[str, list[tuple[float, float]]] = {"figure": [], "read + decimate": [],
+                                                     "empty figure": []}
         for _ in range(args.repeat):      # interleaved: all three see the same load
             rows["figure"].append(timed(lambda: run_figure(run, out)))
             rows["read + decimate"].append(timed(lambda: run.reduce(FIGURE_BLOCKS)))
