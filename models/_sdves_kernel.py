@@ -41,19 +41,39 @@ import numba as nb
 import numpy as np
 
 from ._codes import BAD_VALUE, FORWARD, NEED_ROOM, NOT_INCREASING, OK
-from ._phi import phi12_psi
+from ._phi import exp_inline, phi12_psi
+
+
+#: unsigned array indices: numba then omits the wrap-around of negative indices (every index
+#: here is >= 0), a fifth of the loop's time
+U64 = nb.uint64
 
 
 @nb.njit(cache=True)
 def make_state(cap):
-    """Fresh state: knot arrays (6, cap) and the integer state ist (see module docstring)."""
-    return np.empty((6, cap)), np.zeros(5, dtype=np.int64)
+    """Fresh state: knot arrays and the anchor-weight table (8, cap), and the integer state
+    ist (see module docstring)."""
+    return np.empty((8, cap)), np.zeros(6, dtype=np.int64)
 
 
 @nb.njit(cache=True, error_model="numpy")
 def fast_pow(x, p, p_int, p_half):
     """x**p for x > 0; repeated multiplication (and one sqrt) when p = p_int + p_half/2."""
     if p_int >= 0:
+        # the common small powers unrolled, multiplied in the order of the loop below
+        if p_int <= 4:
+            if p_int == 0:
+                r = 1.0
+            elif p_int == 1:
+                r = x
+            elif p_int == 2:
+                r = x * x
+            elif p_int == 3:
+                r = x * (x * x)
+            else:
+                x2 = x * x
+                r = x2 * x2
+            return r * math.sqrt(x) if p_half else r
         r = 1.0
         base = x
         n = p_int
@@ -166,6 +186,52 @@ def solve_displacement(target, u_prev, alpha, beta, k, a, cv, b, a_int, a_half, 
     return 0.0
 
 
+#: Uniform-step path: the largest step deviation allowed, relative to the nominal step (a
+#: first-order expansion of the step factors then errs by < 2⁻⁵⁶ relative, see _step_tolerance)
+STEP_TOL_MAX = 2.0 ** -20
+#: ... and the bound on δ²(|y| + y²) (δ the relative step deviation, y = λh) it keeps
+STEP_TOL_CURVE = 2.0 ** -28
+#: a table weight e^{λD} is reused for an exponent differing by at most this much
+TABLE_TOL = 2.0 ** -26
+
+
+@nb.njit(cache=True, error_model="numpy")
+def _step_tolerance(h0, lam):
+    """Largest |h − h0| (s) for which the step factors at h follow from those at h0 to
+    round-off by a first-order expansion: its remainder is below (|y| + y²)·δ² with
+    y = λh0, δ = |h − h0|/h0, kept under 2⁻⁵⁶ (and δ ≤ 2⁻²⁰)."""
+    y = abs(lam * h0)
+    curve = y + y * y
+    rel = STEP_TOL_MAX
+    if curve > 0.0:
+        rel = min(rel, STEP_TOL_CURVE / math.sqrt(curve))
+    return rel * h0
+
+
+@nb.njit(cache=True, error_model="numpy")
+def _nominal_step(t, start, t_prev, lam):
+    """The block's nominal step h0 (s) when every step from ``t_prev`` (the previous sample,
+    −inf before the first) through t[start:] lies within :func:`_step_tolerance` of it, else
+    0.0 (use the general path). A block of fewer than two steps is not uniform."""
+    n = t.shape[0]
+    if not math.isfinite(t_prev):
+        if n - start < 3:
+            return 0.0
+        t_prev = t[U64(start)]
+        start += 1
+    if n - start < 2:
+        return 0.0
+    h0 = t[U64(start)] - t_prev
+    tol = _step_tolerance(h0, lam)
+    prev = t_prev
+    for i in range(start, n):
+        ti = t[U64(i)]
+        if abs((ti - prev) - h0) > tol:
+            return 0.0
+        prev = ti
+    return h0
+
+
 @nb.njit(cache=True, error_model="numpy")
 def run(f, ist, t, x, out, out_visc, pf, pi):
     """Validate a block, then advance the model over it.
@@ -178,20 +244,46 @@ def run(f, ist, t, x, out, out_visc, pf, pi):
     out_visc (if as long as out) receives the viscous part of the force.
     Returns (code, index): BAD_VALUE / NOT_INCREASING with the first offending index (nothing
     processed), NEED_ROOM (enlarge the state, call again with start = index), or OK.
+
+    The loop is compiled three times (inlined with constant flags): the inverse, the forward
+    on any grid, and the forward on a uniform clock (every step of the block within
+    :func:`_step_tolerance` of the first, see the module docstring).
     """
+    n = t.shape[0]
+    start = pi[5]
+    started = ist[4] == 2
+    t_prev = f[0, U64(ist[0] - 1)] if started else -math.inf
+    if start == 0:
+        prev = t_prev
+        for i in range(n):
+            ti = t[U64(i)]
+            if not (math.isfinite(ti) and math.isfinite(x[U64(i)])):
+                return BAD_VALUE, i
+            if not ti > prev:
+                return NOT_INCREASING, i
+            prev = ti
+    if pi[4] != FORWARD:
+        return _advance(f, ist, t, x, out, out_visc, pf, pi, False, 0.0)
+    lam = pf[4] / pf[3]
+    h0 = _nominal_step(t, start, t_prev if start == 0 else t[U64(start - 1)], lam)
+    if h0 > 0.0:
+        return _advance(f, ist, t, x, out, out_visc, pf, pi, True, h0)
+    return _advance(f, ist, t, x, out, out_visc, pf, pi, True, 0.0)
+
+
+@nb.njit(cache=True, error_model="numpy", inline="always")
+def _advance(f, ist, t, x, out, out_visc, pf, pi, forward, h0):
+    """The loop of :func:`run` over t[start:] (validated). ``forward``: mode FORWARD (else
+    INVERSE); ``h0`` > 0: the nominal step of a uniform block (the step factors, the window
+    start's partial-segment factors and the anchor weights e^{λ(t − A)} are then taken from
+    values computed once, with a first-order correction), 0: the general path."""
     a, k, c, tau, w, b, u_c, u_before, u_start = (pf[0], pf[1], pf[2], pf[3], pf[4], pf[5],
                                                   pf[6], pf[7], pf[8])
-    a_int, a_half, b_int, b_half, mode, start = pi[0], pi[1] != 0, pi[2], pi[3] != 0, pi[4], pi[5]
+    a_int, a_half, b_int, b_half, start = pi[0], pi[1] != 0, pi[2], pi[3] != 0, pi[5]
+    uniform = h0 > 0.0
     n = t.shape[0]
     T, U, SI, SK, E, Q = f[0], f[1], f[2], f[3], f[4], f[5]
-    if start == 0:
-        prev = T[ist[0] - 1] if ist[4] == 2 else -math.inf
-        for i in range(n):
-            if not (math.isfinite(t[i]) and math.isfinite(x[i])):
-                return BAD_VALUE, i
-            if not t[i] > prev:
-                return NOT_INCREASING, i
-            prev = t[i]
+    TD, TE = f[6], f[7]         # the table of anchor weights: TE[k] = e^{λ TD[k]}
     lam = w / tau
     ew = math.exp(w)
     q1, q2, qs = phi12_psi(w)
@@ -202,6 +294,18 @@ def run(f, ist, t, x, out, out_visc, pf, pi):
     cv = visc_scale * fast_pow(inv_uc, b, b_int, b_half)
     want_visc = out_visc.shape[0] == out.shape[0]
     cap = f.shape[1]
+    # uniform path: the step factors at h0 and their derivatives in h (module docstring)
+    tol = _step_tolerance(h0, lam) if uniform else 0.0
+    y0 = -lam * h0
+    f1, f2, fs = phi12_psi(y0)
+    c1_0, c2_0, sk_0 = h0 * fs, h0 * f2, h0 * f1
+    c1_d, c2_d, sk_d = y0 * fs + f2, (y0 - 1.0) * f2 + 1.0, 1.0 + y0 * f1
+    # ... and two entries (A, B) of the window start's partial-segment factors
+    hpa = hpb = -math.inf
+    wsa = w2a = wsa_d = w2a_d = wsb = w2b = wsb_d = w2b_d = 0.0
+    n_tab = ist[5]
+    if uniform and n_tab == 0:
+        TD[0], TE[0], n_tab = 0.0, 1.0, 1     # offset 0: the anchor itself
     if ist[4] == 0 and n > 0:
         # before t0 the displacement is u_before since forever: knots (t0−τ, ub), (t0, ub)
         p1, p2, ps = phi12_psi(-w)
@@ -209,6 +313,10 @@ def run(f, ist, t, x, out, out_visc, pf, pi):
         T[1], U[1], SI[1], SK[1], E[1], Q[1] = t[0], u_before, 0.0, tau * p1, ew, 0.0
         ist[0], ist[1], ist[2], ist[3], ist[4] = 2, 0, 0, 1, 1
     nk, p0, c0, j, started = ist[0], ist[1], ist[2], ist[3], ist[4] == 2
+    # the newest knot's time, displacement and running sum, carried in registers
+    t_last = u_last = q_last = 0.0
+    if nk > 0:
+        t_last, u_last, q_last = T[U64(nk - 1)], U[U64(nk - 1)], Q[U64(nk - 1)]
     for i in range(start, n):
         # ---- room for up to two more knots: drop what lies before the previous block
         if nk + 2 > cap:
@@ -221,61 +329,104 @@ def run(f, ist, t, x, out, out_visc, pf, pi):
             p0 = 0
             if 2 * (nk + 2) > cap:  # more than half full after compaction: grow
                 ist[0], ist[1], ist[2], ist[3] = nk, p0, c0, j
+                ist[5] = 0          # the caller's regrowth moves the rows: drop the table
                 return NEED_ROOM, i
         last = nk - 1
-        ti = t[i]
+        ti = t[U64(i)]
         s = ti - tau
-        h = ti - T[last]
+        h = ti - t_last
         # ---- affine memory term J = alpha0 + beta * (u_i − uref)
-        if s >= T[last]:
+        if s >= t_last:
             case_a = True      # the whole window lies inside the newest segment
             # h == 0 only at the first sample when τ is below the time resolution at t0:
             # then the window holds u_before only, a step at t0
             beta = t2phi2w / h if h > 0.0 else tphi1w
             alpha0 = 0.0
-            uref = U[last]
-            p1 = c1 = c2 = en = 0.0
+            uref = u_last
+            sk = c1 = c2 = en = 0.0
         else:
             case_a = False
-            if s >= T[c0]:
+            if s >= T[U64(c0)]:
                 # close the current block; it becomes the previous one, anchored at T[last]
-                dr = U[last] - U[c0]
-                e_last = E[last]
-                E[last] = 1.0
-                Q[last] = 0.0
+                dr = u_last - U[U64(c0)]
+                inv_e = 1.0 / E[U64(last)]
+                E[U64(last)] = 1.0
+                Q[U64(last)] = 0.0
+                q_last = 0.0
+                q = 0.0         # the suffix sum in a register: no store-to-load chain
                 for m in range(last - 1, c0 - 1, -1):
-                    Q[m] = Q[m + 1] + (SI[m + 1] - dr * SK[m + 1]) * E[m + 1]
-                    E[m] = E[m] / e_last
+                    mu = U64(m)
+                    m1 = U64(m + 1)
+                    q += (SI[m1] - dr * SK[m1]) * E[m1]
+                    Q[mu] = q
+                    E[mu] = E[mu] * inv_e
                 p0 = c0
                 j = c0 + 1
                 c0 = last
-            r = U[c0]
-            p1, p2, ps = phi12_psi(-lam * h)
-            c1 = h * ps
-            c2 = h * p2
-            en = math.exp(lam * (ti - T[c0]))
-            while T[j] <= s:
+            r = U[U64(c0)]
+            d = ti - T[U64(c0)]
+            dh = h - h0
+            if uniform and abs(dh) <= tol:
+                c1 = c1_0 + dh * c1_d
+                c2 = c2_0 + dh * c2_d
+                sk = sk_0 + dh * sk_d
+            else:
+                p1, p2, ps = phi12_psi(-lam * h)
+                c1 = h * ps
+                c2 = h * p2
+                sk = h * p1
+            # the anchor weight e^{λ(t − A)}: from the table when its exponent is this one's
+            kt = nk - c0
+            if uniform and kt < n_tab and abs(lam * (d - TD[U64(kt)])) <= TABLE_TOL:
+                xe = lam * (d - TD[U64(kt)])
+                te = TE[U64(kt)]
+                en = te + te * (xe * (1.0 + 0.5 * xe))
+            else:
+                en = exp_inline(lam * d)
+                if uniform and kt <= n_tab and kt < cap:
+                    TD[U64(kt)] = d
+                    TE[U64(kt)] = en
+                    if kt == n_tab:
+                        n_tab += 1
+            while T[U64(j)] <= s:
                 j += 1
-            hp = T[j] - s
-            up = U[j] - (U[j] - U[j - 1]) * (hp / (T[j] - T[j - 1]))
-            g1, g2, gs = phi12_psi(-lam * hp)
-            part = hp * ((up - r) * gs + (U[j] - r) * g2) * E[j] + Q[j]
-            hist = Q[last] + part + c1 * (U[last] - r) * en
+            ju = U64(j)
+            jm = U64(j - 1)
+            hp = T[ju] - s
+            up = U[ju] - (U[ju] - U[jm]) * (hp / (T[ju] - T[jm]))
+            # partial segment [s, T_j]: hp ψ(−λ hp) and hp φ2(−λ hp)
+            if uniform and abs(hp - hpa) <= tol:
+                wsp = wsa + (hp - hpa) * wsa_d
+                w2p = w2a + (hp - hpa) * w2a_d
+            elif uniform and abs(hp - hpb) <= tol:
+                wsp = wsb + (hp - hpb) * wsb_d
+                w2p = w2b + (hp - hpb) * w2b_d
+            else:
+                yp = -lam * hp
+                g1, g2, gs = phi12_psi(yp)
+                wsp = hp * gs
+                w2p = hp * g2
+                if uniform:   # the new entry becomes A, A becomes B
+                    hpb, wsb, w2b, wsb_d, w2b_d = hpa, wsa, w2a, wsa_d, w2a_d
+                    hpa, wsa, w2a = hp, wsp, w2p
+                    wsa_d, w2a_d = yp * gs + g2, (yp - 1.0) * g2 + 1.0
+            part = ((up - r) * wsp + (U[ju] - r) * w2p) * E[ju] + Q[ju]
+            hist = q_last + part + c1 * (u_last - r) * en
             beta = tphi1w - ew * c2
             alpha0 = -(ew / en) * hist
             uref = r
         # ---- the newest displacement
-        if mode == FORWARD:
-            ui = x[i]
+        if forward:
+            ui = x[U64(i)]
         else:
-            ui = solve_displacement(x[i], U[last] if started else u_start,
+            ui = solve_displacement(x[U64(i)], u_last if started else u_start,
                                     alpha0 - beta * uref, beta, k, a, cv, b, a_int, a_half,
                                     b_int, b_half)
         started = True
         # ---- append the knot
         if case_a:
             v = nk
-            us = U[last] + (ui - U[last]) * ((s - T[last]) / h) if h > 0.0 else U[last]
+            us = u_last + (ui - u_last) * ((s - t_last) / h) if h > 0.0 else u_last
             T[v], U[v], SI[v], SK[v], E[v], Q[v] = s, us, 0.0, 0.0, 1.0, 0.0
             p0 = c0 = j = v
             h2 = ti - s
@@ -287,15 +438,19 @@ def run(f, ist, t, x, out, out_visc, pf, pi):
             SK[nn] = h2 * g1
             E[nn] = math.exp(lam * h2)
             Q[nn] = SI[nn] * E[nn]
+            q_last = Q[nn]
             nk = nn + 1
         else:
-            r = U[c0]
-            T[nk] = ti
-            U[nk] = ui
-            SI[nk] = c1 * (U[last] - r) + c2 * (ui - r)
-            SK[nk] = h * p1
-            E[nk] = en
-            Q[nk] = Q[last] + SI[nk] * en
+            r = U[U64(c0)]
+            nu = U64(nk)
+            si_n = c1 * (u_last - r) + c2 * (ui - r)
+            T[nu] = ti
+            U[nu] = ui
+            SI[nu] = si_n
+            SK[nu] = sk
+            E[nu] = en
+            q_last = q_last + si_n * en
+            Q[nu] = q_last
             nk += 1
         # ---- outputs
         if ui > 0.0:
@@ -306,10 +461,12 @@ def run(f, ist, t, x, out, out_visc, pf, pi):
         else:
             fv = 0.0
             fe = 0.0
-        out[i] = fe + fv if mode == FORWARD else ui
+        t_last, u_last = ti, ui
+        out[U64(i)] = fe + fv if forward else ui
         if want_visc:
-            out_visc[i] = fv
+            out_visc[U64(i)] = fv
     ist[0], ist[1], ist[2], ist[3] = nk, p0, c0, j
+    ist[5] = n_tab
     if started:
         ist[4] = 2
     return OK, n
