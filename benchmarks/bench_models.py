@@ -1,17 +1,30 @@
 """Benchmarks of the model core, printed as a table.
 
-    python benchmarks/bench_models.py [--samples N]
+    python benchmarks/bench_models.py [--samples N] [--repeat R]
 
-* batch ``sdves_force`` on N (default 10^7) non-uniform samples with ~1500 samples per window:
-  samples/s and the ratio to ``np.cumsum`` on an array of the same length, timed in the same
-  run (both warmed up first; median of 3);
+Every SDVES figure is measured side by side with its baselines in the same process: each of
+the ``--repeat`` rounds (default 5) times the baselines and the kernel one after the other,
+so all see the same load; the table gives the median over the rounds of each time and of
+each ratio. Baselines on arrays of the same length:
+
+* ``np.cumsum(u)`` (one pass: read one array, write one);
+* a plain memory copy of the kernel's two inputs, ``t.copy(); u.copy()`` (read both arrays,
+  write as many bytes into fresh arrays: the physical limit of any kernel over them).
+
+Rows (N = 10^7 samples by default, ~1500 samples per window, Table II set 1a):
+
+* batch ``sdves_force`` on a non-uniform grid (steps uniform in [0.5, 1.5]·mean);
+* batch on a uniform clock as recorded, t = t0 + i·dt in floating point (steps equal to a
+  few ulps: the uniform-step path with its first-order correction), and on an exactly
+  uniform grid (integer seconds: the uniform path, bit for bit the general one);
 * cost per sample for 10, 10^3 and 10^5 samples per window (should stay flat);
-* ``SDVESStream`` in blocks of 100 samples: per-sample cost against the batch call on the same
-  data;
+* ``SDVESStream`` in blocks of 100 samples against the batch call on the same data;
+* the inverse (``displacement_from_force``) against the forward call on the same data;
 * the classic models (Kelvin–Voigt, Maxwell, SLS): samples/s.
 
-Targets (issue 2): >= 2e7 samples/s, <= 10x cumsum, stream <= 3x batch. Single-threaded
-numba kernels; the first run of a fresh checkout also compiles them (excluded by the warm-up).
+Targets (issues 2, 7, 28): batch <= 6x cumsum on non-uniform grids, <= 4x on uniform ones;
+stream <= 3x batch; inverse <= 30x forward. Single-threaded numba kernels (ahead-of-time
+module when built, see README); the warm-up excludes any JIT compilation.
 """
 from __future__ import annotations
 
@@ -22,6 +35,7 @@ import statistics
 import sys
 import time
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 
@@ -30,18 +44,32 @@ try:
 except ImportError:  # not installed: run from the checkout
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from models import (SDVESStream, kv_force, maxwell_force, preset, sdves_force,  # noqa: E402
-                    sls_force)
+from models import (SDVESStream, displacement_from_force, kv_force, maxwell_force,  # noqa: E402
+                    preset, sdves_force, sls_force)
+from models._kernels import backend  # noqa: E402
 
 
-def median_time(fn, reps: int = 3) -> float:
-    """Median wall time in s of ``reps`` calls (call fn once before to warm up)."""
-    times = []
-    for _ in range(reps):
-        t0 = time.perf_counter()
+def wall(fn: Callable[[], object]) -> float:
+    """Wall time in s of one call."""
+    t0 = time.perf_counter()
+    fn()
+    return time.perf_counter() - t0
+
+
+def side_by_side(fns: dict[str, Callable[[], object]], repeat: int) -> dict[str, list[float]]:
+    """Times of every function in each of ``repeat`` rounds (each called once before)."""
+    for fn in fns.values():
         fn()
-        times.append(time.perf_counter() - t0)
-    return statistics.median(times)
+    times: dict[str, list[float]] = {name: [] for name in fns}
+    for _ in range(repeat):
+        for name, fn in fns.items():
+            times[name].append(wall(fn))
+    return times
+
+
+def median_ratio(a: list[float], b: list[float]) -> float:
+    """Median over the rounds of a[i] / b[i]."""
+    return statistics.median(x / y for x, y in zip(a, b))
 
 
 def trace(n: int, mean_step: float, seed: int = 1):
@@ -49,90 +77,111 @@ def trace(n: int, mean_step: float, seed: int = 1):
     slowly cycling displacement in m."""
     rng = np.random.default_rng(seed)
     t = np.cumsum(rng.uniform(0.5, 1.5, n) * mean_step)
-    period = 3000.0 * mean_step
-    u = 1.5e-3 + 1.0e-3 * np.sin(2 * np.pi * t / period) + 1e-6 * rng.standard_normal(n)
-    return t, u
+    return t, displacement(t, 3000.0 * mean_step, rng)
 
 
-def stream_time(t, u, params, block: int) -> float:
-    def run():
-        s = SDVESStream(params, u_before=float(u[0]))
-        push = s.push
-        for i in range(0, t.shape[0], block):
-            push(t[i:i + block], u[i:i + block])
-    run_small = SDVESStream(params, u_before=float(u[0]))
-    run_small.push(t[:block], u[:block])                  # warm-up
-    return median_time(run)
+def displacement(t, period: float, rng) -> np.ndarray:
+    """1.5 mm ± 1 mm sine of ``period`` s plus 1 µm of white noise (m)."""
+    return 1.5e-3 + 1.0e-3 * np.sin(2 * np.pi * t / period) + 1e-6 * rng.standard_normal(
+        t.shape[0])
 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--samples", type=float, default=1e7, help="samples in the batch runs")
     ap.add_argument("--stream-samples", type=float, default=2e6,
-                    help="samples in the streaming comparison")
+                    help="samples in the streaming and inverse comparisons")
+    ap.add_argument("--repeat", type=int, default=5, help="rounds of side-by-side timings")
     args = ap.parse_args(argv)
-    n = int(args.samples)
-    n_stream = int(args.stream_samples)
+    n, n_small, reps = int(args.samples), int(args.stream_samples), args.repeat
     base = preset("1a")                                  # Table II, τ = 1500 s
     rows = []
 
     print(f"# softrig model benchmarks — {platform.processor() or platform.machine()}, "
-          f"{os.cpu_count()} CPUs, Python {platform.python_version()}, NumPy {np.__version__}")
-    print(f"# {n:.3g} samples per batch run, median of 3 after warm-up\n")
+          f"{os.cpu_count()} CPUs, Python {platform.python_version()}, NumPy {np.__version__}, "
+          f"kernels: {backend().name}")
+    print(f"# {n:.3g} samples per batch run; median of {reps} side-by-side rounds; "
+          f"load average {os.getloadavg()[0]:.2f}\n")
 
-    # --- batch against cumsum, ~1500 samples per window
+    # --- the batch kernel against its baselines, on three grids, ~1500 samples per window
     t, u = trace(n, 1.0)
-    p = base.replace(tau=1500.0)
-    sdves_force(t[:100_000], u[:100_000], p)             # compile / load cache, warm caches
-    np.cumsum(u)
-    t_cumsum = median_time(lambda: np.cumsum(u))
-    t_batch = median_time(lambda: sdves_force(t, u, p))
-    rate = n / t_batch
-    rows.append(("sdves_force batch, ~1500 samples/window", f"{rate:.3g}",
-                 f"{1e9 * t_batch / n:.1f}", f"{t_batch / t_cumsum:.2f}× cumsum",
-                 ">= 2e7/s, <= 10×", "ok" if rate >= 2e7 and t_batch / t_cumsum <= 10 else
-                 "MISSED"))
-    rows.append(("np.cumsum (same length, same run)", f"{n / t_cumsum:.3g}",
-                 f"{1e9 * t_cumsum / n:.1f}", "1×", "", ""))
+    rng = np.random.default_rng(2)
+    clock = 1000.0 + np.arange(n) * 0.01                  # 100 S/s as recorded (float steps)
+    u_clock = displacement(clock, 30.0, rng)
+    exact = np.arange(n) * 1.0                            # integer seconds: exactly uniform
+    u_exact = displacement(exact, 3000.0, rng)
+    p, p_clock = base.replace(tau=1500.0), base.replace(tau=15.0)
+    grids = {
+        "non-uniform grid": (lambda: sdves_force(t, u, p), 6.0),
+        "uniform clock t0 + i·dt (float)": (lambda: sdves_force(clock, u_clock, p_clock), 4.0),
+        "uniform, exact (integer s)": (lambda: sdves_force(exact, u_exact, p), 4.0),
+    }
+    fns = {"cumsum": lambda: np.cumsum(u), "copy": lambda: (t.copy(), u.copy())}
+    fns.update({name: fn for name, (fn, _) in grids.items()})
+    times = side_by_side(fns, reps)
+    t_cum, t_copy = statistics.median(times["cumsum"]), statistics.median(times["copy"])
+    rows.append(("np.cumsum(u) (same length, same rounds)", f"{n / t_cum:.3g}",
+                 f"{1e9 * t_cum / n:.1f}", "1", f"{t_cum / t_copy:.2f}", "", ""))
+    rows.append(("memory copy t.copy(), u.copy()", f"{n / t_copy:.3g}",
+                 f"{1e9 * t_copy / n:.1f}", f"{t_copy / t_cum:.2f}", "1", "", ""))
+    for name, (_, target) in grids.items():
+        dt = statistics.median(times[name])
+        rc = median_ratio(times[name], times["cumsum"])
+        rm = median_ratio(times[name], times["copy"])
+        rows.append((f"sdves_force batch, {name}", f"{n / dt:.3g}", f"{1e9 * dt / n:.1f}",
+                     f"{rc:.2f}", f"{rm:.2f}", f"<= {target:g}× cumsum",
+                     "ok" if rc <= target else "MISSED"))
 
     # --- cost per sample against samples per window
     per = []
     for spw in (10, 1_000, 100_000):
         q = base.replace(tau=float(spw))
         sdves_force(t[:1000], u[:1000], q)
-        dt = median_time(lambda: sdves_force(t, u, q))
+        dt = statistics.median(side_by_side({"k": lambda: sdves_force(t, u, q)}, 3)["k"])
         per.append(dt / n)
         rows.append((f"sdves_force batch, {spw:g} samples/window", f"{n / dt:.3g}",
-                     f"{1e9 * dt / n:.1f}", "", "flat", ""))
-    flat = max(per) / min(per)
-    rows[-1] = rows[-1][:4] + ("flat", f"max/min {flat:.2f}")
+                     f"{1e9 * dt / n:.1f}", "", "", "flat", ""))
+    rows[-1] = rows[-1][:6] + (f"max/min {max(per) / min(per):.2f}",)
 
-    # --- streaming in blocks of 100
-    ts, us = t[:n_stream], u[:n_stream]
-    t_b = median_time(lambda: sdves_force(ts, us, p))
-    t_s = stream_time(ts, us, p, 100)
-    ratio = t_s / t_b
-    rows.append((f"SDVESStream, blocks of 100 ({n_stream:.2g} samples)", f"{n_stream / t_s:.3g}",
-                 f"{1e9 * t_s / n_stream:.1f}", f"{ratio:.2f}× batch", "<= 3×",
-                 "ok" if ratio <= 3 else "MISSED"))
+    # --- streaming in blocks of 100, and the inverse, against the batch call
+    ts, us = t[:n_small], u[:n_small]
+    F = sdves_force(ts, us, p, u_before=0.0)
+
+    def stream() -> None:
+        s = SDVESStream(p, u_before=float(us[0]))
+        push = s.push
+        for i in range(0, n_small, 100):
+            push(ts[i:i + 100], us[i:i + 100])
+
+    times = side_by_side({"batch": lambda: sdves_force(ts, us, p),
+                          "stream": stream,
+                          "forward": lambda: sdves_force(ts, us, p, u_before=0.0),
+                          "inverse": lambda: displacement_from_force(ts, F, p)}, reps)
+    for name, ref, target, label in (
+            ("stream", "batch", 3.0, f"SDVESStream, blocks of 100 ({n_small:.2g} samples)"),
+            ("inverse", "forward", 30.0, f"displacement_from_force ({n_small:.2g} samples)")):
+        dt = statistics.median(times[name])
+        ratio = median_ratio(times[name], times[ref])
+        rows.append((label, f"{n_small / dt:.3g}", f"{1e9 * dt / n_small:.1f}",
+                     f"{ratio:.2f}× {ref}", "", f"<= {target:g}× {ref}",
+                     "ok" if ratio <= target else "MISSED"))
 
     # --- classic models
     for name, fn, pars in (("kv_force", kv_force, (2e3, 50.0)),
                            ("maxwell_force", maxwell_force, (2e3, 50.0)),
                            ("sls_force", sls_force, (1e3, 2e3, 50.0))):
         fn(t[:1000], u[:1000], *pars)
-        dt = median_time(lambda: fn(t, u, *pars))
-        rate = n / dt
-        rows.append((name, f"{rate:.3g}", f"{1e9 * dt / n:.1f}", "", ">= 2e7/s",
-                     "ok" if rate >= 2e7 else "MISSED"))
+        dt = statistics.median(side_by_side({"k": lambda: fn(t, u, *pars)}, 3)["k"])
+        rows.append((name, f"{n / dt:.3g}", f"{1e9 * dt / n:.1f}", "", "", ">= 2e7/s",
+                     "ok" if n / dt >= 2e7 else "MISSED"))
 
-    head = ("benchmark", "samples/s", "ns/sample", "ratio", "target", "status")
+    head = ("benchmark", "samples/s", "ns/sample", "× cumsum", "× copy", "target", "status")
     widths = [max(len(str(r[i])) for r in rows + [head]) for i in range(len(head))]
-    line = "| " + " | ".join(h.ljust(w) for h, w in zip(head, widths)) + " |"
-    print(line)
+    print("| " + " | ".join(h.ljust(w) for h, w in zip(head, widths)) + " |")
     print("|" + "|".join("-" * (w + 2) for w in widths) + "|")
     for r in rows:
         print("| " + " | ".join(str(c).ljust(w) for c, w in zip(r, widths)) + " |")
+    print(f"\n# load average after: {os.getloadavg()[0]:.2f}")
     return 0
 
 

@@ -26,6 +26,7 @@ import hashlib
 import importlib
 import importlib.util
 import os
+import platform
 import sys
 import sysconfig
 from dataclasses import dataclass
@@ -94,6 +95,33 @@ DEPENDS = ("_phi.py", "_codes.py", "build_kernels.py")
 
 _HERE = Path(__file__).resolve().parent
 
+#: the x86-64 micro-architecture level the AOT module is compiled for (SSE4.2, POPCNT: every
+#: x86-64 processor since about 2009), and the /proc/cpuinfo flags it needs
+X86_TARGET = "x86-64-v2"
+X86_TARGET_FLAGS = ("cx16", "lahf_lm", "popcnt", "pni", "ssse3", "sse4_1", "sse4_2")
+
+
+def aot_target_cpu() -> str:
+    """LLVM's name of the CPU the AOT module is built for: :data:`X86_TARGET` on x86-64, else
+    "" (the architecture's generic baseline)."""
+    return X86_TARGET if platform.machine().lower() in ("x86_64", "amd64") else ""
+
+
+def _cpu_lacks_target() -> str | None:
+    """The first flag of :data:`X86_TARGET_FLAGS` this CPU lacks, when it is an x86-64 Linux
+    machine whose /proc/cpuinfo says so (elsewhere the level is assumed)."""
+    if aot_target_cpu() != X86_TARGET:
+        return None
+    try:
+        text = Path("/proc/cpuinfo").read_text()
+    except OSError:
+        return None
+    for line in text.splitlines():
+        if line.startswith("flags"):
+            have = set(line.split(":", 1)[1].split())
+            return next((f for f in X86_TARGET_FLAGS if f not in have), None)
+    return None
+
 
 def source_files() -> list[Path]:
     """The files whose content :func:`source_hash` covers, sorted."""
@@ -141,6 +169,10 @@ def _choose() -> Backend:
     path = aot_path()
     if not path.is_file():
         return Backend("jit", f"no AOT module ({hint})")
+    missing = _cpu_lacks_target()
+    if missing is not None:
+        return Backend("jit", f"this CPU lacks {missing}, which the AOT module's target "
+                              f"{X86_TARGET} needs")
     name = f"{__package__}.{AOT_MODULE}"
     try:
         spec = importlib.util.spec_from_file_location(name, path)
@@ -222,6 +254,17 @@ def _checked(export: Export, fn: Callable[..., Any]) -> Callable[..., Any]:
 
     call.__name__ = call.__qualname__ = export.name
     return call
+
+
+def raw_kernel(name: str) -> Callable[..., Any]:
+    """The compiled kernel ``name`` without :func:`kernel`'s argument check, for callers that
+    build every argument themselves with exactly the exported types (models.sdves.KernelRun:
+    its state from the kernels' own constructors, the samples from ``as_arrays``). The check
+    costs more than a 100-sample block of the SDVES kernel; on the AOT back-end an argument
+    of another type is misread or crashes the process. Raises KeyError for an unknown name."""
+    e = _export(name)
+    b = backend()
+    return getattr(b.module, e.name) if b.name == "aot" else dispatcher(e)
 
 
 def kernel(name: str) -> Callable[..., Any]:

@@ -91,6 +91,7 @@ _EXP_HI, _EXP_LO, _EXP_STEP_HI, _EXP_STEP_LO = _exp_tables()
 _EXP_INV_STEP = _EXP_N / math.log(2.0)
 #: 2^m for m = −1022 … 1023 (index m + 1022)
 _POW2 = np.array([math.ldexp(1.0, m) for m in range(-1022, 1024)])
+_ROUNDER = 1.5 * 2.0 ** 52
 #: beyond this |y| the C library's exp handles overflow, subnormal results and underflow
 _EXP_INLINE_MAX = 700.0
 
@@ -100,7 +101,9 @@ def exp_inline(y):
     """e^y for a real y, to < 0.51 ulp (the C library's exp beyond |y| = 700 and for NaN)."""
     if not abs(y) <= _EXP_INLINE_MAX:
         return math.exp(y)
-    kf = math.floor(y * _EXP_INV_STEP + 0.5)
+    # round to the nearest integer by adding and removing 1.5·2^52 (no call to floor(),
+    # which the ahead-of-time build's generic x86-64 target has no instruction for)
+    kf = (y * _EXP_INV_STEP + _ROUNDER) - _ROUNDER
     r = (y - kf * _EXP_STEP_HI) - kf * _EXP_STEP_LO       # kf·head is exact: |kf| < 2^17
     q = r + r * r * (0.5 + r * (1.0 / 6.0 + r * (1.0 / 24.0 + r * (1.0 / 120.0))))
     k = np.int64(kf)

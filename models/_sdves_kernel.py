@@ -23,15 +23,30 @@ State (all arrays of one capacity ``cap``): per knot i
     SI, SK  for the current block: ∫ over segment (i−1, i] of (u − r)·e^{λ(α−T_i)} and of e^{λ(α−T_i)}
     E       current block: e^{λ(T_i − A)};  previous block: e^{λ(T_i − A)} (≤ 1 for w > 0)
     Q       current block: ∫_A^{T_i} (u − r) e^{λ(α − A)} dα;  previous block: ∫_{T_i}^A (same)
-with λ = w/τ and r = U at the anchor A. ist = [n_knots, p0, c0, j, initialised]:
+    TD, TE  uniform path: the table e^{λ·TD[k]} = TE[k] of anchor weights by offset k
+with λ = w/τ and r = U at the anchor A. ist = [n_knots, p0, c0, j, initialised, n_table]:
 p0..c0 is the previous block, c0..n_knots−1 the current one (c0 = anchor), j the knot just
-after the current window start.
+after the current window start, n_table the table's valid entries (dropped on NEED_ROOM).
 
 J_n is affine in the newest displacement u_n (J = α + β u_n): each step first computes α, β from
 the history, then obtains u_n (given, for the forward model; solved from the imposed force, for
-the inverse) and appends the knot. Both directions run through the one loop in ``run``; it is
-written as a single function because numba reference-counts array arguments of every call,
-which would cost more than the arithmetic.
+the inverse) and appends the knot. Both directions run through the one loop ``_advance``; it
+is one function (inlined into ``run``) because numba reference-counts array arguments of every
+call, which would cost more than the arithmetic. It is inlined three times with constant
+flags, so each copy carries only its own branches: the inverse, the forward model on any
+grid, and the forward model on a uniform clock.
+
+Uniform-step path. A block whose every step h lies within ``_step_tolerance`` of the first,
+h0 (a clock t0 + i·dt as recorded: its steps differ by a few ulps of t), takes the per-step
+factors from values computed once per block: the segment factors h·ψ(y), h·φ2(y), h·φ1(y)
+(y = −λh) and the window start's partial-segment factors (two cached entries) by a first-order
+expansion around h0 — the derivatives are y·ψ + φ2, (y − 1)·φ2 + 1 and e^y — whose remainder
+(|y| + y²)·δ², δ = |h − h0|/h0, the tolerance keeps below 2⁻⁵⁶; the anchor weights e^{λ(t−A)}
+from a table over the offset in the block (rows TD, TE of the state), reused while the exponent
+is within 2⁻²⁶ of the tabulated one, with its second-order correction. On an exactly uniform
+grid (every step the same double) nothing is expanded and the result is bit for bit the
+general path's; on a recorded clock both differ by the rounding of the general path's own
+exponents (λ(t − A) carries |w|·2⁻⁵³), i.e. at the level of its round-off.
 """
 from __future__ import annotations
 
@@ -237,7 +252,9 @@ def run(f, ist, t, x, out, out_visc, pf, pi):
     """Validate a block, then advance the model over it.
 
     pf = [a, k, c, tau, w, b, u_c, u_before, u_start] (floats),
-    pi = [a_int, a_half, b_int, b_half, mode, start] (ints; see ``fast_pow`` for the powers).
+    pi = [a_int, a_half, b_int, b_half, mode, start, uniform_path] (ints; see ``fast_pow``
+    for the powers; ``uniform_path`` 0 keeps uniform blocks on the general path, for tests;
+    without it the uniform path is taken where it applies).
     mode FORWARD: x is displacement (m), out receives the force (N).
     mode INVERSE: x is the imposed force (N), out receives the displacement (m); ``u_start``
     is the displacement the branch continues from before the very first sample.
@@ -265,7 +282,9 @@ def run(f, ist, t, x, out, out_visc, pf, pi):
     if pi[4] != FORWARD:
         return _advance(f, ist, t, x, out, out_visc, pf, pi, False, 0.0)
     lam = pf[4] / pf[3]
-    h0 = _nominal_step(t, start, t_prev if start == 0 else t[U64(start - 1)], lam)
+    h0 = 0.0
+    if pi.shape[0] <= 6 or pi[6] != 0:     # pi[6] = 0 turns the uniform-step path off
+        h0 = _nominal_step(t, start, t_prev if start == 0 else t[U64(start - 1)], lam)
     if h0 > 0.0:
         return _advance(f, ist, t, x, out, out_visc, pf, pi, True, h0)
     return _advance(f, ist, t, x, out, out_visc, pf, pi, True, 0.0)

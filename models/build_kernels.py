@@ -10,7 +10,9 @@ rebuilt). It is a module of :mod:`models`, not a ``softrig`` subcommand, because
 in pip's isolated build environment, where only numpy, numba and setuptools are installed and
 the application layer's dependencies are not.
 
-The exports, their signatures and the source hash come from :mod:`models._kernels`. Each
+The exports, their signatures, the source hash and the target CPU come from
+:mod:`models._kernels` (x86-64-v2 on x86-64: pycc's default generic x86-64 lacks SSE4.1's
+rounding and blend instructions and made the SDVES kernel a quarter slower). Each
 export is compiled from its Python source (the JIT dispatcher's ``py_func``, no copy) with the
 numba options of its JIT version that change the arithmetic carried over: pycc's compiler
 otherwise uses numba's default ``error_model="python"`` (a float division by zero raises
@@ -98,6 +100,7 @@ def build(output: Path | None = None) -> Path:
     from numba.pycc import CC
 
     cc = CC(_kernels.AOT_MODULE, source_module=_kernels)
+    cc.target_cpu = _kernels.aot_target_cpu()
     options: dict[Any, dict[str, Any]] = {}
     for e in _kernels.EXPORTS:
         d = _kernels.dispatcher(e)

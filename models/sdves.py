@@ -19,7 +19,7 @@ import numpy as np
 
 from ._codes import BAD_VALUE, FORWARD, NEED_ROOM, OK
 from ._inputs import TAU_RANGE, W_MAX, as_arrays, finite_scalar, value_error
-from ._kernels import kernel
+from ._kernels import kernel, raw_kernel
 from .params import SDVESParams
 
 
@@ -51,18 +51,24 @@ class KernelRun:
     Grows its arrays when a window holds more samples than it has room for; holds at most the
     knots of about two windows. ``kind`` names the kernels (``{kind}_make_state``,
     ``{kind}_run`` of :mod:`models._kernels`): "sdves" here, "sens" for the sensitivities.
+    The run kernel is called without the loader's argument check (``raw_kernel``): every
+    argument is built here with the exported types (state from the kernels' constructor,
+    pf/pi below, samples from ``as_arrays``, outputs with ``np.empty_like``); a subclass
+    must do the same for the arguments it adds. ``uniform_path`` False keeps the SDVES
+    kernel's uniform blocks on its general path (a reference for tests and benchmarks).
     """
 
     kind = "sdves"
 
     def __init__(self, params: SDVESParams, *, u_before: float, u_start: float = 0.0,
-                 cap: int = 4096):
+                 cap: int = 4096, uniform_path: bool = True):
         self.params = check_params(params)
-        self.kernel = kernel(f"{self.kind}_run")
+        self.kernel = raw_kernel(f"{self.kind}_run")
         self.f, self.ist = self._make_state(max(int(cap), 8))
         p = params
         self.pf = np.array([p.a, p.k, p.c, p.tau, p.w, p.b, p.u_c, u_before, u_start])
-        self.pi = np.array([*_power_form(p.a), *_power_form(p.b), 0, 0], dtype=np.int64)
+        self.pi = np.array([*_power_form(p.a), *_power_form(p.b), 0, 0, int(uniform_path)],
+                           dtype=np.int64)
 
     def _make_state(self, cap: int) -> tuple[np.ndarray, np.ndarray]:
         """Fresh knot state of ``cap`` knots from the kernels' own constructor."""
