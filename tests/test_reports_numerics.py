@@ -176,3 +176,90 @@ def test_report_without_mpmath_names_the_extra(tmp_path, monkeypatch, capsys):
     err = capsys.readouterr().err
     assert "mpmath" in err and "softrig[report]" in err
     assert not (tmp_path / "r").exists()
+
+
+# ------------------------------------------------ part 1b: the hard cases, converging
+HARD_REGIMES = ["benign", "τ → 0", "τ → ∞", "w = +40", "w = −40", "b ≫ a", "k = 1e14, a = 8",
+                "k = 1e14, a = 1", "u crossing zero", "graded grid", "random grid"]
+
+
+@pytest.fixture(scope="module")
+def hard():
+    from app.reports.numerics import hard_cases_study
+
+    return {r["regime"].split(":")[0].split(" (")[0]: r for r in hard_cases_study()}
+
+
+def test_hard_cases_cover_every_regime_and_converge(hard):
+    """The full part 1b (as `softrig report numerics` prints it, about a second): every regime
+    of issue 28, each error against the continuous input's exact force finite and
+    decreasing with the step; second order wherever it is not the τ ≪ h limit or round-off."""
+    assert [any(k.startswith(name) for k in hard) for name in HARD_REGIMES] == \
+        [True] * len(HARD_REGIMES)
+    for name, r in hard.items():
+        errs = [x["err"] for x in r["rows"]]
+        assert all(x["finite"] for x in r["rows"]) and all(math.isfinite(e) for e in errs)
+        assert errs[-1] < errs[0], name
+        if name.startswith(("τ → 0", "k = 1e14, a = 1")):
+            continue
+        assert abs(r["fine"] - 2.0) <= 0.15, (name, r["fine"])
+        assert abs(r["coarse"] - 2.0) <= 0.15, (name, r["coarse"])
+        assert r["changes_at"] is None, name
+
+
+def test_short_memory_is_first_order_until_the_step_is_below_tau(hard):
+    """τ = 1 ms: order 1 while h ≫ τ (the backward-difference velocity of the Kelvin–Voigt
+    limit), 2 once h < τ; the change is found within a factor 4 of τ."""
+    r = next(v for k, v in hard.items() if k.startswith("τ → 0"))
+    tau = r["params"]["tau"]
+    assert abs(r["coarse"] - 1.0) <= 0.15 and abs(r["fine"] - 2.0) <= 0.15
+    assert tau / 4 <= r["changes_at"] <= 4 * tau
+    coarse = [x for x in r["rows"] if x["h"] >= 8 * tau]
+    assert len(coarse) >= 4 and all(o == pytest.approx(1.0, abs=0.15) for o in
+                                    r["local_orders"][:len(coarse) - 1])
+
+
+def test_a_dominating_spring_leaves_round_off(hard):
+    r = next(v for k, v in hard.items() if k.startswith("k = 1e14, a = 1"))
+    from app.reports.numerics import ROUND_OFF
+
+    assert max(x["err"] for x in r["rows"]) < 1e-12
+    assert r["rows"][-1]["err"] <= ROUND_OFF and r["round_off_below"] is not None
+
+
+@pytest.mark.parametrize("w", [-40.0, 4.0, 40.0])
+def test_cosine_reference_crossing_zero_matches_quadrature(w):
+    """The closed form for u = A(L − cos ωt) held at A(L − 1) before 0 (L = 0.5: u crosses
+    zero) against mp.quad of Eq. (N3) on that continuous input; F = 0 where u <= 0."""
+    p, A, om, L = CONV_PARAMS.replace(w=w), COS_AMPLITUDE, COS_OMEGA, 0.5
+    times = [0.05, 0.3, 0.999, 1.0, 1.7, 2.9, 3.2, 3.9]
+    got = cosine_input_reference(times, p, A, om, level=L)
+    mp.mp.dps = 30
+
+    def u(x):
+        return A * (L - mp.cos(om * x)) if x > 0 else A * (L - 1)
+
+    for t, f in zip(times, got):
+        t = mp.mpf(t)
+        if u(t) <= 0:
+            assert f == 0.0
+            continue
+        lo = t - p.tau
+        pts = [lo, 0, t] if lo < 0 else [lo, t]
+        J = mp.quad(lambda x: (u(t) - u(x)) * mp.exp(p.w * (x - t + p.tau) / p.tau), pts)
+        F = p.k * u(t) ** p.a + 2 * p.c / p.tau ** 2 * (u(t) / p.u_c) ** p.b * J
+        assert abs(f - float(F)) <= 1e-14 * abs(float(F)), (t, f, float(F))
+    assert any(v == 0.0 for v in got) and any(v > 0 for v in got)
+
+
+@pytest.mark.slow   # writes the whole (quick) report
+def test_report_has_the_hard_cases_part(report):
+    out, _, text = report
+    part3 = text.split("## 1b. Error against run time on the hard cases", 1)[1].split(
+        "## 2.", 1)[0]
+    assert "continuous" in part3 and "Kelvin–Voigt-like limit" in part3
+    rows = [l for l in part3.splitlines() if l.startswith("| ") and not l.startswith(
+        "| regime")]
+    assert sum(1 for name in HARD_REGIMES if any(l.startswith(f"| {name}") for l in rows)) \
+        == len(HARD_REGIMES)
+    assert (out / "numerics_hard.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"

@@ -20,7 +20,13 @@ interpolant, pieces split at every knot and subdivided so that |w/τ|·length �
 τ far below the sample step, the exact single-segment answer 2 c φ₂(w) u̇ (u/u_c)^b.
 Nothing in this module uses the kernel's closed forms or block sums.
 
-Run time: about 15 s on one core (``quick=True``: about 10 s).
+Part 1b — error against run time on the hard cases (:func:`hard_cases_study`): τ → 0 against
+the step, τ → ∞, w = ±40, b ≫ a, k = 1e14 with a = 1 and 8, u crossing zero, graded and random
+grids, each at a range of steps against the exact force of the continuous input (the closed
+form above, generalised to u = A(L − cos ωt)), with the measured order in each regime and the
+step where it changes (first order for τ ≪ h until h < τ: the Kelvin–Voigt-like limit).
+
+Run time: about 15 s on one core (``quick=True``: about 10 s; part 1b about 1 s of it).
 """
 from __future__ import annotations
 
@@ -42,7 +48,8 @@ from app.reports import require
 mp = require("mpmath", extra="report", needed_by="the numerics report")
 
 __all__ = ["write_numerics_report", "cosine_input_reference", "sdves_reference_mp",
-           "convergence_study", "extreme_cases", "CONV_PARAMS", "COS_AMPLITUDE", "COS_OMEGA"]
+           "convergence_study", "extreme_cases", "hard_cases_study", "CONV_PARAMS",
+           "COS_AMPLITUDE", "COS_OMEGA", "ROUND_OFF"]
 
 # ----------------------------------------------------------------------------- part 1 set-up
 #: Amplitude A (m) and angular frequency ω (rad/s) of the convergence input A(1 − cos ωt).
@@ -58,18 +65,21 @@ _M_QUICK = (16, 32, 64, 128, 256)
 
 
 def cosine_input_reference(times, params: SDVESParams, amplitude: float, omega: float,
-                           dps: int = 40) -> np.ndarray:
-    """Exact SDVES force (N) for u(t) = A(1 − cos ωt), t ≥ 0, and u = 0 before t = 0.
+                           dps: int = 40, level: float = 1.0) -> np.ndarray:
+    """Exact SDVES force (N) for u(t) = A(L − cos ωt), t ≥ 0, held at u_b = A(L − 1) before
+    t = 0 (L = ``level``; the default 1 is u = A(1 − cos ωt) from rest, u = 0 before; L < 1
+    makes u cross zero twice a period).
 
     With λ = w/τ, s = t − τ, p = max(s, 0) and the weight g(α) = e^{λ(α − s)}:
 
-        J(t) = u(t) ∫_s^t g dα − A ∫_p^t (1 − cos ωα) g dα
-             = u(t) (e^{λτ} − 1)/λ − A [ (e^{λ(t−s)} − e^{λ(p−s)})/λ
-                                         − Re( (e^{(λ+iω)t} − e^{(λ+iω)p}) e^{−λs} / (λ+iω) ) ]
+        J(t) = u(t) ∫_s^t g dα − u_b ∫_s^p g dα − A ∫_p^t (L − cos ωα) g dα
+             = u(t) (e^{λτ} − 1)/λ − u_b (e^{λ(p−s)} − 1)/λ
+               − A [ L (e^{λ(t−s)} − e^{λ(p−s)})/λ
+                     − Re( (e^{(λ+iω)t} − e^{(λ+iω)p}) e^{−λs} / (λ+iω) ) ]
 
-    (the part of the window before 0 has u = 0 and contributes only through u(t)), and
-    F = k u^a + 2c/τ² (u/u_c)^b J where u > 0, else 0 (contact). Evaluated in mpmath at
-    ``dps`` digits, so there is no cancellation.
+    and F = k u^a + 2c/τ² (u/u_c)^b J where u > 0, else 0 (contact; the memory runs over u
+    as it is, negative values included, as the model's). Evaluated in mpmath at ``dps``
+    digits, so there is no cancellation.
 
     Args:
         times: evaluation times in s (array-like, shape (m,)).
@@ -79,13 +89,15 @@ def cosine_input_reference(times, params: SDVESParams, amplitude: float, omega: 
     out = []
     with mp.workdps(dps):
         A, om = mp.mpf(amplitude), mp.mpf(omega)
+        L = mp.mpf(level)
+        ub = A * (L - 1)
         a, k, c, tau, w, b, uc = (mp.mpf(v) for v in (params.a, params.k, params.c, params.tau,
                                                      params.w, params.b, params.u_c))
         lam = w / tau
         z = mp.mpc(lam, om)
         for tv in np.asarray(times, dtype=float):
             t = mp.mpf(float(tv))
-            ut = A * (1 - mp.cos(om * t)) if t > 0 else mp.mpf(0)
+            ut = A * (L - mp.cos(om * t)) if t > 0 else ub
             if ut <= 0:
                 out.append(0.0)
                 continue
@@ -93,13 +105,15 @@ def cosine_input_reference(times, params: SDVESParams, amplitude: float, omega: 
             p = s if s > 0 else mp.mpf(0)
             if lam == 0:
                 full = tau
+                before = p - s
                 g_int = t - p
                 c_int = mp.re((mp.exp(1j * om * t) - mp.exp(1j * om * p)) / (1j * om))
             else:
                 full = mp.expm1(lam * tau) / lam
+                before = mp.expm1(lam * (p - s)) / lam
                 g_int = (mp.exp(lam * (t - s)) - mp.exp(lam * (p - s))) / lam
                 c_int = mp.re((mp.exp(z * t) - mp.exp(z * p)) * mp.exp(-lam * s) / z)
-            J = ut * full - A * (g_int - c_int)
+            J = ut * full - ub * before - A * (L * g_int - c_int)
             F = k * ut ** a + 2 * c / tau ** 2 * (ut / uc) ** b * J
             out.append(float(F))
     return np.array(out)
@@ -239,6 +253,151 @@ def convergence_study(quick: bool = False) -> dict:
     orders["graded"] = _order([r["h_max_graded"] for r in rows], [r["err_graded"] for r in rows])
     return {"rows": rows, "orders": orders, "params": p.as_dict(), "amplitude": A,
             "omega": om, "run_windows": _RUN_WINDOWS, "checks": int(n_checks + 1)}
+
+
+# ------------------------------------------------------ part 1b: the hard cases, converging
+#: Error points at or below this (relative to max|F|) are round-off: left out of the orders.
+ROUND_OFF = 3e-14
+_HARD_RUN = 4.0                 # run length in s (the input's period is 4/3 s)
+_HARD_CHECKS = np.arange(8, 65) / 16.0     # check times 0.5 … 4 s: samples of dyadic grids
+
+
+@dataclass
+class _Regime:
+    name: str
+    params: SDVESParams
+    steps: tuple[float, ...]    # sample steps h in s (dyadic: the check times are samples)
+    level: float = 1.0          # u = A(level − cos ωt), held at A(level − 1) before t = 0
+    grid: str = "uniform"       # or "graded" (steps ×10, smooth), "random" (×100, log-uniform)
+    expect: str = "2"
+    note: str = ""
+
+
+def _regimes(quick: bool) -> list[_Regime]:
+    """The stiff and extreme regimes of part 1b (base: the convergence study's parameters)."""
+    base = CONV_PARAMS
+    pw = [2.0 ** -k for k in range(3, 12)]
+    if quick:
+        pw = pw[1::2]
+    tau0 = 1e-3
+    fine = [2.0 ** -k for k in range(3, 17)] if not quick else [2.0 ** -k for k in
+                                                                 (4, 6, 8, 12, 14)]
+    big_tau = 1e4
+    return [
+        _Regime("benign: τ = 1 s, w = 4 (part 1's case)", base, tuple(pw)),
+        _Regime(f"τ → 0: τ = {tau0:g} s against steps {fine[0]:g} … {fine[-1]:.3g} s",
+                base.replace(tau=tau0, c=300.0), tuple(fine),
+                expect="1 while h ≫ τ, 2 once h < τ",
+                note="for τ below the step the window lies inside the newest segment: the "
+                     "viscous term is 2cφ₂(w)(u/u_c)^b times the segment's slope, a backward "
+                     "difference of u̇ (first order) — the Kelvin–Voigt-like limit, inherent"),
+        _Regime(f"τ → ∞: τ = {big_tau:g} s ≫ run ({_HARD_RUN:g} s)",
+                base.replace(tau=big_tau, c=5.0 * big_tau ** 2 * math.exp(-base.w)), tuple(pw)),
+        _Regime("w = +40 (memory e-folds in τ/40 = 25 ms at the present)",
+                base.replace(w=40.0), tuple(fine[:-2] if not quick else fine[:-1])),
+        _Regime("w = −40 (memory e-folds in 25 ms at the window start)",
+                base.replace(w=-40.0), tuple(fine[:-2] if not quick else fine[:-1])),
+        _Regime("b ≫ a: a = 1.5, b = 12", base.replace(a=1.5, k=1.0 / COS_AMPLITUDE ** 1.5,
+                                                       b=12.0), tuple(pw)),
+        _Regime("k = 1e14, a = 8", base.replace(k=1e14, a=8.0), tuple(pw)),
+        _Regime("k = 1e14, a = 1 (the spring dominates by 1e11)", base.replace(k=1e14, a=1.0),
+                tuple(pw), expect="round-off",
+                note="the force is the elastic term, exact, but for 1e-11 of it: the error "
+                     "is round-off but at the coarsest steps, where the viscous part's own "
+                     "second-order error still shows"),
+        _Regime("u crossing zero: u = A(0.5 − cos ωt), contact lost and regained",
+                base, tuple(pw), level=0.5,
+                note="where u ≤ 0 the force is 0; the memory runs over u as it is"),
+        _Regime("graded grid: steps varying 10× smoothly (against the largest step)", base,
+                tuple(pw), grid="graded"),
+        _Regime("random grid: steps log-uniform over 100× (against the mean step)", base,
+                tuple(pw), grid="random"),
+    ]
+
+
+def _regime_grid(regime: _Regime, h: float, rng) -> np.ndarray:
+    n = int(round(_HARD_RUN / h))
+    if regime.grid == "graded":
+        return _graded_grid(n, _HARD_RUN)
+    if regime.grid == "random":
+        t = _random_grid(rng, n + 1, h)
+        return t * (_HARD_RUN / t[-1])
+    return np.arange(n + 1) * h
+
+
+def _local_orders(hs, errs) -> list[float]:
+    """Slope of log(err) against log(h) between successive steps (NaN where either error is
+    at round-off)."""
+    out = []
+    for (h1, e1), (h2, e2) in zip(zip(hs, errs), zip(hs[1:], errs[1:])):
+        ok = e1 > ROUND_OFF and e2 > ROUND_OFF and h1 != h2
+        out.append(math.log(e1 / e2) / math.log(h1 / h2) if ok else float("nan"))
+    return out
+
+
+def _order_summary(hs, errs) -> dict:
+    """Orders where they are steady and where they change: the orders over the coarse and
+    the fine half of the steps above round-off (least squares), the step where the local
+    order crosses between them when they differ by more than 0.4, and the step below which
+    the error is round-off."""
+    pts = sorted(((h, e) for h, e in zip(hs, errs) if e > ROUND_OFF), reverse=True)
+    floor_h = max((h for h, e in zip(hs, errs) if e <= ROUND_OFF), default=None)
+    res = {"coarse": float("nan"), "fine": float("nan"), "changes_at": None,
+           "round_off_below": floor_h}
+    if len(pts) < 2:
+        return res
+    half = max(2, (len(pts) + 1) // 2)
+    fit = lambda sel: float(np.polyfit(np.log([h for h, _ in sel]),
+                                       np.log([e for _, e in sel]), 1)[0])
+    res["coarse"] = fit(pts[:half])
+    res["fine"] = fit(pts[-half:]) if len(pts) >= 3 else res["coarse"]
+    if abs(res["fine"] - res["coarse"]) > 0.4:
+        mid = 0.5 * (res["fine"] + res["coarse"])
+        ph, pe = zip(*pts)
+        loc = _local_orders(list(ph), list(pe))
+        for i, o in enumerate(loc):
+            if math.isfinite(o) and (o - mid) * (res["fine"] - mid) > 0:
+                res["changes_at"] = math.sqrt(ph[i] * ph[i + 1])   # between these steps
+                break
+    return res
+
+
+def hard_cases_study(quick: bool = False) -> list[dict]:
+    """Part 1b: error against the continuous solution, against run time, in every hard regime.
+
+    The input is smooth, u = A(L − cos ωt) (:func:`cosine_input_reference` gives the exact
+    force of the continuous input, mpmath at 40 digits); each regime is run at a range of
+    steps, the error measured at the samples nearest the check times 0.5, 0.5625, … 4 s
+    against the exact force there, relative to its maximum; orders by :func:`_order_summary`.
+    Returns one dict per regime (steps, errors, run times, orders)."""
+    rng = np.random.default_rng(2026)
+    out = []
+    for reg in _regimes(quick):
+        p = reg.params
+        A, om = COS_AMPLITUDE, COS_OMEGA
+        cache: dict[float, float] = {}
+        rows = []
+        for h in reg.steps:
+            t = _regime_grid(reg, h, rng)
+            u = A * (reg.level - np.cos(om * t))
+            ub = A * (reg.level - 1.0)
+            F, dt = _timed(lambda: sdves_force(t, u, p, u_before=ub), min_time=0.02,
+                           max_reps=20)
+            idx = np.unique(np.searchsorted(t, _HARD_CHECKS).clip(0, t.shape[0] - 1))
+            want = [float(x) for x in t[idx] if float(x) not in cache]
+            for x, f in zip(want, cosine_input_reference(want, p, A, om, level=reg.level)):
+                cache[x] = f
+            ref = np.array([cache[float(x)] for x in t[idx]])
+            gaps = np.diff(t)
+            h_eff = float(gaps.max() if reg.grid == "graded" else gaps.mean())
+            rows.append({"h": h_eff, "N": int(t.shape[0]), "time_s": dt,
+                         "err": float(np.max(np.abs(F[idx] - ref)) / np.max(np.abs(ref))),
+                         "finite": bool(np.all(np.isfinite(F)))})
+        hs, errs = [r["h"] for r in rows], [r["err"] for r in rows]
+        out.append({"regime": reg.name, "params": p.as_dict(), "level": reg.level,
+                    "grid": reg.grid, "expected": reg.expect, "note": reg.note, "rows": rows,
+                    "local_orders": _local_orders(hs, errs), **_order_summary(hs, errs)})
+    return out
 
 
 # ------------------------------------------------------------------ part 2: mpmath reference
@@ -625,7 +784,8 @@ def _plot(conv: dict, path: Path) -> None:
     fig.savefig(path, dpi=110)
 
 
-def _markdown(conv: dict, cases: list[dict], png_name: str, elapsed: float, quick: bool) -> str:
+def _markdown(conv: dict, cases: list[dict], png_name: str, elapsed: float, quick: bool,
+              hard_lines: list[str] | None = None) -> str:
     p = conv["params"]
     lines = [
         "# SDVES numerics report",
@@ -678,6 +838,7 @@ def _markdown(conv: dict, cases: list[dict], png_name: str, elapsed: float, quic
         "",
         f"![error against run time and step]({png_name})",
         "",
+        *(hard_lines or []),
         "## 2. Stiff and extreme cases",
         "",
         "Each case runs `sdves_force` on the whole trace and compares the force at the listed "
@@ -723,11 +884,95 @@ def _markdown(conv: dict, cases: list[dict], png_name: str, elapsed: float, quic
     return "\n".join(lines)
 
 
+def _plot_hard(hard: list[dict], path: Path) -> None:
+    """Error against run time, and against step, of every regime of part 1b (Agg, no pyplot)."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(12, 5))
+    FigureCanvasAgg(fig)
+    ax1, ax2 = fig.subplots(1, 2)
+    for i, r in enumerate(hard):
+        err = [max(x["err"], 1e-17) for x in r["rows"]]
+        mk = "os^vx+dph*<>"[i % 12] + "-"
+        ax1.loglog([x["time_s"] for x in r["rows"]], err, mk, ms=4, label=r["regime"])
+        ax2.loglog([x["h"] for x in r["rows"]], err, mk, ms=4)
+    for ax in (ax1, ax2):
+        ax.axhline(ROUND_OFF, color="0.5", lw=0.8, ls=":")
+        ax.grid(True, which="both", alpha=0.3)
+    ax1.set_xlabel("run time of sdves_force [s]")
+    ax1.set_ylabel("max |F − F_continuous| / max |F_continuous|")
+    ax2.set_xlabel("step h [s] (graded: largest, random: mean)")
+    ax1.legend(fontsize=6, loc="lower left")
+    fig.suptitle("SDVES on the hard cases: error against the continuous solution", fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+
+
+def _hard_markdown(hard: list[dict], png_name: str) -> list[str]:
+    """Part 1b of the report: the summary table per regime, then every regime's steps."""
+    lines = [
+        "## 1b. Error against run time on the hard cases",
+        "",
+        "Each regime runs `sdves_force` on the smooth input u = A(L − cos ωt) (L = 1: from "
+        "rest; L = 0.5: crossing zero, held at A(L − 1) before t = 0) sampled at a range of "
+        "steps, and compares the force at the samples nearest t = 0.5, 0.5625, … 4 s with "
+        "the exact force of the **continuous** input (the closed form of the hereditary "
+        "integral, `cosine_input_reference`, mpmath at 40 digits) — the error of the whole "
+        "computation, not its agreement with the interpolant. Error = max |F − F_exact| / "
+        "max |F_exact|; run time = best of repeated calls on this machine. Orders: least-"
+        f"squares slopes of log error against log step over the coarse and the fine half of "
+        f"the steps whose error is above round-off ({ROUND_OFF:g}); where they differ by more "
+        "than 0.4 the step at which the local order crosses between them.",
+        "",
+        "| regime | steps h [s] | order (coarse h) | order (fine h) | where it changes | "
+        "expected | error at the finest h | run time there [s] |",
+        "|---|---|---:|---:|---|---|---:|---:|",
+    ]
+    for r in hard:
+        hs = [x["h"] for x in r["rows"]]
+        parts = [] if r["changes_at"] is None else [f"near h = {r['changes_at']:.2g} s"]
+        if r["round_off_below"] is not None:
+            parts.append(f"round-off from h = {r['round_off_below']:.2g} s down")
+        change = "; ".join(parts) or "—"
+        o = lambda v: "—" if not math.isfinite(v) else f"{v:.2f}"
+        last = r["rows"][-1]
+        lines.append(
+            f"| {r['regime']} | {_fmt(max(hs))} … {_fmt(min(hs))} | {o(r['coarse'])} | "
+            f"{o(r['fine'])} | {change} | {r['expected']} | {_fmt(last['err'])} | "
+            f"{_fmt(last['time_s'])} |")
+    lines += [""] + [f"*{r['regime']}*: {r['note']}." for r in hard if r["note"]]
+    lines += [
+        "",
+        "The first-order regime of τ → 0 is the model's own Kelvin–Voigt-like limit, not a "
+        "defect: with τ below the step the whole window lies inside the newest segment, "
+        "where the interpolant is a straight line, so the viscous term uses that segment's "
+        "slope — a backward difference of u̇, first order in h. It turns second order once "
+        "the step is below τ (docs/model.md, \"Numerics\", says which step to choose).",
+        "",
+        f"![error against run time on the hard cases]({png_name})",
+        "",
+        "Every step of every regime:",
+        "",
+        "| regime | h [s] | samples | error | run time [s] | local order |",
+        "|---|---:|---:|---:|---:|---:|",
+    ]
+    for r in hard:
+        orders = [float("nan")] + r["local_orders"]
+        for x, lo in zip(r["rows"], orders):
+            lo_s = "" if not math.isfinite(lo) else f"{lo:.2f}"
+            lines.append(f"| {r['regime']} | {_fmt(x['h'])} | {x['N']} | {_fmt(x['err'])} | "
+                         f"{_fmt(x['time_s'])} | {lo_s} |")
+    lines.append("")
+    return lines
+
+
 def write_numerics_report(out_dir, *, quick: bool = False) -> Path:
     """Write the SDVES numerics report into ``out_dir`` (created if needed).
 
     Files: ``numerics.md`` (Markdown report), ``numerics.png`` (error against run time and
-    against step), ``numerics.json`` (all numbers).
+    against step), ``numerics_hard.png`` (the same for the hard cases of part 1b),
+    ``numerics.json`` (all numbers).
 
     Args:
         out_dir: directory (str or Path).
@@ -740,12 +985,15 @@ def write_numerics_report(out_dir, *, quick: bool = False) -> Path:
     out.mkdir(parents=True, exist_ok=True)
     conv = convergence_study(quick)
     cases = extreme_cases(quick)
-    png = out / "numerics.png"
+    hard = hard_cases_study(quick)
+    png, png_hard = out / "numerics.png", out / "numerics_hard.png"
     _plot(conv, png)
+    _plot_hard(hard, png_hard)
     elapsed = time.perf_counter() - start
     md = out / "numerics.md"
-    md.write_text(_markdown(conv, cases, png.name, elapsed, quick), encoding="utf-8")
+    md.write_text(_markdown(conv, cases, png.name, elapsed, quick,
+                            _hard_markdown(hard, png_hard.name)), encoding="utf-8")
     (out / "numerics.json").write_text(
-        json.dumps({"convergence": conv, "cases": cases, "quick": quick,
+        json.dumps({"convergence": conv, "cases": cases, "hard_cases": hard, "quick": quick,
                     "elapsed_s": elapsed}, indent=1), encoding="utf-8")
     return md
