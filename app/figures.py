@@ -68,8 +68,10 @@ def run_figure(run, out: Path, max_blocks: int = FIGURE_BLOCKS) -> Path:
     as a PNG to ``out`` (:data:`RUN_FIGURE_SIZE` at :data:`RUN_FIGURE_DPI`); returns ``out``."""
     fig = agg_figure(RUN_FIGURE_SIZE, RUN_FIGURE_DPI)
     draw_run(fig, run, max_blocks)
-    # fast zlib level: a third of the encoding time, a somewhat larger file
-    fig.savefig(out, pil_kwargs={"compress_level": 1})
+    # PNG: a fast zlib level (a third of the encoding time, a somewhat larger file); other
+    # formats (the GUI saves SVG, PDF too) as matplotlib writes them
+    png = Path(out).suffix.lower() == ".png"
+    fig.savefig(out, **({"pil_kwargs": {"compress_level": 1}} if png else {}))
     return out
 
 

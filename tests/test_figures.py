@@ -87,3 +87,14 @@ def test_run_png_is_written_without_pyplot(tmp_path):
     assert png[:8] == b"\x89PNG\r\n\x1a\n"
     width, height = int.from_bytes(png[16:20], "big"), int.from_bytes(png[20:24], "big")
     assert (width, height) == (990, 990)
+
+
+@pytest.mark.parametrize("suffix", ["svg", "pdf"])
+def test_run_figure_writes_other_formats_too(tmp_path, suffix):
+    """The GUI's File ▸ Save figure passes any matplotlib format to run_figure."""
+    from app.figures import run_figure
+
+    _strain_run(tmp_path / "r")
+    out = run_figure(open_run(tmp_path / "r"), tmp_path / f"figure.{suffix}", max_blocks=500)
+    head = out.read_bytes()[:5]
+    assert head == (b"<?xml" if suffix == "svg" else b"%PDF-")
