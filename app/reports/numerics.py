@@ -342,21 +342,25 @@ def _order_summary(hs, errs) -> dict:
     the error is round-off."""
     pts = sorted(((h, e) for h, e in zip(hs, errs) if e > ROUND_OFF), reverse=True)
     floor_h = max((h for h, e in zip(hs, errs) if e <= ROUND_OFF), default=None)
-    res = {"coarse": float("nan"), "fine": float("nan"), "changes_at": None,
-           "round_off_below": floor_h}
+    res: dict[str, float | None] = {"coarse": float("nan"), "fine": float("nan"),
+                                    "changes_at": None, "round_off_below": floor_h}
     if len(pts) < 2:
         return res
     half = max(2, (len(pts) + 1) // 2)
-    fit = lambda sel: float(np.polyfit(np.log([h for h, _ in sel]),
-                                       np.log([e for _, e in sel]), 1)[0])
-    res["coarse"] = fit(pts[:half])
-    res["fine"] = fit(pts[-half:]) if len(pts) >= 3 else res["coarse"]
-    if abs(res["fine"] - res["coarse"]) > 0.4:
-        mid = 0.5 * (res["fine"] + res["coarse"])
+
+    def fit(sel: list[tuple[float, float]]) -> float:
+        return float(np.polyfit(np.log([h for h, _ in sel]), np.log([e for _, e in sel]),
+                                1)[0])
+
+    coarse = fit(pts[:half])
+    fine = fit(pts[-half:]) if len(pts) >= 3 else coarse
+    res["coarse"], res["fine"] = coarse, fine
+    if abs(fine - coarse) > 0.4:
+        mid = 0.5 * (fine + coarse)
         ph, pe = zip(*pts)
         loc = _local_orders(list(ph), list(pe))
         for i, o in enumerate(loc):
-            if math.isfinite(o) and (o - mid) * (res["fine"] - mid) > 0:
+            if math.isfinite(o) and (o - mid) * (fine - mid) > 0:
                 res["changes_at"] = math.sqrt(ph[i] * ph[i + 1])   # between these steps
                 break
     return res
