@@ -183,7 +183,7 @@ def test_ctrl_c_stops_a_sweep_cleanly_and_it_resumes(tmp_path, twice):
             "rate=1e-4,2e-4,3e-4,4e-4", "--jobs", "2", "--out", str(tmp_path / "s")]
     proc = subprocess.Popen(args, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                             text=True)
-    assert "points →" in proc.stdout.readline()          # planned: workers are starting
+    assert "points on 2 local worker processes →" in proc.stdout.readline()   # planned
     os.kill(proc.pid, signal.SIGINT)
     if twice:
         os.kill(proc.pid, signal.SIGINT)
@@ -211,3 +211,31 @@ def test_design_drops_candidates_near_the_force_limit_and_marks_extrapolation():
     assert d.candidates[0].extrapolation == ""
     assert d.candidates[1].extrapolation.startswith("extrapolation: strain 6 % > 5.5 %")
     assert d.candidates[1].peak_force > d.candidates[0].peak_force
+
+
+@pytest.mark.parametrize("argv,expected", [([], None), (["--jobs", "1"], 1)])
+def test_sweep_jobs_default_to_the_cores_of_this_process(monkeypatch, tmp_path, capsys, argv,
+                                                          expected):
+    """`softrig sweep` without --jobs runs one worker process per core this process may use
+    (its CPU affinity), and says so; --jobs N still wins."""
+    import os
+
+    from app import cli
+    from app.services import sweep as sweep_module
+
+    cores = len(os.sched_getaffinity(0))
+    seen = []
+
+    def make_executor(jobs, scheduler=None):   # records the size asked for, runs nothing
+        seen.append(jobs)
+        return cf.ThreadPoolExecutor(max_workers=1)
+
+    monkeypatch.setattr(sweep_module, "make_executor", make_executor)
+    monkeypatch.setattr(sweep_module, "run_sweep", lambda sweep, executor, progress: [])
+    assert cli.main(["sweep", "p4", "--rig", "sim-3d", "--out", str(tmp_path / "s")]
+                    + argv) == 0
+    want = cores if expected is None else expected
+    assert seen == [want]
+    assert sweep_module.default_jobs() == cores
+    plural = "es" if want > 1 else ""
+    assert f"on {want} local worker process{plural} " in capsys.readouterr().out

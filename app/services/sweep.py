@@ -24,6 +24,7 @@ import hashlib
 import itertools
 import json
 import math
+import os
 import shutil
 import time
 from dataclasses import asdict, dataclass, field
@@ -231,6 +232,15 @@ def _ignore_interrupts() -> None:
     import signal
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
+def default_jobs() -> int:
+    """Local worker processes of a sweep when none are asked for: the cores this process may
+    run on (its CPU affinity where the platform tells it, else the machine's core count)."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:   # no sched_getaffinity (macOS, Windows)
+        return max(1, os.cpu_count() or 1)
 
 
 def make_executor(jobs: int = 1, scheduler: str | None = None) -> cf.Executor:
