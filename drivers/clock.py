@@ -19,6 +19,11 @@ class Clock:
 
     virtual: bool = False
 
+    @property
+    def speed(self) -> float:
+        """Rig seconds per wall second (1 for real time; a virtual clock may run faster)."""
+        return 1.0
+
     def now(self) -> float:  # pragma: no cover - interface
         raise NotImplementedError
 

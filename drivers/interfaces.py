@@ -516,11 +516,12 @@ class ForceSensor(_Acquisition):
         """Start continuous acquisition; sample k has time t0 + k/rate on the rig clock."""
 
     @abc.abstractmethod
-    def read(self, timeout: float = 10.0) -> SampleBlock:
-        """Next block of ``block_size`` samples, waiting (on the rig clock) until it is complete.
-        The block right before a BufferOverflow may be shorter (the data read before the loss).
-        Raises BufferOverflow (samples lost; data before the loss was delivered), DeviceTimeout,
-        ConnectionLost."""
+    def read(self, timeout: float = 10.0, blocks: int = 1) -> SampleBlock:
+        """The next ``blocks`` blocks of ``block_size`` samples as one, waiting (on the rig
+        clock) until they are complete (a reader that checks the data as they come reads one
+        block at a time, and more at once when it may wait longer). What comes right before
+        a failure may be shorter (the data read before it). Raises BufferOverflow (samples
+        lost; data before the loss was delivered), DeviceTimeout, ConnectionLost."""
 
     def tare(self, duration: float = 1.0) -> float:
         """Average the unloaded signal for ``duration`` s and store it as the offset (V).

@@ -74,6 +74,16 @@ class SafetyLimits:
             need.append("max_pressure")
         return [f"{k} = <{LIMIT_UNITS[k]}>" for k in need if getattr(self, k) is None]
 
+    def travel_window(self, stage_travel: tuple[float, float]) -> tuple[float, float]:
+        """The positions (m) the plate may take: the stage's own ``stage_travel`` (min, max),
+        narrowed by ``travel_min``/``travel_max``."""
+        lo, hi = stage_travel
+        if self.travel_min is not None:
+            lo = max(lo, self.travel_min)
+        if self.travel_max is not None:
+            hi = min(hi, self.travel_max)
+        return float(lo), float(hi)
+
     def travel_problem(self, position: float) -> str | None:
         """Why moving to ``position`` (m, stage coordinate) leaves the travel window, or None
         when it stays inside (or no window is set)."""

@@ -609,12 +609,27 @@ class NIUSB6211ForceSensor(LoadCellCalibration, ForceSensor):
             if not emit(block(buf if got == n else buf[:got].copy())):
                 return
 
-    def read(self, timeout: float = 10.0) -> SampleBlock:
-        """Next block (``block_size`` samples; only the block right before a reader failure may
-        be shorter), waiting up to ``timeout`` s. Raises NotReady when not started,
-        DeviceTimeout when no block arrives in time (acquisition continues), and — after all
-        blocks read before it — the reader's failure: BufferOverflow (``samples_kept``),
-        DeviceTimeout, ConnectionLost, … (sticky until ``stop()``)."""
+    def read(self, timeout: float = 10.0, blocks: int = 1) -> SampleBlock:
+        """The next ``blocks`` blocks (``block_size`` samples each) as one, waiting up to
+        ``timeout`` s for each; what the reader delivered before a failure comes first, the
+        failure with the next call. Raises NotReady when not started, DeviceTimeout when no
+        block arrives in time (acquisition continues), and — after all blocks read before
+        it — the reader's failure: BufferOverflow (``samples_kept``), DeviceTimeout,
+        ConnectionLost, … (sticky until ``stop()``)."""
+        parts = [self._next_block(timeout)]
+        while len(parts) < blocks and self._failure is None:
+            try:
+                parts.append(self._next_block(timeout))
+            except DeviceError:
+                break              # delivered below; the failure comes with the next call
+        if len(parts) == 1:
+            return parts[0]
+        return SampleBlock(t=np.concatenate([b.t for b in parts]),
+                           values=np.concatenate([b.values for b in parts]),
+                           raw=np.concatenate([b.raw for b in parts]))
+
+    def _next_block(self, timeout: float) -> SampleBlock:
+        """One block of the reader thread's queue (see :meth:`read`)."""
         q = self._queue
         if self._thread is None or q is None:
             raise NotReady("read() while not started", device=self.name)

@@ -88,8 +88,12 @@ class KernelRun:
         return int(self.ist[0] - self.ist[1])
 
     def _grow(self) -> None:
+        """Room for more knots: the live ones moved to the front of the state, which doubles
+        only when they fill more than a quarter of it (a long stream's memory stays bounded
+        by the knots it holds, about two windows)."""
         live = self.knots_held
-        f = np.empty((self.f.shape[0], max(2 * self.f.shape[1], 4 * live + 8)))
+        cap = self.f.shape[1]
+        f = self.f if 4 * live + 8 <= cap else np.empty((self.f.shape[0], 2 * cap + 4 * live))
         p0 = int(self.ist[1])
         f[:, :live] = self.f[:, p0:p0 + live]
         self.ist[0] -= p0

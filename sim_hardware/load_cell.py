@@ -163,9 +163,10 @@ class SimForceSensor(SimSampler, LoadCellCalibration, ForceSensor):
         return info
 
     # -- acquisition (start/stop/close: SimSampler)
-    def read(self, timeout: float = 10.0) -> SampleBlock:
+    def read(self, timeout: float = 10.0, blocks: int = 1) -> SampleBlock:
         self._require_running("read")
-        t_end = self._t0 + (self._k + self._block - 1) / self._rate
+        n = self._block * int(blocks)
+        t_end = self._t0 + (self._k + n - 1) / self._rate
         wait = t_end - self.clock.now()
         if wait > timeout:
             raise DeviceTimeout(f"block needs {wait:.3g} s > timeout", device=self.name)
@@ -177,9 +178,9 @@ class SimForceSensor(SimSampler, LoadCellCalibration, ForceSensor):
             raise BufferOverflow(f"{available} samples waiting > buffer of {self._buffer}: "
                                  "samples lost, acquisition stopped", device=self.name,
                                  code=-200279, samples_kept=0)
-        k = self._k + self._sample_index
+        k = self._k + (self._sample_index if n == self._block else np.arange(n))
         t = self._t0 + k / self._rate
-        self._k += self._block
+        self._k += n
         volts = self._reading_faults.apply(self.faults, t, self._volts(t),
                                            self._range - self._lsb)
         return SampleBlock(t=t, values=self._cal * (volts - self._off), raw=volts)

@@ -165,6 +165,23 @@ class ForceSensorContract:
         np.testing.assert_allclose(b1.values, 2.0 * b1.raw, rtol=1e-12, atol=1e-12)
         assert np.all(np.isfinite(b1.raw)) and np.all(np.abs(b1.raw) <= 10.0 + 1e-9)
 
+    def test_several_blocks_at_once_continue_the_timeline(self, device):
+        """``read(blocks=3)`` is the next three blocks as one: contiguous sample times, then
+        a single block again."""
+        device.configure(rate=self.rate, block_size=self.block, v_range=10.0,
+                         calibration=2.0, offset=0.0)
+        device.start()
+        try:
+            first = device.read()
+            three = device.read(blocks=3)
+            after = device.read()
+        finally:
+            device.stop()
+        assert (len(first), len(three), len(after)) == (self.block, 3 * self.block, self.block)
+        t = np.concatenate([first.t, three.t, after.t])
+        np.testing.assert_allclose(np.diff(t), 1.0 / self.rate, rtol=1e-9)
+        np.testing.assert_allclose(three.values, 2.0 * three.raw, rtol=1e-12, atol=1e-12)
+
     def test_tare_zeroes_unloaded_force(self, device):
         device.configure(rate=self.rate, block_size=self.block, v_range=10.0,
                          calibration=5.0, offset=0.0)

@@ -222,6 +222,24 @@ def test_overflow_keeps_data_read_so_far_then_tells_runner(fake, clock, code):
     dev.close()
 
 
+def test_several_blocks_at_once_deliver_what_came_before_a_failure(fake, clock):
+    """read(blocks=4) across an overflow at sample 250: the 250 samples read before it come
+    as one block, the overflow with the next read."""
+    fake.signal = ramp
+    fake.fail_at_sample(250, nf.ERR_FIFO_OVERFLOW)
+    dev = make(clock, rate=1000.0, block_size=100)
+    dev.connect()
+    dev.start()
+    b = dev.read(blocks=4)
+    assert len(b) == 250
+    np.testing.assert_allclose(b.raw, ramp(np.arange(250), None), atol=1e-3)
+    with pytest.raises(BufferOverflow) as exc:
+        dev.read(blocks=4)
+    assert exc.value.samples_kept == 250
+    dev.stop()
+    dev.close()
+
+
 #: DAQmx's names (nidaqmx.error_codes.DAQmxErrors) of the acquisition errors that mean input
 #: samples were lost (not the calibration-time FIFO overflows, -201188/-201189)
 _SAMPLES_LOST = re.compile(r"INPUT_FIFO_OVERFLOW(_\d+)?|SAMPLES_NO_LONGER_AVAILABLE|"

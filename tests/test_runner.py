@@ -165,24 +165,29 @@ def test_protocol_needs_its_devices():
         Runner(rig, protocols.standard(7), RunOptions()).run()
 
 
-def _abort_at(runner_box, t_abort):
+def _abort_at(runner_box, t_abort, seen=None):
+    """A block sink that aborts the run once the recorded data pass rig time ``t_abort``
+    (appending the newest recorded time then to ``seen``)."""
     def sink(cols, block):
         if block[-1, 0] > t_abort:
+            if seen is not None and not seen:
+                seen.append(float(block[-1, 0]))
             runner_box[0].abort("test abort")
     return sink
 
 
 def test_abort_ends_in_safe_state_with_data(tmp_path):
-    box = []
+    box, seen = [], []
     rig = build_rig("sim-3d")
     runner = Runner(rig, protocols.standard(1), RunOptions(out_dir=tmp_path / "run"),
-                    block_sinks=[_abort_at(box, 500.0)])
+                    block_sinks=[_abort_at(box, 500.0, seen)])
     box.append(runner)
     res = runner.run()
     assert res.status == "aborted" and "test abort" in res.reason
     data = read_run(tmp_path / "run")
     assert data.status == "aborted"
-    assert 500.0 < data["time"][-1] <= 500.0 + 0.5 + 1e-9   # stopped within one block
+    # the abort came when the data reached seen[0]: the run stopped within one block
+    assert 500.0 < seen[0] <= data["time"][-1] <= seen[0] + 0.5 + 1e-9
     assert rig.stage.position() == pytest.approx(rig.config["experiment"]["start_position"],
                                                  abs=1e-6)
     assert not rig.stage.is_moving()

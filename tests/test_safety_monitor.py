@@ -111,6 +111,82 @@ def test_the_predicted_crossing_is_scheduled_and_never_past_the_motion():
     assert check.check(Reading("force", t, f)) is None
 
 
+def test_the_quiet_time_bounds_any_power_law_rise():
+    """While the plate presses, a force rising as c·(t − t_c)^a needs at least
+    τ₂·log₂(L/F) to reach L from F (τ₂: its doubling time); the quiet time is that bound
+    (over the rise above the smallest reading since the motion started, with the doubling
+    time read at chunk ends) divided by 4 — and for every a it is shorter than the true
+    time to half the limit. Still or moving away: infinite; at noise level: 0."""
+    limit = 10.0
+    for a in (1.0, 3.0, 8.0, 40.0):
+        check = PredictedForce(limit, horizon=0.1)
+        check.commanded(CommandedMotion(0.0, 0.02, 0.03, 1e-4))      # pressing for 100 s
+        t_c = 3.0                                                    # contact, unknown
+        longest = 0.0
+        for k in range(200):                                        # 0.1 s chunks
+            t = 0.1 * k + 0.01 * np.arange(1, 11)
+            f = 1e-3 + 2.0 * np.maximum(t - t_c, 0.0) ** a / 12.0 ** a   # 2 N at t = 15 s
+            check.check(Reading("force", t, f))
+            quiet = check.quiet_time()
+            level = float(f.max())
+            if level >= 0.5 * limit:
+                assert quiet == 0.0
+                break
+            # the true time for the rise to reach half the limit
+            rise = (0.5 * limit - 1e-3) * 12.0 ** a / 2.0
+            true = t_c + rise ** (1 / a) - float(t[-1])
+            assert quiet <= true, (a, t[-1], quiet, true)
+            longest = max(longest, quiet)
+        assert longest > 0.2, a                  # and it does allow longer chunks
+    noise = PredictedForce(limit, horizon=0.1)
+    noise.commanded(CommandedMotion(0.0, 0.02, 0.03, 1e-4))
+    rng = np.random.default_rng(0)
+    for k in range(50):
+        noise.check(Reading("force", 0.1 * k + 0.01 * np.arange(10),
+                            4e-4 * rng.standard_normal(10)))
+        assert noise.quiet_time() == 0.0                  # nothing tells when contact comes
+    away = PredictedForce(limit, horizon=0.1)
+    away.commanded(CommandedMotion(0.0, 0.03, 0.02, 1e-4))          # moving up, away
+    away.check(Reading("force", np.arange(10) * 0.01, np.full(10, 3.0)))
+    assert away.quiet_time() == math.inf
+    still = PredictedForce(limit, horizon=0.1)
+    still.commanded(None)
+    assert still.quiet_time() == math.inf
+
+
+def test_long_chunks_only_where_the_force_cannot_reach_the_limit(tmp_path):
+    """Protocol 1 on sim-3d (0.16 N peak, 15 N trip): 0.1 s chunks while the plate presses
+    with the force at noise level, up to the next stage poll (0.5 s) once the rise is
+    measurable, in the hold and the unloading; the same run with a 0.2 N trip reads 0.1 s
+    chunks near the peak (and completes: the peak stays below)."""
+    sizes: dict[float, list[tuple[float, int]]] = {}
+    for limit in (15.0, 0.2):
+        rig = build_rig("sim-3d", limits={"max_force": limit})
+        seen: list[tuple[float, int]] = []
+        read = rig.force.read
+
+        def counting(timeout=10.0, blocks=1, read=read, seen=seen):
+            block = read(timeout=timeout, blocks=blocks)
+            seen.append((float(block.t[-1]), len(block)))
+            return block
+
+        rig.force.read = counting
+        res = Runner(rig, protocols.standard(1), RunOptions()).run()
+        assert res.status == "completed", res.reason
+        sizes[limit] = seen
+    t, n = (np.array(x) for x in zip(*sizes[15.0]))
+    t = t - t[0]
+    assert set(np.unique(n)) <= {10, 20, 30, 40, 50}
+    assert (n[(t > 1100) & (t < 1990)] == 50).mean() > 0.99            # the hold
+    assert (n[(t > 2100) & (t < 2990)] == 50).mean() > 0.99            # the unloading
+    assert (n[(t > 10) & (t < 150)] == 10).all()                       # noise level
+    assert (n[(t > 600) & (t < 990)] == 50).mean() > 0.9               # a measured rise
+    assert len(n) < 0.35 * 30000
+    t2, n2 = (np.array(x) for x in zip(*sizes[0.2]))
+    t2 = t2 - t2[0]
+    assert (n2[(t2 > 980) & (t2 < 1000)] == 10).all()                  # 0.15 N > 50 %
+
+
 def test_stage_faults_and_following_error():
     healthy = StageHealthy("stage")
     ok = StageHealth(servo_on=True)

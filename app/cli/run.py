@@ -296,7 +296,7 @@ def _print_summary(proto: Protocol, res: RunResult, no_figure: bool = False) -> 
             if c.watched > 0) + " of the watched time (safety monitor)")
     print(f"  samples {s.samples}, duration {s.duration:.1f} s")
     if res.folder is not None:
-        print(f"  run folder      {res.folder}")
+        print(f"  run folder      {res.folder}", flush=True)   # the summary before the figure
         if not no_figure and s.samples:
             from app.services.figures import run_figure
 

@@ -28,8 +28,6 @@ from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
 from core.units import fmt_value
-from protocols.engine.limits import travel_window
-from protocols.engine.manual import manual_move
 
 if TYPE_CHECKING:
     from drivers.rig import Rig
@@ -112,7 +110,7 @@ def step_stage_reference(w: Walk) -> dict[str, Any]:
 
 def step_stage_move(w: Walk) -> dict[str, Any]:
     stage, clock, s = w.rig.stage, w.rig.clock, w.settings
-    lo, hi = travel_window(w.rig, w.rig.limits)
+    lo, hi = w.rig.limits.travel_window(w.rig.stage.travel_limits)
     p0 = stage.position()
     # move up (away from the packing) when there is room, else down
     target = p0 - s.move if p0 - s.move >= lo else p0 + s.move
@@ -120,6 +118,8 @@ def step_stage_move(w: Walk) -> dict[str, Any]:
         raise StepFailed(f"no room for a {s.move * 1e3:g} mm move inside the travel window "
                          f"[{lo * 1e3:g}, {hi * 1e3:g}] mm from {p0 * 1e3:g} mm",
                          _CHECKS["stage-travel"])
+    from protocols.engine.manual import manual_move   # the engine (numpy) only when moving
+
     v = s.move_velocity if s.move_velocity is not None else 0.1 * stage.max_velocity
     recorder = bool(getattr(stage, "recorder_available", False))
     recording_stage: Any = stage      # a controller with a data recorder (the C-863 driver)
@@ -174,7 +174,7 @@ def step_stage_travel(w: Walk) -> dict[str, Any]:
     limits = w.rig.limits
     out = {"controller_limits_m": [dlo, dhi],
            "rig_window_m": [limits.travel_min, limits.travel_max],
-           "window_used_m": list(travel_window(w.rig, w.rig.limits))}
+           "window_used_m": list(w.rig.limits.travel_window(w.rig.stage.travel_limits))}
     for key, value in (("travel_min", limits.travel_min), ("travel_max", limits.travel_max)):
         if value is not None and not dlo <= value <= dhi:
             raise StepFailed(f"[limits] {key} = {value * 1e3:g} mm lies outside the "

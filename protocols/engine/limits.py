@@ -29,8 +29,9 @@ __all__ = ["PreflightError", "preflight", "preflight_devices", "plan_travel_prob
            "run_monitor",
            "manual_monitor", "travel_window", "TRIP_CHUNK", "STAGE_POLL"]
 
-TRIP_CHUNK = 0.1        # s: the force is read and checked in chunks this long
-STAGE_POLL = 0.2        # s: the stage's position and the controller's status are read this often
+TRIP_CHUNK = 0.1        # s: the force is read and checked in chunks this long (or longer
+                        # while the monitor's quiet time allows, see StageWatch.read_chunk)
+STAGE_POLL = 0.5        # s: the stage's position and the controller's status are read this often
 #: how far the measured pressure may pass its limit before it trips: a share of the span
 PRESSURE_TOLERANCE = 0.02
 
@@ -51,14 +52,9 @@ def _mm(x: float | None, default: str) -> str:
 
 
 def travel_window(rig: Rig, limits: SafetyLimits) -> tuple[float, float]:
-    """The positions (m) the plate may take: the stage's own travel, narrowed by the rig
-    file's ``travel_min``/``travel_max``."""
-    lo, hi = rig.stage.travel_limits
-    if limits.travel_min is not None:
-        lo = max(lo, limits.travel_min)
-    if limits.travel_max is not None:
-        hi = min(hi, limits.travel_max)
-    return lo, hi
+    """The positions (m) the plate of ``rig`` may take under ``limits``
+    (:meth:`SafetyLimits.travel_window` of the stage's travel)."""
+    return limits.travel_window(rig.stage.travel_limits)
 
 
 def plan_travel_problem(limits: SafetyLimits, protocol: Protocol,

@@ -71,7 +71,7 @@ def manual_move(rig: Rig, target: float, velocity: float, *,
         if should_stop():
             raise ManualStop()
 
-    def polled() -> None:
+    def polled(final: bool) -> None:
         watch.pending.clear()           # nothing is recorded: the chunks were checked
         if watch.polls:
             on_position(*watch.polls[-1])

@@ -27,6 +27,7 @@ rig's capabilities and travel, the disk space for the data. Units SI throughout.
 """
 from __future__ import annotations
 
+import bisect
 import math
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
@@ -319,6 +320,12 @@ class PredictedForce:
     #: sensor's filter) and a parabola underestimates a stiffening packing's rise
     AIM_BELOW = 0.01
 
+    #: the force is watched closely (one chunk at a time, the crossing predicted) from this
+    #: share of the limit on; below it :meth:`quiet_time` may let the engine read longer
+    CLOSE = 0.5
+    #: :meth:`quiet_time` is the doubling-time bound divided by this
+    QUIET_SAFETY = 4.0
+
     def __init__(self, limit: float, horizon: float, window: float = 0.3,
                  name: str = "max_force") -> None:
         self.limit, self.horizon, self.window, self.name = limit, horizon, window, name
@@ -326,24 +333,73 @@ class PredictedForce:
         self._f: list[np.ndarray] = []
         self._motion_end = -math.inf
         self._since = -math.inf
+        self._pressing = False
+        self._newest = -math.inf
+        self._level = math.inf
+        # (end time, smallest |force|) of the chunks since the motion started, both
+        # increasing: a chunk is dropped once a later one reads as low (see quiet_time)
+        self._low_t: list[float] = []
+        self._low_f: list[float] = []
+        self._base = math.inf       # the smallest |force| since the motion started
 
     def commanded(self, motion: CommandedMotion | None) -> None:
         self._motion_end = -math.inf if motion is None else motion.end
         # the force before a new motion started says nothing of its rise
         self._since = math.inf if motion is None else motion.t0
+        self._pressing = motion is not None and motion.target > motion.x0
         self._t, self._f = [], []
+        self._low_t, self._low_f = [], []
+        self._level, self._base = math.inf, math.inf
+
+    def quiet_time(self) -> float:
+        """How long (s) after the newest reading the force cannot reach :data:`CLOSE` × the
+        limit — how long the engine may wait for its next reading. Infinite while the plate
+        stands still or moves away from the packing (the force only relaxes then); 0 while
+        the force is close to the limit, or its rise too new to tell.
+
+        The bound: a rise that grew from an unknown moment t_c as c·(t − t_c)^a, for any
+        a > 0, needs at least τ₂·log₂(L/E) to grow from E to L, where τ₂ is the time it took
+        to double to E (τ₂·(x^(1/a) − 1)/(1 − 2^(−1/a)) is smallest as a → ∞). The rise is
+        the force above the smallest reading since the motion started (the load the packing
+        already carried); its doubling time is read conservatively (from the end of the
+        last chunk that read at most half the rise), and the bound is divided by
+        :data:`QUIET_SAFETY` for rises that are sums of such terms."""
+        if not self._pressing or self._newest >= self._motion_end:
+            return math.inf
+        level, close, base = self._level, self.CLOSE * self.limit, self._base
+        if not (base < level < close):
+            return 0.0
+        # the end of the latest chunk that read at most half the rise (the values increase)
+        i = bisect.bisect_right(self._low_f, 0.5 * (level + base)) - 1
+        if i < 0:
+            return 0.0
+        doubling = self._newest - self._low_t[i]
+        return doubling * math.log2((close - base) / (level - base)) / self.QUIET_SAFETY
+
+    def _remember(self, t: np.ndarray, f: np.ndarray) -> None:
+        """Keep the newest chunk's end and smallest |force| (for :meth:`quiet_time`)."""
+        magnitude = np.abs(f)
+        low = float(magnitude.min())
+        while self._low_f and self._low_f[-1] >= low:
+            del self._low_t[-1], self._low_f[-1]
+        self._low_t.append(float(t[-1]))
+        self._low_f.append(low)
+        self._base = min(self._base, low)
+        self._newest = float(t[-1])
+        self._level = float(magnitude.max())
 
     def check(self, reading: Reading) -> Trip | None:
         good = np.isfinite(reading.values) & (reading.t >= self._since)
         t, f = reading.t[good], reading.values[good]
         if t.shape[0] == 0:
             return None
+        self._remember(t, f)
         self._t.append(t)
         self._f.append(f)
         newest = float(t[-1])
         while len(self._t) > 1 and newest - float(self._t[1][0]) >= self.window:
             del self._t[0], self._f[0]
-        if float(np.abs(f).max()) < 0.5 * self.limit:   # far from the limit: nothing to fit
+        if self._level < self.CLOSE * self.limit:   # far from the limit: nothing to fit
             return None
         n = sum(c.shape[0] for c in self._t)
         if n < 4:
@@ -508,12 +564,15 @@ class SafetyMonitor:
         for check in self.checks:
             self._by_quantity.setdefault(check.quantity, []).append(check)
         self._tracks = {q: _Track(q, dt) for q, dt in intervals.items()}
+        self._quiet = [c.quiet_time for c in self.checks if hasattr(c, "quiet_time")]
 
     def add(self, check: Check) -> None:
         """One more check from now on (e.g. a frozen-reading check once a tare has measured
         the sensor's noise)."""
         self.checks.append(check)
         self._by_quantity.setdefault(check.quantity, []).append(check)
+        if hasattr(check, "quiet_time"):
+            self._quiet.append(check.quiet_time)
 
     def observe(self, reading: Reading) -> Trip | None:
         """Run the checks of ``reading.quantity`` on it (every one, in order) and count it as
@@ -534,6 +593,12 @@ class SafetyMonitor:
         """Tell every check about the stage's new motion (None: stopped, nothing commanded)."""
         for check in self.checks:
             check.commanded(motion)
+
+    def quiet_time(self) -> float:
+        """How long (s) after the newest readings every check can wait for the next ones
+        (the smallest of the checks' ``quiet_time``; a check without one never needs to
+        be read sooner than the engine reads anyway)."""
+        return min((q() for q in self._quiet), default=math.inf)
 
     def watch(self, quantities: Sequence[str], t: float) -> None:
         """From rig time ``t`` on, ``quantities`` must be read without gaps."""

@@ -37,13 +37,14 @@ class StageWatch:
         limits: the limits in force (the travel window of every move).
         check_abort: raises to end what is going on (the engine's abort); called between
             readings.
-        on_poll: called after every stage poll (the strain controller turns the chunks read
-            so far into rows there).
+        on_poll: called after every stage poll with ``final=False``, and with ``final=True``
+            when the watch stops (the strain controller turns the chunks read so far into
+            rows there).
     """
 
     def __init__(self, rig: Rig, monitor: SafetyMonitor, limits: SafetyLimits, *,
                  check_abort: Callable[[], None] = lambda: None,
-                 on_poll: Callable[[], None] = lambda: None) -> None:
+                 on_poll: Callable[[bool], None] = lambda final: None) -> None:
         self.stage: Stage = rig.stage
         self.force: ForceSensor | None = rig.force if "force" in rig.devices else None
         self.clock = rig.clock
@@ -61,6 +62,7 @@ class StageWatch:
         self.polls: list[tuple[float, float]] = []   # (rig time, measured position)
         self._next_poll = -math.inf
         self.target: float | None = None     # the last commanded position
+        self.motion_end = -math.inf          # when the last commanded move should arrive
         self.contact: float | None = None    # with ``height``: strains are checked too
         self.height = 1.0
 
@@ -85,7 +87,9 @@ class StageWatch:
         self.stage.set_velocity(v)
         self.stage.move_to(target)
         self.target = target
-        self.monitor.commanded(CommandedMotion(self.clock.now(), x0, target, v))
+        motion = CommandedMotion(self.clock.now(), x0, target, v)
+        self.motion_end = motion.end
+        self.monitor.commanded(motion)
 
     def move_and_wait(self, position: float, velocity: float,
                       timeout: float = MOVE_TIMEOUT) -> None:
@@ -95,7 +99,9 @@ class StageWatch:
         deadline = self.clock.now() + timeout
         while True:
             self._check_abort()
-            self.wait_a_little()
+            # long chunks while it moves, one at a time once it should have arrived: the
+            # end of the move is seen within a chunk of TRIP_CHUNK s
+            self.wait_a_little(until=self.motion_end)
             if not self.stage.is_moving():
                 break
             if self.clock.now() > deadline:
@@ -103,10 +109,11 @@ class StageWatch:
                                     f"{timeout} s", device=self.stage.name)
         self.poll()
 
-    def wait_a_little(self) -> None:
-        """One chunk of force (or, without a force sensor, one stage poll period)."""
+    def wait_a_little(self, until: float = math.inf) -> None:
+        """One chunk of force, not past ``until`` (rig time, s) by more than one block (or,
+        without a force sensor, one stage poll period)."""
         if self.acquiring:
-            self.read_chunk()
+            self.read_chunk(until=until)
         else:
             self.clock.sleep(STAGE_POLL)
             self.poll()
@@ -147,7 +154,7 @@ class StageWatch:
     def stop(self) -> None:
         """Read what was acquired up to now, stop watching and stop the force acquisition."""
         self.read_to(self.clock.now())
-        self._on_poll()
+        self._on_poll(True)
         self.monitor.unwatch(("force", "position", "stage"), self.clock.now())
         if self.force is not None and self.acquiring:
             self.force.stop()
@@ -161,18 +168,24 @@ class StageWatch:
             f.configure(rate=f.rate, block_size=size, v_range=f.v_range,
                         calibration=f.calibration, offset=f.offset)
 
-    def read_chunk(self) -> SampleBlock:
+    def read_chunk(self, until: float = math.inf) -> SampleBlock:
         """The next chunk of force: read, checked, kept in ``pending``; the stage polled when
-        due. A trip stops the stage (at the predicted crossing when it is one) and raises
-        LimitTripped."""
+        due. A chunk is one block of ``TRIP_CHUNK`` s, or as many more as the monitor's
+        quiet time allows, never past the next stage poll or ``until`` (rig time, s) by
+        more than one block. A trip stops the stage (at the predicted crossing when it is
+        one) and raises LimitTripped."""
         assert self.force is not None
-        chunk = self.force.read()
+        period = self.chunk_size / self.force.rate
+        room = min(self.monitor.quiet_time(), self._next_poll - self.last_t,
+                   until - self.last_t)
+        blocks = max(1, int(room / period + 1e-9)) if room < math.inf else 1
+        chunk = self.force.read(blocks=blocks)
         self.last_t = float(chunk.t[-1])
         trip = self.monitor.observe(Reading("force", chunk.t, chunk.values,
                                             clipped=self.force.clipped(chunk),
                                             sensor=self.force.name))
         self.pending.append(chunk)
-        if self.clock.now() >= self._next_poll:
+        if self.clock.now() >= self._next_poll - 1e-9:
             self.poll()            # due before any wait: the stage is watched to the stop
         if trip is not None:
             if trip.at is not None and trip.at > self.clock.now():
@@ -197,7 +210,7 @@ class StageWatch:
         if self.contact is not None:
             self._raise_on(self.monitor.observe(Reading(
                 "strain", np.array([t]), np.array([(x - self.contact) / self.height]))))
-        self._on_poll()
+        self._on_poll(False)
 
     def _raise_on(self, trip: Trip | None) -> None:
         if trip is not None:
@@ -216,7 +229,7 @@ class StageWatch:
             period = self.chunk_size / self.force.rate
             while self.last_t + period <= t_end + 1e-9:
                 self._check_abort()
-                self.read_chunk()
+                self.read_chunk(until=t_end)
         self._check_abort()
         self.clock.sleep_until(t_end)
 
@@ -226,7 +239,7 @@ class StageWatch:
             return
         period = 1.0 / self.force.rate
         while self.acquiring and self.last_t + period <= t + 1e-9:
-            self.read_chunk()
+            self.read_chunk(until=t)
 
     def finish(self, drain: bool = True) -> None:
         """Whatever ended the watch: with ``drain``, read what was acquired up to now
@@ -239,7 +252,7 @@ class StageWatch:
             except (LimitTripped, DeviceError, ValueError):
                 pass      # a trip after the end is moot; what failed to read shows as a gap
         try:
-            self._on_poll()
+            self._on_poll(True)
         except Exception:  # noqa: BLE001 - what could be recorded is; the status follows
             pass
         self.monitor.unwatch(("force", "position", "stage"), self.clock.now())

@@ -6,14 +6,16 @@ paper's contact search) or taken from the rig file, and the plate goes to the co
 Then every ramp is "set velocity, absolute move" (the C-863 has no wave generator) and every
 hold waits.
 
-The force is acquired without a break from the tare to the end, in chunks of ``TRIP_CHUNK`` s,
-and every chunk passes the safety monitor before the engine goes on; the stage's position and
-status are read every ``STAGE_POLL`` s and checked too. A step ends at its planned time
-whatever the chunk length (the next command goes out on time); the samples of its tail come in
-the next chunk, which the monitor checks like every other, and the run reads the last step's
-tail before it ends. Each force sample gets the measured stage position interpolated between
-the polls around it; rows are assembled by column name, handed to the live model and recorded
-in blocks of the sensor's configured block size.
+The force is acquired without a break from the tare to the end, in chunks of ``TRIP_CHUNK`` s
+(longer while the monitor's quiet time allows: the plate still, moving away, or the force far
+below its limit), and every chunk passes the safety monitor before the engine goes on; the
+stage's position and status are read every ``STAGE_POLL`` s and checked too. A step ends at
+its planned time whatever the chunk length (the next command goes out on time); the samples of
+its tail come in the next chunk, which the monitor checks like every other, and the run reads
+the last step's tail before it ends. Each force sample gets the measured stage position
+interpolated between the polls around it; rows are assembled by column name, handed to the
+live model and recorded in batches of at least the sensor's configured block size and about
+``FLUSH_WALL`` s of wall time.
 """
 from __future__ import annotations
 
@@ -39,6 +41,10 @@ __all__ = ["StrainControl"]
 #: s: while the stage still moves after a ramp's planned end (acceleration phases), the
 #: engine looks again this often
 SETTLE_POLL = 0.01
+#: wall s of rows gathered before they are recorded, modelled and shown (at real time one
+#: recording block is longer; a fast virtual clock gathers more rig time, at most FLUSH_MAX s)
+FLUSH_WALL = 0.1
+FLUSH_MAX = 10.0
 
 
 @dataclass(frozen=True)
@@ -149,6 +155,7 @@ class StrainControl:
                 watch.acquire_until(t_start + step.duration)
                 while self.stage.is_moving():   # the acceleration phases add a few ms
                     watch.acquire_until(clock.now() + SETTLE_POLL)
+                watch.poll()                      # the corner: positions are interpolated
             else:
                 watch.acquire_until(t_start + step.duration)
         watch.read_to(clock.now())        # the last step's tail: read and checked
@@ -182,11 +189,15 @@ class StrainControl:
         self.watch.restore_block_size()
 
     # ------------------------------------------------------------------ rows
-    def _assemble(self) -> None:
+    def _assemble(self, final: bool = False) -> None:
         """The pending chunks whose samples the polls cover, as protocol rows (set-up samples
-        before the protocol start are checked, not recorded)."""
+        before the protocol start are checked, not recorded) — once they span a flush
+        (:meth:`_flush_span`), or at once when ``final``."""
         watch = self.watch
         if not watch.pending or not watch.polls:
+            return
+        if not final and float(watch.pending[-1].t[-1]) - float(watch.pending[0].t[0]) < \
+                self._flush_span():
             return
         t_poll = watch.polls[-1][0]
         take = [c for c in watch.pending if float(c.t[-1]) <= t_poll + 1e-12]
@@ -215,6 +226,12 @@ class StrainControl:
         self._batch_n += t.shape[0]
         if self._batch_n >= self.watch.block_size:
             self._flush_batch()
+
+    def _flush_span(self) -> float:
+        """Rig s of rows gathered before they are recorded, modelled and shown: about
+        :data:`FLUSH_WALL` of wall time (one recording block at real time; more when a
+        virtual clock runs faster), at most :data:`FLUSH_MAX`."""
+        return min(FLUSH_MAX, FLUSH_WALL * self.clock.speed)
 
     def _setpoints(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Setpoint strain and data segment of each sample: those of the step in force at
