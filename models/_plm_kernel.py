@@ -73,9 +73,11 @@ def forward(t, u, out, m, g, theta, last, pf, contact):
 
     ``contact`` = 0: the memory follows u as given (force 0 where u <= 0). ``contact`` = 1:
     u is the plate's displacement and the packing cannot pull on it: where the force at the
-    plate would be negative the packing separates and recovers freely at zero force (its
-    deformation the zero-force root continuing the branch), until the plate reaches it again.
-    ``last[1]`` holds the packing's own deformation.
+    plate would be negative — or the plate is at or above the contact point (u <= 0) while
+    the packing is still deformed — the packing separates and recovers freely at zero
+    force, its deformation the zero-force root continuing the branch (0 once no positive
+    root is left), until the plate reaches it again. ``last[1]`` holds the packing's own
+    deformation.
     """
     code, index = _check(t, u, last)
     if code != OK:
@@ -101,7 +103,8 @@ def forward(t, u, out, m, g, theta, last, pf, contact):
             un = max(un, 0.0)
         if un > 0.0:
             force = k * un ** a + _prefactor(un, b, u_c) * (A + B * (un - u_prev))
-        if contact != 0 and force < 0.0:
+        if contact != 0 and (force < 0.0 or (un <= 0.0 and u_prev > 0.0)):
+            # the plate does not hold the packing: free recovery along the zero-force root
             un = max(_solve(0.0, A, B, u_prev, a, k, b, u_c), un)
             force = 0.0
         _advance_memory(m, d, q, un - u_prev)

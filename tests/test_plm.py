@@ -193,3 +193,74 @@ def test_rejected_block_leaves_the_stream_unchanged():
 def test_bad_parameters_are_refused_by_name(spec, match):
     with pytest.raises(ValueError, match=match):
         plm_params_from_spec(spec)
+
+
+def reference_contact_force(t, u_plate, p: PLMParams, dps: int = 30) -> tuple[list, list]:
+    """The documented contact rule, written independently of the kernel (30 digits): the
+    packing's deformation u_p follows the plate while the plate pushes it (force >= 0);
+    otherwise — the force at the plate would be negative, or the plate is at or above the
+    contact point while the packing is still deformed — it recovers freely at zero force
+    along the zero-force root of k u^a + (u/u_c)^b Σ g_i m_i(u) = 0 that continues the
+    branch (the first sign change scanning from the previous deformation towards 0; none:
+    fully recovered), until the plate reaches it again. Each mode's memory over a step in
+    which u_p moves linearly: m ← e^{−h/θ} m + Δu_p (1 − e^{−h/θ}) θ/h.
+    Returns (force, u_p) per sample."""
+    mp.mp.dps = dps
+    a, k, b, uc = (mp.mpf(x) for x in (p.a, p.k, p.b, p.u_c))
+    gs = [mp.mpf(g) for g in p.g]
+    ths = [mp.mpf(th) for th in p.theta]
+    m = [mp.mpf(0)] * len(gs)
+    t_prev, u_prev = None, mp.mpf(0)
+    forces, ups = [], []
+    for tn, un_plate in zip(t, u_plate):
+        tn = mp.mpf(float(tn))
+        h = mp.mpf(0) if t_prev is None else tn - t_prev
+        keep = [mp.exp(-h / th) for th in ths]
+        q = [mp.mpf(1) if h == 0 else (1 - e) * th / h for e, th in zip(keep, ths)]
+
+        def force_at(x):
+            if x <= 0:
+                return mp.mpf(0)
+            mem = sum(g * (e * mi + (x - u_prev) * qi) for g, e, mi, qi in zip(gs, keep, m, q))
+            return k * x ** a + (x / uc) ** b * mem
+
+        x = max(mp.mpf(float(un_plate)), mp.mpf(0))
+        F = force_at(x)
+        if F < 0 or (x == 0 and u_prev > 0):
+            grid = [u_prev * mp.mpf(1 - j / 200) for j in range(201)]
+            values = [force_at(g) if g > 0 else mp.mpf(-1) for g in grid]
+            root = mp.mpf(0)
+            for lo_i in range(1, len(grid)):
+                if values[lo_i] <= 0 < values[lo_i - 1] or values[lo_i] >= 0 > values[lo_i - 1]:
+                    if grid[lo_i] > 0:
+                        root = mp.findroot(force_at, (grid[lo_i], grid[lo_i - 1]),
+                                           solver="bisect")
+                    break
+            x, F = max(root, x), mp.mpf(0)
+        m = [e * mi + (x - u_prev) * qi for e, mi, qi in zip(keep, m, q)]
+        t_prev, u_prev = tn, x
+        forces.append(float(F))
+        ups.append(float(x))
+    return forces, ups
+
+
+def test_contact_loss_recovers_along_the_zero_force_root_while_the_plate_is_away():
+    """A fast unload to 0.5 mm *above* the contact point, a wait there, a new approach: while
+    the plate is away the packing recovers slowly at zero force (it does not jump back to
+    u = 0), so the plate meets it again before the contact point, and the force of the new
+    loading follows from the recovered deformation and memory — as the independent
+    reference of the documented rule says, to 1e-9 of the peak force."""
+    p = PLMParams.power_law(**{**LAB, "theta_min": 1.0, "theta_max": 1e4, "per_decade": 2})
+    t = np.concatenate([np.linspace(0.0, 4.0, 41)[:-1], np.linspace(4.0, 64.0, 21)[:-1],
+                        np.linspace(64.0, 70.0, 31)])
+    u = np.interp(t, [0.0, 2.0, 4.0, 64.0, 70.0], [2.6e-3, 2.6e-3, -0.5e-3, -0.5e-3, 2.6e-3])
+    u[: 21] = np.linspace(0.0, 2.6e-3, 21)        # the first loading ramp
+    force = plm_force(t, u, p, u_before=0.0, contact=True)
+    ref_force, ref_up = reference_contact_force(t, u, p)
+    assert np.max(np.abs(force - np.array(ref_force))) <= 1e-9 * max(ref_force)
+    away = (t > 4.0) & (t <= 64.0)
+    ups = np.array(ref_up)
+    assert np.all(force[away] == 0.0) and np.all(ups[away] > 0.05e-3)  # still deformed
+    retouch = int(np.argmax((t > 64.0) & (force > 0)))
+    assert u[retouch] > 0.05e-3         # the plate meets the packing before the contact point
+    assert u[retouch - 1] <= ups[retouch - 1] * (1 + 1e-12)

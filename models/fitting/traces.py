@@ -112,22 +112,42 @@ def force_floor(F) -> float:
 
 
 def noise_sigma(y) -> float:
-    """Robust noise level of a sampled signal from its second differences.
+    """Noise level of a sampled signal from its second differences, robust and right on
+    quantised data. Same unit as y.
 
-    σ̂ = 1.4826 · median|Δ²y − median Δ²y| / √6 (for white noise Var Δ²y = 6σ²); insensitive
-    to a smooth signal and to isolated jumps. Same unit as y. Falls back to the standard
-    deviation of Δ²y/√6 when the median is 0 (quantised or noise-free data), then to 1.
+    For white noise of σ, Var Δ²y = 6σ². The scale of Δ²y is taken as the root mean square
+    of its deviations from their median, *clipped*: deviations beyond :data:`CLIP` times a
+    preliminary scale are left out (isolated jumps, the kinks of a ramp), the preliminary
+    scale being 1.4826·MAD and then the clipped RMS itself (two passes). A MAD alone is
+    biased on quantised data, whose second differences take few distinct values: on the
+    simulated load cell (0.4 mN noise, 0.61 mN ADC steps, measurement error 0.437 mN rms)
+    it reads 0.369 mN, 15 % low, where the clipped RMS reads 0.438 mN
+    (``tests/test_fit.py``). A smooth signal adds only its own (tiny) second differences.
+    Falls back to the plain RMS when the MAD is 0 (most differences equal: heavily
+    quantised data), and to 1 for fewer than 5 samples or noise-free data.
     """
     y = np.asarray(y, dtype=float)
     if y.shape[0] < 5:
         return 1.0
     d2 = np.diff(y, 2)
-    mad = _median(np.abs(d2 - _median(d2)))
-    s = 1.4826 * mad / math.sqrt(6.0)
-    if s > 0:
-        return s
-    s = float(np.std(d2)) / math.sqrt(6.0)
+    dev = d2 - _median(d2)
+    dev2 = dev * dev
+    s = 1.4826 * _median(np.abs(dev))
+    if not s > 0:
+        s = math.sqrt(float(np.mean(dev2)))
+    for _ in range(2):
+        if not s > 0:
+            break
+        kept = dev2[dev2 <= (CLIP * s) ** 2]
+        s = math.sqrt(float(np.mean(kept))) if kept.shape[0] else s
+    s /= math.sqrt(6.0)
     return s if s > 0 else 1.0
+
+
+#: Deviations of the second differences beyond CLIP preliminary scales are outliers (jumps,
+#: ramp kinks) in :func:`noise_sigma`; for Gaussian noise the cut removes 6e-7 of the samples
+#: and 1e-5 of the variance.
+CLIP = 5.0
 
 
 def _median(x: np.ndarray) -> float:
