@@ -83,6 +83,7 @@ EXPORTS: tuple[Export, ...] = (
     Export("sens_run", "_sens_kernel", "run", _CODE, (_F2, _I, _F, _F, _F, _F2, _F2, _F, _F, _I)),
     Export("plm_forward", "_plm_kernel", "forward", _CODE, (_F,) * 8 + ("int64",)),
     Export("plm_inverse", "_plm_kernel", "inverse", _CODE, (_F,) * 8),
+    Export("plm_modes", "_plm_kernel", "modes", _CODE, (_F, _F, _F2, _F, _F, _F)),
     Export("kv_loop", "classic", "kv_loop", _CODE, (_F, _F, "float64", "float64", _F)),
     Export("maxwell_loop", "classic", "maxwell_loop", _CODE,
            (_F, _F, "float64", "float64", "float64", _F)),

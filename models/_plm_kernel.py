@@ -225,3 +225,32 @@ def inverse(t, F, out, m, g, theta, last, pf):
         last[2] = 1.0
         out[n] = un
     return OK, 0
+
+
+@njit(cache=True)
+def modes(t, u, out, m, theta, last):
+    """The memory of every mode after each sample of the block (``out[n, i]``, m); updates
+    m and last. The memory follows u as given (no contact rule), as ``forward`` with
+    ``contact`` = 0: the fittable PLM's modes sit on a fixed grid of θ, so their memories do
+    not depend on any fitted parameter."""
+    code, index = _check(t, u, last)
+    if code != OK:
+        return code, index
+    nm = theta.shape[0]
+    d = np.empty(nm)
+    q = np.empty(nm)
+    h_done = -1.0
+    for n in range(t.shape[0]):
+        h = t[n] - last[0] if last[2] != 0.0 else 0.0
+        if last[2] == 0.0:
+            last[1] = u[n]
+        if h != h_done:
+            _step_weights(h, theta, d, q)
+            h_done = h
+        _advance_memory(m, d, q, u[n] - last[1])
+        for i in range(nm):
+            out[n, i] = m[i]
+        last[0] = t[n]
+        last[1] = u[n]
+        last[2] = 1.0
+    return OK, 0

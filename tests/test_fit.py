@@ -479,7 +479,7 @@ def test_cli_fit_writes_report_json_and_png(tmp_path, capsys):
     assert code == 0
     assert "model sdves" in out and "ΔAIC" in out and "(fixed)" in out
     data = json.loads((run / "fit.json").read_text())
-    assert set(data["models"]) == {"sdves", "kv", "maxwell", "sls"}
+    assert set(data["models"]) == {"sdves", "plm", "kv", "maxwell", "sls"}
     assert data["models"]["sdves"]["params"]["tau"] == 1500.0
     assert data["models"]["sdves"]["params"]["u_c"] == pytest.approx(2.6e-3)
     assert (run / "fit.png").stat().st_size > 10_000

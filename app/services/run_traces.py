@@ -84,6 +84,23 @@ def _columns_of(run: RunFile | RunData, max_samples: int | None):
             run.folder, run.warnings)
 
 
+def tare_sd(metadata: dict, force: np.ndarray) -> float | None:
+    """Standard deviation (N) of the run's tare: the mean of ``tare_duration`` s (rig file
+    [experiment], default 1 s) of full-rate samples at the force sensor's rate, each with the
+    noise of the recorded force (times √N for block means of N samples). None without a
+    recorded force rate."""
+    from models.fit import noise_sigma
+
+    rate = (metadata.get("devices", {}).get("force") or {}).get("rate")
+    if not rate or force.shape[0] < 5:
+        return None
+    cfg = metadata.get("rig", {}).get("config", {}) or {}
+    duration = float((cfg.get("experiment") or {}).get("tare_duration", 1.0))
+    block = float((metadata.get("acquisition") or {}).get("oversample", 1) or 1)
+    samples = max(1.0, round(duration * float(rate)))
+    return float(noise_sigma(force) * np.sqrt(block / samples))
+
+
 def trace_from_run(run, *, target: str | None = None, use_history: bool = False,
                    max_samples: int | None = None) -> Trace:
     """A :class:`Trace` from a run folder (path, :class:`~rundata.runfile.RunFile` or a
@@ -146,6 +163,9 @@ def trace_from_run(run, *, target: str | None = None, use_history: bool = False,
                 raise FitError(f"{folder}: no packing height or contact position")
             u = d["position"] - float(contact)
         F = d["force"]
+        tare = tare_sd(metadata, F[np.isfinite(F)])
+        if tare is not None:
+            meta["tare_sd"] = tare
     else:
         cfg = metadata.get("rig", {}).get("config", {}) or {}
         length = cfg.get("experiment", {}).get("length") or cfg.get("sim", {}).get("length")

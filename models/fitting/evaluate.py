@@ -7,6 +7,8 @@ import numpy as np
 from ..classic import kv_force, maxwell_force, sls_force
 from ..inverse import displacement_from_force
 from ..params import SDVESParams
+from ..plm import plm_displacement_from_force, plm_force
+from ..plm_spectrum import plm_params
 from ..sdves import sdves_force
 from .spec import MODEL_PARAMS, FitError, check_model
 
@@ -83,9 +85,13 @@ def model_force(model: str, params: dict, t, u, *, u_before: float | None = None
                 return_parts: bool = False):
     """Force in N of a model with physical ``params`` for a displacement trace (t in s, u in m).
 
-    SDVES gets u as measured (``u_before`` as :func:`models.sdves_force`); the classic models
-    see max(u, 0) with u[0] held before t[0]. ``return_parts``: also return the viscous part
-    (SDVES: the memory term; KV: c·u̇; Maxwell: all; SLS: the Maxwell arm).
+    SDVES gets u as measured (``u_before`` as :func:`models.sdves_force`); PLM
+    (:mod:`models.plm_spectrum`) the plate's displacement with the contact rule of
+    :func:`models.plm.plm_force` (the packing cannot pull; where it would, it recovers
+    freely); the classic models see max(u, 0) with u[0] held before t[0].
+    ``return_parts``: also return the viscous part (SDVES: the memory term; PLM: F minus the
+    elastic force of the plate's displacement; KV: c·u̇; Maxwell: all; SLS: the Maxwell
+    arm).
 
     Returns F, shape (n,) (with ``return_parts`` the tuple (F, F_viscous)). Raises FitError for
     an unknown model or a missing parameter, ValueError (from the model functions) for bad
@@ -101,6 +107,10 @@ def model_force(model: str, params: dict, t, u, *, u_before: float | None = None
         F, Fv = sdves_force(t, u, sdves_params(params), u_before=u_before,
                             return_viscous=True)
         return (F, Fv) if return_parts else F
+    if model == "plm":   # the packing cannot pull on the plate (models.plm: contact)
+        F = plm_force(t, u, plm_params(params), u_before=u_before, contact=True)
+        elastic = params["k"] * np.maximum(u, 0.0) ** params["a"]
+        return (F, F - elastic) if return_parts else F
     up = np.maximum(u, 0.0)
     if model == "kv":
         F = kv_force(t, up, params["k"], params["c"])
@@ -115,19 +125,23 @@ def model_force(model: str, params: dict, t, u, *, u_before: float | None = None
 
 
 def model_displacement(params: dict, t, F, *, u0: float = 0.0,
-                       u_before: float | None = None) -> np.ndarray:
-    """SDVES displacement in m, shape (n,), under an imposed force F (N) at times t (s),
-    shape (n,); ``u0``/``u_before`` in m and the errors (ValueError) as
-    :func:`models.displacement_from_force`."""
+                       u_before: float | None = None, model: str = "sdves") -> np.ndarray:
+    """SDVES (or PLM) displacement in m, shape (n,), under an imposed force F (N) at times t
+    (s), shape (n,); ``u0``/``u_before`` in m and the errors (ValueError) as
+    :func:`models.displacement_from_force` (PLM: from u0 held since forever, its memory
+    starting empty)."""
+    if model == "plm":
+        return plm_displacement_from_force(t, F, plm_params(params), u0=u0)
     return displacement_from_force(t, F, sdves_params(params), u0=u0, u_before=u_before)
 
 
 def inverse_prediction(params: dict, t, F, *, u_before: float | None,
-                        floor: float = 0.0) -> np.ndarray:
-    """SDVES displacement in m under an imposed force F (N) at times t (s) as strain targets
-    are fitted: imposed |F| <= ``floor`` (N) taken as 0 (see :attr:`Trace.force_floor`), the
-    branch continued from u0 = max(u_before, 0) (0 when ``u_before`` is None)."""
+                        floor: float = 0.0, model: str = "sdves") -> np.ndarray:
+    """SDVES (or PLM) displacement in m under an imposed force F (N) at times t (s) as
+    strain targets are fitted: imposed |F| <= ``floor`` (N) taken as 0 (see
+    :attr:`Trace.force_floor`), the branch continued from u0 = max(u_before, 0) (0 when
+    ``u_before`` is None)."""
     if floor > 0:
         F = np.where(np.abs(F) <= floor, 0.0, F)
     u0 = 0.0 if u_before is None else max(float(u_before), 0.0)
-    return model_displacement(params, t, F, u0=u0, u_before=u_before)
+    return model_displacement(params, t, F, u0=u0, u_before=u_before, model=model)

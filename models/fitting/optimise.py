@@ -10,10 +10,13 @@ import numpy as np
 from .evaluate import SingleThreadBLAS, sdves_params
 from .problem import Problem
 from .results import FitResult, durbin_watson, residual_structure
-from .spec import (DEFAULT_U_C, MODEL_PARAMS, PARAM_UNITS, TARGETS, FitError, check_model,
-                   normalise_dict)
+from .uncertainty import ar1_variance_factor, covariance_factors
+from ..plm_spectrum import check_params as check_plm
+from .spec import (DEFAULT_THETA_MAX, DEFAULT_U_C, HOLDS_U_C, MODEL_PARAMS, PARAM_UNITS,
+                   TARGETS, FitError, check_model, normalise_dict)
 from .start import grid_candidates
-from .traces import Trace, as_trace
+from .calibrate import in_sample
+from .traces import Trace, as_trace, noise_sigma
 def fit_model(model: str, runs, *, fixed: dict | None = None, bounds: dict | None = None,
               p0: dict | None = None, multistart: int = 0, target: str | None = None,
               weights: str = "auto", seed: int = 0, max_nfev: int | None = None,
@@ -21,10 +24,11 @@ def fit_model(model: str, runs, *, fixed: dict | None = None, bounds: dict | Non
     """Least-squares fit of one model to one or several traces (one shared parameter set).
 
     Args:
-        model: "sdves", "kv", "maxwell" or "sls".
+        model: "sdves", "plm", "kv", "maxwell" or "sls".
         runs: a :class:`Trace`, a (t, u, F) tuple (s, m, N) or a sequence of them.
         fixed: parameters held at given SI values, e.g. {"tau": 1500.0, "u_c": 2.6e-3}.
-            SDVES: u_c is always held (default :data:`DEFAULT_U_C`); see module docstring.
+            SDVES, PLM: u_c is always held (default :data:`DEFAULT_U_C`); PLM: θ_max held
+            unless bounded (default :data:`DEFAULT_THETA_MAX`); see module docstring.
         bounds: {name: (lower, upper)} in SI units, replacing the default bounds.
         p0: start values (SI) for some or all fitted parameters; the others come from the
             start-value grid.
@@ -66,24 +70,29 @@ def _fit_model(model, runs, *, fixed, bounds, p0, multistart, target, weights, s
     if not runs:
         raise FitError("no traces to fit")
     traces = [as_trace(r, i, target) for i, r in enumerate(runs)]
-    if model != "sdves" and any(tr.target == "strain" for tr in traces):
-        raise FitError(f"target 'strain' needs the inverse model, available for sdves only "
-                       f"(not {model!r}); fit {model} in force instead")
+    if model not in ("sdves", "plm") and any(tr.target == "strain" for tr in traces):
+        raise FitError(f"target 'strain' needs the inverse model, available for sdves and "
+                       f"plm only (not {model!r}); fit {model} in force instead")
     fixed = normalise_dict(fixed, model, "fixed")
     bounds = normalise_dict(bounds, model, "bounds")
     p0 = normalise_dict(p0, model, "p0")
     notes = []
-    if model == "sdves":
+    if model in HOLDS_U_C:
+        amp = "c" if model == "sdves" else "G"
         if "u_c" in bounds:
-            raise FitError("u_c cannot be fitted: only c·u_c^(-b) enters the force; fix u_c "
-                           "(fixed={'u_c': ...}) instead of bounding it")
+            raise FitError(f"u_c cannot be fitted: only {amp}·u_c^(-b) enters the force; fix "
+                           "u_c (fixed={'u_c': ...}) instead of bounding it")
         if "u_c" not in fixed:
             fixed["u_c"] = DEFAULT_U_C
             notes.append(f"u_c fixed at the default {DEFAULT_U_C * 1e3:g} mm: only "
-                         "c·u_c^(-b) is identifiable, c is reported for this u_c")
+                         f"{amp}·u_c^(-b) is identifiable, {amp} is reported for this u_c")
         else:
-            notes.append(f"u_c fixed at {fixed['u_c'] * 1e3:g} mm (only c·u_c^(-b) is "
+            notes.append(f"u_c fixed at {fixed['u_c'] * 1e3:g} mm (only {amp}·u_c^(-b) is "
                          "identifiable)")
+    if model == "plm" and "theta_max" not in fixed and "theta_max" not in bounds:
+        fixed["theta_max"] = DEFAULT_THETA_MAX
+        notes.append(f"theta_max fixed at the default {DEFAULT_THETA_MAX:g} s (beyond the "
+                     "run, the longest relaxation time is not determined)")
     for name, v in fixed.items():
         try:
             v = float(v)
@@ -96,6 +105,13 @@ def _fit_model(model, runs, *, fixed, bounds, p0, multistart, target, weights, s
         try:
             sdves_params({**{"a": 1, "k": 1, "c": 1, "tau": 1, "w": 0, "b": 0, "u_c": 1},
                            **fixed})
+        except ValueError as exc:
+            raise FitError(f"fixed values: {exc}") from None
+    elif model == "plm":
+        try:
+            check_plm({**{"a": 1.0, "k": 1.0, "b": 0.0, "G": 1.0, "beta": 0.5,
+                          "theta_min": 1.0, "theta_max": DEFAULT_THETA_MAX, "u_c": 1.0},
+                       **fixed})
         except ValueError as exc:
             raise FitError(f"fixed values: {exc}") from None
     else:
@@ -122,10 +138,10 @@ def _fit_model(model, runs, *, fixed, bounds, p0, multistart, target, weights, s
                      "are in units of σ̂")
     if any(tr.target == "strain" for tr in traces):
         notes.append("strain target: residuals are displacements (m) through the inverse "
-                     "SDVES; Jacobian by finite differences; imposed |F| <= "
+                     f"{model.upper()}; Jacobian by finite differences; imposed |F| <= "
                      + ", ".join(f"{f:.3g}" for f in prob.force_floors if f > 0)
                      + " N (5 noise σ̂) taken as 0")
-    if model != "sdves":
+    if model not in ("sdves", "plm"):
         notes.append("classic model sees the compression max(u, 0)")
     notes.append("no decimation: every sample enters the fit")
 
@@ -191,6 +207,12 @@ def _fit_model(model, runs, *, fixed, bounds, p0, multistart, target, weights, s
                       time.perf_counter() - t_start)
 
 
+#: How the reported standard errors are inflated for correlated residuals (FitResult).
+SE_INFLATION = ("AR(1) sandwich: each trace's residual variance times (1 + ρ)/(1 − ρ), ρ its "
+                "lag-1 autocorrelation clipped to [0, 1 − 2/n] (1 unless ρ > 3/√n); "
+                "stderr_nominal and cov_nominal assume white residuals")
+
+
 def linearity_check(prob: Problem, theta, rss: float, s2: float, cov_theta) -> list[float]:
     """ΔRSS/s² at θ̂ ± one standard deviation along each principal axis of the covariance
     (mean of both signs; 1 for a linear model). Steps leaving the bounds are skipped."""
@@ -225,24 +247,37 @@ def summarise(prob: Problem, theta, res, start_log, nfev, njev, notes, elapsed) 
     rss = float(r @ r)
     n, k = prob.n, len(free)
     dof = n - k
-    J = prob.jacobian(theta, central=True)
+    J = prob.covariance_jacobian(theta)
     norms = np.sqrt(np.sum(J * J, axis=0))
     warnings = []
     safe = np.where(norms > 0, norms, 1.0)
-    _, sv, vt = np.linalg.svd(J / safe, full_matrices=False)   # once: cond and covariance
+    U, sv, vt = np.linalg.svd(J / safe, full_matrices=False)   # once: cond and covariance
     cond = float(sv[0] / sv[-1]) if sv[-1] > 0 else math.inf
     s2 = rss / dof if dof > 0 else math.nan
     cov_theta = np.full((k, k), math.nan)
-    if np.all(norms > 0) and math.isfinite(cond):
+    determined = bool(np.all(norms > 0) and math.isfinite(cond))
+    if determined:
         inv = (vt.T / sv ** 2) @ vt
         cov_theta = s2 * inv / np.outer(safe, safe)
     D = prob.phys_jacobian(theta)
-    cov = D @ cov_theta @ D.T
-    se = np.sqrt(np.clip(np.diag(cov), 0, None))
+    # residual correlation per trace (Durbin–Watson, AR(1)): the standard errors' inflation
+    per = prob.per_trace_residuals(theta)
+    dws, rhos = zip(*(durbin_watson(rr) for rr in per))
+    rows = prob.trace_rows()
+    factors = [ar1_variance_factor(rho, tr.n) for rho, tr in zip(rhos, prob.traces)]
+    L, L_nominal = (covariance_factors(U, sv, vt, safe, D, rows,
+                                       [float(r[sl] @ r[sl]) for sl in rows], dof, factors)
+                    if determined else (np.full((k, k), math.nan),) * 2)
+    cov = L @ L.T
+    cov_nominal = L_nominal @ L_nominal.T
+    se = np.sqrt(np.sum(L * L, axis=1))
+    se_nominal = np.sqrt(np.sum(L_nominal * L_nominal, axis=1))
     with np.errstate(invalid="ignore", divide="ignore"):
         corr = cov / np.outer(se, se)
     stderr = {name: (float(se[i]) if math.isfinite(se[i]) else None)
               for i, name in enumerate(free)}
+    stderr_nominal = {name: (float(se_nominal[i]) if math.isfinite(se_nominal[i]) else None)
+                      for i, name in enumerate(free)}
     # ---- warnings
     if not res.success:
         warnings.append(f"optimiser did not converge: {res.message}")
@@ -279,20 +314,17 @@ def summarise(prob: Problem, theta, res, start_log, nfev, njev, notes, elapsed) 
                         f"{min(linearity):.2g}…{max(linearity):.2g} × s² instead of 1 × s²; the "
                         "standard errors are only a linear approximation (use a profile or "
                         "fix poorly determined parameters)")
-    per = prob.per_trace_residuals(theta)
-    dws, rhos, rms_tr = [], [], []
-    for tr, rr in zip(prob.traces, per):
-        d, rho = durbin_watson(rr)
-        dws.append(d)
-        rhos.append(rho)
+    rms_tr = []
+    for tr, rr, d, rho in zip(prob.traces, per, dws, rhos):
         rms_tr.append(float(np.sqrt(np.mean(rr * rr))))
         warnings += residual_structure(rr, tr.name, "N" if tr.target == "force" else "m")
         if math.isfinite(d) and d < 1.5:
             factor = math.sqrt((1 + rho) / (1 - rho)) if rho < 1 else math.inf
             warnings.append(f"correlated residuals in trace {tr.name or '?'} (Durbin–Watson "
                             f"{d:.3g}, lag-1 autocorrelation {rho:.3g}): model misfit or "
-                            f"coloured noise; standard errors too small, by ≈×{factor:.3g} "
-                            "for AR(1) residuals")
+                            f"coloured noise; the nominal standard errors are too small, by "
+                            f"≈×{factor:.3g} for AR(1) residuals (the reported ones are "
+                            "inflated for it)")
     # ---- derived quantities
     derived = {}
     if prob.model == "sdves":
@@ -305,9 +337,21 @@ def summarise(prob: Problem, theta, res, start_log, nfev, njev, notes, elapsed) 
             g[ic] = 1.0 / p["c"]
             if "b" in free:
                 g[free.index("b")] = -math.log(uc)
-            var = float(g @ cov @ g) * ceff ** 2
+            var = float(np.sum((g @ L) ** 2)) * ceff ** 2
         derived["c_eff"] = {"value": ceff, "stderr": math.sqrt(var) if var >= 0 else None,
                             "unit": "N·s·m^(-1-b)", "doc": "c·u_c^(-b), independent of u_c"}
+    elif prob.model == "plm":
+        uc = p["u_c"]
+        geff = p["G"] * uc ** (-p["b"])
+        var = math.nan
+        if "G" in free:
+            g = np.zeros(k)
+            g[free.index("G")] = 1.0 / p["G"]
+            if "b" in free:
+                g[free.index("b")] = -math.log(uc)
+            var = float(np.sum((g @ L) ** 2)) * geff ** 2
+        derived["G_eff"] = {"value": geff, "stderr": math.sqrt(var) if var >= 0 else None,
+                            "unit": "N·m^(-1-b)", "doc": "G·u_c^(-b), independent of u_c"}
     elif prob.model in ("maxwell", "sls"):
         kn, cn = ("k", "c") if prob.model == "maxwell" else ("k_m", "c_m")
         tau = p[cn] / p[kn]
@@ -316,20 +360,27 @@ def summarise(prob: Problem, theta, res, start_log, nfev, njev, notes, elapsed) 
             g = np.zeros(k)
             g[free.index(kn)] = -tau / p[kn]
             g[free.index(cn)] = tau / p[cn]
-            var = float(g @ cov @ g)
+            var = float(np.sum((g @ L) ** 2))
         derived["tau_M"] = {"value": tau, "stderr": math.sqrt(var) if var >= 0 else None,
                             "unit": "s", "doc": f"relaxation time {cn}/{kn}"}
+    discrepancy = in_sample(prob.model, p, prob.traces, list(per)) if determined else {}
     aic = n * math.log(rss / n) + 2 * (k + 1) if rss > 0 else -math.inf
     bic = n * math.log(rss / n) + (k + 1) * math.log(n) if rss > 0 else -math.inf
-    if prob.model == "sdves" and prob.L_k != 0.0:
+    if prob.model in ("sdves", "plm") and prob.L_k != 0.0:
         notes.append(f"fit coordinates use u_ref = {prob.u_ref * 1e3:.4g} mm")
     return FitResult(
         model=prob.model, params={nm: p[nm] for nm in MODEL_PARAMS[prob.model]},
         free=list(free), fixed=dict(prob.fixed), stderr=stderr,
         corr=corr.tolist(), cov=cov.tolist(), derived=derived,
+        cov_factor=L.tolist(), stderr_nominal=stderr_nominal, cov_nominal=cov_nominal.tolist(),
+        se_inflation={"method": SE_INFLATION,
+                      "factor": [math.sqrt(f) for f in factors]},
+        discrepancy=discrepancy,
+        noise=[noise_sigma(tr.observed[tr.mask]) for tr in prob.traces],
+        protocols=[tr.meta.get("protocol") for tr in prob.traces],
         rms=float(math.sqrt(rss / n)), rms_per_trace=rms_tr, rss=rss, n=n, dof=dof,
         aic=aic, bic=bic, n_evaluations=prob.n_evals + prob.n_fd_evals, nfev=nfev,
-        njev=njev, durbin_watson=dws, lag1_autocorr=rhos, cond=cond,
+        njev=njev, durbin_watson=list(dws), lag1_autocorr=list(rhos), cond=cond,
         success=bool(res.success), message=str(res.message), warnings=warnings,
         notes=notes, starts=start_log, time=elapsed,
         traces=[{"name": tr.name, "target": tr.target, "n": tr.n,
@@ -350,9 +401,9 @@ def fit_models(models: Iterable[str], runs, *, fixed: dict | None = None, **kwar
     """Fit several models to the same traces; ``fixed`` entries apply to the models that
     have the parameter (an entry no model has raises FitError). Returns {model: FitResult}.
 
-    With ``target="strain"`` the classic models (no inverse) are fitted in force; SDVES is
-    then fitted in strain (key "sdves") and also in force (key "sdves (force)") so that the
-    force comparison holds all models.
+    With ``target="strain"`` the classic models (no inverse) are fitted in force; SDVES and
+    PLM are then fitted in strain (keys "sdves", "plm") and also in force ("sdves (force)",
+    "plm (force)") so that the force comparison holds all models.
     """
     models = list(models)
     for m in models:
@@ -373,9 +424,12 @@ def fit_models(models: Iterable[str], runs, *, fixed: dict | None = None, **kwar
         return fit_model(m, runs, fixed={k: v for k, v in fixed.items()
                                           if k in MODEL_PARAMS[m]}, **kw)
 
+    inverse = ("sdves", "plm")
     out = {}
     for m in models:
-        out[m] = fit_one(m, "force" if target == "strain" and m != "sdves" else target)
-    if target == "strain" and "sdves" in models and any(m != "sdves" for m in models):
-        out["sdves (force)"] = fit_one("sdves", "force")
+        out[m] = fit_one(m, "force" if target == "strain" and m not in inverse else target)
+    if target == "strain" and any(m not in inverse for m in models):
+        for m in models:
+            if m in inverse:
+                out[f"{m} (force)"] = fit_one(m, "force")
     return out

@@ -9,6 +9,9 @@ import numpy as np
 
 from .._kernels import kernel
 from ..classic import kv_force, maxwell_force, sls_force
+from ..plm import plm_force
+from ..plm_spectrum import GRID as PLM_GRID
+from ..plm_spectrum import plm_params
 from ..sdves import sdves_force
 from .evaluate import inverse_prediction, sdves_params
 from .spec import FD_STEP, FD_STEP_CENTRAL, LOG_SPAN, MODEL_PARAMS, FitError
@@ -90,7 +93,8 @@ class Problem:
         free = [n for n in self.names if n not in self.fixed]
         self.free = free
         f_s, u_r, T = self.f_scale, self.u_ref, self.t_span
-        self.L_k = 0.0       # SDVES ℓk = ln k + a·L_k
+        self.L_k = 0.0       # SDVES, PLM ℓk = ln k + a·L_k
+        self.L_G = 0.0       # PLM ℓG = ln G + b·L_G
         self.L_c = 0.0       # SDVES ℓc = ln c + b·L_c [+ ln 2φ(w) if c_w]
         self.c_w = False
         self.tau_w = False   # SDVES ℓτ = ln τ [+ ln m(w) if tau_w]
@@ -140,6 +144,8 @@ class Problem:
                                              centre + LOG_SPAN))
                 else:  # pragma: no cover - u_c is always fixed
                     raise FitError("u_c cannot be fitted")
+            elif m == "plm":
+                coords.append(self._plm_coord(name, ub, free))
             else:
                 if ub:
                     coords.append(Coord(f"ln {name}", name, True, *log_bounds(ub[0], ub[1], name)))
@@ -164,6 +170,38 @@ class Problem:
         self.hi = np.array([c.hi for c in coords])
         self.index = {c.param: i for i, c in enumerate(coords)}
 
+    def _plm_coord(self, name: str, ub, free: list) -> Coord:
+        """One internal coordinate of the PLM: a, b, β linear; ln K (K = k·u_ref^a) as SDVES;
+        ln G' (G' = G·(u_ref/u_c)^b, the memory's scale at u_ref); ln θ_min, ln θ_max."""
+        f_s, u_r = self.f_scale, self.u_ref
+        linear = {"a": (0.1, 12.0), "b": (0.0, 12.0), "beta": (0.02, 0.98)}
+        if name in linear:
+            lo, hi = ub if ub else linear[name]
+            return Coord(name, name, False, lo, hi)
+        if ub:
+            return Coord(f"ln {name}", name, True, *log_bounds(ub[0], ub[1], name))
+        if name == "k":
+            if "a" in free:
+                self.L_k = math.log(u_r)
+            centre = math.log(f_s) if "a" in free else math.log(f_s) - \
+                self.fixed["a"] * math.log(u_r)
+            return Coord("ln K (K = k·u_ref^a, N)" if "a" in free else "ln k", "k", True,
+                         centre - LOG_SPAN, centre + LOG_SPAN)
+        if name == "G":
+            if "b" in free:
+                self.L_G = math.log(u_r / self.fixed["u_c"])
+            centre = math.log(f_s / u_r)
+            return Coord("ln G' (G' = G·(u_ref/u_c)^b, N/m)", "G", True, centre - LOG_SPAN,
+                         centre + LOG_SPAN)
+        top = self.fixed.get("theta_max")
+        if name == "theta_min":
+            hi = top / 10.0 if top else 1e3
+            return Coord("ln theta_min", "theta_min", True, math.log(PLM_GRID[0]),
+                         math.log(hi))
+        low = self.fixed.get("theta_min")
+        return Coord("ln theta_max", "theta_max", True,
+                     math.log(low * 10.0 if low else 1e3 * (1 + 1e-9)), math.log(PLM_GRID[-1]))
+
     def _shift_c(self, p) -> float:
         """ℓc − ln c (SDVES)."""
         return p["b"] * self.L_c + (ln_two_phi(p["w"]) if self.c_w else 0.0)
@@ -177,6 +215,11 @@ class Problem:
         p = dict(self.fixed)
         for c, v in zip(self.coords[:self.n_model], theta):
             p[c.param] = math.exp(v) if c.log else float(v)
+        if self.model == "plm":
+            if "k" in self.index:
+                p["k"] = math.exp(theta[self.index["k"]] - p["a"] * self.L_k)
+            if "G" in self.index:
+                p["G"] = math.exp(theta[self.index["G"]] - p["b"] * self.L_G)
         if self.model == "sdves":
             if "tau" in self.index:
                 p["tau"] = math.exp(theta[self.index["tau"]] - self._shift_tau(p))
@@ -198,8 +241,10 @@ class Problem:
                 if not v > 0:
                     raise FitError(f"start value of {c.param} must be > 0, got {v!r}")
                 v = math.log(v)
-                if self.model == "sdves" and c.param == "k":
+                if self.model in ("sdves", "plm") and c.param == "k":
                     v += p["a"] * self.L_k
+                if self.model == "plm" and c.param == "G":
+                    v += p["b"] * self.L_G
                 if self.model == "sdves" and c.param == "c":
                     v += self._shift_c(p)
                 if self.model == "sdves" and c.param == "tau":
@@ -218,6 +263,12 @@ class Problem:
         D = np.zeros((len(self.coords), len(self.coords)))
         for i, c in enumerate(self.coords):
             D[i, i] = p[c.param] if c.log else 1.0
+        if self.model == "plm":
+            ix = self.index
+            if "k" in ix and "a" in ix:
+                D[ix["k"], ix["a"]] = -self.L_k * p["k"]
+            if "G" in ix and "b" in ix:
+                D[ix["G"], ix["b"]] = -self.L_G * p["G"]
         if self.model == "sdves":
             ix = self.index
             if "k" in ix and "a" in ix:
@@ -240,7 +291,11 @@ class Problem:
         tr = self.traces[j]
         F_inv = self.F_inv[j]
         if F_inv is not None:   # strain target: the imposed force with its floor applied
-            return inverse_prediction(p, tr.t, F_inv, u_before=tr.u_before), None
+            return inverse_prediction(p, tr.t, F_inv, u_before=tr.u_before,
+                                      model=self.model), None
+        if self.model == "plm":   # the packing cannot pull on the plate: contact loss
+            return plm_force(tr.t, tr.u, plm_params(p), u_before=tr.u_before,
+                             contact=True), None
         if self.model == "sdves":
             return sdves_force(tr.t, tr.u, sdves_params(p), u_before=tr.u_before,
                                return_viscous=True)
@@ -343,6 +398,40 @@ class Problem:
                 J[row:row + nj, self.n_model + j] = w
             row += nj
         return J
+
+    def covariance_jacobian(self, theta) -> np.ndarray:
+        """The weighted Jacobian the covariance is computed from: SDVES force fits use the
+        exact sensitivities ∂F/∂θ (``models.sensitivities``, the same derivatives the live
+        band propagates the covariance with) mapped to the internal coordinates; every other
+        fit the central-difference :meth:`jacobian`."""
+        if self.model != "sdves" or any(tr.target != "force" for tr in self.traces):
+            return self.jacobian(theta, central=True)
+        from ..params import SDVESParams
+        from ..sensitivities import SENSITIVITY_PARAMS, sensitivity
+
+        theta = np.asarray(theta, dtype=float)
+        p = self.phys(theta)
+        params = SDVESParams(**{k: p[k] for k in SENSITIVITY_PARAMS})
+        D = self.phys_jacobian(theta)[:self.n_model, :self.n_model]
+        cols = [SENSITIVITY_PARAMS.index(c.param) for c in self.coords[:self.n_model]]
+        J = np.zeros((self.n, len(self.coords)))
+        row = 0
+        for j, tr in enumerate(self.traces):
+            _, S = sensitivity(tr.t, tr.u, params, u_before=tr.u_before)
+            nj = tr.n
+            J[row:row + nj, :self.n_model] = self.weights[j] * (S[:, cols] @ D)[tr.mask]
+            if self.with_offsets:
+                J[row:row + nj, self.n_model + j] = self.weights[j]
+            row += nj
+        return J
+
+    def trace_rows(self) -> list[slice]:
+        """The rows of :meth:`residuals` (and the Jacobians) that belong to each trace."""
+        out, row = [], 0
+        for tr in self.traces:
+            out.append(slice(row, row + tr.n))
+            row += tr.n
+        return out
 
     def _fd_column(self, theta, i, base, central) -> list[np.ndarray]:
         """∂prediction/∂theta_i for every trace by finite differences (respecting bounds)."""

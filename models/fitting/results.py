@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import json
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -40,6 +40,16 @@ class FitResult:
         along each principal axis (1 when the model is linear there).
         offsets: fitted offsets of the measured signal per trace (``offsets=True``), each
         {trace, value, stderr, unit}; their names "offset[trace]" are also in ``free``.
+        cov_factor: L (order ``free`` × k) with cov = L Lᵀ, for propagating the covariance
+            without cancellation (:mod:`models.fitting.uncertainty`).
+        stderr_nominal, cov_nominal: the standard errors and covariance for white residuals;
+            ``stderr`` and ``cov`` are inflated for the residuals' correlation
+            (``se_inflation``: the method and each trace's factor on the standard errors).
+        discrepancy: the model discrepancy calibrated on the fit's residuals
+            (:mod:`models.fitting.discrepancy`: per predicted signal, "force" in N and, for
+            stress-controlled traces, "displacement" in m), or {}.
+        noise: each trace's noise level σ̂ of the fitted signal (:func:`noise_sigma`).
+        protocols: the protocol of each trace (``Trace.meta["protocol"]``, None if unknown).
     """
 
     model: str
@@ -77,6 +87,13 @@ class FitResult:
     corr_internal: list
     linearity: list
     offsets: list
+    cov_factor: list = field(default_factory=list)
+    stderr_nominal: dict = field(default_factory=dict)
+    cov_nominal: list = field(default_factory=list)
+    se_inflation: dict = field(default_factory=dict)
+    discrepancy: dict = field(default_factory=dict)
+    noise: list = field(default_factory=list)
+    protocols: list = field(default_factory=list)
 
     def as_dict(self) -> dict:
         """Plain-JSON-compatible dict (NaN/inf → None)."""
@@ -90,10 +107,10 @@ class FitResult:
     def from_dict(cls, d: dict) -> "FitResult":
         """Inverse of :meth:`as_dict` (None standard errors stay None)."""
         fields = cls.__dataclass_fields__
-        missing = [k for k in fields if k not in d]
+        missing = [k for k in fields if k not in d and k not in OPTIONAL_FIELDS]
         if missing:
             raise FitError(f"not a FitResult: missing {', '.join(missing)}")
-        vals = {k: d[k] for k in fields}
+        vals = {k: d[k] for k in fields if k in d}
         for k in ("rms", "rss", "aic", "bic", "cond", "time", "u_ref"):
             vals[k] = math.nan if vals[k] is None else float(vals[k])
         return cls(**vals)
@@ -118,7 +135,11 @@ class FitResult:
                 lines.append(f"  {name:5s} = {v:<12.6g} {units[name]:8s} ± undetermined")
             else:
                 rel = f"({100 * se / abs(v):.2g} %)" if v != 0 else ""
-                lines.append(f"  {name:5s} = {v:<12.6g} {units[name]:8s} ± {se:.3g} {rel}")
+                nominal = self.stderr_nominal.get(name)
+                nom = (f"  [nominal ± {nominal:.3g}]" if nominal is not None
+                       and math.isfinite(nominal) and not math.isclose(nominal, se,
+                                                                       rel_tol=1e-3) else "")
+                lines.append(f"  {name:5s} = {v:<12.6g} {units[name]:8s} ± {se:.3g} {rel}{nom}")
         for off in self.offsets:
             se = off["stderr"]
             lines.append(f"  offset of {off['trace'] or 'trace'} = {off['value']:.4g} "
@@ -147,6 +168,11 @@ class FitResult:
         lines += [f"  note: {n}" for n in self.notes]
         lines += [f"  WARNING: {w}" for w in self.warnings]
         return "\n".join(lines)
+
+
+#: FitResult fields that fit files written before they existed lack.
+OPTIONAL_FIELDS = ("cov_factor", "stderr_nominal", "cov_nominal", "se_inflation",
+                   "discrepancy", "noise", "protocols")
 
 
 def fmt(v, spec) -> str:

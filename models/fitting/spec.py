@@ -10,6 +10,7 @@ MODEL_PARAMS: dict[str, tuple[str, ...]] = {
     "kv": ("k", "c"),
     "maxwell": ("k", "c"),
     "sls": ("k_s", "k_m", "c_m"),
+    "plm": ("a", "k", "b", "G", "beta", "theta_min", "theta_max", "u_c"),
 }
 
 #: SI unit of every parameter (per model, since k differs).
@@ -19,10 +20,17 @@ PARAM_UNITS: dict[str, dict[str, str]] = {
     "kv": {"k": "N/m", "c": "N·s/m"},
     "maxwell": {"k": "N/m", "c": "N·s/m"},
     "sls": {"k_s": "N/m", "k_m": "N/m", "c_m": "N·s/m"},
+    "plm": {"a": "1", "k": "N/m^a", "b": "1", "G": "N/m", "beta": "1", "theta_min": "s",
+            "theta_max": "s", "u_c": "m"},
 }
 
 #: u_c held fixed when the caller does not say (Table II set 1a), m.
 DEFAULT_U_C = 2.6e-3
+#: PLM: the longest relaxation time held when the caller does not say (s): beyond every
+#: run, where the data cannot tell it from an elastic term.
+DEFAULT_THETA_MAX = 1e5
+#: Models whose u_c is always held (only a prefactor times u_c^(−b) is identifiable).
+HOLDS_U_C = ("sdves", "plm")
 
 TARGETS = ("force", "strain")
 LOG_SPAN = 35.0           # ± range of the log-amplitude coordinates around the data scale
@@ -55,13 +63,15 @@ def normalise_dict(d, model, what) -> dict:
 #: The dimension (a key of ``core.units.UNITS``) each parameter is read in.
 PARAM_DIMENSION = {"u_c": "length", "tau": "time", "a": "number", "b": "number", "w": "number",
                    "k": "prefixed", "c": "prefixed", "k_s": "prefixed", "k_m": "prefixed",
-                   "c_m": "prefixed"}
+                   "c_m": "prefixed", "G": "prefixed", "beta": "number",
+                   "theta_min": "time", "theta_max": "time"}
 
 
 def parse_param_value(name: str, text: str) -> float:
-    """A parameter value from text, in SI: lengths (u_c) take m, cm, mm, um/µm, nm; τ takes
-    s, ms, min, h; a, b, w are plain numbers; k, c (N/m^a, N·s/m) plain numbers, optionally
-    with an SI prefix k, M, G, T as in Table II ("2.73G"). A bare number is SI.
+    """A parameter value from text, in SI: lengths (u_c) take m, cm, mm, um/µm, nm; τ, θ_min,
+    θ_max take s, ms, min, h; a, b, w, β are plain numbers; k, c, G (N/m^a, N·s/m, N/m)
+    plain numbers, optionally with an SI prefix k, M, G, T as in Table II ("2.73G"). A bare
+    number is SI.
 
     Raises FitError naming the parameter and the accepted units.
     """

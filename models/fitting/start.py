@@ -6,6 +6,7 @@ import numpy as np
 
 from ..classic import kv_force, maxwell_force
 from ..params import SDVESParams
+from ..plm_spectrum import spectrum_weights
 from ..sdves import sdves_force
 from .problem import Problem
 from .traces import noise_sigma
@@ -92,6 +93,8 @@ def grid_candidates(prob: Problem, start: dict) -> list[dict]:
             cands.append((float(rss), dict(start, **cand)))
         cands.sort(key=lambda x: x[0])
         return [c for _, c in cands]
+    if m == "plm":
+        return _plm_candidates(prob, start, dot, ys, yy, masks)
     # SDVES: grid over (tau, w) kernels, (a, b) powers; (k, c) by NNLS
     u_c = prob.fixed["u_c"]
     a_grid = [start["a"]] if "a" in start else [1.5, 2.0, 2.5, 3.0, 3.5, 4.0, 5.0]
@@ -145,4 +148,64 @@ def grid_candidates(prob: Problem, start: dict) -> list[dict]:
         if c["c"] <= 0:
             c["c"] = prob.f_scale * prob.t_span / prob.u_ref * 1e-3
         out.append({**start, **c, "u_c": u_c})
+    return out
+
+
+def _plm_candidates(prob: Problem, start: dict, dot, ys, yy, masks) -> list[dict]:
+    """PLM: a grid over β, θ_min (the spectrum's shape) and the powers a, b; k and G by
+    non-negative least squares on the elastic and memory columns of the model without its
+    contact rule (:mod:`models.plm_spectrum`: the grid modes' memories are computed once per
+    trace). Strain targets rank by the force of the measured displacement, as for SDVES."""
+    from ..plm_spectrum import mode_memories
+
+    u_c = prob.fixed["u_c"]
+    theta_max = start.get("theta_max", prob.fixed.get("theta_max"))
+    a_grid = [start["a"]] if "a" in start else [1.5, 2.0, 2.5, 3.0, 3.5, 4.0, 5.0]
+    b_grid = [start["b"]] if "b" in start else [0.0, 0.5, 1.0, 2.0, 3.0]
+    beta_grid = [start["beta"]] if "beta" in start else [0.2, 0.4, 0.6, 0.8]
+    if "theta_min" in start:
+        tmin_grid = [start["theta_min"]]
+    else:
+        lo = max(prob.dt_med, 1.01e-3)
+        tmin_grid = [float(x) for x in np.geomspace(lo, max(min(prob.t_span, theta_max / 20),
+                                                              2 * lo), 5)]
+    modes = [mode_memories(tr.t, tr.u, u_before=tr.u_before) for tr in prob.traces]
+    elastic = {a: [np.where(tr.u > 0, up ** a, 0.0)[mk]
+                   for tr, up, mk in zip(prob.traces, prob.upos, masks)] for a in a_grid}
+    ratio = [(up / u_c)[mk] for up, mk in zip(prob.upos, masks)]
+    powb = {b: [np.where(r > 0, r ** b, 0.0) for r in ratio] for b in b_grid}
+    ee = {a: dot(elastic[a], elastic[a]) for a in a_grid}
+    ey = {a: dot(elastic[a], ys) for a in a_grid}
+    fixed_k, fixed_G = start.get("k"), start.get("G")
+    cands = []
+    for beta in beta_grid:
+        for tmin in tmin_grid:
+            shape = {"G": 1.0, "beta": beta, "theta_min": tmin, "theta_max": theta_max}
+            g = spectrum_weights(shape)["g"]
+            base = [(md @ g)[mk] for md, mk in zip(modes, masks)]
+            prob.n_evals += 1
+            for b in b_grid:
+                vb = [v * pb for v, pb in zip(base, powb[b])]
+                vv, vy = dot(vb, vb), dot(vb, ys)
+                for a in a_grid:
+                    ev = dot(elastic[a], vb)
+                    if fixed_k is not None or fixed_G is not None:
+                        k = fixed_k if fixed_k is not None else \
+                            (max((ey[a] - fixed_G * ev) / ee[a], 0.0) if ee[a] > 0 else 0.0)
+                        G = fixed_G if fixed_G is not None else \
+                            (max((vy - k * ev) / vv, 0.0) if vv > 0 else 0.0)
+                        rss = yy - 2 * (k * ey[a] + G * vy) + k * k * ee[a] + \
+                            2 * k * G * ev + G * G * vv
+                    else:
+                        k, G, rss = (float(v) for v in nnls2(ee[a], ev, vv, ey[a], vy, yy))
+                    cands.append((float(rss), {"a": a, "b": b, "beta": beta,
+                                               "theta_min": tmin, "k": k, "G": G}))
+    cands.sort(key=lambda x: x[0])
+    out = []
+    for _, c in cands:
+        if c["k"] <= 0:
+            c["k"] = prob.f_scale / prob.u_ref ** c["a"] * 1e-3
+        if c["G"] <= 0:
+            c["G"] = prob.f_scale / prob.u_ref * 1e-3
+        out.append({**start, **c, "u_c": u_c, "theta_max": theta_max})
     return out

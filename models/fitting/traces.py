@@ -139,7 +139,10 @@ def noise_sigma(y) -> float:
         if not s > 0:
             break
         kept = dev2[dev2 <= (CLIP * s) ** 2]
-        s = math.sqrt(float(np.mean(kept))) if kept.shape[0] else s
+        clipped = math.sqrt(float(np.mean(kept))) if kept.shape[0] else 0.0
+        if not clipped > 0:   # only the outliers vary (noise-free steps): keep the RMS
+            break
+        s = clipped
     s /= math.sqrt(6.0)
     return s if s > 0 else 1.0
 

@@ -1,0 +1,149 @@
+"""Model discrepancy: the part of a model's misfit that is not sensor noise.
+
+A fitted model is never exactly the packing. In the spirit of Kennedy and O'Hagan (2001) the
+measured signal is taken as
+
+    y(t) = f(t; θ̂) + δ(t) + ε(t),
+
+with ε the sensor's white noise (σ_n, estimated from the data by ``noise_sigma``) and δ the
+model discrepancy: a stationary, time-correlated process, here AR(1) — Gaussian with
+standard deviation ``sd`` and autocorrelation exp(−Δt/``corr_time``). A prediction's band
+then has three parts: the parameter uncertainty (the fit's covariance through the
+sensitivities), δ and ε, σ² = σ_θ² + sd² + σ_n² (and, for another run, the difference of two
+tares, 2·``tare_sd``²).
+
+Calibration (:func:`estimate`): from residual series r (model − data, in time order) of
+runs that a fit predicts — its own (in-sample) or held-out ones (leave-one-run-out,
+leave-one-protocol-out) — by the moments of an AR(1) process in white noise: with
+γ_k = mean(r_n r_{n+k}) pooled over the series, γ₁ = sd²·ρ, γ₂ = sd²·ρ² (the white noise
+does not correlate), so ρ = γ₂/γ₁ (at most e^(−Δt/T), T the longest series: a longer correlation cannot be
+told) and sd² = γ₁/ρ; no noise estimate is needed. The raw (not
+mean-removed) moments count a systematic offset as discrepancy. When γ₁/γ₀ is not
+significantly positive (below 3/√N, N the samples: white residuals) the discrepancy is 0:
+a model that describes the data to the noise gets no extra band. For held-out runs the
+residual also holds the prediction's parameter error σ_θ (smooth, so it correlates like δ):
+its mean square is subtracted, sd² = max(γ₁/ρ − mean σ_θ², 0).
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, field
+from typing import Iterable, Sequence
+
+import numpy as np
+
+__all__ = ["Discrepancy", "estimate", "SIGNIFICANCE"]
+
+#: γ₁/γ₀ must exceed SIGNIFICANCE/√N for a discrepancy to be estimated (white residuals:
+#: γ₁/γ₀ ~ N(0, 1/N)).
+SIGNIFICANCE = 3.0
+
+
+@dataclass(frozen=True)
+class Discrepancy:
+    """The calibrated discrepancy of one predicted signal (see the module docstring).
+
+    Attributes:
+        sd: standard deviation of δ, in ``unit`` (0: none detected).
+        corr_time: its correlation time in s (0 when sd is 0).
+        unit: "N" (force) or "m" (displacement).
+        method: how it was calibrated (one line).
+        samples: residual samples used; runs: their run names; protocols: their protocols.
+        scope: "same protocol" (in-sample or leave-one-run-out: valid for runs of the
+            fitted protocols) or "new protocol" (leave-one-protocol-out).
+        tare_sd: standard deviation of one run's tare in ``unit`` (0 if unknown): another
+            run's tare differs from the fitted run's by √2 of it.
+        lag1: γ₁/γ₀ of the residuals (their lag-1 autocorrelation).
+    """
+
+    sd: float
+    corr_time: float
+    unit: str
+    method: str
+    samples: int
+    runs: list = field(default_factory=list)
+    protocols: list = field(default_factory=list)
+    scope: str = "same protocol"
+    tare_sd: float = 0.0
+    lag1: float = math.nan
+
+    def as_dict(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "Discrepancy":
+        """Inverse of :meth:`as_dict`; ValueError for a missing or non-finite sd."""
+        try:
+            sd = float(d["sd"])
+        except (KeyError, TypeError, ValueError):
+            raise ValueError(f"discrepancy without a usable sd: {d!r}") from None
+        if not (math.isfinite(sd) and sd >= 0):
+            raise ValueError(f"discrepancy sd must be finite and >= 0, got {sd!r}")
+        fields = cls.__dataclass_fields__
+        vals = {k: d[k] for k in fields if k in d and d[k] is not None}
+        vals["sd"] = sd
+        vals.setdefault("corr_time", 0.0)
+        vals.setdefault("unit", "N")
+        vals.setdefault("method", "")
+        vals.setdefault("samples", 0)
+        return cls(**vals)
+
+    def other_run_sd(self) -> float:
+        """σ of δ plus the tare difference, for predicting another run (same unit)."""
+        return math.hypot(self.sd, math.sqrt(2.0) * self.tare_sd)
+
+    def correlation(self, dt: float) -> float:
+        """Autocorrelation of δ over a time step ``dt`` (s)."""
+        if not (self.sd > 0 and self.corr_time > 0):
+            return 0.0
+        return math.exp(-abs(dt) / self.corr_time)
+
+
+def estimate(series: Sequence[tuple[np.ndarray, np.ndarray, np.ndarray | None]], *,
+             unit: str, method: str, runs: Iterable = (), protocols: Iterable = (),
+             scope: str = "same protocol", tare_sd: float = 0.0) -> Discrepancy:
+    """The discrepancy from residual series (see the module docstring).
+
+    Args:
+        series: per run (t in s, r model − data, σ_θ of the prediction or None for
+            in-sample residuals), each 1-d, in time order, finite.
+        unit, method, runs, protocols, scope, tare_sd: recorded as given.
+    Returns:
+        :class:`Discrepancy` (sd 0 when no significant correlation is found or fewer than
+        10 samples are given).
+    """
+    g0 = g1 = g2 = 0.0
+    n0 = n1 = n2 = 0
+    param2 = 0.0
+    steps, spans = [], []
+    for t, r, sd_param in series:
+        r = np.asarray(r, dtype=float)
+        n = r.shape[0]
+        if n < 3:
+            continue
+        g0 += float(r @ r)
+        g1 += float(r[1:] @ r[:-1])
+        g2 += float(r[2:] @ r[:-2])
+        n0, n1, n2 = n0 + n, n1 + n - 1, n2 + n - 2
+        if sd_param is not None:
+            param2 += float(np.sum(np.asarray(sd_param, dtype=float) ** 2))
+        t = np.asarray(t, dtype=float)
+        steps.append(float(np.median(np.diff(t))))
+        spans.append(float(t[-1] - t[0]))
+    runs, protocols = list(runs), list(protocols)
+    kw = dict(unit=unit, method=method, samples=n0, runs=runs, protocols=protocols,
+              scope=scope, tare_sd=float(tare_sd))
+    if n0 < 10 or g0 <= 0:
+        return Discrepancy(0.0, 0.0, lag1=math.nan, **kw)  # type: ignore[arg-type]
+    c0, c1, c2 = g0 / n0, g1 / n1, g2 / n2
+    lag1 = c1 / c0
+    if lag1 <= SIGNIFICANCE / math.sqrt(n0) or c1 <= 0:
+        return Discrepancy(0.0, 0.0, lag1=lag1, **kw)  # type: ignore[arg-type]
+    dt = float(np.median(steps)) if steps else math.nan
+    # the data cannot tell a correlation longer than the longest series: ρ at most that
+    top = math.exp(-dt / max(spans)) if math.isfinite(dt) and dt > 0 else 1.0 - 1e-12
+    rho = min(max(c2 / c1, 1e-12), top)
+    var = min(c1 / rho, c0) - param2 / n0
+    sd = math.sqrt(max(var, 0.0))
+    corr_time = -dt / math.log(rho) if sd > 0 and math.isfinite(dt) else 0.0
+    return Discrepancy(sd, corr_time, lag1=lag1, **kw)  # type: ignore[arg-type]
