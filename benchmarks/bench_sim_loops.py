@@ -26,7 +26,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import numpy as np  # noqa: E402
 
 import protocols  # noqa: E402
-from app.services.live_model import SDVESLiveModel  # noqa: E402
+from app.services.live_model import FittedLiveModel  # noqa: E402
 from app.services.model_source import resolve_model  # noqa: E402
 from protocols.runner import TRIP_CHUNK, RunOptions, Runner  # noqa: E402
 from rigs import build_rig  # noqa: E402
@@ -38,7 +38,8 @@ def run_cpu(protocol: str, rig_name: str, out: Path) -> tuple[float, dict]:
     """CPU seconds of one run as ``softrig run`` makes it (live model, progress events)."""
     rig = build_rig(rig_name, seed=0)
     proto = protocols.load_protocol(protocol)
-    live = SDVESLiveModel(resolve_model(None, rig.name, rig.config, proto, out.parent))
+    live = FittedLiveModel(resolve_model(None, rig.name, rig.config, proto, out.parent),
+                           protocol=proto.name)
     options = RunOptions(out_dir=out, live_model=live,
                          progress_interval=max(proto.duration / 500.0, 0.1))
     rig.connect()

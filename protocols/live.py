@@ -6,14 +6,22 @@ run's model columns (:data:`MODEL_COLUMNS`, SI units); without a live model they
 
 Strain control — ``measured`` holds ``"displacement"`` (m, the packing's deformation
 max(u, 0) from the measured stage position) and ``"force"`` (N, measured); the model returns
-``"model_force"`` (N) and ``"model_force_sd"`` (N, one standard deviation of the prediction;
-the band is ±2 of it).
+``"model_force"`` (N), ``"model_force_sd"`` (N, one standard deviation of the prediction from
+the parameters' uncertainty) and ``"model_force_discrepancy_sd"`` (N, one standard deviation
+of the model discrepancy; the band is ±2·√(sd² + discrepancy_sd²)).
 
 Stress control — ``measured`` holds ``"force"`` (N, imposed: pressure × area, clipped at 0),
 ``"displacement"`` (m, from the measured strain) and ``"strain"`` (1, measured); the model
 returns ``"model_strain"`` (1, inverse model from the imposed force), ``"model_strain_sd"``
-(1, one standard deviation of that strain; the band is ±2 of it), ``"model_force"`` (N,
-forward model on the measured displacement) and ``"model_force_sd"`` (N, its σ).
+and ``"model_strain_discrepancy_sd"`` (1, the two parts of that strain's σ), ``"model_force"``
+(N, forward model on the measured displacement), ``"model_force_sd"`` and
+``"model_force_discrepancy_sd"`` (N).
+
+Both — ``"model_adequacy"`` (1, the sequential test on the scored signal's standardised
+residuals — the force under strain control, the strain under stress control —, its
+statistic over its threshold: >= 1 means the model no longer describes the packing) and
+``"model_misfit_sigma"`` (1, the RMS standardised residual over the test's current
+excursion; once flagged, since the change point). Both are finite on every row.
 """
 from __future__ import annotations
 
@@ -23,9 +31,13 @@ import numpy as np
 
 #: Model columns of the run data, (name, SI unit), per control mode, in file order.
 MODEL_COLUMNS: dict[str, list[tuple[str, str]]] = {
-    "strain": [("model_force", "N"), ("model_force_sd", "N")],
-    "stress": [("model_strain", "1"), ("model_strain_sd", "1"), ("model_force", "N"),
-               ("model_force_sd", "N")],
+    "strain": [("model_force", "N"), ("model_force_sd", "N"),
+               ("model_force_discrepancy_sd", "N"), ("model_adequacy", "1"),
+               ("model_misfit_sigma", "1")],
+    "stress": [("model_strain", "1"), ("model_strain_sd", "1"),
+               ("model_strain_discrepancy_sd", "1"), ("model_force", "N"),
+               ("model_force_sd", "N"), ("model_force_discrepancy_sd", "N"),
+               ("model_adequacy", "1"), ("model_misfit_sigma", "1")],
 }
 
 
@@ -44,7 +56,8 @@ class LiveModel(Protocol):
         """What the run's metadata records about the model (source, parameters, covariance)."""
 
     def summary(self) -> dict:
-        """Agreement of data and prediction so far (recorded in the run summary)."""
+        """Agreement of data and prediction so far, and whether the model is adequate
+        (recorded in the run summary; keys in docs/run-format.md)."""
 
 
 def no_model_block(control: str, n: int) -> dict[str, np.ndarray]:

@@ -107,14 +107,22 @@ def test_model_round_trips_through_fit_file_and_run_folder(tmp_path, capsys):
         assert np.all(np.isfinite(run["model_force"]))
         s = run.metadata["summary"]
         assert 0 <= s["band_outside_fraction"] <= 1 and s["max_standardised_residual"] > 0
-    # the overlay is the fit's prediction, the band its propagated covariance
+    # the overlay is the fit's prediction with its fitted force offset, the band its
+    # propagated covariance (the offset's variance included): σ² = Sᵀ cov S over the free
+    # parameters, S the exact sensitivities and 1 for the offset
     run = read_run(b)
     tr = trace_from_run(b)
-    F, _, sd = sensitivity(tr.t, np.maximum(tr.u, 0.0), SDVESParams(**fit["params"]),
-                           u_before=0.0, cov=expected_cov)
-    assert np.allclose(run["model_force_sd"], sd, rtol=1e-9, atol=1e-15)
+    F, S7 = sensitivity(tr.t, np.maximum(tr.u, 0.0), SDVESParams(**fit["params"]),
+                        u_before=0.0)
+    order = list(SDVESParams.__dataclass_fields__)
+    S = np.column_stack([S7[:, order.index(n)] if n in order else np.ones(F.shape[0])
+                         for n in fit["free"]])
+    sd = np.sqrt(np.einsum("ni,ij,nj->n", S, np.array(fit["cov"]), S))
+    offset = fit["offsets"][0]["value"]
+    assert np.allclose(run["model_force"], F + offset, rtol=1e-12, atol=1e-15)
+    assert np.allclose(run["model_force_sd"], sd, rtol=1e-6, atol=1e-12)
     out = capsys.readouterr().out
-    assert f"model: fit {a / 'fit.json'}" in out and "outside ±2σ band" in out
+    assert f"model: SDVES fit {a / 'fit.json'}" in out and "outside ±2σ band" in out
 
 
 def test_model_presets_and_bad_sources(tmp_path, capsys):
@@ -243,15 +251,21 @@ def test_stress_run_records_the_strain_band_and_its_summary(tmp_path, capsys):
     assert np.all(run["model_strain_sd"][contact] > 0)
     s = run.metadata["summary"]
     assert s["model_strain_band_samples"] == run["time"].shape[0]
-    # the figures by hand: |measured − model| against 2√(σ_model² + σ_noise²)
-    sigma = np.sqrt(run["model_strain_sd"] ** 2 + s["strain_noise_sigma"] ** 2)
-    z = np.abs(run["strain"] - run["model_strain"]) / sigma
+    # the figures by hand: |measured − model| against 2√(σ_θ² + σ_δ² + σ_noise²) (total
+    # band) and 2√(σ_θ² + σ_noise²) (parameter band)
+    noise2 = s["strain_noise_sigma"] ** 2
+    r = np.abs(run["strain"] - run["model_strain"])
+    z = r / np.sqrt(run["model_strain_sd"] ** 2 + run["model_strain_discrepancy_sd"] ** 2
+                    + noise2)
+    zp = r / np.sqrt(run["model_strain_sd"] ** 2 + noise2)
     assert s["strain_band_outside_fraction"] == pytest.approx(np.mean(z > 2), abs=0.02)
+    assert s["strain_parameter_band_outside_fraction"] == pytest.approx(np.mean(zp > 2),
+                                                                        abs=0.02)
     assert s["strain_max_standardised_residual"] == pytest.approx(z.max(), rel=0.05)
     assert 1e-5 < s["strain_noise_sigma"] < 4e-5       # the camera's 2e-5 per frame
     assert "model_strain_sd" in run.metadata["model"]["band"]
     out = capsys.readouterr().out
-    assert "of {} samples (σ² = σ_model² + σ_noise², strain)".format(
+    assert "of {} samples (strain; σ² = σ_θ² + σ_δ² + σ_noise²)".format(
         s["model_strain_band_samples"]) in out
     assert (b / "run.png").stat().st_size > 10_000
 
@@ -270,13 +284,15 @@ def test_band_score_counts_gaussian_exceedances_whatever_the_block_size():
     for block in (1000, 1, 3):
         score = BandScore()
         for a in range(0, n, block):
-            score.add(y[a:a + block], model[a:a + block], np.zeros(min(block, n - a)))
+            zeros = np.zeros(min(block, n - a))
+            score.add(y[a:a + block], model[a:a + block], zeros, zeros)
         results.append(score.result())
-    for fraction, max_z, noise, scored in results:
-        assert scored == n
-        assert fraction == pytest.approx(0.0455, abs=0.004)
-        assert noise == pytest.approx(1e-5, rel=0.03)
-        assert 3.5 < max_z < 5.5
+    for r in results:
+        assert r["samples"] == n
+        assert r["outside"] == pytest.approx(0.0455, abs=0.004) == r["outside_param"]
+        assert r["noise"] == pytest.approx(1e-5, rel=0.03)
+        assert r["rms_z"] == pytest.approx(1.0, abs=0.03)
+        assert 3.5 < r["max_z"] < 5.5
     score = BandScore()
-    score.add(np.array([np.nan, 1.0]), np.array([0.0, np.nan]), np.zeros(2))
-    assert score.result()[3] == 0 and np.isnan(score.result()[0])
+    score.add(np.array([np.nan, 1.0]), np.array([0.0, np.nan]), np.zeros(2), np.zeros(2))
+    assert score.result()["samples"] == 0 and np.isnan(score.result()["outside"])

@@ -143,7 +143,11 @@ def cmd_run(args) -> int:
     if every is not None and out is not None:     # out is None only for a dry run
         from app.services.live_fit import LiveFitter
 
-        fitter = LiveFitter(out, proto, live.choice.params, every=every,
+        from app.services.model_source import default_preset
+        import models
+
+        start = live.choice.params or models.preset(default_preset(proto))  # PLM: SDVES start
+        fitter = LiveFitter(out, proto, start, every=every,
                             control=proto.control, height=proto.height, rig_config=rig.config)
     runner = Runner(rig, proto, options, block_sinks=[fitter.sink] if fitter else ())
     try:
@@ -186,10 +190,11 @@ def _execute(runner, proto):
 
 
 def _live_model(source, rig, proto, runs_dir):
-    from app.services.live_model import SDVESLiveModel
+    from app.services.live_model import FittedLiveModel
     from app.services.model_source import resolve_model
 
-    return SDVESLiveModel(resolve_model(source, rig.name, rig.config, proto, runs_dir))
+    return FittedLiveModel(resolve_model(source, rig.name, rig.config, proto, runs_dir),
+                           protocol=proto.name)
 
 
 def _live_fit_every(text: str) -> float:
@@ -241,14 +246,23 @@ def _print_summary(proto, res, no_figure=False) -> int:
         print(f"  final strain    {_fmt_si(s['final_strain'], '%', 4)}")
         print(f"  min strain      {_fmt_si(s['min_strain'], '%', 4)}")
         print(f"  model RMS error {_fmt_si(s['model_rms_error'], '%', 4)} strain")
-    if s.get("model_band_samples"):    # no band line for a run without samples
-        print(f"  outside ±2σ band {_fmt_si(s['band_outside_fraction'], '%', 3)} of "
-              f"{s['model_band_samples']} samples (σ² = σ_model² + σ_noise², force); "
-              f"largest |residual|/σ {s['max_standardised_residual']:.3g}")
-    if s.get("model_strain_band_samples"):     # stress control: the inverse model's band
-        print(f"  outside ±2σ band {_fmt_si(s['strain_band_outside_fraction'], '%', 3)} of "
-              f"{s['model_strain_band_samples']} samples (σ² = σ_model² + σ_noise², strain); "
-              f"largest |residual|/σ {s['strain_max_standardised_residual']:.3g}")
+    for prefix, what, count in (("", "force", "model_band_samples"),
+                                ("strain_", "strain", "model_strain_band_samples")):
+        if s.get(count):       # no band line for a run without samples
+            print(f"  outside ±2σ band {_fmt_si(s[prefix + 'band_outside_fraction'], '%', 3)}"
+                  f" of {s[count]} samples ({what}; σ² = σ_θ² + σ_δ² + σ_noise²), "
+                  f"{_fmt_si(s[prefix + 'parameter_band_outside_fraction'], '%', 3)} outside "
+                  f"the parameter band alone; RMS |residual|/σ "
+                  f"{s[prefix + 'rms_standardised_residual']:.3g}, largest "
+                  f"{s[prefix + 'max_standardised_residual']:.3g}")
+    if s.get("model_adequate") is False:
+        print(f"  MODEL INADEQUATE since t = {s['model_inadequate_since']:.1f} s (flagged at "
+              f"{s['model_inadequate_first_flagged']:.1f} s), residuals "
+              f"{s['model_inadequate_residual_sigma']:.3g} σ")
+    if s.get("model_extrapolation"):
+        print(f"  note: the model was fitted on {', '.join(s['model_fitted_protocols'])}, "
+              f"not {s['model_protocol']}: an extrapolation (band: "
+              f"{s['model_discrepancy_scope']} discrepancy)")
     print(f"  samples {s['samples']}, duration {s['duration']:.1f} s")
     if res.folder is not None:
         print(f"  run folder      {res.folder}")

@@ -1,13 +1,19 @@
-"""How often measured data leave the live model's ±2σ band: a streaming tally.
+"""How measured data sit in the live model's bands: a streaming tally.
 
-For one measured signal y (force in N, or strain) and the model's prediction ŷ with its
-parameter σ_model (the run's ``model_force_sd`` / ``model_strain_sd``), a sample is outside
-the band when |y − ŷ| > 2σ with the predictive σ = √(σ_model² + σ_n²); σ_n is the measured
-signal's noise: the running mean of robust estimates from second differences
-(``models.fit.noise_sigma``) over chunks of at least :data:`CHUNK` samples, independent of the
-model. Blocks shorter than a chunk (a camera delivering a frame or two per read) are held
-until a chunk is full, so every sample is scored with a noise estimate from at least a chunk;
-:meth:`BandScore.result` scores what is still held. Memory is bounded by one chunk.
+For one measured signal y (force in N, or strain) and the model's prediction ŷ, the
+standardised residual is z = (y − ŷ)/σ with
+
+    total band:      σ² = σ_θ² + σ_δ² + σ_n²,
+    parameter band:  σ² = σ_θ² + σ_n²,
+
+σ_θ the parameter uncertainty (``model_force_sd`` / ``model_strain_sd``), σ_δ the model
+discrepancy (``model_force_discrepancy_sd`` / ``model_strain_discrepancy_sd``) and σ_n the
+measured signal's noise: the running mean of robust estimates from second differences
+(``models.fit.noise_sigma``) over consecutive chunks of at least :data:`CHUNK` samples of
+the measured signal, independent of the model (:class:`NoiseEstimate`). A sample is outside
+a band when |z| > 2. Samples are scored with the noise estimate as of their block; the first
+samples of a run, before a chunk is complete, are held and scored with the first estimate.
+Memory is bounded by one chunk.
 """
 from __future__ import annotations
 
@@ -17,62 +23,114 @@ import numpy as np
 
 from models.fit import noise_sigma
 
-__all__ = ["BandScore", "CHUNK"]
+__all__ = ["BandScore", "NoiseEstimate", "CHUNK"]
 
 #: Fewest samples a noise estimate is taken over.
 CHUNK = 64
 
 
-class BandScore:
-    """Tally of band exceedances for one signal (see the module docstring)."""
+class NoiseEstimate:
+    """Running noise level σ_n of one measured signal (see the module docstring)."""
 
     def __init__(self) -> None:
-        self._noise_sum = 0.0
-        self._noise_n = 0
-        self._n = 0
-        self._outside = 0
-        self._max_z = 0.0
-        self._held: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
+        self._sum = 0.0
+        self._count = 0
+        self._held: list[np.ndarray] = []
         self._held_n = 0
 
-    def add(self, measured: np.ndarray, model: np.ndarray, model_sd: np.ndarray) -> None:
-        """One block: measured and predicted values and the prediction's σ, same unit, same
-        length. Non-finite samples (a block the model refused) are not scored."""
-        ok = np.isfinite(measured) & np.isfinite(model) & np.isfinite(model_sd)
-        n_ok = int(np.count_nonzero(ok))
-        if not n_ok:
+    def add(self, y: np.ndarray) -> None:
+        """The next finite samples of the signal, in time order."""
+        if not y.shape[0]:
             return
-        self._held.append((np.asarray(measured, float)[ok], np.asarray(model, float)[ok],
-                           np.asarray(model_sd, float)[ok]))
-        self._held_n += n_ok
+        self._held.append(y)
+        self._held_n += y.shape[0]
         if self._held_n >= CHUNK:
-            self._flush()
+            self.flush()
 
-    def _flush(self) -> None:
-        y, m, sd = (np.concatenate([h[i] for h in self._held]) for i in range(3))
-        self._held, self._held_n = [], 0
-        if y.shape[0] >= 5:
-            # noise_sigma falls back to 1 for noise-free data: that is 0 noise here
-            d2 = np.diff(y, 2)
-            noisy = bool(d2.max() > d2.min())   # np.ptp(d2) > 0, without np.ptp's wrapper
-            self._noise_sum += noise_sigma(y) ** 2 if noisy else 0.0
-            self._noise_n += 1
-        if self._noise_n == 0:
+    def flush(self) -> None:
+        """Estimate from what is held (at least 5 samples), however few."""
+        if self._held_n < 5:
             return
-        sigma = np.sqrt(sd ** 2 + self._noise_sum / self._noise_n)
-        scored = sigma > 0
-        z = np.abs(y[scored] - m[scored]) / sigma[scored]
-        self._n += int(z.shape[0])
-        self._outside += int(np.count_nonzero(z > 2.0))
-        if z.shape[0]:
-            self._max_z = max(self._max_z, float(z.max()))
+        y = np.concatenate(self._held)
+        self._held, self._held_n = [], 0
+        d2 = np.diff(y, 2)
+        noisy = bool(d2.max() > d2.min())  # noise_sigma returns 1 for noise-free data: 0 here
+        self._sum += noise_sigma(y) ** 2 if noisy else 0.0
+        self._count += 1
 
-    def result(self) -> tuple[float, float, float, int]:
-        """(fraction outside ±2σ, largest |y − ŷ|/σ, noise σ_n, samples scored); NaN for
-        the first three when nothing could be scored."""
+    @property
+    def sigma(self) -> float:
+        """σ_n so far (NaN before the first chunk)."""
+        return math.sqrt(self._sum / self._count) if self._count else math.nan
+
+
+class BandScore:
+    """Tally of one signal against the total and the parameter-only band."""
+
+    def __init__(self) -> None:
+        self.noise = NoiseEstimate()
+        self._n = 0
+        self._outside = 0
+        self._outside_param = 0
+        self._sum_z2 = 0.0
+        self._max_z = 0.0
+        self._held: list[tuple[np.ndarray, ...]] = []
+
+    def add(self, measured: np.ndarray, model: np.ndarray, sd_param: np.ndarray,
+            sd_disc: np.ndarray, scored: np.ndarray | None = None) -> np.ndarray:
+        """One block (same unit, same length): measured and predicted values, the
+        prediction's σ_θ and σ_δ, and which samples count (default all; non-finite ones
+        never). Returns the block's standardised residuals against the total band (NaN for
+        samples not scored or held for the first noise estimate)."""
+        y = np.asarray(measured, dtype=float)
+        finite = np.isfinite(y)
+        self.noise.add(y[finite])
+        ok = finite & np.isfinite(model) & np.isfinite(sd_param) & np.isfinite(sd_disc)
+        if scored is not None:
+            ok &= scored
+        z = np.full(y.shape[0], math.nan)
+        parts = (y[ok], np.asarray(model, float)[ok], np.asarray(sd_param, float)[ok],
+                 np.asarray(sd_disc, float)[ok])
+        if math.isnan(self.noise.sigma):
+            self._held.append(parts)
+            return z
         if self._held:
-            self._flush()
-        noise = math.sqrt(self._noise_sum / self._noise_n) if self._noise_n else math.nan
+            self._score(*(np.concatenate([h[i] for h in self._held]) for i in range(4)))
+            self._held = []
+        z[ok] = self._score(*parts)
+        return z
+
+    def _score(self, y, m, sd_param, sd_disc) -> np.ndarray:
+        sn2 = self.noise.sigma ** 2
+        total = np.sqrt(sd_param ** 2 + sd_disc ** 2 + sn2)
+        param = np.sqrt(sd_param ** 2 + sn2)
+        r = y - m
+        with np.errstate(divide="ignore", invalid="ignore"):
+            z = np.where(total > 0, r / total, math.nan)
+            zp = np.where(param > 0, r / param, math.nan)
+        good = np.isfinite(z)
+        az = np.abs(z[good])
+        self._n += int(az.shape[0])
+        self._outside += int(np.count_nonzero(az > 2.0))
+        self._outside_param += int(np.count_nonzero(np.abs(zp[good]) > 2.0))
+        self._sum_z2 += float(az @ az)
+        if az.shape[0]:
+            self._max_z = max(self._max_z, float(az.max()))
+        return z
+
+    def result(self) -> dict:
+        """{"outside": fraction outside ±2σ (total band), "outside_param": the same for the
+        parameter band, "max_z", "rms_z" (total band), "noise": σ_n, "samples"}; NaN for
+        the figures when nothing could be scored."""
+        if self._held:
+            self.noise.flush()
+            if not math.isnan(self.noise.sigma):
+                self._score(*(np.concatenate([h[i] for h in self._held]) for i in range(4)))
+            self._held = []
         if not self._n:
-            return math.nan, math.nan, noise, 0
-        return self._outside / self._n, self._max_z, noise, self._n
+            return {"outside": math.nan, "outside_param": math.nan, "max_z": math.nan,
+                    "rms_z": math.nan, "noise": self.noise.sigma, "samples": 0}
+        return {"outside": self._outside / self._n,
+                "outside_param": self._outside_param / self._n, "max_z": self._max_z,
+                "rms_z": math.sqrt(self._sum_z2 / self._n), "noise": self.noise.sigma,
+                "samples": self._n}

@@ -1,21 +1,32 @@
-"""The live SDVES overlay handed to the run engine (implements ``protocols.live.LiveModel``).
+"""The live overlay handed to the run engine (implements ``protocols.live.LiveModel``).
 
-Per block it predicts the force from the measured displacement with its exact parameter
-sensitivities, and the ±2σ band from the chosen fit's covariance (``models.sensitivities``).
-Under stress control it also predicts the strain from the imposed force (inverse SDVES) with
-its own band: the displacement's exact sensitivities du/dθ (implicit function theorem on the
-inverse's step equation) give σ_u = √(Vᵀ Σ V), and the strain ε = −ln(1 − u/L) has
-σ_ε = σ_u / (L − u) (column ``model_strain_sd``).
+Per block it predicts, from the chosen model (:class:`app.services.model_source
+.ModelChoice`: SDVES or PLM, a preset, a fit or the simulated packing), the force from the
+measured displacement — with the fit's force offset — and, under stress control, the strain
+from the imposed force (the inverse model; ε = −ln(1 − u/L), σ_ε = σ_u/(L − u)). Each
+prediction has two band parts, recorded as columns (``protocols.live.MODEL_COLUMNS``):
 
-Agreement with the data, reported in the run summary (``app.services.band_score``: σ² = σ_model² +
-σ_noise², σ_noise estimated from the measured signal, independent of the model):
-  * force: ``band_outside_fraction``, ``max_standardised_residual``, ``force_noise_sigma``
-    (N), ``model_band_samples``;
-  * strain (stress control only): ``strain_band_outside_fraction``,
-    ``strain_max_standardised_residual``, ``strain_noise_sigma`` (1),
-    ``model_strain_band_samples``;
-  * ``model_skipped_blocks``: blocks the model refused (bad samples), whose model columns
-    are NaN.
+  * parameter uncertainty σ_θ (``model_force_sd``, ``model_strain_sd``): the fit's
+    covariance through the sensitivities (``models.prediction``);
+  * model discrepancy σ_δ (``model_force_discrepancy_sd``, ``model_strain_discrepancy_sd``):
+    the fit's calibrated discrepancy for a run of this protocol, with the difference of two
+    tares (``models.fitting.discrepancy``); 0 for presets and the packing's truth.
+
+The scored signal (the force under strain control, the strain under stress control: there
+the force is the imposed input) is standardised against the total band with the measured
+signal's own noise (:mod:`app.services.band_score`; strain control scores the samples in
+contact, u > 0) and fed to the sequential adequacy test (columns ``model_adequacy`` and
+``model_misfit_sigma``, :mod:`app.services.adequacy`).
+
+The run summary (:meth:`FittedLiveModel.summary`, keys in docs/run-format.md): the bands'
+coverage (``band_outside_fraction`` against the total band, ``parameter_band_outside_fraction``
+against σ_θ and the noise only, ``rms_standardised_residual``, ``max_standardised_residual``,
+``force_noise_sigma``, ``model_band_samples``; under stress control the same with the
+prefix ``strain_``), the adequacy (``model_adequate``, ``model_inadequate_since``,
+``model_inadequate_first_flagged``, ``model_inadequate_residual_sigma``), whether the
+prediction extrapolates to a protocol the fit did not see (``model_extrapolation``,
+``model_fitted_protocols``, ``model_protocol``, ``model_discrepancy_scope``),
+``model_skipped_blocks`` and ``model_source``.
 """
 from __future__ import annotations
 
@@ -25,34 +36,40 @@ from typing import Mapping
 import numpy as np
 
 from core.geometry import log_strain_from_displacement
-from models.sensitivities import InverseSensitivityStream, SensitivityStream
+from models.fitting.discrepancy import Discrepancy
 
+from .adequacy import AdequacyMonitor
 from .band_score import BandScore
 from .model_source import ModelChoice
 
-__all__ = ["SDVESLiveModel"]
+__all__ = ["FittedLiveModel"]
 
-_BAND = "(linear propagation of the covariance through the exact sensitivities)"
+_BAND = ("σ² = σ_θ² + σ_δ² (+ the measured noise when scoring): σ_θ the fit's covariance "
+         "through the sensitivities, σ_δ the model discrepancy calibrated with the fit")
 
 
-class SDVESLiveModel:
-    """Live overlay of one :class:`ModelChoice`; reusable across runs (``start`` resets)."""
+class FittedLiveModel:
+    """Live overlay of one :class:`ModelChoice` for runs of ``protocol`` (its name, e.g.
+    "p1"; None: unknown, never an extrapolation); reusable across runs (``start`` resets)."""
 
-    def __init__(self, choice: ModelChoice):
+    def __init__(self, choice: ModelChoice, protocol: str | None = None):
         self.choice = choice
+        self.protocol = protocol
         self.control = "strain"
         self._length = math.nan
+        fm = choice.predictor
+        self._disc_force, self.extrapolating = fm.discrepancy_for("force", protocol)
+        self._disc_disp, _ = fm.discrepancy_for("displacement", protocol)
         self._reset()
 
     def _reset(self) -> None:
-        p = self.choice.params
-        cov = self.choice.cov if self.choice.cov is not None else np.zeros((7, 7))
-        self._force = SensitivityStream(p, cov=cov, u_before=0.0)
-        self._inverse = (InverseSensitivityStream(p, cov=cov) if self.control == "stress"
-                         else None)
-        self._force_score = BandScore()
-        self._strain_score = BandScore()
+        fm = self.choice.predictor
+        self._force = fm.force_stream(u_before=0.0)
+        self._inverse = fm.displacement_stream(u0=0.0) if self.control == "stress" else None
+        self._score = BandScore()
+        self.adequacy = AdequacyMonitor()
         self._skipped = 0
+        self._t_last = math.nan
 
     def start(self, control: str, geometry: Mapping[str, float]) -> None:
         if control not in ("strain", "stress"):
@@ -65,46 +82,98 @@ class SDVESLiveModel:
             self._length = length
         self._reset()
 
+    def _names(self) -> list[str]:
+        from protocols.live import MODEL_COLUMNS
+
+        return [name for name, _ in MODEL_COLUMNS[self.control]]
+
     def push(self, t: np.ndarray, measured: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
         n = t.shape[0]
         try:
-            F, _, sd = self._force.push(t, measured["displacement"])
-            out = {"model_force": F, "model_force_sd": sd}
+            F, sd = self._force.push(t, measured["displacement"])
+            disc_f = _other_run_sd(self._disc_force)
+            out = {"model_force": F, "model_force_sd": sd,
+                   "model_force_discrepancy_sd": np.full(n, disc_f)}
             if self.control == "stress":
                 assert self._inverse is not None
-                u_model, _, sd_u = self._inverse.push(t, measured["force"])
+                u_model, sd_u = self._inverse.push(t, measured["force"])
+                gap = self._length - u_model
                 out["model_strain"] = log_strain_from_displacement(u_model, self._length)
-                out["model_strain_sd"] = sd_u / (self._length - u_model)
+                out["model_strain_sd"] = sd_u / gap
+                out["model_strain_discrepancy_sd"] = _other_run_sd(self._disc_disp) / gap
         except ValueError:
             self._skipped += 1
-            names = ["model_force", "model_force_sd"] + (
-                ["model_strain", "model_strain_sd"] if self.control == "stress" else [])
-            return {k: np.full(n, np.nan) for k in names}
+            return {k: np.full(n, np.nan) for k in self._names()}
         if self.control == "strain":
-            self._force_score.add(np.asarray(measured["force"], dtype=float), F, sd)
+            y = np.asarray(measured["force"], dtype=float)
+            scored = np.asarray(measured["displacement"], dtype=float) > 0
+            z = self._score.add(y, F, sd, out["model_force_discrepancy_sd"], scored)
+            disc, unit_sd = self._disc_force, out["model_force_discrepancy_sd"]
+            band2 = sd ** 2 + unit_sd ** 2
         else:
-            # the force is the imposed input here and its band leaves out the strain
-            # camera's noise pushed through the stiff elastic term: only the predicted
-            # strain is scored against its band
-            self._strain_score.add(np.asarray(measured["strain"], dtype=float),
-                                   out["model_strain"], out["model_strain_sd"])
+            y = np.asarray(measured["strain"], dtype=float)
+            z = self._score.add(y, out["model_strain"], out["model_strain_sd"],
+                                out["model_strain_discrepancy_sd"])
+            disc, unit_sd = self._disc_disp, out["model_strain_discrepancy_sd"]
+            band2 = out["model_strain_sd"] ** 2 + unit_sd ** 2
+        out["model_adequacy"], out["model_misfit_sigma"] = self.adequacy.update(
+            t, z, self._weights(t, disc, unit_sd, band2))
         return out
+
+    def _weights(self, t: np.ndarray, disc: Discrepancy | None, disc_sd: np.ndarray,
+                 band2: np.ndarray) -> np.ndarray:
+        """Each sample's weight in the adequacy test, 1/(1 + s²T/Δt): s the discrepancy's
+        share of the total variance, T its correlation time (:mod:`app.services.adequacy`)."""
+        steps = np.diff(np.concatenate([[self._t_last], t]))
+        self._t_last = float(t[-1])
+        noise2 = self._score.noise.sigma ** 2
+        if disc is None or not disc.sd > 0 or not math.isfinite(noise2):
+            return np.ones(t.shape[0])
+        share = disc_sd ** 2 / np.maximum(band2 + noise2, 1e-300)
+        steps = np.where(np.isfinite(steps) & (steps > 0), steps, np.inf)
+        return 1.0 / (1.0 + share ** 2 * disc.corr_time / steps)
 
     def metadata(self) -> dict:
         # written before the run starts: describes both control modes
+        fm = self.choice.predictor
         return {**self.choice.metadata(),
-                "band": f"model_force ± 2·model_force_sd {_BAND}; under stress control also "
-                        f"model_strain ± 2·model_strain_sd (inverse model, du/dθ by the "
-                        f"implicit function theorem) {_BAND}"}
+                "band": f"model_force ± 2·√(model_force_sd² + model_force_discrepancy_sd²), "
+                        f"{_BAND}; under stress control also model_strain ± 2·√("
+                        f"model_strain_sd² + model_strain_discrepancy_sd²) (inverse model)",
+                "discrepancy_used": {
+                    "force": None if self._disc_force is None else self._disc_force.as_dict(),
+                    "displacement": None if self._disc_disp is None
+                    else self._disc_disp.as_dict()},
+                "protocol": self.protocol, "extrapolation": self.extrapolating,
+                "fitted_protocols": fm.protocols}
 
     def summary(self) -> dict:
-        out_f, z_f, noise_f, n_f = self._force_score.result()
-        s = {"band_outside_fraction": out_f, "max_standardised_residual": z_f,
-             "force_noise_sigma": noise_f, "model_band_samples": n_f,
-             "model_skipped_blocks": self._skipped, "model_source": self.choice.source}
-        if self.control == "stress":
-            out_e, z_e, noise_e, n_e = self._strain_score.result()
-            s.update({"strain_band_outside_fraction": out_e,
-                      "strain_max_standardised_residual": z_e,
-                      "strain_noise_sigma": noise_e, "model_strain_band_samples": n_e})
+        r = self._score.result()
+        keys = {"band_outside_fraction": r["outside"],
+                "parameter_band_outside_fraction": r["outside_param"],
+                "rms_standardised_residual": r["rms_z"],
+                "max_standardised_residual": r["max_z"]}
+        s: dict = {}
+        if self.control == "strain":
+            s.update(keys)
+            s.update({"force_noise_sigma": r["noise"], "model_band_samples": r["samples"]})
+        else:
+            # the force is the imposed input: not scored (its band would leave out the
+            # camera noise pushed through the stiff elastic term)
+            s.update({k: None for k in keys})
+            s.update({"force_noise_sigma": None, "model_band_samples": 0})
+            s.update({f"strain_{k}": v for k, v in keys.items()})
+            s.update({"strain_noise_sigma": r["noise"],
+                      "model_strain_band_samples": r["samples"]})
+        disc = self._disc_force if self.control == "strain" else self._disc_disp
+        s.update(self.adequacy.summary())
+        s.update({"model_extrapolation": self.extrapolating,
+                  "model_protocol": self.protocol,
+                  "model_fitted_protocols": self.choice.predictor.protocols,
+                  "model_discrepancy_scope": None if disc is None else disc.scope,
+                  "model_skipped_blocks": self._skipped, "model_source": self.choice.source})
         return s
+
+
+def _other_run_sd(disc: Discrepancy | None) -> float:
+    return 0.0 if disc is None else disc.other_run_sd()

@@ -1,8 +1,10 @@
-"""Which SDVES parameters the live overlay uses, and where they came from.
+"""Which model and parameters the live overlay uses, and where they came from.
 
 A model source is one of
   * a Table II preset name ("1a", "3c", … see ``models.PRESETS``; suspect rows warn),
-  * a ``fit.json`` written by ``softrig fit`` (its SDVES fit, with the covariance),
+  * a ``fit.json`` written by ``softrig fit``: its SDVES fit, else its PLM fit, with the
+    covariance, the force offset and the model discrepancy (``FIT.json#plm`` chooses the
+    PLM fit of a file holding both),
   * a run folder holding a fit (its ``fit.json``, else the last record of ``live_fits.jsonl``),
   * ``"packing"`` on a simulated rig: the simulated packing's own parameters (the truth).
 
@@ -21,6 +23,7 @@ import numpy as np
 
 import models
 from core.jsonio import to_jsonable
+from models.prediction import STREAMING, FittedModel
 from models.sensitivities import covariance_matrix
 
 __all__ = ["ModelChoice", "ModelSourceError", "resolve_model", "recent_fits", "FitRecord",
@@ -35,25 +38,47 @@ class ModelSourceError(ValueError):
 
 @dataclass
 class ModelChoice:
-    """The overlay's parameters with their covariance and provenance.
+    """The overlay's model and parameters with their uncertainty and provenance.
 
     Attributes:
-        params: SDVES parameters (SI); cov: 7×7 covariance in ``SENSITIVITY_PARAMS`` order
-            (None: no uncertainty known, the band is 0); source: what was chosen (kind,
-            name or path, run and rig of a fit); note: one line for the user.
+        params: SDVES parameters (SI), or None for a PLM fit; cov: 7×7 covariance in
+            ``SENSITIVITY_PARAMS`` order (None: no uncertainty known) — SDVES only;
+            source: what was chosen (kind, name or path, run and rig of a fit); note: one
+            line for the user; fitted: the predictor (:class:`models.prediction.FittedModel`:
+            model, parameters, covariance factor, force offset, discrepancy, the fitted
+            protocols); built from ``params`` when not given.
     """
 
-    params: models.SDVESParams
+    params: models.SDVESParams | None
     cov: np.ndarray | None
     source: dict = field(default_factory=dict)
     note: str = ""
+    fitted: FittedModel | None = None
+
+    def __post_init__(self) -> None:
+        if self.fitted is None:
+            if self.params is None:
+                raise ValueError("a model choice needs SDVES parameters or a fitted model")
+            self.fitted = FittedModel("sdves", self.params.as_dict())
+
+    @property
+    def predictor(self) -> FittedModel:
+        assert self.fitted is not None
+        return self.fitted
 
     def metadata(self) -> dict:
         """Plain-JSON record for the run's metadata."""
-        return to_jsonable({"source": self.source, "note": self.note,
-                            "params": self.params.as_dict(),
-                            "cov_order": list(SDVES_FIELDS),
-                            "cov": None if self.cov is None else self.cov})
+        fm = self.predictor
+        return to_jsonable({"source": self.source, "note": self.note, "model": fm.model,
+                            "params": (self.params.as_dict() if self.params is not None
+                                       else fm.params),
+                            "cov_order": list(SDVES_FIELDS) if fm.model == "sdves"
+                            else fm.free,
+                            "cov": (self.cov if fm.model == "sdves" else
+                                    (None if fm.factor is None else fm.factor @ fm.factor.T)),
+                            "free": fm.free,
+                            "cov_factor": fm.factor, "offset": fm.offset,
+                            "discrepancy": fm.discrepancy, "fitted_protocols": fm.protocols})
 
 
 @dataclass
@@ -88,31 +113,54 @@ def choice_from_preset(name: str) -> ModelChoice:
 
 
 def _fit_dict_choice(fit: dict, source: dict, what: str) -> ModelChoice:
+    """The choice of one fit (a FitResult's dict or a live-fit record, SDVES by default)."""
+    model = fit.get("model", "sdves")
+    if model not in STREAMING:
+        raise ModelSourceError(f"{what}: a {model} fit cannot drive the live overlay (SDVES "
+                               "or PLM fits can)")
     try:
-        params = models.SDVESParams(**{k: float(fit["params"][k]) for k in SDVES_FIELDS})
-    except (KeyError, TypeError, ValueError) as exc:
-        raise ModelSourceError(f"{what}: no usable SDVES parameters ({exc})") from None
-    cov = None
-    if fit.get("cov") is not None and fit.get("free"):
-        try:
-            cov = covariance_matrix(fit["free"], fit["cov"])
-        except ValueError as exc:
-            raise ModelSourceError(f"{what}: {exc}") from None
-    note = f"fit {what}" + ("" if cov is not None else " (no covariance: the band is 0)")
-    return ModelChoice(params, cov, source, note)
+        fitted = FittedModel.from_fit({**fit, "model": model})
+    except ValueError as exc:
+        raise ModelSourceError(f"{what}: {exc}") from None
+    params = cov = None
+    if model == "sdves":
+        params = models.SDVESParams(**{k: fitted.params[k] for k in SDVES_FIELDS})
+        if fit.get("cov") is not None and fit.get("free"):
+            try:
+                cov = covariance_matrix(fit["free"], fit["cov"])
+            except ValueError as exc:
+                raise ModelSourceError(f"{what}: {exc}") from None
+    source = {**source, "model": model}
+    note = f"{model.upper()} fit {what}" + ("" if fitted.factor is not None
+                                             else " (no covariance: the band is 0)")
+    return ModelChoice(params, cov, source, note, fitted)
 
 
 def choice_from_fit_file(path: str | Path) -> ModelChoice:
-    """The SDVES fit of a ``softrig fit`` output file."""
-    path = Path(path)
+    """The SDVES fit of a ``softrig fit`` output file, else its PLM fit; ``FILE#plm`` (or
+    ``#sdves``) chooses."""
+    text = str(path)
+    wanted = None
+    if "#" in Path(text).name:
+        text, wanted = text.rsplit("#", 1)
+    path = Path(text)
     try:
         data = json.loads(path.read_text())
     except (OSError, json.JSONDecodeError) as exc:
         raise ModelSourceError(f"cannot read the fit file {path}: {exc}") from None
-    fit = data.get("models", {}).get("sdves") if isinstance(data, dict) else None
-    if fit is None:
-        raise ModelSourceError(f"{path} holds no SDVES fit (run `softrig fit --model sdves`)")
+    fits = data.get("models", {}) if isinstance(data, dict) else {}
+    if wanted is not None:
+        if wanted not in fits:
+            raise ModelSourceError(f"{path} holds no {wanted} fit (it holds "
+                                   f"{', '.join(fits) or 'none'})")
+        name = wanted
+    else:
+        name = next((m for m in ("sdves", "plm") if m in fits), None)
+    if name is None:
+        raise ModelSourceError(f"{path} holds no SDVES or PLM fit (run `softrig fit --model "
+                               "sdves` or `--model plm`)")
     runs = data.get("runs", [])
+    fit = {"model": name, **fits[name]}
     return _fit_dict_choice(fit, {"kind": "fit", "path": str(path), "runs": runs,
                                   "rms": fit.get("rms")}, f"{path} (on {', '.join(map(str, runs))})")
 
@@ -202,13 +250,13 @@ def resolve_model(spec: str | None, rig_name: str, rig_config: dict, protocol: A
             raise ModelSourceError(f"--model packing: rig {rig_name} is not simulated")
         return ModelChoice(packing, None, {"kind": "simulated packing"},
                            "the simulated packing's own parameters (the truth)")
-    path = Path(spec)
+    path = Path(spec.rsplit("#", 1)[0]) if "#" in Path(spec).name else Path(spec)
     if path.is_dir():
         return _choice_from_run(path)
     if path.suffix == ".json" or path.exists():
         if not path.exists():
             raise ModelSourceError(f"--model {spec}: no such file")
-        return choice_from_fit_file(path)
+        return choice_from_fit_file(spec)
     if spec in models.PRESETS:
         return choice_from_preset(spec)
     from core.validate import closest

@@ -17,7 +17,7 @@ from core.geometry import (displacement_from_strain_3d,
 from protocols.runs import protocol_of_run
 
 from .live_fit import LIVE_FIT_MAX_SAMPLES, fit_snapshot
-from .live_model import SDVESLiveModel
+from .live_model import FittedLiveModel
 from .model_source import default_preset, packing_params, resolve_model
 
 __all__ = ["model_params_for", "live_model_for", "start_live_fitter",
@@ -33,15 +33,20 @@ def model_params_for(rig_config: dict, protocol, preset: str | None = None):
     Table II set, a fit.json or a run folder) if given, else the rig's simulated packing,
     else the protocol's literature preset. Raises KeyError/ValueError for a bad source."""
     if preset:  # a preset name, a fit.json or a run folder holding a fit
-        return resolve_model(preset, "", rig_config, protocol).params
+        params = resolve_model(preset, "", rig_config, protocol).params
+        if params is None:
+            raise ValueError(f"{preset} is a PLM fit: previews, dry runs and live fits use "
+                             "SDVES parameters (choose an SDVES source)")
+        return params
     return packing_params(rig_config) or models.preset(default_preset(protocol))
 
 
 def live_model_for(rig, protocol, source: str | None,
-                   runs_dir: str | Path = "runs") -> SDVESLiveModel:
+                   runs_dir: str | Path = "runs") -> FittedLiveModel:
     """The live overlay for a run (see :func:`app.services.model_source.resolve_model` for
     ``source``: a preset name, a fit.json, a run folder, or None for the rig's default)."""
-    return SDVESLiveModel(resolve_model(source, rig.name, rig.config, protocol, runs_dir))
+    return FittedLiveModel(resolve_model(source, rig.name, rig.config, protocol, runs_dir),
+                           protocol=protocol.name)
 
 
 def start_live_fitter(rig, protocol, folder, source: str | None, every: float,

@@ -14,15 +14,17 @@ tares, 2·``tare_sd``²).
 
 Calibration (:func:`estimate`): from residual series r (model − data, in time order) of
 runs that a fit predicts — its own (in-sample) or held-out ones (leave-one-run-out,
-leave-one-protocol-out) — by the moments of an AR(1) process in white noise: with
-γ_k = mean(r_n r_{n+k}) pooled over the series, γ₁ = sd²·ρ, γ₂ = sd²·ρ² (the white noise
-does not correlate), so ρ = γ₂/γ₁ (at most e^(−Δt/T), T the longest series: a longer correlation cannot be
-told) and sd² = γ₁/ρ; no noise estimate is needed. The raw (not
-mean-removed) moments count a systematic offset as discrepancy. When γ₁/γ₀ is not
-significantly positive (below 3/√N, N the samples: white residuals) the discrepancy is 0:
-a model that describes the data to the noise gets no extra band. For held-out runs the
+leave-one-protocol-out) — with the autocovariances γ_k = mean(r_n r_{n+k}) pooled over the
+series. The white noise adds to γ₀ only, so the discrepancy's variance is read from the
+correlated part: sd² = γ₁/ρ₁ with ρ₁ = e^(−Δt/T) its correlation over one step, and its
+correlation time T is the integral time scale Δt·Σ_{k>=1} γ_k/γ₁ summed up to the first lag
+where γ_k <= 0 (for an AR(1) process exactly its time constant; the residuals of a smooth
+misfit decorrelate over the protocol's own time scales). No noise estimate is needed. The
+raw (not mean-removed) moments count a systematic offset as discrepancy. When γ₁/γ₀ is not
+significantly positive (below 3/√N, N the samples: white residuals) the discrepancy is 0: a
+model that describes the data to the noise gets no extra band. For held-out runs the
 residual also holds the prediction's parameter error σ_θ (smooth, so it correlates like δ):
-its mean square is subtracted, sd² = max(γ₁/ρ − mean σ_θ², 0).
+its mean square is subtracted, sd² = max(γ₁/ρ₁ − mean σ_θ², 0).
 """
 from __future__ import annotations
 
@@ -92,11 +94,6 @@ class Discrepancy:
         """σ of δ plus the tare difference, for predicting another run (same unit)."""
         return math.hypot(self.sd, math.sqrt(2.0) * self.tare_sd)
 
-    def correlation(self, dt: float) -> float:
-        """Autocorrelation of δ over a time step ``dt`` (s)."""
-        if not (self.sd > 0 and self.corr_time > 0):
-            return 0.0
-        return math.exp(-abs(dt) / self.corr_time)
 
 
 def estimate(series: Sequence[tuple[np.ndarray, np.ndarray, np.ndarray | None]], *,
@@ -112,38 +109,49 @@ def estimate(series: Sequence[tuple[np.ndarray, np.ndarray, np.ndarray | None]],
         :class:`Discrepancy` (sd 0 when no significant correlation is found or fewer than
         10 samples are given).
     """
-    g0 = g1 = g2 = 0.0
-    n0 = n1 = n2 = 0
+    cov_sum: np.ndarray = np.zeros(0)
+    cov_n: np.ndarray = np.zeros(0)
+    n0 = 0
     param2 = 0.0
-    steps, spans = [], []
+    steps = []
     for t, r, sd_param in series:
         r = np.asarray(r, dtype=float)
         n = r.shape[0]
         if n < 3:
             continue
-        g0 += float(r @ r)
-        g1 += float(r[1:] @ r[:-1])
-        g2 += float(r[2:] @ r[:-2])
-        n0, n1, n2 = n0 + n, n1 + n - 1, n2 + n - 2
+        lags = _lag_products(r)
+        if lags.shape[0] > cov_sum.shape[0]:
+            cov_sum = np.concatenate([cov_sum, np.zeros(lags.shape[0] - cov_sum.shape[0])])
+            cov_n = np.concatenate([cov_n, np.zeros(lags.shape[0] - cov_n.shape[0])])
+        cov_sum[:lags.shape[0]] += lags
+        cov_n[:lags.shape[0]] += n - np.arange(lags.shape[0])
+        n0 += n
         if sd_param is not None:
             param2 += float(np.sum(np.asarray(sd_param, dtype=float) ** 2))
-        t = np.asarray(t, dtype=float)
-        steps.append(float(np.median(np.diff(t))))
-        spans.append(float(t[-1] - t[0]))
+        steps.append(float(np.median(np.diff(np.asarray(t, dtype=float)))))
     runs, protocols = list(runs), list(protocols)
     kw = dict(unit=unit, method=method, samples=n0, runs=runs, protocols=protocols,
               scope=scope, tare_sd=float(tare_sd))
-    if n0 < 10 or g0 <= 0:
+    if n0 < 10 or cov_sum.shape[0] < 3 or cov_sum[0] <= 0:
         return Discrepancy(0.0, 0.0, lag1=math.nan, **kw)  # type: ignore[arg-type]
-    c0, c1, c2 = g0 / n0, g1 / n1, g2 / n2
-    lag1 = c1 / c0
-    if lag1 <= SIGNIFICANCE / math.sqrt(n0) or c1 <= 0:
+    gamma = cov_sum / cov_n
+    lag1 = float(gamma[1] / gamma[0])
+    if lag1 <= SIGNIFICANCE / math.sqrt(n0) or gamma[1] <= 0:
         return Discrepancy(0.0, 0.0, lag1=lag1, **kw)  # type: ignore[arg-type]
-    dt = float(np.median(steps)) if steps else math.nan
-    # the data cannot tell a correlation longer than the longest series: ρ at most that
-    top = math.exp(-dt / max(spans)) if math.isfinite(dt) and dt > 0 else 1.0 - 1e-12
-    rho = min(max(c2 / c1, 1e-12), top)
-    var = min(c1 / rho, c0) - param2 / n0
+    dt = float(np.median(steps))
+    positive = gamma[1:] > 0
+    last = int(np.argmin(positive)) if not positive.all() else positive.shape[0]
+    corr_time = dt * float(np.sum(gamma[1:1 + last])) / float(gamma[1])
+    rho1 = math.exp(-dt / corr_time) if corr_time > 0 else 0.0
+    var = min(float(gamma[1]) / max(rho1, 1e-12), float(gamma[0])) - param2 / n0
     sd = math.sqrt(max(var, 0.0))
-    corr_time = -dt / math.log(rho) if sd > 0 and math.isfinite(dt) else 0.0
-    return Discrepancy(sd, corr_time, lag1=lag1, **kw)  # type: ignore[arg-type]
+    return Discrepancy(sd, corr_time if sd > 0 else 0.0, lag1=lag1,
+                       **kw)  # type: ignore[arg-type]
+
+
+def _lag_products(r: np.ndarray) -> np.ndarray:
+    """Σ_n r_n r_{n+k} for k = 0 … ⌊n/2⌋ (FFT, O(n log n))."""
+    n = r.shape[0]
+    size = 1 << int(2 * n - 1).bit_length()
+    f = np.fft.rfft(r, size)
+    return np.fft.irfft(f * np.conj(f), size)[: n // 2 + 1]
