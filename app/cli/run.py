@@ -46,16 +46,24 @@ def _parse_segments(text: str | None) -> tuple[int, ...]:
 
 
 class _Progress:
-    """One-line progress bar on stderr from runner events (throttled in wall time)."""
+    """One-line progress bar on stderr from runner events (throttled in wall time); with the
+    live model, its adequacy flag ("model inadequate since t = …, residuals N σ")."""
 
-    def __init__(self, protocol, stream=None):
+    def __init__(self, protocol, stream=None, live=None):
         self.protocol = protocol
+        self.live = live
         self.stream = sys.stderr if stream is None else stream   # the stderr of now, not of import
         self.segment = ""
         self._last = 0.0
         self._wall0 = time.monotonic()
         self.quantity = "F" if protocol.control == "strain" else "P"
         self.unit = "N" if protocol.control == "strain" else "kPa"
+
+    def _adequacy(self) -> str:
+        """The live model's flag for the progress line ("" while adequate or without one)."""
+        monitor = getattr(self.live, "adequacy", None)
+        text = monitor.message() if monitor is not None else ""
+        return f"  {text.upper()}" if text else ""
 
     def handle(self, event) -> None:
         if event.kind == "setup":
@@ -74,7 +82,8 @@ class _Progress:
             bar = "#" * int(30 * frac) + "-" * (30 - int(30 * frac))
             self.stream.write(f"\r[{bar}] {100 * frac:5.1f}%  t={event.data['elapsed']:8.0f} s  "
                               f"ETA {eta:6.1f} s  {self.quantity}={value:9.4g} {self.unit}  "
-                              f"ε={100 * event.data['strain']:.3f}%  {self.segment[:28]:28s}")
+                              f"ε={100 * event.data['strain']:.3f}%  {self.segment[:28]:28s}"
+                              + self._adequacy())
             self.stream.flush()
         elif event.kind == "safe_state":
             self.stream.write("\nsafe state: stopping and retracting the stage, venting, "
@@ -151,7 +160,7 @@ def cmd_run(args) -> int:
                             control=proto.control, height=proto.height, rig_config=rig.config)
     runner = Runner(rig, proto, options, block_sinks=[fitter.sink] if fitter else ())
     try:
-        res, signal_code = _execute(runner, proto)
+        res, signal_code = _execute(runner, proto, live)
     finally:
         rig.close()
         if fitter is not None:
@@ -161,13 +170,14 @@ def cmd_run(args) -> int:
     return signal_code if signal_code and res.status != "completed" else code
 
 
-def _execute(runner, proto):
-    """Run ``runner`` on an engine thread with the progress bar on stderr and the signals of
-    :mod:`app.cli.interrupts` routed to it. Returns (RunResult, exit code of the signal that ended
-    the run or None); re-raises what ``run()`` raised before anything moved."""
+def _execute(runner, proto, live=None):
+    """Run ``runner`` on an engine thread with the progress bar on stderr (and the flag of
+    the live model ``live``) and the signals of :mod:`app.cli.interrupts` routed to it.
+    Returns (RunResult, exit code of the signal that ended the run or None); re-raises what
+    ``run()`` raised before anything moved."""
     from app.cli.interrupts import RunInterrupts
 
-    progress = _Progress(proto)
+    progress = _Progress(proto, live=live)
     result = {}
 
     def engine():
@@ -299,7 +309,7 @@ def cmd_rerun(args) -> int:
                          metadata={"protocol_source": proto.source(),
                                    "rerun_of": str(run.folder)})
     try:
-        res, signal_code = _execute(Runner(rig, proto, options), proto)
+        res, signal_code = _execute(Runner(rig, proto, options), proto, live)
     finally:
         rig.close()
     code = _print_summary(proto, res, no_figure=args.no_figure)

@@ -30,6 +30,10 @@ import numpy as np
 
 __all__ = ["ColumnStore", "BlockInbox", "Envelope", "Decimation", "plan_decimation"]
 
+#: the factor that marks a derived column √(a² + b²) in ``ColumnStore.differences`` (no
+#: a − f·b has an infinite factor)
+HYPOT = float("inf")
+
 
 class ColumnStore:
     """Growing, column-major float64 table appended block by block.
@@ -38,9 +42,12 @@ class ColumnStore:
         columns: names of the recorded columns, in the order of the blocks' columns.
         capacity: rows preallocated (grows by doubling).
         differences: derived columns ``name → (a, b)`` holding ``a − b``, or
-            ``name → (a, b, f)`` holding ``a − f·b``, computed on append (the residual of the
-            live model: ``{"residual": ("force", "model_force")}``; the edge of its ±2σ band:
-            ``("model_strain", "model_strain_sd", -2.0)``).
+            ``name → (a, b, f)`` holding ``a − f·b``, or ``name → ("hypot", a, b)`` holding
+            √(a² + b²) (b None: a itself), computed on append in the order given, so a later
+            one may use an earlier one (the residual of the live model: ``{"residual":
+            ("force", "model_force")}``; its band's σ: ``("hypot", "model_strain_sd",
+            "model_strain_discrepancy_sd")``; the band's edge: ``("model_strain",
+            "model_strain_band", -2.0)``).
     Not thread-safe: confine it to one thread (the GUI thread).
     """
 
@@ -51,11 +58,16 @@ class ColumnStore:
                  differences: dict[str, tuple] | None = None,
                  background_growth: bool = True):
         self.recorded = list(columns)
-        self.differences: dict[str, tuple[str, str, float]] = {}
+        #: derived columns in order: name → (a, b, f) for a − f·b, or (a, b, HYPOT)
+        self.differences: dict[str, tuple[str, str | None, float]] = {}
         for name, spec in (differences or {}).items():
-            a, b, f = (*spec, 1.0) if len(spec) == 2 else spec
-            if a not in self.recorded or b not in self.recorded:
-                raise ValueError(f"derived column {name!r} needs recorded columns {a!r}, {b!r}")
+            if spec[0] == "hypot":
+                a, b, f = spec[1], spec[2], HYPOT
+            else:
+                a, b, f = (*spec, 1.0) if len(spec) == 2 else spec
+            known = self.recorded + list(self.differences)
+            if a not in known or (b is not None and b not in known):
+                raise ValueError(f"derived column {name!r} needs columns {a!r}, {b!r}")
             self.differences[name] = (a, b, float(f))
         self.columns = self.recorded + [n for n in self.differences if n not in self.recorded]
         self._index = {c: i for i, c in enumerate(self.columns)}
@@ -157,16 +169,24 @@ class ColumnStore:
             self._finish_growth(self._growth)  # old rows change: the background copy must be complete
         i = self._index[name]
         self._data[i, :self._n] = values
+        changed = {name}
         for dname, (a, b, _) in self.differences.items():
-            if name in (a, b):
+            if a in changed or b in changed:
                 self._derive(dname, 0, self._n)
+                changed.add(dname)
         self.version += 1
 
     def _derive(self, name: str, lo: int, hi: int) -> None:
-        """Rows lo:hi of the derived column ``name``: a − f·b."""
+        """Rows lo:hi of the derived column ``name``: a − f·b, or √(a² + b²)."""
         a, b, f = self.differences[name]
         out = self._data[self._index[name], lo:hi]
-        if f == 1.0:
+        if f == HYPOT:
+            if b is None:
+                out[:] = self._data[self._index[a], lo:hi]
+            else:
+                np.hypot(self._data[self._index[a], lo:hi], self._data[self._index[b], lo:hi],
+                         out=out)
+        elif f == 1.0:
             np.subtract(self._data[self._index[a], lo:hi], self._data[self._index[b], lo:hi],
                         out=out)
         else:

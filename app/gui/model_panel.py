@@ -88,6 +88,17 @@ class ModelPanel(QtWidgets.QGroupBox):
         self.source_label = QtWidgets.QLabel()
         self.source_label.setWordWrap(True)
         layout.addWidget(self.source_label)
+        #: the live model's adequacy flag (hidden while the model describes the packing)
+        self.adequacy_banner = QtWidgets.QLabel()
+        self.adequacy_banner.setWordWrap(True)
+        self.adequacy_banner.setStyleSheet("background: #fdd; color: #900; font-weight: bold; "
+                                           "padding: 4px; border: 1px solid #c66")
+        self.adequacy_banner.setToolTip("a sequential test (CUSUM) on the standardised "
+                                        "residuals of the live model against its total band "
+                                        "(parameters, discrepancy, noise): the model no "
+                                        "longer describes the packing")
+        self.adequacy_banner.hide()
+        layout.addWidget(self.adequacy_banner)
         self.table = QtWidgets.QTableWidget(len(PARAM_ROWS), 3)
         self.table.setHorizontalHeaderLabels(["value", "± std. error", "unit"])
         self.table.setVerticalHeaderLabels([label for _, label, _, _ in PARAM_ROWS])
@@ -169,6 +180,18 @@ class ModelPanel(QtWidgets.QGroupBox):
         else:
             self.fit_button.setToolTip("fit SDVES to the data shown (off the GUI thread), "
                                        "starting from the chosen set")
+
+    def show_adequacy(self, flag: tuple[float, float, float] | None, t0: float = 0.0) -> None:
+        """The banner for a flagged live model: (since, first flagged, residuals σ) with the
+        times in rig time (shown since ``t0``, the run's start); None hides it."""
+        if flag is None:
+            self.adequacy_banner.hide()
+            return
+        since, flagged, sigma = flag
+        self.adequacy_banner.setText(
+            f"MODEL INADEQUATE since t = {since - t0:.0f} s (flagged at {flagged - t0:.0f} s), "
+            f"residuals {sigma:.3g} σ: the model no longer describes the packing")
+        self.adequacy_banner.show()
 
     @property
     def preset(self) -> str | None:

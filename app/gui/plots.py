@@ -69,21 +69,35 @@ class Panel:
     yunits: str | None = None
 
 
-#: Derived columns per control mode: the residual, name → (measured, model), and under stress
-#: control the edges of the strain band, name → (model, σ column, −2 or 2): model ± 2σ.
+#: Derived columns per control mode, in order: the live model's total band σ,
+#: name → ("hypot", parameter σ, discrepancy σ); the residual, name → (measured, model); and
+#: under stress control the edges of the strain band, name → (model, σ column, −2 or 2):
+#: model ± 2σ.
 RESIDUALS: dict[str, dict[str, tuple]] = {
-    "strain": {"residual": ("force", "model_force")},
-    "stress": {"residual": ("strain", "model_strain"),
-               "model_strain_hi": ("model_strain", "model_strain_sd", -2.0),
-               "model_strain_lo": ("model_strain", "model_strain_sd", 2.0)}}
+    "strain": {"model_force_band": ("hypot", "model_force_sd", "model_force_discrepancy_sd"),
+               "residual": ("force", "model_force")},
+    "stress": {"model_strain_band": ("hypot", "model_strain_sd",
+                                     "model_strain_discrepancy_sd"),
+               "residual": ("strain", "model_strain"),
+               "model_strain_hi": ("model_strain", "model_strain_band", -2.0),
+               "model_strain_lo": ("model_strain", "model_strain_band", 2.0)}}
 
 
 def derived_columns(control: str, columns) -> dict[str, tuple]:
     """The :data:`RESIDUALS` of ``control`` whose inputs are among ``columns`` (a run
-    recorded before a column existed, e.g. ``model_strain_sd``, gets the others)."""
+    recorded before a column existed, e.g. ``model_strain_sd``, gets the others; one without
+    the discrepancy columns gets the parameter band alone)."""
     have = set(columns)
-    return {name: spec for name, spec in RESIDUALS[control].items()
-            if spec[0] in have and spec[1] in have}
+    out: dict[str, tuple] = {}
+    for name, spec in RESIDUALS[control].items():
+        if spec[0] == "hypot":
+            if spec[1] in have:
+                out[name] = ("hypot", spec[1], spec[2] if spec[2] in have else None)
+                have.add(name)
+        elif spec[0] in have and spec[1] in have:
+            out[name] = spec
+            have.add(name)
+    return out
 
 
 #: Columns of a fit overlay (:meth:`LivePlots.set_fit`) and its derived residual.
@@ -101,9 +115,9 @@ LAYOUTS: dict[str, tuple[Panel, ...]] = {
               yunits="N"),
         Panel("residual", "Residual", "measured − SDVES",
               (Trace("residual", "residual", "residual"),
-               # the live model's ±2σ band (parameter uncertainty of the chosen fit)
-               Trace("model_force_sd", "model ±2σ", "band", 2.0),
-               Trace("model_force_sd", "model −2σ", "band", -2.0),
+               # the live model's ±2σ band (parameters and discrepancy of the chosen fit)
+               Trace("model_force_band", "model ±2σ", "band", 2.0),
+               Trace("model_force_band", "model −2σ", "band", -2.0),
                Trace("fit_residual", "measured − fit", "fitres", source="fit")), yunits="N"),
         Panel("strain", "Strain", "strain (%)",
               (Trace("strain", "measured", "strain", 100.0),
@@ -121,14 +135,14 @@ LAYOUTS: dict[str, tuple[Panel, ...]] = {
         Panel("strain", "Strain", "strain (%)",
               (Trace("strain", "measured", "strain", 100.0),
                Trace("model_strain", "SDVES (live)", "model", 100.0),
-               # the inverse model's ±2σ band (parameter uncertainty of the chosen fit)
+               # the inverse model's ±2σ band (parameters and discrepancy of the fit)
                Trace("model_strain_hi", "model ±2σ", "band", 100.0),
                Trace("model_strain_lo", "model −2σ", "band", 100.0),
                Trace("fit_strain", "SDVES (fit)", "fit", 100.0, source="fit"))),
         Panel("residual", "Residual", "measured − SDVES (% strain)",
               (Trace("residual", "residual", "residual", 100.0),
-               Trace("model_strain_sd", "model ±2σ", "band", 200.0),
-               Trace("model_strain_sd", "model −2σ", "band", -200.0),
+               Trace("model_strain_band", "model ±2σ", "band", 200.0),
+               Trace("model_strain_band", "model −2σ", "band", -200.0),
                Trace("fit_residual", "measured − fit", "fitres", 100.0, source="fit"))),
         Panel("loop", "Pressure against strain", "pressure",
               (Trace("pressure", "measured", "data", 1.0, "strain", 100.0),
@@ -258,6 +272,9 @@ class LivePlots(QtWidgets.QWidget):
         self.overlays: list[tuple[str, ColumnStore, list]] = []
         #: per plot key, the (x, y) bounds of the overlays' curves (display units)
         self.overlay_bounds: dict[str, tuple[Bounds | None, Bounds | None]] = {}
+        #: the live model's inadequacy marks on the time plots: (since, flagged) rig times
+        self.adequacy_marks: tuple[float, float] | None = None
+        self._mark_items: list[tuple[pg.PlotItem, pg.InfiniteLine]] = []
 
     # ------------------------------------------------------------------ set-up
     def attach(self, store: ColumnStore | None, control: str) -> None:
@@ -268,6 +285,7 @@ class LivePlots(QtWidgets.QWidget):
             self._build(control)
         else:
             self.set_overlays([])
+        self.set_adequacy(None)
         self.stores = {"run": store, "fit": None}
         self.hint.setVisible(store is None)
         self.readout.clear()
@@ -280,6 +298,32 @@ class LivePlots(QtWidgets.QWidget):
             plot.enableAutoRange()
         self._drawn_version = None
         self.refresh()
+
+    def set_adequacy(self, marks: tuple[float, float] | None) -> None:
+        """Mark on every time plot where the live model stopped describing the packing:
+        (since, first flagged), rig times in s (:func:`app.services.adequacy
+        .flag_of_columns`) — a dashed line at the change point, a solid one at the flag;
+        None removes the marks."""
+        for plot, line in self._mark_items:
+            plot.removeItem(line)
+        self._mark_items = []
+        self.adequacy_marks = marks
+        if marks is None or self.control is None:
+            return
+        t0 = self.t0
+        for panel in self._panels():
+            if panel.xy:
+                continue
+            plot = self.plots[panel.key]
+            for t, dash, label in ((marks[0], QtCore.Qt.PenStyle.DashLine, "model inadequate"),
+                                   (marks[1], QtCore.Qt.PenStyle.SolidLine, None)):
+                line = pg.InfiniteLine(pos=t - t0, angle=90, movable=False,
+                                       pen=pg.mkPen(color=(200, 0, 0), width=1, style=dash),
+                                       label=label if panel is self._panels()[0] else None,
+                                       labelOpts={"position": 0.9, "color": (200, 0, 0)})
+                line.setZValue(3)
+                plot.addItem(line, ignoreBounds=True)
+                self._mark_items.append((plot, line))
 
     def set_fit(self, fit_store: ColumnStore | None) -> None:
         """Show (or with None, remove) a fit overlay: a store with :data:`FIT_COLUMNS`."""

@@ -24,21 +24,34 @@ def pyplot():
 def draw_band(ax, x, model, data, step: int, fill: bool = True, column: str = "model_force_sd",
               scale: float = 1.0, unit: str = "N") -> None:
     """The live model's ±2σ band around ``model`` (already × ``scale``) on ``ax``: σ from
-    ``column`` (``model_force_sd`` in N, or ``model_strain_sd``), drawn × ``scale`` (display
-    ``unit``); filled over a monotonic x (time), as two thin lines otherwise; nothing when the
-    run has no band (older runs, or a model without covariance)."""
+    ``column`` (``model_force_sd`` in N, or ``model_strain_sd``) combined with its
+    discrepancy column (``model_force_discrepancy_sd`` …) where the run has one,
+    σ = √(σ_θ² + σ_δ²), drawn × ``scale`` (display ``unit``); filled over a monotonic x
+    (time), as two thin lines otherwise; nothing when the run has no band (older runs, or a
+    model without covariance or discrepancy)."""
     if column not in data:
         return
     sd = data[column][::step] * scale
+    disc = column.replace("_sd", "_discrepancy_sd")
+    parts = "fit covariance"
+    if disc in data:
+        sd = np.hypot(sd, data[disc][::step] * scale)
+        parts = "fit covariance and model discrepancy"
     if not (sd > 0).any():
         return
     lo, hi = model - 2 * sd, model + 2 * sd
-    label = f"model ±2σ (fit covariance; 2σ ≤ {2 * float(np.nanmax(sd)):.2g} {unit})"
+    label = f"model ±2σ ({parts}; 2σ ≤ {2 * float(np.nanmax(sd)):.2g} {unit})"
     if fill:
         ax.fill_between(x, lo, hi, alpha=0.3, linewidth=0, label=label)
     else:
         ax.plot(x, hi, lw=0.5, color="C1", alpha=0.6, label=label)
         ax.plot(x, lo, lw=0.5, color="C1", alpha=0.6)
+
+
+def model_name(run) -> str:
+    """The live model of a run, as the figures name it ("SDVES", "PLM")."""
+    model = run.metadata.get("model") or {}
+    return str(model.get("model", "sdves")).upper() if isinstance(model, dict) else "SDVES"
 
 
 def run_figure(run, out: Path, max_blocks: int = FIGURE_BLOCKS) -> Path:
@@ -53,7 +66,8 @@ def run_figure(run, out: Path, max_blocks: int = FIGURE_BLOCKS) -> Path:
              else ["time", "pressure", "setpoint_pressure", "strain", "model_strain", "force",
                    "model_force"])
     # the live model's bands (force; under stress control also strain)
-    drawn += [c for c in ("model_force_sd", "model_strain_sd") if c in run.columns]
+    drawn += [c for c in ("model_force_sd", "model_strain_sd", "model_force_discrepancy_sd",
+                          "model_strain_discrepancy_sd") if c in run.columns]
     red = run.reduce(max_blocks, columns=drawn)
     env, mean = red.envelope(), red.mean
     t = env["time"]
@@ -65,7 +79,7 @@ def run_figure(run, out: Path, max_blocks: int = FIGURE_BLOCKS) -> Path:
         axes[0].plot(t, env["setpoint_strain"] * pct, "--", label="setpoint")
         axes[0].set_ylabel("strain [%]")
         axes[1].plot(t, env["force"], label="measured force")
-        axes[1].plot(t, env["model_force"], label="live SDVES model")
+        axes[1].plot(t, env["model_force"], label=f"live {model_name(run)} model")
         draw_band(axes[1], mean["time"], mean["model_force"], mean, 1)
         axes[1].set_ylabel("force [N]")
         axes[2].plot(mean["strain"] * pct, mean["force"], label="measured")
@@ -75,19 +89,25 @@ def run_figure(run, out: Path, max_blocks: int = FIGURE_BLOCKS) -> Path:
         axes[0].plot(t, env["setpoint_pressure"] * kpa, "--", label="setpoint")
         axes[0].set_ylabel("pressure [kPa]")
         axes[1].plot(t, env["strain"] * pct, label="measured strain")
-        axes[1].plot(t, env["model_strain"] * pct, label="live SDVES (inverse)")
+        axes[1].plot(t, env["model_strain"] * pct, label=f"live {model_name(run)} (inverse)")
         draw_band(axes[1], mean["time"], mean["model_strain"] * pct, mean, 1,
                   column="model_strain_sd", scale=pct, unit="% strain")
         axes[1].set_ylabel("strain [%]")
         axes[2].plot(mean["strain"] * pct, mean["force"], label="imposed force")
         axes[2].plot(mean["strain"] * pct, mean["model_force"],
-                     label="SDVES force from measured strain")
+                     label=f"{model_name(run)} force from measured strain")
         draw_band(axes[2], mean["strain"] * pct, mean["model_force"], mean, 1, fill=False)
     axes[2].set_xlabel("strain [%]" + (f" (means of {red.block}-sample blocks)"
                                         if red.block > 1 else ""))
     axes[2].set_ylabel("force [N]")
     axes[0].set_title(f"{run.metadata['protocol'].get('name', '?')} on "
                       f"{run.metadata['rig'].get('name', '?')} — {run.status}{note}")
+    summary = run.metadata.get("summary") or {}
+    if summary.get("model_adequate") is False:   # where the live model stopped describing
+        for ax in axes[:2]:
+            ax.axvline(summary["model_inadequate_since"], color="C3", ls="--", lw=0.8,
+                       label="model inadequate since")
+            ax.axvline(summary["model_inadequate_first_flagged"], color="C3", lw=0.8)
     for ax in axes[:2]:
         ax.set_xlabel("time [s]")
     for ax in axes:
