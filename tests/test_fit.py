@@ -464,8 +464,11 @@ def _write_strain_run(folder, seed=0, preset_name="1a"):
                                  "params": {"number": 1, "height": height}},
                     "rig": {"name": "synthetic", "config": {}}, "model": par.as_dict()})
     eps = u / height
-    rec.append(np.column_stack([t, eps, 0.02 + u, 0.02 + u, eps, F, F / 2, F,
-                                np.zeros_like(t), np.zeros_like(t)]))
+    values = {"time": t, "setpoint_strain": eps, "setpoint_position": 0.02 + u,
+              "position": 0.02 + u, "strain": eps, "force": F, "force_raw": F / 2,
+              "model_force": F}
+    rec.append(np.column_stack([values.get(name, np.zeros_like(t))
+                                for name, _ in STRAIN_COLUMNS]))
     rec.finish("completed", contact_position=0.02)
     return folder
 

@@ -84,6 +84,31 @@ def _columns_of(run: RunFile | RunData, max_samples: int | None):
             run.folder, run.warnings)
 
 
+def rig_u_c(metadata: dict) -> dict:
+    """{"u_c": m, "u_c_source": text}: the characteristic displacement a fit of this run
+    holds by default — the simulated packing's own (its preset or table), else that of the
+    literature preset of the run's protocol (``models.PROTOCOL_PRESET``: 1.2 mm for the 2D
+    protocols 7 and 8, 2.6 mm for the 3D ones). Only c·u_c^(−b) is identifiable: u_c fixes
+    the units c is reported in, so that c compares with the rig's Table II set."""
+    import models
+
+    sim = ((metadata.get("rig") or {}).get("config") or {}).get("sim") or {}
+    params = sim.get("params")
+    try:
+        if isinstance(params, str):
+            return {"u_c": models.preset(params).u_c, "u_c_source": f"packing set {params}"}
+        if isinstance(params, dict) and "u_c" in params:
+            return {"u_c": float(params["u_c"]), "u_c_source": "the simulated packing"}
+    except (KeyError, TypeError, ValueError):
+        pass
+    number = ((metadata.get("protocol") or {}).get("params") or {}).get("number")
+    name = models.PROTOCOL_PRESET.get(number) if isinstance(number, int) else None
+    if name is None:
+        control = (metadata.get("protocol") or {}).get("control")
+        name = "2d-6d" if control == "stress" else "1a"
+    return {"u_c": models.preset(name).u_c, "u_c_source": f"literature set {name}"}
+
+
 def tare_sd(metadata: dict, force: np.ndarray) -> float | None:
     """Standard deviation (N) of the run's tare: the mean of ``tare_duration`` s (rig file
     [experiment], default 1 s) of full-rate samples at the force sensor's rate, each with the
@@ -118,7 +143,11 @@ def trace_from_run(run, *, target: str | None = None, use_history: bool = False,
 
     Args:
         run: run folder (str or Path), an opened RunFile, or a ``RunData``.
-        target: "force" (default) or "strain" (stress control only).
+        target: "force" or "strain" (stress control only); default "force" for
+            strain-controlled runs and "strain" for stress-controlled ones (the measured strain
+            carries the camera's noise: fitting it as the output through the inverse model,
+            the imposed force as the input, is free of the errors-in-variables bias of a force
+            fit on the noisy strain).
         use_history: also fit the samples of history-only steps.
         max_samples: most points read (None: DEFAULT_MAX_SAMPLES; 0: every sample).
     Returns:
@@ -149,7 +178,8 @@ def trace_from_run(run, *, target: str | None = None, use_history: bool = False,
     status = metadata.get("status", "running")
     meta = {"folder": str(folder), "control": control, "protocol": proto.get("name"),
             "status": status if status in ("completed", "aborted", "failed")
-            else "interrupted", "warnings": warnings, "reduction": reduction}
+            else "interrupted", "warnings": warnings, "reduction": reduction,
+            **rig_u_c(metadata)}
     if control == "strain":
         if target == "strain":
             raise FitError(f"{folder}: target 'strain' is for stress-controlled runs")
@@ -190,6 +220,7 @@ def trace_from_run(run, *, target: str | None = None, use_history: bool = False,
             meta["history_samples"] = int(hist.sum())
         else:
             meta["history_note"] = why
-    return Trace(t[keep], u[keep], F[keep], target=target or "force", mask=mask[keep],
+    default = "strain" if control == "stress" else "force"
+    return Trace(t[keep], u[keep], F[keep], target=target or default, mask=mask[keep],
                  u_before=0.0 if control == "stress" else None, name=folder.name,
                  meta=meta)

@@ -14,8 +14,6 @@ errors where two or more protocols were.
 """
 from __future__ import annotations
 
-from typing import Callable
-
 import numpy as np
 
 from .discrepancy import estimate
@@ -85,27 +83,20 @@ def held_out_residuals(fitted, trace: Trace, signal: str
     return trace.t[m], (y - obs)[m], sd[m]
 
 
-def cross_validated(traces: list[Trace], refit: Callable[[list[Trace]], object],
+def cross_validated(traces: list[Trace], held: dict[str, list[tuple[list[int], object]]],
                     base: dict) -> dict:
-    """The discrepancy dict ``base`` (from :func:`in_sample`) with the "same protocol" entry
-    replaced by leave-one-run-out prediction errors (protocols fitted with >= 2 runs) and a
-    "new protocol" entry from leave-one-protocol-out prediction errors (>= 2 protocols).
+    """The discrepancy dict ``base`` (from :func:`in_sample`) with the "same_protocol" entry
+    replaced by leave-one-run-out prediction errors and a "new_protocol" entry from
+    leave-one-protocol-out prediction errors.
 
-    ``refit(traces)`` fits the same model with the same settings to a subset and returns
-    its :class:`models.prediction.FittedModel`. Costs one fit per held-out run or protocol.
+    ``held``: per scope ("same_protocol", "new_protocol"), the held-out fits
+    (:func:`models.fitting.validation.held_out_fits`: (trace indices left out, the
+    :class:`models.prediction.FittedModel` of the others)); an empty list keeps ``base``.
     """
     out = {k: dict(v) for k, v in base.items()}
-    by_protocol: dict[str, list[int]] = {}
-    for i, tr in enumerate(traces):
-        by_protocol.setdefault(str(tr.meta.get("protocol")), []).append(i)
-    loro = [i for idx in by_protocol.values() if len(idx) >= 2 for i in idx]
-    groups = {"same_protocol": [[i] for i in loro],
-              "new_protocol": list(by_protocol.values()) if len(by_protocol) >= 2 else []}
-    for scope, held in groups.items():
+    for scope, fits in held.items():
         series: dict[str, list] = {s: [] for s in SIGNALS}
-        for out_idx in held:
-            rest = [tr for i, tr in enumerate(traces) if i not in out_idx]
-            fitted = refit(rest)
+        for out_idx, fitted in fits:
             for i in out_idx:
                 tr = traces[i]
                 if tr.target == "force":
@@ -114,16 +105,15 @@ def cross_validated(traces: list[Trace], refit: Callable[[list[Trace]], object],
                     series["displacement"].append(held_out_residuals(fitted, tr,
                                                                      "displacement"))
         what = ("leave-one-run-out" if scope == "same_protocol" else "leave-one-protocol-out")
+        ids = [i for grp, _ in fits for i in grp]
         for signal, s in series.items():
             if not s:
                 continue
-            ids = [i for grp in held for i in grp]
             d = estimate(s, unit=SIGNALS[signal],
                          method=f"AR(1) moments of {what} prediction errors "
-                                f"({len(held)} held-out group(s), net of σ_θ)",
+                                f"({len(fits)} held-out group(s), net of σ_θ)",
                          runs=[traces[i].name for i in ids],
                          protocols=_protocols([traces[i] for i in ids]),
-                         scope=scope.replace("_", " "))  # their tares are in the errors
+                         scope=scope.replace("_", " "))   # their tares are in the errors
             out.setdefault(signal, {})[scope] = d.as_dict()
     return out
-

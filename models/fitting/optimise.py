@@ -8,7 +8,7 @@ from typing import Any, Iterable
 import numpy as np
 
 from .evaluate import SingleThreadBLAS, sdves_params
-from .problem import Problem
+from .problem import Problem, ln_two_phi
 from .results import FitResult, durbin_watson, residual_structure
 from .uncertainty import ar1_variance_factor, covariance_factors
 from ..plm_spectrum import check_params as check_plm
@@ -27,12 +27,15 @@ def fit_model(model: str, runs, *, fixed: dict | None = None, bounds: dict | Non
         model: "sdves", "plm", "kv", "maxwell" or "sls".
         runs: a :class:`Trace`, a (t, u, F) tuple (s, m, N) or a sequence of them.
         fixed: parameters held at given SI values, e.g. {"tau": 1500.0, "u_c": 2.6e-3}.
-            SDVES, PLM: u_c is always held (default :data:`DEFAULT_U_C`); PLM: θ_max held
+            SDVES, PLM: u_c is always held (default: the runs' ``Trace.meta["u_c"]`` when
+            they agree — the rig's, see ``app.services.run_traces`` —, else
+            :data:`DEFAULT_U_C`); PLM: θ_max held
             unless bounded (default :data:`DEFAULT_THETA_MAX`); see module docstring.
         bounds: {name: (lower, upper)} in SI units, replacing the default bounds.
         p0: start values (SI) for some or all fitted parameters; the others come from the
             start-value grid.
         multistart: number of extra starts (seeded by ``seed``); the best optimum is kept.
+            Strain targets start from at least :data:`STRAIN_STARTS` grid candidates.
         target: "force" or "strain" for every trace given as a tuple (and overriding the
             target of Trace objects); default each Trace's own ("force" for tuples).
         weights: "auto" (noise weights only when force and strain targets are mixed),
@@ -82,7 +85,13 @@ def _fit_model(model, runs, *, fixed, bounds, p0, multistart, target, weights, s
         if "u_c" in bounds:
             raise FitError(f"u_c cannot be fitted: only {amp}·u_c^(-b) enters the force; fix "
                            "u_c (fixed={'u_c': ...}) instead of bounding it")
-        if "u_c" not in fixed:
+        rig_u_c = {tr.meta.get("u_c") for tr in traces}
+        if "u_c" not in fixed and len(rig_u_c) == 1 and None not in rig_u_c:
+            fixed["u_c"] = float(rig_u_c.pop())
+            notes.append(f"u_c fixed at the rig's {fixed['u_c'] * 1e3:g} mm "
+                         f"({traces[0].meta.get('u_c_source', 'the runs')}): only "
+                         f"{amp}·u_c^(-b) is identifiable, {amp} is reported for this u_c")
+        elif "u_c" not in fixed:
             fixed["u_c"] = DEFAULT_U_C
             notes.append(f"u_c fixed at the default {DEFAULT_U_C * 1e3:g} mm: only "
                          f"{amp}·u_c^(-b) is identifiable, {amp} is reported for this u_c")
@@ -149,23 +158,31 @@ def _fit_model(model, runs, *, fixed, bounds, p0, multistart, target, weights, s
     start_given = {k: float(v) for k, v in p0.items() if k not in fixed}
     grid = grid_candidates(prob, {**fixed, **start_given})
     if any(tr.target == "strain" for tr in traces) and len(grid) > 1:
-        # the grid ranks by the force residual of the measured displacement; re-rank its
-        # best candidates by the actual (strain) objective
+        # the grid ranks by the force residual of the measured displacement, which the
+        # noise of the measured displacement biases (errors in the variables): re-rank its
+        # best candidates — all of them for traces of up to RERANK_ALL samples — by the
+        # actual (strain) objective
+        top = len(grid) if prob.n <= RERANK_ALL else RERANK_TOP
         head = []
-        for cand in grid[:12]:
+        for cand in grid[:top]:
             try:
                 rr = prob.residuals(prob.clip(prob.theta(cand)))
                 head.append((float(rr @ rr), cand))
             except ValueError:
                 continue
         head.sort(key=lambda x: x[0])
-        grid = [c for _, c in head] + grid[12:]
+        grid = [c for _, c in head] + grid[top:]
     starts = [prob.theta(grid[0])]
     rng = np.random.default_rng(seed)
     jitter = np.array([1.0 if c.log else (1.5 if c.param == "w" else 0.5)
                        for c in prob.coords[:prob.n_model]] + [0.0] * (len(prob.coords)
                                                                      - prob.n_model))
     pick = 1
+    if any(tr.target == "strain" for tr in traces):
+        # the strain objective has local minima an order of magnitude above the global one
+        # (sim-2d Protocol 8: a ≈ 1.6 instead of 2.5 from the best-ranked candidate alone):
+        # always start from the STRAIN_STARTS best distinct grid candidates at least
+        multistart = max(multistart, STRAIN_STARTS - 1)
     for s in range(multistart):
         if s % 2 == 0 and pick < len(grid):
             # next grid candidate that differs in the nonlinear parameters
@@ -206,6 +223,13 @@ def _fit_model(model, runs, *, fixed, bounds, p0, multistart, target, weights, s
     return summarise(prob, best.x, best, start_log, nfev, njev, notes,
                       time.perf_counter() - t_start)
 
+
+#: Strain targets: every start-grid candidate is ranked by the strain objective for traces of
+#: up to RERANK_ALL samples (an inverse evaluation each), else the RERANK_TOP best by force.
+RERANK_ALL = 20_000
+RERANK_TOP = 50
+#: Strain targets: fewest starts (the best distinct grid candidates first).
+STRAIN_STARTS = 3
 
 #: How the reported standard errors are inflated for correlated residuals (FitResult).
 SE_INFLATION = ("AR(1) sandwich: each trace's residual variance times (1 + ρ)/(1 − ρ), ρ its "
@@ -340,6 +364,22 @@ def summarise(prob: Problem, theta, res, start_log, nfev, njev, notes, elapsed) 
             var = float(np.sum((g @ L) ** 2)) * ceff ** 2
         derived["c_eff"] = {"value": ceff, "stderr": math.sqrt(var) if var >= 0 else None,
                             "unit": "N·s·m^(-1-b)", "doc": "c·u_c^(-b), independent of u_c"}
+        # the memory's effective viscosity on deformations slower than τ: 2φ₂(w)·c_eff
+        visc = math.exp(ln_two_phi(p["w"])) * ceff
+        var = math.nan
+        if "c" in free:
+            g = np.zeros(k)
+            g[free.index("c")] = 1.0 / p["c"]
+            if "b" in free:
+                g[free.index("b")] = -math.log(uc)
+            if "w" in free:
+                h = 1e-6 * max(1.0, abs(p["w"]))
+                g[free.index("w")] = (ln_two_phi(p["w"] + h) - ln_two_phi(p["w"] - h)) / (2 * h)
+            var = float(np.sum((g @ L) ** 2)) * visc ** 2
+        derived["c_visc"] = {"value": visc, "stderr": math.sqrt(var) if var >= 0 else None,
+                             "unit": "N·s·m^(-1-b)",
+                             "doc": "2φ₂(w)·c·u_c^(-b): the viscosity of deformations slower "
+                                    "than τ (what a slow cycle determines)"}
     elif prob.model == "plm":
         uc = p["u_c"]
         geff = p["G"] * uc ** (-p["b"])

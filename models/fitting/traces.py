@@ -107,11 +107,14 @@ def as_trace(run, index: int, target: str | None) -> Trace:
 
 
 def force_floor(F) -> float:
-    """Default zero band of an imposed force (N): 5 × :func:`noise_sigma` of F."""
-    return 5.0 * noise_sigma(F)
+    """Default zero band of an imposed force (N): 5 × :func:`noise_sigma` of F from third
+    differences (an imposed force is smooth but may be sampled coarsely: a sine of 600 s
+    seen every 5 s has second differences 30 times the pressure sensor's noise, third ones
+    below it)."""
+    return 5.0 * noise_sigma(F, order=3)
 
 
-def noise_sigma(y) -> float:
+def noise_sigma(y, order: int = 2) -> float:
     """Noise level of a sampled signal from its second differences, robust and right on
     quantised data. Same unit as y.
 
@@ -124,12 +127,13 @@ def noise_sigma(y) -> float:
     it reads 0.369 mN, 15 % low, where the clipped RMS reads 0.438 mN
     (``tests/test_fit.py``). A smooth signal adds only its own (tiny) second differences.
     Falls back to the plain RMS when the MAD is 0 (most differences equal: heavily
-    quantised data), and to 1 for fewer than 5 samples or noise-free data.
+    quantised data), and to 1 for fewer than 5 samples or noise-free data. ``order`` 3 uses
+    third differences (Var Δ³y = 20σ²), blinder still to a smooth signal.
     """
     y = np.asarray(y, dtype=float)
     if y.shape[0] < 5:
         return 1.0
-    d2 = np.diff(y, 2)
+    d2 = np.diff(y, order)
     dev = d2 - _median(d2)
     dev2 = dev * dev
     s = 1.4826 * _median(np.abs(dev))
@@ -143,8 +147,12 @@ def noise_sigma(y) -> float:
         if not clipped > 0:   # only the outliers vary (noise-free steps): keep the RMS
             break
         s = clipped
-    s /= math.sqrt(6.0)
+    s /= math.sqrt(_DIFF_VARIANCE[order])
     return s if s > 0 else 1.0
+
+
+#: Var(Δᵏy)/σ² of white noise: the sum of the squared binomial coefficients, C(2k, k).
+_DIFF_VARIANCE = {2: 6.0, 3: 20.0}
 
 
 #: Deviations of the second differences beyond CLIP preliminary scales are outliers (jumps,
