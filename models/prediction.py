@@ -105,12 +105,14 @@ class FittedModel:
 
     def discrepancy_for(self, signal: str, protocol: str | None
                         ) -> tuple[Discrepancy | None, bool]:
-        """(discrepancy of ``signal`` for a run of ``protocol``, extrapolating?). A protocol
-        the fit did not see is an extrapolation: the "new protocol" calibration when the fit
-        has one (leave-one-protocol-out), else the "same protocol" one, flagged. Unknown
-        protocols on either side count as the same."""
+        """(discrepancy of ``signal`` for a run of ``protocol``, extrapolating?): a fitted
+        protocol's own calibration ("by_protocol") or the pooled "same protocol" one; a
+        protocol the fit did not see is an extrapolation: the "new protocol" calibration when
+        the fit has one (leave-one-protocol-out), else the "same protocol" one, flagged.
+        Unknown protocols on either side count as the same."""
         entry = self.discrepancy.get(signal) or {}
         same, new = entry.get("same_protocol"), entry.get("new_protocol")
+        same = (entry.get("by_protocol") or {}).get(protocol, same)
         extrapolating = bool(protocol and self.protocols and protocol not in self.protocols)
         chosen = new if (extrapolating and new) else same
         return (Discrepancy.from_dict(chosen) if chosen else None), extrapolating

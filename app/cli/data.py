@@ -3,6 +3,7 @@ recorded runs."""
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 from pathlib import Path
 from typing import Any, Callable
@@ -86,28 +87,15 @@ def _as_written(text: str) -> str:
     return f"{m[1]} {m[2]}".strip() if m else text.strip()
 
 
-def cmd_fit(args) -> int:
-    from core.jsonio import write_json
-    from models.fit import MODEL_PARAMS, FitError, comparison_table, fit_models
+def _read_traces(dirs, args) -> list:
     from rundata.runfile import open_run, print_warnings
     from app.services.run_traces import reduction_note, trace_from_run
 
-    names = list(MODEL_PARAMS) if args.model == "all" else [args.model]
-    fixed = _parse_assignments(args.fix, "--fix")
-    bounds = _parse_bounds(args.bound)
-    for what, d in (("--fix", fixed), ("--bound", bounds)):
-        unknown = [k for k in d if not any(k in MODEL_PARAMS[m] for m in names)]
-        if unknown:
-            raise FitError(f"{what}: {', '.join(unknown)} is not a parameter of "
-                           f"{', '.join(names)}")
-    runs = [open_run(p) for p in args.run_dirs]
-    for folder in ([Path(args.out)] if args.out else [r.folder for r in runs]):
-        check_output_dir(folder, "fit output folder")  # before any fit is computed
-    traces = [trace_from_run(r, target=args.target, use_history=args.use_history,
-                             max_samples=args.max_samples) for r in runs]
-    if args.joint:
-        _check_joint(traces)
-    for run, tr in zip(runs, traces):
+    traces = []
+    for path in dirs:
+        run = open_run(path)
+        tr = trace_from_run(run, target=args.target, use_history=args.use_history,
+                            max_samples=args.max_samples)
         print_warnings(run)
         if reduction_note(tr.meta):
             print(f"note: {tr.name}: {reduction_note(tr.meta)}")
@@ -121,6 +109,34 @@ def cmd_fit(args) -> int:
         if status != "completed":
             print(f"WARNING: {tr.name}: the run's status is {status!r}, not 'completed': the "
                   "fit uses the data recorded until it stopped")
+        traces.append(tr)
+    return traces
+
+
+def cmd_fit(args) -> int:
+    from core.jsonio import write_json
+    from models.fit import MODEL_PARAMS, FitError, comparison_table, fit_models
+    from models.fitting.validation import validation_table
+
+    names = list(MODEL_PARAMS) if args.model == "all" else [args.model]
+    fixed = _parse_assignments(args.fix, "--fix")
+    bounds = _parse_bounds(args.bound)
+    for what, d in (("--fix", fixed), ("--bound", bounds)):
+        unknown = [k for k in d if not any(k in MODEL_PARAMS[m] for m in names)]
+        if unknown:
+            raise FitError(f"{what}: {', '.join(unknown)} is not a parameter of "
+                           f"{', '.join(names)}")
+    from rundata.runfile import open_run
+
+    for path in args.run_dirs + list(args.validate_on or []):
+        open_run(path)   # every folder readable before any fit is computed
+    out_folders = [Path(args.out)] if args.out else [Path(p) for p in args.run_dirs]
+    for folder in out_folders:
+        check_output_dir(folder, "fit output folder")  # before any fit is computed
+    traces = _read_traces(args.run_dirs, args)
+    validation = _read_traces(args.validate_on, args) if args.validate_on else []
+    if args.joint:
+        _check_joint(traces)
     groups = [(traces, "joint")] if args.joint else [([tr], None) for tr in traces]
     for group, tag in groups:
         label = " + ".join(tr.name for tr in group)
@@ -133,12 +149,17 @@ def cmd_fit(args) -> int:
         if args.target:
             kwargs["target"] = args.target
         results = fit_models(names, group, **kwargs)
+        extra: dict = {}
+        if tag and len(group) >= 2:
+            extra["joint"] = _joint_checks(results, group, kwargs)
         for name, res in results.items():
             if name != res.model:
                 print(f"[{name}]")
             print(res.report())
             print()
         print(comparison_table(results))
+        if validation:
+            extra["validation"] = _validate_on(results, validation, validation_table)
         out_dir = Path(args.out) if args.out else Path(group[0].meta["folder"])
         out_dir.mkdir(parents=True, exist_ok=True)
         stem = "fit_joint" if tag else "fit"
@@ -149,7 +170,8 @@ def cmd_fit(args) -> int:
                                "traces": [tr.name for tr in group],
                                "warnings": {tr.name: tr.meta["warnings"] for tr in group},
                                "reduction": {tr.name: tr.meta["reduction"] for tr in group},
-                                "models": {n: r.as_dict() for n, r in results.items()}})
+                               "models": {n: r.as_dict() for n, r in results.items()},
+                               **extra})
         print(f"parameters written: {json_path}")
         if not args.no_figure:
             from app.services.fit_figures import fit_figure
@@ -157,7 +179,77 @@ def cmd_fit(args) -> int:
             png = fit_figure(group, results, out_dir / f"{stem}.png", title=label)
             print(f"figure written:     {png}")
         print()
+    if len(traces) >= 2:
+        _cross_validation(names, traces, dict(fixed=fixed, bounds=bounds,
+                                              multistart=args.multistart, seed=args.seed,
+                                              offsets=args.offset and all(
+                                                  tr.target == "force" for tr in traces),
+                                              **({"target": args.target} if args.target
+                                                 else {})))
     return 0
+
+
+def _joint_checks(results: dict, group: list, kwargs: dict) -> dict:
+    """Leave-one-run-out / leave-one-protocol-out discrepancy of each joint SDVES and PLM fit
+    (stored in its ``discrepancy``) and the "one set for all protocols?" criterion."""
+    from app.services.fit_validation import joint_calibration, model_kwargs
+
+    out = {}
+    for name, res in results.items():
+        if res.model not in ("sdves", "plm") or name != res.model:
+            continue
+        cal = joint_calibration(res, group, res.model, model_kwargs(res.model, kwargs))
+        res.discrepancy = cal["discrepancy"]
+        crit = cal["criterion"]
+        out[name] = crit
+        if crit is None:
+            continue
+        print(f"does one {name.upper()} parameter set serve these protocols? "
+              f"{'YES' if crit['serves'] else 'NO'} ({crit['criterion']})")
+        print(f"  {'protocol':8s} {'noise σ':>10s} {'RMS own':>10s} {'RMS joint':>10s} "
+              f"{'RMS cv':>10s} {'excess joint':>12s} {'excess cv':>10s}")
+        for r in crit["protocols"]:
+            print(f"  {r['protocol']:8s} {r['noise']:10.3g} {r['rms_own']:10.4g} "
+                  f"{r['rms_joint']:10.4g} {r['rms_cv']:10.4g} "
+                  f"{r['excess_joint_sigma']:10.3g} σ {r['excess_cv_sigma']:8.3g} σ")
+        print(f"  (RMS in {crit['protocols'][0]['unit']}; excess = √(RMS² − RMS²_own) in "
+              "noise σ: what sharing one set costs, in the joint fit and predicting a "
+              "protocol from the others)")
+    return out
+
+
+def _validate_on(results: dict, validation: list, table) -> dict:
+    """The predictive table of every fit on the --validate-on runs."""
+    from app.services.fit_validation import validation_rows
+
+    out = {}
+    for name, res in results.items():
+        try:
+            rows = validation_rows(res, validation)
+        except ValueError as exc:
+            print(f"validation of {name}: not possible ({exc})")
+            continue
+        out[name] = rows
+        print(table(rows["runs"] + rows["protocols"],
+                    f"prediction of the --validate-on runs by the {name} fit:"))
+    return out
+
+
+def _cross_validation(names: list, traces: list, kwargs: dict) -> None:
+    """Leave-one-run-out prediction errors of every model over the runs given."""
+    from app.services.fit_validation import model_cross_validation
+
+    cv = model_cross_validation(names, traces, kwargs)
+    print(f"cross-validated prediction error (each of the {len(traces)} runs predicted by the "
+          "fit of the others):")
+    print(f"  {'model':8s} {'CV RMS':>12s} {'CV RMS z':>9s}")
+    for m, r in sorted(cv.items(), key=lambda kv: (math.isnan(kv[1]['rms']), kv[1]['rms'])):
+        if "error" in r:
+            print(f"  {m:8s} not possible: {r['error']}")
+            continue
+        print(f"  {m:8s} {r['rms']:12.4g} {r['rms_z']:9.3g}")
+    print("  lower is better; RMS in the runs' units (N, or strain), RMS z against each "
+          "fit's total band (1: the band is right)")
 
 
 def _check_joint(traces) -> None:
@@ -273,20 +365,32 @@ def register(sub: Any, add: Callable[..., argparse.ArgumentParser]) -> None:
 
     fit = add(sub, "fit", help="fit SDVES and the classic models to run folders")
     fit.add_argument("run_dirs", nargs="+", metavar="RUN_DIR")
-    fit.add_argument("--model", default="all", choices=["sdves", "kv", "maxwell", "sls", "all"])
+    fit.add_argument("--model", default="all",
+                     choices=["sdves", "plm", "kv", "maxwell", "sls", "all"],
+                     help="sdves, plm (power-law memory, models.plm_spectrum), the classic kv, "
+                          "maxwell, sls, or all (compared by AIC/BIC and, with several runs, "
+                          "by cross-validated prediction error)")
     fit.add_argument("--fix", action="append", metavar="NAME=VALUE",
                      help="hold a parameter, e.g. u_c=2.6mm, tau=1500s, w=6, k=2.73G")
     fit.add_argument("--bound", action="append", metavar="NAME=LOW:HIGH",
                      help="bounds of a parameter, e.g. tau=10s:1e4s")
     fit.add_argument("--joint", action="store_true",
-                     help="one parameter set for all runs (default: each run on its own)")
+                     help="one parameter set for all runs (default: each run on its own); "
+                          "with several protocols also answers whether one set serves them "
+                          "(leave-one-protocol-out) and calibrates the model discrepancy out "
+                          "of sample")
+    fit.add_argument("--validate-on", nargs="+", metavar="RUN_DIR",
+                     help="predict these runs with every fit: RMS, coverage of the ±2σ "
+                          "bands, RMS of the standardised errors, per run and per protocol")
     fit.add_argument("--target", choices=["force", "strain"],
-                     help="stress-controlled runs: fit the force from the measured strain "
-                          "(default) or the strain through the inverse SDVES")
+                     help="stress-controlled runs: fit the strain through the inverse model "
+                          "(default: the camera's noise is on the output) or the force from "
+                          "the measured strain (the paper's consistency check)")
     fit.add_argument("--offset", action=argparse.BooleanOptionalAction, default=True,
                      help="fit a constant offset of the measured force per run (the force "
-                          "sensor's tare error; default on for force fits, --no-offset to "
-                          "turn it off)")
+                          "sensor's tare error and what the model's structure puts there; "
+                          "carried into predictions made from the fit); --no-offset holds it "
+                          "at the run's measured tare (0 after the tare, its σ in the band)")
     fit.add_argument("--multistart", type=whole_number(), default=0, help="extra starts (seeded)")
     fit.add_argument("--seed", type=whole_number(), default=0)
     fit.add_argument("--use-history", action="store_true",

@@ -6,11 +6,12 @@ traces (``Trace.meta["control"] == "stress"`` or strain targets) — the inverse
 prediction of the measured displacement from the imposed force, the signal the live band of
 a stress-controlled run scores, whatever the fit's target.
 
-Stored per signal as {"same_protocol": …, "new_protocol": …} (fit.json, ``FitResult
-.discrepancy``): "same_protocol" from the fit's own residuals (one run, or several fitted
-jointly), replaced by the leave-one-run-out prediction errors where two or more runs of a
-protocol were fitted jointly; "new_protocol" from the leave-one-protocol-out prediction
-errors where two or more protocols were.
+Stored per signal as {"same_protocol": …, "by_protocol": {protocol: …}, "new_protocol": …}
+(fit.json, ``FitResult.discrepancy``): "same_protocol" from the fit's own residuals (one
+run, or several fitted jointly), replaced by the leave-one-run-out prediction errors where
+two or more runs of a protocol were fitted jointly, and per protocol ("by_protocol") when
+several were fitted — a run of a fitted protocol gets its protocol's; "new_protocol" from
+the leave-one-protocol-out prediction errors where two or more protocols were.
 """
 from __future__ import annotations
 
@@ -57,14 +58,42 @@ def in_sample(model: str, params: dict, traces: list[Trace], residuals: list[np.
             u = inverse_prediction(params, tr.t, tr.F, u_before=tr.u_before,
                                    floor=force_floor(tr.F), model=model)
             disp.append((tr.t[tr.mask], (u - tr.u)[tr.mask], None))
-    names = [tr.name for tr in traces]
-    method = (f"AR(1) moments of the fit's own residuals ({len(traces)} run(s), in-sample)")
-    for signal, series, tare in (("force", force, _tare_sd(traces)), ("displacement", disp, 0.0)):
-        if series:
-            d = estimate(series, unit=SIGNALS[signal], method=method, runs=names,
-                         protocols=_protocols(traces), scope="same protocol", tare_sd=tare)
-            out[signal] = {"same_protocol": d.as_dict()}
+    method = "AR(1) moments of the fit's own residuals ({} run(s), in-sample)"
+    for signal, series in (("force", force), ("displacement", disp)):
+        members = [tr for tr in traces
+                   if (tr.target == "force" if signal == "force" else is_stress(tr))]
+        if not series:
+            continue
+        entry = {}
+        for proto, idx in _by_protocol(members).items():
+            part = [members[i] for i in idx]
+            d = estimate([series[i] for i in idx], unit=SIGNALS[signal],
+                         method=method.format(len(part)), runs=[tr.name for tr in part],
+                         protocols=_protocols(part), scope="same protocol",
+                         tare_sd=_tare_sd(part) if signal == "force" else 0.0)
+            entry[proto] = d.as_dict()
+        out[signal] = _entry(entry, estimate(
+            series, unit=SIGNALS[signal], method=method.format(len(members)),
+            runs=[tr.name for tr in members], protocols=_protocols(members),
+            scope="same protocol",
+            tare_sd=_tare_sd(members) if signal == "force" else 0.0).as_dict())
     return out
+
+
+def _by_protocol(traces: list[Trace]) -> dict[str, list[int]]:
+    out: dict[str, list[int]] = {}
+    for i, tr in enumerate(traces):
+        out.setdefault(str(tr.meta.get("protocol") or "?"), []).append(i)
+    return out
+
+
+def _entry(per_protocol: dict, pooled: dict) -> dict:
+    """{"same_protocol": pooled, "by_protocol": {protocol: …}} (no "by_protocol" for a
+    single protocol: it would repeat the pooled one)."""
+    entry: dict = {"same_protocol": pooled}
+    if len(per_protocol) > 1:
+        entry["by_protocol"] = per_protocol
+    return entry
 
 
 def held_out_residuals(fitted, trace: Trace, signal: str
@@ -105,15 +134,26 @@ def cross_validated(traces: list[Trace], held: dict[str, list[tuple[list[int], o
                     series["displacement"].append(held_out_residuals(fitted, tr,
                                                                      "displacement"))
         what = ("leave-one-run-out" if scope == "same_protocol" else "leave-one-protocol-out")
-        ids = [i for grp, _ in fits for i in grp]
+        method = (f"AR(1) moments of {what} prediction errors ({{}} held-out run(s), net of "
+                  "σ_θ)")
         for signal, s in series.items():
             if not s:
                 continue
-            d = estimate(s, unit=SIGNALS[signal],
-                         method=f"AR(1) moments of {what} prediction errors "
-                                f"({len(fits)} held-out group(s), net of σ_θ)",
-                         runs=[traces[i].name for i in ids],
-                         protocols=_protocols([traces[i] for i in ids]),
-                         scope=scope.replace("_", " "))   # their tares are in the errors
-            out.setdefault(signal, {})[scope] = d.as_dict()
+            held_traces = [traces[i] for grp, _ in fits for i in grp
+                           if (traces[i].target == "force" if signal == "force"
+                               else is_stress(traces[i]))]
+            kw = dict(unit=SIGNALS[signal], scope=scope.replace("_", " "))  # tares: in r
+            d = estimate(s, method=method.format(len(held_traces)),
+                         runs=[tr.name for tr in held_traces],
+                         protocols=_protocols(held_traces), **kw)
+            entry = out.setdefault(signal, {})
+            entry[scope] = d.as_dict()
+            if scope == "same_protocol":
+                per = _by_protocol(held_traces)
+                if len(per) > 1:
+                    entry["by_protocol"] = {
+                        proto: estimate([s[i] for i in idx], method=method.format(len(idx)),
+                                        runs=[held_traces[i].name for i in idx],
+                                        protocols=[proto], **kw).as_dict()
+                        for proto, idx in per.items()}
     return out
