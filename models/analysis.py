@@ -175,7 +175,9 @@ CYCLE_FLAGS = {"initial": "initial loading ramp (starts at the first sample)",
                "final": "final unloading ramp (ends at the last sample)",
                "open": "loop not closed (start and end strain differ by more than the "
                        "tolerance)",
-               "negative": "negative dissipation (∮F du < 0)"}
+               "negative": "negative dissipation (∮F du < 0)",
+               "contact": "the plate was off the packing for most of the loop (force at the "
+                          "noise floor): not an in-contact loop"}
 
 
 def cycle_energies(t, u, F, *, height: float | None = None, mask=None,
@@ -192,8 +194,8 @@ def cycle_energies(t, u, F, *, height: float | None = None, mask=None,
     robust estimate of :func:`models.fit.noise_sigma`, pass 0 for a noise-free model curve),
     closed (|closure| <= ``closure_tol`` × amplitude, at least 5 noise σ of u) and flag: ""
     for a loop the power law may use, else a key of :data:`CYCLE_FLAGS` (the initial loading
-    and final unloading ramps, open loops, negative dissipation). Cycles whose peak is
-    outside ``mask`` are skipped.
+    and final unloading ramps, open loops, loops in which the packing left the plate,
+    negative dissipation). Cycles whose peak is outside ``mask`` are skipped.
     """
     t = np.asarray(t, dtype=float)
     u = np.asarray(u, dtype=float)
@@ -214,6 +216,8 @@ def cycle_energies(t, u, F, *, height: float | None = None, mask=None,
         closed = abs(closure) <= max(closure_tol * amplitude, 5.0 * sigma_u)
         W = w_load - w_unload
         flag = ("initial" if s == 0 else "final" if e == n - 1 else "" if closed else "open")
+        if not flag and _lost_contact(F[s:e + 1], sigma_f):
+            flag = "contact"
         if not flag and W < 0:
             flag = "negative"
         row = {"start": int(s), "peak": int(p), "end": int(e), "t_peak": float(t[p]),
@@ -227,6 +231,21 @@ def cycle_energies(t, u, F, *, height: float | None = None, mask=None,
             row["strain_closure"] = closure / height
         out.append(row)
     return out
+
+
+#: A loop is out of contact when its force is at the noise floor for more than this fraction
+#: of its samples.
+OFF_CONTACT_FRACTION = 0.5
+
+
+def _lost_contact(F: np.ndarray, sigma: float) -> bool:
+    """The plate was off the packing for most of this loop: its force, smoothed over 1/50
+    of the loop (m samples), is at the noise floor 3σ/√m (a noise-free curve: 0 or below)
+    for more than :data:`OFF_CONTACT_FRACTION` of the samples."""
+    m = max(1, F.shape[0] // 50)
+    smooth = _running_mean_same(F, m) if m > 1 else F
+    floor = 3.0 * sigma / math.sqrt(m) if sigma > 0 else 0.0
+    return bool(smooth.shape[0]) and float(np.mean(smooth <= floor)) > OFF_CONTACT_FRACTION
 
 
 def power_law(x, y, *, min_log_span: float = math.log(1.2)) -> dict:
@@ -267,8 +286,9 @@ def dissipation_power_law(cycles: list[dict], *, x: str = "strain_max") -> dict:
     "u_max" or "strain_amplitude").
 
     Only cycles without a ``flag`` (see :func:`cycle_energies`: not the initial or final
-    ramp, closed, non-negative dissipation) are fitted; ``n`` is the number of loops used,
-    ``left_out`` counts the others by flag.
+    ramp, closed, in contact throughout, non-negative dissipation) are fitted; ``n`` is the
+    number of loops used, ``range`` the [smallest, largest] x among them (the law's range of
+    validity), ``left_out`` counts the others by flag.
 
     With noise levels (``W_sigma`` > 0 on every cycle) the fit is weighted least squares on
     the linear scale, W_i − C x_i^α weighted by 1/W_sigma_i, so noisy cycles near W = 0 (or
@@ -285,7 +305,10 @@ def dissipation_power_law(cycles: list[dict], *, x: str = "strain_max") -> dict:
         if c.get("flag"):
             left_out[c["flag"]] = left_out.get(c["flag"], 0) + 1
     cycles = [c for c in cycles if not c.get("flag")]
-    return {**_power_law_of_loops(cycles, x, least_squares), "left_out": left_out}
+    fit = _power_law_of_loops(cycles, x, least_squares)
+    xs = [c[fit["x"]] for c in cycles]
+    return {**fit, "left_out": left_out,
+            "range": [min(xs), max(xs)] if xs else [math.nan, math.nan]}
 
 
 def _power_law_of_loops(cycles: list[dict], x: str, least_squares) -> dict:
@@ -553,19 +576,46 @@ def _running_mean_same(F: np.ndarray, m: int) -> np.ndarray:
     return (c[hi + 1] - c[lo]) / m
 
 
+def measured_tare(u, F, *, mask=None, sigma: float | None = None) -> dict:
+    """The force sensor's residual tare error seen in the data: the mean force while the plate
+    is at or above the contact point (u <= 0, where no packing can push or pull on it).
+
+    Returns {"value": N, "stderr": N (σ/√n of those samples, σ the noise of the whole
+    signal unless given), "samples": n}; value 0 and stderr NaN without such samples."""
+    u = np.asarray(u, dtype=float)
+    F = np.asarray(F, dtype=float)
+    sel = u <= 0
+    if mask is not None:
+        sel &= np.asarray(mask, dtype=bool)
+    n = int(np.count_nonzero(sel))
+    if n == 0:
+        return {"value": 0.0, "stderr": math.nan, "samples": 0}
+    s = noise_sigma(F) if sigma is None else float(sigma)
+    return {"value": float(np.mean(F[sel])), "stderr": s / math.sqrt(n), "samples": n}
+
+
 def minimum_force(t, u, F, *, mask=None, sigma: float | None = None,
-                  threshold: float | None = None) -> dict:
+                  threshold: float | None = None, tare_sd: float | None = None) -> dict:
     """The smallest force overall and while in contact (u > 0), and whether it is a
     significant pull (which a cohesionless packing cannot exert; the paper sees none in
     experiments, the linear models predict one).
 
     The force is smoothed by a running mean over m = max(1, n/200) samples; with noise σ
     (robust estimate unless given) the smoothed minimum of pure noise reaches about
-    −σ/√m·√(2 ln(n/m)), so the default threshold is −σ/√m·(√(2 ln(n/m)) + 2).
+    −σ/√m·√(2 ln(n/m)), so the noise threshold is −σ/√m·(√(2 ln(n/m)) + 2).
+
+    The tare: a load cell zeroed before the run keeps a residual offset (the tare's own
+    noise, ``tare_sd`` N when known), which would read as a pull. Where the data hold samples
+    with the plate at or above contact (:func:`measured_tare`) their mean is that offset and
+    is subtracted from the contact minimum, unless its standard error exceeds ``tare_sd``
+    (a few samples only: the run's tare is then the better estimate, nothing is subtracted);
+    the uncertainty σ_t used (that standard error, else ``tare_sd``, else 0) widens the
+    threshold: threshold = −√(T_noise² + (3σ_t)²).
 
     Returns F_min (raw, N), t_min (s), u_at_min (m), F_min_contact (smoothed, in contact,
-    N; NaN if never in contact), t_min_contact, sigma (N), threshold (N, negative) and
-    ``tensile`` = F_min_contact < threshold.
+    tare-corrected, N; NaN if never in contact), t_min_contact, sigma (N), threshold (N,
+    negative), tare ({value, stderr, samples, used: "measured" | "run's tare σ" | "none"})
+    and ``tensile`` = F_min_contact < threshold.
     """
     t = np.asarray(t, dtype=float)
     u = np.asarray(u, dtype=float)
@@ -576,18 +626,29 @@ def minimum_force(t, u, F, *, mask=None, sigma: float | None = None,
     n = idx.size
     m = max(1, n // 200)
     Fs = _running_mean_same(F, m) if m > 1 else F
+    tare = measured_tare(u, F, mask=sel, sigma=s)
+    known = tare_sd is not None and math.isfinite(tare_sd)
+    if tare["samples"] and not (known and tare["stderr"] >= float(tare_sd)):
+        tare["used"], sigma_t = "measured", tare["stderr"]
+    elif known:
+        tare.update(value=0.0, used="run's tare σ")
+        sigma_t = float(tare_sd)  # type: ignore[arg-type]
+    else:
+        tare["used"], sigma_t = "none", 0.0
+        tare["value"] = 0.0
     if threshold is None:
-        threshold = -s / math.sqrt(m) * (math.sqrt(2 * math.log(max(n / m, 2.0))) + 2.0)
+        noise_term = s / math.sqrt(m) * (math.sqrt(2 * math.log(max(n / m, 2.0))) + 2.0)
+        threshold = -math.hypot(noise_term, 3.0 * sigma_t)
     i = int(idx[np.argmin(F[idx])])
     out = {"F_min": float(F[i]), "t_min": float(t[i]), "u_at_min": float(u[i]), "sigma": s,
            "F_min_contact": math.nan, "t_min_contact": math.nan,
-           "threshold": float(threshold), "smoothing": m}
+           "threshold": float(threshold), "smoothing": m, "tare": tare}
     contact = idx[u[idx] > 0]
     if m > 1:  # keep away from the ends where the running mean is truncated
         contact = contact[(contact >= m) & (contact < F.shape[0] - m)]
     if contact.size:
         j = int(contact[np.argmin(Fs[contact])])
-        out.update(F_min_contact=float(Fs[j]), t_min_contact=float(t[j]))
+        out.update(F_min_contact=float(Fs[j]) - tare["value"], t_min_contact=float(t[j]))
     fmc = out["F_min_contact"]
     out["tensile"] = bool(math.isfinite(fmc) and fmc < threshold)
     return out
@@ -721,9 +782,13 @@ class AnalysisReport:
                 if pl and math.isfinite(pl.get("exponent", math.nan)):
                     out_txt = ", ".join(f"{k} {CYCLE_FLAGS[f].split(' (')[0]}"
                                         for f, k in pl.get("left_out", {}).items())
+                    lo, hi = pl.get("range", (math.nan, math.nan))
+                    span = (f"{100 * lo:.3g}–{100 * hi:.3g} %" if pl["x"].startswith("strain")
+                            else f"{lo * 1e3:.4g}–{hi * 1e3:.4g} mm")
                     L.append(f"   power law ({lab}): W ∝ {pl['x']}^α, α = {pl['exponent']:.3f}"
                              f" ± {pl['stderr']:.2g} ({pl['method']} fit over {pl['n']} closed "
-                             "loop(s)" + (f"; left out: {out_txt}" if out_txt else "") + ")")
+                             f"in-contact loop(s), {pl['x']} {span}"
+                             + (f"; left out: {out_txt}" if out_txt else "") + ")")
                 elif pl:
                     L.append(f"   power law ({lab}): not determined ({pl.get('method')}; "
                              f"{pl.get('n', 0)} closed loop(s) usable)")
@@ -775,9 +840,18 @@ class AnalysisReport:
                             f"{m['tau']:.4g} s" if m else ""))
         for lab, mf in (("data", self.min_force), ("model", self.min_force_model)):
             if mf:
+                tare = mf.get("tare") or {}
+                tare_txt = ""
+                if tare.get("used") == "measured":
+                    tare_txt = (f", tare-corrected by {tare['value']:.3g} ± "
+                                f"{tare['stderr']:.2g} N (the mean of {tare['samples']} samples"
+                                " with the plate off the packing)")
+                elif tare.get("used") == "run's tare σ":
+                    tare_txt = ", the run's tare σ in the threshold"
                 L.append(f"minimum force ({lab}): {mf['F_min']:.4g} N at t = {mf['t_min']:.1f}"
                          f" s; smoothed in contact {mf['F_min_contact']:.4g} N (threshold "
-                         f"{mf['threshold']:.3g} N from noise σ {mf['sigma']:.3g} N) → "
+                         f"{mf['threshold']:.3g} N from noise σ {mf['sigma']:.3g} N"
+                         f"{tare_txt}) → "
                          + ("significant TENSILE force" if mf["tensile"] else "no significant "
                             "tensile force"))
         dec = self.decomposition
@@ -798,7 +872,7 @@ class AnalysisReport:
 
 def analyze(t, u, F, *, params: dict | None = None, height: float | None = None,
             mask=None, name: str = "", u_before: float | None = None,
-            control: str = "strain") -> AnalysisReport:
+            control: str = "strain", tare_sd: float | None = None) -> AnalysisReport:
     """Every analysis of this module for one trace (and for SDVES with ``params``).
 
     Args:
@@ -809,6 +883,7 @@ def analyze(t, u, F, *, params: dict | None = None, height: float | None = None,
             the whole trace.
         control: "strain" or "stress" (stress control: F is the imposed force and the
             decomposition reports the model's over/undershoot after force steps).
+        tare_sd: the run's tare σ (N) for the tensile-force test (:func:`minimum_force`).
     """
     t = np.asarray(t, dtype=float)
     u = np.asarray(u, dtype=float)
@@ -837,10 +912,18 @@ def analyze(t, u, F, *, params: dict | None = None, height: float | None = None,
         if params is not None:
             um = inverse_prediction(params, t, F, u_before=u_before, floor=force_floor(F))
             rep.creep_model = creep_analysis(t, um, F)
-    rep.min_force = minimum_force(t, u, F, mask=mask)
+    rep.min_force = minimum_force(t, u, F, mask=mask,
+                                  tare_sd=tare_sd if control == "strain" else None)
     if Fm is not None:
         rep.cycles_model = cycle_energies(t, u, Fm, height=height, mask=mask,
                                           sigma_force=0.0)
+        # in contact is a property of the measured loop: the model's loops are the data's
+        data_flag = {c["peak"]: c["flag"] for c in rep.cycles}
+        for c in rep.cycles_model:
+            if data_flag.get(c["peak"]) == "contact":
+                c["flag"] = "contact"
+            elif c["flag"] == "contact":
+                c["flag"] = "negative" if c["W"] < 0 else ""
         # weigh the model's cycles like the data's so that both exponents are comparable
         sig_by_peak = {c["peak"]: c["W_sigma"] for c in rep.cycles}
         weighted = [dict(c, W_sigma=sig_by_peak[c["peak"]]) for c in rep.cycles_model

@@ -110,7 +110,7 @@ def test_dissipation_exponent_of_data_matches_the_model_that_made_it():
     d, m = rep.power_law, rep.power_law_model
     # 30 cycles: the final unloading ramp and the first (0 → 1 % → 0.5 %) do not close
     def closed(cycles):
-        return [c["peak"] for c in cycles if c["flag"] in ("", "negative")]
+        return [c["peak"] for c in cycles if c["flag"] in ("", "negative", "contact")]
 
     assert closed(rep.cycles) == closed(rep.cycles_model) and len(closed(rep.cycles)) == 28
     assert d["n"] + sum(d["left_out"].values()) == 30 == m["n"] + sum(m["left_out"].values())

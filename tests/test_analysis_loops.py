@@ -51,10 +51,12 @@ def test_protocol5_power_law_uses_closed_loops_only(p5):
     assert pl["n"] == len(used) and sum(pl["left_out"].values()) == len(cycles) - len(used)
     assert math.isfinite(pl["stderr"]) and pl["stderr"] > 0
     text = rep.report()
-    assert f"over {len(used)} closed loop(s)" in text and "no: loop not closed" in text
-    # the power law through the used loops only: refit them independently on the log scale
-    x = np.log([c["strain_max"] for c in used])
-    y = np.log([c["W"] for c in used])
+    assert f"over {len(used)} closed in-contact loop(s)" in text and "no: loop not closed" in text
+    # the power law through the used loops only: refit those well above their noise
+    # independently on the log scale (a log cannot take the loops near W = 0)
+    strong = [c for c in used if c["W"] > 3 * c["W_sigma"]]
+    x = np.log([c["strain_max"] for c in strong])
+    y = np.log([c["W"] for c in strong])
     slope = np.polyfit(x, y, 1)[0]
     assert abs(slope - pl["exponent"]) < 5 * pl["stderr"] + 0.5
 

@@ -325,7 +325,8 @@ def cmd_analyze(args) -> int:
     control = tr.meta.get("control", "strain")
     print(f"model: {source}")
     rep = analyze(tr.t, tr.u, tr.F, params=params, height=tr.meta.get("height"),
-                  mask=tr.mask, name=tr.name, u_before=tr.u_before, control=control)
+                  mask=tr.mask, name=tr.name, u_before=tr.u_before, control=control,
+                  tare_sd=tr.meta.get("tare_sd"))
     print(rep.report())
     out_dir = Path(args.out) if args.out else folder
     out_dir.mkdir(parents=True, exist_ok=True)
