@@ -7,10 +7,19 @@
 
 The prediction carries the fit's force offset (the mean of its fitted offsets: a tare error
 and whatever model structure it absorbed), so that a prediction is the same function the fit
-minimised. The parameter band is σ_θ = ‖S L‖ with S the sensitivities of the predicted
-signal to the fit's free parameters (offsets included) and L the fit's square-root
-covariance factor (``FitResult.cov_factor``; :mod:`models.fitting.uncertainty` says why not
-Sᵀ cov S). Sensitivities: SDVES exact (:mod:`models.sensitivities`); PLM by central
+minimised. Its band's first part, σ_θ, is the uncertainty of what it is computed from:
+
+* the parameters: ‖S L‖ with S the sensitivities of the predicted signal to the fit's free
+  parameters (offsets included) and L the fit's square-root covariance factor
+  (``FitResult.cov_factor``; :mod:`models.fitting.uncertainty` says why not Sᵀ cov S);
+* a force prediction of another run: that run's tare differs from the fitted run's,
+  √2·``tare_sd`` (N, the fit's runs' tare σ);
+* a displacement predicted from an imposed force (stress control): the force's own noise
+  σ_F propagated through the elastic law u_el(F) = (F/k)^(1/a), as the half width of
+  [u_el(F − 2σ_F), u_el(F + 2σ_F)] halved — near F = 0 the inverse is steepest and a few Pa of
+  pressure noise move the predicted contact by micrometres (:func:`input_noise_sd`).
+
+The second part, the model discrepancy, is :meth:`FittedModel.discrepancy_for`. Sensitivities: SDVES exact (:mod:`models.sensitivities`); PLM by central
 differences of streams run alongside at θ ± h (relative step :data:`FD_STEP`, each
 perturbed model its own stream, so a live prediction stays O(1) per sample; the contact rule
 and the inverse have no closed-form derivative); the classic models (batch only) by central
@@ -34,7 +43,7 @@ from .sensitivities import (SENSITIVITY_PARAMS, InverseSensitivityStream,
                             SensitivityStream)
 
 __all__ = ["FittedModel", "ForcePrediction", "DisplacementPrediction", "FD_STEP",
-           "band_sd", "STREAMING"]
+           "band_sd", "STREAMING", "input_noise_sd"]
 
 #: Relative step of the finite-difference sensitivities (PLM, classic models).
 FD_STEP = 1e-5
@@ -62,6 +71,7 @@ class FittedModel:
         discrepancy: per signal ("force", "displacement") {"same_protocol": {...},
             "new_protocol": {...}} as fit.json stores them.
         protocols: the protocols of the fitted runs.
+        tare_sd: the fitted runs' tare σ (N; 0 unknown).
     """
 
     model: str
@@ -71,6 +81,7 @@ class FittedModel:
     offset: float = 0.0
     discrepancy: dict = field(default_factory=dict)
     protocols: list = field(default_factory=list)
+    tare_sd: float = 0.0
 
     @classmethod
     def from_fit(cls, fit: dict) -> "FittedModel":
@@ -92,7 +103,8 @@ class FittedModel:
                   and o.get("value") is not None]
         offset = float(np.mean(values)) if values else 0.0
         return cls(model, params, free, factor, offset, dict(fit.get("discrepancy") or {}),
-                   [p for p in (fit.get("protocols") or []) if p])
+                   [p for p in (fit.get("protocols") or []) if p],
+                   float(fit.get("tare_sd") or 0.0))
 
     # ------------------------------------------------------------------ band pieces
     def _offset_column(self) -> np.ndarray:
@@ -143,7 +155,12 @@ class FittedModel:
 
         F = evaluate(self.params)
         S = _central_differences(evaluate, self.params, self._physical_free())
-        return F + self.offset, band_sd(self._extend(S, t.shape[0]), self.factor)
+        return F + self.offset, self._with_tare(band_sd(self._extend(S, t.shape[0]),
+                                                        self.factor))
+
+    def _with_tare(self, sd: np.ndarray) -> np.ndarray:
+        """σ_θ with another run's tare difference, √(sd² + 2·tare_sd²)."""
+        return np.hypot(sd, np.sqrt(2.0) * self.tare_sd) if self.tare_sd else sd
 
     def _extend(self, S_phys: dict[str, np.ndarray], n: int) -> np.ndarray:
         """Sensitivities (n, len(free)) from those to the physical free parameters (the
@@ -234,7 +251,8 @@ class ForcePrediction:
             sens = {n: S7[:, j] for n, j in self._cols.items()}
         else:
             F, sens = self._plm.push(np.asarray(t, float), np.asarray(u, float))
-        return F + self.fm.offset, band_sd(self.fm._extend(sens, F.shape[0]), self.fm.factor)
+        sd = band_sd(self.fm._extend(sens, F.shape[0]), self.fm.factor)
+        return F + self.fm.offset, self.fm._with_tare(sd)
 
 
 class DisplacementPrediction:
@@ -251,8 +269,9 @@ class DisplacementPrediction:
         else:
             self._plm = _Perturbed(fm, lambda p: PLMDisplacementStream(plm_params(p), u0=u0))
 
-    def push(self, t, F) -> tuple[np.ndarray, np.ndarray]:
-        """(u, σ_θ) for the next block (σ NaN at a fold of the branch)."""
+    def push(self, t, F, sigma_force: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+        """(u, σ_θ) for the next block (σ NaN at a fold of the branch); ``sigma_force`` (N)
+        the imposed force's noise (:func:`input_noise_sd`)."""
         if self.fm.model == "sdves":
             u, V7 = self._sdves.push(t, F)
             sens = {n: V7[:, j] for n, j in self._cols.items()}
@@ -260,5 +279,21 @@ class DisplacementPrediction:
             u, sens = self._plm.push(np.asarray(t, float), np.asarray(F, float))
         S = np.column_stack([sens.get(n, np.zeros(u.shape[0])) for n in self.fm.free]) \
             if self.fm.free else np.zeros((u.shape[0], 0))
-        return u, band_sd(S, self.fm.factor)
+        sd = band_sd(S, self.fm.factor)
+        if sigma_force > 0:
+            sd = np.hypot(sd, input_noise_sd(np.asarray(F, float), sigma_force,
+                                             self.fm.params["a"], self.fm.params["k"]))
+        return u, sd
+
+
+def input_noise_sd(F: np.ndarray, sigma_force: float, a: float, k: float) -> np.ndarray:
+    """σ (m) of the displacement an imposed force F (N, shape (n,)) with noise
+    ``sigma_force`` (N) gives through the elastic law u_el = (F/k)^(1/a):
+    (u_el(F + 2σ_F) − u_el(max(F − 2σ_F, 0)))/4 — u_el'(F)·σ_F where the law is smooth,
+    bounded where F is within the noise of 0 (k <= 0: 0)."""
+    if not (k > 0 and a > 0):
+        return np.zeros(F.shape[0])
+    hi = (np.maximum(F + 2 * sigma_force, 0.0) / k) ** (1.0 / a)
+    lo = (np.maximum(F - 2 * sigma_force, 0.0) / k) ** (1.0 / a)
+    return (hi - lo) / 4.0
 

@@ -117,7 +117,10 @@ def test_model_round_trips_through_fit_file_and_run_folder(tmp_path, capsys):
     order = list(SDVESParams.__dataclass_fields__)
     S = np.column_stack([S7[:, order.index(n)] if n in order else np.ones(F.shape[0])
                          for n in fit["free"]])
-    sd = np.sqrt(np.einsum("ni,ij,nj->n", S, np.array(fit["cov"]), S))
+    # … and another run's tare: √2 × the fitted run's tare σ
+    sd = np.sqrt(np.einsum("ni,ij,nj->n", S, np.array(fit["cov"]), S)
+                 + 2 * fit["tare_sd"] ** 2)
+    assert 0 < fit["tare_sd"] < 1e-4        # 0.44 mN noise, a 1 s tare at 100 S/s
     offset = fit["offsets"][0]["value"]
     assert np.allclose(run["model_force"], F + offset, rtol=1e-12, atol=1e-15)
     assert np.allclose(run["model_force_sd"], sd, rtol=1e-6, atol=1e-12)
@@ -229,7 +232,11 @@ def test_stress_run_records_the_strain_band_and_its_summary(tmp_path, capsys):
     a, b = tmp_path / "a", tmp_path / "b"
     assert main(["run", "p8", "--out", str(a), "--no-figure", *SHORT_P8]) == 0
     truth_run = read_run(a)
-    assert np.all(truth_run["model_strain_sd"] == 0)        # the packing's truth: no σ
+    # the packing's truth: no parameter σ, only the imposed force's noise through the
+    # elastic law, far below the camera's 2e-5 once the force is well above its noise
+    high = truth_run["force"] > 0.2 * truth_run["force"].max()
+    assert np.all(truth_run["model_strain_sd"][high] < 2e-6)
+    assert np.all(truth_run["model_strain_discrepancy_sd"] == 0)
     s = truth_run.metadata["summary"]
     assert s["model_strain_band_samples"] > 0 and 0 <= s["strain_band_outside_fraction"] <= 1
     assert main(["fit", str(a), "--model", "sdves", "--fix", "tau=50s", "--fix", "w=4",
@@ -246,7 +253,17 @@ def test_stress_run_records_the_strain_band_and_its_summary(tmp_path, capsys):
     u, _, sd_u = inverse_sensitivity(run["time"], np.maximum(run["force"], 0.0),
                                      SDVESParams(**fit["params"]), cov=cov)
     assert np.allclose(run["model_strain"], -np.log1p(-u / length), rtol=1e-9, atol=1e-15)
-    assert np.allclose(run["model_strain_sd"], sd_u / (length - u), rtol=1e-9, atol=1e-18)
+    # σ of the strain: the parameters' part, and the imposed force's noise through the
+    # elastic law (σ_F a few Pa × area), which matters only near zero force
+    param = sd_u / (length - u)
+    assert np.all(run["model_strain_sd"] >= param * (1 - 1e-9))
+    p = SDVESParams(**fit["params"])
+    far = run["force"] > 0.2 * run["force"].max()
+    assert np.allclose(run["model_strain_sd"][far], param[far], rtol=0.05)
+    near = (run["force"] > 0) & (run["force"] < 20 * 2.0 * 4e-6)   # within ~20 σ_F of 0
+    elastic = (np.maximum(run["force"][near], 0) / p.k) ** (1 / p.a)
+    assert np.all(run["model_strain_sd"][near] > param[near])
+    assert np.all(run["model_strain_sd"][near] < elastic / (length - u[near]) + param[near])
     contact = run["model_strain"] > 0.005
     assert np.all(run["model_strain_sd"][contact] > 0)
     s = run.metadata["summary"]

@@ -30,9 +30,12 @@ CHUNK = 64
 
 
 class NoiseEstimate:
-    """Running noise level σ_n of one measured signal (see the module docstring)."""
+    """Running noise level σ_n of one measured signal (see the module docstring); ``order``
+    of the differences as :func:`models.fit.noise_sigma` (3 for a smooth but coarsely
+    sampled input such as an imposed pressure)."""
 
-    def __init__(self) -> None:
+    def __init__(self, order: int = 2) -> None:
+        self.order = order
         self._sum = 0.0
         self._count = 0
         self._held: list[np.ndarray] = []
@@ -53,9 +56,9 @@ class NoiseEstimate:
             return
         y = np.concatenate(self._held)
         self._held, self._held_n = [], 0
-        d2 = np.diff(y, 2)
-        noisy = bool(d2.max() > d2.min())  # noise_sigma returns 1 for noise-free data: 0 here
-        self._sum += noise_sigma(y) ** 2 if noisy else 0.0
+        d = np.diff(y, self.order)
+        noisy = bool(d.max() > d.min())   # noise_sigma returns 1 for noise-free data: 0 here
+        self._sum += noise_sigma(y, order=self.order) ** 2 if noisy else 0.0
         self._count += 1
 
     @property

@@ -6,11 +6,13 @@ measured displacement — with the fit's force offset — and, under stress cont
 from the imposed force (the inverse model; ε = −ln(1 − u/L), σ_ε = σ_u/(L − u)). Each
 prediction has two band parts, recorded as columns (``protocols.live.MODEL_COLUMNS``):
 
-  * parameter uncertainty σ_θ (``model_force_sd``, ``model_strain_sd``): the fit's
-    covariance through the sensitivities (``models.prediction``);
+  * the uncertainty of what the prediction is computed from, σ_θ (``model_force_sd``,
+    ``model_strain_sd``): the fit's covariance through the sensitivities, the difference of
+    two tares for the force, the imposed force's noise through the elastic law for the
+    strain (``models.prediction``);
   * model discrepancy σ_δ (``model_force_discrepancy_sd``, ``model_strain_discrepancy_sd``):
-    the fit's calibrated discrepancy for a run of this protocol, with the difference of two
-    tares (``models.fitting.discrepancy``); 0 for presets and the packing's truth.
+    the fit's calibrated discrepancy for a run of this protocol
+    (``models.fitting.discrepancy``); 0 for presets and the packing's truth.
 
 The scored signal (the force under strain control, the strain under stress control: there
 the force is the imposed input) is standardised against the total band with the measured
@@ -39,7 +41,7 @@ from core.geometry import log_strain_from_displacement
 from models.fitting.discrepancy import Discrepancy
 
 from .adequacy import AdequacyMonitor
-from .band_score import BandScore
+from .band_score import BandScore, NoiseEstimate
 from .model_source import ModelChoice
 
 __all__ = ["FittedLiveModel"]
@@ -67,6 +69,7 @@ class FittedLiveModel:
         self._force = fm.force_stream(u_before=0.0)
         self._inverse = fm.displacement_stream(u0=0.0) if self.control == "stress" else None
         self._score = BandScore()
+        self._force_noise = NoiseEstimate(order=3)   # the imposed force's, stress control
         self.adequacy = AdequacyMonitor()
         self._skipped = 0
         self._t_last = math.nan
@@ -91,16 +94,20 @@ class FittedLiveModel:
         n = t.shape[0]
         try:
             F, sd = self._force.push(t, measured["displacement"])
-            disc_f = _other_run_sd(self._disc_force)
+            disc_f = _sd(self._disc_force)
             out = {"model_force": F, "model_force_sd": sd,
                    "model_force_discrepancy_sd": np.full(n, disc_f)}
             if self.control == "stress":
                 assert self._inverse is not None
-                u_model, sd_u = self._inverse.push(t, measured["force"])
+                F_in = np.asarray(measured["force"], dtype=float)
+                self._force_noise.add(F_in)
+                sigma_F = self._force_noise.sigma
+                u_model, sd_u = self._inverse.push(t, F_in,
+                                                   sigma_F if math.isfinite(sigma_F) else 0.0)
                 gap = self._length - u_model
                 out["model_strain"] = log_strain_from_displacement(u_model, self._length)
                 out["model_strain_sd"] = sd_u / gap
-                out["model_strain_discrepancy_sd"] = _other_run_sd(self._disc_disp) / gap
+                out["model_strain_discrepancy_sd"] = _sd(self._disc_disp) / gap
         except ValueError:
             self._skipped += 1
             return {k: np.full(n, np.nan) for k in self._names()}
@@ -175,5 +182,5 @@ class FittedLiveModel:
         return s
 
 
-def _other_run_sd(disc: Discrepancy | None) -> float:
-    return 0.0 if disc is None else disc.other_run_sd()
+def _sd(disc: Discrepancy | None) -> float:
+    return 0.0 if disc is None else disc.sd

@@ -19,9 +19,10 @@ import numpy as np
 
 from .discrepancy import estimate
 from .evaluate import inverse_prediction
-from .traces import Trace, force_floor
+from .traces import Trace, force_floor, noise_sigma
 
-__all__ = ["in_sample", "cross_validated", "held_out_residuals", "is_stress", "SIGNALS"]
+__all__ = ["in_sample", "cross_validated", "held_out_residuals", "is_stress", "SIGNALS",
+           "tare_sd"]
 
 #: The signals a discrepancy is calibrated for, with their units.
 SIGNALS = {"force": "N", "displacement": "m"}
@@ -32,7 +33,8 @@ def is_stress(tr: Trace) -> bool:
     return tr.meta.get("control") == "stress" or tr.target == "strain"
 
 
-def _tare_sd(traces: list[Trace]) -> float:
+def tare_sd(traces: list[Trace]) -> float:
+    """RMS of the traces' tare σ (``Trace.meta["tare_sd"]``, N; 0 when none is known)."""
     values = [float(tr.meta["tare_sd"]) for tr in traces if tr.meta.get("tare_sd")]
     return float(np.sqrt(np.mean(np.square(values)))) if values else 0.0
 
@@ -69,14 +71,12 @@ def in_sample(model: str, params: dict, traces: list[Trace], residuals: list[np.
             part = [members[i] for i in idx]
             d = estimate([series[i] for i in idx], unit=SIGNALS[signal],
                          method=method.format(len(part)), runs=[tr.name for tr in part],
-                         protocols=_protocols(part), scope="same protocol",
-                         tare_sd=_tare_sd(part) if signal == "force" else 0.0)
+                         protocols=_protocols(part), scope="same protocol")
             entry[proto] = d.as_dict()
         out[signal] = _entry(entry, estimate(
             series, unit=SIGNALS[signal], method=method.format(len(members)),
             runs=[tr.name for tr in members], protocols=_protocols(members),
-            scope="same protocol",
-            tare_sd=_tare_sd(members) if signal == "force" else 0.0).as_dict())
+            scope="same protocol").as_dict())
     return out
 
 
@@ -100,13 +100,14 @@ def held_out_residuals(fitted, trace: Trace, signal: str
                        ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(t, prediction − data, σ_θ) over a held-out trace's masked samples, from a
     :class:`models.prediction.FittedModel` (force: from the measured displacement, with the
-    fit's offset; displacement: the inverse model from the imposed force)."""
+    fit's offset; displacement: the inverse model from the imposed force, as the live
+    overlay takes it)."""
     if signal == "force":
         y, sd = fitted.predict_force(trace.t, trace.u, u_before=trace.u_before)
         obs = trace.F
-    else:
-        F = np.where(np.abs(trace.F) <= force_floor(trace.F), 0.0, trace.F)
-        y, sd = fitted.displacement_stream(u0=0.0).push(trace.t, F)
+    else:   # the imposed force as the live model takes it: clipped at 0, its noise in σ_θ
+        y, sd = fitted.displacement_stream(u0=0.0).push(
+            trace.t, np.maximum(trace.F, 0.0), noise_sigma(trace.F, order=3))
         obs = trace.u
     m = trace.mask
     return trace.t[m], (y - obs)[m], sd[m]
@@ -142,7 +143,7 @@ def cross_validated(traces: list[Trace], held: dict[str, list[tuple[list[int], o
             held_traces = [traces[i] for grp, _ in fits for i in grp
                            if (traces[i].target == "force" if signal == "force"
                                else is_stress(traces[i]))]
-            kw = dict(unit=SIGNALS[signal], scope=scope.replace("_", " "))  # tares: in r
+            kw = dict(unit=SIGNALS[signal], scope=scope.replace("_", " "))
             d = estimate(s, method=method.format(len(held_traces)),
                          runs=[tr.name for tr in held_traces],
                          protocols=_protocols(held_traces), **kw)

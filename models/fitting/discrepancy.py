@@ -8,9 +8,9 @@ measured signal is taken as
 with ε the sensor's white noise (σ_n, estimated from the data by ``noise_sigma``) and δ the
 model discrepancy: a stationary, time-correlated process, here AR(1) — Gaussian with
 standard deviation ``sd`` and autocorrelation exp(−Δt/``corr_time``). A prediction's band
-then has three parts: the parameter uncertainty (the fit's covariance through the
-sensitivities), δ and ε, σ² = σ_θ² + sd² + σ_n² (and, for another run, the difference of two
-tares, 2·``tare_sd``²).
+then has three parts: the uncertainty of what it is computed from (the fit's parameters
+through the sensitivities, the tare of a new run, :mod:`models.prediction`), δ and ε:
+σ² = σ_θ² + sd² + σ_n².
 
 Calibration (:func:`estimate`): from residual series r (model − data, in time order) of
 runs that a fit predicts — its own (in-sample) or held-out ones (leave-one-run-out,
@@ -53,8 +53,6 @@ class Discrepancy:
         samples: residual samples used; runs: their run names; protocols: their protocols.
         scope: "same protocol" (in-sample or leave-one-run-out: valid for runs of the
             fitted protocols) or "new protocol" (leave-one-protocol-out).
-        tare_sd: standard deviation of one run's tare in ``unit`` (0 if unknown): another
-            run's tare differs from the fitted run's by √2 of it.
         lag1: γ₁/γ₀ of the residuals (their lag-1 autocorrelation).
     """
 
@@ -66,7 +64,6 @@ class Discrepancy:
     runs: list = field(default_factory=list)
     protocols: list = field(default_factory=list)
     scope: str = "same protocol"
-    tare_sd: float = 0.0
     lag1: float = math.nan
 
     def as_dict(self) -> dict:
@@ -82,7 +79,7 @@ class Discrepancy:
         if not (math.isfinite(sd) and sd >= 0):
             raise ValueError(f"discrepancy sd must be finite and >= 0, got {sd!r}")
         fields = cls.__dataclass_fields__
-        vals = {k: d[k] for k in fields if k in d and d[k] is not None}
+        vals = {k: d[k] for k in fields if k in d and d[k] is not None}  # others: ignored
         vals["sd"] = sd
         vals.setdefault("corr_time", 0.0)
         vals.setdefault("unit", "N")
@@ -90,21 +87,17 @@ class Discrepancy:
         vals.setdefault("samples", 0)
         return cls(**vals)
 
-    def other_run_sd(self) -> float:
-        """σ of δ plus the tare difference, for predicting another run (same unit)."""
-        return math.hypot(self.sd, math.sqrt(2.0) * self.tare_sd)
-
 
 
 def estimate(series: Sequence[tuple[np.ndarray, np.ndarray, np.ndarray | None]], *,
              unit: str, method: str, runs: Iterable = (), protocols: Iterable = (),
-             scope: str = "same protocol", tare_sd: float = 0.0) -> Discrepancy:
+             scope: str = "same protocol") -> Discrepancy:
     """The discrepancy from residual series (see the module docstring).
 
     Args:
         series: per run (t in s, r model − data, σ_θ of the prediction or None for
             in-sample residuals), each 1-d, in time order, finite.
-        unit, method, runs, protocols, scope, tare_sd: recorded as given.
+        unit, method, runs, protocols, scope: recorded as given.
     Returns:
         :class:`Discrepancy` (sd 0 when no significant correlation is found or fewer than
         10 samples are given).
@@ -131,7 +124,7 @@ def estimate(series: Sequence[tuple[np.ndarray, np.ndarray, np.ndarray | None]],
         steps.append(float(np.median(np.diff(np.asarray(t, dtype=float)))))
     runs, protocols = list(runs), list(protocols)
     kw = dict(unit=unit, method=method, samples=n0, runs=runs, protocols=protocols,
-              scope=scope, tare_sd=float(tare_sd))
+              scope=scope)
     if n0 < 10 or cov_sum.shape[0] < 3 or cov_sum[0] <= 0:
         return Discrepancy(0.0, 0.0, lag1=math.nan, **kw)  # type: ignore[arg-type]
     gamma = cov_sum / cov_n

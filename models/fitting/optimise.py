@@ -15,7 +15,7 @@ from ..plm_spectrum import check_params as check_plm
 from .spec import (DEFAULT_THETA_MAX, DEFAULT_U_C, HOLDS_U_C, MODEL_PARAMS, PARAM_UNITS,
                    TARGETS, FitError, check_model, normalise_dict)
 from .start import grid_candidates
-from .calibrate import in_sample
+from .calibrate import in_sample, tare_sd
 from .traces import Trace, as_trace, noise_sigma
 def fit_model(model: str, runs, *, fixed: dict | None = None, bounds: dict | None = None,
               p0: dict | None = None, multistart: int = 0, target: str | None = None,
@@ -418,6 +418,7 @@ def summarise(prob: Problem, theta, res, start_log, nfev, njev, notes, elapsed) 
         discrepancy=discrepancy,
         noise=[noise_sigma(tr.observed[tr.mask]) for tr in prob.traces],
         protocols=[tr.meta.get("protocol") for tr in prob.traces],
+        tare_sd=tare_sd([tr for tr in prob.traces if tr.target == "force"]),
         rms=float(math.sqrt(rss / n)), rms_per_trace=rms_tr, rss=rss, n=n, dof=dof,
         aic=aic, bic=bic, n_evaluations=prob.n_evals + prob.n_fd_evals, nfev=nfev,
         njev=njev, durbin_watson=list(dws), lag1_autocorr=list(rhos), cond=cond,

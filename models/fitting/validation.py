@@ -53,7 +53,7 @@ def validate(fitted, traces: Sequence[Trace]) -> list[dict]:
         obs = (tr.u if signal == "displacement" else tr.F)[tr.mask]
         noise = noise_sigma(obs)
         disc, extrapolating = fitted.discrepancy_for(signal, tr.meta.get("protocol"))
-        sd_disc = disc.other_run_sd() if disc is not None else 0.0
+        sd_disc = disc.sd if disc is not None else 0.0
         if signal == "force":
             keep = tr.u[tr.mask] > 0
             scale = np.ones(keep.shape[0])
