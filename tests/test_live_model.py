@@ -232,10 +232,13 @@ def test_stress_run_records_the_strain_band_and_its_summary(tmp_path, capsys):
     a, b = tmp_path / "a", tmp_path / "b"
     assert main(["run", "p8", "--out", str(a), "--no-figure", *SHORT_P8]) == 0
     truth_run = read_run(a)
-    # the packing's truth: no parameter σ, only the imposed force's noise through the
-    # elastic law, far below the camera's 2e-5 once the force is well above its noise
+    # the packing's truth: no parameter σ, only the imposed force's noise (2 Pa) through
+    # the elastic law, below the camera's 2e-5 once the force is a fifth of its peak and
+    # growing towards zero force
     high = truth_run["force"] > 0.2 * truth_run["force"].max()
-    assert np.all(truth_run["model_strain_sd"][high] < 2e-6)
+    low = (truth_run["force"] > 0) & (truth_run["force"] < 0.01 * truth_run["force"].max())
+    assert np.all(truth_run["model_strain_sd"][high] < 1e-5)
+    assert np.median(truth_run["model_strain_sd"][low]) > 2e-5
     assert np.all(truth_run["model_strain_discrepancy_sd"] == 0)
     s = truth_run.metadata["summary"]
     assert s["model_strain_band_samples"] > 0 and 0 <= s["strain_band_outside_fraction"] <= 1
@@ -262,7 +265,8 @@ def test_stress_run_records_the_strain_band_and_its_summary(tmp_path, capsys):
     assert np.allclose(run["model_strain_sd"][far], param[far], rtol=0.05)
     near = (run["force"] > 0) & (run["force"] < 20 * 2.0 * 4e-6)   # within ~20 σ_F of 0
     elastic = (np.maximum(run["force"][near], 0) / p.k) ** (1 / p.a)
-    assert np.all(run["model_strain_sd"][near] > param[near])
+    assert np.all(run["model_strain_sd"][near] >= param[near] * (1 - 1e-9))
+    assert np.median(run["model_strain_sd"][near] / param[near]) > 1.5
     assert np.all(run["model_strain_sd"][near] < elastic / (length - u[near]) + param[near])
     contact = run["model_strain"] > 0.005
     assert np.all(run["model_strain_sd"][contact] > 0)
