@@ -39,7 +39,7 @@ def run_cpu(protocol: str, rig_name: str, out: Path) -> tuple[float, dict]:
     rig = build_rig(rig_name, seed=0)
     proto = protocols.load_protocol(protocol)
     live = FittedLiveModel(resolve_model(None, rig.name, rig.config, proto, out.parent),
-                           protocol=proto.name)
+                           protocol=proto)
     options = RunOptions(out_dir=out, live_model=live,
                          progress_interval=max(proto.duration / 500.0, 0.1))
     rig.connect()

@@ -271,14 +271,19 @@ def test_stress_run_records_the_strain_band_and_its_summary(tmp_path, capsys):
     contact = run["model_strain"] > 0.005
     assert np.all(run["model_strain_sd"][contact] > 0)
     s = run.metadata["summary"]
-    assert s["model_strain_band_samples"] == run["time"].shape[0]
+    # every frame scored but those of the history cycle (predicted, not scored: the fit
+    # does not use them either)
+    history = protocols.standard(8, cycles=1, frames_per_cycle=300).history_mask(
+        run["time"] - run["time"][0])
+    assert 0 < history.sum() < history.shape[0]
+    assert s["model_strain_band_samples"] == np.count_nonzero(~history)
     # the figures by hand: |measured − model| against 2√(σ_θ² + σ_δ² + σ_noise²) (total
     # band) and 2√(σ_θ² + σ_noise²) (parameter band)
     noise2 = s["strain_noise_sigma"] ** 2
-    r = np.abs(run["strain"] - run["model_strain"])
-    z = r / np.sqrt(run["model_strain_sd"] ** 2 + run["model_strain_discrepancy_sd"] ** 2
-                    + noise2)
-    zp = r / np.sqrt(run["model_strain_sd"] ** 2 + noise2)
+    r = np.abs(run["strain"] - run["model_strain"])[~history]
+    sd, disc = run["model_strain_sd"][~history], run["model_strain_discrepancy_sd"][~history]
+    z = r / np.sqrt(sd ** 2 + disc ** 2 + noise2)
+    zp = r / np.sqrt(sd ** 2 + noise2)
     assert s["strain_band_outside_fraction"] == pytest.approx(np.mean(z > 2), abs=0.02)
     assert s["strain_parameter_band_outside_fraction"] == pytest.approx(np.mean(zp > 2),
                                                                         abs=0.02)

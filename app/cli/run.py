@@ -204,7 +204,7 @@ def _live_model(source, rig, proto, runs_dir):
     from app.services.model_source import resolve_model
 
     return FittedLiveModel(resolve_model(source, rig.name, rig.config, proto, runs_dir),
-                           protocol=proto.name)
+                           protocol=proto)
 
 
 def _live_fit_every(text: str) -> float:

@@ -6,8 +6,10 @@ While the model is adequate z ~ N(0, 1); when the packing leaves what the model 
 discrepancy it was calibrated with) can describe, the residuals grow beyond the band.
 
 The test is Page's CUSUM of the log-likelihood ratio of H1: z ~ N(0, λ²) against
-H0: z ~ N(0, 1), λ = :data:`LAMBDA` ("the residuals are twice what the band says"), each
-sample counting for a weight w_n <= 1 of an independent one:
+H0: z ~ N(0, 1), λ = :data:`LAMBDA` ("the residuals are three times what the band says":
+a sensor's own small systematic errors — a load cell's 1 ms filter lag on a steep force is
+about one noise σ — do not flag), each sample counting for a weight w_n <= 1 of an
+independent one:
 
     S_n = max(0, S_{n−1} − w_n ln λ + ½(1 − 1/λ²) · min(w_n z_n², Z_CLIP²)),
 
@@ -17,9 +19,9 @@ carries for their mean square: z is the white noise plus the discrepancy, an AR(
 of correlation time T holding the share s of the variance, so Σ z² over n samples has the
 variance of n/(1 + s²T/Δt) independent ones, w_n = 1/(1 + s_n² T/Δt_n) (1 without a
 discrepancy). The clip bounds what one sample adds (at most 6 with Z_CLIP = 4): a single
-spike never flags, three independent samples beyond 4σ do, and a misfit of many σ
+spike never flags, two consecutive independent samples beyond 4σ do, and a misfit of many σ
 sustained over a few correlation times does. Under H0 the statistic drifts down by
-0.32·w per sample.
+0.65·w per sample.
 
 The flag latches for the run: "model inadequate since t₀ (first flagged at t₁), residuals
 N σ", with t₀ the change point (the first sample after S was last 0 before the flag), t₁ the
@@ -37,7 +39,7 @@ import numpy as np
 __all__ = ["AdequacyMonitor", "flag_of_columns", "LAMBDA", "THRESHOLD", "Z_CLIP"]
 
 #: Residuals this many times the band are what the test looks for.
-LAMBDA = 2.0
+LAMBDA = 3.0
 #: CUSUM boundary (log-likelihood ratio units).
 THRESHOLD = 12.0
 #: |z| beyond this counts as this much (a spike is not a trend).

@@ -17,7 +17,7 @@ prediction has two band parts, recorded as columns (``protocols.live.MODEL_COLUM
 The scored signal (the force under strain control, the strain under stress control: there
 the force is the imposed input) is standardised against the total band with the measured
 signal's own noise (:mod:`app.services.band_score`; strain control scores the samples in
-contact, u > 0) and fed to the sequential adequacy test (columns ``model_adequacy`` and
+contact, u > 0; history-only steps are not scored) and fed to the sequential adequacy test (columns ``model_adequacy`` and
 ``model_misfit_sigma``, :mod:`app.services.adequacy`).
 
 The run summary (:meth:`FittedLiveModel.summary`, keys in docs/run-format.md): the bands'
@@ -51,12 +51,18 @@ _BAND = ("σ² = σ_θ² + σ_δ² (+ the measured noise when scoring): σ_θ th
 
 
 class FittedLiveModel:
-    """Live overlay of one :class:`ModelChoice` for runs of ``protocol`` (its name, e.g.
-    "p1"; None: unknown, never an extrapolation); reusable across runs (``start`` resets)."""
+    """Live overlay of one :class:`ModelChoice` for runs of ``protocol`` (a
+    ``protocols.Protocol``, or its name, e.g. "p1"; None: unknown, never an extrapolation);
+    reusable across runs (``start`` resets). Samples of the protocol's history-only steps
+    are predicted but not scored (the fit does not use them either): the time since the
+    first sample pushed locates them."""
 
-    def __init__(self, choice: ModelChoice, protocol: str | None = None):
+    def __init__(self, choice: ModelChoice, protocol=None):
         self.choice = choice
-        self.protocol = protocol
+        self.protocol = getattr(protocol, "name", protocol)
+        #: the protocol's history-only steps (predicted, not scored), as a function of the
+        #: time since the protocol's first sample
+        self._history = getattr(protocol, "history_mask", None)
         self.control = "strain"
         self._length = math.nan
         fm = choice.predictor
@@ -73,6 +79,7 @@ class FittedLiveModel:
         self.adequacy = AdequacyMonitor()
         self._skipped = 0
         self._t_last = math.nan
+        self._t_first = math.nan
 
     def start(self, control: str, geometry: Mapping[str, float]) -> None:
         if control not in ("strain", "stress"):
@@ -111,16 +118,21 @@ class FittedLiveModel:
         except ValueError:
             self._skipped += 1
             return {k: np.full(n, np.nan) for k in self._names()}
+        if math.isnan(self._t_first):
+            self._t_first = float(t[0])
+        scored = np.ones(n, dtype=bool)
+        if self._history is not None:
+            scored &= ~np.asarray(self._history(np.asarray(t) - self._t_first), dtype=bool)
         if self.control == "strain":
             y = np.asarray(measured["force"], dtype=float)
-            scored = np.asarray(measured["displacement"], dtype=float) > 0
+            scored &= np.asarray(measured["displacement"], dtype=float) > 0
             z = self._score.add(y, F, sd, out["model_force_discrepancy_sd"], scored)
             disc, unit_sd = self._disc_force, out["model_force_discrepancy_sd"]
             band2 = sd ** 2 + unit_sd ** 2
         else:
             y = np.asarray(measured["strain"], dtype=float)
             z = self._score.add(y, out["model_strain"], out["model_strain_sd"],
-                                out["model_strain_discrepancy_sd"])
+                                out["model_strain_discrepancy_sd"], scored)
             disc, unit_sd = self._disc_disp, out["model_strain_discrepancy_sd"]
             band2 = out["model_strain_sd"] ** 2 + unit_sd ** 2
         out["model_adequacy"], out["model_misfit_sigma"] = self.adequacy.update(

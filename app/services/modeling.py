@@ -46,7 +46,7 @@ def live_model_for(rig, protocol, source: str | None,
     """The live overlay for a run (see :func:`app.services.model_source.resolve_model` for
     ``source``: a preset name, a fit.json, a run folder, or None for the rig's default)."""
     return FittedLiveModel(resolve_model(source, rig.name, rig.config, protocol, runs_dir),
-                           protocol=protocol.name)
+                           protocol=protocol)
 
 
 def start_live_fitter(rig, protocol, folder, source: str | None, every: float,

@@ -400,14 +400,16 @@ class Problem:
         return J
 
     def covariance_jacobian(self, theta) -> np.ndarray:
-        """The weighted Jacobian the covariance is computed from: SDVES force fits use the
-        exact sensitivities ∂F/∂θ (``models.sensitivities``, the same derivatives the live
-        band propagates the covariance with) mapped to the internal coordinates; every other
+        """The weighted Jacobian the covariance is computed from: SDVES fits use the exact
+        sensitivities (``models.sensitivities``: ∂F/∂θ for force targets, du/dθ of the
+        inverse for strain targets — the same derivatives the live band propagates the
+        covariance with, so that a direction the fit cannot determine stays one the band
+        does not see on data like the fit's) mapped to the internal coordinates; every other
         fit the central-difference :meth:`jacobian`."""
-        if self.model != "sdves" or any(tr.target != "force" for tr in self.traces):
+        if self.model != "sdves":
             return self.jacobian(theta, central=True)
         from ..params import SDVESParams
-        from ..sensitivities import SENSITIVITY_PARAMS, sensitivity
+        from ..sensitivities import SENSITIVITY_PARAMS, inverse_sensitivity, sensitivity
 
         theta = np.asarray(theta, dtype=float)
         p = self.phys(theta)
@@ -417,7 +419,13 @@ class Problem:
         J = np.zeros((self.n, len(self.coords)))
         row = 0
         for j, tr in enumerate(self.traces):
-            _, S = sensitivity(tr.t, tr.u, params, u_before=tr.u_before)
+            F_inv = self.F_inv[j]
+            if F_inv is None:
+                _, S = sensitivity(tr.t, tr.u, params, u_before=tr.u_before)
+            else:   # strain target: du/dθ of the inverse (as inverse_prediction runs it)
+                u0 = 0.0 if tr.u_before is None else max(float(tr.u_before), 0.0)
+                _, S = inverse_sensitivity(tr.t, F_inv, params, u0=u0, u_before=tr.u_before)
+                S = np.nan_to_num(S)   # a fold of the branch: no derivative there
             nj = tr.n
             J[row:row + nj, :self.n_model] = self.weights[j] * (S[:, cols] @ D)[tr.mask]
             if self.with_offsets:
