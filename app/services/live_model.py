@@ -66,8 +66,8 @@ class FittedLiveModel:
         self.control = "strain"
         self._length = math.nan
         fm = choice.predictor
-        self._disc_force, self.extrapolating = fm.discrepancy_for("force", protocol)
-        self._disc_disp, _ = fm.discrepancy_for("displacement", protocol)
+        self._disc_force, self.extrapolating = fm.discrepancy_for("force", self.protocol)
+        self._disc_disp, _ = fm.discrepancy_for("displacement", self.protocol)
         self._reset()
 
     def _reset(self) -> None:
