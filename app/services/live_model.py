@@ -141,16 +141,22 @@ class FittedLiveModel:
 
     def _weights(self, t: np.ndarray, disc: Discrepancy | None, disc_sd: np.ndarray,
                  band2: np.ndarray) -> np.ndarray:
-        """Each sample's weight in the adequacy test, 1/(1 + s²T/Δt): s the discrepancy's
-        share of the total variance, T its correlation time (:mod:`app.services.adequacy`)."""
+        """Each sample's weight in the adequacy test: 1/(1 + s²T/Δt), s the discrepancy's
+        share of the total variance and T its correlation time, and at most one
+        independent sample per block pushed — the samples of a block share the stage
+        positions they are interpolated between (:mod:`app.services.adequacy`)."""
         steps = np.diff(np.concatenate([[self._t_last], t]))
         self._t_last = float(t[-1])
+        steps = np.where(np.isfinite(steps) & (steps > 0), steps, np.nan)
+        step = float(np.nanmedian(steps)) if np.isfinite(steps).any() else math.nan
+        n = t.shape[0]
+        w = np.full(n, 1.0 / n if n > 1 else 1.0)
         noise2 = self._score.noise.sigma ** 2
-        if disc is None or not disc.sd > 0 or not math.isfinite(noise2):
-            return np.ones(t.shape[0])
+        if disc is None or not disc.sd > 0 or not math.isfinite(noise2) or \
+                not math.isfinite(step):
+            return w
         share = disc_sd ** 2 / np.maximum(band2 + noise2, 1e-300)
-        steps = np.where(np.isfinite(steps) & (steps > 0), steps, np.inf)
-        return 1.0 / (1.0 + share ** 2 * disc.corr_time / steps)
+        return np.minimum(w, 1.0 / (1.0 + share ** 2 * disc.corr_time / step))
 
     def metadata(self) -> dict:
         # written before the run starts: describes both control modes
