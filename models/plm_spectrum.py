@@ -5,11 +5,14 @@
 (modes appearing or moving would make the force jump). So the fittable PLM puts its modes on
 one fixed grid, θ_j = 10^(j/3) s for j = −9 … 21 (1 ms … 10⁷ s, three a decade), each the
 centre of a cell of width Δ = ln(10)/3 in ln θ, and discretises the same spectrum,
-G(t) = G (t / 1 s)^(−β) cut to [θ_min, θ_max], by the midpoint rule with partial end cells:
+G(t) = G (t / 1 s)^(−β) cut to [θ_min, θ_max], by the midpoint rule with the cuts smoothed
+over one cell:
 
-    g_j = G θ_j^(−β) w_j / Γ(β),   w_j = |cell_j ∩ [ln θ_min, ln θ_max]|   (N/m).
+    g_j = G θ_j^(−β) w_j / Γ(β),   w_j = Δ·F((ℓ_j − ln θ_min)/Δ)·F((ln θ_max − ℓ_j)/Δ)   (N/m),
 
-The weights are continuous (piecewise linear) in ln θ_min and ln θ_max and smooth in G, β;
+ℓ_j = ln θ_j and F the integral of the hat 1 − |x| on [−1, 1] (a cut between two modes
+shares its weight between them). The weights are continuously differentiable in ln θ_min
+and ln θ_max (a fit moves θ_min smoothly, never onto a flat spot) and smooth in G, β;
 the mode memories m_j(t) depend on the displacement only, never on a parameter, so a fit
 computes them once per trace (:func:`mode_memories`) and every force evaluation is
 
@@ -60,22 +63,31 @@ def check_params(p: dict) -> None:
                          f"{GRID[-1]:g} s, got {lo!r}, {hi!r}")
 
 
-def _cell_overlap(theta_min: float, theta_max: float) -> tuple[np.ndarray, np.ndarray,
-                                                              np.ndarray]:
-    """(w_j, ∂w_j/∂ln θ_min, ∂w_j/∂ln θ_max) of every grid cell."""
+def _hat_cdf(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(F, F') of the hat density 1 − |x| on [−1, 1]: F rises from 0 at −1 to 1 at 1,
+    continuously differentiable."""
+    F = np.where(x <= -1, 0.0, np.where(x <= 0, 0.5 * (1 + x) ** 2,
+                                        np.where(x < 1, 1 - 0.5 * (1 - x) ** 2, 1.0)))
+    return F, np.clip(1.0 - np.abs(x), 0.0, None)
+
+
+def _cut_weights(theta_min: float, theta_max: float) -> tuple[np.ndarray, np.ndarray,
+                                                             np.ndarray]:
+    """(w_j, ∂w_j/∂ln θ_min, ∂w_j/∂ln θ_max): each mode's share Δ·F((ℓ_j − ln θ_min)/Δ)·
+    F((ln θ_max − ℓ_j)/Δ) of the cut spectrum — the hard cuts smoothed by a hat of one cell,
+    so that moving a cut moves weight between its two neighbouring modes continuously
+    (total derivative −1 per unit ln θ_min wherever the cut is: no flat spots)."""
     lo, hi = math.log(theta_min), math.log(theta_max)
-    left, right = _LN_GRID - CELL / 2, _LN_GRID + CELL / 2
-    w = np.clip(np.minimum(right, hi) - np.maximum(left, lo), 0.0, None)
-    d_lo = np.where((left < lo) & (lo < right) & (w > 0), -1.0, 0.0)
-    d_hi = np.where((left < hi) & (hi < right) & (w > 0), 1.0, 0.0)
-    return w, d_lo, d_hi
+    a, da = _hat_cdf((_LN_GRID - lo) / CELL)
+    b, db = _hat_cdf((hi - _LN_GRID) / CELL)
+    return CELL * a * b, -da * b, a * db
 
 
 def spectrum_weights(p: dict) -> dict[str, np.ndarray]:
     """The mode weights g_j (N/m) of parameters ``p`` and their derivatives: keys "g",
     "G" (∂g/∂G), "beta", "theta_min", "theta_max" (per unit of θ, s⁻¹), each shape (31,)."""
     G, beta = float(p["G"]), float(p["beta"])
-    w, d_lo, d_hi = _cell_overlap(p["theta_min"], p["theta_max"])
+    w, d_lo, d_hi = _cut_weights(p["theta_min"], p["theta_max"])
     base = GRID ** (-beta) / math.gamma(beta)
     g = G * base * w
     from scipy.special import digamma
