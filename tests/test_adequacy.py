@@ -55,7 +55,7 @@ def test_vectorised_cusum_equals_the_recursion_whatever_the_blocks(block):
     summary = mon.summary()
     assert summary["model_adequate"] is False
     assert summary["model_inadequate_first_flagged"] == first
-    assert "model inadequate since t = " in mon.message()
+    assert "MODEL INADEQUATE since t = " in mon.message()
 
 
 def test_no_flag_on_gaussian_residuals_nor_on_one_spike():

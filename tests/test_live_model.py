@@ -322,3 +322,54 @@ def test_band_score_counts_gaussian_exceedances_whatever_the_block_size():
     score = BandScore()
     score.add(np.array([np.nan, 1.0]), np.array([0.0, np.nan]), np.zeros(2), np.zeros(2))
     assert score.result()["samples"] == 0 and np.isnan(score.result()["outside"])
+
+
+def test_cli_flags_an_inadequate_model_and_an_extrapolation(tmp_path, capsys):
+    """A literature preset on the lab-like rig: the run's summary says the model is
+    inadequate since t = …, from the recorded columns as well; a fit of one protocol
+    overlaid on another is flagged as an extrapolation."""
+    from app.services.adequacy import flag_of_columns
+
+    out = tmp_path / "lab"
+    assert main(["run", "p1", "--rig", "sim-3d-lab", "--model", "1a", "--out", str(out),
+                 "--no-figure", *SHORT_P1]) == 0
+    text = capsys.readouterr().out
+    run = read_run(out)
+    s = run.metadata["summary"]
+    assert s["model_adequate"] is False and s["model_extrapolation"] is False
+    assert s["model_inadequate_since"] <= s["model_inadequate_first_flagged"]
+    assert f"MODEL INADEQUATE since t = {s['model_inadequate_since']:.1f} s" in text
+    flag = flag_of_columns(run["time"], run["model_adequacy"], run["model_misfit_sigma"])
+    assert flag == pytest.approx((s["model_inadequate_since"],
+                                  s["model_inadequate_first_flagged"],
+                                  s["model_inadequate_residual_sigma"]))
+    assert s["model_inadequate_residual_sigma"] > 5
+    # the packing's own parameters on the SDVES rig: adequate, no extrapolation
+    assert main(["run", "p1", "--out", str(tmp_path / "ok"), "--no-figure", *SHORT_P1]) == 0
+    assert read_run(tmp_path / "ok").metadata["summary"]["model_adequate"] is True
+    assert main(["fit", str(tmp_path / "ok"), "--model", "sdves", "--no-figure"]) == 0
+    capsys.readouterr()
+    assert main(["run", "p4", "--set", "cycles=2", "--out", str(tmp_path / "p4"),
+                 "--model", str(tmp_path / "ok" / "fit.json"), "--no-figure"]) == 0
+    s4 = read_run(tmp_path / "p4").metadata["summary"]
+    assert s4["model_extrapolation"] is True and s4["model_fitted_protocols"] == ["p1"]
+    assert "not p4: an extrapolation" in capsys.readouterr().out
+
+
+def test_progress_line_carries_the_live_models_flag():
+    """The CLI's progress printer appends the live model's adequacy message."""
+    import io
+    from types import SimpleNamespace
+
+    from app.cli.run import _Progress
+
+    class Flagged:
+        def message(self):
+            return "MODEL INADEQUATE since t = 12 s, residuals 7.5 σ"
+
+    stream = io.StringIO()
+    progress = _Progress(protocols.standard(1), stream=stream,
+                         live=SimpleNamespace(adequacy=Flagged()))
+    progress.handle(SimpleNamespace(kind="progress", data={"fraction": 0.5, "value": 0.1,
+                                                           "elapsed": 100.0, "strain": 0.02}))
+    assert "MODEL INADEQUATE since t = 12 s, residuals 7.5 σ" in stream.getvalue()

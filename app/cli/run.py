@@ -63,7 +63,7 @@ class _Progress:
         """The live model's flag for the progress line ("" while adequate or without one)."""
         monitor = getattr(self.live, "adequacy", None)
         text = monitor.message() if monitor is not None else ""
-        return f"  {text.upper()}" if text else ""
+        return f"  {text}" if text else ""
 
     def handle(self, event) -> None:
         if event.kind == "setup":

@@ -128,7 +128,7 @@ class AdequacyMonitor:
         """One line for a progress display ("" while adequate)."""
         if not self.flagged:
             return ""
-        return (f"model inadequate since t = {self.since:.0f} s, residuals "
+        return (f"MODEL INADEQUATE since t = {self.since:.0f} s, residuals "
                 f"{self.residual_sigma:.3g} σ")
 
     def summary(self) -> dict:
