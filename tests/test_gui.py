@@ -1200,40 +1200,50 @@ def test_status_line_is_rewritten_at_most_every_text_interval(open_window):
     assert "rig time        2.0 s" in w.status_label.text()
 
 
-def test_live_models_two_part_band_and_its_inadequacy_flag(qtbot, open_window):
+def test_live_models_two_part_band_and_its_inadequacy_flag(qtbot):
     """The residual plot's band is ±2√(sd² + discrepancy_sd²); a run whose live model was
     flagged shows the banner on the model panel (since, flagged, residuals N σ) and marks the
-    change point and the flag on the time plots; another run shown clears them."""
-    from app.gui.plots import derived_columns
+    change point and the flag on the time plots, also when the flag comes with rows
+    arriving; another run shown clears them."""
+    from app.gui.adequacy_view import AdequacyView
+    from app.gui.model_panel import ModelPanel
+    from app.gui.plots import LivePlots, derived_columns
     from protocols.live import MODEL_COLUMNS
 
-    w = open_window("sim-3d")
+    plots, panel = LivePlots(), ModelPanel()
+    for widget in (plots, panel):
+        qtbot.addWidget(widget)
+        widget.show()
+    view = AdequacyView(plots, panel)
     names = ["time", "setpoint_strain", "setpoint_position", "position", "strain", "force",
              "force_raw", *[c for c, _ in MODEL_COLUMNS["strain"]], "segment"]
     n = 2000
     t = 100.0 + 0.5 * np.arange(n)
     data = {c: np.zeros(n) for c in names}
-    sd, disc = 1e-4 * np.ones(n), 3e-4 * np.ones(n)
     adequacy = np.zeros(n)
     adequacy[800:] = np.linspace(0.05, 3.0, n - 800)   # the excursion from row 800 on
-    misfit = np.where(adequacy > 0, 4.2, 0.0)
     data.update(time=t, strain=0.01 * np.ones(n), force=0.1 * np.ones(n),
-                model_force=0.1 * np.ones(n), model_force_sd=sd,
-                model_force_discrepancy_sd=disc, model_adequacy=adequacy,
-                model_misfit_sigma=misfit)
-    store = ColumnStore.from_columns(data, names, differences=derived_columns("strain", names))
-    w._set_store(store, "strain", 0.088, {})
-    w.plots.repaint_now()
-    _, hi = w.plots.curve_data("residual", "model ±2σ")
+                model_force=0.1 * np.ones(n), model_force_sd=1e-4 * np.ones(n),
+                model_force_discrepancy_sd=3e-4 * np.ones(n), model_adequacy=adequacy,
+                model_misfit_sigma=np.where(adequacy > 0, 4.2, 0.0))
+    store = ColumnStore([c for c in names], differences=derived_columns("strain", names))
+    plots.attach(store, "strain")
+    view.reset()
+    block = np.column_stack([data[c] for c in names])
+    for a in range(0, n, 250):          # rows arrive as a live run's do
+        store.append(block[a:a + 250])
+        view.update(store)
+    plots.repaint_now()
+    _, hi = plots.curve_data("residual", "model ±2σ")
     np.testing.assert_allclose(hi, 2 * np.hypot(1e-4, 3e-4), rtol=1e-12)
     first = int(np.argmax(adequacy >= 1.0))
-    assert w.plots.adequacy_marks == (t[800], t[first])
-    banner = w.model_panel.adequacy_banner
+    assert plots.adequacy_marks == (t[800], t[first])
+    banner = panel.adequacy_banner
     assert banner.isVisible() and "MODEL INADEQUATE since t = 400 s" in banner.text()
     assert f"flagged at {t[first] - t[0]:.0f} s" in banner.text() and "4.2 σ" in banner.text()
-    plain = {c: data[c] for c in names}
-    plain["model_adequacy"] = np.zeros(n)
-    w._set_store(ColumnStore.from_columns(plain, names,
-                                          differences=derived_columns("strain", names)),
-                 "strain", 0.088, {})
-    assert not banner.isVisible() and w.plots.adequacy_marks is None
+    plain = {**data, "model_adequacy": np.zeros(n)}
+    other = ColumnStore.from_columns(plain, names, differences=derived_columns("strain", names))
+    plots.attach(other, "strain")
+    view.reset()
+    view.update(other)
+    assert not banner.isVisible() and plots.adequacy_marks is None

@@ -34,7 +34,7 @@ from .manual_panel import ManualPanel
 from .model_panel import ModelPanel, live_fit_settings
 from ..services.modeling import (LIVE_FIT_MAX_SAMPLES, expected_rows, fit_snapshot, limits_rig,
                        model_overlay, model_params_for, protocol_of_run)
-from ..services.adequacy import flag_of_columns
+from .adequacy_view import AdequacyView
 from .plots import FIT_COLUMNS, LivePlots, derived_columns
 from .protocol_panel import ProtocolPanel
 from .rig_panel import RigPanel
@@ -91,9 +91,6 @@ class MainWindow(QtWidgets.QMainWindow):
         #: s: the latest rig time reported (device statuses, run events and data)
         self.rig_time: float | None = None
         self.store: ColumnStore | None = None
-        #: the live model's inadequacy flag of the data shown, and the rows looked at
-        self._adequacy_flag: tuple[float, float, float] | None = None
-        self._adequacy_rows = 0
         self.store_control = ""          # "strain"/"stress" of the run shown ("" before one)
         self.store_height: float | None = None
         self.store_config: dict = {}
@@ -177,6 +174,8 @@ class MainWindow(QtWidgets.QMainWindow):
         self.history_panel.runs_dir = str(runs_dir)
         self.manual_panel = ManualPanel()
         self.plots = LivePlots()
+        #: the live model's inadequacy flag of the data shown (banner and plot marks)
+        self.adequacy = AdequacyView(self.plots, self.model_panel)
         self.setCentralWidget(self.plots)
         self.setDockOptions(QtWidgets.QMainWindow.DockOption.AnimatedDocks
                             | QtWidgets.QMainWindow.DockOption.AllowTabbedDocks)
@@ -636,7 +635,7 @@ class MainWindow(QtWidgets.QMainWindow):
         if blocks:
             self.store.extend(blocks)
             self.rig_time = self.store.last("time")
-            self._update_adequacy()
+            self.adequacy.update(self.store)
 
     def _run_finished(self, result) -> None:
         controller = self.controller
@@ -690,31 +689,8 @@ class MainWindow(QtWidgets.QMainWindow):
         self.store_protocol = protocol
         self._reset_fit()
         self.plots.attach(store, control)
-        self._adequacy_rows, self._adequacy_flag = 0, None
-        self.model_panel.show_adequacy(None)
-        self._update_adequacy()
-
-    def _update_adequacy(self) -> None:
-        """The live model's inadequacy flag from the data shown (columns model_adequacy,
-        model_misfit_sigma): the model panel's banner and the plots' marks. Rows already
-        looked at are not looked at again until a flag is found."""
-        store = self.store
-        if store is None or not len(store) or not store.has("model_adequacy"):
-            return
-        n = len(store)
-        if self._adequacy_flag is None:
-            if not (store.column("model_adequacy")[self._adequacy_rows:n] >= 1.0).any():
-                self._adequacy_rows = n
-                return
-            flag = flag_of_columns(store.column("time"), store.column("model_adequacy"),
-                                   store.column("model_misfit_sigma"))
-            if flag is None:
-                return
-            self._adequacy_flag = flag
-            self.plots.set_adequacy(flag[:2])
-        since, flagged, _ = self._adequacy_flag
-        self._adequacy_flag = (since, flagged, store.last("model_misfit_sigma"))
-        self.model_panel.show_adequacy(self._adequacy_flag, t0=float(store.column("time")[0]))
+        self.adequacy.reset()
+        self.adequacy.update(store)
 
     def _reset_fit(self) -> None:
         """Forget the last fit (a new run, another rig, another run from the history): its
