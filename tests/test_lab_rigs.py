@@ -2,15 +2,19 @@
 their own runs they show the paper's qualitative findings, which the SDVES rigs cannot
 (docs/lab-rigs.md has the figures):
 
-* SDVES sets fitted on Protocols 1, 4 and 5 separately differ by more than their standard
-  errors (one parameter set does not serve every protocol);
-* the Protocol 6 peak force keeps growing over Table I's rates;
-* the Protocol 5 loop energy grows as a power of the maximum strain near 3;
+* one SDVES parameter set does not serve Protocols 1, 4 and 5: the fit of the others
+  predicts each one far worse than its own fit (leave-one-protocol-out, in noise σ); the
+  sets fitted separately differ by many nominal standard errors;
+* Protocol 6: the peak force grows at the slow rates and flattens at the fast ones (the
+  paper's experiment), while SDVES fitted on the slowest rate over-predicts the fastest;
+* the Protocol 5 loop energy follows a power law over the closed in-contact loops, with
+  another exponent than SDVES fitted to the same run gives;
 * under stress control (Protocol 7) the SDVES force computed from the measured strain, with
   parameters fitted on Protocol 8, over/undershoots the imposed force at the steps.
 """
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -21,7 +25,6 @@ import protocols
 from rigs import build_rig
 from models import analysis
 from models.fit import fit_model
-from rundata.recorder import read_run
 from protocols.runner import RunOptions, Runner
 from app.services.run_traces import trace_from_run
 
@@ -53,42 +56,62 @@ def lab_runs(tmp_path_factory):
     return get
 
 
-def test_sdves_fits_of_different_protocols_disagree(lab_runs):
-    fits = {n: fit_model("sdves", trace_from_run(lab_runs("sim-3d-lab", n)), offsets=True)
-            for n in (1, 4, 5)}
-    for first, second in ((1, 4), (1, 5), (4, 5)):
-        a, b = fits[first], fits[second]
-        z = [abs(a.params[p] - b.params[p]) / math.hypot(a.stderr[p], b.stderr[p])
-             for p in ("a", "k", "b") if math.isfinite(a.stderr[p]) and
-             math.isfinite(b.stderr[p])]
-        assert max(z) > 3, (first, second, z)
+def test_one_sdves_set_does_not_serve_protocols_1_4_and_5(lab_runs):
+    from app.services.fit_validation import joint_calibration
+
+    traces = [trace_from_run(lab_runs("sim-3d-lab", n)) for n in (1, 4, 5)]
+    fits = [fit_model("sdves", tr, offsets=True) for tr in traces]
+    for a, b in ((0, 1), (0, 2), (1, 2)):   # the separate sets, in nominal standard errors
+        z = [abs(fits[a].params[p] - fits[b].params[p])
+             / math.hypot(fits[a].stderr_nominal[p], fits[b].stderr_nominal[p])
+             for p in ("a", "k", "b")]
+        assert max(z) > 3, (a, b, z)
+    joint = fit_model("sdves", traces, offsets=True)
+    crit = joint_calibration(joint, traces, "sdves", {"offsets": True})["criterion"]
+    assert crit["serves"] is False
+    assert min(r["excess_cv_sigma"] for r in crit["protocols"]) > 5
 
 
-def test_protocol_6_peak_keeps_growing_with_rate(lab_runs):
-    out = lab_runs("sim-3d-lab", 6)
-    run = read_run(out)
-    d = run.data
+def _peaks(t, u, F, height):
+    rows = analysis.peak_force_vs_rate(t, u, F, height=height)
+    return (np.array([r["peak_force"] for r in rows]),
+            np.array([r["local_slope"] for r in rows]))
+
+
+def test_protocol_6_peaks_grow_at_slow_rates_and_flatten_at_fast_ones(lab_runs):
+    """The paper's experimental finding (its Fig. 5f): the local log-slope of the peak force
+    is at least about 0.06 at the two slowest rates and at most about 0.03 at the two
+    fastest; SDVES fitted on the slowest rate's run (the paper's way: a fit of Protocol 1)
+    keeps growing and over-predicts the fastest peaks."""
     proto = protocols.standard(6)
-    u = d["position"] - run.metadata["contact_position"]
-    rows = analysis.peak_force_vs_rate(d["time"], u, d["force"], height=proto.height)
-    assert len(rows) == 7
-    rate = np.array([r["strain_rate"] for r in rows])
-    peak = np.array([r["peak_force"] for r in rows])
-    slope = np.diff(np.log(peak)) / np.diff(np.log(rate))
-    assert np.all(np.diff(peak) > 0)
-    assert slope[-1] >= 0.05
+    tr = trace_from_run(lab_runs("sim-3d-lab", 6))
+    peak, slope = _peaks(tr.t, tr.u, tr.F, proto.height)
+    assert peak.shape == (7,) and np.all(np.diff(peak) > 0)
+    assert np.all(slope[:2] >= 0.06) and np.all(slope[-2:] <= 0.03)
+    first_run_end = proto.segment_times()[1][0]
+    fit = fit_model("sdves", dataclasses.replace(tr, mask=tr.t < first_run_end), offsets=True)
+    model = models.sdves_force(tr.t, tr.u, models.SDVESParams(**fit.params),
+                               u_before=tr.u_before) + fit.offsets[0]["value"]
+    model_peak, _ = _peaks(tr.t, tr.u, model, proto.height)
+    assert model_peak[0] == pytest.approx(peak[0], rel=0.03)      # fitted there
+    assert np.all(model_peak[-2:] > 1.05 * peak[-2:])
 
 
-def test_protocol_5_loop_energy_exponent_is_near_three(lab_runs):
-    out = lab_runs("sim-3d-lab", 5)
-    run = read_run(out)
-    d = run.data
-    proto = protocols.standard(5)
-    u = d["position"] - run.metadata["contact_position"]
-    cycles = analysis.cycle_energies(d["time"], u, d["force"], height=proto.height,
-                                     mask=~proto.history_mask(d["time"]))
-    law = analysis.dissipation_power_law(cycles)
-    assert 2.5 <= law["exponent"] <= 3.5
+def test_protocol_5_loop_energy_power_law_and_sdves_fitted_to_it(lab_runs):
+    """Over the closed in-contact loops (the small loops the slowly recovering packing has
+    left are out of contact) the loop energy is a power law of the maximum strain, over the
+    range reported; SDVES fitted to the same run gives a steeper one."""
+    tr = trace_from_run(lab_runs("sim-3d-lab", 5))
+    fit = fit_model("sdves", tr, offsets=True)
+    rep = analysis.analyze(tr.t, tr.u, tr.F, params=fit.params, height=tr.meta["height"],
+                           mask=tr.mask, u_before=tr.u_before)
+    data, sdves = rep.power_law, rep.power_law_model
+    assert data["n"] >= 10 and data["left_out"].get("contact", 0) >= 5
+    assert 0.025 < data["range"][0] < data["range"][1] <= 0.055
+    assert 4.0 <= data["exponent"] <= 6.0
+    assert sdves["exponent"] - data["exponent"] > 2 * math.hypot(data["stderr"],
+                                                                 sdves["stderr"])
+    assert "closed in-contact loop(s), strain_max" in rep.report()
 
 
 def test_protocol_7_model_force_over_and_undershoots(lab_runs):
@@ -97,7 +120,8 @@ def test_protocol_7_model_force_over_and_undershoots(lab_runs):
     the compression step and below zero after the release."""
     p2d = models.preset("2d-6d")
     fit = fit_model("sdves", trace_from_run(lab_runs("sim-2d-lab", 8)),
-                    fixed={"u_c": p2d.u_c, "tau": p2d.tau, "w": p2d.w})
+                    fixed={"tau": p2d.tau, "w": p2d.w})
+    assert fit.params["u_c"] == p2d.u_c     # the rig's own u_c by default
     trace = trace_from_run(lab_runs("sim-2d-lab", 7))
     model = models.sdves_force(trace.t, trace.u, models.SDVESParams(**fit.params), u_before=0.0)
     step = float(np.median(trace.F[(trace.t > 60) & (trace.t < 180)]))

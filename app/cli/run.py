@@ -343,9 +343,10 @@ def register(sub: Any, add: Callable[..., argparse.ArgumentParser]) -> None:
                           "samples in fullrate.bin")
     run.add_argument("--no-figure", action="store_true")
     run.add_argument("--model", metavar="SOURCE",
-                     help="parameters of the live overlay: a preset (e.g. 3c), a fit.json, a "
-                          "run folder holding a fit, or 'packing' (simulated rigs; default: "
-                          "the simulated packing, or on a real rig the latest fit of the rig, "
+                     help="the live overlay: a preset (e.g. 3c), a fit.json of softrig fit "
+                          "(its SDVES fit, else its PLM fit; FIT.json#plm chooses), a run "
+                          "folder holding a fit, or 'packing' (simulated rigs; default: the "
+                          "simulated packing, or on a real rig the latest fit of the rig, "
                           "else the protocol's literature preset)")
     run.add_argument("--live-fit", metavar="EVERY",
                      help="refit SDVES every EVERY of run time (e.g. 30s) in a worker process; "
