@@ -626,30 +626,30 @@ def minimum_force(t, u, F, *, mask=None, sigma: float | None = None,
     n = idx.size
     m = max(1, n // 200)
     Fs = _running_mean_same(F, m) if m > 1 else F
-    tare = measured_tare(u, F, mask=sel, sigma=s)
-    known = tare_sd is not None and math.isfinite(tare_sd)
-    if tare["samples"] and not (known and tare["stderr"] >= float(tare_sd)):
-        tare["used"], sigma_t = "measured", tare["stderr"]
-    elif known:
+    tare: dict = measured_tare(u, F, mask=sel, sigma=s)
+    run_tare = float(tare_sd) if tare_sd is not None and math.isfinite(tare_sd) else None
+    if tare["samples"] and not (run_tare is not None and tare["stderr"] >= run_tare):
+        tare["used"], sigma_t = "measured", float(tare["stderr"])
+    elif run_tare is not None:
         tare.update(value=0.0, used="run's tare σ")
-        sigma_t = float(tare_sd)  # type: ignore[arg-type]
+        sigma_t = run_tare
     else:
-        tare["used"], sigma_t = "none", 0.0
-        tare["value"] = 0.0
+        tare.update(value=0.0, used="none")
+        sigma_t = 0.0
     if threshold is None:
         noise_term = s / math.sqrt(m) * (math.sqrt(2 * math.log(max(n / m, 2.0))) + 2.0)
         threshold = -math.hypot(noise_term, 3.0 * sigma_t)
     i = int(idx[np.argmin(F[idx])])
-    out = {"F_min": float(F[i]), "t_min": float(t[i]), "u_at_min": float(u[i]), "sigma": s,
-           "F_min_contact": math.nan, "t_min_contact": math.nan,
-           "threshold": float(threshold), "smoothing": m, "tare": tare}
+    out: dict = {"F_min": float(F[i]), "t_min": float(t[i]), "u_at_min": float(u[i]),
+                 "sigma": s, "F_min_contact": math.nan, "t_min_contact": math.nan,
+                 "threshold": float(threshold), "smoothing": m, "tare": tare}
     contact = idx[u[idx] > 0]
     if m > 1:  # keep away from the ends where the running mean is truncated
         contact = contact[(contact >= m) & (contact < F.shape[0] - m)]
     if contact.size:
         j = int(contact[np.argmin(Fs[contact])])
         out.update(F_min_contact=float(Fs[j]) - tare["value"], t_min_contact=float(t[j]))
-    fmc = out["F_min_contact"]
+    fmc = float(out["F_min_contact"])
     out["tensile"] = bool(math.isfinite(fmc) and fmc < threshold)
     return out
 
@@ -783,11 +783,11 @@ class AnalysisReport:
                     out_txt = ", ".join(f"{k} {CYCLE_FLAGS[f].split(' (')[0]}"
                                         for f, k in pl.get("left_out", {}).items())
                     lo, hi = pl.get("range", (math.nan, math.nan))
-                    span = (f"{100 * lo:.3g}–{100 * hi:.3g} %" if pl["x"].startswith("strain")
-                            else f"{lo * 1e3:.4g}–{hi * 1e3:.4g} mm")
+                    extent = (f"{100 * lo:.3g}–{100 * hi:.3g} %" if pl["x"].startswith("strain")
+                              else f"{lo * 1e3:.4g}–{hi * 1e3:.4g} mm")
                     L.append(f"   power law ({lab}): W ∝ {pl['x']}^α, α = {pl['exponent']:.3f}"
                              f" ± {pl['stderr']:.2g} ({pl['method']} fit over {pl['n']} closed "
-                             f"in-contact loop(s), {pl['x']} {span}"
+                             f"in-contact loop(s), {pl['x']} {extent}"
                              + (f"; left out: {out_txt}" if out_txt else "") + ")")
                 elif pl:
                     L.append(f"   power law ({lab}): not determined ({pl.get('method')}; "

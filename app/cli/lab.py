@@ -116,6 +116,9 @@ def cmd_design(args: argparse.Namespace) -> int:
         rate = float(rig.config["devices"].get("force", {}).get("rate", 100.0))
         contact = rig.config.get("experiment", {}).get("contact_position")
         max_force = rig.config.get("limits", rig.config.get("experiment", {})).get("max_force")
+        if choice.params is None:
+            raise DesignError(f"--model {args.model}: a PLM fit; the design is of SDVES fits "
+                              "(choose an SDVES source)")
         result = design(args.protocol, choice.params, vary=vary, sigma=sigma,
                         sample_rate=rate, budget=budget, criterion=args.criterion,
                         max_force=None if max_force is None else float(max_force),

@@ -181,17 +181,19 @@ class ColumnStore:
         a, b, f = self.differences[name]
         out = self._data[self._index[name], lo:hi]
         if f == HYPOT:
+            col_a = self._data[self._index[a], lo:hi]
             if b is None:
-                out[:] = self._data[self._index[a], lo:hi]
+                out[:] = col_a
             else:
-                np.hypot(self._data[self._index[a], lo:hi], self._data[self._index[b], lo:hi],
-                         out=out)
-        elif f == 1.0:
-            np.subtract(self._data[self._index[a], lo:hi], self._data[self._index[b], lo:hi],
-                        out=out)
+                np.hypot(col_a, self._data[self._index[b], lo:hi], out=out)
         else:
-            np.multiply(self._data[self._index[b], lo:hi], -f, out=out)
-            out += self._data[self._index[a], lo:hi]
+            assert b is not None    # only √(a² + b²) may leave b out
+            col_a, col_b = self._data[self._index[a], lo:hi], self._data[self._index[b], lo:hi]
+            if f == 1.0:
+                np.subtract(col_a, col_b, out=out)
+            else:
+                np.multiply(col_b, -f, out=out)
+                out += col_a
 
     # ------------------------------------------------------------------ reading
     def column(self, name: str) -> np.ndarray:

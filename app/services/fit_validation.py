@@ -9,7 +9,7 @@ import math
 from typing import Callable
 
 from models.fit import MODEL_PARAMS, FitResult, Trace, fit_model
-from models.fitting.calibrate import cross_validated
+from models.fitting.calibrate import cross_validated, protocol_groups
 from models.fitting.validation import (by_protocol, cross_validated_errors, held_out_fits,
                                        joint_criterion, validate)
 from models.prediction import FittedModel
@@ -37,14 +37,6 @@ def refitter(model: str, kwargs: dict) -> Callable[[list[Trace]], FittedModel]:
     def refit(traces: list[Trace]) -> FittedModel:
         return FittedModel.from_fit(fit_model(model, traces, **kwargs).as_dict())
     return refit
-
-
-def protocol_groups(traces: list[Trace]) -> dict[str, list[int]]:
-    """Trace indices per protocol (``meta["protocol"]``), in first-seen order."""
-    out: dict[str, list[int]] = {}
-    for i, tr in enumerate(traces):
-        out.setdefault(str(tr.meta.get("protocol") or "?"), []).append(i)
-    return out
 
 
 def joint_calibration(result: FitResult, traces: list[Trace], model: str,

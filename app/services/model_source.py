@@ -149,12 +149,11 @@ def choice_from_fit_file(path: str | Path) -> ModelChoice:
     except (OSError, json.JSONDecodeError) as exc:
         raise ModelSourceError(f"cannot read the fit file {path}: {exc}") from None
     fits = data.get("models", {}) if isinstance(data, dict) else {}
-    if wanted is not None:
-        if wanted not in fits:
-            raise ModelSourceError(f"{path} holds no {wanted} fit (it holds "
-                                   f"{', '.join(fits) or 'none'})")
-        name = wanted
-    else:
+    name: str | None = wanted
+    if name is not None and name not in fits:
+        raise ModelSourceError(f"{path} holds no {name} fit (it holds "
+                               f"{', '.join(fits) or 'none'})")
+    if name is None:
         name = next((m for m in ("sdves", "plm") if m in fits), None)
     if name is None:
         raise ModelSourceError(f"{path} holds no SDVES or PLM fit (run `softrig fit --model "

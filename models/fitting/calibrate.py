@@ -22,7 +22,7 @@ from .evaluate import inverse_prediction
 from .traces import Trace, force_floor, noise_sigma
 
 __all__ = ["in_sample", "cross_validated", "held_out_residuals", "is_stress", "SIGNALS",
-           "tare_sd"]
+           "tare_sd", "protocol_groups"]
 
 #: The signals a discrepancy is calibrated for, with their units.
 SIGNALS = {"force": "N", "displacement": "m"}
@@ -67,7 +67,7 @@ def in_sample(model: str, params: dict, traces: list[Trace], residuals: list[np.
         if not series:
             continue
         entry = {}
-        for proto, idx in _by_protocol(members).items():
+        for proto, idx in protocol_groups(members).items():
             part = [members[i] for i in idx]
             d = estimate([series[i] for i in idx], unit=SIGNALS[signal],
                          method=method.format(len(part)), runs=[tr.name for tr in part],
@@ -80,7 +80,8 @@ def in_sample(model: str, params: dict, traces: list[Trace], residuals: list[np.
     return out
 
 
-def _by_protocol(traces: list[Trace]) -> dict[str, list[int]]:
+def protocol_groups(traces: list[Trace]) -> dict[str, list[int]]:
+    """Trace indices per protocol (``meta["protocol"]``, "?" unknown), in first-seen order."""
     out: dict[str, list[int]] = {}
     for i, tr in enumerate(traces):
         out.setdefault(str(tr.meta.get("protocol") or "?"), []).append(i)
@@ -150,7 +151,7 @@ def cross_validated(traces: list[Trace], held: dict[str, list[tuple[list[int], o
             entry = out.setdefault(signal, {})
             entry[scope] = d.as_dict()
             if scope == "same_protocol":
-                per = _by_protocol(held_traces)
+                per = protocol_groups(held_traces)
                 if len(per) > 1:
                     entry["by_protocol"] = {
                         proto: estimate([s[i] for i in idx], method=method.format(len(idx)),

@@ -86,8 +86,9 @@ def _fit_model(model, runs, *, fixed, bounds, p0, multistart, target, weights, s
             raise FitError(f"u_c cannot be fitted: only {amp}·u_c^(-b) enters the force; fix "
                            "u_c (fixed={'u_c': ...}) instead of bounding it")
         rig_u_c = {tr.meta.get("u_c") for tr in traces}
-        if "u_c" not in fixed and len(rig_u_c) == 1 and None not in rig_u_c:
-            fixed["u_c"] = float(rig_u_c.pop())
+        common = rig_u_c.pop() if len(rig_u_c) == 1 else None
+        if "u_c" not in fixed and common is not None:
+            fixed["u_c"] = float(common)
             notes.append(f"u_c fixed at the rig's {fixed['u_c'] * 1e3:g} mm "
                          f"({traces[0].meta.get('u_c_source', 'the runs')}): only "
                          f"{amp}·u_c^(-b) is identifiable, {amp} is reported for this u_c")
@@ -349,60 +350,44 @@ def summarise(prob: Problem, theta, res, start_log, nfev, njev, notes, elapsed) 
                             f"coloured noise; the nominal standard errors are too small, by "
                             f"≈×{factor:.3g} for AR(1) residuals (the reported ones are "
                             "inflated for it)")
-    # ---- derived quantities
+    # ---- derived quantities: products of powers of the parameters, their standard errors
+    # from the gradient of their logarithm through the covariance factor
+    def log_combination_se(value: float, dlog: dict[str, float]) -> float | None:
+        """σ of ``value`` from ∂ln(value)/∂parameter (held parameters add nothing)."""
+        g = np.zeros(k)
+        for name, d in dlog.items():
+            if name in free:
+                g[free.index(name)] = d
+        var = float(np.sum((g @ L) ** 2)) * value ** 2
+        return math.sqrt(var) if var >= 0 else None
+
     derived = {}
-    if prob.model == "sdves":
+    if prob.model in ("sdves", "plm"):
         uc = p["u_c"]
-        ceff = p["c"] * uc ** (-p["b"])
-        var = math.nan
-        if "c" in free:
-            ic = free.index("c")
-            g = np.zeros(k)
-            g[ic] = 1.0 / p["c"]
-            if "b" in free:
-                g[free.index("b")] = -math.log(uc)
-            var = float(np.sum((g @ L) ** 2)) * ceff ** 2
-        derived["c_eff"] = {"value": ceff, "stderr": math.sqrt(var) if var >= 0 else None,
-                            "unit": "N·s·m^(-1-b)", "doc": "c·u_c^(-b), independent of u_c"}
-        # the memory's effective viscosity on deformations slower than τ: 2φ₂(w)·c_eff
-        visc = math.exp(ln_two_phi(p["w"])) * ceff
-        var = math.nan
-        if "c" in free:
-            g = np.zeros(k)
-            g[free.index("c")] = 1.0 / p["c"]
-            if "b" in free:
-                g[free.index("b")] = -math.log(uc)
-            if "w" in free:
-                h = 1e-6 * max(1.0, abs(p["w"]))
-                g[free.index("w")] = (ln_two_phi(p["w"] + h) - ln_two_phi(p["w"] - h)) / (2 * h)
-            var = float(np.sum((g @ L) ** 2)) * visc ** 2
-        derived["c_visc"] = {"value": visc, "stderr": math.sqrt(var) if var >= 0 else None,
-                             "unit": "N·s·m^(-1-b)",
-                             "doc": "2φ₂(w)·c·u_c^(-b): the viscosity of deformations slower "
-                                    "than τ (what a slow cycle determines)"}
-    elif prob.model == "plm":
-        uc = p["u_c"]
-        geff = p["G"] * uc ** (-p["b"])
-        var = math.nan
-        if "G" in free:
-            g = np.zeros(k)
-            g[free.index("G")] = 1.0 / p["G"]
-            if "b" in free:
-                g[free.index("b")] = -math.log(uc)
-            var = float(np.sum((g @ L) ** 2)) * geff ** 2
-        derived["G_eff"] = {"value": geff, "stderr": math.sqrt(var) if var >= 0 else None,
-                            "unit": "N·m^(-1-b)", "doc": "G·u_c^(-b), independent of u_c"}
+        amp = "c" if prob.model == "sdves" else "G"
+        eff = p[amp] * uc ** (-p["b"])
+        dlog = {amp: 1.0 / p[amp], "b": -math.log(uc)}
+        se = log_combination_se(eff, dlog) if amp in free else math.nan
+        unit = "N·s·m^(-1-b)" if amp == "c" else "N·m^(-1-b)"
+        derived[f"{amp}_eff"] = {"value": eff, "stderr": se, "unit": unit,
+                                 "doc": f"{amp}·u_c^(-b), independent of u_c"}
+        if prob.model == "sdves":
+            # the memory's effective viscosity on deformations slower than τ: 2φ₂(w)·c_eff
+            visc = math.exp(ln_two_phi(p["w"])) * eff
+            h = 1e-6 * max(1.0, abs(p["w"]))
+            dlog["w"] = (ln_two_phi(p["w"] + h) - ln_two_phi(p["w"] - h)) / (2 * h)
+            derived["c_visc"] = {"value": visc,
+                                 "stderr": log_combination_se(visc, dlog) if "c" in free
+                                 else math.nan, "unit": unit,
+                                 "doc": "2φ₂(w)·c·u_c^(-b): the viscosity of deformations "
+                                        "slower than τ (what a slow cycle determines)"}
     elif prob.model in ("maxwell", "sls"):
         kn, cn = ("k", "c") if prob.model == "maxwell" else ("k_m", "c_m")
         tau = p[cn] / p[kn]
-        var = math.nan
-        if kn in free and cn in free:
-            g = np.zeros(k)
-            g[free.index(kn)] = -tau / p[kn]
-            g[free.index(cn)] = tau / p[cn]
-            var = float(np.sum((g @ L) ** 2))
-        derived["tau_M"] = {"value": tau, "stderr": math.sqrt(var) if var >= 0 else None,
-                            "unit": "s", "doc": f"relaxation time {cn}/{kn}"}
+        se = log_combination_se(tau, {kn: -1.0 / p[kn], cn: 1.0 / p[cn]}) \
+            if kn in free and cn in free else math.nan
+        derived["tau_M"] = {"value": tau, "stderr": se, "unit": "s",
+                            "doc": f"relaxation time {cn}/{kn}"}
     discrepancy = in_sample(prob.model, p, prob.traces, list(per)) if determined else {}
     aic = n * math.log(rss / n) + 2 * (k + 1) if rss > 0 else -math.inf
     bic = n * math.log(rss / n) + (k + 1) * math.log(n) if rss > 0 else -math.inf

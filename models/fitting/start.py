@@ -34,6 +34,25 @@ def nnls2(g11, g12, g22, b1, b2, yy):
     return x1o, x2o, rss
 
 
+def amplitudes(g11, g12, g22, b1, b2, yy, fixed1: float | None, fixed2: float | None
+               ) -> tuple[float, float, float]:
+    """(x1, x2, rss) of min ||y − x1 c1 − x2 c2||² over x >= 0 from the Gram entries
+    (scalars), with x1 and/or x2 held at ``fixed1``/``fixed2`` when given: the other solved
+    for, clipped at 0 (:func:`nnls2` when neither is held)."""
+    if fixed1 is None and fixed2 is None:
+        x1, x2, rss = (float(v) for v in nnls2(g11, g12, g22, b1, b2, yy))
+        return x1, x2, rss
+    if fixed1 is None:
+        x2 = float(fixed2)  # type: ignore[arg-type]
+        x1 = max((b1 - x2 * g12) / g11, 0.0) if g11 > 0 else 0.0
+    else:
+        x1 = float(fixed1)
+        x2 = float(fixed2) if fixed2 is not None else \
+            (max((b2 - x1 * g12) / g22, 0.0) if g22 > 0 else 0.0)
+    rss = yy - 2 * (x1 * b1 + x2 * b2) + x1 * x1 * g11 + 2 * x1 * x2 * g12 + x2 * x2 * g22
+    return x1, x2, float(rss)
+
+
 def force_data(prob: Problem):
     """(masked measured force, weight) per trace for the force-domain start-value grid."""
     out = []
@@ -97,22 +116,14 @@ def grid_candidates(prob: Problem, start: dict) -> list[dict]:
         return _plm_candidates(prob, start, dot, ys, yy, masks)
     # SDVES: grid over (tau, w) kernels, (a, b) powers; (k, c) by NNLS
     u_c = prob.fixed["u_c"]
-    a_grid = [start["a"]] if "a" in start else [1.5, 2.0, 2.5, 3.0, 3.5, 4.0, 5.0]
-    b_grid = [start["b"]] if "b" in start else [0.0, 1.0, 2.0, 3.0, 4.0]
     if "tau" in start:
         tau_grid = [start["tau"]]
     else:
         lo = max(5 * prob.dt_med, prob.t_span / 300.0)
         tau_grid = list(np.geomspace(lo, prob.t_span, 5))
     w_grid = [start["w"]] if "w" in start else [0.0, 3.0, 6.0]
-    fixed_k = start.get("k")
-    fixed_c = start.get("c")
-    elastic = {a: [np.where(tr.u > 0, up ** a, 0.0)[mk]
-                   for tr, up, mk in zip(prob.traces, prob.upos, masks)] for a in a_grid}
-    ratio = [(up / u_c)[mk] for up, mk in zip(prob.upos, masks)]
-    powb = {b: [np.where(r > 0, r ** b, 0.0) for r in ratio] for b in b_grid}
-    ee = {a: dot(elastic[a], elastic[a]) for a in a_grid}
-    ey = {a: dot(elastic[a], ys) for a in a_grid}
+    powers = _PowerGrid(prob, start, masks, dot, ys, yy, [0.0, 1.0, 2.0, 3.0, 4.0])
+    cands = []
     for tau in tau_grid:
         for w in w_grid:
             base = SDVESParams(a=1.0, k=0.0, c=1.0, tau=float(tau), w=float(w), b=0.0, u_c=u_c)
@@ -122,24 +133,9 @@ def grid_candidates(prob: Problem, start: dict) -> list[dict]:
                                     return_viscous=True)
                 g0.append(fv[mk])
             prob.n_evals += 1
-            for b in b_grid:
-                vb = [g * pb for g, pb in zip(g0, powb[b])]
-                vv, vy = dot(vb, vb), dot(vb, ys)
-                for a in a_grid:
-                    ev = dot(elastic[a], vb)
-                    if fixed_k is not None or fixed_c is not None:
-                        k = fixed_k if fixed_k is not None else None
-                        c = fixed_c if fixed_c is not None else None
-                        if k is None:
-                            k = max((ey[a] - c * ev) / ee[a], 0.0) if ee[a] > 0 else 0.0
-                        if c is None:
-                            c = max((vy - k * ev) / vv, 0.0) if vv > 0 else 0.0
-                        rss = yy - 2 * (k * ey[a] + c * vy) + k * k * ee[a] + 2 * k * c * ev \
-                            + c * c * vv
-                    else:
-                        k, c, rss = (float(v) for v in nnls2(ee[a], ev, vv, ey[a], vy, yy))
-                    cands.append((float(rss), {"a": a, "b": b, "tau": float(tau),
-                                               "w": float(w), "k": k, "c": c}))
+            for a, b, k, c, rss in powers.fits(g0, start.get("c")):
+                cands.append((rss, {"a": a, "b": b, "tau": float(tau), "w": float(w),
+                                    "k": k, "c": c}))
     cands.sort(key=lambda x: x[0])
     out = []
     for rss, c in cands:
@@ -151,6 +147,37 @@ def grid_candidates(prob: Problem, start: dict) -> list[dict]:
     return out
 
 
+class _PowerGrid:
+    """The (a, b) part of a start grid: for every memory column set (per trace, masked, at
+    unit amplitude and b = 0) and every a, b of the grid, the amplitudes k and of the memory
+    by (non-negative) linear least squares on k·u^a + amp·(u/u_c)^b·memory."""
+
+    def __init__(self, prob: Problem, start: dict, masks, dot, ys, yy, b_default):
+        u_c = prob.fixed["u_c"]
+        self.a_grid = [start["a"]] if "a" in start else [1.5, 2.0, 2.5, 3.0, 3.5, 4.0, 5.0]
+        self.b_grid = [start["b"]] if "b" in start else list(b_default)
+        self.fixed_k = start.get("k")
+        self.dot, self.ys, self.yy = dot, ys, yy
+        self.elastic = {a: [np.where(tr.u > 0, up ** a, 0.0)[mk]
+                            for tr, up, mk in zip(prob.traces, prob.upos, masks)]
+                        for a in self.a_grid}
+        ratio = [(up / u_c)[mk] for up, mk in zip(prob.upos, masks)]
+        self.powb = {b: [np.where(r > 0, r ** b, 0.0) for r in ratio] for b in self.b_grid}
+        self.ee = {a: dot(self.elastic[a], self.elastic[a]) for a in self.a_grid}
+        self.ey = {a: dot(self.elastic[a], ys) for a in self.a_grid}
+
+    def fits(self, memory: list, fixed_amp: float | None):
+        """(a, b, k, amplitude, rss) for every grid point, for one memory column set."""
+        dot = self.dot
+        for b in self.b_grid:
+            vb = [v * pb for v, pb in zip(memory, self.powb[b])]
+            vv, vy = dot(vb, vb), dot(vb, self.ys)
+            for a in self.a_grid:
+                ev = dot(self.elastic[a], vb)
+                k, amp, rss = amplitudes(self.ee[a], ev, vv, self.ey[a], vy, self.yy,
+                                         self.fixed_k, fixed_amp)
+                yield a, b, k, amp, rss
+
 def _plm_candidates(prob: Problem, start: dict, dot, ys, yy, masks) -> list[dict]:
     """PLM: a grid over β, θ_min (the spectrum's shape) and the powers a, b; k and G by
     non-negative least squares on the elastic and memory columns of the model without its
@@ -159,9 +186,7 @@ def _plm_candidates(prob: Problem, start: dict, dot, ys, yy, masks) -> list[dict
     from ..plm_spectrum import mode_memories
 
     u_c = prob.fixed["u_c"]
-    theta_max = start.get("theta_max", prob.fixed.get("theta_max"))
-    a_grid = [start["a"]] if "a" in start else [1.5, 2.0, 2.5, 3.0, 3.5, 4.0, 5.0]
-    b_grid = [start["b"]] if "b" in start else [0.0, 0.5, 1.0, 2.0, 3.0]
+    theta_max = float(start.get("theta_max", prob.fixed.get("theta_max", 1e5)))
     beta_grid = [start["beta"]] if "beta" in start else [0.2, 0.4, 0.6, 0.8]
     if "theta_min" in start:
         tmin_grid = [start["theta_min"]]
@@ -170,36 +195,17 @@ def _plm_candidates(prob: Problem, start: dict, dot, ys, yy, masks) -> list[dict
         tmin_grid = [float(x) for x in np.geomspace(lo, max(min(prob.t_span, theta_max / 20),
                                                               2 * lo), 5)]
     modes = [mode_memories(tr.t, tr.u, u_before=tr.u_before) for tr in prob.traces]
-    elastic = {a: [np.where(tr.u > 0, up ** a, 0.0)[mk]
-                   for tr, up, mk in zip(prob.traces, prob.upos, masks)] for a in a_grid}
-    ratio = [(up / u_c)[mk] for up, mk in zip(prob.upos, masks)]
-    powb = {b: [np.where(r > 0, r ** b, 0.0) for r in ratio] for b in b_grid}
-    ee = {a: dot(elastic[a], elastic[a]) for a in a_grid}
-    ey = {a: dot(elastic[a], ys) for a in a_grid}
-    fixed_k, fixed_G = start.get("k"), start.get("G")
+    powers = _PowerGrid(prob, start, masks, dot, ys, yy, [0.0, 0.5, 1.0, 2.0, 3.0])
     cands = []
     for beta in beta_grid:
         for tmin in tmin_grid:
             shape = {"G": 1.0, "beta": beta, "theta_min": tmin, "theta_max": theta_max}
             g = spectrum_weights(shape)["g"]
-            base = [(md @ g)[mk] for md, mk in zip(modes, masks)]
             prob.n_evals += 1
-            for b in b_grid:
-                vb = [v * pb for v, pb in zip(base, powb[b])]
-                vv, vy = dot(vb, vb), dot(vb, ys)
-                for a in a_grid:
-                    ev = dot(elastic[a], vb)
-                    if fixed_k is not None or fixed_G is not None:
-                        k = fixed_k if fixed_k is not None else \
-                            (max((ey[a] - fixed_G * ev) / ee[a], 0.0) if ee[a] > 0 else 0.0)
-                        G = fixed_G if fixed_G is not None else \
-                            (max((vy - k * ev) / vv, 0.0) if vv > 0 else 0.0)
-                        rss = yy - 2 * (k * ey[a] + G * vy) + k * k * ee[a] + \
-                            2 * k * G * ev + G * G * vv
-                    else:
-                        k, G, rss = (float(v) for v in nnls2(ee[a], ev, vv, ey[a], vy, yy))
-                    cands.append((float(rss), {"a": a, "b": b, "beta": beta,
-                                               "theta_min": tmin, "k": k, "G": G}))
+            for a, b, k, G, rss in powers.fits([(md @ g)[mk] for md, mk in zip(modes, masks)],
+                                               start.get("G")):
+                cands.append((rss, {"a": a, "b": b, "beta": beta, "theta_min": tmin,
+                                    "k": k, "G": G}))
     cands.sort(key=lambda x: x[0])
     out = []
     for _, c in cands:

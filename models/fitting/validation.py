@@ -24,7 +24,7 @@ Units: force N, strain 1; σ_n from :func:`models.fit.noise_sigma` of the measur
 from __future__ import annotations
 
 import math
-from typing import Callable, Sequence
+from typing import Callable, Mapping, Sequence
 
 import numpy as np
 
@@ -144,7 +144,7 @@ def cross_validated_errors(traces: Sequence[Trace], refit: Callable[[list[Trace]
             else math.nan}
 
 
-def joint_criterion(traces: Sequence[Trace], joint, own_fits: dict[str, object],
+def joint_criterion(traces: Sequence[Trace], joint, own_fits: Mapping[str, object],
                     lopo: list[tuple[list[int], object]]) -> dict:
     """Does one parameter set serve these protocols? (module docstring).
 
