@@ -46,7 +46,7 @@ N = 1_000_000
 RATE = 1000.0          # S/s arriving
 FPS = 30.0
 COLUMNS = ["time", "setpoint_strain", "setpoint_position", "position", "strain", "force",
-           "force_raw", "model_force", "model_force_sd", "segment"]   # the runner's, in order
+           "force_raw", "model_force", "model_force_sd", "segment"]   # a run's main columns
 
 
 def synthetic(n: int, t0: float = 0.0, seed: int = 0) -> np.ndarray:

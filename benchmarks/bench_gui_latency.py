@@ -153,8 +153,8 @@ def write_long_run(folder: Path, rows: int) -> Path:
               "force": force + 1e-3 * rng.standard_normal(rows), "force_raw": force / 2,
               "model_force": force, "model_force_sd": np.full(rows, 1e-4),
               "segment": np.floor((t % 3000.0) / 1000.0)}
-    block = np.column_stack([values[name] for name, _ in STRAIN_COLUMNS])  # KeyError: a new
-    # column of the runner this synthetic run does not know yet
+    # the live model's other columns (discrepancy, adequacy) are 0: no discrepancy, adequate
+    block = np.column_stack([values.get(name, np.zeros(rows)) for name, _ in STRAIN_COLUMNS])
     for part in np.array_split(block, 30):
         rec.append(part)
     rec.finish("completed")

@@ -149,8 +149,11 @@ def synthetic_run(folder: Path, rows: int, chunk: int = 1_000_000) -> None:
         force = stream.push(t, u)
         noisy = force + rng.normal(0.0, 1e-4, n)
         seg = t // (period / 4)  # non-decreasing, like step indices
-        rows_ = np.column_stack([t, eps, 0.02 + u, 0.02 + u, eps, noisy, noisy / 2.0, force,
-                                 np.full(n, 1e-4), seg])   # model_force_sd: the noise σ
+        values = {"time": t, "setpoint_strain": eps, "setpoint_position": 0.02 + u,
+                  "position": 0.02 + u, "strain": eps, "force": noisy, "force_raw": noisy / 2.0,
+                  "model_force": force, "model_force_sd": np.full(n, 1e-4),   # the noise σ
+                  "segment": seg}
+        rows_ = np.column_stack([values.get(name, np.zeros(n)) for name, _ in STRAIN_COLUMNS])
         rec.append(rows_)
     rec.finish("completed")
 

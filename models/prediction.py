@@ -103,7 +103,7 @@ class FittedModel:
                   and o.get("value") is not None]
         offset = float(np.mean(values)) if values else 0.0
         return cls(model, params, free, factor, offset, dict(fit.get("discrepancy") or {}),
-                   [p for p in (fit.get("protocols") or []) if p],
+                   [p for p in (fit.get("trace_protocols") or []) if p],
                    float(fit.get("tare_sd") or 0.0))
 
     # ------------------------------------------------------------------ band pieces

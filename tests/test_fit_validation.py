@@ -64,9 +64,9 @@ def test_joint_fit_says_whether_one_set_serves_the_protocols(tmp_path, capsys, r
     assert f"serve these protocols? {'YES' if serves else 'NO'}" in out
     data = json.loads((tmp_path / "fits" / "fit_joint.json").read_text())
     crit = data["joint"]["sdves"]
-    assert crit["serves"] is serves and {r["protocol"] for r in crit["protocols"]} == {"p1",
+    assert crit["serves"] is serves and {r["protocol"] for r in crit["per_protocol"]} == {"p1",
                                                                                      "p4"}
-    worst = max(r["excess_cv_sigma"] for r in crit["protocols"])
+    worst = max(r["excess_cv_sigma"] for r in crit["per_protocol"])
     assert (worst <= 1.0) if serves else (worst > 5.0)
     disc = data["models"]["sdves"]["discrepancy"]["force"]
     assert "leave-one-protocol-out" in disc["new_protocol"]["method"]

@@ -69,7 +69,7 @@ def test_one_sdves_set_does_not_serve_protocols_1_4_and_5(lab_runs):
     joint = fit_model("sdves", traces, offsets=True)
     crit = joint_calibration(joint, traces, "sdves", {"offsets": True})["criterion"]
     assert crit["serves"] is False
-    assert min(r["excess_cv_sigma"] for r in crit["protocols"]) > 5
+    assert min(r["excess_cv_sigma"] for r in crit["per_protocol"]) > 5
 
 
 def _peaks(t, u, F, height):

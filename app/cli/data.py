@@ -208,11 +208,11 @@ def _joint_checks(results: dict, group: list, kwargs: dict) -> dict:
               f"{'YES' if crit['serves'] else 'NO'} ({crit['criterion']})")
         print(f"  {'protocol':8s} {'noise σ':>10s} {'RMS own':>10s} {'RMS joint':>10s} "
               f"{'RMS cv':>10s} {'excess joint':>12s} {'excess cv':>10s}")
-        for r in crit["protocols"]:
+        for r in crit["per_protocol"]:
             print(f"  {r['protocol']:8s} {r['noise']:10.3g} {r['rms_own']:10.4g} "
                   f"{r['rms_joint']:10.4g} {r['rms_cv']:10.4g} "
                   f"{r['excess_joint_sigma']:10.3g} σ {r['excess_cv_sigma']:8.3g} σ")
-        print(f"  (RMS in {crit['protocols'][0]['unit']}; excess = √(RMS² − RMS²_own) in "
+        print(f"  (RMS in {crit['per_protocol'][0]['unit']}; excess = √(RMS² − RMS²_own) in "
               "noise σ: what sharing one set costs, in the joint fit and predicting a "
               "protocol from the others)")
     return out
@@ -230,7 +230,7 @@ def _validate_on(results: dict, validation: list, table) -> dict:
             print(f"validation of {name}: not possible ({exc})")
             continue
         out[name] = rows
-        print(table(rows["runs"] + rows["protocols"],
+        print(table(rows["runs"] + rows["per_protocol"],
                     f"prediction of the --validate-on runs by the {name} fit:"))
     return out
 

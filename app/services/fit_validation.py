@@ -64,10 +64,10 @@ def joint_calibration(result: FitResult, traces: list[Trace], model: str,
 
 
 def validation_rows(result: FitResult, traces: list[Trace]) -> dict:
-    """{"runs": per validation trace, "protocols": pooled per protocol} of ``result``'s
+    """{"runs": per validation trace, "per_protocol": pooled per protocol} of ``result``'s
     predictions (:func:`models.fitting.validation.validate`)."""
     rows = validate(FittedModel.from_fit(result.as_dict()), traces)
-    return {"runs": rows, "protocols": by_protocol(rows)}
+    return {"runs": rows, "per_protocol": by_protocol(rows)}
 
 
 def model_cross_validation(models: list[str], traces: list[Trace], kwargs: dict) -> dict:

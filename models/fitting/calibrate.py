@@ -71,11 +71,11 @@ def in_sample(model: str, params: dict, traces: list[Trace], residuals: list[np.
             part = [members[i] for i in idx]
             d = estimate([series[i] for i in idx], unit=SIGNALS[signal],
                          method=method.format(len(part)), runs=[tr.name for tr in part],
-                         protocols=_protocols(part), scope="same protocol")
+                         protocol_names=_protocols(part), scope="same protocol")
             entry[proto] = d.as_dict()
         out[signal] = _entry(entry, estimate(
             series, unit=SIGNALS[signal], method=method.format(len(members)),
-            runs=[tr.name for tr in members], protocols=_protocols(members),
+            runs=[tr.name for tr in members], protocol_names=_protocols(members),
             scope="same protocol").as_dict())
     return out
 
@@ -147,7 +147,7 @@ def cross_validated(traces: list[Trace], held: dict[str, list[tuple[list[int], o
             kw = dict(unit=SIGNALS[signal], scope=scope.replace("_", " "))
             d = estimate(s, method=method.format(len(held_traces)),
                          runs=[tr.name for tr in held_traces],
-                         protocols=_protocols(held_traces), **kw)
+                         protocol_names=_protocols(held_traces), **kw)
             entry = out.setdefault(signal, {})
             entry[scope] = d.as_dict()
             if scope == "same_protocol":
@@ -156,6 +156,6 @@ def cross_validated(traces: list[Trace], held: dict[str, list[tuple[list[int], o
                     entry["by_protocol"] = {
                         proto: estimate([s[i] for i in idx], method=method.format(len(idx)),
                                         runs=[held_traces[i].name for i in idx],
-                                        protocols=[proto], **kw).as_dict()
+                                        protocol_names=[proto], **kw).as_dict()
                         for proto, idx in per.items()}
     return out

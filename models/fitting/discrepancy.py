@@ -50,7 +50,8 @@ class Discrepancy:
         corr_time: its correlation time in s (0 when sd is 0).
         unit: "N" (force) or "m" (displacement).
         method: how it was calibrated (one line).
-        samples: residual samples used; runs: their run names; protocols: their protocols.
+        samples: residual samples used; runs: their run names; protocol_names: their
+            protocols.
         scope: "same protocol" (in-sample or leave-one-run-out: valid for runs of the
             fitted protocols) or "new protocol" (leave-one-protocol-out).
         lag1: γ₁/γ₀ of the residuals (their lag-1 autocorrelation).
@@ -62,7 +63,7 @@ class Discrepancy:
     method: str
     samples: int
     runs: list = field(default_factory=list)
-    protocols: list = field(default_factory=list)
+    protocol_names: list = field(default_factory=list)
     scope: str = "same protocol"
     lag1: float = math.nan
 
@@ -90,14 +91,14 @@ class Discrepancy:
 
 
 def estimate(series: Sequence[tuple[np.ndarray, np.ndarray, np.ndarray | None]], *,
-             unit: str, method: str, runs: Iterable = (), protocols: Iterable = (),
+             unit: str, method: str, runs: Iterable = (), protocol_names: Iterable = (),
              scope: str = "same protocol") -> Discrepancy:
     """The discrepancy from residual series (see the module docstring).
 
     Args:
         series: per run (t in s, r model − data, σ_θ of the prediction or None for
             in-sample residuals), each 1-d, in time order, finite.
-        unit, method, runs, protocols, scope: recorded as given.
+        unit, method, runs, protocol_names, scope: recorded as given.
     Returns:
         :class:`Discrepancy` (sd 0 when no significant correlation is found or fewer than
         10 samples are given).
@@ -122,8 +123,8 @@ def estimate(series: Sequence[tuple[np.ndarray, np.ndarray, np.ndarray | None]],
         if sd_param is not None:
             param2 += float(np.sum(np.asarray(sd_param, dtype=float) ** 2))
         steps.append(float(np.median(np.diff(np.asarray(t, dtype=float)))))
-    runs, protocols = list(runs), list(protocols)
-    kw = dict(unit=unit, method=method, samples=n0, runs=runs, protocols=protocols,
+    kw = dict(unit=unit, method=method, samples=n0, runs=list(runs),
+              protocol_names=list(protocol_names),
               scope=scope)
     if n0 < 10 or cov_sum.shape[0] < 3 or cov_sum[0] <= 0:
         return Discrepancy(0.0, 0.0, lag1=math.nan, **kw)  # type: ignore[arg-type]

@@ -402,7 +402,7 @@ def summarise(prob: Problem, theta, res, start_log, nfev, njev, notes, elapsed) 
                       "factor": [math.sqrt(f) for f in factors]},
         discrepancy=discrepancy,
         noise=[noise_sigma(tr.observed[tr.mask]) for tr in prob.traces],
-        protocols=[tr.meta.get("protocol") for tr in prob.traces],
+        trace_protocols=[tr.meta.get("protocol") for tr in prob.traces],
         tare_sd=tare_sd([tr for tr in prob.traces if tr.target == "force"]),
         rms=float(math.sqrt(rss / n)), rms_per_trace=rms_tr, rss=rss, n=n, dof=dof,
         aic=aic, bic=bic, n_evaluations=prob.n_evals + prob.n_fd_evals, nfev=nfev,

@@ -49,7 +49,8 @@ class FitResult:
             (:mod:`models.fitting.discrepancy`: per predicted signal, "force" in N and, for
             stress-controlled traces, "displacement" in m), or {}.
         noise: each trace's noise level σ̂ of the fitted signal (:func:`noise_sigma`).
-        protocols: the protocol of each trace (``Trace.meta["protocol"]``, None if unknown).
+        trace_protocols: the protocol of each trace (``Trace.meta["protocol"]``, None if
+            unknown).
         tare_sd: the RMS of the force traces' tare σ (N; 0 unknown): a prediction of another
             run carries the difference of two tares, √2 of it.
     """
@@ -95,7 +96,7 @@ class FitResult:
     se_inflation: dict = field(default_factory=dict)
     discrepancy: dict = field(default_factory=dict)
     noise: list = field(default_factory=list)
-    protocols: list = field(default_factory=list)
+    trace_protocols: list = field(default_factory=list)
     tare_sd: float = 0.0
 
     def as_dict(self) -> dict:
@@ -175,7 +176,7 @@ class FitResult:
 
 #: FitResult fields that fit files written before they existed lack.
 OPTIONAL_FIELDS = ("cov_factor", "stderr_nominal", "cov_nominal", "se_inflation",
-                   "discrepancy", "noise", "protocols", "tare_sd")
+                   "discrepancy", "noise", "trace_protocols", "tare_sd")
 
 
 def fmt(v, spec) -> str:

@@ -153,7 +153,7 @@ def joint_criterion(traces: Sequence[Trace], joint, own_fits: Mapping[str, objec
         own_fits: per protocol, the FittedModel of that protocol's traces alone;
         lopo: :func:`held_out_fits` over the protocol groups (reused from the discrepancy's
             calibration).
-    Returns {"protocols": [per protocol: protocol, noise, rms_own, rms_joint, rms_cv,
+    Returns {"per_protocol": [per protocol: protocol, noise, rms_own, rms_joint, rms_cv,
     excess_joint_sigma, excess_cv_sigma], "serves": bool, "criterion": text}.
     """
     rows = []
@@ -173,7 +173,7 @@ def joint_criterion(traces: Sequence[Trace], joint, own_fits: Mapping[str, objec
                      "excess_joint_sigma": excess(inj["rms"]),
                      "excess_cv_sigma": excess(cv["rms"])})
     serves = bool(rows) and all(r["excess_cv_sigma"] <= SERVES for r in rows)
-    return {"protocols": rows, "serves": serves,
+    return {"per_protocol": rows, "serves": serves,
             "criterion": (f"leave-one-protocol-out: the fit of the other protocols predicts "
                           f"each one; one set serves them when its excess error over the "
                           f"protocol's own fit, √(RMS²_cv − RMS²_own), is at most {SERVES:g} "
