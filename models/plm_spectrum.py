@@ -34,15 +34,13 @@ from ._inputs import as_arrays, finite_scalar, value_error
 from ._kernels import kernel
 from .plm import PLMParams
 
-__all__ = ["GRID", "CELL", "PARAMS", "spectrum_weights", "plm_params", "mode_memories",
+__all__ = ["GRID", "CELL", "spectrum_weights", "plm_params", "mode_memories",
            "ModeStream", "force_and_sensitivities", "check_params"]
 
 #: Mode times of the fittable PLM (s): 10^(j/3), j = −9 … 21.
 GRID: np.ndarray = 10.0 ** (np.arange(-9, 22) / 3.0)
 #: Width of each mode's cell in ln θ.
 CELL = math.log(10.0) / 3.0
-#: The fittable PLM's parameters, in report order.
-PARAMS = ("a", "k", "b", "G", "beta", "theta_min", "theta_max", "u_c")
 _LN_GRID = np.log(GRID)
 
 
@@ -147,8 +145,9 @@ def mode_memories(t, u, *, u_before: float | None = None) -> np.ndarray:
 def force_and_sensitivities(u: np.ndarray, M: np.ndarray, p: dict,
                             names=()) -> tuple[np.ndarray, np.ndarray, dict[str, np.ndarray]]:
     """(F, memory part, {name: ∂F/∂name}) of the fittable PLM at displacements u (n,) with
-    the mode memories M (n, 31), N and N per SI unit; derivatives for ``names`` (any of
-    :data:`PARAMS` but u_c). F is 0 where u <= 0."""
+    the mode memories M (n, 31), N and N per SI unit; derivatives for ``names`` (any of a,
+    k, b, G, beta, theta_min, theta_max). F is 0 where u <= 0; the contact rule of
+    :func:`models.plm.plm_force` is not applied (the start values' linear solve)."""
     u = np.asarray(u, dtype=float)
     pos = u > 0
     up = np.where(pos, u, 1.0)
