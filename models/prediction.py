@@ -35,7 +35,7 @@ from typing import Callable
 import numpy as np
 
 from .fitting.discrepancy import Discrepancy
-from .fitting.evaluate import model_force, sdves_params
+from .fitting.evaluate import input_noise_sd, model_force, sdves_params
 from .fitting.spec import MODEL_PARAMS
 from .plm import PLMDisplacementStream, PLMStream
 from .plm_spectrum import plm_params
@@ -284,16 +284,3 @@ class DisplacementPrediction:
             sd = np.hypot(sd, input_noise_sd(np.asarray(F, float), sigma_force,
                                              self.fm.params["a"], self.fm.params["k"]))
         return u, sd
-
-
-def input_noise_sd(F: np.ndarray, sigma_force: float, a: float, k: float) -> np.ndarray:
-    """σ (m) of the displacement an imposed force F (N, shape (n,)) with noise
-    ``sigma_force`` (N) gives through the elastic law u_el = (F/k)^(1/a):
-    (u_el(F + 2σ_F) − u_el(max(F − 2σ_F, 0)))/4 — u_el'(F)·σ_F where the law is smooth,
-    bounded where F is within the noise of 0 (k <= 0: 0)."""
-    if not (k > 0 and a > 0):
-        return np.zeros(F.shape[0])
-    hi = (np.maximum(F + 2 * sigma_force, 0.0) / k) ** (1.0 / a)
-    lo = (np.maximum(F - 2 * sigma_force, 0.0) / k) ** (1.0 / a)
-    return (hi - lo) / 4.0
-

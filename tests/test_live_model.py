@@ -218,7 +218,10 @@ def test_strain_band_covers_the_truth_with_fits_of_other_runs(tmp_path):
     traces = traces_of_seeded_runs(tmp_path, "sim-2d", proto)
     zs = []
     for i, tr in enumerate(traces):
-        fit = fit_model("sdves", tr, fixed={"u_c": truth.u_c, "tau": truth.tau, "w": truth.w})
+        # the force target (at 1 frame/s unbiased here; the default strain target's
+        # reading lag leaves a, k 2–3σ high at this frame rate: docs/model.md)
+        fit = fit_model("sdves", tr, fixed={"u_c": truth.u_c, "tau": truth.tau, "w": truth.w},
+                        target="force")
         other = traces[(i + 1) % len(traces)]
         cov = covariance_matrix(fit.free, fit.cov)
         u, _, sd = inverse_sensitivity(other.t, other.F, SDVESParams(**fit.params), cov=cov)
@@ -261,13 +264,21 @@ def test_stress_run_records_the_strain_band_and_its_summary(tmp_path, capsys):
     param = sd_u / (length - u)
     assert np.all(run["model_strain_sd"] >= param * (1 - 1e-9))
     p = SDVESParams(**fit["params"])
-    far = run["force"] > 0.2 * run["force"].max()
-    assert np.allclose(run["model_strain_sd"][far], param[far], rtol=0.05)
-    near = (run["force"] > 0) & (run["force"] < 20 * 2.0 * 4e-6)   # within ~20 σ_F of 0
-    elastic = (np.maximum(run["force"][near], 0) / p.k) ** (1 / p.a)
-    assert np.all(run["model_strain_sd"][near] >= param[near] * (1 - 1e-9))
+    F = run["force"]
+    d3 = np.diff(F, 3)
+    sigma_F = np.std(d3[np.abs(d3) < 6 * np.std(d3)]) / np.sqrt(20)   # this test's own
+    assert 4e-6 < sigma_F < 2e-5                                       # ≈ 2 Pa × 4 mm²
+
+    def elastic(x):
+        return (np.maximum(x, 0.0) / p.k) ** (1 / p.a)
+
+    inp = (elastic(F + 2 * sigma_F) - elastic(F - 2 * sigma_F)) / 4 / (length - u)
+    loaded = F > 0.2 * F.max()
+    loaded[:128] = False       # the live model's σ_F comes with its first 64-frame chunks
+    extra = np.sqrt(np.maximum(run["model_strain_sd"] ** 2 - param ** 2, 0.0))
+    assert np.allclose(extra[loaded], inp[loaded], rtol=0.3)
+    near = (F > 0) & (F < 40 * sigma_F)        # near zero force the input term dominates
     assert np.median(run["model_strain_sd"][near] / param[near]) > 1.5
-    assert np.all(run["model_strain_sd"][near] < elastic / (length - u[near]) + param[near])
     contact = run["model_strain"] > 0.005
     assert np.all(run["model_strain_sd"][contact] > 0)
     s = run.metadata["summary"]

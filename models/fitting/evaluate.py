@@ -145,3 +145,16 @@ def inverse_prediction(params: dict, t, F, *, u_before: float | None,
         F = np.where(np.abs(F) <= floor, 0.0, F)
     u0 = 0.0 if u_before is None else max(float(u_before), 0.0)
     return model_displacement(params, t, F, u0=u0, u_before=u_before, model=model)
+
+
+def input_noise_sd(F: np.ndarray, sigma_force: float, a: float, k: float) -> np.ndarray:
+    """σ (m) of the displacement an imposed force F (N, shape (n,)) with noise
+    ``sigma_force`` (N) gives through the elastic law u_el = (F/k)^(1/a):
+    (u_el(F + 2σ_F) − u_el(max(F − 2σ_F, 0)))/4 — u_el'(F)·σ_F where the law is smooth,
+    bounded where F is within the noise of 0 (k <= 0: 0)."""
+    if not (k > 0 and a > 0):
+        return np.zeros(F.shape[0])
+    hi = (np.maximum(F + 2 * sigma_force, 0.0) / k) ** (1.0 / a)
+    lo = (np.maximum(F - 2 * sigma_force, 0.0) / k) ** (1.0 / a)
+    return (hi - lo) / 4.0
+

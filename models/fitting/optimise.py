@@ -20,7 +20,7 @@ from .traces import Trace, as_trace, noise_sigma
 def fit_model(model: str, runs, *, fixed: dict | None = None, bounds: dict | None = None,
               p0: dict | None = None, multistart: int = 0, target: str | None = None,
               weights: str = "auto", seed: int = 0, max_nfev: int | None = None,
-              offsets: bool = False) -> FitResult:
+              offsets: bool = False, lags: bool | None = None) -> FitResult:
     """Least-squares fit of one model to one or several traces (one shared parameter set).
 
     Args:
@@ -45,6 +45,11 @@ def fit_model(model: str, runs, *, fixed: dict | None = None, bounds: dict | Non
         offsets: also fit a constant offset of the measured signal per trace (a tare error of
             the force sensor, N, or a zero error of the strain, m): reported in ``offsets``,
             counted in p.
+        lags: strain targets: also fit the imposed force's reading lag per trace (s, within
+            ±5 sample intervals and 1 s; the pressure read a little after the packing felt
+            it): reported in ``lags``, counted in p. Off by default: on the simulated 2D rig
+            the lag is a few tens of ms and a fitted one trades off against the memory's
+            parameters (0.3 s on a Protocol 8 seen at 1 frame/s, a and b 3σ off).
     Returns:
         :class:`FitResult`.
     Raises:
@@ -55,11 +60,11 @@ def fit_model(model: str, runs, *, fixed: dict | None = None, bounds: dict | Non
     with SingleThreadBLAS():
         return _fit_model(model, runs, fixed=fixed, bounds=bounds, p0=p0,
                           multistart=multistart, target=target, weights=weights, seed=seed,
-                          max_nfev=max_nfev, offsets=offsets, t_start=t_start)
+                          max_nfev=max_nfev, offsets=offsets, lags=lags, t_start=t_start)
 
 
 def _fit_model(model, runs, *, fixed, bounds, p0, multistart, target, weights, seed,
-               max_nfev, offsets, t_start) -> FitResult:
+               max_nfev, offsets, lags, t_start) -> FitResult:
     from scipy.optimize import least_squares
 
     check_model(model)
@@ -137,7 +142,9 @@ def _fit_model(model, runs, *, fixed, bounds, p0, multistart, target, weights, s
             raise FitError(f"bounds of {name} must be a (lower, upper) pair, got {b!r}") \
                 from None
         bounds[name] = (lo, hi)
-    prob = Problem(model, traces, fixed, bounds, weights, offsets)
+    strain_traces = any(tr.target == "strain" for tr in traces)
+    prob = Problem(model, traces, fixed, bounds, weights, offsets,
+                   lags=bool(lags) and strain_traces)
     free = prob.free
     if not free:
         raise FitError("every parameter is fixed: nothing to fit")
@@ -173,6 +180,9 @@ def _fit_model(model, runs, *, fixed, bounds, p0, multistart, target, weights, s
                 continue
         head.sort(key=lambda x: x[0])
         grid = [c for _, c in head] + grid[top:]
+    strain = any(tr.target == "strain" for tr in traces)
+    if strain:   # errors in the variables: the imposed force's noise, at the best candidate
+        prob.set_input_weights(grid[0])
     starts = [prob.theta(grid[0])]
     rng = np.random.default_rng(seed)
     jitter = np.array([1.0 if c.log else (1.5 if c.param == "w" else 0.5)
@@ -221,6 +231,21 @@ def _fit_model(model, runs, *, fixed, bounds, p0, multistart, target, weights, s
     if best is None:
         raise FitError("every start failed: "
                        + "; ".join(str(s["message"]) for s in start_log))
+    if strain:   # the input weights at the fitted parameters, and the fit refined with them
+        prob.set_input_weights(prob.phys(best.x))
+        try:
+            refined = least_squares(prob.residuals, prob.clip(best.x), jac=prob.jacobian,
+                                    bounds=(prob.lo, prob.hi), method="trf", x_scale="jac",
+                                    ftol=1e-10, xtol=1e-10, gtol=1e-10, max_nfev=max_nfev)
+            nfev += refined.nfev
+            njev += refined.njev or 0
+            best = refined
+        except (ValueError, FloatingPointError) as exc:
+            notes.append(f"the refit with the input weights at the optimum failed ({exc}): "
+                         "the weights of the best candidate were kept")
+        notes.append("strain target: each sample weighted by 1/√(σ_u² + σ_in²), σ_in the "
+                     "imposed force's noise through the elastic law (errors in the "
+                     "variables)")
     return summarise(prob, best.x, best, start_log, nfev, njev, notes,
                       time.perf_counter() - t_start)
 
@@ -420,7 +445,10 @@ def summarise(prob: Problem, theta, res, start_log, nfev, njev, notes, elapsed) 
                   "stderr": stderr.get(prob.coords[prob.n_model + j].param),
                   "unit": "N" if tr.target == "force" else "m"}
                  for j, (tr, off) in enumerate(zip(prob.traces, prob.offsets(theta)))]
-        if prob.with_offsets else [])
+        if prob.with_offsets else [],
+        lags=[{"trace": prob.traces[j].name, "value": prob.lags(theta)[j],
+               "stderr": stderr.get(prob.coords[i].param), "unit": "s"}
+              for j, i in prob.lag_index.items()])
 
 
 def fit_models(models: Iterable[str], runs, *, fixed: dict | None = None, **kwargs) -> dict:

@@ -13,8 +13,13 @@ from ..plm import plm_force
 from ..plm_spectrum import GRID as PLM_GRID
 from ..plm_spectrum import plm_params
 from ..sdves import sdves_force
-from .evaluate import inverse_prediction, sdves_params
+from .evaluate import input_noise_sd, inverse_prediction, sdves_params
 from .spec import FD_STEP, FD_STEP_CENTRAL, LOG_SPAN, MODEL_PARAMS, FitError
+
+#: Strain targets: the imposed force's reading lag is fitted within ±MAX_LAG s (at most 5
+#: sample intervals); its finite-difference step, s.
+MAX_LAG = 1.0
+LAG_STEP = 1e-4
 from .traces import Trace, force_floor, noise_sigma
 @dataclass
 class Coord:
@@ -32,9 +37,10 @@ class Problem:
     """A fit set up: model, traces, internal coordinates, bounds, weights and counters."""
 
     def __init__(self, model: str, traces: list[Trace], fixed: dict, bounds: dict,
-                 weights: str, offsets: bool = False):
+                 weights: str, offsets: bool = False, lags: bool = False):
         self.model = model
         self.with_offsets = bool(offsets)
+        self.with_lags = bool(lags)
         self.traces = traces
         self.names = MODEL_PARAMS[model]
         self.fixed = dict(fixed)
@@ -85,6 +91,11 @@ class Problem:
                 F_inv = np.where(np.abs(tr.F) <= floor, 0.0, tr.F)
             self.F_inv.append(F_inv)
             self.force_floors.append(floor)
+        #: strain targets: per-sample weights for the imposed force's noise (None: 1), and
+        #: (σ of the measured displacement, σ of the imposed force) they come from
+        self.sample_weights: list[np.ndarray | None] = [None] * len(traces)
+        self.input_noise = [(noise_sigma(tr.u[tr.mask]), noise_sigma(tr.F, order=3))
+                            if F is not None else None for tr, F in zip(traces, self.F_inv)]
         self._build_coords(bounds)
 
     # ------------------------------------------------------------------ coordinates
@@ -165,6 +176,17 @@ class Problem:
                 coords.append(Coord(f"offset[{tr.name or j}]", f"offset[{tr.name or j}]",
                                      False, -scale, scale))
                 self.free.append(f"offset[{tr.name or j}]")
+        #: strain targets: the imposed force's reading lag (s) per trace, its coordinate
+        self.lag_index: dict[int, int] = {}
+        if self.with_lags:
+            for j, tr in enumerate(self.traces):
+                if self.F_inv[j] is None:
+                    continue
+                span = min(MAX_LAG, 5.0 * float(np.median(np.diff(tr.t))))
+                name = f"lag[{tr.name or j}]"
+                self.lag_index[j] = len(coords)
+                coords.append(Coord(name, name, False, -span, span))
+                self.free.append(name)
         self.coords = coords
         self.lo = np.array([c.lo for c in coords])
         self.hi = np.array([c.hi for c in coords])
@@ -286,10 +308,12 @@ class Problem:
         return D
 
     # ------------------------------------------------------------------ evaluation
-    def _predict(self, p: dict, j: int):
-        """(prediction of the observed signal, viscous part or None) for trace ``j``."""
+    def _predict(self, p: dict, j: int, lag: float = 0.0):
+        """(prediction of the observed signal, viscous part or None) for trace ``j``; strain
+        targets read the imposed force ``lag`` s later (the packing felt at t what was
+        recorded at t + lag)."""
         tr = self.traces[j]
-        F_inv = self.F_inv[j]
+        F_inv = self.lagged_force(j, lag)
         if F_inv is not None:   # strain target: the imposed force with its floor applied
             return inverse_prediction(p, tr.t, F_inv, u_before=tr.u_before,
                                       model=self.model), None
@@ -310,25 +334,61 @@ class Problem:
         """Per-trace offset of the measured signal (0 without offsets)."""
         if not self.with_offsets:
             return [0.0] * len(self.traces)
-        return [float(v) for v in theta[self.n_model:]]
+        return [float(v) for v in theta[self.n_model:self.n_model + len(self.traces)]]
+
+    def lags(self, theta) -> list[float]:
+        """Per-trace reading lag of the imposed force in s (0 where none is fitted)."""
+        return [float(theta[self.lag_index[j]]) if j in self.lag_index else 0.0
+                for j in range(len(self.traces))]
+
+    def lagged_force(self, j: int, lag: float) -> np.ndarray | None:
+        """Trace ``j``'s imposed force (floor applied) read ``lag`` s later, by linear
+        interpolation (held at the ends); None for force targets."""
+        F = self.F_inv[j]
+        if F is None or lag == 0.0:
+            return F
+        t = self.traces[j].t
+        return np.interp(t + lag, t, F)
 
     def evaluate(self, theta) -> list:
         """Per-trace (prediction, viscous part) at theta (cached for the last point)."""
-        key = np.asarray(theta[:self.n_model], dtype=float).tobytes()
+        lags = self.lags(theta)
+        key = np.concatenate([np.asarray(theta[:self.n_model], dtype=float),
+                              lags]).tobytes()
         if key == self._cache_key and self._cache_val is not None:
             return self._cache_val
         p = self.phys(theta)
-        out = [self._predict(p, j) for j in range(len(self.traces))]
+        out = [self._predict(p, j, lags[j]) for j in range(len(self.traces))]
         self.n_evals += 1
         self._cache_key, self._cache_val = key, out
         return out
 
+    def weight(self, j: int):
+        """Trace ``j``'s weight: a number, or per masked sample for strain targets."""
+        sw = self.sample_weights[j]
+        return self.weights[j] if sw is None else self.weights[j] * sw
+
+    def set_input_weights(self, p: dict) -> None:
+        """Errors in the variables of strain targets: the imposed force is measured too
+        (pressure readings × area, noise σ_F), and near zero force the inverse is steep, so
+        a sample's displacement error is √(σ_u² + σ_in²) with σ_in the force noise through
+        the elastic law at the parameters ``p`` (``input_noise_sd``); each sample is
+        weighted by its inverse, normalised to an RMS of 1 (residuals stay in m)."""
+        for j, noise in enumerate(self.input_noise):
+            F = self.F_inv[j]
+            if noise is None or F is None:
+                continue
+            sigma_u, sigma_F = noise
+            s_in = input_noise_sd(F[self.traces[j].mask], sigma_F, p["a"], p["k"])
+            w = 1.0 / np.sqrt(sigma_u ** 2 + s_in ** 2)
+            self.sample_weights[j] = w / math.sqrt(float(np.mean(w * w)))
+
     def residuals(self, theta) -> np.ndarray:
         """Weighted residual vector (model − data) over every trace's masked samples."""
         preds = self.evaluate(theta)
-        return np.concatenate([w * (pr[0] + off - tr.observed)[tr.mask]
-                               for (pr, tr, w, off) in zip(preds, self.traces, self.weights,
-                                                           self.offsets(theta))])
+        return np.concatenate([self.weight(j) * (pr[0] + off - tr.observed)[tr.mask]
+                               for j, (pr, tr, off) in enumerate(zip(preds, self.traces,
+                                                                     self.offsets(theta)))])
 
     def per_trace_residuals(self, theta) -> list[np.ndarray]:
         """Unweighted residuals per trace (masked samples), in N or m."""
@@ -389,7 +449,7 @@ class Problem:
         row = 0
         for j, tr in enumerate(self.traces):
             nj = tr.n
-            w = self.weights[j]
+            w = self.weight(j)
             for i in range(ncol):
                 col = analytic[i][j] if (i in analytic and analytic[i][j] is not None
                                          and tr.target == "force") else fd[i][j]
@@ -397,7 +457,24 @@ class Problem:
             if self.with_offsets:
                 J[row:row + nj, self.n_model + j] = w
             row += nj
+        self._lag_columns(J, theta, base, central)
         return J
+
+    def _lag_columns(self, J: np.ndarray, theta, base, central: bool) -> None:
+        """The reading lags' columns of J, by finite differences of their traces only."""
+        rows = self.trace_rows()
+        for j, i in self.lag_index.items():
+            h = LAG_STEP
+            lag = self.lags(theta)[j]
+            p = self.phys(theta)
+            if central:
+                fp = self._predict(p, j, lag + h)[0]
+                fm = self._predict(p, j, lag - h)[0]
+                col = (fp - fm) / (2 * h)
+            else:
+                col = (self._predict(p, j, lag + h)[0] - base[j][0]) / h
+            self.n_fd_evals += 2 if central else 1
+            J[rows[j], i] = self.weight(j) * col[self.traces[j].mask]
 
     def covariance_jacobian(self, theta) -> np.ndarray:
         """The weighted Jacobian the covariance is computed from: SDVES fits use the exact
@@ -424,13 +501,16 @@ class Problem:
                 _, S = sensitivity(tr.t, tr.u, params, u_before=tr.u_before)
             else:   # strain target: du/dθ of the inverse (as inverse_prediction runs it)
                 u0 = 0.0 if tr.u_before is None else max(float(tr.u_before), 0.0)
-                _, S = inverse_sensitivity(tr.t, F_inv, params, u0=u0, u_before=tr.u_before)
+                F_lag = self.lagged_force(j, self.lags(theta)[j])
+                _, S = inverse_sensitivity(tr.t, F_lag, params, u0=u0, u_before=tr.u_before)
                 S = np.nan_to_num(S)   # a fold of the branch: no derivative there
             nj = tr.n
-            J[row:row + nj, :self.n_model] = self.weights[j] * (S[:, cols] @ D)[tr.mask]
+            w = self.weight(j)
+            J[row:row + nj, :self.n_model] = (S[:, cols] @ D)[tr.mask] * np.reshape(w, (-1, 1))
             if self.with_offsets:
-                J[row:row + nj, self.n_model + j] = self.weights[j]
+                J[row:row + nj, self.n_model + j] = w
             row += nj
+        self._lag_columns(J, theta, self.evaluate(theta), central=True)
         return J
 
     def trace_rows(self) -> list[slice]:
@@ -451,13 +531,17 @@ class Problem:
             p_plus[i] += h
             p_minus = theta.copy()
             p_minus[i] -= h
-            fp = [self._predict(self.phys(p_plus), j)[0] for j in range(len(self.traces))]
-            fm = [self._predict(self.phys(p_minus), j)[0] for j in range(len(self.traces))]
+            lags = self.lags(theta)
+            fp = [self._predict(self.phys(p_plus), j, lags[j])[0]
+                  for j in range(len(self.traces))]
+            fm = [self._predict(self.phys(p_minus), j, lags[j])[0]
+                  for j in range(len(self.traces))]
             self.n_fd_evals += 2
             return [(a - b) / (2 * h) for a, b in zip(fp, fm)]
         step = h if theta[i] + h <= self.hi[i] else -h
         p_plus[i] += step
-        fp = [self._predict(self.phys(p_plus), j)[0] for j in range(len(self.traces))]
+        lags = self.lags(theta)
+        fp = [self._predict(self.phys(p_plus), j, lags[j])[0] for j in range(len(self.traces))]
         self.n_fd_evals += 1
         return [(a - b[0]) / step for a, b in zip(fp, base)]
 

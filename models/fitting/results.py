@@ -53,6 +53,8 @@ class FitResult:
             unknown).
         tare_sd: the RMS of the force traces' tare σ (N; 0 unknown): a prediction of another
             run carries the difference of two tares, √2 of it.
+        lags: strain targets: the imposed force's fitted reading lag per trace, each
+            {trace, value, stderr, unit "s"}; their names "lag[trace]" are also in ``free``.
     """
 
     model: str
@@ -98,6 +100,7 @@ class FitResult:
     noise: list = field(default_factory=list)
     trace_protocols: list = field(default_factory=list)
     tare_sd: float = 0.0
+    lags: list = field(default_factory=list)
 
     def as_dict(self) -> dict:
         """Plain-JSON-compatible dict (NaN/inf → None)."""
@@ -144,9 +147,10 @@ class FitResult:
                        and math.isfinite(nominal) and not math.isclose(nominal, se,
                                                                        rel_tol=1e-3) else "")
                 lines.append(f"  {name:5s} = {v:<12.6g} {units[name]:8s} ± {se:.3g} {rel}{nom}")
-        for off in self.offsets:
+        for off in self.offsets + self.lags:
             se = off["stderr"]
-            lines.append(f"  offset of {off['trace'] or 'trace'} = {off['value']:.4g} "
+            what = "offset" if off in self.offsets else "reading lag of the force"
+            lines.append(f"  {what} of {off['trace'] or 'trace'} = {off['value']:.4g} "
                          f"{off['unit']}" + (f" ± {se:.3g}" if se is not None else ""))
         for name, d in self.derived.items():
             se = d.get("stderr")
@@ -176,7 +180,7 @@ class FitResult:
 
 #: FitResult fields that fit files written before they existed lack.
 OPTIONAL_FIELDS = ("cov_factor", "stderr_nominal", "cov_nominal", "se_inflation",
-                   "discrepancy", "noise", "trace_protocols", "tare_sd")
+                   "discrepancy", "noise", "trace_protocols", "tare_sd", "lags")
 
 
 def fmt(v, spec) -> str:
