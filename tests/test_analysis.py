@@ -201,6 +201,35 @@ def test_minimum_force_flags_linear_models_not_noise():
     assert res["F_min"] < 0 and res["u_at_min"] >= 0
 
 
+def test_tensile_test_corrects_for_the_tare_and_keeps_finding_a_real_pull():
+    """A packing that cannot pull (the lab rig's PLM with its contact rule), seen through a
+    load cell whose tare left −200 µN: with long rests at the contact point the data show the
+    offset there and the test subtracts it — no pull; without the correction the offset
+    alone reads as one. A model that does pull (SLS) is still flagged, with the same tare."""
+    from models.plm import PLMParams, plm_force
+
+    packing = PLMParams.power_law(a=4.0, k=2.73e9, b=0.8, u_c=2.6e-3, G=500.0, beta=0.6,
+                                  theta_min=50.0, theta_max=1e5)
+    t = np.arange(0.0, 6000.0, 0.5)
+    u = np.interp(t, [0, 200, 1200, 1400, 6000], [0, 1, 1, 0, 0]) * 2.6e-3
+    rng = np.random.default_rng(8)
+    noise = 2e-4 * rng.standard_normal(t.shape)
+    F = plm_force(t, u, packing, u_before=0.0, contact=True) - 2e-4 + noise
+    res = minimum_force(t, u, F, tare_sd=1.4e-4)
+    assert res["tare"]["used"] == "measured" and res["tare"]["samples"] > 9000
+    assert res["tare"]["value"] == pytest.approx(-2e-4, abs=5 * res["tare"]["stderr"])
+    assert not res["tensile"]
+    uncorrected = minimum_force(t, u, F, threshold=res["threshold"])
+    uncorrected_min = uncorrected["F_min_contact"] + uncorrected["tare"]["value"]
+    assert uncorrected_min < res["threshold"]       # the offset alone would read as a pull
+    pull = models.sls_force(t, u, 30.0, 40.0, 4e4) - 2e-4 + noise
+    assert minimum_force(t, u, pull, tare_sd=1.4e-4)["tensile"]
+    # no samples off the packing: the run's tare σ widens the threshold instead
+    on = u > 0
+    wide = minimum_force(t[on], u[on], F[on], tare_sd=1.4e-4)
+    assert wide["tare"]["used"] == "run's tare σ" and wide["threshold"] < res["threshold"]
+
+
 # --------------------------------------------------------------------------- decomposition
 def test_decomposition_elastic_part_and_steps():
     par = models.preset("2d-6d")
