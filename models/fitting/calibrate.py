@@ -18,7 +18,7 @@ from __future__ import annotations
 import numpy as np
 
 from .discrepancy import estimate
-from .evaluate import inverse_prediction
+from .evaluate import input_weights, inverse_prediction
 from .traces import Trace, force_floor, noise_sigma
 
 __all__ = ["in_sample", "cross_validated", "held_out_residuals", "is_stress", "SIGNALS",
@@ -54,12 +54,18 @@ def in_sample(model: str, params: dict, traces: list[Trace], residuals: list[np.
              if tr.target == "force"]
     disp = []
     for tr, r in zip(traces, residuals):
-        if tr.target == "strain":
-            disp.append((tr.t[tr.mask], r, None))
-        elif is_stress(tr):
+        if not is_stress(tr):
+            continue
+        if tr.target != "strain":
             u = inverse_prediction(params, tr.t, tr.F, u_before=tr.u_before,
                                    floor=force_floor(tr.F), model=model)
-            disp.append((tr.t[tr.mask], (u - tr.u)[tr.mask], None))
+            r = (u - tr.u)[tr.mask]
+        # weighted as a strain fit weighs them: the imposed force's own noise near zero
+        # force is input error, not discrepancy (it is in the band's first part)
+        F = np.where(np.abs(tr.F) <= force_floor(tr.F), 0.0, tr.F)[tr.mask]
+        w = input_weights(F, noise_sigma(tr.u[tr.mask]), noise_sigma(tr.F, order=3),
+                          params["a"], params["k"])
+        disp.append((tr.t[tr.mask], r * w, None))
     method = "AR(1) moments of the fit's own residuals ({} run(s), in-sample)"
     for signal, series in (("force", force), ("displacement", disp)):
         members = [tr for tr in traces

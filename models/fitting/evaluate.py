@@ -158,3 +158,30 @@ def input_noise_sd(F: np.ndarray, sigma_force: float, a: float, k: float) -> np.
     lo = (np.maximum(F - 2 * sigma_force, 0.0) / k) ** (1.0 / a)
     return (hi - lo) / 4.0
 
+
+#: This many imposed forces in a row at zero (within the floor) are a vented channel, whose
+#: force is exactly 0.
+VENTED_SAMPLES = 20
+
+
+def vented_stretches(zero: np.ndarray, length: int) -> np.ndarray:
+    """True on the runs of at least ``length`` consecutive True values of ``zero``."""
+    out = np.zeros(zero.shape[0], dtype=bool)
+    edges = np.diff(np.concatenate([[0], zero.astype(np.int8), [0]]))
+    for start, stop in zip(np.flatnonzero(edges == 1), np.flatnonzero(edges == -1)):
+        if stop - start >= length:
+            out[start:stop] = True
+    return out
+
+
+def input_weights(F: np.ndarray, sigma_u: float, sigma_F: float, a: float, k: float
+                  ) -> np.ndarray:
+    """Per-sample weights of a displacement predicted from an imposed force F (N, the floor
+    applied) with noise ``sigma_F`` (N), the measured displacement's noise ``sigma_u`` (m):
+    1/√(σ_u² + σ_in²), σ_in = :func:`input_noise_sd` — 0 on a vented stretch
+    (:data:`VENTED_SAMPLES` or more zero forces in a row: a vented channel's force is 0; a
+    passage through zero, a sine's minimum, is not) —, normalised to an RMS of 1."""
+    s_in = np.where(vented_stretches(F <= 0.0, VENTED_SAMPLES), 0.0,
+                    input_noise_sd(F, sigma_F, a, k))
+    w = 1.0 / np.sqrt(sigma_u ** 2 + s_in ** 2)
+    return w / np.sqrt(np.mean(w * w))

@@ -13,13 +13,14 @@ from ..plm import plm_force
 from ..plm_spectrum import GRID as PLM_GRID
 from ..plm_spectrum import plm_params
 from ..sdves import sdves_force
-from .evaluate import input_noise_sd, inverse_prediction, sdves_params
+from .evaluate import input_weights, inverse_prediction, sdves_params
 from .spec import FD_STEP, FD_STEP_CENTRAL, LOG_SPAN, MODEL_PARAMS, FitError
 
 #: Strain targets: the imposed force's reading lag is fitted within ±MAX_LAG s (at most 5
 #: sample intervals); its finite-difference step, s.
 MAX_LAG = 1.0
 LAG_STEP = 1e-4
+
 from .traces import Trace, force_floor, noise_sigma
 @dataclass
 class Coord:
@@ -372,16 +373,15 @@ class Problem:
         """Errors in the variables of strain targets: the imposed force is measured too
         (pressure readings × area, noise σ_F), and near zero force the inverse is steep, so
         a sample's displacement error is √(σ_u² + σ_in²) with σ_in the force noise through
-        the elastic law at the parameters ``p`` (``input_noise_sd``); each sample is
-        weighted by its inverse, normalised to an RMS of 1 (residuals stay in m)."""
+        the elastic law at the parameters ``p``: :func:`~models.fitting.evaluate
+        .input_weights`."""
         for j, noise in enumerate(self.input_noise):
             F = self.F_inv[j]
             if noise is None or F is None:
                 continue
             sigma_u, sigma_F = noise
-            s_in = input_noise_sd(F[self.traces[j].mask], sigma_F, p["a"], p["k"])
-            w = 1.0 / np.sqrt(sigma_u ** 2 + s_in ** 2)
-            self.sample_weights[j] = w / math.sqrt(float(np.mean(w * w)))
+            self.sample_weights[j] = input_weights(F[self.traces[j].mask], sigma_u, sigma_F,
+                                                   p["a"], p["k"])
 
     def residuals(self, theta) -> np.ndarray:
         """Weighted residual vector (model − data) over every trace's masked samples."""
