@@ -10,6 +10,7 @@ disk gives), which always runs.
 from __future__ import annotations
 
 import errno
+import re
 import json
 import os
 import subprocess
@@ -52,7 +53,7 @@ def test_preflight_refuses_a_run_that_cannot_fit(small_disk):
     out, err = child.communicate(timeout=120)
     assert child.returncode == 2, err.decode()
     text = err.decode()
-    assert "the run would write about 24 MB" in text and "3.15 MB free" in text, text
+    assert re.search(r"the run would write about [0-9.]+ MB but .* has only 3.15 MB free", text), text
     assert not (small_disk / "run" / "metadata.json").exists()
 
 

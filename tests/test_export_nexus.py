@@ -35,7 +35,9 @@ NXDL = DOCS / "NXsoftrig.nxdl.xml"
 DIMENSIONS = {"time": "s", "strain": "1", "setpoint_strain": "1", "model_strain": "1",
               "position": "m", "setpoint_position": "m", "force": "kg * m / s**2",
               "model_force": "kg * m / s**2", "pressure": "kg / m / s**2",
-              "setpoint_pressure": "kg / m / s**2", "force_raw": "kg * m**2 / A / s**3"}
+              "setpoint_pressure": "kg / m / s**2", "force_raw": "kg * m**2 / A / s**3",
+              "model_force_discrepancy": "kg * m / s**2", "model_strain_discrepancy": "1",
+              "model_adequacy": "1", "model_misfit_sigma": "1"}
 
 
 def _run(folder, rig_name, protocol, **options):

@@ -43,7 +43,10 @@ def test_offset_is_fitted_by_default_and_recovers_the_truth(p1_run, capsys):
     without = _fit(p1_run, "--no-offset")
     assert without["offsets"] == []
     assert max(abs(v) for v in _z(without).values()) > 4.0  # the tare offset biases them
-    assert any("residual mean" in w and "offset" in w for w in without["warnings"])
+    # the unfitted offset shows in the residuals: as their mean, or (when the biased
+    # parameters absorb the mean) as a part of the run with a systematic misfit
+    assert any(("residual mean" in w and "offset" in w) or "systematic misfit" in w
+               for w in without["warnings"]), without["warnings"]
     capsys.readouterr()
 
 

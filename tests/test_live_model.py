@@ -107,14 +107,25 @@ def test_model_round_trips_through_fit_file_and_run_folder(tmp_path, capsys):
         assert np.all(np.isfinite(run["model_force"]))
         s = run.metadata["summary"]
         assert 0 <= s["band_outside_fraction"] <= 1 and s["max_standardised_residual"] > 0
-    # the overlay is the fit's prediction, the band its propagated covariance
+    # the overlay is the fit's prediction with its fitted force offset, the band its
+    # propagated covariance (the offset's variance included): σ² = Sᵀ cov S over the free
+    # parameters, S the exact sensitivities and 1 for the offset
     run = read_run(b)
     tr = trace_from_run(b)
-    F, _, sd = sensitivity(tr.t, np.maximum(tr.u, 0.0), SDVESParams(**fit["params"]),
-                           u_before=0.0, cov=expected_cov)
-    assert np.allclose(run["model_force_sd"], sd, rtol=1e-9, atol=1e-15)
+    F, S7 = sensitivity(tr.t, np.maximum(tr.u, 0.0), SDVESParams(**fit["params"]),
+                        u_before=0.0)
+    order = list(SDVESParams.__dataclass_fields__)
+    S = np.column_stack([S7[:, order.index(n)] if n in order else np.ones(F.shape[0])
+                         for n in fit["free"]])
+    # … and another run's tare: √2 × the fitted run's tare σ
+    sd = np.sqrt(np.einsum("ni,ij,nj->n", S, np.array(fit["cov"]), S)
+                 + 2 * fit["tare_sd"] ** 2)
+    assert 0 < fit["tare_sd"] < 1e-4        # 0.44 mN noise, a 1 s tare at 100 S/s
+    offset = fit["offsets"][0]["value"]
+    assert np.allclose(run["model_force"], F + offset, rtol=1e-12, atol=1e-15)
+    assert np.allclose(run["model_force_sd"], sd, rtol=1e-6, atol=1e-12)
     out = capsys.readouterr().out
-    assert f"model: fit {a / 'fit.json'}" in out and "outside ±2σ band" in out
+    assert f"model: SDVES fit {a / 'fit.json'}" in out and "outside ±2σ band" in out
 
 
 def test_model_presets_and_bad_sources(tmp_path, capsys):
@@ -207,7 +218,10 @@ def test_strain_band_covers_the_truth_with_fits_of_other_runs(tmp_path):
     traces = traces_of_seeded_runs(tmp_path, "sim-2d", proto)
     zs = []
     for i, tr in enumerate(traces):
-        fit = fit_model("sdves", tr, fixed={"u_c": truth.u_c, "tau": truth.tau, "w": truth.w})
+        # the force target (at 1 frame/s unbiased here; the default strain target's
+        # reading lag leaves a, k 2–3σ high at this frame rate: docs/model.md)
+        fit = fit_model("sdves", tr, fixed={"u_c": truth.u_c, "tau": truth.tau, "w": truth.w},
+                        target="force")
         other = traces[(i + 1) % len(traces)]
         cov = covariance_matrix(fit.free, fit.cov)
         u, _, sd = inverse_sensitivity(other.t, other.F, SDVESParams(**fit.params), cov=cov)
@@ -221,7 +235,14 @@ def test_stress_run_records_the_strain_band_and_its_summary(tmp_path, capsys):
     a, b = tmp_path / "a", tmp_path / "b"
     assert main(["run", "p8", "--out", str(a), "--no-figure", *SHORT_P8]) == 0
     truth_run = read_run(a)
-    assert np.all(truth_run["model_strain_sd"] == 0)        # the packing's truth: no σ
+    # the packing's truth: no parameter σ, only the imposed force's noise (2 Pa) through
+    # the elastic law, below the camera's 2e-5 once the force is a fifth of its peak and
+    # growing towards zero force
+    high = truth_run["force"] > 0.2 * truth_run["force"].max()
+    low = (truth_run["force"] > 0) & (truth_run["force"] < 0.01 * truth_run["force"].max())
+    assert np.all(truth_run["model_strain_sd"][high] < 1e-5)
+    assert np.median(truth_run["model_strain_sd"][low]) > 2e-5
+    assert np.all(truth_run["model_strain_discrepancy_sd"] == 0)
     s = truth_run.metadata["summary"]
     assert s["model_strain_band_samples"] > 0 and 0 <= s["strain_band_outside_fraction"] <= 1
     assert main(["fit", str(a), "--model", "sdves", "--fix", "tau=50s", "--fix", "w=4",
@@ -238,20 +259,50 @@ def test_stress_run_records_the_strain_band_and_its_summary(tmp_path, capsys):
     u, _, sd_u = inverse_sensitivity(run["time"], np.maximum(run["force"], 0.0),
                                      SDVESParams(**fit["params"]), cov=cov)
     assert np.allclose(run["model_strain"], -np.log1p(-u / length), rtol=1e-9, atol=1e-15)
-    assert np.allclose(run["model_strain_sd"], sd_u / (length - u), rtol=1e-9, atol=1e-18)
+    # σ of the strain: the parameters' part, and the imposed force's noise through the
+    # elastic law (σ_F a few Pa × area), which matters only near zero force
+    param = sd_u / (length - u)
+    assert np.all(run["model_strain_sd"] >= param * (1 - 1e-9))
+    p = SDVESParams(**fit["params"])
+    F = run["force"]
+    d3 = np.diff(F, 3)
+    sigma_F = np.std(d3[np.abs(d3) < 6 * np.std(d3)]) / np.sqrt(20)   # this test's own
+    assert 4e-6 < sigma_F < 2e-5                                       # ≈ 2 Pa × 4 mm²
+
+    def elastic(x):
+        return (np.maximum(x, 0.0) / p.k) ** (1 / p.a)
+
+    inp = (elastic(F + 2 * sigma_F) - elastic(F - 2 * sigma_F)) / 4 / (length - u)
+    loaded = F > 0.2 * F.max()
+    loaded[:128] = False       # the live model's σ_F comes with its first 64-frame chunks
+    extra = np.sqrt(np.maximum(run["model_strain_sd"] ** 2 - param ** 2, 0.0))
+    assert np.allclose(extra[loaded], inp[loaded], rtol=0.3)
+    near = (F > 0) & (F < 40 * sigma_F)        # near zero force the input term dominates
+    assert np.median(run["model_strain_sd"][near] / param[near]) > 1.5
     contact = run["model_strain"] > 0.005
     assert np.all(run["model_strain_sd"][contact] > 0)
     s = run.metadata["summary"]
-    assert s["model_strain_band_samples"] == run["time"].shape[0]
-    # the figures by hand: |measured − model| against 2√(σ_model² + σ_noise²)
-    sigma = np.sqrt(run["model_strain_sd"] ** 2 + s["strain_noise_sigma"] ** 2)
-    z = np.abs(run["strain"] - run["model_strain"]) / sigma
+    # every frame scored but those of the history cycle (predicted, not scored: the fit
+    # does not use them either)
+    history = protocols.standard(8, cycles=1, frames_per_cycle=300).history_mask(
+        run["time"] - run["time"][0])
+    assert 0 < history.sum() < history.shape[0]
+    assert s["model_strain_band_samples"] == np.count_nonzero(~history)
+    # the figures by hand: |measured − model| against 2√(σ_θ² + σ_δ² + σ_noise²) (total
+    # band) and 2√(σ_θ² + σ_noise²) (parameter band)
+    noise2 = s["strain_noise_sigma"] ** 2
+    r = np.abs(run["strain"] - run["model_strain"])[~history]
+    sd, disc = run["model_strain_sd"][~history], run["model_strain_discrepancy_sd"][~history]
+    z = r / np.sqrt(sd ** 2 + disc ** 2 + noise2)
+    zp = r / np.sqrt(sd ** 2 + noise2)
     assert s["strain_band_outside_fraction"] == pytest.approx(np.mean(z > 2), abs=0.02)
+    assert s["strain_parameter_band_outside_fraction"] == pytest.approx(np.mean(zp > 2),
+                                                                        abs=0.02)
     assert s["strain_max_standardised_residual"] == pytest.approx(z.max(), rel=0.05)
     assert 1e-5 < s["strain_noise_sigma"] < 4e-5       # the camera's 2e-5 per frame
     assert "model_strain_sd" in run.metadata["model"]["band"]
     out = capsys.readouterr().out
-    assert "of {} samples (σ² = σ_model² + σ_noise², strain)".format(
+    assert "of {} samples (strain; σ² = σ_θ² + σ_δ² + σ_noise²)".format(
         s["model_strain_band_samples"]) in out
     assert (b / "run.png").stat().st_size > 10_000
 
@@ -270,13 +321,66 @@ def test_band_score_counts_gaussian_exceedances_whatever_the_block_size():
     for block in (1000, 1, 3):
         score = BandScore()
         for a in range(0, n, block):
-            score.add(y[a:a + block], model[a:a + block], np.zeros(min(block, n - a)))
+            zeros = np.zeros(min(block, n - a))
+            score.add(y[a:a + block], model[a:a + block], zeros, zeros)
         results.append(score.result())
-    for fraction, max_z, noise, scored in results:
-        assert scored == n
-        assert fraction == pytest.approx(0.0455, abs=0.004)
-        assert noise == pytest.approx(1e-5, rel=0.03)
-        assert 3.5 < max_z < 5.5
+    for r in results:
+        assert r["samples"] == n
+        assert r["outside"] == pytest.approx(0.0455, abs=0.004) == r["outside_param"]
+        assert r["noise"] == pytest.approx(1e-5, rel=0.03)
+        assert r["rms_z"] == pytest.approx(1.0, abs=0.03)
+        assert 3.5 < r["max_z"] < 5.5
     score = BandScore()
-    score.add(np.array([np.nan, 1.0]), np.array([0.0, np.nan]), np.zeros(2))
-    assert score.result()[3] == 0 and np.isnan(score.result()[0])
+    score.add(np.array([np.nan, 1.0]), np.array([0.0, np.nan]), np.zeros(2), np.zeros(2))
+    assert score.result()["samples"] == 0 and np.isnan(score.result()["outside"])
+
+
+def test_cli_flags_an_inadequate_model_and_an_extrapolation(tmp_path, capsys):
+    """A literature preset on the lab-like rig: the run's summary says the model is
+    inadequate since t = …, from the recorded columns as well; a fit of one protocol
+    overlaid on another is flagged as an extrapolation."""
+    from app.services.adequacy import flag_of_columns
+
+    out = tmp_path / "lab"
+    assert main(["run", "p1", "--rig", "sim-3d-lab", "--model", "1a", "--out", str(out),
+                 "--no-figure", *SHORT_P1]) == 0
+    text = capsys.readouterr().out
+    run = read_run(out)
+    s = run.metadata["summary"]
+    assert s["model_adequate"] is False and s["model_extrapolation"] is False
+    assert s["model_inadequate_since"] <= s["model_inadequate_first_flagged"]
+    assert f"MODEL INADEQUATE since t = {s['model_inadequate_since']:.1f} s" in text
+    flag = flag_of_columns(run["time"], run["model_adequacy"], run["model_misfit_sigma"])
+    assert flag == pytest.approx((s["model_inadequate_since"],
+                                  s["model_inadequate_first_flagged"],
+                                  s["model_inadequate_residual_sigma"]))
+    assert s["model_inadequate_residual_sigma"] > 5
+    # the packing's own parameters on the SDVES rig: adequate, no extrapolation
+    assert main(["run", "p1", "--out", str(tmp_path / "ok"), "--no-figure", *SHORT_P1]) == 0
+    assert read_run(tmp_path / "ok").metadata["summary"]["model_adequate"] is True
+    assert main(["fit", str(tmp_path / "ok"), "--model", "sdves", "--no-figure"]) == 0
+    capsys.readouterr()
+    assert main(["run", "p4", "--set", "cycles=2", "--out", str(tmp_path / "p4"),
+                 "--model", str(tmp_path / "ok" / "fit.json"), "--no-figure"]) == 0
+    s4 = read_run(tmp_path / "p4").metadata["summary"]
+    assert s4["model_extrapolation"] is True and s4["model_fitted_protocols"] == ["p1"]
+    assert "not p4: an extrapolation" in capsys.readouterr().out
+
+
+def test_progress_line_carries_the_live_models_flag():
+    """The CLI's progress printer appends the live model's adequacy message."""
+    import io
+    from types import SimpleNamespace
+
+    from app.cli.run import _Progress
+    from protocols.engine.events import Progress
+
+    class Flagged:
+        def message(self):
+            return "MODEL INADEQUATE since t = 12 s, residuals 7.5 σ"
+
+    stream = io.StringIO()
+    progress = _Progress(protocols.standard(1), stream=stream,
+                         live=SimpleNamespace(adequacy=Flagged()))
+    progress.handle(Progress(100.0, fraction=0.5, value=0.1, elapsed=100.0, strain=0.02))
+    assert "MODEL INADEQUATE since t = 12 s, residuals 7.5 σ" in stream.getvalue()

@@ -148,6 +148,9 @@ def cmd_design(args: argparse.Namespace) -> int:
         trip = force_limit(rig.force, rig.limits)
         reach = rig.force.input_range[1]
         ceiling = FORCE_MARGIN * (reach if trip is None else min(trip[1], reach))
+        if choice.params is None:
+            raise DesignError(f"--model {args.model}: a PLM fit; the design is of SDVES fits "
+                              "(choose an SDVES source)")
         result = design(args.protocol, choice.params, vary=vary, sigma=sigma,
                         sample_rate=rate, budget=budget, criterion=args.criterion,
                         force_ceiling=ceiling,

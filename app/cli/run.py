@@ -19,7 +19,8 @@ from app.services.run_folders import unique_run_folder
 from core.units import SCALE, fmt_value
 
 if TYPE_CHECKING:   # the engine is imported when a run starts: --help stays instant
-    from app.services.live_model import SDVESLiveModel
+    from app.services.live_model import FittedLiveModel
+    from protocols.live import LiveModel
     from drivers.rig import Rig
     from protocols.engine import RunOptions, Runner, RunResult
     from protocols.engine.events import Event
@@ -55,19 +56,28 @@ def _parse_segments(text: str | None) -> tuple[int, ...]:
 
 
 class _Progress:
-    """One-line progress bar on stderr from runner events (throttled in wall time)."""
+    """One-line progress bar on stderr from runner events (throttled in wall time); with the
+    live model, its adequacy flag ("model inadequate since t = …, residuals N σ")."""
 
     #: no time estimate before this share of the protocol is done (the first ones mislead)
     ETA_AFTER = 0.01
 
-    def __init__(self, protocol: Protocol, stream: TextIO | None = None) -> None:
+    def __init__(self, protocol: Protocol, stream: TextIO | None = None,
+                 live: LiveModel | None = None) -> None:
         self.protocol = protocol
+        self.live = live
         self.stream = sys.stderr if stream is None else stream   # the stderr of now, not of import
         self.segment = ""
         self._last = 0.0
         self._wall0 = time.monotonic()
         self.quantity = "F" if protocol.control == "strain" else "P"
         self.unit = "N" if protocol.control == "strain" else "kPa"
+
+    def _adequacy(self) -> str:
+        """The live model's flag for the progress line ("" while adequate or without one)."""
+        monitor = getattr(self.live, "adequacy", None)
+        text = monitor.message() if monitor is not None else ""
+        return f"  {text}" if text else ""
 
     def handle(self, event: Event) -> None:
         from protocols.engine.events import (Failure, Finished, LimitTrip, Progress,
@@ -90,7 +100,8 @@ class _Progress:
             bar = "#" * int(30 * frac) + "-" * (30 - int(30 * frac))
             self.stream.write(f"\r[{bar}] {100 * frac:5.1f}%  t={event.elapsed:8.0f} s  "
                               f"ETA {eta}  {self.quantity}={value:9.4g} {self.unit}  "
-                              f"ε={100 * event.strain:.3f}%  {self.segment[:28]:28s}")
+                              f"ε={100 * event.strain:.3f}%  {self.segment[:28]:28s}"
+                              + self._adequacy())
             self.stream.flush()
         elif isinstance(event, SafeStateStarted):
             self.stream.write("\nsafe state: stopping and retracting the stage, venting, "
@@ -178,12 +189,17 @@ def _run_on(rig: Rig, proto: Protocol, args: argparse.Namespace, *, out: Path | 
         if live_fit_every is not None and out is not None:
             from app.services.live_fit import LiveFitter
 
-            fitter = LiveFitter(out, proto, live.choice.params, every=live_fit_every,
+            from app.services.model_source import default_preset
+            import models
+
+            # a PLM overlay has no SDVES parameters: the live fit starts from the preset
+            start = live.choice.params or models.preset(default_preset(proto))
+            fitter = LiveFitter(out, proto, start, every=live_fit_every,
                                 control=proto.control, height=proto.height,
                                 rig_config=rig.config)
         runner = Runner(rig, proto, run_options, block_sinks=[fitter.sink] if fitter else ())
         try:
-            res, signal_code = _execute(runner, proto)
+            res, signal_code = _execute(runner, proto, live)
         finally:
             if fitter is not None:
                 n = fitter.close()
@@ -192,13 +208,15 @@ def _run_on(rig: Rig, proto: Protocol, args: argparse.Namespace, *, out: Path | 
     return signal_code if signal_code and res.status is not RunStatus.COMPLETED else code
 
 
-def _execute(runner: Runner, proto: Protocol) -> tuple[RunResult, int | None]:
-    """Run ``runner`` on an engine thread with the progress bar on stderr and the signals of
-    :mod:`app.cli.interrupts` routed to it. Returns (RunResult, exit code of the signal that
-    ended the run or None); re-raises what ``run()`` raised before anything moved."""
+def _execute(runner: Runner, proto: Protocol,
+             live: LiveModel | None = None) -> tuple[RunResult, int | None]:
+    """Run ``runner`` on an engine thread with the progress bar on stderr (and the flag of
+    the live model ``live``) and the signals of :mod:`app.cli.interrupts` routed to it.
+    Returns (RunResult, exit code of the signal that ended the run or None); re-raises what
+    ``run()`` raised before anything moved."""
     from app.cli.interrupts import RunInterrupts
 
-    progress = _Progress(proto)
+    progress = _Progress(proto, live=live)
     result: dict[str, Any] = {}
 
     def engine() -> None:
@@ -221,11 +239,12 @@ def _execute(runner: Runner, proto: Protocol) -> tuple[RunResult, int | None]:
 
 
 def _live_model(source: str | None, rig: Rig, proto: Protocol,
-                runs_dir: Path) -> SDVESLiveModel:
-    from app.services.live_model import SDVESLiveModel
+                runs_dir: Path) -> FittedLiveModel:
+    from app.services.live_model import FittedLiveModel
     from app.services.model_source import resolve_model
 
-    return SDVESLiveModel(resolve_model(source, rig.name, rig.config, proto, runs_dir))
+    return FittedLiveModel(resolve_model(source, rig.name, rig.config, proto, runs_dir),
+                           protocol=proto)
 
 
 def _live_fit_every(text: str) -> float:
@@ -282,14 +301,23 @@ def _print_summary(proto: Protocol, res: RunResult, no_figure: bool = False) -> 
         print(f"  model RMS error {_fmt_si(_nan(s.model_rms_error), unit, digits)}"
               + (" strain" if key == "strain" else ""))
     m = s.model
-    if m.get("model_band_samples"):    # no band line for a run without samples
-        print(f"  outside ±2σ band {_fmt_si(m['band_outside_fraction'], '%', 3)} of "
-              f"{m['model_band_samples']} samples (σ² = σ_model² + σ_noise², force); "
-              f"largest |residual|/σ {m['max_standardised_residual']:.3g}")
-    if m.get("model_strain_band_samples"):     # stress control: the inverse model's band
-        print(f"  outside ±2σ band {_fmt_si(m['strain_band_outside_fraction'], '%', 3)} of "
-              f"{m['model_strain_band_samples']} samples (σ² = σ_model² + σ_noise², strain); "
-              f"largest |residual|/σ {m['strain_max_standardised_residual']:.3g}")
+    for prefix, what, count in (("", "force", "model_band_samples"),
+                                ("strain_", "strain", "model_strain_band_samples")):
+        if m.get(count):       # no band line for a run without samples
+            print(f"  outside ±2σ band {_fmt_si(m[prefix + 'band_outside_fraction'], '%', 3)}"
+                  f" of {m[count]} samples ({what}; σ² = σ_θ² + σ_δ² + σ_noise²), "
+                  f"{_fmt_si(m[prefix + 'parameter_band_outside_fraction'], '%', 3)} outside "
+                  f"the parameter band alone; RMS |residual|/σ "
+                  f"{m[prefix + 'rms_standardised_residual']:.3g}, largest "
+                  f"{m[prefix + 'max_standardised_residual']:.3g}")
+    if m.get("model_adequate") is False:
+        print(f"  MODEL INADEQUATE since t = {m['model_inadequate_since']:.1f} s (flagged at "
+              f"{m['model_inadequate_first_flagged']:.1f} s), residuals "
+              f"{m['model_inadequate_residual_sigma']:.3g} σ")
+    if m.get("model_extrapolation"):
+        print(f"  note: the model was fitted on {', '.join(m['model_fitted_protocols'])}, "
+              f"not {m['model_protocol']}: an extrapolation (band: "
+              f"{m['model_discrepancy_scope']} discrepancy)")
     if s.coverage:
         print("  checked         " + ", ".join(
             f"{q} {100 * c.fraction:.4g} %" for q, c in s.coverage.items()
@@ -332,9 +360,10 @@ def register(sub: Any, add: Callable[..., argparse.ArgumentParser]) -> None:
                           "samples in fullrate.bin")
     run.add_argument("--no-figure", action="store_true")
     run.add_argument("--model", metavar="SOURCE",
-                     help="parameters of the live overlay: a preset (e.g. 3c), a fit.json, a "
-                          "run folder holding a fit, or 'packing' (simulated rigs; default: "
-                          "the simulated packing, or on a real rig the latest fit of the rig, "
+                     help="the live overlay: a preset (e.g. 3c), a fit.json of softrig fit "
+                          "(its SDVES fit, else its PLM fit; FIT.json#plm chooses), a run "
+                          "folder holding a fit, or 'packing' (simulated rigs; default: the "
+                          "simulated packing, or on a real rig the latest fit of the rig, "
                           "else the protocol's literature preset)")
     run.add_argument("--live-fit", metavar="EVERY",
                      help="refit SDVES every EVERY of run time (e.g. 30s) in a worker process; "

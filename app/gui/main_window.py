@@ -36,6 +36,7 @@ from .model_panel import ModelPanel, live_fit_settings
 from ..services.modeling import (LIVE_FIT_MAX_SAMPLES, expected_rows, fit_snapshot,
                                  model_overlay, model_params_for, protocol_of_run,
                                  reported_ranges)
+from .adequacy_view import AdequacyView
 from .plots import FIT_COLUMNS, LivePlots, derived_columns
 from .protocol_panel import ProtocolPanel
 from .rig_panel import RigPanel
@@ -175,6 +176,8 @@ class MainWindow(QtWidgets.QMainWindow):
         self.history_panel.runs_dir = str(runs_dir)
         self.manual_panel = ManualPanel()
         self.plots = LivePlots()
+        #: the live model's inadequacy flag of the data shown (banner and plot marks)
+        self.adequacy = AdequacyView(self.plots, self.model_panel)
         self.setCentralWidget(self.plots)
         self.setDockOptions(QtWidgets.QMainWindow.DockOption.AnimatedDocks
                             | QtWidgets.QMainWindow.DockOption.AllowTabbedDocks)
@@ -636,6 +639,7 @@ class MainWindow(QtWidgets.QMainWindow):
         if blocks:
             self.store.extend(blocks)
             self.rig_time = self.store.last("time")
+            self.adequacy.update(self.store)
 
     def _run_finished(self, result) -> None:
         controller = self.controller
@@ -689,6 +693,8 @@ class MainWindow(QtWidgets.QMainWindow):
         self.store_protocol = protocol
         self._reset_fit()
         self.plots.attach(store, control)
+        self.adequacy.reset()
+        self.adequacy.update(store)
 
     def _reset_fit(self) -> None:
         """Forget the last fit (a new run, another rig, another run from the history): its

@@ -135,12 +135,11 @@ def _worker(q, path: str, run: str, control: str, start: dict, height, rig_confi
     held = 0
     columns: list[str] = []
     next_fit = math.nan
-    fitted_until = -math.inf
     index = 0
     done = False
 
     def fit(final: bool) -> None:
-        nonlocal index, fitted_until
+        nonlocal index
         rows = np.concatenate(chunks)
         data = {c: rows[:, i] for i, c in enumerate(columns)}
         t0 = time.perf_counter()
@@ -156,7 +155,6 @@ def _worker(q, path: str, run: str, control: str, start: dict, height, rig_confi
             fh.write(dumps(rec, indent=None) + "\n")
             fh.flush()
         index += 1
-        fitted_until = float(rows[-1, 0])
 
     while not done:
         batch = [q.get()]
@@ -183,7 +181,7 @@ def _worker(q, path: str, run: str, control: str, start: dict, height, rig_confi
         if t_last >= next_fit and not done:
             fit(final=False)
             next_fit = t_first + every * (math.floor((t_last - t_first) / every) + 1)
-    if chunks and float(chunks[-1][-1, 0]) > fitted_until:
+    if chunks:   # the last fit over all data, also when a checkpoint's fit already saw it
         fit(final=True)
 
 

@@ -8,27 +8,34 @@ from typing import Any, Iterable
 import numpy as np
 
 from .evaluate import SingleThreadBLAS, sdves_params
-from .problem import Problem
+from .problem import Problem, ln_two_phi
 from .results import FitResult, durbin_watson, residual_structure
-from .spec import (DEFAULT_U_C, MODEL_PARAMS, PARAM_UNITS, TARGETS, FitError, check_model,
-                   normalise_dict)
+from .uncertainty import ar1_variance_factor, covariance_factors
+from ..plm_spectrum import check_params as check_plm
+from .spec import (DEFAULT_THETA_MAX, DEFAULT_U_C, HOLDS_U_C, MODEL_PARAMS, PARAM_UNITS,
+                   TARGETS, FitError, check_model, normalise_dict)
 from .start import grid_candidates
-from .traces import Trace, as_trace
+from .calibrate import in_sample, tare_sd
+from .traces import Trace, as_trace, noise_sigma
 def fit_model(model: str, runs, *, fixed: dict | None = None, bounds: dict | None = None,
               p0: dict | None = None, multistart: int = 0, target: str | None = None,
               weights: str = "auto", seed: int = 0, max_nfev: int | None = None,
-              offsets: bool = False) -> FitResult:
+              offsets: bool = False, lags: bool | None = None) -> FitResult:
     """Least-squares fit of one model to one or several traces (one shared parameter set).
 
     Args:
-        model: "sdves", "kv", "maxwell" or "sls".
+        model: "sdves", "plm", "kv", "maxwell" or "sls".
         runs: a :class:`Trace`, a (t, u, F) tuple (s, m, N) or a sequence of them.
         fixed: parameters held at given SI values, e.g. {"tau": 1500.0, "u_c": 2.6e-3}.
-            SDVES: u_c is always held (default :data:`DEFAULT_U_C`); see module docstring.
+            SDVES, PLM: u_c is always held (default: the runs' ``Trace.meta["u_c"]`` when
+            they agree — the rig's, see ``app.services.run_traces`` —, else
+            :data:`DEFAULT_U_C`); PLM: θ_max held
+            unless bounded (default :data:`DEFAULT_THETA_MAX`); see module docstring.
         bounds: {name: (lower, upper)} in SI units, replacing the default bounds.
         p0: start values (SI) for some or all fitted parameters; the others come from the
             start-value grid.
         multistart: number of extra starts (seeded by ``seed``); the best optimum is kept.
+            Strain targets start from at least :data:`STRAIN_STARTS` grid candidates.
         target: "force" or "strain" for every trace given as a tuple (and overriding the
             target of Trace objects); default each Trace's own ("force" for tuples).
         weights: "auto" (noise weights only when force and strain targets are mixed),
@@ -38,6 +45,11 @@ def fit_model(model: str, runs, *, fixed: dict | None = None, bounds: dict | Non
         offsets: also fit a constant offset of the measured signal per trace (a tare error of
             the force sensor, N, or a zero error of the strain, m): reported in ``offsets``,
             counted in p.
+        lags: strain targets: also fit the imposed force's reading lag per trace (s, within
+            ±5 sample intervals and 1 s; the pressure read a little after the packing felt
+            it): reported in ``lags``, counted in p. Off by default: on the simulated 2D rig
+            the lag is a few tens of ms and a fitted one trades off against the memory's
+            parameters (0.3 s on a Protocol 8 seen at 1 frame/s, a and b 3σ off).
     Returns:
         :class:`FitResult`.
     Raises:
@@ -48,11 +60,11 @@ def fit_model(model: str, runs, *, fixed: dict | None = None, bounds: dict | Non
     with SingleThreadBLAS():
         return _fit_model(model, runs, fixed=fixed, bounds=bounds, p0=p0,
                           multistart=multistart, target=target, weights=weights, seed=seed,
-                          max_nfev=max_nfev, offsets=offsets, t_start=t_start)
+                          max_nfev=max_nfev, offsets=offsets, lags=lags, t_start=t_start)
 
 
 def _fit_model(model, runs, *, fixed, bounds, p0, multistart, target, weights, seed,
-               max_nfev, offsets, t_start) -> FitResult:
+               max_nfev, offsets, lags, t_start) -> FitResult:
     from scipy.optimize import least_squares
 
     check_model(model)
@@ -66,24 +78,36 @@ def _fit_model(model, runs, *, fixed, bounds, p0, multistart, target, weights, s
     if not runs:
         raise FitError("no traces to fit")
     traces = [as_trace(r, i, target) for i, r in enumerate(runs)]
-    if model != "sdves" and any(tr.target == "strain" for tr in traces):
-        raise FitError(f"target 'strain' needs the inverse model, available for sdves only "
-                       f"(not {model!r}); fit {model} in force instead")
+    if model not in ("sdves", "plm") and any(tr.target == "strain" for tr in traces):
+        raise FitError(f"target 'strain' needs the inverse model, available for sdves and "
+                       f"plm only (not {model!r}); fit {model} in force instead")
     fixed = normalise_dict(fixed, model, "fixed")
     bounds = normalise_dict(bounds, model, "bounds")
     p0 = normalise_dict(p0, model, "p0")
     notes = []
-    if model == "sdves":
+    if model in HOLDS_U_C:
+        amp = "c" if model == "sdves" else "G"
         if "u_c" in bounds:
-            raise FitError("u_c cannot be fitted: only c·u_c^(-b) enters the force; fix u_c "
-                           "(fixed={'u_c': ...}) instead of bounding it")
-        if "u_c" not in fixed:
+            raise FitError(f"u_c cannot be fitted: only {amp}·u_c^(-b) enters the force; fix "
+                           "u_c (fixed={'u_c': ...}) instead of bounding it")
+        rig_u_c = {tr.meta.get("u_c") for tr in traces}
+        common = rig_u_c.pop() if len(rig_u_c) == 1 else None
+        if "u_c" not in fixed and common is not None:
+            fixed["u_c"] = float(common)
+            notes.append(f"u_c fixed at the rig's {fixed['u_c'] * 1e3:g} mm "
+                         f"({traces[0].meta.get('u_c_source', 'the runs')}): only "
+                         f"{amp}·u_c^(-b) is identifiable, {amp} is reported for this u_c")
+        elif "u_c" not in fixed:
             fixed["u_c"] = DEFAULT_U_C
             notes.append(f"u_c fixed at the default {DEFAULT_U_C * 1e3:g} mm: only "
-                         "c·u_c^(-b) is identifiable, c is reported for this u_c")
+                         f"{amp}·u_c^(-b) is identifiable, {amp} is reported for this u_c")
         else:
-            notes.append(f"u_c fixed at {fixed['u_c'] * 1e3:g} mm (only c·u_c^(-b) is "
+            notes.append(f"u_c fixed at {fixed['u_c'] * 1e3:g} mm (only {amp}·u_c^(-b) is "
                          "identifiable)")
+    if model == "plm" and "theta_max" not in fixed and "theta_max" not in bounds:
+        fixed["theta_max"] = DEFAULT_THETA_MAX
+        notes.append(f"theta_max fixed at the default {DEFAULT_THETA_MAX:g} s (beyond the "
+                     "run, the longest relaxation time is not determined)")
     for name, v in fixed.items():
         try:
             v = float(v)
@@ -96,6 +120,13 @@ def _fit_model(model, runs, *, fixed, bounds, p0, multistart, target, weights, s
         try:
             sdves_params({**{"a": 1, "k": 1, "c": 1, "tau": 1, "w": 0, "b": 0, "u_c": 1},
                            **fixed})
+        except ValueError as exc:
+            raise FitError(f"fixed values: {exc}") from None
+    elif model == "plm":
+        try:
+            check_plm({**{"a": 1.0, "k": 1.0, "b": 0.0, "G": 1.0, "beta": 0.5,
+                          "theta_min": 1.0, "theta_max": DEFAULT_THETA_MAX, "u_c": 1.0},
+                       **fixed})
         except ValueError as exc:
             raise FitError(f"fixed values: {exc}") from None
     else:
@@ -111,7 +142,9 @@ def _fit_model(model, runs, *, fixed, bounds, p0, multistart, target, weights, s
             raise FitError(f"bounds of {name} must be a (lower, upper) pair, got {b!r}") \
                 from None
         bounds[name] = (lo, hi)
-    prob = Problem(model, traces, fixed, bounds, weights, offsets)
+    strain_traces = any(tr.target == "strain" for tr in traces)
+    prob = Problem(model, traces, fixed, bounds, weights, offsets,
+                   lags=bool(lags) and strain_traces)
     free = prob.free
     if not free:
         raise FitError("every parameter is fixed: nothing to fit")
@@ -122,10 +155,10 @@ def _fit_model(model, runs, *, fixed, bounds, p0, multistart, target, weights, s
                      "are in units of σ̂")
     if any(tr.target == "strain" for tr in traces):
         notes.append("strain target: residuals are displacements (m) through the inverse "
-                     "SDVES; Jacobian by finite differences; imposed |F| <= "
+                     f"{model.upper()}; Jacobian by finite differences; imposed |F| <= "
                      + ", ".join(f"{f:.3g}" for f in prob.force_floors if f > 0)
                      + " N (5 noise σ̂) taken as 0")
-    if model != "sdves":
+    if model not in ("sdves", "plm"):
         notes.append("classic model sees the compression max(u, 0)")
     notes.append("no decimation: every sample enters the fit")
 
@@ -133,23 +166,34 @@ def _fit_model(model, runs, *, fixed, bounds, p0, multistart, target, weights, s
     start_given = {k: float(v) for k, v in p0.items() if k not in fixed}
     grid = grid_candidates(prob, {**fixed, **start_given})
     if any(tr.target == "strain" for tr in traces) and len(grid) > 1:
-        # the grid ranks by the force residual of the measured displacement; re-rank its
-        # best candidates by the actual (strain) objective
+        # the grid ranks by the force residual of the measured displacement, which the
+        # noise of the measured displacement biases (errors in the variables): re-rank its
+        # best candidates — all of them for traces of up to RERANK_ALL samples — by the
+        # actual (strain) objective
+        top = len(grid) if prob.n <= RERANK_ALL else RERANK_TOP
         head = []
-        for cand in grid[:12]:
+        for cand in grid[:top]:
             try:
                 rr = prob.residuals(prob.clip(prob.theta(cand)))
                 head.append((float(rr @ rr), cand))
             except ValueError:
                 continue
         head.sort(key=lambda x: x[0])
-        grid = [c for _, c in head] + grid[12:]
+        grid = [c for _, c in head] + grid[top:]
+    strain = any(tr.target == "strain" for tr in traces)
+    if strain:   # errors in the variables: the imposed force's noise, at the best candidate
+        prob.set_input_weights(grid[0])
     starts = [prob.theta(grid[0])]
     rng = np.random.default_rng(seed)
     jitter = np.array([1.0 if c.log else (1.5 if c.param == "w" else 0.5)
                        for c in prob.coords[:prob.n_model]] + [0.0] * (len(prob.coords)
                                                                      - prob.n_model))
     pick = 1
+    if any(tr.target == "strain" for tr in traces):
+        # the strain objective has local minima an order of magnitude above the global one
+        # (sim-2d Protocol 8: a ≈ 1.6 instead of 2.5 from the best-ranked candidate alone):
+        # always start from the STRAIN_STARTS best distinct grid candidates at least
+        multistart = max(multistart, STRAIN_STARTS - 1)
     for s in range(multistart):
         if s % 2 == 0 and pick < len(grid):
             # next grid candidate that differs in the nonlinear parameters
@@ -187,8 +231,36 @@ def _fit_model(model, runs, *, fixed, bounds, p0, multistart, target, weights, s
     if best is None:
         raise FitError("every start failed: "
                        + "; ".join(str(s["message"]) for s in start_log))
+    if strain:   # the input weights at the fitted parameters, and the fit refined with them
+        prob.set_input_weights(prob.phys(best.x))
+        try:
+            refined = least_squares(prob.residuals, prob.clip(best.x), jac=prob.jacobian,
+                                    bounds=(prob.lo, prob.hi), method="trf", x_scale="jac",
+                                    ftol=1e-10, xtol=1e-10, gtol=1e-10, max_nfev=max_nfev)
+            nfev += refined.nfev
+            njev += refined.njev or 0
+            best = refined
+        except (ValueError, FloatingPointError) as exc:
+            notes.append(f"the refit with the input weights at the optimum failed ({exc}): "
+                         "the weights of the best candidate were kept")
+        notes.append("strain target: each sample weighted by 1/√(σ_u² + σ_in²), σ_in the "
+                     "imposed force's noise through the elastic law (errors in the "
+                     "variables)")
     return summarise(prob, best.x, best, start_log, nfev, njev, notes,
                       time.perf_counter() - t_start)
+
+
+#: Strain targets: every start-grid candidate is ranked by the strain objective for traces of
+#: up to RERANK_ALL samples (an inverse evaluation each), else the RERANK_TOP best by force.
+RERANK_ALL = 20_000
+RERANK_TOP = 50
+#: Strain targets: fewest starts (the best distinct grid candidates first).
+STRAIN_STARTS = 3
+
+#: How the reported standard errors are inflated for correlated residuals (FitResult).
+SE_INFLATION = ("AR(1) sandwich: each trace's residual variance times (1 + ρ)/(1 − ρ), ρ its "
+                "lag-1 autocorrelation clipped to [0, 1 − 2/n] (1 unless ρ > 3/√n); "
+                "stderr_nominal and cov_nominal assume white residuals")
 
 
 def linearity_check(prob: Problem, theta, rss: float, s2: float, cov_theta) -> list[float]:
@@ -225,24 +297,37 @@ def summarise(prob: Problem, theta, res, start_log, nfev, njev, notes, elapsed) 
     rss = float(r @ r)
     n, k = prob.n, len(free)
     dof = n - k
-    J = prob.jacobian(theta, central=True)
+    J = prob.covariance_jacobian(theta)
     norms = np.sqrt(np.sum(J * J, axis=0))
     warnings = []
     safe = np.where(norms > 0, norms, 1.0)
-    _, sv, vt = np.linalg.svd(J / safe, full_matrices=False)   # once: cond and covariance
+    U, sv, vt = np.linalg.svd(J / safe, full_matrices=False)   # once: cond and covariance
     cond = float(sv[0] / sv[-1]) if sv[-1] > 0 else math.inf
     s2 = rss / dof if dof > 0 else math.nan
     cov_theta = np.full((k, k), math.nan)
-    if np.all(norms > 0) and math.isfinite(cond):
+    determined = bool(np.all(norms > 0) and math.isfinite(cond))
+    if determined:
         inv = (vt.T / sv ** 2) @ vt
         cov_theta = s2 * inv / np.outer(safe, safe)
     D = prob.phys_jacobian(theta)
-    cov = D @ cov_theta @ D.T
-    se = np.sqrt(np.clip(np.diag(cov), 0, None))
+    # residual correlation per trace (Durbin–Watson, AR(1)): the standard errors' inflation
+    per = prob.per_trace_residuals(theta)
+    dws, rhos = zip(*(durbin_watson(rr) for rr in per))
+    rows = prob.trace_rows()
+    factors = [ar1_variance_factor(rho, tr.n) for rho, tr in zip(rhos, prob.traces)]
+    L, L_nominal = (covariance_factors(U, sv, vt, safe, D, rows,
+                                       [float(r[sl] @ r[sl]) for sl in rows], dof, factors)
+                    if determined else (np.full((k, k), math.nan),) * 2)
+    cov = L @ L.T
+    cov_nominal = L_nominal @ L_nominal.T
+    se = np.sqrt(np.sum(L * L, axis=1))
+    se_nominal = np.sqrt(np.sum(L_nominal * L_nominal, axis=1))
     with np.errstate(invalid="ignore", divide="ignore"):
         corr = cov / np.outer(se, se)
     stderr = {name: (float(se[i]) if math.isfinite(se[i]) else None)
               for i, name in enumerate(free)}
+    stderr_nominal = {name: (float(se_nominal[i]) if math.isfinite(se_nominal[i]) else None)
+                      for i, name in enumerate(free)}
     # ---- warnings
     if not res.success:
         warnings.append(f"optimiser did not converge: {res.message}")
@@ -279,57 +364,74 @@ def summarise(prob: Problem, theta, res, start_log, nfev, njev, notes, elapsed) 
                         f"{min(linearity):.2g}…{max(linearity):.2g} × s² instead of 1 × s²; the "
                         "standard errors are only a linear approximation (use a profile or "
                         "fix poorly determined parameters)")
-    per = prob.per_trace_residuals(theta)
-    dws, rhos, rms_tr = [], [], []
-    for tr, rr in zip(prob.traces, per):
-        d, rho = durbin_watson(rr)
-        dws.append(d)
-        rhos.append(rho)
+    rms_tr = []
+    for tr, rr, d, rho in zip(prob.traces, per, dws, rhos):
         rms_tr.append(float(np.sqrt(np.mean(rr * rr))))
         warnings += residual_structure(rr, tr.name, "N" if tr.target == "force" else "m")
         if math.isfinite(d) and d < 1.5:
             factor = math.sqrt((1 + rho) / (1 - rho)) if rho < 1 else math.inf
             warnings.append(f"correlated residuals in trace {tr.name or '?'} (Durbin–Watson "
                             f"{d:.3g}, lag-1 autocorrelation {rho:.3g}): model misfit or "
-                            f"coloured noise; standard errors too small, by ≈×{factor:.3g} "
-                            "for AR(1) residuals")
-    # ---- derived quantities
+                            f"coloured noise; the nominal standard errors are too small, by "
+                            f"≈×{factor:.3g} for AR(1) residuals (the reported ones are "
+                            "inflated for it)")
+    # ---- derived quantities: products of powers of the parameters, their standard errors
+    # from the gradient of their logarithm through the covariance factor
+    def log_combination_se(value: float, dlog: dict[str, float]) -> float | None:
+        """σ of ``value`` from ∂ln(value)/∂parameter (held parameters add nothing)."""
+        g = np.zeros(k)
+        for name, d in dlog.items():
+            if name in free:
+                g[free.index(name)] = d
+        var = float(np.sum((g @ L) ** 2)) * value ** 2
+        return math.sqrt(var) if var >= 0 else None
+
     derived = {}
-    if prob.model == "sdves":
+    if prob.model in ("sdves", "plm"):
         uc = p["u_c"]
-        ceff = p["c"] * uc ** (-p["b"])
-        var = math.nan
-        if "c" in free:
-            ic = free.index("c")
-            g = np.zeros(k)
-            g[ic] = 1.0 / p["c"]
-            if "b" in free:
-                g[free.index("b")] = -math.log(uc)
-            var = float(g @ cov @ g) * ceff ** 2
-        derived["c_eff"] = {"value": ceff, "stderr": math.sqrt(var) if var >= 0 else None,
-                            "unit": "N·s·m^(-1-b)", "doc": "c·u_c^(-b), independent of u_c"}
+        amp = "c" if prob.model == "sdves" else "G"
+        eff = p[amp] * uc ** (-p["b"])
+        dlog = {amp: 1.0 / p[amp], "b": -math.log(uc)}
+        se = log_combination_se(eff, dlog) if amp in free else math.nan
+        unit = "N·s·m^(-1-b)" if amp == "c" else "N·m^(-1-b)"
+        derived[f"{amp}_eff"] = {"value": eff, "stderr": se, "unit": unit,
+                                 "doc": f"{amp}·u_c^(-b), independent of u_c"}
+        if prob.model == "sdves":
+            # the memory's effective viscosity on deformations slower than τ: 2φ₂(w)·c_eff
+            visc = math.exp(ln_two_phi(p["w"])) * eff
+            h = 1e-6 * max(1.0, abs(p["w"]))
+            dlog["w"] = (ln_two_phi(p["w"] + h) - ln_two_phi(p["w"] - h)) / (2 * h)
+            derived["c_visc"] = {"value": visc,
+                                 "stderr": log_combination_se(visc, dlog) if "c" in free
+                                 else math.nan, "unit": unit,
+                                 "doc": "2φ₂(w)·c·u_c^(-b): the viscosity of deformations "
+                                        "slower than τ (what a slow cycle determines)"}
     elif prob.model in ("maxwell", "sls"):
         kn, cn = ("k", "c") if prob.model == "maxwell" else ("k_m", "c_m")
         tau = p[cn] / p[kn]
-        var = math.nan
-        if kn in free and cn in free:
-            g = np.zeros(k)
-            g[free.index(kn)] = -tau / p[kn]
-            g[free.index(cn)] = tau / p[cn]
-            var = float(g @ cov @ g)
-        derived["tau_M"] = {"value": tau, "stderr": math.sqrt(var) if var >= 0 else None,
-                            "unit": "s", "doc": f"relaxation time {cn}/{kn}"}
+        se = log_combination_se(tau, {kn: -1.0 / p[kn], cn: 1.0 / p[cn]}) \
+            if kn in free and cn in free else math.nan
+        derived["tau_M"] = {"value": tau, "stderr": se, "unit": "s",
+                            "doc": f"relaxation time {cn}/{kn}"}
+    discrepancy = in_sample(prob.model, p, prob.traces, list(per)) if determined else {}
     aic = n * math.log(rss / n) + 2 * (k + 1) if rss > 0 else -math.inf
     bic = n * math.log(rss / n) + (k + 1) * math.log(n) if rss > 0 else -math.inf
-    if prob.model == "sdves" and prob.L_k != 0.0:
+    if prob.model in ("sdves", "plm") and prob.L_k != 0.0:
         notes.append(f"fit coordinates use u_ref = {prob.u_ref * 1e3:.4g} mm")
     return FitResult(
         model=prob.model, params={nm: p[nm] for nm in MODEL_PARAMS[prob.model]},
         free=list(free), fixed=dict(prob.fixed), stderr=stderr,
         corr=corr.tolist(), cov=cov.tolist(), derived=derived,
+        cov_factor=L.tolist(), stderr_nominal=stderr_nominal, cov_nominal=cov_nominal.tolist(),
+        se_inflation={"method": SE_INFLATION,
+                      "factor": [math.sqrt(f) for f in factors]},
+        discrepancy=discrepancy,
+        noise=[noise_sigma(tr.observed[tr.mask]) for tr in prob.traces],
+        trace_protocols=[tr.meta.get("protocol") for tr in prob.traces],
+        tare_sd=tare_sd([tr for tr in prob.traces if tr.target == "force"]),
         rms=float(math.sqrt(rss / n)), rms_per_trace=rms_tr, rss=rss, n=n, dof=dof,
         aic=aic, bic=bic, n_evaluations=prob.n_evals + prob.n_fd_evals, nfev=nfev,
-        njev=njev, durbin_watson=dws, lag1_autocorr=rhos, cond=cond,
+        njev=njev, durbin_watson=list(dws), lag1_autocorr=list(rhos), cond=cond,
         success=bool(res.success), message=str(res.message), warnings=warnings,
         notes=notes, starts=start_log, time=elapsed,
         traces=[{"name": tr.name, "target": tr.target, "n": tr.n,
@@ -343,16 +445,19 @@ def summarise(prob: Problem, theta, res, start_log, nfev, njev, notes, elapsed) 
                   "stderr": stderr.get(prob.coords[prob.n_model + j].param),
                   "unit": "N" if tr.target == "force" else "m"}
                  for j, (tr, off) in enumerate(zip(prob.traces, prob.offsets(theta)))]
-        if prob.with_offsets else [])
+        if prob.with_offsets else [],
+        lags=[{"trace": prob.traces[j].name, "value": prob.lags(theta)[j],
+               "stderr": stderr.get(prob.coords[i].param), "unit": "s"}
+              for j, i in prob.lag_index.items()])
 
 
 def fit_models(models: Iterable[str], runs, *, fixed: dict | None = None, **kwargs) -> dict:
     """Fit several models to the same traces; ``fixed`` entries apply to the models that
     have the parameter (an entry no model has raises FitError). Returns {model: FitResult}.
 
-    With ``target="strain"`` the classic models (no inverse) are fitted in force; SDVES is
-    then fitted in strain (key "sdves") and also in force (key "sdves (force)") so that the
-    force comparison holds all models.
+    With ``target="strain"`` the classic models (no inverse) are fitted in force; SDVES and
+    PLM are then fitted in strain (keys "sdves", "plm") and also in force ("sdves (force)",
+    "plm (force)") so that the force comparison holds all models.
     """
     models = list(models)
     for m in models:
@@ -373,9 +478,12 @@ def fit_models(models: Iterable[str], runs, *, fixed: dict | None = None, **kwar
         return fit_model(m, runs, fixed={k: v for k, v in fixed.items()
                                           if k in MODEL_PARAMS[m]}, **kw)
 
+    inverse = ("sdves", "plm")
     out = {}
     for m in models:
-        out[m] = fit_one(m, "force" if target == "strain" and m != "sdves" else target)
-    if target == "strain" and "sdves" in models and any(m != "sdves" for m in models):
-        out["sdves (force)"] = fit_one("sdves", "force")
+        out[m] = fit_one(m, "force" if target == "strain" and m not in inverse else target)
+    if target == "strain" and any(m not in inverse for m in models):
+        for m in models:
+            if m in inverse:
+                out[f"{m} (force)"] = fit_one(m, "force")
     return out

@@ -9,9 +9,18 @@ import numpy as np
 
 from .._kernels import kernel
 from ..classic import kv_force, maxwell_force, sls_force
+from ..plm import plm_force
+from ..plm_spectrum import GRID as PLM_GRID
+from ..plm_spectrum import plm_params
 from ..sdves import sdves_force
-from .evaluate import inverse_prediction, sdves_params
+from .evaluate import input_weights, inverse_prediction, sdves_params
 from .spec import FD_STEP, FD_STEP_CENTRAL, LOG_SPAN, MODEL_PARAMS, FitError
+
+#: Strain targets: the imposed force's reading lag is fitted within ±MAX_LAG s (at most 5
+#: sample intervals); its finite-difference step, s.
+MAX_LAG = 1.0
+LAG_STEP = 1e-4
+
 from .traces import Trace, force_floor, noise_sigma
 @dataclass
 class Coord:
@@ -29,9 +38,10 @@ class Problem:
     """A fit set up: model, traces, internal coordinates, bounds, weights and counters."""
 
     def __init__(self, model: str, traces: list[Trace], fixed: dict, bounds: dict,
-                 weights: str, offsets: bool = False):
+                 weights: str, offsets: bool = False, lags: bool = False):
         self.model = model
         self.with_offsets = bool(offsets)
+        self.with_lags = bool(lags)
         self.traces = traces
         self.names = MODEL_PARAMS[model]
         self.fixed = dict(fixed)
@@ -82,6 +92,11 @@ class Problem:
                 F_inv = np.where(np.abs(tr.F) <= floor, 0.0, tr.F)
             self.F_inv.append(F_inv)
             self.force_floors.append(floor)
+        #: strain targets: per-sample weights for the imposed force's noise (None: 1), and
+        #: (σ of the measured displacement, σ of the imposed force) they come from
+        self.sample_weights: list[np.ndarray | None] = [None] * len(traces)
+        self.input_noise = [(noise_sigma(tr.u[tr.mask]), noise_sigma(tr.F, order=3))
+                            if F is not None else None for tr, F in zip(traces, self.F_inv)]
         self._build_coords(bounds)
 
     # ------------------------------------------------------------------ coordinates
@@ -90,7 +105,8 @@ class Problem:
         free = [n for n in self.names if n not in self.fixed]
         self.free = free
         f_s, u_r, T = self.f_scale, self.u_ref, self.t_span
-        self.L_k = 0.0       # SDVES ℓk = ln k + a·L_k
+        self.L_k = 0.0       # SDVES, PLM ℓk = ln k + a·L_k
+        self.L_G = 0.0       # PLM ℓG = ln G + b·L_G
         self.L_c = 0.0       # SDVES ℓc = ln c + b·L_c [+ ln 2φ(w) if c_w]
         self.c_w = False
         self.tau_w = False   # SDVES ℓτ = ln τ [+ ln m(w) if tau_w]
@@ -140,6 +156,8 @@ class Problem:
                                              centre + LOG_SPAN))
                 else:  # pragma: no cover - u_c is always fixed
                     raise FitError("u_c cannot be fitted")
+            elif m == "plm":
+                coords.append(self._plm_coord(name, ub, free))
             else:
                 if ub:
                     coords.append(Coord(f"ln {name}", name, True, *log_bounds(ub[0], ub[1], name)))
@@ -159,10 +177,53 @@ class Problem:
                 coords.append(Coord(f"offset[{tr.name or j}]", f"offset[{tr.name or j}]",
                                      False, -scale, scale))
                 self.free.append(f"offset[{tr.name or j}]")
+        #: strain targets: the imposed force's reading lag (s) per trace, its coordinate
+        self.lag_index: dict[int, int] = {}
+        if self.with_lags:
+            for j, tr in enumerate(self.traces):
+                if self.F_inv[j] is None:
+                    continue
+                span = min(MAX_LAG, 5.0 * float(np.median(np.diff(tr.t))))
+                name = f"lag[{tr.name or j}]"
+                self.lag_index[j] = len(coords)
+                coords.append(Coord(name, name, False, -span, span))
+                self.free.append(name)
         self.coords = coords
         self.lo = np.array([c.lo for c in coords])
         self.hi = np.array([c.hi for c in coords])
         self.index = {c.param: i for i, c in enumerate(coords)}
+
+    def _plm_coord(self, name: str, ub, free: list) -> Coord:
+        """One internal coordinate of the PLM: a, b, β linear; ln K (K = k·u_ref^a) as SDVES;
+        ln G' (G' = G·(u_ref/u_c)^b, the memory's scale at u_ref); ln θ_min, ln θ_max."""
+        f_s, u_r = self.f_scale, self.u_ref
+        linear = {"a": (0.1, 12.0), "b": (0.0, 12.0), "beta": (0.02, 0.98)}
+        if name in linear:
+            lo, hi = ub if ub else linear[name]
+            return Coord(name, name, False, lo, hi)
+        if ub:
+            return Coord(f"ln {name}", name, True, *log_bounds(ub[0], ub[1], name))
+        if name == "k":
+            if "a" in free:
+                self.L_k = math.log(u_r)
+            centre = math.log(f_s) if "a" in free else math.log(f_s) - \
+                self.fixed["a"] * math.log(u_r)
+            return Coord("ln K (K = k·u_ref^a, N)" if "a" in free else "ln k", "k", True,
+                         centre - LOG_SPAN, centre + LOG_SPAN)
+        if name == "G":
+            if "b" in free:
+                self.L_G = math.log(u_r / self.fixed["u_c"])
+            centre = math.log(f_s / u_r)
+            return Coord("ln G' (G' = G·(u_ref/u_c)^b, N/m)", "G", True, centre - LOG_SPAN,
+                         centre + LOG_SPAN)
+        top = self.fixed.get("theta_max")
+        if name == "theta_min":
+            hi = top / 10.0 if top else 1e3
+            return Coord("ln theta_min", "theta_min", True, math.log(PLM_GRID[0]),
+                         math.log(hi))
+        low = self.fixed.get("theta_min")
+        return Coord("ln theta_max", "theta_max", True,
+                     math.log(low * 10.0 if low else 1e3 * (1 + 1e-9)), math.log(PLM_GRID[-1]))
 
     def _shift_c(self, p) -> float:
         """ℓc − ln c (SDVES)."""
@@ -177,6 +238,11 @@ class Problem:
         p = dict(self.fixed)
         for c, v in zip(self.coords[:self.n_model], theta):
             p[c.param] = math.exp(v) if c.log else float(v)
+        if self.model == "plm":
+            if "k" in self.index:
+                p["k"] = math.exp(theta[self.index["k"]] - p["a"] * self.L_k)
+            if "G" in self.index:
+                p["G"] = math.exp(theta[self.index["G"]] - p["b"] * self.L_G)
         if self.model == "sdves":
             if "tau" in self.index:
                 p["tau"] = math.exp(theta[self.index["tau"]] - self._shift_tau(p))
@@ -198,8 +264,10 @@ class Problem:
                 if not v > 0:
                     raise FitError(f"start value of {c.param} must be > 0, got {v!r}")
                 v = math.log(v)
-                if self.model == "sdves" and c.param == "k":
+                if self.model in ("sdves", "plm") and c.param == "k":
                     v += p["a"] * self.L_k
+                if self.model == "plm" and c.param == "G":
+                    v += p["b"] * self.L_G
                 if self.model == "sdves" and c.param == "c":
                     v += self._shift_c(p)
                 if self.model == "sdves" and c.param == "tau":
@@ -218,6 +286,12 @@ class Problem:
         D = np.zeros((len(self.coords), len(self.coords)))
         for i, c in enumerate(self.coords):
             D[i, i] = p[c.param] if c.log else 1.0
+        if self.model == "plm":
+            ix = self.index
+            if "k" in ix and "a" in ix:
+                D[ix["k"], ix["a"]] = -self.L_k * p["k"]
+            if "G" in ix and "b" in ix:
+                D[ix["G"], ix["b"]] = -self.L_G * p["G"]
         if self.model == "sdves":
             ix = self.index
             if "k" in ix and "a" in ix:
@@ -235,12 +309,18 @@ class Problem:
         return D
 
     # ------------------------------------------------------------------ evaluation
-    def _predict(self, p: dict, j: int):
-        """(prediction of the observed signal, viscous part or None) for trace ``j``."""
+    def _predict(self, p: dict, j: int, lag: float = 0.0):
+        """(prediction of the observed signal, viscous part or None) for trace ``j``; strain
+        targets read the imposed force ``lag`` s later (the packing felt at t what was
+        recorded at t + lag)."""
         tr = self.traces[j]
-        F_inv = self.F_inv[j]
+        F_inv = self.lagged_force(j, lag)
         if F_inv is not None:   # strain target: the imposed force with its floor applied
-            return inverse_prediction(p, tr.t, F_inv, u_before=tr.u_before), None
+            return inverse_prediction(p, tr.t, F_inv, u_before=tr.u_before,
+                                      model=self.model), None
+        if self.model == "plm":   # the packing cannot pull on the plate: contact loss
+            return plm_force(tr.t, tr.u, plm_params(p), u_before=tr.u_before,
+                             contact=True), None
         if self.model == "sdves":
             return sdves_force(tr.t, tr.u, sdves_params(p), u_before=tr.u_before,
                                return_viscous=True)
@@ -255,25 +335,60 @@ class Problem:
         """Per-trace offset of the measured signal (0 without offsets)."""
         if not self.with_offsets:
             return [0.0] * len(self.traces)
-        return [float(v) for v in theta[self.n_model:]]
+        return [float(v) for v in theta[self.n_model:self.n_model + len(self.traces)]]
+
+    def lags(self, theta) -> list[float]:
+        """Per-trace reading lag of the imposed force in s (0 where none is fitted)."""
+        return [float(theta[self.lag_index[j]]) if j in self.lag_index else 0.0
+                for j in range(len(self.traces))]
+
+    def lagged_force(self, j: int, lag: float) -> np.ndarray | None:
+        """Trace ``j``'s imposed force (floor applied) read ``lag`` s later, by linear
+        interpolation (held at the ends); None for force targets."""
+        F = self.F_inv[j]
+        if F is None or lag == 0.0:
+            return F
+        t = self.traces[j].t
+        return np.interp(t + lag, t, F)
 
     def evaluate(self, theta) -> list:
         """Per-trace (prediction, viscous part) at theta (cached for the last point)."""
-        key = np.asarray(theta[:self.n_model], dtype=float).tobytes()
+        lags = self.lags(theta)
+        key = np.concatenate([np.asarray(theta[:self.n_model], dtype=float),
+                              lags]).tobytes()
         if key == self._cache_key and self._cache_val is not None:
             return self._cache_val
         p = self.phys(theta)
-        out = [self._predict(p, j) for j in range(len(self.traces))]
+        out = [self._predict(p, j, lags[j]) for j in range(len(self.traces))]
         self.n_evals += 1
         self._cache_key, self._cache_val = key, out
         return out
 
+    def weight(self, j: int):
+        """Trace ``j``'s weight: a number, or per masked sample for strain targets."""
+        sw = self.sample_weights[j]
+        return self.weights[j] if sw is None else self.weights[j] * sw
+
+    def set_input_weights(self, p: dict) -> None:
+        """Errors in the variables of strain targets: the imposed force is measured too
+        (pressure readings × area, noise σ_F), and near zero force the inverse is steep, so
+        a sample's displacement error is √(σ_u² + σ_in²) with σ_in the force noise through
+        the elastic law at the parameters ``p``: :func:`~models.fitting.evaluate
+        .input_weights`."""
+        for j, noise in enumerate(self.input_noise):
+            F = self.F_inv[j]
+            if noise is None or F is None:
+                continue
+            sigma_u, sigma_F = noise
+            self.sample_weights[j] = input_weights(F[self.traces[j].mask], sigma_u, sigma_F,
+                                                   p["a"], p["k"])
+
     def residuals(self, theta) -> np.ndarray:
         """Weighted residual vector (model − data) over every trace's masked samples."""
         preds = self.evaluate(theta)
-        return np.concatenate([w * (pr[0] + off - tr.observed)[tr.mask]
-                               for (pr, tr, w, off) in zip(preds, self.traces, self.weights,
-                                                           self.offsets(theta))])
+        return np.concatenate([self.weight(j) * (pr[0] + off - tr.observed)[tr.mask]
+                               for j, (pr, tr, off) in enumerate(zip(preds, self.traces,
+                                                                     self.offsets(theta)))])
 
     def per_trace_residuals(self, theta) -> list[np.ndarray]:
         """Unweighted residuals per trace (masked samples), in N or m."""
@@ -334,7 +449,7 @@ class Problem:
         row = 0
         for j, tr in enumerate(self.traces):
             nj = tr.n
-            w = self.weights[j]
+            w = self.weight(j)
             for i in range(ncol):
                 col = analytic[i][j] if (i in analytic and analytic[i][j] is not None
                                          and tr.target == "force") else fd[i][j]
@@ -342,7 +457,69 @@ class Problem:
             if self.with_offsets:
                 J[row:row + nj, self.n_model + j] = w
             row += nj
+        self._lag_columns(J, theta, base, central)
         return J
+
+    def _lag_columns(self, J: np.ndarray, theta, base, central: bool) -> None:
+        """The reading lags' columns of J, by finite differences of their traces only."""
+        rows = self.trace_rows()
+        for j, i in self.lag_index.items():
+            h = LAG_STEP
+            lag = self.lags(theta)[j]
+            p = self.phys(theta)
+            if central:
+                fp = self._predict(p, j, lag + h)[0]
+                fm = self._predict(p, j, lag - h)[0]
+                col = (fp - fm) / (2 * h)
+            else:
+                col = (self._predict(p, j, lag + h)[0] - base[j][0]) / h
+            self.n_fd_evals += 2 if central else 1
+            J[rows[j], i] = self.weight(j) * col[self.traces[j].mask]
+
+    def covariance_jacobian(self, theta) -> np.ndarray:
+        """The weighted Jacobian the covariance is computed from: SDVES fits use the exact
+        sensitivities (``models.sensitivities``: ∂F/∂θ for force targets, du/dθ of the
+        inverse for strain targets — the same derivatives the live band propagates the
+        covariance with, so that a direction the fit cannot determine stays one the band
+        does not see on data like the fit's) mapped to the internal coordinates; every other
+        fit the central-difference :meth:`jacobian`."""
+        if self.model != "sdves":
+            return self.jacobian(theta, central=True)
+        from ..params import SDVESParams
+        from ..sensitivities import SENSITIVITY_PARAMS, inverse_sensitivity, sensitivity
+
+        theta = np.asarray(theta, dtype=float)
+        p = self.phys(theta)
+        params = SDVESParams(**{k: p[k] for k in SENSITIVITY_PARAMS})
+        D = self.phys_jacobian(theta)[:self.n_model, :self.n_model]
+        cols = [SENSITIVITY_PARAMS.index(c.param) for c in self.coords[:self.n_model]]
+        J = np.zeros((self.n, len(self.coords)))
+        row = 0
+        for j, tr in enumerate(self.traces):
+            F_inv = self.F_inv[j]
+            if F_inv is None:
+                _, S = sensitivity(tr.t, tr.u, params, u_before=tr.u_before)
+            else:   # strain target: du/dθ of the inverse (as inverse_prediction runs it)
+                u0 = 0.0 if tr.u_before is None else max(float(tr.u_before), 0.0)
+                F_lag = self.lagged_force(j, self.lags(theta)[j])
+                _, S = inverse_sensitivity(tr.t, F_lag, params, u0=u0, u_before=tr.u_before)
+                S = np.nan_to_num(S)   # a fold of the branch: no derivative there
+            nj = tr.n
+            w = self.weight(j)
+            J[row:row + nj, :self.n_model] = (S[:, cols] @ D)[tr.mask] * np.reshape(w, (-1, 1))
+            if self.with_offsets:
+                J[row:row + nj, self.n_model + j] = w
+            row += nj
+        self._lag_columns(J, theta, self.evaluate(theta), central=True)
+        return J
+
+    def trace_rows(self) -> list[slice]:
+        """The rows of :meth:`residuals` (and the Jacobians) that belong to each trace."""
+        out, row = [], 0
+        for tr in self.traces:
+            out.append(slice(row, row + tr.n))
+            row += tr.n
+        return out
 
     def _fd_column(self, theta, i, base, central) -> list[np.ndarray]:
         """∂prediction/∂theta_i for every trace by finite differences (respecting bounds)."""
@@ -354,13 +531,17 @@ class Problem:
             p_plus[i] += h
             p_minus = theta.copy()
             p_minus[i] -= h
-            fp = [self._predict(self.phys(p_plus), j)[0] for j in range(len(self.traces))]
-            fm = [self._predict(self.phys(p_minus), j)[0] for j in range(len(self.traces))]
+            lags = self.lags(theta)
+            fp = [self._predict(self.phys(p_plus), j, lags[j])[0]
+                  for j in range(len(self.traces))]
+            fm = [self._predict(self.phys(p_minus), j, lags[j])[0]
+                  for j in range(len(self.traces))]
             self.n_fd_evals += 2
             return [(a - b) / (2 * h) for a, b in zip(fp, fm)]
         step = h if theta[i] + h <= self.hi[i] else -h
         p_plus[i] += step
-        fp = [self._predict(self.phys(p_plus), j)[0] for j in range(len(self.traces))]
+        lags = self.lags(theta)
+        fp = [self._predict(self.phys(p_plus), j, lags[j])[0] for j in range(len(self.traces))]
         self.n_fd_evals += 1
         return [(a - b[0]) / step for a, b in zip(fp, base)]
 
