@@ -36,8 +36,9 @@ from typing import Any
 
 from .validate import ValidationError
 
-__all__ = ["UNITS", "DIMENSIONS", "UnitError", "parse_quantity", "format_quantity",
-           "unit_factor", "display_scale", "SCALE", "fmt_value", "fmt_duration"]
+__all__ = ["UNITS", "DIMENSIONS", "UnitError", "parse_quantity", "as_si", "quantity_text",
+           "WRITTEN_UNIT", "format_quantity", "unit_factor", "display_scale", "SCALE",
+           "fmt_value", "fmt_duration"]
 
 
 class UnitError(ValidationError):
@@ -182,6 +183,40 @@ def parse_quantity(text: Any, dimension: str, *, name: str = "",
                               f"expected {desc[desc.index('('):]}")
     known = " ".join(u for u in table if u)
     raise UnitError(name, f"unknown unit {unit!r} in {text!r}; {_kind(desc)} takes: {known}")
+
+
+def as_si(value: Any, dimension: str, *, name: str = "") -> float:
+    """``value`` in SI: a number is taken as already SI (checked finite), a string is read
+    with its unit as ``dimension`` (:func:`parse_quantity`). Raises UnitError naming
+    ``name``."""
+    if isinstance(value, Real) and not isinstance(value, bool):
+        return _finite(float(value), value, name)
+    return parse_quantity(value, dimension, name=name)
+
+
+#: the unit a quantity of each dimension is written back in (:func:`quantity_text`)
+WRITTEN_UNIT = {"strain": "%", "length": "mm", "time": "s", "rate": "/s", "pressure": "kPa",
+                "pressure_rate": "kPa/s", "frequency": "Hz", "force": "N",
+                "velocity": "mm/s"}
+
+
+def quantity_text(value: float, dimension: str, unit: str | None = None) -> str:
+    """An SI ``value`` written with a unit (``unit``, else :data:`WRITTEN_UNIT`) such that
+    :func:`parse_quantity` reads back exactly the same float — what protocol files are
+    written with (falls back to more digits, a period for a frequency, or the SI unit)."""
+    unit = WRITTEN_UNIT[dimension] if unit is None else unit
+    factor = UNITS[dimension][unit]
+    scaled = float(Fraction(value) / factor) if value != 0 else 0.0
+    for digits in (6, 12, 15, 17):
+        text = f"{scaled:.{digits}g} {unit}".strip()
+        if parse_quantity(text, dimension) == value:
+            return text
+        if digits == 6 and dimension == "frequency" and unit == "Hz" and value > 0:
+            period = round(1.0 / value)
+            if period > 1 and 1.0 / period == value:
+                return f"1/{period} Hz"
+    si = DIMENSIONS[dimension][0]
+    return f"{value!r} {'' if si == '1' else si}".strip()
 
 
 def unit_factor(unit: str, dimension: str | None = None) -> Fraction:

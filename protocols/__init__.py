@@ -15,7 +15,7 @@ from .plan import (CONTROLS, STEP_KINDS, ContactSearch, Cycle, DeviceRanges, Hol
                    rig_capabilities, segment_from_dict, sine, strain_protocol, stress_protocol)
 from .standard import (DEFAULT_P6_RATES, STANDARD_NAMES, Param, list_standard, standard,
                        standard_parameters)
-from .units import UnitError, as_si, format_quantity, parse_override, parse_quantity
+from .quantities import as_si, parse_count, parse_override, parse_quantity
 from .files import (dump_toml, load_protocol, load_toml, loads_toml, protocol_from_source,
                     save_toml)
 from .script import load_script
@@ -23,10 +23,10 @@ from .script import load_script
 __all__ = [
     "Protocol", "Step", "Segment", "Ramp", "Hold", "Cycle", "PressureStep", "Sine", "Repeat",
     "RigCapabilities", "rig_capabilities", "DeviceRanges", "ContactSearch", "ProtocolError",
-    "UnitError", "CONTROLS", "STEP_KINDS",
+    "CONTROLS", "STEP_KINDS",
     "ramp", "hold", "cycle", "pressure_step", "pressure_hold", "sine", "repeat",
     "strain_protocol", "stress_protocol", "protocol_from_dict", "segment_from_dict",
     "standard", "list_standard", "standard_parameters", "STANDARD_NAMES", "DEFAULT_P6_RATES",
-    "Param", "parse_quantity", "format_quantity", "as_si", "parse_override",
+    "Param", "parse_quantity", "parse_count", "as_si", "parse_override",
     "load_protocol", "protocol_from_source", "load_toml", "loads_toml", "dump_toml", "save_toml", "load_script",
 ]

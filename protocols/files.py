@@ -1,6 +1,6 @@
 """Protocol files: TOML with units spelled out, and ``load_protocol(name_or_path)``.
 
-Schema (every quantity is a string with its unit, see :mod:`protocols.units`; strains may
+Schema (every quantity is a string with its unit, see :mod:`core.units`; strains may
 also be bare fractions)::
 
     [protocol]
@@ -65,11 +65,12 @@ from pathlib import Path
 from typing import Any
 
 from core.tomllines import key_lines, line_for, syntax_error
+from core.units import UNITS, quantity_text
 
 from .plan import (CONTACT_FIELDS, SEGMENT_FIELDS, ContactSearch, Protocol, ProtocolError,
                    protocol_from_dict, segment_from_dict, strain_protocol, stress_protocol)
 from .standard import STANDARD_NAMES, standard, standard_parameters
-from .units import UNITS, format_quantity, parse_count, parse_quantity
+from .quantities import parse_count, parse_quantity
 
 __all__ = ["load_protocol", "protocol_from_source", "load_toml", "loads_toml", "dump_toml",
            "save_toml", "key_lines"]
@@ -94,10 +95,7 @@ def _converter(control: str):
     def convert(kind: str, raw: Any, key: str) -> Any:
         param = key.rsplit(".", 1)[-1]
         if kind == "count":
-            if isinstance(raw, bool) or not isinstance(raw, int):
-                raise ProtocolError(f"must be a whole number (TOML integer), got {raw!r}",
-                                    key=key, param=param)
-            return raw
+            return parse_count(raw, key=key)
         if kind == "bool":
             if not isinstance(raw, bool):
                 raise ProtocolError(f"must be true or false, got {raw!r}", key=key, param=param)
@@ -346,7 +344,7 @@ def _toml_value(kind: str, value: Any, control: str) -> str:
         return "true" if value else "false"
     if kind == "str":
         return json.dumps(value)
-    return json.dumps(format_quantity(float(value), _dimension(kind, control)))
+    return json.dumps(quantity_text(float(value), _dimension(kind, control)))
 
 
 def _write_segment(d: dict, header: str, control: str, out: list[str]) -> None:
@@ -374,15 +372,15 @@ def dump_toml(protocol: Protocol) -> str:
     out += ["", "[protocol]", f"name = {json.dumps(protocol.name)}",
             f"title = {json.dumps(protocol.title)}", f"control = {json.dumps(protocol.control)}"]
     if protocol.height is not None:
-        out.append(f"height = {json.dumps(format_quantity(protocol.height, 'length'))}")
+        out.append(f"height = {json.dumps(quantity_text(protocol.height, 'length'))}")
     if protocol.frame_rate is not None:
-        out.append(f"frame_rate = {json.dumps(format_quantity(protocol.frame_rate, 'frequency'))}")
+        out.append(f"frame_rate = {json.dumps(quantity_text(protocol.frame_rate, 'frequency'))}")
     if protocol.contact is not None:
         out += ["", "[contact]"]
         for k, v in protocol.contact.to_dict().items():
             dim = CONTACT_FIELDS[k]
             out.append(f"{k} = " + (str(v) if dim == "count"
-                                    else json.dumps(format_quantity(v, dim))))
+                                    else json.dumps(quantity_text(v, dim))))
     for seg in protocol.segments:
         _write_segment(seg.to_dict(), "segment", protocol.control, out)
     return "\n".join(out) + "\n"

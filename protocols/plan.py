@@ -839,7 +839,7 @@ class ContactSearch:
         return {k: getattr(self, k) for k in CONTACT_FIELDS}
 
 
-#: key → dimension of the ``[contact]`` table (see :mod:`protocols.units`).
+#: key → dimension of the ``[contact]`` table (see :mod:`core.units`).
 CONTACT_FIELDS = {"rate": "rate", "threshold": "force", "max_travel": "length",
                   "indent": "length", "dwell": "time", "cycles": "count", "relax": "time"}
 

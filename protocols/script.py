@@ -10,7 +10,7 @@ Example (see ``protocols/examples/``)::
 
 The file is executed with :func:`runpy.run_path` (``__name__`` is not ``"__main__"``), then
 ``protocol(**overrides)`` is called. Overrides are passed exactly as given (a CLI passes
-strings such as ``"2e-3 /s"``; :func:`protocols.units.as_si` turns either form into SI).
+strings such as ``"2e-3 /s"``; :func:`protocols.as_si` turns either form into SI).
 Every failure — file missing, syntax error, exception while running, no or bad
 ``protocol()``, a result that is not a Protocol — raises ProtocolError naming the file and,
 where known, the line in it.

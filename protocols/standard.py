@@ -68,7 +68,9 @@ import numpy as np
 
 from .plan import (Protocol, ProtocolError, cycle, hold, pressure_hold, pressure_step, ramp,
                    repeat, sine, strain_protocol, stress_protocol)
-from .units import DIMENSIONS, parse_quantity
+from core.units import DIMENSIONS
+
+from .quantities import parse_quantity
 
 __all__ = ["standard", "list_standard", "standard_parameters", "STANDARD_NAMES", "Param",
            "DEFAULT_P6_RATES", "TESTED_STRAIN", "TESTED_RATES", "beyond_the_paper"]
@@ -80,7 +82,7 @@ class Param:
 
     Attributes:
         default: SI default value.
-        dim: a dimension of :mod:`protocols.units`, ``"count"`` or ``"rate_list"``.
+        dim: a dimension of :mod:`core.units`, ``"count"`` or ``"rate_list"``.
         doc: what it means, with the paper's source.
         minimum: smallest allowed value; ``strict`` → the minimum itself is not allowed.
         maximum: largest allowed value (strict), e.g. 1 for strains.

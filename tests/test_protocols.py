@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 import protocols as P
+from core.units import quantity_text
 from protocols import ProtocolError, RigCapabilities
 from protocols.files import key_lines
 
@@ -422,7 +423,7 @@ def test_parse_quantity(text, dim, value):
     (True, "time", "expected a duration"),
 ])
 def test_parse_quantity_errors(raw, dim, match):
-    with pytest.raises(P.UnitError, match=match):
+    with pytest.raises(P.ProtocolError, match=match):
         P.parse_quantity(raw, dim, key="segment[0].x")
 
 
@@ -431,7 +432,7 @@ def test_parse_quantity_errors(raw, dim, match):
     (2.47e-4, "rate"), (12345.678, "pressure"), (1 / 3, "time"), (0.0, "strain"),
 ])
 def test_format_quantity_reads_back_exactly(value, dim):
-    assert P.parse_quantity(P.format_quantity(value, dim), dim) == value
+    assert P.parse_quantity(quantity_text(value, dim), dim) == value
 
 
 # ============================================================================ protocol files
@@ -486,6 +487,28 @@ def test_toml_base_with_overrides(tmp_path):
     assert p.steps == P.standard(2, rate=1e-3, height=0.09, cycles=2).steps
     q = P.load_protocol(path, {"stages": 1, "hold": "10 min"})
     assert q.params["stages"] == 1 and q.params["hold"] == 600.0
+
+
+def test_counts_follow_one_rule_in_files_and_parameters(tmp_path):
+    """A count is a whole number, written 2 or 2.0 — in a segment, in [contact] and in a
+    standard protocol's parameters alike (core.validate.count); 2.5 names its line."""
+    cycle = """
+        [protocol]
+        control = "strain"
+        height = "88 mm"
+        [[segment]]
+        type = "cycle"
+        low = "0 %"
+        high = "1 %"
+        rate = "1e-3 /s"
+        n = {n}
+        """
+    assert P.load_protocol(write(tmp_path, cycle.format(n="2.0"))).steps == \
+        P.load_protocol(write(tmp_path, cycle.format(n="2"))).steps
+    with pytest.raises(P.ProtocolError, match=r":9: segment\[0\]\.n: must be a whole"):
+        P.load_protocol(write(tmp_path, cycle.format(n="2.5")))
+    base = write(tmp_path, '[protocol]\nbase = "p2"\ncycles = 2.0\n')
+    assert P.load_protocol(base).params["cycles"] == 2
 
 
 def test_example_files_load():

@@ -33,7 +33,7 @@ def _fmt_si(value: float, unit: str, digits: int = 6) -> str:
 
 
 def _parse_sets(pairs: list[str]) -> dict:
-    from protocols.units import parse_override
+    from protocols.quantities import parse_override
 
     out = {}
     for pair in pairs or []:

@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import math
 
-from protocols.units import format_quantity
+from core.units import quantity_text
 
 __all__ = ["check_move", "check_velocity", "check_pressure"]
 
@@ -27,8 +27,8 @@ def check_move(target: float, limits: dict) -> str | None:
         return "the position is not a finite number"
     if not lo <= target <= hi:
         what = "travel window" if window is not None else "travel"
-        return (f"{format_quantity(target, 'length')} is outside the stage's {what} "
-                f"{format_quantity(lo, 'length')} … {format_quantity(hi, 'length')}")
+        return (f"{quantity_text(target, 'length')} is outside the stage's {what} "
+                f"{quantity_text(lo, 'length')} … {quantity_text(hi, 'length')}")
     return None
 
 
@@ -38,8 +38,8 @@ def check_velocity(v: float, limits: dict) -> str | None:
     if not (math.isfinite(v) and v > 0):
         return "the velocity must be > 0"
     if vmax is not None and v > float(vmax):
-        return (f"{format_quantity(v, 'velocity')} is above the stage's maximum "
-                f"{format_quantity(float(vmax), 'velocity')}")
+        return (f"{quantity_text(v, 'velocity')} is above the stage's maximum "
+                f"{quantity_text(float(vmax), 'velocity')}")
     return None
 
 
@@ -56,6 +56,6 @@ def check_pressure(p: float, limits: dict) -> str | None:
             continue
         lo, hi = (float(v) for v in rng)
         if not lo <= p <= hi:
-            return (f"{format_quantity(p, 'pressure')} is outside the controller's {what} "
-                    f"{format_quantity(lo, 'pressure')} … {format_quantity(hi, 'pressure')}")
+            return (f"{quantity_text(p, 'pressure')} is outside the controller's {what} "
+                    f"{quantity_text(lo, 'pressure')} … {quantity_text(hi, 'pressure')}")
     return None

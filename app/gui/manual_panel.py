@@ -12,7 +12,7 @@ from __future__ import annotations
 
 from PyQt6 import QtCore, QtWidgets
 
-from protocols.units import parse_quantity
+from core.units import parse_quantity
 
 from .manual_checks import check_move, check_pressure, check_velocity
 from .widgets import ERROR_COLOUR

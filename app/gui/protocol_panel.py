@@ -23,6 +23,7 @@ import protocols
 from protocols import DeviceRanges, ProtocolError
 
 from core.geometry import displacement_from_strain_3d
+from core.units import quantity_text
 
 from .dialogs import choose_path
 from .formatting import fmt_duration, fmt_value
@@ -51,8 +52,8 @@ def field_text(value, dim: str) -> str:
     if dim == "count":
         return str(int(value))
     if dim == "rate_list":
-        return ", ".join(protocols.format_quantity(float(v), "rate") for v in value)
-    return protocols.format_quantity(float(value), dim)
+        return ", ".join(quantity_text(float(v), "rate") for v in value)
+    return quantity_text(float(value), dim)
 
 
 class ParamField:
