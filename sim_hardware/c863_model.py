@@ -25,7 +25,7 @@ array header, ``HDR?``, ``STE``; pp. 145-157 and 185), ``TCV?``. Commands the C-
 have (e.g. ``CLR``) are unknown (error 2). Not emulated: macros (``MAC``, ``VAR``, ... ;
 ``#8`` reports that none runs), joystick, trigger output and analog input commands.
 
-Motion: the profile generator (:mod:`sim_hardware.gcs_motion`) and, with a
+Motion: the profile generator (:mod:`sim_hardware.trapezoid`) and, with a
 ``servo_bandwidth``, the servo's following error (:mod:`sim_hardware.servo_loop`); ``POS?``
 and the recorder's current position are the stage's, the commanded position the profile's.
 
@@ -58,7 +58,7 @@ from typing import Callable, Protocol
 from .c863_recorder import (POINTS, RECORD_OPTIONS, TABLES, TRIGGER_DEFAULT,
                             TRIGGER_NEXT_COMMAND, TRIGGER_OPTIONS, TRIGGER_POSITION_COMMAND,
                             DataRecorder)
-from .gcs_motion import Trajectory, plan_brake, plan_move
+from .trapezoid import MovePlan, plan_brake, plan_move
 from .servo_loop import ErrorState, ServoSpan, next_start
 
 
@@ -558,7 +558,7 @@ class C863Model:
         self.ccl = 0
         self.recorder = DataRecorder()
         x = self.physical_position(t) if self._spans else p.initial_position
-        self._set_traj(Trajectory.still(t, x), rest=True)
+        self._set_traj(MovePlan.still(t, x), rest=True)
         # counter = physical + offset; counts from 0 at power-on until referenced
         self.offset = 0.0 if self.referenced else -x
         self.target = x + self.offset
@@ -571,7 +571,7 @@ class C863Model:
             except _GCSError:   # a value the memory holds but the state refuses: keep it
                 pass
 
-    def _set_traj(self, traj: Trajectory, *, rest: bool = False) -> None:
+    def _set_traj(self, traj: MovePlan, *, rest: bool = False) -> None:
         """The profile generator follows ``traj`` from its start; the servo's error carries
         on from the last trajectory (``rest``: the stage is at rest at the trajectory's
         start, e.g. with the servo off)."""
@@ -708,7 +708,7 @@ class C863Model:
     def _stop_now(self, t: float) -> None:
         """Abrupt stop: the profile stops where it is (the servo then settles there)."""
         x = self._traj.state(t)[0]
-        self._set_traj(Trajectory.still(t, x))
+        self._set_traj(MovePlan.still(t, x))
         self.referencing = None
         self._into_switch = False
         self.target = x + self.offset
@@ -716,7 +716,7 @@ class C863Model:
     def _release(self, t: float) -> None:
         """Servo off: the stage stays where it is, the profile with it."""
         x = self._span.actual(t)[0]
-        self._set_traj(Trajectory.still(t, x), rest=True)
+        self._set_traj(MovePlan.still(t, x), rest=True)
         self.referencing = None
         self._into_switch = False
         self.target = x + self.offset

@@ -1,7 +1,9 @@
-"""Trapezoidal motion profiles with a history, so positions at past times can be evaluated.
+"""The simulated stage's motion with a history, so positions at past times can be evaluated.
 
-A trajectory is a list of pieces of constant acceleration (t0, x0, v0, acc); a new command
-replaces the pieces after its time. Units: m, m/s, m/s², s.
+A trajectory is a list of pieces of constant acceleration (t0, x0, v0, acc) planned by the
+one trapezoid planner (:mod:`sim_hardware.trapezoid`); a new command replaces the pieces
+after its time; :meth:`Trajectory.forget_before` drops what ended before a time (the stage
+keeps a bounded history). Units: m, m/s, m/s², s.
 """
 from __future__ import annotations
 
@@ -9,6 +11,8 @@ import bisect
 import math
 
 import numpy as np
+
+from .trapezoid import MovePlan, plan_brake, plan_move
 
 #: Arrays up to this size find their extremes as Python floats (numpy's reductions cost
 #: more than the whole evaluation of a short block).
@@ -123,52 +127,19 @@ class Trajectory:
         self._pieces.append((t, x, 0.0, 0.0))
 
     def halt(self, t: float, decel: float) -> None:
-        """Decelerate to rest from time t."""
+        """Decelerate to rest from time t (:func:`sim_hardware.trapezoid.plan_brake`)."""
         x, v = self._truncate(t)
-        if v == 0.0:
-            self._pieces.append((t, x, 0.0, 0.0))
-            return
-        a = -math.copysign(decel, v)
-        dt = abs(v) / decel
-        self._pieces.append((t, x, v, a))
-        self._pieces.append((t + dt, x + v * dt + 0.5 * a * dt * dt, 0.0, 0.0))
+        self._extend(plan_brake(t, x, v, decel))
 
-    def move(self, t: float, target: float, vmax: float, acc: float) -> None:
-        """Re-plan from the state at time t to rest at ``target`` (trapezoid or triangle)."""
+    def move(self, t: float, target: float, vmax: float, acc: float,
+             dec: float | None = None) -> None:
+        """Re-plan from the state at time t to rest at ``target`` (m) at up to ``vmax`` (m/s)
+        with ``acc`` and ``dec`` (m/s², dec = acc when not given), by the one planner
+        (:func:`sim_hardware.trapezoid.plan_move`)."""
         x, v = self._truncate(t)
-        pieces = []
-        d = target - x
-        # moving away from the target, or too fast to stop in time: brake to rest first
-        if v != 0.0 and (v * d < 0 or v * v / (2 * acc) > abs(d)):
-            dt = abs(v) / acc
-            a = -math.copysign(acc, v)
-            pieces.append((t, x, v, a))
-            x, v, t = x + v * dt + 0.5 * a * dt * dt, 0.0, t + dt
-            d = target - x
-        if d == 0.0:
-            pieces.append((t, x, 0.0, 0.0))
-            self._pieces.extend(pieces)
-            return
-        s = math.copysign(1.0, d)
-        dist = abs(d)
-        speed = abs(v)
-        d_acc = abs(vmax * vmax - speed * speed) / (2 * acc)
-        d_dec = vmax * vmax / (2 * acc)
-        if d_acc + d_dec <= dist:
-            peak = vmax
-        else:
-            peak = math.sqrt(acc * dist + 0.5 * speed * speed)
-        t_acc = abs(peak - speed) / acc
-        a1 = math.copysign(acc, peak - speed) * s
-        x1 = x + s * (speed * t_acc) + 0.5 * a1 * t_acc * t_acc
-        t_dec = peak / acc
-        d_cruise = max(dist - abs(x1 - x) - peak * peak / (2 * acc), 0.0)
-        t_cruise = d_cruise / peak if peak > 0 else 0.0
-        pieces.append((t, x, s * speed, a1))
-        t1 = t + t_acc
-        pieces.append((t1, x1, s * peak, 0.0))
-        t2 = t1 + t_cruise
-        x2 = x1 + s * peak * t_cruise
-        pieces.append((t2, x2, s * peak, -s * acc))
-        pieces.append((t2 + t_dec, target, 0.0, 0.0))
-        self._pieces.extend(pieces)
+        self._extend(plan_move(t, x, v, target, vmax, acc, acc if dec is None else dec))
+
+    def _extend(self, plan: MovePlan) -> None:
+        """Append ``plan``'s pieces and its rest at the end."""
+        self._pieces.extend((s.t0, s.x0, s.v0, s.a) for s in plan.segments)
+        self._pieces.append((plan.t_end, plan.x_end, 0.0, 0.0))

@@ -9,7 +9,7 @@ commanded position) and the stage x obeys
 
 driven only by the profile's acceleration: zero error at constant velocity, a lag of about
 r''/ω² while accelerating, and an exponential settling (time constant 1/ω) after the profile
-ends. r'' is piecewise constant on a :class:`~sim_hardware.gcs_motion.Trajectory`, so the
+ends. r'' is piecewise constant on a :class:`~sim_hardware.trapezoid.MovePlan`, so the
 error is exact piecewise: with y = e − A/ω² for a constant acceleration A over τ,
 y(τ) = (y₀ + (e'₀ + ω y₀) τ) e^{−ωτ}. ``bandwidth`` None is an ideal servo (e ≡ 0).
 
@@ -21,7 +21,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from .gcs_motion import Trajectory
+from .trapezoid import MovePlan
 
 
 @dataclass(frozen=True)
@@ -54,7 +54,7 @@ class ServoSpan:
 
     __slots__ = ("traj", "start", "omega", "_knots")
 
-    def __init__(self, traj: Trajectory, start: ErrorState, bandwidth: float | None) -> None:
+    def __init__(self, traj: MovePlan, start: ErrorState, bandwidth: float | None) -> None:
         self.traj = traj
         self.omega = None if bandwidth is None else 2.0 * math.pi * float(bandwidth)
         self.start = start if self.omega is not None else ErrorState()
@@ -91,7 +91,7 @@ class ServoSpan:
         return x - err.e, v - err.de, a - err.dde
 
 
-def next_start(previous: ServoSpan | None, t: float, traj: Trajectory) -> ErrorState:
+def next_start(previous: ServoSpan | None, t: float, traj: MovePlan) -> ErrorState:
     """The error state at which a new trajectory ``traj`` starting at t takes over from
     ``previous``: the stage neither jumps nor changes speed, so a jump of the commanded
     position or velocity (an abrupt stop) jumps the error and its rate by the same amount."""

@@ -30,7 +30,7 @@ from drivers.pi_c863 import (C863Stage, LimitSwitchError, MotionError, decode_re
                              find_reply_end)
 from sim_hardware.c863_emulator import C863Emulator, garble
 from sim_hardware.c863_model import COMMAND_HELP, ERROR_NAMES, PARAMETERS, C863Model
-from sim_hardware.gcs_motion import plan_brake, plan_move
+from sim_hardware.trapezoid import plan_brake, plan_move
 from tests.contracts import StageContract
 from tests.test_pi_c863_protocol import ScriptedSerial, connect_script
 
@@ -997,7 +997,7 @@ def test_emulator_modules_import_nothing_from_drivers():
     """The emulator is an independent witness: none of its modules imports ``drivers``."""
     import ast
 
-    for name in ("c863_model.py", "c863_emulator.py", "gcs_motion.py"):
+    for name in ("c863_model.py", "c863_emulator.py", "trapezoid.py"):
         tree = ast.parse((ROOT / "sim_hardware" / name).read_text())
         for node in ast.walk(tree):
             if isinstance(node, ast.Import):
