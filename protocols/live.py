@@ -46,7 +46,10 @@ class LiveModel(Protocol):
 
     def start(self, control: str, geometry: Mapping[str, float]) -> None:
         """Forget any previous run; ``control`` is "strain" or "stress"; ``geometry`` the
-        run's sizes in m (``height`` for strain control, ``length`` for stress control)."""
+        run's sizes in m (``height`` for strain control, ``length`` for stress control) and
+        ``interpolation_span`` (s): how far apart the readings are that the pushed inputs
+        are interpolated between (stage positions under strain control, pressures under
+        stress control) — samples that close share their input's error."""
 
     def push(self, t: np.ndarray, measured: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
         """Prediction for one block (see the module docstring for the keys), each array as

@@ -87,7 +87,10 @@ def test_protocol_6_peaks_grow_at_slow_rates_and_flatten_at_fast_ones(lab_runs):
     proto = protocols.standard(6)
     tr = trace_from_run(lab_runs("sim-3d-lab", 6))
     peak, slope = _peaks(tr.t, tr.u, tr.F, proto.height)
-    assert peak.shape == (7,) and np.all(np.diff(peak) > 0)
+    # growing through the slow rates; at the fast ones flat to within 0.5 % of the peak (one
+    # sample at 10 S/s is 0.1 s of a 1.8 s ramp: the sampled peak resolves no better)
+    assert peak.shape == (7,) and np.all(np.diff(peak)[:4] > 0)
+    assert np.all(np.diff(peak)[4:] > -0.005 * peak[-1])
     assert np.all(slope[:2] >= 0.06) and np.all(slope[-2:] <= 0.03)
     first_run_end = proto.segment_times()[1][0]
     fit = fit_model("sdves", dataclasses.replace(tr, mask=tr.t < first_run_end), offsets=True)

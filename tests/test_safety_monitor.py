@@ -71,16 +71,29 @@ def test_limits_on_magnitudes_and_their_names():
 
 @pytest.mark.parametrize("noise_levels, expected", [(2, 5), (0, None)])
 def test_the_frozen_reading_run_length_follows_from_the_noise(noise_levels, expected):
-    """p = P(two consecutive equal readings), Laplace-smoothed; L with p^(L-1) < 1e-9."""
+    """p = P(two consecutive equal readings), Laplace-smoothed, at its upper 3σ bound; L with
+    n · p^(L-1) < 1e-9 for a run of n readings."""
     rng = np.random.default_rng(1)
     if noise_levels:
         x = rng.integers(0, 10 ** 6, 1000).astype(float)        # practically never equal
         p = (0 + 1) / (999 + 2)
-        assert stuck_run_length(x) == max(5, 1 + math.ceil(math.log(1e-9) / math.log(p)))
+        p += 3 * math.sqrt(p * (1 - p) / 999)
+        for n in (1, 3e5):
+            assert stuck_run_length(x, n) == max(
+                5, 1 + math.ceil(math.log(1e-9 / n) / math.log(p)))
+        quantised = np.round(rng.normal(0, 0.66, 100))            # sim-3d's cell at rest
+        assert stuck_run_length(quantised, 3e5) > 40               # no false alarm in P1
     else:
         assert stuck_run_length(np.zeros(1000)) is expected   # a noise-free signal: no test
     coarse = rng.integers(0, 2, 1000).astype(float)              # p about 1/2: no test either
     assert stuck_run_length(coarse) is None or stuck_run_length(coarse) > 25
+
+
+def test_a_whole_protocol_1_raises_no_false_frozen_alarm():
+    """Protocol 1 on sim-3d with seed 2 once read 24 equal quantised readings of the resting
+    force and tripped as "frozen": the run length now covers every reading of the run."""
+    res = Runner(build_rig("sim-3d", seed=2), protocols.standard(1), RunOptions(seed=2)).run()
+    assert res.status == "completed", res.reason
 
 
 def test_a_frozen_reading_trips_across_block_boundaries():
@@ -273,6 +286,21 @@ def test_the_true_force_stays_within_2_percent_at_every_rate(tmp_path, rate, blo
     res = Runner(rig, _ramps(rate, [1.3, 0.7]), RunOptions(out_dir=tmp_path / "r")).run()
     peak = _check_the_truth(rig, res, limit, tmp_path / "r")
     assert peak >= 0.97 * limit, (peak, limit)
+
+
+def test_a_force_sampled_too_slowly_for_its_limit_is_said_so(tmp_path):
+    """At 5 S/s a force limit acts on samples 0.2 s apart (a fast ramp passes it by 5 % here):
+    the run's metadata and its events say what the limit cannot promise; at 20 S/s they do
+    not."""
+    rig = _sim3d(0.05, rate=5.0, block=1)
+    runner = Runner(rig, _ramps(1.56e-2, []), RunOptions(out_dir=tmp_path / "r"))
+    runner.run()
+    notes = read_run(tmp_path / "r").metadata["safety_notes"]
+    assert len(notes) == 1 and "sampled at 5 S/s" in notes[0] and "20 S/s" in notes[0]
+    assert any(e.kind == "notice" and e.message == notes[0] for e in runner.events.drain())
+    rig = _sim3d(0.05, rate=20.0, block=2)
+    Runner(rig, _ramps(1.56e-2, []), RunOptions(out_dir=tmp_path / "q")).run()
+    assert read_run(tmp_path / "q").metadata["safety_notes"] == []
 
 
 def test_a_ramp_that_ends_just_below_the_limit_does_not_trip(tmp_path):

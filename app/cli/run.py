@@ -80,11 +80,13 @@ class _Progress:
         return f"  {text}" if text else ""
 
     def handle(self, event: Event) -> None:
-        from protocols.engine.events import (Failure, Finished, LimitTrip, Progress,
+        from protocols.engine.events import (Failure, Finished, LimitTrip, Notice, Progress,
                                              SafeStateStarted, SegmentStarted, SetupPhase)
 
         if isinstance(event, SetupPhase):
             self.stream.write(f"setup: {event.phase}\n")
+        elif isinstance(event, Notice):
+            self.stream.write(f"note: {event.message}\n")
         elif isinstance(event, SegmentStarted):
             self.segment = event.name
         elif isinstance(event, Progress):

@@ -23,7 +23,7 @@ from collections import deque
 from dataclasses import dataclass, field
 
 from protocols.engine.events import (ContactFound, Event, Failure, Finished, LimitTrip,
-                                     Paused, Progress, Resumed, SafeStateStarted,
+                                     Notice, Paused, Progress, Resumed, SafeStateStarted,
                                      SegmentStarted, SetupPhase, Started)
 
 from .formatting import fmt_duration
@@ -87,6 +87,8 @@ def event_text(event: Event) -> str:
             return f"started {event.protocol} ({fmt_duration(event.duration)} of protocol)"
         case SetupPhase():
             return f"set-up: {event.phase}"
+        case Notice():
+            return f"NOTE: {event.message}"
         case SegmentStarted():
             return f"segment {event.index}: {event.name}"
         case Paused():

@@ -17,10 +17,11 @@ flagged when S_n >= :data:`THRESHOLD` — Wald's SPRT boundary ln(1/α) for α �
 The weight is the share of an independent sample that one sample of correlated residuals
 carries for their mean square: z is the white noise plus the discrepancy, an AR(1) process
 of correlation time T holding the share s of the variance, so Σ z² over n samples has the
-variance of n/(1 + s²T/Δt) independent ones, w_n = 1/(1 + s_n² T/Δt_n); and the samples of
-one block the run engine hands on share the stage positions they are interpolated between
-(an input error at a turning point spans the block), so a block counts for at most one
-independent sample: w_n <= 1/(samples in the block). The clip bounds what one sample adds (at most 6 with Z_CLIP = 4): a single
+variance of n/(1 + s²T/Δt) independent ones, w_n = 1/(1 + s_n² T/Δt_n); and the samples
+between two readings of the input share the input interpolated between them (the stage
+positions polled every 0.5 s: an input error at a turning point spans the interval), so such
+an interval counts for at most one independent sample: w_n <= Δt/(interpolation span). The
+clip bounds what one sample adds (at most 6 with Z_CLIP = 4): a single
 spike never flags, two consecutive independent samples beyond 4σ do, and a misfit of many σ
 sustained over a few correlation times does. Under H0 the statistic drifts down by
 0.65·w per sample.

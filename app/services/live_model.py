@@ -65,6 +65,7 @@ class FittedLiveModel:
         self._history = getattr(protocol, "history_mask", None)
         self.control = "strain"
         self._length = math.nan
+        self._span = 0.0
         fm = choice.predictor
         self._disc_force, self.extrapolating = fm.discrepancy_for("force", self.protocol)
         self._disc_disp, _ = fm.discrepancy_for("displacement", self.protocol)
@@ -85,6 +86,7 @@ class FittedLiveModel:
         if control not in ("strain", "stress"):
             raise ValueError(f"control must be 'strain' or 'stress', got {control!r}")
         self.control = control
+        self._span = float(geometry.get("interpolation_span", 0.0))
         if control == "stress":
             length = float(geometry["length"])
             if not (math.isfinite(length) and length > 0):
@@ -142,15 +144,17 @@ class FittedLiveModel:
     def _weights(self, t: np.ndarray, disc: Discrepancy | None, disc_sd: np.ndarray,
                  band2: np.ndarray) -> np.ndarray:
         """Each sample's weight in the adequacy test: 1/(1 + s²T/Δt), s the discrepancy's
-        share of the total variance and T its correlation time, and at most one
-        independent sample per block pushed — the samples of a block share the stage
-        positions they are interpolated between (:mod:`app.services.adequacy`)."""
+        share of the total variance and T its correlation time, and at most Δt over the
+        interpolation span (:meth:`start`) — the samples between two readings of the input
+        share the error of the input interpolated between them (:mod:`app.services.adequacy`)."""
         steps = np.diff(np.concatenate([[self._t_last], t]))
         self._t_last = float(t[-1])
         steps = np.where(np.isfinite(steps) & (steps > 0), steps, np.nan)
         step = float(np.nanmedian(steps)) if np.isfinite(steps).any() else math.nan
         n = t.shape[0]
-        w = np.full(n, 1.0 / n if n > 1 else 1.0)
+        shared = min(1.0, step / self._span) if self._span > 0 and math.isfinite(step) \
+            else 1.0
+        w = np.full(n, shared)
         noise2 = self._score.noise.sigma ** 2
         if disc is None or not disc.sd > 0 or not math.isfinite(noise2) or \
                 not math.isfinite(step):

@@ -15,8 +15,8 @@ from typing import Any, ClassVar
 
 from .result import RunStatus, RunSummary, Trip
 
-__all__ = ["Event", "Started", "SetupPhase", "SegmentStarted", "Progress", "Paused", "Resumed",
-           "ContactFound", "LimitTrip", "Failure", "SafeStateStarted", "Finished",
+__all__ = ["Event", "Started", "Notice", "SetupPhase", "SegmentStarted", "Progress", "Paused",
+           "Resumed", "ContactFound", "LimitTrip", "Failure", "SafeStateStarted", "Finished",
            "EventQueue"]
 
 
@@ -41,6 +41,15 @@ class Started(Event):
     protocol: str = ""
     duration: float = 0.0
     kind: ClassVar[str] = "started"
+
+
+@dataclass(frozen=True)
+class Notice(Event):
+    """Something the user should know about the run before it goes on (a limit that holds
+    only so far, ...): ``message``."""
+
+    message: str = ""
+    kind: ClassVar[str] = "notice"
 
 
 @dataclass(frozen=True)

@@ -182,6 +182,26 @@ def preflight_devices(rig: Rig, protocol: Protocol, limits: SafetyLimits) -> Non
         raise PreflightError(problems)
 
 
+#: S/s: below this force sample rate the force limit acts on samples so far apart that a
+#: fast ramp can pass it between two of them by more than 2 % (see safety_notes)
+MIN_FORCE_RATE = 20.0
+
+
+def safety_notes(rig: Rig, protocol: Protocol, limits: SafetyLimits) -> list[str]:
+    """What the run's limits can and cannot promise on this rig, in words, for the run's
+    metadata and the user: a force limit on a force sampled below :data:`MIN_FORCE_RATE`
+    holds only to within what the force does between two samples."""
+    notes: list[str] = []
+    if protocol.control == "strain" and force_limit(rig.force, limits) is not None and \
+            rig.force.rate < MIN_FORCE_RATE:
+        notes.append(f"the force is sampled at {rig.force.rate:g} S/s: the force limit is "
+                     f"checked every {1.0 / rig.force.rate:.3g} s and a fast rise can pass it "
+                     f"between two samples; at {MIN_FORCE_RATE:g} S/s or more it holds to "
+                     f"within 2 % (acquire faster and record block means with --record-rate "
+                     f"to keep the data small)")
+    return notes
+
+
 # ------------------------------------------------------------------------------ monitors
 def force_limit(force: ForceSensor, limits: SafetyLimits) -> tuple[str, float] | None:
     """(name, N) of the force trip: ``max_force``, or the load cell's ``capacity`` when the
@@ -230,13 +250,18 @@ def _stage_checks(rig: Rig, limits: SafetyLimits) -> list[Check]:
             FollowingError(limits.following_error, stage.acceleration)]
 
 
-def run_monitor(rig: Rig, protocol: Protocol, limits: SafetyLimits, *,
-                chunk_period: float = TRIP_CHUNK) -> SafetyMonitor:
+def chunk_samples(force: ForceSensor) -> int:
+    """Samples of one force chunk: ``TRIP_CHUNK`` s worth, at least one, at most a block."""
+    return max(1, min(force.block_size, int(round(force.rate * TRIP_CHUNK))))
+
+
+def run_monitor(rig: Rig, protocol: Protocol, limits: SafetyLimits) -> SafetyMonitor:
     """The safety monitor of a run of ``protocol`` on the connected ``rig``."""
     checks: list[Check] = []
     intervals: dict[str, float] = {}
     if protocol.control == "strain":
         force = rig.force
+        chunk_period = chunk_samples(force) / force.rate
         checks += _force_checks(force, limits, horizon=chunk_period)
         checks += _stage_checks(rig, limits)
         if limits.max_strain is not None:
@@ -265,11 +290,12 @@ def run_monitor(rig: Rig, protocol: Protocol, limits: SafetyLimits, *,
     return SafetyMonitor(checks, intervals)
 
 
-def manual_monitor(rig: Rig, limits: SafetyLimits, *,
-                   chunk_period: float = TRIP_CHUNK) -> SafetyMonitor:
+def manual_monitor(rig: Rig, limits: SafetyLimits) -> SafetyMonitor:
     """The safety monitor of a manual move of ``rig``'s stage: the travel window, the stage's
     health and following error, and the force limits when the rig has a force sensor."""
     checks = _stage_checks(rig, limits)
+    chunk_period = (chunk_samples(rig.force) / rig.force.rate if "force" in rig.devices
+                    else STAGE_POLL)
     intervals = {"position": STAGE_POLL + chunk_period + 1e-6}
     if "force" in rig.devices:
         checks += _force_checks(rig.force, limits, horizon=chunk_period)

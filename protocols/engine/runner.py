@@ -34,9 +34,11 @@ from rundata.oversample import OVERSAMPLED, RecordingPlan, recording_plan
 
 from ..live import LiveModel
 from ..plan import Protocol, Step
-from .events import (ContactFound, Event, EventQueue, Failure, Finished, LimitTrip, Paused,
-                     Progress, Resumed, SafeStateStarted, SegmentStarted, SetupPhase, Started)
-from .limits import plan_travel_problem, preflight, preflight_devices, run_monitor
+from .events import (ContactFound, Event, EventQueue, Failure, Finished, LimitTrip, Notice,
+                     Paused, Progress, Resumed, SafeStateStarted, SegmentStarted, SetupPhase,
+                     Started)
+from .limits import (plan_travel_problem, preflight, preflight_devices, run_monitor,
+                     safety_notes)
 from .recording import BlockSink, DiskFull, RunRecording, columns_for
 from .result import DryRunResult, RunResult, RunStatus, RunSummary, Trip
 from .safe_state import incomplete_note, make_rig_safe
@@ -103,6 +105,7 @@ class Runner:
         self.limits = rig.limits.merged(self.options.limits)
         self.status = RunStatus.RUNNING
         self.phase = ""                                 # the set-up phase under way, if any
+        self.safety_notes: list[str] = []               # what the limits cannot promise
         self.t_origin: float | None = None              # rig time the protocol started
         self.start_position: float | None = None        # m: where the safe state returns
         self.contact_position: float | None = None      # m, stage coordinate
@@ -238,6 +241,7 @@ class Runner:
         if self.protocol.control == "stress":
             prepare_strain_sensor(self.protocol, self.rig)
         preflight_devices(self.rig, self.protocol, self.limits)
+        self.safety_notes = safety_notes(self.rig, self.protocol, self.limits)
         self.monitor = run_monitor(self.rig, self.protocol, self.limits)
         self._recording = RunRecording(self.protocol.control, plan, self.options.out_dir,
                                        self._metadata(), self.block_sinks)
@@ -248,6 +252,8 @@ class Runner:
         status, reason, trip = RunStatus.COMPLETED, "", None
         self.emit(Started(self.rig.clock.now(), protocol=self.protocol.name,
                           duration=self.protocol.duration))
+        for note in self.safety_notes:
+            self.emit(Notice(self.rig.clock.now(), message=note))
         try:
             controller.run()
         except RunAborted as exc:
@@ -357,6 +363,7 @@ class Runner:
                 "rig": {"name": self.rig.name, "source": self.rig.source,
                         "config": self.rig.config},
                 "limits": self.limits.as_dict(), "limit_units": dict(LIMIT_UNITS),
+                "safety_notes": list(self.safety_notes),
                 "devices": self._device_info(),
                 "model": None if self.live_model is None else self.live_model.metadata(),
                 "seed": self.options.seed, **{k: v for k, v in self.options.metadata.items()

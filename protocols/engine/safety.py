@@ -49,7 +49,7 @@ __all__ = ["Reading", "CommandedMotion", "Check", "LimitTripped", "FiniteReading
 UNITS = {"force": "N", "pressure": "Pa", "strain": "", "position": "m", "stage": ""}
 #: the largest isolated bad samples a rig file may allow per quantity and run
 MAX_BAD_SAMPLES = 100
-#: probability of a false "stuck" alarm for one run of equal readings
+#: probability of a false "stuck" alarm in a whole run
 STUCK_FALSE_ALARM = 1e-9
 
 
@@ -223,21 +223,26 @@ class LowerLimit(_Passive):
                     f"t = {t:.6g} s", t, value=value, limit=self.limit)
 
 
-def stuck_run_length(samples: np.ndarray) -> int | None:
+def stuck_run_length(samples: np.ndarray, opportunities: float = 1.0) -> int | None:
     """How many equal readings in a row betray a frozen sensor, from ``samples`` of its noise
-    at rest (raw, consecutive): the run length L with p^(L−1) < :data:`STUCK_FALSE_ALARM`,
-    p the (Laplace-smoothed) probability that two consecutive readings are equal. None when
-    the noise does not move the readings (a noise-free signal cannot show a freeze), or
-    when fewer than 20 samples were given."""
+    at rest (raw, consecutive), for a run that will read about ``opportunities`` samples:
+    the run length L with opportunities · p^(L−1) < :data:`STUCK_FALSE_ALARM`, p the upper
+    3σ bound of the (Laplace-smoothed) probability that two consecutive readings are equal
+    (a short noise record does not make a false alarm likely). None when the noise does not
+    move the readings (a noise-free signal cannot show a freeze), or when fewer than 20
+    samples were given."""
     x = np.asarray(samples, dtype=float)
     x = x[np.isfinite(x)]
     if x.shape[0] < 20:
         return None
+    pairs = x.shape[0] - 1
     equal = int(np.count_nonzero(x[1:] == x[:-1]))
-    p = (equal + 1) / (x.shape[0] - 1 + 2)
+    p = (equal + 1) / (pairs + 2)
+    p = p + 3.0 * math.sqrt(p * (1.0 - p) / pairs)
     if p >= 0.5:
         return None
-    return max(5, 1 + math.ceil(math.log(STUCK_FALSE_ALARM) / math.log(p)))
+    budget = STUCK_FALSE_ALARM / max(float(opportunities), 1.0)
+    return max(5, 1 + math.ceil(math.log(budget) / math.log(p)))
 
 
 class StuckReadings(_Passive):
@@ -325,12 +330,15 @@ class PredictedForce:
     CLOSE = 0.5
     #: :meth:`quiet_time` is the doubling-time bound divided by this
     QUIET_SAFETY = 4.0
+    #: the fit keeps at least this many samples, however long ago (a slowly sampled force)
+    FIT_POINTS = 6
 
     def __init__(self, limit: float, horizon: float, window: float = 0.3,
                  name: str = "max_force") -> None:
         self.limit, self.horizon, self.window, self.name = limit, horizon, window, name
         self._t: list[np.ndarray] = []
         self._f: list[np.ndarray] = []
+        self._held = 0              # samples in _t
         self._motion_end = -math.inf
         self._since = -math.inf
         self._pressing = False
@@ -348,6 +356,7 @@ class PredictedForce:
         self._since = math.inf if motion is None else motion.t0
         self._pressing = motion is not None and motion.target > motion.x0
         self._t, self._f = [], []
+        self._held = 0
         self._low_t, self._low_f = [], []
         self._level, self._base = math.inf, math.inf
 
@@ -396,12 +405,16 @@ class PredictedForce:
         self._remember(t, f)
         self._t.append(t)
         self._f.append(f)
+        self._held += t.shape[0]
         newest = float(t[-1])
-        while len(self._t) > 1 and newest - float(self._t[1][0]) >= self.window:
+        # the last ``window`` s, and at least FIT_POINTS samples (a slowly sampled force)
+        while len(self._t) > 1 and newest - float(self._t[1][0]) >= self.window and \
+                self._held - self._t[0].shape[0] >= self.FIT_POINTS:
+            self._held -= self._t[0].shape[0]
             del self._t[0], self._f[0]
         if self._level < self.CLOSE * self.limit:   # far from the limit: nothing to fit
             return None
-        n = sum(c.shape[0] for c in self._t)
+        n = self._held
         if n < 4:
             return None
         stride = max(1, n // 512)      # a curve needs few points: bounded cost at 250 kS/s

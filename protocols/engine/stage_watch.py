@@ -17,7 +17,7 @@ from drivers.errors import DeviceError, DeviceTimeout
 from drivers.interfaces import ForceSensor, SampleBlock, Stage
 from drivers.limits import SafetyLimits
 
-from .limits import STAGE_POLL, TRIP_CHUNK, travel_window
+from .limits import STAGE_POLL, chunk_samples, travel_window
 from .result import Trip
 from .safety import CommandedMotion, LimitTripped, Reading, SafetyMonitor
 from drivers.rig import Rig
@@ -53,8 +53,7 @@ class StageWatch:
         self._check_abort = check_abort
         self._on_poll = on_poll
         self.block_size = self.force.block_size if self.force is not None else 1
-        self.chunk_size = 1 if self.force is None else max(
-            1, min(self.block_size, int(round(self.force.rate * TRIP_CHUNK))))
+        self.chunk_size = 1 if self.force is None else chunk_samples(self.force)
         self._restore_size: int | None = None
         self.acquiring = False
         self.last_t = -math.inf              # the newest force sample read

@@ -30,6 +30,7 @@ from drivers.interfaces import SampleBlock
 from ..live import no_model_block
 from ..plan import Step
 from .contact import find_contact
+from .limits import STAGE_POLL
 from .safety import StuckReadings, stuck_run_length
 from .stage_watch import StageWatch
 
@@ -122,7 +123,9 @@ class StrainControl:
         e.setup("taring the force sensor")
         self.force.tare(duration=float(e.rig.experiment.tare_duration))
         samples = self.force.tare_samples
-        run_length = stuck_run_length(samples) if samples is not None else None
+        # the run reads about this many samples: each is a chance for a false alarm
+        reads = (e.protocol.duration + 600.0) * self.force.rate
+        run_length = stuck_run_length(samples, reads) if samples is not None else None
         if run_length is not None:
             e.monitor.add(StuckReadings("force", self.force.name, run_length))
         watch.start()
@@ -138,7 +141,8 @@ class StrainControl:
         watch.move_and_wait(self.contact, float(e.rig.experiment.approach_velocity))
         watch.contact, watch.height = self.contact, self.height
         if e.live_model is not None:
-            e.live_model.start("strain", {"height": self.height})
+            e.live_model.start("strain", {"height": self.height,
+                                          "interpolation_span": STAGE_POLL})
         self._protocol()
 
     def _protocol(self) -> None:

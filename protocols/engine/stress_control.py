@@ -84,7 +84,8 @@ class StressControl:
     def run(self) -> None:
         e, pc, ss, clock = self.engine, self.pc, self.ss, self.clock
         if e.live_model is not None:
-            e.live_model.start("stress", {"length": self.length})
+            e.live_model.start("stress", {"length": self.length,
+                                          "interpolation_span": self._poll_period})
         pc.set_pressure(0.0)
         self._learn_noise()
         ss.start()
@@ -121,7 +122,8 @@ class StressControl:
         while self.clock.now() < end:
             self.clock.sleep(self._poll_period)
             readings.append(self.pc.pressure()[1])
-        run_length = stuck_run_length(np.array(readings))
+        reads = (self.engine.protocol.duration + 600.0) * self.pc.rate
+        run_length = stuck_run_length(np.array(readings), reads)
         if run_length is not None:
             self.monitor.add(StuckReadings("pressure", self.pc.name, run_length))
 
