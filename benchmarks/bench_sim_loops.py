@@ -38,7 +38,7 @@ def run_cpu(protocol: str, rig_name: str, out: Path) -> tuple[float, dict]:
     """CPU seconds of one run as ``softrig run`` makes it (live model, progress events)."""
     rig = build_rig(rig_name, seed=0)
     proto = protocols.load_protocol(protocol)
-    live = FittedLiveModel(resolve_model(None, rig.name, rig.config, proto, out.parent),
+    live = FittedLiveModel(resolve_model(None, rig.name, rig.settings.sim, proto, out.parent),
                            protocol=proto)
     options = RunOptions(out_dir=out, live_model=live,
                          progress_interval=max(proto.duration / 500.0, 0.1))

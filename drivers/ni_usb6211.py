@@ -227,7 +227,6 @@ class NIUSB6211ForceSensor(LoadCellCalibration, ForceSensor):
         self._queue: queue.Queue | None = None
         self._failure: DeviceError | None = None
         self._t0 = math.nan
-        self._delivered = 0
         self._clipped = 0
         self._info: DeviceInfo | None = None
         channel = str(channel)
@@ -375,11 +374,6 @@ class NIUSB6211ForceSensor(LoadCellCalibration, ForceSensor):
     def t0(self) -> float:
         """Rig time (s) of sample 0 of the current/last acquisition (NaN before any start)."""
         return self._t0
-
-    @property
-    def samples_delivered(self) -> int:
-        """Samples handed out by ``read()`` since ``start()``."""
-        return self._delivered
 
     @property
     def clipped_samples(self) -> int:
@@ -539,7 +533,6 @@ class NIUSB6211ForceSensor(LoadCellCalibration, ForceSensor):
         self._queue = queue.Queue(maxsize=self.queue_blocks)
         self._stop_event = threading.Event()
         self._failure = None
-        self._delivered = 0
         self._clipped = 0
         t_before = self._clock.now()
         self._call("starting the task", self._task.start)
@@ -642,7 +635,6 @@ class NIUSB6211ForceSensor(LoadCellCalibration, ForceSensor):
         if isinstance(item, DeviceError):
             self._failure = item
             raise item
-        self._delivered += len(item)
         return item
 
     def stop(self) -> None:

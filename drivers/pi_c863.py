@@ -364,8 +364,6 @@ class C863Stage(Stage):
         self._recording: tuple[int, ...] = ()          # options armed by arm_recorder()
         #: counters for diagnostics: exchanges, resyncs, discarded stale bytes
         self.stats = {"exchanges": 0, "resyncs": 0, "discarded_bytes": 0}
-        #: ERR? value read during the last resynchronisation (None if none happened)
-        self.last_resync_error: int | None = None
         #: what the last ``recover()`` found and did (see :meth:`recover`)
         self.last_recovery: dict[str, Any] = {}
         #: every non-zero controller code seen (code, meaning, where), the last 50
@@ -1150,7 +1148,6 @@ class C863Stage(Stage):
         code = parse_int(single_line(lines))
         self._resync_needed = False
         self._resync_code = code
-        self.last_resync_error = code
         context = "found while resynchronising"
         self._note(code, context)
         if code in FAULT_CODES:

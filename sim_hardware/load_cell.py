@@ -144,6 +144,12 @@ class SimForceSensor(SimSampler, LoadCellCalibration, ForceSensor):
         return self._off
 
     @property
+    def noise_sd(self) -> float:
+        """The readings' noise σ in N: the white noise plus the ADC's quantisation (one code
+        is uniform over ±½ LSB), through the configured calibration."""
+        return abs(self._cal) * math.sqrt(self._noise ** 2 + self._lsb ** 2 / 12.0)
+
+    @property
     def true_sensitivity(self) -> float:
         """The simulated cell's true sensitivity, N/V (what a calibration should find)."""
         return self._true_cal

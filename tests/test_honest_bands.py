@@ -74,7 +74,7 @@ def live_run(tmp_path, rig_name, number, source, seed=2, **params):
     """Protocol ``number`` on ``rig_name`` with the live overlay of ``source``."""
     proto = protocols.standard(number, **params)
     rig = build_rig(rig_name, seed=seed)
-    live = FittedLiveModel(resolve_model(str(source), rig.name, rig.config, proto,
+    live = FittedLiveModel(resolve_model(str(source), rig.name, rig.settings.sim, proto,
                                          tmp_path / "none"), protocol=proto)
     out = tmp_path / f"{rig_name}-p{number}-{seed}-{abs(hash(str(source)))}"
     try:

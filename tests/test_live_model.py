@@ -12,6 +12,7 @@ import pytest
 
 import models
 import protocols
+from drivers.rig import SimSettings
 from app.cli import main
 from app.services.live_fit import read_live_fits
 from app.services.model_source import ModelSourceError, resolve_model
@@ -145,7 +146,7 @@ def test_model_presets_and_bad_sources(tmp_path, capsys):
                  str(tmp_path / "nothing.json")]) == 2
     assert "no such file" in capsys.readouterr().err
     with pytest.raises(ModelSourceError, match="holds no fit"):
-        resolve_model(str(out), "sim-3d", {}, protocols.standard(1))
+        resolve_model(str(out), "sim-3d", None, protocols.standard(1))
 
 
 def _fake_run_with_fit(folder: Path, rig: str, k: float, mtime: float) -> None:
@@ -162,7 +163,7 @@ def _fake_run_with_fit(folder: Path, rig: str, k: float, mtime: float) -> None:
 
 def test_real_rig_default_is_its_latest_fit_else_a_literature_preset(tmp_path):
     runs = tmp_path / "runs"
-    real = {"devices": {}}  # no [sim]: a real rig
+    real = None  # no [sim]: a real rig
     for number in range(1, 9):
         choice = resolve_model(None, "lab-3d", real, protocols.standard(number), runs)
         name = choice.source["name"]
@@ -176,7 +177,7 @@ def test_real_rig_default_is_its_latest_fit_else_a_literature_preset(tmp_path):
     assert choice.cov[1, 1] == 1e10 and choice.cov[0, 0] == 1e-6
     assert "latest fit of rig lab-3d" in choice.note
     # a simulated rig keeps overlay = packing unless told otherwise
-    sim = resolve_model(None, "sim-3d", {"sim": {"params": "1a"}}, protocols.standard(1), runs)
+    sim = resolve_model(None, "sim-3d", SimSettings(params="1a"), protocols.standard(1), runs)
     assert sim.params == preset("1a") and sim.source == {"kind": "simulated packing"}
 
 

@@ -155,7 +155,7 @@ def cmd_calibrate_force(args: Any) -> int:
     device failure, 2 bad input."""
     from app.services.outputs import check_output_file
     from drivers.load_cell import write_calibration
-    from rigs import RigConfigError, build_rig, load_rig_config
+    from rigs import RigConfigError, build_rig, describe_rig
 
     try:
         gravity = parse_quantity(args.gravity, "acceleration", name="--gravity", bare_si=True)
@@ -170,17 +170,19 @@ def cmd_calibrate_force(args: Any) -> int:
     overrides: dict[str, dict[str, Any]] = {}
     if args.simulate_masses:
         try:
-            config, _ = load_rig_config(args.rig)
+            described = describe_rig(args.rig)
         except RigConfigError as exc:
             print(f"softrig: error: {exc}", file=sys.stderr)
             return EXIT_USAGE
-        force_cfg = config.get("devices", {}).get("force", {})
-        if force_cfg.get("backend") != "sim":
+        spec = described.settings.devices.get("force")
+        if spec is None or spec.backend != "sim":
+            backend = None if spec is None else spec.backend
             print(f"softrig: error: --simulate-masses places simulated masses and works on "
                   f"simulated rigs only; {args.rig} has a real force sensor "
-                  f"({force_cfg.get('backend')!r}): place real masses and leave the option "
+                  f"({backend!r}): place real masses and leave the option "
                   f"out", file=sys.stderr)
             return EXIT_USAGE
+        force_cfg = spec.settings
         if "true_sensitivity" not in force_cfg and "true_sensitivity_error" not in force_cfg:
             overrides["force"] = {"true_sensitivity_error": args.sim_true_error}
     rig = build_rig(args.rig, seed=args.seed, overrides=overrides)

@@ -3,7 +3,6 @@ work is in :mod:`app.services.sweep` and :mod:`app.services.design`)."""
 from __future__ import annotations
 
 import argparse
-import math
 import sys
 import time
 from pathlib import Path
@@ -106,17 +105,6 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     return 1 if bad else 0
 
 
-def _force_sigma(config: dict) -> float | None:
-    """Noise σ (N) of a simulated load cell: white noise plus ADC quantisation (16 bit)."""
-    force = config.get("devices", {}).get("force", {})
-    if force.get("backend") != "sim":
-        return None
-    cal = float(force.get("calibration", 2.0))
-    noise = float(force.get("noise", 2e-4))
-    lsb = 2 * float(force.get("v_range", 10.0)) / 65536
-    return cal * math.sqrt(noise ** 2 + lsb ** 2 / 12)
-
-
 def cmd_design(args: argparse.Namespace) -> int:
     import protocols
     from rigs import build_rig
@@ -137,9 +125,10 @@ def cmd_design(args: argparse.Namespace) -> int:
     rig.connect()
     try:
         base = protocols.standard(args.protocol)
-        choice = resolve_model(args.model, rig.name, rig.config, base)
+        choice = resolve_model(args.model, rig.name, rig.settings.sim, base)
+        # a simulated load cell states its noise; a real one's is measured (--sigma)
         sigma = parse_quantity(args.sigma, "force") if args.sigma else \
-            _force_sigma(rig.config)
+            getattr(rig.force, "noise_sd", None)
         if sigma is None:
             raise DesignError("give the force noise with --sigma (e.g. '0.5 mN'): the rig's "
                               "force sensor is not simulated")

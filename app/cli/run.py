@@ -198,7 +198,7 @@ def _run_on(rig: Rig, proto: Protocol, args: argparse.Namespace, *, out: Path | 
             start = live.choice.params or models.preset(default_preset(proto))
             fitter = LiveFitter(out, proto, start, every=live_fit_every,
                                 control=proto.control, height=proto.height,
-                                rig_config=rig.config)
+                                settings=rig.settings)
         runner = Runner(rig, proto, run_options, block_sinks=[fitter.sink] if fitter else ())
         try:
             res, signal_code = _execute(runner, proto, live)
@@ -245,7 +245,7 @@ def _live_model(source: str | None, rig: Rig, proto: Protocol,
     from app.services.live_model import FittedLiveModel
     from app.services.model_source import resolve_model
 
-    return FittedLiveModel(resolve_model(source, rig.name, rig.config, proto, runs_dir),
+    return FittedLiveModel(resolve_model(source, rig.name, rig.settings.sim, proto, runs_dir),
                            protocol=proto)
 
 

@@ -23,6 +23,7 @@ from PyQt6 import QtCore, QtGui, QtWidgets
 
 from app.services.run_folders import unique_run_folder
 from drivers.clock import VirtualClock
+from drivers.rig import RigSettings
 from protocols.engine.events import Event, LimitTrip, Progress
 from rigs import RigConfigError, RigDescription
 
@@ -35,7 +36,7 @@ from .manual_panel import ManualPanel
 from .model_panel import ModelPanel, live_fit_settings
 from ..services.modeling import (LIVE_FIT_MAX_SAMPLES, expected_rows, fit_snapshot,
                                  model_overlay, model_params_for, protocol_of_run,
-                                 reported_ranges)
+                                 recorded_settings, reported_ranges)
 from .adequacy_view import AdequacyView
 from .plots import FIT_COLUMNS, LivePlots, derived_columns
 from .protocol_panel import ProtocolPanel
@@ -95,7 +96,8 @@ class MainWindow(QtWidgets.QMainWindow):
         self.store: ColumnStore | None = None
         self.store_control = ""          # "strain"/"stress" of the run shown ("" before one)
         self.store_height: float | None = None
-        self.store_config: dict = {}
+        #: the settings of the rig the data shown were taken on (RigSettings)
+        self.store_settings = RigSettings()
         self.store_protocol = None
         self.store_folder: Path | None = None
         self.last_fit: dict | None = None
@@ -530,10 +532,10 @@ class MainWindow(QtWidgets.QMainWindow):
             model_source=self.model_panel.source, runs_dir=str(out.parent), live_fit=live_fit)
         columns = STRAIN_COLUMNS if proto.control == "strain" else STRESS_COLUMNS
         self._set_store(ColumnStore([c for c, _ in columns],
-                                    capacity=expected_rows(proto, rig.config),
+                                    capacity=expected_rows(proto, rig.settings),
                                     differences=derived_columns(proto.control,
                                                                 [c for c, _ in columns])),
-                        proto.control, proto.height, rig.config, proto, folder=out)
+                        proto.control, proto.height, rig.settings, proto, folder=out)
         self.live_fit_folder = out if live_fit is not None else None
         controller = host.start_run(spec, parent=self)
         controller.runEvent.connect(self._run_event)
@@ -683,13 +685,13 @@ class MainWindow(QtWidgets.QMainWindow):
             self.close()
 
     # ------------------------------------------------------------------ drawing
-    def _set_store(self, store: ColumnStore, control: str, height, config: dict,
+    def _set_store(self, store: ColumnStore, control: str, height, settings: RigSettings,
                    protocol=None, folder=None) -> None:
         if store is not self.store:
             self._cancel_fit(f"now showing {self._run_name(folder)}")
         self.store, self.store_control = store, control
         self.store_folder = folder  # the run the data shown belong to (fits say so)
-        self.store_height, self.store_config = height, config
+        self.store_height, self.store_settings = height, settings
         self.store_protocol = protocol
         self._reset_fit()
         self.plots.attach(store, control)
@@ -738,11 +740,11 @@ class MainWindow(QtWidgets.QMainWindow):
             return
         try:
             if proto is None and not preset:
-                spec = self.rig.config.get("sim", {}).get("params")
+                spec = self.rig.settings.sim.params if self.rig.settings.sim else None
                 if not isinstance(spec, str):
                     return
                 preset = spec
-            params = model_params_for(self.rig.config, proto, preset)
+            params = model_params_for(self.rig.settings, proto, preset)
         except (KeyError, ValueError, TypeError) as exc:
             self.model_panel.source_label.setText(f"no model: {exc}")
             return
@@ -757,14 +759,14 @@ class MainWindow(QtWidgets.QMainWindow):
         preset = self.model_panel.preset
         proto = self.protocol_panel.protocol
         try:
-            params = model_params_for(self.store_config or (self.rig.config if self.rig else {}), proto, preset)
+            params = model_params_for(self.store_settings, proto, preset)
         except (KeyError, ValueError) as exc:
             self._error(f"overlay: {exc}")
             return
         data = {c: store.column(c) for c in ("time", "strain", "force")}
         self._overlay_store = store
         self.tasks.submit("overlay", model_overlay, data, self.store_control, params,
-                          self.store_height, self.store_config, process=True)
+                          self.store_height, self.store_settings, process=True)
         self.run_panel.add_log(f"overlay with {preset or 'the rig default'}…")
 
     # ------------------------------------------------------------------ live fit
@@ -793,9 +795,9 @@ class MainWindow(QtWidgets.QMainWindow):
             if auto:
                 return False
             self.tasks.cancel("fit")
-        config = self.store_config or (self.rig.config if self.rig else {})
         try:
-            start = model_params_for(config, self.store_protocol, self.model_panel.preset)
+            start = model_params_for(self.store_settings, self.store_protocol,
+                                     self.model_panel.preset)
         except (KeyError, ValueError, TypeError) as exc:
             self._error(f"fit: no starting parameters: {exc}")
             return False
@@ -813,7 +815,7 @@ class MainWindow(QtWidgets.QMainWindow):
         self._fit_run = self.store_folder
         self._fit_started = self.wall()
         self.tasks.submit("fit", fit_snapshot, data, self.store_control, start,
-                          self.store_height, config, flags,
+                          self.store_height, self.store_settings, flags,
                           self.model_panel.hold_tau_w.isChecked(), cancellable=True)
         self.model_panel.fit_status.setText(f"fitting {len(store)} samples of "
                                             f"{self._run_name(self.store_folder)}…")
@@ -871,12 +873,12 @@ class MainWindow(QtWidgets.QMainWindow):
                                            else "stress")
         store = ColumnStore.from_columns(run.data, list(run.data),
                                          differences=derived_columns(control, run.data))
-        config = meta.get("rig", {}).get("config") or (self.rig.config if self.rig else {})
+        settings = recorded_settings(meta, self.rig.settings if self.rig else RigSettings())
         try:
             recorded = protocol_of_run(meta)
         except (ValueError, KeyError, TypeError):
             recorded = None  # shown all the same; fits then use every sample
-        self._set_store(store, control, proto.get("height"), config, recorded,
+        self._set_store(store, control, proto.get("height"), settings, recorded,
                         folder=run.folder)
         self.shown_folder = Path(run.folder)
         self.history_panel.show_run(run)

@@ -20,6 +20,7 @@ from pathlib import Path
 from PyQt6 import QtCore, QtWidgets
 
 import protocols
+from drivers.limits import SafetyLimits
 from protocols import DeviceRanges, ProtocolError
 
 from core.geometry import displacement_from_strain_3d
@@ -412,14 +413,14 @@ class ProtocolPanel(QtWidgets.QGroupBox):
             return
         self.preview.show_setpoint(*proto.preview(2000), proto.control)
         try:
-            params = model_params_for(rig.config, proto, self.preset)
+            params = model_params_for(rig.settings, proto, self.preset)
         except (KeyError, ValueError) as exc:
             self.prediction_label.setText(f"no model for the prediction: {exc}")
             return
         self.prediction = None              # the last protocol's prediction no longer holds
         self.prediction_label.setText("computing the SDVES prediction…")
-        self._preview_tag = self.tasks.submit("preview", predict, proto, params, rig.config)
-        if expected_rows(proto, rig.config) <= AUTO_DRY_RUN_ROWS:
+        self._preview_tag = self.tasks.submit("preview", predict, proto, params, rig.settings)
+        if expected_rows(proto, rig.settings) <= AUTO_DRY_RUN_ROWS:
             self.start_dry_run()
 
     def start_dry_run(self) -> None:
@@ -460,7 +461,8 @@ class ProtocolPanel(QtWidgets.QGroupBox):
             text = (f"SDVES prediction: peak strain {100 * pred['peak']:.4g} %, min "
                     f"{100 * pred['minimum']:.3g} %, final {100 * pred['final']:.3g} %")
         self.prediction_label.setText(f"{text}; duration {fmt_duration(pred['duration'])}")
-        warnings = prediction_warnings(pred, proto, self.rig.config if self.rig else {})
+        warnings = prediction_warnings(pred, proto, self.rig.limits if self.rig else
+                                       SafetyLimits())
         self.warnings_label.setText("\n".join(f"⚠ {w}" for w in warnings))
 
     def _dry_done(self, result, error) -> None:

@@ -97,8 +97,7 @@ def step_stage_servo(w: Walk) -> dict[str, Any]:
 
 def step_stage_reference(w: Walk) -> dict[str, Any]:
     stage, clock = w.rig.stage, w.rig.clock
-    method = w.rig.config["devices"]["stage"].get("reference_method",
-                                                   getattr(stage, "reference_method", "FRF"))
+    method = getattr(stage, "reference_method", "FRF")   # the C-863 driver's setting
     t0 = clock.now()
     stage.reference(timeout=w.settings.reference_timeout)
     if not stage.referenced:

@@ -27,6 +27,8 @@ from pathlib import Path
 
 import numpy as np
 
+from drivers.rig import RigSettings
+
 __all__ = ["LiveFitter", "fit_snapshot", "read_live_fits", "LIVE_FIT_MAX_SAMPLES"]
 
 #: A live fit uses at most this many samples (evenly strided; the model is exact on any
@@ -36,7 +38,7 @@ LIVE_FIT_MAX_SAMPLES = 60_000
 _KEEP = ("time", "strain", "force", "segment", "pressure")
 
 
-def fit_snapshot(data: dict, control: str, start, height: float | None, rig_config: dict,
+def fit_snapshot(data: dict, control: str, start, height: float | None, settings: RigSettings,
                  history_flags: np.ndarray | None = None, hold_tau_w: bool = True,
                  max_samples: int = LIVE_FIT_MAX_SAMPLES, offsets: bool = True) -> dict:
     """Fit SDVES to a snapshot of recorded data (``models.fit.fit_model``) and evaluate the
@@ -61,7 +63,7 @@ def fit_snapshot(data: dict, control: str, start, height: float | None, rig_conf
     from core.geometry import displacement_from_log_strain, displacement_from_strain_3d
     from models.fit import Trace, fit_model
 
-    from .modeling import model_overlay, stress_geometry
+    from .modeling import model_overlay
 
     t = np.asarray(data["time"], dtype=float)
     n = t.shape[0]
@@ -82,7 +84,7 @@ def fit_snapshot(data: dict, control: str, start, height: float | None, rig_conf
             raise ValueError("the run has no packing height")
         u, target = displacement_from_strain_3d(strain, float(height)), "force"
     else:
-        _, length = stress_geometry(rig_config)
+        _, length = settings.stress_geometry()
         u, target = displacement_from_log_strain(strain, length), "strain"
     fixed = {"u_c": start.u_c}
     if hold_tau_w:
@@ -92,7 +94,7 @@ def fit_snapshot(data: dict, control: str, start, height: float | None, rig_conf
     result = fit_model("sdves", trace, fixed=fixed, p0=p0,
                        offsets=offsets and target == "force")
     params = models.SDVESParams(**{k: float(v) for k, v in result.params.items()})
-    overlay = model_overlay(data, control, params, height, rig_config)
+    overlay = model_overlay(data, control, params, height, settings)
     return {"result": result, "params": params, "overlay": overlay,
             "samples": int(trace.n), "stride": stride, "data_span": (float(t[0]), float(t[-1]))}
 
@@ -124,7 +126,7 @@ def _record(fit: dict, index: int, run: str, t: np.ndarray, seconds: float,
             "final": final}
 
 
-def _worker(q, path: str, run: str, control: str, start: dict, height, rig_config: dict,
+def _worker(q, path: str, run: str, control: str, start: dict, height, settings: RigSettings,
             flags, every: float, max_samples: int, hold_tau_w: bool) -> None:
     """The worker process: collect blocks, fit at each checkpoint, append the records."""
     import models
@@ -144,7 +146,7 @@ def _worker(q, path: str, run: str, control: str, start: dict, height, rig_confi
         data = {c: rows[:, i] for i, c in enumerate(columns)}
         t0 = time.perf_counter()
         try:
-            out = fit_snapshot(data, control, start_params, height, rig_config, flags,
+            out = fit_snapshot(data, control, start_params, height, settings, flags,
                                hold_tau_w, max_samples)
         except Exception as exc:  # noqa: BLE001 - a failed fit is recorded, the run goes on
             rec = {"index": index, "time": float(rows[-1, 0]), "run": run, "error": str(exc),
@@ -193,12 +195,12 @@ class LiveFitter:
         protocol: the protocol run (history-only steps are not fitted).
         start: SDVESParams to start each fit from (u_c, and τ, w with ``hold_tau_w``, held).
         every: seconds of run time between fits (> 0).
-        control, height, rig_config: as for :func:`fit_snapshot`.
+        control, height, settings: as for :func:`fit_snapshot` (the rig's settings).
     Raises: ValueError for a non-positive or non-finite ``every``.
     """
 
     def __init__(self, folder: str | Path, protocol, start, *, every: float, control: str,
-                 height: float | None, rig_config: dict, hold_tau_w: bool = True,
+                 height: float | None, settings: RigSettings, hold_tau_w: bool = True,
                  max_samples: int = LIVE_FIT_MAX_SAMPLES):
         if not (math.isfinite(every) and every > 0):
             raise ValueError(f"live fit interval must be a positive time in s, got {every!r}")
@@ -212,7 +214,7 @@ class LiveFitter:
         self._q = ctx.Queue()
         self._proc = ctx.Process(target=_worker, daemon=True, name="softrig-live-fit",
                                  args=(self._q, str(self.path), str(self.folder), control,
-                                       start.as_dict(), height, rig_config, flags,
+                                       start.as_dict(), height, settings, flags,
                                        float(every), int(max_samples), hold_tau_w))
         self._proc.start()
         self._closed = False

@@ -23,6 +23,7 @@ import numpy as np
 
 import models
 from core.jsonio import to_jsonable
+from drivers.rig import SimSettings
 from models.prediction import STREAMING, FittedModel
 from models.sensitivities import covariance_matrix
 
@@ -91,13 +92,13 @@ class FitRecord:
     mtime: float
 
 
-def packing_params(rig_config: dict) -> models.SDVESParams | None:
-    """The simulated packing's SDVES parameters of a rig configuration (None for a real rig,
-    and for a simulated packing whose truth is not SDVES, e.g. the lab-like rigs)."""
-    sim = rig_config.get("sim", {})
-    if "params" not in sim or sim.get("truth", "sdves") != "sdves":
+def packing_params(sim: SimSettings | None) -> models.SDVESParams | None:
+    """The SDVES parameters of a rig's simulated packing (its ``[sim]`` table; None for a
+    real rig, and for a simulated packing whose truth is not SDVES, e.g. the lab-like
+    rigs)."""
+    if sim is None or sim.params is None or sim.truth != "sdves":
         return None
-    return models.params_from_spec(sim["params"])
+    return models.params_from_spec(sim.params)
 
 
 def choice_from_preset(name: str) -> ModelChoice:
@@ -219,14 +220,14 @@ def default_preset(protocol: Any) -> str:
     return models.PROTOCOL_PRESET.get(number, fallback) if isinstance(number, int) else fallback
 
 
-def resolve_model(spec: str | None, rig_name: str, rig_config: dict, protocol: Any,
+def resolve_model(spec: str | None, rig_name: str, sim: SimSettings | None, protocol: Any,
                   runs_dir: str | Path = "runs") -> ModelChoice:
     """The overlay's parameters for ``spec`` (see the module docstring for the rules).
 
     Raises ModelSourceError naming the source for an unknown preset, an unreadable file, a
     fit without SDVES parameters or a run folder without a fit.
     """
-    packing = packing_params(rig_config)
+    packing = packing_params(sim)
     if spec is None:
         if packing is not None:
             return ModelChoice(packing, None, {"kind": "simulated packing"},

@@ -14,6 +14,8 @@ import numpy as np
 
 import models
 from core.geometry import displacement_from_strain_3d, log_strain_from_displacement
+from drivers.limits import SafetyLimits
+from drivers.rig import RigSettings
 from protocols import DeviceRanges
 from protocols.engine import DryRunResult
 from protocols.runs import protocol_of_run
@@ -22,31 +24,45 @@ from .live_fit import LIVE_FIT_MAX_SAMPLES, fit_snapshot
 from .live_model import FittedLiveModel
 from .model_source import default_preset, packing_params, resolve_model
 
-__all__ = ["model_params_for", "live_model_for", "start_live_fitter",
+__all__ = ["recorded_settings", "model_params_for", "live_model_for", "start_live_fitter",
            "twin_dry_run",
-           "stress_geometry", "predict", "prediction_warnings", "model_overlay",
+           "predict", "prediction_warnings", "model_overlay",
            "protocol_of_run", "reported_ranges", "expected_rows", "fit_snapshot",
            "LIVE_FIT_MAX_SAMPLES"]
 
 
-def model_params_for(rig_config: dict, protocol, preset: str | None = None):
+def recorded_settings(metadata: Mapping[str, Any], fallback: RigSettings) -> RigSettings:
+    """The settings of the rig a run was recorded on (its metadata's checked ``rig.config``),
+    or ``fallback`` when the run recorded none or they no longer pass the schema."""
+    from rigs.schema import settings_of
+
+    config = (metadata.get("rig") or {}).get("config")
+    if not isinstance(config, Mapping):
+        return fallback
+    try:
+        return settings_of(dict(config))
+    except (ValueError, KeyError, TypeError):
+        return fallback
+
+
+def model_params_for(settings: RigSettings, protocol, preset: str | None = None):
     """SDVES parameters for overlays and previews: those of the model source ``preset`` (a
     Table II set, a fit.json or a run folder) if given, else the rig's simulated packing,
     else the protocol's literature preset. Raises KeyError/ValueError for a bad source."""
     if preset:  # a preset name, a fit.json or a run folder holding a fit
-        params = resolve_model(preset, "", rig_config, protocol).params
+        params = resolve_model(preset, "", settings.sim, protocol).params
         if params is None:
             raise ValueError(f"{preset} is a PLM fit: previews, dry runs and live fits use "
                              "SDVES parameters (choose an SDVES source)")
         return params
-    return packing_params(rig_config) or models.preset(default_preset(protocol))
+    return packing_params(settings.sim) or models.preset(default_preset(protocol))
 
 
 def live_model_for(rig, protocol, source: str | None,
                    runs_dir: str | Path = "runs") -> FittedLiveModel:
     """The live overlay for a run (see :func:`app.services.model_source.resolve_model` for
     ``source``: a preset name, a fit.json, a run folder, or None for the rig's default)."""
-    return FittedLiveModel(resolve_model(source, rig.name, rig.config, protocol, runs_dir),
+    return FittedLiveModel(resolve_model(source, rig.name, rig.settings.sim, protocol, runs_dir),
                            protocol=protocol)
 
 
@@ -57,9 +73,9 @@ def start_live_fitter(rig, protocol, folder, source: str | None, every: float,
     (see :func:`model_params_for`)."""
     from .live_fit import LiveFitter
 
-    start = model_params_for(rig.config, protocol, source)
+    start = model_params_for(rig.settings, protocol, source)
     return LiveFitter(folder, protocol, start, every=float(every), control=protocol.control,
-                      height=protocol.height, rig_config=rig.config, hold_tau_w=hold_tau_w)
+                      height=protocol.height, settings=rig.settings, hold_tau_w=hold_tau_w)
 
 
 def twin_dry_run(protocol, rig_config: dict, source: str,
@@ -79,14 +95,6 @@ def twin_dry_run(protocol, rig_config: dict, source: str,
     return dry_run(protocol, RunOptions(live_model=live), twin_factory=twin_factory(rig))
 
 
-def stress_geometry(rig_config: dict) -> tuple[float, float]:
-    """(effective area in m², packing length in m) of a stress-controlled rig with this
-    checked configuration, as the run engine takes them (:meth:`RigSettings.stress_geometry`)."""
-    from rigs.schema import settings_of
-
-    return settings_of(rig_config).stress_geometry()
-
-
 def _grid(protocol, n: int) -> np.ndarray:
     """Strictly increasing times covering the plan: ``n`` even samples plus every step
     boundary (and a point just before each pressure step, so a step stays a step)."""
@@ -101,7 +109,7 @@ def _grid(protocol, n: int) -> np.ndarray:
     return t[(t >= 0) & (t <= dur)]
 
 
-def predict(protocol, params, rig_config: dict, n: int = 4000) -> dict:
+def predict(protocol, params, settings: RigSettings, n: int = 4000) -> dict:
     """The SDVES response to the planned setpoint (what the preview shows).
 
     Strain control: force (N) for u = setpoint strain × height (no contact search, the
@@ -114,14 +122,14 @@ def predict(protocol, params, rig_config: dict, n: int = 4000) -> dict:
     t = _grid(protocol, n)
     sp = np.asarray(protocol.setpoint(t), dtype=float)
     if protocol.control == "strain":
-        height = protocol.height or rig_config.get("sim", {}).get("height")
+        height = protocol.height or (settings.sim.height if settings.sim else None)
         if height is None:
             raise ValueError("the protocol has no packing height and the rig file gives none")
         response = models.sdves_force(t, displacement_from_strain_3d(sp, float(height)),
                                       params, u_before=0.0)
         quantity = "force"
     else:
-        area, length = stress_geometry(rig_config)
+        area, length = settings.stress_geometry()
         u = models.displacement_from_force(t, sp * area, params)
         response = log_strain_from_displacement(u, length)
         quantity = "strain"
@@ -130,15 +138,14 @@ def predict(protocol, params, rig_config: dict, n: int = 4000) -> dict:
             "final": float(response[-1]), "duration": float(protocol.duration)}
 
 
-def prediction_warnings(pred: dict, protocol, rig_config: dict,
+def prediction_warnings(pred: dict, protocol, limits: SafetyLimits,
                         max_force: float | None = None,
                         max_strain: float | None = None) -> list[str]:
     """Plain-language warnings about a prediction: a safety limit the run would trip, a
     tensile force (the plate may lose contact), a strain beyond the rig's limit."""
-    exp = rig_config.get("limits", {})
     out = []
     if pred["quantity"] == "force":
-        limit = max_force if max_force is not None else exp.get("max_force")
+        limit = max_force if max_force is not None else limits.max_force
         if limit is not None and pred["peak"] > float(limit):
             out.append(f"predicted peak force {pred['peak']:.4g} N exceeds the rig's "
                        f"max_force {float(limit):.4g} N: the run would trip")
@@ -149,7 +156,7 @@ def prediction_warnings(pred: dict, protocol, rig_config: dict,
             out.append(f"the model predicts a tensile force ({pred['minimum']:.3g} N) while "
                        f"unloading: the plate may lose contact")
     else:
-        limit = max_strain if max_strain is not None else exp.get("max_strain")
+        limit = max_strain if max_strain is not None else limits.max_strain
         if limit is not None and pred["peak"] > float(limit):
             out.append(f"predicted peak strain {100 * pred['peak']:.4g} % exceeds the rig's "
                        f"max_strain {100 * float(limit):.4g} %: the run would trip")
@@ -157,7 +164,7 @@ def prediction_warnings(pred: dict, protocol, rig_config: dict,
 
 
 def model_overlay(data: dict, control: str, params, height: float | None,
-                  rig_config: dict) -> np.ndarray:
+                  settings: RigSettings) -> np.ndarray:
     """The SDVES overlay of recorded data with other parameters (history, fits).
 
     Strain control: model force (N) for u = measured strain × height. Stress control: model
@@ -170,7 +177,7 @@ def model_overlay(data: dict, control: str, params, height: float | None,
             raise ValueError("the run has no packing height")
         return models.sdves_force(t, displacement_from_strain_3d(data["strain"], float(height)),
                                   params, u_before=0.0)
-    _, length = stress_geometry(rig_config)
+    _, length = settings.stress_geometry()
     u = models.displacement_from_force(t, np.asarray(data["force"], dtype=float), params)
     return log_strain_from_displacement(u, length)
 
@@ -197,14 +204,17 @@ def reported_ranges(roles: Iterable[str], reported: Mapping[str, Mapping[str, An
         pressure_limits=None if limits is None else (float(limits[0]), float(limits[1])))
 
 
-def expected_rows(protocol, rig_config: dict) -> int:
+def expected_rows(protocol, settings: RigSettings) -> int:
     """Rows to preallocate for a run's in-memory buffers: about what the run records, at most
     2**21 (the buffers grow by doubling beyond)."""
-    dev = rig_config.get("devices", {})
+    def setting(role: str, key: str, default: float) -> float:
+        spec = settings.devices.get(role)
+        return float(spec.settings.get(key, default)) if spec is not None else default
+
     if protocol.control == "strain":
-        rate = float(dev.get("force", {}).get("rate", 1000.0))
+        rate = setting("force", "rate", 1000.0)
     else:
-        rate = float(protocol.frame_rate or dev.get("strain", {}).get("frame_rate", 10.0))
+        rate = float(protocol.frame_rate or setting("strain", "frame_rate", 10.0))
     rows = protocol.duration * rate * 1.3 + 10_000
     return int(min(rows, 1 << 21)) if math.isfinite(rows) else 1 << 16
 

@@ -110,12 +110,13 @@ def plan_sweep(protocol: str, rig: str, *, vary: Sequence[str] = (),
     Raises SweepError (or the protocol's/rig's own error) naming the option and value.
     """
     import protocols
-    from rigs import load_rig_config
+    from rigs import describe_rig, load_rig_config
 
     axes = [("set", *parse_axis(v, "--vary")) for v in vary] + \
            [("truth", *parse_axis(v, "--truth")) for v in truth]
-    config, source = load_rig_config(rig)
-    if config.get("clock", {}).get("type") != "virtual" or "sim" not in config:
+    config, source = load_rig_config(rig)     # the [sim] table is edited per point
+    described = describe_rig(config, source=source)
+    if described.settings.clock.kind != "virtual" or described.settings.sim is None:
         raise SweepError(f"{source}: sweeps run on simulated rigs with a virtual clock "
                          "(e.g. sim-3d, sim-3d-lab, sim-2d, sim-2d-lab)")
     for kind, key, _ in axes:
