@@ -1,5 +1,5 @@
-"""Time to draw a run's figure (``run.png``, app.services.figures.run_figure) for the README's main job,
-against a baseline measured in the same benchmark run (issue 28: <= 0.5 s).
+"""Time to draw a run's figure (``run.png``, app.services.figures.run_figure) for the README's
+main job, against a baseline measured in the same benchmark run (issue 28: <= 0.5 s).
 
     python benchmarks/bench_figure.py [--run RUN_DIR] [--repeat 5]
 
@@ -65,8 +65,13 @@ def main(argv: list[str] | None = None) -> int:
         import matplotlib.backends.backend_agg  # noqa: F401  (before timing, as in a run)
         import matplotlib.figure  # noqa: F401
 
-        from app.services.figures import (FIGURE_BLOCKS, RUN_FIGURE_DPI, RUN_FIGURE_SIZE,
-                                          agg_figure, run_figure)
+        from app.services.figures import (
+            FIGURE_BLOCKS,
+            RUN_FIGURE_DPI,
+            RUN_FIGURE_SIZE,
+            agg_figure,
+            run_figure,
+        )
         from rundata.runfile import open_run
 
         run = open_run(folder)

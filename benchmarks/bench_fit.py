@@ -34,8 +34,8 @@ except ImportError:  # not installed: run from the checkout
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
     import models
 
-from models.fit import Trace, fit_model, fit_models  # noqa: E402
 from app.services.run_traces import trace_from_run  # noqa: E402
+from models.fit import Trace, fit_model, fit_models  # noqa: E402
 
 
 def p1_trace(rate: float, seed: int, params) -> tuple[Trace, np.ndarray]:
@@ -54,9 +54,9 @@ def speed(no_rig: bool) -> None:
             tr, _ = p1_trace(100.0, 0, par)
             source = "synthetic Protocol 1 (numpy path)"
         else:
-            from rigs import build_rig
             from protocols import standard
-            from protocols.engine import RunOptions, Runner
+            from protocols.engine import Runner, RunOptions
+            from rigs import build_rig
 
             rig = build_rig("sim-3d", seed=1)
             t0 = time.perf_counter()

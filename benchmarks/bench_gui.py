@@ -148,9 +148,9 @@ def main() -> int:
     args = ap.parse_args()
 
     app = make_app([])
-    from app.gui.main_window import MainWindow
-
     from PyQt6 import QtCore
+
+    from app.gui.main_window import MainWindow
 
     window = MainWindow(rig="sim-3d", auto_connect=False, runs_dir="/tmp/softrig-bench-runs",
                         settings=QtCore.QSettings("/tmp/softrig-bench-gui.ini",

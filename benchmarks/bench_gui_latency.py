@@ -135,8 +135,8 @@ def wait_for(app, condition, timeout: float = 60.0) -> None:
 def write_long_run(folder: Path, rows: int) -> Path:
     """A strain-controlled run folder of ``rows`` samples (synthetic Protocol-1-like data)."""
     import protocols
-    from rundata.recorder import Recorder
     from protocols.engine import STRAIN_COLUMNS
+    from rundata.recorder import Recorder
 
     proto = protocols.standard("p1")
     rec = Recorder(folder, STRAIN_COLUMNS,

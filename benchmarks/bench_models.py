@@ -44,8 +44,15 @@ try:
 except ImportError:  # not installed: run from the checkout
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from models import (SDVESStream, displacement_from_force, kv_force, maxwell_force,  # noqa: E402
-                    preset, sdves_force, sls_force)
+from models import (  # noqa: E402
+    SDVESStream,
+    displacement_from_force,
+    kv_force,
+    maxwell_force,
+    preset,
+    sdves_force,
+    sls_force,
+)
 from models._kernels import backend  # noqa: E402
 
 

@@ -24,8 +24,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import numpy as np  # noqa: E402
 
 import protocols  # noqa: E402
+from protocols.engine import Runner, RunOptions  # noqa: E402
 from rigs import build_rig  # noqa: E402
-from protocols.engine import RunOptions, Runner  # noqa: E402
 
 
 def bare_samples(n: int, block: int) -> float:

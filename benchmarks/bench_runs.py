@@ -66,12 +66,13 @@ def cpu():
 
 import numpy as np
 if op != "read_once":
-    import h5py, matplotlib, scipy.optimize, models, app.cli, app.services.figures, app.services.fit_figures
+    import h5py, matplotlib, scipy.optimize, models, app.cli
+    import app.services.figures, app.services.fit_figures
     import models.analysis, app.services.run_traces, rundata.export
     from app.gui.main_window import HISTORY_MAX_ROWS
     matplotlib.use("Agg")
     import matplotlib.pyplot
-    import app.services.calibrate, app.services.commission, app.cli.lab   # what build_parser imports
+    import app.services.calibrate, app.services.commission, app.cli.lab  # build_parser's
     t = np.linspace(0, 10, 100); u = 1e-4 * t
     models.sdves_force(t, u, models.preset("1a"), u_before=0.0)      # numba kernels warm
     models.fit.fit_model("sdves", [models.fit.Trace(t, u, 1e3 * u)], fixed={{"u_c": 2.6e-3}})
@@ -122,8 +123,8 @@ def synthetic_run(folder: Path, rows: int, chunk: int = 1_000_000) -> None:
     """A Protocol-2-like strain-control run of ``rows`` samples at 100 Hz, written in
     chunks (bounded memory whatever ``rows``)."""
     import models
-    from rundata.recorder import Recorder
     from protocols.engine import STRAIN_COLUMNS
+    from rundata.recorder import Recorder
 
     height, rate, hz = 0.0912, 2e-3, 100.0
     hold = 3000.0

@@ -28,7 +28,7 @@ import numpy as np  # noqa: E402
 import protocols  # noqa: E402
 from app.services.live_model import FittedLiveModel  # noqa: E402
 from app.services.model_source import resolve_model  # noqa: E402
-from protocols.engine import TRIP_CHUNK, RunOptions, Runner  # noqa: E402
+from protocols.engine import TRIP_CHUNK, Runner, RunOptions  # noqa: E402
 from rigs import build_rig  # noqa: E402
 
 RUNS = (("p1", "sim-3d"), ("p8", "sim-2d"))

@@ -106,11 +106,19 @@ import weakref
 from collections import deque
 from typing import Any
 
-from .clock import Clock
 from core import settings as kinds
 from core.settings import Setting
-from .errors import (ConnectionLost, DeviceError, DeviceNotAvailable, DeviceTimeout,
-                     LimitExceeded, NotReady, ReplyError)
+
+from .clock import Clock
+from .errors import (
+    ConnectionLost,
+    DeviceError,
+    DeviceNotAvailable,
+    DeviceTimeout,
+    LimitExceeded,
+    NotReady,
+    ReplyError,
+)
 from .interfaces import DeviceInfo, PressureController, check_reading_rate
 from .settings import finite, integer
 

@@ -30,15 +30,14 @@ from __future__ import annotations
 
 import abc
 import math
-from dataclasses import dataclass, field
 from collections.abc import Callable
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
 from .clock import Clock
-from .errors import (ConnectionLost, DeviceError, DeviceTimeout, LimitExceeded, NotReady,
-                     ReplyError)
+from .errors import ConnectionLost, DeviceError, DeviceTimeout, LimitExceeded, NotReady, ReplyError
 
 #: a read-back value in a SafeOutcome: a position (m), a pressure (Pa), a flag, or None when
 #: it could not be read
@@ -355,7 +354,8 @@ class Stage(Device):
         return x
 
     def wait_until_still(self, clock: Clock, timeout: float = 60.0, poll: float = 0.01) -> None:
-        """Poll ``is_moving`` on ``clock`` until the move ends; DeviceTimeout after ``timeout`` s."""
+        """Poll ``is_moving`` on ``clock`` until the move ends; DeviceTimeout after
+        ``timeout`` s."""
         deadline = clock.now() + timeout
         while self.is_moving():
             if clock.now() > deadline:

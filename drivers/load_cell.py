@@ -42,11 +42,11 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from core import settings as kinds
 from core.jsonio import write_json
+from core.settings import Setting
 
 from .settings import finite, positive
-from core import settings as kinds
-from core.settings import Setting
 
 log = logging.getLogger(__name__)
 

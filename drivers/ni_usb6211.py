@@ -75,14 +75,21 @@ from typing import Any
 
 import numpy as np
 
-from .clock import Clock
 from core import settings as kinds
 from core.settings import Setting
-from .load_cell import LOAD_CELL_SETTINGS
-from .errors import (BufferOverflow, ConnectionLost, DeviceError, DeviceNotAvailable,
-                     DeviceTimeout, LimitExceeded, NotReady)
+
+from .clock import Clock
+from .errors import (
+    BufferOverflow,
+    ConnectionLost,
+    DeviceError,
+    DeviceNotAvailable,
+    DeviceTimeout,
+    LimitExceeded,
+    NotReady,
+)
 from .interfaces import DeviceInfo, ForceSensor, SampleBlock
-from .load_cell import LoadCellCalibration
+from .load_cell import LOAD_CELL_SETTINGS, LoadCellCalibration
 from .settings import finite, integer, positive
 
 log = logging.getLogger(__name__)

@@ -58,15 +58,25 @@ from typing import Any, Callable, Iterator, TypeVar
 import numpy as np
 import serial
 
+from core import settings as kinds
+from core.settings import Setting
+
 from . import gcs_recording
 from .clock import Clock, MonotonicClock
-from .errors import (ConnectionLost, DeviceError, DeviceTimeout, LimitExceeded,
-                     LimitSwitchError, MotionError, NotReady, ReplyError, WrongDevice)
+from .errors import (
+    ConnectionLost,
+    DeviceError,
+    DeviceTimeout,
+    LimitExceeded,
+    LimitSwitchError,
+    MotionError,
+    NotReady,
+    ReplyError,
+    WrongDevice,
+)
 from .gcs_errors import error_text
 from .interfaces import DeviceInfo, Stage, StageHealth
 from .settings import integer, positive
-from core import settings as kinds
-from core.settings import Setting
 
 try:  # termios.error is raised by pyserial's flush calls on a vanished port (POSIX only)
     import termios as _termios

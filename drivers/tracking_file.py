@@ -51,9 +51,10 @@ from typing import BinaryIO
 
 import numpy as np
 
-from .clock import Clock
 from core import settings as kinds
 from core.settings import Setting
+
+from .clock import Clock
 from .errors import ConnectionLost, DeviceNotAvailable, DeviceTimeout, NotReady, ReplyError
 from .interfaces import DeviceInfo, SampleBlock, StrainSensor, global_strain
 

@@ -140,7 +140,7 @@ def _bisect_newton(lo, glo, hi, ghi, F, A, B, u_prev, a, k, b, u_c):
         if (gx < 0.0) == (glo < 0.0):
             lo, glo = x, gx
         else:
-            hi, ghi = x, gx
+            hi = x
         if hi - lo <= 4e-16 * max(abs(hi), abs(lo)):
             break
         xn = x - gx / dg if math.isfinite(dg) and dg != 0.0 else 0.5 * (lo + hi)

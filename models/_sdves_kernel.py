@@ -20,7 +20,8 @@ variation of u over about 2τ. A segment longer than τ is cut at t_n − τ by 
 
 State (all arrays of one capacity ``cap``): per knot i
     T, U    time (s) and displacement (m)
-    SI, SK  for the current block: ∫ over segment (i−1, i] of (u − r)·e^{λ(α−T_i)} and of e^{λ(α−T_i)}
+    SI, SK  for the current block: ∫ over segment (i−1, i] of (u − r)·e^{λ(α−T_i)} and of
+            e^{λ(α−T_i)}
     E       current block: e^{λ(T_i − A)};  previous block: e^{λ(T_i − A)} (≤ 1 for w > 0)
     Q       current block: ∫_A^{T_i} (u − r) e^{λ(α − A)} dα;  previous block: ∫_{T_i}^A (same)
     TD, TE  uniform path: the table e^{λ·TD[k]} = TE[k] of anchor weights by offset k
@@ -57,7 +58,6 @@ import numpy as np
 
 from ._codes import BAD_VALUE, FORWARD, NEED_ROOM, NOT_INCREASING, OK
 from ._phi import exp_inline, phi12_psi
-
 
 #: unsigned array indices: numba then omits the wrap-around of negative indices (every index
 #: here is >= 0), a fifth of the loop's time
@@ -475,7 +475,8 @@ def _advance(f, ist, t, x, out, out_visc, pf, pi, forward, h0):
         if ui > 0.0:
             # J = alpha0 + beta (u − uref): the difference first keeps round-off relative to
             # the variation of u, not to u itself
-            fv = visc_scale * fast_pow(ui * inv_uc, b, b_int, b_half) * (alpha0 + beta * (ui - uref))
+            fv = visc_scale * fast_pow(ui * inv_uc, b, b_int, b_half) * \
+                (alpha0 + beta * (ui - uref))
             fe = k * fast_pow(ui, a, a_int, a_half)
         else:
             fv = 0.0

@@ -55,8 +55,16 @@ import math
 import numba as nb
 import numpy as np
 
-from ._codes import (BAD_VALUE, FORWARD, INVERSE, NEED_ROOM, NOT_INCREASING, OK, SENS_ROWS,
-                     SENS_ROWS_INVERSE)
+from ._codes import (
+    BAD_VALUE,
+    FORWARD,
+    INVERSE,
+    NEED_ROOM,
+    NOT_INCREASING,
+    OK,
+    SENS_ROWS,
+    SENS_ROWS_INVERSE,
+)
 from ._phi import chi, phi12_psi
 from ._sdves_kernel import fast_pow, solve_displacement
 

@@ -79,8 +79,7 @@ from __future__ import annotations
 from .fitting.evaluate import inverse_prediction, model_displacement, model_force
 from .fitting.optimise import fit_model, fit_models
 from .fitting.results import FitResult, comparison_table
-from .fitting.spec import (DEFAULT_U_C, MODEL_PARAMS, PARAM_UNITS, FitError,
-                           parse_param_value)
+from .fitting.spec import DEFAULT_U_C, MODEL_PARAMS, PARAM_UNITS, FitError, parse_param_value
 from .fitting.traces import Trace, force_floor, noise_sigma
 
 __all__ = ["Trace", "FitResult", "FitError", "fit_model", "fit_models", "comparison_table",

@@ -19,7 +19,8 @@ minimised. Its band's first part, σ_θ, is the uncertainty of what it is comput
   [u_el(F − 2σ_F), u_el(F + 2σ_F)] halved — near F = 0 the inverse is steepest and a few Pa of
   pressure noise move the predicted contact by micrometres (:func:`input_noise_sd`).
 
-The second part, the model discrepancy, is :meth:`FittedModel.discrepancy_for`. Sensitivities: SDVES exact (:mod:`models.sensitivities`); PLM by central
+The second part, the model discrepancy, is :meth:`FittedModel.discrepancy_for`.
+Sensitivities: SDVES exact (:mod:`models.sensitivities`); PLM by central
 differences of streams run alongside at θ ± h (relative step :data:`FD_STEP`, each
 perturbed model its own stream, so a live prediction stays O(1) per sample; the contact rule
 and the inverse have no closed-form derivative); the classic models (batch only) by central
@@ -39,8 +40,7 @@ from .fitting.evaluate import input_noise_sd, model_force, sdves_params
 from .fitting.spec import MODEL_PARAMS
 from .plm import PLMDisplacementStream, PLMStream
 from .plm_spectrum import plm_params
-from .sensitivities import (SENSITIVITY_PARAMS, InverseSensitivityStream,
-                            SensitivityStream)
+from .sensitivities import SENSITIVITY_PARAMS, InverseSensitivityStream, SensitivityStream
 
 __all__ = ["FittedModel", "ForcePrediction", "DisplacementPrediction", "FD_STEP",
            "band_sd", "STREAMING", "input_noise_sd"]

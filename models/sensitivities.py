@@ -27,10 +27,10 @@ from typing import Sequence
 
 import numpy as np
 
-from ._inputs import as_arrays, finite_scalar
-from .params import SDVESParams
 from ._codes import FORWARD, INVERSE, SENS_ROWS, SENS_ROWS_INVERSE
+from ._inputs import as_arrays, finite_scalar
 from ._kernels import kernel
+from .params import SDVESParams
 from .sdves import KernelRun, initial_capacity
 
 #: Column order of the sensitivities and of the 7×7 covariance (SDVESParams' fields).
@@ -94,9 +94,9 @@ class _SensRun(KernelRun):
 
     def block(self, t: np.ndarray, x: np.ndarray, cov: np.ndarray, with_sd: bool,
               names=("t", "u")) -> tuple[np.ndarray, ...]:
-        """Process one block (t, x of shape (n,), as :func:`as_arrays` returns them): (y, S) with y shape (n,) and S shape
-        (n, 7), and with ``with_sd`` the triple (y, S, sd); ValueError (state unchanged) for
-        bad samples."""
+        """Process one block (t, x of shape (n,), as :func:`as_arrays` returns them): (y, S)
+        with y shape (n,) and S shape (n, 7), and with ``with_sd`` the triple (y, S, sd);
+        ValueError (state unchanged) for bad samples."""
         out = np.empty_like(t)
         sens = np.empty((t.shape[0], 7))
         sd = np.empty_like(t) if with_sd else np.empty(0)

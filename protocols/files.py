@@ -67,10 +67,19 @@ from typing import Any
 from core.tomllines import key_lines, line_for, syntax_error
 from core.units import UNITS, quantity_text
 
-from .plan import (CONTACT_FIELDS, SEGMENT_FIELDS, ContactSearch, Protocol, ProtocolError,
-                   protocol_from_dict, segment_from_dict, strain_protocol, stress_protocol)
-from .standard import STANDARD_NAMES, standard, standard_parameters
+from .plan import (
+    CONTACT_FIELDS,
+    SEGMENT_FIELDS,
+    ContactSearch,
+    Protocol,
+    ProtocolError,
+    protocol_from_dict,
+    segment_from_dict,
+    strain_protocol,
+    stress_protocol,
+)
 from .quantities import parse_count, parse_quantity
+from .standard import STANDARD_NAMES, standard, standard_parameters
 
 __all__ = ["load_protocol", "protocol_from_source", "load_toml", "loads_toml", "dump_toml",
            "save_toml", "key_lines"]

@@ -60,16 +60,27 @@ then 5–10 min rest) and the 3D contact search; script them, or see ``ContactSe
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 from collections.abc import Sequence
+from dataclasses import dataclass
 from typing import Any, Callable
 
 import numpy as np
 
-from .plan import (Protocol, ProtocolError, cycle, hold, pressure_hold, pressure_step, ramp,
-                   repeat, sine, strain_protocol, stress_protocol)
 from core.units import DIMENSIONS
 
+from .plan import (
+    Protocol,
+    ProtocolError,
+    cycle,
+    hold,
+    pressure_hold,
+    pressure_step,
+    ramp,
+    repeat,
+    sine,
+    strain_protocol,
+    stress_protocol,
+)
 from .quantities import parse_quantity
 
 __all__ = ["standard", "list_standard", "standard_parameters", "STANDARD_NAMES", "Param",

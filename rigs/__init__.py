@@ -6,8 +6,17 @@ from __future__ import annotations
 from drivers.limits import SafetyLimits
 from drivers.rig import Rig, RigConfigError
 
-from .compose import (BUILTIN_RIGS, RigDescription, build_rig, builtin_rig_path,
-                      describe_rig, load_rig_config, read_rig_file, twin_config, twin_factory)
+from .compose import (
+                      BUILTIN_RIGS,
+                      RigDescription,
+                      build_rig,
+                      builtin_rig_path,
+                      describe_rig,
+                      load_rig_config,
+                      read_rig_file,
+                      twin_config,
+                      twin_factory,
+)
 
 __all__ = ["BUILTIN_RIGS", "Rig", "RigConfigError", "RigDescription", "SafetyLimits",
            "build_rig", "builtin_rig_path", "describe_rig", "load_rig_config", "read_rig_file",

@@ -7,9 +7,9 @@ both, collects them. Neither package names the other.
 from __future__ import annotations
 
 import importlib
+from collections.abc import Mapping
 from dataclasses import dataclass
 from functools import cache
-from collections.abc import Mapping
 from typing import Any, Callable
 
 from core.settings import Setting

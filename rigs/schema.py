@@ -23,8 +23,15 @@ from core.tomllines import key_lines, line_for
 from core.validate import ValidationError, closest, finite
 from drivers.limits import SafetyLimits
 from drivers.load_cell import LoadCellSettings
-from drivers.rig import (ROLES, ClockSettings, DeviceSpec, ExperimentSettings, RigConfigError,
-                         RigSettings, SimSettings)
+from drivers.rig import (
+    ROLES,
+    ClockSettings,
+    DeviceSpec,
+    ExperimentSettings,
+    RigConfigError,
+    RigSettings,
+    SimSettings,
+)
 
 from . import registry
 

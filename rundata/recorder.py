@@ -36,8 +36,7 @@ import numpy as np
 
 from core.jsonio import to_jsonable, write_json
 
-from .runfile import (FINAL_STATUSES, HEADER_SIZE, MAGIC, RunFile, encode_header,  # noqa: F401
-                      open_run)
+from .runfile import FINAL_STATUSES, HEADER_SIZE, MAGIC, RunFile, encode_header, open_run  # noqa: F401
 
 #: bytes kept free in a run folder from its start for the final metadata.json (a run that
 #: fills the disk can still write how it ended); released just before that write

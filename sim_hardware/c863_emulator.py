@@ -29,6 +29,7 @@ from typing import Any
 
 from .c863_model import C863Model, ClockLike, WallClock
 
+
 # ------------------------------------------------------------------------------ faults
 def garble(reply: bytes) -> bytes:
     """A corrupted copy of a reply: still one complete reply (ends in a bare LF, keeps the

@@ -55,11 +55,18 @@ import time
 from dataclasses import dataclass
 from typing import Callable, Protocol
 
-from .c863_recorder import (POINTS, RECORD_OPTIONS, TABLES, TRIGGER_DEFAULT,
-                            TRIGGER_NEXT_COMMAND, TRIGGER_OPTIONS, TRIGGER_POSITION_COMMAND,
-                            DataRecorder)
-from .trapezoid import MovePlan, plan_brake, plan_move
+from .c863_recorder import (
+    POINTS,
+    RECORD_OPTIONS,
+    TABLES,
+    TRIGGER_DEFAULT,
+    TRIGGER_NEXT_COMMAND,
+    TRIGGER_OPTIONS,
+    TRIGGER_POSITION_COMMAND,
+    DataRecorder,
+)
 from .servo_loop import ErrorState, ServoSpan, next_start
+from .trapezoid import MovePlan, plan_brake, plan_move
 
 
 class ClockLike(Protocol):

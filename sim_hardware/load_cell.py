@@ -24,16 +24,16 @@ import math
 
 import numpy as np
 
+from core import settings as kinds
+from core.settings import Setting
 from drivers.clock import Clock
 from drivers.errors import BufferOverflow, DeviceTimeout, LimitExceeded, NotReady
 from drivers.interfaces import DeviceInfo, ForceSensor, SampleBlock
 from drivers.load_cell import LOAD_CELL_SETTINGS, LoadCellCalibration
-from core import settings as kinds
-from core.settings import Setting
 from drivers.settings import finite
 
-from .faults import FAULT_PLAN, arm_plan
 from .device import ReadingFaults, SimSampler
+from .faults import FAULT_PLAN, arm_plan
 from .packing import shared_truth
 
 RANGES = (0.2, 1.0, 5.0, 10.0)

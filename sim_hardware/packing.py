@@ -20,7 +20,7 @@ import numpy as np
 import models
 from core.geometry import log_strain_from_displacement
 from drivers.rig import SimSettings
-from models.plm import (PLMDisplacementStream, PLMParams, PLMStream, plm_params_from_spec)
+from models.plm import PLMDisplacementStream, PLMParams, PLMStream, plm_params_from_spec
 
 #: The packing truths a rig file's [sim] table can choose with ``truth``.
 TRUTHS = ("sdves", "plm")

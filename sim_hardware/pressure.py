@@ -13,15 +13,14 @@ import math
 
 import numpy as np
 
-from drivers.clock import Clock
 from core import settings as kinds
 from core.settings import Setting
+from drivers.clock import Clock
 from drivers.interfaces import DeviceInfo, PressureController, check_reading_rate
 
-from .faults import FAULT_PLAN, arm_plan
 from .device import ReadingFaults, SimDevice
+from .faults import FAULT_PLAN, arm_plan
 from .packing import shared_truth
-
 
 #: s of setpoint history kept for :meth:`SimPressureController.true_pressures` (the strain
 #: camera looks back one frame); older changes are forgotten in batches of as much again.

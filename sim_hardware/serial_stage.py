@@ -10,9 +10,9 @@ from typing import Any
 
 import numpy as np
 
-from drivers.pi_c863 import DRIVER_SETTINGS, C863Stage
 from core import settings as kinds
 from core.settings import Setting
+from drivers.pi_c863 import DRIVER_SETTINGS, C863Stage
 
 from .c863_emulator import C863Emulator
 from .packing import shared_truth

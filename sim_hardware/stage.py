@@ -10,17 +10,16 @@ reference or recovery); after a fault or a servo drop moves are refused until
 simulated devices and the tests read)."""
 from __future__ import annotations
 
-
 import numpy as np
 
-from drivers.clock import Clock
 from core import settings as kinds
 from core.settings import Setting
+from drivers.clock import Clock
 from drivers.errors import DeviceError, LimitSwitchError, MotionError, NotReady
 from drivers.interfaces import DeviceInfo, Stage, StageHealth
 
 from .device import SimDevice
-from .faults import STAGE_FAULTS, FAULT_PLAN, arm_plan
+from .faults import FAULT_PLAN, STAGE_FAULTS, arm_plan
 from .motion import Trajectory
 from .packing import shared_truth
 

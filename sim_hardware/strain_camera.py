@@ -6,14 +6,14 @@ import math
 
 import numpy as np
 
-from drivers.clock import Clock
 from core import settings as kinds
 from core.settings import Setting
+from drivers.clock import Clock
 from drivers.errors import NotReady
 from drivers.interfaces import DeviceInfo, SampleBlock, StrainSensor
 
-from .faults import FAULT_PLAN, arm_plan
 from .device import ReadingFaults, SimSampler
+from .faults import FAULT_PLAN, arm_plan
 from .packing import shared_truth
 
 

@@ -51,10 +51,9 @@ from dataclasses import dataclass, field
 from typing import Callable
 from unittest import mock
 
-import numpy as np
-
 import nidaqmx
 import nidaqmx.utils
+import numpy as np
 from nidaqmx._base_interpreter import BaseInterpreter
 from nidaqmx.errors import DaqError, DaqNotFoundError, DaqReadError
 

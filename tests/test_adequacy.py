@@ -7,8 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from app.services.adequacy import (LAMBDA, THRESHOLD, Z_CLIP, AdequacyMonitor,
-                                   flag_of_columns)
+from app.services.adequacy import LAMBDA, THRESHOLD, Z_CLIP, AdequacyMonitor, flag_of_columns
 
 
 def loop_reference(t, z, w):

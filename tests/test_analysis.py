@@ -15,10 +15,20 @@ import pytest
 
 import models
 import protocols
-from models.analysis import (analyze, cycle_energies, decompose_force, dissipation_power_law,
-                             find_holds, fit_exponential_relaxation, minimum_force,
-                             peak_force_vs_rate, power_law, relaxation_analysis,
-                             split_cycles, turning_points)
+from models.analysis import (
+    analyze,
+    cycle_energies,
+    decompose_force,
+    dissipation_power_law,
+    find_holds,
+    fit_exponential_relaxation,
+    minimum_force,
+    peak_force_vs_rate,
+    power_law,
+    relaxation_analysis,
+    split_cycles,
+    turning_points,
+)
 
 
 def triangle(t, amplitude, period, base=0.0):

@@ -9,10 +9,10 @@ import pytest
 
 import models
 import protocols
-from rigs import build_rig
-from models.analysis import AnalysisReport, analyze, peak_force_vs_rate
-from protocols.engine import RunOptions, Runner
 from app.services.run_traces import trace_from_run
+from models.analysis import AnalysisReport, analyze, peak_force_vs_rate
+from protocols.engine import Runner, RunOptions
+from rigs import build_rig
 
 
 @pytest.fixture(scope="module")

@@ -29,11 +29,15 @@ import numpy as np
 import pytest
 
 import models
-from models import _kernels
-from models import build_kernels
+from models import _kernels, build_kernels
 from models.classic import kv_force, maxwell_force, sls_force
-from models.plm import (PLMDisplacementStream, PLMParams, PLMStream,
-                        plm_displacement_from_force, plm_force)
+from models.plm import (
+    PLMDisplacementStream,
+    PLMParams,
+    PLMStream,
+    plm_displacement_from_force,
+    plm_force,
+)
 from models.sensitivities import SensitivityStream, sensitivity
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -396,8 +400,8 @@ def package_copy(tmp_path_factory, aot_path):
 def _probe(root: Path, calls: str = ONE_KERNEL, **env) -> tuple[str, bool, str]:
     e = {k: v for k, v in os.environ.items() if k != _kernels.NO_AOT_ENV}
     e.update(PYTHONPATH=str(root), NUMBA_CACHE_DIR=str(root / ".numba"), **env)
-    r = subprocess.run([sys.executable, "-c", PROBE.format(calls=calls)], cwd=root, env=e, capture_output=True,
-                       text=True, timeout=600)
+    r = subprocess.run([sys.executable, "-c", PROBE.format(calls=calls)], cwd=root, env=e,
+                       capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stderr
     first, reason = r.stdout.splitlines()[:2]
     name, numba_loaded = first.split()

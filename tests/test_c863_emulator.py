@@ -23,11 +23,16 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from drivers.clock import MonotonicClock, VirtualClock
-from drivers.errors import (ConnectionLost, DeviceTimeout, LimitExceeded, NotReady,
-                            ReplyError, WrongDevice)
+from drivers.errors import (
+    ConnectionLost,
+    DeviceTimeout,
+    LimitExceeded,
+    NotReady,
+    ReplyError,
+    WrongDevice,
+)
 from drivers.gcs_errors import CONTROLLER_ERRORS
-from drivers.pi_c863 import (C863Stage, LimitSwitchError, MotionError, decode_reply,
-                             find_reply_end)
+from drivers.pi_c863 import C863Stage, LimitSwitchError, MotionError, decode_reply, find_reply_end
 from sim_hardware.c863_emulator import C863Emulator, garble
 from sim_hardware.c863_model import COMMAND_HELP, ERROR_NAMES, PARAMETERS, C863Model
 from sim_hardware.trapezoid import plan_brake, plan_move

@@ -11,8 +11,8 @@ import pytest
 
 from drivers.clock import VirtualClock
 from sim_hardware.c863_model import C863Model
-from sim_hardware.trapezoid import plan_move
 from sim_hardware.servo_loop import ErrorState, ServoSpan, next_start
+from sim_hardware.trapezoid import plan_move
 
 
 def model(**kw):

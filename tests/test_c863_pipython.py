@@ -19,7 +19,6 @@ from pipython.pidevice.interfaces.pisocket import PISocket
 from sim_hardware.c863_emulator import C863Emulator
 
 
-
 def _emulator(**extra):
     """The emulator on a 5 mm travel with fast moves, started; stopped at the end."""
     emulator = C863Emulator(travel=(0.0, 5.0), initial_position=1.0, reference_position=2.5,

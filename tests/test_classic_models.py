@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 from scipy import integrate
 
-from models import kv_force, maxwell_force, sdves_force, sls_force, SDVESParams
+from models import SDVESParams, kv_force, maxwell_force, sdves_force, sls_force
 
 FUNCS = {
     "kv": (kv_force, (2.0e3, 50.0)),
@@ -182,7 +182,8 @@ def maxwell_m5_mpmath(t, u, k, c, indices, dps=25):
         total = mp.mpf(0)
         for i, pts in _pieces(t, n, rate):
             v = (mp.mpf(u[i]) - mp.mpf(u[i - 1])) / (mp.mpf(t[i]) - mp.mpf(t[i - 1]))
-            f = lambda a: k_ * v * mp.exp(k_ * (a - tn) / c_)
+            def f(a, v=v, tn=tn):
+                return k_ * v * mp.exp(k_ * (a - tn) / c_)
             total += mp.quad(f, [mp.mpf(p) for p in pts])
         out.append(float(total))
     return np.array(out)
@@ -314,23 +315,29 @@ def test_bad_samples_name_the_first_offending_index(name):
     fn, args = FUNCS[name]
     t = np.arange(10.0)
     u = np.linspace(0, 1e-3, 10)
-    bad = t.copy(); bad[3] = np.nan; bad[6] = np.nan
+    bad = t.copy()
+    bad[[3, 6]] = np.nan
     with pytest.raises(ValueError, match=r"t\[3\] is .*nan"):
         fn(bad, u, *args)
-    bad = u.copy(); bad[4] = np.inf
+    bad = u.copy()
+    bad[4] = np.inf
     with pytest.raises(ValueError, match=r"u\[4\] is .*inf"):
         fn(t, bad, *args)
-    bad = u.copy(); bad[0] = -np.inf
+    bad = u.copy()
+    bad[0] = -np.inf
     with pytest.raises(ValueError, match=r"u\[0\]"):
         fn(t, bad, *args)
-    bad = t.copy(); bad[5] = bad[4]
+    bad = t.copy()
+    bad[5] = bad[4]
     with pytest.raises(ValueError, match=r"not strictly increasing at index 5"):
         fn(bad, u, *args)
-    bad = t.copy(); bad[8] = 0.5
+    bad = t.copy()
+    bad[8] = 0.5
     with pytest.raises(ValueError, match=r"index 8"):
         fn(bad, u, *args)
     # a NaN after an ordering fault: the first offending index wins
-    bad = t.copy(); bad[2] = 1.0; bad[7] = np.nan
+    bad = t.copy()
+    bad[2], bad[7] = 1.0, np.nan
     with pytest.raises(ValueError, match=r"index 2"):
         fn(bad, u, *args)
     with pytest.raises(ValueError, match="length mismatch"):

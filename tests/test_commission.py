@@ -6,11 +6,10 @@ import json
 import math
 
 import numpy as np
-
 import pytest
 
-from app.services import commission as cm
 from app.cli import main
+from app.services import commission as cm
 from rigs import build_rig, load_rig_config
 
 STAGE_STEPS = ["stage-servo", "stage-reference", "stage-move", "stage-travel"]

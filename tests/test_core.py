@@ -8,13 +8,12 @@ import stat
 
 import numpy as np
 import pytest
-from hypothesis import given, strategies as st
+from hypothesis import given
+from hypothesis import strategies as st
 
 from core.jsonio import dumps, to_jsonable, write_json
-from core.units import (UNITS, UnitError, display_scale, format_quantity, parse_quantity,
-                        unit_factor)
-from core.validate import (ValidationError, closest, count, finite, in_range, non_negative,
-                           positive)
+from core.units import UNITS, UnitError, display_scale, format_quantity, parse_quantity, unit_factor
+from core.validate import ValidationError, closest, count, finite, in_range, non_negative, positive
 
 
 # ------------------------------------------------------------------------------ units

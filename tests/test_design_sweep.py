@@ -15,12 +15,12 @@ import pytest
 import models
 import protocols
 from app.services.design import DesignError, candidate_values, design
+from app.services.run_traces import trace_from_run
 from app.services.sweep import SweepError, plan_sweep, run_sweep
-from rigs import build_rig
 from models.design import predicted_precision
 from models.fit import fit_model
-from protocols.engine import RunOptions, Runner
-from app.services.run_traces import trace_from_run
+from protocols.engine import Runner, RunOptions
+from rigs import build_rig
 
 REPO = Path(__file__).resolve().parents[1]
 SIGMA = 2.0 * math.sqrt(2e-4 ** 2 + (20 / 65536) ** 2 / 12)  # sim-3d load cell, N

@@ -10,9 +10,9 @@ disk gives), which always runs.
 from __future__ import annotations
 
 import errno
-import re
 import json
 import os
+import re
 import subprocess
 import sys
 import uuid
@@ -53,7 +53,8 @@ def test_preflight_refuses_a_run_that_cannot_fit(small_disk):
     out, err = child.communicate(timeout=120)
     assert child.returncode == 2, err.decode()
     text = err.decode()
-    assert re.search(r"the run would write about [0-9.]+ MB but .* has only 3.15 MB free", text), text
+    assert re.search(r"the run would write about [0-9.]+ MB but .* has only 3.15 MB free",
+                     text), text
     assert not (small_disk / "run" / "metadata.json").exists()
 
 
@@ -130,7 +131,7 @@ def test_the_reserve_is_taken_at_start_and_released_for_the_final_status(tmp_pat
 
 def test_the_engine_reports_a_full_disk_as_failed(tmp_path, monkeypatch):
     import protocols
-    from protocols.engine import RunOptions, Runner
+    from protocols.engine import Runner, RunOptions
     from rigs import build_rig
 
     rig = build_rig("sim-3d", seed=1)

@@ -9,11 +9,11 @@ import pytest
 
 import protocols
 from app.cli import main
+from protocols.engine import Runner, RunOptions
+from rigs import build_rig
 from rundata import export as export_mod
 from rundata.export import export_run, fullrate_csv_path
 from rundata.runfile import HEADER_SIZE, RunFileError, decode_header, open_extra, open_run
-from protocols.engine import RunOptions, Runner
-from rigs import build_rig
 
 
 @pytest.fixture(scope="module")
@@ -79,7 +79,8 @@ def test_csv_export_writes_a_second_file_for_the_full_rate_records(oversampled, 
     text = paths[1].read_text()
     assert text.splitlines()[0].split(",")[:2] == ["time [s]", "setpoint_strain [1]"]
     back = np.loadtxt(paths[1], delimiter=",", skiprows=1)
-    assert back.shape == full.shape and np.allclose(back, full, rtol=1e-9, atol=1e-300, equal_nan=True)
+    assert back.shape == full.shape
+    assert np.allclose(back, full, rtol=1e-9, atol=1e-300, equal_nan=True)
     # both refuse to be overwritten without --force, and neither is touched then
     before = paths[1].stat().st_mtime_ns
     with pytest.raises(FileExistsError):

@@ -18,10 +18,10 @@ import numpy as np
 import pytest
 
 import protocols
+from protocols.engine import Runner, RunOptions
+from rigs import build_rig
 from rundata.export import export_run
 from rundata.runfile import open_extra, open_run
-from protocols.engine import RunOptions, Runner
-from rigs import build_rig
 
 h5py = pytest.importorskip("h5py")
 nexus = pytest.importorskip("nexusformat.nexus")

@@ -15,11 +15,21 @@ import pytest
 
 import models
 import protocols
-from models.fit import (DEFAULT_U_C, FitError, FitResult, Trace, comparison_table, fit_model,
-                        fit_models, model_displacement, model_force, noise_sigma,
-                        parse_param_value)
-from core.geometry import displacement_from_log_strain, log_strain_from_displacement
 from app.services.run_traces import trace_from_run
+from core.geometry import displacement_from_log_strain, log_strain_from_displacement
+from models.fit import (
+    DEFAULT_U_C,
+    FitError,
+    FitResult,
+    Trace,
+    comparison_table,
+    fit_model,
+    fit_models,
+    model_displacement,
+    model_force,
+    noise_sigma,
+    parse_param_value,
+)
 
 
 # --------------------------------------------------------------------------- synthetic data
@@ -140,8 +150,8 @@ def _rig_config(preset_name: str, height: float) -> dict:
 
 
 def run_on_sim_rig(tmp_path, number: int, preset_name: str, seed: int, rate: float = 100.0):
+    from protocols.engine import Runner, RunOptions
     from rigs import build_rig
-    from protocols.engine import RunOptions, Runner
 
     proto = protocols.standard(number)
     rig = build_rig(_rig_config(preset_name, proto.height), seed=seed,
@@ -452,8 +462,8 @@ def test_parse_param_value():
 # --------------------------------------------------------------------------- CLI
 def _write_strain_run(folder, seed=0, preset_name="1a"):
     """A run folder as the recorder writes it (Protocol 1 at 5 Hz, SDVES + 1 % noise)."""
-    from rundata.recorder import Recorder
     from protocols.engine import STRAIN_COLUMNS
+    from rundata.recorder import Recorder
 
     par = models.preset(preset_name)
     height = 0.08815
@@ -528,8 +538,8 @@ def test_cli_bad_input_exits_2(tmp_path, capsys):
 
 
 def test_trace_from_stress_run(tmp_path):
-    from rundata.recorder import Recorder
     from protocols.engine import STRESS_COLUMNS
+    from rundata.recorder import Recorder
 
     par, tr = _p7_trace(seed=0, target="strain")
     eps = log_strain_from_displacement(tr.u, 8e-3)
@@ -591,8 +601,8 @@ def test_recover_protocol7_through_simulated_2d_rig_in_strain(tmp_path):
     camera at 10 Hz) plus 1 % strain noise: the strain fit through the inverse recovers the
     packing's parameters. The pressure noise around the zero setpoint would make the inverse
     detach at random; the force floor (5 σ̂) removes it."""
+    from protocols.engine import Runner, RunOptions
     from rigs import build_rig
-    from protocols.engine import RunOptions, Runner
 
     par = models.preset("2d-6d")
     rig = build_rig("sim-2d", seed=2)

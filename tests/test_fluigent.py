@@ -13,12 +13,19 @@ import time
 
 import numpy as np
 import pytest
-from hypothesis import given, settings, strategies as st
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from drivers import fluigent as fl
 from drivers.clock import MonotonicClock, VirtualClock
-from drivers.errors import (ConnectionLost, DeviceError, DeviceNotAvailable, DeviceTimeout,
-                            LimitExceeded, NotReady)
+from drivers.errors import (
+    ConnectionLost,
+    DeviceError,
+    DeviceNotAvailable,
+    DeviceTimeout,
+    LimitExceeded,
+    NotReady,
+)
 from drivers.fluigent import DeviceTimestampMap, FluigentPressureController
 from rigs import RigConfigError, build_rig
 from tests import fluigent_fake as ff

@@ -12,15 +12,15 @@ import numpy as np
 import pytest
 
 import protocols
-from drivers.limits import SafetyLimits
-from app.services import calibrate as cal
 from app.cli import main
+from app.services import calibrate as cal
 from core.units import UnitError
 from drivers.interfaces import device_report
+from drivers.limits import SafetyLimits
 from drivers.load_cell import read_calibration
-from rundata.recorder import read_run
-from protocols.engine import PreflightError, RunOptions, Runner
+from protocols.engine import PreflightError, Runner, RunOptions
 from rigs import build_rig, load_rig_config
+from rundata.recorder import read_run
 
 G = 9.80665
 LOADS = "0.5 kg, 1 kg, 1.5 kg, 2 kg"

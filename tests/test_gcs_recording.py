@@ -7,8 +7,7 @@ import numpy as np
 import pytest
 
 from drivers.errors import ReplyError
-from drivers.gcs_recording import (Recording, move_response, parse_drr, record_rate,
-                                   sample_time_of)
+from drivers.gcs_recording import Recording, move_response, parse_drr, record_rate, sample_time_of
 
 HEADER = ["# REM C-863", "#", "# VERSION = 1", "# TYPE = 1", "# SEPARATOR = 32", "# DIM = 2",
           "# SAMPLE_TIME = 0.000500", "# NDATA = 2", "#", "# NAME0 = Commanded Position",

@@ -27,14 +27,23 @@ pytest.importorskip("pytestqt")
 from PyQt6 import QtCore, QtWidgets  # noqa: E402
 
 from app.gui import make_app  # noqa: E402
-from app.gui.buffers import (BlockInbox, ColumnStore, Envelope, chunk_size,  # noqa: E402
-                             plan_decimation)
+from app.gui.buffers import BlockInbox, ColumnStore, Envelope, chunk_size, plan_decimation  # noqa: E402
 from app.gui.main_window import MainWindow  # noqa: E402
 from app.gui.model_panel import FIT_UNAVAILABLE, fit_available  # noqa: E402
 from app.gui.run_state import EtaEstimator, RunModel  # noqa: E402
-from protocols.engine.events import (ContactFound, Failure, Finished, LimitTrip,  # noqa: E402
-                                     Paused, Progress, Resumed, SafeStateStarted,
-                                     SegmentStarted, SetupPhase, Started)
+from protocols.engine.events import (  # noqa: E402
+    ContactFound,
+    Failure,
+    Finished,
+    LimitTrip,
+    Paused,
+    Progress,
+    Resumed,
+    SafeStateStarted,
+    SegmentStarted,
+    SetupPhase,
+    Started,
+)
 from protocols.engine.result import RunStatus  # noqa: E402
 from rigs import builtin_rig_path  # noqa: E402
 from rundata.recorder import read_run  # noqa: E402

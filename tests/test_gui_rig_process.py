@@ -13,8 +13,8 @@ import time  # noqa: E402
 import pytest  # noqa: E402
 
 import protocols  # noqa: E402
-from rundata.recorder import read_run  # noqa: E402
 from rigs import build_rig, describe_rig  # noqa: E402
+from rundata.recorder import read_run  # noqa: E402
 
 START_POSITION = 0.0175  # sim-3d: [experiment] start_position, the safe state's position
 
@@ -33,8 +33,8 @@ def test_rig_process_runs_and_reaches_the_safe_state_when_the_gui_goes_away(tmp_
     """The GUI process dies mid-run (its end of the pipe closes): the rig process aborts the
     run, the engine brings the rig to its safe state, the devices are closed and the run
     folder says why."""
-    from app.gui.rig_process import RunSpec, serve
     from app.gui.processes import process_context
+    from app.gui.rig_process import RunSpec, serve
 
     ctx = process_context()
     gui, child = ctx.Pipe()
@@ -67,8 +67,8 @@ def test_rig_process_runs_and_reaches_the_safe_state_when_the_gui_goes_away(tmp_
 
 
 def test_rig_process_reports_a_rig_it_cannot_build():
-    from app.gui.rig_process import serve
     from app.gui.processes import process_context
+    from app.gui.rig_process import serve
 
     ctx = process_context()
     gui, child = ctx.Pipe()

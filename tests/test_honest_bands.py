@@ -25,7 +25,7 @@ from app.services.run_traces import trace_from_run
 from core.jsonio import write_json
 from models.fit import fit_model
 from models.fitting.problem import ln_two_phi
-from protocols.engine import RunOptions, Runner
+from protocols.engine import Runner, RunOptions
 from rigs import build_rig
 from rundata.recorder import read_run
 

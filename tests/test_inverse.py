@@ -18,7 +18,8 @@ def loading_trace(t, amplitude):
     """Compression from 0, a hold, partial unloading: the force stays compressive."""
     T = t[-1]
     s = t / T
-    return amplitude * np.clip(np.sin(np.pi * np.minimum(s, 0.5)) ** 2 * (1 - 0.4 * np.clip(s - 0.6, 0, 1)), 0, None)
+    shape = np.sin(np.pi * np.minimum(s, 0.5)) ** 2 * (1 - 0.4 * np.clip(s - 0.6, 0, 1))
+    return amplitude * np.clip(shape, 0, None)
 
 
 @pytest.mark.parametrize("name", sorted(PRESETS))

@@ -11,8 +11,13 @@ import numpy as np
 import pytest
 
 from models import SDVESParams, displacement_from_force, preset
-from models.sensitivities import (SENSITIVITY_PARAMS, InverseSensitivityStream,
-                                  covariance_matrix, inverse_sensitivity, prediction_sd)
+from models.sensitivities import (
+    SENSITIVITY_PARAMS,
+    InverseSensitivityStream,
+    covariance_matrix,
+    inverse_sensitivity,
+    prediction_sd,
+)
 from tests.reference import inverse_reference
 
 DPS = 30

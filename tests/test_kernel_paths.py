@@ -66,8 +66,8 @@ def test_a_recorded_clock_takes_the_uniform_path_an_irregular_one_does_not():
 @pytest.mark.parametrize("step", [1.0, 0.5, 2.0 ** -10, 3.0 * 2.0 ** -7])
 @pytest.mark.parametrize("name", ["1a", "2d-6a", "4h"])
 def test_exactly_uniform_grid_is_bit_for_bit_the_general_path(name, step):
-    """Every step the same double (t = i·dt exactly, dt = step·2^k): nothing is expanded, the uniform path
-    returns exactly the general path's force and viscous part."""
+    """Every step the same double (t = i·dt exactly, dt = step·2^k): nothing is expanded, the
+    uniform path returns exactly the general path's force and viscous part."""
     p = preset(name)
     dt = step * 2.0 ** round(math.log2(p.tau / 100.0 / step))   # ~100 samples a window
     t = np.arange(int(12 * p.tau / dt)) * dt                     # every product exact

@@ -22,12 +22,11 @@ import pytest
 
 import models
 import protocols
-from rigs import build_rig
+from app.services.run_traces import trace_from_run
 from models import analysis
 from models.fit import fit_model
-from rundata.recorder import read_run
-from protocols.engine import RunOptions, Runner
-from app.services.run_traces import trace_from_run
+from protocols.engine import Runner, RunOptions
+from rigs import build_rig
 
 pytestmark = pytest.mark.slow  # whole protocols (Protocol 6: 8.8 h of rig time); CI runs them
 

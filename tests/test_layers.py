@@ -263,7 +263,8 @@ def test_string_check_flags_references_and_only_those(module, source, expected):
     ("app.x", "from models.fit import _jsonable, fit_models", ["models.fit._jsonable"]),
     ("models.x", "from .sdves import _initial_capacity", ["models.sdves._initial_capacity"]),
     ("models.x", "from . import _sdves_kernel as k\nk.run_force(1)", []),   # a private module
-    ("models.x", "from . import sdves\nsdves._initial_capacity(3)", ["models.sdves._initial_capacity"]),
+    ("models.x", "from . import sdves\nsdves._initial_capacity(3)",
+     ["models.sdves._initial_capacity"]),
     ("app.x", "import models.fit as f\nf._jsonable(1)", ["models.fit._jsonable"]),
     ("app.x", "import numpy as np\nnp._NoValue", []),                      # not the project's
     ("app.x", "from models import __all__", []),

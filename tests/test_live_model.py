@@ -12,17 +12,17 @@ import pytest
 
 import models
 import protocols
-from drivers.rig import SimSettings
 from app.cli import main
 from app.services.live_fit import read_live_fits
 from app.services.model_source import ModelSourceError, resolve_model
-from rigs import build_rig
+from app.services.run_traces import trace_from_run
+from drivers.rig import SimSettings
 from models import SDVESParams, displacement_from_force, preset, sdves_force
 from models.fit import fit_model
 from models.sensitivities import covariance_matrix, inverse_sensitivity, sensitivity
+from protocols.engine import Runner, RunOptions
+from rigs import build_rig
 from rundata.recorder import read_run
-from protocols.engine import RunOptions, Runner
-from app.services.run_traces import trace_from_run
 
 REPO = Path(__file__).resolve().parents[1]
 SHORT_P1 = ["--set", "rate=1e-3/s", "--set", "hold=50s"]

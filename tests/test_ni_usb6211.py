@@ -8,13 +8,20 @@ import numpy as np
 import pytest
 
 from drivers.clock import MonotonicClock, VirtualClock
-from drivers.errors import (BufferOverflow, ConnectionLost, DeviceError, DeviceNotAvailable,
-                            DeviceTimeout, LimitExceeded, NotReady)
+from drivers.errors import (
+    BufferOverflow,
+    ConnectionLost,
+    DeviceError,
+    DeviceNotAvailable,
+    DeviceTimeout,
+    LimitExceeded,
+    NotReady,
+)
 from drivers.interfaces import device_report
 from drivers.ni_usb6211 import DAQMX_ERRORS, NIUSB6211ForceSensor, map_daqmx_error
 from rigs import RigConfigError, build_rig
-from tests.contracts import ForceSensorContract
 from tests import nidaqmx_fake as nf
+from tests.contracts import ForceSensorContract
 
 
 @pytest.fixture
@@ -495,6 +502,7 @@ def test_load_cell_settings_that_cannot_be_meant_are_refused(clock, settings, ma
 
 def _calibration_file(path, sensitivity, age_days, serial="1A2B3C4"):
     import datetime as dt
+
     from drivers.load_cell import CALIBRATION_FORMAT, write_calibration
     date = dt.datetime.now(dt.timezone.utc) - dt.timedelta(days=age_days)
     return write_calibration(path, {
@@ -616,8 +624,9 @@ class TestNIForceSensor(ForceSensorContract):
 def test_lab_3d_rig_file_force_device(fake):
     """drivers/rigs/lab-3d.toml: its force device builds and connects (stage: drivers.pi_c863,
     checked when that back-end exists)."""
-    from pathlib import Path
     import importlib.util
+    from pathlib import Path
+
     from rigs import load_rig_config
     path = Path(__file__).resolve().parents[1] / "drivers" / "rigs" / "lab-3d.toml"
     config, _ = load_rig_config(path)

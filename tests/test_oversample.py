@@ -10,10 +10,10 @@ import pytest
 
 import protocols
 from drivers.limits import SafetyLimits
+from protocols.engine import STRAIN_COLUMNS, STRESS_COLUMNS, Runner, RunOptions
 from rigs import build_rig
 from rundata.oversample import Oversampler, oversample_factor, recording_plan
 from rundata.runfile import decode_header, open_run
-from protocols.engine import STRAIN_COLUMNS, STRESS_COLUMNS, RunOptions, Runner
 
 NAMES = [n for n, _ in STRAIN_COLUMNS]
 
@@ -250,8 +250,8 @@ def test_pressure_faster_than_the_controller_refreshes_is_refused(overrides, mes
 
 
 def test_fluigent_driver_refuses_a_rate_above_the_lineup_refresh():
-    from drivers.fluigent import REFRESH_PERIOD, FluigentPressureController
     from drivers.clock import MonotonicClock
+    from drivers.fluigent import REFRESH_PERIOD, FluigentPressureController
 
     assert REFRESH_PERIOD == 0.020          # HARDWARE.md: the LineUP refreshes every 20 ms
     with pytest.raises(ValueError, match="at most 50 readings/s"):

@@ -10,10 +10,25 @@ import pytest
 import serial
 
 from drivers.clock import VirtualClock
-from drivers.errors import (ConnectionLost, DeviceError, DeviceTimeout, LimitExceeded, NotReady,
-                            ReplyError)
-from drivers.pi_c863 import (C863Stage, MotionError, build, decode_reply, error_for_code,
-                             find_reply_end, format_number, parse_float, parse_keyed)
+from drivers.errors import (
+    ConnectionLost,
+    DeviceError,
+    DeviceTimeout,
+    LimitExceeded,
+    NotReady,
+    ReplyError,
+)
+from drivers.pi_c863 import (
+    C863Stage,
+    MotionError,
+    build,
+    decode_reply,
+    error_for_code,
+    find_reply_end,
+    format_number,
+    parse_float,
+    parse_keyed,
+)
 
 IDN = b"(c)2024 Physik Instrumente (PI) GmbH & Co. KG, C-863.11, 0123456789, 01.100\n"
 

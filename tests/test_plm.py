@@ -8,8 +8,14 @@ import mpmath as mp
 import numpy as np
 import pytest
 
-from models.plm import (PLMDisplacementStream, PLMParams, PLMStream, plm_displacement_from_force,
-                        plm_force, plm_params_from_spec)
+from models.plm import (
+    PLMDisplacementStream,
+    PLMParams,
+    PLMStream,
+    plm_displacement_from_force,
+    plm_force,
+    plm_params_from_spec,
+)
 
 LAB = dict(a=4.0, k=2.73e9, b=0.8, u_c=2.6e-3, G=100.0, beta=0.3, theta_min=0.01,
            theta_max=1e5, per_decade=3)
@@ -17,7 +23,8 @@ LAB = dict(a=4.0, k=2.73e9, b=0.8, u_c=2.6e-3, G=100.0, beta=0.3, theta_min=0.01
 
 def reference_force(t, u, p: PLMParams, u_before=None) -> np.ndarray:
     """40-digit force of the piecewise-linear interpolant: each mode's memory
-    m_i(t_n) = (u_0 − u_before) e^{−(t_n−t_0)/θ} + Σ_k s_k θ (e^{−(t_n−t_k)/θ} − e^{−(t_n−t_{k−1})/θ}),
+    m_i(t_n) = (u_0 − u_before) e^{−(t_n−t_0)/θ}
+               + Σ_k s_k θ (e^{−(t_n−t_k)/θ} − e^{−(t_n−t_{k−1})/θ}),
     summed segment by segment (no recursion shared with the kernel)."""
     mp.mp.dps = 40
     T = [mp.mpf(float(x)) for x in t]

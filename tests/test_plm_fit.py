@@ -11,8 +11,13 @@ import pytest
 
 from models.fit import Trace, fit_model
 from models.plm import PLMParams, plm_force
-from models.plm_spectrum import (GRID, force_and_sensitivities, mode_memories, plm_params,
-                                 spectrum_weights)
+from models.plm_spectrum import (
+    GRID,
+    force_and_sensitivities,
+    mode_memories,
+    plm_params,
+    spectrum_weights,
+)
 from models.prediction import FittedModel
 
 TRUTH = dict(a=4.0, k=2.73e9, b=0.8, G=500.0, beta=0.6, theta_min=50.0, theta_max=1e5,
@@ -32,9 +37,10 @@ def test_grid_spectrum_follows_the_cut_power_law():
     g = spectrum_weights(TRUTH)["g"]
     lo, hi = math.log(TRUTH["theta_min"]), math.log(TRUTH["theta_max"])
     for t in (1.0, 10.0, 100.0, 1e3, 1e4):
+        middle = math.log(t) if lo < math.log(t) < hi else (lo + hi) / 2
         exact = TRUTH["G"] / mp.gamma(TRUTH["beta"]) * mp.quad(
-            lambda x: mp.exp(-TRUTH["beta"] * x) * mp.exp(-t / mp.exp(x)), [lo, math.log(t)
-                                                                              if lo < math.log(t) < hi else (lo + hi) / 2, hi])
+            lambda x, t=t: mp.exp(-TRUTH["beta"] * x) * mp.exp(-t / mp.exp(x)),
+            [lo, middle, hi])
         assert float(np.sum(g * np.exp(-t / GRID))) == pytest.approx(float(exact), rel=0.03)
 
 

@@ -547,7 +547,7 @@ BAD_FILES = [
      [[segment]]
      type = "ramp"
      to = "3 %"
-     rate = 
+     rate =
      """, 6, None, "TOML syntax error"),
     ("""
      [protocol]

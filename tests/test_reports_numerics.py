@@ -9,10 +9,17 @@ import mpmath as mp
 import numpy as np
 import pytest
 
+from app.services.reports.numerics import (
+    CONV_PARAMS,
+    COS_AMPLITUDE,
+    COS_OMEGA,
+    cosine_input_reference,
+    direct_quadrature,
+    fft_convolution,
+    sdves_reference_mp,
+    write_numerics_report,
+)
 from models import SDVESParams
-from app.services.reports.numerics import (CONV_PARAMS, COS_AMPLITUDE, COS_OMEGA,
-                              cosine_input_reference, direct_quadrature, fft_convolution,
-                              sdves_reference_mp, write_numerics_report)
 
 EXPECTED_CASES = [
     "τ ≪ step (τ = 1e-6·min step), w = -50", "τ ≪ step (τ = 1e-6·min step), w = 0",
@@ -59,7 +66,7 @@ def test_files_are_written(report):
 def test_convergence_table_and_orders(report):
     _, _, text = report
     part1 = text.split("## 1. Error against run time", 1)[1].split("## 2.", 1)[0]
-    rows = [l for l in part1.splitlines() if re.match(r"\| \d+ \|", l)]
+    rows = [line for line in part1.splitlines() if re.match(r"\| \d+ \|", line)]
     assert [int(r.split("|")[1]) for r in rows] == [16, 32, 64, 128, 256]
     for r in rows:
         errs = [float(x) for x in r.split("|")[4:11:2]]       # (a), (b), (c) errors
@@ -103,8 +110,11 @@ def test_cosine_closed_form_matches_quadrature_of_eq_n3():
     mp.mp.dps = 30
     for t, f in zip(times, got):
         t = mp.mpf(t)
-        u = lambda x: A * (1 - mp.cos(om * x)) if x > 0 else mp.mpf(0)
-        g = lambda x: (u(t) - u(x)) * mp.exp(p.w * (x - t + p.tau) / p.tau)
+        def u(x):
+            return A * (1 - mp.cos(om * x)) if x > 0 else mp.mpf(0)
+
+        def g(x, t=t):
+            return (u(t) - u(x)) * mp.exp(p.w * (x - t + p.tau) / p.tau)
         lo = t - p.tau
         pts = [lo, 0, t] if lo < 0 else [lo, t]
         J = mp.quad(g, pts)
@@ -117,7 +127,9 @@ def test_cosine_closed_form_w_zero_branch():
     t = 2.5
     got = cosine_input_reference([t], p, COS_AMPLITUDE, COS_OMEGA)[0]
     mp.mp.dps = 30
-    u = lambda x: COS_AMPLITUDE * (1 - mp.cos(COS_OMEGA * x))
+    def u(x):
+        return COS_AMPLITUDE * (1 - mp.cos(COS_OMEGA * x))
+
     J = mp.quad(lambda x: u(t) - u(x), [t - p.tau, t])
     F = p.k * u(t) ** p.a + 2 * p.c / p.tau ** 2 * (u(t) / p.u_c) ** p.b * J
     assert got == pytest.approx(float(F), rel=1e-14)
@@ -258,8 +270,8 @@ def test_report_has_the_hard_cases_part(report):
     part3 = text.split("## 1b. Error against run time on the hard cases", 1)[1].split(
         "## 2.", 1)[0]
     assert "continuous" in part3 and "Kelvin–Voigt-like limit" in part3
-    rows = [l for l in part3.splitlines() if l.startswith("| ") and not l.startswith(
+    rows = [line for line in part3.splitlines() if line.startswith("| ") and not line.startswith(
         "| regime")]
-    assert sum(1 for name in HARD_REGIMES if any(l.startswith(f"| {name}") for l in rows)) \
+    assert sum(1 for name in HARD_REGIMES if any(r.startswith(f"| {name}") for r in rows)) \
         == len(HARD_REGIMES)
     assert (out / "numerics_hard.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"

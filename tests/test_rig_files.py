@@ -11,12 +11,24 @@ import pytest
 
 import protocols
 from drivers.limits import SafetyLimits
-from protocols.engine.limits import (PreflightError, plan_travel_problem, preflight,
-                                     preflight_devices)
-from protocols.engine import RunOptions, Runner
-from rigs import (BUILTIN_RIGS, RigConfigError, build_rig, builtin_rig_path, load_rig_config,
-                  read_rig_file, twin_config, twin_factory)
-from rigs import registry
+from protocols.engine import Runner, RunOptions
+from protocols.engine.limits import (
+    PreflightError,
+    plan_travel_problem,
+    preflight,
+    preflight_devices,
+)
+from rigs import (
+    BUILTIN_RIGS,
+    RigConfigError,
+    build_rig,
+    builtin_rig_path,
+    load_rig_config,
+    read_rig_file,
+    registry,
+    twin_config,
+    twin_factory,
+)
 from rigs.schema import check_config, device_settings
 
 REPO = Path(__file__).resolve().parents[1]

@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 
 import protocols
+from protocols.engine import Runner, RunOptions
 from rigs import build_rig
 from rundata.recorder import read_run
-from protocols.engine import RunOptions, Runner
 
 QUIET_FORCE = {"noise": 0.0, "v_range": 0.2}  # noise-free, 12 µN quantisation
 

@@ -377,8 +377,8 @@ def test_block_means_keep_the_estimates_and_standard_errors_of_every_sample(tmp_
     """The reduction app.services.run_traces documents: fitting means of k = 20 samples gives the
     parameters and standard errors of the fit of every sample (white noise): estimates
     within 0.3 standard errors, standard errors within 10 %."""
-    from models.fit import fit_model
     from app.services.run_traces import reduction_note, trace_from_run
+    from models.fit import fit_model
 
     _sdves_run(tmp_path / "r", 200_000, 2e-3)
     full = trace_from_run(tmp_path / "r", max_samples=0)

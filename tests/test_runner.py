@@ -1,8 +1,6 @@
 """The run engine end to end on simulated rigs: every protocol, safety, faults, recording."""
 from __future__ import annotations
 
-from dataclasses import replace
-
 import csv
 import json
 import os
@@ -10,6 +8,7 @@ import signal
 import subprocess
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 from types import SimpleNamespace
 
@@ -17,11 +16,11 @@ import numpy as np
 import pytest
 
 import protocols
+from app.services.modeling import live_model_for
 from drivers.limits import SafetyLimits
+from protocols.engine import Runner, RunOptions, contact_from_approach, dry_run
 from rigs import build_rig, twin_factory
 from rundata.recorder import HEADER_SIZE, read_run
-from app.services.modeling import live_model_for
-from protocols.engine import RunOptions, Runner, contact_from_approach, dry_run
 
 REPO = Path(__file__).resolve().parents[1]
 SLOW_RATE = {"force": {"rate": 10.0, "block_size": 10}}  # long protocols: fewer samples

@@ -17,12 +17,22 @@ from hypothesis import strategies as st
 
 import models
 import protocols
-from drivers.interfaces import StageHealth
 from drivers.errors import MotionError
-from protocols.engine import RunOptions, Runner
-from protocols.engine.safety import (CommandedMotion, FiniteReadings, FollowingError,
-                                     MeasurableRange, PredictedForce, Reading, SafetyMonitor,
-                                     StageHealthy, StuckReadings, UpperLimit, stuck_run_length)
+from drivers.interfaces import StageHealth
+from protocols.engine import Runner, RunOptions
+from protocols.engine.safety import (
+    CommandedMotion,
+    FiniteReadings,
+    FollowingError,
+    MeasurableRange,
+    PredictedForce,
+    Reading,
+    SafetyMonitor,
+    StageHealthy,
+    StuckReadings,
+    UpperLimit,
+    stuck_run_length,
+)
 from rigs import build_rig
 from rundata.recorder import read_run
 

@@ -55,8 +55,8 @@ def nonuniform_grid(rng, t_end, mean_dt, *, spread=100.0, t0=0.0):
 
 def protocol_1(t):
     """Table I Protocol 1: l = 88.15 mm, ε̇ = 3e-5 /s to 3 %, hold 1000 s, unload to 0 (m)."""
-    l = 88.15e-3
-    umax, v = 0.03 * l, 3e-5 * l
+    height = 88.15e-3
+    umax, v = 0.03 * height, 3e-5 * height
     tr = umax / v                                   # 1000 s
     return np.interp(t, [0.0, tr, tr + 1000.0, 2 * tr + 1000.0], [0.0, umax, umax, 0.0])
 
@@ -66,8 +66,8 @@ P1_END = 3000.0
 
 def protocol_4(t, cycles=4):
     """Table I Protocol 4: l = 90.3 mm, ε̇ = 2e-3 /s, triangle cycles 0 → 5.5 % → 0, no wait."""
-    l = 90.3e-3
-    umax, v = 0.055 * l, 2e-3 * l
+    height = 90.3e-3
+    umax, v = 0.055 * height, 2e-3 * height
     tr = umax / v                                   # 27.5 s
     ph = np.mod(t, 2 * tr)
     u = np.where(ph < tr, v * ph, umax - v * (ph - tr))

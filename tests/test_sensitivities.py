@@ -8,8 +8,13 @@ import numpy as np
 import pytest
 
 from models import SDVESParams, preset, sdves_force
-from models.sensitivities import (SENSITIVITY_PARAMS, SensitivityStream, covariance_matrix,
-                                  prediction_sd, sensitivity)
+from models.sensitivities import (
+    SENSITIVITY_PARAMS,
+    SensitivityStream,
+    covariance_matrix,
+    prediction_sd,
+    sensitivity,
+)
 from tests.reference import memory_integrals
 
 DPS = 30

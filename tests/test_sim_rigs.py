@@ -8,11 +8,21 @@ import numpy as np
 import pytest
 
 import models
-from drivers.errors import (BufferOverflow, ConnectionLost, DeviceTimeout, LimitExceeded,
-                            NotReady, ReplyError)
+from drivers.errors import (
+    BufferOverflow,
+    ConnectionLost,
+    DeviceTimeout,
+    LimitExceeded,
+    NotReady,
+    ReplyError,
+)
 from rigs import RigConfigError, build_rig
-from tests.contracts import (ForceSensorContract, PressureControllerContract, StageContract,
-                             StrainSensorContract)
+from tests.contracts import (
+    ForceSensorContract,
+    PressureControllerContract,
+    StageContract,
+    StrainSensorContract,
+)
 
 
 def _rig(name="sim-3d", seed=0):

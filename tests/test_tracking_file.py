@@ -7,11 +7,10 @@ import numpy as np
 import pytest
 
 from drivers.clock import MonotonicClock, VirtualClock
-from drivers.errors import ConnectionLost, DeviceNotAvailable, DeviceTimeout, NotReady, \
-    ReplyError
+from drivers.errors import ConnectionLost, DeviceNotAvailable, DeviceTimeout, NotReady, ReplyError
 from drivers.interfaces import global_strain
-from rigs import RigConfigError, build_rig
 from drivers.tracking_file import TrackingFileStrainSensor
+from rigs import RigConfigError, build_rig
 from tests.contracts import StrainSensorContract
 
 X0 = np.array([800.0, 600.0, 450.0])

@@ -88,8 +88,8 @@ def _as_written(text: str) -> str:
 
 
 def _read_traces(dirs, args) -> list:
-    from rundata.runfile import open_run, print_warnings
     from app.services.run_traces import reduction_note, trace_from_run
+    from rundata.runfile import open_run, print_warnings
 
     traces = []
     for path in dirs:
@@ -269,7 +269,7 @@ def _analysis_params(args, run):
     import json
 
     import models
-    from models.fit import FitError, MODEL_PARAMS
+    from models.fit import MODEL_PARAMS, FitError
 
     def read(path: Path) -> dict:
         try:
@@ -308,10 +308,10 @@ def _analysis_params(args, run):
 
 
 def cmd_analyze(args) -> int:
+    from app.services.run_traces import ANALYSIS_MAX_SAMPLES, reduction_note, trace_from_run
     from core.jsonio import write_json
     from models.analysis import analyze
     from rundata.runfile import open_run, print_warnings
-    from app.services.run_traces import ANALYSIS_MAX_SAMPLES, reduction_note, trace_from_run
 
     run = open_run(args.run_dir)
     folder = run.folder

@@ -11,9 +11,19 @@ from pathlib import Path
 from typing import Any, Callable
 
 from app.cli.errors import EXIT_FAILURE, EXIT_OK, EXIT_USAGE
-from app.services.calibrate import (STANDARD_GRAVITY, Load, ask_loads, calibrate, check_load,
-                                    default_path, fit_points, load_limit, loads_from_text,
-                                    problems, record)
+from app.services.calibrate import (
+    STANDARD_GRAVITY,
+    Load,
+    ask_loads,
+    calibrate,
+    check_load,
+    default_path,
+    fit_points,
+    load_limit,
+    loads_from_text,
+    problems,
+    record,
+)
 from app.services.commission import MEASURED_UNITS, STEPS, Settings, commission, report_text
 from core.units import UnitError, fmt_value, parse_quantity
 

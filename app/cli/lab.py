@@ -60,8 +60,13 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     import os
     import signal
 
-    from app.services.sweep import (SweepInterrupted, default_jobs, make_executor, plan_sweep,
-                                    run_sweep)
+    from app.services.sweep import (
+        SweepInterrupted,
+        default_jobs,
+        make_executor,
+        plan_sweep,
+        run_sweep,
+    )
 
     out = Path(args.out) if args.out else \
         Path("runs") / f"{time.strftime('%Y%m%d-%H%M%S')}-sweep-{Path(args.protocol).stem}"
@@ -107,12 +112,11 @@ def cmd_sweep(args: argparse.Namespace) -> int:
 
 def cmd_design(args: argparse.Namespace) -> int:
     import protocols
-    from rigs import build_rig
-    from protocols.files import save_toml
-
     from app.services.design import FORCE_MARGIN, DesignError, design, design_table
-    from protocols.engine.limits import force_limit
     from app.services.model_source import resolve_model
+    from protocols.engine.limits import force_limit
+    from protocols.files import save_toml
+    from rigs import build_rig
 
     out = Path(args.out)
     if out.exists() and not args.force:

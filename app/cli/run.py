@@ -8,9 +8,7 @@ import sys
 import threading
 import time
 from pathlib import Path
-from typing import Any, Callable
-
-from typing import TYPE_CHECKING, TextIO
+from typing import TYPE_CHECKING, Any, Callable, TextIO
 
 from app.cli.errors import EXIT_FAILURE, EXIT_OK
 from app.cli.options import whole_number
@@ -20,10 +18,10 @@ from core.units import SCALE, fmt_value
 
 if TYPE_CHECKING:   # the engine is imported when a run starts: --help stays instant
     from app.services.live_model import FittedLiveModel
-    from protocols.live import LiveModel
     from drivers.rig import Rig
-    from protocols.engine import RunOptions, Runner, RunResult
+    from protocols.engine import Runner, RunOptions, RunResult
     from protocols.engine.events import Event
+    from protocols.live import LiveModel
     from protocols.plan import Protocol
 
 
@@ -80,8 +78,16 @@ class _Progress:
         return f"  {text}" if text else ""
 
     def handle(self, event: Event) -> None:
-        from protocols.engine.events import (Failure, Finished, LimitTrip, Notice, Progress,
-                                             SafeStateStarted, SegmentStarted, SetupPhase)
+        from protocols.engine.events import (
+            Failure,
+            Finished,
+            LimitTrip,
+            Notice,
+            Progress,
+            SafeStateStarted,
+            SegmentStarted,
+            SetupPhase,
+        )
 
         if isinstance(event, SetupPhase):
             self.stream.write(f"setup: {event.phase}\n")
@@ -177,7 +183,7 @@ def _run_on(rig: Rig, proto: Protocol, args: argparse.Namespace, *, out: Path | 
             **options: Any) -> int:
     """The one path of ``run`` and ``rerun``: the live model, the engine on a thread with
     the progress bar and the signals, the live fit, the summary; closes ``rig``."""
-    from protocols.engine import RunOptions, Runner, RunStatus
+    from protocols.engine import Runner, RunOptions, RunStatus
 
     with rig:
         live = _live_model(args.model, rig, proto, runs_dir)
@@ -189,10 +195,9 @@ def _run_on(rig: Rig, proto: Protocol, args: argparse.Namespace, *, out: Path | 
             return _dry_run(proto, rig, run_options)
         fitter = None
         if live_fit_every is not None and out is not None:
-            from app.services.live_fit import LiveFitter
-
-            from app.services.model_source import default_preset
             import models
+            from app.services.live_fit import LiveFitter
+            from app.services.model_source import default_preset
 
             # a PLM overlay has no SDVES parameters: the live fit starts from the preset
             start = live.choice.params or models.preset(default_preset(proto))

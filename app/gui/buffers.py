@@ -166,7 +166,8 @@ class ColumnStore:
         if values.shape != (self._n,):
             raise ValueError(f"{name}: expected {self._n} values, got {values.shape}")
         if self._growth is not None:
-            self._finish_growth(self._growth)  # old rows change: the background copy must be complete
+            # old rows change: the background copy must be complete
+            self._finish_growth(self._growth)
         i = self._index[name]
         self._data[i, :self._n] = values
         changed = {name}

@@ -31,7 +31,8 @@ class RunEntry:
 
 def scan_runs(folder: str | Path) -> list[RunEntry]:
     """The run folders directly inside ``folder`` (those with a metadata.json), newest
-    first (a run folder's name begins with its start time). A run whose status is still "running" was interrupted (the program stopped
+    first (a run folder's name begins with its start time). A run whose status is still
+    "running" was interrupted (the program stopped
     before the run ended); a metadata.json that cannot be read is listed as "unreadable"
     with the reason. A missing ``folder`` gives an empty list."""
     root = Path(folder)

@@ -27,6 +27,17 @@ from drivers.rig import RigSettings
 from protocols.engine.events import Event, LimitTrip, Progress
 from rigs import RigConfigError, RigDescription
 
+from ..services.modeling import (
+    LIVE_FIT_MAX_SAMPLES,
+    expected_rows,
+    fit_snapshot,
+    model_overlay,
+    model_params_for,
+    protocol_of_run,
+    recorded_settings,
+    reported_ranges,
+)
+from .adequacy_view import AdequacyView
 from .buffers import ColumnStore
 from .dialogs import ask, choose_path, notify
 from .export import FIGURE_FORMATS, export_csv, read_runs, save_figure, write_run_png
@@ -34,16 +45,12 @@ from .fit_text import display_rms
 from .history_panel import HistoryPanel, scan_runs
 from .manual_panel import ManualPanel
 from .model_panel import ModelPanel, live_fit_settings
-from ..services.modeling import (LIVE_FIT_MAX_SAMPLES, expected_rows, fit_snapshot,
-                                 model_overlay, model_params_for, protocol_of_run,
-                                 recorded_settings, reported_ranges)
-from .adequacy_view import AdequacyView
 from .plots import FIT_COLUMNS, LivePlots, derived_columns
 from .protocol_panel import ProtocolPanel
+from .rig_host import RigHost, RigProcessDied, RigRun, RunSpec, describe
 from .rig_panel import RigPanel
 from .run_panel import RunPanel
 from .run_state import RunModel, safe_state_text
-from .rig_host import RigHost, RigProcessDied, RigRun, RunSpec, describe
 from .workers import BackgroundTasks
 
 __all__ = ["MainWindow", "REDRAW_HZ", "POLL_INTERVAL_MS"]

@@ -20,8 +20,7 @@ import pyqtgraph as pg
 from PyQt6 import QtCore, QtWidgets
 
 from .buffers import ColumnStore, Envelope, plan_decimation
-from .ranges import (TIME_HEADROOM, VALUE_HEADROOM, Bounds, HoldingViewBox, data_bounds,
-                     merge_bounds)
+from .ranges import TIME_HEADROOM, VALUE_HEADROOM, Bounds, HoldingViewBox, data_bounds, merge_bounds
 
 __all__ = ["LivePlots", "PreviewPlot", "LAYOUTS", "RESIDUALS", "FIT_COLUMNS", "Trace", "Panel",
            "derived_columns"]

@@ -20,16 +20,20 @@ from pathlib import Path
 from PyQt6 import QtCore, QtWidgets
 
 import protocols
+from core.geometry import displacement_from_strain_3d
+from core.units import quantity_text
 from drivers.limits import SafetyLimits
 from protocols import DeviceRanges, ProtocolError
 
-from core.geometry import displacement_from_strain_3d
-from core.units import quantity_text
-
+from ..services.modeling import (
+    expected_rows,
+    model_params_for,
+    predict,
+    prediction_warnings,
+    twin_dry_run,
+)
 from .dialogs import choose_path
 from .formatting import fmt_duration, fmt_value
-from ..services.modeling import (expected_rows, model_params_for, predict, prediction_warnings,
-                       twin_dry_run)
 from .plots import PreviewPlot
 from .widgets import ERROR_COLOUR, WARN_COLOUR, clear_layout
 

@@ -25,8 +25,8 @@ from rigs import RigDescription, describe_rig
 
 from .buffers import BlockInbox
 from .device_jobs import ACTIONS
-from .rig_process import RunSpec, serve
 from .processes import process_context
+from .rig_process import RunSpec, serve
 
 __all__ = ["RigHost", "RigRun", "RigProcessDied", "RunSpec", "describe"]
 

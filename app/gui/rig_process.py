@@ -140,7 +140,7 @@ class _Server:
         self.run_thread.start()
 
     def _run(self, spec: RunSpec) -> None:
-        from protocols.engine import RunOptions, Runner
+        from protocols.engine import Runner, RunOptions
 
         from ..services.modeling import live_model_for, start_live_fitter
 

@@ -22,9 +22,21 @@ import time
 from collections import deque
 from dataclasses import dataclass, field
 
-from protocols.engine.events import (ContactFound, Event, Failure, Finished, LimitTrip,
-                                     Notice, Paused, Progress, Resumed, SafeStateStarted,
-                                     SegmentStarted, SetupPhase, Started)
+from protocols.engine.events import (
+    ContactFound,
+    Event,
+    Failure,
+    Finished,
+    LimitTrip,
+    Notice,
+    Paused,
+    Progress,
+    Resumed,
+    SafeStateStarted,
+    SegmentStarted,
+    SetupPhase,
+    Started,
+)
 
 from .formatting import fmt_duration
 

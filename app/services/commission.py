@@ -117,7 +117,7 @@ def step_stage_move(w: Walk) -> dict[str, Any]:
         raise StepFailed(f"no room for a {s.move * 1e3:g} mm move inside the travel window "
                          f"[{lo * 1e3:g}, {hi * 1e3:g}] mm from {p0 * 1e3:g} mm",
                          _CHECKS["stage-travel"])
-    from protocols.engine.manual import manual_move   # the engine (numpy) only when moving
+    from protocols.engine.manual import manual_move  # the engine (numpy) only when moving
 
     v = s.move_velocity if s.move_velocity is not None else 0.1 * stage.max_velocity
     recorder = bool(getattr(stage, "recorder_available", False))

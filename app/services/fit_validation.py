@@ -10,8 +10,13 @@ from typing import Callable
 
 from models.fit import MODEL_PARAMS, FitResult, Trace, fit_model
 from models.fitting.calibrate import cross_validated, protocol_groups
-from models.fitting.validation import (by_protocol, cross_validated_errors, held_out_fits,
-                                       joint_criterion, validate)
+from models.fitting.validation import (
+    by_protocol,
+    cross_validated_errors,
+    held_out_fits,
+    joint_criterion,
+    validate,
+)
 from models.prediction import FittedModel
 
 __all__ = ["refitter", "joint_calibration", "validation_rows", "model_cross_validation",

@@ -17,8 +17,8 @@ prediction has two band parts, recorded as columns (``protocols.live.MODEL_COLUM
 The scored signal (the force under strain control, the strain under stress control: there
 the force is the imposed input) is standardised against the total band with the measured
 signal's own noise (:mod:`app.services.band_score`; strain control scores the samples in
-contact, u > 0; history-only steps are not scored) and fed to the sequential adequacy test (columns ``model_adequacy`` and
-``model_misfit_sigma``, :mod:`app.services.adequacy`).
+contact, u > 0; history-only steps are not scored) and fed to the sequential adequacy test
+(columns ``model_adequacy`` and ``model_misfit_sigma``, :mod:`app.services.adequacy`).
 
 The run summary (:meth:`FittedLiveModel.summary`, keys in docs/run-format.md): the bands'
 coverage (``band_outside_fraction`` against the total band, ``parameter_band_outside_fraction``

@@ -161,8 +161,9 @@ def choice_from_fit_file(path: str | Path) -> ModelChoice:
                                "sdves` or `--model plm`)")
     runs = data.get("runs", [])
     fit = {"model": name, **fits[name]}
+    on = ", ".join(map(str, runs))
     return _fit_dict_choice(fit, {"kind": "fit", "path": str(path), "runs": runs,
-                                  "rms": fit.get("rms")}, f"{path} (on {', '.join(map(str, runs))})")
+                                  "rms": fit.get("rms")}, f"{path} (on {on})")
 
 
 def _last_live_fit(path: Path) -> dict | None:

@@ -24,9 +24,9 @@ import numpy as np
 
 from core.geometry import displacement_from_log_strain, displacement_from_strain_3d
 from models.fit import FitError, Trace
+from protocols.runs import history_flags
 from rundata.recorder import RunData
 from rundata.runfile import Reduced, RunFile, open_run
-from protocols.runs import history_flags
 
 #: Samples a fit or an analysis reads at most before it reduces to block means (see above):
 #: 2.5·10^5 keeps an SDVES fit's working set (Jacobians, residuals, model internals) near

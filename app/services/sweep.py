@@ -167,7 +167,7 @@ def run_point(spec: PointSpec) -> dict:
     ``<folder>/point.json`` before returning.
     """
     import protocols
-    from protocols.engine import RunOptions, Runner
+    from protocols.engine import Runner, RunOptions
     from rigs import build_rig, load_rig_config
 
     folder = Path(spec.folder)
@@ -194,8 +194,8 @@ def run_point(spec: PointSpec) -> dict:
 
 
 def _fit_row(model: str, run: Path) -> dict:
-    from models.fit import fit_model
     from app.services.run_traces import trace_from_run
+    from models.fit import fit_model
 
     fit = fit_model(model, trace_from_run(run), offsets=model != "none")
     row = {f"fit_{k}": v for k, v in fit.params.items()}

@@ -12,6 +12,7 @@ from ..plm_spectrum import plm_params
 from ..sdves import sdves_force
 from .spec import MODEL_PARAMS, FitError, check_model
 
+
 class SingleThreadBLAS:
     """Context manager: OpenBLAS (numpy's and scipy's copies) limited to one thread.
 

@@ -7,16 +7,27 @@ from typing import Any, Iterable
 
 import numpy as np
 
+from ..plm_spectrum import check_params as check_plm
+from .calibrate import in_sample, tare_sd
 from .evaluate import SingleThreadBLAS, sdves_params
 from .problem import Problem, ln_two_phi
 from .results import FitResult, durbin_watson, residual_structure
-from .uncertainty import ar1_variance_factor, covariance_factors
-from ..plm_spectrum import check_params as check_plm
-from .spec import (DEFAULT_THETA_MAX, DEFAULT_U_C, HOLDS_U_C, MODEL_PARAMS, PARAM_UNITS,
-                   TARGETS, FitError, check_model, normalise_dict)
+from .spec import (
+    DEFAULT_THETA_MAX,
+    DEFAULT_U_C,
+    HOLDS_U_C,
+    MODEL_PARAMS,
+    PARAM_UNITS,
+    TARGETS,
+    FitError,
+    check_model,
+    normalise_dict,
+)
 from .start import grid_candidates
-from .calibrate import in_sample, tare_sd
 from .traces import Trace, as_trace, noise_sigma
+from .uncertainty import ar1_variance_factor, covariance_factors
+
+
 def fit_model(model: str, runs, *, fixed: dict | None = None, bounds: dict | None = None,
               p0: dict | None = None, multistart: int = 0, target: str | None = None,
               weights: str = "auto", seed: int = 0, max_nfev: int | None = None,

@@ -15,13 +15,14 @@ from ..plm_spectrum import plm_params
 from ..sdves import sdves_force
 from .evaluate import input_weights, inverse_prediction, sdves_params
 from .spec import FD_STEP, FD_STEP_CENTRAL, LOG_SPAN, MODEL_PARAMS, FitError
+from .traces import Trace, force_floor, noise_sigma
 
 #: Strain targets: the imposed force's reading lag is fitted within ±MAX_LAG s (at most 5
 #: sample intervals); its finite-difference step, s.
 MAX_LAG = 1.0
 LAG_STEP = 1e-4
 
-from .traces import Trace, force_floor, noise_sigma
+
 @dataclass
 class Coord:
     """One internal coordinate: ``name`` (for reports), the physical parameter it carries

@@ -12,6 +12,7 @@ from core.jsonio import dumps, to_jsonable
 
 from .spec import MODEL_PARAMS, FitError
 
+
 @dataclass
 class FitResult:
     """Outcome of :func:`fit_model`. Units SI (see :data:`PARAM_UNITS`).

@@ -10,6 +10,8 @@ from ..plm_spectrum import spectrum_weights
 from ..sdves import sdves_force
 from .problem import Problem
 from .traces import noise_sigma
+
+
 def nnls2(g11, g12, g22, b1, b2, yy):
     """min over x >= 0 of ||y − x1 c1 − x2 c2||² from the Gram entries (vectorised).
 

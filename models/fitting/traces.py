@@ -10,6 +10,7 @@ import numpy as np
 from .._inputs import check_values
 from .spec import TARGETS, FitError
 
+
 @dataclass
 class Trace:
     """One measured trace.

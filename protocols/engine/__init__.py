@@ -14,7 +14,7 @@ from .events import Event, EventQueue
 from .limits import STAGE_POLL, TRIP_CHUNK, PreflightError
 from .recording import STRAIN_COLUMNS, STRESS_COLUMNS
 from .result import Coverage, DryRunResult, RunResult, RunStatus, RunSummary, Trip
-from .runner import RunAborted, RunOptions, Runner, dry_run
+from .runner import RunAborted, Runner, RunOptions, dry_run
 from .safety import LimitTripped
 
 __all__ = ["Runner", "RunOptions", "RunResult", "RunStatus", "RunSummary", "DryRunResult",

@@ -21,9 +21,19 @@ from drivers.rig import Rig
 from ..plan import Protocol, ProtocolError, rig_capabilities
 from .recording import disk_problem
 from .result import Trip
-from .safety import (Check, FiniteReadings, FollowingError, LowerLimit, MeasurableRange,
-                     PredictedForce, Reading, SafetyMonitor, StageHealthy, TravelWindow,
-                     UpperLimit)
+from .safety import (
+    Check,
+    FiniteReadings,
+    FollowingError,
+    LowerLimit,
+    MeasurableRange,
+    PredictedForce,
+    Reading,
+    SafetyMonitor,
+    StageHealthy,
+    TravelWindow,
+    UpperLimit,
+)
 
 __all__ = ["PreflightError", "preflight", "preflight_devices", "plan_travel_problem",
            "run_monitor",

@@ -34,11 +34,23 @@ from rundata.oversample import OVERSAMPLED, RecordingPlan, recording_plan
 
 from ..live import LiveModel
 from ..plan import Protocol, Step
-from .events import (ContactFound, Event, EventQueue, Failure, Finished, LimitTrip, Notice,
-                     Paused, Progress, Resumed, SafeStateStarted, SegmentStarted, SetupPhase,
-                     Started)
-from .limits import (plan_travel_problem, preflight, preflight_devices, run_monitor,
-                     safety_notes)
+from .events import (
+    ContactFound,
+    Event,
+    EventQueue,
+    Failure,
+    Finished,
+    LimitTrip,
+    Notice,
+    Paused,
+    Progress,
+    Resumed,
+    SafeStateStarted,
+    SegmentStarted,
+    SetupPhase,
+    Started,
+)
+from .limits import plan_travel_problem, preflight, preflight_devices, run_monitor, safety_notes
 from .recording import BlockSink, DiskFull, RunRecording, columns_for
 from .result import DryRunResult, RunResult, RunStatus, RunSummary, Trip
 from .safe_state import incomplete_note, make_rig_safe

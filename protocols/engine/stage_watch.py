@@ -16,11 +16,11 @@ import numpy as np
 from drivers.errors import DeviceError, DeviceTimeout
 from drivers.interfaces import ForceSensor, SampleBlock, Stage
 from drivers.limits import SafetyLimits
+from drivers.rig import Rig
 
 from .limits import STAGE_POLL, chunk_samples, travel_window
 from .result import Trip
 from .safety import CommandedMotion, LimitTripped, Reading, SafetyMonitor
-from drivers.rig import Rig
 
 __all__ = ["StageWatch", "MOVE_TIMEOUT"]
 

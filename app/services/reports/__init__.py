@@ -1,7 +1,8 @@
 """Reports about the code itself (numerics of the models), with their own dependencies.
 
 A report may import ``models`` and ``core``, never ``drivers``, ``sim_hardware`` or ``protocols``
-(checked by the ``reports-on-models`` contract in ``pyproject.toml``). Its extra packages are an install extra (``pip install 'softrig[report]'``); a report
+(checked by the ``reports-on-models`` contract in ``pyproject.toml``). Its extra packages
+are an install extra (``pip install 'softrig[report]'``); a report
 module asks for them with :func:`require` so a plain install gets a message naming the extra
 instead of a bare ``ModuleNotFoundError``.
 """

@@ -41,9 +41,8 @@ from pathlib import Path
 
 import numpy as np
 
-from models import SDVESParams, preset, sdves_force
-
 from app.services.reports import require
+from models import SDVESParams, preset, sdves_force
 
 mp = require("mpmath", extra="report", needed_by="the numerics report")
 
@@ -939,7 +938,9 @@ def _hard_markdown(hard: list[dict], png_name: str) -> list[str]:
         if r["round_off_below"] is not None:
             parts.append(f"round-off from h = {r['round_off_below']:.2g} s down")
         change = "; ".join(parts) or "—"
-        o = lambda v: "—" if not math.isfinite(v) else f"{v:.2f}"
+        def o(v: float) -> str:
+            return "—" if not math.isfinite(v) else f"{v:.2f}"
+
         last = r["rows"][-1]
         lines.append(
             f"| {r['regime']} | {_fmt(max(hs))} … {_fmt(min(hs))} | {o(r['coarse'])} | "
