@@ -271,6 +271,22 @@ def test_stress_rig_reading_faults_end_the_run(tmp_path, role, kind, check):
     assert abs(truth) <= 0.01 * rig.pressure.pressure_range[1]      # vented
 
 
+@pytest.mark.parametrize("frame_rate, hold", [(10.0, 20.05), (1 / 3.7, 20.0)])
+def test_a_stress_run_checks_the_pressure_until_its_last_frame(tmp_path, frame_rate, hold):
+    """A protocol whose end falls between two camera frames: the run waits for the frame
+    that covers its tail with the pressure read and checked meanwhile — every watched second
+    covered and the run completed (the bare wait for that frame used to leave up to a frame
+    period unchecked and fail every such run with "unchecked time")."""
+    rig = build_rig("sim-2d")
+    proto = protocols.standard(7, hold=hold, recovery=hold, frame_rate=frame_rate)
+    res = Runner(rig, proto, RunOptions(out_dir=tmp_path / "r")).run()
+    assert res.status == "completed", res.reason
+    for q, c in res.summary.coverage.items():
+        assert c.gaps == () and c.fraction == pytest.approx(1.0, abs=1e-12), (q, c)
+    data = read_run(tmp_path / "r")
+    assert data["time"][-1] >= data.metadata["protocol_start"] + proto.duration
+
+
 # ------------------------------------------------------------------------------ stage faults
 _SEGMENT_TIMES = {"approach": None, "ramp": 150.0, "hold": 1500.0, "retract": 2500.0}
 

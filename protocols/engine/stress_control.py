@@ -111,7 +111,17 @@ class StressControl:
             while clock.now() < t_end - 1e-9:
                 self._tick(index, program, t_end, update_setpoint=step.kind != "hold")
             self._last_setpoint = step.end
-        self._read_frames(len(e.protocol.steps) - 1, self._hold_program())
+        self._last_frame_of_run(len(e.protocol.steps) - 1)
+
+    def _last_frame_of_run(self, index: int) -> None:
+        """Read the frame that covers the last step's tail (the next one due, at or after
+        the protocol's end), the pressure read and checked while waiting for it as
+        everywhere else (a bare wait would leave up to a frame period unchecked)."""
+        due = self._next_frame
+        while self.clock.now() < due - 1e-9:
+            self._tick(index, self._hold_program(), due, update_setpoint=False)
+        if self._next_frame <= due:           # the ticks did not read it already
+            self._read_frames(index, self._hold_program())
 
     def _learn_noise(self) -> None:
         """Read the channel at 0 Pa for :data:`NOISE_TIME` s; a frozen-reading check follows
