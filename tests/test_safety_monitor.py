@@ -21,8 +21,9 @@ from drivers.interfaces import StageHealth
 from drivers.errors import MotionError
 from protocols.engine import RunOptions, Runner
 from protocols.engine.safety import (CommandedMotion, FiniteReadings, FollowingError,
-                                     MeasurableRange, PredictedForce, Reading, SafetyMonitor,
-                                     StageHealthy, StuckReadings, UpperLimit, stuck_run_length)
+                                     LimitTripped, MeasurableRange, PredictedForce, Reading,
+                                     SafetyMonitor, StageHealthy, StuckReadings, UpperLimit,
+                                     frozen_reading_check, stuck_run_length)
 from rigs import build_rig
 from rundata.recorder import read_run
 
@@ -81,6 +82,24 @@ def test_the_frozen_reading_run_length_follows_from_the_noise(noise_levels, expe
         assert stuck_run_length(np.zeros(1000)) is expected   # a noise-free signal: no test
     coarse = rng.integers(0, 2, 1000).astype(float)              # p about 1/2: no test either
     assert stuck_run_length(coarse) is None or stuck_run_length(coarse) > 25
+
+
+def test_a_freeze_inside_the_noise_samples_is_not_taken_for_a_quiet_sensor():
+    """The run length comes from the samples up to their last change (p Laplace-smoothed:
+    k equal pairs of n live samples → (k + 1) / (n + 1)); a trailing run already that long
+    is a freeze during the samples."""
+    live = np.arange(30.0)                                      # 29 pairs, none equal
+    assert frozen_reading_check("force", "cell", live, 1.0).run_length == \
+        1 + math.ceil(math.log(1e-9) / math.log(1 / 31))        # = 8
+    late = np.r_[np.arange(25.0), [24.0, 24.0, 24.0]]           # a run of 4: not yet
+    assert frozen_reading_check("force", "cell", late, 1.0).run_length == \
+        1 + math.ceil(math.log(1e-9) / math.log(1 / 26))        # 25 live, 24 pairs → 8
+    frozen = np.r_[np.arange(10.0), np.full(20, -1.0)]          # 20 equal after 10 live:
+    with pytest.raises(LimitTripped, match="its last 20 force readings up to t = 1.1 s") as e:
+        frozen_reading_check("force", "cell", frozen, 1.1)      # p = 1/12, L = 10
+    assert e.value.trip.check == "stuck" and e.value.trip.t == 1.1
+    assert frozen_reading_check("force", "cell", np.zeros(100), 1.0) is None   # no noise
+    assert frozen_reading_check("force", "cell", np.arange(19.0), 1.0) is None  # too few
 
 
 def test_a_frozen_reading_trips_across_block_boundaries():
@@ -260,6 +279,7 @@ def test_isolated_nan_readings_may_be_tolerated_and_are_counted(tmp_path):
                                                ("pressure", "stuck", "stuck"),
                                                ("pressure", "saturate", "saturated"),
                                                ("strain", "nan", "sensor_fault"),
+                                               ("strain", "stuck", "stuck"),
                                                ("strain", "saturate", "saturated")])
 def test_stress_rig_reading_faults_end_the_run(tmp_path, role, kind, check):
     rig = build_rig("sim-2d")
@@ -269,6 +289,21 @@ def test_stress_rig_reading_faults_end_the_run(tmp_path, role, kind, check):
     assert res.trip.quantity == role and res.trip.t - 20.0 < 1.0
     truth = rig.pressure.true_pressures(np.array([rig.clock.now()]))[0]
     assert abs(truth) <= 0.01 * rig.pressure.pressure_range[1]      # vented
+
+
+@pytest.mark.parametrize("rig_name, role, at", [("sim-3d", "force", 0.5),
+                                                ("sim-2d", "pressure", 0.3)])
+def test_a_reading_that_freezes_while_its_noise_is_measured_ends_the_run(rig_name, role, at):
+    """A force reading frozen halfway through the tare (0.1 s to 1.1 s), a pressure reading
+    frozen in the 0.5 s at 0 Pa before a stress run: the frozen part is not taken for a quiet
+    sensor (which would leave the run without a frozen-reading check: it used to complete,
+    the limits blind) — the run fails on it."""
+    rig = build_rig(rig_name)
+    rig.devices[role].faults.inject("stuck", at=at)
+    proto = protocols.standard(7) if rig_name == "sim-2d" else _ramps(1e-3, [])
+    res = Runner(rig, proto, RunOptions()).run()
+    assert res.status == "failed" and res.trip.check == "stuck", res.reason
+    assert res.trip.quantity == role and at < res.trip.t < at + 1.0
 
 
 @pytest.mark.parametrize("frame_rate, hold", [(10.0, 20.05), (1 / 3.7, 20.0)])

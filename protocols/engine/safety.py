@@ -42,7 +42,7 @@ from .result import Coverage, Trip
 __all__ = ["Reading", "CommandedMotion", "Check", "LimitTripped", "FiniteReadings",
            "MeasurableRange", "UpperLimit", "LowerLimit", "StuckReadings", "PredictedForce",
            "TravelWindow", "StageHealthy", "FollowingError", "SafetyMonitor", "UNITS",
-           "stuck_run_length"]
+           "stuck_run_length", "frozen_reading_check"]
 
 #: quantity → SI unit (messages)
 UNITS = {"force": "N", "pressure": "Pa", "strain": "", "position": "m", "stage": ""}
@@ -222,21 +222,50 @@ class LowerLimit(_Passive):
                     f"t = {t:.6g} s", t, value=value, limit=self.limit)
 
 
-def stuck_run_length(samples: np.ndarray) -> int | None:
+def stuck_run_length(samples: np.ndarray, minimum: int = 20) -> int | None:
     """How many equal readings in a row betray a frozen sensor, from ``samples`` of its noise
     at rest (raw, consecutive): the run length L with p^(L−1) < :data:`STUCK_FALSE_ALARM`,
     p the (Laplace-smoothed) probability that two consecutive readings are equal. None when
     the noise does not move the readings (a noise-free signal cannot show a freeze), or
-    when fewer than 20 samples were given."""
+    when fewer than ``minimum`` (at least 2) samples were given."""
     x = np.asarray(samples, dtype=float)
     x = x[np.isfinite(x)]
-    if x.shape[0] < 20:
+    if x.shape[0] < max(2, minimum):
         return None
     equal = int(np.count_nonzero(x[1:] == x[:-1]))
     p = (equal + 1) / (x.shape[0] - 1 + 2)
     if p >= 0.5:
         return None
     return max(5, 1 + math.ceil(math.log(STUCK_FALSE_ALARM) / math.log(p)))
+
+
+def frozen_reading_check(quantity: str, sensor: str, samples: np.ndarray,
+                         t: float) -> StuckReadings | None:
+    """The frozen-reading check of ``sensor`` learnt from ``samples`` of it (consecutive raw
+    readings, shape (n,), at least 20, the last taken at rig time ``t`` s): the tare's, or
+    the first of a run. The run length follows (:func:`stuck_run_length`) from the readings
+    up to their last change — however few: the smoothed estimate is then cautious — so that
+    a freeze that began inside the samples does not pass for a quiet sensor; when their
+    trailing run of equal readings is already that long, the sensor froze during the samples
+    and LimitTripped ("stuck") is raised. None when the samples do not show the sensor's
+    noise (a noise-free signal, or one frozen from its first sample: the two cannot be told
+    apart), or when fewer than 20 were given."""
+    x = np.asarray(samples, dtype=float)
+    x = x[np.isfinite(x)]
+    changes = np.flatnonzero(x[1:] != x[:-1])
+    if x.shape[0] < 20 or changes.shape[0] == 0:
+        return None
+    tail = x.shape[0] - 1 - int(changes[-1])          # equal readings after the last change
+    run_length = stuck_run_length(x[:x.shape[0] - tail + 1], minimum=2)
+    if run_length is None:
+        return None
+    if tail >= run_length:
+        raise LimitTripped(Trip(
+            "stuck", quantity, f"sensor fault: {sensor}: its last {tail} {quantity} readings "
+                               f"up to t = {t:.6g} s are the same, where its noise makes that "
+                               f"improbable (< {STUCK_FALSE_ALARM:g}): the reading is frozen",
+            t))
+    return StuckReadings(quantity, sensor, run_length)
 
 
 class StuckReadings(_Passive):

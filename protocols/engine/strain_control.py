@@ -28,7 +28,7 @@ from drivers.interfaces import SampleBlock
 from ..live import no_model_block
 from ..plan import Step
 from .contact import find_contact
-from .safety import StuckReadings, stuck_run_length
+from .safety import frozen_reading_check
 from .stage_watch import StageWatch
 
 if TYPE_CHECKING:
@@ -116,9 +116,10 @@ class StrainControl:
         e.setup("taring the force sensor")
         self.force.tare(duration=float(e.rig.experiment.tare_duration))
         samples = self.force.tare_samples
-        run_length = stuck_run_length(samples) if samples is not None else None
-        if run_length is not None:
-            e.monitor.add(StuckReadings("force", self.force.name, run_length))
+        frozen = None if samples is None else frozen_reading_check(
+            "force", self.force.name, samples, self.clock.now())
+        if frozen is not None:
+            e.monitor.add(frozen)
         watch.start()
         known = e.rig.experiment.contact_position
         if e.options.find_contact or known is None:

@@ -4,7 +4,8 @@ Pressure steps are single setpoints, sines and ramps setpoint updates every
 ``SETPOINT_PERIOD`` s (the LineUP's 50 Hz refresh); the pressure is read ``rate`` times a
 second (the controller's ``rate``) and strain frames as they come. Every reading passes the
 safety monitor before the engine goes on. Before the protocol, the channel is read for
-``NOISE_TIME`` s at 0 Pa: its noise tells a frozen reading from a live one.
+``NOISE_TIME`` s at 0 Pa: its noise tells a frozen reading from a live one; the strain
+sensor's noise is taken from its first ``NOISE_FRAMES`` frames of the run.
 
 Rows are the camera's frames (the pressure interpolated between its readings), or, when the
 pressure is recorded at a ``record_rate`` (:mod:`rundata.oversample`), the pressure readings
@@ -26,7 +27,7 @@ from drivers.interfaces import SampleBlock
 from ..live import no_model_block
 from ..plan import Step
 from .result import Trip
-from .safety import LimitTripped, Reading, StuckReadings, stuck_run_length
+from .safety import LimitTripped, Reading, frozen_reading_check
 
 if TYPE_CHECKING:
     from drivers.rig import Rig
@@ -38,6 +39,7 @@ __all__ = ["StressControl", "SETPOINT_PERIOD", "prepare_strain_sensor"]
 
 SETPOINT_PERIOD = 0.02  # s: pressure setpoint updates at 50 Hz (LineUP refresh)
 NOISE_TIME = 0.5        # s of pressure readings at 0 Pa before the protocol (their noise)
+NOISE_FRAMES = 20       # the run's first strain frames: their noise (frozen-reading check)
 
 Program = Callable[[np.ndarray], np.ndarray]
 
@@ -79,6 +81,8 @@ class StressControl:
         self._last_frame: tuple[float, float] | None = None        # (t, strain)
         self._last_setpoint = 0.0
         self._watching = False
+        #: the first strain frames of the run, until they arm the frozen-reading check
+        self._strain_noise: list[np.ndarray] | None = []
 
     # ------------------------------------------------------------------ the run
     def run(self) -> None:
@@ -131,9 +135,10 @@ class StressControl:
         while self.clock.now() < end:
             self.clock.sleep(self._poll_period)
             readings.append(self.pc.pressure()[1])
-        run_length = stuck_run_length(np.array(readings))
-        if run_length is not None:
-            self.monitor.add(StuckReadings("pressure", self.pc.name, run_length))
+        frozen = frozen_reading_check("pressure", self.pc.name, np.array(readings),
+                                      self.clock.now())
+        if frozen is not None:
+            self.monitor.add(frozen)
 
     def _boundary(self, index: int, step: Step) -> None:
         e = self.engine
@@ -220,7 +225,22 @@ class StressControl:
             p_last = float(p[-1])
         if trip is not None:
             raise LimitTripped(trip)
+        if self._strain_noise is not None:
+            self._learn_strain_noise(block)
         self.engine.progress(index, p_last, float(block.values[-1]))
+
+    def _learn_strain_noise(self, frames: SampleBlock) -> None:
+        """Keep the run's first :data:`NOISE_FRAMES` frames; their noise arms the strain
+        sensor's frozen-reading check (the camera runs only from the protocol's start)."""
+        assert self._strain_noise is not None
+        self._strain_noise.append(frames.values)
+        samples = np.concatenate(self._strain_noise)
+        if samples.shape[0] < NOISE_FRAMES:
+            return
+        self._strain_noise = None
+        frozen = frozen_reading_check("strain", self.ss.name, samples, float(frames.t[-1]))
+        if frozen is not None:
+            self.monitor.add(frozen)
 
     def _interpolated_pressure(self, t: np.ndarray) -> np.ndarray:
         """The pressure readings (Pa) interpolated at increasing times ``t`` (s): only the
