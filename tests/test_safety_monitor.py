@@ -20,6 +20,7 @@ import protocols
 from drivers.interfaces import StageHealth
 from drivers.errors import MotionError
 from protocols.engine import RunOptions, Runner
+from protocols.engine.events import SafeStateStarted
 from protocols.engine.safety import (CommandedMotion, FiniteReadings, FollowingError,
                                      LimitTripped, MeasurableRange, PredictedForce, Reading,
                                      SafetyMonitor, StageHealthy, StuckReadings, UpperLimit,
@@ -320,6 +321,20 @@ def test_a_stress_run_checks_the_pressure_until_its_last_frame(tmp_path, frame_r
         assert c.gaps == () and c.fraction == pytest.approx(1.0, abs=1e-12), (q, c)
     data = read_run(tmp_path / "r")
     assert data["time"][-1] >= data.metadata["protocol_start"] + proto.duration
+
+
+def test_a_trip_on_the_first_reading_of_a_stress_run_vents_at_once():
+    """The pressure saturated before the protocol (slow 0.25 Hz camera): the first reading
+    trips, and the safe state starts right then — the end of the run used to wait for the
+    camera's first frame (4 s here), the pressure unread and not vented meanwhile."""
+    rig = build_rig("sim-2d")
+    rig.pressure.faults.inject("saturate", at=0.3)
+    runner = Runner(rig, protocols.standard(7, frame_rate=0.25), RunOptions())
+    res = runner.run()
+    assert res.status == "aborted" and res.trip.check == "saturated", res.reason
+    vent = next(e for e in runner.events.drain() if isinstance(e, SafeStateStarted))
+    assert vent.t - res.trip.t < 0.05
+    assert all(c.gaps == () for c in res.summary.coverage.values())
 
 
 # ------------------------------------------------------------------------------ stage faults

@@ -96,9 +96,11 @@ class StressControl:
         self.monitor.watch(("pressure", "strain"), e.t_origin)
         self._watching = True
         self._polls_t, self._polls_p = [], []
+        # the first frame is due one period on: a trip on the first reading must not make
+        # the end of the run wait for a frame before it reads what is due and vents
+        self._next_frame = clock.now() + 1.0 / ss.rate
         self._poll_pressure(0, _constant(0.0))
         self._next_poll = clock.now() + self._poll_period
-        self._next_frame = clock.now() + 1.0 / ss.rate
         for index, step in enumerate(e.protocol.steps):
             self._boundary(index, step)
             t_start = clock.now()
