@@ -323,6 +323,17 @@ def test_a_stress_run_checks_the_pressure_until_its_last_frame(tmp_path, frame_r
     assert data["time"][-1] >= data.metadata["protocol_start"] + proto.duration
 
 
+def test_a_tolerated_bad_frame_does_not_keep_the_camera_from_its_frozen_check():
+    """An isolated NaN frame allowed by ``bad_samples`` among the first 20 frames, then the
+    tracker freezes: the frozen-reading check is armed all the same and ends the run."""
+    rig = build_rig("sim-2d", limits={"bad_samples": 1})
+    rig.strain.faults.inject("nan", at=1.0)
+    rig.strain.faults.inject("stuck", at=30.0)
+    res = Runner(rig, protocols.standard(7), RunOptions()).run()
+    assert res.status == "failed" and res.trip.check == "stuck", res.reason
+    assert res.trip.quantity == "strain" and 30.0 < res.trip.t < 31.0
+
+
 def test_a_trip_on_the_first_reading_of_a_stress_run_vents_at_once():
     """The pressure saturated before the protocol (slow 0.25 Hz camera): the first reading
     trips, and the safe state starts right then — the end of the run used to wait for the

@@ -232,10 +232,11 @@ class StressControl:
         self.engine.progress(index, p_last, float(block.values[-1]))
 
     def _learn_strain_noise(self, frames: SampleBlock) -> None:
-        """Keep the run's first :data:`NOISE_FRAMES` frames; their noise arms the strain
-        sensor's frozen-reading check (the camera runs only from the protocol's start)."""
+        """Keep the run's first :data:`NOISE_FRAMES` finite frames (isolated bad ones may be
+        tolerated); their noise arms the strain sensor's frozen-reading check (the camera
+        runs only from the protocol's start)."""
         assert self._strain_noise is not None
-        self._strain_noise.append(frames.values)
+        self._strain_noise.append(frames.values[np.isfinite(frames.values)])
         samples = np.concatenate(self._strain_noise)
         if samples.shape[0] < NOISE_FRAMES:
             return
