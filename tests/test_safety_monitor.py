@@ -93,8 +93,10 @@ def test_a_freeze_inside_the_noise_samples_is_not_taken_for_a_quiet_sensor():
     assert frozen_reading_check("force", "cell", live, 1.0).run_length == \
         1 + math.ceil(math.log(1e-9) / math.log(1 / 31))        # = 8
     late = np.r_[np.arange(25.0), [24.0, 24.0, 24.0]]           # a run of 4: not yet
-    assert frozen_reading_check("force", "cell", late, 1.0).run_length == \
-        1 + math.ceil(math.log(1e-9) / math.log(1 / 26))        # 25 live, 24 pairs → 8
+    check = frozen_reading_check("force", "cell", late, 1.0)
+    assert check.run_length == 1 + math.ceil(math.log(1e-9) / math.log(1 / 26))  # 8
+    assert check.check(_reading([24.0, 24.0, 24.0])) is None    # the run goes on: 7
+    assert check.check(_reading([24.0, 25.0])).check == "stuck"  # 8
     frozen = np.r_[np.arange(10.0), np.full(20, -1.0)]          # 20 equal after 10 live:
     with pytest.raises(LimitTripped, match="its last 20 force readings up to t = 1.1 s") as e:
         frozen_reading_check("force", "cell", frozen, 1.1)      # p = 1/12, L = 10

@@ -249,7 +249,8 @@ def frozen_reading_check(quantity: str, sensor: str, samples: np.ndarray,
     trailing run of equal readings is already that long, the sensor froze during the samples
     and LimitTripped ("stuck") is raised. None when the samples do not show the sensor's
     noise (a noise-free signal, or one frozen from its first sample: the two cannot be told
-    apart), or when fewer than 20 were given."""
+    apart), or when fewer than 20 were given. The check goes on from the samples' trailing
+    run (when the readings it gets are in the samples' units)."""
     x = np.asarray(samples, dtype=float)
     x = x[np.isfinite(x)]
     changes = np.flatnonzero(x[1:] != x[:-1])
@@ -265,17 +266,20 @@ def frozen_reading_check(quantity: str, sensor: str, samples: np.ndarray,
                                f"up to t = {t:.6g} s are the same, where its noise makes that "
                                f"improbable (< {STUCK_FALSE_ALARM:g}): the reading is frozen",
             t))
-    return StuckReadings(quantity, sensor, run_length)
+    return StuckReadings(quantity, sensor, run_length, last=float(x[-1]), run=tail)
 
 
 class StuckReadings(_Passive):
     """``run_length`` equal readings in a row (see :func:`stuck_run_length`) trip as a frozen
-    sensor: a frozen reading hides what the sample really does."""
+    sensor: a frozen reading hides what the sample really does. ``last`` and ``run``: the
+    reading before the first one checked and how many equal ones ended there (the run a
+    freeze has already lasted)."""
 
-    def __init__(self, quantity: str, sensor: str, run_length: int) -> None:
+    def __init__(self, quantity: str, sensor: str, run_length: int, *,
+                 last: float = math.nan, run: int = 0) -> None:
         self.quantity, self.sensor, self.run_length = quantity, sensor, run_length
-        self._run = 0
-        self._last = math.nan
+        self._run = run
+        self._last = last
 
     def check(self, reading: Reading) -> Trip | None:
         v = reading.values
