@@ -325,6 +325,23 @@ def test_a_stress_run_checks_the_pressure_until_its_last_frame(tmp_path, frame_r
     assert data["time"][-1] >= data.metadata["protocol_start"] + proto.duration
 
 
+def test_a_frozen_pressure_reading_does_not_confirm_the_vent():
+    """The pressure reading freezes at about 0 Pa just before the protocol's 10 kPa step: the
+    monitor fails the run on it, the vent is commanded — and the safe state says it is not
+    confirmed (the frozen reading showed "vented" while the true pressure was kPa)."""
+    rig = build_rig("sim-2d")
+    rig.pressure.faults.inject("stuck", at=0.45)
+    res = Runner(rig, protocols.standard(7), RunOptions()).run()
+    assert res.status == "failed" and res.trip.check == "stuck", res.reason
+    truth = float(rig.pressure.true_pressures(np.array([rig.clock.now()]))[0])
+    assert truth > rig.pressure.vent_tolerance_pa()              # not yet vented in truth
+    outcome = next(o for o in res.safe_state if o.device == rig.pressure.name)
+    assert not outcome.completed and outcome.confirmed == ()
+    assert "vent (setpoint 0 Pa)" in outcome.actions
+    assert "pressure safe state incomplete" in res.reason and "cannot be confirmed" in \
+        res.reason
+
+
 def test_a_tolerated_bad_frame_does_not_keep_the_camera_from_its_frozen_check():
     """An isolated NaN frame allowed by ``bad_samples`` among the first 20 frames, then the
     tracker freezes: the frozen-reading check is armed all the same and ends the run."""

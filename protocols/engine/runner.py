@@ -39,12 +39,16 @@ from .events import (ContactFound, Event, EventQueue, Failure, Finished, LimitTr
 from .limits import plan_travel_problem, preflight, preflight_devices, run_monitor
 from .recording import BlockSink, DiskFull, RunRecording, columns_for
 from .result import DryRunResult, RunResult, RunStatus, RunSummary, Trip
-from .safe_state import incomplete_note, make_rig_safe
+from .safe_state import incomplete_note, make_rig_safe, unconfirmed
 from .safety import LimitTripped, SafetyMonitor
 from .strain_control import StrainControl
 from .stress_control import StressControl, prepare_strain_sensor
 
 __all__ = ["Runner", "RunOptions", "RunAborted", "dry_run"]
+
+#: trips that find a reading that stays wrong (frozen, saturated): a read-back of it
+#: confirms nothing (a NaN burst passes; a lasting NaN fails the read-back by itself)
+WRONG_READING = frozenset({"stuck", "saturated"})
 
 
 class RunAborted(Exception):
@@ -279,6 +283,12 @@ class Runner:
             self.safe_state = make_rig_safe(
                 self.rig, immediate=self._immediate.is_set, retract_to=self.start_position,
                 budget=float(self.rig.experiment.safe_state_timeout))
+            if trip is not None and trip.check in WRONG_READING and trip.quantity == "pressure":
+                # the vent's read-back is the pressure reading found faulty: not a confirmation
+                self.safe_state = unconfirmed(
+                    self.safe_state, self.rig.pressure.name,
+                    f"the vent cannot be confirmed: the pressure reading is faulty "
+                    f"({trip.check})")
             if isinstance(controller, StrainControl):
                 _quietly(controller.restore_block_size)
         return self._finish(status, reason, trip)

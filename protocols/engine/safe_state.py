@@ -5,11 +5,13 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable
+from dataclasses import replace
 
 from drivers.interfaces import SafeOutcome
 from drivers.rig import Rig
 
-__all__ = ["make_rig_safe", "incomplete_note", "SAFE_ORDER", "SAFE_RETRY_PAUSE"]
+__all__ = ["make_rig_safe", "unconfirmed", "incomplete_note", "SAFE_ORDER",
+           "SAFE_RETRY_PAUSE"]
 
 SAFE_RETRY_PAUSE = 0.5  # s (rig clock) between two safe-state attempts on one device
 #: the order devices are made safe in: what moves or loads the sample first
@@ -40,6 +42,14 @@ def _make_safe(rig: Rig, role: str, immediate: Callable[[], bool], retract_to: f
                                  or clock.now() + SAFE_RETRY_PAUSE > rig_end):
             return outcome
         clock.sleep(SAFE_RETRY_PAUSE)
+
+
+def unconfirmed(outcomes: list[SafeOutcome], device: str, why: str) -> list[SafeOutcome]:
+    """``outcomes`` with ``device``'s marked incomplete because its read-back cannot be
+    trusted (``why``: e.g. the reading the safety monitor found frozen): what was commanded
+    stays, nothing counts as confirmed."""
+    return [replace(o, completed=False, confirmed=(), error=o.error or why)
+            if o.device == device else o for o in outcomes]
 
 
 def incomplete_note(outcomes: list[SafeOutcome]) -> str:
