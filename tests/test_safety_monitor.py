@@ -9,6 +9,7 @@ are tested against hand-computed cases.
 from __future__ import annotations
 
 import math
+from statistics import NormalDist
 
 import numpy as np
 import pytest
@@ -71,35 +72,59 @@ def test_limits_on_magnitudes_and_their_names():
     assert trip.value == -0.051 and "([limits] max_force)" in trip.message
 
 
-@pytest.mark.parametrize("noise_levels, expected", [(2, 5), (0, None)])
-def test_the_frozen_reading_run_length_follows_from_the_noise(noise_levels, expected):
-    """p = P(two consecutive equal readings), Laplace-smoothed; L with p^(L-1) < 1e-9."""
+def _run_length(k: int, n: int) -> int:
+    """L with p^(L-1) < 1e-9 for p the one-sided 99.9 % Wilson upper bound of k equal pairs
+    among n consecutive pairs."""
+    z = NormalDist().inv_cdf(0.999)
+    q = k / n
+    p = (q + z * z / (2 * n) + z * math.sqrt(q * (1 - q) / n + z * z / (4 * n * n))) / \
+        (1 + z * z / n)
+    return max(5, 1 + math.ceil(math.log(1e-9) / math.log(p)))
+
+
+def test_the_frozen_reading_run_length_follows_from_the_noise():
+    """L from the upper bound of the chance that two consecutive readings are equal: 0 of 24
+    pairs gives p = z² / (24 + z²) = 0.2846 (z = 3.0902) and L = 1 + ceil(20.72 / 1.2566)
+    = 18; a noise-free signal gives none; coarse readings (equal half of the time) a long
+    one or none."""
+    assert _run_length(0, 24) == 18
+    assert stuck_run_length(np.arange(25.0)) == 18
     rng = np.random.default_rng(1)
-    if noise_levels:
-        x = rng.integers(0, 10 ** 6, 1000).astype(float)        # practically never equal
-        p = (0 + 1) / (999 + 2)
-        assert stuck_run_length(x) == max(5, 1 + math.ceil(math.log(1e-9) / math.log(p)))
-    else:
-        assert stuck_run_length(np.zeros(1000)) is expected   # a noise-free signal: no test
-    coarse = rng.integers(0, 2, 1000).astype(float)              # p about 1/2: no test either
+    x = rng.integers(0, 10 ** 6, 1000).astype(float)            # practically never equal
+    assert stuck_run_length(x) == _run_length(int(np.sum(x[1:] == x[:-1])), 999)
+    assert stuck_run_length(np.zeros(1000)) is None              # a noise-free signal
+    coarse = rng.integers(0, 2, 1000).astype(float)
     assert stuck_run_length(coarse) is None or stuck_run_length(coarse) > 25
 
 
+def test_the_frozen_reading_check_spares_a_healthy_coarse_channel():
+    """Readings with 2 Pa of noise rounded to 1 Pa repeat with p = sum P(k)^2 = 0.140;
+    learnt from 25 of them (the pressure's 0.5 s at 50 S/s), the run length keeps p^(L-1)
+    below 1e-9 in all but 0.1 % of windows. (A Laplace estimate, (k + 1) / (n + 2), fails in
+    a third of them: a healthy channel tripped "stuck" in the fault campaign.)"""
+    noise = NormalDist(0.0, 2.0)
+    p_true = sum((noise.cdf(k + 0.5) - noise.cdf(k - 0.5)) ** 2 for k in range(-30, 31))
+    assert p_true == pytest.approx(0.1396, abs=1e-4)
+    windows = np.round(np.random.default_rng(7).normal(0.0, 2.0, (4000, 25)))
+    lengths = [stuck_run_length(w) for w in windows]
+    assert None not in lengths
+    too_short = sum(p_true ** (n - 1) > 1e-9 for n in lengths)
+    assert too_short <= 4
+
+
 def test_a_freeze_inside_the_noise_samples_is_not_taken_for_a_quiet_sensor():
-    """The run length comes from the samples up to their last change (p Laplace-smoothed:
-    k equal pairs of n live samples → (k + 1) / (n + 1)); a trailing run already that long
-    is a freeze during the samples."""
+    """The run length comes from the samples up to their last change; a trailing run already
+    that long is a freeze during the samples; a shorter one goes on in the check."""
     live = np.arange(30.0)                                      # 29 pairs, none equal
-    assert frozen_reading_check("force", "cell", live, 1.0).run_length == \
-        1 + math.ceil(math.log(1e-9) / math.log(1 / 31))        # = 8
+    assert frozen_reading_check("force", "cell", live, 1.0).run_length == _run_length(0, 29)
     late = np.r_[np.arange(25.0), [24.0, 24.0, 24.0]]           # a run of 4: not yet
     check = frozen_reading_check("force", "cell", late, 1.0)
-    assert check.run_length == 1 + math.ceil(math.log(1e-9) / math.log(1 / 26))  # 8
-    assert check.check(_reading([24.0, 24.0, 24.0])) is None    # the run goes on: 7
-    assert check.check(_reading([24.0, 25.0])).check == "stuck"  # 8
-    frozen = np.r_[np.arange(10.0), np.full(20, -1.0)]          # 20 equal after 10 live:
+    assert check.run_length == _run_length(0, 24) == 18         # 25 live readings
+    assert check.check(_reading(np.full(13, 24.0))) is None     # the run goes on: 17
+    assert check.check(_reading([24.0, 25.0])).check == "stuck"  # 18
+    frozen = np.r_[np.arange(25.0), np.full(20, -1.0)]          # 20 equal after 25 live:
     with pytest.raises(LimitTripped, match="its last 20 force readings up to t = 1.1 s") as e:
-        frozen_reading_check("force", "cell", frozen, 1.1)      # p = 1/12, L = 10
+        frozen_reading_check("force", "cell", frozen, 1.1)      # L = 18 (26 live, 25 pairs)
     assert e.value.trip.check == "stuck" and e.value.trip.t == 1.1
     assert frozen_reading_check("force", "cell", np.zeros(100), 1.0) is None   # no noise
     assert frozen_reading_check("force", "cell", np.arange(19.0), 1.0) is None  # too few
@@ -289,7 +314,10 @@ def test_stress_rig_reading_faults_end_the_run(tmp_path, role, kind, check):
     rig.devices[role].faults.inject(kind, at=20.0, count=1)
     res = Runner(rig, protocols.standard(7), RunOptions(out_dir=tmp_path / "r")).run()
     assert res.trip is not None and res.trip.check == check, res.reason
-    assert res.trip.quantity == role and res.trip.t - 20.0 < 1.0
+    # a frozen camera takes 20 equal frames (the bound from its first 20 frames, none
+    # equal, is p = 0.33): 2 s at 10 Hz
+    within = 2.05 if (role, kind) == ("strain", "stuck") else 1.0
+    assert res.trip.quantity == role and res.trip.t - 20.0 < within
     truth = rig.pressure.true_pressures(np.array([rig.clock.now()]))[0]
     assert abs(truth) <= 0.01 * rig.pressure.pressure_range[1]      # vented
 
@@ -306,7 +334,9 @@ def test_a_reading_that_freezes_while_its_noise_is_measured_ends_the_run(rig_nam
     proto = protocols.standard(7) if rig_name == "sim-2d" else _ramps(1e-3, [])
     res = Runner(rig, proto, RunOptions()).run()
     assert res.status == "failed" and res.trip.check == "stuck", res.reason
-    assert res.trip.quantity == role and at < res.trip.t < at + 1.0
+    # the run length learnt from the few live readings before the freeze is long (60 for
+    # the pressure's 15): within 1.1 s of the freeze at 50 S/s
+    assert res.trip.quantity == role and at < res.trip.t < at + 1.1
 
 
 @pytest.mark.parametrize("frame_rate, hold", [(10.0, 20.05), (1 / 3.7, 20.0)])
@@ -350,7 +380,7 @@ def test_a_tolerated_bad_frame_does_not_keep_the_camera_from_its_frozen_check():
     rig.strain.faults.inject("stuck", at=30.0)
     res = Runner(rig, protocols.standard(7), RunOptions()).run()
     assert res.status == "failed" and res.trip.check == "stuck", res.reason
-    assert res.trip.quantity == "strain" and 30.0 < res.trip.t < 31.0
+    assert res.trip.quantity == "strain" and 30.0 < res.trip.t < 32.05   # 20 frames
 
 
 def test_a_trip_on_the_first_reading_of_a_stress_run_vents_at_once():

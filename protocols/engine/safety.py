@@ -50,6 +50,11 @@ UNITS = {"force": "N", "pressure": "Pa", "strain": "", "position": "m", "stage":
 MAX_BAD_SAMPLES = 100
 #: probability of a false "stuck" alarm for one run of equal readings
 STUCK_FALSE_ALARM = 1e-9
+#: the confidence of the bound on the chance of two equal consecutive readings (one-sided)
+#: and its normal quantile
+STUCK_CONFIDENCE, STUCK_Z = 0.999, 3.0902
+#: bounds at or above this give no frozen-reading check (the run length would pass 200)
+STUCK_MAX_P = 0.9
 
 
 class LimitTripped(Exception):
@@ -225,16 +230,22 @@ class LowerLimit(_Passive):
 def stuck_run_length(samples: np.ndarray, minimum: int = 20) -> int | None:
     """How many equal readings in a row betray a frozen sensor, from ``samples`` of its noise
     at rest (raw, consecutive): the run length L with p^(L−1) < :data:`STUCK_FALSE_ALARM`,
-    p the (Laplace-smoothed) probability that two consecutive readings are equal. None when
-    the noise does not move the readings (a noise-free signal cannot show a freeze), or
-    when fewer than ``minimum`` (at least 2) samples were given."""
+    p the upper :data:`STUCK_CONFIDENCE` bound (Wilson) of the probability that two
+    consecutive readings are equal — a point estimate from a few dozen readings may be far
+    too low (0 equal pairs of 24 for a channel whose readings repeat one time in seven) and
+    would make a healthy sensor trip. None when the readings barely move (the bound reaches
+    :data:`STUCK_MAX_P`: a noise-free signal cannot show a freeze), or when fewer than
+    ``minimum`` (at least 2) samples were given."""
     x = np.asarray(samples, dtype=float)
     x = x[np.isfinite(x)]
     if x.shape[0] < max(2, minimum):
         return None
-    equal = int(np.count_nonzero(x[1:] == x[:-1]))
-    p = (equal + 1) / (x.shape[0] - 1 + 2)
-    if p >= 0.5:
+    n = x.shape[0] - 1                                  # pairs of consecutive readings
+    share = int(np.count_nonzero(x[1:] == x[:-1])) / n
+    z2 = STUCK_Z * STUCK_Z
+    p = (share + z2 / (2 * n) + STUCK_Z * math.sqrt(share * (1 - share) / n
+                                                    + z2 / (4 * n * n))) / (1 + z2 / n)
+    if p >= STUCK_MAX_P:
         return None
     return max(5, 1 + math.ceil(math.log(STUCK_FALSE_ALARM) / math.log(p)))
 
