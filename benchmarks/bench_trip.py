@@ -1,118 +1,229 @@
-"""Force-limit trip latency and overshoot on ``sim-3d-serial`` (issue 16).
+"""The force trip judged by the truth: true overshoot and early-trip margin by strain rate and
+recording block length (issue 29), and what the safety monitor costs.
 
-The real C-863 driver talks to the emulator over the pseudo-terminal; the simulated load cell
-reads the packing at the emulator's true plate position. Protocol 3 (one cycle, 2e-3 /s, the
-fastest protocol rate of Table I) runs against ``max_force`` = 50 mN, noise-free and on the
-±0.2 V range so that the recorded force is the packing's force. Measured per case:
+Each case is one ramp into a force limit on ``sim-3d`` (the simulated stage), and a subset on
+``sim-3d-serial`` (the real C-863 driver over the pseudo-terminal to the emulator). The ramp
+runs at a strain rate of Protocols 1–6 (3e-5 to 1.67e-2 /s); plans slower than P2–P5's
+2e-3 /s pre-load at 2e-3 /s to 2.5 % and then ramp at their own rate for at most 60 s (a short
+ramp: the slowest case stays quick), so that the force rises through the limit at the rate
+of interest. The limit sits at a share φ (:data:`SHARES`) of the way from the largest force
+before that ramp to the ramp's peak (the SDVES force on the plan's ideal path), the load cell
+reads at 100 S/s on its ±1 V range (±2 N) with its usual noise, and the recording block is
+0.1 to 5 s (``block_size``). After the run the packing's true force is computed with SDVES on
+the plate's true path (the simulated stage's kept trajectory, or the emulator's model) on a
+1 ms grid (:mod:`_truth`), never from the recorded data:
 
-- rig time from the first recorded force sample beyond the limit to the stop byte (``#24``)
-  arriving at the emulator (negative or "-" when the runner stopped *ahead* of the crossing,
-  on its prediction);
-- wall time from the force read that triggered the trip returning to that byte on the wire
-  (the engine's own processing latency);
-- the overshoot: the largest recorded force beyond the limit, in % of the limit;
+    margin = (true peak − limit) / limit, in % of the limit
 
-Cases: the default DAQ rate of the rig (100 S/s, 0.5 s blocks), the same with 5 s blocks, and
-250 kS/s (0.5 s blocks), each with the
-runner as it is (force checked every ``TRIP_CHUNK`` s with the crossing prediction) and, as
-the baseline measured in the same run, with the check at the end of each recording block
-only (how the runner worked before).
+positive: the true force passed the limit by that much (the bound is +2 %); negative: the trip
+stopped the stage that far below it (the bound is −3 %). Each cell gives the range over the
+three shares φ.
 
-Usage: python benchmarks/bench_trip.py
+The monitor's cost: process time of the same runs (every rate, blocks 0.1 s and 5 s) with the
+limit just above the plan's peak (1.1×: the predicted crossing is fitted on every chunk near
+the peak, the run completes) against the baseline of the same runs with the limit far above
+(95 % of what the cell measures: the prediction idles), both measured here, best of
+:data:`REPEATS`; and the share of each run's process time spent inside
+``SafetyMonitor.observe``.
+
+Usage: python benchmarks/bench_trip.py [--quick]
 """
 from __future__ import annotations
 
+import argparse
 import sys
-import tempfile
 import time
-from pathlib import Path
+from collections.abc import Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+import numpy as np
 
-import numpy as np  # noqa: E402
+import protocols
+from protocols.engine import RunOptions, Runner
+from protocols.engine.safety import SafetyMonitor
+from protocols.standard import DEFAULT_P6_RATES
+from rigs import build_rig
 
-import protocols  # noqa: E402
-import protocols.engine as runner_mod  # noqa: E402
-from drivers.pi_c863 import CTRL_STOP  # noqa: E402
-from rigs import build_rig  # noqa: E402
-from rundata.recorder import read_run  # noqa: E402
-from protocols.engine import RunOptions, Runner  # noqa: E402
+try:                     # imported as benchmarks.bench_trip
+    from benchmarks._truth import plan_force, true_force
+except ModuleNotFoundError:   # run as a script: python benchmarks/bench_trip.py
+    from _truth import plan_force, true_force  # type: ignore[no-redef]
 
-LIMIT = 0.05  # N
+#: the strain rates of Protocols 1–6 (1/s): P1's 3e-5, P2–P5's 2e-3 and P6's seven
+RATES = tuple(sorted({3e-5, 2e-3, *DEFAULT_P6_RATES}))
+BLOCKS = (0.1, 0.5, 1.0, 2.5, 5.0)           # s: recording block lengths
+SHARES = (0.3, 0.6, 0.9)                     # where the limit sits in the ramp's force rise
+SERIAL_RATES = (3e-5, 2e-3, 1.67e-2)
+SERIAL_BLOCKS = (0.1, 1.0, 5.0)
+PRELOAD, PRELOAD_STRAIN = 2e-3, 0.025        # 1/s, strain: the slow plans' pre-load
+SLOW_RAMP_S, SLOW_RAMP_STRAIN = 60.0, 0.005  # the slow ramp's longest duration and strain
+TOP = 0.03                                   # the fast plans' strain (P1's, P6's)
+DAQ_RATE, V_RANGE = 100.0, 1.0               # S/s; ±1 V = ±2 N at 2 N/V
+HEIGHT = 0.08815                             # m: the rigs' packing
+REPEATS = 3
+OVER, EARLY = 2.0, -3.0                      # % of the limit: the bounds
 
 
-def _block_end_only(self, chunk, max_force):  # the baseline: reactive check, no prediction
-    peak = float(np.max(np.abs(chunk.values)))
-    return f"force {peak:.4g} N > limit {max_force:.4g} N" if peak > max_force else ""
+def trip_plan(rate: float) -> protocols.Protocol:
+    """A ramp at ``rate`` (1/s) into the limit, then back to 0 (see the module docstring)."""
+    segs = []
+    if rate < PRELOAD:
+        segs.append(protocols.ramp(PRELOAD_STRAIN, PRELOAD, "pre-load"))
+        segs.append(protocols.ramp(PRELOAD_STRAIN + min(rate * SLOW_RAMP_S, SLOW_RAMP_STRAIN),
+                                   rate, "load"))
+    else:
+        segs.append(protocols.ramp(TOP, rate, "load"))
+    segs.append(protocols.ramp(0.0, max(rate, PRELOAD), "unload"))
+    return protocols.strain_protocol("trip", segs, height=HEIGHT)
 
 
-def one_case(rate: float, block: int, baseline: bool) -> dict:
-    rig = build_rig("sim-3d-serial", overrides={"force": {"rate": rate, "block_size": block,
-                                                          "noise": 0.0, "v_range": 0.2}},
-                    limits={"max_force": LIMIT})
-    emulator = rig.context.shared["emulators"][0]
-    clock = rig.clock
-    wire: list[tuple[float, float]] = []
-    reads: list[float] = []
-    feed = emulator.model.feed
+def limit_at(proto: protocols.Protocol, share: float) -> tuple[float, float]:
+    """(limit N, the plan's peak N): ``share`` of the way from the largest force before the
+    "load" ramp to its peak."""
+    t, f = plan_force(proto, "1a")
+    load = next(s for s in proto.steps if s.name.startswith("load"))
+    before = float(f[t < load.t0].max()) if load.t0 > 0 else 0.0
+    peak = float(f[(t >= load.t0) & (t <= load.t1)].max())
+    return before + share * (peak - before), peak
 
-    def watching_feed(data, now):
-        if CTRL_STOP in data and not wire:
-            wire.append((clock.now(), time.monotonic()))
-        return feed(data, now)
-    emulator.model.feed = watching_feed
-    read = rig.force.read
 
-    def timed_read(timeout=10.0):
-        block_ = read(timeout)
-        reads.append(time.monotonic())
-        return block_
-    rig.force.read = timed_read
+def _rig(name: str, block_s: float, limit: float):
+    rig = build_rig(name, overrides={"force": {"rate": DAQ_RATE, "v_range": V_RANGE,
+                                               "block_size": max(1, round(block_s * DAQ_RATE))}},
+                    limits={"max_force": limit})
+    if name == "sim-3d":
+        rig.stage.keep_history = True
+    return rig
 
-    saved = runner_mod.TRIP_CHUNK, Runner._force_trip
-    if baseline:
-        runner_mod.TRIP_CHUNK = block / rate
-        Runner._force_trip = _block_end_only
+
+@dataclass
+class Case:
+    rig: str
+    rate: float
+    block_s: float
+    limit: float
+    status: str
+    trip: str
+    margin: float          # % of the limit: (true peak − limit) / limit
+    seconds: float         # process time of the run
+    observe: float         # process time inside SafetyMonitor.observe
+
+
+class _ObserveTimer:
+    """Process time spent in ``SafetyMonitor.observe`` (the class's method is wrapped while
+    the timer is in use, then restored)."""
+
+    def __init__(self) -> None:
+        self.seconds = 0.0
+
+    @contextmanager
+    def timing(self) -> Iterator[None]:
+        original = SafetyMonitor.observe
+
+        def timed(monitor, reading):
+            t0 = time.process_time()
+            try:
+                return original(monitor, reading)
+            finally:
+                self.seconds += time.process_time() - t0
+        SafetyMonitor.observe = timed                   # type: ignore[method-assign]
+        try:
+            yield
+        finally:
+            SafetyMonitor.observe = original            # type: ignore[method-assign]
+
+
+def one_case(rig_name: str, rate: float, block_s: float, limit: float) -> Case:
+    rig = _rig(rig_name, block_s, limit)
+    timer = _ObserveTimer()
     try:
-        with tempfile.TemporaryDirectory() as tmp:
-            proto = protocols.standard(3, cycles=1)
-            res = Runner(rig, proto, RunOptions(out_dir=Path(tmp) / "r")).run()
-            data = read_run(Path(tmp) / "r")
-            t, f = data["time"], data["force"]
+        t0 = time.process_time()
+        with timer.timing():
+            res = Runner(rig, trip_plan(rate), RunOptions()).run()
+        seconds = time.process_time() - t0
+        _, f = true_force(rig, 0.0, rig.clock.now())
     finally:
-        runner_mod.TRIP_CHUNK, Runner._force_trip = saved
-        t_stop = wire[0][0] if wire else float("nan")
         rig.close()
-    beyond = np.nonzero(f > LIMIT)[0]
-    t_cross = float(t[beyond[0]]) if beyond.size else None
-    wall = (wire[0][1] - max(r for r in reads if r <= wire[0][1])) if wire and reads else None
-    return {"rate": rate, "block": block, "baseline": baseline, "status": res.status,
-            "reason": res.reason, "latency": None if t_cross is None else t_stop - t_cross,
-            "wall": wall, "overshoot": 100.0 * (float(f.max()) - LIMIT) / LIMIT}
+    return Case(rig_name, rate, block_s, limit, res.status,
+                "" if res.trip is None else res.trip.check,
+                100.0 * (float(f.max()) - limit) / limit, seconds, timer.seconds)
 
 
-def main() -> int:
-    cases = [(100.0, 50), (100.0, 500), (250e3, 125_000)]
-    print(f"Protocol 3 (2e-3 /s) on sim-3d-serial, max_force {LIMIT * 1e3:g} mN, "
-          f"TRIP_CHUNK {runner_mod.TRIP_CHUNK} s")
-    head = (f"{'rate S/s':>9s} {'block':>7s} {'check':>10s} {'cross→#24 (rig s)':>18s} "
-            f"{'read→#24 (wall ms)':>19s} {'overshoot %':>11s}  trip")
-    print(head)
-    print("-" * len(head))
-    results = {}
-    for rate, block in cases:
-        for baseline in (True, False):
-            r = one_case(rate, block, baseline)
-            results[(rate, block, baseline)] = r
-            lat = "-" if r["latency"] is None else f"{r['latency']:.4f}"
-            wall = "-" if r["wall"] is None else f"{1e3 * r['wall']:.2f}"
-            print(f"{rate:9.0f} {block:7d} {'block end' if baseline else 'chunks':>10s} "
-                  f"{lat:>18s} {wall:>19s} {r['overshoot']:11.2f}  {r['reason'][14:70]}")
-    for rate, block in cases:
-        new, old = results[(rate, block, False)], results[(rate, block, True)]
-        print(f"{rate:.0f} S/s, {block} samples/block: overshoot {old['overshoot']:.2f} % → {new['overshoot']:.2f} % "
-              f"of the limit (bound 2 %)")
-    return 0
+def margin_table(rig_name: str, rates, blocks) -> tuple[str, list[Case]]:
+    """The margin table of ``rig_name``: one row per rate, one column per block length, each
+    cell the lowest..highest margin over :data:`SHARES`."""
+    cases = []
+    head = f"{'rate 1/s':>9s} " + " ".join(f"{f'{b:g} s':>15s}" for b in blocks)
+    lines = [f"{rig_name}: (true peak - limit) / limit in % (over phi = "
+             f"{', '.join(map(str, SHARES))}; bounds {EARLY:+g} % .. {OVER:+g} %)", head,
+             "-" * len(head)]
+    for rate in rates:
+        proto = trip_plan(rate)
+        cells = []
+        for block_s in blocks:
+            row = [one_case(rig_name, rate, block_s, limit_at(proto, s)[0]) for s in SHARES]
+            cases += row
+            lo, hi = min(c.margin for c in row), max(c.margin for c in row)
+            flag = "" if EARLY <= lo and hi <= OVER else "!"
+            cells.append(f"{lo:+6.2f}..{hi:+6.2f}{flag:1s}")
+        lines.append(f"{rate:9.3g} " + " ".join(f"{c:>15s}" for c in cells))
+    tripped = sum(c.status == "aborted" for c in cases)
+    lines.append(f"{len(cases)} runs, {tripped} tripped "
+                 f"({', '.join(sorted({c.trip for c in cases if c.trip}))}); "
+                 f"overshoot {max(c.margin for c in cases):+.2f} % at most, early margin "
+                 f"{min(c.margin for c in cases):+.2f} % at most; "
+                 f"{sum(not EARLY <= c.margin <= OVER for c in cases)} outside the bounds (!)")
+    not_tripped = [c for c in cases if c.status != "aborted"]
+    for c in not_tripped:
+        lines.append(f"  not tripped: {c.rate:g} /s, {c.block_s:g} s: {c.status} "
+                     f"({c.margin:+.2f} %)")
+    return "\n".join(lines), cases
+
+
+def cost_table(rates, blocks=(0.1, 5.0)) -> str:
+    """Process time of runs with the limit just above the peak (prediction active) against
+    the same runs with the limit far above it (the baseline), best of REPEATS."""
+    far = 0.95 * V_RANGE * 2.0             # N: 95 % of what the ±1 V cell measures at 2 N/V
+    lines = ["monitor cost (process time; best of %d)" % REPEATS]
+    for block_s in blocks:
+        base = near = base_obs = near_obs = 0.0
+        for rate in rates:
+            _, peak = limit_at(trip_plan(rate), 1.0)
+            a = min((one_case("sim-3d", rate, block_s, far) for _ in range(REPEATS)),
+                    key=lambda c: c.seconds)
+            b = min((one_case("sim-3d", rate, block_s, 1.1 * peak) for _ in range(REPEATS)),
+                    key=lambda c: c.seconds)
+            if a.status != "completed" or b.status != "completed":
+                lines.append(f"  {rate:g} /s: a run did not complete ({a.status}, "
+                             f"{b.status}): left out")
+                continue
+            base, near = base + a.seconds, near + b.seconds
+            base_obs, near_obs = base_obs + a.observe, near_obs + b.observe
+        lines.append(f"  {block_s:g} s blocks, {len(rates)} rates: limit near the peak "
+                     f"{near:.2f} s vs far above (baseline) {base:.2f} s: ratio "
+                     f"{near / base:.3f}; inside SafetyMonitor.observe "
+                     f"{100 * near_obs / near:.1f} % vs {100 * base_obs / base:.1f} %")
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--quick", action="store_true",
+                    help="blocks 0.1 and 5 s only, the rates 3e-5, 2e-3 and 1.67e-2 /s")
+    args = ap.parse_args(argv)
+    rates = SERIAL_RATES if args.quick else RATES
+    blocks = (0.1, 5.0) if args.quick else BLOCKS
+    t0 = time.monotonic()
+    text, cases = margin_table("sim-3d", rates, blocks)
+    print(text, "\n")
+    text, serial = margin_table("sim-3d-serial", SERIAL_RATES,
+                                (0.1, 5.0) if args.quick else SERIAL_BLOCKS)
+    print(text, "\n")
+    print(cost_table(rates))
+    print(f"wall time {time.monotonic() - t0:.0f} s")
+    bad = [c for c in cases + serial if not EARLY <= c.margin <= OVER]
+    return 1 if bad else 0
 
 
 if __name__ == "__main__":
