@@ -9,6 +9,7 @@ are tested against hand-computed cases.
 from __future__ import annotations
 
 import math
+from statistics import NormalDist
 
 import numpy as np
 import pytest
@@ -20,10 +21,12 @@ import protocols
 from drivers.errors import MotionError
 from drivers.interfaces import StageHealth
 from protocols.engine import Runner, RunOptions
+from protocols.engine.events import SafeStateStarted
 from protocols.engine.safety import (
     CommandedMotion,
     FiniteReadings,
     FollowingError,
+    LimitTripped,
     MeasurableRange,
     PredictedForce,
     Reading,
@@ -31,6 +34,8 @@ from protocols.engine.safety import (
     StageHealthy,
     StuckReadings,
     UpperLimit,
+    frozen_reading_check,
+    reads_in_run,
     stuck_run_length,
 )
 from rigs import build_rig
@@ -79,24 +84,66 @@ def test_limits_on_magnitudes_and_their_names():
     assert trip.value == -0.051 and "([limits] max_force)" in trip.message
 
 
-@pytest.mark.parametrize("noise_levels, expected", [(2, 5), (0, None)])
-def test_the_frozen_reading_run_length_follows_from_the_noise(noise_levels, expected):
-    """p = P(two consecutive equal readings), Laplace-smoothed, at its upper 3σ bound; L with
-    n · p^(L-1) < 1e-9 for a run of n readings."""
+def _run_length(k: int, n: int, opportunities: float = 1.0) -> int:
+    """L with opportunities · p^(L-1) < 1e-9 for p the one-sided 99.9 % Wilson upper bound of
+    k equal pairs among n consecutive pairs."""
+    z = NormalDist().inv_cdf(0.999)
+    q = k / n
+    p = (q + z * z / (2 * n) + z * math.sqrt(q * (1 - q) / n + z * z / (4 * n * n))) / \
+        (1 + z * z / n)
+    return max(5, 1 + math.ceil(math.log(1e-9 / opportunities) / math.log(p)))
+
+
+def test_the_frozen_reading_run_length_follows_from_the_noise():
+    """L from the upper bound of the chance that two consecutive readings are equal: 0 of 24
+    pairs gives p = z² / (24 + z²) = 0.2846 (z = 3.0902) and L = 1 + ceil(20.72 / 1.2566)
+    = 18; a noise-free signal gives none; coarse readings (equal half of the time) a long
+    one or none."""
+    assert _run_length(0, 24) == 18
+    assert stuck_run_length(np.arange(25.0)) == 18
     rng = np.random.default_rng(1)
-    if noise_levels:
-        x = rng.integers(0, 10 ** 6, 1000).astype(float)        # practically never equal
-        p = (0 + 1) / (999 + 2)
-        p += 3 * math.sqrt(p * (1 - p) / 999)
-        for n in (1, 3e5):
-            assert stuck_run_length(x, n) == max(
-                5, 1 + math.ceil(math.log(1e-9 / n) / math.log(p)))
-        quantised = np.round(rng.normal(0, 0.66, 100))            # sim-3d's cell at rest
-        assert stuck_run_length(quantised, 3e5) > 40               # no false alarm in P1
-    else:
-        assert stuck_run_length(np.zeros(1000)) is expected   # a noise-free signal: no test
-    coarse = rng.integers(0, 2, 1000).astype(float)              # p about 1/2: no test either
+    x = rng.integers(0, 10 ** 6, 1000).astype(float)            # practically never equal
+    equal = int(np.sum(x[1:] == x[:-1]))
+    for n in (1, 3e5):                                          # a run of n readings
+        assert stuck_run_length(x, n) == _run_length(equal, 999, n)
+    quantised = np.round(rng.normal(0, 0.66, 100))              # sim-3d's cell at rest
+    assert stuck_run_length(quantised, 3e5) > 40                # no false alarm in P1
+    assert stuck_run_length(np.zeros(1000)) is None              # a noise-free signal
+    coarse = rng.integers(0, 2, 1000).astype(float)
     assert stuck_run_length(coarse) is None or stuck_run_length(coarse) > 25
+
+
+def test_the_frozen_reading_check_spares_a_healthy_coarse_channel():
+    """Readings with 2 Pa of noise rounded to 1 Pa repeat with p = sum P(k)^2 = 0.140;
+    learnt from 25 of them (the pressure's 0.5 s at 50 S/s), the run length keeps p^(L-1)
+    below 1e-9 in all but 0.1 % of windows. (A Laplace estimate, (k + 1) / (n + 2), fails in
+    a third of them: a healthy channel tripped "stuck" in the fault campaign.)"""
+    noise = NormalDist(0.0, 2.0)
+    p_true = sum((noise.cdf(k + 0.5) - noise.cdf(k - 0.5)) ** 2 for k in range(-30, 31))
+    assert p_true == pytest.approx(0.1396, abs=1e-4)
+    windows = np.round(np.random.default_rng(7).normal(0.0, 2.0, (4000, 25)))
+    lengths = [stuck_run_length(w) for w in windows]
+    assert None not in lengths
+    too_short = sum(p_true ** (n - 1) > 1e-9 for n in lengths)
+    assert too_short <= 4
+
+
+def test_a_freeze_inside_the_noise_samples_is_not_taken_for_a_quiet_sensor():
+    """The run length comes from the samples up to their last change; a trailing run already
+    that long is a freeze during the samples; a shorter one goes on in the check."""
+    live = np.arange(30.0)                                      # 29 pairs, none equal
+    assert frozen_reading_check("force", "cell", live, 1.0).run_length == _run_length(0, 29)
+    late = np.r_[np.arange(25.0), [24.0, 24.0, 24.0]]           # a run of 4: not yet
+    check = frozen_reading_check("force", "cell", late, 1.0)
+    assert check.run_length == _run_length(0, 24) == 18         # 25 live readings
+    assert check.check(_reading(np.full(13, 24.0))) is None     # the run goes on: 17
+    assert check.check(_reading([24.0, 25.0])).check == "stuck"  # 18
+    frozen = np.r_[np.arange(25.0), np.full(20, -1.0)]          # 20 equal after 25 live:
+    with pytest.raises(LimitTripped, match="its last 20 force readings up to t = 1.1 s") as e:
+        frozen_reading_check("force", "cell", frozen, 1.1)      # L = 18 (26 live, 25 pairs)
+    assert e.value.trip.check == "stuck" and e.value.trip.t == 1.1
+    assert frozen_reading_check("force", "cell", np.zeros(100), 1.0) is None   # no noise
+    assert frozen_reading_check("force", "cell", np.arange(19.0), 1.0) is None  # too few
 
 
 def test_a_whole_protocol_1_raises_no_false_frozen_alarm():
@@ -374,15 +421,96 @@ def test_isolated_nan_readings_may_be_tolerated_and_are_counted(tmp_path):
                                                ("pressure", "stuck", "stuck"),
                                                ("pressure", "saturate", "saturated"),
                                                ("strain", "nan", "sensor_fault"),
+                                               ("strain", "stuck", "stuck"),
                                                ("strain", "saturate", "saturated")])
 def test_stress_rig_reading_faults_end_the_run(tmp_path, role, kind, check):
     rig = build_rig("sim-2d")
     rig.devices[role].faults.inject(kind, at=20.0, count=1)
     res = Runner(rig, protocols.standard(7), RunOptions(out_dir=tmp_path / "r")).run()
     assert res.trip is not None and res.trip.check == check, res.reason
-    assert res.trip.quantity == role and res.trip.t - 20.0 < 1.0
+    # a frozen camera takes L equal frames, L from its first 20 frames (19 pairs, none equal)
+    # and the run's frames: 29 at 10 Hz, 2.9 s
+    frames = _run_length(0, 19, reads_in_run(protocols.standard(7).duration, rig.strain.rate))
+    within = frames / rig.strain.rate + 0.05 if (role, kind) == ("strain", "stuck") else 1.0
+    assert res.trip.quantity == role and res.trip.t - 20.0 < within
     truth = rig.pressure.true_pressures(np.array([rig.clock.now()]))[0]
     assert abs(truth) <= 0.01 * rig.pressure.pressure_range[1]      # vented
+
+
+@pytest.mark.parametrize("rig_name, role, at", [("sim-3d", "force", 0.5),
+                                                ("sim-2d", "pressure", 0.3)])
+def test_a_reading_that_freezes_while_its_noise_is_measured_ends_the_run(rig_name, role, at):
+    """A force reading frozen halfway through the tare (0.1 s to 1.1 s), a pressure reading
+    frozen in the 0.5 s at 0 Pa before a stress run: the frozen part is not taken for a quiet
+    sensor (which would leave the run without a frozen-reading check: it used to complete,
+    the limits blind) — the run fails on it."""
+    rig = build_rig(rig_name)
+    rig.devices[role].faults.inject("stuck", at=at)
+    proto = protocols.standard(7) if rig_name == "sim-2d" else _ramps(1e-3, [])
+    res = Runner(rig, proto, RunOptions()).run()
+    assert res.status == "failed" and res.trip.check == "stuck", res.reason
+    # the run length learnt from the few live readings before the freeze is long (about 100
+    # for the force's 25 over a run of 10^5 readings): within 2 s of the freeze
+    assert res.trip.quantity == role and at < res.trip.t < at + 2.0
+
+
+@pytest.mark.parametrize("frame_rate, hold", [(10.0, 20.05), (1 / 3.7, 20.0)])
+def test_a_stress_run_checks_the_pressure_until_its_last_frame(tmp_path, frame_rate, hold):
+    """A protocol whose end falls between two camera frames: the run waits for the frame
+    that covers its tail with the pressure read and checked meanwhile — every watched second
+    covered and the run completed (the bare wait for that frame used to leave up to a frame
+    period unchecked and fail every such run with "unchecked time")."""
+    rig = build_rig("sim-2d")
+    proto = protocols.standard(7, hold=hold, recovery=hold, frame_rate=frame_rate)
+    res = Runner(rig, proto, RunOptions(out_dir=tmp_path / "r")).run()
+    assert res.status == "completed", res.reason
+    for q, c in res.summary.coverage.items():
+        assert c.gaps == () and c.fraction == pytest.approx(1.0, abs=1e-12), (q, c)
+    data = read_run(tmp_path / "r")
+    assert data["time"][-1] >= data.metadata["protocol_start"] + proto.duration
+
+
+def test_a_frozen_pressure_reading_does_not_confirm_the_vent():
+    """The pressure reading freezes at about 0 Pa just before the protocol's 10 kPa step: the
+    monitor fails the run on it, the vent is commanded — and the safe state says it is not
+    confirmed (the frozen reading showed "vented" while the true pressure was kPa)."""
+    rig = build_rig("sim-2d")
+    rig.pressure.faults.inject("stuck", at=0.45)
+    res = Runner(rig, protocols.standard(7), RunOptions()).run()
+    assert res.status == "failed" and res.trip.check == "stuck", res.reason
+    truth = float(rig.pressure.true_pressures(np.array([rig.clock.now()]))[0])
+    assert truth > rig.pressure.vent_tolerance_pa()              # not yet vented in truth
+    outcome = next(o for o in res.safe_state if o.device == rig.pressure.name)
+    assert not outcome.completed and outcome.confirmed == ()
+    assert "vent (setpoint 0 Pa)" in outcome.actions
+    assert "pressure safe state incomplete" in res.reason and "cannot be confirmed" in \
+        res.reason
+
+
+def test_a_tolerated_bad_frame_does_not_keep_the_camera_from_its_frozen_check():
+    """An isolated NaN frame allowed by ``bad_samples`` among the first 20 frames, then the
+    tracker freezes: the frozen-reading check is armed all the same and ends the run."""
+    rig = build_rig("sim-2d", limits={"bad_samples": 1})
+    rig.strain.faults.inject("nan", at=1.0)
+    rig.strain.faults.inject("stuck", at=30.0)
+    res = Runner(rig, protocols.standard(7), RunOptions()).run()
+    assert res.status == "failed" and res.trip.check == "stuck", res.reason
+    frames = _run_length(0, 19, reads_in_run(protocols.standard(7).duration, rig.strain.rate))
+    assert res.trip.quantity == "strain" and 30.0 < res.trip.t < 30.05 + frames / rig.strain.rate
+
+
+def test_a_trip_on_the_first_reading_of_a_stress_run_vents_at_once():
+    """The pressure saturated before the protocol (slow 0.25 Hz camera): the first reading
+    trips, and the safe state starts right then — the end of the run used to wait for the
+    camera's first frame (4 s here), the pressure unread and not vented meanwhile."""
+    rig = build_rig("sim-2d")
+    rig.pressure.faults.inject("saturate", at=0.3)
+    runner = Runner(rig, protocols.standard(7, frame_rate=0.25), RunOptions())
+    res = runner.run()
+    assert res.status == "aborted" and res.trip.check == "saturated", res.reason
+    vent = next(e for e in runner.events.drain() if isinstance(e, SafeStateStarted))
+    assert vent.t - res.trip.t < 0.05
+    assert all(c.gaps == () for c in res.summary.coverage.values())
 
 
 # ------------------------------------------------------------------------------ stage faults

@@ -43,7 +43,7 @@ from .result import Coverage, Trip
 __all__ = ["Reading", "CommandedMotion", "Check", "LimitTripped", "FiniteReadings",
            "MeasurableRange", "UpperLimit", "LowerLimit", "StuckReadings", "PredictedForce",
            "TravelWindow", "StageHealthy", "FollowingError", "SafetyMonitor", "UNITS",
-           "stuck_run_length"]
+           "stuck_run_length", "frozen_reading_check"]
 
 #: quantity → SI unit (messages)
 UNITS = {"force": "N", "pressure": "Pa", "strain": "", "position": "m", "stage": ""}
@@ -51,6 +51,11 @@ UNITS = {"force": "N", "pressure": "Pa", "strain": "", "position": "m", "stage":
 MAX_BAD_SAMPLES = 100
 #: probability of a false "stuck" alarm in a whole run
 STUCK_FALSE_ALARM = 1e-9
+#: the confidence of the bound on the chance of two equal consecutive readings (one-sided)
+#: and its normal quantile
+STUCK_CONFIDENCE, STUCK_Z = 0.999, 3.0902
+#: bounds at or above this give no frozen-reading check (the run length would pass 200)
+STUCK_MAX_P = 0.9
 
 
 class LimitTripped(Exception):
@@ -223,36 +228,81 @@ class LowerLimit(_Passive):
                     f"t = {t:.6g} s", t, value=value, limit=self.limit)
 
 
-def stuck_run_length(samples: np.ndarray, opportunities: float = 1.0) -> int | None:
+def stuck_run_length(samples: np.ndarray, opportunities: float = 1.0,
+                     minimum: int = 20) -> int | None:
     """How many equal readings in a row betray a frozen sensor, from ``samples`` of its noise
-    at rest (raw, consecutive), for a run that will read about ``opportunities`` samples:
-    the run length L with opportunities · p^(L−1) < :data:`STUCK_FALSE_ALARM`, p the upper
-    3σ bound of the (Laplace-smoothed) probability that two consecutive readings are equal
-    (a short noise record does not make a false alarm likely). None when the noise does not
-    move the readings (a noise-free signal cannot show a freeze), or when fewer than 20
-    samples were given."""
+    at rest (raw, consecutive), for a run that will read about ``opportunities`` samples (each
+    a chance of a false alarm): the run length L with opportunities · p^(L−1) <
+    :data:`STUCK_FALSE_ALARM`, p the upper :data:`STUCK_CONFIDENCE` bound (Wilson) of the
+    probability that two consecutive readings are equal — a point estimate from a few dozen
+    readings may be far too low (0 equal pairs of 24 for a channel whose readings repeat one
+    time in seven) and would make a healthy sensor trip. None when the readings barely move
+    (the bound reaches :data:`STUCK_MAX_P`: a noise-free signal cannot show a freeze), or when
+    fewer than ``minimum`` (at least 2) samples were given."""
     x = np.asarray(samples, dtype=float)
     x = x[np.isfinite(x)]
-    if x.shape[0] < 20:
+    if x.shape[0] < max(2, minimum):
         return None
-    pairs = x.shape[0] - 1
-    equal = int(np.count_nonzero(x[1:] == x[:-1]))
-    p = (equal + 1) / (pairs + 2)
-    p = p + 3.0 * math.sqrt(p * (1.0 - p) / pairs)
-    if p >= 0.5:
+    n = x.shape[0] - 1                                  # pairs of consecutive readings
+    share = int(np.count_nonzero(x[1:] == x[:-1])) / n
+    z2 = STUCK_Z * STUCK_Z
+    p = (share + z2 / (2 * n) + STUCK_Z * math.sqrt(share * (1 - share) / n
+                                                    + z2 / (4 * n * n))) / (1 + z2 / n)
+    if p >= STUCK_MAX_P:
         return None
     budget = STUCK_FALSE_ALARM / max(float(opportunities), 1.0)
     return max(5, 1 + math.ceil(math.log(budget) / math.log(p)))
 
 
+def reads_in_run(duration: float, rate: float) -> float:
+    """About how many readings a sensor sampled at ``rate`` S/s gives in a run whose protocol
+    lasts ``duration`` s, with 600 s for the set-up (contact search, approach): each is a chance
+    of a false frozen-reading alarm (the ``opportunities`` of :func:`stuck_run_length`)."""
+    return (duration + 600.0) * rate
+
+
+def frozen_reading_check(quantity: str, sensor: str, samples: np.ndarray, t: float,
+                         opportunities: float = 1.0) -> StuckReadings | None:
+    """The frozen-reading check of ``sensor`` learnt from ``samples`` of it (consecutive raw
+    readings, shape (n,), at least 20, the last taken at rig time ``t`` s): the tare's, or
+    the first of a run, for a run that reads about ``opportunities`` samples. The run length
+    follows (:func:`stuck_run_length`) from the readings
+    up to their last change — however few: the smoothed estimate is then cautious — so that
+    a freeze that began inside the samples does not pass for a quiet sensor; when their
+    trailing run of equal readings is already that long, the sensor froze during the samples
+    and LimitTripped ("stuck") is raised. None when the samples do not show the sensor's
+    noise (a noise-free signal, or one frozen from its first sample: the two cannot be told
+    apart), or when fewer than 20 were given. The check goes on from the samples' trailing
+    run (when the readings it gets are in the samples' units)."""
+    x = np.asarray(samples, dtype=float)
+    x = x[np.isfinite(x)]
+    changes = np.flatnonzero(x[1:] != x[:-1])
+    if x.shape[0] < 20 or changes.shape[0] == 0:
+        return None
+    tail = x.shape[0] - 1 - int(changes[-1])          # equal readings after the last change
+    run_length = stuck_run_length(x[:x.shape[0] - tail + 1], opportunities, minimum=2)
+    if run_length is None:
+        return None
+    if tail >= run_length:
+        raise LimitTripped(Trip(
+            "stuck", quantity, f"sensor fault: {sensor}: its last {tail} {quantity} readings "
+                               f"up to t = {t:.6g} s are the same, where its noise makes that "
+                               f"improbable (< {STUCK_FALSE_ALARM:g}): the reading is frozen",
+            t))
+    return StuckReadings(quantity, sensor, run_length, last=float(x[-1]), run=tail)
+
+
 class StuckReadings(_Passive):
     """``run_length`` equal readings in a row (see :func:`stuck_run_length`) trip as a frozen
-    sensor: a frozen reading hides what the sample really does."""
+    sensor: a frozen reading hides what the sample really does. ``last`` and ``run``: the
+    reading before the first one checked and how many equal ones ended there (the run a
+    freeze has already lasted)."""
 
-    def __init__(self, quantity: str, sensor: str, run_length: int) -> None:
+    def __init__(self, quantity: str, sensor: str, run_length: int, *,
+                 last: float = math.nan, run: int = 0) -> None:
         self.quantity, self.sensor, self.run_length = quantity, sensor, run_length
-        self._run = 0
-        self._last = math.nan
+        self._run = run
+        self._last = last
 
     def check(self, reading: Reading) -> Trip | None:
         v = reading.values

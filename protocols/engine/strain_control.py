@@ -31,7 +31,7 @@ from ..live import no_model_block
 from ..plan import Step
 from .contact import find_contact
 from .limits import STAGE_POLL
-from .safety import StuckReadings, stuck_run_length
+from .safety import frozen_reading_check, reads_in_run
 from .stage_watch import StageWatch
 
 if TYPE_CHECKING:
@@ -123,11 +123,11 @@ class StrainControl:
         e.setup("taring the force sensor")
         self.force.tare(duration=float(e.rig.experiment.tare_duration))
         samples = self.force.tare_samples
-        # the run reads about this many samples: each is a chance for a false alarm
-        reads = (e.protocol.duration + 600.0) * self.force.rate
-        run_length = stuck_run_length(samples, reads) if samples is not None else None
-        if run_length is not None:
-            e.monitor.add(StuckReadings("force", self.force.name, run_length))
+        frozen = None if samples is None else frozen_reading_check(
+            "force", self.force.name, samples, self.clock.now(),
+            reads_in_run(e.protocol.duration, self.force.rate))
+        if frozen is not None:
+            e.monitor.add(frozen)
         watch.start()
         known = e.rig.experiment.contact_position
         if e.options.find_contact or known is None:

@@ -4,7 +4,8 @@ Pressure steps are single setpoints, sines and ramps setpoint updates every
 ``SETPOINT_PERIOD`` s (the LineUP's 50 Hz refresh); the pressure is read ``rate`` times a
 second (the controller's ``rate``) and strain frames as they come. Every reading passes the
 safety monitor before the engine goes on. Before the protocol, the channel is read for
-``NOISE_TIME`` s at 0 Pa: its noise tells a frozen reading from a live one.
+``NOISE_TIME`` s at 0 Pa: its noise tells a frozen reading from a live one; the strain
+sensor's noise is taken from its first ``NOISE_FRAMES`` frames of the run.
 
 Rows are the camera's frames (the pressure interpolated between its readings), or, when the
 pressure is recorded at a ``record_rate`` (:mod:`rundata.oversample`), the pressure readings
@@ -26,7 +27,7 @@ from drivers.interfaces import SampleBlock
 from ..live import no_model_block
 from ..plan import Step
 from .result import Trip
-from .safety import LimitTripped, Reading, StuckReadings, stuck_run_length
+from .safety import LimitTripped, Reading, frozen_reading_check, reads_in_run
 
 if TYPE_CHECKING:
     from drivers.rig import Rig
@@ -38,6 +39,7 @@ __all__ = ["StressControl", "SETPOINT_PERIOD", "prepare_strain_sensor"]
 
 SETPOINT_PERIOD = 0.02  # s: pressure setpoint updates at 50 Hz (LineUP refresh)
 NOISE_TIME = 0.5        # s of pressure readings at 0 Pa before the protocol (their noise)
+NOISE_FRAMES = 20       # the run's first strain frames: their noise (frozen-reading check)
 
 Program = Callable[[np.ndarray], np.ndarray]
 
@@ -79,6 +81,8 @@ class StressControl:
         self._last_frame: tuple[float, float] | None = None        # (t, strain)
         self._last_setpoint = 0.0
         self._watching = False
+        #: the first strain frames of the run, until they arm the frozen-reading check
+        self._strain_noise: list[np.ndarray] | None = []
 
     # ------------------------------------------------------------------ the run
     def run(self) -> None:
@@ -93,9 +97,11 @@ class StressControl:
         self.monitor.watch(("pressure", "strain"), e.t_origin)
         self._watching = True
         self._polls_t, self._polls_p = [], []
+        # the first frame is due one period on: a trip on the first reading must not make
+        # the end of the run wait for a frame before it reads what is due and vents
+        self._next_frame = clock.now() + 1.0 / ss.rate
         self._poll_pressure(0, _constant(0.0))
         self._next_poll = clock.now() + self._poll_period
-        self._next_frame = clock.now() + 1.0 / ss.rate
         for index, step in enumerate(e.protocol.steps):
             self._boundary(index, step)
             t_start = clock.now()
@@ -112,7 +118,17 @@ class StressControl:
             while clock.now() < t_end - 1e-9:
                 self._tick(index, program, t_end, update_setpoint=step.kind != "hold")
             self._last_setpoint = step.end
-        self._read_frames(len(e.protocol.steps) - 1, self._hold_program())
+        self._last_frame_of_run(len(e.protocol.steps) - 1)
+
+    def _last_frame_of_run(self, index: int) -> None:
+        """Read the frame that covers the last step's tail (the next one due, at or after
+        the protocol's end), the pressure read and checked while waiting for it as
+        everywhere else (a bare wait would leave up to a frame period unchecked)."""
+        due = self._next_frame
+        while self.clock.now() < due - 1e-9:
+            self._tick(index, self._hold_program(), due, update_setpoint=False)
+        if self._next_frame <= due:           # the ticks did not read it already
+            self._read_frames(index, self._hold_program())
 
     def _learn_noise(self) -> None:
         """Read the channel at 0 Pa for :data:`NOISE_TIME` s; a frozen-reading check follows
@@ -122,10 +138,11 @@ class StressControl:
         while self.clock.now() < end:
             self.clock.sleep(self._poll_period)
             readings.append(self.pc.pressure()[1])
-        reads = (self.engine.protocol.duration + 600.0) * self.pc.rate
-        run_length = stuck_run_length(np.array(readings), reads)
-        if run_length is not None:
-            self.monitor.add(StuckReadings("pressure", self.pc.name, run_length))
+        frozen = frozen_reading_check("pressure", self.pc.name, np.array(readings),
+                                      self.clock.now(),
+                                      reads_in_run(self.engine.protocol.duration, self.pc.rate))
+        if frozen is not None:
+            self.monitor.add(frozen)
 
     def _boundary(self, index: int, step: Step) -> None:
         e = self.engine
@@ -212,7 +229,24 @@ class StressControl:
             p_last = float(p[-1])
         if trip is not None:
             raise LimitTripped(trip)
+        if self._strain_noise is not None:
+            self._learn_strain_noise(block)
         self.engine.progress(index, p_last, float(block.values[-1]))
+
+    def _learn_strain_noise(self, frames: SampleBlock) -> None:
+        """Keep the run's first :data:`NOISE_FRAMES` finite frames (isolated bad ones may be
+        tolerated); their noise arms the strain sensor's frozen-reading check (the camera
+        runs only from the protocol's start)."""
+        assert self._strain_noise is not None
+        self._strain_noise.append(frames.values[np.isfinite(frames.values)])
+        samples = np.concatenate(self._strain_noise)
+        if samples.shape[0] < NOISE_FRAMES:
+            return
+        self._strain_noise = None
+        frozen = frozen_reading_check("strain", self.ss.name, samples, float(frames.t[-1]),
+                                      reads_in_run(self.engine.protocol.duration, self.ss.rate))
+        if frozen is not None:
+            self.monitor.add(frozen)
 
     def _interpolated_pressure(self, t: np.ndarray) -> np.ndarray:
         """The pressure readings (Pa) interpolated at increasing times ``t`` (s): only the
