@@ -31,7 +31,7 @@ ROOT = Path(__file__).resolve().parents[1]
 CONTRACTS = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["importlinter"]
 PACKAGES: list[str] = CONTRACTS["root_packages"]
 
-#: packages whose text never names another package, not even in prose (DESIGN.md)
+#: packages whose text never names another package, not even in prose (docs/architecture.md)
 NEVER_NAMED = {"drivers": ("sim_hardware",)}
 #: third-party packages each low layer may import (besides the standard library and itself)
 EXTERNAL_ALLOWED = {"core": {"numpy"}, "models": {"numpy", "scipy", "numba", "core"},

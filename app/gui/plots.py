@@ -5,8 +5,8 @@ not grow with the length of the run. The views' ranges come from the bounds of t
 decimated data (:mod:`app.gui.ranges`), not from pyqtgraph's auto-range: they change only
 when the data leave them, so a frame of a followed run seldom regenerates the axes.
 
-Display units (the GUI's business, see DESIGN.md): strain in %; force and pressure in their
-SI unit with the prefix pyqtgraph picks (mN, kPa); time since the run started (its first
+Display units (the GUI's business, docs/architecture.md): strain in %; force and pressure in
+their SI unit with the prefix pyqtgraph picks (mN, kPa); time since the run started (its first
 sample) in s, min or h by the span shown. The stored data stay SI.
 """
 from __future__ import annotations
