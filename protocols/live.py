@@ -17,7 +17,10 @@ and ``"model_strain_discrepancy_sd"`` (1, the two parts of that strain's σ), ``
 (N, forward model on the measured displacement), ``"model_force_sd"`` and
 ``"model_force_discrepancy_sd"`` (N).
 
-Both — ``"model_adequacy"`` (1, the sequential test on the scored signal's standardised
+Both — ``measured`` may hold ``"measurement"`` (bool, per sample): which samples' scored
+signal was measured (True) rather than interpolated between measurements (False: predicted
+and recorded, never scored, and not used for the signal's noise); absent, every sample was
+measured. ``"model_adequacy"`` (1, the sequential test on the scored signal's standardised
 residuals — the force under strain control, the strain under stress control —, its
 statistic over its threshold: >= 1 means the model no longer describes the packing) and
 ``"model_misfit_sigma"`` (1, the RMS standardised residual over the test's current

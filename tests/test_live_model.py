@@ -14,6 +14,7 @@ import models
 import protocols
 from app.cli import main
 from app.services.live_fit import read_live_fits
+from app.services.live_model import FittedLiveModel
 from app.services.model_source import ModelSourceError, resolve_model
 from app.services.run_traces import trace_from_run
 from drivers.rig import SimSettings
@@ -334,6 +335,59 @@ def test_band_score_counts_gaussian_exceedances_whatever_the_block_size():
     score = BandScore()
     score.add(np.array([np.nan, 1.0]), np.array([0.0, np.nan]), np.zeros(2), np.zeros(2))
     assert score.result()["samples"] == 0 and np.isnan(score.result()["outside"])
+
+
+def test_band_score_leaves_interpolated_samples_out():
+    """Samples interpolated between measurements (a straight line between two noisy frames)
+    have no noise of their own: they are neither scored nor used for the noise estimate —
+    with 99 interpolated samples per frame, the frames alone set σ_n and the score."""
+    from app.services.band_score import BandScore
+
+    rng = np.random.default_rng(6)
+    frames = 2_000
+    t_f = np.arange(frames, dtype=float)
+    y_f = 1e-5 * rng.standard_normal(frames)                      # white noise on a 0 model
+    t = np.arange(0.0, frames - 1.0 + 1e-9, 0.01)
+    y = np.interp(t, t_f, y_f)
+    measurement = np.isin(np.round(t, 9), t_f)
+    assert measurement.sum() == frames
+    zeros = np.zeros(t.shape[0])
+    naive, honest = BandScore(), BandScore()
+    for a in range(0, t.shape[0], 5000):
+        part = slice(a, a + 5000)
+        naive.add(y[part], zeros[part], zeros[part], zeros[part])
+        honest.add(y[part], zeros[part], zeros[part], zeros[part],
+                   measurement=measurement[part])
+    n, h = naive.result(), honest.result()
+    assert n["noise"] < 0.2e-5 and n["outside"] > 0.5               # the old blind spot
+    assert h["samples"] == frames and h["noise"] == pytest.approx(1e-5, rel=0.06)
+    assert h["outside"] == pytest.approx(0.0455, abs=0.012)
+
+
+def test_stress_band_under_block_mean_recording_scores_the_frames(tmp_path):
+    """P8 with the pressure read 20 times a second and recorded as 2 S/s block means: rows
+    on the pressure clock carry the strain interpolated between frames 5 s apart; the band
+    scores the frames (the strain as measured), as a default P8 does — the same samples, and
+    a share outside within a few points of it (it was 50 % against 2.5 %: the interpolated
+    strain's second differences made its noise look 4× smaller than the camera's)."""
+    runs = {}
+    for name, options in (("default", {}), ("blocks", {"record_rate": 2.0})):
+        overrides = {"pressure": {"rate": 20.0}} if options else None
+        rig = build_rig("sim-2d", seed=4, overrides=overrides)
+        proto = protocols.standard(8, cycles=2)
+        model = FittedLiveModel(resolve_model(None, "sim-2d", rig.settings.sim, proto), proto)
+        runner = Runner(rig, proto, RunOptions(out_dir=tmp_path / name, live_model=model,
+                                               **options))
+        res = runner.run()
+        rig.close()
+        assert res.status == "completed", res.reason
+        runs[name] = read_run(tmp_path / name)
+    d, b = (runs[k].metadata["summary"] for k in ("default", "blocks"))
+    assert runs["blocks"]["time"].shape[0] > 4 * runs["default"]["time"].shape[0]   # block means
+    assert b["model_strain_band_samples"] == d["model_strain_band_samples"]
+    assert b["strain_noise_sigma"] == pytest.approx(d["strain_noise_sigma"], rel=0.2)
+    assert abs(b["strain_band_outside_fraction"] - d["strain_band_outside_fraction"]) < 0.03
+    assert np.all(np.isfinite(runs["blocks"]["model_strain"][10:]))
 
 
 def test_cli_flags_an_inadequate_model_and_an_extrapolation(tmp_path, capsys):

@@ -80,13 +80,18 @@ class BandScore:
         self._held: list[tuple[np.ndarray, ...]] = []
 
     def add(self, measured: np.ndarray, model: np.ndarray, sd_param: np.ndarray,
-            sd_disc: np.ndarray, scored: np.ndarray | None = None) -> np.ndarray:
+            sd_disc: np.ndarray, scored: np.ndarray | None = None,
+            measurement: np.ndarray | None = None) -> np.ndarray:
         """One block (same unit, same length): measured and predicted values, the
-        prediction's σ_θ and σ_δ, and which samples count (default all; non-finite ones
-        never). Returns the block's standardised residuals against the total band (NaN for
-        samples not scored or held for the first noise estimate)."""
+        prediction's σ_θ and σ_δ, which samples count (default all; non-finite ones never)
+        and which are measurements (default all: the others, interpolated between
+        measurements, are neither scored nor used for the noise estimate). Returns the
+        block's standardised residuals against the total band (NaN for samples not scored
+        or held for the first noise estimate)."""
         y = np.asarray(measured, dtype=float)
         finite = np.isfinite(y)
+        if measurement is not None:
+            finite &= np.asarray(measurement, dtype=bool)
         self.noise.add(y[finite])
         ok = finite & np.isfinite(model) & np.isfinite(sd_param) & np.isfinite(sd_disc)
         if scored is not None:

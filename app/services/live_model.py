@@ -134,7 +134,8 @@ class FittedLiveModel:
         else:
             y = np.asarray(measured["strain"], dtype=float)
             z = self._score.add(y, out["model_strain"], out["model_strain_sd"],
-                                out["model_strain_discrepancy_sd"], scored)
+                                out["model_strain_discrepancy_sd"], scored,
+                                measured.get("measurement"))
             disc, unit_sd = self._disc_disp, out["model_strain_discrepancy_sd"]
             band2 = out["model_strain_sd"] ** 2 + unit_sd ** 2
         out["model_adequacy"], out["model_misfit_sigma"] = self.adequacy.update(

@@ -268,27 +268,59 @@ class StressControl:
         done = pend[:, 0] <= t_f[-1]
         self._pending = [r for r, d in zip(self._pending, done) if not d]
         take = pend[done & (pend[:, 0] >= t_f[0])]
+        strain = np.interp(take[:, 0], t_f, s_f)
+        model = None
+        if self.engine.live_model is not None:
+            model = self._model_with_frames(take[:, 0], take[:, 1], strain, frames)
         if take.shape[0]:
-            self._rows(take[:, 0], take[:, 2], take[:, 1], np.interp(take[:, 0], t_f, s_f),
-                       take[:, 3])
+            self._rows(take[:, 0], take[:, 2], take[:, 1], strain, take[:, 3], model)
         return float(pend[-1, 1])
 
-    def _rows(self, t: np.ndarray, setpoint: np.ndarray, p: np.ndarray, strain: np.ndarray,
-              segment: np.ndarray) -> None:
-        """Model and record stress-control rows (arrays of one length; SI units)."""
+    def _model_with_frames(self, t: np.ndarray, p: np.ndarray, strain: np.ndarray,
+                           frames: SampleBlock) -> dict[str, np.ndarray]:
+        """The live model on pressure-clock rows (times ``t`` s, pressures ``p`` Pa, the
+        strain interpolated between frames) and on the camera's ``frames`` together, in time
+        order: only the frames — the strain as measured — are scored against the band (an
+        interpolated strain has no noise of its own to score it by); the rows are predicted.
+        Returns the model columns of the rows, shape (len(t),) each."""
+        n = t.shape[0]
+        t_all, where = np.unique(np.r_[t, frames.t], return_inverse=True)
+        p_all, s_all = np.empty(t_all.shape[0]), np.empty(t_all.shape[0])
+        p_all[where[n:]] = self._interpolated_pressure(frames.t)
+        p_all[where[:n]] = p                     # a reading at a frame's time is the reading
+        s_all[where[:n]] = strain
+        s_all[where[n:]] = frames.values
+        measurement = np.zeros(t_all.shape[0], dtype=bool)
+        measurement[where[n:]] = True
+        model = self._model_block(t_all, p_all, s_all, measurement)
+        return {name: values[where[:n]] for name, values in model.items()}
+
+    def _model_block(self, t: np.ndarray, p: np.ndarray, strain: np.ndarray,
+                     measurement: np.ndarray | None = None) -> dict[str, np.ndarray]:
+        """The live model's columns for samples at times ``t`` (s) with pressure ``p`` (Pa)
+        and ``strain``; ``measurement`` marks the samples whose strain was measured (None:
+        all). NaN columns without a live model."""
         e = self.engine
-        force = p * self.area
         if e.live_model is None:
-            model = no_model_block("stress", t.shape[0])
-        else:
-            # a hydraulic pressure cannot pull: readings below 0 are noise around a vent
-            model = e.live_model.push(t, {
-                "force": np.maximum(force, 0.0),
-                "displacement": displacement_from_log_strain(strain, self.length),
-                "strain": strain})
+            return no_model_block("stress", t.shape[0])
+        # a hydraulic pressure cannot pull: readings below 0 are noise around a vent
+        measured = {"force": np.maximum(p * self.area, 0.0),
+                    "displacement": displacement_from_log_strain(strain, self.length),
+                    "strain": strain}
+        if measurement is not None:
+            measured["measurement"] = measurement
+        return e.live_model.push(t, measured)
+
+    def _rows(self, t: np.ndarray, setpoint: np.ndarray, p: np.ndarray, strain: np.ndarray,
+              segment: np.ndarray, model: dict[str, np.ndarray] | None = None) -> None:
+        """Record stress-control rows (arrays of one length; SI units) with the live model's
+        columns ``model`` (None: the live model is asked for them)."""
+        e = self.engine
+        if model is None:
+            model = self._model_block(t, p, strain)
         e.recording.record(e.recording.rows(t.shape[0], {
             "time": t, "setpoint_pressure": setpoint, "pressure": p, "strain": strain,
-            "force": force, "segment": segment, **model}))
+            "force": p * self.area, "segment": segment, **model}))
 
     def finish(self, drain: bool = True) -> None:
         """At the end, whatever ended it: with ``drain``, read the frames and the pressure up
