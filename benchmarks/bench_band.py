@@ -7,7 +7,7 @@ run:
   streaming inverse alone (``InverseSensitivityStream`` vs ``DisplacementStream``), on the
   force the forward model gives for the same displacement trace.
 
-    python benchmarks/bench_band.py [--samples N] [--block B]
+    python -m benchmarks.bench_band [--samples N] [--block B]
 
 Everything is pushed in blocks of B samples (default 1000, 4 ms at 250 kS/s) of a non-uniform
 trace with about 1500 samples per memory window; each is warmed up first (compilation
@@ -20,18 +20,13 @@ from __future__ import annotations
 import argparse
 import os
 import sys
-from pathlib import Path
 
 import numpy as np
 
-try:
-    import models  # noqa: F401
-except ImportError:  # not installed: run from the checkout
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from benchmarks.bench_models import median_time, trace  # noqa: E402
-from models import DisplacementStream, SDVESStream, preset, sdves_force  # noqa: E402
-from models.sensitivities import InverseSensitivityStream, SensitivityStream  # noqa: E402
+from benchmarks.bench_models import trace
+from benchmarks.timing import median_wall
+from models import DisplacementStream, SDVESStream, preset, sdves_force
+from models.sensitivities import InverseSensitivityStream, SensitivityStream
 
 TARGET_RATIO = 10.0
 TARGET_RATE = 250e3
@@ -82,8 +77,8 @@ def main() -> int:
              "streaming inverse alone", "inverse + du/dθ + σ_u")):
         base()
         band()
-        t_base = median_time(base)
-        t_band = median_time(band)
+        t_base = median_wall(base)
+        t_band = median_wall(band)
         ratio = t_band / t_base
         rate = n / t_band
         print(title)

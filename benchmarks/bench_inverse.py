@@ -1,27 +1,16 @@
 """Inverse SDVES cost per sample against the forward model, measured in the same run.
 
 Target (issue 7): displacement_from_force at most 30× the forward sdves_force per sample, O(N).
+Each figure is the best of 3 wall times.
+
+    python -m benchmarks.bench_inverse
 """
 from __future__ import annotations
 
-import sys
-import time
-from pathlib import Path
+import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-import numpy as np  # noqa: E402
-
-import models  # noqa: E402
-
-
-def best_of(fn, repeat=3):
-    times = []
-    for _ in range(repeat):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-    return min(times)
+import models
+from benchmarks.timing import best_of
 
 
 def main() -> None:

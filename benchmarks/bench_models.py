@@ -1,6 +1,6 @@
 """Benchmarks of the model core, printed as a table.
 
-    python benchmarks/bench_models.py [--samples N] [--repeat R]
+    python -m benchmarks.bench_models [--samples N] [--repeat R]
 
 Every SDVES figure is measured side by side with its baselines in the same process: each of
 the ``--repeat`` rounds (default 5) times the baselines and the kernel one after the other,
@@ -32,19 +32,11 @@ import argparse
 import os
 import platform
 import statistics
-import sys
-import time
-from pathlib import Path
-from typing import Callable
 
 import numpy as np
 
-try:
-    import models  # noqa: F401
-except ImportError:  # not installed: run from the checkout
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from models import (  # noqa: E402
+from benchmarks.timing import interleaved, median_ratio, median_wall, wall
+from models import (
     SDVESStream,
     displacement_from_force,
     kv_force,
@@ -53,30 +45,7 @@ from models import (  # noqa: E402
     sdves_force,
     sls_force,
 )
-from models._kernels import backend  # noqa: E402
-
-
-def wall(fn: Callable[[], object]) -> float:
-    """Wall time in s of one call."""
-    t0 = time.perf_counter()
-    fn()
-    return time.perf_counter() - t0
-
-
-def side_by_side(fns: dict[str, Callable[[], object]], repeat: int) -> dict[str, list[float]]:
-    """Times of every function in each of ``repeat`` rounds (each called once before)."""
-    for fn in fns.values():
-        fn()
-    times: dict[str, list[float]] = {name: [] for name in fns}
-    for _ in range(repeat):
-        for name, fn in fns.items():
-            times[name].append(wall(fn))
-    return times
-
-
-def median_ratio(a: list[float], b: list[float]) -> float:
-    """Median over the rounds of a[i] / b[i]."""
-    return statistics.median(x / y for x, y in zip(a, b))
+from models._kernels import backend
 
 
 def trace(n: int, mean_step: float, seed: int = 1):
@@ -125,7 +94,7 @@ def main(argv=None) -> int:
     }
     fns = {"cumsum": lambda: np.cumsum(u), "copy": lambda: (t.copy(), u.copy())}
     fns.update({name: fn for name, (fn, _) in grids.items()})
-    times = side_by_side(fns, reps)
+    times = interleaved(fns, reps, wall)
     t_cum, t_copy = statistics.median(times["cumsum"]), statistics.median(times["copy"])
     rows.append(("np.cumsum(u) (same length, same rounds)", f"{n / t_cum:.3g}",
                  f"{1e9 * t_cum / n:.1f}", "1", f"{t_cum / t_copy:.2f}", "", ""))
@@ -144,7 +113,8 @@ def main(argv=None) -> int:
     for spw in (10, 1_000, 100_000):
         q = base.replace(tau=float(spw))
         sdves_force(t[:1000], u[:1000], q)
-        dt = statistics.median(side_by_side({"k": lambda: sdves_force(t, u, q)}, 3)["k"])
+        sdves_force(t, u, q)
+        dt = median_wall(lambda: sdves_force(t, u, q), 3)
         per.append(dt / n)
         rows.append((f"sdves_force batch, {spw:g} samples/window", f"{n / dt:.3g}",
                      f"{1e9 * dt / n:.1f}", "", "", "flat", ""))
@@ -160,10 +130,10 @@ def main(argv=None) -> int:
         for i in range(0, n_small, 100):
             push(ts[i:i + 100], us[i:i + 100])
 
-    times = side_by_side({"batch": lambda: sdves_force(ts, us, p),
-                          "stream": stream,
-                          "forward": lambda: sdves_force(ts, us, p, u_before=0.0),
-                          "inverse": lambda: displacement_from_force(ts, F, p)}, reps)
+    times = interleaved({"batch": lambda: sdves_force(ts, us, p),
+                         "stream": stream,
+                         "forward": lambda: sdves_force(ts, us, p, u_before=0.0),
+                         "inverse": lambda: displacement_from_force(ts, F, p)}, reps, wall)
     for name, ref, target, label in (
             ("stream", "batch", 3.0, f"SDVESStream, blocks of 100 ({n_small:.2g} samples)"),
             ("inverse", "forward", 30.0, f"displacement_from_force ({n_small:.2g} samples)")):
@@ -178,7 +148,8 @@ def main(argv=None) -> int:
                            ("maxwell_force", maxwell_force, (2e3, 50.0)),
                            ("sls_force", sls_force, (1e3, 2e3, 50.0))):
         fn(t[:1000], u[:1000], *pars)
-        dt = statistics.median(side_by_side({"k": lambda: fn(t, u, *pars)}, 3)["k"])
+        fn(t, u, *pars)
+        dt = median_wall(lambda: fn(t, u, *pars), 3)
         rows.append((name, f"{n / dt:.3g}", f"{1e9 * dt / n:.1f}", "", "", ">= 2e7/s",
                      "ok" if n / dt >= 2e7 else "MISSED"))
 

@@ -3,32 +3,18 @@
 Prints (1) the largest error of the PLM force against the 40-digit segment-by-segment
 reference of tests/test_plm.py on graded non-uniform grids, stiff modes and extreme exponents
 (relative to max|F|), and (2) the forward, contact and inverse cost per sample on 10⁶ samples
-against the SDVES batch kernel measured in the same run.
+against the SDVES batch kernel measured in the same run (each the best of 3 wall times).
 
-    python benchmarks/bench_plm.py
+    python -m benchmarks.bench_plm
 """
 from __future__ import annotations
 
-import sys
-import time
-from pathlib import Path
-
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-import models  # noqa: E402
-from models.plm import PLMParams, plm_displacement_from_force, plm_force  # noqa: E402
-from tests.test_plm import LAB, graded_trace, reference_force  # noqa: E402
-
-
-def best_of(fn, repeat=3) -> float:
-    times = []
-    for _ in range(repeat):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-    return min(times)
+import models
+from benchmarks.timing import best_of
+from models.plm import PLMParams, plm_displacement_from_force, plm_force
+from tests.test_plm import LAB, graded_trace, reference_force
 
 
 def main() -> None:
