@@ -1,6 +1,6 @@
 """POS? round trips per second: the real C-863 driver against the GCS emulator on a pty.
 
-Run:  python benchmarks/bench_c863.py [--seconds 0.4] [--rounds 5]
+Run:  python -m benchmarks.bench_c863 [--seconds 0.4] [--rounds 5]
 
 Prints, for the same run and machine:
 - baseline: a bare pty round trip (pyserial client writes ``POS? 1\\n``, an echo thread on the
@@ -25,20 +25,15 @@ import select
 import statistics
 import sys
 import threading
-import time
 import tty
-from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
-if str(ROOT) not in sys.path:
-    sys.path.insert(0, str(ROOT))
+import serial
 
-import serial  # noqa: E402
-
-from drivers.clock import MonotonicClock  # noqa: E402
-from drivers.errors import DeviceTimeout, ReplyError  # noqa: E402
-from drivers.pi_c863 import C863Stage  # noqa: E402
-from sim_hardware.c863_emulator import C863Emulator  # noqa: E402
+from benchmarks.timing import Stopwatch, interleaved, paired_ratios
+from drivers.clock import MonotonicClock
+from drivers.errors import DeviceTimeout, ReplyError
+from drivers.pi_c863 import C863Stage
+from sim_hardware.c863_emulator import C863Emulator
 
 REPLY = b"1=10.0000\n"
 
@@ -57,17 +52,19 @@ def _echo_server(master: int, stop: threading.Event) -> None:
 
 
 def rate(fn, seconds: float) -> float:
-    """Calls of ``fn`` per second over about ``seconds`` s (after a short warm-up)."""
+    """Calls of ``fn`` per second (wall time) over about ``seconds`` s (after a short
+    warm-up)."""
     for _ in range(50):
         fn()
-    n, t0 = 0, time.perf_counter()
-    while True:
-        for _ in range(100):
-            fn()
-        n += 100
-        dt = time.perf_counter() - t0
-        if dt >= seconds:
-            return n / dt
+    n = 0
+    with Stopwatch() as watch:
+        while True:
+            for _ in range(100):
+                fn()
+            n += 100
+            dt = watch.elapsed()
+            if dt >= seconds:
+                return n / dt
 
 
 class Baseline:
@@ -117,20 +114,14 @@ def main(argv: list[str] | None = None) -> int:
         "MOV+ERR? via C863Stage.move_to()": lambda: stage.move_to(
             0.01 + (next(targets) % 2) * 1e-6),
     }
-    rates: dict[str, list[float]] = {"baseline": [], **{k: [] for k in figures}}
-    ratios: dict[str, list[float]] = {k: [] for k in figures}
-    try:
-        for _ in range(args.rounds):
-            b = rate(base.round_trip, args.seconds)
-            rates["baseline"].append(b)
-            for name, fn in figures.items():
-                r = rate(fn, args.seconds)
-                rates[name].append(r)
-                ratios[name].append(r / b)
+    try:        # rate() warms each figure up itself
+        rates = interleaved({"baseline": base.round_trip, **figures}, args.rounds,
+                            lambda fn: rate(fn, args.seconds), warm_up=False)
     finally:
         stage.close()
         emu.stop()
         base.close()
+    ratios = {name: paired_ratios(rates[name], rates["baseline"]) for name in figures}
     med = statistics.median
     print(f"{args.rounds} alternating rounds of {args.seconds} s; medians "
           f"(os.cpu_count() = {os.cpu_count()}, load average {os.getloadavg()[0]:.1f})")
@@ -144,13 +135,14 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _seconds(fn, expect: type[BaseException] | None = None) -> float:
-    t0 = time.perf_counter()
-    try:
-        fn()
-    except BaseException as exc:  # noqa: BLE001 - the expected fault is part of the figure
-        if expect is None or not isinstance(exc, expect):
-            raise
-    return time.perf_counter() - t0
+    """Wall time in s of one call of ``fn``, which may raise ``expect`` (the fault timed)."""
+    with Stopwatch() as watch:
+        try:
+            fn()
+        except BaseException as exc:  # noqa: BLE001 - the expected fault is part of the figure
+            if expect is None or not isinstance(exc, expect):
+                raise
+    return watch.wall
 
 
 def fault_timings(round_trip: float, timeout: float = 0.2, repeats: int = 5) -> None:

@@ -1,7 +1,7 @@
 """Time to draw a run's figure (``run.png``, app.services.figures.run_figure) for the README's
 main job, against a baseline measured in the same benchmark run (issue 28: <= 0.5 s).
 
-    python benchmarks/bench_figure.py [--run RUN_DIR] [--repeat 5]
+    python -m benchmarks.bench_figure [--run RUN_DIR] [--repeat 5]
 
 The run is ``softrig run p1 --rig sim-3d`` (300 000 samples; made in a temporary folder
 unless ``--run`` names one). Figures, wall and CPU time of this process:
@@ -23,24 +23,16 @@ import statistics
 import subprocess
 import sys
 import tempfile
-import time
 from pathlib import Path
 
-REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
+from benchmarks.timing import interleaved, timed
 
 TARGET_S = 0.5
 
 
-def timed(fn) -> tuple[float, float]:
-    """(wall, CPU) seconds of one call of ``fn``."""
-    w, c = time.perf_counter(), time.process_time()
-    fn()
-    return time.perf_counter() - w, time.process_time() - c
-
-
 def import_time() -> float:
-    """Wall time of importing matplotlib's Figure and Agg canvas in a fresh interpreter."""
+    """Wall time of importing matplotlib's Figure and Agg canvas in a fresh interpreter (the
+    child reads the clock itself: it imports nothing before matplotlib)."""
     code = ("import time; t = time.perf_counter(); import matplotlib.figure, "
             "matplotlib.backends.backend_agg; print(time.perf_counter() - t)")
     return float(subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
@@ -50,7 +42,7 @@ def import_time() -> float:
 def make_p1_run(folder: Path) -> Path:
     """``softrig run p1 --rig sim-3d --out FOLDER`` in a child process; returns FOLDER."""
     subprocess.run([sys.executable, "-m", "app.cli", "run", "p1", "--rig", "sim-3d", "--out",
-                    str(folder)], cwd=REPO, check=True, capture_output=True)
+                    str(folder)], check=True, capture_output=True)
     return folder
 
 
@@ -81,13 +73,11 @@ def main(argv: list[str] | None = None) -> int:
             agg_figure(RUN_FIGURE_SIZE, RUN_FIGURE_DPI).savefig(Path(tmp) / "empty.png")
 
         first = timed(lambda: run_figure(run, out))
-        rows: dict[str, list[tuple[float, float]]] = {"figure": [], "read + decimate": [],
-                                                     "empty figure": []}
-        for _ in range(args.repeat):      # interleaved: all three see the same load
-            rows["figure"].append(timed(lambda: run_figure(run, out)))
-            rows["read + decimate"].append(timed(lambda: run.reduce(FIGURE_BLOCKS)))
-            rows["empty figure"].append(timed(empty))
-    med = {k: (statistics.median(w for w, _ in v), statistics.median(c for _, c in v))
+        # interleaved rounds: all three see the same load
+        rows = interleaved({"figure": lambda: run_figure(run, out),
+                            "read + decimate": lambda: run.reduce(FIGURE_BLOCKS),
+                            "empty figure": empty}, args.repeat, timed, warm_up=False)
+    med = {k: (statistics.median(x.wall for x in v), statistics.median(x.cpu for x in v))
            for k, v in rows.items()}
     base_w, base_c = med["empty figure"]
     print(f"# run.png of a {run.rows}-sample run ({run.metadata['protocol'].get('name')} on "
@@ -95,7 +85,7 @@ def main(argv: list[str] | None = None) -> int:
           f"in at {RUN_FIGURE_DPI} dpi; median of {args.repeat}")
     print("| step | wall s | CPU s | wall / empty figure | target |")
     print("|---|---|---|---|---|")
-    entries = [("first figure (fresh process)", first)] + list(med.items())
+    entries = [("first figure (fresh process)", (first.wall, first.cpu))] + list(med.items())
     for name, (w, c) in entries:
         target = ""
         if "figure" in name and name != "empty figure":

@@ -1,6 +1,6 @@
 """Benchmark of the fits (models.fit), printed as tables.
 
-    python benchmarks/bench_fit.py [--seeds 24] [--rate 100] [--no-rig]
+    python -m benchmarks.bench_fit [--seeds 24] [--rate 100] [--no-rig]
 
 1. Speed (issue 7 target: a 3·10^5-sample Protocol 1 trace fits in <= 10 s on 2 cores):
    Protocol 1 recorded on the simulated rig sim-3d (100 Hz load cell, packing = Table II set
@@ -23,19 +23,14 @@ import platform
 import shutil
 import sys
 import tempfile
-import time
 from pathlib import Path
 
 import numpy as np
 
-try:
-    import models
-except ImportError:  # not installed: run from the checkout
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-    import models
-
-from app.services.run_traces import trace_from_run  # noqa: E402
-from models.fit import Trace, fit_model, fit_models  # noqa: E402
+import models
+from app.services.run_traces import trace_from_run
+from benchmarks.timing import Stopwatch, median_wall
+from models.fit import Trace, fit_model, fit_models
 
 
 def p1_trace(rate: float, seed: int, params) -> tuple[Trace, np.ndarray]:
@@ -59,10 +54,10 @@ def speed(no_rig: bool) -> None:
             from rigs import build_rig
 
             rig = build_rig("sim-3d", seed=1)
-            t0 = time.perf_counter()
-            res = Runner(rig, standard(1), RunOptions(out_dir=tmp / "p1", seed=1)).run()
-            rig.close()
-            print(f"simulated run: {res.status} in {time.perf_counter() - t0:.1f} s")
+            with Stopwatch() as watch:
+                res = Runner(rig, standard(1), RunOptions(out_dir=tmp / "p1", seed=1)).run()
+                rig.close()
+            print(f"simulated run: {res.status} in {watch.wall:.1f} s")
             tr = trace_from_run(tmp / "p1")
             rng = np.random.default_rng(7)
             tr.F = tr.F + 0.01 * np.max(tr.F) * rng.standard_normal(tr.F.shape)
@@ -70,19 +65,14 @@ def speed(no_rig: bool) -> None:
         n = tr.t.shape[0]
         models.sdves_force(tr.t, tr.u, par)   # warm up the kernels
         fit_model("kv", tr)
-        reps = []
-        for _ in range(5):
-            t0 = time.perf_counter()
-            models.sdves_force(tr.t, tr.u, par, return_viscous=True)
-            reps.append(time.perf_counter() - t0)
-        one = float(np.median(reps))
+        one = median_wall(lambda: models.sdves_force(tr.t, tr.u, par, return_viscous=True), 5)
         print(f"\n== speed: {source}, {n} samples (all in the fit)")
         print(f"one sdves_force pass: {one * 1e3:.1f} ms ({one / n * 1e9:.0f} ns/sample)")
         print(f"{'model':8s} {'free':>4s} {'time [s]':>9s} {'evals':>6s} {'nfev':>5s} "
               f"{'njev':>5s} {'RMS [N]':>10s}  target <= 10 s")
-        t0 = time.perf_counter()
-        r = fit_model("sdves", tr, offsets=True)
-        dt = time.perf_counter() - t0
+        with Stopwatch() as watch:
+            r = fit_model("sdves", tr, offsets=True)
+        dt = watch.wall
         print(f"{'sdves':8s} {len(r.free):4d} {dt:9.2f} {r.n_evaluations:6d} {r.nfev:5d} "
               f"{r.njev:5d} {r.rms:10.4g}  {'OK' if dt <= 10 else 'SLOW'}")
         for name, rr in fit_models(["kv", "maxwell", "sls"], tr, offsets=True).items():
