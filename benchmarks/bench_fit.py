@@ -58,7 +58,7 @@ def speed(no_rig: bool) -> None:
                 res = Runner(rig, standard(1), RunOptions(out_dir=tmp / "p1", seed=1)).run()
                 rig.close()
             print(f"simulated run: {res.status} in {watch.wall:.1f} s")
-            tr = trace_from_run(tmp / "p1")
+            tr = trace_from_run(tmp / "p1", max_samples=0)   # every sample, no block means
             rng = np.random.default_rng(7)
             tr.F = tr.F + 0.01 * np.max(tr.F) * rng.standard_normal(tr.F.shape)
             source = "Protocol 1 on sim-3d + 1 % noise"
