@@ -22,8 +22,8 @@ Target (issue 8): a frame update takes at most 33 ms.
 event-loop and click-to-effect latency and frame rate at idle, ×1, ×100 and as fast as
 possible, with and without a fit running, and while opening a 300 000-row run.
 
-    python benchmarks/bench_gui.py [--frames 300] [--screenshot docs/bench_gui.png]
-    python benchmarks/bench_gui.py --responsiveness [--seconds 4]
+    python -m benchmarks.bench_gui [--frames 300] [--screenshot docs/bench_gui.png]
+    python -m benchmarks.bench_gui --responsiveness [--seconds 4]
 """
 from __future__ import annotations
 
@@ -31,12 +31,12 @@ import argparse
 import os
 import sys
 import time
-from pathlib import Path
 
-os.environ.setdefault("QT_QPA_PLATFORM", "offscreen")
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+import numpy as np
 
-import numpy as np  # noqa: E402
+from benchmarks.timing import Stopwatch
+
+os.environ.setdefault("QT_QPA_PLATFORM", "offscreen")   # before Qt is imported
 
 from app.gui import make_app  # noqa: E402
 from app.gui.buffers import BlockInbox, ColumnStore  # noqa: E402
@@ -119,10 +119,10 @@ def engine_phase(window, app, seconds: float) -> tuple[list[float], float]:
         app.processEvents()                             # delivers dataReady and events
         if time.monotonic() >= next_frame:
             next_frame += 1.0 / FPS
-            t0 = time.perf_counter()
-            window.redraw()
-            window.plots.repaint_now()
-            frames.append(time.perf_counter() - t0)
+            with Stopwatch() as watch:
+                window.redraw()
+                window.plots.repaint_now()
+            frames.append(watch.wall)
         time.sleep(0.001)
     arrived = (len(store) - rows_at_start) / seconds
     run.abort("benchmark over")
@@ -136,7 +136,7 @@ def engine_phase(window, app, seconds: float) -> tuple[list[float], float]:
 def main() -> int:
     """Run the phases and print the distributions; exit code 1 if the target is missed."""
     if "--responsiveness" in sys.argv:
-        import bench_gui_latency
+        from benchmarks import bench_gui_latency
 
         sys.argv.remove("--responsiveness")
         return bench_gui_latency.main()
@@ -178,25 +178,23 @@ def main() -> int:
         """One frame with 33 new samples; returns its wall time (s)."""
         block = synthetic(per_frame, next_t[0], seed=len(store))
         next_t[0] += per_frame / RATE
-        t0, c0 = time.perf_counter(), time.thread_time()
-        inbox.put(block)                       # engine thread side (here: same thread)
-        store.extend(inbox.take())             # GUI: the dataReady slot
-        window.redraw()                        # GUI: the 30 Hz tick
-        plots.repaint_now()                    # paint now instead of at the next event
-        dt = time.perf_counter() - t0
-        cpu[kind].append(time.thread_time() - c0)
+        with Stopwatch(cpu="thread") as watch:
+            inbox.put(block)                   # engine thread side (here: same thread)
+            store.extend(inbox.take())         # GUI: the dataReady slot
+            window.redraw()                    # GUI: the 30 Hz tick
+            plots.repaint_now()                # paint now instead of at the next event
+        cpu[kind].append(watch.cpu)
         app.processEvents()
-        return dt
+        return watch.wall
 
     def baseline() -> float:
         """One frame without new data (an empty repaint)."""
-        t0, c0 = time.perf_counter(), time.thread_time()
-        window.redraw()                        # nothing changed: no redraw of the data
-        plots.repaint_now()
-        dt = time.perf_counter() - t0
-        cpu["base"].append(time.thread_time() - c0)
+        with Stopwatch(cpu="thread") as watch:
+            window.redraw()                    # nothing changed: no redraw of the data
+            plots.repaint_now()
+        cpu["base"].append(watch.cpu)
         app.processEvents()
-        return dt
+        return watch.wall
 
     for _ in range(10):
         frame()                                # warm-up
@@ -218,18 +216,17 @@ def main() -> int:
         """One frame handing pyqtgraph the full arrays."""
         block = synthetic(per_frame, next_t[0], seed=len(store))
         next_t[0] += per_frame / RATE
-        t0 = time.perf_counter()
-        store.append(block)
-        for panel in LAYOUTS["strain"]:
-            for tr, curve in plots.curves[panel.key]:
-                if tr.source != "run" or not store.has(tr.column):
-                    continue
-                x = store.column(tr.x) * tr.x_scale if tr.x else store.column("time")
-                curve.setData(x, store.column(tr.column) * tr.scale)
-        plots.repaint_now()
-        dt = time.perf_counter() - t0
+        with Stopwatch() as watch:
+            store.append(block)
+            for panel in LAYOUTS["strain"]:
+                for tr, curve in plots.curves[panel.key]:
+                    if tr.source != "run" or not store.has(tr.column):
+                        continue
+                    x = store.column(tr.x) * tr.x_scale if tr.x else store.column("time")
+                    curve.setData(x, store.column(tr.column) * tr.scale)
+            plots.repaint_now()
         app.processEvents()
-        return dt
+        return watch.wall
 
     naive_times = [naive() for _ in range(20)]
     engine, engine_rows = engine_phase(window, app, args.engine_seconds)

@@ -16,7 +16,7 @@ Baseline: the idle case measured in the same run; the table prints each case's p
 ratio to it. Target (issue 13): p99 ≤ 100 ms for both latencies and ≥ 30 frames/s in every
 case.
 
-    python benchmarks/bench_gui_latency.py [--seconds 4]
+    python -m benchmarks.bench_gui_latency [--seconds 4]
 """
 from __future__ import annotations
 
@@ -28,10 +28,12 @@ import tempfile
 import time
 from pathlib import Path
 
-os.environ.setdefault("QT_QPA_PLATFORM", "offscreen")
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+import numpy as np
 
-import numpy as np  # noqa: E402
+from benchmarks.timing import Stopwatch
+
+os.environ.setdefault("QT_QPA_PLATFORM", "offscreen")   # before Qt is imported
+
 from PyQt6 import QtCore, QtGui, QtWidgets  # noqa: E402
 
 from app.gui import make_app  # noqa: E402
@@ -107,10 +109,10 @@ class Probe(QtCore.QObject):
         self.clicker.start()
         if during is not None:
             QtCore.QTimer.singleShot(0, during)
-        t0, cpu0 = time.perf_counter(), time.thread_time()
-        loop.exec()
-        wall = time.perf_counter() - t0
-        gui_cpu = (time.thread_time() - cpu0) / wall
+        with Stopwatch(cpu="thread") as watch:
+            loop.exec()
+        wall = watch.wall
+        gui_cpu = watch.cpu / wall
         self.tick.stop()
         self.clicker.stop()
         gaps = np.asarray(self.gaps or [math.nan]) * 1e3
