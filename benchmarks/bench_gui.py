@@ -41,24 +41,28 @@ os.environ.setdefault("QT_QPA_PLATFORM", "offscreen")   # before Qt is imported
 from app.gui import make_app  # noqa: E402
 from app.gui.buffers import BlockInbox, ColumnStore  # noqa: E402
 from app.gui.plots import RESIDUALS  # noqa: E402
+from protocols.engine import STRAIN_COLUMNS  # noqa: E402
 
 N = 1_000_000
 RATE = 1000.0          # S/s arriving
 FPS = 30.0
-COLUMNS = ["time", "setpoint_strain", "setpoint_position", "position", "strain", "force",
-           "force_raw", "model_force", "model_force_sd", "segment"]   # a run's main columns
+COLUMNS = [name for name, _ in STRAIN_COLUMNS]   # a strain-controlled run's columns, in order
 
 
 def synthetic(n: int, t0: float = 0.0, seed: int = 0) -> np.ndarray:
-    """Rows of a Protocol-1-like run at 1 kHz: ramp, hold, ramp back (period 1000 s)."""
+    """Rows (in :data:`COLUMNS` order) of a Protocol-1-like run at 1 kHz: ramp, hold, ramp back
+    (period 1000 s); the live model's other columns (discrepancy, adequacy) are 0."""
     rng = np.random.default_rng(seed)
     t = t0 + np.arange(n) / RATE
     phase = (t % 1000.0) / 1000.0
     strain = 0.03 * np.interp(phase, [0, 1 / 3, 2 / 3, 1], [0, 1, 1, 0])
     model = 0.16 * (strain / 0.03) ** 4
     force = model + 1e-3 * rng.standard_normal(n)
-    return np.column_stack([t, strain, 0.02 + strain * 0.088, 0.02 + strain * 0.088, strain,
-                            force, force / 2.0, model, np.full(n, 1e-4), np.floor(phase * 3)])
+    values = {"time": t, "setpoint_strain": strain, "setpoint_position": 0.02 + strain * 0.088,
+              "position": 0.02 + strain * 0.088, "strain": strain, "force": force,
+              "force_raw": force / 2.0, "model_force": model, "model_force_sd": np.full(n, 1e-4),
+              "segment": np.floor(phase * 3)}
+    return np.column_stack([values.get(name, np.zeros(n)) for name in COLUMNS])
 
 
 def stats(times: list[float]) -> str:
@@ -76,6 +80,7 @@ def engine_phase(window, app, seconds: float) -> tuple[list[float], float]:
 
     import protocols
     from app.gui.rig_host import RigHost, RunSpec
+    from protocols.engine.events import SegmentStarted
     from rigs import describe_rig
 
     desc = describe_rig("sim-3d")
@@ -84,7 +89,7 @@ def engine_phase(window, app, seconds: float) -> tuple[list[float], float]:
     store = ColumnStore(COLUMNS, capacity=N + int(seconds * RATE * 2) + 10_000,
                         differences=RESIDUALS["strain"])
     store.append(synthetic(N, t0=-N / RATE - 10.0))   # history that ends before t = 0
-    window._set_store(store, "strain", 0.08815, config)
+    window._set_store(store, "strain", 0.08815, desc.settings)
     # contact search and relax in no time, then the protocol itself in real time
     host = RigHost((config, desc.source), seed=0, speed=math.inf)
     host.start()
@@ -96,11 +101,11 @@ def engine_phase(window, app, seconds: float) -> tuple[list[float], float]:
                                  progress_interval=1.0))
     started = []
 
-    def on_event(kind, t, data):
-        """Switch to real time when the protocol itself starts."""
-        if kind == "segment" and not started:
+    def on_event(event) -> None:
+        """Switch to real time when the protocol itself starts (its first step)."""
+        if isinstance(event, SegmentStarted) and not started:
             host.set_speed(1.0)
-            started.append(t)
+            started.append(event.t)
 
     run.runEvent.connect(on_event)
     run.dataReady.connect(lambda: store.extend(run.take_blocks()))
@@ -162,7 +167,7 @@ def main() -> int:
     store = ColumnStore(COLUMNS, capacity=N + args.frames * 40 + 10,
                         differences=RESIDUALS["strain"])
     store.append(synthetic(N))
-    window._set_store(store, "strain", 0.088, window.rig.config)
+    window._set_store(store, "strain", 0.088, window.rig.settings)
     plots = window.plots
     for _ in range(5):
         app.processEvents()
