@@ -9,41 +9,39 @@
    includes the simulated devices themselves), the largest lag behind real time (the sensor's
    10 s buffer would overflow past it) and the run status.
 
-Usage: python benchmarks/bench_runner.py [--skip-realtime]
+Usage: python -m benchmarks.bench_runner [--skip-realtime]
 """
 from __future__ import annotations
 
 import argparse
-import sys
 import tempfile
-import time
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+import numpy as np
 
-import numpy as np  # noqa: E402
-
-import protocols  # noqa: E402
-from protocols.engine import Runner, RunOptions  # noqa: E402
-from rigs import build_rig  # noqa: E402
+import protocols
+from benchmarks.timing import Stopwatch
+from protocols.engine import Runner, RunOptions
+from rigs import build_rig
 
 
 def bare_samples(n: int, block: int) -> float:
+    """Wall time in s of noise + quantisation of ``n`` samples in blocks of ``block``."""
     rng = np.random.default_rng(0)
-    wall0 = time.perf_counter()
-    for _ in range(max(1, n // block)):
-        y = 1e-3 * rng.standard_normal(block)
-        np.clip(np.round(y / 3e-4) * 3e-4, -10, 10)
-    return time.perf_counter() - wall0
+    with Stopwatch() as watch:
+        for _ in range(max(1, n // block)):
+            y = 1e-3 * rng.standard_normal(block)
+            np.clip(np.round(y / 3e-4) * 3e-4, -10, 10)
+    return watch.wall
 
 
 def protocol2(tmp: Path) -> None:
     rig = build_rig("sim-3d", seed=0)
     proto = protocols.standard(2)
     runner = Runner(rig, proto, RunOptions(out_dir=tmp / "p2", progress_interval=1e9))
-    wall0 = time.perf_counter()
-    res = runner.run()
-    wall = time.perf_counter() - wall0
+    with Stopwatch() as watch:
+        res = runner.run()
+    wall = watch.wall
     base = bare_samples(res.summary.samples, rig.force.block_size)
     simulated = res.summary.duration
     print("## Protocol 2 on sim-3d, 100 Hz, virtual time\n")
@@ -67,9 +65,9 @@ def realtime(tmp: Path) -> None:
     lags = []
     runner = Runner(rig, proto, RunOptions(out_dir=tmp / "rt", progress_interval=1e9),
                     block_sinks=[lambda cols, b: lags.append(rig.clock.lag())])
-    cpu0, wall0 = time.process_time(), time.perf_counter()
-    res = runner.run()
-    cpu, wall = time.process_time() - cpu0, time.perf_counter() - wall0
+    with Stopwatch() as watch:
+        res = runner.run()
+    cpu, wall = watch.cpu, watch.wall
     buffer_s = rig.force._buffer / rate
     print("## Real time, 250 kS/s (USB-6211 maximum), Protocol 4 one cycle\n")
     print("| quantity | value |\n|---|---|")

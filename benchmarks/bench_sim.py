@@ -6,18 +6,15 @@ simulated seconds per wall second; the baseline measured in the same run is the 
 producing the same number of samples with numpy (noise + quantisation) so the ratio says how
 much the physics (trajectory, SDVES stream, filter) adds.
 Target (issue 3): under 3 s of wall time.
+
+    python -m benchmarks.bench_sim
 """
 from __future__ import annotations
 
-import sys
-import time
-from pathlib import Path
+import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-import numpy as np  # noqa: E402
-
-from rigs import build_rig  # noqa: E402
+from benchmarks.timing import Stopwatch
+from rigs import build_rig
 
 
 def drive(rate: float = 1000.0) -> tuple[float, int, float]:
@@ -30,29 +27,29 @@ def drive(rate: float = 1000.0) -> tuple[float, int, float]:
     stage.set_velocity(stage.max_velocity)
     stage.move_to(contact)  # start the motion at contact: 1000 s in, 1000 s hold, 1000 s out
     stage.wait_until_still(clock)
-    wall0 = time.perf_counter()
-    t0 = clock.now()
-    force.start()
-    stage.set_velocity(2.645e-3 / 1000)
-    stage.move_to(contact + 2.645e-3)
-    t_back = t0 + 2000
-    n, back = 0, False
-    while clock.now() < t0 + 3000:
-        n += len(force.read())
-        if not back and clock.now() >= t_back:
-            stage.move_to(contact)
-            back = True
-    wall = time.perf_counter() - wall0
-    return wall, n, clock.now() - t0
+    with Stopwatch() as watch:
+        t0 = clock.now()
+        force.start()
+        stage.set_velocity(2.645e-3 / 1000)
+        stage.move_to(contact + 2.645e-3)
+        t_back = t0 + 2000
+        n, back = 0, False
+        while clock.now() < t0 + 3000:
+            n += len(force.read())
+            if not back and clock.now() >= t_back:
+                stage.move_to(contact)
+                back = True
+    return watch.wall, n, clock.now() - t0
 
 
 def baseline(n: int, block: int) -> float:
+    """Wall time in s of noise + quantisation of ``n`` samples in blocks of ``block``."""
     rng = np.random.default_rng(0)
-    wall0 = time.perf_counter()
-    for _ in range(n // block):
-        y = 1e-3 * rng.standard_normal(block)
-        np.clip(np.round(y / 3e-4) * 3e-4, -10, 10)
-    return time.perf_counter() - wall0
+    with Stopwatch() as watch:
+        for _ in range(n // block):
+            y = 1e-3 * rng.standard_normal(block)
+            np.clip(np.round(y / 3e-4) * 3e-4, -10, 10)
+    return watch.wall
 
 
 def main() -> None:
