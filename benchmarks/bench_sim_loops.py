@@ -11,25 +11,22 @@
    on a busy machine.
 
 CPU is ``time.process_time`` (the process's own CPU, not wall time). Prints figures only.
-Usage: python benchmarks/bench_sim_loops.py [--repeat N]
+Usage: python -m benchmarks.bench_sim_loops [--repeat N]
 """
 from __future__ import annotations
 
 import argparse
-import sys
 import tempfile
-import time
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+import numpy as np
 
-import numpy as np  # noqa: E402
-
-import protocols  # noqa: E402
-from app.services.live_model import FittedLiveModel  # noqa: E402
-from app.services.model_source import resolve_model  # noqa: E402
-from protocols.engine import TRIP_CHUNK, Runner, RunOptions  # noqa: E402
-from rigs import build_rig  # noqa: E402
+import protocols
+from app.services.live_model import FittedLiveModel
+from app.services.model_source import resolve_model
+from benchmarks.timing import Stopwatch
+from protocols.engine import TRIP_CHUNK, Runner, RunOptions
+from rigs import build_rig
 
 RUNS = (("p1", "sim-3d"), ("p8", "sim-2d"))
 
@@ -43,12 +40,11 @@ def run_cpu(protocol: str, rig_name: str, out: Path) -> tuple[float, dict]:
     options = RunOptions(out_dir=out, live_model=live,
                          progress_interval=max(proto.duration / 500.0, 0.1))
     rig.connect()
-    cpu0 = time.process_time()
-    res = Runner(rig, proto, options).run()
-    cpu = time.process_time() - cpu0
+    with Stopwatch() as watch:
+        res = Runner(rig, proto, options).run()
     rig.close()
     assert res.status == "completed", res.reason
-    return cpu, res.summary
+    return watch.cpu, res.summary
 
 
 def chunk_cpu(n: int = 3000) -> float:
@@ -65,22 +61,21 @@ def chunk_cpu(n: int = 3000) -> float:
     stage.set_velocity(1e-6)
     stage.move_to(contact + 2e-3)
     force.start()
-    cpu0 = time.process_time()
-    for _ in range(n):
-        force.read()
-    cpu = time.process_time() - cpu0
+    with Stopwatch() as watch:
+        for _ in range(n):
+            force.read()
     rig.close()
-    return cpu / n
+    return watch.cpu / n
 
 
 def bare_numpy(samples: int, chunk: int = 10) -> float:
     """CPU seconds of noise + quantisation of ``samples`` samples in chunks of ``chunk``."""
     rng = np.random.default_rng(0)
-    cpu0 = time.process_time()
-    for _ in range(max(1, samples // chunk)):
-        y = 1e-3 * rng.standard_normal(chunk)
-        np.minimum(np.maximum(np.round(y / 3e-4) * 3e-4, -10.0), 10.0)
-    return time.process_time() - cpu0
+    with Stopwatch() as watch:
+        for _ in range(max(1, samples // chunk)):
+            y = 1e-3 * rng.standard_normal(chunk)
+            np.minimum(np.maximum(np.round(y / 3e-4) * 3e-4, -10.0), 10.0)
+    return watch.cpu
 
 
 def main() -> None:
