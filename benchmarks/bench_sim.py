@@ -23,7 +23,7 @@ def drive(rate: float = 1000.0) -> tuple[float, int, float]:
     stage, force, clock = rig.stage, rig.force, rig.clock
     stage.reference()
     force.configure(rate=rate, block_size=int(rate // 10), calibration=2.0)
-    contact = rig.config["sim"]["contact_position"]
+    contact = rig.settings.sim.contact_position
     stage.set_velocity(stage.max_velocity)
     stage.move_to(contact)  # start the motion at contact: 1000 s in, 1000 s hold, 1000 s out
     stage.wait_until_still(clock)

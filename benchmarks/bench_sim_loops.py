@@ -53,7 +53,7 @@ def chunk_cpu(n: int = 3000) -> float:
     rig.connect()
     stage, force = rig.stage, rig.force
     stage.reference()
-    contact = rig.config["sim"]["contact_position"]
+    contact = rig.settings.sim.contact_position
     stage.set_velocity(stage.max_velocity)
     stage.move_to(contact)
     stage.wait_until_still(rig.clock)
