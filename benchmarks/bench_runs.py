@@ -1,7 +1,7 @@
 """Long runs at scale (issue 12): memory and time of every reader of run folders against the
 file's size and against reading the file once, measured in the same benchmark run.
 
-For each size (10⁶, 10⁷, 10⁸ rows of the 10 strain-control columns, 80 B a row) a synthetic
+For each size (10⁶, 10⁷, 10⁸ rows of the 13 strain-control columns, 104 B a row) a synthetic
 run folder is written in chunks (Protocol 2's shape — relaxation cycles between 3.5 % and
 4 % strain — with the force of the live SDVES stream plus noise), then each operation runs
 in a fresh interpreter that first imports what the operation needs and warms the numba
@@ -25,11 +25,14 @@ unless ``--p2 RUN`` names one) is analysed against reading it once: ``--repeat``
 (read once, analyze), interleaved so that both see the same load, each pair's ratio printed
 and the median ratios at the end, with the load average before and after (on a shared
 machine the load changes both figures; the CPU-time ratio is the steadier one). The
-10⁸-row file (8 GB) and everything else are written to a temporary folder deleted at the
+10⁸-row file (10.4 GB) and everything else are written to a temporary folder deleted at the
 end.
 
-Usage: python benchmarks/bench_runs.py [--sizes 1e6,1e7,1e8] [--p2 RUN] [--skip-p2]
-                                       [--repeat 3]
+Usage: python -m benchmarks.bench_runs [--sizes 1e6,1e7,1e8] [--p2 RUN] [--skip-p2]
+                                       [--repeat 3] [--tmp DIR]
+
+Each child interpreter imports the installed package (no path is set) and reads its own
+clocks and peak memory, so that nothing but the operation's own imports precedes them.
 """
 from __future__ import annotations
 
@@ -39,17 +42,14 @@ import shutil
 import subprocess
 import sys
 import tempfile
-import time
 from pathlib import Path
 
-REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
+import numpy as np
 
-import numpy as np  # noqa: E402
+from benchmarks.timing import Stopwatch
 
 CHILD = r'''
 import json, resource, sys, time
-sys.path.insert(0, {repo!r})
 op, folder = sys.argv[1], sys.argv[2]
 
 def rss():
@@ -75,7 +75,7 @@ if op != "read_once":
     import app.services.calibrate, app.services.commission, app.cli.lab  # build_parser's
     t = np.linspace(0, 10, 100); u = 1e-4 * t
     models.sdves_force(t, u, models.preset("1a"), u_before=0.0)      # numba kernels warm
-    models.fit.fit_model("sdves", [models.fit.Trace(t, u, 1e3 * u)], fixed={{"u_c": 2.6e-3}})
+    models.fit.fit_model("sdves", [models.fit.Trace(t, u, 1e3 * u)], fixed={"u_c": 2.6e-3})
 with open("/proc/self/clear_refs", "w") as fh:   # resets VmHWM to the current RSS
     fh.write("5")
 base = rss()
@@ -94,25 +94,24 @@ elif op == "history":
     from rundata.recorder import read_run
     read_run(folder, max_rows=HISTORY_MAX_ROWS)
 else:
-    argv = {{"analyze": ["analyze", folder, "--no-figure", "--out", folder + "/an"],
+    argv = {"analyze": ["analyze", folder, "--no-figure", "--out", folder + "/an"],
             "fit": ["fit", folder, "--model", "sdves", "--no-figure", "--out", folder + "/fit"],
             "export_h5": ["export", folder, "--hdf5", "--output", folder + "/x.h5", "--force"],
             "export_csv": ["export", folder, "--csv", "--output", folder + "/x.csv", "--force"],
-            }}[op]
+            }[op]
     import contextlib, io
     with contextlib.redirect_stdout(io.StringIO()):
         rc = app.cli.main(argv)
     assert rc == 0, rc
 wall = time.perf_counter() - wall
 used = cpu() - cpu0
-print(json.dumps({{"wall": wall, "cpu": used, "extra_mb": max(0, hwm() - base) / 1e6,
-                  "base_mb": base / 1e6}}))
+print(json.dumps({"wall": wall, "cpu": used, "extra_mb": max(0, hwm() - base) / 1e6,
+                  "base_mb": base / 1e6}))
 '''
 
 
 def measure(op: str, folder: Path) -> dict:
-    code = CHILD.format(repo=str(REPO))
-    out = subprocess.run([sys.executable, "-c", code, op, str(folder)], capture_output=True,
+    out = subprocess.run([sys.executable, "-c", CHILD, op, str(folder)], capture_output=True,
                          text=True, timeout=7200)
     if out.returncode != 0:
         raise RuntimeError(f"{op} on {folder} failed:\n{out.stderr[-3000:]}")
@@ -162,7 +161,7 @@ def synthetic_run(folder: Path, rows: int, chunk: int = 1_000_000) -> None:
 def p2_run(tmp: Path) -> Path:
     out = tmp / "p2"
     subprocess.run([sys.executable, "-m", "app.cli", "run", "p2", "--rig", "sim-3d",
-                    "--no-figure", "--out", str(out)], cwd=REPO, check=True,
+                    "--no-figure", "--out", str(out)], check=True,
                    capture_output=True, timeout=7200)
     return out
 
@@ -207,9 +206,9 @@ def main() -> None:
               f"{'× read':>7s} {'cpu [s]':>8s} {'× read':>7s} {'peak − base [MB]':>17s}")
         for rows in sizes:
             folder = tmp / f"run{rows}"
-            t0 = time.perf_counter()
-            synthetic_run(folder, rows)
-            made = time.perf_counter() - t0
+            with Stopwatch() as watch:
+                synthetic_run(folder, rows)
+            made = watch.wall
             size = (folder / "data.bin").stat().st_size
             print(f"{rows:11.3g} {size / 1e9:7.2f}GB   (written in {made:.1f} s)")
             base = None
