@@ -11,9 +11,11 @@ operating system's file cache). The baseline, measured in the same run, is ``pyt
 (interpreter start); ratios are to it. A second table splits a warm kernel load into its
 phases in one process, for both back-ends: importing models, the first kernel call (JIT:
 importing numba, numba's one-time target set-up, which imports scipy.linalg for its BLAS
-check, and the cache load; AOT: loading the extension module) and the kernel itself.
+check, and the cache load; AOT: loading the extension module) and the kernel itself. The
+children import the installed package (no path is set); the phase script reads the wall clock
+itself between its phases (nothing imported before numpy).
 
-    python benchmarks/bench_startup.py [--repeat 3]
+    python -m benchmarks.bench_startup [--repeat 3]
 
 Prints the machine's load average too: on a shared machine the absolute times move with it,
 the ratios much less.
@@ -26,10 +28,9 @@ import statistics
 import subprocess
 import sys
 import tempfile
-import time
 from pathlib import Path
 
-REPO = Path(__file__).resolve().parents[1]
+from benchmarks.timing import Stopwatch
 
 WRAPPER = r"""
 import sys
@@ -64,9 +65,11 @@ BACKENDS = {"aot": {}, "jit": {"SOFTRIG_NO_AOT": "1"}}
 
 
 def _timed(argv: list[str], env: dict[str, str]) -> tuple[float, str]:
-    t0 = time.perf_counter()
-    r = subprocess.run(argv, cwd=REPO, env=env, capture_output=True, text=True, timeout=600)
-    elapsed = time.perf_counter() - t0
+    """(wall time in s of the command ``argv`` as a child process, the wrapper's "numba=…
+    models=…" marker or "")."""
+    with Stopwatch() as watch:
+        r = subprocess.run(argv, env=env, capture_output=True, text=True, timeout=600)
+    elapsed = watch.wall
     if r.returncode != 0:
         raise SystemExit(f"{' '.join(argv)} failed ({r.returncode}):\n{r.stderr[-2000:]}")
     marker = [line for line in r.stderr.splitlines() if line.startswith("BENCH ")]
@@ -77,11 +80,11 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--repeat", type=int, default=3, help="warm runs per command (median)")
     args = ap.parse_args()
-    env = dict(os.environ, PYTHONPATH=str(REPO), MPLBACKEND="Agg")
+    env = dict(os.environ, MPLBACKEND="Agg")   # the children import the installed package
     env.pop("SOFTRIG_NO_AOT", None)
     py = sys.executable
     print(f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
-    status = subprocess.run([py, "-m", "models.build_kernels", "--status"], cwd=REPO, env=env,
+    status = subprocess.run([py, "-m", "models.build_kernels", "--status"], env=env,
                             capture_output=True, text=True).stdout.strip()
     print(f"AOT back-end: {status}")
     with tempfile.TemporaryDirectory() as tmp:
@@ -117,7 +120,7 @@ def main() -> None:
             # the JIT cache of "softrig model demo" is warm by now (same kernels)
             cenv = dict(env, NUMBA_CACHE_DIR=str(Path(tmp) / f"numba-{backend}softrig_model_demo"),
                         **extra)
-            phases = [[float(x) for x in subprocess.run([py, "-c", PHASES], cwd=REPO, env=cenv,
+            phases = [[float(x) for x in subprocess.run([py, "-c", PHASES], env=cenv,
                                                         capture_output=True, text=True,
                                                         check=True).stdout.split()]
                       for _ in range(args.repeat)]
