@@ -58,7 +58,7 @@ the safe state. Violations:
 
 Prints per-rig and per-fault-kind tables, the coverage figures, the detection latency of each
 reading and stage fault kind (min/median/max, rig s), every violation, and the wall time.
-Usage: python benchmarks/bench_faults.py [--runs 600] [--seed 29]
+Usage: python -m benchmarks.bench_faults [--runs 600] [--seed 29]
 """
 from __future__ import annotations
 
@@ -70,7 +70,6 @@ import random
 import sys
 import tempfile
 import threading
-import time
 from collections import Counter, defaultdict
 from dataclasses import dataclass, field, replace
 from functools import cache
@@ -79,6 +78,8 @@ from pathlib import Path
 import numpy as np
 
 import protocols
+from benchmarks._truth import emulator_of, plan_force, true_force
+from benchmarks.timing import Stopwatch
 from drivers.limits import DEFAULT_FOLLOWING_ERROR
 from protocols.engine import Runner, RunOptions
 from protocols.engine.events import SafeStateStarted, SetupPhase
@@ -87,11 +88,6 @@ from protocols.live import MODEL_COLUMNS
 from protocols.standard import DEFAULT_P6_RATES
 from rigs import build_rig
 from rundata.recorder import read_run
-
-try:                     # imported as benchmarks.bench_faults (tests/test_fault_campaign.py)
-    from benchmarks._truth import emulator_of, plan_force, true_force
-except ModuleNotFoundError:   # run as a script: python benchmarks/bench_faults.py
-    from _truth import emulator_of, plan_force, true_force  # type: ignore[no-redef]
 
 RIGS = ("sim-3d", "sim-3d-serial", "sim-2d")
 #: the strain rates of Protocols 1–6 (1/s): P1's, P2–P5's and P6's seven
@@ -794,10 +790,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=29)
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.ERROR)   # the drivers' resync warnings are expected here
-    t0 = time.monotonic()
-    checks = campaign(args.runs, args.seed)
-    print(table(checks))
-    print(f"wall time {time.monotonic() - t0:.0f} s")
+    with Stopwatch() as watch:
+        checks = campaign(args.runs, args.seed)
+        print(table(checks))
+    print(f"wall time {watch.wall:.0f} s")
     return 1 if any(c.violations for c in checks) else 0
 
 

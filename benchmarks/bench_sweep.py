@@ -5,19 +5,16 @@ directly in this process (the baseline: the points' own work), through a one-wor
 pool, and through a two-worker pool. Prints wall times, points per second, the jobs-2 speed-up
 and the overhead per point (pool wall time minus the in-process time, per point).
 
-    python benchmarks/bench_sweep.py
+    python -m benchmarks.bench_sweep
 """
 from __future__ import annotations
 
 import concurrent.futures as cf
-import sys
 import tempfile
-import time
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from app.services.sweep import plan_sweep, run_point, run_sweep  # noqa: E402
+from app.services.sweep import plan_sweep, run_point, run_sweep
+from benchmarks.timing import Stopwatch
 
 STRAINS = "0.01,0.015,0.02,0.025,0.03,0.035,0.04,0.045"
 
@@ -31,18 +28,18 @@ def main() -> None:
         root = Path(tmp)
         warm = plan(root / "warm")
         run_point(warm.points[0])  # compile/load the kernels once
-        t0 = time.perf_counter()
-        for spec in plan(root / "direct").points:
-            run_point(spec)
-        direct = time.perf_counter() - t0
+        with Stopwatch() as watch:
+            for spec in plan(root / "direct").points:
+                run_point(spec)
+        direct = watch.wall
         rows = {"in-process (baseline)": direct}
         for jobs in (1, 2):
             sweep = plan(root / f"jobs{jobs}")
             with cf.ProcessPoolExecutor(jobs) as ex:
                 ex.submit(run_point, warm.points[0]).result()  # warm the workers
-                t0 = time.perf_counter()
-                run_sweep(sweep, ex)
-                rows[f"process pool, jobs {jobs}"] = time.perf_counter() - t0
+                with Stopwatch() as watch:
+                    run_sweep(sweep, ex)
+                rows[f"process pool, jobs {jobs}"] = watch.wall
         n = len(warm.points)
         print(f"sweep of {n} points (Protocol 4, 10 cycles, sim-3d)")
         print(f"  {'':24s} {'wall s':>8s} {'points/s':>9s}")

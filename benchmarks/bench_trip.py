@@ -26,27 +26,23 @@ the peak, the run completes) against the baseline of the same runs with the limi
 :data:`REPEATS`; and the share of each run's process time spent inside
 ``SafetyMonitor.observe``.
 
-Usage: python benchmarks/bench_trip.py [--quick]
+Usage: python -m benchmarks.bench_trip [--quick]
 """
 from __future__ import annotations
 
 import argparse
 import sys
-import time
 from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
 
 import protocols
+from benchmarks._truth import plan_force, true_force
+from benchmarks.timing import Stopwatch
 from protocols.engine import Runner, RunOptions
 from protocols.engine.safety import SafetyMonitor
 from protocols.standard import DEFAULT_P6_RATES
 from rigs import build_rig
-
-try:                     # imported as benchmarks.bench_trip
-    from benchmarks._truth import plan_force, true_force
-except ModuleNotFoundError:   # run as a script: python benchmarks/bench_trip.py
-    from _truth import plan_force, true_force  # type: ignore[no-redef]
 
 #: the strain rates of Protocols 1–6 (1/s): P1's 3e-5, P2–P5's 2e-3 and P6's seven
 RATES = tuple(sorted({3e-5, 2e-3, *DEFAULT_P6_RATES}))
@@ -120,11 +116,12 @@ class _ObserveTimer:
         original = SafetyMonitor.observe
 
         def timed(monitor, reading):
-            t0 = time.process_time()
+            watch = Stopwatch()
             try:
-                return original(monitor, reading)
+                with watch:
+                    return original(monitor, reading)
             finally:
-                self.seconds += time.process_time() - t0
+                self.seconds += watch.cpu
         SafetyMonitor.observe = timed                   # type: ignore[method-assign]
         try:
             yield
@@ -136,10 +133,9 @@ def one_case(rig_name: str, rate: float, block_s: float, limit: float) -> Case:
     rig = _rig(rig_name, block_s, limit)
     timer = _ObserveTimer()
     try:
-        t0 = time.process_time()
-        with timer.timing():
+        with Stopwatch() as watch, timer.timing():
             res = Runner(rig, trip_plan(rate), RunOptions()).run()
-        seconds = time.process_time() - t0
+        seconds = watch.cpu
         _, f = true_force(rig, 0.0, rig.clock.now())
     finally:
         rig.close()
@@ -212,14 +208,14 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     rates = SERIAL_RATES if args.quick else RATES
     blocks = (0.1, 5.0) if args.quick else BLOCKS
-    t0 = time.monotonic()
-    text, cases = margin_table("sim-3d", rates, blocks)
-    print(text, "\n")
-    text, serial = margin_table("sim-3d-serial", SERIAL_RATES,
-                                (0.1, 5.0) if args.quick else SERIAL_BLOCKS)
-    print(text, "\n")
-    print(cost_table(rates))
-    print(f"wall time {time.monotonic() - t0:.0f} s")
+    with Stopwatch() as watch:
+        text, cases = margin_table("sim-3d", rates, blocks)
+        print(text, "\n")
+        text, serial = margin_table("sim-3d-serial", SERIAL_RATES,
+                                    (0.1, 5.0) if args.quick else SERIAL_BLOCKS)
+        print(text, "\n")
+        print(cost_table(rates))
+    print(f"wall time {watch.wall:.0f} s")
     bad = [c for c in cases + serial if not EARLY <= c.margin <= OVER]
     return 1 if bad else 0
 
