@@ -22,8 +22,8 @@ Target (issue 8): a frame update takes at most 33 ms.
 event-loop and click-to-effect latency and frame rate at idle, ×1, ×100 and as fast as
 possible, with and without a fit running, and while opening a 300 000-row run.
 
-    python benchmarks/bench_gui.py [--frames 300] [--screenshot docs/bench_gui.png]
-    python benchmarks/bench_gui.py --responsiveness [--seconds 4]
+    python -m benchmarks.bench_gui [--frames 300] [--screenshot docs/bench_gui.png]
+    python -m benchmarks.bench_gui --responsiveness [--seconds 4]
 """
 from __future__ import annotations
 
@@ -31,34 +31,38 @@ import argparse
 import os
 import sys
 import time
-from pathlib import Path
 
-os.environ.setdefault("QT_QPA_PLATFORM", "offscreen")
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+import numpy as np
 
-import numpy as np  # noqa: E402
+from benchmarks.timing import Stopwatch
+
+os.environ.setdefault("QT_QPA_PLATFORM", "offscreen")   # before Qt is imported
 
 from app.gui import make_app  # noqa: E402
 from app.gui.buffers import BlockInbox, ColumnStore  # noqa: E402
 from app.gui.plots import RESIDUALS  # noqa: E402
+from protocols.engine import STRAIN_COLUMNS  # noqa: E402
 
 N = 1_000_000
 RATE = 1000.0          # S/s arriving
 FPS = 30.0
-COLUMNS = ["time", "setpoint_strain", "setpoint_position", "position", "strain", "force",
-           "force_raw", "model_force", "model_force_sd", "segment"]   # a run's main columns
+COLUMNS = [name for name, _ in STRAIN_COLUMNS]   # a strain-controlled run's columns, in order
 
 
 def synthetic(n: int, t0: float = 0.0, seed: int = 0) -> np.ndarray:
-    """Rows of a Protocol-1-like run at 1 kHz: ramp, hold, ramp back (period 1000 s)."""
+    """Rows (in :data:`COLUMNS` order) of a Protocol-1-like run at 1 kHz: ramp, hold, ramp back
+    (period 1000 s); the live model's other columns (discrepancy, adequacy) are 0."""
     rng = np.random.default_rng(seed)
     t = t0 + np.arange(n) / RATE
     phase = (t % 1000.0) / 1000.0
     strain = 0.03 * np.interp(phase, [0, 1 / 3, 2 / 3, 1], [0, 1, 1, 0])
     model = 0.16 * (strain / 0.03) ** 4
     force = model + 1e-3 * rng.standard_normal(n)
-    return np.column_stack([t, strain, 0.02 + strain * 0.088, 0.02 + strain * 0.088, strain,
-                            force, force / 2.0, model, np.full(n, 1e-4), np.floor(phase * 3)])
+    values = {"time": t, "setpoint_strain": strain, "setpoint_position": 0.02 + strain * 0.088,
+              "position": 0.02 + strain * 0.088, "strain": strain, "force": force,
+              "force_raw": force / 2.0, "model_force": model, "model_force_sd": np.full(n, 1e-4),
+              "segment": np.floor(phase * 3)}
+    return np.column_stack([values.get(name, np.zeros(n)) for name in COLUMNS])
 
 
 def stats(times: list[float]) -> str:
@@ -76,6 +80,7 @@ def engine_phase(window, app, seconds: float) -> tuple[list[float], float]:
 
     import protocols
     from app.gui.rig_host import RigHost, RunSpec
+    from protocols.engine.events import SegmentStarted
     from rigs import describe_rig
 
     desc = describe_rig("sim-3d")
@@ -84,7 +89,7 @@ def engine_phase(window, app, seconds: float) -> tuple[list[float], float]:
     store = ColumnStore(COLUMNS, capacity=N + int(seconds * RATE * 2) + 10_000,
                         differences=RESIDUALS["strain"])
     store.append(synthetic(N, t0=-N / RATE - 10.0))   # history that ends before t = 0
-    window._set_store(store, "strain", 0.08815, config)
+    window._set_store(store, "strain", 0.08815, desc.settings)
     # contact search and relax in no time, then the protocol itself in real time
     host = RigHost((config, desc.source), seed=0, speed=math.inf)
     host.start()
@@ -96,11 +101,11 @@ def engine_phase(window, app, seconds: float) -> tuple[list[float], float]:
                                  progress_interval=1.0))
     started = []
 
-    def on_event(kind, t, data):
-        """Switch to real time when the protocol itself starts."""
-        if kind == "segment" and not started:
+    def on_event(event) -> None:
+        """Switch to real time when the protocol itself starts (its first step)."""
+        if isinstance(event, SegmentStarted) and not started:
             host.set_speed(1.0)
-            started.append(t)
+            started.append(event.t)
 
     run.runEvent.connect(on_event)
     run.dataReady.connect(lambda: store.extend(run.take_blocks()))
@@ -119,10 +124,10 @@ def engine_phase(window, app, seconds: float) -> tuple[list[float], float]:
         app.processEvents()                             # delivers dataReady and events
         if time.monotonic() >= next_frame:
             next_frame += 1.0 / FPS
-            t0 = time.perf_counter()
-            window.redraw()
-            window.plots.repaint_now()
-            frames.append(time.perf_counter() - t0)
+            with Stopwatch() as watch:
+                window.redraw()
+                window.plots.repaint_now()
+            frames.append(watch.wall)
         time.sleep(0.001)
     arrived = (len(store) - rows_at_start) / seconds
     run.abort("benchmark over")
@@ -136,7 +141,7 @@ def engine_phase(window, app, seconds: float) -> tuple[list[float], float]:
 def main() -> int:
     """Run the phases and print the distributions; exit code 1 if the target is missed."""
     if "--responsiveness" in sys.argv:
-        import bench_gui_latency
+        from benchmarks import bench_gui_latency
 
         sys.argv.remove("--responsiveness")
         return bench_gui_latency.main()
@@ -162,7 +167,7 @@ def main() -> int:
     store = ColumnStore(COLUMNS, capacity=N + args.frames * 40 + 10,
                         differences=RESIDUALS["strain"])
     store.append(synthetic(N))
-    window._set_store(store, "strain", 0.088, window.rig.config)
+    window._set_store(store, "strain", 0.088, window.rig.settings)
     plots = window.plots
     for _ in range(5):
         app.processEvents()
@@ -178,25 +183,23 @@ def main() -> int:
         """One frame with 33 new samples; returns its wall time (s)."""
         block = synthetic(per_frame, next_t[0], seed=len(store))
         next_t[0] += per_frame / RATE
-        t0, c0 = time.perf_counter(), time.thread_time()
-        inbox.put(block)                       # engine thread side (here: same thread)
-        store.extend(inbox.take())             # GUI: the dataReady slot
-        window.redraw()                        # GUI: the 30 Hz tick
-        plots.repaint_now()                    # paint now instead of at the next event
-        dt = time.perf_counter() - t0
-        cpu[kind].append(time.thread_time() - c0)
+        with Stopwatch(cpu="thread") as watch:
+            inbox.put(block)                   # engine thread side (here: same thread)
+            store.extend(inbox.take())         # GUI: the dataReady slot
+            window.redraw()                    # GUI: the 30 Hz tick
+            plots.repaint_now()                # paint now instead of at the next event
+        cpu[kind].append(watch.cpu)
         app.processEvents()
-        return dt
+        return watch.wall
 
     def baseline() -> float:
         """One frame without new data (an empty repaint)."""
-        t0, c0 = time.perf_counter(), time.thread_time()
-        window.redraw()                        # nothing changed: no redraw of the data
-        plots.repaint_now()
-        dt = time.perf_counter() - t0
-        cpu["base"].append(time.thread_time() - c0)
+        with Stopwatch(cpu="thread") as watch:
+            window.redraw()                    # nothing changed: no redraw of the data
+            plots.repaint_now()
+        cpu["base"].append(watch.cpu)
         app.processEvents()
-        return dt
+        return watch.wall
 
     for _ in range(10):
         frame()                                # warm-up
@@ -218,18 +221,17 @@ def main() -> int:
         """One frame handing pyqtgraph the full arrays."""
         block = synthetic(per_frame, next_t[0], seed=len(store))
         next_t[0] += per_frame / RATE
-        t0 = time.perf_counter()
-        store.append(block)
-        for panel in LAYOUTS["strain"]:
-            for tr, curve in plots.curves[panel.key]:
-                if tr.source != "run" or not store.has(tr.column):
-                    continue
-                x = store.column(tr.x) * tr.x_scale if tr.x else store.column("time")
-                curve.setData(x, store.column(tr.column) * tr.scale)
-        plots.repaint_now()
-        dt = time.perf_counter() - t0
+        with Stopwatch() as watch:
+            store.append(block)
+            for panel in LAYOUTS["strain"]:
+                for tr, curve in plots.curves[panel.key]:
+                    if tr.source != "run" or not store.has(tr.column):
+                        continue
+                    x = store.column(tr.x) * tr.x_scale if tr.x else store.column("time")
+                    curve.setData(x, store.column(tr.column) * tr.scale)
+            plots.repaint_now()
         app.processEvents()
-        return dt
+        return watch.wall
 
     naive_times = [naive() for _ in range(20)]
     engine, engine_rows = engine_phase(window, app, args.engine_seconds)
