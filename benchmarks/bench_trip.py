@@ -9,7 +9,10 @@ ramp: the slowest case stays quick), so that the force rises through the limit a
 of interest. The limit sits at a share φ (:data:`SHARES`) of the way from the largest force
 before that ramp to the ramp's peak (the SDVES force on the plan's ideal path), the load cell
 reads at 100 S/s on its ±1 V range (±2 N) with its usual noise, and the recording block is
-0.1 to 5 s (``block_size``). After the run the packing's true force is computed with SDVES on
+0.1 to 5 s (``block_size``). The engine reads and checks the force in its own chunks
+(0.1 s near a limit) whatever the recording block, so every block length should give the same
+margins: the block axis is there to show that it does (with 5 s blocks a whole 3 s ramp once
+went unchecked). After the run the packing's true force is computed with SDVES on
 the plate's true path (the simulated stage's kept trajectory, or the emulator's model) on a
 1 ms grid (:mod:`_truth`), never from the recorded data:
 
@@ -163,11 +166,12 @@ def margin_table(rig_name: str, rates, blocks) -> tuple[str, list[Case]]:
             cells.append(f"{lo:+6.2f}..{hi:+6.2f}{flag:1s}")
         lines.append(f"{rate:9.3g} " + " ".join(f"{c:>15s}" for c in cells))
     tripped = sum(c.status == "aborted" for c in cases)
+    outside = sum(not EARLY <= c.margin <= OVER for c in cases)
     lines.append(f"{len(cases)} runs, {tripped} tripped "
                  f"({', '.join(sorted({c.trip for c in cases if c.trip}))}); "
                  f"overshoot {max(c.margin for c in cases):+.2f} % at most, early margin "
                  f"{min(c.margin for c in cases):+.2f} % at most; "
-                 f"{sum(not EARLY <= c.margin <= OVER for c in cases)} outside the bounds (!)")
+                 f"{outside} outside the bounds{' (!)' if outside else ''}")
     not_tripped = [c for c in cases if c.status != "aborted"]
     for c in not_tripped:
         lines.append(f"  not tripped: {c.rate:g} /s, {c.block_s:g} s: {c.status} "
