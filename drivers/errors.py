@@ -84,9 +84,10 @@ class BufferOverflow(DeviceError):
         samples_kept: how many samples read before the overflow were kept and delivered.
     """
 
-    def __init__(self, message: str, *, samples_kept: int = 0, **kwargs):
+    def __init__(self, message: str, *, samples_kept: int = 0, device: str = "",
+                 code: int | None = None, vendor_text: str = ""):
         self.samples_kept = samples_kept
-        super().__init__(message, **kwargs)
+        super().__init__(message, device=device, code=code, vendor_text=vendor_text)
 
 
 class DeviceNotAvailable(DeviceError):
@@ -104,7 +105,8 @@ class WrongDevice(DeviceError):
         found: identity that answered now.
     """
 
-    def __init__(self, message: str, *, expected: str = "", found: str = "", **kwargs):
+    def __init__(self, message: str, *, expected: str = "", found: str = "", device: str = "",
+                 code: int | None = None, vendor_text: str = ""):
         self.expected = expected
         self.found = found
-        super().__init__(message, **kwargs)
+        super().__init__(message, device=device, code=code, vendor_text=vendor_text)

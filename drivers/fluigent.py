@@ -104,7 +104,9 @@ import math
 import threading
 import weakref
 from collections import deque
-from typing import Any
+from collections.abc import Sequence
+from types import ModuleType
+from typing import Any, SupportsInt
 
 from core import settings as kinds
 from core.settings import Setting
@@ -120,6 +122,7 @@ from .errors import (
     ReplyError,
 )
 from .interfaces import DeviceInfo, PressureController, check_reading_rate
+from .rig import RigConfigError, RigContext
 from .settings import finite, integer
 
 log = logging.getLogger(__name__)
@@ -166,7 +169,7 @@ _SDK_ERRORS: dict[int, tuple[str, type[DeviceError], str]] = {
 }
 
 
-def map_sdk_error(err, what: str, device: str) -> DeviceError | None:
+def map_sdk_error(err: SupportsInt, what: str, device: str) -> DeviceError | None:
     """The exception for an SDK return code, or None when it is OK (code 0).
 
     Args:
@@ -181,7 +184,7 @@ def map_sdk_error(err, what: str, device: str) -> DeviceError | None:
     return cls(f"{meaning} [while {what}]", device=device, code=code, vendor_text=name)
 
 
-def import_sdk(device: str = ""):
+def import_sdk(device: str = "") -> ModuleType:
     """Import ``Fluigent.SDK``; DeviceNotAvailable with install instructions when missing."""
     try:
         sdk = importlib.import_module("Fluigent.SDK")
@@ -434,11 +437,10 @@ class FluigentPressureController(PressureController):
         self._clock = clock
         if channel is not None and channel_id is not None:
             raise ValueError(f"{name}: give channel or channel_id, not both")
-        self._channel = None if channel is None else integer(channel, "channel", name, minimum=0)
+        # the channel's position (default 0), used when no channel_id is given
+        self._channel = 0 if channel is None else integer(channel, "channel", name, minimum=0)
         self._channel_id = None if channel_id is None else integer(channel_id, "channel_id",
                                                                       name, minimum=0)
-        if self._channel is None and self._channel_id is None:
-            self._channel = 0
         self._controller_serial = (None if controller_serial is None
                                    else integer(controller_serial, "controller_serial", name,
                                                 minimum=0))
@@ -506,7 +508,7 @@ class FluigentPressureController(PressureController):
         self._info = info
         return info
 
-    def _open(self, sdk) -> DeviceInfo:
+    def _open(self, sdk: ModuleType) -> DeviceInfo:
         err, channels = sdk.fgt_get_pressureChannelsInfo(get_error=True)
         self._check(err, "listing pressure channels")
         chan = self._select(channels)
@@ -530,7 +532,7 @@ class FluigentPressureController(PressureController):
                    "min_interval_s": self._min_interval,
                    "sdk_version": str(getattr(sdk, "__version__", ""))})
 
-    def _range_in(self, sdk, unit: str) -> tuple[float, float]:
+    def _range_in(self, sdk: ModuleType, unit: str) -> tuple[float, float]:
         """Set this channel's SDK unit to ``unit`` and read its range there (in that unit)."""
         self._check(sdk.fgt_set_pressureUnit(self._addr, unit),
                     f"setting the channel unit to {unit!r}")
@@ -538,7 +540,7 @@ class FluigentPressureController(PressureController):
         self._check(err, f"reading the pressure range in {unit}")
         return float(lo), float(hi)
 
-    def _set_channel_unit(self, sdk) -> tuple[float, float]:
+    def _set_channel_unit(self, sdk: ModuleType) -> tuple[float, float]:
         """Give the channel the configured unit and check that the SDK converts it as this
         driver does (its range read in Pa and in the unit must agree). Returns the range in Pa.
         DeviceNotAvailable when the SDK refuses the unit or converts it differently."""
@@ -580,14 +582,17 @@ class FluigentPressureController(PressureController):
         self._unit_in_force = unit
         return factor
 
-    def _select(self, channels):
+    def _select(self, channels: Sequence[Any]) -> Any:
+        """The SDK's channel record (``fgt_CHANNEL_INFO``) this device drives, by
+        ``channel_id`` or by position ``channel`` (among ``controller_serial``'s channels when
+        given); DeviceNotAvailable, listing the channels, when there is none."""
         listing = ", ".join(f"index {c.index} (ID {c.indexID}, controller {c.ControllerSN}, "
                             f"device {c.DeviceSN})" for c in channels) or "none"
         if self._channel_id is not None:
-            found = [c for c in channels if int(c.indexID) == self._channel_id]
+            found: Sequence[Any] = [c for c in channels if int(c.indexID) == self._channel_id]
             what = f"channel_id {self._channel_id}"
         else:
-            pool = channels if self._controller_serial is None else [
+            pool: Sequence[Any] = channels if self._controller_serial is None else [
                 c for c in channels if int(c.ControllerSN) == self._controller_serial]
             found = pool[self._channel:self._channel + 1]
             what = f"channel {self._channel}" + (
@@ -765,11 +770,10 @@ SETTINGS: dict[str, Setting] = {
 }
 
 
-def build(name: str, settings: dict, ctx) -> FluigentPressureController:
+def build(name: str, settings: dict[str, Any], ctx: RigContext) -> FluigentPressureController:
     """Rig builder: ``[devices.pressure] backend = "fluigent"`` with the constructor's keyword
     settings (unknown ones → TypeError, reported by the rig builder). Needs a wall-time clock."""
     if getattr(ctx.clock, "virtual", False):
-        from .rig import RigConfigError
         raise RigConfigError(f"{ctx.source}: [devices.{name}] fluigent is real hardware and needs "
                              f"a monotonic (wall-time) rig clock, not a virtual one")
     return FluigentPressureController(name, clock=ctx.clock, **settings)

@@ -70,8 +70,10 @@ import logging
 import math
 import queue
 import threading
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any
+from types import SimpleNamespace
+from typing import Any, TypeVar
 
 import numpy as np
 
@@ -90,9 +92,12 @@ from .errors import (
 )
 from .interfaces import DeviceInfo, ForceSensor, SampleBlock
 from .load_cell import LOAD_CELL_SETTINGS, LoadCellCalibration
+from .rig import RigConfigError, RigContext
 from .settings import finite, integer, positive
 
 log = logging.getLogger(__name__)
+
+_T = TypeVar("_T")
 
 #: Input ranges of the USB-6211 (±V), smallest first.
 USB6211_RANGES = (0.2, 1.0, 5.0, 10.0)
@@ -225,13 +230,13 @@ class NIUSB6211ForceSensor(LoadCellCalibration, ForceSensor):
         self.name = name
         self._clock = clock
         # runtime state (set first: configure() checks _thread)
-        self._nidaqmx: Any = None       # the imported modules (SimpleNamespace)
+        self._nidaqmx: SimpleNamespace | None = None   # the imported modules (see _import)
         self._task: Any = None
         self._task_config: _TaskConfig | None = None
         self._connected = False
         self._thread: threading.Thread | None = None
         self._stop_event = threading.Event()
-        self._queue: queue.Queue | None = None
+        self._queue: queue.Queue[SampleBlock | DeviceError] | None = None
         self._failure: DeviceError | None = None
         self._t0 = math.nan
         self._clipped = 0
@@ -388,7 +393,9 @@ class NIUSB6211ForceSensor(LoadCellCalibration, ForceSensor):
         return self._clipped
 
     # ------------------------------------------------------------------ life cycle
-    def _import(self):
+    def _import(self) -> SimpleNamespace:
+        """The nidaqmx modules (``nidaqmx``, ``constants``, ``errors``, ``readers``,
+        ``system``), imported on first use; DeviceNotAvailable when nidaqmx is missing."""
         if self._nidaqmx is not None:
             return self._nidaqmx
         try:
@@ -402,13 +409,12 @@ class NIUSB6211ForceSensor(LoadCellCalibration, ForceSensor):
                 f"the nidaqmx Python package is not installed ({exc}); install it with "
                 f"`pip install 'softrig[ni]'` (pins nidaqmx==1.7.0), then NI-DAQmx itself. "
                 f"{_INSTALL_HINT}", device=self.name) from exc
-        from types import SimpleNamespace
         self._nidaqmx = SimpleNamespace(nidaqmx=nidaqmx, constants=nidaqmx.constants,
                                         errors=nidaqmx.errors,
                                         readers=nidaqmx.stream_readers, system=nidaqmx.system)
         return self._nidaqmx
 
-    def _call(self, what: str, fn, *args, **kwargs):
+    def _call(self, what: str, fn: Callable[..., _T], *args: Any, **kwargs: Any) -> _T:
         """Run a nidaqmx call, translating its failures."""
         ni = self._import()
         try:
@@ -472,7 +478,7 @@ class NIUSB6211ForceSensor(LoadCellCalibration, ForceSensor):
                    "simulated": bool(simulated)})
         return self._info
 
-    def _optional(self, fn):
+    def _optional(self, fn: Callable[[], _T]) -> _T | None:
         """Read an informative device property; unsupported → None, real faults raise."""
         ni = self._import()
         try:
@@ -552,16 +558,21 @@ class NIUSB6211ForceSensor(LoadCellCalibration, ForceSensor):
                                         daemon=True)
         self._thread.start()
 
-    def _reader_loop(self, q: queue.Queue, stop: threading.Event, reader, t0: float, rate: float,
-                     n: int, cal: float, off: float) -> None:
-        """Reader thread: DAQmx → blocks (and finally at most one error) on ``q``."""
-        ni = self._nidaqmx
+    def _reader_loop(self, q: queue.Queue[SampleBlock | DeviceError], stop: threading.Event,
+                     reader: Any, t0: float, rate: float, n: int, cal: float,
+                     off: float) -> None:
+        """Reader thread: DAQmx → blocks (and finally at most one error) on ``q``.
+
+        ``reader`` is nidaqmx's ``AnalogSingleChannelReader`` on the task (untyped vendor
+        object); ``t0`` (s) the rig time of sample 0, ``rate`` (S/s), ``n`` samples per block,
+        volts → newtons by ``cal`` (N/V) after subtracting ``off`` (V)."""
+        ni = self._import()          # imported by connect(): the modules in use
         timeout = n / rate + self._read_timeout
         clip_level = 0.999 * self.hardware_range
         k = 0
         warned = False
 
-        def emit(item) -> bool:
+        def emit(item: SampleBlock | DeviceError) -> bool:
             while not stop.is_set():
                 try:
                     q.put(item, timeout=0.05)
@@ -700,12 +711,11 @@ SETTINGS: dict[str, Setting] = {
 }
 
 
-def build(name: str, settings: dict, ctx) -> NIUSB6211ForceSensor:
+def build(name: str, settings: dict[str, Any], ctx: RigContext) -> NIUSB6211ForceSensor:
     """Rig builder: ``[devices.force] backend = "ni_usb6211"`` with the constructor's keyword
     settings. Unknown settings → TypeError (reported by the rig builder). A virtual rig clock
     is refused: this is real hardware."""
     if getattr(ctx.clock, "virtual", False):
-        from .rig import RigConfigError
         raise RigConfigError(f"{ctx.source}: [devices.{name}] ni_usb6211 is real hardware and "
                              f"needs a monotonic (wall-time) rig clock, not a virtual one")
     return NIUSB6211ForceSensor(name, clock=ctx.clock, **settings)

@@ -76,6 +76,7 @@ from .errors import (
 )
 from .gcs_errors import error_text
 from .interfaces import DeviceInfo, Stage, StageHealth
+from .rig import RigConfigError, RigContext
 from .settings import integer, positive
 
 try:  # termios.error is raised by pyserial's flush calls on a vanished port (POSIX only)
@@ -1237,7 +1238,7 @@ SETTINGS: dict[str, Setting] = {
 }
 
 
-def build(name: str, settings: dict, ctx) -> C863Stage:
+def build(name: str, settings: dict[str, Any], ctx: RigContext) -> C863Stage:
     """Rig builder: a ``C863Stage`` on the rig clock from a ``[devices.stage]`` table.
 
     Settings (all but ``port`` optional): port, baudrate, rtscts, timeout (s), address,
@@ -1254,8 +1255,6 @@ def build(name: str, settings: dict, ctx) -> C863Stage:
     try:
         return C863Stage(name, clock=ctx.clock, **settings)
     except ValueError as exc:
-        from .rig import RigConfigError
-
         raise RigConfigError(f"{ctx.source}: [devices.{name}] {exc}") from exc
 
 

@@ -47,7 +47,7 @@ import os
 import re
 import time
 from pathlib import Path
-from typing import BinaryIO
+from typing import Any, BinaryIO
 
 import numpy as np
 
@@ -57,6 +57,7 @@ from core.settings import Setting
 from .clock import Clock
 from .errors import ConnectionLost, DeviceNotAvailable, DeviceTimeout, NotReady, ReplyError
 from .interfaces import DeviceInfo, SampleBlock, StrainSensor, global_strain
+from .rig import RigContext
 
 _XCOL = re.compile(r"^x_(\d+)$")
 
@@ -401,7 +402,7 @@ SETTINGS: dict[str, Setting] = {
 }
 
 
-def build(name: str, settings: dict, ctx) -> TrackingFileStrainSensor:
+def build(name: str, settings: dict[str, Any], ctx: RigContext) -> TrackingFileStrainSensor:
     """Rig builder: ``[devices.strain] backend = "tracking_file"`` with the constructor's keyword
     settings (``path`` required; ``~`` is expanded, a relative path is relative to the working
     directory)."""
