@@ -21,7 +21,10 @@ header record them.
 from __future__ import annotations
 
 import math
+from collections.abc import Iterable
 from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -148,7 +151,8 @@ class RecordingPlan:
 
 
 def recording_plan(columns: list[str], acquire_rate: float | None,
-                   record_rate: float | None, full_rate_segments=(), *,
+                   record_rate: float | None,
+                   full_rate_segments: Iterable[int] | None = (), *,
                    quantity: str = "force", unit: str = "N") -> RecordingPlan:
     """The plan for a run recording ``columns`` with the ``quantity`` (in ``unit``) acquired
     at ``acquire_rate`` (S/s; None: no such sensor) and recorded at ``record_rate`` (None:
@@ -189,8 +193,8 @@ class RecordingPipeline:
     Raises FileExistsError / OSError for the folder before anything is recorded.
     """
 
-    def __init__(self, columns: list[tuple[str, str]], plan: RecordingPlan, out_dir,
-                 metadata: dict):
+    def __init__(self, columns: list[tuple[str, str]], plan: RecordingPlan,
+                 out_dir: str | Path | None, metadata: dict[str, Any]) -> None:
         from .recorder import Recorder
 
         self.plan = plan

@@ -176,8 +176,9 @@ class Recorder:
         self.extra_files[name] = writer
         return writer
 
-    def finish(self, status: str, reason: str = "", **extra) -> None:
-        """Close the data files and write the final status (idempotent)."""
+    def finish(self, status: str, reason: str = "", **extra: object) -> None:
+        """Close the data files and write the final status (idempotent); ``extra`` items are
+        added to the metadata (values with no JSON form as their text)."""
         if status not in FINAL_STATUSES:
             raise ValueError(f"status must be one of {FINAL_STATUSES}, got {status!r}")
         if self.closed:

@@ -431,11 +431,11 @@ def open_run(folder: str | Path) -> RunFile:
                    data_path=data_path, _notes=notes)
 
 
-def _open_data_file(data_path: Path, recorded, notes: list[str], key: str = "rows"
+def _open_data_file(data_path: Path, recorded: object, notes: list[str], key: str = "rows"
                     ) -> tuple[dict, int]:
     """(checked header, whole records) of one data file; appends to ``notes`` what is wrong
     but readable (a partial trailing record, a record count other than ``recorded``, the
-    value of metadata's ``key``).
+    value of metadata's ``key``: any JSON value, None when absent).
     Raises FileNotFoundError, RunFileError naming the file."""
     try:
         with open(data_path, "rb") as fh:
@@ -454,7 +454,7 @@ def _open_data_file(data_path: Path, recorded, notes: list[str], key: str = "row
     if recorded is not None and not (isinstance(recorded, int) and recorded >= 0):
         notes.append(f"{data_path.parent / 'metadata.json'}: {key!r} {recorded!r} is not a "
                      "count: ignored")
-    elif recorded is not None and recorded != rows:
+    elif isinstance(recorded, int) and recorded != rows:
         what = "truncated" if rows < recorded else "longer than recorded"
         notes.append(f"{data_path} holds {rows} rows but metadata.json records {recorded}: "
                      f"the file is {what}")
