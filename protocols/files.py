@@ -60,6 +60,7 @@ from __future__ import annotations
 import json
 import re
 import tomllib
+from collections.abc import Callable
 from dataclasses import replace
 from pathlib import Path
 from typing import Any
@@ -79,7 +80,7 @@ from .plan import (
     stress_protocol,
 )
 from .quantities import parse_count, parse_quantity
-from .standard import STANDARD_NAMES, standard, standard_parameters
+from .standard import STANDARD_NAMES, Param, standard, standard_parameters
 
 __all__ = ["load_protocol", "protocol_from_source", "load_toml", "loads_toml", "dump_toml",
            "save_toml", "key_lines"]
@@ -100,7 +101,9 @@ def _dimension(kind: str, control: str) -> str:
     return kind
 
 
-def _converter(control: str):
+def _converter(control: str) -> Callable[[str, Any, str], Any]:
+    """``convert(kind, raw, key)``: a segment field's raw TOML value in SI (``kind`` as in
+    SEGMENT_FIELDS, its units dimension chosen by ``control``); ProtocolError naming ``key``."""
     def convert(kind: str, raw: Any, key: str) -> Any:
         param = key.rsplit(".", 1)[-1]
         if kind == "count":
@@ -118,7 +121,7 @@ def _converter(control: str):
     return convert
 
 
-def _parse_standard_param(spec, raw: Any, key: str) -> Any:
+def _parse_standard_param(spec: Param, raw: Any, key: str) -> Any:
     param = key.rsplit(".", 1)[-1]
     if spec.dim == "count":
         return parse_count(raw, key=key, minimum=int(spec.minimum or 0))

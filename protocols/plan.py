@@ -152,7 +152,8 @@ def _flag(owner: str, param: str, value: Any) -> bool:
     return bool(value)
 
 
-def _set(obj, **values) -> None:
+def _set(obj: object, **values: object) -> None:
+    """Set fields of a frozen dataclass ``obj`` (its checked, normalised values)."""
     for k, v in values.items():
         object.__setattr__(obj, k, v)
 
@@ -360,7 +361,7 @@ class Ramp(Segment):
     history_only: bool = False
     type = "ramp"
 
-    def __post_init__(self):
+    def __post_init__(self) -> None:
         _set(self, to=_number("ramp", "to", self.to, "strain or Pa"),
              rate=_positive("ramp", "rate", self.rate, "1/s or Pa/s"),
              name=_name("ramp", self.name),
@@ -385,7 +386,7 @@ class Hold(Segment):
     history_only: bool = False
     pressure: bool = False
 
-    def __post_init__(self):
+    def __post_init__(self) -> None:
         owner = self.type
         _set(self, duration=_positive(owner, "duration", self.duration, "s"),
              name=_name(owner, self.name),
@@ -429,7 +430,7 @@ class Cycle(Segment):
     history_only: bool = False
     type = "cycle"
 
-    def __post_init__(self):
+    def __post_init__(self) -> None:
         low = _number("cycle", "low", self.low, "strain or Pa")
         high = _number("cycle", "high", self.high, "strain or Pa")
         if not low < high:
@@ -478,7 +479,7 @@ class PressureStep(Segment):
     type = "pressure_step"
     controls = ("stress",)
 
-    def __post_init__(self):
+    def __post_init__(self) -> None:
         _set(self, to=_number("pressure_step", "to", self.to, "Pa"),
              name=_name("pressure_step", self.name),
              history_only=_flag("pressure_step", "history_only", self.history_only))
@@ -518,7 +519,7 @@ class Sine(Segment):
     type = "sine"
     controls = ("stress",)
 
-    def __post_init__(self):
+    def __post_init__(self) -> None:
         _set(self, amplitude=_positive("sine", "amplitude", self.amplitude, "Pa"),
              frequency=_positive("sine", "frequency", self.frequency, "Hz"),
              cycles=_count("sine", "cycles", self.cycles, 1),
@@ -561,7 +562,7 @@ class Repeat(Segment):
     name: str | None = None
     type = "repeat"
 
-    def __post_init__(self):
+    def __post_init__(self) -> None:
         children = tuple(_flatten(self.children, "repeat.segments"))
         if not children:
             raise ProtocolError("needs at least one segment", key="repeat.segments",
@@ -693,7 +694,7 @@ class RigCapabilities:
     max_rate: float | None = None
     pressure_range: tuple[float, float] | None = None
 
-    def __post_init__(self):
+    def __post_init__(self) -> None:
         if self.max_strain is not None:
             _set(self, max_strain=_positive("limits", "max_strain", self.max_strain, "strain"))
         if self.max_rate is not None:
@@ -822,7 +823,7 @@ class ContactSearch:
     cycles: int = 3
     relax: float = 3600.0
 
-    def __post_init__(self):
+    def __post_init__(self) -> None:
         _set(self, rate=_positive("contact", "rate", self.rate, "1/s"),
              threshold=_positive("contact", "threshold", self.threshold, "N"),
              max_travel=_positive("contact", "max_travel", self.max_travel, "m"),
@@ -1168,7 +1169,7 @@ def _describe_children(seg: Repeat, control: str, depth: int) -> list[str]:
 
 def strain_protocol(name: str, segments: Sequence, height: float | None = None, *,
                     title: str | None = None, contact: ContactSearch | None = None,
-                    origin: str | None = None, **params) -> Protocol:
+                    origin: str | None = None, **params: Any) -> Protocol:
     """A strain-controlled protocol (stage + force sensor) starting at strain 0 (contact).
 
     Args:
@@ -1184,7 +1185,7 @@ def strain_protocol(name: str, segments: Sequence, height: float | None = None, 
 
 def stress_protocol(name: str, segments: Sequence, *, title: str | None = None,
                     frame_rate: float | None = None, origin: str | None = None,
-                    **params) -> Protocol:
+                    **params: Any) -> Protocol:
     """A stress-controlled protocol (pressure controller + strain sensor) starting at 0 Pa.
 
     Args:

@@ -6,10 +6,14 @@ the run folders and the models.
 """
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 
+from .plan import Protocol
 
-def protocol_of_run(metadata: dict):
+
+def protocol_of_run(metadata: dict[str, Any]) -> Protocol:
     """The protocol a run folder recorded, rebuilt exactly from its source when the run
     recorded one, else from the standard protocol's name and parameters.
 

@@ -8,17 +8,18 @@ Run it with:   softrig run protocols/examples/pressure_staircase.py --rig sim-2d
 ``protocol()`` receives ``--set`` values as keyword arguments, as given (strings with units
 from the command line, numbers in SI from Python); ``as_si`` accepts both.
 """
-from protocols import as_si, pressure_hold, pressure_step, sine, stress_protocol
+from protocols import Protocol, Segment, as_si, pressure_hold, pressure_step, sine, stress_protocol
 
 
-def protocol(step="2.5 kPa", levels=4, hold="3 min", amplitude="5 kPa",
-             frequency="1/300 Hz", cycles=3):
+def protocol(step: str | float = "2.5 kPa", levels: int | str = 4, hold: str | float = "3 min",
+             amplitude: str | float = "5 kPa", frequency: str | float = "1/300 Hz",
+             cycles: int | str = 3) -> Protocol:
     """Creep at ``levels`` pressures ``step``, 2·``step``, … (each held ``hold``), release,
     then ``cycles`` analysed oscillations P = A·(1 − cos 2πft) after one history cycle."""
     dp = as_si(step, "pressure", key="step")
     wait = as_si(hold, "time", key="hold")
     levels = int(levels)
-    segments = []
+    segments: list[Segment] = []
     for k in range(1, levels + 1):
         segments += [pressure_step(k * dp), pressure_hold(wait, f"creep at level {k}")]
     segments += [pressure_step(0.0, "release"), pressure_hold(wait, "recovery"),
