@@ -13,8 +13,7 @@ from typing import overload
 import numpy as np
 import numpy.typing as npt
 
-#: a float64 array of any shape (the shape of the input)
-FloatArray = npt.NDArray[np.float64]
+from .arrays import FloatArray
 
 
 @overload
