@@ -138,8 +138,8 @@ def source_hash() -> tuple[int, int, int, int]:
         h.update(path.name.encode() + b"\0" + path.read_bytes() + b"\0")
     h.update(repr((EXPORTS, sorted(JIT_OPTIONS.items()))).encode())
     d = h.digest()
-    return tuple(int.from_bytes(d[i:i + 8], "little", signed=True)  # type: ignore[return-value]
-                 for i in range(0, 32, 8))
+    w = [int.from_bytes(d[i:i + 8], "little", signed=True) for i in range(0, 32, 8)]
+    return w[0], w[1], w[2], w[3]
 
 
 @dataclass(frozen=True)

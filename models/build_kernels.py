@@ -52,7 +52,7 @@ def _hash_function(words: tuple[int, int, int, int]) -> Callable[[], tuple[int, 
     """A function returning ``words``, for pycc to compile (closure values are constants)."""
     w0, w1, w2, w3 = words
 
-    def source_hash():
+    def source_hash() -> tuple[int, int, int, int]:
         return w0, w1, w2, w3
 
     return source_hash
@@ -76,8 +76,10 @@ def _jit_options_in_pycc(options: dict[Any, dict[str, Any]]) -> Iterator[None]:
 
     original = pycc_compiler.compile_extra
 
-    def compile_extra(typingctx, targetctx, func, args, return_type, flags, locals, *rest,
-                      **kw):
+    # numba's compiler internals are untyped (no stubs): their objects pass through as Any
+    def compile_extra(typingctx: Any, targetctx: Any, func: Callable[..., Any], args: Any,
+                      return_type: Any, flags: Any, locals: Any, *rest: Any,
+                      **kw: Any) -> Any:
         flags = flags.copy()
         for name, value in options.get(func, {}).items():
             setattr(flags, name, value)

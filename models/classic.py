@@ -38,6 +38,9 @@ import math
 import numbers
 
 import numpy as np
+import numpy.typing as npt
+
+from core.arrays import FloatArray
 
 from ._codes import BAD_VALUE, NOT_INCREASING, OK
 from ._inputs import as_arrays, value_error
@@ -45,8 +48,10 @@ from ._kernels import kernel
 
 __all__ = ["kv_force", "maxwell_force", "sls_force"]
 
-def kv_loop(t, u, k, c, out):
-    """F = k u + c·(backward slope); validates while it goes. Returns (code, index)."""
+def kv_loop(t: FloatArray, u: FloatArray, k: float, c: float, out: FloatArray
+            ) -> tuple[int, int]:
+    """F = k u + c·(backward slope) into ``out`` (N; t in s, u in m, shapes (n,)); validates
+    while it goes. Returns (code, index). Compiled by :mod:`models._kernels`."""
     n = t.shape[0]
     prev_t = -math.inf
     prev_u = 0.0
@@ -66,10 +71,12 @@ def kv_loop(t, u, k, c, out):
     return OK, n
 
 
-def maxwell_loop(t, u, k, c, k_par, out):
-    """F = k_par u + F_M with the exact exponential step of the Maxwell ODE per segment.
+def maxwell_loop(t: FloatArray, u: FloatArray, k: float, c: float, k_par: float,
+                 out: FloatArray) -> tuple[int, int]:
+    """F = k_par u + F_M with the exact exponential step of the Maxwell ODE per segment, into
+    ``out`` (N; t in s, u in m, shapes (n,)).
 
-    Validates while it goes. Returns (code, index).
+    Validates while it goes. Returns (code, index). Compiled by :mod:`models._kernels`.
     """
     n = t.shape[0]
     active = k > 0.0 and c > 0.0          # otherwise the Maxwell arm carries no force
@@ -102,7 +109,7 @@ def maxwell_loop(t, u, k, c, k_par, out):
     return OK, n
 
 
-def _param(value, name: str) -> float:
+def _param(value: float, name: str) -> float:
     """A finite, non-negative model parameter as float, else ValueError naming it."""
     if isinstance(value, bool) or not isinstance(value, numbers.Real):
         raise ValueError(f"{name} must be a real number, got {value!r}")
@@ -112,14 +119,14 @@ def _param(value, name: str) -> float:
     return v
 
 
-def _finish(code: int, index: int, t: np.ndarray, u: np.ndarray) -> None:
+def _finish(code: int, index: int, t: FloatArray, u: FloatArray) -> None:
     if code == BAD_VALUE:
         raise value_error("value", index, t, u)
     if code == NOT_INCREASING:
         raise value_error("order", index, t, u)
 
 
-def kv_force(t, u, k, c) -> np.ndarray:
+def kv_force(t: npt.ArrayLike, u: npt.ArrayLike, k: float, c: float) -> FloatArray:
     """Kelvin–Voigt force F = k u + c u̇ (paper Eq. kvmodel) at every sample.
 
     u̇ at a sample is the slope of the segment ending there (causal), 0 at the first sample.
@@ -144,7 +151,7 @@ def kv_force(t, u, k, c) -> np.ndarray:
     return out
 
 
-def maxwell_force(t, u, k, c) -> np.ndarray:
+def maxwell_force(t: npt.ArrayLike, u: npt.ArrayLike, k: float, c: float) -> FloatArray:
     """Maxwell force (paper Eqs. m4–m5: spring k in series with dashpot c) at every sample.
 
     Exact for the piecewise-linear interpolant of the samples; relaxed (F = 0) at t[0] with u
@@ -169,7 +176,8 @@ def maxwell_force(t, u, k, c) -> np.ndarray:
     return out
 
 
-def sls_force(t, u, k_s, k_m, c_m) -> np.ndarray:
+def sls_force(t: npt.ArrayLike, u: npt.ArrayLike, k_s: float, k_m: float, c_m: float
+              ) -> FloatArray:
     """Standard linear solid force (paper Eqs. st1–st7) at every sample.
 
     A spring k_s in parallel with a Maxwell element (k_m, c_m): F = k_s u + F_M. Exact for
