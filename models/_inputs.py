@@ -1,7 +1,12 @@
 """Validation of sampled traces shared by every model function."""
 from __future__ import annotations
 
+from typing import TypeGuard
+
 import numpy as np
+import numpy.typing as npt
+
+from core.arrays import FloatArray
 
 #: Range of τ (s) the SDVES kernel accepts: 2c/τ² and τ² must stay finite and non-zero.
 TAU_RANGE = (1e-150, 1e150)
@@ -11,8 +16,10 @@ TAU_RANGE = (1e-150, 1e150)
 W_MAX = 300.0
 
 
-def as_arrays(t, x, *, names=("t", "u")) -> tuple[np.ndarray, np.ndarray]:
-    """Shape checks and conversion of a sampled trace to contiguous float64 arrays.
+def as_arrays(t: npt.ArrayLike, x: npt.ArrayLike, *, names: tuple[str, str] = ("t", "u")
+              ) -> tuple[FloatArray, FloatArray]:
+    """Shape checks and conversion of a sampled trace to contiguous float64 arrays, shape (n,)
+    each; ``names`` name the two in the errors.
 
     Raises ValueError for 0-d or empty arrays, more than one dimension, length mismatch.
     (Values are checked by :func:`check_values` or inside the compiled kernels.)
@@ -36,14 +43,14 @@ def as_arrays(t, x, *, names=("t", "u")) -> tuple[np.ndarray, np.ndarray]:
     return t, x
 
 
-def _is_vector(arr) -> bool:
+def _is_vector(arr: object) -> TypeGuard[FloatArray]:
     """True for a 1-d C-contiguous float64 ndarray (which as_arrays returns as it is)."""
     return (type(arr) is np.ndarray and arr.dtype == np.float64 and arr.ndim == 1
             and arr.flags.c_contiguous)
 
 
-def value_error(kind: str, index: int, t: np.ndarray, x: np.ndarray, names=("t", "u"),
-                t_prev: float | None = None) -> ValueError:
+def value_error(kind: str, index: int, t: FloatArray, x: FloatArray,
+                names: tuple[str, str] = ("t", "u"), t_prev: float | None = None) -> ValueError:
     """The ValueError for a bad sample found at ``index`` (kind 'value' or 'order')."""
     tn, xn = names
     if kind == "value":
@@ -58,7 +65,7 @@ def value_error(kind: str, index: int, t: np.ndarray, x: np.ndarray, names=("t",
                       f"{float(t[index])!r})")
 
 
-def check_values(t: np.ndarray, x: np.ndarray, names=("t", "u")) -> None:
+def check_values(t: FloatArray, x: FloatArray, names: tuple[str, str] = ("t", "u")) -> None:
     """NumPy version of the kernels' checks: finite samples, strictly increasing t."""
     for arr, kind in ((t, "value"), (x, "value")):
         bad = ~np.isfinite(arr)
@@ -70,7 +77,8 @@ def check_values(t: np.ndarray, x: np.ndarray, names=("t", "u")) -> None:
             raise value_error("order", int(np.argmax(bad)) + 1, t, x, names)
 
 
-def finite_scalar(value, name: str) -> float:
+def finite_scalar(value: float, name: str) -> float:
+    """``value`` as a float; ValueError naming ``name`` unless it is finite."""
     v = float(value)
     if not np.isfinite(v):
         raise ValueError(f"{name} must be finite, got {value!r}")

@@ -29,10 +29,14 @@ loading and unloading legs; a hold is the plateau around a turning point where u
 from __future__ import annotations
 
 import math
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
+import numpy.typing as npt
 
+from core.arrays import FloatArray
 from core.jsonio import to_jsonable
 
 from .fit import force_floor, inverse_prediction, model_force, noise_sigma
@@ -50,7 +54,7 @@ def _threshold(u: np.ndarray, fraction: float, n_sigma: float = 5.0) -> float:
     return max(fraction * span, n_sigma * noise_sigma(u), 1e-300)
 
 
-def turning_points(u, *, threshold: float | None = None) -> list[tuple[int, str]]:
+def turning_points(u: npt.ArrayLike, *, threshold: float | None = None) -> list[tuple[int, str]]:
     """Alternating extremes of a sampled displacement: [(index, "min" | "max"), ...].
 
     An extreme is confirmed once u has moved back by more than ``threshold`` (same unit as u,
@@ -115,7 +119,7 @@ def turning_points(u, *, threshold: float | None = None) -> list[tuple[int, str]
     return out
 
 
-def split_cycles(u, *, threshold: float | None = None) -> list[tuple[int, int, int]]:
+def split_cycles(u: npt.ArrayLike, *, threshold: float | None = None) -> list[tuple[int, int, int]]:
     """Loading/unloading cycles as (start, peak, end) sample indices of u (shape (n,)):
     min → max → min; ``threshold`` as :func:`turning_points`."""
     tp = turning_points(u, threshold=threshold)
@@ -127,7 +131,7 @@ def split_cycles(u, *, threshold: float | None = None) -> list[tuple[int, int, i
     return cycles
 
 
-def loading_legs(u, *, threshold: float | None = None) -> list[tuple[int, int]]:
+def loading_legs(u: npt.ArrayLike, *, threshold: float | None = None) -> list[tuple[int, int]]:
     """(start, end) sample indices of every rising leg (min → max) of u (shape (n,));
     ``threshold`` as :func:`turning_points`."""
     tp = turning_points(u, threshold=threshold)
@@ -135,7 +139,8 @@ def loading_legs(u, *, threshold: float | None = None) -> list[tuple[int, int]]:
             if tp[k][1] == "min" and tp[k + 1][1] == "max"]
 
 
-def find_holds(t, u, *, tol: float | None = None, min_duration: float | None = None,
+def find_holds(t: npt.ArrayLike, u: npt.ArrayLike, *, tol: float | None = None,
+               min_duration: float | None = None,
                threshold: float | None = None) -> list[tuple[int, int, str]]:
     """Plateaus of constant displacement: (first, last, "max" | "min") indices.
 
@@ -180,7 +185,9 @@ CYCLE_FLAGS = {"initial": "initial loading ramp (starts at the first sample)",
                           "noise floor): not an in-contact loop"}
 
 
-def cycle_energies(t, u, F, *, height: float | None = None, mask=None,
+def cycle_energies(t: npt.ArrayLike, u: npt.ArrayLike, F: npt.ArrayLike, *,
+                   height: float | None = None,
+                   mask: npt.ArrayLike | None = None,
                    threshold: float | None = None, sigma_force: float | None = None,
                    closure_tol: float = 0.05) -> list[dict]:
     """Energy of every loading/unloading cycle, with whether it is a closed loop.
@@ -204,8 +211,9 @@ def cycle_energies(t, u, F, *, height: float | None = None, mask=None,
     sigma_u = noise_sigma(u)
     n = u.shape[0]
     out = []
+    keep = None if mask is None else np.asarray(mask, dtype=bool)
     for s, p, e in split_cycles(u, threshold=threshold):
-        if mask is not None and not mask[p]:
+        if keep is not None and not keep[p]:
             continue
         w_load = _trapz_work(F[s:p + 1], u[s:p + 1])
         w_unload = -_trapz_work(F[p:e + 1], u[p:e + 1])
@@ -248,7 +256,7 @@ def _lost_contact(F: np.ndarray, sigma: float) -> bool:
     return bool(smooth.shape[0]) and float(np.mean(smooth <= floor)) > OFF_CONTACT_FRACTION
 
 
-def power_law(x, y, *, min_log_span: float = math.log(1.2)) -> dict:
+def power_law(x: npt.ArrayLike, y: npt.ArrayLike, *, min_log_span: float = math.log(1.2)) -> dict:
     """Least-squares fit of ln y = α ln x + ln C over the points with x, y > 0.
 
     Returns exponent α, its standard error, prefactor C, R² and the number of points
@@ -311,7 +319,11 @@ def dissipation_power_law(cycles: list[dict], *, x: str = "strain_max") -> dict:
             "range": [min(xs), max(xs)] if xs else [math.nan, math.nan]}
 
 
-def _power_law_of_loops(cycles: list[dict], x: str, least_squares) -> dict:
+def _power_law_of_loops(cycles: list[dict], x: str, least_squares: Callable[..., Any]
+                        ) -> dict:
+    """Power law W ∝ x^α of the cycles' dissipation ``W`` (J) against their column ``x``
+    (``u_max`` when the cycles have no such column), weighted by ``W_sigma`` when every cycle
+    has one; ``least_squares`` is scipy's."""
     if cycles and x not in cycles[0]:
         x = "u_max"
     xs = np.array([c[x] for c in cycles], dtype=float)
@@ -332,7 +344,7 @@ def _power_law_of_loops(cycles: list[dict], x: str, least_squares) -> dict:
         c0 = float(np.mean(ws[pos] / (xs[pos] / xr) ** alpha0)) if pos.any() else \
             float(np.max(sig))
 
-        def resid(p):
+        def resid(p: FloatArray) -> FloatArray:
             return (p[0] * (xs / xr) ** p[1] - ws) / sig
 
         res = least_squares(resid, [c0, alpha0], method="lm")
@@ -359,7 +371,9 @@ def _power_law_of_loops(cycles: list[dict], x: str, least_squares) -> dict:
 
 
 # ============================================================================ rate dependence
-def peak_force_vs_rate(t, u, F, *, height: float | None = None, mask=None,
+def peak_force_vs_rate(t: npt.ArrayLike, u: npt.ArrayLike, F: npt.ArrayLike, *,
+                       height: float | None = None,
+                       mask: npt.ArrayLike | None = None,
                        threshold: float | None = None, min_rise: float = 0.5) -> list[dict]:
     """Peak force of every loading ramp against its loading rate.
 
@@ -381,8 +395,9 @@ def peak_force_vs_rate(t, u, F, *, height: float | None = None, mask=None,
     rise = [u[e] - u[s] for s, e, _ in legs]
     big = max(rise)
     out = []
+    keep = None if mask is None else np.asarray(mask, dtype=bool)
     for (s, e, nxt), r in zip(legs, rise):
-        if r < min_rise * big or (mask is not None and not mask[e]):
+        if r < min_rise * big or (keep is not None and not keep[e]):
             continue
         lo = u[s] + 0.1 * r
         hi = u[s] + 0.9 * r
@@ -433,7 +448,7 @@ def _block_means(t: np.ndarray, F: np.ndarray, most: int) -> tuple[np.ndarray, n
     return np.add.reduceat(t, starts) / sizes, np.add.reduceat(F, starts) / sizes
 
 
-def fit_exponential_relaxation(t, F) -> dict:
+def fit_exponential_relaxation(t: npt.ArrayLike, F: npt.ArrayLike) -> dict:
     """F(t) ≈ F_inf + A·exp(−(t − t[0])/τ_r) by least squares (A, F_inf linear, τ_r by a
     log-grid then a bounded scalar search). Returns tau (s), F_inf, A (N), rms (N).
 
@@ -443,14 +458,16 @@ def fit_exponential_relaxation(t, F) -> dict:
     τ); F_inf, A and rms are then solved on every sample."""
     from scipy.optimize import minimize_scalar
 
-    t = np.asarray(t, dtype=float) - float(t[0])
+    t = np.asarray(t, dtype=float)
+    t = t - float(t[0])
     F = np.asarray(F, dtype=float)
     span = float(t[-1]) if t[-1] > 0 else 1.0
     dt = float(np.median(np.diff(t))) if t.shape[0] > 1 else 1.0
     tb, Fb = _block_means(t, F, 2000)
     tg, Fg = _block_means(t, F, 500)
 
-    def solve(ltau, tt, FF):
+    def solve(ltau: float, tt: FloatArray, FF: FloatArray
+              ) -> tuple[float, tuple[float, float]]:
         # linear least squares in (F_inf, A), centred 2x2 normal equations: O(n), no SVD
         e = np.exp(np.maximum(-tt / math.exp(ltau), -700.0))  # no subnormals
         e_mean, F_mean = float(np.mean(e)), float(np.mean(FF))
@@ -484,7 +501,7 @@ def fit_exponential_relaxation(t, F) -> dict:
             "at_grid_edge": j in (0, len(grid) - 1)}
 
 
-def _times_to_fractions(t, F, fracs) -> list[float]:
+def _times_to_fractions(t: FloatArray, F: FloatArray, fracs: Sequence[float]) -> list[float]:
     """Time from t[0] until the force, smoothed by a running mean over 1 % of the samples,
     has covered each fraction in ``fracs`` of its change from start to end (NaN if never)."""
     n = F.shape[0]
@@ -506,7 +523,9 @@ def _times_to_fractions(t, F, fracs) -> list[float]:
     return out
 
 
-def relaxation_analysis(t, u, F, *, holds=None, mask=None, min_force: float | None = None
+def relaxation_analysis(t: npt.ArrayLike, u: npt.ArrayLike, F: npt.ArrayLike, *,
+                        holds: Sequence[tuple[int, int, str]] | None = None,
+                        mask: npt.ArrayLike | None = None, min_force: float | None = None
                         ) -> list[dict]:
     """Relaxation of the force during every hold in contact (see :func:`find_holds`).
 
@@ -521,8 +540,9 @@ def relaxation_analysis(t, u, F, *, holds=None, mask=None, min_force: float | No
     holds = find_holds(t, u) if holds is None else holds
     fmin = 0.05 * float(np.max(np.abs(F))) if min_force is None else float(min_force)
     out = []
+    keep = None if mask is None else np.asarray(mask, dtype=bool)
     for s, e, kind in holds:
-        if mask is not None and not mask[(s + e) // 2]:
+        if keep is not None and not keep[(s + e) // 2]:
             continue
         seg = slice(s, e + 1)
         ts, Fs = t[seg], F[seg]
@@ -540,7 +560,8 @@ def relaxation_analysis(t, u, F, *, holds=None, mask=None, min_force: float | No
     return out
 
 
-def creep_analysis(t, u, F, *, min_force: float | None = None) -> list[dict]:
+def creep_analysis(t: npt.ArrayLike, u: npt.ArrayLike, F: npt.ArrayLike, *,
+                   min_force: float | None = None) -> list[dict]:
     """Creep under constant imposed force (stress control): for every plateau of F (see
     :func:`find_holds`, applied to F) with |F| above ``min_force`` (default 5 % of max |F|)
     or at F ≈ 0 after a load (recovery): u at the start and end (m), the exponential fit
@@ -576,7 +597,8 @@ def _running_mean_same(F: np.ndarray, m: int) -> np.ndarray:
     return (c[hi + 1] - c[lo]) / m
 
 
-def measured_tare(u, F, *, mask=None, sigma: float | None = None) -> dict:
+def measured_tare(u: npt.ArrayLike, F: npt.ArrayLike, *, mask: npt.ArrayLike | None = None,
+                  sigma: float | None = None) -> dict:
     """The force sensor's residual tare error seen in the data: the mean force while the plate
     is at or above the contact point (u <= 0, where no packing can push or pull on it).
 
@@ -594,8 +616,10 @@ def measured_tare(u, F, *, mask=None, sigma: float | None = None) -> dict:
     return {"value": float(np.mean(F[sel])), "stderr": s / math.sqrt(n), "samples": n}
 
 
-def minimum_force(t, u, F, *, mask=None, sigma: float | None = None,
-                  threshold: float | None = None, tare_sd: float | None = None) -> dict:
+def minimum_force(t: npt.ArrayLike, u: npt.ArrayLike, F: npt.ArrayLike, *,
+                  mask: npt.ArrayLike | None = None,
+                  sigma: float | None = None, threshold: float | None = None,
+                  tare_sd: float | None = None) -> dict:
     """The smallest force overall and while in contact (u > 0), and whether it is a
     significant pull (which a cohesionless packing cannot exert; the paper sees none in
     experiments, the linear models predict one).
@@ -655,7 +679,8 @@ def minimum_force(t, u, F, *, mask=None, sigma: float | None = None,
 
 
 # ============================================================================ decomposition
-def decompose_force(t, u, params: dict, *, F_measured=None, u_before: float | None = None,
+def decompose_force(t: npt.ArrayLike, u: npt.ArrayLike, params: dict, *,
+                    F_measured: npt.ArrayLike | None = None, u_before: float | None = None,
                     step_fraction: float | None = 0.2) -> dict:
     """SDVES elastic and viscous force from a measured displacement (paper Fig. 6d–e).
 
@@ -677,7 +702,7 @@ def decompose_force(t, u, params: dict, *, F_measured=None, u_before: float | No
     t = np.asarray(t, dtype=float)
     u = np.asarray(u, dtype=float)
     total, visc = model_force("sdves", params, t, u, u_before=u_before, return_parts=True)
-    out = {"elastic": total - visc, "viscous": visc, "total": total}
+    out: dict[str, Any] = {"elastic": total - visc, "viscous": visc, "total": total}
     if F_measured is not None:
         Fm = np.asarray(F_measured, dtype=float)
         err = total - Fm
@@ -759,7 +784,7 @@ class AnalysisReport:
              + (f" (height {self.height * 1e3:.5g} mm)" if self.height else "")]
         strain = self.height is not None
 
-        def xval(c):
+        def xval(c: dict) -> str:
             return f"{100 * c['strain_max']:7.3f} %" if strain else f"{c['u_max'] * 1e3:8.4f} mm"
 
         if self.cycles:
@@ -769,8 +794,11 @@ class AnalysisReport:
             L[-1] += f" {'amplitude':>10s} {'closure':>10s}  used?"
             model_by_peak = {c["peak"]: c for c in self.cycles_model}
 
-            def span(v):
-                return f"{100 * v / self.height:8.3f} %" if strain else f"{v * 1e3:7.4f} mm"
+            height = self.height
+
+            def span(v: float) -> str:
+                return (f"{100 * v / height:8.3f} %" if height is not None
+                        else f"{v * 1e3:7.4f} mm")
 
             for c in self.cycles:
                 mc = model_by_peak.get(c["peak"])
@@ -870,9 +898,10 @@ class AnalysisReport:
         return "\n".join(L)
 
 
-def analyze(t, u, F, *, params: dict | None = None, height: float | None = None,
-            mask=None, name: str = "", u_before: float | None = None,
-            control: str = "strain", tare_sd: float | None = None) -> AnalysisReport:
+def analyze(t: npt.ArrayLike, u: npt.ArrayLike, F: npt.ArrayLike, *, params: dict | None = None,
+            height: float | None = None, mask: npt.ArrayLike | None = None, name: str = "",
+            u_before: float | None = None, control: str = "strain",
+            tare_sd: float | None = None) -> AnalysisReport:
     """Every analysis of this module for one trace (and for SDVES with ``params``).
 
     Args:

@@ -19,6 +19,7 @@ from dataclasses import dataclass
 from typing import Sequence
 
 import numpy as np
+import numpy.typing as npt
 
 from .params import SDVESParams
 from .sensitivities import SENSITIVITY_PARAMS, sensitivity
@@ -50,9 +51,9 @@ class Precision:
     samples: int
 
 
-def predicted_precision(t, u, params: SDVESParams, *, sigma: float,
-                        free: Sequence[str] = DEFAULT_FREE, offset: bool = True,
-                        mask=None, u_before: float | None = None,
+def predicted_precision(t: npt.ArrayLike, u: npt.ArrayLike, params: SDVESParams, *,
+                        sigma: float, free: Sequence[str] = DEFAULT_FREE, offset: bool = True,
+                        mask: npt.ArrayLike | None = None, u_before: float | None = None,
                         criterion: str = "D") -> Precision:
     """Predicted covariance of a force fit to the trace (t in s, u in m, shape (n,)).
 

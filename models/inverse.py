@@ -17,7 +17,12 @@ u = 0 always satisfies F = 0 (no contact carries no force).
 """
 from __future__ import annotations
 
+from typing import Literal, overload
+
 import numpy as np
+import numpy.typing as npt
+
+from core.arrays import FloatArray
 
 from ._codes import INVERSE
 from ._inputs import as_arrays, finite_scalar
@@ -25,9 +30,23 @@ from .params import SDVESParams
 from .sdves import KernelRun, initial_capacity
 
 
-def displacement_from_force(t, F, params: SDVESParams, *, u0: float = 0.0,
-                            u_before: float | None = None,
-                            return_viscous: bool = False):
+@overload
+def displacement_from_force(t: npt.ArrayLike, F: npt.ArrayLike, params: SDVESParams, *,
+                            u0: float = ..., u_before: float | None = ...,
+                            return_viscous: Literal[False] = ...) -> FloatArray: ...
+@overload
+def displacement_from_force(t: npt.ArrayLike, F: npt.ArrayLike, params: SDVESParams, *,
+                            u0: float = ..., u_before: float | None = ...,
+                            return_viscous: Literal[True]) -> tuple[FloatArray, FloatArray]: ...
+@overload
+def displacement_from_force(t: npt.ArrayLike, F: npt.ArrayLike, params: SDVESParams, *,
+                            u0: float = ..., u_before: float | None = ...,
+                            return_viscous: bool
+                            ) -> FloatArray | tuple[FloatArray, FloatArray]: ...
+def displacement_from_force(t: npt.ArrayLike, F: npt.ArrayLike, params: SDVESParams, *,
+                            u0: float = 0.0, u_before: float | None = None,
+                            return_viscous: bool = False
+                            ) -> FloatArray | tuple[FloatArray, FloatArray]:
     """Displacement at every sample under an imposed force trace.
 
     Args:
@@ -73,7 +92,17 @@ class DisplacementStream:
     def samples_held(self) -> int:
         return self._run.knots_held
 
-    def push(self, t_block, F_block, *, return_viscous: bool = False):
+    @overload
+    def push(self, t_block: npt.ArrayLike, F_block: npt.ArrayLike, *,
+             return_viscous: Literal[False] = ...) -> FloatArray: ...
+    @overload
+    def push(self, t_block: npt.ArrayLike, F_block: npt.ArrayLike, *,
+             return_viscous: Literal[True]) -> tuple[FloatArray, FloatArray]: ...
+    @overload
+    def push(self, t_block: npt.ArrayLike, F_block: npt.ArrayLike, *,
+             return_viscous: bool) -> FloatArray | tuple[FloatArray, FloatArray]: ...
+    def push(self, t_block: npt.ArrayLike, F_block: npt.ArrayLike, *,
+             return_viscous: bool = False) -> FloatArray | tuple[FloatArray, FloatArray]:
         """Displacement in m for the next block; ValueError (state unchanged) for bad input."""
         t, F = as_arrays(t_block, F_block, names=("t_block", "F_block"))
         out = np.empty_like(t)

@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import math
 import numbers
+from collections.abc import Mapping
 from dataclasses import asdict, dataclass
 
 
@@ -53,7 +54,9 @@ class SDVESParams:
         return asdict(self)
 
 
-def _table_row(a, k, c, tau, w, b, u_c_mm) -> SDVESParams:
+def _table_row(a: float, k: float, c: float, tau: float, w: float, b: float,
+               u_c_mm: float) -> SDVESParams:
+    """A Table II row: the printed values, u_c in mm, as SI SDVESParams."""
     return SDVESParams(a=a, k=k, c=c, tau=tau, w=w, b=b, u_c=u_c_mm * 1e-3)
 
 
@@ -158,7 +161,7 @@ def preset(name: str) -> SDVESParams:
         raise KeyError(f"unknown SDVES preset {name!r}; known: {', '.join(PRESETS)}") from None
 
 
-def params_from_spec(spec) -> SDVESParams:
+def params_from_spec(spec: SDVESParams | str | Mapping[str, float]) -> SDVESParams:
     """SDVESParams from a configuration value: an SDVESParams, a Table II preset name, or a
     dict of fields (SI). Raises KeyError for an unknown preset, ValueError for bad fields."""
     if isinstance(spec, SDVESParams):

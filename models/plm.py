@@ -43,6 +43,9 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+import numpy.typing as npt
+
+from core.arrays import FloatArray
 
 from ._codes import BAD_VALUE, OK
 from ._inputs import as_arrays, finite_scalar, value_error
@@ -123,8 +126,8 @@ class PLMParams:
         g = G * theta ** (-beta) * weight / math.gamma(beta)
         return cls(a=a, k=k, b=b, u_c=u_c, g=tuple(g), theta=tuple(theta))
 
-    def relaxation_modulus(self, t) -> np.ndarray:
-        """G(t) = Σ g_i e^{−t/θ_i} in N/m at times t >= 0 (s)."""
+    def relaxation_modulus(self, t: npt.ArrayLike) -> FloatArray:
+        """G(t) = Σ g_i e^{−t/θ_i} in N/m at times t >= 0 (s), in the shape of ``t``."""
         t = np.asarray(t, dtype=float)[..., None]
         return np.sum(np.asarray(self.g) * np.exp(-t / np.asarray(self.theta)), axis=-1)
 
@@ -133,8 +136,8 @@ class PLMParams:
                 "g": list(self.g), "theta": list(self.theta)}
 
 
-def plm_params_from_spec(spec) -> PLMParams:
-    """PLMParams from a configuration value: PLMParams, or a dict either with ``g`` and
+def plm_params_from_spec(spec: object) -> PLMParams:
+    """PLMParams from any configuration value: PLMParams, or a dict either with ``g`` and
     ``theta`` lists, or with ``G``, ``beta``, ``theta_min``, ``theta_max`` (and optionally
     ``per_decade``) for a power-law spectrum. Raises ValueError for bad or unknown keys."""
     if isinstance(spec, PLMParams):
@@ -182,7 +185,10 @@ class _State:
             self.m[:] = u0 - (max(ub, 0.0) if self.contact else ub)
 
 
-def _run(kind: str, state: _State, t: np.ndarray, x: np.ndarray, names) -> np.ndarray:
+def _run(kind: str, state: _State, t: FloatArray, x: FloatArray, names: tuple[str, str]
+         ) -> FloatArray:
+    """The PLM recursion over one block, ``kind`` "forward" (x = u in m → F in N) or
+    "inverse" (x = F in N → u in m), shapes (n,); ValueError naming the first bad sample."""
     out = np.empty_like(t)
     if kind == "forward":
         u0 = float(x[0]) if np.isfinite(x[0]) else 0.0
@@ -199,8 +205,8 @@ def _run(kind: str, state: _State, t: np.ndarray, x: np.ndarray, names) -> np.nd
     return out
 
 
-def plm_force(t, u, params: PLMParams, *, u_before: float | None = None,
-              contact: bool = False) -> np.ndarray:
+def plm_force(t: npt.ArrayLike, u: npt.ArrayLike, params: PLMParams, *,
+              u_before: float | None = None, contact: bool = False) -> FloatArray:
     """PLM force (N) at every sample of a displacement trace u (m) at times t (s).
 
     Shapes (n,); t strictly increasing, any spacing. ``u_before`` is the displacement held
@@ -227,7 +233,7 @@ class PLMStream:
     def __init__(self, params: PLMParams, *, u_before: float = 0.0, contact: bool = False):
         self._state = _State(params, finite_scalar(u_before, "u_before"), contact)
 
-    def push(self, t_block, u_block) -> np.ndarray:
+    def push(self, t_block: npt.ArrayLike, u_block: npt.ArrayLike) -> FloatArray:
         """Force in N for the next block; ValueError (state unchanged) for bad samples."""
         t, u = as_arrays(t_block, u_block, names=("t_block", "u_block"))
         saved = (self._state.m.copy(), self._state.last.copy())
@@ -238,7 +244,8 @@ class PLMStream:
             raise
 
 
-def plm_displacement_from_force(t, F, params: PLMParams, *, u0: float = 0.0) -> np.ndarray:
+def plm_displacement_from_force(t: npt.ArrayLike, F: npt.ArrayLike, params: PLMParams, *,
+                                u0: float = 0.0) -> FloatArray:
     """Displacement (m) that carries an imposed force F (N) at times t (s), starting from
     ``u0`` held since forever (default 0: no contact). Branch rule in the module docstring.
     Raises ValueError for NaN/inf, non-increasing t, length mismatch, empty input."""
@@ -259,7 +266,7 @@ class PLMDisplacementStream:
         self._state = _State(params, None)
         self._state.last[1] = finite_scalar(u0, "u0")
 
-    def push(self, t_block, F_block) -> np.ndarray:
+    def push(self, t_block: npt.ArrayLike, F_block: npt.ArrayLike) -> FloatArray:
         """Displacement in m for the next block; ValueError (state unchanged) for bad input."""
         t, F = as_arrays(t_block, F_block, names=("t_block", "F_block"))
         saved = (self._state.m.copy(), self._state.last.copy())

@@ -26,8 +26,12 @@ Units (SI): u in m, F in N, k in N/m^a, G and g_j in N/m, θ in s; a, b, β dime
 from __future__ import annotations
 
 import math
+from collections.abc import Iterable
 
 import numpy as np
+import numpy.typing as npt
+
+from core.arrays import FloatArray
 
 from ._codes import BAD_VALUE, OK
 from ._inputs import as_arrays, finite_scalar, value_error
@@ -119,7 +123,7 @@ class ModeStream:
         self._m = np.zeros(GRID.shape[0])
         self._last = np.array([math.nan, math.nan, 0.0])
 
-    def push(self, t_block, u_block) -> np.ndarray:
+    def push(self, t_block: npt.ArrayLike, u_block: npt.ArrayLike) -> FloatArray:
         """Mode memories (m) after each sample, shape (n, 31); ValueError (state unchanged)
         for NaN/inf, non-increasing times or a block not after the previous one."""
         t, u = as_arrays(t_block, u_block, names=("t_block", "u_block"))
@@ -137,13 +141,15 @@ class ModeStream:
         return out
 
 
-def mode_memories(t, u, *, u_before: float | None = None) -> np.ndarray:
+def mode_memories(t: npt.ArrayLike, u: npt.ArrayLike, *, u_before: float | None = None
+                  ) -> FloatArray:
     """Mode memories of a whole trace (t in s, u in m, shape (n,)): shape (n, 31), m."""
     return ModeStream(u_before=u_before).push(t, u)
 
 
-def force_and_sensitivities(u: np.ndarray, M: np.ndarray, p: dict,
-                            names=()) -> tuple[np.ndarray, np.ndarray, dict[str, np.ndarray]]:
+def force_and_sensitivities(u: npt.ArrayLike, M: FloatArray, p: dict,
+                            names: Iterable[str] = ()
+                            ) -> tuple[FloatArray, FloatArray, dict[str, FloatArray]]:
     """(F, memory part, {name: ∂F/∂name}) of the fittable PLM at displacements u (n,) with
     the mode memories M (n, 31), N and N per SI unit; derivatives for ``names`` (any of a,
     k, b, G, beta, theta_min, theta_max). F is 0 where u <= 0; the contact rule of

@@ -34,6 +34,9 @@ from dataclasses import dataclass, field
 from typing import Callable
 
 import numpy as np
+import numpy.typing as npt
+
+from core.arrays import FloatArray
 
 from .fitting.discrepancy import Discrepancy
 from .fitting.evaluate import input_noise_sd, model_force, sdves_params
@@ -140,8 +143,8 @@ class FittedModel:
         SDVES and PLM only."""
         return DisplacementPrediction(self, u0)
 
-    def predict_force(self, t, u, *, u_before: float | None = None
-                      ) -> tuple[np.ndarray, np.ndarray]:
+    def predict_force(self, t: npt.ArrayLike, u: npt.ArrayLike, *,
+                      u_before: float | None = None) -> tuple[FloatArray, FloatArray]:
         """(F, σ_θ) of a whole trace (N): streaming models through :meth:`force_stream`
         (u_before None: the first sample's), the classic models by central differences."""
         t = np.asarray(t, dtype=float)
@@ -243,7 +246,7 @@ class ForcePrediction:
             self._plm = _Perturbed(fm, lambda p: PLMStream(plm_params(p), u_before=u_before,
                                                            contact=True))
 
-    def push(self, t, u) -> tuple[np.ndarray, np.ndarray]:
+    def push(self, t: npt.ArrayLike, u: npt.ArrayLike) -> tuple[FloatArray, FloatArray]:
         """(F + offset, σ_θ) for the next block; ValueError (state unchanged for SDVES) for
         bad samples."""
         if self.fm.model == "sdves":
@@ -269,7 +272,8 @@ class DisplacementPrediction:
         else:
             self._plm = _Perturbed(fm, lambda p: PLMDisplacementStream(plm_params(p), u0=u0))
 
-    def push(self, t, F, sigma_force: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+    def push(self, t: npt.ArrayLike, F: npt.ArrayLike, sigma_force: float = 0.0
+             ) -> tuple[FloatArray, FloatArray]:
         """(u, σ_θ) for the next block (σ NaN at a fold of the branch); ``sigma_force`` (N)
         the imposed force's noise (:func:`input_noise_sd`)."""
         if self.fm.model == "sdves":

@@ -15,7 +15,13 @@ strictly increasing time grid, and cost O(1) per sample whatever the window hold
 """
 from __future__ import annotations
 
+from collections.abc import Callable
+from typing import Literal, overload
+
 import numpy as np
+import numpy.typing as npt
+
+from core.arrays import FloatArray
 
 from ._codes import BAD_VALUE, FORWARD, NEED_ROOM, OK
 from ._inputs import TAU_RANGE, W_MAX, as_arrays, finite_scalar, value_error
@@ -102,9 +108,12 @@ class KernelRun:
         self.ist[1] = 0
         self.f = f
 
-    def advance(self, mode: int, t: np.ndarray, x: np.ndarray, out: np.ndarray,
-                out_visc: np.ndarray, names=("t", "u")) -> None:
-        """Validate and process one block (mode FORWARD or INVERSE of :mod:`models._codes`).
+    def advance(self, mode: int, t: FloatArray, x: FloatArray, out: FloatArray,
+                out_visc: FloatArray, names: tuple[str, str] = ("t", "u")) -> None:
+        """Validate and process one block (mode FORWARD or INVERSE of :mod:`models._codes`):
+        ``t`` (s) and ``x`` (u in m, or F in N when inverting), shape (n,); the result goes
+        to ``out``, shape (n,), the viscous force to ``out_visc`` (shape (n,), or (0,) for
+        none).
 
         Raises ValueError naming the first bad sample; the state is then unchanged.
         """
@@ -112,7 +121,8 @@ class KernelRun:
         self.drive(lambda: self.kernel(self.f, self.ist, t, x, out, out_visc, self.pf, self.pi),
                    t, x, names)
 
-    def drive(self, call, t: np.ndarray, x: np.ndarray, names=("t", "u")) -> None:
+    def drive(self, call: Callable[[], tuple[int, int]], t: FloatArray, x: FloatArray,
+              names: tuple[str, str] = ("t", "u")) -> None:
         """Run a kernel call ``call() -> (code, index)`` over a block until it is done:
         grow the state and resume where it asked for room; ValueError naming the first bad
         sample (state unchanged) for the kernel's BAD_VALUE / NOT_INCREASING."""
@@ -136,8 +146,21 @@ def initial_capacity(t: np.ndarray, tau: float) -> int:
     return min(t.shape[0] + 8, max(4096, 4 * in_window + 64))
 
 
-def sdves_force(t, u, params: SDVESParams, *, u_before: float | None = None,
-                return_viscous: bool = False):
+@overload
+def sdves_force(t: npt.ArrayLike, u: npt.ArrayLike, params: SDVESParams, *,
+                u_before: float | None = ..., return_viscous: Literal[False] = ...
+                ) -> FloatArray: ...
+@overload
+def sdves_force(t: npt.ArrayLike, u: npt.ArrayLike, params: SDVESParams, *,
+                u_before: float | None = ..., return_viscous: Literal[True]
+                ) -> tuple[FloatArray, FloatArray]: ...
+@overload
+def sdves_force(t: npt.ArrayLike, u: npt.ArrayLike, params: SDVESParams, *,
+                u_before: float | None = ..., return_viscous: bool
+                ) -> FloatArray | tuple[FloatArray, FloatArray]: ...
+def sdves_force(t: npt.ArrayLike, u: npt.ArrayLike, params: SDVESParams, *,
+                u_before: float | None = None, return_viscous: bool = False
+                ) -> FloatArray | tuple[FloatArray, FloatArray]:
     """SDVES force at every sample of a displacement trace.
 
     Args:
@@ -184,7 +207,17 @@ class SDVESStream:
         """Knots currently kept in memory (bounded by about two windows)."""
         return self._run.knots_held
 
-    def push(self, t_block, u_block, *, return_viscous: bool = False):
+    @overload
+    def push(self, t_block: npt.ArrayLike, u_block: npt.ArrayLike, *,
+             return_viscous: Literal[False] = ...) -> FloatArray: ...
+    @overload
+    def push(self, t_block: npt.ArrayLike, u_block: npt.ArrayLike, *,
+             return_viscous: Literal[True]) -> tuple[FloatArray, FloatArray]: ...
+    @overload
+    def push(self, t_block: npt.ArrayLike, u_block: npt.ArrayLike, *,
+             return_viscous: bool) -> FloatArray | tuple[FloatArray, FloatArray]: ...
+    def push(self, t_block: npt.ArrayLike, u_block: npt.ArrayLike, *,
+             return_viscous: bool = False) -> FloatArray | tuple[FloatArray, FloatArray]:
         """Force in N for the next block (same conventions as :func:`sdves_force`).
 
         Raises ValueError (state unchanged) for bad samples or a block that does not start

@@ -26,6 +26,9 @@ from __future__ import annotations
 from typing import Sequence
 
 import numpy as np
+import numpy.typing as npt
+
+from core.arrays import FloatArray
 
 from ._codes import FORWARD, INVERSE, SENS_ROWS, SENS_ROWS_INVERSE
 from ._inputs import as_arrays, finite_scalar
@@ -40,7 +43,7 @@ __all__ = ["SENSITIVITY_PARAMS", "sensitivity", "SensitivityStream", "inverse_se
            "InverseSensitivityStream", "covariance_matrix", "prediction_sd"]
 
 
-def covariance_matrix(names: Sequence[str], cov) -> np.ndarray:
+def covariance_matrix(names: Sequence[str], cov: npt.ArrayLike) -> FloatArray:
     """The 7×7 covariance in :data:`SENSITIVITY_PARAMS` order from a fit's covariance over its
     free parameters ``names`` (e.g. ``FitResult.free``, ``FitResult.cov``); parameters not
     named (held fixed) and names that are not SDVES parameters (offsets) get no variance.
@@ -70,7 +73,7 @@ def covariance_matrix(names: Sequence[str], cov) -> np.ndarray:
     return out
 
 
-def prediction_sd(S, cov) -> np.ndarray:
+def prediction_sd(S: npt.ArrayLike, cov: npt.ArrayLike) -> FloatArray:
     """σ_F = √(diag(S Σ Sᵀ)) in N for sensitivities S (n, 7) and a 7×7 covariance Σ."""
     S = np.asarray(S, dtype=float)
     v = np.einsum("ni,ij,nj->n", S, np.asarray(cov, dtype=float), S)
@@ -92,8 +95,8 @@ class _SensRun(KernelRun):
     def _make_state(self, cap: int) -> tuple[np.ndarray, np.ndarray]:
         return kernel("sens_make_state")(cap, self._rows)
 
-    def block(self, t: np.ndarray, x: np.ndarray, cov: np.ndarray, with_sd: bool,
-              names=("t", "u")) -> tuple[np.ndarray, ...]:
+    def block(self, t: FloatArray, x: FloatArray, cov: FloatArray, with_sd: bool,
+              names: tuple[str, str] = ("t", "u")) -> tuple[FloatArray, ...]:
         """Process one block (t, x of shape (n,), as :func:`as_arrays` returns them): (y, S)
         with y shape (n,) and S shape (n, 7), and with ``with_sd`` the triple (y, S, sd);
         ValueError (state unchanged) for bad samples."""
@@ -105,7 +108,7 @@ class _SensRun(KernelRun):
         return (out, sens, sd) if with_sd else (out, sens)
 
 
-def _cov_arg(cov) -> np.ndarray:
+def _cov_arg(cov: npt.ArrayLike | None) -> FloatArray:
     """The kernel's 7×7 covariance (zeros without one); ValueError for a wrong shape or a
     non-finite entry (the band would be NaN everywhere)."""
     if cov is None:
@@ -120,7 +123,9 @@ def _cov_arg(cov) -> np.ndarray:
     return c
 
 
-def sensitivity(t, u, params: SDVESParams, *, u_before: float | None = None, cov=None):
+def sensitivity(t: npt.ArrayLike, u: npt.ArrayLike, params: SDVESParams, *,
+                u_before: float | None = None, cov: npt.ArrayLike | None = None
+                ) -> tuple[FloatArray, ...]:
     """SDVES force and its exact sensitivities to every parameter at every sample.
 
     Args:
@@ -152,21 +157,23 @@ class SensitivityStream:
         u_before: displacement before the first sample (default 0.0: plate not touching).
     """
 
-    def __init__(self, params: SDVESParams, *, cov=None, u_before: float = 0.0):
+    def __init__(self, params: SDVESParams, *, cov: npt.ArrayLike | None = None,
+                 u_before: float = 0.0) -> None:
         self.params = params
         self._cov = _cov_arg(cov)
         self._with_sd = cov is not None
         self._run = _SensRun(params, u_before=finite_scalar(u_before, "u_before"))
 
-    def push(self, t_block, u_block):
+    def push(self, t_block: npt.ArrayLike, u_block: npt.ArrayLike) -> tuple[FloatArray, ...]:
         """(F, S) or, with a covariance, (F, S, sd) for the next block; ValueError (state
         unchanged) for bad samples or a block that does not start after the previous one."""
         t, u = as_arrays(t_block, u_block, names=("t_block", "u_block"))
         return self._run.block(t, u, self._cov, self._with_sd, ("t_block", "u_block"))
 
 
-def inverse_sensitivity(t, F, params: SDVESParams, *, u0: float = 0.0,
-                        u_before: float | None = None, cov=None):
+def inverse_sensitivity(t: npt.ArrayLike, F: npt.ArrayLike, params: SDVESParams, *,
+                        u0: float = 0.0, u_before: float | None = None,
+                        cov: npt.ArrayLike | None = None) -> tuple[FloatArray, ...]:
     """Inverse SDVES displacement under an imposed force and its exact sensitivities.
 
     Args:
@@ -206,14 +213,15 @@ class InverseSensitivityStream:
         u0: displacement before the first sample (default 0: no contact).
     """
 
-    def __init__(self, params: SDVESParams, *, cov=None, u0: float = 0.0):
+    def __init__(self, params: SDVESParams, *, cov: npt.ArrayLike | None = None,
+                 u0: float = 0.0) -> None:
         self.params = params
         self._cov = _cov_arg(cov)
         self._with_sd = cov is not None
         u0 = finite_scalar(u0, "u0")
         self._run = _SensRun(params, u_before=u0, u_start=u0, inverse=True)
 
-    def push(self, t_block, F_block):
+    def push(self, t_block: npt.ArrayLike, F_block: npt.ArrayLike) -> tuple[FloatArray, ...]:
         """(u, V) or, with a covariance, (u, V, sd) for the next block; ValueError (state
         unchanged) for bad samples or a block that does not start after the previous one."""
         t, F = as_arrays(t_block, F_block, names=("t_block", "F_block"))
