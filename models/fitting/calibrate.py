@@ -15,11 +15,16 @@ the leave-one-protocol-out prediction errors where two or more protocols were.
 """
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import numpy as np
 
 from .discrepancy import estimate
 from .evaluate import input_weights, inverse_prediction
 from .traces import Trace, force_floor, noise_sigma
+
+if TYPE_CHECKING:   # models.prediction imports the fitting package
+    from ..prediction import FittedModel
 
 __all__ = ["in_sample", "cross_validated", "held_out_residuals", "is_stress", "SIGNALS",
            "tare_sd", "protocol_groups"]
@@ -103,7 +108,7 @@ def _entry(per_protocol: dict, pooled: dict) -> dict:
     return entry
 
 
-def held_out_residuals(fitted, trace: Trace, signal: str
+def held_out_residuals(fitted: FittedModel, trace: Trace, signal: str
                        ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(t, prediction − data, σ_θ) over a held-out trace's masked samples, from a
     :class:`models.prediction.FittedModel` (force: from the measured displacement, with the
@@ -120,7 +125,8 @@ def held_out_residuals(fitted, trace: Trace, signal: str
     return trace.t[m], (y - obs)[m], sd[m]
 
 
-def cross_validated(traces: list[Trace], held: dict[str, list[tuple[list[int], object]]],
+def cross_validated(traces: list[Trace],
+                    held: dict[str, list[tuple[list[int], FittedModel]]],
                     base: dict) -> dict:
     """The discrepancy dict ``base`` (from :func:`in_sample`) with the "same_protocol" entry
     replaced by leave-one-run-out prediction errors and a "new_protocol" entry from

@@ -2,7 +2,12 @@
 and OpenBLAS limited to one thread while fitting."""
 from __future__ import annotations
 
+from typing import Literal, Self, overload
+
 import numpy as np
+import numpy.typing as npt
+
+from core.arrays import FloatArray
 
 from ..classic import kv_force, maxwell_force, sls_force
 from ..inverse import displacement_from_force
@@ -56,7 +61,7 @@ class SingleThreadBLAS:
         cls._libs = libs
         return libs
 
-    def __enter__(self):
+    def __enter__(self) -> Self:
         import scipy.linalg  # noqa: F401 - make sure scipy's OpenBLAS is loaded too
 
         self._saved = []
@@ -68,7 +73,7 @@ class SingleThreadBLAS:
                 pass
         return self
 
-    def __exit__(self, *exc):
+    def __exit__(self, *exc: object) -> Literal[False]:
         for s, n in self._saved:
             try:
                 s(n)
@@ -78,12 +83,27 @@ class SingleThreadBLAS:
 
 
 def sdves_params(p: dict) -> SDVESParams:
+    """The SDVESParams of a fit's physical parameters (a dict holding at least a, k, c, tau,
+    w, b, u_c in SI)."""
     return SDVESParams(a=p["a"], k=p["k"], c=p["c"], tau=p["tau"], w=p["w"], b=p["b"],
                        u_c=p["u_c"])
 
 
-def model_force(model: str, params: dict, t, u, *, u_before: float | None = None,
-                return_parts: bool = False):
+@overload
+def model_force(model: str, params: dict, t: npt.ArrayLike, u: npt.ArrayLike, *,
+                u_before: float | None = ..., return_parts: Literal[False] = ...
+                ) -> FloatArray: ...
+@overload
+def model_force(model: str, params: dict, t: npt.ArrayLike, u: npt.ArrayLike, *,
+                u_before: float | None = ..., return_parts: Literal[True]
+                ) -> tuple[FloatArray, FloatArray]: ...
+@overload
+def model_force(model: str, params: dict, t: npt.ArrayLike, u: npt.ArrayLike, *,
+                u_before: float | None = ..., return_parts: bool
+                ) -> FloatArray | tuple[FloatArray, FloatArray]: ...
+def model_force(model: str, params: dict, t: npt.ArrayLike, u: npt.ArrayLike, *,
+                u_before: float | None = None, return_parts: bool = False
+                ) -> FloatArray | tuple[FloatArray, FloatArray]:
     """Force in N of a model with physical ``params`` for a displacement trace (t in s, u in m).
 
     SDVES gets u as measured (``u_before`` as :func:`models.sdves_force`); PLM
@@ -125,8 +145,8 @@ def model_force(model: str, params: dict, t, u, *, u_before: float | None = None
     return (F, visc) if return_parts else F
 
 
-def model_displacement(params: dict, t, F, *, u0: float = 0.0,
-                       u_before: float | None = None, model: str = "sdves") -> np.ndarray:
+def model_displacement(params: dict, t: npt.ArrayLike, F: npt.ArrayLike, *, u0: float = 0.0,
+                       u_before: float | None = None, model: str = "sdves") -> FloatArray:
     """SDVES (or PLM) displacement in m, shape (n,), under an imposed force F (N) at times t
     (s), shape (n,); ``u0``/``u_before`` in m and the errors (ValueError) as
     :func:`models.displacement_from_force` (PLM: from u0 held since forever, its memory
@@ -136,8 +156,8 @@ def model_displacement(params: dict, t, F, *, u0: float = 0.0,
     return displacement_from_force(t, F, sdves_params(params), u0=u0, u_before=u_before)
 
 
-def inverse_prediction(params: dict, t, F, *, u_before: float | None,
-                        floor: float = 0.0, model: str = "sdves") -> np.ndarray:
+def inverse_prediction(params: dict, t: npt.ArrayLike, F: npt.ArrayLike, *, u_before: float | None,
+                        floor: float = 0.0, model: str = "sdves") -> FloatArray:
     """SDVES (or PLM) displacement in m under an imposed force F (N) at times t (s) as
     strain targets are fitted: imposed |F| <= ``floor`` (N) taken as 0 (see
     :attr:`Trace.force_floor`), the branch continued from u0 = max(u_before, 0) (0 when

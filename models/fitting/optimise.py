@@ -3,9 +3,12 @@ from __future__ import annotations
 
 import math
 import time
-from typing import Any, Iterable
+from collections.abc import Iterable, Sequence
+from typing import Any
 
 import numpy as np
+
+from core.arrays import FloatArray
 
 from ..plm_spectrum import check_params as check_plm
 from .calibrate import in_sample, tare_sd
@@ -24,12 +27,13 @@ from .spec import (
     normalise_dict,
 )
 from .start import grid_candidates
-from .traces import Trace, as_trace, noise_sigma
+from .traces import Trace, TraceLike, as_trace, noise_sigma
 from .uncertainty import ar1_variance_factor, covariance_factors
 
 
-def fit_model(model: str, runs, *, fixed: dict | None = None, bounds: dict | None = None,
-              p0: dict | None = None, multistart: int = 0, target: str | None = None,
+def fit_model(model: str, runs: TraceLike | Sequence[TraceLike], *, fixed: dict | None = None,
+              bounds: dict | None = None, p0: dict | None = None, multistart: int = 0,
+              target: str | None = None,
               weights: str = "auto", seed: int = 0, max_nfev: int | None = None,
               offsets: bool = False, lags: bool | None = None) -> FitResult:
     """Least-squares fit of one model to one or several traces (one shared parameter set).
@@ -74,21 +78,27 @@ def fit_model(model: str, runs, *, fixed: dict | None = None, bounds: dict | Non
                           max_nfev=max_nfev, offsets=offsets, lags=lags, t_start=t_start)
 
 
-def _fit_model(model, runs, *, fixed, bounds, p0, multistart, target, weights, seed,
-               max_nfev, offsets, lags, t_start) -> FitResult:
+def _fit_model(model: str, runs: TraceLike | Sequence[TraceLike], *, fixed: dict | None,
+               bounds: dict | None, p0: dict | None, multistart: int, target: str | None,
+               weights: str, seed: int, max_nfev: int | None, offsets: bool,
+               lags: bool | None, t_start: float) -> FitResult:
+    """:func:`fit_model` inside its single-thread BLAS section (``t_start``: its
+    ``time.perf_counter()`` at the call, for the elapsed time)."""
     from scipy.optimize import least_squares
 
     check_model(model)
     if target is not None and target not in TARGETS:
         raise FitError(f"target must be 'force' or 'strain', got {target!r}")
+    items: list[object]                 # each checked by as_trace
     if isinstance(runs, Trace) or (isinstance(runs, tuple) and len(runs) == 3
                                    and not isinstance(runs[0], (Trace, tuple))
                                    and np.ndim(runs[0]) == 1):
-        runs = [runs]
-    runs = list(runs)
-    if not runs:
+        items = [runs]
+    else:
+        items = list(runs)
+    if not items:
         raise FitError("no traces to fit")
-    traces = [as_trace(r, i, target) for i, r in enumerate(runs)]
+    traces = [as_trace(r, i, target) for i, r in enumerate(items)]
     if model not in ("sdves", "plm") and any(tr.target == "strain" for tr in traces):
         raise FitError(f"target 'strain' needs the inverse model, available for sdves and "
                        f"plm only (not {model!r}); fit {model} in force instead")
@@ -274,7 +284,8 @@ SE_INFLATION = ("AR(1) sandwich: each trace's residual variance times (1 + ρ)/(
                 "stderr_nominal and cov_nominal assume white residuals")
 
 
-def linearity_check(prob: Problem, theta, rss: float, s2: float, cov_theta) -> list[float]:
+def linearity_check(prob: Problem, theta: FloatArray, rss: float, s2: float,
+                    cov_theta: FloatArray) -> list[float]:
     """ΔRSS/s² at θ̂ ± one standard deviation along each principal axis of the covariance
     (mean of both signs; 1 for a linear model). Steps leaving the bounds are skipped."""
     out: list[float] = []
@@ -300,8 +311,10 @@ def linearity_check(prob: Problem, theta, rss: float, s2: float, cov_theta) -> l
     return out
 
 
-def summarise(prob: Problem, theta, res, start_log, nfev, njev, notes, elapsed) -> FitResult:
-    """Standard errors, diagnostics and the FitResult at the optimum ``theta``."""
+def summarise(prob: Problem, theta: FloatArray, res: Any, start_log: list[dict[str, Any]],
+              nfev: int, njev: int, notes: list[str], elapsed: float) -> FitResult:
+    """Standard errors, diagnostics and the FitResult at the optimum ``theta`` (``res``:
+    scipy's least_squares result there; ``start_log`` one entry per start; ``elapsed`` s)."""
     p = prob.phys(theta)
     free = prob.free
     r = prob.residuals(theta)
@@ -462,7 +475,8 @@ def summarise(prob: Problem, theta, res, start_log, nfev, njev, notes, elapsed) 
               for j, i in prob.lag_index.items()])
 
 
-def fit_models(models: Iterable[str], runs, *, fixed: dict | None = None, **kwargs) -> dict:
+def fit_models(models: Iterable[str], runs: TraceLike | Sequence[TraceLike], *,
+               fixed: dict | None = None, **kwargs: Any) -> dict[str, FitResult]:
     """Fit several models to the same traces; ``fixed`` entries apply to the models that
     have the parameter (an entry no model has raises FitError). Returns {model: FitResult}.
 
@@ -480,9 +494,9 @@ def fit_models(models: Iterable[str], runs, *, fixed: dict | None = None, **kwar
                        f"{', '.join(unknown)}")
     target = kwargs.pop("target", None)
 
-    def fit_one(m, tgt):
+    def fit_one(m: str, tgt: str | None) -> FitResult:
         # fixed, bounds and p0 restricted to the parameters model m has
-        kw = dict(kwargs, target=tgt)
+        kw: dict[str, Any] = dict(kwargs, target=tgt)
         for key in ("bounds", "p0"):
             if kw.get(key):
                 kw[key] = {k: v for k, v in kw[key].items() if k in MODEL_PARAMS[m]}

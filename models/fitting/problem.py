@@ -7,6 +7,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from core.arrays import FloatArray
+
 from .._kernels import kernel
 from ..classic import kv_force, maxwell_force, sls_force
 from ..plm import plm_force
@@ -21,6 +23,10 @@ from .traces import Trace, force_floor, noise_sigma
 #: sample intervals); its finite-difference step, s.
 MAX_LAG = 1.0
 LAG_STEP = 1e-4
+
+#: one trace's model prediction: (the observed signal's prediction, N or m, shape (n,); the
+#: viscous part of the force, shape (n,), for SDVES force targets, else None)
+Prediction = tuple[FloatArray, FloatArray | None]
 
 
 @dataclass
@@ -49,7 +55,7 @@ class Problem:
         self.n_evals = 0
         self.n_fd_evals = 0
         self._cache_key: bytes | None = None
-        self._cache_val: list | None = None
+        self._cache_val: list[Prediction] | None = None
         # data scales
         pos = np.concatenate([tr.u[tr.selected & (tr.u > 0)] for tr in traces]
                              or [np.empty(0)])
@@ -194,7 +200,7 @@ class Problem:
         self.hi = np.array([c.hi for c in coords])
         self.index = {c.param: i for i, c in enumerate(coords)}
 
-    def _plm_coord(self, name: str, ub, free: list) -> Coord:
+    def _plm_coord(self, name: str, ub: tuple[float, float] | None, free: list[str]) -> Coord:
         """One internal coordinate of the PLM: a, b, β linear; ln K (K = k·u_ref^a) as SDVES;
         ln G' (G' = G·(u_ref/u_c)^b, the memory's scale at u_ref); ln θ_min, ln θ_max."""
         f_s, u_r = self.f_scale, self.u_ref
@@ -226,16 +232,16 @@ class Problem:
         return Coord("ln theta_max", "theta_max", True,
                      math.log(low * 10.0 if low else 1e3 * (1 + 1e-9)), math.log(PLM_GRID[-1]))
 
-    def _shift_c(self, p) -> float:
+    def _shift_c(self, p: dict) -> float:
         """ℓc − ln c (SDVES)."""
         return p["b"] * self.L_c + (ln_two_phi(p["w"]) if self.c_w else 0.0)
 
-    def _shift_tau(self, p) -> float:
+    def _shift_tau(self, p: dict) -> float:
         """ℓτ − ln τ (SDVES)."""
         return ln_m(p["w"]) if self.tau_w else 0.0
 
-    def phys(self, theta) -> dict:
-        """Physical parameters (dict, SI) of internal coordinates ``theta``."""
+    def phys(self, theta: FloatArray) -> dict:
+        """Physical parameters (dict, SI) of internal coordinates ``theta``, shape (p,)."""
         p = dict(self.fixed)
         for c, v in zip(self.coords[:self.n_model], theta):
             p[c.param] = math.exp(v) if c.log else float(v)
@@ -276,12 +282,12 @@ class Problem:
             out[i] = v
         return out
 
-    def clip(self, theta) -> np.ndarray:
+    def clip(self, theta: FloatArray) -> FloatArray:
         """Strictly inside the bounds (least_squares needs an interior start)."""
         span = self.hi - self.lo
         return np.clip(theta, self.lo + 1e-9 * span, self.hi - 1e-9 * span)
 
-    def phys_jacobian(self, theta) -> np.ndarray:
+    def phys_jacobian(self, theta: FloatArray) -> FloatArray:
         """∂(free physical params)/∂theta, rows and columns in ``self.free`` order."""
         p = self.phys(theta)
         D = np.zeros((len(self.coords), len(self.coords)))
@@ -310,7 +316,7 @@ class Problem:
         return D
 
     # ------------------------------------------------------------------ evaluation
-    def _predict(self, p: dict, j: int, lag: float = 0.0):
+    def _predict(self, p: dict, j: int, lag: float = 0.0) -> Prediction:
         """(prediction of the observed signal, viscous part or None) for trace ``j``; strain
         targets read the imposed force ``lag`` s later (the packing felt at t what was
         recorded at t + lag)."""
@@ -332,13 +338,13 @@ class Problem:
             return maxwell_force(tr.t, up, p["k"], p["c"]), None
         return sls_force(tr.t, up, p["k_s"], p["k_m"], p["c_m"]), None
 
-    def offsets(self, theta) -> list[float]:
+    def offsets(self, theta: FloatArray) -> list[float]:
         """Per-trace offset of the measured signal (0 without offsets)."""
         if not self.with_offsets:
             return [0.0] * len(self.traces)
         return [float(v) for v in theta[self.n_model:self.n_model + len(self.traces)]]
 
-    def lags(self, theta) -> list[float]:
+    def lags(self, theta: FloatArray) -> list[float]:
         """Per-trace reading lag of the imposed force in s (0 where none is fitted)."""
         return [float(theta[self.lag_index[j]]) if j in self.lag_index else 0.0
                 for j in range(len(self.traces))]
@@ -352,7 +358,7 @@ class Problem:
         t = self.traces[j].t
         return np.interp(t + lag, t, F)
 
-    def evaluate(self, theta) -> list:
+    def evaluate(self, theta: FloatArray) -> list[Prediction]:
         """Per-trace (prediction, viscous part) at theta (cached for the last point)."""
         lags = self.lags(theta)
         key = np.concatenate([np.asarray(theta[:self.n_model], dtype=float),
@@ -365,7 +371,7 @@ class Problem:
         self._cache_key, self._cache_val = key, out
         return out
 
-    def weight(self, j: int):
+    def weight(self, j: int) -> float | FloatArray:
         """Trace ``j``'s weight: a number, or per masked sample for strain targets."""
         sw = self.sample_weights[j]
         return self.weights[j] if sw is None else self.weights[j] * sw
@@ -384,20 +390,20 @@ class Problem:
             self.sample_weights[j] = input_weights(F[self.traces[j].mask], sigma_u, sigma_F,
                                                    p["a"], p["k"])
 
-    def residuals(self, theta) -> np.ndarray:
+    def residuals(self, theta: FloatArray) -> FloatArray:
         """Weighted residual vector (model − data) over every trace's masked samples."""
         preds = self.evaluate(theta)
         return np.concatenate([self.weight(j) * (pr[0] + off - tr.observed)[tr.mask]
                                for j, (pr, tr, off) in enumerate(zip(preds, self.traces,
                                                                      self.offsets(theta)))])
 
-    def per_trace_residuals(self, theta) -> list[np.ndarray]:
+    def per_trace_residuals(self, theta: FloatArray) -> list[FloatArray]:
         """Unweighted residuals per trace (masked samples), in N or m."""
         preds = self.evaluate(theta)
         return [(pr[0] + off - tr.observed)[tr.mask]
                 for pr, tr, off in zip(preds, self.traces, self.offsets(theta))]
 
-    def jacobian(self, theta, central: bool = False) -> np.ndarray:
+    def jacobian(self, theta: FloatArray, central: bool = False) -> FloatArray:
         """Weighted Jacobian of :meth:`residuals`.
 
         Force targets: analytic columns for the amplitude-like coordinates (SDVES ln K, a,
@@ -419,6 +425,7 @@ class Problem:
                     for i in per:
                         per[i].append(None)
                     continue
+                assert visc is not None, "_predict gives SDVES force targets their viscous part"
                 fe = pred - visc
                 pos = tr.u > 0
                 for i in per:
@@ -461,7 +468,8 @@ class Problem:
         self._lag_columns(J, theta, base, central)
         return J
 
-    def _lag_columns(self, J: np.ndarray, theta, base, central: bool) -> None:
+    def _lag_columns(self, J: FloatArray, theta: FloatArray, base: list[Prediction], central: bool
+                     ) -> None:
         """The reading lags' columns of J, by finite differences of their traces only."""
         rows = self.trace_rows()
         for j, i in self.lag_index.items():
@@ -477,7 +485,7 @@ class Problem:
             self.n_fd_evals += 2 if central else 1
             J[rows[j], i] = self.weight(j) * col[self.traces[j].mask]
 
-    def covariance_jacobian(self, theta) -> np.ndarray:
+    def covariance_jacobian(self, theta: FloatArray) -> FloatArray:
         """The weighted Jacobian the covariance is computed from: SDVES fits use the exact
         sensitivities (``models.sensitivities``: ∂F/∂θ for force targets, du/dθ of the
         inverse for strain targets — the same derivatives the live band propagates the
@@ -497,12 +505,11 @@ class Problem:
         J = np.zeros((self.n, len(self.coords)))
         row = 0
         for j, tr in enumerate(self.traces):
-            F_inv = self.F_inv[j]
-            if F_inv is None:
+            F_lag = self.lagged_force(j, self.lags(theta)[j])
+            if F_lag is None:   # force target
                 _, S = sensitivity(tr.t, tr.u, params, u_before=tr.u_before)
             else:   # strain target: du/dθ of the inverse (as inverse_prediction runs it)
                 u0 = 0.0 if tr.u_before is None else max(float(tr.u_before), 0.0)
-                F_lag = self.lagged_force(j, self.lags(theta)[j])
                 _, S = inverse_sensitivity(tr.t, F_lag, params, u0=u0, u_before=tr.u_before)
                 S = np.nan_to_num(S)   # a fold of the branch: no derivative there
             nj = tr.n
@@ -522,7 +529,8 @@ class Problem:
             row += tr.n
         return out
 
-    def _fd_column(self, theta, i, base, central) -> list[np.ndarray]:
+    def _fd_column(self, theta: FloatArray, i: int, base: list[Prediction], central: bool
+                   ) -> list[FloatArray]:
         """∂prediction/∂theta_i for every trace by finite differences (respecting bounds)."""
         h = FD_STEP_CENTRAL if central else FD_STEP
         if not self.coords[i].log and self.coords[i].param in ("a", "b", "w"):
@@ -546,14 +554,15 @@ class Problem:
         self.n_fd_evals += 1
         return [(a - b[0]) / step for a, b in zip(fp, base)]
 
-    def _maxwell_columns(self, theta, p, base, central) -> dict[int, list]:
+    def _maxwell_columns(self, theta: FloatArray, p: dict, base: list[Prediction], central: bool
+                         ) -> dict[int, list]:
         """Maxwell / SLS columns: F_M = k_m·m(τ_M) with τ_M = c_m/k_m, so one difference in
         c (at fixed k) gives D = ∂F/∂ln c and ∂F/∂ln k_m = F_M − D."""
         kn, cn = ("k", "c") if self.model == "maxwell" else ("k_m", "c_m")
         out: dict[int, list] = {}
         h = FD_STEP_CENTRAL if central else FD_STEP
         if kn in self.index or cn in self.index:
-            def arm(cval):
+            def arm(cval: float) -> list[FloatArray]:
                 return [maxwell_force(tr.t, up, p[kn], cval)
                         for tr, up in zip(self.traces, self.upos)]
             # the Maxwell arm's force at theta (the whole force minus the SLS spring)
@@ -603,7 +612,9 @@ def ln_m(w: float) -> float:
     return math.log(psi1 / psi)
 
 
-def log_bounds(lo, hi, name) -> tuple[float, float]:
+def log_bounds(lo: float, hi: float, name: str) -> tuple[float, float]:
+    """Bounds (lo, hi) of a parameter as bounds of its logarithm (lo <= 0: 2·LOG_SPAN below
+    ln hi); FitError naming ``name`` unless hi is finite and positive."""
     lo, hi = float(lo), float(hi)
     if not hi > 0 or not math.isfinite(hi):
         raise FitError(f"upper bound of {name} must be a finite positive number, got {hi!r}")

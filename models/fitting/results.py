@@ -184,7 +184,8 @@ OPTIONAL_FIELDS = ("cov_factor", "stderr_nominal", "cov_nominal", "se_inflation"
                    "discrepancy", "noise", "trace_protocols", "tare_sd", "lags")
 
 
-def fmt(v, spec) -> str:
+def fmt(v: float | None, spec: str) -> str:
+    """``v`` formatted by ``spec``, "n/a" for None or a non-finite value."""
     return "n/a" if v is None or not math.isfinite(v) else format(v, spec)
 
 

@@ -42,12 +42,15 @@ class FitError(ValueError):
     """A fit that cannot be set up or run (bad model, parameter, trace or bound)."""
 
 
-def check_model(model) -> None:
+def check_model(model: str) -> None:
+    """FitError unless ``model`` is one of :data:`MODEL_PARAMS`."""
     if model not in MODEL_PARAMS:
         raise FitError(f"unknown model {model!r}; choose one of {', '.join(MODEL_PARAMS)}")
 
 
-def normalise_dict(d, model, what) -> dict:
+def normalise_dict(d: object, model: str, what: str) -> dict:
+    """``d`` (None, or a dict of parameter → value of ``model``) as a new dict; FitError
+    naming ``what`` for anything else or an unknown parameter."""
     if d is None:
         return {}
     if not isinstance(d, dict):

@@ -2,7 +2,12 @@
 non-negative linear least squares."""
 from __future__ import annotations
 
+from collections.abc import Callable, Iterable, Iterator, Sequence
+
 import numpy as np
+import numpy.typing as npt
+
+from core.arrays import FloatArray
 
 from ..classic import kv_force, maxwell_force
 from ..params import SDVESParams
@@ -11,8 +16,12 @@ from ..sdves import sdves_force
 from .problem import Problem
 from .traces import noise_sigma
 
+#: Σ_traces w² (a·b) over per-trace masked columns: the weighted Gram entry of two column sets
+Dot = Callable[[Sequence[FloatArray], Sequence[FloatArray]], float]
 
-def nnls2(g11, g12, g22, b1, b2, yy):
+
+def nnls2(g11: npt.ArrayLike, g12: npt.ArrayLike, g22: npt.ArrayLike, b1: npt.ArrayLike,
+          b2: npt.ArrayLike, yy: float) -> tuple[FloatArray, FloatArray, FloatArray]:
     """min over x >= 0 of ||y − x1 c1 − x2 c2||² from the Gram entries (vectorised).
 
     Returns (x1, x2, rss) arrays; the 2×2 solution when it is non-negative, else the best of
@@ -36,16 +45,16 @@ def nnls2(g11, g12, g22, b1, b2, yy):
     return x1o, x2o, rss
 
 
-def amplitudes(g11, g12, g22, b1, b2, yy, fixed1: float | None, fixed2: float | None
-               ) -> tuple[float, float, float]:
+def amplitudes(g11: float, g12: float, g22: float, b1: float, b2: float, yy: float,
+               fixed1: float | None, fixed2: float | None) -> tuple[float, float, float]:
     """(x1, x2, rss) of min ||y − x1 c1 − x2 c2||² over x >= 0 from the Gram entries
     (scalars), with x1 and/or x2 held at ``fixed1``/``fixed2`` when given: the other solved
     for, clipped at 0 (:func:`nnls2` when neither is held)."""
-    if fixed1 is None and fixed2 is None:
-        x1, x2, rss = (float(v) for v in nnls2(g11, g12, g22, b1, b2, yy))
-        return x1, x2, rss
     if fixed1 is None:
-        x2 = float(fixed2)  # type: ignore[arg-type]
+        if fixed2 is None:
+            x1, x2, rss = (float(v) for v in nnls2(g11, g12, g22, b1, b2, yy))
+            return x1, x2, rss
+        x2 = float(fixed2)
         x1 = max((b1 - x2 * g12) / g11, 0.0) if g11 > 0 else 0.0
     else:
         x1 = float(fixed1)
@@ -55,7 +64,7 @@ def amplitudes(g11, g12, g22, b1, b2, yy, fixed1: float | None, fixed2: float | 
     return x1, x2, float(rss)
 
 
-def force_data(prob: Problem):
+def force_data(prob: Problem) -> list[tuple[FloatArray, float]]:
     """(masked measured force, weight) per trace for the force-domain start-value grid."""
     out = []
     for tr in prob.traces:
@@ -71,18 +80,19 @@ def grid_candidates(prob: Problem, start: dict) -> list[dict]:
     data = force_data(prob)
     yy = sum(w * w * float(y @ y) for y, w in data)
 
-    def dot(cols_a, cols_b):
+    def dot(cols_a: Sequence[FloatArray], cols_b: Sequence[FloatArray]) -> float:
         return sum(w * w * float(a @ b) for a, b, (_, w) in zip(cols_a, cols_b, data))
 
     ys = [y for y, _ in data]
-    masks = [tr.mask for tr in prob.traces]
+    masks = [tr.selected for tr in prob.traces]
     cands = []
     if m == "kv":
         ca = [up[mk] for up, mk in zip(prob.upos, masks)]
         cb = [kv_force(tr.t, up, 0.0, 1.0)[mk]
               for tr, up, mk in zip(prob.traces, prob.upos, masks)]
         prob.n_evals += 1
-        x1, x2, rss = nnls2(dot(ca, ca), dot(ca, cb), dot(cb, cb), dot(ca, ys), dot(cb, ys), yy)
+        x1, x2, _ = (float(v) for v in nnls2(dot(ca, ca), dot(ca, cb), dot(cb, cb),
+                                             dot(ca, ys), dot(cb, ys), yy))
         k = start.get("k", float(x1) if x1 > 0 else prob.f_scale / prob.u_ref)
         c = start.get("c", float(x2) if x2 > 0 else prob.f_scale * prob.dt_med / prob.u_ref)
         return [dict(start, k=k, c=c)]
@@ -154,7 +164,9 @@ class _PowerGrid:
     unit amplitude and b = 0) and every a, b of the grid, the amplitudes k and of the memory
     by (non-negative) linear least squares on k·u^a + amp·(u/u_c)^b·memory."""
 
-    def __init__(self, prob: Problem, start: dict, masks, dot, ys, yy, b_default):
+    def __init__(self, prob: Problem, start: dict, masks: Sequence[npt.NDArray[np.bool_]],
+                 dot: Dot, ys: Sequence[FloatArray], yy: float,
+                 b_default: Iterable[float]) -> None:
         u_c = prob.fixed["u_c"]
         self.a_grid = [start["a"]] if "a" in start else [1.5, 2.0, 2.5, 3.0, 3.5, 4.0, 5.0]
         self.b_grid = [start["b"]] if "b" in start else list(b_default)
@@ -168,7 +180,8 @@ class _PowerGrid:
         self.ee = {a: dot(self.elastic[a], self.elastic[a]) for a in self.a_grid}
         self.ey = {a: dot(self.elastic[a], ys) for a in self.a_grid}
 
-    def fits(self, memory: list, fixed_amp: float | None):
+    def fits(self, memory: Sequence[FloatArray], fixed_amp: float | None
+             ) -> Iterator[tuple[float, float, float, float, float]]:
         """(a, b, k, amplitude, rss) for every grid point, for one memory column set."""
         dot = self.dot
         for b in self.b_grid:
@@ -180,7 +193,8 @@ class _PowerGrid:
                                          self.fixed_k, fixed_amp)
                 yield a, b, k, amp, rss
 
-def _plm_candidates(prob: Problem, start: dict, dot, ys, yy, masks) -> list[dict]:
+def _plm_candidates(prob: Problem, start: dict, dot: Dot, ys: Sequence[FloatArray], yy: float,
+                    masks: Sequence[npt.NDArray[np.bool_]]) -> list[dict]:
     """PLM: a grid over β, θ_min (the spectrum's shape) and the powers a, b; k and G by
     non-negative least squares on the elastic and memory columns of the model without its
     contact rule (:mod:`models.plm_spectrum`: the grid modes' memories are computed once per

@@ -6,6 +6,7 @@ import math
 from dataclasses import dataclass, field
 
 import numpy as np
+import numpy.typing as npt
 
 from .._inputs import check_values
 from .spec import TARGETS, FitError
@@ -47,7 +48,7 @@ class Trace:
     meta: dict = field(default_factory=dict)
     force_floor: float | None = None
 
-    def __post_init__(self):
+    def __post_init__(self) -> None:
         self.t = np.ascontiguousarray(self.t, dtype=np.float64)
         self.u = np.ascontiguousarray(self.u, dtype=np.float64)
         self.F = np.ascontiguousarray(self.F, dtype=np.float64)
@@ -95,7 +96,13 @@ class Trace:
         return int(np.count_nonzero(self.selected))
 
 
-def as_trace(run, index: int, target: str | None) -> Trace:
+#: what a fit takes as one trace: a Trace or a (t, u, F) tuple (s, m, N; shapes (n,))
+TraceLike = Trace | tuple[npt.ArrayLike, npt.ArrayLike, npt.ArrayLike]
+
+
+def as_trace(run: object, index: int, target: str | None) -> Trace:
+    """``runs[index]`` of a fit as a Trace: a Trace (given ``target`` when not None) or a
+    (t, u, F) tuple or list; FitError for anything else."""
     if isinstance(run, Trace):
         if target is not None and run.target != target:
             return dataclasses.replace(run, target=target)
@@ -107,7 +114,7 @@ def as_trace(run, index: int, target: str | None) -> Trace:
                    f"{type(run).__name__}")
 
 
-def force_floor(F) -> float:
+def force_floor(F: npt.ArrayLike) -> float:
     """Default zero band of an imposed force (N): 5 × :func:`noise_sigma` of F from third
     differences (an imposed force is smooth but may be sampled coarsely: a sine of 600 s
     seen every 5 s has second differences 30 times the pressure sensor's noise, third ones
@@ -115,7 +122,7 @@ def force_floor(F) -> float:
     return 5.0 * noise_sigma(F, order=3)
 
 
-def noise_sigma(y, order: int = 2) -> float:
+def noise_sigma(y: npt.ArrayLike, order: int = 2) -> float:
     """Noise level of a sampled signal from its second differences, robust and right on
     quantised data. Same unit as y.
 

@@ -24,12 +24,15 @@ Units: force N, strain 1; σ_n from :func:`models.fit.noise_sigma` of the measur
 from __future__ import annotations
 
 import math
-from typing import Callable, Mapping, Sequence
+from typing import TYPE_CHECKING, Callable, Mapping, Sequence
 
 import numpy as np
 
 from .calibrate import held_out_residuals, is_stress
 from .traces import Trace, noise_sigma
+
+if TYPE_CHECKING:   # models.prediction imports the fitting package
+    from ..prediction import FittedModel
 
 __all__ = ["validate", "by_protocol", "held_out_fits", "cross_validated_errors",
            "joint_criterion", "SERVES", "validation_table"]
@@ -43,7 +46,7 @@ def _protocol(tr: Trace) -> str:
     return str(tr.meta.get("protocol") or "?")
 
 
-def validate(fitted, traces: Sequence[Trace]) -> list[dict]:
+def validate(fitted: FittedModel, traces: Sequence[Trace]) -> list[dict]:
     """Per trace: {run, protocol, signal, unit, samples, rms, noise, outside, outside_param,
     rms_z, extrapolation, scope} for the :class:`models.prediction.FittedModel` ``fitted``."""
     rows = []
@@ -122,14 +125,15 @@ def validation_table(rows: list[dict], title: str) -> str:
 
 
 def held_out_fits(traces: Sequence[Trace], groups: list[list[int]],
-                  refit: Callable[[list[Trace]], object]) -> list[tuple[list[int], object]]:
+                  refit: Callable[[list[Trace]], FittedModel]
+                  ) -> list[tuple[list[int], FittedModel]]:
     """For each group of trace indices, (the group, ``refit`` of every other trace)."""
     return [(grp, refit([tr for i, tr in enumerate(traces) if i not in grp]))
             for grp in groups]
 
 
-def cross_validated_errors(traces: Sequence[Trace], refit: Callable[[list[Trace]], object]
-                           ) -> dict:
+def cross_validated_errors(traces: Sequence[Trace],
+                           refit: Callable[[list[Trace]], FittedModel]) -> dict:
     """Leave-one-run-out: each trace predicted by the fit of all others. Returns
     {"rows": per held-out trace (:func:`validate` rows), "rms": pooled RMS per signal unit,
     "rms_z": pooled RMS of z}; needs at least two traces."""
@@ -144,8 +148,9 @@ def cross_validated_errors(traces: Sequence[Trace], refit: Callable[[list[Trace]
             else math.nan}
 
 
-def joint_criterion(traces: Sequence[Trace], joint, own_fits: Mapping[str, object],
-                    lopo: list[tuple[list[int], object]]) -> dict:
+def joint_criterion(traces: Sequence[Trace], joint: FittedModel,
+                    own_fits: Mapping[str, FittedModel],
+                    lopo: list[tuple[list[int], FittedModel]]) -> dict:
     """Does one parameter set serve these protocols? (module docstring).
 
     Args:
