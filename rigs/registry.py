@@ -13,6 +13,7 @@ from functools import cache
 from typing import Any, Callable
 
 from core.settings import Setting
+from drivers.rig import RigContext
 
 __all__ = ["Backend", "PROVIDERS", "backends", "backend", "known_backends"]
 
@@ -30,9 +31,10 @@ class Backend:
     target: str
     simulated: bool
 
-    def builder(self) -> Callable[..., Any]:
+    def builder(self) -> Callable[[str, dict[str, Any], RigContext], object]:
         """Import the back-end module (and only then its vendor library) and return the
-        builder ``function(role, settings, ctx) -> Device``."""
+        builder ``function(role, settings, ctx)``; what it returns is checked to be a device
+        of the role by the caller (:func:`rigs.compose.build_rig`)."""
         module_name, func_name = self.target.split(":")
         return getattr(importlib.import_module(module_name), func_name)
 
