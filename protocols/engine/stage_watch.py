@@ -13,6 +13,7 @@ from collections.abc import Callable
 
 import numpy as np
 
+from core.geometry import strain_from_displacement_3d
 from drivers.errors import DeviceError, DeviceTimeout
 from drivers.interfaces import ForceSensor, SampleBlock, Stage
 from drivers.limits import SafetyLimits
@@ -208,7 +209,8 @@ class StageWatch:
                                                     sensor=self.stage.name)))
         if self.contact is not None:
             self._raise_on(self.monitor.observe(Reading(
-                "strain", np.array([t]), np.array([(x - self.contact) / self.height]))))
+                "strain", np.array([t]),
+                np.array([strain_from_displacement_3d(x - self.contact, self.height)]))))
         self._on_poll(False)
 
     def _raise_on(self, trip: Trip | None) -> None:

@@ -25,6 +25,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from core.geometry import displacement_from_strain_3d, strain_from_displacement_3d
 from drivers.interfaces import SampleBlock
 
 from ..live import no_model_block
@@ -265,14 +266,16 @@ class StrainControl:
         cols = {k: np.concatenate([p[k] for p in parts]) if len(parts) > 1 else parts[0][k]
                 for k in parts[0]}
         e = self.engine
+        assert self.contact is not None, "rows are recorded only once the contact is known"
         t = cols["time"]
         u = cols["position"] - self.contact
         model = (no_model_block("strain", t.shape[0]) if e.live_model is None else
                  e.live_model.push(t, {"displacement": np.maximum(u, 0.0),
                                        "force": cols["force"]}))
+        strain = strain_from_displacement_3d(u, self.height)
+        setpoint = self.contact + displacement_from_strain_3d(cols["setpoint_strain"],
+                                                              self.height)
         rows = e.recording.rows(t.shape[0], {
-            **cols, "setpoint_position": self.contact + cols["setpoint_strain"] * self.height,
-            "strain": u / self.height, **model})
+            **cols, "setpoint_position": setpoint, "strain": strain, **model})
         e.recording.record(rows)
-        e.progress(int(cols["segment"][-1]), float(cols["force"][-1]),
-                   float(u[-1] / self.height))
+        e.progress(int(cols["segment"][-1]), float(cols["force"][-1]), float(strain[-1]))
