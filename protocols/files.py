@@ -60,6 +60,7 @@ from __future__ import annotations
 import json
 import re
 import tomllib
+from collections.abc import Mapping
 from dataclasses import replace
 from pathlib import Path
 from typing import Any
@@ -81,8 +82,8 @@ from .plan import (
 from .quantities import parse_count, parse_quantity
 from .standard import STANDARD_NAMES, standard, standard_parameters
 
-__all__ = ["load_protocol", "protocol_from_source", "load_toml", "loads_toml", "dump_toml",
-           "save_toml", "key_lines"]
+__all__ = ["load_protocol", "load_protocol_with", "protocol_from_source", "load_toml",
+           "loads_toml", "dump_toml", "save_toml", "key_lines"]
 
 _PROTOCOL_KEYS = ("name", "title", "control", "height", "frame_rate", "base")
 _TOP_KEYS = ("protocol", "segment", "contact")
@@ -329,6 +330,21 @@ def load_protocol(source: str | Path | Protocol, overrides: dict | None = None,
         return load_script(path, overrides)
     raise ProtocolError(f"unknown protocol {text!r}: expected p1 … p8, a .toml protocol file "
                         f"or a .py file defining protocol()")
+
+
+def load_protocol_with(source: str | Path, overrides: Mapping[str, Any], *,
+                       option: str) -> Protocol:
+    """:func:`load_protocol` with ``overrides`` that came from the command-line option
+    ``option`` (``--set``, ``--vary``): a refused override is named as the option's
+    (``"--set rate: must be > 0 (/s), got -1"``), not as the protocol's parameter.
+    Raises ProtocolError."""
+    try:
+        return load_protocol(source, dict(overrides))
+    except ProtocolError as exc:
+        if exc.param is None or exc.param not in overrides:
+            raise
+        raise ProtocolError(exc.reason, key=f"{option} {exc.param}", param=exc.param) \
+            from exc
 
 
 def protocol_from_source(source: Any, overrides: dict | None = None, **more: Any) -> Protocol:

@@ -39,6 +39,10 @@ __all__ = ["TABLES", "device_settings", "MOVED", "check_config", "limits_of", "s
            "force_input_range"]
 
 
+#: the keys that make a ``[sim] params`` table a power-law-memory truth's (:mod:`models.plm`)
+_PLM_KEYS = frozenset({"G", "beta", "g", "theta", "theta_min", "theta_max", "per_decade"})
+
+
 def _model_params(value: Any) -> Any:
     """A Table II preset name, a table of every SDVES parameter (SI numbers), or a table of
     the power-law-memory truth's parameters (``truth = "plm"``, see :mod:`models.plm`);
@@ -55,8 +59,7 @@ def _model_params(value: Any) -> Any:
                                       + (f"; did you mean `{hint}`?" if hint else
                                          f"; known: {', '.join(PRESETS)}"))
         return value
-    if isinstance(value, dict) and set(value) & {"G", "beta", "g", "theta", "theta_min",
-                                                  "theta_max", "per_decade"}:
+    if isinstance(value, dict) and set(value) & _PLM_KEYS:
         from models.plm import plm_params_from_spec
 
         try:
@@ -246,7 +249,27 @@ def force_input_range(force: Mapping[str, Any]) -> tuple[float, float] | None:
     return lo, hi
 
 
+def _sim_truth_check(problems: _Problems, sim: Mapping[str, Any]) -> None:
+    """``[sim] params`` must be of the ``truth`` chosen: a preset or SDVES table for
+    "sdves" (the default), a power-law-memory table for "plm"."""
+    if "params" not in sim:
+        return
+    truth, params = sim.get("truth", "sdves"), sim["params"]
+    plm_table = isinstance(params, dict) and bool(set(params) & _PLM_KEYS)
+    if truth == "plm" and not plm_table:
+        problems.add(("sim", "params"), f"truth = \"plm\" needs a table of power-law-memory "
+                                        f"parameters (a, k, b, u_c, G, beta, theta_min, "
+                                        f"theta_max[, per_decade]; docs/lab-rigs.md), got "
+                                        f"{params!r:.60}")
+    elif truth == "sdves" and plm_table:
+        problems.add(("sim", "params"), "power-law-memory parameters (G, beta, …) need "
+                                        "truth = \"plm\" in [sim] (the default truth is "
+                                        "\"sdves\", whose parameters are a Table II preset or "
+                                        "a table of SDVES parameters)")
+
+
 def _cross_checks(problems: _Problems, config: dict[str, Any]) -> None:
+    _sim_truth_check(problems, config.get("sim", {}))
     limits = config.get("limits", {})
     lo, hi = limits.get("travel_min"), limits.get("travel_max")
     if lo is not None and hi is not None and not lo < hi:

@@ -210,9 +210,10 @@ class RunData:
 
     @property
     def status(self) -> str:
-        """The final status, or "interrupted" when the run never wrote one."""
+        """The final status, or "running" when the run never wrote one (cut off by
+        ``kill -9``, a crash or a power loss: :class:`protocols.engine.RunStatus`)."""
         status = self.metadata.get("status", "running")
-        return status if status in FINAL_STATUSES else "interrupted"
+        return status if status in FINAL_STATUSES else "running"
 
     def __getitem__(self, name: str) -> np.ndarray:
         return self.data[name]

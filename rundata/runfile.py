@@ -216,9 +216,10 @@ class RunFile:
 
     @property
     def status(self) -> str:
-        """The final status, or "interrupted" when the run never wrote one."""
+        """The final status, or "running" when the run never wrote one (cut off by
+        ``kill -9``, a crash or a power loss: :class:`protocols.engine.RunStatus`)."""
         status = self.metadata.get("status", "running")
-        return status if status in FINAL_STATUSES else "interrupted"
+        return status if status in FINAL_STATUSES else "running"
 
     @property
     def warnings(self) -> list[str]:
@@ -422,8 +423,9 @@ def open_run(folder: str | Path) -> RunFile:
     status = metadata["status"]
     if status != "completed":
         reason = metadata.get("reason") or ""
-        what = ("interrupted: it never recorded a final status" if status not in
-                FINAL_STATUSES else "not completed")
+        what = ("it never recorded an end: cut off by kill -9, a crash or a power loss; "
+                "the data up to the last block are kept" if status not in FINAL_STATUSES
+                else "not completed")
         notes.append(f"{folder.name}: status {status!r} ({what})"
                      + (f", reason: {reason}" if reason else ""))
     return RunFile(folder=folder, metadata=metadata, header=header, columns=list(names),

@@ -532,9 +532,7 @@ def test_cli_bad_input_exits_2(tmp_path, capsys):
     assert "not a parameter" in capsys.readouterr().err
     assert main(["analyze", str(tmp_path / "missing")]) == 2
     assert main(["analyze", str(run), "--preset", "nope"]) == 2
-    with pytest.raises(SystemExit) as exc:
-        main(["fit", str(run), "--model", "burgers"])
-    assert exc.value.code == 2
+    assert main(["fit", str(run), "--model", "burgers"]) == 2
 
 
 def test_trace_from_stress_run(tmp_path):

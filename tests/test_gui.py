@@ -773,7 +773,7 @@ def test_history_is_scanned_at_launch_with_status_and_reason(qtbot, tmp_path):
     (runs / "20261201-140000-p5" / "metadata.json").write_text("{not json")
     (runs / "not-a-run").mkdir()
     entries = scan_runs(runs)
-    assert [e.status for e in entries] == ["unreadable", "failed", "interrupted", "aborted",
+    assert [e.status for e in entries] == ["unreadable", "failed", "running", "aborted",
                                            "completed"]
     assert "never finished" in entries[2].reason and "metadata.json" in entries[0].reason
     w = MainWindow(rig="sim-3d", seed=1, runs_dir=runs, auto_connect=False,

@@ -184,7 +184,7 @@ def test_report_without_mpmath_names_the_extra(tmp_path, monkeypatch, capsys):
 
     monkeypatch.setitem(sys.modules, "mpmath", None)      # import mpmath -> ImportError
     monkeypatch.delitem(sys.modules, "app.services.reports.numerics", raising=False)
-    assert main(["report", "numerics", "--out", str(tmp_path / "r")]) == 2
+    assert main(["report", "numerics", "--out", str(tmp_path / "r")]) == 1
     err = capsys.readouterr().err
     assert "mpmath" in err and "softrig[report]" in err
     assert not (tmp_path / "r").exists()

@@ -144,7 +144,7 @@ def test_kill_9_of_a_serial_run_leaves_readable_data(tmp_path):
     meta = _strict(out / "metadata.json")
     assert meta["status"] == "running"            # nobody could write the end
     data = read_run(out)
-    assert data.status == "interrupted" and len(data["time"]) > 0
+    assert data.status == "running" and len(data["time"]) > 0
 
 
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM, signal.SIGHUP])

@@ -163,8 +163,8 @@ def test_status_other_than_completed_is_a_warning_with_the_reason(tmp_path, stat
 def test_interrupted_run_is_read_with_a_warning(tmp_path):
     make_run(tmp_path / "r", rows=300, finish=False)
     run = open_run(tmp_path / "r")
-    assert run.status == "interrupted" and run.rows == 300 and run.recorded_rows is None
-    assert any("status 'running'" in w and "interrupted" in w for w in run.warnings)
+    assert run.status == "running" and run.rows == 300 and run.recorded_rows is None
+    assert any("status 'running'" in w and "kill -9" in w for w in run.warnings)
 
 
 @pytest.mark.parametrize("damage, expect", [

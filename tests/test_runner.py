@@ -359,7 +359,7 @@ def test_kill_9_leaves_a_readable_run_folder(tmp_path):
     assert table[:, cols.index("time")].max() >= last
     assert np.all(np.diff(table[:, cols.index("time")]) > 0) and np.isfinite(table).all()
     run_data = read_run(out)
-    assert run_data.status == "interrupted"
+    assert run_data.status == "running"
     assert len(run_data["time"]) == table.shape[0]
 
 

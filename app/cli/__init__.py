@@ -9,7 +9,7 @@ import argparse
 import sys
 
 from app.cli import basics, data, devices, lab, run
-from app.cli.errors import describe_error
+from app.cli.errors import EXIT_USAGE, describe_error
 from app.cli.options import add_command
 
 #: the modules whose ``register(sub, add)`` adds their sub-commands, in the order of ``--help``
@@ -19,7 +19,8 @@ COMMANDS = (run, basics, data, devices, lab)
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="softrig", description=__doc__.splitlines()[0],
                                 epilog="exit codes: 0 success, 1 failure at run time (device, "
-                                       "aborted or failed run, disk), 2 bad input or usage, "
+                                       "aborted or failed run, disk, missing optional "
+                                       "package), 2 bad input or usage, "
                                        "128+N a run ended by signal N (130 SIGINT, 143 SIGTERM, "
                                        "129 SIGHUP)")
     p.add_argument("--debug", action="store_true", help="show the traceback of an error")
@@ -46,9 +47,22 @@ def main(argv: list[str] | None = None) -> int:
             signal.signal(sig, handler)  # type: ignore[arg-type]
 
 
+def _nul_argument(argv: list[str]) -> str | None:
+    """The first argument holding a NUL byte (no file name or value can), or None."""
+    return next((a for a in argv if "\x00" in a), None)
+
+
 def _main(argv: list[str] | None) -> int:
     parser = build_parser()
-    args = parser.parse_args(argv)
+    bad = _nul_argument(sys.argv[1:] if argv is None else argv)
+    if bad is not None:
+        print(f"softrig: error: {bad!r} holds a NUL byte (\\x00): no file name or value "
+              f"can; type it again", file=sys.stderr)
+        return EXIT_USAGE
+    try:
+        args = parser.parse_args(argv)
+    except SystemExit as exc:    # a refused option (2, argparse's message printed) or --help
+        return exc.code if isinstance(exc.code, int) else EXIT_USAGE
     try:
         return int(args.func(args))
     except Exception as exc:  # noqa: BLE001 - the user sees a message, not a traceback

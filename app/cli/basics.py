@@ -5,6 +5,7 @@ import argparse
 import sys
 from typing import Any, Callable
 
+from app.cli.errors import EXIT_FAILURE
 from app.cli.options import whole_number
 
 
@@ -53,13 +54,13 @@ def cmd_gui(args) -> int:
     except ImportError as exc:
         print(f"softrig: error: the GUI needs PyQt6 and pyqtgraph (pip install "
               f"'softrig[gui]'): {exc}", file=sys.stderr)
-        return 2
+        return EXIT_FAILURE    # a missing optional package: 1, as every command (README)
     from app.gui.qt_check import qt_start_problem
 
     problem = qt_start_problem()
     if problem:
         print(f"softrig: error: {problem}", file=sys.stderr)
-        return 2
+        return EXIT_FAILURE
     import signal
 
     from app.gui import run_app

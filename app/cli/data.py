@@ -8,6 +8,7 @@ import sys
 from pathlib import Path
 from typing import Any, Callable
 
+from app.cli.errors import EXIT_FAILURE
 from app.cli.options import whole_number
 from app.services.outputs import check_output_dir, check_output_file
 
@@ -40,8 +41,8 @@ def cmd_report(args) -> int:
     try:
         from app.services.reports.numerics import write_numerics_report
     except MissingDependency as exc:
-        print(f"softrig report numerics: {exc}", file=sys.stderr)
-        return 2
+        print(f"softrig: error: {exc}", file=sys.stderr)
+        return EXIT_FAILURE    # a missing optional package: 1, as every command (README)
     path = write_numerics_report(check_output_dir(args.out, "report folder"))
     print(f"report written: {path}")
     return 0

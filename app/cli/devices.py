@@ -11,7 +11,9 @@ from pathlib import Path
 from typing import Any, Callable
 
 from app.cli.errors import EXIT_FAILURE, EXIT_OK, EXIT_USAGE
+from app.cli.options import number, quantity, whole_number
 from app.services.calibrate import (
+    GRAVITY_RANGE,
     STANDARD_GRAVITY,
     Load,
     ask_loads,
@@ -25,7 +27,7 @@ from app.services.calibrate import (
     record,
 )
 from app.services.commission import MEASURED_UNITS, STEPS, Settings, commission, report_text
-from core.units import UnitError, fmt_value, parse_quantity
+from core.units import UnitError, fmt_value
 
 
 def cmd_emulate(args) -> int:
@@ -42,7 +44,7 @@ def cmd_rig_check(args) -> int:
     try:
         rig = build_rig(args.config)
     except RigConfigError as exc:
-        print(f"error: {exc}", file=sys.stderr)
+        print(f"softrig: error: {exc}", file=sys.stderr)
         return EXIT_USAGE
     print(f"rig {rig.name} ({rig.source}): devices {', '.join(rig.devices)}")
     from drivers.limits import LIMIT_UNITS
@@ -96,33 +98,20 @@ def cmd_rig_commission(args: Any) -> int:
     """``softrig rig commission``; exit 0 all passed, 1 a step failed, 2 bad input."""
     from app.services.outputs import check_output_dir
     from core.jsonio import write_json
-    from rigs import build_rig
+    from rigs import build_rig, describe_rig
 
     unknown = [s for s in args.skip if s not in STEPS]
     if unknown:
         print(f"softrig: error: unknown step(s) {', '.join(unknown)} for --skip; steps: "
               f"{', '.join(STEPS)}", file=sys.stderr)
         return EXIT_USAGE
-    try:
-        s = Settings(
-            noise_time=parse_quantity(args.noise_time, "time", name="--noise-time",
-                                      bare_si=True),
-            drift_time=parse_quantity(args.drift_time, "time", name="--drift-time",
-                                      bare_si=True),
-            move=parse_quantity(args.move, "length", name="--move", bare_si=True),
-            position_tolerance=parse_quantity(args.position_tolerance, "length",
-                                              name="--position-tolerance", bare_si=True),
-            settle_window=parse_quantity(args.settle_window, "length",
-                                         name="--settle-window", bare_si=True),
-            pressure_step=None if args.pressure_step is None else parse_quantity(
-                args.pressure_step, "pressure", name="--pressure-step", bare_si=True))
-        for what, v in (("--noise-time", s.noise_time), ("--drift-time", s.drift_time),
-                        ("--move", s.move), ("--position-tolerance", s.position_tolerance),
-                        ("--settle-window", s.settle_window)):
-            if not v > 0:
-                raise UnitError(what, f"must be > 0, got {v:g}")
-    except UnitError as exc:
-        print(f"softrig: error: {exc}", file=sys.stderr)
+    s = Settings(noise_time=args.noise_time, drift_time=args.drift_time, move=args.move,
+                 position_tolerance=args.position_tolerance,
+                 settle_window=args.settle_window, pressure_step=args.pressure_step)
+    if args.pressure_step is not None and "pressure" not in describe_rig(args.rig).devices:
+        print(f"softrig: error: --pressure-step: rig {args.rig} has no pressure controller "
+              f"(the pressure step is the commissioning of one); leave the option out",
+              file=sys.stderr)
         return EXIT_USAGE
     rig = build_rig(args.rig, seed=args.seed)
     now = dt.datetime.now(dt.timezone.utc)
@@ -147,15 +136,20 @@ def register_commission(rig_sub: Any, add: Callable[..., argparse.ArgumentParser
     p.add_argument("--out", help="report folder (default commissioning/RIG-DATE)")
     p.add_argument("--skip", nargs="+", default=[], metavar="STEP",
                    help=f"steps to skip: {', '.join(STEPS)}")
-    p.add_argument("--noise-time", default="2 s", help="noise-floor window (default 2 s)")
-    p.add_argument("--drift-time", default="10 s", help="drift window (default 10 s)")
-    p.add_argument("--move", default="0.5 mm", help="small test move (default 0.5 mm)")
-    p.add_argument("--position-tolerance", default="20 um",
+    p.add_argument("--noise-time", type=quantity("time", above=0), default=2.0,
+                   help="noise-floor window (default 2 s; a bare number is in s)")
+    p.add_argument("--drift-time", type=quantity("time", above=0), default=10.0,
+                   help="drift window (default 10 s)")
+    p.add_argument("--move", type=quantity("length", above=0), default=0.5e-3,
+                   help="small test move (default 0.5 mm; a bare number is in m)")
+    p.add_argument("--position-tolerance", type=quantity("length", above=0), default=20e-6,
                    help="largest position error accepted after the move (default 20 um)")
-    p.add_argument("--settle-window", default="1 um",
+    p.add_argument("--settle-window", type=quantity("length", above=0), default=1e-6,
                    help="band the settling time of a recorded move refers to (default 1 um)")
-    p.add_argument("--pressure-step", help="pressure step (default 5 %% of the limits)")
-    p.add_argument("--seed", type=int, default=0, help="seed of a simulated rig")
+    p.add_argument("--pressure-step", type=quantity("pressure", above=0),
+                   help="pressure step (default 5 %% of the limits; a bare number is in Pa); "
+                        "rigs with a pressure controller only")
+    p.add_argument("--seed", type=whole_number(), default=0, help="seed of a simulated rig")
     p.set_defaults(func=cmd_rig_commission)
 
 
@@ -167,15 +161,11 @@ def cmd_calibrate_force(args: Any) -> int:
     from drivers.load_cell import write_calibration
     from rigs import RigConfigError, build_rig, describe_rig
 
+    gravity, settle, average = args.gravity, args.settle, args.average
     try:
-        gravity = parse_quantity(args.gravity, "acceleration", name="--gravity", bare_si=True)
-        settle = parse_quantity(args.settle, "time", name="--settle", bare_si=True)
-        average = parse_quantity(args.average, "time", name="--average", bare_si=True)
-        if not (gravity > 0 and settle >= 0 and average > 0):
-            raise UnitError("", "--gravity and --average must be > 0, --settle >= 0")
         listed = loads_from_text(args.points, gravity) if args.points else None
     except UnitError as exc:
-        print(f"softrig: error: {exc}", file=sys.stderr)
+        print(f"softrig: error: --points: {exc}", file=sys.stderr)
         return EXIT_USAGE
     overrides: dict[str, dict[str, Any]] = {}
     if args.simulate_masses:
@@ -185,11 +175,14 @@ def cmd_calibrate_force(args: Any) -> int:
             print(f"softrig: error: {exc}", file=sys.stderr)
             return EXIT_USAGE
         spec = described.settings.devices.get("force")
-        if spec is None or spec.backend != "sim":
-            backend = None if spec is None else spec.backend
+        if spec is None:
+            print(f"softrig: error: rig {args.rig} has no force sensor to calibrate",
+                  file=sys.stderr)
+            return EXIT_USAGE
+        if spec.backend != "sim":
             print(f"softrig: error: --simulate-masses places simulated masses and works on "
                   f"simulated rigs only; {args.rig} has a real force sensor "
-                  f"({backend!r}): place real masses and leave the option "
+                  f"({spec.backend!r}): place real masses and leave the option "
                   f"out", file=sys.stderr)
             return EXIT_USAGE
         force_cfg = spec.settings
@@ -265,24 +258,29 @@ def register_calibrate(sub: Any, add: Callable[..., argparse.ArgumentParser]) ->
     force.add_argument("--points", help="the loads, comma-separated, instead of asking one by "
                                         "one, e.g. '100 g, 200 g, 500 g, 1 kg' (zero is "
                                         "measured before and after)")
-    force.add_argument("--settle", default="2 s", help="wait after placing a load (default 2 s)")
-    force.add_argument("--average", default="5 s",
+    force.add_argument("--settle", type=quantity("time", minimum=0), default=2.0,
+                       help="wait after placing a load (default 2 s; a bare number is in s)")
+    force.add_argument("--average", type=quantity("time", above=0), default=5.0,
                        help="averaging time per point (default 5 s)")
-    force.add_argument("--gravity", default=str(STANDARD_GRAVITY),
-                       help="local gravity for masses, m/s^2 (default standard 9.80665)")
-    force.add_argument("--max-nonlinearity", type=float, default=0.5,
+    force.add_argument("--gravity", type=quantity("acceleration", minimum=GRAVITY_RANGE[0],
+                                                  maximum=GRAVITY_RANGE[1]),
+                       default=STANDARD_GRAVITY,
+                       help=f"local gravity for masses, m/s^2 (default standard 9.80665; "
+                            f"{GRAVITY_RANGE[0]:g} to {GRAVITY_RANGE[1]:g}: on the Earth)")
+    force.add_argument("--max-nonlinearity", type=number(above=0, maximum=100), default=0.5,
                        help="refuse above this largest residual, %% of the largest load "
-                            "(default 0.5)")
-    force.add_argument("--max-repeatability", type=float, default=0.5,
+                            "(default 0.5; > 0, at most 100)")
+    force.add_argument("--max-repeatability", type=number(above=0, maximum=100), default=0.5,
                        help="refuse above this spread at a repeated load, %% of the largest "
-                            "load (default 0.5)")
+                            "load (default 0.5; > 0, at most 100)")
     force.add_argument("--out", help="calibration file to write (default "
                                      "~/softrig-data/calibrations/RIG-force-DATE.json)")
     force.add_argument("--force", action="store_true", help="overwrite --out")
     force.add_argument("--simulate-masses", action="store_true",
                        help="simulated rigs only: place each load on the simulated cell")
-    force.add_argument("--sim-true-error", type=float, default=0.02,
+    force.add_argument("--sim-true-error", type=number(above=-1, below=1), default=0.02,
                        help="with --simulate-masses: the simulated cell's true sensitivity "
-                            "relative to its nominal one, minus 1 (default 0.02)")
-    force.add_argument("--seed", type=int, default=0, help="seed of a simulated rig")
+                            "relative to its nominal one, minus 1 (default 0.02; between -1 "
+                            "and 1, exclusive)")
+    force.add_argument("--seed", type=whole_number(), default=0, help="seed of a simulated rig")
     force.set_defaults(func=cmd_calibrate_force)

@@ -8,7 +8,7 @@ import time
 from pathlib import Path
 from typing import Any, Callable
 
-from core.units import parse_quantity
+from app.cli.options import quantity, whole_number
 
 
 def register(sub: Any, add: Callable[..., argparse.ArgumentParser]) -> None:
@@ -25,12 +25,13 @@ def register(sub: Any, add: Callable[..., argparse.ArgumentParser]) -> None:
                             "e.g. params.G=100,300 or params=1a,2b (repeatable)")
     sweep.add_argument("--fit", choices=("sdves", "kv", "maxwell", "sls"),
                        help="fit this model to every run")
-    sweep.add_argument("--jobs", type=int, default=None,
+    sweep.add_argument("--jobs", type=whole_number(1), default=None,
                        help="local worker processes (default: the number of cores)")
     sweep.add_argument("--scheduler", help="dask.distributed scheduler address tcp://host:port")
     sweep.add_argument("--out", help="sweep folder (default runs/<time>-sweep-<protocol>); "
                                      "an existing sweep folder resumes")
-    sweep.add_argument("--seed", type=int, default=0, help="base seed (point i: seed + i)")
+    sweep.add_argument("--seed", type=whole_number(), default=0,
+                       help="base seed (point i: seed + i)")
     sweep.set_defaults(func=cmd_sweep)
 
     design = add(sub, "design", help="protocol settings that minimise the predicted "
@@ -40,16 +41,18 @@ def register(sub: Any, add: Callable[..., argparse.ArgumentParser]) -> None:
     design.add_argument("--protocol", required=True, help="p1..p6 (strain-controlled)")
     design.add_argument("--vary", action="append", default=[],
                         help="parameters to vary: names (rate,strain,hold) or NAME=V1,V2")
-    design.add_argument("--budget", help="longest duration, e.g. 2h or '3000 s'")
+    design.add_argument("--budget", type=quantity("time", above=0),
+                        help="longest duration, e.g. 2h or '3000 s' (a bare number is in s)")
     design.add_argument("--rig", default="sim-3d", help="rig whose limits and force sensor "
                                                         "apply (default sim-3d)")
-    design.add_argument("--sigma", help="force noise, e.g. '0.5 mN' (default: the simulated "
-                                        "load cell's noise)")
+    design.add_argument("--sigma", type=quantity("force", above=0),
+                        help="force noise, e.g. '0.5 mN' (a bare number is in N; default: the "
+                             "simulated load cell's noise)")
     design.add_argument("--criterion", choices=("D", "A"), default="D")
     design.add_argument("--out", default="designed-protocol.toml",
                         help="protocol file to write (default designed-protocol.toml)")
     design.add_argument("--force", action="store_true", help="overwrite --out")
-    design.add_argument("--show", type=int, default=15, help="candidates to list")
+    design.add_argument("--show", type=whole_number(1), default=15, help="candidates to list")
     design.set_defaults(func=cmd_design)
 
 
@@ -124,15 +127,14 @@ def cmd_design(args: argparse.Namespace) -> int:
     vary: list[str] = []
     for entry in args.vary:
         vary += [entry] if "=" in entry else [v for v in entry.split(",") if v.strip()]
-    budget = parse_quantity(args.budget, "time") if args.budget else None
+    budget = args.budget
     rig = build_rig(args.rig)
     rig.connect()
     try:
         base = protocols.standard(args.protocol)
         choice = resolve_model(args.model, rig.name, rig.settings.sim, base)
         # a simulated load cell states its noise; a real one's is measured (--sigma)
-        sigma = parse_quantity(args.sigma, "force") if args.sigma else \
-            getattr(rig.force, "noise_sd", None)
+        sigma = args.sigma if args.sigma is not None else getattr(rig.force, "noise_sd", None)
         if sigma is None:
             raise DesignError("give the force noise with --sigma (e.g. '0.5 mN'): the rig's "
                               "force sensor is not simulated")

@@ -11,7 +11,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any, Callable, TextIO
 
 from app.cli.errors import EXIT_FAILURE, EXIT_OK
-from app.cli.options import whole_number
+from app.cli.options import build_rig_with, quantity, step_list, whole_number
 from app.services.outputs import check_output_dir
 from app.services.run_folders import unique_run_folder
 from core.units import SCALE, fmt_value
@@ -30,27 +30,30 @@ def _fmt_si(value: float, unit: str, digits: int = 6) -> str:
     return fmt_value(value, unit, digits, missing=None)
 
 
-def _parse_sets(pairs: list[str]) -> dict:
+def _load_protocol(source: str, pairs: list[str] | None) -> Protocol:
+    """The protocol ``source`` with the ``--set KEY=VALUE`` overrides ``pairs``; a refused
+    value is named as the option's (``--set rate: …``). Raises ValueError/ProtocolError."""
+    from protocols.files import load_protocol_with
     from protocols.quantities import parse_override
 
-    out = {}
+    out: dict[str, Any] = {}
     for pair in pairs or []:
         if "=" not in pair:
             raise ValueError(f"--set expects key=value, got {pair!r}")
-        key, value = pair.split("=", 1)
-        out[key.strip()] = parse_override(key.strip(), value.strip())
-    return out
+        key, value = (s.strip() for s in pair.split("=", 1))
+        out[key] = parse_override(f"--set {key}", value)
+    return load_protocol_with(source, out, option="--set")
 
 
-def _parse_segments(text: str | None) -> tuple[int, ...]:
-    """--full-rate-segments "0,2,5" → (0, 2, 5)."""
-    if not text:
-        return ()
-    try:
-        return tuple(int(s) for s in text.split(",") if s.strip())
-    except ValueError:
-        raise SystemExit(f"--full-rate-segments expects step indices like 0,2,5, got "
-                         f"{text!r}") from None
+def _check_segments(segments: tuple[int, ...], proto: Protocol) -> tuple[int, ...]:
+    """--full-rate-segments against the protocol's steps (0 … steps − 1), before any rig is
+    built. Raises ValueError naming the option, the indices and the protocol's step count."""
+    beyond = [i for i in segments if i >= len(proto.steps)]
+    if beyond:
+        raise ValueError(f"--full-rate-segments: step {', '.join(map(str, beyond))} is not a "
+                         f"step of {proto.name}, which has {len(proto.steps)} steps "
+                         f"(0 … {len(proto.steps) - 1}; `softrig protocols show` lists them)")
+    return segments
 
 
 class _Progress:
@@ -136,24 +139,22 @@ def _default_out(protocol_name: str) -> Path:
 
 def cmd_run(args: argparse.Namespace) -> int:
     """``softrig run``: a protocol on a rig (or, with --dry-run, on its simulated twin)."""
-    import protocols
     from drivers.clock import VirtualClock
-    from rigs import build_rig
 
-    proto = protocols.load_protocol(args.protocol, **_parse_sets(args.set))
-    every = None if args.live_fit is None else _live_fit_every(args.live_fit)  # before any I/O
-    segments = _parse_segments(args.full_rate_segments)
+    proto = _load_protocol(args.protocol, args.set)
+    segments = _check_segments(args.full_rate_segments or (), proto)   # before any I/O
     out = None
     if not args.dry_run:  # before anything connects: the folder must be writable
         out = check_output_dir(Path(args.out) if args.out else _default_out(proto.name),
                                "run folder")
     runs_dir = out.parent if out is not None else (Path(args.out).parent if args.out
                                                    else Path("runs"))
-    rig = build_rig(args.rig, seed=args.seed, overrides=_acquire_override(proto, args))
+    rig = build_rig_with(args.rig, _acquire_override(proto, args), seed=args.seed,
+                         option=f"--acquire-rate {args.acquire_rate or 0:g} S/s")
     if args.realtime and isinstance(rig.clock, VirtualClock):
         rig.clock.speed = 1.0
     return _run_on(rig, proto, args, out=out, runs_dir=runs_dir, seed=args.seed,
-                   metadata={"protocol_source": proto.source()}, live_fit_every=every,
+                   metadata={"protocol_source": proto.source()}, live_fit_every=args.live_fit,
                    find_contact=args.find_contact, record_rate=args.record_rate,
                    full_rate_segments=segments, dry_run=args.dry_run)
 
@@ -254,16 +255,6 @@ def _live_model(source: str | None, rig: Rig, proto: Protocol,
                            protocol=proto)
 
 
-def _live_fit_every(text: str) -> float:
-    from core.units import parse_quantity
-
-    every = parse_quantity(text if any(c.isalpha() for c in text) else f"{text} s", "time",
-                           name="--live-fit")
-    if not every > 0:
-        raise ValueError(f"--live-fit must be a positive time (e.g. 30s, 2min), got {text!r}")
-    return every
-
-
 def _quantity_unit(control: str) -> tuple[str, str, int]:
     """(what peak/final/minimum are of, its display unit, digits) for a control mode."""
     return ("force", "N", 6) if control == "strain" else ("strain", "%", 4)
@@ -353,16 +344,16 @@ def register(sub: Any, add: Callable[..., argparse.ArgumentParser]) -> None:
                      help="protocol parameter override, e.g. rate=2e-3 or 'hold=500 s'")
     run.add_argument("--seed", type=whole_number(), default=0)
     run.add_argument("--find-contact", action="store_true", help="find the contact first")
-    run.add_argument("--acquire-rate", type=float, metavar="S/s",
+    run.add_argument("--acquire-rate", type=quantity("frequency", above=0), metavar="S/s",
                      help="acquire the force (strain control) or the pressure (stress "
                           "control) at this rate (default: the rig file's [devices.force] or "
                           "[devices.pressure] rate)")
-    run.add_argument("--record-rate", type=float, metavar="S/s",
+    run.add_argument("--record-rate", type=quantity("frequency", above=0), metavar="S/s",
                      help="record the force (strain control) or the pressure (stress "
                           "control) at this rate, each row the mean (with std, min, max) of "
                           "the full-rate samples (default: the rig file's [experiment] "
                           "record_rate, else every sample)")
-    run.add_argument("--full-rate-segments", metavar="I,J,…",
+    run.add_argument("--full-rate-segments", type=step_list, metavar="I,J,…",
                      help="with --record-rate: also keep these protocol steps' full-rate "
                           "samples in fullrate.bin")
     run.add_argument("--no-figure", action="store_true")
@@ -372,8 +363,9 @@ def register(sub: Any, add: Callable[..., argparse.ArgumentParser]) -> None:
                           "folder holding a fit, or 'packing' (simulated rigs; default: the "
                           "simulated packing, or on a real rig the latest fit of the rig, "
                           "else the protocol's literature preset)")
-    run.add_argument("--live-fit", metavar="EVERY",
-                     help="refit SDVES every EVERY of run time (e.g. 30s) in a worker process; "
+    run.add_argument("--live-fit", metavar="EVERY", type=quantity("time", above=0),
+                     help="refit SDVES every EVERY of run time (e.g. 30s; a bare number is in "
+                          "s) in a worker process; "
                           "fits go to RUN/live_fits.jsonl")
     run.set_defaults(func=cmd_run)
 

@@ -15,7 +15,7 @@ from .widgets import ERROR_COLOUR, OK_COLOUR, WARN_COLOUR
 __all__ = ["HistoryPanel", "describe_run", "RunEntry", "scan_runs"]
 
 _STATUS_COLOUR = {"completed": OK_COLOUR, "aborted": WARN_COLOUR, "failed": ERROR_COLOUR,
-                  "interrupted": ERROR_COLOUR, "unreadable": ERROR_COLOUR}
+                  "running": ERROR_COLOUR, "unreadable": ERROR_COLOUR}
 
 
 @dataclass(frozen=True)
@@ -32,9 +32,9 @@ class RunEntry:
 def scan_runs(folder: str | Path) -> list[RunEntry]:
     """The run folders directly inside ``folder`` (those with a metadata.json), newest
     first (a run folder's name begins with its start time). A run whose status is still
-    "running" was interrupted (the program stopped
-    before the run ended); a metadata.json that cannot be read is listed as "unreadable"
-    with the reason. A missing ``folder`` gives an empty list."""
+    "running" was cut off (the program stopped before the run ended; it keeps the recorded
+    status "running"); a metadata.json that cannot be read is listed as "unreadable" with
+    the reason. A missing ``folder`` gives an empty list."""
     root = Path(folder)
     if not root.is_dir():
         return []
@@ -44,7 +44,6 @@ def scan_runs(folder: str | Path) -> list[RunEntry]:
             meta = json.loads(meta_path.read_text())
             status, reason = str(meta.get("status", "?")), str(meta.get("reason") or "")
             if status == "running":
-                status = "interrupted"
                 reason = reason or "the run never finished (the program stopped during it)"
             out.append(RunEntry(str(meta_path.parent),
                                 str(meta.get("protocol", {}).get("name", "?")), status, reason,

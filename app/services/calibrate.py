@@ -34,6 +34,9 @@ if TYPE_CHECKING:                       # numpy and the drivers load when the co
 
 #: Standard gravity, m/s² (CGPM 1901); use ``--gravity`` for the local value.
 STANDARD_GRAVITY = 9.80665
+#: the local gravity ``--gravity`` accepts, m/s² (the Earth's surface spans 9.76–9.84): a
+#: value outside is a wrong unit or a typo, not a place
+GRAVITY_RANGE = (9.7, 9.9)
 
 
 @dataclass(frozen=True)
@@ -316,4 +319,4 @@ def default_path(rig: str, now: dt.datetime | None = None) -> Path:
 
 __all__ = ["Load", "Point", "Fit", "parse_load", "measure", "fit_points", "problems",
            "calibrate", "record", "loads_from_text", "ask_loads", "default_path",
-           "STANDARD_GRAVITY"]
+           "STANDARD_GRAVITY", "GRAVITY_RANGE"]

@@ -110,6 +110,10 @@ def step_stage_reference(w: Walk) -> dict[str, Any]:
 def step_stage_move(w: Walk) -> dict[str, Any]:
     stage, clock, s = w.rig.stage, w.rig.clock, w.settings
     lo, hi = w.rig.limits.travel_window(w.rig.stage.travel_limits)
+    if getattr(stage, "referenced", True) is False:
+        raise StepFailed("the axis is not referenced, so its position means nothing: do not "
+                         "skip stage-reference (or reference the stage first)",
+                         _CHECKS["stage-reference"])
     p0 = stage.position()
     # move up (away from the packing) when there is room, else down
     target = p0 - s.move if p0 - s.move >= lo else p0 + s.move

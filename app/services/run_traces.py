@@ -178,7 +178,7 @@ def trace_from_run(run, *, target: str | None = None, use_history: bool = False,
     status = metadata.get("status", "running")
     meta = {"folder": str(folder), "control": control, "protocol": proto.get("name"),
             "status": status if status in ("completed", "aborted", "failed")
-            else "interrupted", "warnings": warnings, "reduction": reduction,
+            else "running", "warnings": warnings, "reduction": reduction,
             **rig_u_c(metadata)}
     if control == "strain":
         if target == "strain":

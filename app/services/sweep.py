@@ -109,7 +109,7 @@ def plan_sweep(protocol: str, rig: str, *, vary: Sequence[str] = (),
     truth key exists in the rig's ``[sim]`` table and builds a packing, the rig is virtual.
     Raises SweepError (or the protocol's/rig's own error) naming the option and value.
     """
-    import protocols
+    from protocols.files import load_protocol_with
     from rigs import describe_rig, load_rig_config
 
     axes = [("set", *parse_axis(v, "--vary")) for v in vary] + \
@@ -132,7 +132,7 @@ def plan_sweep(protocol: str, rig: str, *, vary: Sequence[str] = (),
                          if kind == "set")
         truth_ = tuple((key, _truth_value(value)) for (kind, key, _), value in zip(axes, combo)
                        if kind == "truth")
-        protocols.load_protocol(protocol, dict(settings))  # ProtocolError names the key
+        load_protocol_with(protocol, dict(settings), option="--vary")  # names the option
         points.append(PointSpec(index=index, protocol=protocol, rig=rig, settings=settings,
                                 truth=truth_, seed=seed, folder=str(out / "points" /
                                                                      f"{index:04d}"), fit=fit))

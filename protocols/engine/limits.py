@@ -182,7 +182,7 @@ def preflight_devices(rig: Rig, protocol: Protocol, limits: SafetyLimits) -> Non
     against the rig's capabilities (strain and rate the stage allows, the pressure range).
 
     Raises: PreflightError listing every problem."""
-    problems = _range_problems(rig, protocol, limits)
+    problems = [f"{rig.source}: {p}" for p in _range_problems(rig, protocol, limits)]
     try:
         protocol.validate(rig_capabilities(rig, protocol,
                                            contact_position=rig.experiment.contact_position))
