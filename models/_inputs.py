@@ -75,3 +75,19 @@ def finite_scalar(value, name: str) -> float:
     if not np.isfinite(v):
         raise ValueError(f"{name} must be finite, got {value!r}")
     return v
+
+
+def matrix(value, name: str) -> np.ndarray:
+    """A 2-D float array from a JSON value (a list of equal-length lists of numbers), as a
+    fit file stores a covariance. Raises ValueError naming ``name`` and what is wrong (a
+    ragged row, a non-number) instead of numpy's own text."""
+    if not isinstance(value, (list, tuple, np.ndarray)) or any(
+            not isinstance(row, (list, tuple, np.ndarray)) for row in value):
+        raise ValueError(f"{name} must be a list of rows (a matrix), got {value!r:.80}")
+    lengths = sorted({len(row) for row in value})
+    if len(lengths) > 1:
+        raise ValueError(f"{name} has rows of different lengths {lengths}: not a matrix")
+    try:
+        return np.asarray(value, dtype=float).reshape(len(value), lengths[0] if lengths else 0)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name} holds entries that are not numbers") from None

@@ -48,6 +48,11 @@ from ._codes import BAD_VALUE, OK
 from ._inputs import as_arrays, finite_scalar, value_error
 from ._kernels import kernel
 
+#: the most modes a PLM Prony series may have. The cost of a run grows with the modes (the
+#: lab rigs' 3 a decade over 3–7 decades are 9–22, the fittable grid of
+#: :mod:`models.plm_spectrum` has 31); a series beyond this is refused, not run for hours.
+MAX_MODES = 300
+
 
 @dataclass(frozen=True)
 class PLMParams:
@@ -87,6 +92,9 @@ class PLMParams:
         if len(g) != len(theta) or not g:
             raise ValueError(f"PLMParams.g and .theta must be non-empty and of equal length, "
                              f"got {len(g)} and {len(theta)}")
+        if len(g) > MAX_MODES:
+            raise ValueError(f"PLMParams: {len(g)} modes, more than the maximum {MAX_MODES} "
+                             f"(the cost of a run grows with the modes)")
         for i, (gi, ti) in enumerate(zip(g, theta)):
             if not (math.isfinite(gi) and gi >= 0):
                 raise ValueError(f"PLMParams.g[{i}] must be finite and >= 0, got {gi!r}")
@@ -116,6 +124,11 @@ class PLMParams:
             raise ValueError(f"G must be finite and >= 0, got {G!r}")
         decades = math.log10(theta_max / theta_min)
         n = max(2, int(round(decades * per_decade)) + 1)
+        if n > MAX_MODES:
+            raise ValueError(f"per_decade = {per_decade:g} over {decades:.3g} decades "
+                             f"(theta_min to theta_max) gives {n} modes, more than the maximum "
+                             f"{MAX_MODES} (a run's cost grows with the modes; 3 a decade is "
+                             f"the lab rigs' choice)")
         theta = np.geomspace(theta_min, theta_max, n)
         dln = math.log(theta_max / theta_min) / (n - 1)
         weight = np.full(n, dln)

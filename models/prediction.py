@@ -35,6 +35,7 @@ from typing import Callable
 
 import numpy as np
 
+from ._inputs import matrix
 from .fitting.discrepancy import Discrepancy
 from .fitting.evaluate import input_noise_sd, model_force, sdves_params
 from .fitting.spec import MODEL_PARAMS
@@ -174,9 +175,9 @@ class FittedModel:
 def _factor_of(fit: dict, p: int) -> np.ndarray | None:
     factor = fit.get("cov_factor")
     if factor:
-        L = np.asarray(factor, dtype=float)
+        L = matrix(factor, "the covariance factor")
     elif fit.get("cov") is not None and p:
-        cov = np.asarray(fit["cov"], dtype=float)
+        cov = matrix(fit["cov"], "the covariance")
         if cov.shape != (p, p):
             raise ValueError(f"covariance of shape {cov.shape} for {p} free parameters")
         lam, Q = np.linalg.eigh(0.5 * (cov + cov.T))

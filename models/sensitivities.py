@@ -28,7 +28,7 @@ from typing import Sequence
 import numpy as np
 
 from ._codes import FORWARD, INVERSE, SENS_ROWS, SENS_ROWS_INVERSE
-from ._inputs import as_arrays, finite_scalar
+from ._inputs import as_arrays, finite_scalar, matrix
 from ._kernels import kernel
 from .params import SDVESParams
 from .sdves import KernelRun, initial_capacity
@@ -48,7 +48,7 @@ def covariance_matrix(names: Sequence[str], cov) -> np.ndarray:
     Raises ValueError for a shape mismatch, a non-finite entry among the SDVES parameters
     (an undetermined fit), or a matrix that is not symmetric positive semi-definite.
     """
-    c = np.asarray(cov, dtype=float)
+    c = matrix(cov, "the covariance")
     names = list(names)
     if c.shape != (len(names), len(names)):
         raise ValueError(f"covariance has shape {c.shape}, expected {len(names)}×{len(names)} "

@@ -399,7 +399,8 @@ def open_run(folder: str | Path) -> RunFile:
     """Open and check a run folder (also an interrupted one); reads no data.
 
     Raises RunFileError (a ValueError) naming the file for a folder that is not a run or is
-    damaged beyond reading; everything else is a warning in :attr:`RunFile.warnings`."""
+    damaged beyond reading, and naming both lists when metadata.json's columns disagree with
+    data.bin's header; everything else is a warning in :attr:`RunFile.warnings`."""
     folder = Path(folder)
     if not folder.is_dir():
         raise RunFileError(f"run folder {folder} does not exist" if not folder.exists()
@@ -417,9 +418,10 @@ def open_run(folder: str | Path) -> RunFile:
     meta_cols = metadata.get("columns")
     if isinstance(meta_cols, list):
         meta_names = [c.get("name") if isinstance(c, dict) else c for c in meta_cols]
-        if meta_names != names:
-            notes.append(f"{folder}: metadata.json lists columns {meta_names} but data.bin's "
-                         f"header {names}: the header is used")
+        if meta_names != names:     # which one lies is unknown: rows would be misread
+            raise RunFileError(f"{folder}: metadata.json lists the columns {meta_names} but "
+                               f"data.bin's header {names}: the folder contradicts itself and "
+                               f"its rows cannot be read safely (restore the original files)")
     status = metadata["status"]
     if status != "completed":
         reason = metadata.get("reason") or ""

@@ -282,7 +282,36 @@ HAND: list[Case] = [
     option(("report",), r"the following arguments are required: report_command"),
 ]
 
-CASES = GENERATED + HAND
+# ------------------------------------------------------------------ refuse, don't guess
+REFUSE: list[Case] = [
+    Case("refuse", ("fit", "{run}", "{run}", "--joint", "--no-figure"), 2,
+         r"run1 \(RUN_DIR\) is the run .*run1 \(RUN_DIR\) given again: each run may be "
+         r"given once \(a run counted twice shrinks the standard errors by √2"),
+    Case("refuse", ("fit", "{run}", "{run}/.", "--model", "kv", "--no-figure"), 2,
+         r"given again"),
+    Case("refuse", ("fit", "{run}", "--validate-on", "{run}", "--no-figure"), 2,
+         r"run1 \(--validate-on\) is the run .* \(RUN_DIR\) given again.*validating on a "
+         r"fitted run is no validation"),
+    Case("refuse", RUN + ("--rig", "{files}/plm-modes.toml", "--dry-run"), 2,
+         r"plm-modes.toml:6: \[sim\] params: per_decade = 100000 over 3 decades .* gives "
+         r"300001 modes, more than the maximum 300"),
+    Case("refuse", RUN + ("--rig", "{files}/plm-list.toml", "--dry-run"), 2,
+         r"plm-list.toml:6: \[sim\] params: PLMParams: 301 modes, more than the maximum 300"),
+    *[Case("refuse", argv, 2, r"lying: metadata.json lists the columns \['time', .*\] but "
+                              r"data.bin's header \['time', .*\]: the folder contradicts "
+                              r"itself")
+      for argv in (("fit", "{lying}", "--no-figure"), ("analyze", "{lying}", "--no-figure"),
+                   ("export", "{lying}", "--csv", "--output", "{tmp}/x.csv"),
+                   ("rerun", "{lying}", "--out", "{tmp}/r"))],
+    *[Case("refuse", ("run", "p1", "--model", f"{{files}}/{name}", "--dry-run"), 2,
+           rf"{name} \(on .*run1\): the covariance {why}")
+      for name, why in (("ragged-cov.json", r"has rows of different lengths \[1, \d+\]: not "
+                                            r"a matrix"),
+                        ("text-cov.json", r"holds entries that are not numbers"),
+                        ("flat-cov.json", r"must be a list of rows \(a matrix\)"))],
+]
+
+CASES = GENERATED + HAND + REFUSE
 
 RIG_HEAD = 'name = "bad"\n[clock]\ntype = "virtual"\n'
 DEVICES = '[devices.stage]\nbackend = "sim"\n[devices.force]\nbackend = "sim"\n'
@@ -303,6 +332,11 @@ FILES = {
     "bad-height.toml": '[protocol]\nname = "x"\ncontrol = "strain"\nheight = "88 s"\n'
                        '[[segment]]\ntype = "ramp"\nto = "3 %"\nrate = "2e-3 /s"\n',
     "not-json.json": "{nope",
+    "plm-modes.toml": RIG_HEAD + '[sim]\ntruth = "plm"\nparams = ' + PLM.replace(
+        "}", ", per_decade = 100000}") + "\n" + DEVICES,
+    "plm-list.toml": RIG_HEAD + '[sim]\ntruth = "plm"\nparams = {a = 40.0, k = 2.7e9, '
+                     'b = 8.0, u_c = 0.0026, g = [' + ", ".join(["1.0"] * 301) + '], theta = ['
+                     + ", ".join(f"{1 + i}.0" for i in range(301)) + ']}\n' + DEVICES,
 }
 
 
@@ -321,9 +355,45 @@ def recorded_run(tmp_path_factory) -> Path:
     return _write_strain_run(tmp_path_factory.mktemp("runs") / "run1")
 
 
-def _argv(case: Case, tmp: Path, files: Path, run: Path) -> list[str]:
+@pytest.fixture(scope="module")
+def lying_run(recorded_run: Path, tmp_path_factory) -> Path:
+    """The recorded run with metadata.json's column list no longer data.bin's (two columns
+    swapped): which one lies cannot be known."""
+    import json
+    import shutil
+
+    folder = tmp_path_factory.mktemp("lie") / "lying"
+    shutil.copytree(recorded_run, folder)
+    meta = json.loads((folder / "metadata.json").read_text())
+    cols = meta["columns"]
+    cols[1], cols[2] = cols[2], cols[1]
+    (folder / "metadata.json").write_text(json.dumps(meta))
+    return folder
+
+
+@pytest.fixture(scope="module")
+def fit_files(recorded_run: Path, bad_files: Path) -> Path:
+    """fit.json of the recorded run (softrig fit), and copies with a malformed covariance."""
+    import json
+
+    out = bad_files / "fit"
+    assert main(["fit", str(recorded_run), "--model", "sdves", "--no-figure", "--out",
+                 str(out)]) == 0
+    data = json.loads((out / "fit.json").read_text())
+    fit = data["models"]["sdves"]
+    good = fit["cov"]
+    for name, cov in (("ragged-cov.json", [good[0][:1], *good[1:]]),
+                      ("text-cov.json", [["x"] * len(row) for row in good]),
+                      ("flat-cov.json", 5)):
+        fit["cov"] = cov
+        fit.pop("cov_factor", None)
+        (bad_files / name).write_text(json.dumps(data))
+    return bad_files
+
+
+def _argv(case: Case, tmp: Path, files: Path, run: Path, lying: Path) -> list[str]:
     return [a.replace("{tmp}", str(tmp)).replace("{files}", str(files))
-            .replace("{run}", str(run)) for a in case.argv]
+            .replace("{run}", str(run)).replace("{lying}", str(lying)) for a in case.argv]
 
 
 def _call(argv: list[str], capsys) -> tuple[int, str]:
@@ -335,14 +405,15 @@ def _call(argv: list[str], capsys) -> tuple[int, str]:
 
 
 @pytest.mark.parametrize("case", CASES, ids=[c.id for c in CASES])
-def test_bad_input(case: Case, tmp_path, bad_files, recorded_run, capsys, monkeypatch):
+def test_bad_input(case: Case, tmp_path, bad_files, recorded_run, lying_run, fit_files, capsys,
+                   monkeypatch):
     if case.before_rig and case.kind == "option":
         import rigs
 
         def no_rig(*args, **kwargs):
             raise AssertionError("a rig was built before the bad option was refused")
         monkeypatch.setattr(rigs, "build_rig", no_rig)
-    code, err = _call(_argv(case, tmp_path, bad_files, recorded_run), capsys)
+    code, err = _call(_argv(case, tmp_path, bad_files, recorded_run, lying_run), capsys)
     assert "Traceback" not in err and "internal error" not in err, err
     assert code == case.code, err
     assert re.search(case.pattern, err, re.MULTILINE), err
@@ -399,6 +470,7 @@ def test_gui_without_pyqt_exits_1(capsys, monkeypatch):
 def test_readme_states_the_exit_codes_the_code_uses():
     from app.cli import errors
 
-    readme = (REPO / "README.md").read_text()
-    assert "`2` bad input or usage" in readme and "missing optional package)" in readme
+    readme = " ".join((REPO / "README.md").read_text().split())
+    assert re.search(r"`1` failure at run time \([^)]*missing optional package", readme)
+    assert "`2` bad input or usage" in readme
     assert (errors.EXIT_OK, errors.EXIT_FAILURE, errors.EXIT_USAGE) == (0, 1, 2)

@@ -129,6 +129,7 @@ def cmd_fit(args) -> int:
                            f"{', '.join(names)}")
     from rundata.runfile import open_run
 
+    _check_distinct(args.run_dirs, list(args.validate_on or []))
     for path in args.run_dirs + list(args.validate_on or []):
         open_run(path)   # every folder readable before any fit is computed
     out_folders = [Path(args.out)] if args.out else [Path(p) for p in args.run_dirs]
@@ -251,6 +252,24 @@ def _cross_validation(names: list, traces: list, kwargs: dict) -> None:
         print(f"  {m:8s} {r['rms']:12.4g} {r['rms_z']:9.3g}")
     print("  lower is better; RMS in the runs' units (N, or strain), RMS z against each "
           "fit's total band (1: the band is right)")
+
+
+def _check_distinct(fitted: list[str], validation: list[str]) -> None:
+    """Each run once: a run fitted twice counts its samples twice (a joint fit's standard
+    errors shrink by √2; cross-validation predicts it from itself), and a fitted run among
+    the --validate-on runs is no validation. Raises FitError naming both places."""
+    from models.fit import FitError
+
+    seen: dict[Path, str] = {}
+    for where, paths in (("RUN_DIR", fitted), ("--validate-on", validation)):
+        for text in paths:
+            key = Path(text).resolve()
+            if key in seen:
+                raise FitError(f"{text} ({where}) is the run {seen[key]} given again: each "
+                               f"run may be given once (a run counted twice shrinks the "
+                               f"standard errors by √2, and validating on a fitted run is "
+                               f"no validation)")
+            seen[key] = f"{text} ({where})"
 
 
 def _check_joint(traces) -> None:
