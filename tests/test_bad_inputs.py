@@ -41,6 +41,7 @@ class Case:
     code: int
     pattern: str
     before_rig: bool = True     # the refusal comes before any rig is built
+    stdin: str | None = None    # what standard input holds (None: left as pytest has it)
 
     @property
     def command(self) -> str:
@@ -311,7 +312,34 @@ REFUSE: list[Case] = [
                         ("flat-cov.json", r"must be a list of rows \(a matrix\)"))],
 ]
 
-CASES = GENERATED + HAND + REFUSE
+# ------------------------------------------------------------------ bounded work
+M = r"\(the documented maximum\), got "
+BOUNDED: list[Case] = [
+    *[Case("bounded", CALIBRATE + (opt, value), 2, rf"argument {opt}: must be <= {most} s {M}")
+      for opt, most in (("--average", 600), ("--settle", 600))
+      for value in ("1e9", "601", "11 min")],
+    *[Case("bounded", COMMISSION + (opt, value), 2, rf"argument {opt}: must be <= {most} s {M}")
+      for opt, most in (("--noise-time", 60), ("--drift-time", 600))
+      for value in ("1e9", f"{most + 1}", "2 h")],
+    *[Case("bounded", ("calibrate", "force", "--rig", "sim-3d", "--out", "{tmp}/c.json",
+                       *extra), 2,
+           r"standard input is closed, so nobody can answer 'remove every load from the "
+           r"cell, then press Enter': the calibration stopped and nothing was written",
+           stdin="") for extra in ((), ("--points", "100 g"))],
+    Case("bounded", ("calibrate", "force", "--rig", "sim-3d", "--out", "{tmp}/c.json",
+                     "--points", "100 g"), 2, r"standard input is closed, so nobody can answer "
+                                              r"'place 100 g \(0.98067 N\) on the cell",
+         stdin="\n"),
+    Case("bounded", SWEEP + ("--scheduler", "tcp://127.0.0.1:{port}"), 2,
+         r"--scheduler tcp://127.0.0.1:\d+: no dask scheduler there \(connection refused\); "
+         r"start one"),
+    Case("bounded", SWEEP + ("--scheduler", "tcp://127.0.0.1"), 2,
+         r"--scheduler tcp://127.0.0.1: expected tcp://HOST:PORT"),
+    Case("bounded", SWEEP + ("--scheduler", "tcp://127.0.0.1:99999"), 2,
+         r"--scheduler tcp://127.0.0.1:99999: expected tcp://HOST:PORT"),
+]
+
+CASES = GENERATED + HAND + REFUSE + BOUNDED
 
 RIG_HEAD = 'name = "bad"\n[clock]\ntype = "virtual"\n'
 DEVICES = '[devices.stage]\nbackend = "sim"\n[devices.force]\nbackend = "sim"\n'
@@ -391,9 +419,20 @@ def fit_files(recorded_run: Path, bad_files: Path) -> Path:
     return bad_files
 
 
-def _argv(case: Case, tmp: Path, files: Path, run: Path, lying: Path) -> list[str]:
+@pytest.fixture(scope="module")
+def closed_port() -> int:
+    """A local TCP port nothing listens at (bound, then released)."""
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def _argv(case: Case, tmp: Path, files: Path, run: Path, lying: Path, port: int) -> list[str]:
     return [a.replace("{tmp}", str(tmp)).replace("{files}", str(files))
-            .replace("{run}", str(run)).replace("{lying}", str(lying)) for a in case.argv]
+            .replace("{run}", str(run)).replace("{lying}", str(lying))
+            .replace("{port}", str(port)) for a in case.argv]
 
 
 def _call(argv: list[str], capsys) -> tuple[int, str]:
@@ -405,15 +444,20 @@ def _call(argv: list[str], capsys) -> tuple[int, str]:
 
 
 @pytest.mark.parametrize("case", CASES, ids=[c.id for c in CASES])
-def test_bad_input(case: Case, tmp_path, bad_files, recorded_run, lying_run, fit_files, capsys,
-                   monkeypatch):
+def test_bad_input(case: Case, tmp_path, bad_files, recorded_run, lying_run, fit_files,
+                   closed_port, capsys, monkeypatch):
     if case.before_rig and case.kind == "option":
         import rigs
 
         def no_rig(*args, **kwargs):
             raise AssertionError("a rig was built before the bad option was refused")
         monkeypatch.setattr(rigs, "build_rig", no_rig)
-    code, err = _call(_argv(case, tmp_path, bad_files, recorded_run, lying_run), capsys)
+    if case.stdin is not None:
+        import io
+
+        monkeypatch.setattr(sys, "stdin", io.StringIO(case.stdin))
+    code, err = _call(_argv(case, tmp_path, bad_files, recorded_run, lying_run, closed_port),
+                      capsys)
     assert "Traceback" not in err and "internal error" not in err, err
     assert code == case.code, err
     assert re.search(case.pattern, err, re.MULTILINE), err
@@ -428,7 +472,7 @@ def test_the_table_covers_every_sub_command_and_is_large_enough():
     covered = {c.split()[0] for c in by_command}
     assert set(sub) <= covered, set(sub) - covered
     assert len(CASES) >= 150, len(CASES)
-    assert len({(c.argv) for c in CASES}) == len(CASES), "a case is listed twice"
+    assert len({(c.argv, c.stdin) for c in CASES}) == len(CASES), "a case is listed twice"
 
 
 # ------------------------------------------------------------------ the console command

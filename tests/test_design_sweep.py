@@ -162,7 +162,7 @@ def test_sweep_without_a_scheduler_or_a_worker_fails_with_what_to_do(monkeypatch
     distributed = pytest.importorskip("distributed")
     from app.services import sweep as sweep_mod
 
-    with pytest.raises(SweepError, match=r"no dask scheduler answered within 5 s"):
+    with pytest.raises(SweepError, match=r"no dask scheduler there \(connection refused\)"):
         sweep_mod.make_executor(scheduler="tcp://127.0.0.1:9")      # nothing listens there
     monkeypatch.setattr(sweep_mod, "WORKER_TIMEOUT", 1.0)
     with distributed.LocalCluster(n_workers=0, processes=False, protocol="tcp",

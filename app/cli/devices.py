@@ -29,6 +29,13 @@ from app.services.calibrate import (
 from app.services.commission import MEASURED_UNITS, STEPS, Settings, commission, report_text
 from core.units import UnitError, fmt_value
 
+#: the longest noise-floor and drift windows of ``rig commission`` (s): each is read without
+#: a line of output; a longer drift is a measurement of its own, not a commissioning step
+MAX_NOISE_TIME, MAX_DRIFT_TIME = 60.0, 600.0
+#: the longest wait after placing a load and averaging time per point of ``calibrate force``
+#: (s); zero, every load and zero again each take settle + average
+MAX_SETTLE, MAX_AVERAGE = 600.0, 600.0
+
 
 def cmd_emulate(args) -> int:
     from sim_hardware.c863_emulator import main as emulator_main
@@ -136,10 +143,12 @@ def register_commission(rig_sub: Any, add: Callable[..., argparse.ArgumentParser
     p.add_argument("--out", help="report folder (default commissioning/RIG-DATE)")
     p.add_argument("--skip", nargs="+", default=[], metavar="STEP",
                    help=f"steps to skip: {', '.join(STEPS)}")
-    p.add_argument("--noise-time", type=quantity("time", above=0), default=2.0,
-                   help="noise-floor window (default 2 s; a bare number is in s)")
-    p.add_argument("--drift-time", type=quantity("time", above=0), default=10.0,
-                   help="drift window (default 10 s)")
+    p.add_argument("--noise-time", type=quantity("time", above=0, maximum=MAX_NOISE_TIME),
+                   default=2.0, help=f"noise-floor window (default 2 s, at most "
+                                     f"{MAX_NOISE_TIME:g} s; a bare number is in s)")
+    p.add_argument("--drift-time", type=quantity("time", above=0, maximum=MAX_DRIFT_TIME),
+                   default=10.0, help=f"drift window (default 10 s, at most "
+                                      f"{MAX_DRIFT_TIME:g} s)")
     p.add_argument("--move", type=quantity("length", above=0), default=0.5e-3,
                    help="small test move (default 0.5 mm; a bare number is in m)")
     p.add_argument("--position-tolerance", type=quantity("length", above=0), default=20e-6,
@@ -154,6 +163,19 @@ def register_commission(rig_sub: Any, add: Callable[..., argparse.ArgumentParser
 
 
 # ------------------------------------------------------------------ calibrate force
+def _ask(prompt: str) -> str:
+    """``input(prompt)``; closed standard input (EOF) is an error saying what was asked.
+    Raises ValueError (exit 2)."""
+    try:
+        return input(prompt)
+    except EOFError:
+        print(file=sys.stdout)         # end the prompt's line
+        raise ValueError(f"standard input is closed, so nobody can answer "
+                         f"{prompt.strip().rstrip(':')!r}: the calibration stopped and "
+                         f"nothing was written; run it at a terminal (or, on a simulated "
+                         f"rig, with --simulate-masses)") from None
+
+
 def cmd_calibrate_force(args: Any) -> int:
     """``softrig calibrate force``: see the module docstring. Exit 0 written, 1 refused or a
     device failure, 2 bad input."""
@@ -214,7 +236,7 @@ def cmd_calibrate_force(args: Any) -> int:
         if args.simulate_masses:
             place = lambda load: sensor.place_load(load.force)  # noqa: E731
         points = calibrate(sensor, loads, settle=settle, average=average, place=place,
-                           ask=None if args.simulate_masses else input,
+                           ask=None if args.simulate_masses else _ask,
                            placed_on_entry=not args.points)
     finally:
         if args.simulate_masses:
@@ -258,10 +280,12 @@ def register_calibrate(sub: Any, add: Callable[..., argparse.ArgumentParser]) ->
     force.add_argument("--points", help="the loads, comma-separated, instead of asking one by "
                                         "one, e.g. '100 g, 200 g, 500 g, 1 kg' (zero is "
                                         "measured before and after)")
-    force.add_argument("--settle", type=quantity("time", minimum=0), default=2.0,
-                       help="wait after placing a load (default 2 s; a bare number is in s)")
-    force.add_argument("--average", type=quantity("time", above=0), default=5.0,
-                       help="averaging time per point (default 5 s)")
+    force.add_argument("--settle", type=quantity("time", minimum=0, maximum=MAX_SETTLE),
+                       default=2.0, help=f"wait after placing a load (default 2 s, at most "
+                                         f"{MAX_SETTLE:g} s; a bare number is in s)")
+    force.add_argument("--average", type=quantity("time", above=0, maximum=MAX_AVERAGE),
+                       default=5.0, help=f"averaging time per point (default 5 s, at most "
+                                         f"{MAX_AVERAGE:g} s)")
     force.add_argument("--gravity", type=quantity("acceleration", minimum=GRAVITY_RANGE[0],
                                                   maximum=GRAVITY_RANGE[1]),
                        default=STANDARD_GRAVITY,

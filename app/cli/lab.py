@@ -27,7 +27,9 @@ def register(sub: Any, add: Callable[..., argparse.ArgumentParser]) -> None:
                        help="fit this model to every run")
     sweep.add_argument("--jobs", type=whole_number(1), default=None,
                        help="local worker processes (default: the number of cores)")
-    sweep.add_argument("--scheduler", help="dask.distributed scheduler address tcp://host:port")
+    sweep.add_argument("--scheduler", help="dask.distributed scheduler address tcp://host:port "
+                                           "(refused at once when nothing listens there, "
+                                           "after 5 s when it does not answer)")
     sweep.add_argument("--out", help="sweep folder (default runs/<time>-sweep-<protocol>); "
                                      "an existing sweep folder resumes")
     sweep.add_argument("--seed", type=whole_number(), default=0,

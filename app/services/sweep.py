@@ -244,6 +244,32 @@ def default_jobs() -> int:
         return max(1, os.cpu_count() or 1)
 
 
+def _check_listening(scheduler: str) -> None:
+    """A ``tcp://host:port`` address must have something listening: a refused or unreachable
+    address fails at once (dask itself retries until its timeout), one that does not answer
+    within :data:`SCHEDULER_TIMEOUT` s fails then. Other address schemes are left to dask.
+    Raises SweepError naming the address."""
+    import socket
+    from urllib.parse import urlsplit
+
+    parts = urlsplit(scheduler)
+    if parts.scheme != "tcp":
+        return
+    try:
+        host, port = parts.hostname, parts.port
+    except ValueError:
+        host = port = None
+    if not host or port is None:
+        raise SweepError(f"--scheduler {scheduler}: expected tcp://HOST:PORT")
+    try:
+        socket.create_connection((host, port), timeout=SCHEDULER_TIMEOUT).close()
+    except OSError as exc:
+        why = (f"no answer within {SCHEDULER_TIMEOUT:g} s" if isinstance(exc, TimeoutError)
+               else (exc.strerror or str(exc)).lower())
+        raise SweepError(f"--scheduler {scheduler}: no dask scheduler there ({why}); start "
+                         f"one (dask scheduler) or leave --scheduler out") from None
+
+
 def make_executor(jobs: int = 1, scheduler: str | None = None) -> cf.Executor:
     """A local process pool of ``jobs`` workers, or the executor of the dask.distributed
     scheduler at ``scheduler`` (``tcp://host:port``). SweepError when dask is missing, the
@@ -255,6 +281,7 @@ def make_executor(jobs: int = 1, scheduler: str | None = None) -> cf.Executor:
         except ImportError:
             raise SweepError("--scheduler needs dask.distributed: pip install "
                              "'softrig[dask]'") from None
+        _check_listening(scheduler)
         try:
             client = Client(scheduler, timeout=SCHEDULER_TIMEOUT)
         except (OSError, TimeoutError) as exc:
