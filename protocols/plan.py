@@ -1118,8 +1118,10 @@ class Protocol:
             lines.append(f"  contact search: approach at {c.rate:g} /s × l_init until "
                          f"{c.threshold:g} N, {c.cycles} × indent {c.indent * 1e3:g} mm for "
                          f"{c.dwell:g} s, then relax {c.relax:g} s")
-        if self.params:
-            shown = ", ".join(f"{k}={_short(v)}" for k, v in self.params.items())
+        # ``number`` identifies a standard protocol for the record; its name already says it
+        params = {k: v for k, v in self.params.items() if k != "number"}
+        if params:
+            shown = ", ".join(f"{k}={_short(v)}" for k, v in params.items())
             lines.append(f"  parameters (SI): {shown}")
         lines.append("  segments:")
         for i, (seg, (t0, t1)) in enumerate(zip(self.segments, self.segment_times())):

@@ -28,8 +28,11 @@ os.environ.pop("PYTHONDONTWRITEBYTECODE", None)    # the subprocesses the tests 
 
 
 def pytest_configure(config) -> None:
-    """Point XDG_CONFIG_HOME at a fresh folder before any test imports Qt."""
+    """Point XDG_CONFIG_HOME at a fresh folder before any test imports Qt, and the data
+    folder (SOFTRIG_DATA, where commands write without --out) at another: no test writes
+    into the user's own data folder or the current one."""
     os.environ["XDG_CONFIG_HOME"] = tempfile.mkdtemp(prefix="softrig-test-config-")
+    os.environ["SOFTRIG_DATA"] = tempfile.mkdtemp(prefix="softrig-test-data-")
 
 
 @pytest.hookimpl(optionalhook=True)

@@ -87,5 +87,6 @@ def register(sub: Any, add: Callable[..., argparse.ArgumentParser]) -> None:
                      "(default: the last session's rig, else sim-3d)")
     gui.add_argument("--seed", type=whole_number(), default=0, help="seed of simulated rigs")
     gui.add_argument("--runs-dir", default=None, help="where run folders are created "
-                     "(default: the last session's, else runs)")
+                     "(default: the last session's, else DATA/runs, DATA the data folder, "
+                     "README)")
     gui.set_defaults(func=cmd_gui)

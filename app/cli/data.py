@@ -43,6 +43,12 @@ def cmd_report(args) -> int:
     except MissingDependency as exc:
         print(f"softrig: error: {exc}", file=sys.stderr)
         return EXIT_FAILURE    # a missing optional package: 1, as every command (README)
+    if args.out is None:
+        import time
+
+        from app.services.data_folder import default_folder
+
+        args.out = default_folder("reports") / f"numerics-{time.strftime('%Y%m%d-%H%M%S')}"
     path = write_numerics_report(check_output_dir(args.out, "report folder"))
     print(f"report written: {path}")
     return 0
@@ -368,7 +374,8 @@ def register(sub: Any, add: Callable[..., argparse.ArgumentParser]) -> None:
     report = add(sub, "report", help="reports")
     report_sub = report.add_subparsers(dest="report_command", required=True)
     numerics = add(report_sub, "numerics", help="error against run time, stiff cases")
-    numerics.add_argument("--out", default="reports/numerics")
+    numerics.add_argument("--out", help="report folder (default DATA/reports/numerics-DATE, "
+                                        "DATA the data folder, README)")
     numerics.set_defaults(func=cmd_report)
 
     export = add(sub, "export", help="export a run folder (CSV, or HDF5/NeXus)")

@@ -103,7 +103,9 @@ def register(sub: Any, add: Callable[..., argparse.ArgumentParser]) -> None:
 # ------------------------------------------------------------------ rig commission
 def cmd_rig_commission(args: Any) -> int:
     """``softrig rig commission``; exit 0 all passed, 1 a step failed, 2 bad input."""
+    from app.services.data_folder import default_folder
     from app.services.outputs import check_output_dir
+    from app.services.run_folders import safe_name
     from core.jsonio import write_json
     from rigs import build_rig, describe_rig
 
@@ -122,8 +124,8 @@ def cmd_rig_commission(args: Any) -> int:
         return EXIT_USAGE
     rig = build_rig(args.rig, seed=args.seed)
     now = dt.datetime.now(dt.timezone.utc)
-    out = Path(args.out) if args.out else Path("commissioning") / (
-        f"{rig.name}-{now.strftime('%Y%m%d-%H%M%S')}")
+    out = Path(args.out) if args.out else default_folder("commissioning") / (
+        f"{safe_name(rig.name)}-{now.strftime('%Y%m%d-%H%M%S')}")
     check_output_dir(out, "commissioning folder")
     print(f"commissioning rig {rig.name} ({rig.source}): devices {', '.join(rig.devices)}")
     report = commission(rig, s, set(args.skip))
@@ -140,7 +142,8 @@ def register_commission(rig_sub: Any, add: Callable[..., argparse.ArgumentParser
     p = add(rig_sub, "commission", help="first contact: identity, stage, force sensor, "
                                         "pressure controller; writes a report")
     p.add_argument("rig", help="rig file or built-in simulated rig")
-    p.add_argument("--out", help="report folder (default commissioning/RIG-DATE)")
+    p.add_argument("--out", help="report folder (default DATA/commissioning/RIG-DATE, DATA the "
+                                 "data folder, README)")
     p.add_argument("--skip", nargs="+", default=[], metavar="STEP",
                    help=f"steps to skip: {', '.join(STEPS)}")
     p.add_argument("--noise-time", type=quantity("time", above=0, maximum=MAX_NOISE_TIME),
@@ -264,9 +267,22 @@ def cmd_calibrate_force(args: Any) -> int:
     data = record(points, fit, rig=rig.name, rig_source=rig.source, info=info,
                   previous=previous, settings=settings)
     write_calibration(out, data)
-    print(f"wrote {out}\n  use it: calibration_file = \"{out}\" in [devices.force] of "
-          f"{rig.source}")
+    print(f"wrote {out}\n  use it: {_how_to_use(out, rig.source)}")
     return EXIT_OK
+
+
+def _how_to_use(calibration: Path, rig_source: str) -> str:
+    """How to make a rig use ``calibration``: a line in the rig's own file; a built-in rig's
+    file lies inside the installed package, so it is copied first, never edited."""
+    from rigs import BUILTIN_RIGS, builtin_rig_path
+
+    line = f'calibration_file = "{calibration}" in [devices.force]'
+    builtin = {builtin_rig_path(name).resolve() for name in BUILTIN_RIGS}
+    if Path(rig_source).resolve() in builtin:
+        return (f"{Path(rig_source).name} is a built-in rig (inside the installed package): "
+                f"copy it to a file of your own (cp {rig_source} my-rig.toml), add {line} "
+                f"there and pass --rig my-rig.toml")
+    return f"{line} of {rig_source}"
 
 
 def register_calibrate(sub: Any, add: Callable[..., argparse.ArgumentParser]) -> None:
@@ -298,7 +314,8 @@ def register_calibrate(sub: Any, add: Callable[..., argparse.ArgumentParser]) ->
                        help="refuse above this spread at a repeated load, %% of the largest "
                             "load (default 0.5; > 0, at most 100)")
     force.add_argument("--out", help="calibration file to write (default "
-                                     "~/softrig-data/calibrations/RIG-force-DATE.json)")
+                                     "DATA/calibrations/RIG-force-DATE.json, DATA the data "
+                                     "folder, README)")
     force.add_argument("--force", action="store_true", help="overwrite --out")
     force.add_argument("--simulate-masses", action="store_true",
                        help="simulated rigs only: place each load on the simulated cell")

@@ -30,7 +30,8 @@ def register(sub: Any, add: Callable[..., argparse.ArgumentParser]) -> None:
     sweep.add_argument("--scheduler", help="dask.distributed scheduler address tcp://host:port "
                                            "(refused at once when nothing listens there, "
                                            "after 5 s when it does not answer)")
-    sweep.add_argument("--out", help="sweep folder (default runs/<time>-sweep-<protocol>); "
+    sweep.add_argument("--out", help="sweep folder (default DATA/runs/<time>-sweep-<protocol>, "
+                                     "DATA the data folder, README); "
                                      "an existing sweep folder resumes")
     sweep.add_argument("--seed", type=whole_number(), default=0,
                        help="base seed (point i: seed + i)")
@@ -51,8 +52,9 @@ def register(sub: Any, add: Callable[..., argparse.ArgumentParser]) -> None:
                         help="force noise, e.g. '0.5 mN' (a bare number is in N; default: the "
                              "simulated load cell's noise)")
     design.add_argument("--criterion", choices=("D", "A"), default="D")
-    design.add_argument("--out", default="designed-protocol.toml",
-                        help="protocol file to write (default designed-protocol.toml)")
+    design.add_argument("--out", help="protocol file to write (default "
+                                      "DATA/designs/<time>-<protocol>.toml, DATA the data "
+                                      "folder, README)")
     design.add_argument("--force", action="store_true", help="overwrite --out")
     design.add_argument("--show", type=whole_number(1), default=15, help="candidates to list")
     design.set_defaults(func=cmd_design)
@@ -65,6 +67,7 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     import os
     import signal
 
+    from app.services.data_folder import default_folder
     from app.services.sweep import (
         SweepInterrupted,
         default_jobs,
@@ -73,8 +76,8 @@ def cmd_sweep(args: argparse.Namespace) -> int:
         run_sweep,
     )
 
-    out = Path(args.out) if args.out else \
-        Path("runs") / f"{time.strftime('%Y%m%d-%H%M%S')}-sweep-{Path(args.protocol).stem}"
+    out = Path(args.out) if args.out else default_folder("runs") / (
+        f"{time.strftime('%Y%m%d-%H%M%S')}-sweep-{Path(args.protocol).stem}")
     sweep = plan_sweep(args.protocol, args.rig, vary=args.vary, truth=args.truth,
                        seed=args.seed, out=out, fit=args.fit)
     jobs = default_jobs() if args.jobs is None else args.jobs
@@ -85,6 +88,8 @@ def cmd_sweep(args: argparse.Namespace) -> int:
 
     def progress(done: int, total: int, row: dict, skipped: bool) -> None:
         what = "done earlier" if skipped else f"{row['status']} in {row['wall_time']:.1f} s"
+        if not skipped and "fit_wall_time" in row:
+            what += (f" (run {row['run_wall_time']:.1f} s, fit {row['fit_wall_time']:.1f} s)")
         print(f"  [{done}/{total}] point {row['index']:04d} {what}", flush=True)
 
     def interrupted(signum: int, frame: Any) -> None:
@@ -117,26 +122,31 @@ def cmd_sweep(args: argparse.Namespace) -> int:
 
 def cmd_design(args: argparse.Namespace) -> int:
     import protocols
+    from app.services.data_folder import default_folder
     from app.services.design import FORCE_MARGIN, DesignError, design, design_table
     from app.services.model_source import resolve_model
+    from app.services.outputs import check_output_file
+    from app.services.run_folders import unique_run_folder
     from protocols.engine.limits import force_limit
     from protocols.files import save_toml
-    from rigs import build_rig
+    from rigs import describe_rig, twin_factory
 
-    out = Path(args.out)
-    if out.exists() and not args.force:
-        raise FileExistsError(f"{out} exists: choose another --out or pass --force")
+    out = check_output_file(Path(args.out) if args.out else unique_run_folder(
+        default_folder("designs"), args.protocol, ".toml"), force=args.force,
+        what="protocol file")
     vary: list[str] = []
     for entry in args.vary:
         vary += [entry] if "=" in entry else [v for v in entry.split(",") if v.strip()]
     budget = args.budget
-    rig = build_rig(args.rig)
-    rig.connect()
+    base = protocols.standard(args.protocol)
+    described = describe_rig(args.rig)
+    rig = twin_factory(described)(0)   # a design is a computation: no device is opened, the
+    rig.connect()                      # rig file's settings and limits on its simulated twin
     try:
-        base = protocols.standard(args.protocol)
         choice = resolve_model(args.model, rig.name, rig.settings.sim, base)
         # a simulated load cell states its noise; a real one's is measured (--sigma)
-        sigma = args.sigma if args.sigma is not None else getattr(rig.force, "noise_sd", None)
+        sigma = args.sigma if args.sigma is not None else (
+            getattr(rig.force, "noise_sd", None) if described.simulated else None)
         if sigma is None:
             raise DesignError("give the force noise with --sigma (e.g. '0.5 mN'): the rig's "
                               "force sensor is not simulated")

@@ -14,7 +14,7 @@ from app.cli.errors import EXIT_FAILURE, EXIT_OK
 from app.cli.options import build_rig_with, quantity, step_list, whole_number
 from app.services.outputs import check_output_dir
 from app.services.run_folders import unique_run_folder
-from core.units import SCALE, fmt_value
+from core.units import SCALE, fmt_duration, fmt_value
 
 if TYPE_CHECKING:   # the engine is imported when a run starts: --help stays instant
     from app.services.live_model import FittedLiveModel
@@ -60,8 +60,10 @@ class _Progress:
     """One-line progress bar on stderr from runner events (throttled in wall time); with the
     live model, its adequacy flag ("model inadequate since t = …, residuals N σ")."""
 
-    #: no time estimate before this share of the protocol is done (the first ones mislead)
-    ETA_AFTER = 0.01
+    #: no time estimate before this share of the protocol and this wall time (s) have passed
+    #: since the first progress report: the rate is measured over the protocol itself, never
+    #: over the set-up before it (a contact search, a move to the start), which misled
+    ETA_AFTER, ETA_MIN_WALL = 0.01, 1.0
 
     def __init__(self, protocol: Protocol, stream: TextIO | None = None,
                  live: LiveModel | None = None) -> None:
@@ -70,7 +72,7 @@ class _Progress:
         self.stream = sys.stderr if stream is None else stream   # the stderr of now, not of import
         self.segment = ""
         self._last = 0.0
-        self._wall0 = time.monotonic()
+        self._first: tuple[float, float] | None = None   # (wall time, fraction) of the first
         self.quantity = "F" if protocol.control == "strain" else "P"
         self.unit = "N" if protocol.control == "strain" else "kPa"
 
@@ -79,6 +81,17 @@ class _Progress:
         monitor = getattr(self.live, "adequacy", None)
         text = monitor.message() if monitor is not None else ""
         return f"  {text}" if text else ""
+
+    def _eta(self, now: float, frac: float) -> str:
+        """The time left, from the pace since the first progress report; "…" until that
+        pace is measured over :data:`ETA_AFTER` of the protocol and :data:`ETA_MIN_WALL` s."""
+        if self._first is None:
+            self._first = (now, frac)
+        wall0, frac0 = self._first
+        done, spent = frac - frac0, now - wall0
+        if done < self.ETA_AFTER or spent < self.ETA_MIN_WALL:
+            return "   … s"
+        return fmt_duration(spent * (1 - frac) / done).rjust(8)
 
     def handle(self, event: Event) -> None:
         from protocols.engine.events import (
@@ -104,9 +117,7 @@ class _Progress:
                 return
             self._last = now
             frac = event.fraction
-            wall = now - self._wall0
-            eta = (f"{wall * (1 - frac) / frac:6.1f} s" if frac >= self.ETA_AFTER
-                   else "   … s")
+            eta = self._eta(now, frac)
             value = event.value * SCALE[self.unit]
             bar = "#" * int(30 * frac) + "-" * (30 - int(30 * frac))
             self.stream.write(f"\r[{bar}] {100 * frac:5.1f}%  t={event.elapsed:8.0f} s  "
@@ -134,11 +145,15 @@ def _acquire_override(proto: Protocol, args: argparse.Namespace) -> dict[str, An
 
 
 def _default_out(protocol_name: str) -> Path:
-    return unique_run_folder("runs", protocol_name)
+    """A new run folder in the data folder's ``runs`` (:mod:`app.services.data_folder`)."""
+    from app.services.data_folder import default_folder
+
+    return unique_run_folder(default_folder("runs"), protocol_name)
 
 
 def cmd_run(args: argparse.Namespace) -> int:
     """``softrig run``: a protocol on a rig (or, with --dry-run, on its simulated twin)."""
+    from app.services.data_folder import data_folder
     from drivers.clock import VirtualClock
 
     proto = _load_protocol(args.protocol, args.set)
@@ -148,7 +163,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         out = check_output_dir(Path(args.out) if args.out else _default_out(proto.name),
                                "run folder")
     runs_dir = out.parent if out is not None else (Path(args.out).parent if args.out
-                                                   else Path("runs"))
+                                                   else data_folder() / "runs")
     rig = build_rig_with(args.rig, _acquire_override(proto, args), seed=args.seed,
                          option=f"--acquire-rate {args.acquire_rate or 0:g} S/s")
     if args.realtime and isinstance(rig.clock, VirtualClock):
@@ -337,7 +352,9 @@ def register(sub: Any, add: Callable[..., argparse.ArgumentParser]) -> None:
     run = add(sub, "run", help="run a protocol on a rig (simulated rigs in virtual time)")
     run.add_argument("protocol", help="p1..p8, a protocol .toml file or a .py with protocol()")
     run.add_argument("--rig", default="sim-3d", help="sim-3d, sim-2d, sim-3d-serial or a .toml")
-    run.add_argument("--out", help="run folder (default runs/<time>-<protocol>)")
+    run.add_argument("--out", help="run folder (default DATA/runs/<time>-<protocol>, DATA the "
+                                   "data folder: $SOFTRIG_DATA, else the platform's user "
+                                   "data folder, README)")
     run.add_argument("--realtime", action="store_true", help="simulated rigs: real-time pace")
     run.add_argument("--dry-run", action="store_true", help="predict on the simulated twin only")
     run.add_argument("--set", action="append", metavar="KEY=VALUE",
@@ -372,7 +389,7 @@ def register(sub: Any, add: Callable[..., argparse.ArgumentParser]) -> None:
     rerun = add(sub, "rerun", help="run a recorded run's protocol again")
     rerun.add_argument("run_dir")
     rerun.add_argument("--rig", help="rig (default: the recorded rig configuration)")
-    rerun.add_argument("--out")
+    rerun.add_argument("--out", help="run folder (default DATA/runs/<time>-<protocol>)")
     rerun.add_argument("--seed", type=whole_number())
     rerun.add_argument("--no-figure", action="store_true")
     rerun.add_argument("--model", metavar="SOURCE", help="as for run")

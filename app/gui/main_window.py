@@ -130,7 +130,10 @@ class MainWindow(QtWidgets.QMainWindow):
         self.settings = settings if settings is not None else QtCore.QSettings(
             "softrig", "softrig-gui")
         rig = rig if rig is not None else self.settings.value("rig", "sim-3d")
-        runs_dir = runs_dir if runs_dir is not None else self.settings.value("runs_dir", "runs")
+        if runs_dir is None:        # the last session's, else the data folder's (README)
+            from app.services.data_folder import data_folder
+
+            runs_dir = self.settings.value("runs_dir", str(data_folder() / "runs"))
         #: the run folder the File menu acts on (the run shown: last run or from history)
         self.shown_folder: Path | None = None
         #: notifications shown (end of a run, limit trips), newest last

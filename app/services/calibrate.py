@@ -312,9 +312,14 @@ def record(points: Sequence[Point], fit: Fit, *, rig: str, rig_source: str,
 
 
 def default_path(rig: str, now: dt.datetime | None = None) -> Path:
+    """``DATA/calibrations/RIG-force-DATE.json`` in the data folder
+    (:mod:`app.services.data_folder`; the sub-folder created when missing)."""
+    from .data_folder import default_folder
+    from .run_folders import safe_name
+
     now = now or dt.datetime.now(dt.timezone.utc)
-    return (Path("~/softrig-data/calibrations").expanduser()
-            / f"{rig}-force-{now.strftime('%Y%m%d-%H%M%S')}.json")
+    name = f"{safe_name(rig)}-force-{now.strftime('%Y%m%d-%H%M%S')}.json"
+    return default_folder("calibrations") / name
 
 
 __all__ = ["Load", "Point", "Fit", "parse_load", "measure", "fit_points", "problems",

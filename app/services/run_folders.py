@@ -20,13 +20,13 @@ def safe_name(name: str, fallback: str = "run") -> str:
     return cleaned[:80] or fallback
 
 
-def unique_run_folder(base: str | Path, protocol_name: str) -> Path:
-    """``base/<date-time>-<protocol>`` that does not exist yet (``-1``, ``-2``… appended); the
-    protocol's name is made safe (:func:`safe_name`), so the folder is always inside
-    ``base``."""
+def unique_run_folder(base: str | Path, protocol_name: str, suffix: str = "") -> Path:
+    """``base/<date-time>-<protocol><suffix>`` that does not exist yet (``-1``, ``-2``…
+    appended before ``suffix``, e.g. ``".toml"`` for a file); the protocol's name is made
+    safe (:func:`safe_name`), so the path is always inside ``base``."""
     stamp = time.strftime("%Y%m%d-%H%M%S")
     first = Path(base) / f"{stamp}-{safe_name(protocol_name, 'protocol')}"
-    out, i = first, 1
+    out, i = Path(f"{first}{suffix}"), 1
     while out.exists():
-        out, i = Path(f"{first}-{i}"), i + 1
+        out, i = Path(f"{first}-{i}{suffix}"), i + 1
     return out

@@ -163,7 +163,9 @@ def run_point(spec: PointSpec) -> dict:
     """Run one point (in whatever process the executor chose) and return its result row.
 
     The row holds the point's index, settings, truth, status, reason, the run summary and,
-    with ``fit``, the fitted parameters with standard errors and the fit's RMS. Written to
+    with ``fit``, the fitted parameters with standard errors and the fit's RMS; the wall times
+    (s) of the run (``run_wall_time``), of the fit (``fit_wall_time``) and of the whole point
+    (``wall_time``). Written to
     ``<folder>/point.json`` before returning.
     """
     import protocols
@@ -186,9 +188,12 @@ def run_point(spec: PointSpec) -> dict:
                            "settings": dict(spec.settings), "truth": dict(spec.truth),
                            "status": result.status.value, "reason": result.reason,
                            "run": str(folder / "run"), **summary,
-                           "wall_time": time.perf_counter() - t0}
+                           "run_wall_time": time.perf_counter() - t0}
     if spec.fit and result.status == "completed":
+        t_fit = time.perf_counter()
         row.update(_fit_row(spec.fit, folder / "run"))
+        row["fit_wall_time"] = time.perf_counter() - t_fit
+    row["wall_time"] = time.perf_counter() - t0     # the whole point: its run and its fit
     write_json(folder / "point.json", row)
     return row
 

@@ -171,7 +171,14 @@ def _fit_model(model, runs, *, fixed, bounds, p0, multistart, target, weights, s
                      + " N (5 noise σ̂) taken as 0")
     if model not in ("sdves", "plm"):
         notes.append("classic model sees the compression max(u, 0)")
-    notes.append("no decimation: every sample enters the fit")
+    reduced = [tr for tr in traces if ((getattr(tr, "meta", None) or {}).get("reduction")
+                                       or {}).get("block", 1) > 1]
+    if reduced:     # the reader averaged blocks of samples: the fit sees the means
+        notes.append("every point of the traces enters the fit; those of "
+                     + ", ".join(tr.name for tr in reduced) + " are block means (the reader's "
+                     "note), so RSS and RMS are of the means, not of single samples")
+    else:
+        notes.append("no decimation: every sample enters the fit")
 
     # ---- starts
     start_given = {k: float(v) for k, v in p0.items() if k not in fixed}
