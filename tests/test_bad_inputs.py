@@ -9,6 +9,7 @@ Classes (the ``kind`` of a case):
     source   a name or path that is not there (file, folder, preset, protocol); exit 2
     refuse   accepted before although wrong (issue 25): now refused naming both sides
     bounded  work beyond a documented maximum, or input that cannot be given (closed stdin)
+    output   an output location that cannot be (a loop of symbolic links): named, exit 2
 
 The table runs as in-process ``main([...])`` calls (speed); a handful run as subprocesses
 for the exit-code path of the console command.
@@ -339,7 +340,24 @@ BOUNDED: list[Case] = [
          r"--scheduler tcp://127.0.0.1:99999: expected tcp://HOST:PORT"),
 ]
 
-CASES = GENERATED + HAND + REFUSE + BOUNDED
+# ------------------------------------------------------------------ output locations
+LOOP = r"{what} .*loop/a(/\w+)?: .*loop/a is a symbolic link that leads nowhere \(a loop of links"
+OUTPUTS: list[Case] = [
+    Case("output", argv, 2, LOOP.replace("{what}", what))
+    for what, argv in (
+        ("run folder", RUN + ("--out", "{files}/loop/a")),
+        ("run folder", RUN + ("--out", "{files}/loop/a/run")),
+        ("run folder", ("rerun", "{run}", "--out", "{files}/loop/a")),
+        ("protocol file", DESIGN + ("--out", "{files}/loop/a")),
+        ("CSV file", ("export", "{run}", "--csv", "--output", "{files}/loop/a")),
+        ("fit output folder", ("fit", "{run}", "--out", "{files}/loop/a")),
+        ("analysis output folder", ("analyze", "{run}", "--out", "{files}/loop/a")),
+        ("calibration file", CALIBRATE + ("--out", "{files}/loop/a")),
+        ("commissioning folder", ("rig", "commission", "sim-3d", "--out", "{files}/loop/a")),
+        ("report folder", ("report", "numerics", "--out", "{files}/loop/a")),
+        ("sweep folder", ("sweep", "p1", "--out", "{files}/loop/a")))]
+
+CASES = GENERATED + HAND + REFUSE + BOUNDED + OUTPUTS
 
 RIG_HEAD = 'name = "bad"\n[clock]\ntype = "virtual"\n'
 DEVICES = '[devices.stage]\nbackend = "sim"\n[devices.force]\nbackend = "sim"\n'
@@ -373,6 +391,9 @@ def bad_files(tmp_path_factory) -> Path:
     folder = tmp_path_factory.mktemp("bad-files")
     for name, text in FILES.items():
         (folder / name).write_text(text)
+    (folder / "loop").mkdir()
+    (folder / "loop" / "a").symlink_to("b")       # a → b → a: a loop of links
+    (folder / "loop" / "b").symlink_to("a")
     return folder
 
 
@@ -518,3 +539,14 @@ def test_readme_states_the_exit_codes_the_code_uses():
     assert re.search(r"`1` failure at run time \([^)]*missing optional package", readme)
     assert "`2` bad input or usage" in readme
     assert (errors.EXIT_OK, errors.EXIT_FAILURE, errors.EXIT_USAGE) == (0, 1, 2)
+
+
+def test_commissioning_an_unreferenced_axis_names_the_cause(tmp_path, capsys):
+    """--skip stage-reference leaves the axis unreferenced: the move step says so (it said
+    "no room for a 0.5 mm move inside the travel window")."""
+    code = main(["rig", "commission", "sim-3d", "--skip", "stage-reference", "--out",
+                 str(tmp_path / "c")])
+    out = capsys.readouterr().out
+    assert code == 1 and "no room" not in out
+    assert "stage-move: FAILED: the axis is not referenced, so its position means nothing: " \
+           "do not skip stage-reference" in out

@@ -40,6 +40,8 @@ def describe_error(exc: BaseException, rig: str | None = None) -> tuple[int, str
     if isinstance(exc, (FileNotFoundError, NotADirectoryError, IsADirectoryError,
                         FileExistsError)):
         return EXIT_USAGE, _os_message(exc) if exc.filename else str(exc)
+    if isinstance(exc, OSError) and exc.errno in (errno.ELOOP, errno.ENAMETOOLONG):
+        return EXIT_USAGE, _os_message(exc)       # a path that cannot be: bad input
     if isinstance(exc, OSError):
         return EXIT_FAILURE, _os_message(exc)
     if isinstance(exc, KeyError):

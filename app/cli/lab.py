@@ -68,6 +68,7 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     import signal
 
     from app.services.data_folder import default_folder
+    from app.services.outputs import check_output_dir
     from app.services.sweep import (
         SweepInterrupted,
         default_jobs,
@@ -76,8 +77,8 @@ def cmd_sweep(args: argparse.Namespace) -> int:
         run_sweep,
     )
 
-    out = Path(args.out) if args.out else default_folder("runs") / (
-        f"{time.strftime('%Y%m%d-%H%M%S')}-sweep-{Path(args.protocol).stem}")
+    out = check_output_dir(Path(args.out) if args.out else default_folder("runs") / (
+        f"{time.strftime('%Y%m%d-%H%M%S')}-sweep-{Path(args.protocol).stem}"), "sweep folder")
     sweep = plan_sweep(args.protocol, args.rig, vary=args.vary, truth=args.truth,
                        seed=args.seed, out=out, fit=args.fit)
     jobs = default_jobs() if args.jobs is None else args.jobs

@@ -16,9 +16,16 @@ class OutputError(ValueError):
     """An output location that cannot be used (the message names it and what to do)."""
 
 
-def _existing_ancestor(path: Path) -> Path:
+def _existing_ancestor(path: Path, what: str = "output", shown: Path | None = None) -> Path:
+    """The nearest existing folder or file on the way up from ``path``. Raises OutputError
+    for a symbolic link on the way that leads nowhere (a loop, a missing target): the
+    folder could never be created through it."""
     p = path.absolute()
     while not p.exists():
+        if p.is_symlink():
+            raise OutputError(f"{what} {shown or path}: {p} is a symbolic link that leads "
+                              f"nowhere (a loop of links or a missing target); choose "
+                              f"another location")
         if p.parent == p:
             break
         p = p.parent
@@ -46,7 +53,7 @@ def check_output_dir(path: str | Path, what: str = "output folder",
             raise OutputError(f"{what} {path} already exists and is not empty; choose a new "
                               f"folder")
         return path
-    _writable_folder(_existing_ancestor(path), what, path)
+    _writable_folder(_existing_ancestor(path, what), what, path)
     return path
 
 
@@ -58,9 +65,10 @@ def check_output_file(path: str | Path, force: bool = False, what: str = "output
         raise OutputError(f"{what} {path} is a folder; give a file name")
     if path.exists() and not force:
         raise OutputError(f"{what} {path} already exists; use --force to overwrite it")
+    _existing_ancestor(path, what)          # a link that leads nowhere is refused by name
     parent = path.absolute().parent
     if not parent.exists():
-        anc = _existing_ancestor(parent)
+        anc = _existing_ancestor(parent, what, path)
         if not anc.is_dir():
             raise OutputError(f"{what} {path}: {anc} is a file, not a folder")
         raise OutputError(f"{what} {path}: folder {parent} does not exist; create it first")
