@@ -331,6 +331,9 @@ BOUNDED: list[Case] = [
                      "--points", "100 g"), 2, r"standard input is closed, so nobody can answer "
                                               r"'place 100 g \(0.98067 N\) on the cell",
          stdin="\n"),
+    *[Case("bounded", ("run", "p1", "--set", f"hold={hold}", "--dry-run"), 2,
+           r"--dry-run: p1 lasts .*, [\d.e+]+ samples at 100 S/s on the simulated twin, more "
+           r"than the maximum 2e\+07") for hold in ("1e9", "60 h")],
     Case("bounded", SWEEP + ("--scheduler", "tcp://127.0.0.1:{port}"), 2,
          r"--scheduler tcp://127.0.0.1:\d+: no dask scheduler there \(connection refused\); "
          r"start one"),

@@ -275,10 +275,25 @@ def _quantity_unit(control: str) -> tuple[str, str, int]:
     return ("force", "N", 6) if control == "strain" else ("strain", "%", 4)
 
 
+#: the most samples a dry run simulates: Protocol 2, the longest standard one, is 5.6·10⁶ on
+#: sim-3d (Protocol 1's 3·10⁵ took 5 s on the 2-core development machine, so this bound is
+#: some minutes); a longer protocol is refused with the figure, never simulated silently
+MAX_DRY_RUN_SAMPLES = 2e7
+
+
 def _dry_run(proto: Protocol, rig: Rig, options: RunOptions) -> int:
-    """Predict ``proto`` on ``rig``'s simulated twin and print it."""
+    """Predict ``proto`` on ``rig``'s simulated twin and print it. Raises ValueError (exit 2)
+    when the twin would simulate more than :data:`MAX_DRY_RUN_SAMPLES` samples."""
     from protocols.engine import dry_run
     from rigs import twin_factory
+
+    rate = max((float(getattr(d, "rate", 0.0) or 0.0) for d in rig.devices.values()),
+               default=0.0)
+    if proto.duration * rate > MAX_DRY_RUN_SAMPLES:
+        raise ValueError(f"--dry-run: {proto.name} lasts {fmt_duration(proto.duration)}, "
+                         f"{proto.duration * rate:.3g} samples at {rate:g} S/s on the "
+                         f"simulated twin, more than the maximum {MAX_DRY_RUN_SAMPLES:g} (some "
+                         f"minutes of simulation); shorten the protocol (--set) to predict it")
 
     pred = dry_run(proto, options, twin_factory=twin_factory(rig))
     key, unit, digits = _quantity_unit(proto.control)
