@@ -216,9 +216,10 @@ class RunFile:
 
     @property
     def status(self) -> str:
-        """The final status, or "interrupted" when the run never wrote one."""
+        """The final status, or "running" when the run never wrote one (cut off by
+        ``kill -9``, a crash or a power loss: :class:`protocols.engine.RunStatus`)."""
         status = self.metadata.get("status", "running")
-        return status if status in FINAL_STATUSES else "interrupted"
+        return status if status in FINAL_STATUSES else "running"
 
     @property
     def warnings(self) -> list[str]:
@@ -398,7 +399,8 @@ def open_run(folder: str | Path) -> RunFile:
     """Open and check a run folder (also an interrupted one); reads no data.
 
     Raises RunFileError (a ValueError) naming the file for a folder that is not a run or is
-    damaged beyond reading; everything else is a warning in :attr:`RunFile.warnings`."""
+    damaged beyond reading, and naming both lists when metadata.json's columns disagree with
+    data.bin's header; everything else is a warning in :attr:`RunFile.warnings`."""
     folder = Path(folder)
     if not folder.is_dir():
         raise RunFileError(f"run folder {folder} does not exist" if not folder.exists()
@@ -416,14 +418,16 @@ def open_run(folder: str | Path) -> RunFile:
     meta_cols = metadata.get("columns")
     if isinstance(meta_cols, list):
         meta_names = [c.get("name") if isinstance(c, dict) else c for c in meta_cols]
-        if meta_names != names:
-            notes.append(f"{folder}: metadata.json lists columns {meta_names} but data.bin's "
-                         f"header {names}: the header is used")
+        if meta_names != names:     # which one lies is unknown: rows would be misread
+            raise RunFileError(f"{folder}: metadata.json lists the columns {meta_names} but "
+                               f"data.bin's header {names}: the folder contradicts itself and "
+                               f"its rows cannot be read safely (restore the original files)")
     status = metadata["status"]
     if status != "completed":
         reason = metadata.get("reason") or ""
-        what = ("interrupted: it never recorded a final status" if status not in
-                FINAL_STATUSES else "not completed")
+        what = ("it never recorded an end: cut off by kill -9, a crash or a power loss; "
+                "the data up to the last block are kept" if status not in FINAL_STATUSES
+                else "not completed")
         notes.append(f"{folder.name}: status {status!r} ({what})"
                      + (f", reason: {reason}" if reason else ""))
     return RunFile(folder=folder, metadata=metadata, header=header, columns=list(names),

@@ -5,6 +5,7 @@ import argparse
 import sys
 from typing import Any, Callable
 
+from app.cli.errors import EXIT_FAILURE
 from app.cli.options import whole_number
 
 
@@ -53,13 +54,13 @@ def cmd_gui(args) -> int:
     except ImportError as exc:
         print(f"softrig: error: the GUI needs PyQt6 and pyqtgraph (pip install "
               f"'softrig[gui]'): {exc}", file=sys.stderr)
-        return 2
+        return EXIT_FAILURE    # a missing optional package: 1, as every command (README)
     from app.gui.qt_check import qt_start_problem
 
     problem = qt_start_problem()
     if problem:
         print(f"softrig: error: {problem}", file=sys.stderr)
-        return 2
+        return EXIT_FAILURE
     import signal
 
     from app.gui import run_app
@@ -86,5 +87,6 @@ def register(sub: Any, add: Callable[..., argparse.ArgumentParser]) -> None:
                      "(default: the last session's rig, else sim-3d)")
     gui.add_argument("--seed", type=whole_number(), default=0, help="seed of simulated rigs")
     gui.add_argument("--runs-dir", default=None, help="where run folders are created "
-                     "(default: the last session's, else runs)")
+                     "(default: the last session's, else DATA/runs, DATA the data folder, "
+                     "README)")
     gui.set_defaults(func=cmd_gui)

@@ -8,6 +8,7 @@ import sys
 from pathlib import Path
 from typing import Any, Callable
 
+from app.cli.errors import EXIT_FAILURE
 from app.cli.options import whole_number
 from app.services.outputs import check_output_dir, check_output_file
 
@@ -40,8 +41,14 @@ def cmd_report(args) -> int:
     try:
         from app.services.reports.numerics import write_numerics_report
     except MissingDependency as exc:
-        print(f"softrig report numerics: {exc}", file=sys.stderr)
-        return 2
+        print(f"softrig: error: {exc}", file=sys.stderr)
+        return EXIT_FAILURE    # a missing optional package: 1, as every command (README)
+    if args.out is None:
+        import time
+
+        from app.services.data_folder import default_folder
+
+        args.out = default_folder("reports") / f"numerics-{time.strftime('%Y%m%d-%H%M%S')}"
     path = write_numerics_report(check_output_dir(args.out, "report folder"))
     print(f"report written: {path}")
     return 0
@@ -128,6 +135,7 @@ def cmd_fit(args) -> int:
                            f"{', '.join(names)}")
     from rundata.runfile import open_run
 
+    _check_distinct(args.run_dirs, list(args.validate_on or []))
     for path in args.run_dirs + list(args.validate_on or []):
         open_run(path)   # every folder readable before any fit is computed
     out_folders = [Path(args.out)] if args.out else [Path(p) for p in args.run_dirs]
@@ -252,6 +260,24 @@ def _cross_validation(names: list, traces: list, kwargs: dict) -> None:
           "fit's total band (1: the band is right)")
 
 
+def _check_distinct(fitted: list[str], validation: list[str]) -> None:
+    """Each run once: a run fitted twice counts its samples twice (a joint fit's standard
+    errors shrink by √2; cross-validation predicts it from itself), and a fitted run among
+    the --validate-on runs is no validation. Raises FitError naming both places."""
+    from models.fit import FitError
+
+    seen: dict[Path, str] = {}
+    for where, paths in (("RUN_DIR", fitted), ("--validate-on", validation)):
+        for text in paths:
+            key = Path(text).resolve()
+            if key in seen:
+                raise FitError(f"{text} ({where}) is the run {seen[key]} given again: each "
+                               f"run may be given once (a run counted twice shrinks the "
+                               f"standard errors by √2, and validating on a fitted run is "
+                               f"no validation)")
+            seen[key] = f"{text} ({where})"
+
+
 def _check_joint(traces) -> None:
     """One parameter set for several runs needs runs of one kind (all 3D strain-controlled
     or all 2D stress-controlled)."""
@@ -348,7 +374,8 @@ def register(sub: Any, add: Callable[..., argparse.ArgumentParser]) -> None:
     report = add(sub, "report", help="reports")
     report_sub = report.add_subparsers(dest="report_command", required=True)
     numerics = add(report_sub, "numerics", help="error against run time, stiff cases")
-    numerics.add_argument("--out", default="reports/numerics")
+    numerics.add_argument("--out", help="report folder (default DATA/reports/numerics-DATE, "
+                                        "DATA the data folder, README)")
     numerics.set_defaults(func=cmd_report)
 
     export = add(sub, "export", help="export a run folder (CSV, or HDF5/NeXus)")

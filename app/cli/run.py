@@ -11,10 +11,10 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any, Callable, TextIO
 
 from app.cli.errors import EXIT_FAILURE, EXIT_OK
-from app.cli.options import whole_number
+from app.cli.options import build_rig_with, quantity, step_list, whole_number
 from app.services.outputs import check_output_dir
 from app.services.run_folders import unique_run_folder
-from core.units import SCALE, fmt_value
+from core.units import SCALE, fmt_duration, fmt_value
 
 if TYPE_CHECKING:   # the engine is imported when a run starts: --help stays instant
     from app.services.live_model import FittedLiveModel
@@ -30,35 +30,40 @@ def _fmt_si(value: float, unit: str, digits: int = 6) -> str:
     return fmt_value(value, unit, digits, missing=None)
 
 
-def _parse_sets(pairs: list[str]) -> dict:
+def _load_protocol(source: str, pairs: list[str] | None) -> Protocol:
+    """The protocol ``source`` with the ``--set KEY=VALUE`` overrides ``pairs``; a refused
+    value is named as the option's (``--set rate: …``). Raises ValueError/ProtocolError."""
+    from protocols.files import load_protocol_with
     from protocols.quantities import parse_override
 
-    out = {}
+    out: dict[str, Any] = {}
     for pair in pairs or []:
         if "=" not in pair:
             raise ValueError(f"--set expects key=value, got {pair!r}")
-        key, value = pair.split("=", 1)
-        out[key.strip()] = parse_override(key.strip(), value.strip())
-    return out
+        key, value = (s.strip() for s in pair.split("=", 1))
+        out[key] = parse_override(f"--set {key}", value)
+    return load_protocol_with(source, out, option="--set")
 
 
-def _parse_segments(text: str | None) -> tuple[int, ...]:
-    """--full-rate-segments "0,2,5" → (0, 2, 5)."""
-    if not text:
-        return ()
-    try:
-        return tuple(int(s) for s in text.split(",") if s.strip())
-    except ValueError:
-        raise SystemExit(f"--full-rate-segments expects step indices like 0,2,5, got "
-                         f"{text!r}") from None
+def _check_segments(segments: tuple[int, ...], proto: Protocol) -> tuple[int, ...]:
+    """--full-rate-segments against the protocol's steps (0 … steps − 1), before any rig is
+    built. Raises ValueError naming the option, the indices and the protocol's step count."""
+    beyond = [i for i in segments if i >= len(proto.steps)]
+    if beyond:
+        raise ValueError(f"--full-rate-segments: step {', '.join(map(str, beyond))} is not a "
+                         f"step of {proto.name}, which has {len(proto.steps)} steps "
+                         f"(0 … {len(proto.steps) - 1}; `softrig protocols show` lists them)")
+    return segments
 
 
 class _Progress:
     """One-line progress bar on stderr from runner events (throttled in wall time); with the
     live model, its adequacy flag ("model inadequate since t = …, residuals N σ")."""
 
-    #: no time estimate before this share of the protocol is done (the first ones mislead)
-    ETA_AFTER = 0.01
+    #: no time estimate before this share of the protocol and this wall time (s) have passed
+    #: since the first progress report: the rate is measured over the protocol itself, never
+    #: over the set-up before it (a contact search, a move to the start), which misled
+    ETA_AFTER, ETA_MIN_WALL = 0.01, 1.0
 
     def __init__(self, protocol: Protocol, stream: TextIO | None = None,
                  live: LiveModel | None = None) -> None:
@@ -67,7 +72,7 @@ class _Progress:
         self.stream = sys.stderr if stream is None else stream   # the stderr of now, not of import
         self.segment = ""
         self._last = 0.0
-        self._wall0 = time.monotonic()
+        self._first: tuple[float, float] | None = None   # (wall time, fraction) of the first
         self.quantity = "F" if protocol.control == "strain" else "P"
         self.unit = "N" if protocol.control == "strain" else "kPa"
 
@@ -76,6 +81,17 @@ class _Progress:
         monitor = getattr(self.live, "adequacy", None)
         text = monitor.message() if monitor is not None else ""
         return f"  {text}" if text else ""
+
+    def _eta(self, now: float, frac: float) -> str:
+        """The time left, from the pace since the first progress report; "…" until that
+        pace is measured over :data:`ETA_AFTER` of the protocol and :data:`ETA_MIN_WALL` s."""
+        if self._first is None:
+            self._first = (now, frac)
+        wall0, frac0 = self._first
+        done, spent = frac - frac0, now - wall0
+        if done < self.ETA_AFTER or spent < self.ETA_MIN_WALL:
+            return "   … s"
+        return fmt_duration(spent * (1 - frac) / done).rjust(8)
 
     def handle(self, event: Event) -> None:
         from protocols.engine.events import (
@@ -101,9 +117,7 @@ class _Progress:
                 return
             self._last = now
             frac = event.fraction
-            wall = now - self._wall0
-            eta = (f"{wall * (1 - frac) / frac:6.1f} s" if frac >= self.ETA_AFTER
-                   else "   … s")
+            eta = self._eta(now, frac)
             value = event.value * SCALE[self.unit]
             bar = "#" * int(30 * frac) + "-" * (30 - int(30 * frac))
             self.stream.write(f"\r[{bar}] {100 * frac:5.1f}%  t={event.elapsed:8.0f} s  "
@@ -131,29 +145,31 @@ def _acquire_override(proto: Protocol, args: argparse.Namespace) -> dict[str, An
 
 
 def _default_out(protocol_name: str) -> Path:
-    return unique_run_folder("runs", protocol_name)
+    """A new run folder in the data folder's ``runs`` (:mod:`app.services.data_folder`)."""
+    from app.services.data_folder import default_folder
+
+    return unique_run_folder(default_folder("runs"), protocol_name)
 
 
 def cmd_run(args: argparse.Namespace) -> int:
     """``softrig run``: a protocol on a rig (or, with --dry-run, on its simulated twin)."""
-    import protocols
+    from app.services.data_folder import data_folder
     from drivers.clock import VirtualClock
-    from rigs import build_rig
 
-    proto = protocols.load_protocol(args.protocol, **_parse_sets(args.set))
-    every = None if args.live_fit is None else _live_fit_every(args.live_fit)  # before any I/O
-    segments = _parse_segments(args.full_rate_segments)
+    proto = _load_protocol(args.protocol, args.set)
+    segments = _check_segments(args.full_rate_segments or (), proto)   # before any I/O
     out = None
     if not args.dry_run:  # before anything connects: the folder must be writable
         out = check_output_dir(Path(args.out) if args.out else _default_out(proto.name),
                                "run folder")
     runs_dir = out.parent if out is not None else (Path(args.out).parent if args.out
-                                                   else Path("runs"))
-    rig = build_rig(args.rig, seed=args.seed, overrides=_acquire_override(proto, args))
+                                                   else data_folder() / "runs")
+    rig = build_rig_with(args.rig, _acquire_override(proto, args), seed=args.seed,
+                         option=f"--acquire-rate {args.acquire_rate or 0:g} S/s")
     if args.realtime and isinstance(rig.clock, VirtualClock):
         rig.clock.speed = 1.0
     return _run_on(rig, proto, args, out=out, runs_dir=runs_dir, seed=args.seed,
-                   metadata={"protocol_source": proto.source()}, live_fit_every=every,
+                   metadata={"protocol_source": proto.source()}, live_fit_every=args.live_fit,
                    find_contact=args.find_contact, record_rate=args.record_rate,
                    full_rate_segments=segments, dry_run=args.dry_run)
 
@@ -254,25 +270,30 @@ def _live_model(source: str | None, rig: Rig, proto: Protocol,
                            protocol=proto)
 
 
-def _live_fit_every(text: str) -> float:
-    from core.units import parse_quantity
-
-    every = parse_quantity(text if any(c.isalpha() for c in text) else f"{text} s", "time",
-                           name="--live-fit")
-    if not every > 0:
-        raise ValueError(f"--live-fit must be a positive time (e.g. 30s, 2min), got {text!r}")
-    return every
-
-
 def _quantity_unit(control: str) -> tuple[str, str, int]:
     """(what peak/final/minimum are of, its display unit, digits) for a control mode."""
     return ("force", "N", 6) if control == "strain" else ("strain", "%", 4)
 
 
+#: the most samples a dry run simulates: Protocol 2, the longest standard one, is 5.6·10⁶ on
+#: sim-3d (Protocol 1's 3·10⁵ took 5 s on the 2-core development machine, so this bound is
+#: some minutes); a longer protocol is refused with the figure, never simulated silently
+MAX_DRY_RUN_SAMPLES = 2e7
+
+
 def _dry_run(proto: Protocol, rig: Rig, options: RunOptions) -> int:
-    """Predict ``proto`` on ``rig``'s simulated twin and print it."""
+    """Predict ``proto`` on ``rig``'s simulated twin and print it. Raises ValueError (exit 2)
+    when the twin would simulate more than :data:`MAX_DRY_RUN_SAMPLES` samples."""
     from protocols.engine import dry_run
     from rigs import twin_factory
+
+    rate = max((float(getattr(d, "rate", 0.0) or 0.0) for d in rig.devices.values()),
+               default=0.0)
+    if proto.duration * rate > MAX_DRY_RUN_SAMPLES:
+        raise ValueError(f"--dry-run: {proto.name} lasts {fmt_duration(proto.duration)}, "
+                         f"{proto.duration * rate:.3g} samples at {rate:g} S/s on the "
+                         f"simulated twin, more than the maximum {MAX_DRY_RUN_SAMPLES:g} (some "
+                         f"minutes of simulation); shorten the protocol (--set) to predict it")
 
     pred = dry_run(proto, options, twin_factory=twin_factory(rig))
     key, unit, digits = _quantity_unit(proto.control)
@@ -346,23 +367,25 @@ def register(sub: Any, add: Callable[..., argparse.ArgumentParser]) -> None:
     run = add(sub, "run", help="run a protocol on a rig (simulated rigs in virtual time)")
     run.add_argument("protocol", help="p1..p8, a protocol .toml file or a .py with protocol()")
     run.add_argument("--rig", default="sim-3d", help="sim-3d, sim-2d, sim-3d-serial or a .toml")
-    run.add_argument("--out", help="run folder (default runs/<time>-<protocol>)")
+    run.add_argument("--out", help="run folder (default DATA/runs/<time>-<protocol>, DATA the "
+                                   "data folder: $SOFTRIG_DATA, else the platform's user "
+                                   "data folder, README)")
     run.add_argument("--realtime", action="store_true", help="simulated rigs: real-time pace")
     run.add_argument("--dry-run", action="store_true", help="predict on the simulated twin only")
     run.add_argument("--set", action="append", metavar="KEY=VALUE",
                      help="protocol parameter override, e.g. rate=2e-3 or 'hold=500 s'")
     run.add_argument("--seed", type=whole_number(), default=0)
     run.add_argument("--find-contact", action="store_true", help="find the contact first")
-    run.add_argument("--acquire-rate", type=float, metavar="S/s",
+    run.add_argument("--acquire-rate", type=quantity("frequency", above=0), metavar="S/s",
                      help="acquire the force (strain control) or the pressure (stress "
                           "control) at this rate (default: the rig file's [devices.force] or "
                           "[devices.pressure] rate)")
-    run.add_argument("--record-rate", type=float, metavar="S/s",
+    run.add_argument("--record-rate", type=quantity("frequency", above=0), metavar="S/s",
                      help="record the force (strain control) or the pressure (stress "
                           "control) at this rate, each row the mean (with std, min, max) of "
                           "the full-rate samples (default: the rig file's [experiment] "
                           "record_rate, else every sample)")
-    run.add_argument("--full-rate-segments", metavar="I,J,…",
+    run.add_argument("--full-rate-segments", type=step_list, metavar="I,J,…",
                      help="with --record-rate: also keep these protocol steps' full-rate "
                           "samples in fullrate.bin")
     run.add_argument("--no-figure", action="store_true")
@@ -372,15 +395,16 @@ def register(sub: Any, add: Callable[..., argparse.ArgumentParser]) -> None:
                           "folder holding a fit, or 'packing' (simulated rigs; default: the "
                           "simulated packing, or on a real rig the latest fit of the rig, "
                           "else the protocol's literature preset)")
-    run.add_argument("--live-fit", metavar="EVERY",
-                     help="refit SDVES every EVERY of run time (e.g. 30s) in a worker process; "
+    run.add_argument("--live-fit", metavar="EVERY", type=quantity("time", above=0),
+                     help="refit SDVES every EVERY of run time (e.g. 30s; a bare number is in "
+                          "s) in a worker process; "
                           "fits go to RUN/live_fits.jsonl")
     run.set_defaults(func=cmd_run)
 
     rerun = add(sub, "rerun", help="run a recorded run's protocol again")
     rerun.add_argument("run_dir")
     rerun.add_argument("--rig", help="rig (default: the recorded rig configuration)")
-    rerun.add_argument("--out")
+    rerun.add_argument("--out", help="run folder (default DATA/runs/<time>-<protocol>)")
     rerun.add_argument("--seed", type=whole_number())
     rerun.add_argument("--no-figure", action="store_true")
     rerun.add_argument("--model", metavar="SOURCE", help="as for run")

@@ -34,6 +34,9 @@ if TYPE_CHECKING:                       # numpy and the drivers load when the co
 
 #: Standard gravity, m/s² (CGPM 1901); use ``--gravity`` for the local value.
 STANDARD_GRAVITY = 9.80665
+#: the local gravity ``--gravity`` accepts, m/s² (the Earth's surface spans 9.76–9.84): a
+#: value outside is a wrong unit or a typo, not a place
+GRAVITY_RANGE = (9.7, 9.9)
 
 
 @dataclass(frozen=True)
@@ -309,11 +312,16 @@ def record(points: Sequence[Point], fit: Fit, *, rig: str, rig_source: str,
 
 
 def default_path(rig: str, now: dt.datetime | None = None) -> Path:
+    """``DATA/calibrations/RIG-force-DATE.json`` in the data folder
+    (:mod:`app.services.data_folder`; the sub-folder created when missing)."""
+    from .data_folder import default_folder
+    from .run_folders import safe_name
+
     now = now or dt.datetime.now(dt.timezone.utc)
-    return (Path("~/softrig-data/calibrations").expanduser()
-            / f"{rig}-force-{now.strftime('%Y%m%d-%H%M%S')}.json")
+    name = f"{safe_name(rig)}-force-{now.strftime('%Y%m%d-%H%M%S')}.json"
+    return default_folder("calibrations") / name
 
 
 __all__ = ["Load", "Point", "Fit", "parse_load", "measure", "fit_points", "problems",
            "calibrate", "record", "loads_from_text", "ask_loads", "default_path",
-           "STANDARD_GRAVITY"]
+           "STANDARD_GRAVITY", "GRAVITY_RANGE"]

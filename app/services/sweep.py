@@ -109,7 +109,7 @@ def plan_sweep(protocol: str, rig: str, *, vary: Sequence[str] = (),
     truth key exists in the rig's ``[sim]`` table and builds a packing, the rig is virtual.
     Raises SweepError (or the protocol's/rig's own error) naming the option and value.
     """
-    import protocols
+    from protocols.files import load_protocol_with
     from rigs import describe_rig, load_rig_config
 
     axes = [("set", *parse_axis(v, "--vary")) for v in vary] + \
@@ -132,7 +132,7 @@ def plan_sweep(protocol: str, rig: str, *, vary: Sequence[str] = (),
                          if kind == "set")
         truth_ = tuple((key, _truth_value(value)) for (kind, key, _), value in zip(axes, combo)
                        if kind == "truth")
-        protocols.load_protocol(protocol, dict(settings))  # ProtocolError names the key
+        load_protocol_with(protocol, dict(settings), option="--vary")  # names the option
         points.append(PointSpec(index=index, protocol=protocol, rig=rig, settings=settings,
                                 truth=truth_, seed=seed, folder=str(out / "points" /
                                                                      f"{index:04d}"), fit=fit))
@@ -163,7 +163,9 @@ def run_point(spec: PointSpec) -> dict:
     """Run one point (in whatever process the executor chose) and return its result row.
 
     The row holds the point's index, settings, truth, status, reason, the run summary and,
-    with ``fit``, the fitted parameters with standard errors and the fit's RMS. Written to
+    with ``fit``, the fitted parameters with standard errors and the fit's RMS; the wall times
+    (s) of the run (``run_wall_time``), of the fit (``fit_wall_time``) and of the whole point
+    (``wall_time``). Written to
     ``<folder>/point.json`` before returning.
     """
     import protocols
@@ -186,9 +188,12 @@ def run_point(spec: PointSpec) -> dict:
                            "settings": dict(spec.settings), "truth": dict(spec.truth),
                            "status": result.status.value, "reason": result.reason,
                            "run": str(folder / "run"), **summary,
-                           "wall_time": time.perf_counter() - t0}
+                           "run_wall_time": time.perf_counter() - t0}
     if spec.fit and result.status == "completed":
+        t_fit = time.perf_counter()
         row.update(_fit_row(spec.fit, folder / "run"))
+        row["fit_wall_time"] = time.perf_counter() - t_fit
+    row["wall_time"] = time.perf_counter() - t0     # the whole point: its run and its fit
     write_json(folder / "point.json", row)
     return row
 
@@ -244,6 +249,32 @@ def default_jobs() -> int:
         return max(1, os.cpu_count() or 1)
 
 
+def _check_listening(scheduler: str) -> None:
+    """A ``tcp://host:port`` address must have something listening: a refused or unreachable
+    address fails at once (dask itself retries until its timeout), one that does not answer
+    within :data:`SCHEDULER_TIMEOUT` s fails then. Other address schemes are left to dask.
+    Raises SweepError naming the address."""
+    import socket
+    from urllib.parse import urlsplit
+
+    parts = urlsplit(scheduler)
+    if parts.scheme != "tcp":
+        return
+    try:
+        host, port = parts.hostname, parts.port
+    except ValueError:
+        host = port = None
+    if not host or port is None:
+        raise SweepError(f"--scheduler {scheduler}: expected tcp://HOST:PORT")
+    try:
+        socket.create_connection((host, port), timeout=SCHEDULER_TIMEOUT).close()
+    except OSError as exc:
+        why = (f"no answer within {SCHEDULER_TIMEOUT:g} s" if isinstance(exc, TimeoutError)
+               else (exc.strerror or str(exc)).lower())
+        raise SweepError(f"--scheduler {scheduler}: no dask scheduler there ({why}); start "
+                         f"one (dask scheduler) or leave --scheduler out") from None
+
+
 def make_executor(jobs: int = 1, scheduler: str | None = None) -> cf.Executor:
     """A local process pool of ``jobs`` workers, or the executor of the dask.distributed
     scheduler at ``scheduler`` (``tcp://host:port``). SweepError when dask is missing, the
@@ -255,6 +286,7 @@ def make_executor(jobs: int = 1, scheduler: str | None = None) -> cf.Executor:
         except ImportError:
             raise SweepError("--scheduler needs dask.distributed: pip install "
                              "'softrig[dask]'") from None
+        _check_listening(scheduler)
         try:
             client = Client(scheduler, timeout=SCHEDULER_TIMEOUT)
         except (OSError, TimeoutError) as exc:
