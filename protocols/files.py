@@ -1,7 +1,7 @@
-"""Protocol files: TOML with units spelled out, and ``load_protocol(name_or_path)``.
+"""Protocol files: TOML with units (or bare SI numbers), and ``load_protocol(name_or_path)``.
 
-Schema (every quantity is a string with its unit, see :mod:`core.units`; strains may
-also be bare fractions)::
+Schema (every quantity a string with its unit, see :mod:`core.units`, or a bare number in
+the SI unit: ``rate = 2e-3`` is 2e-3 /s, ``to = 0.03`` a strain of 3 %)::
 
     [protocol]
     name = "my-relaxation"       # optional, default: the file name without .toml

@@ -5,8 +5,8 @@ file's key (``"segment[2].rate"``), a standard protocol's parameter (``"p2.rate"
 ``--set`` option — so that the file reader can add the line.
 
 ``parse_quantity("2e-3 /s", "rate", key="ramp.rate")`` → 0.002 (SI); the units each
-dimension takes are listed in :mod:`core.units`. Only strains (and plain numbers) may be
-written without a unit.
+dimension takes are listed in :mod:`core.units`. A number without a unit is in the
+dimension's SI unit (``rate = 2e-3`` is 2e-3 /s), as in every other input softrig reads.
 """
 from __future__ import annotations
 
@@ -27,11 +27,11 @@ def _protocol_error(err: ValidationError, key: str | None) -> ProtocolError:
 
 
 def parse_quantity(raw: Any, dimension: str, *, key: str | None = None) -> float:
-    """Read ``raw`` (``"2e-3 /s"``, ``"1/600 Hz"``, ``"4 %"``; a bare number for strains) as
-    ``dimension`` (a key of :data:`core.units.UNITS`). Returns the SI value (range checks
+    """Read ``raw`` (``"2e-3 /s"``, ``"1/600 Hz"``, ``"4 %"``; a bare number in the SI unit)
+    as ``dimension`` (a key of :data:`core.units.UNITS`). Returns the SI value (range checks
     are the caller's). Raises ProtocolError naming ``key`` and the reason."""
     try:
-        return units.parse_quantity(raw, dimension, name=key or "")
+        return units.parse_quantity(raw, dimension, name=key or "", bare_si=True)
     except ValidationError as err:
         raise _protocol_error(err, key) from err
 

@@ -273,7 +273,7 @@ HAND: list[Case] = [
     Case("file", ("rig", "check", "{files}/typo.toml"), 2, r"typo.toml:5: \[limits\] "
                                                            r"max_froce"),
     Case("file", ("run", "{files}/bad-rate.toml", "--dry-run"), 2,
-         r"bad-rate.toml:8: segment\[0\].rate: .*has no unit"),
+         r"bad-rate.toml:8: segment\[0\].rate: unit 'm' .*is a length, but a strain rate"),
     Case("file", ("run", "{files}/bad-key.toml", "--dry-run"), 2, r"bad-key.toml:8: "
                                                                   r".*rat"),
     Case("file", ("protocols", "show", "{files}/bad-rate.toml"), 2, r"bad-rate.toml:8: "),
@@ -375,7 +375,7 @@ FILES = {
     "nan.toml": RIG_HEAD + '[limits]\nmax_force = nan\n' + DEVICES,
     "capacity.toml": RIG_HEAD + '[limits]\nmax_force = 500.0\n' + DEVICES,
     "bad-rate.toml": '[protocol]\nname = "x"\ncontrol = "strain"\nheight = "88 mm"\n'
-                     '[[segment]]\ntype = "ramp"\nto = "3 %"\nrate = 2e-3\n',
+                     '[[segment]]\ntype = "ramp"\nto = "3 %"\nrate = "2e-3 m"\n',
     "bad-key.toml": '[protocol]\nname = "x"\ncontrol = "strain"\nheight = "88 mm"\n'
                     '[[segment]]\ntype = "ramp"\nto = "3 %"\nrat = "2e-3 /s"\n',
     "bad-height.toml": '[protocol]\nname = "x"\ncontrol = "strain"\nheight = "88 s"\n'

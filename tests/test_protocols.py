@@ -411,12 +411,19 @@ def test_parse_quantity(text, dim, value):
     assert P.parse_quantity(text, dim) == value
 
 
+@pytest.mark.parametrize("raw, dim, value", [(1000, "time", 1000.0), ("2e-3", "rate", 2e-3),
+                                             (1e4, "pressure", 1e4), ("0.03", "strain", 0.03)])
+def test_a_bare_number_in_a_protocol_is_si(raw, dim, value):
+    """The one rule of every input (CLI options, --set, rig files, protocol files): a number
+    without a unit is in the dimension's SI unit."""
+    assert P.parse_quantity(raw, dim, key="segment[0].x") == value
+
+
 @pytest.mark.parametrize("raw, dim, match", [
     ("1000 s", "rate", "is a duration, but a strain rate is expected"),
     ("2e-3 /s", "time", "is a strain rate, but a duration is expected"),
     ("10 MHz", "frequency", "unknown unit 'MHz'"),
-    ("1000", "time", "has no unit"),
-    (1000, "time", "has no unit"),
+    ("1000 m", "time", "is a length, but a duration is expected"),
     ("nan /s", "rate", "is NaN"),
     (float("nan"), "strain", "is NaN"),
     ("fast", "rate", "cannot read a number"),
