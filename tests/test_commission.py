@@ -214,3 +214,34 @@ def test_the_c863_records_the_small_move_following_error_and_settling():
     first = int(np.flatnonzero(~inside)[-1]) + 1
     assert last["settling_time_s"] == pytest.approx(first * dt, abs=1.01 * dt)
     assert result["settling_time_s"] == max(leg["settling_time_s"] for leg in result["legs"])
+
+
+def test_a_long_reading_says_how_far_it_is(tmp_path, capsys):
+    """A 30 s noise reading (real time on a real rig) says how far it is every 5 s of
+    samples — 5, 10, ..., 25 of 30 s — so the command never goes silent; a 2 s one says
+    nothing extra."""
+    assert main(["rig", "commission", "sim-3d", "--out", str(tmp_path / "r"), "--skip",
+                 "stage-move", "force-drift", "--noise-time", "30"]) == 0
+    out = [ln.strip() for ln in capsys.readouterr().out.splitlines()]
+    noise_step = out[out.index("stage-travel: passed") + 1:out.index("force-noise: passed")]
+    assert noise_step == [f"reading the force: {s} / 30 s" for s in (5, 10, 15, 20, 25, 30)]
+    short = tmp_path / "s"                       # (30 of the 30 s and one block read first)
+    assert main(["rig", "commission", "sim-3d", "--out", str(short), "--skip", "stage-move",
+                 "force-drift", "force-rate"]) == 0
+    assert "reading the force" not in capsys.readouterr().out
+
+
+def test_acquisition_progress_counts_samples_not_time():
+    from app.services.progress import AcquisitionProgress
+
+    said: list[str] = []
+    p = AcquisitionProgress("averaging", total=1200, rate=100.0, say=said.append)
+    for _ in range(12):
+        p.advance(100)                                     # 1 s of samples at a time
+    assert said == ["    averaging: 5 / 12 s", "    averaging: 10 / 12 s"]
+    said.clear()
+    AcquisitionProgress("short", total=400, rate=100.0, say=said.append).advance(400)
+    assert said == []
+    p = AcquisitionProgress("jump", total=10_000, rate=100.0, say=said.append)
+    p.advance(1700)                                        # one big block: one line
+    assert said == ["    jump: 17 / 100 s"]

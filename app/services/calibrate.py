@@ -29,6 +29,8 @@ from typing import TYPE_CHECKING, Any
 
 from core.units import UnitError, parse_quantity
 
+from .progress import AcquisitionProgress
+
 if TYPE_CHECKING:                       # numpy and the drivers load when the command runs
     from drivers.interfaces import DeviceInfo, ForceSensor
 
@@ -85,15 +87,18 @@ class Point:
     t: float
 
 
-def measure(sensor: "ForceSensor", settle: float, average: float
-            ) -> tuple[float, float, int, float]:
+def measure(sensor: "ForceSensor", settle: float, average: float,
+            say: Callable[[str], None] | None = None) -> tuple[float, float, int, float]:
     """Start ``sensor``, drop ``settle`` s of samples, average the raw signal (V) over the
-    next ``average`` s, stop. Returns (mean V, standard deviation V, samples, rig time of the
-    first averaged sample)."""
+    next ``average`` s, stop; with ``say``, how far it is every few seconds
+    (:class:`~app.services.progress.AcquisitionProgress`). Returns (mean V, standard
+    deviation V, samples, rig time of the first averaged sample)."""
     import numpy as np
 
     skip = int(round(settle * sensor.rate))
     need = max(2, int(round(average * sensor.rate)))
+    progress = AcquisitionProgress("settling and averaging", skip + need, sensor.rate,
+                                   say or (lambda _: None))
     kept: list[np.ndarray] = []
     t_first = math.nan
     got = 0
@@ -101,6 +106,7 @@ def measure(sensor: "ForceSensor", settle: float, average: float
     try:
         while got < skip + need:
             block = sensor.read()
+            progress.advance(len(block))
             lo = max(0, skip - got)
             hi = min(len(block), skip + need - got)
             if hi > lo:
@@ -269,7 +275,7 @@ def calibrate(sensor: "ForceSensor", loads: Iterable[Load], *, settle: float, av
 
     def take(load: Load) -> None:
         put(load)
-        mean, std, n, t = measure(sensor, settle, average)
+        mean, std, n, t = measure(sensor, settle, average, say)
         points.append(Point(load, mean, std, n, t))
         say(f"  {load.text or '0':>10}  {load.force:10.5g} N  {mean:+.6f} V ± {std:.2g} V "
             f"({n} samples)")

@@ -29,6 +29,8 @@ from typing import TYPE_CHECKING, Any
 
 from core.units import fmt_value
 
+from .progress import AcquisitionProgress
+
 if TYPE_CHECKING:
     from drivers.rig import Rig
 
@@ -68,6 +70,8 @@ class Walk:
     rig: "Rig"
     settings: Settings
     infos: dict[str, Any] = field(default_factory=dict)
+    #: where the steps say how far a long acquisition is
+    say: Callable[[str], None] = print
 
 
 # ------------------------------------------------------------------ the steps
@@ -201,8 +205,12 @@ def _acquire(w: Walk, duration: float) -> tuple[Any, Any, float, int]:
         ts.append(first.t)
         fs.append(first.values)
         got, after_first = len(first), 0
+        progress = AcquisitionProgress("reading the force", need + len(first), force.rate,
+                                       w.say)
+        progress.advance(got)
         while got < need + len(first):
             block = force.read()
+            progress.advance(len(block))
             ts.append(block.t)
             fs.append(block.values)
             got += len(block)
@@ -334,7 +342,7 @@ def commission(rig: "Rig", settings: Settings, skip: frozenset[str] | set[str] =
     state and closes the rig. Returns the report (plain data)."""
     from drivers.errors import DeviceError
 
-    w = Walk(rig, settings)
+    w = Walk(rig, settings, say=say)
     steps: list[dict[str, Any]] = []
     failed = False
     try:
