@@ -7,6 +7,8 @@ import math
 import sys
 import threading
 import time
+from collections.abc import Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Callable, TextIO
 
@@ -181,47 +183,110 @@ def _run_on(rig: Rig, proto: Protocol, args: argparse.Namespace, *, out: Path | 
             runs_dir: Path, seed: int, metadata: dict[str, Any],
             live_fit_every: float | None = None, dry_run: bool = False,
             **options: Any) -> int:
-    """The one path of ``run`` and ``rerun``: the live model, the engine on a thread with
-    the progress bar and the signals, the live fit, the summary; closes ``rig``."""
-    from protocols.engine import Runner, RunOptions, RunStatus
-
+    """``run`` and ``rerun``: one run on ``rig`` (:func:`run_on_rig`, or the dry run);
+    closes ``rig``."""
     with rig:
-        live = _live_model(args.model, rig, proto, runs_dir)
-        print(f"model: {live.choice.note}")
-        run_options = RunOptions(out_dir=out, seed=seed, live_model=live, metadata=metadata,
-                                 progress_interval=max(proto.duration / 500.0, 0.1),
-                                 **options)
         if dry_run:
-            return _dry_run(proto, rig, run_options)
-        fitter = None
-        if live_fit_every is not None and out is not None:
-            import models
-            from app.services.live_fit import LiveFitter
-            from app.services.model_source import default_preset
+            live = _live_model(args.model, rig, proto, runs_dir)
+            print(f"model: {live.choice.note}")
+            return _dry_run(proto, rig, _run_options(proto, out, seed, live, metadata,
+                                                     options))
+        return run_on_rig(rig, proto, out=out, runs_dir=runs_dir, seed=seed,
+                          metadata=metadata, model=args.model, live_fit_every=live_fit_every,
+                          no_figure=args.no_figure, **options).code
 
-            # a PLM overlay has no SDVES parameters: the live fit starts from the preset
-            start = live.choice.params or models.preset(default_preset(proto))
-            fitter = LiveFitter(out, proto, start, every=live_fit_every,
-                                control=proto.control, height=proto.height,
-                                settings=rig.settings)
-        runner = Runner(rig, proto, run_options, block_sinks=[fitter.sink] if fitter else ())
+
+@dataclass(frozen=True)
+class RunOutcome:
+    """How one run of :func:`run_on_rig` ended.
+
+    Attributes:
+        result: the engine's RunResult.
+        code: the command's exit code for it (0 completed, 1 aborted/failed, 128 + N when
+            signal N ended it).
+        signal: name of the signal that ended the run ("SIGTERM"), "" when none did.
+    """
+
+    result: RunResult
+    code: int
+    signal: str
+
+
+def _run_options(proto: Protocol, out: Path | None, seed: int, live: LiveModel | None,
+                 metadata: dict[str, Any], options: dict[str, Any]) -> RunOptions:
+    """The engine options of a CLI run (progress every 1/500 of the protocol, >= 0.1 s)."""
+    from protocols.engine import RunOptions
+
+    return RunOptions(out_dir=out, seed=seed, live_model=live, metadata=metadata,
+                      progress_interval=max(proto.duration / 500.0, 0.1), **options)
+
+
+def run_on_rig(rig: Rig, proto: Protocol, *, out: Path | None, runs_dir: Path, seed: int,
+               metadata: dict[str, Any], model: str | None = None,
+               live_fit_every: float | None = None, no_figure: bool = False,
+               folder_hooks: Sequence[Callable[[Path], None]] | None = None,
+               **options: Any) -> RunOutcome:
+    """The one path of a run from the command line (``run``, ``rerun``, each run of
+    ``queue``): the live model (``model``: a source as for ``--model``), the engine on a
+    thread with the progress bar and the signals of :mod:`app.cli.interrupts`, the live fit
+    (every ``live_fit_every`` s of run time), the summary and the figure. ``rig`` stays open
+    (the caller closes it). ``folder_hooks`` are called with the run folder when the run
+    starts (metadata written, status running) and when it ended. ``options``: further
+    RunOptions fields.
+    Raises what ``Runner.run`` raises before anything moves (pre-flight, devices)."""
+    from protocols.engine import Runner, RunStatus
+
+    hooks = list(folder_hooks or ())
+    live = _live_model(model, rig, proto, runs_dir)
+    print(f"model: {live.choice.note}")
+    run_options = _run_options(proto, out, seed, live, metadata, options)
+    fitter = None
+    if live_fit_every is not None and out is not None:
+        import models
+        from app.services.live_fit import LiveFitter
+        from app.services.model_source import default_preset
+
+        # a PLM overlay has no SDVES parameters: the live fit starts from the preset
+        start = live.choice.params or models.preset(default_preset(proto))
+        fitter = LiveFitter(out, proto, start, every=live_fit_every,
+                            control=proto.control, height=proto.height,
+                            settings=rig.settings)
+    runner = Runner(rig, proto, run_options, block_sinks=[fitter.sink] if fitter else ())
+    started = (lambda: _call_hooks(hooks, out)) if out is not None else None
+    try:
+        res, signal_code, signal_name = _execute(runner, proto, live, on_start=started)
+    finally:
+        if fitter is not None:
+            n = fitter.close()
+            print(f"live fit: {n} fit(s) recorded in {fitter.path}")
+    if res.folder is not None:
+        _call_hooks(hooks, Path(res.folder))
+    code = _print_summary(proto, res, no_figure=no_figure)
+    if signal_code and res.status is not RunStatus.COMPLETED:
+        code = signal_code
+    return RunOutcome(res, code, signal_name)
+
+
+def _call_hooks(hooks: Sequence[Callable[[Path], None]], folder: Path) -> None:
+    """Call every hook with ``folder``; a failing hook is a note, never a failed run."""
+    for hook in hooks:
         try:
-            res, signal_code = _execute(runner, proto, live)
-        finally:
-            if fitter is not None:
-                n = fitter.close()
-                print(f"live fit: {n} fit(s) recorded in {fitter.path}")
-    code = _print_summary(proto, res, no_figure=args.no_figure)
-    return signal_code if signal_code and res.status is not RunStatus.COMPLETED else code
+            hook(folder)
+        except Exception as exc:  # noqa: BLE001 - a hook never fails the run
+            print(f"note: {getattr(hook, '__doc__', None) or 'run hook'} failed "
+                  f"({type(exc).__name__}: {exc})", file=sys.stderr)
 
 
-def _execute(runner: Runner, proto: Protocol,
-             live: LiveModel | None = None) -> tuple[RunResult, int | None]:
+def _execute(runner: Runner, proto: Protocol, live: LiveModel | None = None,
+             on_start: Callable[[], None] | None = None
+             ) -> tuple[RunResult, int | None, str]:
     """Run ``runner`` on an engine thread with the progress bar on stderr (and the flag of
-    the live model ``live``) and the signals of :mod:`app.cli.interrupts` routed to it.
-    Returns (RunResult, exit code of the signal that ended the run or None); re-raises what
-    ``run()`` raised before anything moved."""
+    the live model ``live``) and the signals of :mod:`app.cli.interrupts` routed to it;
+    ``on_start()`` is called (main thread) when the engine reports the run started.
+    Returns (RunResult, exit code of the signal that ended the run or None, its name or
+    ""); re-raises what ``run()`` raised before anything moved."""
     from app.cli.interrupts import RunInterrupts
+    from protocols.engine.events import Started
 
     progress = _Progress(proto, live=live)
     result: dict[str, Any] = {}
@@ -239,10 +304,12 @@ def _execute(runner: Runner, proto: Protocol,
             event = runner.events.get(timeout=0.1)
             if event is not None:
                 progress.handle(event)
+                if on_start is not None and isinstance(event, Started):
+                    on_start()
         thread.join()
     if "error" in result:
         raise result["error"]
-    return result["r"], interrupts.exit_code
+    return result["r"], interrupts.exit_code, interrupts.first
 
 
 def _live_model(source: str | None, rig: Rig, proto: Protocol,
