@@ -18,6 +18,7 @@ from pathlib import Path
 import pytest
 
 from app.cli import main
+from app.services.catalog import Catalog, RunQuery
 from app.services.queue import (
     QueueError,
     QueueState,
@@ -43,6 +44,10 @@ def _queue(tmp_path: Path, *entries: str, name: str = "q.toml") -> Path:
 
 def _state(path: Path) -> dict:
     return json.loads(state_path(path).read_text())
+
+
+def _run_folders(tmp_path: Path) -> int:
+    return sum(p.is_dir() for p in (tmp_path / "runs").iterdir())
 
 
 def _meta(folder: str) -> dict:
@@ -149,12 +154,16 @@ def test_a_queue_of_three_short_runs_completes(tmp_path, capsys):
     state = _state(path)
     assert [r["status"] for r in state["items"]] == ["completed"] * 4 and not state["stopped"]
     folders = [r["folder"] for r in state["items"] if r["folder"]]
-    assert len(folders) == 3 == len(list((tmp_path / "runs").iterdir()))
+    assert len(folders) == 3 == _run_folders(tmp_path)
     metas = [_meta(f) for f in folders]
     assert [m["status"] for m in metas] == ["completed"] * 3
     assert [m["protocol"]["params"]["hold"] for m in metas] == [50.0, 20.0, 50.0]
     assert [m["queue"]["entry"] for m in metas] == [0, 2, 3]
     assert metas[0]["notes"] == "one" and all(m["sample"] == "HG-batch-7" for m in metas)
+    # each run indexed in the runs folder's catalog as it ended (no sync asked for)
+    rows = Catalog(tmp_path / "runs").search(RunQuery(sort="started", descending=False))
+    assert [r["status"] for r in rows] == ["completed"] * 3
+    assert [r["queue"] for r in rows] == [f"{path.absolute()} entry {i}" for i in (0, 2, 3)]
     # one rig for the whole queue: its clock runs on through the runs and the 10 min rest
     t0 = [m["protocol_start"] for m in metas]
     assert t0[1] - t0[0] > 110.0 + 600.0 and t0[2] > t0[1]
@@ -178,7 +187,7 @@ def test_a_tripping_run_stops_the_queue_and_resume_starts_at_it(tmp_path, capsys
     assert _run_queue(tmp_path, path, "--resume") == 1       # trips again: the same run
     state = _state(path)
     assert state["items"][0]["folder"] == first and len(state["items"][1]["attempts"]) == 2
-    assert len(list((tmp_path / "runs").iterdir())) == 3     # the completed run not repeated
+    assert _run_folders(tmp_path) == 3     # the completed run not repeated
     # --keep-going goes on past the trip on a simulated rig
     assert _run_queue(tmp_path, path, "--resume", "--keep-going") == 1
     assert [r["status"] for r in _state(path)["items"]] == ["completed", "aborted",
@@ -255,4 +264,4 @@ def test_kill_9_mid_run_then_resume_starts_at_the_interrupted_run(tmp_path):
     assert second["attempts"][0] == interrupted and second["folder"] != interrupted
     meta = _meta(second["folder"])
     assert meta["status"] == "aborted" and "interrupted (SIGTERM)" in meta["reason"]
-    assert len(list((tmp_path / "runs").iterdir())) == 3   # run 0 once, run 1 twice
+    assert _run_folders(tmp_path) == 3   # run 0 once, run 1 twice

@@ -154,8 +154,11 @@ def cmd_run(args: argparse.Namespace) -> int:
     rig = build_rig(args.rig, seed=args.seed, overrides=_acquire_override(proto, args))
     if args.realtime and isinstance(rig.clock, VirtualClock):
         rig.clock.speed = 1.0
+    record = {k: v.strip() for k in ("sample", "operator", "notes")
+              if (v := getattr(args, k)) and v.strip()}
     return _run_on(rig, proto, args, out=out, runs_dir=runs_dir, seed=args.seed,
-                   metadata={"protocol_source": proto.source()}, live_fit_every=every,
+                   metadata={"protocol_source": proto.source(), **record},
+                   live_fit_every=every,
                    find_contact=args.find_contact, record_rate=args.record_rate,
                    full_rate_segments=segments, dry_run=args.dry_run)
 
@@ -231,12 +234,13 @@ def run_on_rig(rig: Rig, proto: Protocol, *, out: Path | None, runs_dir: Path, s
     thread with the progress bar and the signals of :mod:`app.cli.interrupts`, the live fit
     (every ``live_fit_every`` s of run time), the summary and the figure. ``rig`` stays open
     (the caller closes it). ``folder_hooks`` are called with the run folder when the run
-    starts (metadata written, status running) and when it ended. ``options``: further
+    starts (metadata written, status running) and when it ended; default: the update of
+    the run catalog of ``runs_dir`` (:mod:`app.services.catalog`). ``options``: further
     RunOptions fields.
     Raises what ``Runner.run`` raises before anything moves (pre-flight, devices)."""
     from protocols.engine import Runner, RunStatus
 
-    hooks = list(folder_hooks or ())
+    hooks = list(_catalog_hooks(runs_dir) if folder_hooks is None else folder_hooks)
     live = _live_model(model, rig, proto, runs_dir)
     print(f"model: {live.choice.note}")
     run_options = _run_options(proto, out, seed, live, metadata, options)
@@ -267,14 +271,22 @@ def run_on_rig(rig: Rig, proto: Protocol, *, out: Path | None, runs_dir: Path, s
     return RunOutcome(res, code, signal_name)
 
 
+def _catalog_hooks(runs_dir: Path) -> list[Callable[[Path], None]]:
+    """The run catalog of ``runs_dir`` (the folder the run folder is in) as a folder hook."""
+    from app.services.catalog import catalog_hook
+
+    return [catalog_hook(runs_dir)]
+
+
 def _call_hooks(hooks: Sequence[Callable[[Path], None]], folder: Path) -> None:
     """Call every hook with ``folder``; a failing hook is a note, never a failed run."""
     for hook in hooks:
         try:
             hook(folder)
         except Exception as exc:  # noqa: BLE001 - a hook never fails the run
-            print(f"note: {getattr(hook, '__doc__', None) or 'run hook'} failed "
-                  f"({type(exc).__name__}: {exc})", file=sys.stderr)
+            print(f"note: {getattr(hook, '__doc__', None) or 'a run hook'} failed "
+                  f"({type(exc).__name__}: {exc}); the run folder is the record "
+                  f"(`softrig runs reindex` rebuilds the catalog)", file=sys.stderr)
 
 
 def _execute(runner: Runner, proto: Protocol, live: LiveModel | None = None,
@@ -433,6 +445,10 @@ def register(sub: Any, add: Callable[..., argparse.ArgumentParser]) -> None:
                      help="with --record-rate: also keep these protocol steps' full-rate "
                           "samples in fullrate.bin")
     run.add_argument("--no-figure", action="store_true")
+    for key, what in (("sample", "the sample"), ("operator", "who runs it"),
+                      ("notes", "notes on the run")):
+        run.add_argument(f"--{key}", help=f"{what}: recorded in metadata.json, searched by "
+                                          f"softrig runs")
     run.add_argument("--model", metavar="SOURCE",
                      help="the live overlay: a preset (e.g. 3c), a fit.json of softrig fit "
                           "(its SDVES fit, else its PLM fit; FIT.json#plm chooses), a run "
