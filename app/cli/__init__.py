@@ -8,12 +8,12 @@ from __future__ import annotations
 import argparse
 import sys
 
-from app.cli import basics, catalog, data, devices, lab, queue, run
+from app.cli import basics, catalog, data, devices, lab, queue, run, watch
 from app.cli.errors import describe_error
 from app.cli.options import add_command
 
 #: the modules whose ``register(sub, add)`` adds their sub-commands, in the order of ``--help``
-COMMANDS = (run, queue, catalog, basics, data, devices, lab)
+COMMANDS = (run, queue, catalog, watch, basics, data, devices, lab)
 
 
 def build_parser() -> argparse.ArgumentParser:
