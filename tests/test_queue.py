@@ -265,3 +265,22 @@ def test_kill_9_mid_run_then_resume_starts_at_the_interrupted_run(tmp_path):
     meta = _meta(second["folder"])
     assert meta["status"] == "aborted" and "interrupted (SIGTERM)" in meta["reason"]
     assert _run_folders(tmp_path) == 3   # run 0 once, run 1 twice
+
+
+def test_sigterm_during_a_rest_stops_the_queue(tmp_path):
+    """A rest of 1 h on sim-3d slowed to 25x (144 s of wall time): SIGTERM ends it at once,
+    the queue stops with 143 and the next run never starts."""
+    rig = tmp_path / "slow.toml"
+    rig.write_text((REPO / "sim_hardware" / "rigs" / "sim-3d.toml").read_text().replace(
+        'type = "virtual"', 'type = "virtual"\nspeed = 25.0'))
+    path = _queue(tmp_path, 'rest = "1 h"\nnotes = "let it recover"\n', SHORT)
+    child = QueueChild(tmp_path, str(path), "--rig", str(rig))
+    child.wait_for(b"=== [1/2] rest 1 h 00 min at zero strain (let it recover)")
+    assert _state(path)["items"][0]["status"] == "running"
+    child.proc.send_signal(signal.SIGTERM)
+    code, out = child.finish()
+    assert code == 143 and "Traceback" not in out, out
+    state = _state(path)
+    assert [r["status"] for r in state["items"]] == ["aborted", "pending"]
+    assert "rest interrupted" in state["items"][0]["reason"]
+    assert not (tmp_path / "runs").exists()

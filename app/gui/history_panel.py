@@ -79,6 +79,8 @@ class HistoryPanel(QtWidgets.QGroupBox):
     openRequested = QtCore.pyqtSignal(str)
     rerunRequested = QtCore.pyqtSignal(str)
     overlayRequested = QtCore.pyqtSignal(list)
+    #: the search box's text, when it changed (the main window asks the run catalog)
+    searchRequested = QtCore.pyqtSignal(str)
 
     def __init__(self, parent=None):
         super().__init__("Run history", parent)
@@ -107,8 +109,22 @@ class HistoryPanel(QtWidgets.QGroupBox):
         row2.addWidget(self.clear_overlay_button)
         row2.addStretch(1)
         layout.addLayout(row2)
+        self.search = QtWidgets.QLineEdit()
+        self.search.setPlaceholderText("search: words in notes, sample:…, status:…, "
+                                       "protocol:…, rig:…, operator:…")
+        self.search.setToolTip("searches the run catalog (RUNS/catalog.sqlite) of the runs "
+                               "folder; empty: every run")
+        self.search.setClearButtonEnabled(True)
+        self._search_timer = QtCore.QTimer(self, singleShot=True, interval=300)
+        self._search_timer.timeout.connect(
+            lambda: self.searchRequested.emit(self.search.text().strip()))
+        self.search.textChanged.connect(lambda _t: self._search_timer.start())
+        layout.addWidget(self.search)
         self.runs = QtWidgets.QListWidget()
         self.runs.setSelectionMode(QtWidgets.QAbstractItemView.SelectionMode.ExtendedSelection)
+        self.runs.currentItemChanged.connect(self._show_summary)
+        #: folder → the catalog's summary of it (from the last search)
+        self.summaries: dict[str, str] = {}
         self.runs.itemActivated.connect(lambda item: self.openRequested.emit(item.data(
             QtCore.Qt.ItemDataRole.UserRole)))
         layout.addWidget(self.runs, 1)
@@ -167,6 +183,26 @@ class HistoryPanel(QtWidgets.QGroupBox):
                             run.metadata.get("protocol", {}).get("name", "?"),
                             str(run.metadata.get("reason") or ""))
         self.runs.setCurrentItem(item)      # the highlighted row is the run shown
+
+    def filter_runs(self, found: list[tuple[str, str]] | None) -> None:
+        """Show only the listed runs the search ``found`` ((folder, summary) pairs from
+        :func:`app.services.catalog.search_runs`), all of them for None; the summaries are
+        shown when a row is selected."""
+        keep = None if found is None else {str(Path(f).resolve()) for f, _ in found}
+        self.summaries = {str(Path(f).resolve()): text for f, text in found or []}
+        for i in range(self.runs.count()):
+            item = self.runs.item(i)
+            folder = str(Path(item.data(QtCore.Qt.ItemDataRole.UserRole)).resolve())
+            item.setHidden(keep is not None and folder not in keep)
+
+    def _show_summary(self, item: QtWidgets.QListWidgetItem | None,
+                      _previous: QtWidgets.QListWidgetItem | None = None) -> None:
+        if item is None:
+            return
+        text = self.summaries.get(str(Path(item.data(QtCore.Qt.ItemDataRole.UserRole))
+                                      .resolve()))
+        if text:
+            self.info.setPlainText(text)
 
     def _browse(self) -> None:
         choose_path(self, "directory", "Open run folder", self.runs_dir,

@@ -236,6 +236,7 @@ class MainWindow(QtWidgets.QMainWindow):
         self.history_panel.openRequested.connect(self.open_run)
         self.history_panel.rerunRequested.connect(self.rerun)
         self.history_panel.overlayRequested.connect(self.overlay_runs)
+        self.history_panel.searchRequested.connect(self.search_history)
 
     def _default_layout(self, left=QtCore.Qt.DockWidgetArea.LeftDockWidgetArea,
                         right=QtCore.Qt.DockWidgetArea.RightDockWidgetArea) -> None:
@@ -859,6 +860,15 @@ class MainWindow(QtWidgets.QMainWindow):
         """List the run folders of the runs folder (in the background)."""
         self.tasks.submit("scan", scan_runs, self.run_panel.out_dir.text() or "runs")
 
+    def search_history(self, text: str) -> None:
+        """Filter the history by a search of the run catalog (in the background)."""
+        from app.services.catalog import search_runs
+
+        if not text:
+            self.history_panel.filter_runs(None)
+            return
+        self.tasks.submit("search", search_runs, self.run_panel.out_dir.text() or "runs", text)
+
     def open_run(self, folder: str) -> None:
         """Read a run folder in the background and show it (not during a run)."""
         if self.running:
@@ -957,6 +967,11 @@ class MainWindow(QtWidgets.QMainWindow):
                 self.run_panel.add_log(f"cannot list the runs folder: {error}")
             else:
                 self.history_panel.list_runs(result)
+        elif kind == "search":
+            if error is not None:
+                self.history_panel.info.setPlainText(f"search: {error}")
+            elif self.tasks.is_current(kind, tag):
+                self.history_panel.filter_runs(result)
         elif kind == "history":
             if error is not None:
                 self._error(f"cannot open the run folder: {error}")

@@ -33,7 +33,8 @@ from pathlib import Path
 from typing import Any, Callable
 
 __all__ = ["INDEX_NAME", "NOTES_NAME", "COLUMNS", "Catalog", "CatalogError", "RunQuery",
-           "add_note", "catalog_hook", "read_entry", "walk_run_folders"]
+           "add_note", "catalog_hook", "read_entry", "walk_run_folders", "parse_search",
+           "search_runs", "row_summary"]
 
 #: the index file inside a runs folder
 INDEX_NAME = "catalog.sqlite"
@@ -480,3 +481,55 @@ def catalog_hook(root: str | Path) -> Callable[[Path], None]:
         catalog.update(folder)
     return update_catalog
 
+
+
+#: the ``key:value`` filters of a search text (:func:`parse_search`)
+SEARCH_KEYS = ("sample", "protocol", "rig", "operator", "status")
+
+
+def parse_search(text: str) -> RunQuery:
+    """A search box's text as a query: ``sample:HG-batch-7 status:completed bubble`` →
+    the filters of :data:`SEARCH_KEYS` given as ``key:value``, the other words searched in
+    the notes, sample and reason. CatalogError for an unknown ``key:``."""
+    filters: dict[str, Any] = {}       # RunQuery's text fields of SEARCH_KEYS
+    words = []
+    for token in text.split():
+        key, sep, value = token.partition(":")
+        if sep and value and key.isalpha():
+            if key.lower() not in SEARCH_KEYS:
+                raise CatalogError(f"{key}: is not a filter; filters: "
+                                   f"{', '.join(k + ':' for k in SEARCH_KEYS)}")
+            filters[key.lower()] = value
+        else:
+            words.append(token)
+    return RunQuery(text=" ".join(words) or None, **filters)
+
+
+def row_summary(row: Mapping[str, Any]) -> str:
+    """A few lines about a catalog row (the GUI's history shows them on selection)."""
+    from core.units import fmt_duration, fmt_value
+
+    if row["kind"] != "run":
+        return f"{row['name']}: {row['kind']}: {row['problem']}"
+    unit = "N" if row["quantity"] == "force" else "%"
+    adequate = {None: "not scored", 1: "adequate", 0: "INADEQUATE"}[row["model_adequate"]]
+    lines = [f"{row['protocol']} on {row['rig']}: {row['status']}"
+             + (f" ({row['reason']})" if row["reason"] else ""),
+             f"sample {row['sample'] or '—'}, operator {row['operator'] or '—'}, started "
+             f"{row['started_at'] or '—'}, {fmt_duration(row['duration'])}",
+             f"peak {row['quantity']} {fmt_value(row['peak'], unit, 4)}; live model "
+             f"{adequate} ({row['model_source'] or 'none'})"]
+    if row["fits"]:
+        lines.append(f"fits: {row['fits']}")
+    if row["notes"]:
+        lines.append("notes: " + row["notes"].replace("\n", " | "))
+    return "\n".join(lines)
+
+
+def search_runs(root: str | Path, text: str) -> list[tuple[str, str]]:
+    """The catalog of ``root`` brought up to date, then searched with a search box's
+    ``text`` (:func:`parse_search`): (run folder, :func:`row_summary`) pairs, newest first."""
+    catalog = Catalog(root)
+    catalog.sync()
+    return [(str(catalog.root / r["name"]), row_summary(r))
+            for r in catalog.search(parse_search(text))]
