@@ -173,16 +173,17 @@ def cmd_run_queue(args: argparse.Namespace) -> int:
         raise ValueError("--resume and --restart exclude each other")
     queue = load_queue(args.queue)
     spath = state_path(queue.path)
+    given = _rig_spec(args.rig) if args.rig is not None else None
     if args.resume:
         saved = QueueState.load(spath)
-        if args.rig is not None and args.rig != saved.rig:
+        if given is not None and given != saved.rig:
             raise QueueError(f"{spath}: the queue was started on rig {saved.rig!r}, not "
                              f"{args.rig!r}; resume it on {saved.rig} (or start afresh with "
                              f"--restart)")
         rig_spec = saved.rig
         state = saved.merged(queue)
     else:
-        rig_spec = args.rig or "sim-3d"
+        rig_spec = given or "sim-3d"
         if spath.exists() and not args.restart and not args.check:
             saved = QueueState.load(spath)
             done = sum(r.status == "completed" for r in saved.items)
@@ -211,6 +212,14 @@ def cmd_run_queue(args: argparse.Namespace) -> int:
         state.save()
         with build_rig(rig_spec, seed=args.seed) as rig:
             return _run_entries(queue, state, rig, args, runs_dir)
+
+
+def _rig_spec(rig: str) -> str:
+    """A rig as the state records it: a built-in name as it is, a rig file's absolute path
+    (a resume from another folder finds it)."""
+    from rigs import BUILTIN_RIGS
+
+    return rig if rig in BUILTIN_RIGS else str(Path(rig).absolute())
 
 
 def _run_entries(queue: Queue, state: QueueState, rig: Rig, args: argparse.Namespace,
