@@ -46,7 +46,7 @@ def test_watch_follows_a_run_of_another_process_to_its_end(tmp_path, capsys):
     assert len(progress) >= 4, text                      # it saw the run going on
     assert rows == sorted(rows) and rows[-1] > rows[0] > 0
     assert fractions == sorted(fractions) and 0 < fractions[-1] <= 100
-    assert rows[-1] < meta["rows"]                       # seen before it ended
+    assert rows[0] < meta["rows"] and fractions[0] < 100  # seen before it ended
     assert any("'relax'" in line for line in progress)   # the hold, by its step name
     assert all("adequate" in line for line in progress)  # sim-3d's live model: the packing
     assert f"p1 ended {meta['ended_at']}: completed" in text

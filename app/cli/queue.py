@@ -104,7 +104,7 @@ def cmd_queue(args: argparse.Namespace) -> int:
 def cmd_build(args: argparse.Namespace) -> int:
     """``softrig queue build``: one run per grid point of ``--vary`` (sweep's grid)."""
     import protocols
-    from app.cli.run import _parse_sets
+    from app.cli.run import parse_sets
     from app.services.queue import load_queue, queue_text
     from app.services.sweep import parse_axis
     from core.units import parse_quantity
@@ -123,7 +123,7 @@ def cmd_build(args: argparse.Namespace) -> int:
     keys = [k for k, _ in axes]
     if len(set(keys)) != len(keys):
         raise ValueError(f"--vary: a parameter is given twice ({', '.join(keys)})")
-    fixed = {k: v for k, v in _parse_sets(args.set).items()}
+    fixed = parse_sets(args.set)
     clash = sorted(set(fixed) & set(keys))
     if clash:
         raise ValueError(f"--set and --vary both give {', '.join(clash)}")

@@ -32,7 +32,9 @@ def _fmt_si(value: float, unit: str, digits: int = 6) -> str:
     return fmt_value(value, unit, digits, missing=None)
 
 
-def _parse_sets(pairs: list[str]) -> dict:
+def parse_sets(pairs: list[str]) -> dict:
+    """``--set key=value`` options → {key: value} (:func:`protocols.quantities.parse_override`;
+    ValueError for one without ``=``)."""
     from protocols.quantities import parse_override
 
     out = {}
@@ -142,7 +144,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     from drivers.clock import VirtualClock
     from rigs import build_rig
 
-    proto = protocols.load_protocol(args.protocol, **_parse_sets(args.set))
+    proto = protocols.load_protocol(args.protocol, **parse_sets(args.set))
     every = None if args.live_fit is None else _live_fit_every(args.live_fit)  # before any I/O
     segments = _parse_segments(args.full_rate_segments)
     out = None
