@@ -7,6 +7,8 @@ import math
 import sys
 import threading
 import time
+from collections.abc import Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Callable, TextIO
 
@@ -30,10 +32,9 @@ def _fmt_si(value: float, unit: str, digits: int = 6) -> str:
     return fmt_value(value, unit, digits, missing=None)
 
 
-def _load_protocol(source: str, pairs: list[str] | None) -> Protocol:
-    """The protocol ``source`` with the ``--set KEY=VALUE`` overrides ``pairs``; a refused
-    value is named as the option's (``--set rate: …``). Raises ValueError/ProtocolError."""
-    from protocols.files import load_protocol_with
+def parse_sets(pairs: list[str] | None) -> dict[str, Any]:
+    """``--set key=value`` options → {key: value} (:func:`protocols.quantities.parse_override`;
+    ValueError for one without ``=``)."""
     from protocols.quantities import parse_override
 
     out: dict[str, Any] = {}
@@ -42,7 +43,15 @@ def _load_protocol(source: str, pairs: list[str] | None) -> Protocol:
             raise ValueError(f"--set expects key=value, got {pair!r}")
         key, value = (s.strip() for s in pair.split("=", 1))
         out[key] = parse_override(f"--set {key}", value)
-    return load_protocol_with(source, out, option="--set")
+    return out
+
+
+def _load_protocol(source: str, pairs: list[str] | None) -> Protocol:
+    """The protocol ``source`` with the ``--set KEY=VALUE`` overrides ``pairs``; a refused
+    value is named as the option's (``--set rate: …``). Raises ValueError/ProtocolError."""
+    from protocols.files import load_protocol_with
+
+    return load_protocol_with(source, parse_sets(pairs), option="--set")
 
 
 def _check_segments(segments: tuple[int, ...], proto: Protocol) -> tuple[int, ...]:
@@ -168,8 +177,11 @@ def cmd_run(args: argparse.Namespace) -> int:
                          option=f"--acquire-rate {args.acquire_rate or 0:g} S/s")
     if args.realtime and isinstance(rig.clock, VirtualClock):
         rig.clock.speed = 1.0
+    record = {k: v.strip() for k in ("sample", "operator", "notes")
+              if (v := getattr(args, k)) and v.strip()}
     return _run_on(rig, proto, args, out=out, runs_dir=runs_dir, seed=args.seed,
-                   metadata={"protocol_source": proto.source()}, live_fit_every=args.live_fit,
+                   metadata={"protocol_source": proto.source(), **record},
+                   live_fit_every=args.live_fit,
                    find_contact=args.find_contact, record_rate=args.record_rate,
                    full_rate_segments=segments, dry_run=args.dry_run)
 
@@ -197,47 +209,119 @@ def _run_on(rig: Rig, proto: Protocol, args: argparse.Namespace, *, out: Path | 
             runs_dir: Path, seed: int, metadata: dict[str, Any],
             live_fit_every: float | None = None, dry_run: bool = False,
             **options: Any) -> int:
-    """The one path of ``run`` and ``rerun``: the live model, the engine on a thread with
-    the progress bar and the signals, the live fit, the summary; closes ``rig``."""
-    from protocols.engine import Runner, RunOptions, RunStatus
-
+    """``run`` and ``rerun``: one run on ``rig`` (:func:`run_on_rig`, or the dry run);
+    closes ``rig``."""
     with rig:
-        live = _live_model(args.model, rig, proto, runs_dir)
-        print(f"model: {live.choice.note}")
-        run_options = RunOptions(out_dir=out, seed=seed, live_model=live, metadata=metadata,
-                                 progress_interval=max(proto.duration / 500.0, 0.1),
-                                 **options)
         if dry_run:
-            return _dry_run(proto, rig, run_options)
-        fitter = None
-        if live_fit_every is not None and out is not None:
-            import models
-            from app.services.live_fit import LiveFitter
-            from app.services.model_source import default_preset
+            live = _live_model(args.model, rig, proto, runs_dir)
+            print(f"model: {live.choice.note}")
+            return _dry_run(proto, rig, _run_options(proto, out, seed, live, metadata,
+                                                     options))
+        return run_on_rig(rig, proto, out=out, runs_dir=runs_dir, seed=seed,
+                          metadata=metadata, model=args.model, live_fit_every=live_fit_every,
+                          no_figure=args.no_figure, **options).code
 
-            # a PLM overlay has no SDVES parameters: the live fit starts from the preset
-            start = live.choice.params or models.preset(default_preset(proto))
-            fitter = LiveFitter(out, proto, start, every=live_fit_every,
-                                control=proto.control, height=proto.height,
-                                settings=rig.settings)
-        runner = Runner(rig, proto, run_options, block_sinks=[fitter.sink] if fitter else ())
+
+@dataclass(frozen=True)
+class RunOutcome:
+    """How one run of :func:`run_on_rig` ended.
+
+    Attributes:
+        result: the engine's RunResult.
+        code: the command's exit code for it (0 completed, 1 aborted/failed, 128 + N when
+            signal N ended it).
+        signal: name of the signal that ended the run ("SIGTERM"), "" when none did.
+    """
+
+    result: RunResult
+    code: int
+    signal: str
+
+
+def _run_options(proto: Protocol, out: Path | None, seed: int, live: LiveModel | None,
+                 metadata: dict[str, Any], options: dict[str, Any]) -> RunOptions:
+    """The engine options of a CLI run (progress every 1/500 of the protocol, >= 0.1 s)."""
+    from protocols.engine import RunOptions
+
+    return RunOptions(out_dir=out, seed=seed, live_model=live, metadata=metadata,
+                      progress_interval=max(proto.duration / 500.0, 0.1), **options)
+
+
+def run_on_rig(rig: Rig, proto: Protocol, *, out: Path | None, runs_dir: Path, seed: int,
+               metadata: dict[str, Any], model: str | None = None,
+               live_fit_every: float | None = None, no_figure: bool = False,
+               folder_hooks: Sequence[Callable[[Path], None]] | None = None,
+               **options: Any) -> RunOutcome:
+    """The one path of a run from the command line (``run``, ``rerun``, each run of
+    ``queue``): the live model (``model``: a source as for ``--model``), the engine on a
+    thread with the progress bar and the signals of :mod:`app.cli.interrupts`, the live fit
+    (every ``live_fit_every`` s of run time), the summary and the figure. ``rig`` stays open
+    (the caller closes it). ``folder_hooks`` are called with the run folder when the run
+    starts (metadata written, status running) and when it ended; default: the update of
+    the run catalog of ``runs_dir`` (:mod:`app.services.catalog`). ``options``: further
+    RunOptions fields.
+    Raises what ``Runner.run`` raises before anything moves (pre-flight, devices)."""
+    from protocols.engine import Runner, RunStatus
+
+    hooks = list(_catalog_hooks(runs_dir) if folder_hooks is None else folder_hooks)
+    live = _live_model(model, rig, proto, runs_dir)
+    print(f"model: {live.choice.note}")
+    run_options = _run_options(proto, out, seed, live, metadata, options)
+    fitter = None
+    if live_fit_every is not None and out is not None:
+        import models
+        from app.services.live_fit import LiveFitter
+        from app.services.model_source import default_preset
+
+        # a PLM overlay has no SDVES parameters: the live fit starts from the preset
+        start = live.choice.params or models.preset(default_preset(proto))
+        fitter = LiveFitter(out, proto, start, every=live_fit_every,
+                            control=proto.control, height=proto.height,
+                            settings=rig.settings)
+    runner = Runner(rig, proto, run_options, block_sinks=[fitter.sink] if fitter else ())
+    started = (lambda: _call_hooks(hooks, out)) if out is not None else None
+    try:
+        res, signal_code, signal_name = _execute(runner, proto, live, on_start=started)
+    finally:
+        if fitter is not None:
+            n = fitter.close()
+            print(f"live fit: {n} fit(s) recorded in {fitter.path}")
+    if res.folder is not None:
+        _call_hooks(hooks, Path(res.folder))
+    code = _print_summary(proto, res, no_figure=no_figure)
+    if signal_code and res.status is not RunStatus.COMPLETED:
+        code = signal_code
+    return RunOutcome(res, code, signal_name)
+
+
+def _catalog_hooks(runs_dir: Path) -> list[Callable[[Path], None]]:
+    """The run catalog of ``runs_dir`` (the folder the run folder is in) as a folder hook."""
+    from app.services.catalog import catalog_hook
+
+    return [catalog_hook(runs_dir)]
+
+
+def _call_hooks(hooks: Sequence[Callable[[Path], None]], folder: Path) -> None:
+    """Call every hook with ``folder``; a failing hook is a note, never a failed run."""
+    for hook in hooks:
         try:
-            res, signal_code = _execute(runner, proto, live)
-        finally:
-            if fitter is not None:
-                n = fitter.close()
-                print(f"live fit: {n} fit(s) recorded in {fitter.path}")
-    code = _print_summary(proto, res, no_figure=args.no_figure)
-    return signal_code if signal_code and res.status is not RunStatus.COMPLETED else code
+            hook(folder)
+        except Exception as exc:  # noqa: BLE001 - a hook never fails the run
+            print(f"note: {getattr(hook, '__doc__', None) or 'a run hook'} failed "
+                  f"({type(exc).__name__}: {exc}); the run folder is the record "
+                  f"(`softrig runs reindex` rebuilds the catalog)", file=sys.stderr)
 
 
-def _execute(runner: Runner, proto: Protocol,
-             live: LiveModel | None = None) -> tuple[RunResult, int | None]:
+def _execute(runner: Runner, proto: Protocol, live: LiveModel | None = None,
+             on_start: Callable[[], None] | None = None
+             ) -> tuple[RunResult, int | None, str]:
     """Run ``runner`` on an engine thread with the progress bar on stderr (and the flag of
-    the live model ``live``) and the signals of :mod:`app.cli.interrupts` routed to it.
-    Returns (RunResult, exit code of the signal that ended the run or None); re-raises what
-    ``run()`` raised before anything moved."""
+    the live model ``live``) and the signals of :mod:`app.cli.interrupts` routed to it;
+    ``on_start()`` is called (main thread) when the engine reports the run started.
+    Returns (RunResult, exit code of the signal that ended the run or None, its name or
+    ""); re-raises what ``run()`` raised before anything moved."""
     from app.cli.interrupts import RunInterrupts
+    from protocols.engine.events import Started
 
     progress = _Progress(proto, live=live)
     result: dict[str, Any] = {}
@@ -255,10 +339,12 @@ def _execute(runner: Runner, proto: Protocol,
             event = runner.events.get(timeout=0.1)
             if event is not None:
                 progress.handle(event)
+                if on_start is not None and isinstance(event, Started):
+                    on_start()
         thread.join()
     if "error" in result:
         raise result["error"]
-    return result["r"], interrupts.exit_code
+    return result["r"], interrupts.exit_code, interrupts.first
 
 
 def _live_model(source: str | None, rig: Rig, proto: Protocol,
@@ -389,6 +475,10 @@ def register(sub: Any, add: Callable[..., argparse.ArgumentParser]) -> None:
                      help="with --record-rate: also keep these protocol steps' full-rate "
                           "samples in fullrate.bin")
     run.add_argument("--no-figure", action="store_true")
+    for key, what in (("sample", "the sample"), ("operator", "who runs it"),
+                      ("notes", "notes on the run")):
+        run.add_argument(f"--{key}", help=f"{what}: recorded in metadata.json, searched by "
+                                          f"softrig runs")
     run.add_argument("--model", metavar="SOURCE",
                      help="the live overlay: a preset (e.g. 3c), a fit.json of softrig fit "
                           "(its SDVES fit, else its PLM fit; FIT.json#plm chooses), a run "

@@ -53,3 +53,9 @@ def default_folder(kind: str) -> Path:
     folder = data_folder() / kind
     folder.mkdir(parents=True, exist_ok=True)
     return folder
+
+
+def runs_folder(given: str | Path | None) -> Path:
+    """The runs folder a command works on: ``given`` (an ``--runs`` option) or the data
+    folder's ``runs`` (created when missing; OSError with the path when it cannot be)."""
+    return Path(given) if given else default_folder("runs")
