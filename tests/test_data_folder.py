@@ -41,9 +41,11 @@ def test_default_folders_are_created_when_missing(data):
 
 
 def _only_in(data: Path, kind: str, tmp_path: Path) -> list[Path]:
-    """The entries of the data folder's ``kind``; and nothing written beside it."""
+    """The entries of the data folder's ``kind`` but the runs' catalog index
+    (``catalog.sqlite``, beside the run folders); and nothing written beside the data
+    folder."""
     assert sorted(p.name for p in tmp_path.iterdir()) == ["not-yet"]
-    return sorted((data / kind).iterdir())
+    return sorted(p for p in (data / kind).iterdir() if not p.name.startswith("catalog.sqlite"))
 
 
 def test_run_and_commission_without_out_write_into_the_data_folder(data, tmp_path, capsys):

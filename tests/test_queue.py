@@ -244,7 +244,7 @@ class QueueChild:
 
 def test_kill_9_mid_run_then_resume_starts_at_the_interrupted_run(tmp_path):
     path = _queue(tmp_path, SHORT, LONG, SHORT)
-    child = QueueChild(tmp_path, str(path), "--rig", "sim-3d")
+    child = QueueChild(tmp_path, str(path), "--rig", "sim-3d", "--runs", str(tmp_path / "runs"))
     child.wait_for(b"=== [2/3]", b"% ")            # the second run's protocol is under way
     state = _state(path)
     assert [r["status"] for r in state["items"]] == ["completed", "running", "pending"]
@@ -252,7 +252,7 @@ def test_kill_9_mid_run_then_resume_starts_at_the_interrupted_run(tmp_path):
     child.finish()
     interrupted = state["items"][1]["folder"]
     assert _meta(interrupted)["status"] == "running"    # what kill -9 leaves
-    resumed = QueueChild(tmp_path, str(path), "--resume")
+    resumed = QueueChild(tmp_path, str(path), "--resume", "--runs", str(tmp_path / "runs"))
     resumed.wait_for(b"1 completed earlier (resuming)", b"=== [2/3]", b"% ")
     assert b"=== [1/3]" not in resumed.out
     resumed.proc.send_signal(signal.SIGTERM)        # the queue stops after the safe state
@@ -274,7 +274,7 @@ def test_sigterm_during_a_rest_stops_the_queue(tmp_path):
     rig.write_text((REPO / "sim_hardware" / "rigs" / "sim-3d.toml").read_text().replace(
         'type = "virtual"', 'type = "virtual"\nspeed = 25.0'))
     path = _queue(tmp_path, 'rest = "1 h"\nnotes = "let it recover"\n', SHORT)
-    child = QueueChild(tmp_path, str(path), "--rig", str(rig))
+    child = QueueChild(tmp_path, str(path), "--rig", str(rig), "--runs", str(tmp_path / "runs"))
     child.wait_for(b"=== [1/2] rest 1 h 00 min at zero strain (let it recover)")
     assert _state(path)["items"][0]["status"] == "running"
     child.proc.send_signal(signal.SIGTERM)
