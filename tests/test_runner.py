@@ -406,6 +406,9 @@ def test_cli_dry_run_and_stress_run(tmp_path, capsys):
     r = _cli(capsys, "run", "p3", "--dry-run")
     assert r.returncode == 0, r.stderr
     assert "predicted peak force" in r.stdout and "limit trip           no" in r.stdout
+    # a long prediction is not silent: the twin's progress bar, its steps said as the twin's
+    assert "setup (simulated twin): taring the force sensor" in r.stderr
+    assert "%  t=" in r.stderr and "safe state (simulated twin)" in r.stderr
     r = _cli(capsys, "run", "p7", "--rig", "sim-2d", "--out", tmp_path / "p7", "--no-figure")
     assert r.returncode == 0, r.stderr
     assert "peak strain" in r.stdout

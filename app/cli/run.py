@@ -10,7 +10,7 @@ import time
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Callable, TextIO
+from typing import TYPE_CHECKING, Any, Callable, TextIO, TypeVar, cast
 
 from app.cli.errors import EXIT_FAILURE, EXIT_OK
 from app.cli.options import build_rig_with, quantity, step_list, whole_number
@@ -18,11 +18,13 @@ from app.services.outputs import check_output_dir
 from app.services.run_folders import unique_run_folder
 from core.units import SCALE, fmt_duration, fmt_value
 
+T = TypeVar("T")
+
 if TYPE_CHECKING:   # the engine is imported when a run starts: --help stays instant
     from app.services.live_model import FittedLiveModel
     from drivers.rig import Rig
     from protocols.engine import Runner, RunOptions, RunResult
-    from protocols.engine.events import Event
+    from protocols.engine.events import Event, EventQueue
     from protocols.live import LiveModel
     from protocols.plan import Protocol
 
@@ -75,9 +77,12 @@ class _Progress:
     ETA_AFTER, ETA_MIN_WALL = 0.01, 1.0
 
     def __init__(self, protocol: Protocol, stream: TextIO | None = None,
-                 live: LiveModel | None = None) -> None:
+                 live: LiveModel | None = None, twin: bool = False) -> None:
         self.protocol = protocol
         self.live = live
+        #: a dry run on the simulated twin: its set-up, trips and safe state are said as the
+        #: twin's (nothing real moves)
+        self.twin = twin
         self.stream = sys.stderr if stream is None else stream   # the stderr of now, not of import
         self.segment = ""
         self._last = 0.0
@@ -114,8 +119,9 @@ class _Progress:
             SetupPhase,
         )
 
+        twin = " (simulated twin)" if self.twin else ""
         if isinstance(event, SetupPhase):
-            self.stream.write(f"setup: {event.phase}\n")
+            self.stream.write(f"setup{twin}: {event.phase}\n")
         elif isinstance(event, Notice):
             self.stream.write(f"note: {event.message}\n")
         elif isinstance(event, SegmentStarted):
@@ -135,10 +141,10 @@ class _Progress:
                               + self._adequacy())
             self.stream.flush()
         elif isinstance(event, SafeStateStarted):
-            self.stream.write("\nsafe state: stopping and retracting the stage, venting, "
-                              "stopping the sensors\n")
+            self.stream.write(f"\nsafe state{twin}: stopping and retracting the stage, "
+                              f"venting, stopping the sensors\n")
         elif isinstance(event, (LimitTrip, Failure)):
-            self.stream.write(f"\n{event.kind}: {event.message}\n")
+            self.stream.write(f"\n{event.kind}{twin}: {event.message}\n")
         elif isinstance(event, Finished):
             self.stream.write("\n")
 
@@ -321,30 +327,42 @@ def _execute(runner: Runner, proto: Protocol, live: LiveModel | None = None,
     Returns (RunResult, exit code of the signal that ended the run or None, its name or
     ""); re-raises what ``run()`` raised before anything moved."""
     from app.cli.interrupts import RunInterrupts
+
+    with RunInterrupts(runner.abort, runner.stop_now) as interrupts:
+        result = _with_progress(proto, runner.run, runner.events, live, on_start)
+    return result, interrupts.exit_code, interrupts.first
+
+
+def _with_progress(proto: Protocol, work: Callable[[], T], events: EventQueue,
+                   live: LiveModel | None = None,
+                   on_start: Callable[[], None] | None = None, twin: bool = False) -> T:
+    """``work()`` on a worker thread while the ``events`` it puts draw the progress bar on
+    stderr (with the flag of the live model ``live``; ``on_start()`` on the main thread when
+    the run reports it started; ``twin``: the events are a dry run's); returns what ``work``
+    returned, re-raises what it raised."""
     from protocols.engine.events import Started
 
-    progress = _Progress(proto, live=live)
+    progress = _Progress(proto, live=live, twin=twin)
     result: dict[str, Any] = {}
 
-    def engine() -> None:
+    def worker() -> None:
         try:
-            result["r"] = runner.run()
+            result["r"] = work()
         except BaseException as exc:  # noqa: BLE001 - re-raised on the main thread below
             result["error"] = exc
 
-    thread = threading.Thread(target=engine, daemon=True)
-    with RunInterrupts(runner.abort, runner.stop_now) as interrupts:
-        thread.start()
-        while thread.is_alive() or len(runner.events):
-            event = runner.events.get(timeout=0.1)
-            if event is not None:
-                progress.handle(event)
-                if on_start is not None and isinstance(event, Started):
-                    on_start()
-        thread.join()
+    thread = threading.Thread(target=worker, daemon=True)
+    thread.start()
+    while thread.is_alive() or len(events):
+        event = events.get(timeout=0.1)
+        if event is not None:
+            progress.handle(event)
+            if on_start is not None and isinstance(event, Started):
+                on_start()
+    thread.join()
     if "error" in result:
         raise result["error"]
-    return result["r"], interrupts.exit_code, interrupts.first
+    return cast(T, result["r"])
 
 
 def _live_model(source: str | None, rig: Rig, proto: Protocol,
@@ -381,7 +399,11 @@ def _dry_run(proto: Protocol, rig: Rig, options: RunOptions) -> int:
                          f"simulated twin, more than the maximum {MAX_DRY_RUN_SAMPLES:g} (some "
                          f"minutes of simulation); shorten the protocol (--set) to predict it")
 
-    pred = dry_run(proto, options, twin_factory=twin_factory(rig))
+    from protocols.engine.events import EventQueue
+
+    events = EventQueue()
+    pred = _with_progress(proto, lambda: dry_run(proto, options, twin_factory=twin_factory(rig),
+                                                 events=events), events, twin=True)
     key, unit, digits = _quantity_unit(proto.control)
     s = pred.summary
     print(f"dry run of {proto.name} on the simulated twin of {rig.name}:")

@@ -405,16 +405,23 @@ def _finite_or_none(x: float) -> float | None:
 
 
 def dry_run(protocol: Protocol, options: RunOptions | None = None, *,
-            twin_factory: Callable[[int], Rig]) -> DryRunResult:
+            twin_factory: Callable[[int], Rig],
+            events: EventQueue | None = None) -> DryRunResult:
     """Run ``protocol`` on the rig's simulated twin (virtual time, nothing recorded) and
     return what it predicts: status, reason, the trip that would stop it, the summary.
 
     ``twin_factory(seed)`` builds the twin (the rig composition layer provides it:
-    ``rigs.twin_factory(rig)``)."""
+    ``rigs.twin_factory(rig)``). With ``events``, the twin's run puts its events there
+    (progress every ``options.progress_interval`` s of rig time), for a caller that shows a
+    long prediction's progress from another thread; without, it runs silently."""
     options = options or RunOptions()
+    interval = options.progress_interval if events is not None else math.inf
     twin_options = RunOptions(live_model=options.live_model, limits=options.limits,
-                              seed=options.seed, progress_interval=math.inf)
+                              seed=options.seed, progress_interval=interval)
     with twin_factory(options.seed) as twin:
-        result = Runner(twin, protocol, twin_options).run()
+        runner = Runner(twin, protocol, twin_options)
+        if events is not None:
+            runner.events = events
+        result = runner.run()
     return DryRunResult(result.status, result.reason, result.summary, result.trip)
 
