@@ -470,12 +470,14 @@ def test_history_rerun_overlay_and_fit(qtbot, open_window):
         w.model_panel.auto_interval.setValue(5)
         w.model_panel.auto_fit.setChecked(True)     # automatic refit every 5 s
         assert w.fit_timer.isActive() and w.fit_timer.interval() == 5000
+        w.fit_timer.stop()      # the test fires it: on a busy machine a fit outlasts 5 s
         # the fit takes as long as the wall clock says, from its start to the result
         ticks = iter([100.0, 104.7])
         w.wall = lambda: next(ticks)
         w.fit_timer.timeout.emit()                  # (instead of waiting 5 s)
         qtbot.waitUntil(lambda: w.last_fit is not first, timeout=60000)
         assert "in 4.7 s" in w.model_panel.source_label.text()
+        w.fit_timer.start()
         w.model_panel.auto_fit.setChecked(False)
         assert not w.fit_timer.isActive()
         assert "RMS" in w.model_panel.fit_status.text() and " N," in w.model_panel.fit_status.text()
