@@ -187,8 +187,9 @@ def _attr(name: str) -> Callable[["C863Model", Value, float], None]:
     return apply
 
 
-def _param(pid: int, kind: str, group: str, text: str, attr: str, parse, level: int = 0,
-           apply=None) -> _Param:
+def _param(pid: int, kind: str, group: str, text: str, attr: str,
+           parse: Callable[["C863Model", str], Value], level: int = 0,
+           apply: Callable[["C863Model", Value, float], None] | None = None) -> _Param:
     """A parameter stored in the model attribute ``attr``."""
     return _Param(pid, kind, group, text, level, lambda m: getattr(m, attr), parse,
                   apply if apply is not None else _attr(attr))
@@ -1025,7 +1026,8 @@ class C863Model:
         self._axis_query(args)
         return [f"1={int(self.has_reference_switch)}"]
 
-    def _reference(self, args, t, kind: str):
+    def _reference(self, args: list[str], t: float, kind: str) -> None:
+        """Start the reference move ``kind`` ("FRF", "FNL" or "FPL") at time t (s); no reply."""
         self._nargs(args, 0, 1)
         if args:
             self._axis(args[0])
@@ -1039,7 +1041,6 @@ class C863Model:
                                  self.acc, self.dec))
         self.referencing = kind
         self.referenced = False
-        return None
 
     def _c_frf(self, args, t, wall):
         return self._reference(args, t, "FRF")

@@ -21,6 +21,7 @@ so that the calibration has something to find.
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import numpy as np
 
@@ -30,11 +31,12 @@ from drivers.clock import Clock
 from drivers.errors import BufferOverflow, DeviceTimeout, LimitExceeded, NotReady
 from drivers.interfaces import DeviceInfo, ForceSensor, SampleBlock
 from drivers.load_cell import LOAD_CELL_SETTINGS, LoadCellCalibration
+from drivers.rig import RigContext
 from drivers.settings import finite
 
 from .device import ReadingFaults, SimSampler
 from .faults import FAULT_PLAN, arm_plan
-from .packing import shared_truth
+from .packing import Truth, shared_truth
 
 RANGES = (0.2, 1.0, 5.0, 10.0)
 
@@ -51,7 +53,7 @@ class SimForceSensor(SimSampler, LoadCellCalibration, ForceSensor):
     noise (V rms), rate (S/s), block_size, v_range (V), buffer_size (samples).
     """
 
-    def __init__(self, name: str, clock: Clock, truth, *, seed: int = 0,
+    def __init__(self, name: str, clock: Clock, truth: Truth, *, seed: int = 0,
                  calibration: float | None = None, capacity: float | None = None,
                  sensitivity: float | None = None, sensitivity_unit: str | None = None,
                  excitation: float | None = None, amplifier_gain: float | None = None,
@@ -195,7 +197,7 @@ class SimForceSensor(SimSampler, LoadCellCalibration, ForceSensor):
         """The ADC's readings (V) at sample times ``t`` (s, shape (n,)), in order."""
         truth = self.truth
         if truth.stage is not None:
-            force = truth.packing.force(t, truth.stage.true_positions(t))
+            force = truth.packing_3d(self.name).force(t, truth.stage.true_positions(t))
         else:
             force = np.zeros_like(t)
         v = (force + self._load) / self._true_cal + self._zero
@@ -257,9 +259,12 @@ SETTINGS: dict[str, Setting] = {
 }
 
 
-def build(name: str, settings: dict, ctx) -> SimForceSensor:
+def build(name: str, settings: dict[str, Any], ctx: RigContext) -> SimForceSensor:
     settings = dict(settings)
     plan = settings.pop("faults", ())
-    cell = SimForceSensor(name, ctx.clock, shared_truth(ctx), seed=ctx.seed, **settings)
+    truth = shared_truth(ctx)
+    if "stage" in ctx.settings.devices:
+        truth.packing_3d(name)   # a stage must press on a plate-compressed packing
+    cell = SimForceSensor(name, ctx.clock, truth, seed=ctx.seed, **settings)
     arm_plan(cell.faults, plan)
     return cell

@@ -49,7 +49,8 @@ class Trajectory:
         dt = t - t0 if math.isfinite(t0) else 0.0
         return x0 + v0 * dt + 0.5 * a * dt * dt, v0 + a * dt
 
-    def _piece_at(self, t: float):
+    def _piece_at(self, t: float) -> tuple[float, float, float, float]:
+        """The piece (t0 s, x0 m, v0 m/s, a m/s²) in force at time t (s)."""
         for piece in reversed(self._pieces):
             if piece[0] <= t:
                 return piece

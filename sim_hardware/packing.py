@@ -13,20 +13,26 @@ for Table II set "2d-6d" about 4 % elastic strain at 10 kPa; with set "2d-6a" us
 """
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass
+from typing import Any, Protocol, TypeAlias
 
 import numpy as np
 
 import models
 from core.geometry import log_strain_from_displacement
-from drivers.rig import SimSettings
+from drivers.rig import RigConfigError, RigContext, SimSettings
 from models.plm import PLMDisplacementStream, PLMParams, PLMStream, plm_params_from_spec
 
 #: The packing truths a rig file's [sim] table can choose with ``truth``.
 TRUTHS = ("sdves", "plm")
 
+#: What a rig file (or a test) may give as a truth's parameters: an SDVES Table II preset
+#: name, a dict of fields (SI), or ready SDVESParams / PLMParams.
+PackingParams: TypeAlias = "str | Mapping[str, Any] | models.SDVESParams | PLMParams"
 
-def _truth_params(truth: str, params):
+
+def _truth_params(truth: str, params: PackingParams) -> models.SDVESParams | PLMParams:
     """Parameters of the chosen truth: SDVES (preset name, dict, SDVESParams) or PLM (dict
     or PLMParams, see :mod:`models.plm`). Raises ValueError for an unknown truth."""
     if truth == "sdves":
@@ -47,8 +53,8 @@ class Packing3D:
         truth: "sdves" (the paper's model) or "plm" (power-law memory, the lab-like rigs).
     """
 
-    def __init__(self, params="1a", height: float = 0.08815, contact_position: float = 0.020,
-                 truth: str = "sdves"):
+    def __init__(self, params: PackingParams = "1a", height: float = 0.08815,
+                 contact_position: float = 0.020, truth: str = "sdves") -> None:
         self.truth = truth
         self.params = _truth_params(truth, params)
         self.height = float(height)
@@ -76,8 +82,8 @@ class Packing2D:
         truth: "sdves" or "plm".
     """
 
-    def __init__(self, params="2d-6d", effective_area: float = 4e-6, length: float = 8e-3,
-                 truth: str = "sdves"):
+    def __init__(self, params: PackingParams = "2d-6d", effective_area: float = 4e-6,
+                 length: float = 8e-3, truth: str = "sdves") -> None:
         self.truth = truth
         self.params = _truth_params(truth, params)
         if not (effective_area > 0 and length > 0):
@@ -94,16 +100,53 @@ class Packing2D:
         return log_strain_from_displacement(u, self.length)
 
 
+class TruePositions(Protocol):
+    """A simulated stage as the packing sees it."""
+
+    def true_positions(self, times: np.ndarray) -> np.ndarray:
+        """The plate's true positions (m, stage coordinate) at ``times`` (s), same shape."""
+        ...
+
+
+class TruePressures(Protocol):
+    """A simulated pressure controller as the packing sees it."""
+
+    def true_pressures(self, times: np.ndarray) -> np.ndarray:
+        """The true hydraulic pressures (Pa) at ``times`` (s), same shape."""
+        ...
+
+
 @dataclass
 class Truth:
-    """What the simulated devices of one rig share (ctx.shared['truth'])."""
+    """What the simulated devices of one rig share (ctx.shared['truth']): the packing and the
+    devices that drive it (set by their builders; None while the rig has none)."""
 
-    packing: object
-    stage: object | None = None        # has true_positions(times)
-    pressure: object | None = None     # has true_pressures(times)
+    packing: Packing3D | Packing2D
+    stage: TruePositions | None = None
+    pressure: TruePressures | None = None
+
+    def packing_3d(self, device: str) -> Packing3D:
+        """The packing as a plate-compressed (3-D) one, for ``device`` that reads its force.
+        Raises RigConfigError when the rig's packing is pressure-driven ([sim] kind "2d")."""
+        if not isinstance(self.packing, Packing3D):
+            raise RigConfigError(
+                f"{device}: a simulated load cell under a stage needs a plate-compressed "
+                f"packing, but this rig's [sim] packing is pressure-driven (kind \"2d\"); "
+                f"set [sim] kind = \"3d\"")
+        return self.packing
+
+    def packing_2d(self, device: str) -> Packing2D:
+        """The packing as a pressure-driven (2-D) one, for ``device`` that reads its strain.
+        Raises RigConfigError when the rig's packing is plate-compressed ([sim] kind "3d")."""
+        if not isinstance(self.packing, Packing2D):
+            raise RigConfigError(
+                f"{device}: a simulated strain camera needs a pressure-driven packing, but "
+                f"this rig's [sim] packing is plate-compressed (kind \"3d\"); set [sim] "
+                f"kind = \"2d\"")
+        return self.packing
 
 
-def shared_truth(ctx) -> Truth:
+def shared_truth(ctx: RigContext) -> Truth:
     """The rig's simulated packing, built once from the rig file's [sim] table."""
     truth = ctx.shared.get("truth")
     if truth is None:

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import bisect
 import math
+from typing import Any
 
 import numpy as np
 
@@ -17,6 +18,7 @@ from core import settings as kinds
 from core.settings import Setting
 from drivers.clock import Clock
 from drivers.interfaces import DeviceInfo, PressureController, check_reading_rate
+from drivers.rig import RigContext
 
 from .device import ReadingFaults, SimDevice
 from .faults import FAULT_PLAN, arm_plan
@@ -166,7 +168,7 @@ SETTINGS: dict[str, Setting] = {
 }
 
 
-def build(name: str, settings: dict, ctx) -> SimPressureController:
+def build(name: str, settings: dict[str, Any], ctx: RigContext) -> SimPressureController:
     settings = dict(settings)
     plan = settings.pop("faults", ())
     if "limits" in settings:

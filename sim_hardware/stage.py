@@ -10,6 +10,8 @@ reference or recovery); after a fault or a servo drop moves are refused until
 simulated devices and the tests read)."""
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 
 from core import settings as kinds
@@ -17,6 +19,7 @@ from core.settings import Setting
 from drivers.clock import Clock
 from drivers.errors import DeviceError, LimitSwitchError, MotionError, NotReady
 from drivers.interfaces import DeviceInfo, Stage, StageHealth
+from drivers.rig import RigContext
 
 from .device import SimDevice
 from .faults import FAULT_PLAN, STAGE_FAULTS, arm_plan
@@ -231,7 +234,7 @@ SETTINGS: dict[str, Setting] = {
 }
 
 
-def build(name: str, settings: dict, ctx) -> SimStage:
+def build(name: str, settings: dict[str, Any], ctx: RigContext) -> SimStage:
     """Rig back-end ``sim`` for the stage role; registers itself as the truth of positions."""
     settings = dict(settings)
     plan = settings.pop("faults", ())

@@ -3,6 +3,7 @@ imposed pressure, one value per frame (default 10 Hz), with tracking noise."""
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import numpy as np
 
@@ -11,17 +12,18 @@ from core.settings import Setting
 from drivers.clock import Clock
 from drivers.errors import NotReady
 from drivers.interfaces import DeviceInfo, SampleBlock, StrainSensor
+from drivers.rig import RigContext
 
 from .device import ReadingFaults, SimSampler
 from .faults import FAULT_PLAN, arm_plan
-from .packing import shared_truth
+from .packing import Truth, shared_truth
 
 
 class SimStrainSensor(SimSampler, StrainSensor):
     """Args: frame_rate (Hz), noise (strain rms per frame), measurable_range (the strains
     the camera's field can follow: a strain beyond them reads as the range's end), seed."""
 
-    def __init__(self, name: str, clock: Clock, truth, *, seed: int = 0,
+    def __init__(self, name: str, clock: Clock, truth: Truth, *, seed: int = 0,
                  frame_rate: float = 10.0, noise: float = 2e-5,
                  measurable_range: tuple[float, float] = (-0.1, 0.5)):
         if not (math.isfinite(frame_rate) and frame_rate > 0):
@@ -34,6 +36,7 @@ class SimStrainSensor(SimSampler, StrainSensor):
         self._field = (lo, hi)
         self._reading_faults = ReadingFaults()
         self.truth = truth
+        self._packing = truth.packing_2d(name)   # a 3-D rig's packing is refused here
         self._rate = float(frame_rate)
         self._noise = float(noise)
         self._rng = np.random.default_rng([seed, 4])
@@ -66,7 +69,7 @@ class SimStrainSensor(SimSampler, StrainSensor):
         self._k = last + 1
         t = self._t0 + k / self._rate
         p = self.truth.pressure.true_pressures(t) if self.truth.pressure is not None else 0 * t
-        strain = self.truth.packing.strain(t, p)
+        strain = self._packing.strain(t, p)
         strain = strain + self._noise * self._rng.standard_normal(strain.shape[0])
         strain = np.clip(strain, *self._field)   # beyond its field the tracking saturates
         strain = self._reading_faults.apply(self.faults, t, strain, self._field[1])
@@ -83,7 +86,7 @@ SETTINGS: dict[str, Setting] = {
 }
 
 
-def build(name: str, settings: dict, ctx) -> SimStrainSensor:
+def build(name: str, settings: dict[str, Any], ctx: RigContext) -> SimStrainSensor:
     settings = dict(settings)
     plan = settings.pop("faults", ())
     camera = SimStrainSensor(name, ctx.clock, shared_truth(ctx), seed=ctx.seed, **settings)

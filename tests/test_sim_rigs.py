@@ -342,3 +342,18 @@ def test_every_rig_role_is_a_property_of_the_rig():
         else:
             with pytest.raises(AttributeError, match=f"no {role} device"):
                 getattr(rig, role)
+
+
+@pytest.mark.parametrize("kind, devices, role", [
+    ("2d", {"stage": {"backend": "sim"}, "force": {"backend": "sim"}}, "force"),
+    ("3d", {"pressure": {"backend": "sim"}, "strain": {"backend": "sim"}}, "strain"),
+])
+def test_a_simulated_sensor_refuses_a_packing_of_the_other_kind(kind, devices, role):
+    """A load cell under a stage reads the force of a plate-compressed packing, a strain
+    camera the strain of a pressure-driven one: the wrong [sim] kind is refused when the rig
+    is built, naming the device and the setting (it used to fail at the first reading with
+    an AttributeError)."""
+    config = {"name": "mixed", "clock": {"type": "virtual"}, "sim": {"kind": kind},
+              "devices": devices}
+    with pytest.raises(RigConfigError, match=rf"{role}:.*\[sim\] kind"):
+        build_rig(config)
