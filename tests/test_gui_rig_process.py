@@ -200,3 +200,16 @@ def test_busy_and_cancel_do_not_wait_for_a_process_start(qtbot, monkeypatch):
         assert slow.terminated                  # ended by the job itself after its start
     finally:
         tasks.shutdown(wait=True)
+
+
+def test_a_run_with_a_live_fit_needs_a_run_folder(tmp_path):
+    """The live fit's only output is the run folder's live_fits.jsonl: a run that writes no
+    folder cannot have one (the rig process used to fail deep in the run thread)."""
+    from app.gui.rig_process import RunSpec
+
+    proto = protocols.standard("p1", rate=3e-4)
+    with pytest.raises(ValueError, match="live fit.*out_dir"):
+        RunSpec(protocol=proto, out_dir=None, live_fit={"every": 10.0, "hold_tau_w": True})
+    RunSpec(protocol=proto, out_dir=None)                   # no live fit: no folder needed
+    RunSpec(protocol=proto, out_dir=tmp_path / "run", live_fit={"every": 10.0,
+                                                                "hold_tau_w": True})

@@ -8,7 +8,7 @@ from typing import Any, Callable
 from app.cli.options import whole_number
 
 
-def cmd_model_demo(args) -> int:
+def cmd_model_demo(args: argparse.Namespace) -> int:
     import numpy as np
 
     import models
@@ -31,7 +31,7 @@ def cmd_model_demo(args) -> int:
 
 
 # ------------------------------------------------------------------ protocols
-def cmd_protocols(args) -> int:
+def cmd_protocols(args: argparse.Namespace) -> int:
     import protocols
 
     if args.action == "show":
@@ -45,7 +45,7 @@ def cmd_protocols(args) -> int:
     return 0
 
 
-def cmd_gui(args) -> int:
+def cmd_gui(args: argparse.Namespace) -> int:
     """Open the experiment window (PyQt6 + pyqtgraph, imported only here)."""
     try:
         import pyqtgraph  # noqa: F401

@@ -5,14 +5,18 @@ from __future__ import annotations
 import argparse
 import math
 import sys
+from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import Any, Callable
+from typing import TYPE_CHECKING, Any, Callable
 
 from app.cli.options import whole_number
 from app.services.outputs import check_output_dir, check_output_file
 
+if TYPE_CHECKING:
+    from models.fit import FitResult, Trace
 
-def cmd_export(args) -> int:
+
+def cmd_export(args: argparse.Namespace) -> int:
     from rundata.export import default_output, export_run, fullrate_csv_path
     from rundata.runfile import FULLRATE, open_extra, open_run, print_warnings
 
@@ -34,7 +38,7 @@ def cmd_export(args) -> int:
     return 0
 
 
-def cmd_report(args) -> int:
+def cmd_report(args: argparse.Namespace) -> int:
     from app.services.reports import MissingDependency
 
     try:
@@ -48,11 +52,11 @@ def cmd_report(args) -> int:
 
 
 # ------------------------------------------------------------------ fit / analyze
-def _parse_assignments(pairs, what: str) -> dict:
+def _parse_assignments(pairs: Sequence[str] | None, what: str) -> dict[str, float]:
     """NAME=VALUE pairs of --fix (values with units, see models.fit.parse_param_value)."""
     from models.fit import FitError, parse_param_value
 
-    out = {}
+    out: dict[str, float] = {}
     for pair in pairs or []:
         if "=" not in pair:
             raise FitError(f"{what} expects NAME=VALUE (e.g. u_c=2.6mm), got {pair!r}")
@@ -61,11 +65,11 @@ def _parse_assignments(pairs, what: str) -> dict:
     return out
 
 
-def _parse_bounds(pairs) -> dict:
+def _parse_bounds(pairs: Sequence[str] | None) -> dict[str, tuple[float, float]]:
     """NAME=LOW:HIGH pairs of --bound."""
     from models.fit import FitError, parse_param_value
 
-    out = {}
+    out: dict[str, tuple[float, float]] = {}
     for pair in pairs or []:
         if "=" not in pair or ":" not in pair.split("=", 1)[1]:
             raise FitError(f"--bound expects NAME=LOW:HIGH (e.g. tau=10s:1e4s), got {pair!r}")
@@ -87,11 +91,13 @@ def _as_written(text: str) -> str:
     return f"{m[1]} {m[2]}".strip() if m else text.strip()
 
 
-def _read_traces(dirs, args) -> list:
+def _read_traces(dirs: Sequence[str], args: argparse.Namespace) -> list[Trace]:
+    """The fit traces of the run folders ``dirs`` (as --target, --use-history and
+    --max-samples ask), printing each run's warnings and notes."""
     from app.services.run_traces import reduction_note, trace_from_run
     from rundata.runfile import open_run, print_warnings
 
-    traces = []
+    traces: list[Trace] = []
     for path in dirs:
         run = open_run(path)
         tr = trace_from_run(run, target=args.target, use_history=args.use_history,
@@ -113,7 +119,7 @@ def _read_traces(dirs, args) -> list:
     return traces
 
 
-def cmd_fit(args) -> int:
+def cmd_fit(args: argparse.Namespace) -> int:
     from core.jsonio import write_json
     from models.fit import MODEL_PARAMS, FitError, comparison_table, fit_models
     from models.fitting.validation import validation_table
@@ -218,7 +224,8 @@ def _joint_checks(results: dict, group: list, kwargs: dict) -> dict:
     return out
 
 
-def _validate_on(results: dict, validation: list, table) -> dict:
+def _validate_on(results: Mapping[str, FitResult], validation: list[Trace],
+                 table: Callable[[list[dict], str], str]) -> dict[str, dict]:
     """The predictive table of every fit on the --validate-on runs."""
     from app.services.fit_validation import validation_rows
 
@@ -252,7 +259,7 @@ def _cross_validation(names: list, traces: list, kwargs: dict) -> None:
           "fit's total band (1: the band is right)")
 
 
-def _check_joint(traces) -> None:
+def _check_joint(traces: Sequence[Trace]) -> None:
     """One parameter set for several runs needs runs of one kind (all 3D strain-controlled
     or all 2D stress-controlled)."""
     from models.fit import FitError
@@ -307,7 +314,7 @@ def _analysis_params(args, run):
     return None, "no model parameters"
 
 
-def cmd_analyze(args) -> int:
+def cmd_analyze(args: argparse.Namespace) -> int:
     from app.services.run_traces import ANALYSIS_MAX_SAMPLES, reduction_note, trace_from_run
     from core.jsonio import write_json
     from models.analysis import analyze

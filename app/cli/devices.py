@@ -28,13 +28,13 @@ from app.services.commission import MEASURED_UNITS, STEPS, Settings, commission,
 from core.units import UnitError, fmt_value, parse_quantity
 
 
-def cmd_emulate(args) -> int:
+def cmd_emulate(args: argparse.Namespace) -> int:
     from sim_hardware.c863_emulator import main as emulator_main
 
     return emulator_main(args.options)
 
 
-def cmd_rig_check(args) -> int:
+def cmd_rig_check(args: argparse.Namespace) -> int:
     from drivers.errors import DeviceError
     from drivers.interfaces import device_report
     from rigs import RigConfigError, build_rig

@@ -3,12 +3,12 @@ and the argparse value types."""
 from __future__ import annotations
 
 import argparse
-from typing import Any
+from typing import Any, Callable
 
 __all__ = ["COMMON", "add_command", "whole_number"]
 
 
-def whole_number(minimum: int = 0):
+def whole_number(minimum: int = 0) -> Callable[[str], int]:
     """argparse type: a whole number >= ``minimum`` (``--multistart -5`` is refused)."""
     def parse(text: str) -> int:
         from core.validate import ValidationError, count

@@ -21,6 +21,7 @@ from PyQt6 import QtCore, QtGui, QtWidgets
 
 import models
 
+from ..services.live_fit import LiveFitSettings
 from ..services.model_source import recent_fits
 from .fit_text import fit_source_text, stderr_undetermined
 from .widgets import ERROR_COLOUR
@@ -370,7 +371,7 @@ class ModelPanel(QtWidgets.QGroupBox):
         self.file_button.setEnabled(not running)
 
 
-def live_fit_settings(panel) -> dict | None:
+def live_fit_settings(panel: ModelPanel) -> LiveFitSettings | None:
     """The automatic refit the model panel asks for: ``{"every": s of run time,
     "hold_tau_w": bool}`` (the keyword arguments of :func:`start_live_fitter`), or None when
     it is off or fitting is not available."""

@@ -30,9 +30,14 @@ import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
+
+if TYPE_CHECKING:
+    from protocols import Protocol
+
+    from ..services.live_fit import LiveFitSettings
 
 __all__ = ["RunSpec", "serve", "BATCH_SECONDS"]
 
@@ -57,14 +62,19 @@ class RunSpec:
         live_fit: automatic refit ``{"every": s, "hold_tau_w": bool}``, or None.
     """
 
-    protocol: Any
+    protocol: Protocol
     out_dir: Path | None
     seed: int = 0
     progress_interval: float = 10.0
-    metadata: dict | None = None
+    metadata: dict[str, Any] | None = None
     model_source: str | None = None
     runs_dir: str = "runs"
-    live_fit: dict | None = None
+    live_fit: LiveFitSettings | None = None
+
+    def __post_init__(self) -> None:
+        if self.live_fit is not None and self.out_dir is None:
+            raise ValueError("a live fit writes live_fits.jsonl into the run folder: a run "
+                             "with live_fit needs an out_dir")
 
 
 class _Server:
@@ -156,6 +166,7 @@ class _Server:
                                           spec.runs_dir),
                 progress_interval=spec.progress_interval, metadata=dict(spec.metadata or {}))
             if spec.live_fit is not None:
+                assert spec.out_dir is not None     # RunSpec refuses a live fit without one
                 fitter = start_live_fitter(self.rig, proto, spec.out_dir, spec.model_source,
                                            **spec.live_fit)
             columns_sent: list[bool] = []

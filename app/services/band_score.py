@@ -103,7 +103,11 @@ class BandScore:
         z[ok] = self._score(*parts)
         return z
 
-    def _score(self, y, m, sd_param, sd_disc) -> np.ndarray:
+    def _score(self, y: np.ndarray, m: np.ndarray, sd_param: np.ndarray,
+               sd_disc: np.ndarray) -> np.ndarray:
+        """Add the finite samples ``y`` to the tallies, scored against the model ``m`` and its
+        band parts ``sd_param``, ``sd_disc`` (σ; all in the signal's units, shape (n,));
+        returns z = (y − m) / σ_total with the noise included, shape (n,)."""
         sn2 = self.noise.sigma ** 2
         total = np.sqrt(sd_param ** 2 + sd_disc ** 2 + sn2)
         param = np.sqrt(sd_param ** 2 + sn2)

@@ -21,6 +21,7 @@ import numpy as np
 
 import models
 from models.design import DEFAULT_FREE, Precision, predicted_precision
+from protocols import Protocol
 from protocols.standard import beyond_the_paper
 
 #: share of the smaller of the force trip and the load cell's measurable force a designed
@@ -110,7 +111,7 @@ def candidate_values(protocol: str, vary: Sequence[str]) -> dict[str, list[Any]]
     return out
 
 
-def _planned_trace(protocol, rate: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _planned_trace(protocol: Protocol, rate: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(t, u, mask) of the ideal setpoint at ``rate`` samples/s (u = strain × height)."""
     n = max(int(math.ceil(protocol.duration * rate)) + 1, 3)
     t = np.linspace(0.0, protocol.duration, n)

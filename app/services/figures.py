@@ -6,12 +6,18 @@ layout engine measures every label several times and costs more than the drawing
 """
 from __future__ import annotations
 
+from collections.abc import Mapping
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from core.units import SCALE
+
+if TYPE_CHECKING:
+    from matplotlib.axes import Axes
+
+    from rundata.runfile import RunFile
 
 #: Blocks of a run's min/max decimation: 2 points each per curve, whatever the run's length.
 FIGURE_BLOCKS = 10000
@@ -43,7 +49,8 @@ def agg_figure(figsize: tuple[float, float], dpi: float) -> Any:
     return fig
 
 
-def draw_band(ax, x, model, data, step: int, fill: bool = True, column: str = "model_force_sd",
+def draw_band(ax: Axes, x: np.ndarray, model: np.ndarray, data: Mapping[str, np.ndarray],
+              step: int, fill: bool = True, column: str = "model_force_sd",
               scale: float = 1.0, unit: str = "N") -> None:
     """The live model's ±2σ band around ``model`` (already × ``scale``) on ``ax``: σ from
     ``column`` (``model_force_sd`` in N, or ``model_strain_sd``) combined with its
@@ -70,13 +77,13 @@ def draw_band(ax, x, model, data, step: int, fill: bool = True, column: str = "m
         ax.plot(x, lo, lw=0.5, color="C1", alpha=0.6)
 
 
-def model_name(run) -> str:
+def model_name(run: RunFile) -> str:
     """The live model of a run, as the figures name it ("SDVES", "PLM")."""
     model = run.metadata.get("model") or {}
     return str(model.get("model", "sdves")).upper() if isinstance(model, dict) else "SDVES"
 
 
-def run_figure(run, out: Path, max_blocks: int = FIGURE_BLOCKS) -> Path:
+def run_figure(run: RunFile, out: Path, max_blocks: int = FIGURE_BLOCKS) -> Path:
     """Measured vs live-model curves of a run folder (``rundata.runfile.RunFile``), written
     as a PNG to ``out`` (:data:`RUN_FIGURE_SIZE` at :data:`RUN_FIGURE_DPI`); returns ``out``."""
     fig = agg_figure(RUN_FIGURE_SIZE, RUN_FIGURE_DPI)
@@ -88,7 +95,7 @@ def run_figure(run, out: Path, max_blocks: int = FIGURE_BLOCKS) -> Path:
     return out
 
 
-def draw_run(fig: Any, run, max_blocks: int = FIGURE_BLOCKS) -> None:
+def draw_run(fig: Any, run: RunFile, max_blocks: int = FIGURE_BLOCKS) -> None:
     """Draw a run's three panels on the empty figure ``fig``: setpoint and measured strain
     (pressure), measured and live-model force (strain) with the model's band, and the
     force–strain loop.

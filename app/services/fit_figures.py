@@ -6,11 +6,17 @@ thinned by a stride for drawing only (the fits and analyses use every sample).
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Mapping, Sequence
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from app.services.figures import pyplot
+
+if TYPE_CHECKING:
+    from models.analysis import AnalysisReport
+    from models.fit import FitResult, Trace
 
 COLORS = {"sdves": "tab:purple", "kv": "tab:olive", "maxwell": "tab:red", "sls": "tab:green"}
 LABELS = {"sdves": "SDVES", "kv": "Kelvin–Voigt", "maxwell": "Maxwell", "sls": "SLS"}
@@ -20,7 +26,8 @@ def _stride(n: int, max_points: int) -> int:
     return max(1, n // max_points)
 
 
-def _curves(trace, result, index: int = 0):
+def _curves(trace: Trace, result: FitResult, index: int = 0
+            ) -> tuple[np.ndarray, np.ndarray, str]:
     """(observed, predicted) of one trace for a FitResult, in display units, and the label
     of the quantity. A fitted offset of the measured signal is added to the prediction."""
     from models.fit import inverse_prediction, model_force
@@ -39,8 +46,8 @@ def _curves(trace, result, index: int = 0):
     return trace.F, pred + offset, "force [N]"
 
 
-def fit_figure(traces, results: dict, out: str | Path, *, title: str = "",
-               max_points: int = 20000) -> Path:
+def fit_figure(traces: Sequence[Trace], results: Mapping[str, FitResult], out: str | Path, *,
+               title: str = "", max_points: int = 20000) -> Path:
     """Data with every model's curve, the residuals and force against displacement.
 
     Args:
@@ -83,6 +90,7 @@ def fit_figure(traces, results: dict, out: str | Path, *, title: str = "",
                 ax_fu.plot(pred[::step], tr.F[::step], color=COLORS.get(name), lw=1.0,
                            label=LABELS.get(name, name))
         obs = tr.F if target == "force" else tr.u * 1e3
+        assert tr.mask is not None          # Trace.__post_init__ fills a missing mask
         excluded = ~tr.mask[::step]
         ax_sig.plot(ts, obs[::step], ".", ms=1.5, color="tab:orange", alpha=0.5,
                     label="data", zorder=0)
@@ -109,7 +117,8 @@ def fit_figure(traces, results: dict, out: str | Path, *, title: str = "",
     return out
 
 
-def analysis_figure(report, t, u, F, out: str | Path, *, max_points: int = 20000) -> Path:
+def analysis_figure(report: AnalysisReport, t: np.ndarray, u: np.ndarray, F: np.ndarray,
+                    out: str | Path, *, max_points: int = 20000) -> Path:
     """The analyses of :func:`models.analysis.analyze` as one PNG: dissipation per cycle
     against maximum strain (log-log, with the power laws), peak force against strain rate,
     force with the relaxation fits at every hold, and the elastic/viscous decomposition."""

@@ -23,13 +23,35 @@ import math
 import multiprocessing as mp
 import queue as queue_mod
 import time
+from collections.abc import Mapping, Sequence
 from pathlib import Path
+from typing import TYPE_CHECKING, Any, TypedDict
 
 import numpy as np
 
 from drivers.rig import RigSettings
 
-__all__ = ["LiveFitter", "fit_snapshot", "read_live_fits", "LIVE_FIT_MAX_SAMPLES"]
+if TYPE_CHECKING:
+    from multiprocessing.queues import Queue
+
+    from models import SDVESParams
+    from protocols import Protocol
+
+#: What the run sends the live-fit worker: (column names, rows of those columns) per block,
+#: then None at the end of the run.
+_Message = tuple[list[str], np.ndarray] | None
+
+__all__ = ["LiveFitter", "LiveFitSettings", "fit_snapshot", "read_live_fits",
+           "LIVE_FIT_MAX_SAMPLES"]
+
+
+class LiveFitSettings(TypedDict):
+    """The automatic refit a run asks for (the keyword arguments of
+    :func:`app.services.modeling.start_live_fitter`): a fit every ``every`` s of run time,
+    τ and w held at their start values when ``hold_tau_w``."""
+
+    every: float
+    hold_tau_w: bool
 
 #: A live fit uses at most this many samples (evenly strided; the model is exact on any
 #: grid, so striding only drops noise samples) to stay within seconds while a run goes.
@@ -38,9 +60,11 @@ LIVE_FIT_MAX_SAMPLES = 60_000
 _KEEP = ("time", "strain", "force", "segment", "pressure")
 
 
-def fit_snapshot(data: dict, control: str, start, height: float | None, settings: RigSettings,
-                 history_flags: np.ndarray | None = None, hold_tau_w: bool = True,
-                 max_samples: int = LIVE_FIT_MAX_SAMPLES, offsets: bool = True) -> dict:
+def fit_snapshot(data: Mapping[str, np.ndarray], control: str, start: SDVESParams,
+                 height: float | None, settings: RigSettings,
+                 history_flags: Sequence[bool] | np.ndarray | None = None, hold_tau_w: bool = True,
+                 max_samples: int = LIVE_FIT_MAX_SAMPLES,
+                 offsets: bool = True) -> dict[str, Any]:
     """Fit SDVES to a snapshot of recorded data (``models.fit.fit_model``) and evaluate the
     fitted model on every sample for the overlay.
 
@@ -126,8 +150,9 @@ def _record(fit: dict, index: int, run: str, t: np.ndarray, seconds: float,
             "final": final}
 
 
-def _worker(q, path: str, run: str, control: str, start: dict, height, settings: RigSettings,
-            flags, every: float, max_samples: int, hold_tau_w: bool) -> None:
+def _worker(q: Queue[_Message], path: str, run: str, control: str, start: dict[str, float],
+            height: float | None, settings: RigSettings, flags: list[bool], every: float,
+            max_samples: int, hold_tau_w: bool) -> None:
     """The worker process: collect blocks, fit at each checkpoint, append the records."""
     import models
     from core.jsonio import dumps
@@ -199,9 +224,9 @@ class LiveFitter:
     Raises: ValueError for a non-positive or non-finite ``every``.
     """
 
-    def __init__(self, folder: str | Path, protocol, start, *, every: float, control: str,
-                 height: float | None, settings: RigSettings, hold_tau_w: bool = True,
-                 max_samples: int = LIVE_FIT_MAX_SAMPLES):
+    def __init__(self, folder: str | Path, protocol: Protocol, start: SDVESParams, *,
+                 every: float, control: str, height: float | None, settings: RigSettings,
+                 hold_tau_w: bool = True, max_samples: int = LIVE_FIT_MAX_SAMPLES) -> None:
         if not (math.isfinite(every) and every > 0):
             raise ValueError(f"live fit interval must be a positive time in s, got {every!r}")
         self.folder = Path(folder)

@@ -33,7 +33,7 @@ prediction extrapolates to a protocol the fit did not see (``model_extrapolation
 from __future__ import annotations
 
 import math
-from typing import Mapping
+from typing import TYPE_CHECKING, Callable, Mapping
 
 import numpy as np
 
@@ -43,6 +43,9 @@ from models.fitting.discrepancy import Discrepancy
 from .adequacy import AdequacyMonitor
 from .band_score import BandScore, NoiseEstimate
 from .model_source import ModelChoice
+
+if TYPE_CHECKING:
+    from protocols import Protocol
 
 __all__ = ["FittedLiveModel"]
 
@@ -57,12 +60,16 @@ class FittedLiveModel:
     are predicted but not scored (the fit does not use them either): the time since the
     first sample pushed locates them."""
 
-    def __init__(self, choice: ModelChoice, protocol=None):
+    def __init__(self, choice: ModelChoice, protocol: Protocol | str | None = None) -> None:
         self.choice = choice
-        self.protocol = getattr(protocol, "name", protocol)
+        self.protocol: str | None
         #: the protocol's history-only steps (predicted, not scored), as a function of the
         #: time since the protocol's first sample
-        self._history = getattr(protocol, "history_mask", None)
+        self._history: Callable[[np.ndarray], bool | np.ndarray] | None
+        if protocol is None or isinstance(protocol, str):
+            self.protocol, self._history = protocol, None
+        else:
+            self.protocol, self._history = protocol.name, protocol.history_mask
         self.control = "strain"
         self._length = math.nan
         self._span = 0.0

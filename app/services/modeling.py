@@ -8,7 +8,7 @@ from __future__ import annotations
 import math
 from collections.abc import Iterable, Mapping
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -16,13 +16,20 @@ import models
 from core.geometry import displacement_from_strain_3d, log_strain_from_displacement
 from drivers.limits import SafetyLimits
 from drivers.rig import RigSettings
-from protocols import DeviceRanges
+from models import SDVESParams
+from protocols import DeviceRanges, Protocol
 from protocols.engine import DryRunResult
 from protocols.runs import protocol_of_run
 
 from .live_fit import LIVE_FIT_MAX_SAMPLES, fit_snapshot
 from .live_model import FittedLiveModel
 from .model_source import default_preset, packing_params, resolve_model
+
+if TYPE_CHECKING:
+    from drivers.rig import Rig
+    from rigs import RigDescription
+
+    from .live_fit import LiveFitter
 
 __all__ = ["recorded_settings", "model_params_for", "live_model_for", "start_live_fitter",
            "twin_dry_run",
@@ -45,7 +52,8 @@ def recorded_settings(metadata: Mapping[str, Any], fallback: RigSettings) -> Rig
         return fallback
 
 
-def model_params_for(settings: RigSettings, protocol, preset: str | None = None):
+def model_params_for(settings: RigSettings, protocol: Protocol | None,
+                     preset: str | None = None) -> SDVESParams:
     """SDVES parameters for overlays and previews: those of the model source ``preset`` (a
     Table II set, a fit.json or a run folder) if given, else the rig's simulated packing,
     else the protocol's literature preset. Raises KeyError/ValueError for a bad source."""
@@ -58,7 +66,7 @@ def model_params_for(settings: RigSettings, protocol, preset: str | None = None)
     return packing_params(settings.sim) or models.preset(default_preset(protocol))
 
 
-def live_model_for(rig, protocol, source: str | None,
+def live_model_for(rig: Rig | RigDescription, protocol: Protocol, source: str | None,
                    runs_dir: str | Path = "runs") -> FittedLiveModel:
     """The live overlay for a run (see :func:`app.services.model_source.resolve_model` for
     ``source``: a preset name, a fit.json, a run folder, or None for the rig's default)."""
@@ -66,8 +74,8 @@ def live_model_for(rig, protocol, source: str | None,
                            protocol=protocol)
 
 
-def start_live_fitter(rig, protocol, folder, source: str | None, every: float,
-                      hold_tau_w: bool):
+def start_live_fitter(rig: Rig | RigDescription, protocol: Protocol, folder: str | Path,
+                      source: str | None, every: float, hold_tau_w: bool) -> LiveFitter:
     """A :class:`app.services.live_fit.LiveFitter` for a run (in the process that runs it): a fit
     every ``every`` s of run time, starting from the parameters of the model ``source``
     (see :func:`model_params_for`)."""
@@ -78,7 +86,7 @@ def start_live_fitter(rig, protocol, folder, source: str | None, every: float,
                       height=protocol.height, settings=rig.settings, hold_tau_w=hold_tau_w)
 
 
-def twin_dry_run(protocol, rig_config: dict, source: str,
+def twin_dry_run(protocol: Protocol, rig_config: dict[str, Any], source: str,
                  preset: str | None) -> DryRunResult:
     """``protocols.engine.dry_run`` of ``protocol`` on the simulated twin of the rig with
     this (checked) configuration, with the live model of ``preset`` (the rig's default when
@@ -95,7 +103,7 @@ def twin_dry_run(protocol, rig_config: dict, source: str,
     return dry_run(protocol, RunOptions(live_model=live), twin_factory=twin_factory(rig))
 
 
-def _grid(protocol, n: int) -> np.ndarray:
+def _grid(protocol: Protocol, n: int) -> np.ndarray:
     """Strictly increasing times covering the plan: ``n`` even samples plus every step
     boundary (and a point just before each pressure step, so a step stays a step)."""
     dur = float(protocol.duration)
@@ -109,7 +117,8 @@ def _grid(protocol, n: int) -> np.ndarray:
     return t[(t >= 0) & (t <= dur)]
 
 
-def predict(protocol, params, settings: RigSettings, n: int = 4000) -> dict:
+def predict(protocol: Protocol, params: SDVESParams, settings: RigSettings,
+            n: int = 4000) -> dict[str, Any]:
     """The SDVES response to the planned setpoint (what the preview shows).
 
     Strain control: force (N) for u = setpoint strain × height (no contact search, the
@@ -138,12 +147,12 @@ def predict(protocol, params, settings: RigSettings, n: int = 4000) -> dict:
             "final": float(response[-1]), "duration": float(protocol.duration)}
 
 
-def prediction_warnings(pred: dict, protocol, limits: SafetyLimits,
+def prediction_warnings(pred: Mapping[str, Any], protocol: Protocol, limits: SafetyLimits,
                         max_force: float | None = None,
                         max_strain: float | None = None) -> list[str]:
     """Plain-language warnings about a prediction: a safety limit the run would trip, a
     tensile force (the plate may lose contact), a strain beyond the rig's limit."""
-    out = []
+    out: list[str] = []
     if pred["quantity"] == "force":
         limit = max_force if max_force is not None else limits.max_force
         if limit is not None and pred["peak"] > float(limit):
@@ -163,7 +172,8 @@ def prediction_warnings(pred: dict, protocol, limits: SafetyLimits,
     return out
 
 
-def model_overlay(data: dict, control: str, params, height: float | None,
+def model_overlay(data: Mapping[str, np.ndarray], control: str, params: SDVESParams,
+                  height: float | None,
                   settings: RigSettings) -> np.ndarray:
     """The SDVES overlay of recorded data with other parameters (history, fits).
 
@@ -204,7 +214,7 @@ def reported_ranges(roles: Iterable[str], reported: Mapping[str, Mapping[str, An
         pressure_limits=None if limits is None else (float(limits[0]), float(limits[1])))
 
 
-def expected_rows(protocol, settings: RigSettings) -> int:
+def expected_rows(protocol: Protocol, settings: RigSettings) -> int:
     """Rows to preallocate for a run's in-memory buffers: about what the run records, at most
     2**21 (the buffers grow by doubling beyond)."""
     def setting(role: str, key: str, default: float) -> float:

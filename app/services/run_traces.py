@@ -19,6 +19,7 @@ say what was done.
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -60,8 +61,12 @@ def reduction_note(meta: dict) -> str:
             "--max-samples 0 uses every sample")
 
 
-def _columns_of(run: RunFile | RunData, max_samples: int | None):
-    """(columns dict, seg_lo, seg_hi, reduction dict, metadata, folder, warnings)."""
+def _columns_of(run: RunFile | RunData, max_samples: int | None
+                ) -> tuple[dict[str, np.ndarray], np.ndarray | None, np.ndarray | None,
+                           dict[str, float], dict[str, Any], Path, list[str]]:
+    """(columns dict, seg_lo, seg_hi, reduction dict, metadata, folder, warnings): the
+    columns of ``run`` (shape (rows,) each, or (blocks,) of block means when reduced), the
+    first and last segment of each row or block (None without a segment column)."""
     red: dict[str, float] = {}
     if isinstance(run, RunData):
         d = run.data
@@ -126,8 +131,8 @@ def tare_sd(metadata: dict, force: np.ndarray) -> float | None:
     return float(noise_sigma(force) * np.sqrt(block / samples))
 
 
-def trace_from_run(run, *, target: str | None = None, use_history: bool = False,
-                   max_samples: int | None = None) -> Trace:
+def trace_from_run(run: str | Path | RunFile | RunData, *, target: str | None = None,
+                   use_history: bool = False, max_samples: int | None = None) -> Trace:
     """A :class:`Trace` from a run folder (path, :class:`~rundata.runfile.RunFile` or a
     ``RunData`` read whole).
 
@@ -212,13 +217,14 @@ def trace_from_run(run, *, target: str | None = None, use_history: bool = False,
                        f"{keep.shape[0]} non-finite or with non-increasing time)")
     mask = np.ones(t.shape[0], dtype=bool)
     if not use_history:
-        flags, why = (history_flags(metadata) if seg_lo is not None
-                      else (None, "no segment column"))
-        if flags is not None:
-            hist = _history_of_segments(flags, seg_lo, seg_hi)
-            mask = ~hist
-            meta["history_samples"] = int(hist.sum())
-        else:
+        flags, why = (None, "no segment column")
+        if seg_lo is not None and seg_hi is not None:
+            flags, why = history_flags(metadata)
+            if flags is not None:
+                hist = _history_of_segments(flags, seg_lo, seg_hi)
+                mask = ~hist
+                meta["history_samples"] = int(hist.sum())
+        if flags is None:
             meta["history_note"] = why
     default = "strain" if control == "stress" else "force"
     return Trace(t[keep], u[keep], F[keep], target=target or default, mask=mask[keep],

@@ -35,11 +35,14 @@ import math
 import os
 import platform
 import time
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from datetime import datetime, timezone
 from pathlib import Path
+from typing import Any, TypeVar
 
 import numpy as np
+import numpy.typing as npt
 
 from app.services.reports import require
 from models import SDVESParams, preset, sdves_force
@@ -63,8 +66,8 @@ _M_FULL = (16, 32, 64, 128, 256, 512, 1024, 2048, 4096)
 _M_QUICK = (16, 32, 64, 128, 256)
 
 
-def cosine_input_reference(times, params: SDVESParams, amplitude: float, omega: float,
-                           dps: int = 40, level: float = 1.0) -> np.ndarray:
+def cosine_input_reference(times: npt.ArrayLike, params: SDVESParams, amplitude: float,
+                           omega: float, dps: int = 40, level: float = 1.0) -> np.ndarray:
     """Exact SDVES force (N) for u(t) = A(L − cos ωt), t ≥ 0, held at u_b = A(L − 1) before
     t = 0 (L = ``level``; the default 1 is u = A(1 − cos ωt) from rest, u = 0 before; L < 1
     makes u cross zero twice a period).
@@ -166,11 +169,17 @@ def _graded_grid(n: int, length: float, ratio: float = 10.0) -> np.ndarray:
     return length * (s + beta * np.sin(2 * np.pi * q * s) / (2 * np.pi * q))
 
 
-def _timed(fn, min_time: float = 0.05, max_reps: int = 50):
+_Result = TypeVar("_Result")
+
+
+def _timed(fn: Callable[[], _Result], min_time: float = 0.05,
+           max_reps: int = 50) -> tuple[_Result, float]:
     """(result, best wall time in s) over repeated calls (at least one, up to min_time)."""
-    best, total, reps = math.inf, 0.0, 0
-    out = None
-    while reps < 1 or (total < min_time and reps < max_reps):
+    t0 = time.perf_counter()
+    out = fn()
+    best = total = time.perf_counter() - t0
+    reps = 1
+    while total < min_time and reps < max_reps:
         t0 = time.perf_counter()
         out = fn()
         dt = time.perf_counter() - t0
@@ -178,7 +187,7 @@ def _timed(fn, min_time: float = 0.05, max_reps: int = 50):
     return out, best
 
 
-def _order(hs, errs, floor: float = 1e-13) -> float:
+def _order(hs: Sequence[float], errs: Sequence[float], floor: float = 1e-13) -> float:
     """Least-squares slope of log(err) against log(h) over the finest four steps above floor."""
     pts = [(h, e) for h, e in zip(hs, errs) if e > floor]
     pts = sorted(pts)[:4]
@@ -314,7 +323,8 @@ def _regimes(quick: bool) -> list[_Regime]:
     ]
 
 
-def _regime_grid(regime: _Regime, h: float, rng) -> np.ndarray:
+def _regime_grid(regime: _Regime, h: float, rng: np.random.Generator) -> np.ndarray:
+    """The sample times (s) of ``regime``'s run at mean step ``h`` (s)."""
     n = int(round(_HARD_RUN / h))
     if regime.grid == "graded":
         return _graded_grid(n, _HARD_RUN)
@@ -324,17 +334,17 @@ def _regime_grid(regime: _Regime, h: float, rng) -> np.ndarray:
     return np.arange(n + 1) * h
 
 
-def _local_orders(hs, errs) -> list[float]:
+def _local_orders(hs: Sequence[float], errs: Sequence[float]) -> list[float]:
     """Slope of log(err) against log(h) between successive steps (NaN where either error is
     at round-off)."""
-    out = []
+    out: list[float] = []
     for (h1, e1), (h2, e2) in zip(zip(hs, errs), zip(hs[1:], errs[1:])):
         ok = e1 > ROUND_OFF and e2 > ROUND_OFF and h1 != h2
         out.append(math.log(e1 / e2) / math.log(h1 / h2) if ok else float("nan"))
     return out
 
 
-def _order_summary(hs, errs) -> dict:
+def _order_summary(hs: Sequence[float], errs: Sequence[float]) -> dict[str, float | None]:
     """Orders where they are steady and where they change: the orders over the coarse and
     the fine half of the steps above round-off (least squares), the step where the local
     order crosses between them when they differ by more than 0.4, and the step below which
@@ -407,8 +417,9 @@ def hard_cases_study(quick: bool = False) -> list[dict]:
 _GL_CACHE: dict[tuple[int, int], tuple[list, list]] = {}
 
 
-def _gauss_legendre(n: int, dps: int):
-    """n-point Gauss–Legendre nodes and weights on [0, 1] at ``dps`` digits (Newton on P_n)."""
+def _gauss_legendre(n: int, dps: int) -> tuple[list[Any], list[Any]]:
+    """n-point Gauss–Legendre nodes and weights on [0, 1] at ``dps`` digits (Newton on P_n),
+    as mpmath numbers."""
     key = (n, dps)
     if key in _GL_CACHE:
         return _GL_CACHE[key]
@@ -450,8 +461,8 @@ def _gl_points_for(z: float, dps: int, n_max: int = 16) -> int:
     return n_max
 
 
-def sdves_reference_mp(t, u, params: SDVESParams, indices, u_before: float | None = None,
-                       dps: int = 30) -> np.ndarray:
+def sdves_reference_mp(t: np.ndarray, u: np.ndarray, params: SDVESParams, indices: np.ndarray,
+                       u_before: float | None = None, dps: int = 30) -> np.ndarray:
     """SDVES force (N) at ``indices`` by Gauss–Legendre quadrature of Eq. (N3) in mpmath.
 
     The interpolant (linear between samples, ``u_before`` — default u[0] — before t[0]) is
@@ -533,13 +544,15 @@ def sdves_reference_mp(t, u, params: SDVESParams, indices, u_before: float | Non
     return np.array(out)
 
 
-def _phi2_mp(w: float, dps: int = 30):
+def _phi2_mp(w: float, dps: int = 30) -> Any:
+    """φ₂(w) = (e^w − 1 − w)/w² (1/2 at w = 0) as an mpmath number at ``dps`` digits."""
     with mp.workdps(dps):
         wm = mp.mpf(w)
         return mp.mpf(1) / 2 if wm == 0 else (mp.expm1(wm) - wm) / wm ** 2
 
 
-def short_memory_reference(t, u, params: SDVESParams, indices) -> np.ndarray:
+def short_memory_reference(t: np.ndarray, u: np.ndarray, params: SDVESParams,
+                           indices: np.ndarray) -> np.ndarray:
     """Exact force (N) when τ is below every sample step: the window lies inside the segment
     ending at t_n, so J = τ² φ₂(w) u̇ and F = k u^a + 2 c φ₂(w) u̇ (u/u_c)^b (u > 0), with u̇ the
     slope of that segment (0 at the first sample, u held before). mpmath, 30 digits."""
@@ -561,7 +574,8 @@ def short_memory_reference(t, u, params: SDVESParams, indices) -> np.ndarray:
 
 
 # ------------------------------------------------------------------- part 2: the cases
-def _random_grid(rng, n: int, mean_step: float, spread: float = 100.0, t0: float = 0.0):
+def _random_grid(rng: np.random.Generator, n: int, mean_step: float, spread: float = 100.0,
+                 t0: float = 0.0) -> np.ndarray:
     """n strictly increasing times, steps log-uniform over a factor ``spread``, given mean."""
     h = spread ** rng.uniform(-0.5, 0.5, n - 1)
     h *= mean_step / h.mean()
@@ -682,7 +696,7 @@ def _cases(quick: bool) -> list[_Case]:
     return cases
 
 
-def _reference_indices(case: _Case, F: np.ndarray, rng) -> np.ndarray:
+def _reference_indices(case: _Case, F: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     n = case.t.shape[0]
     k = min(case.n_ref, n)
     if case.tail:
@@ -972,7 +986,7 @@ def _hard_markdown(hard: list[dict], png_name: str) -> list[str]:
     return lines
 
 
-def write_numerics_report(out_dir, *, quick: bool = False) -> Path:
+def write_numerics_report(out_dir: str | Path, *, quick: bool = False) -> Path:
     """Write the SDVES numerics report into ``out_dir`` (created if needed).
 
     Files: ``numerics.md`` (Markdown report), ``numerics.png`` (error against run time and
