@@ -213,3 +213,30 @@ def test_a_run_with_a_live_fit_needs_a_run_folder(tmp_path):
     RunSpec(protocol=proto, out_dir=None)                   # no live fit: no folder needed
     RunSpec(protocol=proto, out_dir=tmp_path / "run", live_fit={"every": 10.0,
                                                                 "hold_tau_w": True})
+
+
+def test_a_speed_for_a_rig_on_the_wall_clock_is_ignored():
+    """Only a virtual clock has a speed: asked to change it, the rig process of a rig on the
+    wall clock goes on serving (it used to die of an AttributeError)."""
+    from app.gui.processes import process_context
+    from app.gui.rig_process import serve
+
+    config = {"name": "wall", "clock": {"type": "monotonic"},
+              "devices": {"stage": {"backend": "sim"}, "force": {"backend": "sim"}}}
+    ctx = process_context()
+    gui, child = ctx.Pipe()
+    proc = ctx.Process(target=serve, args=(child, (config, "<test>"), 1, None), daemon=True)
+    proc.start()
+    child.close()
+    try:
+        assert next_message(gui, "ready") == ("ready", ["stage", "force"])
+        gui.send(("speed", 10.0))
+        gui.send(("job", "poll", "stage", None))
+        assert next_message(gui, "status")[1] == "stage"
+        gui.send(("exit", True))
+        next_message(gui, "bye")
+        proc.join(60)
+        assert proc.exitcode == 0
+    finally:
+        if proc.is_alive():
+            proc.kill()

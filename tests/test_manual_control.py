@@ -145,3 +145,16 @@ def test_a_rig_file_plans_simulated_faults_for_a_rehearsal():
     jobs.run("poll", "pressure")
     assert "ConnectionLost" in (jobs.state["pressure"]["error"] or "")
     rig.close()
+
+
+def test_a_manual_command_the_device_does_not_take_is_refused_by_name():
+    """"vent" on the stage and "stop" on the load cell are refused with a failure naming the
+    problem, and the plate does not move."""
+    rig, jobs, reports = _jobs()
+    x0, _ = rig.stage.trajectory.state(rig.clock.now())
+    jobs.run("vent", "stage")
+    jobs.run("stop", "force")
+    assert _failures(reports, "vent") == ["ValueError: stage is not a pressure controller"]
+    assert _failures(reports, "stop") == ["ValueError: force is not a stage"]
+    assert rig.stage.trajectory.state(rig.clock.now())[0] == x0
+    rig.close()

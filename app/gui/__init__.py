@@ -18,6 +18,10 @@ stage or sets a pressure within the rig's limits, and no dialog is modal.
 from __future__ import annotations
 
 import sys
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from PyQt6.QtWidgets import QApplication
 
 __all__ = ["run_app", "make_app", "MainWindow", "GIL_SWITCH_INTERVAL"]
 
@@ -25,7 +29,7 @@ __all__ = ["run_app", "make_app", "MainWindow", "GIL_SWITCH_INTERVAL"]
 GIL_SWITCH_INTERVAL = 5e-4
 
 
-def make_app(argv: list[str] | None = None):
+def make_app(argv: list[str] | None = None) -> QApplication:
     """The QApplication (created once) with softrig's pyqtgraph look (light background)."""
     import pyqtgraph as pg
     from PyQt6 import QtCore, QtWidgets

@@ -20,7 +20,15 @@ from typing import Any, Callable
 import numpy as np
 
 from drivers.errors import DeviceError
-from drivers.interfaces import device_report
+from drivers.interfaces import (
+    Device,
+    ForceSensor,
+    PressureController,
+    SampleBlock,
+    Stage,
+    StrainSensor,
+    device_report,
+)
 from drivers.rig import Rig
 from protocols.engine.limits import travel_window
 from protocols.engine.manual import manual_move
@@ -148,7 +156,7 @@ class DeviceJobs:
                 if not dev.connected:
                     st["identity"] = dev.connect()
                 st["limits"] = self._limits_of(role)
-                _read(role, dev, st)
+                _read(dev, st)
             elif action == "close":
                 dev.close()
             elif action == "reference":
@@ -156,31 +164,31 @@ class DeviceJobs:
                     raise ValueError(f"{role} has no reference move")
                 _require(dev, role)
                 self.rig.stage.reference()
-                _read(role, dev, st)
+                _read(dev, st)
             elif action == "tare":
                 if role != "force":
                     raise ValueError(f"{role} cannot be tared")
                 _require(dev, role)
                 st["offset"] = self.rig.force.tare()
-                _read(role, dev, st)
+                _read(dev, st)
             elif action == "poll":
                 if dev.connected:
-                    _read(role, dev, st)
+                    _read(dev, st)
             elif action == "safe":
-                _safe(role, dev)
+                _safe(dev)
             elif action == "move":
                 _require(dev, role)
                 try:
                     self._move(role, value)
                 finally:               # where the plate is, also after a stop or a trip
                     try:
-                        _read(role, dev, st)
+                        _read(dev, st)
                     except DeviceError:
                         pass
             else:  # manual control: stop, pressure, vent
                 _require(dev, role)
                 _manual(action, role, dev, value)
-                _read(role, dev, st)
+                _read(dev, st)
             if action not in ("poll", "close", "connect") and dev.connected:
                 st["limits"] = self._limits_of(role)  # e.g. referenced after a reference move
             st["error"] = None
@@ -192,46 +200,50 @@ class DeviceJobs:
         self.report("status", role, dict(st))
 
 
-def _require(dev, role: str) -> None:
+def _require(dev: Device, role: str) -> None:
+    """Raise DeviceError naming ``role`` unless its device is connected."""
     if not dev.connected:
         raise DeviceError("not connected (press Connect first)", device=role)
 
 
-def _read(role: str, dev, st: dict) -> None:
-    """One live reading (SI) into ``st``."""
-    if role == "stage":
+def _read(dev: Device, st: dict[str, Any]) -> None:
+    """One live reading (SI) into ``st``: position (m), mean force (N), pressure (Pa) or the
+    last strain."""
+    if isinstance(dev, Stage):
         st["reading"] = float(dev.position())
         st["referenced"] = bool(dev.referenced)
         st["moving"] = bool(dev.is_moving())
-    elif role == "force":
+    elif isinstance(dev, ForceSensor):
         st["reading"] = float(np.mean(_one_block(dev).values))
         st["offset"] = float(dev.offset)
-    elif role == "pressure":
+    elif isinstance(dev, PressureController):
         st["reading"] = float(dev.pressure()[1])
         st["setpoint"] = float(dev.setpoint)
-    elif role == "strain":
+    elif isinstance(dev, StrainSensor):
         st["reading"] = float(_one_block(dev).values[-1])
 
 
-def _manual(action: str, role: str, dev, value: Any) -> None:
-    """One manual-control command, checked again against what the device reports now;
-    raises ValueError with the reason for a value outside its limits."""
-    if action == "stop" and role != "stage":
-        raise ValueError(f"{role} is not a stage")
-    if action in ("pressure", "vent") and role != "pressure":
-        raise ValueError(f"{role} is not a pressure controller")
+def _manual(action: str, role: str, dev: Device, value: Any) -> None:
+    """One manual-control command ("stop" a stage, set a "pressure" in Pa, "vent"; :meth:`run`
+    refuses any other), checked again against what the device reports now; raises ValueError
+    with the reason for a value outside its limits or a command the device does not take."""
     if action == "stop":
+        if not isinstance(dev, Stage):
+            raise ValueError(f"{role} is not a stage")
         dev.stop()
-    elif action == "pressure":
+    else:
+        if not isinstance(dev, PressureController):
+            raise ValueError(f"{role} is not a pressure controller")
+        if action == "vent":
+            dev.vent()
+            return
         why = check_pressure(float(value), device_report(dev))
         if why:
             raise ValueError(f"not set: {why}")
         dev.set_pressure(float(value))
-    else:
-        dev.vent()
 
 
-def _one_block(dev):
+def _one_block(dev: ForceSensor | StrainSensor) -> SampleBlock:
     """One block of an acquisition device started and stopped around it."""
     dev.start()
     try:
@@ -240,14 +252,12 @@ def _one_block(dev):
         dev.stop()
 
 
-def _safe(role: str, dev) -> None:
+def _safe(dev: Device) -> None:
     """The safe state of one device, outside a run: stage stopped, pressure vented,
     acquisition stopped. Never raises for a device that is not connected."""
     if not dev.connected:
         return
-    if role == "stage":
-        dev.stop()
-    elif role == "pressure":
+    if isinstance(dev, PressureController):
         dev.vent()
-    elif role in ("force", "strain"):
+    elif isinstance(dev, (Stage, ForceSensor, StrainSensor)):
         dev.stop()

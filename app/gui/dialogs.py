@@ -36,7 +36,7 @@ def _track(dialog: QtWidgets.QDialog) -> QtWidgets.QDialog:
     dialog.setAttribute(QtCore.Qt.WidgetAttribute.WA_DeleteOnClose, True)
     OPEN_DIALOGS.append(dialog)
 
-    def forget(*_args) -> None:
+    def forget(*_args: object) -> None:
         if dialog in OPEN_DIALOGS:
             OPEN_DIALOGS.remove(dialog)
 

@@ -6,11 +6,15 @@ from __future__ import annotations
 import json
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from PyQt6 import QtCore, QtGui, QtWidgets
 
 from .dialogs import choose_path
 from .widgets import ERROR_COLOUR, OK_COLOUR, WARN_COLOUR
+
+if TYPE_CHECKING:
+    from rundata.recorder import RunData
 
 __all__ = ["HistoryPanel", "describe_run", "RunEntry", "scan_runs"]
 
@@ -56,7 +60,7 @@ def scan_runs(folder: str | Path) -> list[RunEntry]:
     return out
 
 
-def describe_run(run) -> str:
+def describe_run(run: RunData) -> str:
     """A few lines about a run folder read back (``rundata.recorder.RunData``)."""
     meta = run.metadata
     proto = meta.get("protocol", {})
@@ -133,7 +137,7 @@ class HistoryPanel(QtWidgets.QGroupBox):
         folder = str(folder)
         row = 0
         for i in range(self.runs.count()):
-            if self.runs.item(i).data(QtCore.Qt.ItemDataRole.UserRole) == folder:
+            if self._folder_at(i) == folder:
                 self.runs.takeItem(i)
                 row = i
                 break
@@ -151,14 +155,19 @@ class HistoryPanel(QtWidgets.QGroupBox):
     def selected_folders(self) -> list[str]:
         """The folders of the selected rows, top to bottom."""
         rows = sorted(self.runs.row(item) for item in self.runs.selectedItems())
-        return [self.runs.item(r).data(QtCore.Qt.ItemDataRole.UserRole) for r in rows]
+        return [folder for r in rows if (folder := self._folder_at(r)) is not None]
+
+    def _folder_at(self, row: int) -> str | None:
+        """The run folder listed on ``row`` (None: no such row)."""
+        item = self.runs.item(row)
+        return None if item is None else item.data(QtCore.Qt.ItemDataRole.UserRole)
 
     def set_running(self, running: bool) -> None:
         """During a run no folder is opened and no protocol re-loaded."""
         self.open_button.setEnabled(not running)
         self.rerun_button.setEnabled(not running and self.shown is not None)
 
-    def show_run(self, run) -> None:
+    def show_run(self, run: RunData) -> None:
         """Show the metadata of the run the plots now display."""
         self.shown = str(run.folder)
         self.info.setPlainText(describe_run(run))

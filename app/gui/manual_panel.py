@@ -10,12 +10,18 @@ the panel is disabled: the run owns the devices.
 """
 from __future__ import annotations
 
+from collections.abc import Callable
+from typing import TYPE_CHECKING
+
 from PyQt6 import QtCore, QtWidgets
 
 from core.units import parse_quantity
 
 from .manual_checks import check_move, check_pressure, check_velocity
 from .widgets import ERROR_COLOUR
+
+if TYPE_CHECKING:
+    from rigs import RigDescription
 
 __all__ = ["ManualPanel", "check_move", "check_velocity", "check_pressure"]
 
@@ -44,18 +50,18 @@ class ManualPanel(QtWidgets.QGroupBox):
         self._running = False
 
     # ------------------------------------------------------------------ building
-    def set_rig(self, rig) -> None:
+    def set_rig(self, rig: RigDescription) -> None:
         """Offer controls for exactly the devices ``rig`` has."""
         while self._layout.count():
             item = self._layout.takeAt(0)
-            if item.widget() is not None and item.widget() is not self.message:
-                item.widget().deleteLater()
+            widget = item.widget() if item is not None else None
+            if widget is not None and widget is not self.message:
+                widget.deleteLater()
         self.widgets, self.limits, self.position = [], {}, None
         self.roles = tuple(rig.devices)
         row = 0
         if "stage" in rig.devices:
-            self.target = self._field("position", "e.g. 17.5 mm", row, "Move to",
-                                      self._move)
+            self.target = self._field("position", "e.g. 17.5 mm", row, ("Move to", self._move))
             self.velocity = self._field("velocity", "e.g. 0.5 mm/s", row + 1)
             self.velocity.setText("0.5 mm/s")
             self.jog_step = self._field("jog step", "e.g. 0.1 mm", row + 2)
@@ -76,7 +82,7 @@ class ManualPanel(QtWidgets.QGroupBox):
             self._layout.addWidget(self.tare, row, 0, 1, 3)
             row += 1
         if "pressure" in rig.devices:
-            self.setpoint = self._field("pressure", "e.g. 5 kPa", row, "Set", self._set_pressure)
+            self.setpoint = self._field("pressure", "e.g. 5 kPa", row, ("Set", self._set_pressure))
             self.vent = self._button("Vent", lambda: self.command.emit("vent", "pressure", None))
             self._layout.addWidget(self.vent, row + 1, 0, 1, 3)
             row += 2
@@ -84,21 +90,24 @@ class ManualPanel(QtWidgets.QGroupBox):
         self.message.clear()
         self.set_running(self._running)
 
-    def _button(self, text: str, slot) -> QtWidgets.QPushButton:
+    def _button(self, text: str, slot: Callable[[], None]) -> QtWidgets.QPushButton:
         b = QtWidgets.QPushButton(text)
         b.clicked.connect(slot)
         self.widgets.append(b)
         return b
 
-    def _field(self, label: str, hint: str, row: int, action: str | None = None,
-               slot=None) -> QtWidgets.QLineEdit:
+    def _field(self, label: str, hint: str, row: int,
+               action: tuple[str, Callable[[], None]] | None = None) -> QtWidgets.QLineEdit:
+        """A labelled entry on grid ``row``; with ``action`` (button text, slot) a button
+        beside it, and Return in the entry, run the slot."""
         edit = QtWidgets.QLineEdit()
         edit.setPlaceholderText(hint)
         self._layout.addWidget(QtWidgets.QLabel(label), row, 0)
         self._layout.addWidget(edit, row, 1)
         self.widgets.append(edit)
         if action is not None:
-            self._layout.addWidget(self._button(action, slot), row, 2)
+            text, slot = action
+            self._layout.addWidget(self._button(text, slot), row, 2)
             edit.returnPressed.connect(slot)
         return edit
 

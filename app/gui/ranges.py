@@ -14,7 +14,7 @@ started in s, strain in %, force in N, ...).
 from __future__ import annotations
 
 import math
-from typing import Callable, Iterable
+from typing import Any, Callable, Iterable
 
 import numpy as np
 import pyqtgraph as pg
@@ -114,7 +114,7 @@ class HoldingViewBox(pg.ViewBox):
 
     def __init__(self, headroom: tuple[tuple[float, float], tuple[float, float]]
                  = (VALUE_HEADROOM, VALUE_HEADROOM),
-                 on_auto: Callable[[], None] | None = None, **kwargs):
+                 on_auto: Callable[[], None] | None = None, **kwargs: Any) -> None:
         super().__init__(**kwargs)
         self.headroom = headroom
         self.on_auto = on_auto
@@ -154,8 +154,10 @@ class HoldingViewBox(pg.ViewBox):
         if not any(self.stale):
             self._apply()
 
-    def enableAutoRange(self, axis=None, enable=True, x=None, y=None) -> None:
-        """As pyqtgraph's; switching auto-range on marks the held bounds stale."""
+    def enableAutoRange(self, axis: int | str | None = None, enable: bool | float = True,
+                        x: bool | float | None = None, y: bool | float | None = None) -> None:
+        """As pyqtgraph's (``enable`` may be the fraction of the data to show); switching
+        auto-range on marks the held bounds stale."""
         before = self.autoRangeEnabled()
         super().enableAutoRange(axis, enable, x, y)
         after = self.autoRangeEnabled()

@@ -10,12 +10,13 @@ through
 """
 from __future__ import annotations
 
+from collections.abc import Callable
 from pathlib import Path
 
 from PyQt6 import QtCore, QtWidgets
 
 from drivers.clock import VirtualClock
-from rigs import BUILTIN_RIGS, builtin_rig_path
+from rigs import BUILTIN_RIGS, RigDescription, builtin_rig_path
 
 from .dialogs import choose_path
 from .formatting import fmt_reading
@@ -40,7 +41,10 @@ class DeviceRow:
 
     ROWS = 3  # grid rows per device
 
-    def __init__(self, role: str, grid: QtWidgets.QGridLayout, row: int, emit):
+    def __init__(self, role: str, grid: QtWidgets.QGridLayout, row: int,
+                 emit: Callable[[str, str], None]) -> None:
+        """The row of device ``role`` on grid rows ``row``.. of ``grid``; its buttons call
+        ``emit(action, role)``."""
         self.role = role
         self.title = QtWidgets.QLabel(f"<b>{_ROLE_TITLES.get(role, role)}</b>")
         self.identity = QtWidgets.QLabel("—")
@@ -148,11 +152,11 @@ class RigPanel(QtWidgets.QGroupBox):
         self._grid.setContentsMargins(0, 0, 0, 0)
         layout.addWidget(self._rows_box)
         self.rows: dict[str, DeviceRow] = {}
-        self.rig = None
+        self.rig: RigDescription | None = None
         self._running = False
 
     # ------------------------------------------------------------------ rig
-    def set_rig(self, rig) -> None:
+    def set_rig(self, rig: RigDescription) -> None:
         """Show ``rig``: its name, clock and exactly the devices it names."""
         self.rig = rig
         clear_layout(self._grid)
@@ -204,6 +208,9 @@ class RigPanel(QtWidgets.QGroupBox):
             self.rigRequested.emit(spec)
 
     def _is_current(self, spec: str) -> bool:
+        """Whether the rig file ``spec`` (a built-in name or a path) is the rig shown."""
+        if self.rig is None:
+            return False
         if spec == self.rig.source:
             return True
         return spec in BUILTIN_RIGS and str(builtin_rig_path(spec)) == self.rig.source

@@ -28,18 +28,29 @@ import signal
 import sys
 import threading
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass
+from multiprocessing.connection import Connection
 from pathlib import Path
+from types import FrameType
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from drivers.clock import VirtualClock
+
 if TYPE_CHECKING:
+    from drivers.rig import Rig
     from protocols import Protocol
+    from protocols.engine import Runner
 
     from ..services.live_fit import LiveFitSettings
 
-__all__ = ["RunSpec", "serve", "BATCH_SECONDS"]
+__all__ = ["RunSpec", "RigBuildSpec", "serve", "BATCH_SECONDS"]
+
+#: What the rig process builds its rig from: a built-in rig name or a rig file path, or a
+#: checked configuration with the source it came from (for messages)
+RigBuildSpec = str | Path | tuple[dict[str, Any], str]
 
 #: s: recorded blocks are gathered this long into one message (fewer, larger messages for
 #: the GUI process to unpickle; well below a frame)
@@ -80,7 +91,7 @@ class RunSpec:
 class _Server:
     """The rig process's state: the rig, its device-job thread, the run and the sender."""
 
-    def __init__(self, conn, rig):
+    def __init__(self, conn: Connection, rig: Rig) -> None:
         from .device_jobs import DeviceJobs
 
         self.conn = conn
@@ -89,18 +100,20 @@ class _Server:
         self.out: queue.Queue = queue.Queue()
         self.jobs: queue.Queue = queue.Queue()
         self.device_jobs = DeviceJobs(rig, self.lock, self._report)
-        self.runner = None
+        self.runner: Runner | None = None
         self.run_thread: threading.Thread | None = None
         self.sender = threading.Thread(target=self._send_loop, name="softrig-send", daemon=True)
         self.worker = threading.Thread(target=self._job_loop, name="softrig-devices",
                                        daemon=True)
 
     # ------------------------------------------------------------------ outgoing
-    def send(self, *msg) -> None:
+    def send(self, *msg: Any) -> None:
         """Queue one message for the GUI (any thread; never blocks)."""
         self.out.put(msg)
 
-    def _report(self, kind: str, *args) -> None:
+    def _report(self, kind: str, *args: Any) -> None:
+        """A device job's report (:class:`~app.gui.device_jobs.DeviceJobs`) to the GUI; a
+        status gets the rig time (s) it was taken at."""
         if kind == "status":
             role, st = args
             self.send("status", role, {**st, "time": float(self.rig.clock.now())})
@@ -171,7 +184,7 @@ class _Server:
                                            **spec.live_fit)
             columns_sent: list[bool] = []
 
-            def sink(columns, block: np.ndarray) -> None:
+            def sink(columns: Sequence[str], block: np.ndarray) -> None:
                 if not columns_sent:
                     columns_sent.append(True)
                     self.send("columns", list(columns))
@@ -200,7 +213,7 @@ class _Server:
             except Exception as exc:  # noqa: BLE001 - the run is over; say why the fit is not
                 self.send("failed", "model", "live fit", f"{type(exc).__name__}: {exc}")
 
-    def _pump(self, runner, done: threading.Event) -> None:
+    def _pump(self, runner: Runner, done: threading.Event) -> None:
         """Runner events → messages, in order, until the run ended and all are sent."""
         events = runner.events
         while True:
@@ -243,8 +256,8 @@ class _Server:
                     self.runner.resume()
                 elif kind == "abort":
                     self.abort(str(msg[1]))
-                elif kind == "speed":
-                    self.rig.clock.speed = float(msg[1])
+                elif kind == "speed" and isinstance(self.rig.clock, VirtualClock):
+                    self.rig.clock.speed = float(msg[1])   # a wall clock keeps real time
                 elif kind == "exit":
                     close_devices = bool(msg[1])
                     self.abort("the GUI closed the rig")
@@ -286,11 +299,11 @@ def _picklable(msg: tuple, exc: BaseException) -> tuple:
                  for x in msg)
 
 
-def _terminate(signum, frame) -> None:
+def _terminate(signum: int, frame: FrameType | None) -> None:
     raise SystemExit(f"signal {signum}")
 
 
-def serve(conn, spec, seed: int, speed: float | None) -> None:
+def serve(conn: Connection, spec: RigBuildSpec, seed: int, speed: float | None) -> None:
     """Entry point of the rig process: build the rig (``spec``: built-in name, TOML path, or
     ``(config dict, source)``), set the virtual clock's speed, then serve the GUI."""
     signal.signal(signal.SIGTERM, _terminate)
@@ -298,7 +311,6 @@ def serve(conn, spec, seed: int, speed: float | None) -> None:
     # started as a daemon (the GUI's exit never waits for it: it gets SIGTERM, aborts and
     # closes), it still starts the live-fit worker of a run, which it ends itself
     multiprocessing.current_process().daemon = False
-    from drivers.clock import VirtualClock
     from rigs import build_rig
 
     try:

@@ -172,9 +172,9 @@ class RunPanel(QtWidgets.QGroupBox):
         """Append a line to the run log; the log follows new lines unless the user
         scrolled up to read older ones."""
         bar = self.log.verticalScrollBar()
-        following = bar.value() >= bar.maximum() - 2
+        following = bar is not None and bar.value() >= bar.maximum() - 2
         self.log.appendPlainText(text)
-        if following:
+        if bar is not None and following:
             bar.setValue(bar.maximum())
 
     def clear_log(self) -> None:

@@ -20,6 +20,7 @@ from __future__ import annotations
 import math
 import time
 from collections import deque
+from collections.abc import Iterable
 from dataclasses import dataclass, field
 
 from protocols.engine.events import (
@@ -53,9 +54,10 @@ SAFE_ACTIONS = {"stage": "stage stopped and retracted", "pressure": "pressure ve
                 "force": "force acquisition stopped", "strain": "strain camera stopped"}
 
 
-def safe_state_text(roles) -> str:
+def safe_state_text(roles: Iterable[str]) -> str:
     """What the safe state does on a rig with these device roles, e.g. "stage stopped and
     retracted, force acquisition stopped" (only the devices the rig has)."""
+    roles = frozenset(roles)
     parts = [SAFE_ACTIONS[r] for r in SAFE_ACTIONS if r in roles]
     return ", ".join(parts) if parts else "no device to bring to a safe state"
 
@@ -211,7 +213,7 @@ class RunModel:
         return f"{when}  (rig time left {fmt_duration(self.rig_time_left)})"
 
     # ------------------------------------------------------------------ requests (GUI)
-    def begin(self, protocol: str, duration: float, roles, speed: float) -> None:
+    def begin(self, protocol: str, duration: float, roles: Iterable[str], speed: float) -> None:
         """A new run was started: everything of the previous one is forgotten."""
         fresh = RunModel(name="set-up", protocol=protocol, duration=float(duration),
                          roles=tuple(roles), speed=float(speed), version=self.version + 1)

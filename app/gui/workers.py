@@ -17,7 +17,8 @@ import concurrent.futures
 import itertools
 import multiprocessing
 import threading
-from typing import Callable
+from multiprocessing.connection import Connection
+from typing import Any, Callable
 
 from PyQt6 import QtCore
 
@@ -40,8 +41,10 @@ class BackgroundTasks(QtCore.QObject):
 
     done = QtCore.pyqtSignal(str, int, object, object)
 
-    def __init__(self, workers: int = 2, processes: int = 2, parent=None):
-        super().__init__(parent)
+    def __init__(self, workers: int = 2, processes: int = 2,
+                 parent: QtCore.QObject | None = None) -> None:
+        # PyQt6's stub types QObject.__init__'s parent as Self (this class), not QObject
+        super().__init__(parent)  # type: ignore[arg-type]
         self._pool = concurrent.futures.ThreadPoolExecutor(max_workers=workers,
                                                            thread_name_prefix="softrig-task")
         self._processes = processes
@@ -56,8 +59,8 @@ class BackgroundTasks(QtCore.QObject):
         self._starting: dict[int, str] = {}
         self._closed = False
 
-    def submit(self, kind: str, fn: Callable, *args, process: bool = False,
-               cancellable: bool = False, **kwargs) -> int:
+    def submit(self, kind: str, fn: Callable[..., Any], *args: Any, process: bool = False,
+               cancellable: bool = False, **kwargs: Any) -> int:
         """Queue ``fn(*args, **kwargs)``; returns its tag (0 after :meth:`shutdown`: the job
         is dropped). With ``process`` it runs in a worker process (``fn`` a module-level
         function, arguments and result picklable); a thread of this process only waits for
@@ -86,7 +89,8 @@ class BackgroundTasks(QtCore.QObject):
                 initializer=lower_priority)
         return self._process_pool
 
-    def _own_process(self, kind: str, tag: int, fn: Callable, args, kwargs):
+    def _own_process(self, kind: str, tag: int, fn: Callable[..., Any], args: tuple[Any, ...],
+                     kwargs: dict[str, Any]) -> Any:
         """Run ``fn`` in a process of its own and wait for its result (task thread); raises
         TaskCancelled when :meth:`cancel` ended it."""
         ctx = process_context()
@@ -154,12 +158,16 @@ class BackgroundTasks(QtCore.QObject):
         with self._lock:
             return any(kind is None or k == kind for k in self._running.values())
 
-    def _call(self, kind: str, tag: int, fn: Callable, args, kwargs) -> None:
+    def _call(self, kind: str, tag: int, fn: Callable[..., Any], args: tuple[Any, ...],
+              kwargs: dict[str, Any]) -> None:
+        """Run ``fn(*args, **kwargs)`` on a task thread unless stale, and report it through
+        ``done``."""
         if not self.is_current(kind, tag):
             return
         with self._lock:
             self._running[tag] = kind
-        result, error = None, None
+        result: Any = None
+        error: Exception | None = None
         try:
             result = fn(*args, **kwargs)
         except Exception as exc:  # noqa: BLE001 - handed to the GUI
@@ -184,12 +192,14 @@ class BackgroundTasks(QtCore.QObject):
             self._process_pool.shutdown(wait=wait, cancel_futures=True)
 
 
-def _in_process(pool: concurrent.futures.ProcessPoolExecutor, fn: Callable, args, kwargs):
+def _in_process(pool: concurrent.futures.ProcessPoolExecutor, fn: Callable[..., Any],
+                args: tuple[Any, ...], kwargs: dict[str, Any]) -> Any:
     """Run ``fn`` in a worker process and wait for its result (on a task thread)."""
     return pool.submit(fn, *args, **kwargs).result()
 
 
-def _send_result(conn, fn: Callable, args, kwargs) -> None:
+def _send_result(conn: Connection, fn: Callable[..., Any], args: tuple[Any, ...],
+                 kwargs: dict[str, Any]) -> None:
     """Body of a cancellable job's process: ``(True, result)`` or ``(False, exception)``."""
     lower_priority()
     try:
