@@ -890,6 +890,18 @@ def test_layout_docks_and_settings_persist(qtbot, open_window, tmp_path):
     assert not w2.docks["history"].isFloating()
 
 
+def test_without_a_rig_the_window_opens_the_rig_of_the_last_session(qtbot, open_window,
+                                                                     tmp_path):
+    """``softrig gui`` without --rig: the rig the last session closed on, else sim-3d."""
+    w = open_window(None, settings=temp_settings(tmp_path / "first"))
+    assert w.rig is not None and w.rig.name == "sim-3d"
+    w2 = open_window("sim-2d", settings=temp_settings(tmp_path / "session"))
+    w2.close()
+    w3 = open_window(None, settings=temp_settings(tmp_path / "session"))
+    assert w3.rig is not None and w3.rig.name == "sim-2d"
+    assert set(w3.rig_panel.rows) == {"pressure", "strain"}
+
+
 def test_usable_at_1366x768_with_legends_outside_the_data(qtbot, open_window):
     w = open_window("sim-3d")
     w.resize(1366, 768)

@@ -16,7 +16,9 @@ from __future__ import annotations
 import math
 import time
 from collections import deque
+from collections.abc import Callable
 from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from PyQt6 import QtCore, QtGui, QtWidgets
@@ -53,6 +55,14 @@ from .run_panel import RunPanel
 from .run_state import RunModel, safe_state_text
 from .workers import BackgroundTasks
 
+if TYPE_CHECKING:
+    from drivers.rig import Rig
+    from protocols import Protocol
+    from protocols.engine import RunResult
+    from rundata.recorder import RunData
+
+    from .rig_process import RigBuildSpec
+
 __all__ = ["MainWindow", "REDRAW_HZ", "POLL_INTERVAL_MS"]
 
 #: redraw timer rate: above the 30 frames/s target so a late tick does not drop below it
@@ -82,8 +92,9 @@ class MainWindow(QtWidgets.QMainWindow):
             ``rig`` and ``runs_dir`` given here win over the saved ones.
     """
 
-    def __init__(self, rig=None, seed: int = 0, runs_dir: str | Path | None = None,
-                 auto_connect: bool = True, settings: QtCore.QSettings | None = None):
+    def __init__(self, rig: str | Path | Rig | None = None, seed: int = 0,
+                 runs_dir: str | Path | None = None, auto_connect: bool = True,
+                 settings: QtCore.QSettings | None = None) -> None:
         super().__init__()
         self.seed = int(seed)
         #: wall time source (s) for durations shown, e.g. how long a fit took
@@ -93,7 +104,7 @@ class MainWindow(QtWidgets.QMainWindow):
         self.auto_connect = auto_connect
         #: the rig shown (what its configuration says; its devices live in the rig process)
         self.rig: RigDescription | None = None
-        self._rig_spec = None                # what the rig process builds the rig from
+        self._rig_spec: RigBuildSpec | None = None  # what the rig process builds the rig from
         #: the rig process (devices, device jobs, runs)
         self.devices: RigHost | None = None
         self.reported: dict[str, dict] = {}
@@ -105,7 +116,7 @@ class MainWindow(QtWidgets.QMainWindow):
         self.store_height: float | None = None
         #: the settings of the rig the data shown were taken on (RigSettings)
         self.store_settings = RigSettings()
-        self.store_protocol = None
+        self.store_protocol: Protocol | None = None
         self.store_folder: Path | None = None
         self.last_fit: dict | None = None
         #: the run folder whose automatic refit (live-fit worker) is going, if any
@@ -113,7 +124,7 @@ class MainWindow(QtWidgets.QMainWindow):
         self._fit_run: Path | None = None    # the run the fit going on belongs to
         #: the one source of truth for the run's state; every run display renders from it
         self.run_state = RunModel()
-        self.last_result = None
+        self.last_result: RunResult | BaseException | None = None
         self.last_folder: Path | None = None
         #: (kind, rig time, data) of every runner event of the last runs, newest last
         self.event_log: deque[Event] = deque(maxlen=20000)
@@ -153,7 +164,7 @@ class MainWindow(QtWidgets.QMainWindow):
         self.scan_history()
 
     # ------------------------------------------------------------------ layout
-    def _build_ui(self, runs_dir) -> None:
+    def _build_ui(self, runs_dir: str | Path | None) -> None:
         self.setWindowTitle("softrig")
         toolbar = QtWidgets.QToolBar("Safety")
         toolbar.setObjectName("toolbar_safety")
@@ -237,8 +248,10 @@ class MainWindow(QtWidgets.QMainWindow):
         self.history_panel.rerunRequested.connect(self.rerun)
         self.history_panel.overlayRequested.connect(self.overlay_runs)
 
-    def _default_layout(self, left=QtCore.Qt.DockWidgetArea.LeftDockWidgetArea,
-                        right=QtCore.Qt.DockWidgetArea.RightDockWidgetArea) -> None:
+    def _default_layout(
+            self, left: QtCore.Qt.DockWidgetArea = QtCore.Qt.DockWidgetArea.LeftDockWidgetArea,
+            right: QtCore.Qt.DockWidgetArea = QtCore.Qt.DockWidgetArea.RightDockWidgetArea
+    ) -> None:
         """Rig over protocol on the left; run controls on the right with model and history
         as tabs below them; every dock shown."""
         d = self.docks
@@ -320,7 +333,8 @@ class MainWindow(QtWidgets.QMainWindow):
                 self.protocol_panel.choose_standard(protocol)
             except ValueError:
                 pass
-            if self.protocol_panel.protocol is None and proto is not None:
+            if (self.protocol_panel.protocol is None and proto is not None
+                    and self.rig is not None):
                 self.protocol_panel.set_rig(self.rig)  # not runnable here: the rig's choice
         for key in ("sample", "operator"):
             value = st.value(key)
@@ -399,7 +413,7 @@ class MainWindow(QtWidgets.QMainWindow):
         self.notices.append(notify(self, title, text, warning))
 
     # ------------------------------------------------------------------ rig
-    def set_rig(self, spec) -> None:
+    def set_rig(self, spec: str | Path | Rig | RigDescription) -> None:
         """Use another rig (built-in name, .toml path or Rig); only while no run goes. The
         rig is built in its own process (:class:`~app.gui.rig_host.RigHost`): the GUI thread
         only reads the configuration."""
@@ -429,14 +443,14 @@ class MainWindow(QtWidgets.QMainWindow):
     def _start_host(self) -> None:
         """A rig process for the rig shown; the previous one closes its devices first, on
         its own (the GUI never waits for it)."""
-        rig = self.rig
-        assert rig is not None
+        rig, build_spec = self.rig, self._rig_spec
+        assert rig is not None and build_spec is not None     # set_rig sets both
         previous = self.devices
         if previous is not None:
             previous.retire()
         self.reported = {}
         speed = rig.clock.speed if isinstance(rig.clock, VirtualClock) else None
-        host = RigHost(self._rig_spec, seed=self.seed, speed=speed, parent=self,
+        host = RigHost(build_spec, seed=self.seed, speed=speed, parent=self,
                        after=previous)
         # a late message of a previous rig's process must not reach the new rig's rows
         host.status.connect(
@@ -467,7 +481,7 @@ class MainWindow(QtWidgets.QMainWindow):
             return
         self.devices.submit(action, role or None)
 
-    def _manual_command(self, action: str, role: str, value) -> None:
+    def _manual_command(self, action: str, role: str, value: Any) -> None:
         if self.running or self.devices is None:
             return  # the panel is disabled during a run; a late click changes nothing
         self.devices.submit(action, role, value)
@@ -524,10 +538,10 @@ class MainWindow(QtWidgets.QMainWindow):
         process."""
         from protocols.engine.recording import STRAIN_COLUMNS, STRESS_COLUMNS
 
-        rig, host = self.rig, self.devices
-        if self.running or not self.protocol_panel.ready or rig is None or host is None:
+        rig, host, proto = self.rig, self.devices, self.protocol_panel.protocol
+        if (self.running or not self.protocol_panel.ready or rig is None or host is None
+                or proto is None):
             return
-        proto = self.protocol_panel.protocol
         out = unique_run_folder(self.run_panel.out_dir.text() or "runs", proto.name)
         live_fit = live_fit_settings(self.model_panel)
         spec = RunSpec(
@@ -650,7 +664,7 @@ class MainWindow(QtWidgets.QMainWindow):
             self.rig_time = self.store.last("time")
             self.adequacy.update(self.store)
 
-    def _run_finished(self, result) -> None:
+    def _run_finished(self, result: RunResult | BaseException) -> None:
         controller = self.controller
         self._take_data()
         self.controller = None
@@ -692,8 +706,11 @@ class MainWindow(QtWidgets.QMainWindow):
             self.close()
 
     # ------------------------------------------------------------------ drawing
-    def _set_store(self, store: ColumnStore, control: str, height, settings: RigSettings,
-                   protocol=None, folder=None) -> None:
+    def _set_store(self, store: ColumnStore, control: str, height: float | None,
+                   settings: RigSettings, protocol: Protocol | None = None,
+                   folder: Path | None = None) -> None:
+        """Show ``store`` (its run's control mode, packing height in m, rig settings,
+        protocol and folder when known): the plots, overlays and fits then use it."""
         if store is not self.store:
             self._cancel_fit(f"now showing {self._run_name(folder)}")
         self.store, self.store_control = store, control
@@ -736,7 +753,7 @@ class MainWindow(QtWidgets.QMainWindow):
             self.status_label.setText(text)
 
     # ------------------------------------------------------------------ model
-    def _preset_changed(self, preset) -> None:
+    def _preset_changed(self, preset: str | None) -> None:
         self.protocol_panel.set_model_preset(preset)
         self._show_model_params()
 
@@ -829,7 +846,7 @@ class MainWindow(QtWidgets.QMainWindow):
         return True
 
     @staticmethod
-    def _run_name(folder) -> str:
+    def _run_name(folder: str | Path | None) -> str:
         """"run NAME" of a run folder (or "the data shown" without one)."""
         return f"run {Path(folder).name}" if folder is not None else "the data shown"
 
@@ -872,7 +889,7 @@ class MainWindow(QtWidgets.QMainWindow):
                           process=True)
         self.run_panel.add_log(f"opening {folder}…")
 
-    def show_run(self, run) -> None:
+    def show_run(self, run: RunData) -> None:
         """Plot a run folder read back (RunData)."""
         meta = run.metadata
         proto = meta.get("protocol", {})
@@ -932,7 +949,8 @@ class MainWindow(QtWidgets.QMainWindow):
         self.run_panel.add_log(f"protocol of {folder} loaded: check the preview, then Start")
 
     # ------------------------------------------------------------------ background results
-    def _task_done(self, kind: str, tag: int, result, error) -> None:
+    def _task_done(self, kind: str, tag: int, result: Any, error: BaseException | None
+                   ) -> None:
         if kind == "fit":
             if not self.tasks.is_current(kind, tag):
                 return                  # cancelled or superseded: not the data shown
@@ -1003,7 +1021,7 @@ class MainWindow(QtWidgets.QMainWindow):
         elif self.controller is None:
             self.close()
 
-    def _close_question_gone(self, *_args) -> None:
+    def _close_question_gone(self, *_args: object) -> None:
         self.close_question = None
 
     def closeEvent(self, event: QtGui.QCloseEvent | None) -> None:
@@ -1051,7 +1069,7 @@ def _add_menu(bar: QtWidgets.QMenuBar | None, title: str) -> QtWidgets.QMenu:
     return menu
 
 
-def _add_action(menu: QtWidgets.QMenu, text: str, slot,
+def _add_action(menu: QtWidgets.QMenu, text: str, slot: Callable[[], object],
                 shortcut: QtGui.QKeySequence | None = None) -> QtGui.QAction:
     """An action of ``menu`` calling ``slot()`` (with ``shortcut`` if given)."""
     action = QtGui.QAction(text, menu)

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import importlib.util
 import math
+from collections.abc import Mapping
 from pathlib import Path
 
 import numpy as np
@@ -104,10 +105,10 @@ class ModelPanel(QtWidgets.QGroupBox):
         self.table.setHorizontalHeaderLabels(["value", "± std. error", "unit"])
         self.table.setVerticalHeaderLabels([label for _, label, _, _ in PARAM_ROWS])
         self.table.setEditTriggers(QtWidgets.QAbstractItemView.EditTrigger.NoEditTriggers)
-        header = self.table.horizontalHeader()
+        header = _header(self.table.horizontalHeader())
         header.setSectionResizeMode(QtWidgets.QHeaderView.ResizeMode.ResizeToContents)
         header.setStretchLastSection(True)
-        self.table.verticalHeader().setSectionResizeMode(
+        _header(self.table.verticalHeader()).setSectionResizeMode(
             QtWidgets.QHeaderView.ResizeMode.ResizeToContents)
         self.table.setVerticalScrollBarPolicy(QtCore.Qt.ScrollBarPolicy.ScrollBarAlwaysOff)
         # no horizontal scrollbar over the last (u_c) row: the columns share the width
@@ -252,7 +253,8 @@ class ModelPanel(QtWidgets.QGroupBox):
         self.preset_box.setCurrentIndex(i)
         self.presetChanged.emit(name)
 
-    def show_params(self, params, source: str, errors: dict | None = None) -> None:
+    def show_params(self, params: models.SDVESParams, source: str,
+                    errors: Mapping[str, float | None] | None = None) -> None:
         """Show a parameter set (SDVESParams) and, after a fit, its standard errors."""
         self.source_label.setText(source)
         values = params.as_dict()
@@ -273,7 +275,8 @@ class ModelPanel(QtWidgets.QGroupBox):
         """Make the table exactly as tall as its seven rows (no empty space, no scrolling)."""
         self.table.resizeRowsToContents()
         rows = sum(self.table.rowHeight(i) for i in range(self.table.rowCount()))
-        self.table.setFixedHeight(rows + self.table.horizontalHeader().sizeHint().height()
+        header = _header(self.table.horizontalHeader())
+        self.table.setFixedHeight(rows + header.sizeHint().height()
                                   + 2 * self.table.frameWidth())
 
     def show_fit(self, fit: dict, run: str | Path | None = None,
@@ -369,6 +372,13 @@ class ModelPanel(QtWidgets.QGroupBox):
         self.overlay_button.setEnabled(not running)
         self.preset_box.setEnabled(not running)
         self.file_button.setEnabled(not running)
+
+
+def _header(view: QtWidgets.QHeaderView | None) -> QtWidgets.QHeaderView:
+    """A table's header (Qt's stub allows None; a QTableWidget always has both)."""
+    if view is None:
+        raise RuntimeError("the parameter table has no header")
+    return view
 
 
 def live_fit_settings(panel: ModelPanel) -> LiveFitSettings | None:

@@ -12,12 +12,13 @@ sample) in s, min or h by the span shown. The stored data stay SI.
 from __future__ import annotations
 
 import math
+from collections.abc import Iterable
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 import pyqtgraph as pg
-from PyQt6 import QtCore, QtWidgets
+from PyQt6 import QtCore, QtGui, QtWidgets
 
 from .buffers import ColumnStore, Envelope, plan_decimation
 from .ranges import TIME_HEADROOM, VALUE_HEADROOM, Bounds, HoldingViewBox, data_bounds, merge_bounds
@@ -82,7 +83,7 @@ RESIDUALS: dict[str, dict[str, tuple]] = {
                "model_strain_lo": ("model_strain", "model_strain_band", 2.0)}}
 
 
-def derived_columns(control: str, columns) -> dict[str, tuple]:
+def derived_columns(control: str, columns: Iterable[str]) -> dict[str, tuple]:
     """The :data:`RESIDUALS` of ``control`` whose inputs are among ``columns`` (a run
     recorded before a column existed, e.g. ``model_strain_sd``, gets the others; one without
     the discrepancy columns gets the parameter band alone)."""
@@ -195,7 +196,8 @@ OVERLAY_TRACES = {"strain": (("force", "force"), ("loop", "strain", "force")),
                   "stress": (("strain", "strain"), ("loop", "strain", "pressure"))}
 
 
-def _pen(style: str):
+def _pen(style: str) -> QtGui.QPen:
+    """The pen of a curve style of :data:`_PENS`."""
     return pg.mkPen(**_PENS[style])
 
 
@@ -518,7 +520,7 @@ class LivePlots(QtWidgets.QWidget):
                 f"{_fmt_display(float(xs[i]), xunit)}, {yname} "
                 f"{_fmt_display(float(ys[i]), yunit)}")
 
-    def _mouse_moved(self, pos, xy: bool = False) -> None:
+    def _mouse_moved(self, pos: QtCore.QPointF, xy: bool = False) -> None:
         """Mouse moved over the time plots' scene (or, ``xy``, the x–y plot's)."""
         if self.stores.get("run") is None:
             return
@@ -539,7 +541,7 @@ class LivePlots(QtWidgets.QWidget):
         self.time_widget.viewport().repaint()
         self.loop_widget.viewport().repaint()
 
-    def _mark_view_dirty(self, *args) -> None:
+    def _mark_view_dirty(self, *_args: object) -> None:
         self._view_dirty = True
 
     # ------------------------------------------------------------------ drawing
@@ -726,7 +728,8 @@ class PreviewPlot(pg.GraphicsLayoutWidget):
                 parts.append(f"{name} {_fmt_display(float(np.interp(t, x, y)), unit)}")
         return "   ".join(parts) if len(parts) > 1 else ""
 
-    def _mouse_moved(self, pos) -> None:
+    def _mouse_moved(self, pos: QtCore.QPointF) -> None:
+        """The readout of the time under the mouse (scene position ``pos``)."""
         for plot in (self.top, self.bottom):
             if plot.sceneBoundingRect().contains(pos):
                 t = float(plot.getViewBox().mapSceneToView(pos).x())

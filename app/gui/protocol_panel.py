@@ -15,7 +15,9 @@ Any of them disables Start (:attr:`ProtocolPanel.ready` is False).
 from __future__ import annotations
 
 import math
+from collections.abc import Callable, Sequence
 from pathlib import Path
+from typing import Any
 
 from PyQt6 import QtCore, QtWidgets
 
@@ -23,7 +25,9 @@ import protocols
 from core.geometry import displacement_from_strain_3d
 from core.units import quantity_text
 from drivers.limits import SafetyLimits
-from protocols import DeviceRanges, ProtocolError
+from protocols import DeviceRanges, Protocol, ProtocolError
+from protocols.engine import DryRunResult
+from rigs import RigDescription
 
 from ..services.modeling import (
     expected_rows,
@@ -52,20 +56,24 @@ _ERROR_STYLE = f"color: {ERROR_COLOUR}"
 _WARN_STYLE = f"color: {WARN_COLOUR}"
 
 
-def field_text(value, dim: str) -> str:
-    """The text a parameter field starts with: the SI default in the unit a scientist types."""
+def field_text(value: float | Sequence[float], dim: str) -> str:
+    """The text a parameter field starts with: the SI default (a number, or a list of rates
+    for ``dim`` "rate_list") in the unit a scientist types."""
     if dim == "count":
+        assert not isinstance(value, Sequence), "a count is one number"
         return str(int(value))
     if dim == "rate_list":
+        assert isinstance(value, Sequence), "a rate list is a list"
         return ", ".join(quantity_text(float(v), "rate") for v in value)
+    assert not isinstance(value, Sequence), f"a {dim} is one number"
     return quantity_text(float(value), dim)
 
 
 class ParamField:
     """One parameter row: label, text field, unit hint and the inline error line."""
 
-    def __init__(self, name: str, dim: str, doc: str, value, grid: QtWidgets.QGridLayout,
-                 row: int, on_edit):
+    def __init__(self, name: str, dim: str, doc: str, value: float | Sequence[float],
+                 grid: QtWidgets.QGridLayout, row: int, on_edit: Callable[[], None]) -> None:
         self.name, self.dim = name, dim
         self.label = QtWidgets.QLabel(name)
         self.label.setToolTip(doc)
@@ -83,7 +91,7 @@ class ParamField:
         grid.addWidget(self.hint, row, 2)
         grid.addWidget(self.error, row + 1, 1, 1, 2)
 
-    def value(self):
+    def value(self) -> str | list[str]:
         """What ``protocols.standard`` gets for this parameter: the text with its unit (a
         list of texts for a rate list)."""
         text = self.edit.text().strip()
@@ -120,18 +128,18 @@ class ProtocolPanel(QtWidgets.QGroupBox):
     def __init__(self, tasks, parent=None):
         super().__init__("Protocol", parent)
         self.tasks = tasks
-        self.rig = None
-        self.protocol = None
+        self.rig: RigDescription | None = None
+        self.protocol: Protocol | None = None
         self.param_error: str | None = "no protocol"
         self.rig_error: str | None = None
         self.limits_checked = False
         self.fields: dict[str, ParamField] = {}
         self.preset: str | None = None
-        self.prediction: dict | None = None
-        self.dry_run_result: dict | None = None
+        self.prediction: dict[str, Any] | None = None
+        self.dry_run_result: DryRunResult | None = None
         self._ranges = None
         self._standard: str | None = None
-        self._external = None  # a Protocol from a file or a recorded run
+        self._external: Protocol | None = None  # from a file or a recorded run
         self._preview_tag = 0
         self._dry_tag = 0
 
@@ -185,7 +193,7 @@ class ProtocolPanel(QtWidgets.QGroupBox):
         tasks.done.connect(self._task_done)
 
     # ------------------------------------------------------------------ context
-    def set_rig(self, rig) -> None:
+    def set_rig(self, rig: RigDescription) -> None:
         """A new rig: re-check and pick a protocol it can run if the current one cannot."""
         self.rig = rig
         self._ranges = None
@@ -248,7 +256,7 @@ class ProtocolPanel(QtWidgets.QGroupBox):
             return
         self.set_external(proto, f"file: {Path(path).name}")
 
-    def set_external(self, protocol, label: str) -> None:
+    def set_external(self, protocol: Protocol, label: str) -> None:
         """Use a ready-made protocol (a file, or the protocol of a recorded run); its
         parameters are shown read-only (edit the file to change them)."""
         index = self.chooser.findData(f"external:{label}")
@@ -285,7 +293,7 @@ class ProtocolPanel(QtWidgets.QGroupBox):
             self.fields[key] = ParamField(key, spec.dim, spec.doc, spec.default, self._grid,
                                           2 * i, self._rebuild)
 
-    def _build_readonly(self, protocol) -> None:
+    def _build_readonly(self, protocol: Protocol) -> None:
         self._clear_form()
         for i, (key, value) in enumerate(protocol.params.items()):
             self._grid.addWidget(QtWidgets.QLabel(key), i, 0)
@@ -311,7 +319,7 @@ class ProtocolPanel(QtWidgets.QGroupBox):
         if self._external is not None:
             self.protocol = self._external
         elif self._standard is not None:
-            self.protocol = self._build_standard()
+            self.protocol = self._build_standard(self._standard)
         if self.protocol is not None:
             self._describe(self.protocol)
             self._check_rig()
@@ -323,8 +331,9 @@ class ProtocolPanel(QtWidgets.QGroupBox):
         self._schedule_preview()
         self.changed.emit()
 
-    def _build_standard(self):
-        name = self._standard
+    def _build_standard(self, name: str) -> Protocol | None:
+        """The standard protocol ``name`` with the form's parameters, or None with the
+        problems marked on the form."""
         values = {k: f.value() for k, f in self.fields.items()}
         field_errors: dict[str, str] = {}
         for key, value in values.items():
@@ -388,7 +397,7 @@ class ProtocolPanel(QtWidgets.QGroupBox):
         self.message.setText(text)
         self.message.setVisible(bool(text))
 
-    def _describe(self, proto) -> None:
+    def _describe(self, proto: Protocol) -> None:
         roles = " + ".join(proto.required_roles)
         extra = ""
         if proto.control == "strain" and proto.height:
@@ -437,17 +446,22 @@ class ProtocolPanel(QtWidgets.QGroupBox):
         self._dry_tag = self.tasks.submit("dryrun", twin_dry_run, proto, rig.config,
                                           rig.source, self.preset, process=True)
 
-    def _task_done(self, kind: str, tag: int, result, error) -> None:
+    def _task_done(self, kind: str, tag: int, result: Any, error: BaseException | None
+                   ) -> None:
+        outcome = error if error is not None else result
         if kind == "preview" and tag == self._preview_tag:
-            self._preview_done(result, error)
+            self._preview_done(outcome)
         elif kind == "dryrun" and tag == self._dry_tag:
-            self._dry_done(result, error)
+            self._dry_done(outcome)
 
-    def _preview_done(self, pred, error) -> None:
+    def _preview_done(self, pred: dict[str, Any] | BaseException) -> None:
+        """Show the prediction of :func:`~app.services.modeling.predict`, or why there is
+        none."""
         proto = self.protocol
         if proto is None:
             return
-        if error is not None:
+        if isinstance(pred, BaseException):
+            error = pred
             self.prediction = None
             self.prediction_label.setText(f"no prediction: {type(error).__name__}: {error}")
             self.preview.show_response(None, None, proto.control)
@@ -469,8 +483,10 @@ class ProtocolPanel(QtWidgets.QGroupBox):
                                        SafetyLimits())
         self.warnings_label.setText("\n".join(f"⚠ {w}" for w in warnings))
 
-    def _dry_done(self, result, error) -> None:
-        if error is not None:
+    def _dry_done(self, result: DryRunResult | BaseException) -> None:
+        """Show the outcome of the dry run on the rig's twin, or why it failed."""
+        if isinstance(result, BaseException):
+            error = result
             self.dry_label.setText(f"dry run failed: {type(error).__name__}: {error}")
             self.dry_label.setStyleSheet(_ERROR_STYLE)
             return

@@ -21,12 +21,14 @@ from typing import Any
 import numpy as np
 from PyQt6 import QtCore
 
+from drivers.rig import Rig
+from protocols import Protocol
 from rigs import RigDescription, describe_rig
 
 from .buffers import BlockInbox
 from .device_jobs import ACTIONS
 from .processes import process_context
-from .rig_process import RunSpec, serve
+from .rig_process import RigBuildSpec, RunSpec, serve
 
 __all__ = ["RigHost", "RigRun", "RigProcessDied", "RunSpec", "describe"]
 
@@ -35,11 +37,11 @@ class RigProcessDied(RuntimeError):
     """The rig process ended without being asked to (killed or crashed)."""
 
 
-def describe(spec) -> tuple[RigDescription, Any]:
+def describe(spec: str | Path | Rig | RigDescription) -> tuple[RigDescription, RigBuildSpec]:
     """(what the rig is, what the rig process builds it from) for a built-in name, a rig file
     path or an already built rig (its configuration is built again in the rig process).
     Raises RigConfigError (a ValueError) or OSError for a rig that cannot be used."""
-    if hasattr(spec, "devices") and hasattr(spec, "config"):
+    if isinstance(spec, (Rig, RigDescription)):
         desc = describe_rig(spec.config, source=spec.source)
         return desc, (desc.config, desc.source)
     desc = describe_rig(spec)
@@ -63,8 +65,10 @@ class RigRun(QtCore.QObject):
     dataReady = QtCore.pyqtSignal()
     finished = QtCore.pyqtSignal(object)
 
-    def __init__(self, host: "RigHost", protocol, parent=None):
-        super().__init__(parent)
+    def __init__(self, host: RigHost, protocol: Protocol,
+                 parent: QtCore.QObject | None = None) -> None:
+        # PyQt6's stub types QObject.__init__'s parent as Self (this class), not QObject
+        super().__init__(parent)  # type: ignore[arg-type]
         self.host = host
         self.protocol = protocol
         self.inbox = BlockInbox()
@@ -138,9 +142,10 @@ class RigHost(QtCore.QObject):
 
     ACTIONS = ACTIONS
 
-    def __init__(self, spec, seed: int = 0, speed: float | None = None, parent=None,
-                 after: "RigHost | None" = None):
-        super().__init__(parent)
+    def __init__(self, spec: RigBuildSpec, seed: int = 0, speed: float | None = None,
+                 parent: QtCore.QObject | None = None, after: RigHost | None = None) -> None:
+        # PyQt6's stub types QObject.__init__'s parent as Self (this class), not QObject
+        super().__init__(parent)  # type: ignore[arg-type]
         ctx = process_context()
         self._conn, child = ctx.Pipe(duplex=True)
         self._process = ctx.Process(target=serve, args=(child, spec, int(seed), speed),
@@ -169,7 +174,7 @@ class RigHost(QtCore.QObject):
         """The rig process's id (None before it started)."""
         return self._process.pid
 
-    def send(self, *msg) -> bool:
+    def send(self, *msg: Any) -> bool:
         """Send a command to the rig process (queued in the pipe if it is still starting);
         False when the process is gone."""
         if self._ended.is_set():
@@ -205,7 +210,7 @@ class RigHost(QtCore.QObject):
         """Speed of the rig's virtual clock (``math.inf``: as fast as possible)."""
         self.send("speed", float(speed))
 
-    def start_run(self, spec: RunSpec, parent=None) -> RigRun:
+    def start_run(self, spec: RunSpec, parent: QtCore.QObject | None = None) -> RigRun:
         """Start a run in the rig process; returns its handle (signals connected by the
         caller before the first event can arrive: they are queued to the GUI thread)."""
         run = RigRun(self, spec.protocol, parent=parent)
@@ -328,7 +333,7 @@ class RigHost(QtCore.QObject):
             run._end(result)
 
 
-def _emit(signal, *args) -> None:
+def _emit(signal: QtCore.pyqtBoundSignal, *args: Any) -> None:
     """Emit from the reader thread; the receiver may be gone (window closed)."""
     try:
         signal.emit(*args)
