@@ -36,7 +36,7 @@ from drivers.settings import finite
 
 from .device import ReadingFaults, SimSampler
 from .faults import FAULT_PLAN, arm_plan
-from .packing import Truth, shared_truth
+from .packing import Truth, plate_packing, shared_truth
 
 RANGES = (0.2, 1.0, 5.0, 10.0)
 
@@ -197,7 +197,8 @@ class SimForceSensor(SimSampler, LoadCellCalibration, ForceSensor):
         """The ADC's readings (V) at sample times ``t`` (s, shape (n,)), in order."""
         truth = self.truth
         if truth.stage is not None:
-            force = truth.packing_3d(self.name).force(t, truth.stage.true_positions(t))
+            force = plate_packing(truth.packing, self.name).force(
+                t, truth.stage.true_positions(t))
         else:
             force = np.zeros_like(t)
         v = (force + self._load) / self._true_cal + self._zero
@@ -264,7 +265,7 @@ def build(name: str, settings: dict[str, Any], ctx: RigContext) -> SimForceSenso
     plan = settings.pop("faults", ())
     truth = shared_truth(ctx)
     if "stage" in ctx.settings.devices:
-        truth.packing_3d(name)   # a stage must press on a plate-compressed packing
+        plate_packing(truth.packing, name)   # a stage presses on a plate-compressed one
     cell = SimForceSensor(name, ctx.clock, truth, seed=ctx.seed, **settings)
     arm_plan(cell.faults, plan)
     return cell

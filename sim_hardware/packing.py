@@ -15,7 +15,7 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import Any, Protocol, TypeAlias
+from typing import Any, Protocol, TypeAlias, runtime_checkable
 
 import numpy as np
 
@@ -100,6 +100,24 @@ class Packing2D:
         return log_strain_from_displacement(u, self.length)
 
 
+@runtime_checkable
+class PlateForce(Protocol):
+    """A packing under a compression plate (:class:`Packing3D`)."""
+
+    def force(self, times: np.ndarray, positions: np.ndarray) -> np.ndarray:
+        """Force (N) at ``times`` (s) for the plate's ``positions`` (m), shape (n,)."""
+        ...
+
+
+@runtime_checkable
+class PressureStrain(Protocol):
+    """A packing compressed by a pressure (:class:`Packing2D`)."""
+
+    def strain(self, times: np.ndarray, pressures: np.ndarray) -> np.ndarray:
+        """Global strain at ``times`` (s) under the true ``pressures`` (Pa), shape (n,)."""
+        ...
+
+
 class TruePositions(Protocol):
     """A simulated stage as the packing sees it."""
 
@@ -121,29 +139,36 @@ class Truth:
     """What the simulated devices of one rig share (ctx.shared['truth']): the packing and the
     devices that drive it (set by their builders; None while the rig has none)."""
 
-    packing: Packing3D | Packing2D
+    packing: PlateForce | PressureStrain
     stage: TruePositions | None = None
     pressure: TruePressures | None = None
 
-    def packing_3d(self, device: str) -> Packing3D:
-        """The packing as a plate-compressed (3-D) one, for ``device`` that reads its force.
-        Raises RigConfigError when the rig's packing is pressure-driven ([sim] kind "2d")."""
-        if not isinstance(self.packing, Packing3D):
-            raise RigConfigError(
-                f"{device}: a simulated load cell under a stage needs a plate-compressed "
-                f"packing, but this rig's [sim] packing is pressure-driven (kind \"2d\"); "
-                f"set [sim] kind = \"3d\"")
-        return self.packing
 
-    def packing_2d(self, device: str) -> Packing2D:
-        """The packing as a pressure-driven (2-D) one, for ``device`` that reads its strain.
-        Raises RigConfigError when the rig's packing is plate-compressed ([sim] kind "3d")."""
-        if not isinstance(self.packing, Packing2D):
-            raise RigConfigError(
-                f"{device}: a simulated strain camera needs a pressure-driven packing, but "
-                f"this rig's [sim] packing is plate-compressed (kind \"3d\"); set [sim] "
-                f"kind = \"2d\"")
-        return self.packing
+#: the two kinds of packing, as the [sim] table's ``kind`` names them
+_KINDS = {"3d": "plate-compressed", "2d": "pressure-driven"}
+
+
+def _wrong_kind(device: str, sensor: str, kind: str) -> RigConfigError:
+    other = "2d" if kind == "3d" else "3d"
+    return RigConfigError(
+        f"{device}: a simulated {sensor} needs a {_KINDS[kind]} packing, but this rig's "
+        f"[sim] packing is {_KINDS[other]} (kind \"{other}\"); set [sim] kind = \"{kind}\"")
+
+
+def plate_packing(packing: PlateForce | PressureStrain, device: str) -> PlateForce:
+    """``packing`` as a plate-compressed one, for the load cell ``device`` under a stage.
+    Raises RigConfigError for a pressure-driven packing ([sim] kind "2d")."""
+    if not isinstance(packing, PlateForce):
+        raise _wrong_kind(device, "load cell under a stage", "3d")
+    return packing
+
+
+def pressure_packing(packing: PlateForce | PressureStrain, device: str) -> PressureStrain:
+    """``packing`` as a pressure-driven one, for the strain camera ``device``. Raises
+    RigConfigError for a plate-compressed packing ([sim] kind "3d")."""
+    if not isinstance(packing, PressureStrain):
+        raise _wrong_kind(device, "strain camera", "2d")
+    return packing
 
 
 def shared_truth(ctx: RigContext) -> Truth:
@@ -154,7 +179,7 @@ def shared_truth(ctx: RigContext) -> Truth:
         kind = sim.kind or ("3d" if "stage" in ctx.settings.devices else "2d")
         given = sim.packing_arguments()
         if kind == "3d":
-            packing: Packing3D | Packing2D = Packing3D(**{
+            packing: PlateForce | PressureStrain = Packing3D(**{
                 k: v for k, v in given.items() if k not in ("effective_area", "length")})
         else:
             packing = Packing2D(**{k: v for k, v in given.items()

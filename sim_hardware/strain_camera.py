@@ -16,7 +16,7 @@ from drivers.rig import RigContext
 
 from .device import ReadingFaults, SimSampler
 from .faults import FAULT_PLAN, arm_plan
-from .packing import Truth, shared_truth
+from .packing import Truth, pressure_packing, shared_truth
 
 
 class SimStrainSensor(SimSampler, StrainSensor):
@@ -36,7 +36,7 @@ class SimStrainSensor(SimSampler, StrainSensor):
         self._field = (lo, hi)
         self._reading_faults = ReadingFaults()
         self.truth = truth
-        self._packing = truth.packing_2d(name)   # a 3-D rig's packing is refused here
+        self._packing = pressure_packing(truth.packing, name)   # refuses a 3-D packing
         self._rate = float(frame_rate)
         self._noise = float(noise)
         self._rng = np.random.default_rng([seed, 4])
