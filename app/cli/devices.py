@@ -37,13 +37,13 @@ MAX_NOISE_TIME, MAX_DRIFT_TIME = 60.0, 600.0
 MAX_SETTLE, MAX_AVERAGE = 600.0, 600.0
 
 
-def cmd_emulate(args) -> int:
+def cmd_emulate(args: argparse.Namespace) -> int:
     from sim_hardware.c863_emulator import main as emulator_main
 
     return emulator_main(args.options)
 
 
-def cmd_rig_check(args) -> int:
+def cmd_rig_check(args: argparse.Namespace) -> int:
     from drivers.errors import DeviceError
     from drivers.interfaces import device_report
     from rigs import RigConfigError, build_rig
