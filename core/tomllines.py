@@ -1,13 +1,17 @@
 """Where each table and key of a TOML text sits (``tomllib`` reports no line numbers).
 
-Used for the messages of the protocol-file and rig-file readers: ``FILE:LINE: KEY: REASON``.
+Used for the messages of the protocol-file, rig-file and queue-file readers:
+``FILE:LINE: KEY: REASON``; :func:`read_toml_file` is their one way to read such a file.
 Stdlib only.
 """
 from __future__ import annotations
 
 import re
+import tomllib
+from pathlib import Path
+from typing import Any
 
-__all__ = ["key_lines", "line_for", "syntax_error"]
+__all__ = ["key_lines", "line_for", "syntax_error", "read_toml_file", "TomlFileError"]
 
 _HEADER = re.compile(r"^\s*(\[\[|\[)\s*(?P<name>[^\]\[]+?)\s*(\]\]|\])\s*(#.*)?$")
 _KEY = re.compile(r"^\s*(?P<key>[A-Za-z0-9_\-]+(?:\s*\.\s*[A-Za-z0-9_\-]+)*|\"[^\"]*\"|'[^']*')"
@@ -122,3 +126,40 @@ def syntax_error(exc: ValueError, text: str) -> tuple[int | None, str]:
     reason = re.sub(r"\s*\(at (line \d+, column \d+|end of document)\)", "", msg)
     col = f" (column {m.group(2)})" if m else ""
     return line, f"TOML syntax error: {reason}{col}"
+
+
+class TomlFileError(ValueError):
+    """A TOML file that cannot be read or parsed. ``path``; ``line`` (1-based, or None when
+    the problem is the whole file); ``reason``; ``missing`` when the file does not exist;
+    ``str()`` is ``PATH[:LINE]: REASON``."""
+
+    def __init__(self, path: Path, reason: str, line: int | None = None,
+                 missing: bool = False) -> None:
+        self.path, self.reason, self.line, self.missing = path, reason, line, missing
+        super().__init__(f"{path}:{line}: {reason}" if line else f"{path}: {reason}")
+
+
+def read_toml_file(path: str | Path, what: str) -> tuple[dict[str, Any], str]:
+    """(the parsed tables, the text) of the TOML file ``path``; ``what`` names the kind of
+    file in messages (``"rig .toml file"``). Raises TomlFileError: not found, a folder, not
+    readable, not UTF-8 (naming the byte), a TOML syntax error (with its line and column)."""
+    path = Path(path)
+    try:
+        data = path.read_bytes()
+    except FileNotFoundError:
+        raise TomlFileError(path, "file not found", missing=True) from None
+    except IsADirectoryError:
+        raise TomlFileError(path, f"is a folder, not a {what}") from None
+    except OSError as exc:
+        raise TomlFileError(path, f"cannot be read ({exc.strerror or exc})") from None
+    try:
+        text = data.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise TomlFileError(path, f"not a text (UTF-8) file: byte {exc.start} is "
+                                  f"0x{data[exc.start]:02x}") from None
+    try:
+        return tomllib.loads(text), text
+    except tomllib.TOMLDecodeError as exc:
+        line, reason = syntax_error(exc, text)
+        raise TomlFileError(path, reason, line) from None
+

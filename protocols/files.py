@@ -65,7 +65,7 @@ from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
-from core.tomllines import key_lines, line_for, syntax_error
+from core.tomllines import TomlFileError, key_lines, line_for, read_toml_file, syntax_error
 from core.units import UNITS, quantity_text
 
 from .plan import (
@@ -296,11 +296,9 @@ def load_toml(path: str | Path, overrides: dict | None = None) -> Protocol:
     """Read a protocol file (see the module docstring for the schema)."""
     path = Path(path)
     try:
-        text = path.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise ProtocolError("file not found", file=str(path)) from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise ProtocolError(f"cannot read the file: {exc}", file=str(path)) from None
+        _, text = read_toml_file(path, "protocol .toml file")
+    except TomlFileError as exc:
+        raise ProtocolError(exc.reason, file=str(path), line=exc.line) from None
     return loads_toml(text, source=str(path), overrides=overrides, default_name=path.stem)
 
 

@@ -7,13 +7,12 @@ schema from :mod:`rigs.schema`. Built-in rig names (``sim-3d``, ``sim-2d``,
 from __future__ import annotations
 
 import importlib.resources
-import tomllib
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from core.tomllines import syntax_error
+from core.tomllines import TomlFileError, read_toml_file
 from drivers.clock import Clock, MonotonicClock, VirtualClock
 from drivers.errors import DeviceError
 from drivers.interfaces import Device
@@ -42,25 +41,13 @@ def read_rig_file(path: str | Path) -> tuple[dict[str, Any], str]:
     """
     path = Path(path)
     try:
-        data = path.read_bytes()
-    except FileNotFoundError:
-        raise RigConfigError(f"rig configuration {str(path)!r} not found (built-in rigs: "
-                             f"{', '.join(BUILTIN_RIGS)}, or a path to a .toml file)") from None
-    except IsADirectoryError:
-        raise RigConfigError(f"{path}: is a folder, not a rig .toml file") from None
-    except OSError as exc:
-        raise RigConfigError(f"{path}: cannot be read ({exc.strerror or exc})") from None
-    try:
-        text = data.decode("utf-8")
-    except UnicodeDecodeError as exc:
-        raise RigConfigError(f"{path}: not a text (UTF-8) file: byte {exc.start} is "
-                             f"0x{data[exc.start]:02x}") from None
-    try:
-        raw = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        line, reason = syntax_error(exc, text)
-        raise RigConfigError(f"{path}:{line}: {reason}" if line else f"{path}: {reason}") \
-            from None
+        raw, text = read_toml_file(path, "rig .toml file")
+    except TomlFileError as exc:
+        if exc.missing:
+            raise RigConfigError(f"rig configuration {str(path)!r} not found (built-in rigs: "
+                                 f"{', '.join(BUILTIN_RIGS)}, or a path to a .toml file)"
+                                 ) from None
+        raise RigConfigError(str(exc)) from None
     return check_config(raw, str(path), text), text
 
 

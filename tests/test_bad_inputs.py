@@ -343,6 +343,38 @@ BOUNDED: list[Case] = [
          r"--scheduler tcp://127.0.0.1:99999: expected tcp://HOST:PORT"),
 ]
 
+# ------------------------------------------------------------------ a lab's day
+QUEUE_FILES = {
+    "colour.toml": '[[run]]\nprotocol = "p1"\ncolour = "blue"\n',
+    "parsec.toml": '[[run]]\nrest = "1 parsec"\n',
+    "nan-rest.toml": '[[run]]\nrest = "nan s"\n',
+    "no-protocol.toml": '[[run]]\nsample = "HG-7"\n',
+}
+LAB_DAY: list[Case] = [
+    Case("source", ("queue", "{tmp}/none.toml", "--rig", "sim-3d"), 2,
+         r"queue file .*none.toml not found"),
+    Case("file", ("queue", "{files}/colour.toml", "--rig", "sim-3d"), 2,
+         r"colour.toml:3: run\[0\].colour: unknown key"),
+    Case("file", ("queue", "{files}/parsec.toml", "--rig", "sim-3d"), 2,
+         r"parsec.toml:2: run\[0\].rest: unknown unit 'parsec'"),
+    Case("file", ("queue", "{files}/nan-rest.toml", "--rig", "sim-3d"), 2,
+         r"nan-rest.toml:2: run\[0\].rest: .*NaN"),
+    Case("file", ("queue", "{files}/no-protocol.toml", "--rig", "sim-3d"), 2,
+         r"no-protocol.toml:\d+: run\[0\]"),
+    Case("option", ("queue", "build", "p1", "--vary", "rate=a,b", "-o", "{tmp}/q.toml"), 2,
+         r"cannot read a number in 'a'"),
+    Case("option", ("runs", "list", "--since", "notadate"), 2,
+         r"--since 'notadate': expected a date"),
+    Case("option", ("runs", "list", "--sort", "nosuch"), 2, r"--sort nosuch: not a column"),
+    Case("option", ("runs", "list", "--limit", "-1"), 2, r"--limit: must be >= 1, got -1"),
+    Case("source", ("runs", "show", "{tmp}/nothing"), 2, r"no run '.*nothing' in"),
+    Case("source", ("runs", "note", "{tmp}/nothing", "hello"), 2, r"no run '.*nothing' in"),
+    *[Case("option", ("watch", "{tmp}", "--interval", v), 2, rf"--interval: {m}")
+      for v, m in (("nan", "is NaN"), ("0", "must be > 0 s"), ("-1 s", "must be > 0 s"),
+                   ("1 m", "unit 'm' in '1 m' is a length, but a duration"))],
+    Case("option", ("watch", "{tmp}", "--stale", "-1"), 2, r"--stale: must be > 0 s"),
+]
+
 # ------------------------------------------------------------------ output locations
 LOOP = r"{what} .*loop/a(/\w+)?: .*loop/a is a symbolic link that leads nowhere \(a loop of links"
 OUTPUTS: list[Case] = [
@@ -360,7 +392,7 @@ OUTPUTS: list[Case] = [
         ("report folder", ("report", "numerics", "--out", "{files}/loop/a")),
         ("sweep folder", ("sweep", "p1", "--out", "{files}/loop/a")))]
 
-CASES = GENERATED + HAND + REFUSE + BOUNDED + OUTPUTS
+CASES = GENERATED + HAND + REFUSE + BOUNDED + LAB_DAY + OUTPUTS
 
 RIG_HEAD = 'name = "bad"\n[clock]\ntype = "virtual"\n'
 DEVICES = '[devices.stage]\nbackend = "sim"\n[devices.force]\nbackend = "sim"\n'
@@ -392,7 +424,7 @@ FILES = {
 @pytest.fixture(scope="module")
 def bad_files(tmp_path_factory) -> Path:
     folder = tmp_path_factory.mktemp("bad-files")
-    for name, text in FILES.items():
+    for name, text in {**FILES, **QUEUE_FILES}.items():
         (folder / name).write_text(text)
     (folder / "loop").mkdir()
     (folder / "loop" / "a").symlink_to("b")       # a → b → a: a loop of links

@@ -9,6 +9,7 @@ import sys
 from typing import Any, Callable
 
 from app.cli.errors import EXIT_FAILURE, EXIT_OK
+from app.cli.options import quantity
 from app.services.data_folder import runs_folder
 
 
@@ -22,9 +23,9 @@ def register(sub: Any, add: Callable[..., argparse.ArgumentParser]) -> None:
                    help="the run folder (default: the newest run in --runs)")
     w.add_argument("--runs", default=None, metavar="DIR",
                    help="where to look for the newest run (default: the data folder's runs)")
-    w.add_argument("--interval", type=float, default=1.0, metavar="S",
+    w.add_argument("--interval", type=quantity("time", above=0.0), default=1.0, metavar="S",
                    help="s between looks at the folder (default 1)")
-    w.add_argument("--stale", type=float, default=None, metavar="S",
+    w.add_argument("--stale", type=quantity("time", above=0.0), default=None, metavar="S",
                    help="give up (exit 1) when a running run's data have not grown for S s "
                         "(a run killed without a final status); default: warn after 60 s "
                         "and keep watching")
@@ -72,9 +73,6 @@ def cmd_watch(args: argparse.Namespace) -> int:
     from app.services.watch import follow, newest_run
     from core.units import fmt_duration
 
-    if not args.interval > 0:
-        raise ValueError(f"--interval must be a positive number of seconds, got "
-                         f"{args.interval}")
     folder = Path(args.run_dir) if args.run_dir else newest_run(runs_folder(args.runs))
     print(f"watching {folder} (reading the folder only; Ctrl-C stops the watching, not the "
           f"run)", flush=True)

@@ -40,7 +40,6 @@ import datetime as _dt
 import hashlib
 import json
 import os
-import tomllib
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from contextlib import contextmanager
 from dataclasses import asdict, dataclass, field
@@ -50,7 +49,7 @@ from typing import Any
 from core import settings as kinds
 from core.jsonio import dumps, write_json
 from core.settings import Setting
-from core.tomllines import key_lines, line_for, syntax_error
+from core.tomllines import TomlFileError, key_lines, line_for, read_toml_file
 from core.validate import ValidationError, closest
 
 __all__ = ["QueueError", "QueueItem", "Queue", "QueueState", "ItemRecord", "RUN_KEYS",
@@ -225,21 +224,9 @@ def load_queue(path: str | Path) -> Queue:
 
     path = Path(path)
     try:
-        text = path.read_bytes().decode("utf-8")
-    except FileNotFoundError:
-        raise QueueError(f"queue file {path} not found") from None
-    except IsADirectoryError:
-        raise QueueError(f"{path}: is a folder, not a queue .toml file") from None
-    except OSError as exc:
-        raise QueueError(f"{path}: cannot be read ({exc.strerror or exc})") from None
-    except UnicodeDecodeError as exc:
-        raise QueueError(f"{path}: not a text (UTF-8) file (byte {exc.start})") from None
-    try:
-        raw = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        line, reason = syntax_error(exc, text)
-        raise QueueError(f"{path}:{line}: {reason}" if line else f"{path}: {reason}") \
-            from None
+        raw, text = read_toml_file(path, "queue .toml file")
+    except TomlFileError as exc:
+        raise QueueError(f"queue file {path} not found" if exc.missing else str(exc)) from None
     problems = _Problems(path, text)
     for key in raw:
         if key not in _TOP:
