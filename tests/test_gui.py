@@ -380,8 +380,8 @@ def test_emergency_stop_acts_with_every_dialog_open(qtbot, open_window):
         assert not dialog.isModal() and QtWidgets.QApplication.activeModalWidget() is None
         if presses[i % 2] == "button":
             qtbot.mouseClick(w.stop_button, QtCore.Qt.MouseButton.LeftButton)
-        else:                                   # Esc typed into the dialog itself
-            qtbot.keyClick(dialog, QtCore.Qt.Key.Key_Escape)
+        else:                                   # the stop key typed into the dialog itself
+            qtbot.keyClick(dialog, QtCore.Qt.Key.Key_F12)
         assert w.run_state.name in ("aborting", "safe state"), name
         assert_stopped_safely(qtbot, w)
         if dialog in OPEN_DIALOGS:
@@ -394,7 +394,7 @@ def test_emergency_stop_from_every_run_state(qtbot, open_window):
     start_paced_run(qtbot, w)
     w.run_panel.pause_button.click()            # pausing: waits for the segment's end
     assert w.run_state.name == "pausing"
-    qtbot.keyClick(w.run_panel.log, QtCore.Qt.Key.Key_Escape)
+    qtbot.keyClick(w.run_panel.log, QtCore.Qt.Key.Key_F12)
     assert_stopped_safely(qtbot, w)
     assert "EMERGENCY STOP" in w.run_panel.banner.text()
 

@@ -77,3 +77,44 @@ def test_gui_driven_with_real_input_on_x(x_display, tmp_path):
         assert png_size(out / f"{name}.png") == (1366, 768)
     if os.environ.get("SOFTRIG_UPDATE_SCREENSHOT") == "1":
         shutil.copyfile(out / "mid-run.png", README_SCREENSHOT)
+
+
+@pytest.mark.parametrize("mode", ["run", "move"])
+@pytest.mark.parametrize("press", ["mouse", "key"])
+def test_stop_over_every_menu_drop_down_and_dialog_on_x(x_display, tmp_path, mode, press):
+    """Every menu, drop-down, the plots' context menu and each dialog open during a run
+    (``mode`` "run") or a manual move ("move"), EMERGENCY STOP pressed with a real click on
+    its centre or the real F12 key: the stop registers, the popup closes, nothing under the
+    pointer is triggered, and the simulated stage reads back stopped (the run's safe state:
+    retracted to the start position; a manual move: stopped where it was, not at its
+    target)."""
+    env = {k: v for k, v in os.environ.items() if k != "QT_QPA_PLATFORM"}
+    env.update(DISPLAY=x_display, QT_QPA_PLATFORM="xcb", XDG_CONFIG_HOME=str(tmp_path),
+               PYTHONPATH=str(ROOT))
+    out = tmp_path / "out"
+    done = subprocess.run([sys.executable, "-m", "tests.x11_stop_driver", str(out), mode,
+                           press], cwd=ROOT, env=env, capture_output=True, text=True,
+                          timeout=600)
+    assert done.returncode == 0, done.stderr[-3000:]
+    cases = json.loads((out / "result.json").read_text())["cases"]
+    names = [c["case"] for c in cases]
+    assert {"menu File", "menu Run", "menu View"} <= set(names)
+    assert ("plot context menu" in names) == (mode == "run")      # no plots before a run
+    assert any(n.startswith("drop-down") for n in names)
+    assert ("close the window" in names) if mode == "run" else ("fit file" in names)
+    for c in cases:
+        name = c["case"]
+        assert c["open"], name
+        assert not c.get("modal", False) and not c.get("dialog_over_button", False), name
+        assert not c["popup_left_open"] and not c["new_dialogs"], name
+        (x1, moving1), (x2, moving2) = c["readback"]
+        assert not moving1 and not moving2 and x1 == x2, name
+        if mode == "run":
+            assert c["status"] == "aborted" and c["reason"] == "EMERGENCY STOP", name
+            assert not c["paused"], name
+            assert abs(c["safe_readback"]["position"] - 0.0175) < 1e-5, name
+            assert abs(x1 - 0.0175) < 1e-5, name
+        else:
+            assert abs(x1 - c["target"]) > 1e-3, name          # stopped on the way
+            assert c["banner"].startswith("EMERGENCY STOP (no run): stage stopped at "), name
+            assert "not retracted" in c["banner"], name

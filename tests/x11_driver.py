@@ -109,7 +109,7 @@ def main(out: Path) -> int:
     result["running_after_click"] = w.run_state.name
     result["mid_run_png"] = shot(app, out / "mid-run.png")
 
-    # the close question is open; Esc typed into it stops the run (a real key press)
+    # the close question is open; the stop key typed into it stops the run (a real key press)
     focus(app, w)
     xdotool("key", "ctrl+q")
     wait_until(app, lambda: w.close_question is not None and w.close_question.isVisible(), 10,
@@ -120,7 +120,7 @@ def main(out: Path) -> int:
     centre = box.mapToGlobal(box.rect().center())
     xdotool("mousemove", "--sync", str(centre.x()), str(centre.y()))
     focus(app, box)
-    xdotool("key", "Escape")
+    xdotool("key", "F12")
     wait_until(app, lambda: w.controller is None, 60, "the run to stop")
     result["first_stop"] = [w.last_result.status, w.last_result.reason]
     result["banner"] = w.run_panel.banner.text()

@@ -53,7 +53,8 @@ class DeviceJobs:
     ``role`` — ``connected`` (bool), ``identity`` (DeviceInfo or None), ``reading`` (SI float
     or None), ``referenced`` and ``moving`` (stage), ``offset`` (force tare, V),
     ``setpoint`` (Pa), ``limits`` (what the device reported: travel_limits, max_velocity,
-    pressure_range, ...), ``error`` (text or None) — and ("failed", role, action, message)
+    pressure_range, ...), ``error`` (text or None), ``job`` (the action reported on) — and
+    ("failed", role, action, message)
     when a job raised; during a manual move also ("status", "stage", dict) with the position
     on the way, at most every ``report_interval`` wall s.
     """
@@ -94,10 +95,11 @@ class DeviceJobs:
     def queued(self, action: str) -> None:
         """Tell of a job as it is queued (the thread that queues, before its turn comes): a
         "stop" stops every move queued before it — the one going on at its next reading,
-        within the engine's check interval, and those still waiting before they start."""
+        within the engine's check interval, and those still waiting before they start; so
+        does a "safe" (the emergency stop outside a run)."""
         if action == "move":
             self._moves_queued += 1
-        elif action == "stop":
+        elif action in ("stop", "safe"):        # "safe": the emergency stop outside a run
             self._stopped_upto = self._moves_queued
 
     def _move(self, role: str, value: Any) -> None:
@@ -168,6 +170,8 @@ class DeviceJobs:
                     _read(role, dev, st)
             elif action == "safe":
                 _safe(role, dev)
+                if dev.connected and role in ("stage", "pressure"):  # read back, reported
+                    _read(role, dev, st)
             elif action == "move":
                 _require(dev, role)
                 try:
@@ -189,7 +193,7 @@ class DeviceJobs:
             st["error"] = message
             self.report("failed", role, action, message)
         st["connected"] = bool(dev.connected)
-        self.report("status", role, dict(st))
+        self.report("status", role, {**st, "job": action})
 
 
 def _require(dev, role: str) -> None:

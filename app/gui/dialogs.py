@@ -1,5 +1,5 @@
 """The GUI's dialogs, all non-modal: while any of them is open the main window keeps taking
-input, so EMERGENCY STOP (button and Esc) always acts.
+input, so EMERGENCY STOP (button and F12) always acts.
 
 A modal dialog (``QFileDialog.getOpenFileName``, ``QMessageBox.question``) blocks input to
 every other window of the application until it closes; none is used anywhere in the GUI.

@@ -7,8 +7,10 @@ every run; it reaches the GUI only through Qt signals. Fits (in a process of the
 cancelled when the data shown change), run folders, overlays, figures and CSV exports are
 computed in worker processes, previews and dry runs on a background thread pool
 (:mod:`app.gui.workers`). Every run display
-renders from one :class:`~app.gui.run_state.RunModel`. No dialog is modal, so EMERGENCY STOP
-(button and Esc) acts whatever is open. Redraws are throttled by a timer and only happen
+renders from one :class:`~app.gui.run_state.RunModel`. No dialog is modal, and an
+application event filter (:class:`~app.gui.stop_guard.StopGuard`) sees a press on EMERGENCY
+STOP's place and the stop key (F12) before any menu, drop-down or dialog, so the stop acts
+whatever is open. Redraws are throttled by a timer and only happen
 when data arrived or the view changed.
 """
 from __future__ import annotations
@@ -16,6 +18,7 @@ from __future__ import annotations
 import math
 import time
 from collections import deque
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -39,7 +42,7 @@ from ..services.modeling import (
 )
 from .adequacy_view import AdequacyView
 from .buffers import ColumnStore
-from .dialogs import ask, choose_path, notify
+from .dialogs import OPEN_DIALOGS, ask, choose_path, notify
 from .export import FIGURE_FORMATS, export_csv, read_runs, save_figure, write_run_png
 from .fit_text import display_rms
 from .history_panel import HistoryPanel, scan_runs
@@ -50,7 +53,8 @@ from .protocol_panel import ProtocolPanel
 from .rig_host import RigHost, RigProcessDied, RigRun, RunSpec, describe
 from .rig_panel import RigPanel
 from .run_panel import RunPanel
-from .run_state import RunModel, safe_state_text
+from .run_state import RunModel, stop_outcome_text
+from .stop_guard import STOP_KEY_TEXT, StopGuard
 from .workers import BackgroundTasks
 
 __all__ = ["MainWindow", "REDRAW_HZ", "POLL_INTERVAL_MS"]
@@ -118,6 +122,9 @@ class MainWindow(QtWidgets.QMainWindow):
         #: (kind, rig time, data) of every runner event of the last runs, newest last
         self.event_log: deque[Event] = deque(maxlen=20000)
         self._close_pending = False
+        #: the emergency stop outside a run: each device's read-back text (None: none asked)
+        self._stop_outcome: dict[str, str] | None = None
+        self._stop_roles: tuple[str, ...] = ()
         #: the non-modal "abort the run and close?" question while it is open
         self.close_question: QtWidgets.QMessageBox | None = None
         self._closed = False
@@ -165,13 +172,16 @@ class MainWindow(QtWidgets.QMainWindow):
         self.stop_button.setMinimumHeight(44)
         self.stop_button.setStyleSheet("QPushButton { background: #c81e3c; color: white; "
                                        "font-weight: bold; font-size: 16px; padding: 4px 24px;}")
-        self.stop_button.setToolTip("abort the run now and bring the rig to the safe state "
-                                    "(stage stopped and retracted, pressure vented); Esc")
-        self.stop_button.clicked.connect(self.emergency_stop)
-        # application-wide: Esc stops while any window of the GUI (a dialog too) is active
-        self.stop_shortcut = QtGui.QShortcut(QtGui.QKeySequence(QtCore.Qt.Key.Key_Escape), self)
-        self.stop_shortcut.setContext(QtCore.Qt.ShortcutContext.ApplicationShortcut)
-        self.stop_shortcut.activated.connect(self.emergency_stop)
+        self.stop_button.setToolTip(
+            f"{STOP_KEY_TEXT}, from any window of softrig. During a run: abort now and bring "
+            "the rig to the safe state (stage stopped and retracted, pressure vented). "
+            "Outside a run: stop the stage where it is (a manual move too) and vent the "
+            "pressure. Acts on the press, also over an open menu or drop-down.")
+        self.stop_button.clicked.connect(self.emergency_stop)   # keyboard activation, tests
+        # application-wide: a press on the button's place or the stop key, before any popup
+        # or dialog sees it (Esc is left to dialogs: it cancels them)
+        self.stop_guard = StopGuard(self.stop_button, self.emergency_stop, parent=self)
+        self.stop_guard.install()
         toolbar.addWidget(self.stop_button)
         self.status_label = QtWidgets.QLabel()
         toolbar.addWidget(self.status_label)
@@ -270,7 +280,7 @@ class MainWindow(QtWidgets.QMainWindow):
 
     def _build_menus(self) -> None:
         """File, Run and View menus; the run shortcuts (F5 start, F6 pause/resume, F8 abort;
-        Esc is the emergency stop, application-wide)."""
+        the emergency stop's key, F12, is watched by :attr:`stop_guard`, application-wide)."""
         bar = self.menuBar()
         file_menu = _add_menu(bar, "&File")
         self.save_figure_action = _add_action(file_menu, "Save figure…", self.save_figure_dialog)
@@ -288,7 +298,7 @@ class MainWindow(QtWidgets.QMainWindow):
         self.abort_action = _add_action(run_menu, "Abort",
                                         lambda: self.abort_run("aborted by user"),
                                         QtGui.QKeySequence("F8"))
-        _add_action(run_menu, "EMERGENCY STOP (Esc)", self.emergency_stop)
+        _add_action(run_menu, f"EMERGENCY STOP ({STOP_KEY_TEXT})", self.emergency_stop)
         for action in (self.start_action, self.pause_action, self.abort_action):
             # also while a notification or another of the GUI's windows is active
             action.setShortcutContext(QtCore.Qt.ShortcutContext.ApplicationShortcut)
@@ -475,6 +485,8 @@ class MainWindow(QtWidgets.QMainWindow):
                                + (f" {value}" if value is not None else ""))
 
     def _device_status(self, role: str, st: dict) -> None:
+        if st.get("job") == "safe":
+            self._stop_read_back(role, st)
         if st.get("time") is not None:
             self.rig_time = float(st["time"])
         self.rig_panel.update_status(role, st)
@@ -597,9 +609,32 @@ class MainWindow(QtWidgets.QMainWindow):
             self.abort_run("EMERGENCY STOP")
         elif self.devices is not None and self.rig is not None:
             self.devices.submit("safe")
-            self.run_panel.show_banner(f"EMERGENCY STOP: devices sent to the safe state "
-                                       f"({safe_state_text(self.rig.devices)})")
+            self._stop_outcome = {}
+            self._stop_roles = tuple(self.rig.devices)
+            self.run_panel.show_banner(
+                f"EMERGENCY STOP (no run): {self._stop_request_text()} — waiting for the "
+                "rig's read-back…")
         self.run_panel.add_log("EMERGENCY STOP pressed")
+
+    def _stop_request_text(self) -> str:
+        """What the emergency stop outside a run asks of the rig's devices (no retraction:
+        outside a run the stage is stopped where it is)."""
+        asked = {"stage": "stage stopped where it is (not retracted)",
+                 "pressure": "pressure vented", "force": "force acquisition stopped",
+                 "strain": "strain camera stopped"}
+        return ", ".join(asked[r] for r in asked if r in self._stop_roles)
+
+    def _stop_read_back(self, role: str, st: dict) -> None:
+        """The rig process's read-back after the emergency stop outside a run: the banner
+        says exactly what it did, device by device, once every device answered."""
+        if role not in self._stop_roles or self._stop_outcome is None:
+            return
+        self._stop_outcome[role] = stop_outcome_text(role, st)
+        done = [self._stop_outcome[r] for r in self._stop_roles if r in self._stop_outcome]
+        if len(done) == len(self._stop_roles):
+            self.run_panel.show_banner("EMERGENCY STOP (no run): " + "; ".join(done))
+            self.run_panel.add_log("EMERGENCY STOP: " + "; ".join(done))
+            self._stop_outcome = None
 
     def set_speed(self, speed: float) -> None:
         """Simulation speed of a virtual rig clock (``math.inf`` = as fast as possible)."""
@@ -629,6 +664,26 @@ class MainWindow(QtWidgets.QMainWindow):
         return [("close the window", close_question),
                 ("save figure", self.save_figure_dialog),
                 ("export CSV", self.export_csv_dialog)]
+
+    def dialogs_outside_run(self) -> list[tuple[str, Callable[[], QtWidgets.QDialog]]]:
+        """(name, opener) of every dialog the window offers outside a run (e.g. during a
+        manual move); each opener shows its (non-modal) dialog and returns it. Save figure
+        and Export CSV need a run shown."""
+        def newest(opener: Callable[[], object]) -> Callable[[], QtWidgets.QDialog]:
+            def show() -> QtWidgets.QDialog:
+                opener()
+                return OPEN_DIALOGS[-1]
+            return show
+
+        out = [("fit file", newest(self.model_panel._choose_file)),
+               ("open protocol", newest(self.protocol_panel._open_dialog)),
+               ("open rig file", newest(self.rig_panel._open_file)),
+               ("folder for run folders", newest(self.run_panel._browse)),
+               ("open run folder", newest(self.history_panel._browse))]
+        if self.shown_folder is not None:
+            out += [("save figure", newest(self.save_figure_dialog)),
+                    ("export CSV", newest(self.export_csv_dialog))]
+        return out
 
     # ------------------------------------------------------------------ run signals
     def _run_event(self, event: Event) -> None:
@@ -1034,6 +1089,7 @@ class MainWindow(QtWidgets.QMainWindow):
         if self._closed:
             return
         self._closed = True
+        self.stop_guard.remove()
         self.redraw_timer.stop()
         self.poll_timer.stop()
         self.fit_timer.stop()

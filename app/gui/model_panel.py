@@ -22,6 +22,7 @@ from PyQt6 import QtCore, QtGui, QtWidgets
 import models
 
 from ..services.model_source import recent_fits
+from .dialogs import choose_path
 from .fit_text import fit_source_text, stderr_undetermined
 from .widgets import ERROR_COLOUR
 
@@ -237,11 +238,11 @@ class ModelPanel(QtWidgets.QGroupBox):
         self.preset_box.setCurrentIndex(i)
         self.presetChanged.emit(str(path))
 
-    def _choose_file(self) -> None:
-        path, _ = QtWidgets.QFileDialog.getOpenFileName(self, "SDVES fit", self._runs_dir,
-                                                        "fit files (*.json)")
-        if path:
-            self.use_fit_file(path)
+    def _choose_file(self) -> QtWidgets.QFileDialog:
+        """The "Fit file…" dialog, non-modal (a modal one would block EMERGENCY STOP
+        during a manual move); returns it (tests open it)."""
+        return choose_path(self, "open", "SDVES fit", str(self._runs_dir),
+                           self.use_fit_file, "fit files (*.json)")
 
     def select_preset(self, name: str | None) -> None:
         """Choose a set (as the user would)."""

@@ -237,6 +237,7 @@ class _Server:
                 elif kind == "exit":
                     close_devices = bool(msg[1])
                     self.abort("the GUI closed the rig")
+                    self.device_jobs.queued("stop")   # a manual move going on stops too
                     break
         except SystemExit:
             self.abort("the rig process was asked to terminate")

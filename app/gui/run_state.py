@@ -38,10 +38,10 @@ from protocols.engine.events import (
     Started,
 )
 
-from .formatting import fmt_duration
+from .formatting import fmt_duration, fmt_reading, fmt_value
 
 __all__ = ["STATES", "ACTIVE", "RunModel", "EtaEstimator", "SAFE_ACTIONS", "safe_state_text",
-           "event_text"]
+           "event_text", "stop_outcome_text"]
 
 STATES = ("idle", "set-up", "running", "pausing", "paused", "aborting", "safe state",
           "finished")
@@ -58,6 +58,26 @@ def safe_state_text(roles) -> str:
     retracted, force acquisition stopped" (only the devices the rig has)."""
     parts = [SAFE_ACTIONS[r] for r in SAFE_ACTIONS if r in roles]
     return ", ".join(parts) if parts else "no device to bring to a safe state"
+
+
+def stop_outcome_text(role: str, status: dict) -> str:
+    """What the emergency stop outside a run did to one device, from the rig process's read
+    back after its "safe" job (``status``: DeviceJobs' status of ``role``): the stage is
+    stopped where it is, not retracted (no run, no start position to go back to)."""
+    if status.get("error"):
+        return f"{role}: NOT confirmed ({status['error']})"
+    if not status.get("connected"):
+        return f"{role}: not connected (nothing to stop)"
+    reading = status.get("reading")
+    if role == "stage":
+        where = "" if reading is None else f" at {fmt_value(float(reading), 'mm', 6)}"
+        if status.get("moving"):
+            return f"stage told to stop, still reported moving{where}"
+        return f"stage stopped{where} (read back: not moving; not retracted)"
+    if role == "pressure":
+        shown = "" if reading is None else f" ({fmt_reading(role, float(reading))})"
+        return f"pressure vented{shown}"
+    return SAFE_ACTIONS.get(role, f"{role} stopped")
 
 
 class EtaEstimator:

@@ -1,0 +1,195 @@
+"""The GUI as a panel a lab can trust (offscreen, pytest-qt): the emergency stop that no menu,
+drop-down or dialog can cover or swallow, the stop key that is not Esc, the emergency stop
+outside a run saying exactly what it did, and a manual move stopped by it whatever dialog is
+open. The same cases with real X input are in tests/test_gui_x11.py.
+
+The stage's state is read from the simulated stage in the rig process (a fresh poll there),
+never from the GUI's own texts.
+"""
+from __future__ import annotations
+
+import os
+
+os.environ["QT_QPA_PLATFORM"] = "offscreen"
+
+import time  # noqa: E402
+
+import pytest  # noqa: E402
+
+pytest.importorskip("PyQt6")
+pytest.importorskip("pytestqt")
+
+from PyQt6 import QtCore, QtGui, QtWidgets  # noqa: E402
+
+from app.gui.dialogs import OPEN_DIALOGS  # noqa: E402
+from app.gui.stop_guard import STOP_KEY, StopGuard  # noqa: E402
+from tests.test_gui import (  # noqa: E402, F401 - pytest fixtures and the suite's helpers
+    assert_stopped_safely,
+    kinds,
+    no_modal_dialogs,
+    open_window,
+    qapp,
+    stage_state,
+    start_paced_run,
+)
+
+
+def _press(widget: QtWidgets.QWidget, global_point: QtCore.QPoint) -> None:
+    """A left-button press and release at a screen point, delivered to ``widget`` (as Qt
+    delivers a press outside an open popup to the popup)."""
+    local = QtCore.QPointF(widget.mapFromGlobal(global_point))
+    glob = QtCore.QPointF(global_point)
+    for kind in (QtCore.QEvent.Type.MouseButtonPress, QtCore.QEvent.Type.MouseButtonRelease):
+        event = QtGui.QMouseEvent(kind, local, glob, QtCore.Qt.MouseButton.LeftButton,
+                                  QtCore.Qt.MouseButton.LeftButton
+                                  if kind == QtCore.QEvent.Type.MouseButtonPress
+                                  else QtCore.Qt.MouseButton.NoButton,
+                                  QtCore.Qt.KeyboardModifier.NoModifier)
+        QtWidgets.QApplication.sendEvent(widget, event)
+
+
+@pytest.fixture
+def guarded(qtbot):
+    """A window with a stop button under a StopGuard; (window, button, stops list)."""
+    window = QtWidgets.QWidget()
+    layout = QtWidgets.QVBoxLayout(window)
+    button = QtWidgets.QPushButton("EMERGENCY STOP")
+    button.setMinimumSize(200, 44)
+    layout.addWidget(button)
+    layout.addWidget(QtWidgets.QLineEdit())
+    qtbot.addWidget(window)
+    window.show()
+    qtbot.waitExposed(window)
+    stops: list[float] = []
+    guard = StopGuard(button, lambda: stops.append(time.monotonic()), parent=window)
+    guard.install()
+    yield window, button, stops
+    guard.remove()
+
+
+def test_a_menu_over_the_stop_button_cannot_take_its_click(qtbot, guarded):
+    """A menu dropped over the button: the press on the button's place stops, the menu
+    closes and the menu item under the pointer is not triggered."""
+    window, button, stops = guarded
+    menu = QtWidgets.QMenu(window)
+    triggered: list[str] = []
+    for text in ("Save figure…", "Export CSV…", "Open run folder"):
+        menu.addAction(text).triggered.connect(lambda _c=False, t=text: triggered.append(t))
+    menu.popup(button.mapToGlobal(QtCore.QPoint(0, 0)))
+    qtbot.waitUntil(menu.isVisible, timeout=5000)
+    centre = button.mapToGlobal(button.rect().center())
+    assert menu.geometry().contains(centre)           # the menu does cover the button
+    _press(menu, centre)
+    assert len(stops) == 1 and not triggered
+    assert not menu.isVisible() and QtWidgets.QApplication.activePopupWidget() is None
+
+
+def test_an_open_drop_down_does_not_swallow_the_first_click(qtbot, guarded):
+    window, button, stops = guarded
+    combo = QtWidgets.QComboBox(window)
+    combo.addItems(["real time", "×10", "×100", "as fast as possible"])
+    window.layout().addWidget(combo)
+    combo.showPopup()
+    popup = QtWidgets.QApplication.activePopupWidget()
+    assert popup is not None
+    _press(popup, button.mapToGlobal(button.rect().center()))    # outside the list
+    assert len(stops) == 1
+    assert QtWidgets.QApplication.activePopupWidget() is None
+    assert combo.currentIndex() == 0
+
+
+def test_the_stop_key_acts_in_any_window_and_esc_is_left_to_dialogs(qtbot, guarded):
+    """F12 stops with the keyboard in a menu or in a dialog; Esc in a dialog cancels the
+    dialog and does not stop."""
+    window, button, stops = guarded
+    dialog = QtWidgets.QDialog(window)
+    dialog.setModal(False)
+    dialog.show()
+    qtbot.keyClick(dialog, QtCore.Qt.Key.Key_Escape)
+    assert not dialog.isVisible() and not stops
+    dialog.show()
+    qtbot.keyClick(dialog, STOP_KEY)
+    assert len(stops) == 1 and dialog.isVisible()
+    menu = QtWidgets.QMenu(window)
+    menu.addAction("Quit")
+    menu.popup(QtCore.QPoint(10, 10))
+    qtbot.waitUntil(menu.isVisible, timeout=5000)
+    qtbot.keyClick(menu, STOP_KEY)
+    assert len(stops) == 2 and not menu.isVisible()
+    qtbot.keyClick(window, QtCore.Qt.Key.Key_Escape)
+    assert len(stops) == 2
+
+
+def test_a_dialog_moved_over_the_stop_button_is_put_below_it(qtbot, guarded):
+    window, button, stops = guarded
+    dialog = QtWidgets.QDialog(window)
+    dialog.resize(300, 200)
+    dialog.show()
+    dialog.move(button.mapToGlobal(QtCore.QPoint(0, 0)))
+    rect = QtCore.QRect(button.mapToGlobal(QtCore.QPoint(0, 0)), button.size())
+    qtbot.waitUntil(lambda: not dialog.frameGeometry().intersects(rect), timeout=5000)
+    assert dialog.frameGeometry().top() > rect.bottom()
+    dialog.close()
+
+
+def test_the_window_has_no_esc_stop_and_names_its_stop_key(qtbot, open_window):  # noqa: F811
+    """Esc typed into a dialog during a run cancels the dialog and the run goes on; the
+    button's tooltip and the Run menu name F12, which stops."""
+    w = open_window("sim-3d")
+    assert "F12" in w.stop_button.toolTip() and "Esc" not in w.stop_button.toolTip()
+    run_menu = [a.menu() for a in w.menuBar().actions() if "Run" in a.text()][0]
+    assert any("EMERGENCY STOP (F12)" == a.text() for a in run_menu.actions())
+    start_paced_run(qtbot, w)
+    dialog = w.export_csv_dialog()
+    qtbot.keyClick(dialog, QtCore.Qt.Key.Key_Escape)
+    assert dialog not in OPEN_DIALOGS and w.running
+    assert w.run_state.name == "running" and "abort" not in kinds(w)
+    qtbot.keyClick(w.run_panel.log, QtCore.Qt.Key.Key_Escape)
+    assert w.run_state.name == "running"
+    qtbot.keyClick(w.run_panel.log, STOP_KEY)
+    assert_stopped_safely(qtbot, w)
+
+
+def _move_stage(qtbot, w) -> tuple[float, float]:
+    """A manual move away from the packing at 0.5 mm/s in real time, until the simulated
+    stage moves; returns (where it left from, its target), m."""
+    start, _ = stage_state(qtbot, w)
+    target = 0.006 if start > 0.010 else 0.018
+    m = w.manual_panel
+    m.velocity.setText("0.5 mm/s")
+    m.target.setText(f"{target * 1e3:g} mm")
+    m.target.returnPressed.emit()
+    qtbot.waitUntil(lambda: w.devices.snapshot("stage").get("moving") is True, timeout=10000)
+    return start, target
+
+
+def test_emergency_stop_ends_a_manual_move_with_any_dialog_open(qtbot, open_window):  # noqa: F811
+    """A manual move going on and each dialog open in turn (none of them modal): the stop
+    key typed into the dialog, or a click on the button, stops the stage where it is; the
+    banner says stopped, not retracted, with the position the stage reads back."""
+    w = open_window("sim-3d")
+    w.run_panel.select_speed("real time")
+    w.manual_panel.reference.click()
+    qtbot.waitUntil(lambda: w.manual_panel.limits.get("stage", {}).get("referenced") is True,
+                    timeout=30000)
+    for i, (name, opener) in enumerate(w.dialogs_outside_run()):
+        start, target = _move_stage(qtbot, w)
+        dialog = opener()
+        assert dialog in OPEN_DIALOGS and dialog.isVisible() and not dialog.isModal(), name
+        assert QtWidgets.QApplication.activeModalWidget() is None
+        if i % 2:
+            qtbot.mouseClick(w.stop_button, QtCore.Qt.MouseButton.LeftButton)
+        else:
+            qtbot.keyClick(dialog, STOP_KEY)
+        qtbot.waitUntil(lambda: "read back" in w.run_panel.banner.text(), timeout=10000)
+        first, moving = stage_state(qtbot, w)
+        time.sleep(0.3)                              # real time: a moving stage would move
+        second, still_moving = stage_state(qtbot, w)
+        assert not moving and not still_moving and first == second, name
+        assert min(start, target) + 1e-3 < first < max(start, target) - 1e-4, name
+        banner = w.run_panel.banner.text()
+        assert banner.startswith("EMERGENCY STOP (no run): stage stopped at "), banner
+        assert "not retracted" in banner and "stopped and retracted" not in banner
+        assert f"{first * 1e3:.3f}"[:4] in banner   # the position read back, in mm
+        w.run_panel.clear_banner()
+        dialog.close()
