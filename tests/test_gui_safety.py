@@ -193,3 +193,86 @@ def test_emergency_stop_ends_a_manual_move_with_any_dialog_open(qtbot, open_wind
         assert f"{first * 1e3:.3f}"[:4] in banner   # the position read back, in mm
         w.run_panel.clear_banner()
         dialog.close()
+
+
+# ============================================================================ start vs twin
+def test_predicted_problems_name_trips_saturations_and_the_dry_run():
+    from types import SimpleNamespace
+
+    from app.gui.start_checks import override_record, predicted_problems
+    from drivers.limits import SafetyLimits
+
+    pred = {"quantity": "force", "peak": 28.8, "minimum": -0.4}
+    limits = SafetyLimits(max_force=50.0)
+    assert predicted_problems(pred, None, limits, {}) == []
+    saturated = predicted_problems(pred, None, limits, {"force": (-19.98, 19.98)})
+    assert len(saturated) == 1 and "28.8 N" in saturated[0] and "saturate" in saturated[0]
+    assert "-19.98 … 19.98 N" in saturated[0]
+    tripped = predicted_problems(pred, None, SafetyLimits(max_force=15.0), {})
+    assert tripped == ["the SDVES preview predicts a peak force of 28.8 N, beyond the rig's "
+                       "max_force 15 N: the run would trip"]
+    stress = {"quantity": "strain", "peak": 0.25, "minimum": 0.0}
+    assert "25 %" in predicted_problems(stress, None, SafetyLimits(max_strain=0.2), {})[0]
+    dry = SimpleNamespace(would_trip=True, reason="force 15.2 N above max_force 15 N")
+    assert predicted_problems(None, dry, limits, {}) == [
+        "the dry run on the simulated twin trips: force 15.2 N above max_force 15 N"]
+    record = override_record(tripped, "ana", wall=0.0)
+    assert record == {"predicted": tripped, "by": "user", "operator": "ana",
+                      "t": "1970-01-01T00:00:00Z"}
+
+
+def _choose_tripping_p1(qtbot, w):
+    """P1 to 20 % strain (sim-3d: the preview's peak force far above max_force 15 N),
+    checked against the rig, with the twin's prediction in."""
+    pp = w.protocol_panel
+    pp.choose_standard("p1")
+    pp.set_param("strain", "20 %")
+    pp.set_param("rate", "1e-2 /s")
+    pp.set_param("hold", "5 s")
+    qtbot.waitUntil(lambda: w.run_panel.start_button.isEnabled(), timeout=10000)
+    qtbot.waitUntil(lambda: pp.prediction is not None, timeout=20000)
+    assert pp.prediction["peak"] > w.rig.limits.max_force
+
+
+def test_start_against_a_predicted_trip_asks_and_records_the_override(
+        qtbot, open_window):  # noqa: F811
+    import json
+
+    w = open_window("sim-3d")
+    w.run_panel.operator.setText("ana")
+    _choose_tripping_p1(qtbot, w)
+    w.run_panel.start_button.click()
+    box = w.start_question
+    assert box is not None and box.isVisible() and not box.isModal() and not w.running
+    assert "max_force 15 N" in box.text()
+    box.button(QtWidgets.QMessageBox.StandardButton.No).click()
+    assert not w.running and w.start_question is None
+    w.run_panel.start_button.click()
+    asked = w.start_question.text()
+    w.start_question.button(QtWidgets.QMessageBox.StandardButton.Yes).click()
+    assert w.running
+    qtbot.waitUntil(lambda: w.controller is None, timeout=30000)
+    meta = json.loads((w.last_result.folder / "metadata.json").read_text())
+    override = meta["override"]
+    assert override["by"] == "user" and override["operator"] == "ana"
+    assert override["predicted"] and all(p in asked for p in override["predicted"])
+    assert any("max_force 15 N" in p for p in override["predicted"])
+    assert override["t"].endswith("Z") and override["t"][:2] == "20"
+
+
+def test_start_against_a_predicted_trip_is_refused_on_a_real_rig(
+        qtbot, open_window):  # noqa: F811
+    """The same protocol on a rig described as real hardware (sim-3d's description with
+    ``simulated`` False: the decision reads only that): refused, no question, no run."""
+    import dataclasses
+
+    w = open_window("sim-3d")
+    _choose_tripping_p1(qtbot, w)
+    w.rig = dataclasses.replace(w.rig, simulated=False)
+    w.run_panel.start_button.click()
+    assert not w.running and w.start_question is None
+    banner = w.run_panel.banner.text()
+    assert banner.startswith("Start refused on a real rig: ") and "max_force 15 N" in banner
+    w.start_run(override={"predicted": w.predicted_problems(), "by": "user"})
+    assert not w.running                        # no override gets past it on real hardware
+

@@ -54,6 +54,7 @@ from .rig_host import RigHost, RigProcessDied, RigRun, RunSpec, describe
 from .rig_panel import RigPanel
 from .run_panel import RunPanel
 from .run_state import RunModel, stop_outcome_text
+from .start_checks import override_record, predicted_problems
 from .stop_guard import STOP_KEY_TEXT, StopGuard
 from .workers import BackgroundTasks
 
@@ -127,6 +128,8 @@ class MainWindow(QtWidgets.QMainWindow):
         self._stop_roles: tuple[str, ...] = ()
         #: the non-modal "abort the run and close?" question while it is open
         self.close_question: QtWidgets.QMessageBox | None = None
+        #: the non-modal "start against the twin's prediction?" question while it is open
+        self.start_question: QtWidgets.QMessageBox | None = None
         self._closed = False
         self._readings_version = -1
         self._text_shown_at = -math.inf      # wall time the readings were last rewritten
@@ -524,22 +527,42 @@ class MainWindow(QtWidgets.QMainWindow):
         """Every run display from the one run state (:attr:`run_state`)."""
         ready = self.protocol_panel.ready
         why = self.protocol_panel.error or (
-            "" if ready else "the protocol is not checked against the rig yet")
+            "" if ready else "computing the twin's prediction (Start checks it)…"
+            if self.protocol_panel.prediction_pending
+            else "the protocol is not checked against the rig yet")
         self.run_panel.show_state(self.run_state, can_start=ready, why_not=why)
 
     def _speed(self) -> float:
         clock = getattr(self.rig, "clock", None)
         return clock.speed if isinstance(clock, VirtualClock) else 1.0
 
-    def start_run(self) -> None:
+    def predicted_problems(self) -> list[str]:
+        """The trips and sensor saturations the preview and the dry run on the twin predict
+        for the protocol shown (:func:`app.gui.start_checks.predicted_problems`)."""
+        pp = self.protocol_panel
+        if self.rig is None:
+            return []
+        measurable = {role: tuple(rep["measurable_range"])
+                      for role, rep in self.reported.items() if "measurable_range" in rep}
+        return predicted_problems(pp.prediction, pp.dry_run_result, self.rig.limits,
+                                  measurable)
+
+    def start_run(self, override: dict | None = None) -> None:
         """Start the protocol shown in the protocol panel (when it is ready) in the rig
-        process."""
+        process. When the twin predicts a trip or a saturation (:meth:`predicted_problems`)
+        Start is refused on a real rig and asks first on a simulated one; "Yes" starts
+        with ``override`` (what was predicted, by whom, when) in the run's metadata."""
         from protocols.engine.recording import STRAIN_COLUMNS, STRESS_COLUMNS
 
         rig, host = self.rig, self.devices
         if self.running or not self.protocol_panel.ready or rig is None or host is None:
             return
         proto = self.protocol_panel.protocol
+        problems = self.predicted_problems()
+        if problems and (not rig.simulated or override is None
+                         or override["predicted"] != problems):
+            self._ask_override(problems, rig.simulated)
+            return
         out = unique_run_folder(self.run_panel.out_dir.text() or "runs", proto.name)
         live_fit = live_fit_settings(self.model_panel)
         spec = RunSpec(
@@ -547,7 +570,8 @@ class MainWindow(QtWidgets.QMainWindow):
             progress_interval=max(proto.duration / 1000.0, 0.05),
             metadata={"protocol_source": proto.source(), "started_from": "softrig gui",
                       "model_choice": self.model_panel.source or "rig default",
-                      **self.run_panel.notes_metadata()},
+                      **self.run_panel.notes_metadata(),
+                      **({"override": override} if problems and override else {})},
             model_source=self.model_panel.source, runs_dir=str(out.parent), live_fit=live_fit)
         columns = STRAIN_COLUMNS if proto.control == "strain" else STRESS_COLUMNS
         self._set_store(ColumnStore([c for c, _ in columns],
@@ -571,6 +595,39 @@ class MainWindow(QtWidgets.QMainWindow):
                                f"start {proto.name} on {rig.name} → {out}")
         self._set_running_ui(True)
         self._render_run()
+
+    def _ask_override(self, problems: list[str], simulated: bool) -> None:
+        """Start pressed against the twin's prediction: refused on a real rig; on a
+        simulated one a (non-modal) question whose "Yes" starts with the override recorded."""
+        listed = "\n".join(f"• {p}" for p in problems)
+        if not simulated:
+            self._error("Start refused on a real rig: " + "; ".join(problems)
+                        + " — change the protocol (or the rig's limits) first")
+            return
+        if self.start_question is not None:
+            self.start_question.raise_()
+            return
+        operator = self.run_panel.operator.text().strip()
+        asked_for = self.protocol_panel.protocol
+
+        def yes() -> None:
+            self.start_question = None
+            if self.protocol_panel.protocol is not asked_for:
+                self.run_panel.add_log("the protocol changed since the question: not "
+                                       "started (press Start again)")
+                return
+            self.run_panel.add_log("start against the prediction: override recorded")
+            self.start_run(override=override_record(problems, operator))
+
+        def gone(*_args: object) -> None:
+            self.start_question = None
+
+        self.start_question = ask(
+            self, "The twin predicts a trip",
+            f"The twin predicts that this run will not go as planned:\n{listed}\n\n"
+            "Start anyway on this simulated rig? The override is recorded in the run's "
+            "metadata.", yes)
+        self.start_question.finished.connect(gone)
 
     def pause_run(self) -> None:
         """Pause at the next segment boundary (Pause button)."""

@@ -128,6 +128,9 @@ class ProtocolPanel(QtWidgets.QGroupBox):
         self.fields: dict[str, ParamField] = {}
         self.preset: str | None = None
         self.prediction: dict | None = None
+        #: True from a change of the protocol until its SDVES prediction is in (Start waits:
+        #: the twin's word on trips is part of the check)
+        self.prediction_pending = False
         self.dry_run_result: dict | None = None
         self._ranges = None
         self._standard: str | None = None
@@ -220,8 +223,10 @@ class ProtocolPanel(QtWidgets.QGroupBox):
 
     @property
     def ready(self) -> bool:
-        """True when Start may be pressed: a valid protocol that passed the rig check."""
-        return self.protocol is not None and self.error is None and self.limits_checked
+        """True when Start may be pressed: a valid protocol that passed the rig check, its
+        SDVES prediction in (or impossible)."""
+        return (self.protocol is not None and self.error is None and self.limits_checked
+                and not self.prediction_pending)
 
     # ------------------------------------------------------------------ choosing
     def choose_standard(self, name: str) -> None:
@@ -404,22 +409,33 @@ class ProtocolPanel(QtWidgets.QGroupBox):
     # ------------------------------------------------------------------ preview
     def _schedule_preview(self) -> None:
         self.dry_run_result = None
+        self.prediction = None              # of the protocol before: it no longer holds
+        self._preview_tag = self._dry_tag = -1   # nor does a result of it still to come
         self.dry_label.clear()
         self.dry_button.setEnabled(self.protocol is not None and self.rig is not None)
-        if self.protocol is not None and self.rig is not None:
+        self.prediction_pending = self.protocol is not None and self.rig is not None
+        if self.prediction_pending:
             self._debounce.start()
+
+    def _no_prediction(self) -> None:
+        """No prediction will come for the protocol shown: Start no longer waits for one."""
+        self.prediction_pending = False
+        self.changed.emit()
 
     def _start_preview(self) -> None:
         proto, rig = self.protocol, self.rig
         if proto is None or rig is None:
+            self._no_prediction()
             return
         if any(r not in rig.devices for r in proto.required_roles):
+            self._no_prediction()
             return
         self.preview.show_setpoint(*proto.preview(2000), proto.control)
         try:
             params = model_params_for(rig.settings, proto, self.preset)
         except (KeyError, ValueError) as exc:
             self.prediction_label.setText(f"no model for the prediction: {exc}")
+            self._no_prediction()
             return
         self.prediction = None              # the last protocol's prediction no longer holds
         self.prediction_label.setText("computing the SDVES prediction…")
@@ -446,11 +462,13 @@ class ProtocolPanel(QtWidgets.QGroupBox):
     def _preview_done(self, pred, error) -> None:
         proto = self.protocol
         if proto is None:
+            self._no_prediction()
             return
         if error is not None:
             self.prediction = None
             self.prediction_label.setText(f"no prediction: {type(error).__name__}: {error}")
             self.preview.show_response(None, None, proto.control)
+            self._no_prediction()
             return
         self.prediction = pred
         limits = self.rig.limits if self.rig else None
@@ -468,6 +486,7 @@ class ProtocolPanel(QtWidgets.QGroupBox):
         warnings = prediction_warnings(pred, proto, self.rig.limits if self.rig else
                                        SafetyLimits())
         self.warnings_label.setText("\n".join(f"⚠ {w}" for w in warnings))
+        self._no_prediction()               # in: Start may go (and checks it)
 
     def _dry_done(self, result, error) -> None:
         if error is not None:
