@@ -12,6 +12,7 @@ import os
 
 os.environ["QT_QPA_PLATFORM"] = "offscreen"
 
+import re  # noqa: E402
 import time  # noqa: E402
 
 import pytest  # noqa: E402
@@ -276,3 +277,113 @@ def test_start_against_a_predicted_trip_is_refused_on_a_real_rig(
     w.start_run(override={"predicted": w.predicted_problems(), "by": "user"})
     assert not w.running                        # no override gets past it on real hardware
 
+
+# ============================================================================ rig process life
+def _connected(w) -> bool:
+    return all(row.state.text().startswith("connected") for row in w.rig_panel.rows.values())
+
+
+def _banner_within(qtbot, w, text: str, seconds: float) -> float:
+    """Wait until the banner says ``text``; returns the wall seconds it took (fails past
+    ``seconds``)."""
+    t0 = time.monotonic()
+    qtbot.waitUntil(lambda: text in w.run_panel.banner.text(), timeout=int(1000 * seconds))
+    return time.monotonic() - t0
+
+
+def test_the_rig_process_is_named_for_process_lists(qtbot, open_window):  # noqa: F811
+    w = open_window("sim-3d")
+    with open(f"/proc/{w.devices.pid}/comm") as fh:
+        assert fh.read().strip() == "softrig-rig"
+
+
+def test_a_terminated_rig_process_is_reported_and_replaced(qtbot, open_window):  # noqa: F811
+    """SIGTERM mid-run: reported at once (before the safe state is reached), the run ends
+    aborted with the stage retracted, a new rig process takes the rig; Start, E-STOP and
+    Close work afterwards."""
+    import signal
+
+    from rundata.recorder import read_run
+
+    w = open_window("sim-3d")
+    start_paced_run(qtbot, w)
+    old = w.devices
+    os.kill(old.pid, signal.SIGTERM)
+    took = _banner_within(qtbot, w, "RIG PROCESS ENDING", 2.0)
+    qtbot.waitUntil(lambda: w.controller is None, timeout=30000)
+    result = w.last_result
+    assert result.status == "aborted" and "asked to terminate" in result.reason
+    safe = {o["device"]: o for o in read_run(result.folder).metadata["safe_state"]}
+    assert safe["stage"]["completed"] and safe["stage"]["readback"]["retracted"]
+    qtbot.waitUntil(lambda: w.devices is not old, timeout=10000)
+    assert "ended by itself" in w.run_panel.log.toPlainText()
+    assert "SIGTERM" in w.run_panel.log.toPlainText()
+    qtbot.waitUntil(lambda: _connected(w), timeout=30000)
+    start_paced_run(qtbot, w)                   # Start works on the new rig process
+    qtbot.keyClick(w.run_panel.log, STOP_KEY)
+    assert_stopped_safely(qtbot, w)
+    w.close()
+    qtbot.waitUntil(lambda: not w.isVisible(), timeout=10000)
+    print(f"SIGTERM reported in {took:.2f} s")
+
+
+def test_a_hung_rig_process_is_reported_and_the_stop_kills_it(qtbot, open_window):  # noqa: F811
+    """SIGSTOP mid-run (the process hangs, its heartbeat stops): reported as not answering
+    within 2 s; EMERGENCY STOP kills it at once, the run ends as lost, a new rig process
+    connects the devices and sends them to the safe state; Start works again."""
+    import signal
+
+    from app.gui.rig_host import HEARTBEAT_TIMEOUT, RigProcessDied
+
+    w = open_window("sim-3d")
+    start_paced_run(qtbot, w)
+    old = w.devices
+    os.kill(old.pid, signal.SIGSTOP)
+    try:
+        took = _banner_within(qtbot, w, "RIG PROCESS NOT ANSWERING", 2.0 + 1.0)
+        assert took >= HEARTBEAT_TIMEOUT - 0.3          # not before the documented timeout
+        assert w.running                                # reported, not yet killed
+        w.stop_button.click()
+        qtbot.waitUntil(lambda: w.controller is None, timeout=5000)
+        result = w.last_result
+    finally:
+        if old.pid is not None and old._process.is_alive():
+            os.kill(old.pid, signal.SIGKILL)
+    assert isinstance(result, RigProcessDied) and "did not answer" in str(result)
+    assert "not confirmed" in str(result)
+    qtbot.waitUntil(lambda: w.devices is not old and _connected(w), timeout=30000)
+    qtbot.waitUntil(lambda: "sent to the safe state" in w.run_panel.log.toPlainText(),
+                    timeout=10000)
+    start_paced_run(qtbot, w)
+    w.stop_button.click()
+    assert_stopped_safely(qtbot, w)
+    print(f"hang reported in {took:.2f} s")
+
+
+@pytest.mark.parametrize("how", ["SIGSTOP", "SIGSEGV"])
+def test_a_rig_process_hung_or_crashed_outside_a_run_is_replaced(
+        qtbot, open_window, how):  # noqa: F811
+    """No run: a hang is reported, then killed after HANG_KILL_AFTER; a crash is reported
+    at once; either way a new rig process takes the rig."""
+    import signal
+
+    from app.gui.rig_host import HANG_KILL_AFTER
+
+    w = open_window("sim-3d")
+    old = w.devices
+    os.kill(old.pid, getattr(signal, how))
+    try:
+        if how == "SIGSTOP":
+            _banner_within(qtbot, w, "RIG PROCESS NOT ANSWERING", 3.0)
+            qtbot.waitUntil(lambda: w.devices is not old, timeout=int(1000 * HANG_KILL_AFTER)
+                            + 5000)
+            said = re.search(r"did not answer for ([0-9.]+) s", w.run_panel.log.toPlainText())
+            assert said and HANG_KILL_AFTER <= float(said.group(1)) < HANG_KILL_AFTER + 1.0
+        else:
+            _banner_within(qtbot, w, "killed by signal 11", 2.0)
+            assert w.devices is not old
+    finally:
+        if old._process.is_alive():
+            os.kill(old.pid, signal.SIGKILL)
+    qtbot.waitUntil(lambda: _connected(w), timeout=30000)
+    assert w.devices.answering

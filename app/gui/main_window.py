@@ -50,7 +50,7 @@ from .manual_panel import ManualPanel
 from .model_panel import ModelPanel, live_fit_settings
 from .plots import FIT_COLUMNS, LivePlots, derived_columns
 from .protocol_panel import ProtocolPanel
-from .rig_host import RigHost, RigProcessDied, RigRun, RunSpec, describe
+from .rig_host import HANG_KILL_AFTER, RigHost, RigProcessDied, RigRun, RunSpec, describe
 from .rig_panel import RigPanel
 from .run_panel import RunPanel
 from .run_state import RunModel, stop_outcome_text
@@ -123,6 +123,9 @@ class MainWindow(QtWidgets.QMainWindow):
         #: (kind, rig time, data) of every runner event of the last runs, newest last
         self.event_log: deque[Event] = deque(maxlen=20000)
         self._close_pending = False
+        #: the next rig process connects its devices and sends them to the safe state (the
+        #: stop was pressed while the last one did not answer)
+        self._safe_on_next_host = False
         #: the emergency stop outside a run: each device's read-back text (None: none asked)
         self._stop_outcome: dict[str, str] | None = None
         self._stop_roles: tuple[str, ...] = ()
@@ -460,11 +463,43 @@ class MainWindow(QtWidgets.QMainWindow):
             if h is self.devices else None)
         host.died.connect(lambda msg, h=host: self._host_died(msg) if h is self.devices
                           else None)
+
+        def ending(message: str) -> None:
+            if host is self.devices:
+                self._error(f"RIG PROCESS ENDING (pid {host.pid}): {message}")
+
+        def silent(quiet: float) -> None:
+            if host is self.devices:
+                self._host_silent(host, quiet)
+
+        def answers(quiet: float) -> None:
+            if host is self.devices:
+                self._error(f"the rig process (pid {host.pid}) answers again after "
+                            f"{quiet:.1f} s of silence")
+
+        host.ending.connect(ending)
+        host.unresponsive.connect(silent)
+        host.responsive.connect(answers)
         host.liveFit.connect(self._live_fit_done)
         self.devices = host
         host.start()
-        if self.auto_connect and rig.simulated:
+        if (self.auto_connect and rig.simulated) or self._safe_on_next_host:
             host.submit("connect")
+        if self._safe_on_next_host:          # the stop pressed while the last one hung
+            self._safe_on_next_host = False
+            host.submit("safe")
+            self.run_panel.add_log("new rig process: devices connected and sent to the "
+                                   "safe state (EMERGENCY STOP)")
+
+    def _host_silent(self, host: RigHost, quiet: float) -> None:
+        """The rig process has not answered for ``quiet`` s (its heartbeat stopped): say so,
+        with what that means for the rig; it is killed and replaced at HANG_KILL_AFTER."""
+        text = (f"RIG PROCESS NOT ANSWERING (pid {host.pid}) for {quiet:.1f} s: its safety "
+                f"monitor and the devices' state are unknown. It is killed and replaced if "
+                f"silent for {HANG_KILL_AFTER:g} s; EMERGENCY STOP kills it now and sends "
+                f"the new one's devices to the safe state.")
+        self._error(text)
+        self._notify("softrig: RIG PROCESS NOT ANSWERING", text, warning=True)
 
     def _host_died(self, message: str) -> None:
         """The rig process ended unexpectedly: say so and start a new one (a run going on
@@ -662,7 +697,15 @@ class MainWindow(QtWidgets.QMainWindow):
         """Abort the run at once (safe state within one block), whatever the run's state and
         whatever dialog is open; without a run, bring every device to its safe state in
         the rig process."""
-        if self.controller is not None:
+        if self.devices is not None and not self.devices.answering:
+            # a hung rig process cannot stop anything: end it; the next one makes it safe
+            self._safe_on_next_host = True
+            self.run_panel.add_log("EMERGENCY STOP: the rig process does not answer: killed")
+            self.devices.kill_hung()
+            if self.controller is not None:
+                self.run_state.request_abort(emergency=True)
+                self._render_run()
+        elif self.controller is not None:
             self.abort_run("EMERGENCY STOP")
         elif self.devices is not None and self.rig is not None:
             self.devices.submit("safe")

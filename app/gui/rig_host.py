@@ -9,12 +9,19 @@ process a reader thread only unpickles messages and turns them into signals; rec
 go to the run's :class:`~app.gui.buffers.BlockInbox`, which the GUI thread drains once per
 ``dataReady``.
 
-When the rig process dies (killed, crashed), ``died`` says so and a run going on ends with a
-:class:`RigProcessDied` result — never a hang; the window then starts a new rig process.
+When the rig process dies (killed, crashed) or ends by itself (SIGTERM: it aborts a run to
+its safe state and closes the devices first), ``died`` says so with what is known of the
+safe state, and a run going on ends with a :class:`RigProcessDied` result — never a hang;
+the window then starts a new rig process. A hang is seen by a watchdog: once the rig is
+built the process sends a heartbeat every ``rig_process.HEARTBEAT_INTERVAL`` (0.25 s); a
+silence of :data:`HEARTBEAT_TIMEOUT` (1.5 s) is reported (``unresponsive``) and one of
+:data:`HANG_KILL_AFTER` (5 s) ends the process (SIGKILL: it cannot act on anything else), which
+is then a death like any other.
 """
 from __future__ import annotations
 
 import threading
+import time
 from pathlib import Path
 from typing import Any
 
@@ -28,7 +35,17 @@ from .device_jobs import ACTIONS
 from .processes import process_context
 from .rig_process import RunSpec, serve
 
-__all__ = ["RigHost", "RigRun", "RigProcessDied", "RunSpec", "describe"]
+__all__ = ["RigHost", "RigRun", "RigProcessDied", "RunSpec", "describe", "HEARTBEAT_TIMEOUT",
+           "HANG_KILL_AFTER", "WATCH_INTERVAL_MS"]
+
+#: s of silence (no heartbeat, no message) after which the rig process is reported as not
+#: answering; with the watchdog's period the report comes within 1.75 s of the last word
+HEARTBEAT_TIMEOUT = 1.5
+#: s of silence after which a rig process that does not answer is killed and replaced
+#: (its safety monitor no longer runs; a new process can bring the devices to the safe state)
+HANG_KILL_AFTER = 5.0
+#: ms between two looks of the watchdog
+WATCH_INTERVAL_MS = 250
 
 
 class RigProcessDied(RuntimeError):
@@ -117,7 +134,12 @@ class RigHost(QtCore.QObject):
         failed(role, action, message): a job raised, or the rig could not be built
             (``action`` "build").
         idle(): no job is left.
-        died(message): the rig process ended without being asked to.
+        died(message): the rig process ended without being asked to (what is known of the
+            safe state in ``message``).
+        ending(message): the rig process was asked to terminate (SIGTERM) and is bringing
+            the rig to its safe state before it exits (``died`` follows).
+        unresponsive(seconds): no word from the rig process for :data:`HEARTBEAT_TIMEOUT`.
+        responsive(seconds): it answers again after that silence.
         liveFit(folder): the last automatic refit of the run in ``folder`` is written.
 
     Args:
@@ -134,6 +156,9 @@ class RigHost(QtCore.QObject):
     failed = QtCore.pyqtSignal(str, str, str)
     idle = QtCore.pyqtSignal()
     died = QtCore.pyqtSignal(str)
+    ending = QtCore.pyqtSignal(str)
+    unresponsive = QtCore.pyqtSignal(float)
+    responsive = QtCore.pyqtSignal(float)
     liveFit = QtCore.pyqtSignal(object)
 
     ACTIONS = ACTIONS
@@ -156,13 +181,60 @@ class RigHost(QtCore.QObject):
         self._ended = threading.Event()
         self.is_ready = False
         self.exitcode: int | None = None
+        #: monotonic s of the last message read from the rig process
+        self.last_heard = time.monotonic()
+        #: why the rig process said it ends by itself ("ending"), else ""
+        self.ending_reason = ""
+        #: seconds of silence after which the watchdog killed it (None: not killed)
+        self.killed_after: float | None = None
+        self._silent = False            # reported unresponsive, not answering since
         self._thread = threading.Thread(target=self._life, name="softrig-rig-reader",
                                         daemon=True)
+        self._watchdog = QtCore.QTimer(self)
+        self._watchdog.setInterval(WATCH_INTERVAL_MS)
+        self._watchdog.timeout.connect(self.check_life)
 
     # ------------------------------------------------------------------ GUI thread
     def start(self) -> None:
         """Start the rig process (after the previous rig's, in the background)."""
         self._thread.start()
+        self._watchdog.start()
+
+    def silence(self) -> float:
+        """Seconds since the rig process last said anything; 0 before the rig is built
+        (building a rig is not watched) and once the process has ended."""
+        if not self.is_ready or self._ended.is_set() or self._closing:
+            return 0.0
+        return time.monotonic() - self.last_heard
+
+    @property
+    def answering(self) -> bool:
+        """False while the watchdog holds the rig process for hung."""
+        return not self._silent
+
+    def check_life(self) -> None:
+        """The watchdog (GUI thread, every :data:`WATCH_INTERVAL_MS`): report a silence of
+        :data:`HEARTBEAT_TIMEOUT`, the end of one, and kill after :data:`HANG_KILL_AFTER`."""
+        if self._ended.is_set():
+            self._watchdog.stop()
+            return
+        quiet = self.silence()
+        if quiet >= HANG_KILL_AFTER:
+            self.kill_hung(quiet)
+        elif quiet >= HEARTBEAT_TIMEOUT and not self._silent:
+            self._silent = True
+            self.unresponsive.emit(quiet)
+        elif quiet < HEARTBEAT_TIMEOUT and self._silent:
+            self._silent = False
+            self.responsive.emit(quiet)
+
+    def kill_hung(self, quiet: float | None = None) -> None:
+        """End a rig process that does not answer (SIGKILL); ``died`` follows, saying so."""
+        if self._ended.is_set() or self._process.pid is None:
+            return
+        self.killed_after = self.silence() if quiet is None else quiet
+        self._watchdog.stop()
+        self._process.kill()
 
     @property
     def pid(self) -> int | None:
@@ -271,10 +343,18 @@ class RigHost(QtCore.QObject):
 
     def _death_text(self) -> str:
         code = self._process.exitcode
+        pid = self._process.pid
+        if self.killed_after is not None:
+            return (f"the rig process (pid {pid}) did not answer for "
+                    f"{self.killed_after:.1f} s and was killed; its safety monitor had "
+                    f"stopped, the devices' safe state is not confirmed — check the rig")
+        if self.ending_reason:
+            return (f"the rig process (pid {pid}) ended by itself, {self.ending_reason} "
+                    f"(exit code {code}); see the run's safe-state record")
         how = (f"killed by signal {-code}" if code is not None and code < 0
                else f"exit code {code}" if code is not None else "no answer")
-        return (f"the rig process ended unexpectedly ({how}); the devices' safe state is "
-                f"not confirmed — check the rig")
+        return (f"the rig process (pid {pid}) ended unexpectedly ({how}); the devices' safe "
+                f"state is not confirmed — check the rig")
 
     def _read(self) -> None:
         while True:
@@ -282,9 +362,11 @@ class RigHost(QtCore.QObject):
                 msg = self._conn.recv()
             except (EOFError, OSError):
                 return
+            self.last_heard = time.monotonic()
             kind = msg[0]
             if kind == "bye":
-                self._closing = True
+                if not self.ending_reason:
+                    self._closing = True     # the goodbye to the GUI's own "exit"
                 return
             self._dispatch(kind, msg)
 
@@ -320,6 +402,10 @@ class RigHost(QtCore.QObject):
             _emit(self.failed, "rig", "build", msg[1])
         elif kind == "livefit":
             _emit(self.liveFit, Path(msg[1]))
+        elif kind == "ending":
+            if not self._closing:          # not the GUI's own exit: it ends by itself
+                self.ending_reason = str(msg[1])
+                _emit(self.ending, self.ending_reason)
 
     def _finish_run(self, result: Any) -> None:
         with self._lock:

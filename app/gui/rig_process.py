@@ -12,7 +12,14 @@ Messages rig process → GUI, in the order things happened: ``("ready", roles)``
 message)``, ``("done",)`` after every job, ``("idle",)`` when no job is left; for a run
 ``("columns", names)``, ``("blocks", rows)`` (recorded rows, consecutive blocks merged),
 ``("event", kind, t, data)`` and last ``("run_end", RunResult or exception)``, then
-``("livefit", folder)`` once an automatic refit's last fit is written; ``("bye",)``.
+``("livefit", folder)`` once an automatic refit's last fit is written; ``("beat",)`` every
+:data:`HEARTBEAT_INTERVAL` s once the rig is built (the GUI's watchdog: a silence of
+``rig_host.HEARTBEAT_TIMEOUT`` is a hang); ``("ending", why)`` at once when the process is
+asked to terminate (SIGTERM) without the GUI's "exit"; ``("bye",)``.
+
+The process names itself ``softrig-rig`` (its ``multiprocessing`` name, written to
+``/proc/self/comm`` on Linux: ``pgrep softrig-rig``, ``ps -C softrig-rig``, ``top`` show it; its
+command line stays the fork server's, which needs native code to change).
 
 Safety: a run owns the rig lock for its whole duration (a job waits, a poll skips); an abort
 brings the rig to its safe state within one block. When the GUI process goes away (pipe
@@ -34,11 +41,13 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["RunSpec", "serve", "BATCH_SECONDS"]
+__all__ = ["RunSpec", "serve", "BATCH_SECONDS", "HEARTBEAT_INTERVAL", "name_process"]
 
 #: s: recorded blocks are gathered this long into one message (fewer, larger messages for
 #: the GUI process to unpickle; well below a frame)
 BATCH_SECONDS = 0.01
+#: s between two heartbeats of the rig process (``("beat",)``)
+HEARTBEAT_INTERVAL = 0.25
 
 
 @dataclass
@@ -84,6 +93,14 @@ class _Server:
         self.sender = threading.Thread(target=self._send_loop, name="softrig-send", daemon=True)
         self.worker = threading.Thread(target=self._job_loop, name="softrig-devices",
                                        daemon=True)
+        self._beating = threading.Event()
+        self.heart = threading.Thread(target=self._beat, name="softrig-heartbeat", daemon=True)
+
+    def _beat(self) -> None:
+        """A heartbeat every :data:`HEARTBEAT_INTERVAL` s until the process says goodbye
+        (through the sender, as every message: one writer on the pipe)."""
+        while not self._beating.wait(HEARTBEAT_INTERVAL):
+            self.send("beat")
 
     # ------------------------------------------------------------------ outgoing
     def send(self, *msg) -> None:
@@ -211,6 +228,7 @@ class _Server:
         """The command loop (main thread) until "exit", a closed pipe or SIGTERM."""
         self.sender.start()
         self.worker.start()
+        self.heart.start()
         self.send("ready", list(self.rig.devices))
         close_devices = True
         try:
@@ -239,8 +257,12 @@ class _Server:
                     self.abort("the GUI closed the rig")
                     self.device_jobs.queued("stop")   # a manual move going on stops too
                     break
-        except SystemExit:
+        except SystemExit as exc:
+            # said at once: the GUI reports it before the safe state is reached
+            self.send("ending", f"asked to terminate ({exc}): the run is aborted to its safe "
+                      "state, a manual move stopped and the devices closed before it exits")
             self.abort("the rig process was asked to terminate")
+            self.device_jobs.queued("stop")
         finally:
             self._finish(close_devices)
 
@@ -252,6 +274,7 @@ class _Server:
         self.worker.join()
         if close_devices:
             self.rig.close()
+        self._beating.set()
         self.send("bye")
         self.out.put(None)
         self.sender.join(timeout=5.0)
@@ -277,7 +300,20 @@ def _picklable(msg: tuple, exc: BaseException) -> tuple:
 
 
 def _terminate(signum, frame) -> None:
-    raise SystemExit(f"signal {signum}")
+    raise SystemExit(f"signal {signum}, {signal.Signals(signum).name}")
+
+
+def name_process(name: str) -> bool:
+    """Give this process ``name`` where process lists look for it: its ``multiprocessing``
+    name and, on Linux, its command name (``/proc/self/comm``, at most 15 characters, what
+    ``ps -o comm``, ``pgrep`` and ``top`` show). True when the system name was set."""
+    multiprocessing.current_process().name = name
+    try:
+        with open("/proc/self/comm", "w") as fh:
+            fh.write(name[:15])
+        return True
+    except OSError:
+        return False             # not Linux (or no procfs): the multiprocessing name only
 
 
 def serve(conn, spec, seed: int, speed: float | None) -> None:
@@ -285,6 +321,7 @@ def serve(conn, spec, seed: int, speed: float | None) -> None:
     ``(config dict, source)``), set the virtual clock's speed, then serve the GUI."""
     signal.signal(signal.SIGTERM, _terminate)
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the GUI's to handle
+    name_process("softrig-rig")
     # started as a daemon (the GUI's exit never waits for it: it gets SIGTERM, aborts and
     # closes), it still starts the live-fit worker of a run, which it ends itself
     multiprocessing.current_process().daemon = False
