@@ -387,3 +387,65 @@ def test_a_rig_process_hung_or_crashed_outside_a_run_is_replaced(
             os.kill(old.pid, signal.SIGKILL)
     qtbot.waitUntil(lambda: _connected(w), timeout=30000)
     assert w.devices.answering
+
+
+# ============================================================================ never stale
+LONG_REASON = ("limit tripped: stage motion error at /dev/serial/by-id/"
+               "usb-PI_C-863.12_0123456789_with_a_very_long_device_path_that_has_no_spaces"
+               + "_x" * 120 + " — " + "the controller reported error 1024 " * 8)
+
+
+def test_a_long_status_line_cannot_resize_the_docks(qtbot, open_window):  # noqa: F811
+    """A very long state line and banner (a trip's reason, an unbreakable device path):
+    elided or wrapped, the whole text on hover; the docks and the plots keep their width."""
+    w = open_window("sim-3d")
+    qtbot.wait(200)
+    before = (w.docks["run"].width(), w.docks["rig"].width(), w.plots.width())
+    w.run_state.thread_ended(RuntimeError(LONG_REASON))
+    w._render_run()
+    w._error(f"stage: motion error — {LONG_REASON}")
+    qtbot.wait(200)                                  # the layout settles
+    after = (w.docks["run"].width(), w.docks["rig"].width(), w.plots.width())
+    assert after == before
+    state = w.run_panel.state_label
+    assert LONG_REASON in state.text() and LONG_REASON in state.toolTip()
+    assert state.width() <= w.docks["run"].width()
+    assert LONG_REASON in w.run_panel.banner.toolTip()
+    assert w.run_panel.banner.width() <= w.docks["run"].width()
+
+
+def test_the_banner_shows_the_newest_problem(qtbot, open_window):  # noqa: F811
+    """An old run's banner (an emergency stop) never covers a newer message, also when the
+    run panel is drawn again (a protocol edited, a device status)."""
+    w = open_window("sim-3d")
+    start_paced_run(qtbot, w)
+    w.stop_button.click()
+    qtbot.waitUntil(lambda: w.controller is None, timeout=30000)
+    assert "EMERGENCY STOP" in w.run_panel.banner.text()
+    w.set_rig(str(w.rig.source) + ".missing.toml")      # refused: the newest problem
+    newest = w.run_panel.banner.text()
+    assert newest.startswith("cannot use rig ")
+    w.protocol_panel.set_param("hold", "20 s")           # redraws the run panel
+    w._render_run()
+    assert w.run_panel.banner.text() == newest
+
+
+def test_a_rig_switch_clears_the_old_runs_plots_and_state(qtbot, open_window):  # noqa: F811
+    w = open_window("sim-3d")
+    start_paced_run(qtbot, w)
+    w.stop_button.click()
+    qtbot.waitUntil(lambda: w.controller is None, timeout=30000)
+    w.plots.refresh(force=True)
+    assert len(w.plots.curve_data("force", "measured")[0]) > 0
+    assert w.run_panel.state_label.text().startswith("finished")
+    w.set_rig("sim-2d")
+    qtbot.waitUntil(lambda: _connected(w) and set(w.rig_panel.rows) == {"pressure",
+                                                                       "strain"},
+                    timeout=30000)
+    w.plots.refresh(force=True)
+    assert w.store is None and w.shown_folder is None
+    assert all(len(curve.getData()[0] if curve.getData()[0] is not None else []) == 0
+               for items in w.plots.curves.values() for _, curve in items)
+    assert w.run_panel.state_label.text() == "idle" and w.run_panel.banner.isHidden()
+    assert w.run_panel.eta_label.text() == "—"
+    assert w.export_csv_dialog() is None                 # no run shown to export

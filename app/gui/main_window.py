@@ -429,6 +429,7 @@ class MainWindow(QtWidgets.QMainWindow):
             return
         self.rig, self._rig_spec = rig, build_spec
         self.rig_time = None
+        self._forget_shown_run(f"rig {rig.name} chosen")
         self._start_host()
         self.rig_panel.set_rig(rig)
         self.manual_panel.set_rig(rig)
@@ -441,6 +442,20 @@ class MainWindow(QtWidgets.QMainWindow):
         self._reset_fit()
         self.setWindowTitle(f"softrig — {rig.name}")
         self.run_panel.add_log(f"rig {rig.name}: {', '.join(rig.devices)}")
+
+    def _forget_shown_run(self, why: str) -> None:
+        """Another rig: nothing of the run shown stays — plots, run state, banner, the
+        folder the File menu acts on, a fit going on."""
+        if self.store is None and self.run_state.name == "idle":
+            return
+        self._cancel_fit(why)
+        self.store, self.store_folder, self.shown_folder = None, None, None
+        self.store_control, self.store_protocol = "", None
+        self.plots.attach(None, self.plots.control or "strain")
+        self.adequacy.reset()
+        self.run_state.reset()
+        self.run_panel.clear_banner()
+        self._render_run()
 
     def _start_host(self) -> None:
         """A rig process for the rig shown; the previous one closes its devices first, on

@@ -11,6 +11,7 @@ from PyQt6 import QtCore, QtWidgets
 
 from .dialogs import choose_path
 from .run_state import RunModel
+from .widgets import ElidedLabel, show_whole, wrap_in_place
 
 __all__ = ["RunPanel", "SPEEDS"]
 
@@ -88,21 +89,24 @@ class RunPanel(QtWidgets.QGroupBox):
         self.notes.setToolTip("free notes about this run: saved in the run's metadata.json")
         layout.addWidget(self.notes)
 
-        self.state_label = QtWidgets.QLabel("idle")
+        # long texts (a trip's reason, a fault) are elided or wrapped, whole in the tooltip:
+        # no message can widen the dock
+        self.state_label = ElidedLabel("idle")
         self.state_label.setStyleSheet("font-weight: bold")
         self.progress = QtWidgets.QProgressBar()
         self.progress.setRange(0, 1000)
         self.progress.setFormat("%p %")
-        self.segment_label = QtWidgets.QLabel("—")
-        self.segment_label.setWordWrap(True)
-        self.eta_label = QtWidgets.QLabel("—")
+        self.segment_label = wrap_in_place(QtWidgets.QLabel("—"))
+        self.eta_label = ElidedLabel("—")
         layout.addWidget(self.state_label)
         layout.addWidget(self.progress)
         layout.addWidget(self.segment_label)
         layout.addWidget(self.eta_label)
 
-        self.banner = QtWidgets.QLabel()
-        self.banner.setWordWrap(True)
+        self.banner = wrap_in_place(QtWidgets.QLabel())
+        #: the run model's banner last shown: shown again only when it changes, so a newer
+        #: problem (a rig file refused, a device error) is never covered by an older one
+        self._model_banner = ""
         self.banner.setStyleSheet("background: #fde2e6; color: #8a0f24; padding: 6px; "
                                   "border: 1px solid #c81e3c; font-weight: bold")
         self.banner.hide()
@@ -133,8 +137,9 @@ class RunPanel(QtWidgets.QGroupBox):
         self.progress.setValue(int(round(1000 * model.fraction)))
         self.segment_label.setText(model.segment_text())
         self.eta_label.setText(model.eta_text())
-        if model.banner:
+        if model.banner and model.banner != self._model_banner:
             self.show_banner(model.banner)
+        self._model_banner = model.banner
 
     def notes_metadata(self) -> dict[str, str]:
         """``sample``, ``operator`` and ``notes`` as typed (stripped) for the metadata."""
@@ -159,13 +164,15 @@ class RunPanel(QtWidgets.QGroupBox):
         self.speedChanged.emit(self.speed.itemData(i))
 
     def show_banner(self, text: str) -> None:
-        """Show the red message banner (limit trips, device errors, emergency stop)."""
-        self.banner.setText(text)
+        """Show the red message banner (limit trips, device errors, emergency stop): the
+        newest message, whole in its tooltip."""
+        show_whole(self.banner, text)
         self.banner.show()
 
     def clear_banner(self) -> None:
         """Hide the banner."""
         self.banner.clear()
+        self.banner.setToolTip("")
         self.banner.hide()
 
     def add_log(self, text: str) -> None:

@@ -238,6 +238,10 @@ class RunModel:
         vars(self).update(vars(fresh))
         self._eta = EtaEstimator(self.duration)
 
+    def reset(self) -> None:
+        """Back to idle with nothing of the last run (another rig is shown)."""
+        vars(self).update(vars(RunModel(version=self.version + 1)))
+
     def request_pause(self) -> None:
         """Pause pressed: the runner pauses at the next segment boundary."""
         if self.name in ("running", "set-up"):
