@@ -514,8 +514,10 @@ def test_rig_panel_buttons_run_on_the_device_thread(qtbot, open_window):
     qtbot.waitUntil(lambda: w.rig_panel.rows["force"].reading.text().startswith("force "),
                     timeout=5000)
     assert w.rig_panel.rows["stage"].reading.text().endswith("mm")
-    w.stop_button.click()                       # without a run: devices to the safe state
-    assert "safe state" in w.run_panel.banner.text()
+    w.stop_button.click()                       # without a run: the stage stopped, not moved
+    assert "stage stopped where it is (not retracted)" in w.run_panel.banner.text()
+    qtbot.waitUntil(lambda: "read back: not moving" in w.run_panel.banner.text(),
+                    timeout=10000)
 
 
 # ============================================================================ buffers

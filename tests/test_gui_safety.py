@@ -121,16 +121,18 @@ def test_the_stop_key_acts_in_any_window_and_esc_is_left_to_dialogs(qtbot, guard
     assert len(stops) == 2
 
 
-def test_a_dialog_moved_over_the_stop_button_is_put_below_it(qtbot, guarded):
+@pytest.mark.parametrize("kind", ["dialog", "floating tool window"])
+def test_a_window_moved_over_the_stop_button_is_put_below_it(qtbot, guarded, kind):
     window, button, stops = guarded
-    dialog = QtWidgets.QDialog(window)
-    dialog.resize(300, 200)
-    dialog.show()
-    dialog.move(button.mapToGlobal(QtCore.QPoint(0, 0)))
+    other = (QtWidgets.QDialog(window) if kind == "dialog"
+             else QtWidgets.QWidget(window, QtCore.Qt.WindowType.Tool))
+    other.resize(300, 200)
+    other.show()
+    other.move(button.mapToGlobal(QtCore.QPoint(0, 0)))
     rect = QtCore.QRect(button.mapToGlobal(QtCore.QPoint(0, 0)), button.size())
-    qtbot.waitUntil(lambda: not dialog.frameGeometry().intersects(rect), timeout=5000)
-    assert dialog.frameGeometry().top() > rect.bottom()
-    dialog.close()
+    qtbot.waitUntil(lambda: not other.frameGeometry().intersects(rect), timeout=5000)
+    assert other.frameGeometry().top() > rect.bottom()
+    other.close()
 
 
 def test_the_window_has_no_esc_stop_and_names_its_stop_key(qtbot, open_window):  # noqa: F811

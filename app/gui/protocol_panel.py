@@ -128,8 +128,8 @@ class ProtocolPanel(QtWidgets.QGroupBox):
         self.fields: dict[str, ParamField] = {}
         self.preset: str | None = None
         self.prediction: dict | None = None
-        #: True from a change of the protocol until its SDVES prediction is in (Start waits:
-        #: the twin's word on trips is part of the check)
+        #: True from a change of the protocol until its SDVES prediction is in (on a real rig
+        #: Start waits for it: the twin's word on trips is part of the check)
         self.prediction_pending = False
         self.dry_run_result: dict | None = None
         self._ranges = None
@@ -223,10 +223,13 @@ class ProtocolPanel(QtWidgets.QGroupBox):
 
     @property
     def ready(self) -> bool:
-        """True when Start may be pressed: a valid protocol that passed the rig check, its
-        SDVES prediction in (or impossible)."""
+        """True when Start may be pressed: a valid protocol that passed the rig check and,
+        on a real rig, its SDVES prediction in (or impossible). A simulated rig does not wait
+        (the previews share two worker threads with dry runs and figures: on a busy machine
+        the wait could be long); Start checks whatever prediction is in."""
+        waits = self.prediction_pending and self.rig is not None and not self.rig.simulated
         return (self.protocol is not None and self.error is None and self.limits_checked
-                and not self.prediction_pending)
+                and not waits)
 
     # ------------------------------------------------------------------ choosing
     def choose_standard(self, name: str) -> None:

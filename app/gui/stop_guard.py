@@ -15,8 +15,9 @@ keyboard. An application event filter sees each event before its receiver, so
 - the stop key (:data:`STOP_KEY`, F12: a key no dialog uses; Esc still cancels a dialog)
   stops from any window of the application, whatever has the keyboard;
 - every open popup is closed by the stop (the window behind it is visible again);
-- a dialog shown or moved over the stop button is moved below it, so no window of the
-  application hides the button.
+- a dialog or a floating dock shown or moved over the stop button is moved below it, so no
+  window of the application hides the button (a popup may lie over it: a press there
+  stops, as above).
 
 The guard reacts on the press (not on the release, as a push button does): the stop does not
 wait for the finger to lift. It calls ``on_stop()`` once per press or key press (auto-repeat
@@ -123,7 +124,8 @@ class StopGuard(QtCore.QObject):
                     self._stop()
                 return True
         elif kind in (QtCore.QEvent.Type.Show, QtCore.QEvent.Type.Move) and isinstance(
-                obj, QtWidgets.QDialog) and obj.isWindow():
+                obj, QtWidgets.QWidget) and obj.isWindow() and obj.windowType() not in (
+                QtCore.Qt.WindowType.Popup, QtCore.Qt.WindowType.ToolTip):
             self._keep_off_button(obj)
         return False
 
@@ -132,8 +134,9 @@ class StopGuard(QtCore.QObject):
         self.stops += 1
         self.on_stop()
 
-    def _keep_off_button(self, dialog: QtWidgets.QDialog) -> None:
-        """Move ``dialog`` below the stop button when its frame would cover it."""
+    def _keep_off_button(self, dialog: QtWidgets.QWidget) -> None:
+        """Move ``dialog`` (a dialog, a floating dock: any window of the application but a
+        popup) below the stop button when its frame would cover it."""
         rect = self.button_rect()
         if rect is None or dialog is self.button.window():
             return
