@@ -188,7 +188,8 @@ def test_emergency_stop_ends_a_manual_move_with_any_dialog_open(qtbot, open_wind
         first, moving = stage_state(qtbot, w)
         time.sleep(0.3)                              # real time: a moving stage would move
         second, still_moving = stage_state(qtbot, w)
-        assert not moving and not still_moving and first == second, name
+        # still: the same place within the read-back noise (moving, 150 µm in 0.3 s)
+        assert not moving and not still_moving and abs(first - second) < 1e-6, name
         assert min(start, target) + 1e-3 < first < max(start, target) - 1e-4, name
         banner = w.run_panel.banner.text()
         assert banner.startswith("EMERGENCY STOP (no run): stage stopped at "), banner

@@ -108,7 +108,9 @@ def test_stop_over_every_menu_drop_down_and_dialog_on_x(x_display, tmp_path, mod
         assert not c.get("modal", False) and not c.get("dialog_over_button", False), name
         assert not c["popup_left_open"] and not c["new_dialogs"], name
         (x1, moving1), (x2, moving2) = c["readback"]
-        assert not moving1 and not moving2 and x1 == x2, name
+        # still: the same place 0.3 s apart within the position's read-back noise (a stage
+        # still moving at 0.5 mm/s would have gone 150 µm)
+        assert not moving1 and not moving2 and abs(x1 - x2) < 1e-6, c
         if mode == "run":
             assert c["status"] == "aborted" and c["reason"] == "EMERGENCY STOP", name
             assert not c["paused"], name
