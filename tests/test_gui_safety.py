@@ -20,7 +20,7 @@ import pytest  # noqa: E402
 pytest.importorskip("PyQt6")
 pytest.importorskip("pytestqt")
 
-from PyQt6 import QtCore, QtGui, QtWidgets  # noqa: E402
+from PyQt6 import QtCore, QtWidgets  # noqa: E402
 
 from app.gui.dialogs import OPEN_DIALOGS  # noqa: E402
 from app.gui.stop_guard import STOP_KEY, StopGuard  # noqa: E402
@@ -38,15 +38,11 @@ from tests.test_gui import (  # noqa: E402, F401 - pytest fixtures and the suite
 def _press(widget: QtWidgets.QWidget, global_point: QtCore.QPoint) -> None:
     """A left-button press and release at a screen point, delivered to ``widget`` (as Qt
     delivers a press outside an open popup to the popup)."""
-    local = QtCore.QPointF(widget.mapFromGlobal(global_point))
-    glob = QtCore.QPointF(global_point)
-    for kind in (QtCore.QEvent.Type.MouseButtonPress, QtCore.QEvent.Type.MouseButtonRelease):
-        event = QtGui.QMouseEvent(kind, local, glob, QtCore.Qt.MouseButton.LeftButton,
-                                  QtCore.Qt.MouseButton.LeftButton
-                                  if kind == QtCore.QEvent.Type.MouseButtonPress
-                                  else QtCore.Qt.MouseButton.NoButton,
-                                  QtCore.Qt.KeyboardModifier.NoModifier)
-        QtWidgets.QApplication.sendEvent(widget, event)
+    from PyQt6.QtTest import QTest
+
+    local = widget.mapFromGlobal(global_point)
+    QTest.mousePress(widget, QtCore.Qt.MouseButton.LeftButton, pos=local)
+    QTest.mouseRelease(widget, QtCore.Qt.MouseButton.LeftButton, pos=local)
 
 
 @pytest.fixture
