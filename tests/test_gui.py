@@ -380,8 +380,8 @@ def test_emergency_stop_acts_with_every_dialog_open(qtbot, open_window):
         assert not dialog.isModal() and QtWidgets.QApplication.activeModalWidget() is None
         if presses[i % 2] == "button":
             qtbot.mouseClick(w.stop_button, QtCore.Qt.MouseButton.LeftButton)
-        else:                                   # Esc typed into the dialog itself
-            qtbot.keyClick(dialog, QtCore.Qt.Key.Key_Escape)
+        else:                                   # the stop key typed into the dialog itself
+            qtbot.keyClick(dialog, QtCore.Qt.Key.Key_F12)
         assert w.run_state.name in ("aborting", "safe state"), name
         assert_stopped_safely(qtbot, w)
         if dialog in OPEN_DIALOGS:
@@ -394,7 +394,7 @@ def test_emergency_stop_from_every_run_state(qtbot, open_window):
     start_paced_run(qtbot, w)
     w.run_panel.pause_button.click()            # pausing: waits for the segment's end
     assert w.run_state.name == "pausing"
-    qtbot.keyClick(w.run_panel.log, QtCore.Qt.Key.Key_Escape)
+    qtbot.keyClick(w.run_panel.log, QtCore.Qt.Key.Key_F12)
     assert_stopped_safely(qtbot, w)
     assert "EMERGENCY STOP" in w.run_panel.banner.text()
 
@@ -516,8 +516,10 @@ def test_rig_panel_buttons_run_on_the_device_thread(qtbot, open_window):
     qtbot.waitUntil(lambda: w.rig_panel.rows["force"].reading.text().startswith("force "),
                     timeout=5000)
     assert w.rig_panel.rows["stage"].reading.text().endswith("mm")
-    w.stop_button.click()                       # without a run: devices to the safe state
-    assert "safe state" in w.run_panel.banner.text()
+    w.stop_button.click()                       # without a run: the stage stopped, not moved
+    assert "stage stopped where it is (not retracted)" in w.run_panel.banner.text()
+    qtbot.waitUntil(lambda: "read back: not moving" in w.run_panel.banner.text(),
+                    timeout=10000)
 
 
 # ============================================================================ buffers

@@ -7,8 +7,10 @@ every run; it reaches the GUI only through Qt signals. Fits (in a process of the
 cancelled when the data shown change), run folders, overlays, figures and CSV exports are
 computed in worker processes, previews and dry runs on a background thread pool
 (:mod:`app.gui.workers`). Every run display
-renders from one :class:`~app.gui.run_state.RunModel`. No dialog is modal, so EMERGENCY STOP
-(button and Esc) acts whatever is open. Redraws are throttled by a timer and only happen
+renders from one :class:`~app.gui.run_state.RunModel`. No dialog is modal, and an
+application event filter (:class:`~app.gui.stop_guard.StopGuard`) sees a press on EMERGENCY
+STOP's place and the stop key (F12) before any menu, drop-down or dialog, so the stop acts
+whatever is open. Redraws are throttled by a timer and only happen
 when data arrived or the view changed.
 """
 from __future__ import annotations
@@ -41,7 +43,7 @@ from ..services.modeling import (
 )
 from .adequacy_view import AdequacyView
 from .buffers import ColumnStore
-from .dialogs import ask, choose_path, notify
+from .dialogs import OPEN_DIALOGS, ask, choose_path, notify
 from .export import FIGURE_FORMATS, export_csv, read_runs, save_figure, write_run_png
 from .fit_text import display_rms
 from .history_panel import HistoryPanel, scan_runs
@@ -49,10 +51,12 @@ from .manual_panel import ManualPanel
 from .model_panel import ModelPanel, live_fit_settings
 from .plots import FIT_COLUMNS, LivePlots, derived_columns
 from .protocol_panel import ProtocolPanel
-from .rig_host import RigHost, RigProcessDied, RigRun, RunSpec, describe
+from .rig_host import HANG_KILL_AFTER, RigHost, RigProcessDied, RigRun, RunSpec, describe
 from .rig_panel import RigPanel
 from .run_panel import RunPanel
-from .run_state import RunModel, safe_state_text
+from .run_state import RunModel, stop_outcome_text
+from .start_checks import override_record, predicted_problems
+from .stop_guard import STOP_KEY_TEXT, StopGuard
 from .workers import BackgroundTasks
 
 if TYPE_CHECKING:
@@ -129,8 +133,16 @@ class MainWindow(QtWidgets.QMainWindow):
         #: (kind, rig time, data) of every runner event of the last runs, newest last
         self.event_log: deque[Event] = deque(maxlen=20000)
         self._close_pending = False
+        #: the next rig process connects its devices and sends them to the safe state (the
+        #: stop was pressed while the last one did not answer)
+        self._safe_on_next_host = False
+        #: the emergency stop outside a run: each device's read-back text (None: none asked)
+        self._stop_outcome: dict[str, str] | None = None
+        self._stop_roles: tuple[str, ...] = ()
         #: the non-modal "abort the run and close?" question while it is open
         self.close_question: QtWidgets.QMessageBox | None = None
+        #: the non-modal "start against the twin's prediction?" question while it is open
+        self.start_question: QtWidgets.QMessageBox | None = None
         self._closed = False
         self._readings_version = -1
         self._text_shown_at = -math.inf      # wall time the readings were last rewritten
@@ -179,13 +191,16 @@ class MainWindow(QtWidgets.QMainWindow):
         self.stop_button.setMinimumHeight(44)
         self.stop_button.setStyleSheet("QPushButton { background: #c81e3c; color: white; "
                                        "font-weight: bold; font-size: 16px; padding: 4px 24px;}")
-        self.stop_button.setToolTip("abort the run now and bring the rig to the safe state "
-                                    "(stage stopped and retracted, pressure vented); Esc")
-        self.stop_button.clicked.connect(self.emergency_stop)
-        # application-wide: Esc stops while any window of the GUI (a dialog too) is active
-        self.stop_shortcut = QtGui.QShortcut(QtGui.QKeySequence(QtCore.Qt.Key.Key_Escape), self)
-        self.stop_shortcut.setContext(QtCore.Qt.ShortcutContext.ApplicationShortcut)
-        self.stop_shortcut.activated.connect(self.emergency_stop)
+        self.stop_button.setToolTip(
+            f"{STOP_KEY_TEXT}, from any window of softrig. During a run: abort now and bring "
+            "the rig to the safe state (stage stopped and retracted, pressure vented). "
+            "Outside a run: stop the stage where it is (a manual move too) and vent the "
+            "pressure. Acts on the press, also over an open menu or drop-down.")
+        self.stop_button.clicked.connect(self.emergency_stop)   # keyboard activation, tests
+        # application-wide: a press on the button's place or the stop key, before any popup
+        # or dialog sees it (Esc is left to dialogs: it cancels them)
+        self.stop_guard = StopGuard(self.stop_button, self.emergency_stop, parent=self)
+        self.stop_guard.install()
         toolbar.addWidget(self.stop_button)
         self.status_label = QtWidgets.QLabel()
         toolbar.addWidget(self.status_label)
@@ -287,7 +302,7 @@ class MainWindow(QtWidgets.QMainWindow):
 
     def _build_menus(self) -> None:
         """File, Run and View menus; the run shortcuts (F5 start, F6 pause/resume, F8 abort;
-        Esc is the emergency stop, application-wide)."""
+        the emergency stop's key, F12, is watched by :attr:`stop_guard`, application-wide)."""
         bar = self.menuBar()
         file_menu = _add_menu(bar, "&File")
         self.save_figure_action = _add_action(file_menu, "Save figure…", self.save_figure_dialog)
@@ -305,7 +320,7 @@ class MainWindow(QtWidgets.QMainWindow):
         self.abort_action = _add_action(run_menu, "Abort",
                                         lambda: self.abort_run("aborted by user"),
                                         QtGui.QKeySequence("F8"))
-        _add_action(run_menu, "EMERGENCY STOP (Esc)", self.emergency_stop)
+        _add_action(run_menu, f"EMERGENCY STOP ({STOP_KEY_TEXT})", self.emergency_stop)
         for action in (self.start_action, self.pause_action, self.abort_action):
             # also while a notification or another of the GUI's windows is active
             action.setShortcutContext(QtCore.Qt.ShortcutContext.ApplicationShortcut)
@@ -431,6 +446,7 @@ class MainWindow(QtWidgets.QMainWindow):
             return
         self.rig, self._rig_spec = rig, build_spec
         self.rig_time = None
+        self._forget_shown_run(f"rig {rig.name} chosen")
         self._start_host()
         self.rig_panel.set_rig(rig)
         self.manual_panel.set_rig(rig)
@@ -443,6 +459,20 @@ class MainWindow(QtWidgets.QMainWindow):
         self._reset_fit()
         self.setWindowTitle(f"softrig — {rig.name}")
         self.run_panel.add_log(f"rig {rig.name}: {', '.join(rig.devices)}")
+
+    def _forget_shown_run(self, why: str) -> None:
+        """Another rig: nothing of the run shown stays — plots, run state, banner, the
+        folder the File menu acts on, a fit going on."""
+        if self.store is None and self.run_state.name == "idle":
+            return
+        self._cancel_fit(why)
+        self.store, self.store_folder, self.shown_folder = None, None, None
+        self.store_control, self.store_protocol = "", None
+        self.plots.attach(None, self.plots.control or "strain")
+        self.adequacy.reset()
+        self.run_state.reset()
+        self.run_panel.clear_banner()
+        self._render_run()
 
     def _start_host(self) -> None:
         """A rig process for the rig shown; the previous one closes its devices first, on
@@ -465,11 +495,43 @@ class MainWindow(QtWidgets.QMainWindow):
             if h is self.devices else None)
         host.died.connect(lambda msg, h=host: self._host_died(msg) if h is self.devices
                           else None)
+
+        def ending(message: str) -> None:
+            if host is self.devices:
+                self._error(f"RIG PROCESS ENDING (pid {host.pid}): {message}")
+
+        def silent(quiet: float) -> None:
+            if host is self.devices:
+                self._host_silent(host, quiet)
+
+        def answers(quiet: float) -> None:
+            if host is self.devices:
+                self._error(f"the rig process (pid {host.pid}) answers again after "
+                            f"{quiet:.1f} s of silence")
+
+        host.ending.connect(ending)
+        host.unresponsive.connect(silent)
+        host.responsive.connect(answers)
         host.liveFit.connect(self._live_fit_done)
         self.devices = host
         host.start()
-        if self.auto_connect and rig.simulated:
+        if (self.auto_connect and rig.simulated) or self._safe_on_next_host:
             host.submit("connect")
+        if self._safe_on_next_host:          # the stop pressed while the last one hung
+            self._safe_on_next_host = False
+            host.submit("safe")
+            self.run_panel.add_log("new rig process: devices connected and sent to the "
+                                   "safe state (EMERGENCY STOP)")
+
+    def _host_silent(self, host: RigHost, quiet: float) -> None:
+        """The rig process has not answered for ``quiet`` s (its heartbeat stopped): say so,
+        with what that means for the rig; it is killed and replaced at HANG_KILL_AFTER."""
+        text = (f"RIG PROCESS NOT ANSWERING (pid {host.pid}) for {quiet:.1f} s: its safety "
+                f"monitor and the devices' state are unknown. It is killed and replaced if "
+                f"silent for {HANG_KILL_AFTER:g} s; EMERGENCY STOP kills it now and sends "
+                f"the new one's devices to the safe state.")
+        self._error(text)
+        self._notify("softrig: RIG PROCESS NOT ANSWERING", text, warning=True)
 
     def _host_died(self, message: str) -> None:
         """The rig process ended unexpectedly: say so and start a new one (a run going on
@@ -493,6 +555,8 @@ class MainWindow(QtWidgets.QMainWindow):
                                + (f" {value}" if value is not None else ""))
 
     def _device_status(self, role: str, st: dict) -> None:
+        if st.get("job") == "safe":
+            self._stop_read_back(role, st)
         if st.get("time") is not None:
             self.rig_time = float(st["time"])
         self.rig_panel.update_status(role, st)
@@ -530,21 +594,41 @@ class MainWindow(QtWidgets.QMainWindow):
         """Every run display from the one run state (:attr:`run_state`)."""
         ready = self.protocol_panel.ready
         why = self.protocol_panel.error or (
-            "" if ready else "the protocol is not checked against the rig yet")
+            "" if ready else "computing the twin's prediction (Start checks it)…"
+            if self.protocol_panel.prediction_pending
+            else "the protocol is not checked against the rig yet")
         self.run_panel.show_state(self.run_state, can_start=ready, why_not=why)
 
     def _speed(self) -> float:
         clock = getattr(self.rig, "clock", None)
         return clock.speed if isinstance(clock, VirtualClock) else 1.0
 
-    def start_run(self) -> None:
+    def predicted_problems(self) -> list[str]:
+        """The trips and sensor saturations the preview and the dry run on the twin predict
+        for the protocol shown (:func:`app.gui.start_checks.predicted_problems`)."""
+        pp = self.protocol_panel
+        if self.rig is None:
+            return []
+        measurable = {role: tuple(rep["measurable_range"])
+                      for role, rep in self.reported.items() if "measurable_range" in rep}
+        return predicted_problems(pp.prediction, pp.dry_run_result, self.rig.limits,
+                                  measurable)
+
+    def start_run(self, override: dict | None = None) -> None:
         """Start the protocol shown in the protocol panel (when it is ready) in the rig
-        process."""
+        process. When the twin predicts a trip or a saturation (:meth:`predicted_problems`)
+        Start is refused on a real rig and asks first on a simulated one; "Yes" starts
+        with ``override`` (what was predicted, by whom, when) in the run's metadata."""
         from protocols.engine.recording import STRAIN_COLUMNS, STRESS_COLUMNS
 
         rig, host, proto = self.rig, self.devices, self.protocol_panel.protocol
         if (self.running or not self.protocol_panel.ready or rig is None or host is None
                 or proto is None):
+            return
+        problems = self.predicted_problems()
+        if problems and (not rig.simulated or override is None
+                         or override["predicted"] != problems):
+            self._ask_override(problems, rig.simulated)
             return
         out = unique_run_folder(self.run_panel.out_dir.text() or "runs", proto.name)
         live_fit = live_fit_settings(self.model_panel)
@@ -553,7 +637,8 @@ class MainWindow(QtWidgets.QMainWindow):
             progress_interval=max(proto.duration / 1000.0, 0.05),
             metadata={"protocol_source": proto.source(), "started_from": "softrig gui",
                       "model_choice": self.model_panel.source or "rig default",
-                      **self.run_panel.notes_metadata()},
+                      **self.run_panel.notes_metadata(),
+                      **({"override": override} if problems and override else {})},
             model_source=self.model_panel.source, runs_dir=str(out.parent), live_fit=live_fit)
         columns = STRAIN_COLUMNS if proto.control == "strain" else STRESS_COLUMNS
         self._set_store(ColumnStore([c for c, _ in columns],
@@ -577,6 +662,39 @@ class MainWindow(QtWidgets.QMainWindow):
                                f"start {proto.name} on {rig.name} → {out}")
         self._set_running_ui(True)
         self._render_run()
+
+    def _ask_override(self, problems: list[str], simulated: bool) -> None:
+        """Start pressed against the twin's prediction: refused on a real rig; on a
+        simulated one a (non-modal) question whose "Yes" starts with the override recorded."""
+        listed = "\n".join(f"• {p}" for p in problems)
+        if not simulated:
+            self._error("Start refused on a real rig: " + "; ".join(problems)
+                        + " — change the protocol (or the rig's limits) first")
+            return
+        if self.start_question is not None:
+            self.start_question.raise_()
+            return
+        operator = self.run_panel.operator.text().strip()
+        asked_for = self.protocol_panel.protocol
+
+        def yes() -> None:
+            self.start_question = None
+            if self.protocol_panel.protocol is not asked_for:
+                self.run_panel.add_log("the protocol changed since the question: not "
+                                       "started (press Start again)")
+                return
+            self.run_panel.add_log("start against the prediction: override recorded")
+            self.start_run(override=override_record(problems, operator))
+
+        def gone(*_args: object) -> None:
+            self.start_question = None
+
+        self.start_question = ask(
+            self, "The twin predicts a trip",
+            f"The twin predicts that this run will not go as planned:\n{listed}\n\n"
+            "Start anyway on this simulated rig? The override is recorded in the run's "
+            "metadata.", yes)
+        self.start_question.finished.connect(gone)
 
     def pause_run(self) -> None:
         """Pause at the next segment boundary (Pause button)."""
@@ -611,13 +729,44 @@ class MainWindow(QtWidgets.QMainWindow):
         """Abort the run at once (safe state within one block), whatever the run's state and
         whatever dialog is open; without a run, bring every device to its safe state in
         the rig process."""
-        if self.controller is not None:
+        if self.devices is not None and not self.devices.answering:
+            # a hung rig process cannot stop anything: end it; the next one makes it safe
+            self._safe_on_next_host = True
+            self.run_panel.add_log("EMERGENCY STOP: the rig process does not answer: killed")
+            self.devices.kill_hung()
+            if self.controller is not None:
+                self.run_state.request_abort(emergency=True)
+                self._render_run()
+        elif self.controller is not None:
             self.abort_run("EMERGENCY STOP")
         elif self.devices is not None and self.rig is not None:
             self.devices.submit("safe")
-            self.run_panel.show_banner(f"EMERGENCY STOP: devices sent to the safe state "
-                                       f"({safe_state_text(self.rig.devices)})")
+            self._stop_outcome = {}
+            self._stop_roles = tuple(self.rig.devices)
+            self.run_panel.show_banner(
+                f"EMERGENCY STOP (no run): {self._stop_request_text()} — waiting for the "
+                "rig's read-back…")
         self.run_panel.add_log("EMERGENCY STOP pressed")
+
+    def _stop_request_text(self) -> str:
+        """What the emergency stop outside a run asks of the rig's devices (no retraction:
+        outside a run the stage is stopped where it is)."""
+        asked = {"stage": "stage stopped where it is (not retracted)",
+                 "pressure": "pressure vented", "force": "force acquisition stopped",
+                 "strain": "strain camera stopped"}
+        return ", ".join(asked[r] for r in asked if r in self._stop_roles)
+
+    def _stop_read_back(self, role: str, st: dict) -> None:
+        """The rig process's read-back after the emergency stop outside a run: the banner
+        says exactly what it did, device by device, once every device answered."""
+        if role not in self._stop_roles or self._stop_outcome is None:
+            return
+        self._stop_outcome[role] = stop_outcome_text(role, st)
+        done = [self._stop_outcome[r] for r in self._stop_roles if r in self._stop_outcome]
+        if len(done) == len(self._stop_roles):
+            self.run_panel.show_banner("EMERGENCY STOP (no run): " + "; ".join(done))
+            self.run_panel.add_log("EMERGENCY STOP: " + "; ".join(done))
+            self._stop_outcome = None
 
     def set_speed(self, speed: float) -> None:
         """Simulation speed of a virtual rig clock (``math.inf`` = as fast as possible)."""
@@ -647,6 +796,26 @@ class MainWindow(QtWidgets.QMainWindow):
         return [("close the window", close_question),
                 ("save figure", self.save_figure_dialog),
                 ("export CSV", self.export_csv_dialog)]
+
+    def dialogs_outside_run(self) -> list[tuple[str, Callable[[], QtWidgets.QDialog]]]:
+        """(name, opener) of every dialog the window offers outside a run (e.g. during a
+        manual move); each opener shows its (non-modal) dialog and returns it. Save figure
+        and Export CSV need a run shown."""
+        def newest(opener: Callable[[], object]) -> Callable[[], QtWidgets.QDialog]:
+            def show() -> QtWidgets.QDialog:
+                opener()
+                return OPEN_DIALOGS[-1]
+            return show
+
+        out = [("fit file", newest(self.model_panel._choose_file)),
+               ("open protocol", newest(self.protocol_panel._open_dialog)),
+               ("open rig file", newest(self.rig_panel._open_file)),
+               ("folder for run folders", newest(self.run_panel._browse)),
+               ("open run folder", newest(self.history_panel._browse))]
+        if self.shown_folder is not None:
+            out += [("save figure", newest(self.save_figure_dialog)),
+                    ("export CSV", newest(self.export_csv_dialog))]
+        return out
 
     # ------------------------------------------------------------------ run signals
     def _run_event(self, event: Event) -> None:
@@ -1070,6 +1239,7 @@ class MainWindow(QtWidgets.QMainWindow):
         if self._closed:
             return
         self._closed = True
+        self.stop_guard.remove()
         self.redraw_timer.stop()
         self.poll_timer.stop()
         self.fit_timer.stop()
