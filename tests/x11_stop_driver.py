@@ -143,8 +143,10 @@ def run_case(app, w, mode: str, press: str, name: str,
     wait_until(app, lambda: w.stop_guard.stops > stops, 10, f"the stop with {name} open")
     record["stop_ms"] = 1e3 * (time.monotonic() - t0)
     record["popup_left_open"] = QtWidgets.QApplication.activePopupWidget() is not None
+    # a dialog the click opened (the run's own end-of-run notice, which may already be up
+    # when the run ends quickly, is not one)
     record["new_dialogs"] = [d.windowTitle() for d in OPEN_DIALOGS[dialogs_before:]
-                             if d is not opened]
+                             if d is not opened and d not in w.notices]
     if mode == "run":
         wait_until(app, lambda: w.controller is None, 60, "the run to end")
         result = w.last_result
