@@ -181,7 +181,7 @@ class Rig:
     def has(self, *roles: str) -> bool:
         return all(r in self.devices for r in roles)
 
-    def _device(self, role: str) -> Any:
+    def _device(self, role: str) -> Device:
         found = self.devices.get(role)
         if found is None:
             raise AttributeError(f"rig {self.name!r} has no {role} device")
