@@ -14,6 +14,7 @@ os.environ["QT_QPA_PLATFORM"] = "offscreen"
 
 import json  # noqa: E402
 import math  # noqa: E402
+import re  # noqa: E402
 import tomllib  # noqa: E402
 from pathlib import Path  # noqa: E402
 
@@ -836,6 +837,19 @@ def test_bench_features_of_a_run(qtbot, open_window, tmp_path):
         ("batch 7, 2 mm beads", "A. Person", "fresh packing")
     notice = w.notices[-1]
     assert notice.isVisible() and not notice.isModal() and "completed" in notice.text()
+    # the run's summary in the Run panel and the notice, read against metadata.json
+    shown = w.run_panel.summary.toPlainText()
+    assert w.run_panel.summary.isVisible() and shown in notice.text()
+    lines = shown.splitlines()
+    assert lines[0] == f"{meta['protocol']['name']}: completed"
+    figures = meta["summary"]
+    peak = re.search(r"peak force\s+(\S+) N", shown)
+    assert peak and float(peak.group(1)) == pytest.approx(figures["peak_force"], rel=1e-5)
+    outside = re.search(r"outside ±2σ band (\S+) % of (\d+) samples", shown)
+    assert outside and int(outside.group(2)) == figures["model_band_samples"]
+    assert float(outside.group(1)) == pytest.approx(100 * figures["band_outside_fraction"],
+                                                    rel=1e-2)
+    assert f"samples {figures['samples']}," in shown and lines[-1].endswith(str(result.folder))
     qtbot.waitUntil(lambda: (result.folder / "run.png").is_file(), timeout=60000)
     # full resolution: the CSV has every recorded row
     csv = tmp_path / "export.csv"

@@ -422,50 +422,19 @@ def _nan(x: float | None) -> float:
 
 
 def _print_summary(proto: Protocol, res: RunResult, no_figure: bool = False) -> int:
+    """Print the run's summary (:func:`app.services.run_summary.summary_lines`), then draw
+    run.png into its folder; the exit code for how it ended."""
+    from app.services.run_summary import summary_lines
     from protocols.engine import RunStatus
     from rundata.runfile import open_run
 
-    s = res.summary
-    print(f"{proto.name}: {res.status}" + (f" ({res.reason})" if res.reason else ""))
-    key, unit, digits = _quantity_unit(proto.control)
-    if not s.samples:
-        print("  no samples recorded")
-    else:
-        print(f"  peak {key:11s}{_fmt_si(_nan(s.peak), unit, digits)}")
-        print(f"  final {key:10s}{_fmt_si(_nan(s.final), unit, digits)}")
-        print(f"  min {key:12s}{_fmt_si(_nan(s.minimum), unit, digits)}")
-        print(f"  model RMS error {_fmt_si(_nan(s.model_rms_error), unit, digits)}"
-              + (" strain" if key == "strain" else ""))
-    m = s.model
-    for prefix, what, count in (("", "force", "model_band_samples"),
-                                ("strain_", "strain", "model_strain_band_samples")):
-        if m.get(count):       # no band line for a run without samples
-            print(f"  outside ±2σ band {_fmt_si(m[prefix + 'band_outside_fraction'], '%', 3)}"
-                  f" of {m[count]} samples ({what}; σ² = σ_θ² + σ_δ² + σ_noise²), "
-                  f"{_fmt_si(m[prefix + 'parameter_band_outside_fraction'], '%', 3)} outside "
-                  f"the parameter band alone; RMS |residual|/σ "
-                  f"{m[prefix + 'rms_standardised_residual']:.3g}, largest "
-                  f"{m[prefix + 'max_standardised_residual']:.3g}")
-    if m.get("model_adequate") is False:
-        print(f"  MODEL INADEQUATE since t = {m['model_inadequate_since']:.1f} s (flagged at "
-              f"{m['model_inadequate_first_flagged']:.1f} s), residuals "
-              f"{m['model_inadequate_residual_sigma']:.3g} σ")
-    if m.get("model_extrapolation"):
-        print(f"  note: the model was fitted on {', '.join(m['model_fitted_protocols'])}, "
-              f"not {m['model_protocol']}: an extrapolation (band: "
-              f"{m['model_discrepancy_scope']} discrepancy)")
-    if s.coverage:
-        print("  checked         " + ", ".join(
-            f"{q} {100 * c.fraction:.4g} %" for q, c in s.coverage.items()
-            if c.watched > 0) + " of the watched time (safety monitor)")
-    print(f"  samples {s.samples}, duration {s.duration:.1f} s")
-    if res.folder is not None:
-        print(f"  run folder      {res.folder}", flush=True)   # the summary before the figure
-        if not no_figure and s.samples:
-            from app.services.figures import run_figure
+    print("\n".join(summary_lines(proto.name, res.status, res.reason, res.summary,
+                                  res.folder)), flush=True)   # the summary before the figure
+    if res.folder is not None and not no_figure and res.summary.samples:
+        from app.services.figures import run_figure
 
-            fig = run_figure(open_run(res.folder), Path(res.folder) / "run.png")
-            print(f"  figure          {fig}")
+        fig = run_figure(open_run(res.folder), Path(res.folder) / "run.png")
+        print(f"  figure          {fig}")
     return EXIT_OK if res.status is RunStatus.COMPLETED else EXIT_FAILURE
 
 

@@ -26,6 +26,7 @@ import numpy as np
 from PyQt6 import QtCore, QtGui, QtWidgets
 
 from app.services.run_folders import unique_run_folder
+from app.services.run_summary import summary_lines
 from drivers.clock import VirtualClock
 from drivers.rig import RigSettings
 from protocols.engine.events import Event, LimitTrip, Progress
@@ -472,6 +473,7 @@ class MainWindow(QtWidgets.QMainWindow):
         self.adequacy.reset()
         self.run_state.reset()
         self.run_panel.clear_banner()
+        self.run_panel.clear_summary()
         self._render_run()
 
     def _start_host(self) -> None:
@@ -657,6 +659,7 @@ class MainWindow(QtWidgets.QMainWindow):
         self.event_log.clear()
         self.run_state.begin(proto.name, proto.duration, rig.devices, self._speed())
         self.run_panel.clear_banner()
+        self.run_panel.clear_summary()
         self.run_panel.clear_log()
         self.run_panel.add_log(f"{QtCore.QTime.currentTime().toString('HH:mm:ss')}  "
                                f"start {proto.name} on {rig.name} → {out}")
@@ -862,11 +865,12 @@ class MainWindow(QtWidgets.QMainWindow):
                                            result.reason)
                 # run.png beside the data, as `softrig run` writes it
                 self.tasks.submit("runpng", write_run_png, str(result.folder), process=True)
+            name = controller.protocol.name if controller else "the run"
+            lines = summary_lines(name, result.status, result.reason, result.summary,
+                                  result.folder)
+            self.run_panel.show_summary(lines)
             if not self._close_pending:
-                name = controller.protocol.name if controller else "the run"
-                why = f"\n{result.reason}" if result.reason else ""
-                self._notify(f"softrig: {name} {result.status}",
-                             f"{name} {result.status}{why}\n\nRun folder: {result.folder}",
+                self._notify(f"softrig: {name} {result.status}", "\n".join(lines),
                              warning=result.status != "completed")
         self.plots.refresh(force=True)
         self._update_start()

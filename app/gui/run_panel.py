@@ -111,6 +111,14 @@ class RunPanel(QtWidgets.QGroupBox):
                                   "border: 1px solid #c81e3c; font-weight: bold")
         self.banner.hide()
         layout.addWidget(self.banner)
+        # the last run's summary (the lines `softrig run` prints), until the next run starts
+        self.summary = QtWidgets.QPlainTextEdit()
+        self.summary.setObjectName("run_summary")
+        self.summary.setReadOnly(True)
+        self.summary.setLineWrapMode(QtWidgets.QPlainTextEdit.LineWrapMode.WidgetWidth)
+        self.summary.setMaximumHeight(150)
+        self.summary.hide()
+        layout.addWidget(self.summary)
         self.log = QtWidgets.QPlainTextEdit()
         self.log.setReadOnly(True)
         self.log.setMaximumBlockCount(2000)
@@ -174,6 +182,17 @@ class RunPanel(QtWidgets.QGroupBox):
         self.banner.clear()
         self.banner.setToolTip("")
         self.banner.hide()
+
+    def show_summary(self, lines: list[str]) -> None:
+        """Show the run's summary (:func:`app.services.run_summary.summary_lines`), wrapped
+        within the dock's width."""
+        self.summary.setPlainText("\n".join(lines))
+        self.summary.show()
+
+    def clear_summary(self) -> None:
+        """Hide the summary (a new run starts, or the rig changes)."""
+        self.summary.clear()
+        self.summary.hide()
 
     def add_log(self, text: str) -> None:
         """Append a line to the run log; the log follows new lines unless the user

@@ -100,6 +100,13 @@ class Coverage:
                 "samples": self.samples, "bad_samples": self.bad_samples,
                 "gaps": [list(g) for g in self.gaps]}
 
+    @classmethod
+    def from_dict(cls, quantity: str, d: Mapping[str, Any]) -> "Coverage":
+        """The inverse of :meth:`as_dict` (a recorded summary's ``coverage`` entry)."""
+        return cls(quantity, float(d.get("watched_s", 0.0)), float(d.get("checked_s", 0.0)),
+                   int(d.get("samples", 0)), int(d.get("bad_samples", 0)),
+                   tuple((float(a), float(b)) for a, b in d.get("gaps", ())))
+
 
 @dataclass(frozen=True)
 class RunSummary:
@@ -141,6 +148,25 @@ class RunSummary:
                 "duration": self.duration,
                 "coverage": {k: c.as_dict() for k, c in self.coverage.items()},
                 **dict(self.model)}
+
+    @classmethod
+    def from_dict(cls, control: str, d: Mapping[str, Any]) -> "RunSummary":
+        """The inverse of :meth:`as_dict`: a recorded run's summary (``metadata.json``
+        ``summary``) of a run under ``control``; every key that is not one of the figures
+        is the live model's. Missing figures are None (0 for counts)."""
+        q = "force" if control == "strain" else "strain"
+        own = {f"peak_{q}", f"final_{q}", f"min_{q}", "model_rms_error", "samples",
+               "duration", "coverage"}
+
+        def figure(key: str) -> float | None:
+            value = d.get(key)
+            return None if value is None else float(value)
+
+        return cls(control, figure(f"peak_{q}"), figure(f"final_{q}"), figure(f"min_{q}"),
+                   figure("model_rms_error"), int(d.get("samples") or 0),
+                   float(d.get("duration") or 0.0),
+                   {k: Coverage.from_dict(k, c) for k, c in (d.get("coverage") or {}).items()},
+                   {k: v for k, v in d.items() if k not in own})
 
 
 @dataclass(frozen=True)
