@@ -2,6 +2,7 @@
 envelope, the panels and legends of a run, a PNG of the stated size, without pyplot."""
 from __future__ import annotations
 
+import json
 import subprocess
 import sys
 from pathlib import Path
@@ -98,3 +99,22 @@ def test_run_figure_writes_other_formats_too(tmp_path, suffix):
     out = run_figure(open_run(tmp_path / "r"), tmp_path / f"figure.{suffix}", max_blocks=500)
     head = out.read_bytes()[:5]
     assert head == (b"<?xml" if suffix == "svg" else b"%PDF-")
+
+
+def test_run_figure_shades_the_pauses_the_run_recorded(tmp_path):
+    from app.services.figures import agg_figure, draw_run
+
+    _strain_run(tmp_path / "r")
+    meta_file = tmp_path / "r" / "metadata.json"
+    meta = json.loads(meta_file.read_text())
+    meta["pauses"] = [[150.0, 260.0], [500.0, None]]       # the second one never resumed
+    meta_file.write_text(json.dumps(meta))
+    fig = agg_figure((9, 9), 110)
+    draw_run(fig, open_run(tmp_path / "r"), max_blocks=1000)
+    top, mid, loop = fig.axes
+    for ax in (top, mid):
+        extents = sorted((round(p.get_x(), 6), round(p.get_x() + p.get_width(), 6))
+                         for p in ax.patches)
+        assert extents == [(150.0, 260.0), (500.0, 599.99)], extents
+    assert "paused" in [t.get_text() for t in mid.get_legend().get_texts()]
+    assert not loop.patches

@@ -204,9 +204,18 @@ def test_p1_full_speed_pause_resume_abort_and_screenshot(qtbot, open_window, tmp
     assert len(w.plots.curve_data("loop", "measured")[0]) > 100
     rows_paused = len(store)
     qtbot.waitUntil(lambda: len(w.store) > rows_paused, timeout=5000)  # still recording
+    # the pause is shaded on every time plot, from its event's rig time to the newest sample
+    paused_at = [e for e in w.event_log if e.kind == "paused"][-1].t
+    qtbot.waitUntil(lambda: w.plots.pause_spans
+                    and w.plots.pause_spans[-1][1] > paused_at, timeout=5000)
+    assert w.plots.pause_spans[-1][0] == paused_at
+    time_plots = sum(1 for p in w.plots._panels() if not p.xy)
+    assert len(w.plots._pause_items) == time_plots
 
     w.run_panel.pause_button.click()            # resume
     qtbot.waitUntil(lambda: "resumed" in kinds(w), timeout=10000)
+    resumed_at = [e for e in w.event_log if e.kind == "resumed"][-1].t
+    assert w.plots.pause_spans == ((paused_at, resumed_at),)
     w.run_panel.select_speed("×100")
     assert w.rig.clock.speed == 100.0
     n_progress = kinds(w).count("progress")
@@ -225,6 +234,7 @@ def test_p1_full_speed_pause_resume_abort_and_screenshot(qtbot, open_window, tmp
     assert result.status == "aborted"
     run = read_run(result.folder)
     assert run.status == "aborted" and len(run["time"]) == len(w.store) > 0
+    assert run.metadata["pauses"] == [[paused_at, resumed_at]]     # recorded for History
     position, moving = stage_state(qtbot, w)
     assert abs(position - START_POSITION) < 1e-5 and not moving
     assert acquisition_stopped(result.folder)
@@ -640,6 +650,7 @@ def test_run_model_freezes_progress_and_eta_while_paused():
     assert m.name == "pausing"
     m.on_event(Paused(250.0, segment="relax"))
     assert m.segment_text() == "paused before segment relax"
+    assert m.pauses == ((250.0, None),)
     for t in (300.0, 340.0):                    # the rig keeps time, the protocol does not
         m.on_event(Progress(t, elapsed=t - 100.0, segment="load"))
         assert m.fraction == pytest.approx(0.15) and m.eta_text().startswith("paused")
@@ -647,7 +658,7 @@ def test_run_model_freezes_progress_and_eta_while_paused():
     m.on_event(Resumed(350.0, segment="relax"))
     m.on_event(SegmentStarted(350.0, index=1, name="relax"))
     m.on_event(Progress(400.0, elapsed=300.0, segment="relax"))
-    assert m.paused_total == pytest.approx(100.0)
+    assert m.paused_total == pytest.approx(100.0) and m.pauses == ((250.0, 350.0),)
     assert m.fraction == pytest.approx(0.2) and m.eta == pytest.approx(80.0)
     assert m.segment_text() == "segment: relax"
 

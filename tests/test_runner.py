@@ -208,11 +208,16 @@ def test_pause_and_resume_at_segment_boundaries(tmp_path):
     runner.pause()
     res = runner.run()
     assert res.status == "completed", res.reason
-    kinds = [ev.kind for ev in runner.events.drain()]
+    events = runner.events.drain()
+    kinds = [ev.kind for ev in events]
     paused, resumed = kinds.index("paused"), kinds.index("resumed")
     assert paused < resumed and "segment" not in kinds[paused:resumed]
     assert kinds[resumed + 1] == "segment"
-    d = read_run(tmp_path / "r").data
+    run_read = read_run(tmp_path / "r")
+    # the pause is recorded in metadata.json at its events' rig times
+    assert run_read.metadata["pauses"] == [[events[paused].t, events[resumed].t]]
+    assert events[resumed].t - events[paused].t > 0
+    d = run_read.data
     # the five blocks before the resume were recorded with the setpoint held at 0
     idle = np.concatenate([blk[:, 0] for blk in box[:5]])
     assert np.all(d["setpoint_strain"][np.isin(d["time"], idle)] == 0.0)

@@ -29,7 +29,7 @@ from app.services.run_folders import unique_run_folder
 from app.services.run_summary import summary_lines
 from drivers.clock import VirtualClock
 from drivers.rig import RigSettings
-from protocols.engine.events import Event, LimitTrip, Progress
+from protocols.engine.events import Event, LimitTrip, Paused, Progress, Resumed
 from rigs import RigConfigError, RigDescription
 
 from ..services.modeling import (
@@ -826,6 +826,8 @@ class MainWindow(QtWidgets.QMainWindow):
         line = self.run_state.on_event(event)
         if not isinstance(event, Progress):
             self.run_panel.add_log(line)
+        if isinstance(event, Paused | Resumed):
+            self.plots.set_pauses(self.run_state.pauses, self.rig_time)
         if isinstance(event, LimitTrip):
             self._notify("softrig: LIMIT TRIPPED", f"{event.message}\n\nThe rig "
                          f"goes to the safe state; the data are kept.", warning=True)
@@ -838,6 +840,8 @@ class MainWindow(QtWidgets.QMainWindow):
         if blocks:
             self.store.extend(blocks)
             self.rig_time = self.store.last("time")
+            if self.run_state.pauses and self.run_state.pauses[-1][1] is None:
+                self.plots.set_pauses(self.run_state.pauses, self.rig_time)  # growing
             self.adequacy.update(self.store)
 
     def _run_finished(self, result: RunResult | BaseException) -> None:

@@ -20,6 +20,8 @@ import numpy as np
 import pyqtgraph as pg
 from PyQt6 import QtCore, QtGui, QtWidgets
 
+from core.units import fmt_duration
+
 from .buffers import ColumnStore, Envelope, plan_decimation
 from .ranges import TIME_HEADROOM, VALUE_HEADROOM, Bounds, HoldingViewBox, data_bounds, merge_bounds
 
@@ -276,6 +278,9 @@ class LivePlots(QtWidgets.QWidget):
         #: the live model's inadequacy marks on the time plots: (since, flagged) rig times
         self.adequacy_marks: tuple[float, float] | None = None
         self._mark_items: list[tuple[pg.PlotItem, pg.InfiniteLine]] = []
+        #: the run's pauses drawn on the time plots: (paused, resumed) rig times in s
+        self.pause_spans: tuple[tuple[float, float], ...] = ()
+        self._pause_items: list[tuple[pg.PlotItem, pg.LinearRegionItem]] = []
 
     # ------------------------------------------------------------------ set-up
     def attach(self, store: ColumnStore | None, control: str) -> None:
@@ -287,6 +292,7 @@ class LivePlots(QtWidgets.QWidget):
         else:
             self.set_overlays([])
         self.set_adequacy(None)
+        self.set_pauses(())
         self.stores = {"run": store, "fit": None}
         self.hint.setVisible(store is None)
         self.readout.clear()
@@ -325,6 +331,37 @@ class LivePlots(QtWidgets.QWidget):
                 line.setZValue(3)
                 plot.addItem(line, ignoreBounds=True)
                 self._mark_items.append((plot, line))
+
+    def set_pauses(self, pauses: tuple[tuple[float, float | None], ...],
+                   now: float | None = None) -> None:
+        """Shade every pause of the run on the time plots: (paused, resumed) rig times in s,
+        resumed None for a pause still going on (shaded up to ``now``, the newest rig time;
+        not drawn without it). An empty tuple removes the shading."""
+        for plot, region in self._pause_items:
+            plot.removeItem(region)
+        self._pause_items = []
+        spans = []
+        for start, end in pauses:
+            end = end if end is not None else now
+            if end is not None:
+                spans.append((start, end))
+        self.pause_spans = tuple(spans)
+        if not self.pause_spans or self.control is None:
+            return
+        t0 = self.t0
+        for panel in self._panels():
+            if panel.xy:
+                continue
+            plot = self.plots[panel.key]
+            for start, end in self.pause_spans:
+                region = pg.LinearRegionItem(values=(start - t0, end - t0), movable=False,
+                                             brush=pg.mkBrush(150, 150, 150, 60),
+                                             pen=pg.mkPen(None))
+                region.setToolTip(f"paused {fmt_duration(end - start)}: the step after "
+                                  f"it started that much later")
+                region.setZValue(-5)
+                plot.addItem(region, ignoreBounds=True)
+                self._pause_items.append((plot, region))
 
     def set_fit(self, fit_store: ColumnStore | None) -> None:
         """Show (or with None, remove) a fit overlay: a store with :data:`FIT_COLUMNS`."""

@@ -161,6 +161,7 @@ class RunModel:
         banner: the red message (limit, error, emergency stop) or "".
         eta: wall s left (None while unknown or when not running).
         t_origin: rig time of the protocol's first segment (the log's and plots' zero).
+        pauses: each pause as (rig time paused, rig time resumed or None while paused).
         version: incremented on every change (widgets render when it moved).
     """
 
@@ -180,6 +181,7 @@ class RunModel:
     emergency: bool = False
     version: int = 0
     paused_total: float = 0.0
+    pauses: tuple[tuple[float, float | None], ...] = ()
     _paused_at: float | None = field(default=None, repr=False)
     _eta: EtaEstimator | None = field(default=None, repr=False)
 
@@ -308,6 +310,7 @@ class RunModel:
                 self._progress(event, wall)
             case Paused():
                 self._paused_at = t
+                self.pauses = (*self.pauses, (t, None))
                 self.segment = event.segment or self.segment
                 if self.name in ("pausing", "running"):
                     self._set("paused")
@@ -316,6 +319,8 @@ class RunModel:
                 if self._paused_at is not None:
                     self.paused_total += t - self._paused_at
                     self._paused_at = None
+                if self.pauses and self.pauses[-1][1] is None:
+                    self.pauses = (*self.pauses[:-1], (self.pauses[-1][0], t))
                 if self._eta is not None:
                     self._eta.reset()
                 if self.name in ("paused", "pausing"):

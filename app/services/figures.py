@@ -151,6 +151,10 @@ def draw_run(fig: Any, run: RunFile, max_blocks: int = FIGURE_BLOCKS) -> None:
             ax.axvline(summary["model_inadequate_since"], color="C3", ls="--", lw=0.8,
                        label="model inadequate since")
             ax.axvline(summary["model_inadequate_first_flagged"], color="C3", lw=0.8)
+    for i, (paused, resumed) in enumerate(run.metadata.get("pauses") or []):
+        for ax in axes[:2]:   # a pause lengthens the step it came before: shaded
+            ax.axvspan(paused, resumed if resumed is not None else t[-1], color="0.6",
+                       alpha=0.25, lw=0, label="paused" if i == 0 else None)
     for ax in axes[:2]:
         ax.set_xlabel("time [s]")
     for ax in axes:

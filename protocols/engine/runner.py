@@ -126,6 +126,7 @@ class Runner:
         self.start_position: float | None = None        # m: where the safe state returns
         self.contact_position: float | None = None      # m, stage coordinate
         self.contact_search: dict[str, object] | None = None
+        self.pauses: list[list[float | None]] = []      # [rig time paused, resumed or None]
         self.safe_state: list[SafeOutcome] = []
         self._abort = threading.Event()
         self._abort_reason = ""
@@ -200,10 +201,15 @@ class Runner:
                                  step_kind=step.kind, history_only=step.history_only))
 
     def emit_paused(self, segment: str) -> None:
-        self.emit(Paused(self.rig.clock.now(), segment=segment))
+        now = self.rig.clock.now()
+        self.pauses.append([now, None])
+        self.emit(Paused(now, segment=segment))
 
     def emit_resumed(self, segment: str) -> None:
-        self.emit(Resumed(self.rig.clock.now(), segment=segment))
+        now = self.rig.clock.now()
+        if self.pauses and self.pauses[-1][1] is None:
+            self.pauses[-1][1] = now
+        self.emit(Resumed(now, segment=segment))
 
     def emit_contact(self, cycle: int, position: float) -> None:
         self.emit(ContactFound(self.rig.clock.now(), cycle=cycle, position=position))
@@ -329,7 +335,7 @@ class Runner:
         _quietly(lambda: self.recording.finish(
             status.value, reason, summary=summary.as_dict(), devices=self._device_info(),
             protocol_start=self.t_origin, contact_position=self.contact_position,
-            contact_search=self.contact_search,
+            contact_search=self.contact_search, pauses=self.pauses,
             trip=None if trip is None else trip.as_dict(),
             safe_state=[o.as_dict() for o in self.safe_state]))
         self.status = status
