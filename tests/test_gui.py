@@ -1307,6 +1307,18 @@ def test_live_models_two_part_band_and_its_inadequacy_flag(qtbot):
     plots.repaint_now()
     _, hi = plots.curve_data("residual", "model ±2σ")
     np.testing.assert_allclose(hi, 2 * np.hypot(1e-4, 3e-4), rtol=1e-12)
+    # the band is filled between its edges, under the residual trace
+    plots.refresh(force=True)             # as the window's redraw timer does
+    fill = plots.band_fills["residual"]
+    box = fill.item.path().boundingRect()
+    assert box.top() == pytest.approx(-2 * np.hypot(1e-4, 3e-4), rel=1e-9)
+    assert box.bottom() == pytest.approx(2 * np.hypot(1e-4, 3e-4), rel=1e-9)
+    assert fill.item.brush().color().alpha() > 0 and fill.item.parentItem() is not None
+    assert box.left() == 0.0 and box.right() == pytest.approx(t[-1] - t[0])
+    residual = next(c for tr, c in plots.curves["residual"] if tr.style == "residual")
+    assert fill.item.zValue() < residual.zValue()
+    assert all(c.zValue() < residual.zValue()
+               for tr, c in plots.curves["residual"] if tr.style == "band")
     first = int(np.argmax(adequacy >= 1.0))
     assert plots.adequacy_marks == (t[800], t[first])
     banner = panel.adequacy_banner

@@ -37,8 +37,11 @@ _PENS: dict[str, dict[str, Any]] = {
     "strain": dict(color=(44, 160, 44), width=1),
     "fit": dict(color=(148, 60, 189), width=2, style=QtCore.Qt.PenStyle.DashDotLine),
     "fitres": dict(color=(148, 60, 189), width=1),
-    "band": dict(color=(230, 120, 0), width=1, style=QtCore.Qt.PenStyle.DotLine),
+    "band": dict(color=(230, 120, 0, 160), width=1),
 }
+
+#: the fill between a band's two edges (RGBA): visible under the traces it surrounds
+BAND_FILL = (230, 120, 0, 55)
 
 
 @dataclass(frozen=True)
@@ -155,7 +158,10 @@ LAYOUTS: dict[str, tuple[Panel, ...]] = {
 }
 
 
-_Z = {"setpoint": -2, "fitres": -1, "model": 1, "fit": 2, "band": 1}
+#: drawing order: the band (edges and fill below them) under every trace, the setpoint and
+#: the fit's residual below the data, the models over them
+_Z = {"band": -4, "setpoint": -2, "fitres": -1, "model": 1, "fit": 2}
+BAND_FILL_Z = -5
 
 #: (largest span shown in s, unit, seconds per unit) for the time axes
 TIME_UNITS = ((600.0, "s", 1.0), (3 * 3600.0, "min", 60.0), (math.inf, "h", 3600.0))
@@ -214,6 +220,29 @@ def _configure_curve(curve: pg.PlotDataItem, time_axis: bool = True) -> None:
     curve.setDynamicRangeLimit(None)
 
 
+class BandFill:
+    """The fill between a band's two edges on one plot, under every trace: two invisible
+    curves given the drawn (decimated) edges and the fill between them (pyqtgraph's
+    FillBetweenItem)."""
+
+    def __init__(self, plot: pg.PlotItem):
+        self.edges = (pg.PlotCurveItem(pen=None), pg.PlotCurveItem(pen=None))
+        self.item = pg.FillBetweenItem(*self.edges, brush=pg.mkBrush(*BAND_FILL))
+        self.item.setZValue(BAND_FILL_Z)
+        plot.addItem(self.item, ignoreBounds=True)
+
+    def set_edges(self, x: np.ndarray, upper: np.ndarray, lower: np.ndarray) -> None:
+        """Fill between ``upper`` and ``lower`` (display units) at ``x`` (s since the
+        start; the edges as the band's curves draw them)."""
+        for edge, y in zip(self.edges, (upper, lower)):
+            edge.setData(x, y)
+
+    def clear(self) -> None:
+        """No fill (the run shown has no band)."""
+        for edge in self.edges:
+            edge.setData([], [])
+
+
 class LivePlots(QtWidgets.QWidget):
     """Force (or pressure) and strain against time, the residual, and the x–y loop plot.
 
@@ -262,6 +291,8 @@ class LivePlots(QtWidgets.QWidget):
         self.control: str | None = None
         self.plots: dict[str, pg.PlotItem] = {}
         self.curves: dict[str, list[tuple[Trace, pg.PlotDataItem]]] = {}
+        #: per panel with a band, the fill between its two edges
+        self.band_fills: dict[str, BandFill] = {}
         self.envelopes: dict[tuple[str, str], Envelope] = {}
         self._drawn_version = None
         self._view_dirty = False
@@ -397,7 +428,7 @@ class LivePlots(QtWidgets.QWidget):
     def _build(self, control: str) -> None:
         self.time_widget.clear()
         self.loop_widget.clear()
-        self.plots, self.curves = {}, {}
+        self.plots, self.curves, self.band_fills = {}, {}, {}
         self.control = control
         first_time_plot = last_time_plot = None
         row = 0
@@ -427,6 +458,8 @@ class LivePlots(QtWidgets.QWidget):
                 # setpoint and the fit's residual below
                 curve.setZValue(_Z.get(tr.style, 0))
                 items.append((tr, curve))
+            if sum(tr.style == "band" for tr, _ in items) == 2:
+                self.band_fills[panel.key] = BandFill(plot)
             self.plots[panel.key] = plot
             self.curves[panel.key] = items
         # the time plots share their x axis: only the lowest draws it (one axis to redraw
@@ -489,8 +522,9 @@ class LivePlots(QtWidgets.QWidget):
                 if st is None or not st.has(tr.column) or key in listed:
                     continue  # (the ±2σ band's two curves are one key)
                 listed.add(key)
-                r, g, b = _PENS[tr.style]["color"]
-                dash = "┅" if "style" in _PENS[tr.style] else "━"
+                r, g, b = _PENS[tr.style]["color"][:3]
+                dash = ("▮" if tr.style == "band" else
+                        "┅" if "style" in _PENS[tr.style] else "━")
                 keys.append(f'<span style="color: rgb({r},{g},{b})">{dash}</span> {tr.label}')
             if self.control is not None and panel.key in (
                     OVERLAY_TRACES[self.control][0][0], OVERLAY_TRACES[self.control][1][0]):
@@ -702,11 +736,17 @@ class LivePlots(QtWidgets.QWidget):
                 d = plan_decimation(n, i0, i1, pixels, envs)
                 x = d.times(st.column("time")) - t0
                 xs.append(x)
+                edges = []
                 for tr, curve in mine:
                     y = d.envelope(self.envelopes[(source, tr.column)],
                                    st.column(tr.column)) * tr.scale
                     curve.setData(x, y)
                     ys.append(y)
+                    if tr.style == "band":
+                        edges.append(y)
+                fill = self.band_fills.get(panel.key)
+                if fill is not None:
+                    fill.set_edges(x, *edges) if len(edges) == 2 else fill.clear()
         return data_bounds(xs), data_bounds(ys)
 
     def curve_data(self, panel: str, label: str) -> tuple[np.ndarray, np.ndarray]:
