@@ -14,15 +14,17 @@ Measured in the window's own event loop (``QEventLoop.exec``, nothing driven by 
                          (at most 33 ms sustains 30 frames/s on a free core).
 Baseline: the idle case measured in the same run; the table prints each case's p99 as a
 ratio to it. Target (issue 13): p99 ≤ 100 ms for both latencies and ≥ 30 frames/s in every
-case.
+case; issue 26 asks for p99 ≤ 100 ms and ≥ 25 frames/s with two CPU-bound processes beside
+the GUI (``--hogs 2``: the benchmark starts them, each a busy loop, and ends them).
 
-    python -m benchmarks.bench_gui_latency [--seconds 4]
+    python -m benchmarks.bench_gui_latency [--seconds 4] [--hogs 2]
 """
 from __future__ import annotations
 
 import argparse
 import math
 import os
+import subprocess
 import sys
 import tempfile
 import time
@@ -42,7 +44,8 @@ PROBE_MS = 10
 CLICK_EVERY_MS = 150
 LONG_ROWS = 300_000
 TARGET_MS = 100.0
-TARGET_FPS = 30.0
+TARGET_FPS = 30.0            # on a free machine (issue 13)
+TARGET_FPS_LOADED = 25.0     # with CPU-bound processes beside the GUI (issue 26)
 
 
 class Probe(QtCore.QObject):
@@ -167,7 +170,21 @@ def main() -> int:
     """Measure every case and print the table; exit code 1 when a target is missed."""
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seconds", type=float, default=4.0, help="wall time per case")
+    ap.add_argument("--hogs", type=int, default=0,
+                    help="CPU-bound processes run beside the GUI during every case")
     args = ap.parse_args()
+    hogs = [subprocess.Popen([sys.executable, "-c", "while True: pass"])
+            for _ in range(max(0, args.hogs))]
+    try:
+        return _measure(args)
+    finally:
+        for hog in hogs:
+            hog.kill()
+            hog.wait()
+
+
+def _measure(args: argparse.Namespace) -> int:
+    """Every case of :func:`main` (see the module docstring); the exit code."""
     app = make_app([])
     from app.gui.main_window import MainWindow
 
@@ -217,14 +234,15 @@ def main() -> int:
         wait_for(app, lambda: not window.tasks.busy("fit"))
     base = rows[0][1]
     print(f"softrig GUI responsiveness: main window 1366x768 offscreen on sim-3d, "
-          f"{args.seconds:g} s per case, load average {os.getloadavg()[0]:.1f} on "
-          f"{os.cpu_count()} CPUs")
+          f"{args.seconds:g} s per case, {args.hogs} CPU-bound process(es) beside it, "
+          f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} CPUs")
     print(f"  {'case':38s} {'loop p50/p99/max ms':>22s} {'click p50/p99/max ms':>22s} "
           f"{'fps':>5s} {'GUI CPU':>8s} {'ms/frame':>8s}  {'p99 / idle p99':>14s}")
     ok = True
+    fps_target = TARGET_FPS_LOADED if args.hogs else TARGET_FPS
     for label, r in rows:
         good = (r["loop_p99"] <= TARGET_MS and r["click_p99"] <= TARGET_MS
-                and r["fps"] >= TARGET_FPS)
+                and r["fps"] >= fps_target)
         ok &= good
         ratio = max(r["loop_p99"] / max(base["loop_p99"], 0.1),
                     r["click_p99"] / max(base["click_p99"], 0.1))
@@ -233,7 +251,7 @@ def main() -> int:
               f"   {r['fps']:5.1f} {100 * r['gui_cpu']:7.0f}% {r['cpu_per_frame']:8.1f}"
               f"  {ratio:12.1f}×  "
               f"{'ok' if good else 'MISSED'}")
-    print(f"  target: p99 <= {TARGET_MS:.0f} ms (loop and click), >= {TARGET_FPS:.0f} "
+    print(f"  target: p99 <= {TARGET_MS:.0f} ms (loop and click), >= {fps_target:.0f} "
           f"frames/s → {'PASS' if ok else 'FAIL'}")
     window.shutdown()
     return 0 if ok else 1
