@@ -272,8 +272,10 @@ class MainWindow(QtWidgets.QMainWindow):
             self, left: QtCore.Qt.DockWidgetArea = QtCore.Qt.DockWidgetArea.LeftDockWidgetArea,
             right: QtCore.Qt.DockWidgetArea = QtCore.Qt.DockWidgetArea.RightDockWidgetArea
     ) -> None:
-        """Rig over protocol on the left; run controls on the right with model and history
-        as tabs below them; every dock shown."""
+        """Rig (the live readings) over protocol on the left, manual control a tab beside the
+        protocol (so the readings stay in view while jogging); run controls on the right with
+        model and history as tabs below them; every dock shown. Every action fits a
+        1366×768 screen without scrolling (tests/test_gui_layout.py)."""
         d = self.docks
         for dock in d.values():
             dock.setFloating(False)
@@ -281,8 +283,8 @@ class MainWindow(QtWidgets.QMainWindow):
         self.addDockWidget(left, d["rig"])
         self.addDockWidget(left, d["protocol"])
         self.splitDockWidget(d["rig"], d["protocol"], QtCore.Qt.Orientation.Vertical)
-        self.tabifyDockWidget(d["rig"], d["manual"])
-        d["rig"].raise_()
+        self.tabifyDockWidget(d["protocol"], d["manual"])
+        d["protocol"].raise_()
         self.addDockWidget(right, d["run"])
         self.addDockWidget(right, d["model"])
         self.splitDockWidget(d["run"], d["model"], QtCore.Qt.Orientation.Vertical)
@@ -290,7 +292,7 @@ class MainWindow(QtWidgets.QMainWindow):
         d["model"].raise_()
         # the plots get the room: side docks as narrow as their forms allow
         self.resizeDocks([d["rig"], d["run"]], [400, 330], QtCore.Qt.Orientation.Horizontal)
-        self.resizeDocks([d["run"], d["model"]], [420, 300], QtCore.Qt.Orientation.Vertical)
+        self.resizeDocks([d["run"], d["model"]], [300, 430], QtCore.Qt.Orientation.Vertical)
 
     def _fit_screen(self) -> None:
         """Open at most at the available screen size (1600×1000 when it fits)."""

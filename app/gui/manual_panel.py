@@ -68,7 +68,9 @@ class ManualPanel(QtWidgets.QGroupBox):
             self.jog_step.setText("0.1 mm")
             jogs = QtWidgets.QHBoxLayout()
             self.jog_up = self._button("▲ up", lambda: self._jog(-1.0))
-            self.jog_down = self._button("▼ down (into the packing)", lambda: self._jog(1.0))
+            self.jog_up.setToolTip("one jog step up, away from the packing")
+            self.jog_down = self._button("▼ down", lambda: self._jog(1.0))
+            self.jog_down.setToolTip("one jog step down, into the packing")
             self.stop = self._button("Stop", lambda: self.command.emit("stop", "stage", None))
             self.reference = self._button("Reference",
                                           lambda: self.command.emit("reference", "stage", None))

@@ -82,11 +82,22 @@ class ModelPanel(QtWidgets.QGroupBox):
         self.preset_box.activated.connect(
             lambda i: self.presetChanged.emit(self.preset_box.itemData(i)))
         row.addWidget(self.preset_box, 1)
+        layout.addLayout(row)
+        # the actions first, so they stay in view on a small screen (tests/test_gui_layout.py)
+        actions = QtWidgets.QHBoxLayout()
+        self.fit_button = QtWidgets.QPushButton("Fit now")
+        self.fit_button.setToolTip("fit SDVES to the run shown (in a worker process)")
+        self.fit_button.clicked.connect(self.fitRequested.emit)
         self.file_button = QtWidgets.QPushButton("Fit file…")
         self.file_button.setToolTip("use the SDVES fit of a fit.json (softrig fit)")
         self.file_button.clicked.connect(self._choose_file)
-        row.addWidget(self.file_button)
-        layout.addLayout(row)
+        self.overlay_button = QtWidgets.QPushButton("Overlay")
+        self.overlay_button.setToolTip("overlay this parameter set on the run shown")
+        self.overlay_button.clicked.connect(self.overlayRequested.emit)
+        for button in (self.fit_button, self.file_button, self.overlay_button):
+            actions.addWidget(button)
+        actions.addStretch(1)
+        layout.addLayout(actions)
 
         self.source_label = QtWidgets.QLabel()
         self.source_label.setWordWrap(True)
@@ -116,15 +127,8 @@ class ModelPanel(QtWidgets.QGroupBox):
         self.table.setHorizontalScrollBarPolicy(QtCore.Qt.ScrollBarPolicy.ScrollBarAlwaysOff)
         header.setSectionResizeMode(QtWidgets.QHeaderView.ResizeMode.Stretch)
         self._fit_table_height()
-        layout.addWidget(self.table)
-
-        self.overlay_button = QtWidgets.QPushButton("Overlay this set on the run shown")
-        self.overlay_button.clicked.connect(self.overlayRequested.emit)
-        layout.addWidget(self.overlay_button)
 
         fit_row = QtWidgets.QHBoxLayout()
-        self.fit_button = QtWidgets.QPushButton("Fit now")
-        self.fit_button.clicked.connect(self.fitRequested.emit)
         self.auto_fit = QtWidgets.QCheckBox("refit every")
         self.auto_interval = QtWidgets.QSpinBox()
         self.auto_interval.setRange(5, 3600)
@@ -136,22 +140,24 @@ class ModelPanel(QtWidgets.QGroupBox):
                                    "across its Table II sets; a short run cannot determine "
                                    "them); u_c is always held: only c·u_c^(−b) is "
                                    "identifiable")
-        fit_row.addWidget(self.fit_button)
         fit_row.addWidget(self.hold_tau_w)
+        fit_row.addWidget(self.auto_fit)
+        fit_row.addWidget(self.auto_interval)
         fit_row.addStretch(1)
         layout.addLayout(fit_row)
-        auto_row = QtWidgets.QHBoxLayout()
-        auto_row.addWidget(self.auto_fit)
-        auto_row.addWidget(self.auto_interval)
-        auto_row.addStretch(1)
-        layout.addLayout(auto_row)
         self.fit_status = QtWidgets.QLabel()
         self.fit_status.setWordWrap(True)
-        self.fit_status.setMinimumHeight(4 * self.fit_status.fontMetrics().lineSpacing() + 4)
+        self.fit_status.setMinimumHeight(2 * self.fit_status.fontMetrics().lineSpacing() + 4)
         self.fit_status.setAlignment(QtCore.Qt.AlignmentFlag.AlignTop
                                      | QtCore.Qt.AlignmentFlag.AlignLeft)
         layout.addWidget(self.fit_status)
+        layout.addWidget(self.table)
 
+        # the parameters fitted over the run: shown once there are fits (the room is the
+        # table's before)
+        self.traces = QtWidgets.QWidget()
+        trace_layout = QtWidgets.QVBoxLayout(self.traces)
+        trace_layout.setContentsMargins(0, 0, 0, 0)
         trace_row = QtWidgets.QHBoxLayout()
         trace_row.addWidget(QtWidgets.QLabel("Fitted over the run"))
         self.trace_param = QtWidgets.QComboBox()
@@ -160,7 +166,7 @@ class ModelPanel(QtWidgets.QGroupBox):
         self.trace_param.currentIndexChanged.connect(lambda _i: self._draw_traces())
         trace_row.addWidget(self.trace_param)
         trace_row.addStretch(1)
-        layout.addLayout(trace_row)
+        trace_layout.addLayout(trace_row)
         self.trace_plot = pg.PlotWidget()
         self.trace_plot.setMinimumHeight(120)
         self.trace_plot.setLabel("bottom", "data up to (s)")
@@ -168,7 +174,9 @@ class ModelPanel(QtWidgets.QGroupBox):
         self._trace_bars = pg.ErrorBarItem()
         self._set_trace_bars(np.zeros(0), np.zeros(0), np.zeros(0))
         self.trace_plot.addItem(self._trace_bars)
-        layout.addWidget(self.trace_plot)
+        trace_layout.addWidget(self.trace_plot)
+        self.traces.hide()
+        layout.addWidget(self.traces)
         #: (time of the last sample fitted in s, params dict SI, stderr dict SI) per fit
         self.fit_points: list[tuple[float, dict, dict]] = []
         self._fits_of: Path | None = None
@@ -362,6 +370,7 @@ class ModelPanel(QtWidgets.QGroupBox):
         v, e = v * factor, np.nan_to_num(e * factor)
         self._trace_curve.setData(t, v)
         self._set_trace_bars(t, v, 2 * e)
+        self.traces.setVisible(bool(self.fit_points))
         run = f" — run {self._fits_of.name}" if self._fits_of is not None else ""
         unit = {n: u for n, _, u, _ in PARAM_ROWS}[name]
         self.trace_plot.setLabel("left", f"{self.trace_param.currentText()} ± 1σ"

@@ -759,6 +759,10 @@ class LivePlots(QtWidgets.QWidget):
         raise KeyError(f"no curve {label!r} in plot {panel!r}")
 
 
+#: px: the protocol preview's least (and preferred) height; it grows into the room left
+PREVIEW_MIN_HEIGHT = 130
+
+
 class PreviewPlot(pg.GraphicsLayoutWidget):
     """The protocol preview: the setpoint and the predicted response, sharing time.
 
@@ -769,10 +773,13 @@ class PreviewPlot(pg.GraphicsLayoutWidget):
     def __init__(self, parent=None):
         super().__init__(parent=parent)
         self.setBackground("w")
-        self.setMinimumHeight(220)
+        self.setMinimumHeight(PREVIEW_MIN_HEIGHT)
         self.top = self.addPlot(row=0, col=0)
         self.bottom = self.addPlot(row=1, col=0)
         self.bottom.setXLink(self.top)
+        self.top.hideAxis("bottom")            # the plots share their time axis
+        self.ci.layout.setSpacing(0)
+        self.ci.setContentsMargins(0, 2, 4, 0)
         self.top.showGrid(x=True, y=True, alpha=0.25)
         self.bottom.showGrid(x=True, y=True, alpha=0.25)
         label_axis(self.bottom, "bottom", "time (s)")
@@ -787,8 +794,16 @@ class PreviewPlot(pg.GraphicsLayoutWidget):
             _configure_curve(c)
         #: cursor readout: time, setpoint and prediction under the mouse
         self.readout = self.addLabel("", row=2, col=0, justify="left", size="8pt")
+        #: what the two plots show (the readout's text while the mouse is elsewhere): the
+        #: axes carry only symbols, the preview being small
+        self.legend = ""
         self._units = ("", "")
         self.scene().sigMouseMoved.connect(self._mouse_moved)
+
+    def sizeHint(self) -> QtCore.QSize:
+        """Small by default: the form around the preview never scrolls for its sake (it
+        grows into the room the dock has)."""
+        return QtCore.QSize(300, PREVIEW_MIN_HEIGHT)
 
     def readout_at(self, t: float) -> str:
         """The readout at ``t`` s of the plan: the setpoint and the prediction there (linear
@@ -810,23 +825,25 @@ class PreviewPlot(pg.GraphicsLayoutWidget):
         for plot in (self.top, self.bottom):
             if plot.sceneBoundingRect().contains(pos):
                 t = float(plot.getViewBox().mapSceneToView(pos).x())
-                self.readout.setText(self.readout_at(t))
+                self.readout.setText(self.readout_at(t) or self.legend)
                 return
+        self.readout.setText(self.legend)
 
     def clear_preview(self) -> None:
         """Remove the setpoint, the prediction and the limit line."""
         self.setpoint_curve.setData([], [])
         self.response_curve.setData([], [])
         self.limit_line.hide()
+        self.legend = ""
         self.readout.setText("")
 
     def show_setpoint(self, t: np.ndarray, setpoint: np.ndarray, control: str) -> None:
         """Draw the planned setpoint (strain or Pa, SI) against time."""
         if control == "strain":
-            label_axis(self.top, "left", "setpoint strain (%)")
+            label_axis(self.top, "left", "ε (%)")
             self.setpoint_curve.setData(t, setpoint * 100.0)
         else:
-            label_axis(self.top, "left", "setpoint pressure", "Pa")
+            label_axis(self.top, "left", "p", "Pa")
             self.setpoint_curve.setData(t, setpoint)
         self._units = ("%" if control == "strain" else "Pa", self._units[1])
         self.top.enableAutoRange()
@@ -837,11 +854,15 @@ class PreviewPlot(pg.GraphicsLayoutWidget):
         in the same SI unit draws the rig's safety limit."""
         if control == "strain":
             scale = 1.0
-            label_axis(self.bottom, "left", "predicted force", "N")
+            label_axis(self.bottom, "left", "F", "N")
         else:
             scale = 100.0
-            label_axis(self.bottom, "left", "predicted strain (%)")
+            label_axis(self.bottom, "left", "ε (%)")
         self._units = (self._units[0], "N" if control == "strain" else "%")
+        self.legend = (f"above: the setpoint {'strain ε' if control == 'strain' else 'pressure p'}"
+                       f"; below: the predicted {'force F' if control == 'strain' else 'strain ε'}"
+                       f" (SDVES)")
+        self.readout.setText(self.legend)
         if response is None or t is None:
             self.response_curve.setData([], [])
         else:

@@ -147,11 +147,16 @@ class ProtocolPanel(QtWidgets.QGroupBox):
         self._dry_tag = 0
 
         layout = QtWidgets.QVBoxLayout(self)
+        layout.setSpacing(4)
         top = QtWidgets.QHBoxLayout()
         self.chooser = QtWidgets.QComboBox()
         for item in protocols.list_standard():
             self.chooser.addItem(item["title"].replace("Protocol ", "P", 1), item["name"])
         self.chooser.activated.connect(self._chosen)
+        # as narrow as a short title needs (the long ones elide; the list shows them whole)
+        self.chooser.setSizeAdjustPolicy(
+            QtWidgets.QComboBox.SizeAdjustPolicy.AdjustToMinimumContentsLengthWithIcon)
+        self.chooser.setMinimumContentsLength(16)
         self.open_button = QtWidgets.QPushButton("Open file…")
         self.open_button.clicked.connect(self._open_dialog)
         top.addWidget(self.chooser, 1)
@@ -169,15 +174,8 @@ class ProtocolPanel(QtWidgets.QGroupBox):
         self.message.setWordWrap(True)
         self.message.setStyleSheet(_ERROR_STYLE)
         layout.addWidget(self.message)
-        self.preview = PreviewPlot()
-        layout.addWidget(self.preview, 1)
-        self.prediction_label = QtWidgets.QLabel()
-        self.prediction_label.setWordWrap(True)
-        layout.addWidget(self.prediction_label)
-        self.warnings_label = QtWidgets.QLabel()
-        self.warnings_label.setWordWrap(True)
-        self.warnings_label.setStyleSheet(_WARN_STYLE)
-        layout.addWidget(self.warnings_label)
+        # the action and what the twin predicts above the preview, which takes the room
+        # that is left (on a small screen the action stays in view)
         dry = QtWidgets.QHBoxLayout()
         self.dry_button = QtWidgets.QPushButton("Dry run on simulated twin")
         self.dry_button.setToolTip("run the protocol on the rig's simulated twin in virtual "
@@ -188,6 +186,16 @@ class ProtocolPanel(QtWidgets.QGroupBox):
         dry.addWidget(self.dry_button)
         dry.addWidget(self.dry_label, 1)
         layout.addLayout(dry)
+        self.prediction_label = QtWidgets.QLabel()
+        self.prediction_label.setWordWrap(True)
+        layout.addWidget(self.prediction_label)
+        self.warnings_label = QtWidgets.QLabel()
+        self.warnings_label.setWordWrap(True)
+        self.warnings_label.setStyleSheet(_WARN_STYLE)
+        self.warnings_label.hide()
+        layout.addWidget(self.warnings_label)
+        self.preview = PreviewPlot()
+        layout.addWidget(self.preview, 1)
 
         self._debounce = QtCore.QTimer(self)
         self._debounce.setSingleShot(True)
@@ -336,6 +344,7 @@ class ProtocolPanel(QtWidgets.QGroupBox):
             self.preview.clear_preview()
             self.prediction_label.clear()
             self.warnings_label.clear()
+            self.warnings_label.hide()
         self._schedule_preview()
         self.changed.emit()
 
@@ -415,7 +424,7 @@ class ProtocolPanel(QtWidgets.QGroupBox):
             extra = (f", peak {fmt_value(proto.peak, 'kPa', 4)}, camera "
                      f"{proto.frame_rate:.3g} Hz")
         self.description.setText(
-            f"<b>{proto.title}</b><br>{proto.control} control ({roles}); "
+            f"<b>{proto.title}</b> — {proto.control} control ({roles}); "
             f"{len(proto.steps)} steps, {fmt_duration(proto.duration)} of rig time{extra}")
 
     # ------------------------------------------------------------------ preview
@@ -503,6 +512,7 @@ class ProtocolPanel(QtWidgets.QGroupBox):
         warnings = prediction_warnings(pred, proto, self.rig.limits if self.rig else
                                        SafetyLimits())
         self.warnings_label.setText("\n".join(f"⚠ {w}" for w in warnings))
+        self.warnings_label.setVisible(bool(warnings))
         self._no_prediction()               # in: Start may go (and checks it)
 
     def _dry_done(self, result: DryRunResult | BaseException) -> None:

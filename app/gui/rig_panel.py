@@ -166,8 +166,8 @@ class RigPanel(QtWidgets.QGroupBox):
         clock = ("virtual clock (simulated time)" if isinstance(rig.clock, VirtualClock)
                  else "wall clock")
         kind = "simulated rig" if rig.simulated else "hardware rig"
-        self.summary.setText(f"<b>{rig.name}</b> — {kind}, {clock}<br>"
-                             f"<small>{Path(rig.source).name}</small>")
+        self.summary.setText(f"<b>{rig.name}</b> <small>({Path(rig.source).name})</small> — "
+                             f"{kind}, {clock}")
         self.summary.setToolTip(rig.source)
         index = self.selector.findData(rig.source)
         if index < 0:

@@ -81,13 +81,13 @@ class RunPanel(QtWidgets.QGroupBox):
         self.operator = QtWidgets.QLineEdit()
         self.operator.setPlaceholderText("operator")
         self.operator.setToolTip("who runs the experiment: saved in the run's metadata.json")
-        notes_row.addWidget(self.sample, 1)
-        notes_row.addWidget(self.operator, 1)
-        layout.addLayout(notes_row)
         self.notes = QtWidgets.QLineEdit()
         self.notes.setPlaceholderText("notes")
         self.notes.setToolTip("free notes about this run: saved in the run's metadata.json")
-        layout.addWidget(self.notes)
+        notes_row.addWidget(self.sample, 1)
+        notes_row.addWidget(self.operator, 1)
+        notes_row.addWidget(self.notes, 1)
+        layout.addLayout(notes_row)
 
         # long texts (a trip's reason, a fault) are elided or wrapped, whole in the tooltip:
         # no message can widen the dock
@@ -116,13 +116,14 @@ class RunPanel(QtWidgets.QGroupBox):
         self.summary.setObjectName("run_summary")
         self.summary.setReadOnly(True)
         self.summary.setLineWrapMode(QtWidgets.QPlainTextEdit.LineWrapMode.WidgetWidth)
+        self.summary.setMinimumHeight(40)      # shares the room with the log (1366×768)
         self.summary.setMaximumHeight(150)
         self.summary.hide()
         layout.addWidget(self.summary)
         self.log = QtWidgets.QPlainTextEdit()
         self.log.setReadOnly(True)
         self.log.setMaximumBlockCount(2000)
-        self.log.setMinimumHeight(80)
+        self.log.setMinimumHeight(40)
         layout.addWidget(self.log, 1)
 
         self.paused = False
