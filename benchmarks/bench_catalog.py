@@ -12,7 +12,7 @@ which ``tests/test_catalog.py`` checks the searches against.
 Figures (wall time, best of ``--repeat``):
 
     walk       the baseline: every folder listed and its metadata.json parsed (what a scan of
-               the folders costs, e.g. the GUI history's scan_runs)
+               the folders costs)
     build      Catalog.rebuild (``softrig runs reindex``): every folder read with open_run,
                its fits and notes, written to SQLite
     sync       Catalog.sync with nothing changed (what each ``softrig runs list`` adds)

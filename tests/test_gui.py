@@ -436,7 +436,7 @@ def test_history_rerun_overlay_and_fit(qtbot, open_window):
     result = run_short_p1(qtbot, w, hold="100 s")
     assert result.status == "completed"
     folder = str(result.folder)
-    assert w.history_panel.runs.count() == 1
+    assert w.history_panel.folders() == [folder]
 
     # history: open the folder, its plots come from the file once, then from memory
     w.set_rig("sim-2d")                         # another rig: the plots switch layouts
@@ -444,7 +444,7 @@ def test_history_rerun_overlay_and_fit(qtbot, open_window):
     w.open_run(folder)
     qtbot.waitUntil(lambda: w.history_panel.shown == folder, timeout=60000)
     current = w.history_panel.runs.currentItem()       # the highlighted row is that run
-    assert current.data(QtCore.Qt.ItemDataRole.UserRole) == folder
+    assert current.data(0, QtCore.Qt.ItemDataRole.UserRole) == folder
     assert w.plots.control == "strain" and len(w.store) == len(read_run(folder)["time"])
     assert "completed" in w.history_panel.info.toPlainText()
     assert len(w.plots.curve_data("force", "measured")[0]) > 100
@@ -760,35 +760,40 @@ def test_log_follows_new_lines_unless_scrolled_up(qtbot):
 
 
 def test_history_is_scanned_at_launch_with_status_and_reason(qtbot, tmp_path):
-    import json
-
-    from app.gui.history_panel import scan_runs
+    """The history lists what the run catalog finds in the runs folder, newest first: each
+    run's status and reason, a damaged folder as damaged, a foreign one not at all."""
+    from app.gui.history_panel import HISTORY_COLUMNS
+    from benchmarks.bench_catalog import make_tree
 
     runs = tmp_path / "runs"
-    cases = [("20261201-100000-p1", "completed", ""), ("20261201-110000-p2", "aborted",
-             "limit tripped: force 2.1 N > limit 2 N"), ("20261201-120000-p3", "running", ""),
-             ("20261201-130000-p4", "failed", "device error: ConnectionLost")]
-    for name, status, reason in cases:
-        (runs / name).mkdir(parents=True)
-        (runs / name / "metadata.json").write_text(json.dumps(
-            {"protocol": {"name": name[-2:]}, "status": status, "reason": reason,
-             "started_at": name[:15]}))
-    (runs / "20261201-140000-p5").mkdir()
-    (runs / "20261201-140000-p5" / "metadata.json").write_text("{not json")
-    (runs / "not-a-run").mkdir()
-    entries = scan_runs(runs)
-    assert [e.status for e in entries] == ["unreadable", "failed", "running", "aborted",
-                                           "completed"]
-    assert "never finished" in entries[2].reason and "metadata.json" in entries[0].reason
+    truth = make_tree(runs, 60)          # entries 7 and 57 "running", 50 damaged
     w = MainWindow(rig="sim-3d", seed=1, runs_dir=runs, auto_connect=False,
                    settings=temp_settings(tmp_path))
     qtbot.addWidget(w)
+    hp = w.history_panel
+    keys = list(HISTORY_COLUMNS)
     try:
-        qtbot.waitUntil(lambda: w.history_panel.runs.count() == 5, timeout=10000)
-        rows = [w.history_panel.runs.item(i).text() for i in range(5)]
-        assert rows[1].startswith("failed p4 (device error: ConnectionLost)")
-        assert rows[3].startswith("aborted p2 (limit tripped")
-        assert rows[4].startswith("completed p1")
+        qtbot.waitUntil(lambda: hp.runs.topLevelItemCount() == 60, timeout=20000)
+        listed = [Path(f).name for f in hp.folders()]
+        by_name = {t["name"]: t for t in truth}
+        # newest first (the names begin with the start time); no start time: last
+        assert listed == (sorted((t["name"] for t in truth if t["kind"] == "run"),
+                                 reverse=True)
+                          + [t["name"] for t in truth if t["kind"] == "damaged"])
+        rows = {Path(hp.runs.topLevelItem(i).data(0, QtCore.Qt.ItemDataRole.UserRole)).name:
+                hp.runs.topLevelItem(i) for i in range(60)}
+        for name, item in rows.items():
+            t = by_name[name]
+            status = item.text(keys.index("status"))
+            reason = item.text(keys.index("reason"))
+            if t["kind"] == "damaged":
+                assert status == "damaged"
+            else:
+                assert status == t["status"] and item.text(keys.index("sample")) == t["sample"]
+            if t.get("status") == "running":
+                assert "cut off" in reason
+            elif t.get("status") in ("aborted", "failed"):
+                assert reason == "limit tripped: synthetic"
     finally:
         w.shutdown()
 
@@ -1030,9 +1035,9 @@ def test_overlay_of_several_runs(qtbot, open_window):
         w.run_panel.start_button.click()
         folders.append(str(wait_finished(qtbot, w).folder))
     hp = w.history_panel
-    for i in range(hp.runs.count()):                # select the two earlier runs
-        item = hp.runs.item(i)
-        item.setSelected(item.data(QtCore.Qt.ItemDataRole.UserRole) in folders[:2])
+    for i in range(hp.runs.topLevelItemCount()):    # select the two earlier runs
+        item = hp.runs.topLevelItem(i)
+        item.setSelected(item.data(0, QtCore.Qt.ItemDataRole.UserRole) in folders[:2])
     assert sorted(hp.selected_folders()) == sorted(folders[:2])
     hp.overlay_button.click()
     qtbot.waitUntil(lambda: len(w.plots.overlays) == 2, timeout=60000)

@@ -1,62 +1,75 @@
-"""Run history: the runs folder scanned at launch (each run with its status and reason),
-the runs of this session, any other run folder opened; a run's metadata; the main window
-plots it and can re-run its protocol."""
+"""Run history: the runs the run catalog lists for the runs folder (scanned at launch and
+after each run), the runs of this session, any other run folder opened — in columns the user
+sorts (a click on a header) and shows or hides (the header's context menu); the selected
+run's summary from the catalog; the main window plots a run and can re-run its protocol."""
 from __future__ import annotations
 
-import json
-from dataclasses import dataclass
+import math
+from collections.abc import Mapping
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 from PyQt6 import QtCore, QtGui, QtWidgets
 
+from ..services.catalog import row_summary
 from .dialogs import choose_path
+from .formatting import fmt_duration, fmt_value
 from .widgets import ERROR_COLOUR, OK_COLOUR, WARN_COLOUR
 
 if TYPE_CHECKING:
     from rundata.recorder import RunData
 
-__all__ = ["HistoryPanel", "describe_run", "RunEntry", "scan_runs"]
+__all__ = ["HistoryPanel", "describe_run", "HISTORY_COLUMNS"]
 
 _STATUS_COLOUR = {"completed": OK_COLOUR, "aborted": WARN_COLOUR, "failed": ERROR_COLOUR,
-                  "running": ERROR_COLOUR, "unreadable": ERROR_COLOUR}
+                  "running": ERROR_COLOUR, "damaged": ERROR_COLOUR}
+
+#: the history's columns: key → header; the keys are the run catalog's columns
+#: (:data:`app.services.catalog.COLUMNS`) but ``run``, the run folder's name
+HISTORY_COLUMNS: dict[str, str] = {
+    "status": "status", "protocol": "protocol", "started_at": "started", "sample": "sample",
+    "operator": "operator", "duration": "duration", "peak": "peak", "reason": "reason",
+    "run": "run folder"}
+_KEYS = list(HISTORY_COLUMNS)
+#: the item data role holding a cell's sort key (a float or a lower-case text)
+SORT_ROLE = QtCore.Qt.ItemDataRole.UserRole + 1
+_FOLDER_ROLE = QtCore.Qt.ItemDataRole.UserRole
+#: the item data role holding the row's values (catalog column → value)
+_ROW_ROLE = QtCore.Qt.ItemDataRole.UserRole + 2
 
 
-@dataclass(frozen=True)
-class RunEntry:
-    """One run folder as the history lists it (from its metadata.json only)."""
+def _cells(folder: str, row: Mapping[str, Any]) -> list[tuple[str, str | float]]:
+    """(text, sort key) of each column of :data:`HISTORY_COLUMNS` for a catalog row (keys
+    it lacks are empty). Without a start time a run not yet in the catalog (no ``kind``)
+    sorts as the newest, a catalog row (a damaged folder) as the oldest."""
+    unit = "%" if row.get("quantity") == "strain" else "N"
+    peak, duration, started = row.get("peak"), row.get("duration"), row.get("started")
+    texts = {"status": row.get("status") or "?", "protocol": row.get("protocol") or "?",
+             "started_at": row.get("started_at") or "", "sample": row.get("sample") or "",
+             "operator": row.get("operator") or "", "reason": row.get("reason") or (
+                 "still running, or cut off (the program stopped during it)"
+                 if row.get("status") == "running" else ""),
+             "duration": fmt_duration(duration) if duration is not None else "",
+             "peak": fmt_value(peak, unit, 4) if peak is not None else "",
+             "run": Path(folder).name}
+    keys: dict[str, str | float] = {
+        "duration": -math.inf if duration is None else float(duration),
+        "peak": -math.inf if peak is None else float(peak),
+        "started_at": float(started) if started is not None
+        else math.inf if row.get("kind") is None else -math.inf}
+    return [(texts[k], keys.get(k, texts[k].lower())) for k in _KEYS]
 
-    folder: str
-    protocol: str
-    status: str
-    reason: str
-    started: str
 
+class _RunItem(QtWidgets.QTreeWidgetItem):
+    """A history row sorted by its cells' sort keys (numbers as numbers)."""
 
-def scan_runs(folder: str | Path) -> list[RunEntry]:
-    """The run folders directly inside ``folder`` (those with a metadata.json), newest
-    first (a run folder's name begins with its start time). A run whose status is still
-    "running" was cut off (the program stopped before the run ended; it keeps the recorded
-    status "running"); a metadata.json that cannot be read is listed as "unreadable" with
-    the reason. A missing ``folder`` gives an empty list."""
-    root = Path(folder)
-    if not root.is_dir():
-        return []
-    out = []
-    for meta_path in root.glob("*/metadata.json"):
-        try:
-            meta = json.loads(meta_path.read_text())
-            status, reason = str(meta.get("status", "?")), str(meta.get("reason") or "")
-            if status == "running":
-                reason = reason or "the run never finished (the program stopped during it)"
-            out.append(RunEntry(str(meta_path.parent),
-                                str(meta.get("protocol", {}).get("name", "?")), status, reason,
-                                str(meta.get("started_at", ""))))
-        except (OSError, ValueError, AttributeError) as exc:
-            out.append(RunEntry(str(meta_path.parent), "?", "unreadable",
-                                f"metadata.json: {exc}", ""))
-    out.sort(key=lambda e: Path(e.folder).name, reverse=True)  # names begin with the time
-    return out
+    def __lt__(self, other: QtWidgets.QTreeWidgetItem) -> bool:
+        tree = self.treeWidget()
+        column = tree.sortColumn() if tree is not None else 0
+        mine, theirs = self.data(column, SORT_ROLE), other.data(column, SORT_ROLE)
+        if isinstance(mine, float) and isinstance(theirs, float):
+            return mine < theirs
+        return str(mine) < str(theirs)
 
 
 def describe_run(run: RunData) -> str:
@@ -123,13 +136,29 @@ class HistoryPanel(QtWidgets.QGroupBox):
             lambda: self.searchRequested.emit(self.search.text().strip()))
         self.search.textChanged.connect(lambda _t: self._search_timer.start())
         layout.addWidget(self.search)
-        self.runs = QtWidgets.QListWidget()
+        self.runs = QtWidgets.QTreeWidget()
+        self.runs.setRootIsDecorated(False)
+        self.runs.setUniformRowHeights(True)
+        self.runs.setColumnCount(len(_KEYS))
+        self.runs.setHeaderLabels(list(HISTORY_COLUMNS.values()))
         self.runs.setSelectionMode(QtWidgets.QAbstractItemView.SelectionMode.ExtendedSelection)
+        self.runs.setSortingEnabled(True)
+        self.runs.sortByColumn(_KEYS.index("started_at"), QtCore.Qt.SortOrder.DescendingOrder)
+        header = self.runs.header()
+        assert header is not None                 # a tree widget always has one
+        header.setSectionsMovable(True)
+        header.setToolTip("click: sort by this column (again: the other way); right-click: "
+                          "show or hide columns")
+        header.setContextMenuPolicy(QtCore.Qt.ContextMenuPolicy.CustomContextMenu)
+        header.customContextMenuRequested.connect(self._column_menu)
+        #: the header's show/hide menu while it is open (a popup: nothing waits on it)
+        self.column_menu: QtWidgets.QMenu | None = None
         self.runs.currentItemChanged.connect(self._show_summary)
-        #: folder → the catalog's summary of it (from the last search)
+        #: folder → the catalog's summary of it (from the last scan or search)
         self.summaries: dict[str, str] = {}
-        self.runs.itemActivated.connect(lambda item: self.openRequested.emit(item.data(
-            QtCore.Qt.ItemDataRole.UserRole)))
+        self._items: dict[str, QtWidgets.QTreeWidgetItem] = {}   # resolved folder → row
+        self.runs.itemActivated.connect(
+            lambda item, _column: self.openRequested.emit(item.data(0, _FOLDER_ROLE)))
         layout.addWidget(self.runs, 1)
         self.info = QtWidgets.QPlainTextEdit()
         self.info.setReadOnly(True)
@@ -139,43 +168,106 @@ class HistoryPanel(QtWidgets.QGroupBox):
         #: where "Open run folder…" starts (the main window's runs folder)
         self.runs_dir = "runs"
 
-    def list_runs(self, entries: list[RunEntry]) -> None:
-        """Show the runs found in the runs folder (newest first, as :func:`scan_runs` gives
-        them) below any already listed."""
-        for entry in entries:
-            self.add_run(entry.folder, entry.status, entry.protocol, entry.reason, newest=False)
+    # ------------------------------------------------------------------ columns
+    def column_visible(self, key: str) -> bool:
+        """True when column ``key`` (of :data:`HISTORY_COLUMNS`) is shown."""
+        return not self.runs.isColumnHidden(_KEYS.index(key))
 
-    def add_run(self, folder: str, status: str, label: str, reason: str = "",
-                newest: bool = True) -> QtWidgets.QListWidgetItem:
-        """List a run (on top when ``newest``); an already listed folder is updated in
-        place. The row shows the status and its reason (in full in the tooltip)."""
-        folder = str(folder)
-        row = 0
-        for i in range(self.runs.count()):
-            if self._folder_at(i) == folder:
-                self.runs.takeItem(i)
-                row = i
-                break
-        else:
-            row = 0 if newest else self.runs.count()
-        why = f" ({reason})" if reason else ""
-        short = why if len(why) <= 60 else why[:57] + "…)"
-        item = QtWidgets.QListWidgetItem(f"{status} {label}{short}  —  {Path(folder).name}")
-        item.setToolTip(f"{folder}\n{status}{why}")
-        item.setData(QtCore.Qt.ItemDataRole.UserRole, folder)
-        item.setForeground(QtGui.QColor(_STATUS_COLOUR.get(status, "black")))
-        self.runs.insertItem(row, item)
+    def set_column_visible(self, key: str, visible: bool) -> None:
+        """Show or hide column ``key``; the last column shown stays (KeyError: no such
+        column)."""
+        if key not in HISTORY_COLUMNS:
+            raise KeyError(f"no history column {key!r}; columns: {', '.join(_KEYS)}")
+        if not visible and [k for k in _KEYS if self.column_visible(k)] == [key]:
+            return
+        self.runs.setColumnHidden(_KEYS.index(key), not visible)
+
+    def sort_by(self, key: str, descending: bool = False) -> None:
+        """Sort the rows by column ``key`` (as a click on its header does)."""
+        order = (QtCore.Qt.SortOrder.DescendingOrder if descending
+                 else QtCore.Qt.SortOrder.AscendingOrder)
+        self.runs.sortByColumn(_KEYS.index(key), order)
+
+    def saved_columns(self) -> QtCore.QByteArray:
+        """The columns' order, widths, shown/hidden and sort (for the window's settings)."""
+        header = self.runs.header()
+        return header.saveState() if header is not None else QtCore.QByteArray()
+
+    def restore_columns(self, state: QtCore.QByteArray) -> None:
+        """Columns as :meth:`saved_columns` gave them (a state that does not fit: ignored)."""
+        header = self.runs.header()
+        if header is not None:
+            header.restoreState(state)
+
+    def _column_menu(self, pos: QtCore.QPoint) -> None:
+        """The header's context menu: one check box per column (a popup, not modal)."""
+        menu = QtWidgets.QMenu(self)
+        for key, title in HISTORY_COLUMNS.items():
+            action = menu.addAction(title)
+            assert action is not None            # addAction always makes one
+            action.setCheckable(True)
+            action.setChecked(self.column_visible(key))
+            action.toggled.connect(lambda on, k=key: self.set_column_visible(k, on))
+        self.column_menu = menu
+        header = self.runs.header()
+        menu.popup(header.mapToGlobal(pos) if header is not None else QtGui.QCursor.pos())
+
+    # ------------------------------------------------------------------ rows
+    def list_runs(self, rows: list[dict[str, Any]]) -> None:
+        """Show the runs the catalog lists (:func:`app.services.catalog.list_runs`: rows
+        with their ``folder``); a run already listed is updated in place."""
+        for row in rows:
+            self._put(row["folder"], row)
+            self.summaries[_key(row["folder"])] = row_summary(row)
+
+    def add_run(self, folder: str, status: str, protocol: str, reason: str = ""
+                ) -> QtWidgets.QTreeWidgetItem:
+        """List a run of this session or a folder opened (its other columns as the catalog
+        last listed them); an already listed folder is updated in place."""
+        return self._put(str(folder), {"status": status, "protocol": protocol,
+                                       "reason": reason}, keep=True)
+
+    def _put(self, folder: str, row: Mapping[str, Any], keep: bool = False
+             ) -> QtWidgets.QTreeWidgetItem:
+        """The row of ``folder`` set from ``row`` (``keep``: cells ``row`` lacks keep their
+        values), made when it is not listed yet."""
+        item = self._item_of(folder)
+        if item is None:
+            item = _RunItem()
+            item.setData(0, _FOLDER_ROLE, folder)
+            self.runs.addTopLevelItem(item)
+            self._items[_key(folder)] = item
+        elif keep:
+            old = item.data(0, _ROW_ROLE) or {}
+            row = {**old, **{k: v for k, v in row.items() if v}}
+        item.setData(0, _ROW_ROLE, dict(row))
+        for column, (text, key) in enumerate(_cells(folder, row)):
+            item.setText(column, text)
+            item.setData(column, SORT_ROLE, key)
+        status, reason = str(row.get("status") or "?"), str(row.get("reason") or "")
+        item.setToolTip(0, f"{folder}\n{status}" + (f" ({reason})" if reason else ""))
+        colour = QtGui.QColor(_STATUS_COLOUR.get(status, "black"))
+        for column in range(len(_KEYS)):
+            item.setForeground(column, colour)
         return item
+
+    def _item_of(self, folder: str) -> QtWidgets.QTreeWidgetItem | None:
+        """The row listing ``folder`` (None: not listed)."""
+        return self._items.get(_key(folder))
+
+    def folders(self, shown_only: bool = True) -> list[str]:
+        """The folders listed, top to bottom (``shown_only``: those the search keeps)."""
+        out = []
+        for i in range(self.runs.topLevelItemCount()):
+            item = self.runs.topLevelItem(i)
+            if item is not None and not (shown_only and item.isHidden()):
+                out.append(str(item.data(0, _FOLDER_ROLE)))
+        return out
 
     def selected_folders(self) -> list[str]:
         """The folders of the selected rows, top to bottom."""
-        rows = sorted(self.runs.row(item) for item in self.runs.selectedItems())
-        return [folder for r in rows if (folder := self._folder_at(r)) is not None]
-
-    def _folder_at(self, row: int) -> str | None:
-        """The run folder listed on ``row`` (None: no such row)."""
-        item = self.runs.item(row)
-        return None if item is None else item.data(QtCore.Qt.ItemDataRole.UserRole)
+        items = sorted(self.runs.selectedItems(), key=self.runs.indexOfTopLevelItem)
+        return [str(item.data(0, _FOLDER_ROLE)) for item in items]
 
     def set_running(self, running: bool) -> None:
         """During a run no folder is opened and no protocol re-loaded."""
@@ -196,21 +288,19 @@ class HistoryPanel(QtWidgets.QGroupBox):
         """Show only the listed runs the search ``found`` ((folder, summary) pairs from
         :func:`app.services.catalog.search_runs`), all of them for None; the summaries are
         shown when a row is selected."""
-        keep = None if found is None else {str(Path(f).resolve()) for f, _ in found}
-        self.summaries = {str(Path(f).resolve()): text for f, text in found or []}
-        for i in range(self.runs.count()):
-            item = self.runs.item(i)
-            if item is None:
-                continue
-            folder = str(Path(item.data(QtCore.Qt.ItemDataRole.UserRole)).resolve())
-            item.setHidden(keep is not None and folder not in keep)
+        keep = None if found is None else {_key(f) for f, _ in found}
+        self.summaries.update({_key(f): text for f, text in found or []})
+        for i in range(self.runs.topLevelItemCount()):
+            item = self.runs.topLevelItem(i)
+            if item is not None:
+                item.setHidden(keep is not None and _key(item.data(0, _FOLDER_ROLE))
+                               not in keep)
 
-    def _show_summary(self, item: QtWidgets.QListWidgetItem | None,
-                      _previous: QtWidgets.QListWidgetItem | None = None) -> None:
+    def _show_summary(self, item: QtWidgets.QTreeWidgetItem | None,
+                      _previous: QtWidgets.QTreeWidgetItem | None = None) -> None:
         if item is None:
             return
-        text = self.summaries.get(str(Path(item.data(QtCore.Qt.ItemDataRole.UserRole))
-                                      .resolve()))
+        text = self.summaries.get(_key(item.data(0, _FOLDER_ROLE)))
         if text:
             self.info.setPlainText(text)
 
@@ -221,3 +311,8 @@ class HistoryPanel(QtWidgets.QGroupBox):
     def _rerun(self) -> None:
         if self.shown:
             self.rerunRequested.emit(self.shown)
+
+
+def _key(folder: str | Path) -> str:
+    """A run folder as the summaries are keyed (its resolved path)."""
+    return str(Path(folder).resolve())

@@ -46,7 +46,7 @@ from .buffers import ColumnStore
 from .dialogs import OPEN_DIALOGS, ask, choose_path, notify
 from .export import FIGURE_FORMATS, export_csv, read_runs, save_figure, write_run_png
 from .fit_text import display_rms
-from .history_panel import HistoryPanel, scan_runs
+from .history_panel import HistoryPanel
 from .manual_panel import ManualPanel
 from .model_panel import ModelPanel, live_fit_settings
 from .plots import FIT_COLUMNS, LivePlots, derived_columns
@@ -355,6 +355,9 @@ class MainWindow(QtWidgets.QMainWindow):
             if (self.protocol_panel.protocol is None and proto is not None
                     and self.rig is not None):
                 self.protocol_panel.set_rig(self.rig)  # not runnable here: the rig's choice
+        columns = st.value("history_columns")
+        if columns is not None:
+            self.history_panel.restore_columns(columns)
         for key in ("sample", "operator"):
             value = st.value(key)
             if isinstance(value, str):
@@ -372,6 +375,7 @@ class MainWindow(QtWidgets.QMainWindow):
         data = self.protocol_panel.chooser.currentData()
         if isinstance(data, str) and not data.startswith("external:"):
             st.setValue("protocol", data)
+        st.setValue("history_columns", self.history_panel.saved_columns())
         st.setValue("sample", self.run_panel.sample.text())
         st.setValue("operator", self.run_panel.operator.text())
         st.sync()
@@ -862,6 +866,7 @@ class MainWindow(QtWidgets.QMainWindow):
                                            result.reason)
                 # run.png beside the data, as `softrig run` writes it
                 self.tasks.submit("runpng", write_run_png, str(result.folder), process=True)
+                self.scan_history()               # the run's catalog columns (peak, …)
             if not self._close_pending:
                 name = controller.protocol.name if controller else "the run"
                 why = f"\n{result.reason}" if result.reason else ""
@@ -1046,8 +1051,11 @@ class MainWindow(QtWidgets.QMainWindow):
 
     # ------------------------------------------------------------------ history
     def scan_history(self) -> None:
-        """List the run folders of the runs folder (in the background)."""
-        self.tasks.submit("scan", scan_runs, self.run_panel.out_dir.text() or "runs")
+        """List the runs the run catalog of the runs folder holds (brought up to date, in
+        the background)."""
+        from app.services.catalog import list_runs
+
+        self.tasks.submit("scan", list_runs, self.run_panel.out_dir.text() or "runs")
 
     def search_history(self, text: str) -> None:
         """Filter the history by a search of the run catalog (in the background)."""

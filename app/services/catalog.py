@@ -34,7 +34,7 @@ from typing import Any, Callable
 
 __all__ = ["INDEX_NAME", "NOTES_NAME", "COLUMNS", "Catalog", "CatalogError", "RunQuery",
            "add_note", "catalog_hook", "read_entry", "walk_run_folders", "parse_search",
-           "search_runs", "row_summary"]
+           "search_runs", "row_summary", "list_runs"]
 
 #: the index file inside a runs folder
 INDEX_NAME = "catalog.sqlite"
@@ -533,3 +533,16 @@ def search_runs(root: str | Path, text: str) -> list[tuple[str, str]]:
     catalog.sync()
     return [(str(catalog.root / r["name"]), row_summary(r))
             for r in catalog.search(parse_search(text))]
+
+
+def list_runs(root: str | Path) -> list[dict[str, Any]]:
+    """Every run folder under ``root`` as the catalog lists it (brought up to date first):
+    rows of :data:`COLUMNS` of kind run or damaged (foreign folders left out) plus
+    ``folder``, the run folder's path; newest first. An empty list when ``root`` does not
+    exist (no run recorded there yet)."""
+    if not Path(root).is_dir():
+        return []
+    catalog = Catalog(root)
+    catalog.sync()
+    return [dict(r, folder=str(catalog.root / r["name"])) for r in catalog.search()
+            if r["kind"] != "foreign"]
