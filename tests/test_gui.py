@@ -879,7 +879,7 @@ def test_bench_features_of_a_run(qtbot, open_window, tmp_path):
 def test_layout_docks_and_settings_persist(qtbot, open_window, tmp_path):
     settings = temp_settings(tmp_path / "persist")
     w = open_window("sim-3d", settings=settings)
-    assert set(w.docks) == {"rig", "manual", "protocol", "run", "model", "history"}
+    assert set(w.docks) == {"rig", "manual", "protocol", "run", "model", "history", "queue"}
     screen = w.screen().availableGeometry()
     assert w.width() <= screen.width() and w.height() <= screen.height()
     w.docks["history"].toggleViewAction().trigger()         # the user hides the history

@@ -24,7 +24,9 @@ from app.services.queue import (
     QueueState,
     clock_time,
     load_queue,
+    parse_queue,
     pending,
+    queue_text,
     schedule,
     state_path,
 )
@@ -284,3 +286,26 @@ def test_sigterm_during_a_rest_stops_the_queue(tmp_path):
     assert [r["status"] for r in state["items"]] == ["aborted", "pending"]
     assert "rest interrupted" in state["items"][0]["reason"]
     assert not (tmp_path / "runs").exists()
+
+
+def test_entries_as_tables_read_back_and_text_is_checked_like_a_file(tmp_path):
+    """QueueItem.table() through queue_text reads back to the same entries (defaults
+    applied, options in SI, a protocol file by its resolved path); parse_queue checks a text
+    with load_queue's messages, naming the file it would be."""
+    (tmp_path / "two_step.toml").write_text((REPO / "protocols" / "examples" /
+                                             "two_step_relaxation.toml").read_text())
+    path = tmp_path / "day.toml"
+    path.write_text('[defaults]\nsample = "S"\nlive_fit = "2 min"\n\n[[run]]\n' + SHORT
+                    + 'record_rate = "2 Hz"\nfind_contact = false\n\n[[run]]\nrest = "1 h"\n'
+                    'notes = "settle"\n\n[[run]]\nprotocol = "two_step.toml"\n')
+    queue = load_queue(path)
+    again = tmp_path / "again.toml"
+    again.write_text(queue_text([i.table() for i in queue.items]))
+    read = load_queue(again)
+    assert [i.key for i in read.items] == [i.key for i in queue.items]
+    assert read.items[0].option("live_fit") == 120.0 and read.items[1].rest == 3600.0
+    assert parse_queue(again.read_text(), again).items == read.items
+    with pytest.raises(QueueError, match=r"^unsaved\.toml:2: run\[0\]\.sett: unknown key"):
+        parse_queue('[[run]]\nsett = 1\nprotocol = "p1"\n', "unsaved.toml")
+    with pytest.raises(QueueError, match=r"^unsaved\.toml:1: TOML syntax error"):
+        parse_queue("[[run]\n", "unsaved.toml")

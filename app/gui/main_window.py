@@ -51,6 +51,7 @@ from .manual_panel import ManualPanel
 from .model_panel import ModelPanel, live_fit_settings
 from .plots import FIT_COLUMNS, LivePlots, derived_columns
 from .protocol_panel import ProtocolPanel
+from .queue_panel import QueuePanel
 from .rig_host import HANG_KILL_AFTER, RigHost, RigProcessDied, RigRun, RunSpec, describe
 from .rig_panel import RigPanel
 from .run_panel import RunPanel
@@ -212,6 +213,8 @@ class MainWindow(QtWidgets.QMainWindow):
         self.model_panel = ModelPanel()
         self.history_panel = HistoryPanel()
         self.history_panel.runs_dir = str(runs_dir)
+        self.queue_panel = QueuePanel()
+        self.queue_panel.runs_dir = str(runs_dir)
         self.manual_panel = ManualPanel()
         self.plots = LivePlots()
         #: the live model's inadequacy flag of the data shown (banner and plot marks)
@@ -229,7 +232,8 @@ class MainWindow(QtWidgets.QMainWindow):
                 ("protocol", "Protocol", self.protocol_panel, True),
                 ("run", "Run", self.run_panel, False),
                 ("model", "Model", self.model_panel, True),
-                ("history", "History", self.history_panel, False)):
+                ("history", "History", self.history_panel, False),
+                ("queue", "Queue", self.queue_panel, True)):
             dock = QtWidgets.QDockWidget(title, self)
             dock.setObjectName(f"dock_{name}")       # saveState needs the names
             widget.setTitle("")                       # the dock's title says it already
@@ -266,6 +270,7 @@ class MainWindow(QtWidgets.QMainWindow):
         self.history_panel.rerunRequested.connect(self.rerun)
         self.history_panel.overlayRequested.connect(self.overlay_runs)
         self.history_panel.searchRequested.connect(self.search_history)
+        self.queue_panel.addRequested.connect(self.add_to_queue)
 
     def _default_layout(
             self, left: QtCore.Qt.DockWidgetArea = QtCore.Qt.DockWidgetArea.LeftDockWidgetArea,
@@ -286,6 +291,7 @@ class MainWindow(QtWidgets.QMainWindow):
         self.addDockWidget(right, d["model"])
         self.splitDockWidget(d["run"], d["model"], QtCore.Qt.Orientation.Vertical)
         self.tabifyDockWidget(d["model"], d["history"])
+        self.tabifyDockWidget(d["history"], d["queue"])
         d["model"].raise_()
         # the plots get the room: side docks as narrow as their forms allow
         self.resizeDocks([d["rig"], d["run"]], [400, 330], QtCore.Qt.Orientation.Horizontal)
@@ -815,7 +821,9 @@ class MainWindow(QtWidgets.QMainWindow):
                ("open protocol", newest(self.protocol_panel._open_dialog)),
                ("open rig file", newest(self.rig_panel._open_file)),
                ("folder for run folders", newest(self.run_panel._browse)),
-               ("open run folder", newest(self.history_panel._browse))]
+               ("open run folder", newest(self.history_panel._browse)),
+               ("load queue", newest(self.queue_panel._open_dialog)),
+               ("save queue", newest(self.queue_panel._save_dialog))]
         if self.shown_folder is not None:
             out += [("save figure", newest(self.save_figure_dialog)),
                     ("export CSV", newest(self.export_csv_dialog))]
@@ -1048,6 +1056,22 @@ class MainWindow(QtWidgets.QMainWindow):
         self.model_panel.show_fit(out, run=self._fit_run, seconds=seconds, rms=rms)
         self.run_panel.add_log(f"fit: RMS {rms[0]:.3g} {rms[1]} over {out['samples']} "
                                f"samples in {seconds:.1f} s")
+
+    # ------------------------------------------------------------------ queue
+    def add_to_queue(self) -> None:
+        """Add the protocol panel's protocol (its settings as the panel has them) to the
+        queue, with the run panel's sample, operator and notes; why it cannot be added is
+        shown in the queue panel."""
+        try:
+            source, settings = self.protocol_panel.queue_source()
+        except ValueError as exc:
+            self.queue_panel.show_problem(str(exc))
+            return
+        entry: dict[str, Any] = {"protocol": source}
+        if settings:
+            entry["set"] = settings
+        entry.update({k: v for k, v in self.run_panel.notes_metadata().items() if v})
+        self.queue_panel.add_entry(entry)
 
     # ------------------------------------------------------------------ history
     def scan_history(self) -> None:

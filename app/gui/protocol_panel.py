@@ -75,9 +75,11 @@ class ParamField:
     def __init__(self, name: str, dim: str, doc: str, value: float | Sequence[float],
                  grid: QtWidgets.QGridLayout, row: int, on_edit: Callable[[], None]) -> None:
         self.name, self.dim = name, dim
+        #: the text the field started with (the parameter's default)
+        self.initial = field_text(value, dim)
         self.label = QtWidgets.QLabel(name)
         self.label.setToolTip(doc)
-        self.edit = QtWidgets.QLineEdit(field_text(value, dim))
+        self.edit = QtWidgets.QLineEdit(self.initial)
         self.edit.setToolTip(doc)
         self.edit.setObjectName(f"param_{name}")
         self.edit.textEdited.connect(lambda _text: on_edit())
@@ -143,6 +145,8 @@ class ProtocolPanel(QtWidgets.QGroupBox):
         self._ranges = None
         self._standard: str | None = None
         self._external: Protocol | None = None  # from a file or a recorded run
+        #: the protocol file shown (None: a standard protocol or a recorded run's)
+        self.source_file: Path | None = None
         self._preview_tag = 0
         self._dry_tag = 0
 
@@ -249,7 +253,7 @@ class ProtocolPanel(QtWidgets.QGroupBox):
         if index < 0:
             raise ValueError(f"unknown standard protocol {name!r}")
         self.chooser.setCurrentIndex(index)
-        self._standard, self._external = name, None
+        self._standard, self._external, self.source_file = name, None, None
         self._build_form(name)
         self._rebuild()
 
@@ -262,18 +266,21 @@ class ProtocolPanel(QtWidgets.QGroupBox):
             self.protocol, self.param_error = None, str(exc)
             self.changed.emit()
             return
-        self.set_external(proto, f"file: {Path(path).name}")
+        self.set_external(proto, f"file: {Path(path).name}", Path(path).absolute())
 
-    def set_external(self, protocol: Protocol, label: str) -> None:
-        """Use a ready-made protocol (a file, or the protocol of a recorded run); its
-        parameters are shown read-only (edit the file to change them)."""
+    def set_external(self, protocol: Protocol, label: str, source_file: Path | None = None
+                     ) -> None:
+        """Use a ready-made protocol (from the file ``source_file``, or the protocol of a
+        recorded run); its parameters are shown read-only (edit the file to change them)."""
         index = self.chooser.findData(f"external:{label}")
         if index < 0:
             self.chooser.addItem(label, f"external:{label}")
             index = self.chooser.count() - 1
         self.chooser.setItemData(index, protocol, QtCore.Qt.ItemDataRole.UserRole + 1)
+        self.chooser.setItemData(index, source_file, QtCore.Qt.ItemDataRole.UserRole + 2)
         self.chooser.setCurrentIndex(index)
         self._standard, self._external = None, protocol
+        self.source_file = source_file
         self._build_readonly(protocol)
         self._rebuild()
 
@@ -281,7 +288,8 @@ class ProtocolPanel(QtWidgets.QGroupBox):
         data = self.chooser.itemData(index)
         if isinstance(data, str) and data.startswith("external:"):
             proto = self.chooser.itemData(index, QtCore.Qt.ItemDataRole.UserRole + 1)
-            self.set_external(proto, data[len("external:"):])
+            self.set_external(proto, data[len("external:"):],
+                              self.chooser.itemData(index, QtCore.Qt.ItemDataRole.UserRole + 2))
         else:
             self.choose_standard(data)
 
@@ -308,6 +316,24 @@ class ProtocolPanel(QtWidgets.QGroupBox):
             shown = (", ".join(f"{v:.4g}" for v in value) if isinstance(value, (list, tuple))
                      else f"{value:.6g}" if isinstance(value, float) else str(value))
             self._grid.addWidget(QtWidgets.QLabel(f"{shown} (SI)"), i, 1)
+
+    def queue_source(self) -> tuple[str, dict[str, Any]]:
+        """(source, settings) of the protocol shown as a queue entry has them: a standard
+        protocol's name and the parameters changed from their defaults (read as ``--set``
+        reads them), or a protocol file's path. ValueError saying why it cannot be queued
+        (a parameter problem; a recorded run's protocol, which has no file)."""
+        from protocols.quantities import parse_override
+
+        if self.param_error is not None:
+            raise ValueError(f"the protocol shown has a problem: {self.param_error}")
+        if self._standard is not None:
+            return self._standard, {k: parse_override(f"set {k}", f.edit.text())
+                                    for k, f in self.fields.items()
+                                    if f.edit.text().strip() != f.initial}
+        if self.source_file is not None:
+            return str(self.source_file), {}
+        raise ValueError("the protocol shown is a recorded run's and has no file: a queue "
+                         "takes p1 … p8 or a protocol file")
 
     def field(self, name: str) -> ParamField:
         """The form row of parameter ``name``."""

@@ -53,8 +53,8 @@ from core.tomllines import TomlFileError, key_lines, line_for, read_toml_file
 from core.validate import ValidationError, closest
 
 __all__ = ["QueueError", "QueueItem", "Queue", "QueueState", "ItemRecord", "RUN_KEYS",
-           "ItemOutcome", "load_queue", "queue_text", "state_path", "pending", "run_queue",
-           "mark_folder", "schedule", "clock_time", "queue_lock"]
+           "ItemOutcome", "load_queue", "parse_queue", "queue_text", "state_path", "pending",
+           "run_queue", "mark_folder", "schedule", "clock_time", "queue_lock"]
 
 #: the state file's format (key ``version``)
 STATE_VERSION = 1
@@ -153,6 +153,17 @@ class QueueItem:
         sets = ", ".join(f"{k}={v}" for k, v in self.settings)
         return f"{self.name}" + (f" ({sets})" if sets else "")
 
+    def table(self) -> dict[str, Any]:
+        """This entry as a ``[[run]]`` table for :func:`queue_text`, which
+        :func:`load_queue` reads back to the same entry (its options as read: ``live_fit``
+        and ``rest`` in s, ``record_rate`` in S/s; ``[defaults]`` already applied)."""
+        if self.kind == "rest":
+            return {"rest": self.rest, **dict(self.options)}
+        out: dict[str, Any] = {"protocol": self.protocol}
+        if self.settings:
+            out["set"] = dict(self.settings)
+        return {**out, **dict(self.options)}
+
 
 @dataclass(frozen=True)
 class Queue:
@@ -220,13 +231,38 @@ def load_queue(path: str | Path) -> Queue:
     its ``set`` values (so a typo fails now, not at 3 a.m.).
 
     Raises QueueError listing every problem as ``FILE:LINE: KEY: REASON``."""
-    import protocols
-
     path = Path(path)
     try:
         raw, text = read_toml_file(path, "queue .toml file")
     except TomlFileError as exc:
         raise QueueError(f"queue file {path} not found" if exc.missing else str(exc)) from None
+    return _checked(path, raw, text)
+
+
+def parse_queue(text: str, path: str | Path) -> Queue:
+    """Check the text of a queue file as :func:`load_queue` checks the file, as if it were
+    saved as ``path`` (messages name it; protocol files are relative to its folder) — a
+    queue being edited before it is saved.
+
+    Raises QueueError listing every problem as ``PATH:LINE: KEY: REASON``."""
+    import tomllib
+
+    from core.tomllines import syntax_error
+
+    path = Path(path)
+    try:
+        raw = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        line, reason = syntax_error(exc, text)
+        raise QueueError(f"{path}:{line}: {reason}" if line else f"{path}: {reason}") from None
+    return _checked(path, raw, text)
+
+
+def _checked(path: Path, raw: dict[str, Any], text: str) -> Queue:
+    """The queue of the parsed tables ``raw`` of ``text`` (the file ``path``), every key,
+    value and protocol checked; QueueError listing every problem."""
+    import protocols
+
     problems = _Problems(path, text)
     for key in raw:
         if key not in _TOP:

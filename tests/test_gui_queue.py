@@ -1,0 +1,137 @@
+"""The GUI's queue panel (offscreen Qt): entries added from the protocol panel, reordered,
+edited and removed, rests, a queue file saved and loaded back — checked against
+``load_queue`` of the saved file, the protocols' own durations and the services' messages."""
+from __future__ import annotations
+
+import datetime as dt
+import os
+
+os.environ["QT_QPA_PLATFORM"] = "offscreen"
+
+import pytest  # noqa: E402
+
+pytest.importorskip("PyQt6")
+pytest.importorskip("pyqtgraph")
+pytest.importorskip("pytestqt")
+
+from PyQt6 import QtCore, QtGui  # noqa: E402
+
+import protocols  # noqa: E402
+from app.gui.main_window import MainWindow  # noqa: E402
+from app.gui.queue_panel import read_settings  # noqa: E402
+from app.gui.widgets import ERROR_COLOUR  # noqa: E402
+from app.services.queue import load_queue  # noqa: E402
+
+#: the schedule's start in these tests (local time)
+NOW = dt.datetime(2026, 12, 22, 1, 0).astimezone()
+
+
+@pytest.fixture
+def window(qtbot, tmp_path):
+    settings = QtCore.QSettings(str(tmp_path / "gui.ini"), QtCore.QSettings.Format.IniFormat)
+    w = MainWindow(rig="sim-3d", seed=1, runs_dir=tmp_path / "runs", auto_connect=False,
+                   settings=settings)
+    qtbot.addWidget(w)
+    w.queue_panel.now = lambda: NOW
+    yield w
+    w.shutdown()
+
+
+def _hhmm(seconds: float) -> str:
+    return (NOW + dt.timedelta(seconds=seconds)).strftime("%H:%M")
+
+
+def test_queue_panel_builds_saves_and_loads_a_queue(window, tmp_path):
+    w, qp, pp = window, window.queue_panel, window.protocol_panel
+    pp.choose_standard("p1")
+    pp.set_param("rate", "2e-3 /s")
+    pp.set_param("hold", "50 s")
+    w.run_panel.sample.setText("HG-batch-7")
+    w.run_panel.operator.setText("A. Lab")
+    qp.add_button.click()
+    qp.rest_edit.setText("30 min")
+    qp.rest_button.click()
+    pp.choose_standard("p3")
+    w.run_panel.sample.setText("")
+    qp.add_button.click()
+    assert [e.get("protocol", "rest") for e in qp.entries] == ["p1", "rest", "p3"]
+    assert qp.entries[0]["set"] == {"rate": "2e-3 /s", "hold": "50 s"}   # changed only
+    assert "set" not in qp.entries[2] and qp.problems == ""
+
+    qp.list.setCurrentRow(2)                     # p3 up, before the rest
+    qp.up_button.click()
+    assert [e.get("protocol", "rest") for e in qp.entries] == ["p1", "p3", "rest"]
+    qp.settings_edit.setPlainText("cycles = 2\n")   # edit p3's settings and notes
+    qp.fields["notes"].setText("second loading")
+    qp.apply_button.click()
+    assert qp.entries[1]["set"] == {"cycles": 2}
+    assert qp.entries[1]["notes"] == "second loading"
+
+    # each end as clock time, from the protocols' own durations and the rest
+    d1 = protocols.load_protocol("p1", {"rate": "2e-3 /s", "hold": "50 s"}).duration
+    d3 = protocols.load_protocol("p3", {"cycles": 2}).duration
+    ends = [d1, d1 + d3, d1 + d3 + 1800]
+    for i, end in enumerate(ends):
+        assert qp.list.item(i).text().endswith(f"ends {_hhmm(end)}")
+    assert f"the queue ends {_hhmm(ends[-1])}" in qp.schedule_label.text()
+
+    path = tmp_path / "day.toml"
+    assert qp.save(path)
+    saved = load_queue(path)
+    assert saved.items == qp.queue.items             # the file reads back identically
+    first, second, rest = saved.items
+    assert (first.protocol, first.settings) == ("p1", (("rate", "2e-3 /s"), ("hold", "50 s")))
+    assert first.option("sample") == "HG-batch-7" and first.option("operator") == "A. Lab"
+    assert (second.protocol, second.settings) == ("p3", (("cycles", 2),))
+    assert second.option("notes") == "second loading" and second.option("sample") is None
+    assert (rest.kind, rest.rest) == ("rest", 1800.0)
+
+    qp.list.setCurrentRow(0)                     # remove: the others stay in order
+    qp.remove_button.click()
+    assert [e.get("protocol", "rest") for e in qp.entries] == ["p3", "rest"]
+    assert not qp.saved
+    assert qp.load(path)                          # loaded back: the saved three
+    assert qp.saved and qp.queue.items == saved.items
+    again = tmp_path / "again.toml"
+    assert qp.save(again)
+    assert [i.key for i in load_queue(again).items] == [i.key for i in saved.items]
+
+
+def test_queue_panel_shows_the_services_errors(window, tmp_path):
+    qp, pp = window.queue_panel, window.protocol_panel
+    pp.choose_standard("p1")
+    window.queue_panel.add_button.click()
+    qp.add_entry({"protocol": "p1", "set": {"rate": "fast"}})
+    assert "run[1].set: p1.rate: cannot read a number in 'fast'" in qp.problems
+    assert qp.problems in qp.problems_view.toPlainText() and qp.problems_view.isVisibleTo(qp)
+    assert qp.list.item(1).foreground().color() == QtGui.QColor(ERROR_COLOUR)
+    assert qp.list.item(0).foreground().color() != QtGui.QColor(ERROR_COLOUR)
+    assert qp.queue is None and "no schedule" in qp.schedule_label.text()
+    bad = tmp_path / "bad.toml"
+    assert not qp.save(bad) and not bad.exists()       # nothing written
+
+    qp.list.setCurrentRow(1)                     # a settings line that is not key = value
+    qp.settings_edit.setPlainText("rate 2e-3 /s")
+    qp.apply_button.click()
+    assert "settings line 1: expected key = value" in qp.problems_view.toPlainText()
+    assert qp.entries[1]["set"] == {"rate": "fast"}     # unchanged
+    qp.settings_edit.setPlainText("rate = 2e-3 /s")
+    qp.apply_button.click()
+    assert qp.problems == "" and qp.queue is not None
+
+    broken = tmp_path / "broken.toml"
+    broken.write_text('[[run]]\nprotocol = "p1"\nspeed = 3\n')
+    assert not qp.load(broken)
+    assert f"{broken}:3: run[0].speed: unknown key" in qp.problems_view.toPlainText()
+    assert len(qp.entries) == 2                  # the panel's entries kept
+
+    pp.set_external(protocols.load_protocol("p2", {}), "re-run: p2")   # no file behind it
+    qp.add_button.click()
+    assert "has no file" in qp.problems_view.toPlainText() and len(qp.entries) == 2
+
+
+def test_read_settings_reads_values_as_set_does():
+    assert read_settings("rate = 2e-3 /s\n\ncycles = 3\nfind = true") == {
+        "rate": "2e-3 /s", "cycles": 3, "find": True}
+    with pytest.raises(ValueError, match="settings line 2"):
+        read_settings("rate = 1\nhold")
