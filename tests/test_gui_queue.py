@@ -4,7 +4,10 @@ edited and removed, rests, a queue file saved and loaded back — checked agains
 from __future__ import annotations
 
 import datetime as dt
+import json
+import math
 import os
+from pathlib import Path
 
 os.environ["QT_QPA_PLATFORM"] = "offscreen"
 
@@ -17,10 +20,11 @@ pytest.importorskip("pytestqt")
 from PyQt6 import QtCore, QtGui  # noqa: E402
 
 import protocols  # noqa: E402
+from app.cli import main  # noqa: E402
 from app.gui.main_window import MainWindow  # noqa: E402
 from app.gui.queue_panel import read_settings  # noqa: E402
 from app.gui.widgets import ERROR_COLOUR  # noqa: E402
-from app.services.queue import load_queue  # noqa: E402
+from app.services.queue import load_queue, state_path  # noqa: E402
 
 #: the schedule's start in these tests (local time)
 NOW = dt.datetime(2026, 12, 22, 1, 0).astimezone()
@@ -135,3 +139,133 @@ def test_read_settings_reads_values_as_set_does():
         "rate": "2e-3 /s", "cycles": 3, "find": True}
     with pytest.raises(ValueError, match="settings line 2"):
         read_settings("rate = 1\nhold")
+
+
+# ---------------------------------------------------------------------- running a queue
+SHORT = 'protocol = "p1"\nset = { rate = "1e-3 /s", hold = "10 s" }\n'
+TRIP = 'protocol = "p1"\nset = { rate = "1e-2 /s", strain = 0.2, hold = "5 s" }\n'
+LONG = 'protocol = "p1"\nset = { hold = 100000 }\n'     # outlasts any test in wall time
+
+
+def _queue_file(tmp_path, *entries):
+    path = tmp_path / "day.toml"
+    path.write_text('[defaults]\nsample = "HG-batch-7"\n\n'
+                    + "\n".join(f"[[run]]\n{e}" for e in entries))
+    return path
+
+
+def _state(path):
+    return json.loads(state_path(path).read_text())
+
+
+def _meta(folder):
+    return json.loads((Path(folder) / "metadata.json").read_text())
+
+
+@pytest.fixture
+def rig_window(qtbot, tmp_path):
+    """A shown window on sim-3d with its devices connected, at full simulation speed."""
+    settings = QtCore.QSettings(str(tmp_path / "gui.ini"), QtCore.QSettings.Format.IniFormat)
+    w = MainWindow(rig="sim-3d", seed=1, runs_dir=tmp_path / "runs", settings=settings)
+    qtbot.addWidget(w)
+    w.show()
+    qtbot.waitUntil(lambda: all(row.state.text().startswith("connected")
+                                for row in w.rig_panel.rows.values()), timeout=60000)
+    w.set_speed(math.inf)
+    yield w
+    if w.queue_run is not None:
+        w.stop_queue("test teardown")
+        qtbot.waitUntil(lambda: w.queue_run is None, timeout=60000)
+    w.shutdown()
+
+
+def _run_queue_in(qtbot, w, path, timeout=120000):
+    assert w.queue_panel.load(path)
+    w.queue_panel.run_button.click()
+    assert w.queue_run is not None
+    qtbot.waitUntil(lambda: w.queue_run is None, timeout=timeout)
+
+
+def test_gui_queue_runs_its_entries_and_the_cli_resumes_its_state(qtbot, rig_window,
+                                                                  tmp_path):
+    w = rig_window
+    path = _queue_file(tmp_path, SHORT + 'notes = "one"\n', 'rest = "10 min"\n',
+                       SHORT.replace("1e-3", "2e-3"))
+    _run_queue_in(qtbot, w, path)
+    state = _state(path)
+    assert [r["status"] for r in state["items"]] == ["completed"] * 3, state
+    assert state["stopped"] == "" and state["rig"] == "sim-3d"
+    first, second = state["items"][0]["folder"], state["items"][2]["folder"]
+    assert state["items"][1]["folder"] is None                # a rest records nothing
+    for folder, rate, entry in ((first, 1e-3, 0), (second, 2e-3, 2)):
+        meta = _meta(folder)
+        assert meta["status"] == "completed" and meta["sample"] == "HG-batch-7"
+        assert meta["protocol"]["params"]["rate"] == pytest.approx(rate)
+        assert meta["queue"]["entry"] == entry and meta["queue"]["file"] == str(path)
+    assert _meta(first)["notes"] == "one"
+    # the rest ran in rig time between the runs: 70 s of p1 (and its safe state), 600 s rest
+    assert _meta(second)["protocol_start"] - _meta(first)["protocol_start"] > 670.0
+    runs = sorted(p.name for p in (tmp_path / "runs").iterdir() if p.is_dir())
+    assert runs == sorted([Path(first).name, Path(second).name])
+    assert "queue completed: 3 entries" in w.queue_panel.status.toPlainText()
+    # the CLI continues the GUI's state: nothing left, nothing repeated
+    assert main(["queue", str(path), "--resume", "--runs", str(tmp_path / "runs"),
+                 "--no-figure"]) == 0
+    assert _state(path)["items"][0]["folder"] == first
+    assert sorted(p.name for p in (tmp_path / "runs").iterdir() if p.is_dir()) == runs
+
+
+def test_gui_queue_stops_at_a_trip(qtbot, rig_window, tmp_path):
+    w = rig_window
+    path = _queue_file(tmp_path, TRIP, SHORT)
+    _run_queue_in(qtbot, w, path)
+    state = _state(path)
+    assert [r["status"] for r in state["items"]] == ["aborted", "pending"], state
+    assert "limit tripped" in state["items"][0]["reason"]
+    assert state["stopped"].startswith("run[0]") and state["items"][1]["folder"] is None
+    assert [p for p in (tmp_path / "runs").iterdir() if p.is_dir()] == [
+        Path(state["items"][0]["folder"])]                   # the second never started
+    assert "queue stopped: run[0]" in w.queue_panel.status.toPlainText()
+
+
+def test_gui_continues_a_queue_the_cli_stopped(qtbot, rig_window, tmp_path):
+    """``softrig queue`` stops at a trip; the GUI continues that state (the tripping entry
+    edited): the completed run is not repeated."""
+    path = _queue_file(tmp_path, SHORT, TRIP, SHORT)
+    assert main(["queue", str(path), "--rig", "sim-3d", "--runs", str(tmp_path / "runs"),
+                 "--no-figure"]) == 1
+    before = _state(path)
+    assert [r["status"] for r in before["items"]] == ["completed", "aborted", "pending"]
+    path.write_text(path.read_text().replace("strain = 0.2", "strain = 0.02"))
+    _run_queue_in(qtbot, rig_window, path)
+    state = _state(path)
+    assert [r["status"] for r in state["items"]] == ["completed"] * 3
+    assert state["items"][0]["folder"] == before["items"][0]["folder"]
+    assert len([p for p in (tmp_path / "runs").iterdir() if p.is_dir()]) == 4
+
+
+def test_emergency_stop_stops_the_queue_and_the_cli_resumes_it(qtbot, rig_window, tmp_path):
+    """EMERGENCY STOP during the queue's second run: that run aborts to the safe state, the
+    third never starts; ``softrig queue --resume`` (with the stopped entry edited) runs only
+    the entries not completed."""
+    w = rig_window
+    path = _queue_file(tmp_path, SHORT, LONG, SHORT)
+    assert w.queue_panel.load(path)
+    w.queue_panel.run_button.click()
+    qtbot.waitUntil(lambda: w.queue_run is not None and w.queue_run.current is not None
+                    and w.queue_run.current.index == 1 and w.controller is not None
+                    and w.run_state.name == "running", timeout=60000)
+    w.stop_button.click()
+    qtbot.waitUntil(lambda: w.queue_run is None, timeout=60000)
+    state = _state(path)
+    assert [r["status"] for r in state["items"]] == ["completed", "aborted", "pending"]
+    assert "EMERGENCY STOP" in state["items"][1]["reason"]
+    first = state["items"][0]["folder"]
+    assert _meta(state["items"][1]["folder"])["status"] == "aborted"
+    path.write_text(path.read_text().replace("hold = 100000", 'hold = "5 s"'))
+    assert main(["queue", str(path), "--resume", "--runs", str(tmp_path / "runs"),
+                 "--no-figure"]) == 0
+    state = _state(path)
+    assert [r["status"] for r in state["items"]] == ["completed"] * 3
+    assert state["items"][0]["folder"] == first               # never repeated
+    assert len([p for p in (tmp_path / "runs").iterdir() if p.is_dir()]) == 4

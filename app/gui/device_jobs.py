@@ -39,7 +39,7 @@ __all__ = ["DeviceJobs", "ACTIONS", "MoveStopped"]
 
 #: every job a :class:`DeviceJobs` knows (see its docstring)
 ACTIONS = ("connect", "close", "reference", "tare", "poll", "safe", "move", "stop",
-           "pressure", "vent")
+           "pressure", "vent", "rest")
 
 
 class MoveStopped(Exception):
@@ -55,7 +55,10 @@ class DeviceJobs:
         "move" (stage, value = (position m, velocity m/s): checked against the maximum
         velocity the stage reports, then moved under the safety monitor; a trip is reported
         as a failed move with its reason), "stop" (stage), "pressure" (value Pa, checked
-        against the controller's range and limits), "vent".
+        against the controller's range and limits), "vent"; a queue's "rest" (value = s of
+        rig time waited with nothing moving or recorded: the rig clock runs, so a simulated
+        packing relaxes; a "stop" or "safe" queued after it ends it), reported as
+        ("rested", s left: 0 when it was waited in full).
 
     ``report(kind, *args)`` receives ("status", role, dict) after every job touching
     ``role`` — ``connected`` (bool), ``identity`` (DeviceInfo or None), ``reading`` (SI float
@@ -87,7 +90,10 @@ class DeviceJobs:
             self.report("failed", role or "", action, f"unknown device action {action!r}")
             return
         roles = [role] if role is not None else list(self.rig.devices)
-        if action == "poll":
+        if action == "rest":
+            with self.lock:
+                self.report("rested", self._rest(float(value)))
+        elif action == "poll":
             if not self.lock.acquire(blocking=False):
                 return  # a run owns the devices; readings come from its data
             try:
@@ -105,7 +111,7 @@ class DeviceJobs:
         "stop" stops every move queued before it — the one going on at its next reading,
         within the engine's check interval, and those still waiting before they start; so
         does a "safe" (the emergency stop outside a run)."""
-        if action == "move":
+        if action in ("move", "rest"):        # a rest ends on a stop as a move does
             self._moves_queued += 1
         elif action in ("stop", "safe"):        # "safe": the emergency stop outside a run
             self._stopped_upto = self._moves_queued
@@ -137,6 +143,19 @@ class DeviceJobs:
                            should_stop=lambda: self._stopped_upto >= number, on_position=show)
         if done.trip is not None:
             raise MoveStopped(done.message)
+
+    def _rest(self, seconds: float) -> float:
+        """Wait ``seconds`` of rig time in steps of at most 1 s; returns the s left when a
+        stop queued after the rest ended it (0: waited in full)."""
+        self._moves_started += 1
+        number = self._moves_started
+        clock = self.rig.clock
+        until = clock.now() + seconds
+        while (left := until - clock.now()) > 0:
+            if self._stopped_upto >= number:
+                return left
+            clock.sleep(min(left, 1.0))
+        return 0.0
 
     def _limits_of(self, role: str) -> dict[str, Any]:
         """What the device reports, and for the stage the travel window a move may reach

@@ -52,6 +52,7 @@ from .model_panel import ModelPanel, live_fit_settings
 from .plots import FIT_COLUMNS, LivePlots, derived_columns
 from .protocol_panel import ProtocolPanel
 from .queue_panel import QueuePanel
+from .queue_run import QueueRun
 from .rig_host import HANG_KILL_AFTER, RigHost, RigProcessDied, RigRun, RunSpec, describe
 from .rig_panel import RigPanel
 from .run_panel import RunPanel
@@ -66,6 +67,8 @@ if TYPE_CHECKING:
     from protocols.engine import RunResult
     from rundata.recorder import RunData
 
+    from ..services.live_fit import LiveFitSettings
+    from ..services.queue import ItemOutcome, QueueItem
     from .rig_process import RigBuildSpec
 
 __all__ = ["MainWindow", "REDRAW_HZ", "POLL_INTERVAL_MS"]
@@ -114,6 +117,9 @@ class MainWindow(QtWidgets.QMainWindow):
         self.devices: RigHost | None = None
         self.reported: dict[str, dict] = {}
         self.controller: RigRun | None = None
+        #: the queue running (None: none), and the entry of it the controller runs
+        self.queue_run: QueueRun | None = None
+        self._queue_item: QueueItem | None = None
         #: s: the latest rig time reported (device statuses, run events and data)
         self.rig_time: float | None = None
         self.store: ColumnStore | None = None
@@ -271,6 +277,8 @@ class MainWindow(QtWidgets.QMainWindow):
         self.history_panel.overlayRequested.connect(self.overlay_runs)
         self.history_panel.searchRequested.connect(self.search_history)
         self.queue_panel.addRequested.connect(self.add_to_queue)
+        self.queue_panel.runRequested.connect(self.start_queue)
+        self.queue_panel.stopRequested.connect(lambda: self.stop_queue("queue stopped by user"))
 
     def _default_layout(
             self, left: QtCore.Qt.DockWidgetArea = QtCore.Qt.DockWidgetArea.LeftDockWidgetArea,
@@ -446,8 +454,8 @@ class MainWindow(QtWidgets.QMainWindow):
         """Use another rig (built-in name, .toml path or Rig); only while no run goes. The
         rig is built in its own process (:class:`~app.gui.rig_host.RigHost`): the GUI thread
         only reads the configuration."""
-        if self.running:
-            self.run_panel.add_log("the rig cannot change during a run")
+        if self.running or self.queue_run is not None:
+            self.run_panel.add_log("the rig cannot change during a run or a queue")
             return
         try:
             rig, build_spec = describe(spec)
@@ -553,12 +561,12 @@ class MainWindow(QtWidgets.QMainWindow):
             self._render_run()
 
     def _device_action(self, action: str, role: str) -> None:
-        if self.running or self.devices is None:
+        if self.running or self.queue_run is not None or self.devices is None:
             return
         self.devices.submit(action, role or None)
 
     def _manual_command(self, action: str, role: str, value: Any) -> None:
-        if self.running or self.devices is None:
+        if self.running or self.queue_run is not None or self.devices is None:
             return  # the panel is disabled during a run; a late click changes nothing
         self.devices.submit(action, role, value)
         self.run_panel.add_log(f"manual: {action} {role}"
@@ -602,9 +610,11 @@ class MainWindow(QtWidgets.QMainWindow):
 
     def _render_run(self) -> None:
         """Every run display from the one run state (:attr:`run_state`)."""
-        ready = self.protocol_panel.ready
+        ready = self.protocol_panel.ready and self.queue_run is None
         why = self.protocol_panel.error or (
-            "" if ready else "computing the twin's prediction (Start checks it)…"
+            "" if ready else "a queue is running (Stop queue in the Queue dock)"
+            if self.queue_run is not None
+            else "computing the twin's prediction (Start checks it)…"
             if self.protocol_panel.prediction_pending
             else "the protocol is not checked against the rig yet")
         self.run_panel.show_state(self.run_state, can_start=ready, why_not=why)
@@ -628,10 +638,12 @@ class MainWindow(QtWidgets.QMainWindow):
         """Start the protocol shown in the protocol panel (when it is ready) in the rig
         process. When the twin predicts a trip or a saturation (:meth:`predicted_problems`)
         Start is refused on a real rig and asks first on a simulated one; "Yes" starts
-        with ``override`` (what was predicted, by whom, when) in the run's metadata."""
-        from protocols.engine.recording import STRAIN_COLUMNS, STRESS_COLUMNS
-
+        with ``override`` (what was predicted, by whom, when) in the run's metadata. Not
+        while a queue runs (its entries start here one after another)."""
         rig, host, proto = self.rig, self.devices, self.protocol_panel.protocol
+        if self.queue_run is not None:
+            self.run_panel.add_log("a queue is running: Start waits until it ended")
+            return
         if (self.running or not self.protocol_panel.ready or rig is None or host is None
                 or proto is None):
             return
@@ -641,22 +653,30 @@ class MainWindow(QtWidgets.QMainWindow):
             self._ask_override(problems, rig.simulated)
             return
         out = unique_run_folder(self.run_panel.out_dir.text() or "runs", proto.name)
-        live_fit = live_fit_settings(self.model_panel)
-        spec = RunSpec(
+        self._launch(RunSpec(
             protocol=proto, out_dir=out, seed=self.seed,
             progress_interval=max(proto.duration / 1000.0, 0.05),
             metadata={"protocol_source": proto.source(), "started_from": "softrig gui",
                       "model_choice": self.model_panel.source or "rig default",
                       **self.run_panel.notes_metadata(),
                       **({"override": override} if problems and override else {})},
-            model_source=self.model_panel.source, runs_dir=str(out.parent), live_fit=live_fit)
+            model_source=self.model_panel.source, runs_dir=str(out.parent),
+            live_fit=live_fit_settings(self.model_panel)))
+
+    def _launch(self, spec: RunSpec) -> None:
+        """Start ``spec`` in the rig process and show it (the one start path: Start and each
+        run of a queue; the engine's pre-flight runs in the rig process)."""
+        from protocols.engine.recording import STRAIN_COLUMNS, STRESS_COLUMNS
+
+        rig, host, proto, out = self.rig, self.devices, spec.protocol, spec.out_dir
+        assert rig is not None and host is not None and out is not None   # callers check
         columns = STRAIN_COLUMNS if proto.control == "strain" else STRESS_COLUMNS
         self._set_store(ColumnStore([c for c, _ in columns],
                                     capacity=expected_rows(proto, rig.settings),
                                     differences=derived_columns(proto.control,
                                                                 [c for c, _ in columns])),
                         proto.control, proto.height, rig.settings, proto, folder=out)
-        self.live_fit_folder = out if live_fit is not None else None
+        self.live_fit_folder = out if spec.live_fit is not None else None
         controller = host.start_run(spec, parent=self)
         controller.runEvent.connect(self._run_event)
         controller.dataReady.connect(self._take_data)
@@ -728,7 +748,10 @@ class MainWindow(QtWidgets.QMainWindow):
             self.pause_run()
 
     def abort_run(self, reason: str = "aborted by user") -> None:
-        """Abort the run: safe state within one block, the data are kept."""
+        """Abort the run: safe state within one block, the data are kept; a queue running
+        stops (no entry starts after this one)."""
+        if self.queue_run is not None:
+            self.queue_run.request_stop()
         if self.controller is not None:
             self.controller.abort(reason)
             self.run_state.request_abort(emergency=reason == "EMERGENCY STOP")
@@ -738,7 +761,9 @@ class MainWindow(QtWidgets.QMainWindow):
     def emergency_stop(self) -> None:
         """Abort the run at once (safe state within one block), whatever the run's state and
         whatever dialog is open; without a run, bring every device to its safe state in
-        the rig process."""
+        the rig process (a queue's rest ends with it). A queue running stops."""
+        if self.queue_run is not None:
+            self.queue_run.request_stop()
         if self.devices is not None and not self.devices.answering:
             # a hung rig process cannot stop anything: end it; the next one makes it safe
             self._safe_on_next_host = True
@@ -790,6 +815,7 @@ class MainWindow(QtWidgets.QMainWindow):
             self.run_panel.add_log(f"simulation speed {label}")
 
     def _set_running_ui(self, running: bool) -> None:
+        running = running or self.queue_run is not None     # between a queue's entries too
         self.rig_panel.set_running(running)
         self.manual_panel.set_running(running)
         self.protocol_panel.setEnabled(not running)
@@ -888,6 +914,8 @@ class MainWindow(QtWidgets.QMainWindow):
         if self.close_question is not None:  # the run it asked about is over
             self.close_question.close()
             self.close_question = None
+        if self._queue_item is not None:
+            self._queue_entry_ended(result)
         if self._close_pending:
             self.close()
 
@@ -1072,6 +1100,201 @@ class MainWindow(QtWidgets.QMainWindow):
             entry["set"] = settings
         entry.update({k: v for k, v in self.run_panel.notes_metadata().items() if v})
         self.queue_panel.add_entry(entry)
+
+    def start_queue(self) -> None:
+        """Run the queue panel's queue on this rig: saved first (its file is the queue's
+        truth, its state file beside it), then its entries not completed yet, one after
+        another, each run through the one start path (:meth:`_launch`). A state saved
+        before (by the GUI or ``softrig queue``) is continued, never repeating a completed
+        run; a state of another rig is refused. Problems are shown in the queue panel."""
+        from app.services.queue import QueueError, QueueState, pending, state_path
+        from rigs import BUILTIN_RIGS, builtin_rig_path
+
+        qp = self.queue_panel
+        if self.running or self.queue_run is not None or self.rig is None:
+            qp.show_problem("the queue starts when no run is going on")
+            return
+        if qp.path is None:
+            qp.show_problem("save the queue first (Save…): its state is kept beside the file")
+            return
+        if not qp.saved and not qp.save(qp.path):
+            return
+        queue = qp.queue
+        assert queue is not None                 # saved: it checked
+        # the rig as `softrig queue` records it: a built-in's name, else the file's path
+        source, name = Path(self.rig.source).absolute(), self.rig.name
+        rig = (name if name in BUILTIN_RIGS and source == builtin_rig_path(name).absolute()
+               else str(source))
+        spath = state_path(queue.path)
+        try:
+            if spath.exists():
+                saved = QueueState.load(spath)
+                if saved.rig != rig:
+                    raise QueueError(f"{spath}: the queue was started on rig {saved.rig!r}, "
+                                     f"not {rig!r}: choose that rig to continue it (or "
+                                     f"remove the state file to start afresh)")
+                state = saved.merged(queue)
+            else:
+                state = QueueState.new(queue, rig)
+        except QueueError as exc:
+            qp.show_problem(str(exc))
+            return
+        todo = pending(queue, state)
+        if not todo:
+            qp.status.setPlainText(f"nothing to do: every entry of {queue.path.name} "
+                                   f"completed (state {spath})")
+            return
+        done_before = len(queue.items) - len(todo)
+        qp.show_problem("")
+        qp.status.setPlainText(f"queue {queue.path.name} on {self.rig.name}: "
+                               f"{len(todo)} entries to run"
+                               + (f", {done_before} completed earlier" if done_before else "")
+                               + f"; state in {spath}")
+        run = QueueRun(queue, state, parent=self)
+        run.entryRequested.connect(self._queue_entry)
+        run.ended.connect(self._queue_ended)
+        self.queue_run = run
+        qp.set_running(True)
+        self._set_running_ui(True)
+        self._render_run()
+        run.start()
+
+    def stop_queue(self, reason: str) -> None:
+        """Stop the queue: the run going on is aborted (safe state), a rest ended, no entry
+        starts after it."""
+        run = self.queue_run
+        if run is None:
+            return
+        run.request_stop()
+        if self.controller is not None:
+            self.abort_run(reason)
+        elif self.devices is not None and run.current is not None:   # a rest: ended
+            has_stage = self.rig is not None and "stage" in self.rig.devices
+            if has_stage:
+                self.devices.submit("stop", "stage")
+            else:
+                self.devices.submit("safe")
+        self.queue_panel.status.appendPlainText(f"stopping: {reason}")
+
+    def _queue_entry(self, item: QueueItem) -> None:
+        """Start one entry of the queue running (its thread waits for the outcome)."""
+        from app.services.queue import ItemOutcome
+
+        run = self.queue_run
+        if run is None:
+            return
+        where = f"[{item.index + 1}/{len(run.queue.items)}] {item.describe()}"
+        self.queue_panel.status.appendPlainText(f"{where}…")
+        if run.stop_requested:
+            run.finish(ItemOutcome("aborted", "the queue was stopped", interrupted=True))
+        elif item.kind == "rest":
+            self._rest(item)
+        else:
+            self._start_entry(item)
+
+    def _rest(self, item: QueueItem) -> None:
+        """A rest in the rig process (nothing moves, the rig clock runs)."""
+        from app.services.queue import ItemOutcome
+
+        host, run = self.devices, self.queue_run
+        assert run is not None
+        if host is None:
+            run.finish(ItemOutcome("failed", "no rig process"))
+            return
+
+        def rested(left: float) -> None:
+            host.rested.disconnect(rested)
+            run.finish(ItemOutcome("completed") if left <= 0 else ItemOutcome(
+                "aborted", f"rest interrupted with {left:.0f} s left", interrupted=True))
+
+        host.rested.connect(rested)
+        host.submit("rest", None, item.rest)
+
+    def _start_entry(self, item: QueueItem) -> None:
+        """A run of the queue through :meth:`_launch`, its folder named in the state before
+        it starts (as ``softrig queue`` does)."""
+        import protocols
+        from app.services.queue import ItemOutcome, mark_folder
+
+        run, rig = self.queue_run, self.rig
+        assert run is not None and item.protocol is not None
+        if rig is None or self.devices is None:
+            run.finish(ItemOutcome("refused", "no rig"))
+            return
+        try:
+            proto = protocols.load_protocol(item.protocol, dict(item.settings))
+        except ValueError as exc:
+            run.finish(ItemOutcome("refused", str(exc)))
+            return
+        runs_dir = self.run_panel.out_dir.text() or "runs"
+        out = unique_run_folder(runs_dir, proto.name).absolute()
+        mark_folder(run.state, item, str(out))
+        metadata: dict[str, Any] = {
+            "protocol_source": proto.source(), "started_from": "softrig gui queue",
+            "model_choice": item.option("model") or "rig default",
+            "queue": {"file": str(run.queue.path.absolute()), "entry": item.index,
+                      "entries": len(run.queue.items)}}
+        metadata.update({k: item.option(k) for k in ("sample", "operator", "notes")
+                         if item.option(k)})
+        every = item.option("live_fit")
+        live_fit: LiveFitSettings | None = None
+        if every is not None and self.model_panel.fitting:
+            live_fit = {"every": float(every),
+                        "hold_tau_w": bool(self.model_panel.hold_tau_w.isChecked())}
+        self._queue_item = item
+        self._launch(RunSpec(
+            protocol=proto, out_dir=out, seed=self.seed,
+            progress_interval=max(proto.duration / 1000.0, 0.05), metadata=metadata,
+            model_source=item.option("model"), runs_dir=runs_dir, live_fit=live_fit,
+            find_contact=bool(item.option("find_contact", False)),
+            record_rate=item.option("record_rate")))
+
+    def _queue_entry_ended(self, result: RunResult | BaseException) -> None:
+        """The queue's run ended: its outcome to the queue's thread (a run the engine
+        refused before anything moved is "refused", as in ``softrig queue``)."""
+        from app.services.queue import ItemOutcome
+
+        item, run = self._queue_item, self.queue_run
+        self._queue_item = None
+        if run is None or item is None:
+            return
+        folder = run.state.items[item.index].folder
+        stopped = run.stop_requested
+        outcome: ItemOutcome
+        if isinstance(result, RigProcessDied):
+            outcome = ItemOutcome("failed", str(result).splitlines()[0], folder,
+                                  interrupted=True)
+        elif isinstance(result, BaseException):
+            made = folder is not None and (Path(folder) / "metadata.json").exists()
+            outcome = ItemOutcome("failed" if made else "refused",
+                                  f"{type(result).__name__}: {result}".splitlines()[0],
+                                  folder if made else None, interrupted=stopped)
+        else:
+            outcome = ItemOutcome(result.status.value, result.reason,
+                                  str(result.folder) if result.folder else folder,
+                                  interrupted=stopped)
+        run.finish(outcome)
+
+    def _queue_ended(self, done: list[tuple[QueueItem, ItemOutcome]], error: str) -> None:
+        """The queue completed or stopped: say how, in the queue panel and a notice."""
+        run = self.queue_run
+        self.queue_run = None
+        self.queue_panel.set_running(False)
+        self._set_running_ui(self.running)
+        self._render_run()
+        if run is None:
+            return
+        if error:
+            self.queue_panel.show_problem(error)
+            return
+        lines = [f"[{r.index}] {r.describe}: {r.status}"
+                 + (f" ({r.reason})" if r.reason else "") for r in run.state.items]
+        stopped = run.state.stopped
+        verdict = (f"queue stopped: {stopped}" if stopped
+                   else f"queue completed: {len(done)} entries")
+        self.queue_panel.status.setPlainText("\n".join([verdict, *lines]))
+        self.run_panel.add_log(verdict)
+        self._notify(f"softrig: {verdict}", "\n".join(lines), warning=bool(stopped))
 
     # ------------------------------------------------------------------ history
     def scan_history(self) -> None:
@@ -1277,6 +1500,13 @@ class MainWindow(QtWidgets.QMainWindow):
         self.fit_timer.stop()
         self.protocol_panel.stop_timers()
         self.tasks.shutdown(wait=False)
+        if self.queue_run is not None:          # its entry ends with the rig process
+            self.queue_run.request_stop()
+            if self.queue_run.current is not None:
+                from app.services.queue import ItemOutcome
+
+                self.queue_run.finish(ItemOutcome("aborted", "the window closed",
+                                                  interrupted=True))
         if self.devices is not None:
             self.devices.shutdown(close_devices=True, timeout=10.0)
 

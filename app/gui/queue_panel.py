@@ -7,7 +7,9 @@ checks (every bad entry with the services' own message), its writer and the sche
 :mod:`app.services.queue`'s (:func:`~app.services.queue.queue_text`,
 :func:`~app.services.queue.parse_queue`, :func:`~app.services.queue.load_queue`,
 :func:`~app.services.queue.schedule`, :func:`~app.services.queue.clock_time`): the panel
-checks the text it would save after every change.
+checks the text it would save after every change. Running the queue is the main window's
+(:mod:`app.gui.queue_run`): "Run queue" asks for it, "Stop queue" (or Abort, or EMERGENCY
+STOP) stops it.
 """
 from __future__ import annotations
 
@@ -76,6 +78,8 @@ class QueuePanel(QtWidgets.QGroupBox):
         addRequested(): "Add protocol" pressed (the main window adds the protocol panel's
             protocol with :meth:`add_entry`).
         changed(): the entries or their check changed.
+        runRequested(): "Run queue" pressed.
+        stopRequested(): "Stop queue" pressed.
 
     Attributes:
         entries: the ``[[run]]`` tables, in order (as :func:`queue_text` writes them).
@@ -88,6 +92,8 @@ class QueuePanel(QtWidgets.QGroupBox):
 
     addRequested = QtCore.pyqtSignal()
     changed = QtCore.pyqtSignal()
+    runRequested = QtCore.pyqtSignal()
+    stopRequested = QtCore.pyqtSignal()
 
     def __init__(self, parent: QtWidgets.QWidget | None = None) -> None:
         super().__init__("Queue", parent)
@@ -97,6 +103,7 @@ class QueuePanel(QtWidgets.QGroupBox):
         self.path: Path | None = None
         self.runs_dir = "runs"
         self.now: Callable[[], dt.datetime] = lambda: dt.datetime.now().astimezone()
+        self._running = False
         layout = QtWidgets.QVBoxLayout(self)
         top = QtWidgets.QHBoxLayout()
         self.add_button = QtWidgets.QPushButton("Add protocol")
@@ -159,6 +166,26 @@ class QueuePanel(QtWidgets.QGroupBox):
         self.schedule_label = QtWidgets.QLabel()
         self.schedule_label.setWordWrap(True)
         layout.addWidget(self.schedule_label)
+        run_row = QtWidgets.QHBoxLayout()
+        self.run_button = QtWidgets.QPushButton("Run queue")
+        self.run_button.setToolTip("save the queue, then run its entries not completed yet on "
+                                   "this rig, one after another (the state is kept beside "
+                                   "the queue file: `softrig queue FILE --resume` continues "
+                                   "it); a run that fails or trips stops the queue")
+        self.run_button.clicked.connect(self.runRequested.emit)
+        self.stop_button = QtWidgets.QPushButton("Stop queue")
+        self.stop_button.setToolTip("abort the run going on (safe state) and start no "
+                                    "other entry")
+        self.stop_button.setEnabled(False)
+        self.stop_button.clicked.connect(self.stopRequested.emit)
+        run_row.addWidget(self.run_button)
+        run_row.addWidget(self.stop_button)
+        run_row.addStretch(1)
+        layout.addLayout(run_row)
+        self.status = QtWidgets.QPlainTextEdit()       # the queue's progress and outcome
+        self.status.setReadOnly(True)
+        self.status.setMaximumHeight(90)
+        layout.addWidget(self.status)
         self.refresh()
 
     # ------------------------------------------------------------------ entries
@@ -330,7 +357,7 @@ class QueuePanel(QtWidgets.QGroupBox):
     def _show_entry(self, row: int) -> None:
         """The editor shows entry ``row`` (its kind's fields only)."""
         entry = self.entries[row] if 0 <= row < len(self.entries) else None
-        self.editor.setEnabled(entry is not None)
+        self.editor.setEnabled(entry is not None and not self._running)
         rest = entry is not None and "rest" in entry
         self.settings_edit.setEnabled(not rest)
         self.rest_field.setEnabled(rest)
@@ -344,9 +371,11 @@ class QueuePanel(QtWidgets.QGroupBox):
 
     def set_running(self, running: bool) -> None:
         """While the queue runs its entries are not edited."""
+        self._running = running
         for widget in (self.add_button, self.rest_button, self.load_button, self.up_button,
-                       self.down_button, self.remove_button, self.editor):
+                       self.down_button, self.remove_button, self.editor, self.run_button):
             widget.setEnabled(not running)
+        self.stop_button.setEnabled(running)
 
 
 def _rest_text(value: Any) -> str:

@@ -145,6 +145,7 @@ class RigHost(QtCore.QObject):
         unresponsive(seconds): no word from the rig process for :data:`HEARTBEAT_TIMEOUT`.
         responsive(seconds): it answers again after that silence.
         liveFit(folder): the last automatic refit of the run in ``folder`` is written.
+        rested(left): a "rest" job ended; ``left`` s of it were not waited (0: in full).
 
     Args:
         spec: what :func:`describe` returned second (name, path or (config, source)).
@@ -164,6 +165,7 @@ class RigHost(QtCore.QObject):
     unresponsive = QtCore.pyqtSignal(float)
     responsive = QtCore.pyqtSignal(float)
     liveFit = QtCore.pyqtSignal(object)
+    rested = QtCore.pyqtSignal(float)
 
     ACTIONS = ACTIONS
 
@@ -407,6 +409,8 @@ class RigHost(QtCore.QObject):
             _emit(self.failed, "rig", "build", msg[1])
         elif kind == "livefit":
             _emit(self.liveFit, Path(msg[1]))
+        elif kind == "rested":
+            _emit(self.rested, float(msg[1]))
         elif kind == "ending":
             if not self._closing:          # not the GUI's own exit: it ends by itself
                 self.ending_reason = str(msg[1])

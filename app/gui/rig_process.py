@@ -81,6 +81,8 @@ class RunSpec:
             rig's default), resolved in the rig process.
         runs_dir: where model sources naming earlier runs are looked up.
         live_fit: automatic refit ``{"every": s, "hold_tau_w": bool}``, or None.
+        find_contact: run the contact search first (as ``softrig run --find-contact``).
+        record_rate: S/s of the recorded block means (None: the rig file's).
     """
 
     protocol: Protocol
@@ -91,6 +93,8 @@ class RunSpec:
     model_source: str | None = None
     runs_dir: str = "runs"
     live_fit: LiveFitSettings | None = None
+    find_contact: bool = False
+    record_rate: float | None = None
 
     def __post_init__(self) -> None:
         if self.live_fit is not None and self.out_dir is None:
@@ -195,7 +199,8 @@ class _Server:
                 out_dir=spec.out_dir, seed=spec.seed,
                 live_model=live_model_for(self.rig, proto, spec.model_source,
                                           spec.runs_dir),
-                progress_interval=spec.progress_interval, metadata=dict(spec.metadata or {}))
+                progress_interval=spec.progress_interval, metadata=dict(spec.metadata or {}),
+                find_contact=spec.find_contact, record_rate=spec.record_rate)
             if spec.live_fit is not None:
                 assert spec.out_dir is not None     # RunSpec refuses a live fit without one
                 fitter = start_live_fitter(self.rig, proto, spec.out_dir, spec.model_source,
