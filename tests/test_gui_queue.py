@@ -269,3 +269,21 @@ def test_emergency_stop_stops_the_queue_and_the_cli_resumes_it(qtbot, rig_window
     assert [r["status"] for r in state["items"]] == ["completed"] * 3
     assert state["items"][0]["folder"] == first               # never repeated
     assert len([p for p in (tmp_path / "runs").iterdir() if p.is_dir()]) == 4
+
+
+def test_emergency_stop_ends_a_rest_and_the_queue(qtbot, rig_window, tmp_path):
+    """A rest (on the rig clock, here at real-time speed) ends on EMERGENCY STOP, with what
+    was left of it; the run after it never starts."""
+    w = rig_window
+    w.set_speed(1.0)
+    path = _queue_file(tmp_path, 'rest = "1 h"\n', SHORT)
+    assert w.queue_panel.load(path)
+    w.queue_panel.run_button.click()
+    qtbot.waitUntil(lambda: "[1/2] rest" in w.queue_panel.status.toPlainText(), timeout=30000)
+    w.stop_button.click()
+    qtbot.waitUntil(lambda: w.queue_run is None, timeout=60000)
+    state = _state(path)
+    assert [r["status"] for r in state["items"]] == ["aborted", "pending"], state
+    assert state["items"][0]["reason"].startswith("rest interrupted with")
+    assert not (tmp_path / "runs").exists() or not any(
+        p.is_dir() for p in (tmp_path / "runs").iterdir())
