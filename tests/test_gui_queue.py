@@ -287,3 +287,38 @@ def test_emergency_stop_ends_a_rest_and_the_queue(qtbot, rig_window, tmp_path):
     assert state["items"][0]["reason"].startswith("rest interrupted with")
     assert not (tmp_path / "runs").exists() or not any(
         p.is_dir() for p in (tmp_path / "runs").iterdir())
+
+
+# ---------------------------------------------------------------------- the grid
+def test_grid_of_settings_is_the_queue_softrig_queue_build_writes(window, tmp_path):
+    """"Add grid" appends the protocol shown over a grid of settings: the saved file holds
+    the entries `softrig queue build` writes for the same grid (the panel's other changed
+    setting fixed, the varied one's field not), in the same order."""
+    w, qp, pp = window, window.queue_panel, window.protocol_panel
+    pp.choose_standard("p1")
+    pp.set_param("hold", "20 s")
+    pp.set_param("rate", "3e-3 /s")             # varied below: the field does not count
+    w.run_panel.sample.setText("S")
+    qp.grid_edit.setPlainText("rate=1e-3,2e-3\nstrain=0.02,0.03\n")
+    qp.grid_rest.setText("5 min")
+    qp.grid_button.click()
+    assert qp.problems == "" and len(qp.entries) == 7
+    gui = tmp_path / "gui.toml"
+    assert qp.save(gui)
+    cli = tmp_path / "cli.toml"
+    assert main(["queue", "build", "p1", "--vary", "rate=1e-3,2e-3", "--vary",
+                 "strain=0.02,0.03", "--set", "hold=20 s", "--rest", "5 min", "--sample", "S",
+                 "-o", str(cli)]) == 0
+    assert [i.key for i in load_queue(gui).items] == [i.key for i in load_queue(cli).items]
+    runs = [i for i in load_queue(gui).items if i.kind == "run"]
+    assert [(i.option("sample"), dict(i.settings)["rate"], dict(i.settings)["strain"])
+            for i in runs] == [("S", "1e-3", "0.02"), ("S", "1e-3", "0.03"),
+                               ("S", "2e-3", "0.02"), ("S", "2e-3", "0.03")]
+
+    qp.grid_edit.setPlainText("rate")            # not key=values: the services' message
+    qp.grid_button.click()
+    assert "grid 'rate': expected KEY=VALUE" in qp.problems_view.toPlainText()
+    qp.grid_edit.setPlainText("rate=1e-3,fast")
+    qp.grid_button.click()
+    assert "p1.rate: cannot read a number in 'fast'" in qp.problems_view.toPlainText()
+    assert len(qp.entries) == 7                  # nothing added

@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import argparse
 import datetime as dt
-import itertools
 import sys
 import threading
 from pathlib import Path
@@ -104,9 +103,8 @@ def cmd_queue(args: argparse.Namespace) -> int:
 # ---------------------------------------------------------------------- queue build
 def cmd_build(args: argparse.Namespace) -> int:
     """``softrig queue build``: one run per grid point of ``--vary`` (sweep's grid)."""
-    import protocols
     from app.cli.run import parse_sets
-    from app.services.queue import load_queue, queue_text
+    from app.services.queue import grid_runs, load_queue, queue_text
     from app.services.sweep import parse_axis
     from core.units import parse_quantity
 
@@ -121,25 +119,13 @@ def cmd_build(args: argparse.Namespace) -> int:
     if out.exists() and not args.force:
         raise FileExistsError(f"{out} exists: choose another -o or pass --force")
     axes = [parse_axis(v, "--vary") for v in args.vary]
-    keys = [k for k, _ in axes]
-    if len(set(keys)) != len(keys):
-        raise ValueError(f"--vary: a parameter is given twice ({', '.join(keys)})")
-    fixed = parse_sets(args.set)
-    clash = sorted(set(fixed) & set(keys))
-    if clash:
-        raise ValueError(f"--set and --vary both give {', '.join(clash)}")
     rest = parse_quantity(args.rest, "time", name="--rest") if args.rest else None
     if rest is not None and not rest > 0:
         raise ValueError(f"--rest must be a positive time, got {args.rest!r}")
     source = args.protocol if Path(args.protocol).suffix == "" else \
         str(Path(args.protocol).absolute())
-    runs: list[dict[str, Any]] = []
-    for combo in itertools.product(*[values for _, values in axes]):
-        settings = {**fixed, **dict(zip(keys, combo))}
-        protocols.load_protocol(source, dict(settings))      # ProtocolError names the key
-        if runs and rest is not None:
-            runs.append({"rest": args.rest})
-        runs.append({"protocol": source, "set": settings})
+    runs = grid_runs(source, axes, parse_sets(args.set), args.rest, option="--vary",
+                     fixed_option="--set")
     defaults = {k: getattr(args, k) for k in ("sample", "operator", "notes", "model")
                 if getattr(args, k)}
     grid = " × ".join(f"{k} ({len(v)})" for k, v in axes)

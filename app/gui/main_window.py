@@ -277,6 +277,7 @@ class MainWindow(QtWidgets.QMainWindow):
         self.history_panel.overlayRequested.connect(self.overlay_runs)
         self.history_panel.searchRequested.connect(self.search_history)
         self.queue_panel.addRequested.connect(self.add_to_queue)
+        self.queue_panel.gridRequested.connect(self.add_grid_to_queue)
         self.queue_panel.runRequested.connect(self.start_queue)
         self.queue_panel.stopRequested.connect(lambda: self.stop_queue("queue stopped by user"))
 
@@ -1100,6 +1101,32 @@ class MainWindow(QtWidgets.QMainWindow):
             entry["set"] = settings
         entry.update({k: v for k, v in self.run_panel.notes_metadata().items() if v})
         self.queue_panel.add_entry(entry)
+
+    def add_grid_to_queue(self, axes: list[str], rest: str) -> None:
+        """Add the protocol panel's protocol over a grid of settings to the queue, as
+        ``softrig queue build`` makes one (:func:`app.services.queue.grid_runs`; ``axes``
+        ``key=v1,v2,…`` lines read as its ``--vary``): one run per combination, the panel's
+        other changed settings fixed (a varied parameter's field is not), a rest of
+        ``rest`` between runs ("": none), the run panel's sample, operator and notes on
+        each. Problems are shown in the queue panel."""
+        from app.services.queue import grid_runs
+        from app.services.sweep import parse_axis
+
+        try:
+            if not axes:
+                raise ValueError("grid: give at least one line key=value,value,…")
+            source, settings = self.protocol_panel.queue_source()
+            grid = [parse_axis(line, "grid") for line in axes]
+            varied = {key for key, _ in grid}
+            runs = grid_runs(source, grid, {k: v for k, v in settings.items()
+                                            if k not in varied}, rest or None,
+                             option="grid", fixed_option="the protocol panel")
+        except ValueError as exc:
+            self.queue_panel.show_problem(str(exc))
+            return
+        notes = {k: v for k, v in self.run_panel.notes_metadata().items() if v}
+        self.queue_panel.add_entries([{**run, **notes} if "protocol" in run else run
+                                      for run in runs])
 
     def start_queue(self) -> None:
         """Run the queue panel's queue on this rig: saved first (its file is the queue's

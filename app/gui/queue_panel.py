@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import datetime as dt
 import re
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -78,6 +78,9 @@ class QueuePanel(QtWidgets.QGroupBox):
         addRequested(): "Add protocol" pressed (the main window adds the protocol panel's
             protocol with :meth:`add_entry`).
         changed(): the entries or their check changed.
+        gridRequested(axes, rest): "Add grid" pressed: ``axes`` the grid's lines
+            (``key=v1,v2,…``, as ``softrig queue build --vary``), ``rest`` the rest between
+            its runs ("" for none).
         runRequested(): "Run queue" pressed.
         stopRequested(): "Stop queue" pressed.
 
@@ -92,6 +95,7 @@ class QueuePanel(QtWidgets.QGroupBox):
 
     addRequested = QtCore.pyqtSignal()
     changed = QtCore.pyqtSignal()
+    gridRequested = QtCore.pyqtSignal(list, str)
     runRequested = QtCore.pyqtSignal()
     stopRequested = QtCore.pyqtSignal()
 
@@ -141,6 +145,24 @@ class QueuePanel(QtWidgets.QGroupBox):
         side.addStretch(1)
         middle.addLayout(side)
         layout.addLayout(middle, 1)
+        grid = QtWidgets.QHBoxLayout()
+        self.grid_edit = QtWidgets.QPlainTextEdit()
+        self.grid_edit.setPlaceholderText("rate=1e-3,2e-3\nhold=500 s,1000 s")
+        self.grid_edit.setToolTip("a grid of settings for the protocol shown: one "
+                                  "`parameter=value,value,…` per line (as `softrig queue "
+                                  "build --vary`); one run per combination, in order")
+        self.grid_edit.setMaximumHeight(54)
+        self.grid_rest = QtWidgets.QLineEdit()
+        self.grid_rest.setPlaceholderText("rest between")
+        self.grid_rest.setMaximumWidth(100)
+        self.grid_button = QtWidgets.QPushButton("Add grid")
+        self.grid_button.clicked.connect(lambda: self.gridRequested.emit(
+            [line for line in self.grid_edit.toPlainText().splitlines() if line.strip()],
+            self.grid_rest.text().strip()))
+        grid.addWidget(self.grid_edit, 1)
+        grid.addWidget(self.grid_rest)
+        grid.addWidget(self.grid_button)
+        layout.addLayout(grid)
         self.editor = QtWidgets.QWidget()
         form = QtWidgets.QFormLayout(self.editor)
         form.setContentsMargins(0, 0, 0, 0)
@@ -191,7 +213,11 @@ class QueuePanel(QtWidgets.QGroupBox):
     # ------------------------------------------------------------------ entries
     def add_entry(self, table: Mapping[str, Any]) -> None:
         """Append an entry (a ``[[run]]`` table) and select it."""
-        self.entries.append(dict(table))
+        self.add_entries([table])
+
+    def add_entries(self, tables: Sequence[Mapping[str, Any]]) -> None:
+        """Append entries (``[[run]]`` tables) and select the last."""
+        self.entries.extend(dict(t) for t in tables)
         self.refresh()
         self.list.setCurrentRow(len(self.entries) - 1)
 
@@ -373,7 +399,8 @@ class QueuePanel(QtWidgets.QGroupBox):
         """While the queue runs its entries are not edited."""
         self._running = running
         for widget in (self.add_button, self.rest_button, self.load_button, self.up_button,
-                       self.down_button, self.remove_button, self.editor, self.run_button):
+                       self.down_button, self.remove_button, self.editor, self.run_button,
+                       self.grid_button):
             widget.setEnabled(not running)
         self.stop_button.setEnabled(running)
 

@@ -54,7 +54,7 @@ from core.validate import ValidationError, closest
 
 __all__ = ["QueueError", "QueueItem", "Queue", "QueueState", "ItemRecord", "RUN_KEYS",
            "ItemOutcome", "load_queue", "parse_queue", "queue_text", "state_path", "pending",
-           "run_queue", "mark_folder", "schedule", "clock_time", "queue_lock"]
+           "run_queue", "mark_folder", "grid_runs", "schedule", "clock_time", "queue_lock"]
 
 #: the state file's format (key ``version``)
 STATE_VERSION = 1
@@ -334,6 +334,38 @@ def queue_text(runs: Sequence[Mapping[str, Any]], *, header: str = "",
             else:
                 out.append(f"{key} = {_toml_value(value)}")
     return "\n".join(out).lstrip("\n") + "\n"
+
+
+def grid_runs(source: str, axes: Sequence[tuple[str, Sequence[str]]],
+              fixed: Mapping[str, Any] | None = None, rest: Any = None, *,
+              option: str = "vary", fixed_option: str = "set") -> list[dict[str, Any]]:
+    """The ``[[run]]`` tables (for :func:`queue_text`) of the protocol ``source`` over the
+    grid of ``axes`` ((parameter, values) pairs, as :func:`app.services.sweep.parse_axis`
+    reads them): one run per point of their Cartesian product, in the order given, each with
+    the ``fixed`` settings too, and a rest table of ``rest`` (e.g. "30 min"; checked when
+    the queue is read) between runs when given. Every run's protocol is built with its
+    settings. ValueError (``option``/``fixed_option`` name the inputs in messages) for a
+    parameter varied twice or both varied and fixed; ProtocolError naming a bad key or
+    value."""
+    import itertools
+
+    import protocols
+
+    keys = [k for k, _ in axes]
+    if len(set(keys)) != len(keys):
+        raise ValueError(f"{option}: a parameter is given twice ({', '.join(keys)})")
+    fixed = dict(fixed or {})
+    clash = sorted(set(fixed) & set(keys))
+    if clash:
+        raise ValueError(f"{fixed_option} and {option} both give {', '.join(clash)}")
+    runs: list[dict[str, Any]] = []
+    for combo in itertools.product(*[values for _, values in axes]):
+        settings = {**fixed, **dict(zip(keys, combo))}
+        protocols.load_protocol(source, dict(settings))      # ProtocolError names the key
+        if runs and rest is not None:
+            runs.append({"rest": rest})
+        runs.append({"protocol": source, "set": settings})
+    return runs
 
 
 # ---------------------------------------------------------------------- the state
