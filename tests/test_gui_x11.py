@@ -120,3 +120,43 @@ def test_stop_over_every_menu_drop_down_and_dialog_on_x(x_display, tmp_path, mod
             assert abs(x1 - c["target"]) > 1e-3, name          # stopped on the way
             assert c["banner"].startswith("EMERGENCY STOP (no run): stage stopped at "), name
             assert "not retracted" in c["banner"], name
+
+
+def test_history_and_queue_driven_with_real_input_on_x(x_display, tmp_path):
+    """The History search typed and its columns sorted and hidden with the real pointer;
+    a queue built, reordered, saved through the Save… dialog and run from the Queue dock:
+    checked against the synthetic runs' truth and the queue's state file."""
+    from app.services.queue import load_queue, state_path
+
+    env = {k: v for k, v in os.environ.items() if k != "QT_QPA_PLATFORM"}
+    env.update(DISPLAY=x_display, QT_QPA_PLATFORM="xcb", XDG_CONFIG_HOME=str(tmp_path),
+               PYTHONPATH=str(ROOT))
+    out = tmp_path / "out"
+    done = subprocess.run([sys.executable, "-m", "tests.x11_queue_driver", str(out)],
+                          cwd=ROOT, env=env, capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stderr[-3000:]
+    result = json.loads((out / "result.json").read_text())
+    runs = [t for t in result["truth"] if t["kind"] == "run"]
+    assert sorted(result["searched"]) == sorted(t["name"] for t in runs
+                                                if t["sample"] == "HG-batch-8")
+    by_name = {t["name"]: t for t in runs}
+    peaks = [by_name[n]["peak"] for n in result["sorted_by_peak"]
+             if by_name[n]["status"] != "running"]
+    assert result["sort_column"] == "peak" and peaks == sorted(peaks)
+    assert result["operator_hidden"] and result["menu_modal"] is False
+    assert result["save_dialog_modal"] is False
+    assert result["order"] == ["10 s", "5 s", "2 min"]
+    assert all(" — ends " in line for line in result["list"]) and "the queue ends" in \
+        result["schedule"]
+    path = Path(result["queue_file"])
+    items = load_queue(path).items
+    assert [(i.kind, dict(i.settings).get("hold")) for i in items] == [
+        ("run", "10 s"), ("run", "5 s"), ("rest", None)]
+    assert all(i.option("sample") == "HG-x11" for i in items if i.kind == "run")
+    state = json.loads(state_path(path).read_text())
+    assert [r["status"] for r in state["items"]] == ["completed"] * 3, state
+    for record in state["items"][:2]:
+        meta = json.loads((Path(record["folder"]) / "metadata.json").read_text())
+        assert meta["status"] == "completed" and meta["protocol"]["params"]["rate"] == \
+            pytest.approx(2e-3)
+    assert "queue completed: 3 entries" in result["status"]
