@@ -7,6 +7,7 @@ import datetime as dt
 import json
 import math
 import os
+import signal
 from pathlib import Path
 
 os.environ["QT_QPA_PLATFORM"] = "offscreen"
@@ -17,7 +18,7 @@ pytest.importorskip("PyQt6")
 pytest.importorskip("pyqtgraph")
 pytest.importorskip("pytestqt")
 
-from PyQt6 import QtCore, QtGui  # noqa: E402
+from PyQt6 import QtCore, QtGui, QtWidgets  # noqa: E402
 
 import protocols  # noqa: E402
 from app.cli import main  # noqa: E402
@@ -322,3 +323,34 @@ def test_grid_of_settings_is_the_queue_softrig_queue_build_writes(window, tmp_pa
     qp.grid_button.click()
     assert "p1.rate: cannot read a number in 'fast'" in qp.problems_view.toPlainText()
     assert len(qp.entries) == 7                  # nothing added
+
+
+def test_closing_the_window_during_a_queue_aborts_its_run_and_stops_it(qtbot, rig_window,
+                                                                        tmp_path):
+    w = rig_window
+    path = _queue_file(tmp_path, LONG, SHORT)
+    assert w.queue_panel.load(path)
+    w.queue_panel.run_button.click()
+    qtbot.waitUntil(lambda: w.controller is not None and w.run_state.name == "running",
+                    timeout=60000)
+    w.close()                                   # the non-modal question; "Yes" aborts
+    w.close_question.button(QtWidgets.QMessageBox.StandardButton.Yes).click()
+    qtbot.waitUntil(lambda: not w.isVisible(), timeout=60000)
+    qtbot.waitUntil(lambda: _state(path)["stopped"] != "", timeout=30000)
+    state = _state(path)
+    assert [r["status"] for r in state["items"]] == ["aborted", "pending"], state
+    assert "window closed" in state["items"][0]["reason"]
+
+
+def test_a_rig_process_lost_in_a_rest_stops_the_queue(qtbot, rig_window, tmp_path):
+    w = rig_window
+    w.set_speed(1.0)
+    path = _queue_file(tmp_path, 'rest = "1 h"\n', SHORT)
+    assert w.queue_panel.load(path)
+    w.queue_panel.run_button.click()
+    qtbot.waitUntil(lambda: "[1/2] rest" in w.queue_panel.status.toPlainText(), timeout=30000)
+    os.kill(w.devices.pid, signal.SIGKILL)
+    qtbot.waitUntil(lambda: w.queue_run is None, timeout=60000)
+    state = _state(path)
+    assert [r["status"] for r in state["items"]] == ["failed", "pending"], state
+    assert "ended unexpectedly" in state["items"][0]["reason"]

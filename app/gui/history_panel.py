@@ -216,9 +216,11 @@ class HistoryPanel(QtWidgets.QGroupBox):
     def list_runs(self, rows: list[dict[str, Any]]) -> None:
         """Show the runs the catalog lists (:func:`app.services.catalog.list_runs`: rows
         with their ``folder``); a run already listed is updated in place."""
+        self.runs.setSortingEnabled(False)       # sorted once, not after every row
         for row in rows:
             self._put(row["folder"], row)
             self.summaries[_key(row["folder"])] = row_summary(row)
+        self.runs.setSortingEnabled(True)
 
     def add_run(self, folder: str, status: str, protocol: str, reason: str = ""
                 ) -> QtWidgets.QTreeWidgetItem:

@@ -120,6 +120,7 @@ class MainWindow(QtWidgets.QMainWindow):
         #: the queue running (None: none), and the entry of it the controller runs
         self.queue_run: QueueRun | None = None
         self._queue_item: QueueItem | None = None
+        self._resting = False                # a queue's rest is going on in the rig process
         #: s: the latest rig time reported (device statuses, run events and data)
         self.rig_time: float | None = None
         self.store: ColumnStore | None = None
@@ -532,6 +533,8 @@ class MainWindow(QtWidgets.QMainWindow):
         host.unresponsive.connect(silent)
         host.responsive.connect(answers)
         host.liveFit.connect(self._live_fit_done)
+        host.rested.connect(lambda left, h=host: self._rest_done(left) if h is self.devices
+                            else None)
         self.devices = host
         host.start()
         if (self.auto_connect and rig.simulated) or self._safe_on_next_host:
@@ -554,8 +557,9 @@ class MainWindow(QtWidgets.QMainWindow):
 
     def _host_died(self, message: str) -> None:
         """The rig process ended unexpectedly: say so and start a new one (a run going on
-        ends through its ``finished``)."""
+        ends through its ``finished``, a queue's rest here)."""
         self._error(message)
+        self._rest_done(None, message.splitlines()[0])
         if self.controller is None and not self._closed and self.rig is not None:
             self.run_panel.add_log("starting a new rig process")
             self._start_host()
@@ -1178,8 +1182,9 @@ class MainWindow(QtWidgets.QMainWindow):
                                + (f", {done_before} completed earlier" if done_before else "")
                                + f"; state in {spath}")
         run = QueueRun(queue, state, parent=self)
-        run.entryRequested.connect(self._queue_entry)
-        run.ended.connect(self._queue_ended)
+        queued = QtCore.Qt.ConnectionType.QueuedConnection     # emitted on the queue's thread
+        run.entryRequested.connect(self._queue_entry, queued)
+        run.ended.connect(self._queue_ended, queued)
         self.queue_run = run
         qp.set_running(True)
         self._set_running_ui(True)
@@ -1220,22 +1225,34 @@ class MainWindow(QtWidgets.QMainWindow):
             self._start_entry(item)
 
     def _rest(self, item: QueueItem) -> None:
-        """A rest in the rig process (nothing moves, the rig clock runs)."""
+        """A rest in the rig process (nothing moves, the rig clock runs); it ends in
+        :meth:`_rest_done`, or as failed when the rig process dies (:meth:`_host_died`)."""
         from app.services.queue import ItemOutcome
 
-        host, run = self.devices, self.queue_run
+        run = self.queue_run
         assert run is not None
-        if host is None:
+        if self.devices is None:
             run.finish(ItemOutcome("failed", "no rig process"))
             return
+        self._resting = True
+        self.devices.submit("rest", None, item.rest)
 
-        def rested(left: float) -> None:
-            host.rested.disconnect(rested)
-            run.finish(ItemOutcome("completed") if left <= 0 else ItemOutcome(
-                "aborted", f"rest interrupted with {left:.0f} s left", interrupted=True))
+    def _rest_done(self, left: float | None, why: str = "") -> None:
+        """The queue's rest ended: waited in full (``left`` 0), stopped with ``left`` s to
+        go, or (None) the rig process died, ``why``."""
+        from app.services.queue import ItemOutcome
 
-        host.rested.connect(rested)
-        host.submit("rest", None, item.rest)
+        run = self.queue_run
+        if not self._resting or run is None:
+            return
+        self._resting = False
+        if left is None:
+            run.finish(ItemOutcome("failed", f"rest: {why}", interrupted=True))
+        elif left > 0:
+            run.finish(ItemOutcome("aborted", f"rest interrupted with {left:.0f} s left",
+                                   interrupted=True))
+        else:
+            run.finish(ItemOutcome("completed"))
 
     def _start_entry(self, item: QueueItem) -> None:
         """A run of the queue through :meth:`_launch`, its folder named in the state before
@@ -1528,12 +1545,11 @@ class MainWindow(QtWidgets.QMainWindow):
         self.protocol_panel.stop_timers()
         self.tasks.shutdown(wait=False)
         if self.queue_run is not None:          # its entry ends with the rig process
-            self.queue_run.request_stop()
-            if self.queue_run.current is not None:
-                from app.services.queue import ItemOutcome
+            from app.services.queue import ItemOutcome
 
-                self.queue_run.finish(ItemOutcome("aborted", "the window closed",
-                                                  interrupted=True))
+            self.queue_run.cancel(ItemOutcome("aborted", "the window closed",
+                                              interrupted=True))
+            self.queue_run.wait(10.0)           # its state saved before the process ends
         if self.devices is not None:
             self.devices.shutdown(close_devices=True, timeout=10.0)
 

@@ -50,6 +50,7 @@ class QueueRun(QtCore.QObject):
         self._stop = threading.Event()
         self._answered = threading.Event()
         self._outcome: ItemOutcome | None = None
+        self._cancelled: ItemOutcome | None = None
         self._thread = threading.Thread(target=self._work, name="softrig-queue", daemon=True)
 
     def start(self) -> None:
@@ -66,6 +67,14 @@ class QueueRun(QtCore.QObject):
         """No entry starts after this one (the caller aborts the one going on)."""
         self._stop.set()
 
+    def cancel(self, outcome: ItemOutcome) -> None:
+        """The GUI goes away: the entry going on, and any the thread is about to hand out,
+        end with ``outcome`` (interrupted: the queue stops, its state saved)."""
+        self._cancelled = outcome
+        self._stop.set()
+        if self.current is not None:
+            self.finish(outcome)
+
     @property
     def stop_requested(self) -> bool:
         """True once :meth:`request_stop` was called."""
@@ -81,6 +90,8 @@ class QueueRun(QtCore.QObject):
         self._answered.clear()
         self._outcome = None
         self.current = item
+        if self._cancelled is not None:         # the GUI is gone: nobody would answer
+            return self._cancelled
         self.entryRequested.emit(item)
         self._answered.wait()
         assert self._outcome is not None        # finish() sets it before answering
