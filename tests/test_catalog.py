@@ -17,7 +17,14 @@ from pathlib import Path
 import pytest
 
 from app.cli import main
-from app.services.catalog import INDEX_NAME, Catalog, RunQuery, add_note, read_notes
+from app.services.catalog import (
+    INDEX_NAME,
+    Catalog,
+    RunQuery,
+    add_note,
+    list_runs,
+    read_notes,
+)
 from benchmarks.bench_catalog import make_tree
 
 REPO = Path(__file__).resolve().parents[1]
@@ -177,3 +184,16 @@ def test_a_run_is_indexed_when_it_starts_and_when_it_ends(tmp_path):
     row, = catalog.search(RunQuery(sample="HG-9"))
     assert row["status"] == "aborted" and "SIGTERM" in row["reason"]
     assert row["rig"] == "sim-3d" and row["protocol"] == "p1" and row["rows"] > 0
+
+
+def test_list_runs_gives_the_runs_and_damaged_folders_newest_first(tree, tmp_path):
+    """What the GUI's history lists: every run folder (damaged ones too, foreign ones not),
+    newest first, each with its path; an absent runs folder lists nothing."""
+    root, truth = tree
+    rows = list_runs(root)
+    assert sorted(Path(r["folder"]).name for r in rows) == sorted(
+        t["name"] for t in truth if t["kind"] != "foreign")
+    assert all(Path(r["folder"]).parent == root for r in rows)
+    started = [r["started"] for r in rows if r["kind"] == "run"]
+    assert started == sorted(started, reverse=True)
+    assert list_runs(tmp_path / "absent") == []
