@@ -354,3 +354,35 @@ def test_a_rig_process_lost_in_a_rest_stops_the_queue(qtbot, rig_window, tmp_pat
     state = _state(path)
     assert [r["status"] for r in state["items"]] == ["failed", "pending"], state
     assert "ended unexpectedly" in state["items"][0]["reason"]
+
+
+def test_queue_state_rig_record_and_entry_outcome(tmp_path):
+    """The state the GUI continues is the CLI's: a built-in rig recorded by its name, a rig
+    file by its path, a state of another rig refused; an exception before the run folder
+    was written is a refused entry, after it a failed one."""
+    from app.gui.queue_run import entry_outcome, queue_state, rig_record
+    from app.gui.rig_host import RigProcessDied, describe
+    from app.services.queue import QueueError, QueueState
+    from rigs import builtin_rig_path
+
+    sim3d = describe("sim-3d")[0]
+    assert rig_record(sim3d) == "sim-3d"
+    copy = tmp_path / "my-rig.toml"
+    copy.write_text(builtin_rig_path("sim-3d").read_text())
+    assert rig_record(describe(str(copy))[0]) == str(copy)
+    path = _queue_file(tmp_path, SHORT, SHORT)
+    queue = load_queue(path)
+    assert queue_state(queue, sim3d).rig == "sim-3d"          # fresh: nothing saved yet
+    QueueState.new(queue, "sim-2d").save()
+    with pytest.raises(QueueError, match="started on rig 'sim-2d', not 'sim-3d'"):
+        queue_state(queue, sim3d)
+
+    folder = tmp_path / "run"
+    refused = entry_outcome(ValueError("no contact"), str(folder), stopped=False)
+    assert (refused.status, refused.folder) == ("refused", None)
+    folder.mkdir()
+    (folder / "metadata.json").write_text("{}")
+    failed = entry_outcome(ValueError("late"), str(folder), stopped=True)
+    assert (failed.status, failed.folder, failed.interrupted) == ("failed", str(folder), True)
+    lost = entry_outcome(RigProcessDied("gone\nmore"), str(folder), stopped=False)
+    assert (lost.status, lost.reason, lost.interrupted) == ("failed", "gone", True)

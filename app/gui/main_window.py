@@ -52,7 +52,7 @@ from .model_panel import ModelPanel, live_fit_settings
 from .plots import FIT_COLUMNS, LivePlots, derived_columns
 from .protocol_panel import ProtocolPanel
 from .queue_panel import QueuePanel
-from .queue_run import QueueRun
+from .queue_run import QueueRun, entry_outcome, entry_spec, queue_state
 from .rig_host import HANG_KILL_AFTER, RigHost, RigProcessDied, RigRun, RunSpec, describe
 from .rig_panel import RigPanel
 from .run_panel import RunPanel
@@ -67,7 +67,6 @@ if TYPE_CHECKING:
     from protocols.engine import RunResult
     from rundata.recorder import RunData
 
-    from ..services.live_fit import LiveFitSettings
     from ..services.queue import ItemOutcome, QueueItem
     from .rig_process import RigBuildSpec
 
@@ -1138,8 +1137,7 @@ class MainWindow(QtWidgets.QMainWindow):
         another, each run through the one start path (:meth:`_launch`). A state saved
         before (by the GUI or ``softrig queue``) is continued, never repeating a completed
         run; a state of another rig is refused. Problems are shown in the queue panel."""
-        from app.services.queue import QueueError, QueueState, pending, state_path
-        from rigs import BUILTIN_RIGS, builtin_rig_path
+        from app.services.queue import QueueError, pending, state_path
 
         qp = self.queue_panel
         if self.running or self.queue_run is not None or self.rig is None:
@@ -1152,21 +1150,9 @@ class MainWindow(QtWidgets.QMainWindow):
             return
         queue = qp.queue
         assert queue is not None                 # saved: it checked
-        # the rig as `softrig queue` records it: a built-in's name, else the file's path
-        source, name = Path(self.rig.source).absolute(), self.rig.name
-        rig = (name if name in BUILTIN_RIGS and source == builtin_rig_path(name).absolute()
-               else str(source))
         spath = state_path(queue.path)
         try:
-            if spath.exists():
-                saved = QueueState.load(spath)
-                if saved.rig != rig:
-                    raise QueueError(f"{spath}: the queue was started on rig {saved.rig!r}, "
-                                     f"not {rig!r}: choose that rig to continue it (or "
-                                     f"remove the state file to start afresh)")
-                state = saved.merged(queue)
-            else:
-                state = QueueState.new(queue, rig)
+            state = queue_state(queue, self.rig)
         except QueueError as exc:
             qp.show_problem(str(exc))
             return
@@ -1273,51 +1259,21 @@ class MainWindow(QtWidgets.QMainWindow):
         runs_dir = self.run_panel.out_dir.text() or "runs"
         out = unique_run_folder(runs_dir, proto.name).absolute()
         mark_folder(run.state, item, str(out))
-        metadata: dict[str, Any] = {
-            "protocol_source": proto.source(), "started_from": "softrig gui queue",
-            "model_choice": item.option("model") or "rig default",
-            "queue": {"file": str(run.queue.path.absolute()), "entry": item.index,
-                      "entries": len(run.queue.items)}}
-        metadata.update({k: item.option(k) for k in ("sample", "operator", "notes")
-                         if item.option(k)})
-        every = item.option("live_fit")
-        live_fit: LiveFitSettings | None = None
-        if every is not None and self.model_panel.fitting:
-            live_fit = {"every": float(every),
-                        "hold_tau_w": bool(self.model_panel.hold_tau_w.isChecked())}
+        hold = (bool(self.model_panel.hold_tau_w.isChecked()) if self.model_panel.fitting
+                else None)
         self._queue_item = item
-        self._launch(RunSpec(
-            protocol=proto, out_dir=out, seed=self.seed,
-            progress_interval=max(proto.duration / 1000.0, 0.05), metadata=metadata,
-            model_source=item.option("model"), runs_dir=runs_dir, live_fit=live_fit,
-            find_contact=bool(item.option("find_contact", False)),
-            record_rate=item.option("record_rate")))
+        self._launch(entry_spec(item, run.queue, proto, out, seed=self.seed,
+                                runs_dir=runs_dir, live_fit_hold=hold))
 
     def _queue_entry_ended(self, result: RunResult | BaseException) -> None:
-        """The queue's run ended: its outcome to the queue's thread (a run the engine
-        refused before anything moved is "refused", as in ``softrig queue``)."""
-        from app.services.queue import ItemOutcome
-
+        """The queue's run ended: its outcome (:func:`entry_outcome`) to the queue's
+        thread."""
         item, run = self._queue_item, self.queue_run
         self._queue_item = None
         if run is None or item is None:
             return
-        folder = run.state.items[item.index].folder
-        stopped = run.stop_requested
-        outcome: ItemOutcome
-        if isinstance(result, RigProcessDied):
-            outcome = ItemOutcome("failed", str(result).splitlines()[0], folder,
-                                  interrupted=True)
-        elif isinstance(result, BaseException):
-            made = folder is not None and (Path(folder) / "metadata.json").exists()
-            outcome = ItemOutcome("failed" if made else "refused",
-                                  f"{type(result).__name__}: {result}".splitlines()[0],
-                                  folder if made else None, interrupted=stopped)
-        else:
-            outcome = ItemOutcome(result.status.value, result.reason,
-                                  str(result.folder) if result.folder else folder,
-                                  interrupted=stopped)
-        run.finish(outcome)
+        run.finish(entry_outcome(result, run.state.items[item.index].folder,
+                                 run.stop_requested))
 
     def _queue_ended(self, done: list[tuple[QueueItem, ItemOutcome]], error: str) -> None:
         """The queue completed or stopped: say how, in the queue panel and a notice."""
