@@ -47,11 +47,13 @@ from .buffers import ColumnStore
 from .dialogs import OPEN_DIALOGS, ask, choose_path, notify
 from .export import FIGURE_FORMATS, export_csv, read_runs, save_figure, write_run_png
 from .fit_text import display_rms
-from .history_panel import HistoryPanel, scan_runs
+from .history_panel import HistoryPanel
 from .manual_panel import ManualPanel
 from .model_panel import ModelPanel, live_fit_settings
 from .plots import FIT_COLUMNS, LivePlots, derived_columns
 from .protocol_panel import ProtocolPanel
+from .queue_panel import QueuePanel
+from .queue_run import QueueRun, entry_outcome, entry_spec, queue_state
 from .rig_host import HANG_KILL_AFTER, RigHost, RigProcessDied, RigRun, RunSpec, describe
 from .rig_panel import RigPanel
 from .run_panel import RunPanel
@@ -66,6 +68,7 @@ if TYPE_CHECKING:
     from protocols.engine import RunResult
     from rundata.recorder import RunData
 
+    from ..services.queue import ItemOutcome, QueueItem
     from .rig_process import RigBuildSpec
 
 __all__ = ["MainWindow", "REDRAW_HZ", "POLL_INTERVAL_MS"]
@@ -114,6 +117,10 @@ class MainWindow(QtWidgets.QMainWindow):
         self.devices: RigHost | None = None
         self.reported: dict[str, dict] = {}
         self.controller: RigRun | None = None
+        #: the queue running (None: none), and the entry of it the controller runs
+        self.queue_run: QueueRun | None = None
+        self._queue_item: QueueItem | None = None
+        self._resting = False                # a queue's rest is going on in the rig process
         #: s: the latest rig time reported (device statuses, run events and data)
         self.rig_time: float | None = None
         self.store: ColumnStore | None = None
@@ -213,6 +220,8 @@ class MainWindow(QtWidgets.QMainWindow):
         self.model_panel = ModelPanel()
         self.history_panel = HistoryPanel()
         self.history_panel.runs_dir = str(runs_dir)
+        self.queue_panel = QueuePanel()
+        self.queue_panel.runs_dir = str(runs_dir)
         self.manual_panel = ManualPanel()
         self.plots = LivePlots()
         #: the live model's inadequacy flag of the data shown (banner and plot marks)
@@ -230,7 +239,8 @@ class MainWindow(QtWidgets.QMainWindow):
                 ("protocol", "Protocol", self.protocol_panel, True),
                 ("run", "Run", self.run_panel, False),
                 ("model", "Model", self.model_panel, True),
-                ("history", "History", self.history_panel, False)):
+                ("history", "History", self.history_panel, False),
+                ("queue", "Queue", self.queue_panel, True)):
             dock = QtWidgets.QDockWidget(title, self)
             dock.setObjectName(f"dock_{name}")       # saveState needs the names
             widget.setTitle("")                       # the dock's title says it already
@@ -267,6 +277,10 @@ class MainWindow(QtWidgets.QMainWindow):
         self.history_panel.rerunRequested.connect(self.rerun)
         self.history_panel.overlayRequested.connect(self.overlay_runs)
         self.history_panel.searchRequested.connect(self.search_history)
+        self.queue_panel.addRequested.connect(self.add_to_queue)
+        self.queue_panel.gridRequested.connect(self.add_grid_to_queue)
+        self.queue_panel.runRequested.connect(self.start_queue)
+        self.queue_panel.stopRequested.connect(lambda: self.stop_queue("queue stopped by user"))
 
     def _default_layout(
             self, left: QtCore.Qt.DockWidgetArea = QtCore.Qt.DockWidgetArea.LeftDockWidgetArea,
@@ -289,6 +303,7 @@ class MainWindow(QtWidgets.QMainWindow):
         self.addDockWidget(right, d["model"])
         self.splitDockWidget(d["run"], d["model"], QtCore.Qt.Orientation.Vertical)
         self.tabifyDockWidget(d["model"], d["history"])
+        self.tabifyDockWidget(d["history"], d["queue"])
         d["model"].raise_()
         # the plots get the room: side docks as narrow as their forms allow
         self.resizeDocks([d["rig"], d["run"]], [400, 330], QtCore.Qt.Orientation.Horizontal)
@@ -358,6 +373,9 @@ class MainWindow(QtWidgets.QMainWindow):
             if (self.protocol_panel.protocol is None and proto is not None
                     and self.rig is not None):
                 self.protocol_panel.set_rig(self.rig)  # not runnable here: the rig's choice
+        columns = st.value("history_columns")
+        if columns is not None:
+            self.history_panel.restore_columns(columns)
         for key in ("sample", "operator"):
             value = st.value(key)
             if isinstance(value, str):
@@ -375,6 +393,7 @@ class MainWindow(QtWidgets.QMainWindow):
         data = self.protocol_panel.chooser.currentData()
         if isinstance(data, str) and not data.startswith("external:"):
             st.setValue("protocol", data)
+        st.setValue("history_columns", self.history_panel.saved_columns())
         st.setValue("sample", self.run_panel.sample.text())
         st.setValue("operator", self.run_panel.operator.text())
         st.sync()
@@ -439,8 +458,8 @@ class MainWindow(QtWidgets.QMainWindow):
         """Use another rig (built-in name, .toml path or Rig); only while no run goes. The
         rig is built in its own process (:class:`~app.gui.rig_host.RigHost`): the GUI thread
         only reads the configuration."""
-        if self.running:
-            self.run_panel.add_log("the rig cannot change during a run")
+        if self.running or self.queue_run is not None:
+            self.run_panel.add_log("the rig cannot change during a run or a queue")
             return
         try:
             rig, build_spec = describe(spec)
@@ -517,6 +536,8 @@ class MainWindow(QtWidgets.QMainWindow):
         host.unresponsive.connect(silent)
         host.responsive.connect(answers)
         host.liveFit.connect(self._live_fit_done)
+        host.rested.connect(lambda left, h=host: self._rest_done(left) if h is self.devices
+                            else None)
         self.devices = host
         host.start()
         if (self.auto_connect and rig.simulated) or self._safe_on_next_host:
@@ -539,20 +560,21 @@ class MainWindow(QtWidgets.QMainWindow):
 
     def _host_died(self, message: str) -> None:
         """The rig process ended unexpectedly: say so and start a new one (a run going on
-        ends through its ``finished``)."""
+        ends through its ``finished``, a queue's rest here)."""
         self._error(message)
+        self._rest_done(None, message.splitlines()[0])
         if self.controller is None and not self._closed and self.rig is not None:
             self.run_panel.add_log("starting a new rig process")
             self._start_host()
             self._render_run()
 
     def _device_action(self, action: str, role: str) -> None:
-        if self.running or self.devices is None:
+        if self.running or self.queue_run is not None or self.devices is None:
             return
         self.devices.submit(action, role or None)
 
     def _manual_command(self, action: str, role: str, value: Any) -> None:
-        if self.running or self.devices is None:
+        if self.running or self.queue_run is not None or self.devices is None:
             return  # the panel is disabled during a run; a late click changes nothing
         self.devices.submit(action, role, value)
         self.run_panel.add_log(f"manual: {action} {role}"
@@ -596,9 +618,11 @@ class MainWindow(QtWidgets.QMainWindow):
 
     def _render_run(self) -> None:
         """Every run display from the one run state (:attr:`run_state`)."""
-        ready = self.protocol_panel.ready
+        ready = self.protocol_panel.ready and self.queue_run is None
         why = self.protocol_panel.error or (
-            "" if ready else "computing the twin's prediction (Start checks it)…"
+            "" if ready else "a queue is running (Stop queue in the Queue dock)"
+            if self.queue_run is not None
+            else "computing the twin's prediction (Start checks it)…"
             if self.protocol_panel.prediction_pending
             else "the protocol is not checked against the rig yet")
         self.run_panel.show_state(self.run_state, can_start=ready, why_not=why)
@@ -622,10 +646,12 @@ class MainWindow(QtWidgets.QMainWindow):
         """Start the protocol shown in the protocol panel (when it is ready) in the rig
         process. When the twin predicts a trip or a saturation (:meth:`predicted_problems`)
         Start is refused on a real rig and asks first on a simulated one; "Yes" starts
-        with ``override`` (what was predicted, by whom, when) in the run's metadata."""
-        from protocols.engine.recording import STRAIN_COLUMNS, STRESS_COLUMNS
-
+        with ``override`` (what was predicted, by whom, when) in the run's metadata. Not
+        while a queue runs (its entries start here one after another)."""
         rig, host, proto = self.rig, self.devices, self.protocol_panel.protocol
+        if self.queue_run is not None:
+            self.run_panel.add_log("a queue is running: Start waits until it ended")
+            return
         if (self.running or not self.protocol_panel.ready or rig is None or host is None
                 or proto is None):
             return
@@ -635,22 +661,30 @@ class MainWindow(QtWidgets.QMainWindow):
             self._ask_override(problems, rig.simulated)
             return
         out = unique_run_folder(self.run_panel.out_dir.text() or "runs", proto.name)
-        live_fit = live_fit_settings(self.model_panel)
-        spec = RunSpec(
+        self._launch(RunSpec(
             protocol=proto, out_dir=out, seed=self.seed,
             progress_interval=max(proto.duration / 1000.0, 0.05),
             metadata={"protocol_source": proto.source(), "started_from": "softrig gui",
                       "model_choice": self.model_panel.source or "rig default",
                       **self.run_panel.notes_metadata(),
                       **({"override": override} if problems and override else {})},
-            model_source=self.model_panel.source, runs_dir=str(out.parent), live_fit=live_fit)
+            model_source=self.model_panel.source, runs_dir=str(out.parent),
+            live_fit=live_fit_settings(self.model_panel)))
+
+    def _launch(self, spec: RunSpec) -> None:
+        """Start ``spec`` in the rig process and show it (the one start path: Start and each
+        run of a queue; the engine's pre-flight runs in the rig process)."""
+        from protocols.engine.recording import STRAIN_COLUMNS, STRESS_COLUMNS
+
+        rig, host, proto, out = self.rig, self.devices, spec.protocol, spec.out_dir
+        assert rig is not None and host is not None and out is not None   # callers check
         columns = STRAIN_COLUMNS if proto.control == "strain" else STRESS_COLUMNS
         self._set_store(ColumnStore([c for c, _ in columns],
                                     capacity=expected_rows(proto, rig.settings),
                                     differences=derived_columns(proto.control,
                                                                 [c for c, _ in columns])),
                         proto.control, proto.height, rig.settings, proto, folder=out)
-        self.live_fit_folder = out if live_fit is not None else None
+        self.live_fit_folder = out if spec.live_fit is not None else None
         controller = host.start_run(spec, parent=self)
         controller.runEvent.connect(self._run_event)
         controller.dataReady.connect(self._take_data)
@@ -723,7 +757,10 @@ class MainWindow(QtWidgets.QMainWindow):
             self.pause_run()
 
     def abort_run(self, reason: str = "aborted by user") -> None:
-        """Abort the run: safe state within one block, the data are kept."""
+        """Abort the run: safe state within one block, the data are kept; a queue running
+        stops (no entry starts after this one)."""
+        if self.queue_run is not None:
+            self.queue_run.request_stop()
         if self.controller is not None:
             self.controller.abort(reason)
             self.run_state.request_abort(emergency=reason == "EMERGENCY STOP")
@@ -733,7 +770,9 @@ class MainWindow(QtWidgets.QMainWindow):
     def emergency_stop(self) -> None:
         """Abort the run at once (safe state within one block), whatever the run's state and
         whatever dialog is open; without a run, bring every device to its safe state in
-        the rig process."""
+        the rig process (a queue's rest ends with it). A queue running stops."""
+        if self.queue_run is not None:
+            self.queue_run.request_stop()
         if self.devices is not None and not self.devices.answering:
             # a hung rig process cannot stop anything: end it; the next one makes it safe
             self._safe_on_next_host = True
@@ -785,6 +824,7 @@ class MainWindow(QtWidgets.QMainWindow):
             self.run_panel.add_log(f"simulation speed {label}")
 
     def _set_running_ui(self, running: bool) -> None:
+        running = running or self.queue_run is not None     # between a queue's entries too
         self.rig_panel.set_running(running)
         self.manual_panel.set_running(running)
         self.protocol_panel.setEnabled(not running)
@@ -816,7 +856,9 @@ class MainWindow(QtWidgets.QMainWindow):
                ("open protocol", newest(self.protocol_panel._open_dialog)),
                ("open rig file", newest(self.rig_panel._open_file)),
                ("folder for run folders", newest(self.run_panel._browse)),
-               ("open run folder", newest(self.history_panel._browse))]
+               ("open run folder", newest(self.history_panel._browse)),
+               ("load queue", newest(self.queue_panel._open_dialog)),
+               ("save queue", newest(self.queue_panel._save_dialog))]
         if self.shown_folder is not None:
             out += [("save figure", newest(self.save_figure_dialog)),
                     ("export CSV", newest(self.export_csv_dialog))]
@@ -871,6 +913,7 @@ class MainWindow(QtWidgets.QMainWindow):
                                            result.reason)
                 # run.png beside the data, as `softrig run` writes it
                 self.tasks.submit("runpng", write_run_png, str(result.folder), process=True)
+                self.scan_history()               # the run's catalog columns (peak, …)
             name = controller.protocol.name if controller else "the run"
             lines = summary_lines(name, result.status, result.reason, result.summary,
                                   result.folder)
@@ -885,6 +928,8 @@ class MainWindow(QtWidgets.QMainWindow):
         if self.close_question is not None:  # the run it asked about is over
             self.close_question.close()
             self.close_question = None
+        if self._queue_item is not None:
+            self._queue_entry_ended(result)
         if self._close_pending:
             self.close()
 
@@ -1054,10 +1099,220 @@ class MainWindow(QtWidgets.QMainWindow):
         self.run_panel.add_log(f"fit: RMS {rms[0]:.3g} {rms[1]} over {out['samples']} "
                                f"samples in {seconds:.1f} s")
 
+    # ------------------------------------------------------------------ queue
+    def add_to_queue(self) -> None:
+        """Add the protocol panel's protocol (its settings as the panel has them) to the
+        queue, with the run panel's sample, operator and notes; why it cannot be added is
+        shown in the queue panel."""
+        try:
+            source, settings = self.protocol_panel.queue_source()
+        except ValueError as exc:
+            self.queue_panel.show_problem(str(exc))
+            return
+        entry: dict[str, Any] = {"protocol": source}
+        if settings:
+            entry["set"] = settings
+        entry.update({k: v for k, v in self.run_panel.notes_metadata().items() if v})
+        self.queue_panel.add_entry(entry)
+
+    def add_grid_to_queue(self, axes: list[str], rest: str) -> None:
+        """Add the protocol panel's protocol over a grid of settings to the queue, as
+        ``softrig queue build`` makes one (:func:`app.services.queue.grid_runs`; ``axes``
+        ``key=v1,v2,…`` lines read as its ``--vary``): one run per combination, the panel's
+        other changed settings fixed (a varied parameter's field is not), a rest of
+        ``rest`` between runs ("": none), the run panel's sample, operator and notes on
+        each. Problems are shown in the queue panel."""
+        from app.services.queue import grid_runs
+        from app.services.sweep import parse_axis
+
+        try:
+            if not axes:
+                raise ValueError("grid: give at least one line key=value,value,…")
+            source, settings = self.protocol_panel.queue_source()
+            grid = [parse_axis(line, "grid") for line in axes]
+            varied = {key for key, _ in grid}
+            runs = grid_runs(source, grid, {k: v for k, v in settings.items()
+                                            if k not in varied}, rest or None,
+                             option="grid", fixed_option="the protocol panel")
+        except ValueError as exc:
+            self.queue_panel.show_problem(str(exc))
+            return
+        notes = {k: v for k, v in self.run_panel.notes_metadata().items() if v}
+        self.queue_panel.add_entries([{**run, **notes} if "protocol" in run else run
+                                      for run in runs])
+
+    def start_queue(self) -> None:
+        """Run the queue panel's queue on this rig: saved first (its file is the queue's
+        truth, its state file beside it), then its entries not completed yet, one after
+        another, each run through the one start path (:meth:`_launch`). A state saved
+        before (by the GUI or ``softrig queue``) is continued, never repeating a completed
+        run; a state of another rig is refused. Problems are shown in the queue panel."""
+        from app.services.queue import QueueError, pending, state_path
+
+        qp = self.queue_panel
+        if self.running or self.queue_run is not None or self.rig is None:
+            qp.show_problem("the queue starts when no run is going on")
+            return
+        if qp.path is None:
+            qp.show_problem("save the queue first (Save…): its state is kept beside the file")
+            return
+        if not qp.saved and not qp.save(qp.path):
+            return
+        queue = qp.queue
+        assert queue is not None                 # saved: it checked
+        spath = state_path(queue.path)
+        try:
+            state = queue_state(queue, self.rig)
+        except QueueError as exc:
+            qp.show_problem(str(exc))
+            return
+        todo = pending(queue, state)
+        if not todo:
+            qp.status.setPlainText(f"nothing to do: every entry of {queue.path.name} "
+                                   f"completed (state {spath})")
+            return
+        done_before = len(queue.items) - len(todo)
+        qp.show_problem("")
+        qp.status.setPlainText(f"queue {queue.path.name} on {self.rig.name}: "
+                               f"{len(todo)} entries to run"
+                               + (f", {done_before} completed earlier" if done_before else "")
+                               + f"; state in {spath}")
+        run = QueueRun(queue, state, parent=self)
+        queued = QtCore.Qt.ConnectionType.QueuedConnection     # emitted on the queue's thread
+        run.entryRequested.connect(self._queue_entry, queued)
+        run.ended.connect(self._queue_ended, queued)
+        self.queue_run = run
+        qp.set_running(True)
+        self._set_running_ui(True)
+        self._render_run()
+        run.start()
+
+    def stop_queue(self, reason: str) -> None:
+        """Stop the queue: the run going on is aborted (safe state), a rest ended, no entry
+        starts after it."""
+        run = self.queue_run
+        if run is None:
+            return
+        run.request_stop()
+        if self.controller is not None:
+            self.abort_run(reason)
+        elif self.devices is not None and run.current is not None:   # a rest: ended
+            has_stage = self.rig is not None and "stage" in self.rig.devices
+            if has_stage:
+                self.devices.submit("stop", "stage")
+            else:
+                self.devices.submit("safe")
+        self.queue_panel.status.appendPlainText(f"stopping: {reason}")
+
+    def _queue_entry(self, item: QueueItem) -> None:
+        """Start one entry of the queue running (its thread waits for the outcome)."""
+        from app.services.queue import ItemOutcome
+
+        run = self.queue_run
+        if run is None:
+            return
+        where = f"[{item.index + 1}/{len(run.queue.items)}] {item.describe()}"
+        self.queue_panel.status.appendPlainText(f"{where}…")
+        if run.stop_requested:
+            run.finish(ItemOutcome("aborted", "the queue was stopped", interrupted=True))
+        elif item.kind == "rest":
+            self._rest(item)
+        else:
+            self._start_entry(item)
+
+    def _rest(self, item: QueueItem) -> None:
+        """A rest in the rig process (nothing moves, the rig clock runs); it ends in
+        :meth:`_rest_done`, or as failed when the rig process dies (:meth:`_host_died`)."""
+        from app.services.queue import ItemOutcome
+
+        run = self.queue_run
+        assert run is not None
+        if self.devices is None:
+            run.finish(ItemOutcome("failed", "no rig process"))
+            return
+        self._resting = True
+        self.devices.submit("rest", None, item.rest)
+
+    def _rest_done(self, left: float | None, why: str = "") -> None:
+        """The queue's rest ended: waited in full (``left`` 0), stopped with ``left`` s to
+        go, or (None) the rig process died, ``why``."""
+        from app.services.queue import ItemOutcome
+
+        run = self.queue_run
+        if not self._resting or run is None:
+            return
+        self._resting = False
+        if left is None:
+            run.finish(ItemOutcome("failed", f"rest: {why}", interrupted=True))
+        elif left > 0:
+            run.finish(ItemOutcome("aborted", f"rest interrupted with {left:.0f} s left",
+                                   interrupted=True))
+        else:
+            run.finish(ItemOutcome("completed"))
+
+    def _start_entry(self, item: QueueItem) -> None:
+        """A run of the queue through :meth:`_launch`, its folder named in the state before
+        it starts (as ``softrig queue`` does)."""
+        import protocols
+        from app.services.queue import ItemOutcome, mark_folder
+
+        run, rig = self.queue_run, self.rig
+        assert run is not None and item.protocol is not None
+        if rig is None or self.devices is None:
+            run.finish(ItemOutcome("refused", "no rig"))
+            return
+        try:
+            proto = protocols.load_protocol(item.protocol, dict(item.settings))
+        except ValueError as exc:
+            run.finish(ItemOutcome("refused", str(exc)))
+            return
+        runs_dir = self.run_panel.out_dir.text() or "runs"
+        out = unique_run_folder(runs_dir, proto.name).absolute()
+        mark_folder(run.state, item, str(out))
+        hold = (bool(self.model_panel.hold_tau_w.isChecked()) if self.model_panel.fitting
+                else None)
+        self._queue_item = item
+        self._launch(entry_spec(item, run.queue, proto, out, seed=self.seed,
+                                runs_dir=runs_dir, live_fit_hold=hold))
+
+    def _queue_entry_ended(self, result: RunResult | BaseException) -> None:
+        """The queue's run ended: its outcome (:func:`entry_outcome`) to the queue's
+        thread."""
+        item, run = self._queue_item, self.queue_run
+        self._queue_item = None
+        if run is None or item is None:
+            return
+        run.finish(entry_outcome(result, run.state.items[item.index].folder,
+                                 run.stop_requested))
+
+    def _queue_ended(self, done: list[tuple[QueueItem, ItemOutcome]], error: str) -> None:
+        """The queue completed or stopped: say how, in the queue panel and a notice."""
+        run = self.queue_run
+        self.queue_run = None
+        self.queue_panel.set_running(False)
+        self._set_running_ui(self.running)
+        self._render_run()
+        if run is None:
+            return
+        if error:
+            self.queue_panel.show_problem(error)
+            return
+        lines = [f"[{r.index}] {r.describe}: {r.status}"
+                 + (f" ({r.reason})" if r.reason else "") for r in run.state.items]
+        stopped = run.state.stopped
+        verdict = (f"queue stopped: {stopped}" if stopped
+                   else f"queue completed: {len(done)} entries")
+        self.queue_panel.status.setPlainText("\n".join([verdict, *lines]))
+        self.run_panel.add_log(verdict)
+        self._notify(f"softrig: {verdict}", "\n".join(lines), warning=bool(stopped))
+
     # ------------------------------------------------------------------ history
     def scan_history(self) -> None:
-        """List the run folders of the runs folder (in the background)."""
-        self.tasks.submit("scan", scan_runs, self.run_panel.out_dir.text() or "runs")
+        """List the runs the run catalog of the runs folder holds (brought up to date, in
+        the background)."""
+        from app.services.catalog import list_runs
+
+        self.tasks.submit("scan", list_runs, self.run_panel.out_dir.text() or "runs")
 
     def search_history(self, text: str) -> None:
         """Filter the history by a search of the run catalog (in the background)."""
@@ -1255,6 +1510,12 @@ class MainWindow(QtWidgets.QMainWindow):
         self.fit_timer.stop()
         self.protocol_panel.stop_timers()
         self.tasks.shutdown(wait=False)
+        if self.queue_run is not None:          # its entry ends with the rig process
+            from app.services.queue import ItemOutcome
+
+            self.queue_run.cancel(ItemOutcome("aborted", "the window closed",
+                                              interrupted=True))
+            self.queue_run.wait(10.0)           # its state saved before the process ends
         if self.devices is not None:
             self.devices.shutdown(close_devices=True, timeout=10.0)
 
