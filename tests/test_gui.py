@@ -453,7 +453,14 @@ def test_history_rerun_overlay_and_fit(qtbot, open_window):
     w.set_rig("sim-2d")                         # another rig: the plots switch layouts
     assert set(w.rig_panel.rows) == {"pressure", "strain"}
     w.open_run(folder)
-    qtbot.waitUntil(lambda: w.history_panel.shown == folder, timeout=60000)
+
+    def opened():        # (History described the run already, when it had just finished)
+        item = w.history_panel.runs.currentItem()
+        return (w.plots.control == "strain" and item is not None
+                and item.data(0, QtCore.Qt.ItemDataRole.UserRole) == folder)
+
+    qtbot.waitUntil(opened, timeout=60000)
+    assert w.history_panel.shown == folder
     current = w.history_panel.runs.currentItem()       # the highlighted row is that run
     assert current.data(0, QtCore.Qt.ItemDataRole.UserRole) == folder
     assert w.plots.control == "strain" and len(w.store) == len(read_run(folder)["time"])
@@ -866,6 +873,13 @@ def test_bench_features_of_a_run(qtbot, open_window, tmp_path):
     assert float(outside.group(1)) == pytest.approx(100 * figures["band_outside_fraction"],
                                                     rel=1e-2)
     assert f"samples {figures['samples']}," in shown and lines[-1].endswith(str(result.folder))
+    # History describes the run just finished the same way, and Re-run loads its protocol
+    hp = w.history_panel
+    assert hp.shown == str(result.folder) and hp.info.toPlainText() == shown
+    assert hp.rerun_button.isEnabled()
+    hp.rerun_button.click()
+    assert w.protocol_panel.chooser.currentText().startswith("re-run")
+    assert w.protocol_panel.protocol.params["hold"] == 20.0
     qtbot.waitUntil(lambda: (result.folder / "run.png").is_file(), timeout=60000)
     # full resolution: the CSV has every recorded row
     csv = tmp_path / "export.csv"

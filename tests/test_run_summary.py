@@ -60,3 +60,13 @@ def test_a_recorded_run_reads_back_as_softrig_run_printed_it(tmp_path, monkeypat
     assert not math.isnan(meta["summary"]["peak_force"])
     assert pytest.approx(meta["summary"]["peak_force"], rel=1e-5) == float(
         lines[1].split()[2])
+
+
+def test_a_summary_of_an_older_version_or_edited_by_hand_still_reads():
+    old = {"protocol": {"name": "p1", "control": "strain"}, "status": "completed",
+           "summary": {"peak_force": 0.1, "samples": 10, "model_adequate": False,
+                       "model_band_samples": 10}}
+    text = "\n".join(recorded_summary_lines(old))
+    assert "MODEL INADEQUATE since t = nan s" in text and "outside ±2σ band nan" in text
+    edited = {**old, "summary": {"peak_force": "a lot", "samples": 10}}
+    assert recorded_summary_lines(edited)[1].startswith("  summary unreadable: ")

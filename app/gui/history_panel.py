@@ -12,6 +12,7 @@ from typing import TYPE_CHECKING, Any
 from PyQt6 import QtCore, QtGui, QtWidgets
 
 from ..services.catalog import row_summary
+from ..services.run_summary import recorded_summary_lines
 from .dialogs import choose_path
 from .formatting import fmt_duration, fmt_value
 from .widgets import ERROR_COLOUR, OK_COLOUR, WARN_COLOUR
@@ -83,6 +84,7 @@ def describe_run(run: RunData) -> str:
              f"rig: {rig.get('name', '?')}   samples: {rows}",
              f"started {meta.get('started_at', '?')}   ended {meta.get('ended_at', '—')}",
              f"folder: {run.folder}"]
+    lines += recorded_summary_lines(meta)[1:]      # the figures, as softrig run printed them
     lines += [f"warning: {w}" for w in getattr(run, "warnings", [])]
     return "\n".join(lines)
 
@@ -285,6 +287,13 @@ class HistoryPanel(QtWidgets.QGroupBox):
                             run.metadata.get("protocol", {}).get("name", "?"),
                             str(run.metadata.get("reason") or ""))
         self.runs.setCurrentItem(item)      # the highlighted row is the run shown
+
+    def show_finished(self, folder: str, lines: list[str]) -> None:
+        """The run that just ended in this window (its folder and summary lines): described
+        in the info box and the one "Re-run" loads, as if opened from the list."""
+        self.shown = str(folder)
+        self.info.setPlainText("\n".join(lines))
+        self.rerun_button.setEnabled(self.open_button.isEnabled())
 
     def filter_runs(self, found: list[tuple[str, str]] | None) -> None:
         """Show only the listed runs the search ``found`` ((folder, summary) pairs from

@@ -918,6 +918,8 @@ class MainWindow(QtWidgets.QMainWindow):
             lines = summary_lines(name, result.status, result.reason, result.summary,
                                   result.folder)
             self.run_panel.show_summary(lines)
+            if result.folder is not None:         # History describes it, Re-run loads it
+                self.history_panel.show_finished(str(result.folder), lines)
             if not self._close_pending:
                 self._notify(f"softrig: {name} {result.status}", "\n".join(lines),
                              warning=result.status != "completed")

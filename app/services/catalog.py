@@ -506,19 +506,26 @@ def parse_search(text: str) -> RunQuery:
 
 
 def row_summary(row: Mapping[str, Any]) -> str:
-    """A few lines about a catalog row (the GUI's history shows them on selection)."""
-    from core.units import fmt_duration, fmt_value
+    """A few lines about a catalog row (the GUI's history shows them on selection): the
+    run's summary as `softrig run` printed it (:func:`app.services.run_summary
+    .recorded_summary_lines`, from the summary the index holds), with the rig, sample,
+    operator, start, the live model's source, the fits made of the run and the notes."""
+    from core.units import fmt_duration
+
+    from .run_summary import recorded_summary_lines
 
     if row["kind"] != "run":
         return f"{row['name']}: {row['kind']}: {row['problem']}"
-    unit = "N" if row["quantity"] == "force" else "%"
     adequate = {None: "not scored", 1: "adequate", 0: "INADEQUATE"}[row["model_adequate"]]
-    lines = [f"{row['protocol']} on {row['rig']}: {row['status']}"
-             + (f" ({row['reason']})" if row["reason"] else ""),
-             f"sample {row['sample'] or '—'}, operator {row['operator'] or '—'}, started "
+    recorded = {"protocol": {"name": row["protocol"], "control": row["control"]},
+                "status": row["status"], "reason": row["reason"] or "",
+                "summary": json.loads(row["summary"]) if row["summary"] else None}
+    first, *figures = recorded_summary_lines(recorded)
+    lines = [f"{first}  — on {row['rig']}",
+             f"  sample {row['sample'] or '—'}, operator {row['operator'] or '—'}, started "
              f"{row['started_at'] or '—'}, {fmt_duration(row['duration'])}",
-             f"peak {row['quantity']} {fmt_value(row['peak'], unit, 4)}; live model "
-             f"{adequate} ({row['model_source'] or 'none'})"]
+             *figures,
+             f"  live model {adequate} ({row['model_source'] or 'none'})"]
     if row["fits"]:
         lines.append(f"fits: {row['fits']}")
     if row["notes"]:

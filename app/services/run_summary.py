@@ -52,26 +52,32 @@ def summary_lines(name: str, status: str, reason: str, summary: RunSummary,
 
 
 def _model_lines(m: Mapping[str, Any]) -> list[str]:
-    """The live model's band, adequacy and extrapolation lines (none without a model)."""
+    """The live model's band, adequacy and extrapolation lines (none without a model; a
+    figure a recorded summary lacks, e.g. of an older version, is printed as nan)."""
+    def num(key: str) -> float:
+        value = m.get(key)
+        return float(value) if isinstance(value, (int, float)) else math.nan
+
     lines = []
     for prefix, what, count in (("", "force", "model_band_samples"),
                                 ("strain_", "strain", "model_strain_band_samples")):
         if m.get(count):       # no band line for a run without samples
             lines.append(
-                f"  outside ±2σ band {_si(m[prefix + 'band_outside_fraction'], '%', 3)}"
+                f"  outside ±2σ band {_si(num(prefix + 'band_outside_fraction'), '%', 3)}"
                 f" of {m[count]} samples ({what}; σ² = σ_θ² + σ_δ² + σ_noise²), "
-                f"{_si(m[prefix + 'parameter_band_outside_fraction'], '%', 3)} outside "
+                f"{_si(num(prefix + 'parameter_band_outside_fraction'), '%', 3)} outside "
                 f"the parameter band alone; RMS |residual|/σ "
-                f"{m[prefix + 'rms_standardised_residual']:.3g}, largest "
-                f"{m[prefix + 'max_standardised_residual']:.3g}")
+                f"{num(prefix + 'rms_standardised_residual'):.3g}, largest "
+                f"{num(prefix + 'max_standardised_residual'):.3g}")
     if m.get("model_adequate") is False:
-        lines.append(f"  MODEL INADEQUATE since t = {m['model_inadequate_since']:.1f} s "
-                     f"(flagged at {m['model_inadequate_first_flagged']:.1f} s), residuals "
-                     f"{m['model_inadequate_residual_sigma']:.3g} σ")
+        lines.append(f"  MODEL INADEQUATE since t = {num('model_inadequate_since'):.1f} s "
+                     f"(flagged at {num('model_inadequate_first_flagged'):.1f} s), residuals "
+                     f"{num('model_inadequate_residual_sigma'):.3g} σ")
     if m.get("model_extrapolation"):
-        lines.append(f"  note: the model was fitted on {', '.join(m['model_fitted_protocols'])}"
-                     f", not {m['model_protocol']}: an extrapolation (band: "
-                     f"{m['model_discrepancy_scope']} discrepancy)")
+        fitted = m.get("model_fitted_protocols") or []
+        lines.append(f"  note: the model was fitted on {', '.join(map(str, fitted))}, not "
+                     f"{m.get('model_protocol')}: an extrapolation (band: "
+                     f"{m.get('model_discrepancy_scope')} discrepancy)")
     return lines
 
 
@@ -79,7 +85,8 @@ def recorded_summary_lines(metadata: Mapping[str, Any],
                            folder: str | Path | None = None) -> list[str]:
     """:func:`summary_lines` of a recorded run from its ``metadata.json`` (status, reason,
     protocol name and control, summary). A run without a summary (cut off by kill -9, or
-    still running) gets its status line and "no summary recorded"."""
+    still running) gets its status line and "no summary recorded"; one whose summary cannot
+    be read (edited by hand) says so instead of its figures."""
     protocol = metadata.get("protocol")
     protocol = protocol if isinstance(protocol, Mapping) else {}
     name = str(protocol.get("name") or "run")
@@ -89,5 +96,9 @@ def recorded_summary_lines(metadata: Mapping[str, Any],
         lines = [f"{name}: {status}" + (f" ({reason})" if reason else ""),
                  "  no summary recorded (the run did not end through softrig)"]
         return lines + ([f"  run folder      {folder}"] if folder is not None else [])
-    summary = RunSummary.from_dict(str(protocol.get("control") or "strain"), recorded)
+    try:
+        summary = RunSummary.from_dict(str(protocol.get("control") or "strain"), recorded)
+    except (TypeError, ValueError, AttributeError) as exc:   # a summary edited by hand
+        return [f"{name}: {status}" + (f" ({reason})" if reason else ""),
+                f"  summary unreadable: {exc}"]
     return summary_lines(name, status, reason, summary, folder)
