@@ -66,7 +66,7 @@ from typing import Any, Callable
 
 import numpy as np
 
-from core.units import DIMENSIONS
+from core.units import DIMENSIONS, fmt_value
 
 from .plan import (
     Protocol,
@@ -368,16 +368,23 @@ def _convert(name: str, key: str, spec: Param, value: Any) -> Any:
     if not math.isfinite(value):
         raise ProtocolError("is NaN" if math.isnan(value) else f"is infinite ({value})",
                             key=where, param=key)
-    si = DIMENSIONS[spec.dim][0]
     if spec.minimum is not None:
         if value < spec.minimum or (spec.strict and value == spec.minimum):
             op = ">" if spec.strict else ">="
-            raise ProtocolError(f"must be {op} {spec.minimum:g} ({si}), got {value:g}",
-                                key=where, param=key)
+            raise ProtocolError(f"must be {op} {_shown(spec.minimum, spec.dim)}, got "
+                                f"{_shown(value, spec.dim, unit=False)}", key=where, param=key)
     if spec.maximum is not None and value >= spec.maximum:
-        raise ProtocolError(f"must be < {spec.maximum:g} ({si}), got {value:g}", key=where,
-                            param=key)
+        raise ProtocolError(f"must be < {_shown(spec.maximum, spec.dim)}, got "
+                            f"{_shown(value, spec.dim, unit=False)}", key=where, param=key)
     return value
+
+
+def _shown(value: float, dim: str, unit: bool = True) -> str:
+    """``value`` (SI) of dimension ``dim`` as an error message gives it: a strain in %, as
+    users type it ("-5 %", not "-0.05"), anything else in SI, with its unit when ``unit``."""
+    if dim == "strain":
+        return fmt_value(value, "%", 4)
+    return f"{value:g} ({DIMENSIONS[dim][0]})" if unit else f"{value:g}"
 
 
 def standard(n: int | str, **overrides: Any) -> Protocol:

@@ -181,7 +181,8 @@ HAND: list[Case] = [
     option(RUN + ("--set", "rate=-1"), r"^softrig: error: --set rate: must be > 0 \(/s\), "
                                        r"got -1"),
     option(RUN + ("--set", "rate=2 mm"), r"--set rate: unit 'mm' in '2 mm' is a length"),
-    option(RUN + ("--set", "strain=200 %"), r"--set strain: must be < 1"),
+    option(RUN + ("--set", "strain=200 %"), r"--set strain: must be < 100 %, got 200 %"),
+    option(RUN + ("--set", "strain=-5 %"), r"--set strain: must be > 0 %, got -5 %"),
     option(RUN + ("--set", "rat=2e-3"), r"unknown parameter 'rat' for p1 \(valid: height, "
                                         r"rate, strain, hold\)"),
     option(RUN + ("--set", "cycles=2.5"), r"unknown parameter 'cycles' for p1"),

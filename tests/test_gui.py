@@ -279,6 +279,8 @@ def test_bad_parameters_show_inline_errors_and_disable_start(qtbot, open_window)
     assert pp.field("strain").error.isVisibleTo(pp)
     assert "kPa" in pp.field("strain").error.text()
     assert pp.field("rate").error.isVisibleTo(pp)
+    pp.set_param("strain", "-3 %")              # a strain typed in % is answered in %
+    assert "must be > 0 %, got -3 %" in pp.field("strain").error.text()
     pp.set_param("rate", "3e-5 /s")
     pp.set_param("strain", "3 %")
     wait_ready(qtbot, w)

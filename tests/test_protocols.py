@@ -340,7 +340,7 @@ def test_unknown_override_lists_valid_ones():
 @pytest.mark.parametrize("overrides, match", [
     ({"rate": -1e-3}, r"p1\.rate: must be > 0"),
     ({"rate": "1000 s"}, r"p1\.rate: unit 's' .* is a duration, but a strain rate"),
-    ({"strain": 1.5}, r"p1\.strain: must be < 1"),
+    ({"strain": 1.5}, r"p1\.strain: must be < 100 %, got 150 %"),
     ({"strain": float("nan")}, r"p1\.strain: is NaN"),
     ({"hold": -1.0}, r"p1\.hold: must be >= 0"),
     ({"height": 0}, r"p1\.height: must be > 0"),
