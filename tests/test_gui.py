@@ -486,6 +486,16 @@ def test_history_rerun_overlay_and_fit(qtbot, open_window):
         assert abs(w.last_fit["params"].a - 4.0) < 0.2
         assert w.model_panel.table.item(0, 1).text() not in ("—", "")
         assert len(w.plots.curve_data("force", "SDVES (fit)")[0]) > 100
+        # every plot's range holds every point of every curve it draws, the fit's too
+        w.plots.refresh(force=True)
+        for key, items in w.plots.curves.items():
+            (x0, x1), (y0, y1) = w.plots.plots[key].getViewBox().viewRange()
+            for tr, curve in items:
+                x, y = curve.getData()
+                if x is None or not len(x) or not np.isfinite(y).any():
+                    continue
+                assert x0 <= np.nanmin(x) and np.nanmax(x) <= x1, (key, tr.label)
+                assert y0 <= np.nanmin(y) and np.nanmax(y) <= y1, (key, tr.label)
         first = w.last_fit
         w.model_panel.auto_interval.setValue(5)
         w.model_panel.auto_fit.setChecked(True)     # automatic refit every 5 s
