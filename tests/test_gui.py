@@ -510,7 +510,8 @@ def test_history_rerun_overlay_and_fit(qtbot, open_window):
         w.fit_timer.start()
         w.model_panel.auto_fit.setChecked(False)
         assert not w.fit_timer.isActive()
-        assert "RMS" in w.model_panel.fit_status.text() and " N," in w.model_panel.fit_status.text()
+        status = w.model_panel.fit_status.text()
+        assert "RMS" in status and " mN," in status        # the window's force unit
     else:
         assert not w.model_panel.fit_button.isEnabled()
         assert w.model_panel.fit_button.toolTip() == FIT_UNAVAILABLE
@@ -754,11 +755,11 @@ def test_preview_axis_rescales_when_the_control_mode_changes(qtbot, qapp):
     preview.show_response(t, 0.2 * np.sin(t / 30.0) ** 2, "strain")   # P1: force in N
     axis, vb = preview.bottom.getAxis("left"), preview.bottom.getViewBox()
     qtbot.waitUntil(lambda: 0.15 < vb.viewRange()[1][1] < 0.25, timeout=5000)
-    assert axis.autoSIPrefixScale == 1e3        # shown in mN
+    assert axis.scale == 1e3 and "F (mN)" in axis.labelText    # shown in mN (the default)
     preview.show_setpoint(t, 1e4 * np.sin(t / 30.0) ** 2, "stress")
     preview.show_response(t, 0.044 * np.sin(t / 30.0) ** 2, "stress")  # P7: strain, in %
     qtbot.waitUntil(lambda: 4.0 < vb.viewRange()[1][1] < 5.0, timeout=5000)
-    assert axis.autoSIPrefixScale == 1.0        # about 4.4 %, not 4400
+    assert axis.scale == 1.0 and axis.autoSIPrefixScale == 1.0  # about 4.4 %, not 4400
 
 
 def test_fit_table_flags_absurd_standard_errors(qtbot):
@@ -878,8 +879,9 @@ def test_bench_features_of_a_run(qtbot, open_window, tmp_path):
     lines = shown.splitlines()
     assert lines[0] == f"{meta['protocol']['name']}: completed"
     figures = meta["summary"]
-    peak = re.search(r"peak force\s+(\S+) N", shown)
-    assert peak and float(peak.group(1)) == pytest.approx(figures["peak_force"], rel=1e-5)
+    peak = re.search(r"peak force\s+(\S+) mN", shown)      # the window's force unit
+    assert peak and 1e-3 * float(peak.group(1)) == pytest.approx(figures["peak_force"],
+                                                                 rel=1e-5)
     outside = re.search(r"outside ±2σ band (\S+) % of (\d+) samples", shown)
     assert outside and int(outside.group(2)) == figures["model_band_samples"]
     assert float(outside.group(1)) == pytest.approx(100 * figures["band_outside_fraction"],

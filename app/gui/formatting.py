@@ -4,16 +4,19 @@ from __future__ import annotations
 
 from core.units import fmt_duration, fmt_value
 
+from .display_units import DisplayUnits
+
 __all__ = ["fmt_value", "fmt_duration", "fmt_reading", "READING_QUANTITY"]
 
-#: role → (quantity shown in the rig panel, unit)
+#: role → (quantity shown in the rig panel, its unit: SI "N"/"Pa" are shown in the unit
+#: chosen for them, the others as given)
 READING_QUANTITY = {"stage": ("position", "mm"), "force": ("force", "N"),
-                    "pressure": ("pressure", "kPa"), "strain": ("strain", "%")}
+                    "pressure": ("pressure", "Pa"), "strain": ("strain", "%")}
 
 
-def fmt_reading(role: str, value: float | None) -> str:
-    """A device's live reading as shown in its status row (stage position in mm, force in
-    N, pressure in kPa, strain in %)."""
+def fmt_reading(role: str, value: float | None, units: DisplayUnits | None = None) -> str:
+    """A device's live reading (SI) as shown in its status row: stage position in mm,
+    strain in %, force and pressure in the units chosen (``units``; default mN, kPa)."""
     quantity, unit = READING_QUANTITY[role]
     digits = 6 if role == "stage" else 4
-    return f"{quantity} {fmt_value(value, unit, digits)}"
+    return f"{quantity} {(units or DisplayUnits()).format(value, unit, digits)}"

@@ -14,6 +14,7 @@ from PyQt6 import QtCore, QtGui, QtWidgets
 from ..services.catalog import row_summary
 from ..services.run_summary import recorded_summary_lines
 from .dialogs import choose_path
+from .display_units import DisplayUnits
 from .formatting import fmt_duration, fmt_value
 from .widgets import ERROR_COLOUR, OK_COLOUR, WARN_COLOUR
 
@@ -39,11 +40,13 @@ _FOLDER_ROLE = QtCore.Qt.ItemDataRole.UserRole
 _ROW_ROLE = QtCore.Qt.ItemDataRole.UserRole + 2
 
 
-def _cells(folder: str, row: Mapping[str, Any]) -> list[tuple[str, str | float]]:
+def _cells(folder: str, row: Mapping[str, Any], units: DisplayUnits
+           ) -> list[tuple[str, str | float]]:
     """(text, sort key) of each column of :data:`HISTORY_COLUMNS` for a catalog row (keys
-    it lacks are empty). Without a start time a run not yet in the catalog (no ``kind``)
-    sorts as the newest, a catalog row (a damaged folder) as the oldest."""
-    unit = "%" if row.get("quantity") == "strain" else "N"
+    it lacks are empty; a peak force in the unit chosen in ``units``). Without a start
+    time a run not yet in the catalog (no ``kind``) sorts as the newest, a catalog row (a
+    damaged folder) as the oldest."""
+    unit = "%" if row.get("quantity") == "strain" else units.shown("N")
     peak, duration, started = row.get("peak"), row.get("duration"), row.get("started")
     texts = {"status": row.get("status") or "?", "protocol": row.get("protocol") or "?",
              "started_at": row.get("started_at") or "", "sample": row.get("sample") or "",
@@ -167,6 +170,8 @@ class HistoryPanel(QtWidgets.QGroupBox):
         self.info.setMaximumHeight(110)
         layout.addWidget(self.info)
         self.shown: str | None = None
+        #: the unit the peak force column is in (View ▸ Units)
+        self.units = DisplayUnits()
         #: where "Open run folder…" starts (the main window's runs folder)
         self.runs_dir = "runs"
 
@@ -221,7 +226,7 @@ class HistoryPanel(QtWidgets.QGroupBox):
         self.runs.setSortingEnabled(False)       # sorted once, not after every row
         for row in rows:
             self._put(row["folder"], row)
-            self.summaries[_key(row["folder"])] = row_summary(row)
+            self.summaries[_key(row["folder"])] = row_summary(row, self.units.force)
         self.runs.setSortingEnabled(True)
 
     def add_run(self, folder: str, status: str, protocol: str, reason: str = ""
@@ -245,7 +250,7 @@ class HistoryPanel(QtWidgets.QGroupBox):
             old = item.data(0, _ROW_ROLE) or {}
             row = {**old, **{k: v for k, v in row.items() if v}}
         item.setData(0, _ROW_ROLE, dict(row))
-        for column, (text, key) in enumerate(_cells(folder, row)):
+        for column, (text, key) in enumerate(_cells(folder, row, self.units)):
             item.setText(column, text)
             item.setData(column, SORT_ROLE, key)
         status, reason = str(row.get("status") or "?"), str(row.get("reason") or "")
@@ -288,6 +293,18 @@ class HistoryPanel(QtWidgets.QGroupBox):
                             str(run.metadata.get("reason") or ""))
         self.runs.setCurrentItem(item)      # the highlighted row is the run shown
 
+    def set_units(self, units: DisplayUnits) -> None:
+        """Show forces in ``units`` from now on (every row and summary rewritten)."""
+        self.units = units
+        for folder_key, item in self._items.items():
+            row = item.data(0, _ROW_ROLE) or {}
+            if "kind" in row:                    # a catalog row (not only this session's)
+                self.summaries[folder_key] = row_summary(row, units.force)
+            for column, (text, sort_key) in enumerate(_cells(item.data(0, _FOLDER_ROLE), row,
+                                                             units)):
+                item.setText(column, text)
+                item.setData(column, SORT_ROLE, sort_key)
+
     def show_finished(self, folder: str, lines: list[str]) -> None:
         """The run that just ended in this window (its folder and summary lines): described
         in the info box and the one "Re-run" loads, as if opened from the list."""
@@ -300,7 +317,9 @@ class HistoryPanel(QtWidgets.QGroupBox):
         :func:`app.services.catalog.search_runs`), all of them for None; the summaries are
         shown when a row is selected."""
         keep = None if found is None else {_key(f) for f, _ in found}
-        self.summaries.update({_key(f): text for f, text in found or []})
+        # (a listed run keeps its summary in the units chosen; the search's is for others)
+        self.summaries.update({_key(f): text for f, text in found or []
+                               if _key(f) not in self.summaries})
         for i in range(self.runs.topLevelItemCount()):
             item = self.runs.topLevelItem(i)
             if item is not None:

@@ -15,10 +15,12 @@ when data arrived or the view changed.
 """
 from __future__ import annotations
 
+import functools
 import math
 import time
 from collections import deque
 from collections.abc import Callable
+from dataclasses import replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -45,6 +47,8 @@ from ..services.modeling import (
 from .adequacy_view import AdequacyView
 from .buffers import ColumnStore
 from .dialogs import OPEN_DIALOGS, ask, choose_path, notify
+from .display_units import CHOICES as UNIT_CHOICES
+from .display_units import DisplayUnits
 from .export import FIGURE_FORMATS, export_csv, read_runs, save_figure, write_run_png
 from .fit_text import display_rms
 from .history_panel import HistoryPanel
@@ -137,6 +141,11 @@ class MainWindow(QtWidgets.QMainWindow):
         #: the one source of truth for the run's state; every run display renders from it
         self.run_state = RunModel()
         self.last_result: RunResult | BaseException | None = None
+        #: the protocol's name and the result of the run whose summary the Run panel shows
+        self.last_summary: tuple[str, RunResult] | None = None
+        #: the units forces, pressures and time axes are shown in (View ▸ Units)
+        self.units = DisplayUnits()
+        self.unit_actions: dict[tuple[str, str], QtGui.QAction] = {}
         self.last_folder: Path | None = None
         #: (kind, rig time, data) of every runner event of the last runs, newest last
         self.event_log: deque[Event] = deque(maxlen=20000)
@@ -184,6 +193,7 @@ class MainWindow(QtWidgets.QMainWindow):
         self.fit_timer.timeout.connect(lambda: self.fit_now(auto=True))
         self.set_rig(rig)
         self._restore_settings()
+        self.set_units(DisplayUnits.load(self.settings))
         self.scan_history()
 
     # ------------------------------------------------------------------ layout
@@ -346,7 +356,42 @@ class MainWindow(QtWidgets.QMainWindow):
         for dock in self.docks.values():
             view.addAction(dock.toggleViewAction())
         view.addSeparator()
+        units_menu = _add_menu_in(view, "Units")
+        for quantity, title in (("force", "Force"), ("pressure", "Pressure"),
+                                ("time", "Time axes")):
+            sub = _add_menu_in(units_menu, title)
+            group = QtGui.QActionGroup(sub)
+            group.setExclusive(True)
+            for unit in UNIT_CHOICES[quantity]:
+                action = _add_action(sub, "chosen by the span" if unit == "auto" else unit,
+                                     functools.partial(self.choose_unit, quantity, unit))
+                action.setCheckable(True)
+                group.addAction(action)
+                self.unit_actions[(quantity, unit)] = action
+        view.addSeparator()
         _add_action(view, "Restore default layout", self._default_layout)
+
+    def choose_unit(self, quantity: str, unit: str) -> None:
+        """Show ``quantity`` ("force", "pressure", "time") in ``unit`` from now on."""
+        self.set_units(replace(self.units, **{quantity: unit}))
+
+    def set_units(self, units: DisplayUnits) -> None:
+        """Show every force, pressure and time axis of the window in ``units`` (View ▸
+        Units), kept in the settings: the plots, the rig panel's readings, the protocol
+        preview and prediction, History and the last run's summary."""
+        self.units = units
+        units.save(self.settings)
+        for (quantity, unit), action in self.unit_actions.items():
+            action.setChecked(getattr(units, quantity) == unit)
+        self.plots.set_units(units)
+        self.protocol_panel.set_units(units)
+        self.rig_panel.set_units(units)
+        self.history_panel.set_units(units)
+        if self.last_summary is not None and not self.run_panel.summary.isHidden():
+            name, result = self.last_summary
+            self.run_panel.show_summary(summary_lines(
+                name, result.status, result.reason, result.summary, result.folder,
+                units.force))
 
     # ------------------------------------------------------------------ settings
     def _restore_settings(self) -> None:
@@ -916,7 +961,8 @@ class MainWindow(QtWidgets.QMainWindow):
                 self.scan_history()               # the run's catalog columns (peak, …)
             name = controller.protocol.name if controller else "the run"
             lines = summary_lines(name, result.status, result.reason, result.summary,
-                                  result.folder)
+                                  result.folder, self.units.force)
+            self.last_summary = (name, result)
             self.run_panel.show_summary(lines)
             if result.folder is not None:         # History describes it, Re-run loads it
                 self.history_panel.show_finished(str(result.folder), lines)
@@ -1096,6 +1142,8 @@ class MainWindow(QtWidgets.QMainWindow):
         self.plots.set_fit(ColumnStore.from_columns(cols, names, differences=diffs))
         measured = names[2]                     # force (strain control) or strain (stress)
         rms = display_rms(cols[measured], out["overlay"], control)
+        if rms[1] == "N":                       # in the force unit chosen
+            rms = (rms[0] * self.units.factor("N"), self.units.shown("N"))
         seconds = self.wall() - self._fit_started
         self.model_panel.show_fit(out, run=self._fit_run, seconds=seconds, rms=rms)
         self.run_panel.add_log(f"fit: RMS {rms[0]:.3g} {rms[1]} over {out['samples']} "
@@ -1528,6 +1576,14 @@ def _add_menu(bar: QtWidgets.QMenuBar | None, title: str) -> QtWidgets.QMenu:
     if menu is None:
         raise RuntimeError(f"Qt made no {title!r} menu")
     return menu
+
+
+def _add_menu_in(menu: QtWidgets.QMenu, title: str) -> QtWidgets.QMenu:
+    """A sub-menu of ``menu`` (its stub allows None)."""
+    sub = menu.addMenu(title)
+    if sub is None:
+        raise RuntimeError(f"Qt made no {title!r} menu")
+    return sub
 
 
 def _add_action(menu: QtWidgets.QMenu, text: str, slot: Callable[[], object],

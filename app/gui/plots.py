@@ -23,6 +23,7 @@ from PyQt6 import QtCore, QtGui, QtWidgets
 from core.units import fmt_duration
 
 from .buffers import ColumnStore, Envelope, plan_decimation
+from .display_units import DisplayUnits
 from .ranges import TIME_HEADROOM, VALUE_HEADROOM, Bounds, HoldingViewBox, data_bounds, merge_bounds
 
 __all__ = ["LivePlots", "PreviewPlot", "LAYOUTS", "RESIDUALS", "FIT_COLUMNS", "Trace", "Panel",
@@ -175,11 +176,11 @@ def time_unit(span: float) -> tuple[str, float]:
     return "h", 3600.0
 
 
-def _fmt_display(value: float, unit: str) -> str:
-    """A value in a plot's unit: SI units with a prefix (mN, kPa), % and bare numbers as
-    they are."""
+def _fmt_display(value: float, unit: str, units: DisplayUnits) -> str:
+    """A value in a plot's unit: forces and pressures (SI ``unit`` "N", "Pa") in the unit
+    chosen for them, % and bare numbers as they are."""
     if unit in ("N", "Pa"):
-        return pg.siFormat(value, precision=4, suffix=unit)
+        return units.format(value, unit)
     return f"{value:.4g}{' ' + unit if unit else ''}"
 
 
@@ -193,6 +194,19 @@ def label_axis(plot: pg.PlotItem, side: str, text: str, units: str | None = None
         axis.autoSIPrefixScale = 1.0
         axis.labelUnitPrefix = ""
     plot.setLabel(side, text, units=units)
+
+
+def label_value_axis(plot: pg.PlotItem, side: str, text: str, si_unit: str | None,
+                     units: DisplayUnits) -> None:
+    """Label an axis of values in ``si_unit``: a force or pressure (data in N or Pa) in the
+    unit chosen for it, with its ticks scaled to it ("force (mN)"; never an SI prefix that
+    changes with the range); other units as :func:`label_axis`."""
+    if si_unit not in ("N", "Pa"):
+        label_axis(plot, side, text, si_unit)
+        plot.getAxis(side).setScale(1.0)      # (the axis may have shown a force before)
+        return
+    label_axis(plot, side, f"{text} ({units.shown(si_unit)})")
+    plot.getAxis(side).setScale(units.factor(si_unit))
 
 
 #: colours of overlaid runs (distinct from the live styles)
@@ -299,6 +313,8 @@ class LivePlots(QtWidgets.QWidget):
         self.frames = 0
         #: unit of the time axes now ("s", "min" or "h")
         self.time_unit = "s"
+        #: the units the plots show forces, pressures and times in (View ▸ Units)
+        self.units = DisplayUnits()
         self.time_widget.scene().sigMouseMoved.connect(lambda pos: self._mouse_moved(pos))
         self.loop_widget.scene().sigMouseMoved.connect(
             lambda pos: self._mouse_moved(pos, xy=True))
@@ -448,7 +464,7 @@ class LivePlots(QtWidgets.QWidget):
                     plot.setXLink(first_time_plot)
                 plot.getViewBox().sigXRangeChanged.connect(self._mark_view_dirty)
                 last_time_plot = plot
-            label_axis(plot, "left", panel.ylabel, panel.yunits)
+            label_value_axis(plot, "left", panel.ylabel, panel.yunits, self.units)
             plot.showGrid(x=True, y=True, alpha=0.25)
             items = []
             for tr in panel.traces:
@@ -560,7 +576,8 @@ class LivePlots(QtWidgets.QWidget):
                     continue
                 value = float(st.column(tr.column)[i]) * tr.scale
                 unit = panel.yunits or ("%" if "%" in panel.ylabel else "")
-                parts.append(f"{panel.title.lower()} {tr.label}: {_fmt_display(value, unit)}")
+                parts.append(f"{panel.title.lower()} {tr.label}: "
+                             f"{_fmt_display(value, unit, self.units)}")
         return "   ".join(parts)
 
     def readout_xy(self, key: str, x: float, y: float) -> str:
@@ -576,7 +593,8 @@ class LivePlots(QtWidgets.QWidget):
         xname, yname = panel.xlabel.split(" (")[0], panel.ylabel
         xunit = "%" if tr.x_scale == 100.0 else ""
         yunit = panel.yunits or ("%" if tr.scale == 100.0 else "")
-        cursor = f"{xname} {_fmt_display(x, xunit)}, {yname} {_fmt_display(y, yunit)}"
+        cursor = (f"{xname} {_fmt_display(x, xunit, self.units)}, {yname} "
+                  f"{_fmt_display(y, yunit, self.units)}")
         if st is None or not len(st) or tr.x is None or not (st.has(tr.x) and st.has(tr.column)):
             return cursor
         xs = st.column(tr.x) * tr.x_scale
@@ -588,8 +606,8 @@ class LivePlots(QtWidgets.QWidget):
         i = int(np.nanargmin(dist))
         t = float(st.column("time")[i]) - self.t0
         return (f"{cursor}   nearest sample: t = {t:.4g} s, {xname} "
-                f"{_fmt_display(float(xs[i]), xunit)}, {yname} "
-                f"{_fmt_display(float(ys[i]), yunit)}")
+                f"{_fmt_display(float(xs[i]), xunit, self.units)}, {yname} "
+                f"{_fmt_display(float(ys[i]), yunit, self.units)}")
 
     def _mouse_moved(self, pos: QtCore.QPointF, xy: bool = False) -> None:
         """Mouse moved over the time plots' scene (or, ``xy``, the x–y plot's)."""
@@ -622,10 +640,22 @@ class LivePlots(QtWidgets.QWidget):
         st = self.stores.get("run")
         return float(st.column("time")[0]) if st is not None and len(st) else 0.0
 
+    def set_units(self, units: DisplayUnits) -> None:
+        """Show forces, pressures and times in ``units`` from now on (axes relabelled, the
+        curves redrawn; the data stay SI)."""
+        self.units = units
+        for panel in self._panels():
+            label_value_axis(self.plots[panel.key], "left", panel.ylabel, panel.yunits, units)
+        self.time_unit = ""                       # relabel the time axes at the next frame
+        vb = self.time_view()
+        if vb is not None:
+            self._update_time_unit(vb)
+        self.refresh(force=True)
+
     def _update_time_unit(self, vb: pg.ViewBox) -> None:
-        """Ticks in s, min or h by the span shown."""
+        """Ticks in the chosen time unit, or in s, min or h by the span shown ("auto")."""
         lo, hi = vb.viewRange()[0]
-        unit, factor = time_unit(hi - lo)
+        unit, factor = self.units.time_factor() or time_unit(hi - lo)
         if unit == self.time_unit:
             return
         self.time_unit = unit
@@ -798,7 +828,17 @@ class PreviewPlot(pg.GraphicsLayoutWidget):
         #: axes carry only symbols, the preview being small
         self.legend = ""
         self._units = ("", "")
+        #: the units forces and pressures are shown in (View ▸ Units)
+        self.units = DisplayUnits()
         self.scene().sigMouseMoved.connect(self._mouse_moved)
+
+    def set_units(self, units: DisplayUnits) -> None:
+        """Show forces and pressures in ``units`` from now on (the axes relabelled)."""
+        self.units = units
+        if self._units[0] == "Pa":
+            label_value_axis(self.top, "left", "p", "Pa", units)
+        if self._units[1] == "N":
+            label_value_axis(self.bottom, "left", "F", "N", units)
 
     def sizeHint(self) -> QtCore.QSize:
         """Small by default: the form around the preview never scrolls for its sake (it
@@ -817,7 +857,8 @@ class PreviewPlot(pg.GraphicsLayoutWidget):
             if t < x[0] or t > x[-1]:
                 parts.append(f"{name} —")
             else:
-                parts.append(f"{name} {_fmt_display(float(np.interp(t, x, y)), unit)}")
+                parts.append(f"{name} "
+                             f"{_fmt_display(float(np.interp(t, x, y)), unit, self.units)}")
         return "   ".join(parts) if len(parts) > 1 else ""
 
     def _mouse_moved(self, pos: QtCore.QPointF) -> None:
@@ -840,10 +881,10 @@ class PreviewPlot(pg.GraphicsLayoutWidget):
     def show_setpoint(self, t: np.ndarray, setpoint: np.ndarray, control: str) -> None:
         """Draw the planned setpoint (strain or Pa, SI) against time."""
         if control == "strain":
-            label_axis(self.top, "left", "ε (%)")
+            label_value_axis(self.top, "left", "ε (%)", None, self.units)
             self.setpoint_curve.setData(t, setpoint * 100.0)
         else:
-            label_axis(self.top, "left", "p", "Pa")
+            label_value_axis(self.top, "left", "p", "Pa", self.units)
             self.setpoint_curve.setData(t, setpoint)
         self._units = ("%" if control == "strain" else "Pa", self._units[1])
         self.top.enableAutoRange()
@@ -854,10 +895,10 @@ class PreviewPlot(pg.GraphicsLayoutWidget):
         in the same SI unit draws the rig's safety limit."""
         if control == "strain":
             scale = 1.0
-            label_axis(self.bottom, "left", "F", "N")
+            label_value_axis(self.bottom, "left", "F", "N", self.units)
         else:
             scale = 100.0
-            label_axis(self.bottom, "left", "ε (%)")
+            label_value_axis(self.bottom, "left", "ε (%)", None, self.units)
         self._units = (self._units[0], "N" if control == "strain" else "%")
         self.legend = (f"above: the setpoint {'strain ε' if control == 'strain' else 'pressure p'}"
                        f"; below: the predicted {'force F' if control == 'strain' else 'strain ε'}"

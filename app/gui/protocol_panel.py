@@ -37,6 +37,7 @@ from ..services.modeling import (
     twin_dry_run,
 )
 from .dialogs import choose_path
+from .display_units import DisplayUnits
 from .formatting import fmt_duration, fmt_value
 from .plots import PreviewPlot
 from .widgets import ERROR_COLOUR, WARN_COLOUR, clear_layout
@@ -508,6 +509,15 @@ class ProtocolPanel(QtWidgets.QGroupBox):
         elif kind == "dryrun" and tag == self._dry_tag:
             self._dry_done(outcome)
 
+    def set_units(self, units: DisplayUnits) -> None:
+        """Show forces and pressures in ``units`` from now on: the preview's axes, the
+        prediction and the dry run's outcome (shown again)."""
+        self.preview.set_units(units)
+        if self.prediction is not None:
+            self._preview_done(self.prediction)
+        if self.dry_run_result is not None:
+            self._dry_done(self.dry_run_result)
+
     def _preview_done(self, pred: dict[str, Any] | BaseException) -> None:
         """Show the prediction of :func:`~app.services.modeling.predict`, or why there is
         none."""
@@ -529,8 +539,10 @@ class ProtocolPanel(QtWidgets.QGroupBox):
         shown_limit = limit if limit is not None and pred["peak"] > 0.5 * float(limit) else None
         self.preview.show_response(pred["t"], pred["response"], proto.control, shown_limit)
         if pred["quantity"] == "force":
-            text = (f"SDVES prediction: peak force {pred['peak']:.4g} N, min "
-                    f"{pred['minimum']:.3g} N, final {pred['final']:.3g} N")
+            u = self.preview.units
+            text = (f"SDVES prediction: peak force {u.format(pred['peak'], 'N')}, min "
+                    f"{u.format(pred['minimum'], 'N', 3)}, final "
+                    f"{u.format(pred['final'], 'N', 3)}")
         else:
             text = (f"SDVES prediction: peak strain {100 * pred['peak']:.4g} %, min "
                     f"{100 * pred['minimum']:.3g} %, final {100 * pred['final']:.3g} %")
@@ -553,7 +565,8 @@ class ProtocolPanel(QtWidgets.QGroupBox):
         peak = math.nan if s.peak is None else s.peak
         low = math.nan if s.minimum is None else s.minimum
         if s.quantity == "force":
-            vals = f"peak force {peak:.4g} N, min {low:.3g} N"
+            u = self.preview.units
+            vals = f"peak force {u.format(peak, 'N')}, min {u.format(low, 'N', 3)}"
         else:
             vals = f"peak strain {100 * peak:.4g} %, min {100 * low:.3g} %"
         trip = (f"LIMIT TRIP: {result.reason}" if result.would_trip

@@ -19,6 +19,7 @@ from drivers.clock import VirtualClock
 from rigs import BUILTIN_RIGS, RigDescription, builtin_rig_path
 
 from .dialogs import choose_path
+from .display_units import DisplayUnits
 from .formatting import fmt_reading
 from .widgets import ERROR_COLOUR, OK_COLOUR, clear_layout
 
@@ -46,6 +47,9 @@ class DeviceRow:
         """The row of device ``role`` on grid rows ``row``.. of ``grid``; its buttons call
         ``emit(action, role)``."""
         self.role = role
+        #: the units the reading is shown in (the panel's, View ▸ Units)
+        self.units = DisplayUnits()
+        self.last_reading: float | None = None
         self.title = QtWidgets.QLabel(f"<b>{_ROLE_TITLES.get(role, role)}</b>")
         self.identity = QtWidgets.QLabel("—")
         self.identity.setWordWrap(True)
@@ -114,7 +118,8 @@ class DeviceRow:
 
     def show_reading(self, value: float) -> None:
         """Show a live reading (SI) in the row's display unit."""
-        self.reading.setText(fmt_reading(self.role, value))
+        self.last_reading = value
+        self.reading.setText(fmt_reading(self.role, value, self.units))
 
 
 class RigPanel(QtWidgets.QGroupBox):
@@ -152,6 +157,8 @@ class RigPanel(QtWidgets.QGroupBox):
         self._grid.setContentsMargins(0, 0, 0, 0)
         layout.addWidget(self._rows_box)
         self.rows: dict[str, DeviceRow] = {}
+        #: the units the readings are shown in (View ▸ Units)
+        self.units = DisplayUnits()
         self.rig: RigDescription | None = None
         self._running = False
 
@@ -163,6 +170,7 @@ class RigPanel(QtWidgets.QGroupBox):
         self.rows = {}
         for i, role in enumerate(rig.devices):
             self.rows[role] = DeviceRow(role, self._grid, DeviceRow.ROWS * i, self.action.emit)
+            self.rows[role].units = self.units
         clock = ("virtual clock (simulated time)" if isinstance(rig.clock, VirtualClock)
                  else "wall clock")
         kind = "simulated rig" if rig.simulated else "hardware rig"
@@ -183,6 +191,14 @@ class RigPanel(QtWidgets.QGroupBox):
             self.rows[role].update(st)
             if self._running:
                 self.rows[role]._set_state("in use by the run", "#1f5fa8")
+
+    def set_units(self, units: DisplayUnits) -> None:
+        """Show the readings in ``units`` from now on (the last ones at once)."""
+        self.units = units
+        for row in self.rows.values():
+            row.units = units
+            if row.last_reading is not None:
+                row.show_reading(row.last_reading)
 
     def show_reading(self, role: str, value: float) -> None:
         """Show a live reading (SI) of ``role`` (from the run's data during a run)."""

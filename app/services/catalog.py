@@ -505,10 +505,11 @@ def parse_search(text: str) -> RunQuery:
     return RunQuery(text=" ".join(words) or None, **filters)
 
 
-def row_summary(row: Mapping[str, Any]) -> str:
+def row_summary(row: Mapping[str, Any], force_unit: str = "N") -> str:
     """A few lines about a catalog row (the GUI's history shows them on selection): the
     run's summary as `softrig run` printed it (:func:`app.services.run_summary
-    .recorded_summary_lines`, from the summary the index holds), with the rig, sample,
+    .recorded_summary_lines`, from the summary the index holds; forces in
+    ``force_unit``), with the rig, sample,
     operator, start, the live model's source, the fits made of the run and the notes."""
     from core.units import fmt_duration
 
@@ -520,7 +521,7 @@ def row_summary(row: Mapping[str, Any]) -> str:
     recorded = {"protocol": {"name": row["protocol"], "control": row["control"]},
                 "status": row["status"], "reason": row["reason"] or "",
                 "summary": json.loads(row["summary"]) if row["summary"] else None}
-    first, *figures = recorded_summary_lines(recorded)
+    first, *figures = recorded_summary_lines(recorded, force_unit=force_unit)
     lines = [f"{first}  — on {row['rig']}",
              f"  sample {row['sample'] or '—'}, operator {row['operator'] or '—'}, started "
              f"{row['started_at'] or '—'}, {fmt_duration(row['duration'])}",

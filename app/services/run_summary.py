@@ -25,13 +25,15 @@ def _si(value: float | None, unit: str, digits: int) -> str:
 
 
 def summary_lines(name: str, status: str, reason: str, summary: RunSummary,
-                  folder: str | Path | None = None) -> list[str]:
+                  folder: str | Path | None = None, force_unit: str = "N") -> list[str]:
     """The summary of the run of protocol ``name`` that ended with ``status`` (and
     ``reason``, "" when none): the first line "NAME: STATUS (REASON)", then one indented
-    line per figure (see the module docstring); the folder's line last when given."""
+    line per figure (see the module docstring; forces in ``force_unit``, "N" or "mN"); the
+    folder's line last when given."""
     lines = [f"{name}: {status}" + (f" ({reason})" if reason else "")]
     s = summary
-    key, unit, digits = ("force", "N", 6) if s.control == "strain" else ("strain", "%", 4)
+    key, unit, digits = (("force", force_unit, 6) if s.control == "strain"
+                         else ("strain", "%", 4))
     if not s.samples:
         lines.append("  no samples recorded")
     else:
@@ -81,8 +83,8 @@ def _model_lines(m: Mapping[str, Any]) -> list[str]:
     return lines
 
 
-def recorded_summary_lines(metadata: Mapping[str, Any],
-                           folder: str | Path | None = None) -> list[str]:
+def recorded_summary_lines(metadata: Mapping[str, Any], folder: str | Path | None = None,
+                           force_unit: str = "N") -> list[str]:
     """:func:`summary_lines` of a recorded run from its ``metadata.json`` (status, reason,
     protocol name and control, summary). A run without a summary (cut off by kill -9, or
     still running) gets its status line and "no summary recorded"; one whose summary cannot
@@ -101,4 +103,4 @@ def recorded_summary_lines(metadata: Mapping[str, Any],
     except (TypeError, ValueError, AttributeError) as exc:   # a summary edited by hand
         return [f"{name}: {status}" + (f" ({reason})" if reason else ""),
                 f"  summary unreadable: {exc}"]
-    return summary_lines(name, status, reason, summary, folder)
+    return summary_lines(name, status, reason, summary, folder, force_unit)
