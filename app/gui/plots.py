@@ -248,8 +248,11 @@ class BandFill:
     def set_edges(self, x: np.ndarray, upper: np.ndarray, lower: np.ndarray) -> None:
         """Fill between ``upper`` and ``lower`` (display units) at ``x`` (s since the
         start; the edges as the band's curves draw them)."""
-        for edge, y in zip(self.edges, (upper, lower)):
-            edge.setData(x, y)
+        upper_edge, lower_edge = self.edges
+        upper_edge.blockSignals(True)          # the fill's path is rebuilt once, not twice
+        upper_edge.setData(x, upper)
+        upper_edge.blockSignals(False)
+        lower_edge.setData(x, lower)
 
     def clear(self) -> None:
         """No fill (the run shown has no band)."""
