@@ -14,7 +14,7 @@ from pathlib import Path
 
 import pytest
 
-#: one GUI session of about 10 s of CPU: in the slow set, which .ci/run runs (-m slow)
+#: one GUI session of about 10 s of CPU: marked slow (in every full run, as .ci/run makes)
 pytestmark = pytest.mark.slow
 
 ROOT = Path(__file__).resolve().parents[1]
