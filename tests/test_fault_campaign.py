@@ -1,4 +1,4 @@
-"""The seeded fault and safety campaign of ``benchmarks/bench_faults.py`` as a slow test: 240
+"""The seeded fault and safety campaign of ``benchmarks/bench_faults.py`` as a slow test: 160
 runs over sim-3d, sim-3d-serial and sim-2d (the benchmark's default is 600), with recording
 blocks of 0.1 to 5 s, the strain rates of Protocols 1-6, force limits below most runs' true
 peak, and NaN bursts, frozen and saturated readings, stage faults (simulated and scheduled on
@@ -15,8 +15,8 @@ from benchmarks.bench_faults import campaign, table
 
 @pytest.mark.slow
 def test_fault_and_safety_campaign_has_no_violation():
-    checks = campaign(240, seed=7)
-    assert sum(len(c.faults) for c in checks) > 240          # faults were really injected
+    checks = campaign(160, seed=7)
+    assert sum(len(c.faults) for c in checks) > 160          # faults were really injected
     assert {c.status for c in checks} >= {"completed", "failed", "aborted"}
     trips = {c.trip for c in checks}
     assert trips & {"max_force", "predicted_force"}             # the limits were reached

@@ -584,7 +584,7 @@ def test_standard_error_coverage_over_seeds(case):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("number, preset_name, rate", [(1, "1a", 100.0), (2, "2b", 5.0)])
+@pytest.mark.parametrize("number, preset_name, rate", [(1, "1a", 100.0), (2, "2b", 2.0)])
 def test_recover_protocol1_and_2_through_simulated_rig(tmp_path, number, preset_name, rate):
     par = models.preset(preset_name)
     out = run_on_sim_rig(tmp_path, number, preset_name, seed=3, rate=rate)

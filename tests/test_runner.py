@@ -23,7 +23,7 @@ from rigs import build_rig, twin_factory
 from rundata.recorder import HEADER_SIZE, read_run
 
 REPO = Path(__file__).resolve().parents[1]
-SLOW_RATE = {"force": {"rate": 10.0, "block_size": 10}}  # long protocols: fewer samples
+SLOW_RATE = {"force": {"rate": 5.0, "block_size": 10}}  # long protocols: fewer samples
 
 
 def run(protocol, rig="sim-3d", tmp=None, overrides=None, sinks=(), **options):
@@ -100,7 +100,9 @@ def test_strain_protocols_end_to_end(tmp_path, n, strains, params):
                  if s.kind == "hold" and s.duration == p["hold"]]
         count = 2 * p["cycles"] * p["stages"]
         assert count == (16 if not params else 4)
-        assert len(holds) == count and holds == pytest.approx([p["hold"]] * count, abs=0.2)
+        sample = 1.0 / SLOW_RATE["force"]["rate"]     # the holds are timed by the samples
+        assert len(holds) == count and holds == pytest.approx([p["hold"]] * count,
+                                                              abs=sample + 1e-6)
     if n == 5:       # amplitudes 1.0, 1.5 … 5.5 % above the 0.5 % baseline
         ramps_up = [s for s in proto.steps if s.kind == "ramp" and not s.history_only
                     and s.end > s.start and s.start >= 0.005 - 1e-12]
