@@ -368,15 +368,12 @@ class LivePlots(QtWidgets.QWidget):
         if marks is None or self.control is None:
             return
         t0 = self.t0
-        for panel in self._panels():
-            if panel.xy:
-                continue
-            plot = self.plots[panel.key]
+        for i, plot in enumerate(self._time_plots()):
             for t, dash, label in ((marks[0], QtCore.Qt.PenStyle.DashLine, "model inadequate"),
                                    (marks[1], QtCore.Qt.PenStyle.SolidLine, None)):
                 line = pg.InfiniteLine(pos=t - t0, angle=90, movable=False,
                                        pen=pg.mkPen(color=(200, 0, 0), width=1, style=dash),
-                                       label=label if panel is self._panels()[0] else None,
+                                       label=label if i == 0 else None,
                                        labelOpts={"position": 0.9, "color": (200, 0, 0)})
                 line.setZValue(3)
                 plot.addItem(line, ignoreBounds=True)
@@ -399,10 +396,7 @@ class LivePlots(QtWidgets.QWidget):
         if not self.pause_spans or self.control is None:
             return
         t0 = self.t0
-        for panel in self._panels():
-            if panel.xy:
-                continue
-            plot = self.plots[panel.key]
+        for plot in self._time_plots():
             for start, end in self.pause_spans:
                 region = pg.LinearRegionItem(values=(start - t0, end - t0), movable=False,
                                              brush=pg.mkBrush(150, 150, 150, 60),
@@ -429,6 +423,10 @@ class LivePlots(QtWidgets.QWidget):
     def _panels(self) -> tuple:
         """The panels of the current control mode (none before ``attach``)."""
         return tuple(LAYOUTS.get(self.control, ())) if self.control is not None else ()
+
+    def _time_plots(self) -> list[pg.PlotItem]:
+        """The plots against time of the layout shown, top to bottom (not the x–y one)."""
+        return [self.plots[panel.key] for panel in self._panels() if not panel.xy]
 
     def _index_envelopes(self, sources: tuple[str, ...] = ("run", "fit")) -> None:
         """(Re)build the envelopes of the stores of ``sources``; the others are kept."""
