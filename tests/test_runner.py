@@ -73,15 +73,15 @@ def test_protocol_1_records_the_papers_numbers(tmp_path):
 
 SHORT_P2 = {"cycles": 2, "stages": 1, "hold": 300.0, "hold_low": 300.0}
 #: Protocol 6 at its slowest and fastest rates only, with short waits (47 min of rig time
-#: instead of the paper's 8.8 h; the whole protocol runs in the slow set)
+#: instead of the paper's 8.8 h; the whole protocol runs in tests/test_lab_rigs.py)
 SHORT_P6 = {"rates": (3e-5, 2.03e-3, 1.67e-2), "hold": 100.0, "recovery": 300.0}
 
 
 @pytest.mark.parametrize("n,strains,params", [
     (2, (0.035, 0.04), SHORT_P2), (3, (0.035, 0.04), {}), (4, (0.0, 0.055), {}),
     (5, (0.005, 0.055), {}), (6, (0.0, 0.03), SHORT_P6),
-    pytest.param(2, (0.035, 0.04), {}, marks=pytest.mark.slow),      # the paper's 15.6 h
-    pytest.param(6, (0.0, 0.03), {}, marks=pytest.mark.slow)])       # the paper's 8.8 h
+    # the paper's 15.6 h (its whole Protocol 6, 8.8 h, runs in tests/test_lab_rigs.py)
+    pytest.param(2, (0.035, 0.04), {}, marks=pytest.mark.slow)])
 def test_strain_protocols_end_to_end(tmp_path, n, strains, params):
     proto = protocols.standard(n, **params)
     rig, runner, res, data = run(proto, tmp=tmp_path, overrides=SLOW_RATE)
