@@ -10,21 +10,14 @@ os.environ.setdefault("QT_QPA_PLATFORM", "offscreen")
 import pytest  # noqa: E402
 from PyQt6 import QtCore, QtWidgets  # noqa: E402
 
-from app.gui.main_window import MainWindow  # noqa: E402
+from tests.gui_windows import connected_window  # noqa: E402
 
 SCREEN = (1366, 768)
 
 
 @pytest.fixture
 def window(qtbot, tmp_path):
-    w = MainWindow(rig="sim-3d", seed=1, runs_dir=tmp_path / "runs",
-                   settings=QtCore.QSettings(str(tmp_path / "gui.ini"),
-                                             QtCore.QSettings.Format.IniFormat))
-    qtbot.addWidget(w)
-    w.resize(*SCREEN)
-    w.show()
-    qtbot.waitUntil(lambda: all(row.state.text().startswith("connected")
-                                for row in w.rig_panel.rows.values()), timeout=60000)
+    w = connected_window(qtbot, tmp_path, size=SCREEN)
     qtbot.waitUntil(lambda: w.run_panel.start_button.isEnabled(), timeout=30000)
     yield w
     w.shutdown()

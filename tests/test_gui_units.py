@@ -13,7 +13,7 @@ import pytest  # noqa: E402
 from PyQt6 import QtCore  # noqa: E402
 
 from app.gui.display_units import DisplayUnits  # noqa: E402
-from app.gui.main_window import MainWindow  # noqa: E402
+from tests.gui_windows import connected_window  # noqa: E402
 
 
 def test_the_units_convert_format_and_refuse_what_is_not_offered():
@@ -38,13 +38,7 @@ def test_settings_keep_the_units_and_an_edited_value_falls_back(tmp_path):
 
 @pytest.fixture
 def window(qtbot, tmp_path):
-    w = MainWindow(rig="sim-3d", seed=1, runs_dir=tmp_path / "runs",
-                   settings=QtCore.QSettings(str(tmp_path / "gui.ini"),
-                                             QtCore.QSettings.Format.IniFormat))
-    qtbot.addWidget(w)
-    w.show()
-    qtbot.waitUntil(lambda: all(row.state.text().startswith("connected")
-                                for row in w.rig_panel.rows.values()), timeout=60000)
+    w = connected_window(qtbot, tmp_path)
     pp = w.protocol_panel                   # a short P1 run shown, so every plot is there
     pp.choose_standard("p1")
     pp.set_param("rate", "1e-3 /s")

@@ -3,7 +3,6 @@ signals of :mod:`app.cli.interrupts`, the summary and the run figure."""
 from __future__ import annotations
 
 import argparse
-import math
 import sys
 import threading
 import time
@@ -16,7 +15,7 @@ from app.cli.errors import EXIT_FAILURE, EXIT_OK
 from app.cli.options import build_rig_with, quantity, step_list, whole_number
 from app.services.outputs import check_output_dir
 from app.services.run_folders import unique_run_folder
-from core.units import SCALE, fmt_duration, fmt_value
+from core.units import SCALE, fmt_duration
 
 T = TypeVar("T")
 
@@ -27,11 +26,6 @@ if TYPE_CHECKING:   # the engine is imported when a run starts: --help stays ins
     from protocols.engine.events import Event, EventQueue
     from protocols.live import LiveModel
     from protocols.plan import Protocol
-
-
-def _fmt_si(value: float, unit: str, digits: int = 6) -> str:
-    """``value`` (SI) in display ``unit``; NaN and ±inf printed as they are."""
-    return fmt_value(value, unit, digits, missing=None)
 
 
 def parse_sets(pairs: list[str] | None) -> dict[str, Any]:
@@ -374,11 +368,6 @@ def _live_model(source: str | None, rig: Rig, proto: Protocol,
                            protocol=proto)
 
 
-def _quantity_unit(control: str) -> tuple[str, str, int]:
-    """(what peak/final/minimum are of, its display unit, digits) for a control mode."""
-    return ("force", "N", 6) if control == "strain" else ("strain", "%", 4)
-
-
 #: the most samples a dry run simulates: Protocol 2, the longest standard one, is 5.6·10⁶ on
 #: sim-3d (Protocol 1's 3·10⁵ took 5 s on the 2-core development machine, so this bound is
 #: some minutes); a longer protocol is refused with the figure, never simulated silently
@@ -404,21 +393,19 @@ def _dry_run(proto: Protocol, rig: Rig, options: RunOptions) -> int:
     events = EventQueue()
     pred = _with_progress(proto, lambda: dry_run(proto, options, twin_factory=twin_factory(rig),
                                                  events=events), events, twin=True)
-    key, unit, digits = _quantity_unit(proto.control)
+    from app.services.run_summary import figure_unit, fmt_figure
+
+    key, unit, digits = figure_unit(proto.control)
     s = pred.summary
     print(f"dry run of {proto.name} on the simulated twin of {rig.name}:")
-    print(f"  predicted peak {key}  {_fmt_si(_nan(s.peak), unit, digits)}")
-    print(f"  predicted min {key}   {_fmt_si(_nan(s.minimum), unit, digits)}")
+    print(f"  predicted peak {key}  {fmt_figure(s.peak, unit, digits)}")
+    print(f"  predicted min {key}   {fmt_figure(s.minimum, unit, digits)}")
     print(f"  duration             {s.duration:.1f} s")
     print(f"  limit trip           {'YES: ' + pred.reason if pred.would_trip else 'no'}")
     missing = [] if rig.simulated else rig.limits.missing(rig.devices)
     if missing:
         print(f"  note: the real rig needs [limits] {'; '.join(missing)} before a run")
     return EXIT_FAILURE if pred.would_trip else EXIT_OK
-
-
-def _nan(x: float | None) -> float:
-    return math.nan if x is None else x
 
 
 def _print_summary(proto: Protocol, res: RunResult, no_figure: bool = False) -> int:

@@ -25,7 +25,7 @@ _QUANTITY_OF = {"N": "force", "Pa": "pressure"}
 _SETTINGS_KEY = "units/{}"
 
 
-@dataclass
+@dataclass(frozen=True)
 class DisplayUnits:
     """The chosen units (see the module docstring); ValueError for a unit not offered."""
 

@@ -12,6 +12,8 @@ __all__ = ["fmt_value", "fmt_duration", "fmt_reading", "READING_QUANTITY"]
 #: chosen for them, the others as given)
 READING_QUANTITY = {"stage": ("position", "mm"), "force": ("force", "N"),
                     "pressure": ("pressure", "Pa"), "strain": ("strain", "%")}
+#: the units of a reading shown without a choice (the window's defaults)
+_DEFAULT_UNITS = DisplayUnits()
 
 
 def fmt_reading(role: str, value: float | None, units: DisplayUnits | None = None) -> str:
@@ -19,4 +21,4 @@ def fmt_reading(role: str, value: float | None, units: DisplayUnits | None = Non
     strain in %, force and pressure in the units chosen (``units``; default mN, kPa)."""
     quantity, unit = READING_QUANTITY[role]
     digits = 6 if role == "stage" else 4
-    return f"{quantity} {(units or DisplayUnits()).format(value, unit, digits)}"
+    return f"{quantity} {(units or _DEFAULT_UNITS).format(value, unit, digits)}"

@@ -16,12 +16,18 @@ from typing import Any
 from core.units import fmt_value
 from protocols.engine import RunSummary
 
-__all__ = ["summary_lines", "recorded_summary_lines"]
+__all__ = ["summary_lines", "recorded_summary_lines", "figure_unit", "fmt_figure"]
 
 
-def _si(value: float | None, unit: str, digits: int) -> str:
-    """``value`` (SI) in display ``unit``; None as NaN, NaN and ±inf printed as they are."""
+def fmt_figure(value: float | None, unit: str, digits: int) -> str:
+    """A run figure (SI) in display ``unit``; None as NaN, NaN and ±inf printed as they are."""
     return fmt_value(math.nan if value is None else value, unit, digits, missing=None)
+
+
+def figure_unit(control: str, force_unit: str = "N") -> tuple[str, str, int]:
+    """(what a run's peak, final and minimum are of, its display unit, digits) for a control
+    mode: the force in ``force_unit`` under strain control, the strain in % under stress."""
+    return ("force", force_unit, 6) if control == "strain" else ("strain", "%", 4)
 
 
 def summary_lines(name: str, status: str, reason: str, summary: RunSummary,
@@ -32,15 +38,14 @@ def summary_lines(name: str, status: str, reason: str, summary: RunSummary,
     folder's line last when given."""
     lines = [f"{name}: {status}" + (f" ({reason})" if reason else "")]
     s = summary
-    key, unit, digits = (("force", force_unit, 6) if s.control == "strain"
-                         else ("strain", "%", 4))
+    key, unit, digits = figure_unit(s.control, force_unit)
     if not s.samples:
         lines.append("  no samples recorded")
     else:
-        lines += [f"  peak {key:11s}{_si(s.peak, unit, digits)}",
-                  f"  final {key:10s}{_si(s.final, unit, digits)}",
-                  f"  min {key:12s}{_si(s.minimum, unit, digits)}",
-                  f"  model RMS error {_si(s.model_rms_error, unit, digits)}"
+        lines += [f"  peak {key:11s}{fmt_figure(s.peak, unit, digits)}",
+                  f"  final {key:10s}{fmt_figure(s.final, unit, digits)}",
+                  f"  min {key:12s}{fmt_figure(s.minimum, unit, digits)}",
+                  f"  model RMS error {fmt_figure(s.model_rms_error, unit, digits)}"
                   + (" strain" if key == "strain" else "")]
     lines += _model_lines(s.model)
     if s.coverage:
@@ -65,9 +70,9 @@ def _model_lines(m: Mapping[str, Any]) -> list[str]:
                                 ("strain_", "strain", "model_strain_band_samples")):
         if m.get(count):       # no band line for a run without samples
             lines.append(
-                f"  outside ±2σ band {_si(num(prefix + 'band_outside_fraction'), '%', 3)}"
+                f"  outside ±2σ band {fmt_figure(num(prefix + 'band_outside_fraction'), '%', 3)}"
                 f" of {m[count]} samples ({what}; σ² = σ_θ² + σ_δ² + σ_noise²), "
-                f"{_si(num(prefix + 'parameter_band_outside_fraction'), '%', 3)} outside "
+                f"{fmt_figure(num(prefix + 'parameter_band_outside_fraction'), '%', 3)} outside "
                 f"the parameter band alone; RMS |residual|/σ "
                 f"{num(prefix + 'rms_standardised_residual'):.3g}, largest "
                 f"{num(prefix + 'max_standardised_residual'):.3g}")
