@@ -234,6 +234,11 @@ def _configure_curve(curve: pg.PlotDataItem, time_axis: bool = True) -> None:
     curve.setDynamicRangeLimit(None)
 
 
+def _pause_tip(start: float, end: float) -> str:
+    """The tooltip of a pause's shading (rig times in s)."""
+    return f"paused {fmt_duration(end - start)}: the step after it started that much later"
+
+
 class BandFill:
     """The fill between a band's two edges on one plot, under every trace: two invisible
     curves given the drawn (decimated) edges and the fill between them (pyqtgraph's
@@ -330,7 +335,8 @@ class LivePlots(QtWidgets.QWidget):
         self._mark_items: list[tuple[pg.PlotItem, pg.InfiniteLine]] = []
         #: the run's pauses drawn on the time plots: (paused, resumed) rig times in s
         self.pause_spans: tuple[tuple[float, float], ...] = ()
-        self._pause_items: list[tuple[pg.PlotItem, pg.LinearRegionItem]] = []
+        #: (plot, its shading, the index of the pause it shades)
+        self._pause_items: list[tuple[pg.PlotItem, pg.LinearRegionItem, int]] = []
 
     # ------------------------------------------------------------------ set-up
     def attach(self, store: ColumnStore | None, control: str) -> None:
@@ -383,29 +389,40 @@ class LivePlots(QtWidgets.QWidget):
                    now: float | None = None) -> None:
         """Shade every pause of the run on the time plots: (paused, resumed) rig times in s,
         resumed None for a pause still going on (shaded up to ``now``, the newest rig time;
-        not drawn without it). An empty tuple removes the shading."""
-        for plot, region in self._pause_items:
-            plot.removeItem(region)
-        self._pause_items = []
+        not drawn without it). An empty tuple removes the shading. A pause that only grew
+        since the last call moves its shading's end (no items made again per data block)."""
         spans = []
         for start, end in pauses:
             end = end if end is not None else now
             if end is not None:
                 spans.append((start, end))
+        grown = (len(spans) == len(self.pause_spans) and spans
+                 and spans[:-1] == list(self.pause_spans[:-1])
+                 and spans[-1][0] == self.pause_spans[-1][0])
         self.pause_spans = tuple(spans)
+        if grown:
+            t0 = self.t0
+            start, end = spans[-1]
+            for _plot, region, index in self._pause_items:
+                if index == len(spans) - 1:
+                    region.setRegion((start - t0, end - t0))
+                    region.setToolTip(_pause_tip(start, end))
+            return
+        for plot, region, _index in self._pause_items:
+            plot.removeItem(region)
+        self._pause_items = []
         if not self.pause_spans or self.control is None:
             return
         t0 = self.t0
         for plot in self._time_plots():
-            for start, end in self.pause_spans:
+            for index, (start, end) in enumerate(self.pause_spans):
                 region = pg.LinearRegionItem(values=(start - t0, end - t0), movable=False,
                                              brush=pg.mkBrush(150, 150, 150, 60),
                                              pen=pg.mkPen(None))
-                region.setToolTip(f"paused {fmt_duration(end - start)}: the step after "
-                                  f"it started that much later")
+                region.setToolTip(_pause_tip(start, end))
                 region.setZValue(-5)
                 plot.addItem(region, ignoreBounds=True)
-                self._pause_items.append((plot, region))
+                self._pause_items.append((plot, region, index))
 
     def set_fit(self, fit_store: ColumnStore | None) -> None:
         """Show (or with None, remove) a fit overlay: a store with :data:`FIT_COLUMNS`."""
