@@ -9,10 +9,10 @@ ramp: the slowest case stays quick), so that the force rises through the limit a
 of interest. The limit sits at a share φ (:data:`SHARES`) of the way from the largest force
 before that ramp to the ramp's peak (the SDVES force on the plan's ideal path), the load cell
 reads at 100 S/s on its ±1 V range (±2 N) with its usual noise, and the recording block is
-0.1 to 5 s (``block_size``). The engine reads and checks the force in its own chunks
-(0.1 s near a limit) whatever the recording block, so every block length should give the same
-margins: the block axis is there to show that it does (with 5 s blocks a whole 3 s ramp once
-went unchecked). After the run the packing's true force is computed with SDVES on
+0.1 to 5 s (``block_size``). The engine reads and checks the force in its own chunks (one
+block of 0.02 s near a limit) whatever the recording block, so every block length should give
+the same margins: the block axis is there to show that it does (with 5 s blocks a whole 3 s
+ramp once went unchecked). After the run the packing's true force is computed with SDVES on
 the plate's true path (the simulated stage's kept trajectory, or the emulator's model) on a
 1 ms grid (:mod:`_truth`), never from the recorded data:
 

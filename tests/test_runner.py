@@ -316,7 +316,11 @@ def test_serial_rig_agrees_with_simulated_rig(tmp_path):
         m = min(len(a["time"]), len(b["time"]))
         assert abs(len(a["time"]) - len(b["time"])) <= 50
         resolution = 1e-7
-        assert np.max(np.abs(a["position"][:m] - b["position"][:m])) < 10 * resolution
+        # the emulator's servo still settles from the approach (about 1 um) for the first
+        # tens of ms: the protocol starts as soon as the stage reports the move done
+        settled = a["time"][:m] >= a["time"][0] + 0.1
+        assert np.max(np.abs(a["position"][:m] - b["position"][:m])[settled]) < 10 * resolution
+        assert np.max(np.abs(a["position"][:m] - b["position"][:m])) < 2e-6
         lsb_force = 2 * 10.0 / 65536 * 2.0
         assert np.max(np.abs(a["force"][:m] - b["force"][:m])) < 2 * lsb_force + 1e-3
 

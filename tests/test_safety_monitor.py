@@ -22,6 +22,7 @@ from drivers.errors import MotionError
 from drivers.interfaces import StageHealth
 from protocols.engine import Runner, RunOptions
 from protocols.engine.events import SafeStateStarted
+from protocols.engine.limits import CLOSE_CHUNK, STAGE_POLL
 from protocols.engine.safety import (
     CommandedMotion,
     FiniteReadings,
@@ -169,14 +170,14 @@ def test_the_predicted_crossing_is_scheduled_and_never_past_the_motion():
     motion that ends at 1.05 s never gets there (after it the force only relaxes)."""
     t = np.arange(0.8, 1.0001, 0.01)
     f = 0.9 + (t - 1.0)
-    check = PredictedForce(1.0, horizon=0.15)
+    check = PredictedForce(1.0, horizon=0.15, usual_read=0.1)
     check.commanded(CommandedMotion(0.0, 0.0, 10.0, 1.0))           # moving for 10 s
     trip = check.check(Reading("force", t, f))
     assert trip.check == "predicted_force" and trip.at == pytest.approx(1.09, abs=1e-9)
-    check = PredictedForce(1.0, horizon=0.15)
+    check = PredictedForce(1.0, horizon=0.15, usual_read=0.1)
     check.commanded(CommandedMotion(0.0, 0.0, 1.05, 1.0))           # the ramp ends at 1.05 s
     assert check.check(Reading("force", t, f)) is None
-    check = PredictedForce(1.0, horizon=0.08)                         # next check before it
+    check = PredictedForce(1.0, horizon=0.08, usual_read=0.1)      # next check before it
     check.commanded(CommandedMotion(0.0, 0.0, 10.0, 1.0))
     assert check.check(Reading("force", t, f)) is None
 
@@ -186,10 +187,11 @@ def test_the_quiet_time_bounds_any_power_law_rise():
     τ₂·log₂(L/F) to reach L from F (τ₂: its doubling time); the quiet time is that bound
     (over the rise above the smallest reading since the motion started, with the doubling
     time read at chunk ends) divided by 4 — and for every a it is shorter than the true
-    time to half the limit. Still or moving away: infinite; at noise level: 0."""
+    time to half the limit, or the engine's usual read (0.1 s); from half the limit on: 0
+    (one block at a time). Still or moving away: infinite; at noise level: the usual read."""
     limit = 10.0
     for a in (1.0, 3.0, 8.0, 40.0):
-        check = PredictedForce(limit, horizon=0.1)
+        check = PredictedForce(limit, horizon=0.02, usual_read=0.1)
         check.commanded(CommandedMotion(0.0, 0.02, 0.03, 1e-4))      # pressing for 100 s
         t_c = 3.0                                                    # contact, unknown
         longest = 0.0
@@ -205,21 +207,21 @@ def test_the_quiet_time_bounds_any_power_law_rise():
             # the true time for the rise to reach half the limit
             rise = (0.5 * limit - 1e-3) * 12.0 ** a / 2.0
             true = t_c + rise ** (1 / a) - float(t[-1])
-            assert quiet <= true, (a, t[-1], quiet, true)
+            assert quiet <= max(true, 0.1), (a, t[-1], quiet, true)    # the usual read
             longest = max(longest, quiet)
         assert longest > 0.2, a                  # and it does allow longer chunks
-    noise = PredictedForce(limit, horizon=0.1)
+    noise = PredictedForce(limit, horizon=0.02, usual_read=0.1)
     noise.commanded(CommandedMotion(0.0, 0.02, 0.03, 1e-4))
     rng = np.random.default_rng(0)
     for k in range(50):
         noise.check(Reading("force", 0.1 * k + 0.01 * np.arange(10),
                             4e-4 * rng.standard_normal(10)))
-        assert noise.quiet_time() == 0.0                  # nothing tells when contact comes
-    away = PredictedForce(limit, horizon=0.1)
+        assert noise.quiet_time() == 0.1     # the usual read: nothing tells when contact comes
+    away = PredictedForce(limit, horizon=0.02, usual_read=0.1)
     away.commanded(CommandedMotion(0.0, 0.03, 0.02, 1e-4))          # moving up, away
     away.check(Reading("force", np.arange(10) * 0.01, np.full(10, 3.0)))
     assert away.quiet_time() == math.inf
-    still = PredictedForce(limit, horizon=0.1)
+    still = PredictedForce(limit, horizon=0.02, usual_read=0.1)
     still.commanded(None)
     assert still.quiet_time() == math.inf
 
@@ -227,8 +229,8 @@ def test_the_quiet_time_bounds_any_power_law_rise():
 def test_long_chunks_only_where_the_force_cannot_reach_the_limit(tmp_path):
     """Protocol 1 on sim-3d (0.16 N peak, 15 N trip): 0.1 s chunks while the plate presses
     with the force at noise level, up to the next stage poll (0.5 s) once the rise is
-    measurable, in the hold and the unloading; the same run with a 0.2 N trip reads 0.1 s
-    chunks near the peak (and completes: the peak stays below)."""
+    measurable, in the hold and the unloading; the same run with a 0.2 N trip reads one
+    block (0.02 s) at a time near the peak (and completes: the peak stays below)."""
     sizes: dict[float, list[tuple[float, int]]] = {}
     for limit in (15.0, 0.2):
         rig = build_rig("sim-3d", limits={"max_force": limit})
@@ -246,7 +248,7 @@ def test_long_chunks_only_where_the_force_cannot_reach_the_limit(tmp_path):
         sizes[limit] = seen
     t, n = (np.array(x) for x in zip(*sizes[15.0]))
     t = t - t[0]
-    assert set(np.unique(n)) <= {10, 20, 30, 40, 50}
+    assert (n % 2 == 0).all() and n.max() <= 50          # whole blocks of 0.02 s, <= 0.5 s
     assert (n[(t > 1100) & (t < 1990)] == 50).mean() > 0.99            # the hold
     assert (n[(t > 2100) & (t < 2990)] == 50).mean() > 0.99            # the unloading
     assert (n[(t > 10) & (t < 150)] == 10).all()                       # noise level
@@ -254,7 +256,7 @@ def test_long_chunks_only_where_the_force_cannot_reach_the_limit(tmp_path):
     assert len(n) < 0.35 * 30000
     t2, n2 = (np.array(x) for x in zip(*sizes[0.2]))
     t2 = t2 - t2[0]
-    assert (n2[(t2 > 980) & (t2 < 1000)] == 10).all()                  # 0.15 N > 50 %
+    assert (n2[(t2 > 980) & (t2 < 1000)] == 2).all()      # 0.15 N > 50 %: one block at a time
 
 
 def test_stage_faults_and_following_error():
@@ -372,8 +374,18 @@ def test_a_ramp_that_ends_just_below_the_limit_does_not_trip(tmp_path):
     assert res.status == "completed", res.reason
 
 
-# derandomize: the same 12 examples in every run, so CI is reproducible; a random search found
-# a true overshoot of 2.1 % at 50 S/s on one ramp at 1.65e-2 /s (issue 29 stays open for it)
+def test_a_slowly_sampled_fast_ramp_is_stopped_within_2_percent(tmp_path):
+    """Found by a random search: at 50 S/s a single ramp at 1.653e-2 /s passed the limit by
+    2.1 % when the crossing was predicted 0.1 s (a whole chunk) ahead; close to the limit the
+    force is read one block (0.02 s) at a time and the crossing predicted that far."""
+    limit = 0.05
+    rig = _sim3d(limit, rate=50.0, block=5)
+    res = Runner(rig, _ramps(1.653e-2, []), RunOptions(out_dir=tmp_path / "r")).run()
+    _check_the_truth(rig, res, limit, tmp_path / "r")
+
+
+# derandomize: the same 12 examples in every run, so CI is reproducible (a random search of
+# 300 examples is in the closing note of issue 29)
 @settings(max_examples=12, deadline=None, derandomize=True,
           suppress_health_check=[HealthCheck.too_slow, HealthCheck.function_scoped_fixture])
 @given(rate=st.sampled_from([20.0, 50.0, 100.0, 200.0]),
@@ -552,11 +564,12 @@ def test_a_stage_fault_ends_the_run_within_a_second_naming_the_first_fault(
 def test_a_stage_that_stops_following_its_path_is_stopped(tmp_path, rate):
     """The axis jams mid-ramp while the controller reports nothing wrong: the following
     error (measured position against the commanded path) ends the run once it passes the
-    default 0.1 mm (plus the trapezoid's lag) — after 0.1 mm / v plus one stage poll."""
+    default 0.1 mm (plus the trapezoid's lag) — after that tolerance / v plus one stage poll
+    (0.5 s) and one block of force (0.02 s)."""
     rig = build_rig("sim-3d")
     rig.stage.faults.inject("stall", at=8.0)
     res = Runner(rig, _ramps(rate, []), RunOptions(out_dir=tmp_path / "r")).run()
     assert res.status == "failed" and res.trip.check == "following_error", res.reason
     v = rate * 0.08815
-    assert res.trip.t - 8.0 <= 1e-4 / v + 0.3 + 1e-9
+    assert res.trip.t - 8.0 <= res.trip.limit / v + STAGE_POLL + CLOSE_CHUNK + 1e-9
     assert res.trip.value > 1e-4

@@ -41,6 +41,8 @@ __all__ = ["PreflightError", "preflight", "preflight_devices", "plan_travel_prob
 
 TRIP_CHUNK = 0.1        # s: the force is read and checked in chunks this long (or longer
                         # while the monitor's quiet time allows, see StageWatch.read_chunk)
+CLOSE_CHUNK = 0.02      # s: ... and in blocks this long (or one sample) once the force is
+                        # close to its limit: the stop is predicted one block ahead
 STAGE_POLL = 0.5        # s: the stage's position and the controller's status are read this often
 #: how far the measured pressure may pass its limit before it trips: a share of the span
 PRESSURE_TOLERANCE = 0.02
@@ -231,7 +233,7 @@ def _force_checks(force: ForceSensor, limits: SafetyLimits, horizon: float) -> l
     if trip is not None:
         name, value = trip
         checks += [UpperLimit(name, "force", value, magnitude=True),
-                   PredictedForce(value, horizon, name=name)]
+                   PredictedForce(value, horizon, TRIP_CHUNK, name=name)]
     return checks
 
 
@@ -261,8 +263,9 @@ def _stage_checks(rig: Rig, limits: SafetyLimits) -> list[Check]:
 
 
 def chunk_samples(force: ForceSensor) -> int:
-    """Samples of one force chunk: ``TRIP_CHUNK`` s worth, at least one, at most a block."""
-    return max(1, min(force.block_size, int(round(force.rate * TRIP_CHUNK))))
+    """Samples of one block of force as the engine reads it: ``CLOSE_CHUNK`` s worth, at
+    least one, at most the sensor's configured block."""
+    return max(1, min(force.block_size, int(round(force.rate * CLOSE_CHUNK))))
 
 
 def run_monitor(rig: Rig, protocol: Protocol, limits: SafetyLimits) -> SafetyMonitor:

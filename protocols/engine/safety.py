@@ -383,9 +383,14 @@ class PredictedForce:
     #: the fit keeps at least this many samples, however long ago (a slowly sampled force)
     FIT_POINTS = 6
 
-    def __init__(self, limit: float, horizon: float, window: float = 0.3,
+    def __init__(self, limit: float, horizon: float, usual_read: float, window: float = 0.3,
                  name: str = "max_force") -> None:
+        """``limit`` N (in magnitude); ``horizon`` s: how long after a reading the next one
+        comes while the force is close to the limit (one block); ``usual_read`` s: how long
+        the engine reads at a time otherwise; ``window`` s of force are fitted; ``name``:
+        the limit's name in the rig file."""
         self.limit, self.horizon, self.window, self.name = limit, horizon, window, name
+        self.usual_read = usual_read
         self._t: list[np.ndarray] = []
         self._f: list[np.ndarray] = []
         self._held = 0              # samples in _t
@@ -413,8 +418,9 @@ class PredictedForce:
     def quiet_time(self) -> float:
         """How long (s) after the newest reading the force cannot reach :data:`CLOSE` × the
         limit — how long the engine may wait for its next reading. Infinite while the plate
-        stands still or moves away from the packing (the force only relaxes then); 0 while
-        the force is close to the limit, or its rise too new to tell.
+        stands still or moves away from the packing (the force only relaxes then); 0 once
+        the force is close to the limit (the engine then reads one block at a time, and the
+        crossing is predicted ``horizon`` s, one block, ahead); ``usual_read`` s at least.
 
         The bound: a rise that grew from an unknown moment t_c as c·(t − t_c)^a, for any
         a > 0, needs at least τ₂·log₂(L/E) to grow from E to L, where τ₂ is the time it took
@@ -426,14 +432,17 @@ class PredictedForce:
         if not self._pressing or self._newest >= self._motion_end:
             return math.inf
         level, close, base = self._level, self.CLOSE * self.limit, self._base
-        if not (base < level < close):
+        if not level < close:
             return 0.0
+        if not base < level:
+            return self.usual_read
         # the end of the latest chunk that read at most half the rise (the values increase)
         i = bisect.bisect_right(self._low_f, 0.5 * (level + base)) - 1
         if i < 0:
-            return 0.0
+            return self.usual_read
         doubling = self._newest - self._low_t[i]
-        return doubling * math.log2((close - base) / (level - base)) / self.QUIET_SAFETY
+        return max(self.usual_read,
+                   doubling * math.log2((close - base) / (level - base)) / self.QUIET_SAFETY)
 
     def _remember(self, t: np.ndarray, f: np.ndarray) -> None:
         """Keep the newest chunk's end and smallest |force| (for :meth:`quiet_time`)."""

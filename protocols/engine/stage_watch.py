@@ -100,7 +100,7 @@ class StageWatch:
         while True:
             self._check_abort()
             # long chunks while it moves, one at a time once it should have arrived: the
-            # end of the move is seen within a chunk of TRIP_CHUNK s
+            # end of the move is seen within a block of CLOSE_CHUNK s
             self.wait_a_little(until=self.motion_end)
             if not self.stage.is_moving():
                 break
@@ -169,11 +169,12 @@ class StageWatch:
                         calibration=f.calibration, offset=f.offset)
 
     def read_chunk(self, until: float = math.inf) -> SampleBlock:
-        """The next chunk of force: read, checked, kept in ``pending``; the stage polled when
-        due. A chunk is one block of ``TRIP_CHUNK`` s, or as many more as the monitor's
-        quiet time allows, never past the next stage poll or ``until`` (rig time, s) by
-        more than one block. A trip stops the stage (at the predicted crossing when it is
-        one) and raises LimitTripped."""
+        """The next chunk of force: read, checked, kept in ``pending``; the stage polled
+        when due. A chunk is as many blocks (of ``CLOSE_CHUNK`` s) as the monitor's quiet time
+        allows — ``TRIP_CHUNK`` s as a rule, one block once the force is close to its limit —
+        never past the next stage poll or ``until`` (rig time, s) by more than one block. A
+        trip stops the stage (at the predicted crossing when it is one) and raises
+        LimitTripped."""
         assert self.force is not None
         period = self.chunk_size / self.force.rate
         room = min(self.monitor.quiet_time(), self._next_poll - self.last_t,

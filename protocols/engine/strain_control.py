@@ -7,15 +7,15 @@ Then every ramp is "set velocity, absolute move" (the C-863 has no wave generato
 hold waits.
 
 The force is acquired without a break from the tare to the end, in chunks of ``TRIP_CHUNK`` s
-(longer while the monitor's quiet time allows: the plate still, moving away, or the force far
-below its limit), and every chunk passes the safety monitor before the engine goes on; the
-stage's position and status are read every ``STAGE_POLL`` s and checked too. A step ends at
-its planned time whatever the chunk length (the next command goes out on time); the samples of
-its tail come in the next chunk, which the monitor checks like every other, and the run reads
-the last step's tail before it ends. Each force sample gets the measured stage position
-interpolated between the polls around it; rows are assembled by column name, handed to the
-live model and recorded in batches of at least the sensor's configured block size and about
-``FLUSH_WALL`` s of wall time.
+(longer while the monitor's quiet time allows: the plate still, moving away, or the force far below
+its limit; one block of ``CLOSE_CHUNK`` s once the force is close to it), and every chunk passes the
+safety monitor before the engine goes on; the stage's position and status are read every
+``STAGE_POLL`` s and checked too. A step ends at its planned time whatever the chunk length (the
+next command goes out on time); the samples of its tail come in the next chunk, which the monitor
+checks like every other, and the run reads the last step's tail before it ends. Each force sample
+gets the measured stage position interpolated between the polls around it; rows are assembled by
+column name, handed to the live model and recorded in batches of at least the sensor's configured
+block size and about ``FLUSH_WALL`` s of wall time.
 """
 from __future__ import annotations
 
