@@ -12,19 +12,13 @@ import math
 import numpy as np
 from numba import njit
 
-from ._codes import BAD_VALUE, NOT_INCREASING, OK
+from ._blocks import check_block
+from ._codes import OK
 
 
 @njit(cache=True)
 def _check(t, x, last):
-    for n in range(t.shape[0]):
-        if not (math.isfinite(t[n]) and math.isfinite(x[n])):
-            return BAD_VALUE, n
-        if n > 0 and not t[n] > t[n - 1]:
-            return NOT_INCREASING, n
-    if last[2] != 0.0 and not t[0] > last[0]:
-        return NOT_INCREASING, 0
-    return OK, 0
+    return check_block(t, x, last[0] if last[2] != 0.0 else -math.inf)
 
 
 @njit(cache=True)

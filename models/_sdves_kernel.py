@@ -56,7 +56,8 @@ import math
 import numba as nb
 import numpy as np
 
-from ._codes import BAD_VALUE, FORWARD, NEED_ROOM, NOT_INCREASING, OK
+from ._blocks import check_block, drop_knots
+from ._codes import FORWARD, NEED_ROOM, OK
 from ._phi import exp_inline, phi12_psi
 
 #: unsigned array indices: numba then omits the wrap-around of negative indices (every index
@@ -266,19 +267,13 @@ def run(f, ist, t, x, out, out_visc, pf, pi):
     on any grid, and the forward on a uniform clock (every step of the block within
     :func:`_step_tolerance` of the first, see the module docstring).
     """
-    n = t.shape[0]
     start = pi[5]
     started = ist[4] == 2
     t_prev = f[0, U64(ist[0] - 1)] if started else -math.inf
     if start == 0:
-        prev = t_prev
-        for i in range(n):
-            ti = t[U64(i)]
-            if not (math.isfinite(ti) and math.isfinite(x[U64(i)])):
-                return BAD_VALUE, i
-            if not ti > prev:
-                return NOT_INCREASING, i
-            prev = ti
+        code, index = check_block(t, x, t_prev)
+        if code != OK:
+            return code, index
     if pi[4] != FORWARD:
         return _advance(f, ist, t, x, out, out_visc, pf, pi, False, 0.0)
     lam = pf[4] / pf[3]
@@ -339,13 +334,7 @@ def _advance(f, ist, t, x, out, out_visc, pf, pi, forward, h0):
     for i in range(start, n):
         # ---- room for up to two more knots: drop what lies before the previous block
         if nk + 2 > cap:
-            for row in range(6):
-                for m in range(nk - p0):
-                    f[row, m] = f[row, m + p0]
-            nk -= p0
-            c0 -= p0
-            j -= p0
-            p0 = 0
+            nk, c0, j, p0 = drop_knots(f, 6, p0, nk), c0 - p0, j - p0, 0
             if 2 * (nk + 2) > cap:  # more than half full after compaction: grow
                 ist[0], ist[1], ist[2], ist[3] = nk, p0, c0, j
                 ist[5] = 0          # the caller's regrowth moves the rows: drop the table

@@ -55,6 +55,7 @@ import math
 import numba as nb
 import numpy as np
 
+from ._blocks import check_block, drop_knots
 from ._codes import (
     BAD_VALUE,
     FORWARD,
@@ -106,13 +107,9 @@ def run(f, ist, t, x, out, sens, cov, sd, pf, pi):
     rows = f.shape[0]
     T, U, SI, SK, E, Q, SM, SN, R = f[0], f[1], f[2], f[3], f[4], f[5], f[6], f[7], f[8]
     if start == 0:
-        prev = T[ist[0] - 1] if ist[4] == 2 else -math.inf
-        for i in range(n):
-            if not (math.isfinite(t[i]) and math.isfinite(x[i])):
-                return BAD_VALUE, i
-            if not t[i] > prev:
-                return NOT_INCREASING, i
-            prev = t[i]
+        code, index = check_block(t, x, T[ist[0] - 1] if ist[4] == 2 else -math.inf)
+        if code != OK:
+            return code, index
     lam = w / tau
     ew = math.exp(w)
     w1, w2, ws = phi12_psi(-w)
@@ -140,13 +137,7 @@ def run(f, ist, t, x, out, sens, cov, sd, pf, pi):
     nk, p0, c0, j, started = ist[0], ist[1], ist[2], ist[3], ist[4] == 2
     for i in range(start, n):
         if nk + 2 > cap:
-            for row in range(rows):
-                for m in range(nk - p0):
-                    f[row, m] = f[row, m + p0]
-            nk -= p0
-            c0 -= p0
-            j -= p0
-            p0 = 0
+            nk, c0, j, p0 = drop_knots(f, rows, p0, nk), c0 - p0, j - p0, 0
             if 2 * (nk + 2) > cap:
                 ist[0], ist[1], ist[2], ist[3] = nk, p0, c0, j
                 return NEED_ROOM, i

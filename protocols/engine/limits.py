@@ -12,6 +12,7 @@ Only device interfaces are used; units SI.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from pathlib import Path
 
 from drivers.interfaces import ForceSensor
@@ -86,17 +87,25 @@ def plan_travel_problem(limits: SafetyLimits, protocol: Protocol,
     return None
 
 
+def _outside(limits: SafetyLimits, keys: tuple[str, ...], span: tuple[float, float],
+             what: str, fmt: Callable[[float], str]) -> list[str]:
+    """A problem for each of the ``[limits]`` ``keys`` that is set and lies outside
+    ``span`` (low, high; SI): "… lies outside ``what``", the value written with ``fmt``."""
+    low, high = span
+    return [f"[limits] {key} = {fmt(value)} lies outside {what}"
+            for key in keys if (value := getattr(limits, key)) is not None
+            and not low <= value <= high]
+
+
 def _range_problems(rig: Rig, protocol: Protocol, limits: SafetyLimits) -> list[str]:
     """Limits beyond what the connected devices can do or measure."""
     problems: list[str] = []
     stage = rig.stage if "stage" in rig.devices else None
     if stage is not None:
         smin, smax = stage.travel_limits
-        for key in ("travel_min", "travel_max"):
-            value = getattr(limits, key)
-            if value is not None and not smin <= value <= smax:
-                problems.append(f"[limits] {key} = {_mm(value, '')} lies outside the stage's "
-                                f"travel [{_mm(smin, '')}, {_mm(smax, '')}]")
+        problems += _outside(limits, ("travel_min", "travel_max"), (smin, smax),
+                             f"the stage's travel [{_mm(smin, '')}, {_mm(smax, '')}]",
+                             lambda x: _mm(x, ""))
     force = rig.force if "force" in rig.devices else None
     if force is not None and limits.max_force is not None:
         lo, hi = force.input_range
@@ -113,11 +122,9 @@ def _range_problems(rig: Rig, protocol: Protocol, limits: SafetyLimits) -> list[
     pressure = rig.pressure if "pressure" in rig.devices else None
     if pressure is not None:
         plo, phi = pressure.pressure_range
-        for key in ("min_pressure", "max_pressure"):
-            value = getattr(limits, key)
-            if value is not None and not plo <= value <= phi:
-                problems.append(f"[limits] {key} = {value:g} Pa lies outside the pressure "
-                                f"channel's range [{plo:g}, {phi:g}] Pa")
+        problems += _outside(limits, ("min_pressure", "max_pressure"), (plo, phi),
+                             f"the pressure channel's range [{plo:g}, {phi:g}] Pa",
+                             lambda x: f"{x:g} Pa")
     strain = rig.strain if "strain" in rig.devices else None
     if strain is not None and limits.max_strain is not None and protocol.control == "stress":
         _, shi = strain.measurable_range

@@ -198,15 +198,7 @@ class UpperLimit(_Passive):
 
     def check(self, reading: Reading) -> Trip | None:
         v = np.abs(reading.values) if self.magnitude else reading.values
-        over = v > self.limit + self.tolerance
-        if not over.any():
-            return None
-        i = int(np.flatnonzero(over)[0])
-        t, value = float(reading.t[i]), float(reading.values[i])
-        return Trip(self.name, self.quantity,
-                    f"{self.quantity} {_fmt(value, self.quantity)} > limit "
-                    f"{_fmt(self.limit, self.quantity)} ([limits] {self.name}) at "
-                    f"t = {t:.6g} s", t, value=value, limit=self.limit)
+        return _limit_trip(self, reading, v > self.limit + self.tolerance, ">")
 
 
 class LowerLimit(_Passive):
@@ -217,15 +209,21 @@ class LowerLimit(_Passive):
         self.name, self.quantity, self.limit, self.tolerance = name, quantity, limit, tolerance
 
     def check(self, reading: Reading) -> Trip | None:
-        under = reading.values < self.limit - self.tolerance
-        if not under.any():
-            return None
-        i = int(np.flatnonzero(under)[0])
-        t, value = float(reading.t[i]), float(reading.values[i])
-        return Trip(self.name, self.quantity,
-                    f"{self.quantity} {_fmt(value, self.quantity)} < limit "
-                    f"{_fmt(self.limit, self.quantity)} ([limits] {self.name}) at "
-                    f"t = {t:.6g} s", t, value=value, limit=self.limit)
+        return _limit_trip(self, reading, reading.values < self.limit - self.tolerance, "<")
+
+
+def _limit_trip(check: UpperLimit | LowerLimit, reading: Reading, beyond: np.ndarray,
+                relation: str) -> Trip | None:
+    """The trip of ``check`` at the first reading where ``beyond`` (bool, the readings'
+    shape) holds, its message "<value> <relation> limit …"; None where it holds nowhere."""
+    if not beyond.any():
+        return None
+    i = int(np.flatnonzero(beyond)[0])
+    t, value = float(reading.t[i]), float(reading.values[i])
+    return Trip(check.name, check.quantity,
+                f"{check.quantity} {_fmt(value, check.quantity)} {relation} limit "
+                f"{_fmt(check.limit, check.quantity)} ([limits] {check.name}) at "
+                f"t = {t:.6g} s", t, value=value, limit=check.limit)
 
 
 def stuck_run_length(samples: np.ndarray, opportunities: float = 1.0,
