@@ -36,7 +36,7 @@ from drivers.settings import finite
 
 from .device import ReadingFaults, SimSampler
 from .faults import FAULT_PLAN, arm_plan
-from .packing import Truth, plate_packing, shared_truth
+from .packing import PlateForce, Truth, plate_packing, shared_truth
 
 RANGES = (0.2, 1.0, 5.0, 10.0)
 
@@ -66,6 +66,7 @@ class SimForceSensor(SimSampler, LoadCellCalibration, ForceSensor):
                  offset: float = 0.0):
         self._init_sim(name, clock)
         self.truth = truth
+        self._plate: PlateForce | None = None    # truth.packing, once checked plate-compressed
         self._rng = np.random.default_rng([seed, 2])
         if calibration is None and sensitivity is None and calibration_file is None:
             calibration = 2.0
@@ -197,8 +198,9 @@ class SimForceSensor(SimSampler, LoadCellCalibration, ForceSensor):
         """The ADC's readings (V) at sample times ``t`` (s, shape (n,)), in order."""
         truth = self.truth
         if truth.stage is not None:
-            force = plate_packing(truth.packing, self.name).force(
-                t, truth.stage.true_positions(t))
+            if self._plate is None:      # checked once: the check is a typing.Protocol's
+                self._plate = plate_packing(truth.packing, self.name)
+            force = self._plate.force(t, truth.stage.true_positions(t))
         else:
             force = np.zeros_like(t)
         v = (force + self._load) / self._true_cal + self._zero
