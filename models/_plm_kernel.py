@@ -61,6 +61,27 @@ def _advance_memory(m, d, q, du):
         m[i] += du * q[i] - d[i] * m[i]
 
 
+@njit(cache=True, inline="always")
+def _weights_to(tn, last, theta, d, q, h_done):
+    """The step weights d, q (:func:`_step_weights`) of the step from ``last[0]`` to ``tn``
+    (s; a zero step for the first sample), kept when the step is ``h_done``'s again (uniform
+    sampling); returns the step they are for."""
+    h = tn - last[0] if last[2] != 0.0 else 0.0
+    if h != h_done:
+        _step_weights(h, theta, d, q)
+    return h
+
+
+@njit(cache=True, inline="always")
+def _take_step(m, d, q, last, tn, un):
+    """Advance the modes' memories ``m`` over the step to (``tn`` s, ``un`` m) with its
+    weights d, q, and make it the ``last`` sample."""
+    _advance_memory(m, d, q, un - last[1])
+    last[0] = tn
+    last[1] = un
+    last[2] = 1.0
+
+
 @njit(cache=True)
 def forward(t, u, out, m, g, theta, last, pf, contact):
     """Force at every sample of the block (N); updates m and last.
@@ -77,18 +98,13 @@ def forward(t, u, out, m, g, theta, last, pf, contact):
     if code != OK:
         return code, index
     a, k, b, u_c = pf[0], pf[1], pf[2], pf[3]
-    nm = theta.shape[0]
-    d = np.empty(nm)
-    q = np.empty(nm)
+    d, q = np.empty(theta.shape[0]), np.empty(theta.shape[0])
     h_done = -1.0
     for n in range(t.shape[0]):
-        h = t[n] - last[0] if last[2] != 0.0 else 0.0
         if last[2] == 0.0:
             # the first sample's memory was set by the caller
             last[1] = max(u[n], 0.0) if contact != 0 else u[n]
-        if h != h_done:  # uniform sampling: the weights of the previous step still hold
-            _step_weights(h, theta, d, q)
-            h_done = h
+        h_done = _weights_to(t[n], last, theta, d, q, h_done)
         A, B = _affine_memory(g, m, d, q)
         u_prev = last[1]
         un = u[n]
@@ -101,10 +117,7 @@ def forward(t, u, out, m, g, theta, last, pf, contact):
             # the plate does not hold the packing: free recovery along the zero-force root
             un = max(_solve(0.0, A, B, u_prev, a, k, b, u_c), un)
             force = 0.0
-        _advance_memory(m, d, q, un - u_prev)
-        last[0] = t[n]
-        last[1] = un
-        last[2] = 1.0
+        _take_step(m, d, q, last, t[n], un)
         out[n] = force
     return OK, 0
 
@@ -201,22 +214,13 @@ def inverse(t, F, out, m, g, theta, last, pf):
     if code != OK:
         return code, index
     a, k, b, u_c = pf[0], pf[1], pf[2], pf[3]
-    nm = theta.shape[0]
-    d = np.empty(nm)
-    q = np.empty(nm)
+    d, q = np.empty(theta.shape[0]), np.empty(theta.shape[0])
     h_done = -1.0
     for n in range(t.shape[0]):
-        h = t[n] - last[0] if last[2] != 0.0 else 0.0
-        if h != h_done:
-            _step_weights(h, theta, d, q)
-            h_done = h
+        h_done = _weights_to(t[n], last, theta, d, q, h_done)
         A, B = _affine_memory(g, m, d, q)
-        u_prev = last[1]
-        un = _solve(F[n], A, B, u_prev, a, k, b, u_c)
-        _advance_memory(m, d, q, un - u_prev)
-        last[0] = t[n]
-        last[1] = un
-        last[2] = 1.0
+        un = _solve(F[n], A, B, last[1], a, k, b, u_c)
+        _take_step(m, d, q, last, t[n], un)
         out[n] = un
     return OK, 0
 
@@ -231,20 +235,13 @@ def modes(t, u, out, m, theta, last):
     if code != OK:
         return code, index
     nm = theta.shape[0]
-    d = np.empty(nm)
-    q = np.empty(nm)
+    d, q = np.empty(nm), np.empty(nm)
     h_done = -1.0
     for n in range(t.shape[0]):
-        h = t[n] - last[0] if last[2] != 0.0 else 0.0
         if last[2] == 0.0:
             last[1] = u[n]
-        if h != h_done:
-            _step_weights(h, theta, d, q)
-            h_done = h
-        _advance_memory(m, d, q, u[n] - last[1])
+        h_done = _weights_to(t[n], last, theta, d, q, h_done)
+        _take_step(m, d, q, last, t[n], u[n])
         for i in range(nm):
             out[n, i] = m[i]
-        last[0] = t[n]
-        last[1] = u[n]
-        last[2] = 1.0
     return OK, 0
