@@ -1,0 +1,110 @@
+"""The figures the documentation quotes, computed again by the program and found in the
+docs as printed: a change of the model, the presets or the run format that moves a quoted
+number fails here, naming the doc and the figure, until the doc says what the program does.
+
+Each test computes its figures with the public functions a user would call (SDVES, the
+presets, the standard protocols, a run of the main job) and asserts that the quoted text,
+with the figures formatted as the doc prints them, stands in the doc. Figures that take
+minutes to compute (fits over several protocols, the lab rigs) are tied to the program by
+their own tests (tests/test_lab_rigs.py, tests/test_honest_bands.py).
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+import re
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import models
+import protocols
+from protocols.engine import Runner, RunOptions
+from protocols.standard import DEFAULT_P6_RATES
+from rigs import build_rig
+from rundata.recorder import read_run
+
+DOCS = Path(__file__).resolve().parent.parent / "docs"
+
+
+def _doc(name: str) -> str:
+    """The doc's text with every run of whitespace (line breaks included) one space."""
+    return re.sub(r"\s+", " ", (DOCS / name).read_text(encoding="utf-8"))
+
+
+def assert_quoted(doc: str, text: str) -> None:
+    """``text`` (the figures as the program gives them) stands in docs/``doc``."""
+    assert re.sub(r"\s+", " ", text) in _doc(doc), \
+        f"docs/{doc} should quote {text!r} (what the program gives now): update the doc"
+
+
+def _phi2_twice(w: float) -> float:
+    """2φ₂(w) = 2(e^w − 1 − w)/w², the fast-ramp limit of the viscous term over Eq. N4's."""
+    return 2.0 * (math.expm1(w) - w) / (w * w)
+
+
+def test_the_fast_ramp_limit_of_the_viscous_term():
+    """docs/model.md: at τ ≪ the ramp's duration the viscous force is 2φ₂(w) times Eq. N4's
+    c·u̇·(u/u_c)^b — measured on a 0.1 mm/s ramp with τ = 1 ms (set 1a otherwise)."""
+    p = dataclasses.replace(models.preset("1a"), tau=1e-3, w=6.0)
+    t = np.arange(0.0, 10.0, 0.01)
+    u = 1e-4 * t
+    _, viscous = models.sdves_force(t, u, p, return_viscous=True)
+    n4 = p.c * 1e-4 * (u[-1] / p.u_c) ** p.b
+    ratio = float(viscous[-1]) / n4
+    assert ratio == pytest.approx(_phi2_twice(6.0), rel=1e-9)      # and it is the closed form
+    assert_quoted("model.md", f"2φ₂(6) = {_phi2_twice(6.0):.2f} times N4")
+    assert_quoted("model.md", f"ratio {ratio:.4f} against 2φ₂(6) = {_phi2_twice(6.0):.4f}")
+    assert_quoted("model.md", f"at w = 2 it is {_phi2_twice(2.0):.2f}")
+
+
+def test_protocol_6_peaks_of_set_1a():
+    """docs/model.md: the peak force of each Protocol 6 compression (3 % of 88.15 mm at the 7
+    default rates, from rest at contact since forever) with set 1a, their local log-slopes
+    (centred differences in log rate), the elastic force at 3 %, the viscous term's spring
+    limit and their sum (the saturation)."""
+    p = models.preset("1a")
+    height = protocols.standard(6).height
+    peaks = []
+    for rate in DEFAULT_P6_RATES:
+        t = np.linspace(0.0, 0.03 / rate, 20001)
+        peaks.append(float(models.sdves_force(t, rate * t * height, p, u_before=0.0).max()))
+    slopes = np.gradient(np.log(peaks), np.log(DEFAULT_P6_RATES))
+    u = 0.03 * height
+    elastic = p.k * u ** p.a
+    spring = 2.0 * p.c * math.expm1(p.w) / (p.w * p.tau) * (u / p.u_c) ** p.b * u
+    assert_quoted("model.md", "its peaks are " + ", ".join(f"{x:.3f}" for x in peaks) + " N")
+    assert_quoted("model.md", "local log-slopes " + ", ".join(f"{x:.3f}" for x in slopes))
+    assert_quoted("model.md", f"(u/u_c)^b·u = {spring:.3f} N at 3 %")
+    assert_quoted("model.md", f"elastic k u^a = {elastic:.3f} N the peak saturates at "
+                              f"{elastic + spring:.3f} N (measured at 1.67·10⁻² /s: "
+                              f"{peaks[-1]:.4f} N)")
+
+
+def test_the_flagged_presets_peak():
+    """docs/model.md: rows 4h and 5i give a 678 N peak on Protocol 4 against 1.01 N with row
+    3c (the plan's ideal path, from rest)."""
+    proto = protocols.standard(4)
+    t = np.arange(0.0, proto.duration, 0.05)
+    u = proto.setpoint(t) * proto.height
+    peak = {name: float(models.sdves_force(t, u, models.preset(name), u_before=0.0).max())
+            for name in ("4h", "5i", "3c")}
+    assert peak["4h"] == peak["5i"]
+    assert_quoted("model.md", f"give a {peak['4h']:.0f} N peak on Protocol 4 against "
+                              f"{peak['3c']:.3g} N with row 3c")
+
+
+@pytest.mark.slow
+def test_the_main_jobs_data_file(tmp_path):
+    """docs/run-format.md: the main job's run (Protocol 1 on sim-3d, seed 0) has the rows and
+    columns the table gives, and its data.bin that size (header included)."""
+    out = tmp_path / "run"
+    res = Runner(build_rig("sim-3d", seed=0), protocols.standard(1),
+                 RunOptions(out_dir=out)).run()
+    assert res.status == "completed", res.reason
+    data = read_run(out)
+    rows, columns = len(data["time"]), len(data.data)
+    size = (out / "data.bin").stat().st_size
+    assert_quoted("run-format.md", f"| P1 | {rows:,} × {columns} | {size / 1e6:.1f} MB |"
+                  .replace(",", " "))
