@@ -152,8 +152,9 @@ def test_kill_9_of_a_serial_run_leaves_readable_data(tmp_path):
 def test_a_signal_before_the_run_starts_ends_the_command_quietly(tmp_path, sig, delay):
     """The console command (app.entry, what ``softrig`` runs) answers signals from its first
     instant: while it still imports and builds the rig, a signal ends it with 128 + n and
-    no traceback (the issue saw tracebacks and outright kills in the first 0.5-2.5 s)."""
-    proc = subprocess.Popen([sys.executable, "-m", "app.entry", "run", "p1", "--out",
+    no traceback (the issue saw tracebacks and outright kills in the first 0.5-2.5 s). Protocol
+    2 (a minute of simulation) is still running at the latest of them."""
+    proc = subprocess.Popen([sys.executable, "-m", "app.entry", "run", "p2", "--out",
                              str(tmp_path / "run"), "--no-figure"], cwd=REPO,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE)
     try:

@@ -20,6 +20,7 @@ from core.units import SCALE, fmt_duration
 T = TypeVar("T")
 
 if TYPE_CHECKING:   # the engine is imported when a run starts: --help stays instant
+    from app.services.figure_worker import FigureWorker
     from app.services.live_model import FittedLiveModel
     from drivers.rig import Rig
     from protocols.engine import Runner, RunOptions, RunResult
@@ -280,15 +281,20 @@ def run_on_rig(rig: Rig, proto: Protocol, *, out: Path | None, runs_dir: Path, s
                             settings=rig.settings)
     runner = Runner(rig, proto, run_options, block_sinks=[fitter.sink] if fitter else ())
     started = (lambda: _call_hooks(hooks, out)) if out is not None else None
+    worker = _figure_worker() if out is not None and not no_figure else None
     try:
-        res, signal_code, signal_name = _execute(runner, proto, live, on_start=started)
+        try:
+            res, signal_code, signal_name = _execute(runner, proto, live, on_start=started)
+        finally:
+            if fitter is not None:
+                n = fitter.close()
+                print(f"live fit: {n} fit(s) recorded in {fitter.path}")
+        if res.folder is not None:
+            _call_hooks(hooks, Path(res.folder))
+        code = _print_summary(proto, res, no_figure=no_figure, worker=worker)
     finally:
-        if fitter is not None:
-            n = fitter.close()
-            print(f"live fit: {n} fit(s) recorded in {fitter.path}")
-    if res.folder is not None:
-        _call_hooks(hooks, Path(res.folder))
-    code = _print_summary(proto, res, no_figure=no_figure)
+        if worker is not None:
+            worker.close()
     if signal_code and res.status is not RunStatus.COMPLETED:
         code = signal_code
     return RunOutcome(res, code, signal_name)
@@ -408,9 +414,22 @@ def _dry_run(proto: Protocol, rig: Rig, options: RunOptions) -> int:
     return EXIT_FAILURE if pred.would_trip else EXIT_OK
 
 
-def _print_summary(proto: Protocol, res: RunResult, no_figure: bool = False) -> int:
+def _figure_worker() -> FigureWorker | None:
+    """The helper that gets matplotlib ready for the run's figure while the run runs
+    (:mod:`app.services.figure_worker`); None when it cannot start (the CLI draws then)."""
+    from app.services.figure_worker import FigureWorker
+
+    try:
+        return FigureWorker()
+    except OSError:
+        return None
+
+
+def _print_summary(proto: Protocol, res: RunResult, no_figure: bool = False,
+                   worker: FigureWorker | None = None) -> int:
     """Print the run's summary (:func:`app.services.run_summary.summary_lines`), then draw
-    run.png into its folder; the exit code for how it ended."""
+    run.png into its folder (by ``worker`` when there is one; here when it fails, so the
+    error, if any, is the drawing's own); the exit code for how it ended."""
     from app.services.run_summary import summary_lines
     from protocols.engine import RunStatus
     from rundata.runfile import open_run
@@ -418,9 +437,18 @@ def _print_summary(proto: Protocol, res: RunResult, no_figure: bool = False) -> 
     print("\n".join(summary_lines(proto.name, res.status, res.reason, res.summary,
                                   res.folder)), flush=True)   # the summary before the figure
     if res.folder is not None and not no_figure and res.summary.samples:
-        from app.services.figures import run_figure
+        from app.services.figure_worker import FigureError
 
-        fig = run_figure(open_run(res.folder), Path(res.folder) / "run.png")
+        fig = None
+        if worker is not None:
+            try:
+                fig = worker.draw(res.folder)
+            except FigureError:
+                fig = None
+        if fig is None:
+            from app.services.figures import run_figure
+
+            fig = run_figure(open_run(res.folder), Path(res.folder) / "run.png")
         print(f"  figure          {fig}")
     return EXIT_OK if res.status is RunStatus.COMPLETED else EXIT_FAILURE
 

@@ -19,8 +19,9 @@ if TYPE_CHECKING:
 
     from rundata.runfile import RunFile
 
-#: Blocks of a run's min/max decimation: 2 points each per curve, whatever the run's length.
-FIGURE_BLOCKS = 10000
+#: Blocks of a run's min/max decimation: 2 points each per curve, whatever the run's length (a
+#: run figure's panels are under 900 px wide: about two blocks a pixel keep every extreme).
+FIGURE_BLOCKS = 2000
 #: A run figure's size (inches) and resolution (dots per inch)
 RUN_FIGURE_SIZE = (9.0, 9.0)
 RUN_FIGURE_DPI = 110
