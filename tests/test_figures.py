@@ -118,3 +118,34 @@ def test_run_figure_shades_the_pauses_the_run_recorded(tmp_path):
         assert extents == [(150.0, 260.0), (500.0, 599.99)], extents
     assert "paused" in [t.get_text() for t in mid.get_legend().get_texts()]
     assert not loop.patches
+
+
+# ------------------------------------------------------------------------------ the helper
+def test_the_figure_helper_draws_the_same_png_as_the_cli(tmp_path):
+    """app.services.figure_worker: the helper process draws FOLDER/run.png — the same image,
+    pixel for pixel, as run_figure in this process — and answers with its path."""
+    from PIL import Image
+
+    from app.services.figure_worker import FigureWorker
+    from app.services.figures import run_figure
+
+    _strain_run(tmp_path / "r")
+    here = run_figure(open_run(tmp_path / "r"), tmp_path / "here.png")
+    with FigureWorker() as worker:
+        drawn = worker.draw(tmp_path / "r")
+    assert drawn == (tmp_path / "r" / "run.png").resolve() and drawn.exists()
+    assert np.array_equal(np.asarray(Image.open(drawn)), np.asarray(Image.open(here)))
+
+
+def test_the_figure_helper_ends_quietly_without_a_folder_and_reports_a_bad_one(tmp_path):
+    """End of input (the run ended without a folder): the helper exits 0 without drawing. A
+    folder that is not a run: FigureError with the reader's own message."""
+    from app.services.figure_worker import FigureError, FigureWorker
+
+    worker = FigureWorker()
+    worker.close()
+    assert worker._proc.returncode == 0
+    (tmp_path / "empty").mkdir()
+    with FigureWorker() as worker, pytest.raises(FigureError, match="metadata.json"):
+        worker.draw(tmp_path / "empty")
+    assert not (tmp_path / "empty" / "run.png").exists()
