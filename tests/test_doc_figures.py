@@ -12,8 +12,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import re
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -24,19 +22,7 @@ from protocols.engine import Runner, RunOptions
 from protocols.standard import DEFAULT_P6_RATES
 from rigs import build_rig
 from rundata.recorder import read_run
-
-DOCS = Path(__file__).resolve().parent.parent / "docs"
-
-
-def _doc(name: str) -> str:
-    """The doc's text with every run of whitespace (line breaks included) one space."""
-    return re.sub(r"\s+", " ", (DOCS / name).read_text(encoding="utf-8"))
-
-
-def assert_quoted(doc: str, text: str) -> None:
-    """``text`` (the figures as the program gives them) stands in docs/``doc``."""
-    assert re.sub(r"\s+", " ", text) in _doc(doc), \
-        f"docs/{doc} should quote {text!r} (what the program gives now): update the doc"
+from tests.doc_quotes import assert_quoted
 
 
 def _phi2_twice(w: float) -> float:

@@ -27,6 +27,7 @@ from models import analysis
 from models.fit import fit_model
 from protocols.engine import Runner, RunOptions
 from rigs import build_rig
+from tests.doc_quotes import assert_quoted
 
 pytestmark = pytest.mark.slow  # whole protocols (Protocol 6: 8.8 h of rig time); CI runs them
 
@@ -70,6 +71,31 @@ def test_one_sdves_set_does_not_serve_protocols_1_4_and_5(lab_runs):
     crit = joint_calibration(joint, traces, "sdves", {"offsets": True})["criterion"]
     assert crit["serves"] is False
     assert min(r["excess_cv_sigma"] for r in crit["per_protocol"]) > 5
+    # the figures docs/lab-rigs.md quotes
+    for p in ("a", "b"):
+        assert_quoted("lab-rigs.md", f"{p} = " + ", ".join(
+            f"{f.params[p]:.3f} ± {f.stderr[p]:.3f}" for f in fits))
+    assert_quoted("lab-rigs.md", "k = " + ", ".join(
+        f"{f.params['k'] / 1e9:.2f}e9 ± {f.stderr['k'] / 1e9:.2f}e9" for f in fits) + " N/m^a")
+    factors = [f.se_inflation["factor"][0] for f in fits]
+    assert_quoted("lab-rigs.md", "(" + ", ".join(f"×{x:.1f}" if x < 10 else f"×{x:.0f}"
+                                                for x in factors) + " over the nominal ones)")
+    pairs = ((0, 1), (0, 2), (1, 2))
+
+    def z(p: str, se: str) -> list[float]:
+        return [abs(fits[a].params[p] - fits[b].params[p])
+                / math.hypot(getattr(fits[a], se)[p], getattr(fits[b], se)[p]) for a, b in pairs]
+    inflated = [x for p in ("a", "k", "b") for x in z(p, "stderr")]
+    nominal = {p: max(z(p, "stderr_nominal")) for p in ("a", "k", "b")}
+    assert_quoted("lab-rigs.md", f"the sets differ by {min(inflated):.1f}–{max(inflated):.1f}; "
+                                 f"in the nominal ones by up to {nominal['a']:.0f} (a), "
+                                 f"{nominal['k']:.0f} (k), {nominal['b']:.0f} (b)")
+    cv = [f"{r['excess_cv_sigma']:.1f}" for r in crit["per_protocol"]]      # P1, P4, P5
+    joint_ = [f"{r['excess_joint_sigma']:.1f}" for r in crit["per_protocol"]]
+    assert_quoted("lab-rigs.md", f"an excess of {cv[0]} σ (P1), {cv[1]} σ (P4) and {cv[2]} σ "
+                                 f"(P5)")
+    assert_quoted("lab-rigs.md", f"(the joint fit of all three: {joint_[0]} σ, {joint_[1]} σ, "
+                                 f"{joint_[2]} σ)")
 
 
 def _peaks(t, u, F, height):
@@ -98,6 +124,15 @@ def test_protocol_6_peaks_grow_at_slow_rates_and_flatten_at_fast_ones(lab_runs):
     model_peak, _ = _peaks(tr.t, tr.u, model, proto.height)
     assert model_peak[0] == pytest.approx(peak[0], rel=0.03)      # fitted there
     assert np.all(model_peak[-2:] > 1.05 * peak[-2:])
+    # the figures docs/lab-rigs.md quotes
+    assert_quoted("lab-rigs.md", "rate: " + ", ".join(f"{x:.3f}" for x in peak)
+                  + " N over the 7 Table I rates")
+    assert_quoted("lab-rigs.md", "ln ε̇) " + ", ".join(f"{round(x, 3) + 0.0:.3f}" for x in slope)
+                  + f" — at least {min(slope[:2]):.3f} at the two slowest rates, at most "
+                  f"{max(slope[-2:]):.3f} at the two fastest")
+    assert_quoted("lab-rigs.md", f"predicts {model_peak[0]:.3f} N there and keeps growing: "
+                                 f"{model_peak[-1]:.3f} N at the fastest, "
+                                 f"{100 * (model_peak[-1] / peak[-1] - 1):.0f} % above")
 
 
 def test_protocol_5_loop_energy_power_law_and_sdves_fitted_to_it(lab_runs):
@@ -115,6 +150,11 @@ def test_protocol_5_loop_energy_power_law_and_sdves_fitted_to_it(lab_runs):
     assert sdves["exponent"] - data["exponent"] > 2 * math.hypot(data["stderr"],
                                                                  sdves["stderr"])
     assert "closed in-contact loop(s), strain_max" in rep.report()
+    # the figures docs/lab-rigs.md quotes
+    lo, hi = (100 * x for x in data["range"])
+    assert_quoted("lab-rigs.md", f"α = {data['exponent']:.2f} ± {data['stderr']:.2f} over "
+                                 f"{data['n']} loops of ε_max {lo:.1f}–{hi:.1f} %")
+    assert_quoted("lab-rigs.md", f"gives α = {sdves['exponent']:.2f} ± {sdves['stderr']:.2f}")
 
 
 def test_protocol_7_model_force_over_and_undershoots(lab_runs):
@@ -132,3 +172,14 @@ def test_protocol_7_model_force_over_and_undershoots(lab_runs):
     after_off = (trace.t > 180) & (trace.t < 240)
     assert (model[after_on].max() - step) / step >= 0.05
     assert -model[after_off].min() / step >= 0.05
+    # the figures docs/lab-rigs.md quotes, with the fit in force too
+    in_force = fit_model("sdves", trace_from_run(lab_runs("sim-2d-lab", 8)),
+                         fixed={"tau": p2d.tau, "w": p2d.w}, target="force")
+    forced = models.sdves_force(trace.t, trace.u, models.SDVESParams(**in_force.params),
+                                u_before=0.0)
+    assert_quoted("lab-rigs.md", f"rises {100 * (model[after_on].max() - step) / step:.1f} % "
+                                 f"above the imposed force after the compression step and "
+                                 f"falls to {-100 * model[after_off].min() / step:.1f} % of "
+                                 f"the step below zero after the release (fitted in force "
+                                 f"instead: +{100 * (forced[after_on].max() - step) / step:.1f} %, "
+                                 f"−{-100 * forced[after_off].min() / step:.1f} %)")
