@@ -28,6 +28,7 @@ from models.fitting.problem import ln_two_phi
 from protocols.engine import Runner, RunOptions
 from rigs import build_rig
 from rundata.recorder import read_run
+from tests.doc_quotes import assert_quoted
 
 pytestmark = pytest.mark.slow    # whole protocols at the rigs' rates, and their fits
 
@@ -70,6 +71,13 @@ def scored(folder) -> dict:
             "summary": run.metadata["summary"], "t0": float(d["time"][0])}
 
 
+def band_row(rig_name: str, source: str, target: int, s: dict) -> str:
+    """The row of docs/model.md's band table for the scores ``s`` of a run of P``target``
+    on ``rig_name`` with the live overlay of ``source`` (e.g. "P1 (SDVES)")."""
+    return (f"| {rig_name} | {source} | P{target} | {100 * s['outside_param']:.1f} % | "
+            f"{100 * s['outside']:.1f} % | {s['rms_z']:.2f} | {s['band_ratio']:.1f} |")
+
+
 def live_run(tmp_path, rig_name, number, source, seed=2, **params):
     """Protocol ``number`` on ``rig_name`` with the live overlay of ``source``."""
     proto = protocols.standard(number, **params)
@@ -110,6 +118,7 @@ def test_same_protocol_prediction_covers_at_the_nominal_level_on_the_lab_rigs(
     assert s["summary"]["model_adequate"] is True and not s["summary"]["model_extrapolation"]
     if rig_name == "sim-3d-lab":       # the parameter band alone is far too narrow there
         assert s["outside_param"] > 0.3
+    assert_quoted("model.md", band_row(rig_name, f"P{number} (SDVES)", number, s))
 
 
 def test_on_the_sdves_rig_the_discrepancy_adds_nothing(tmp_path):
@@ -118,6 +127,9 @@ def test_on_the_sdves_rig_the_discrepancy_adds_nothing(tmp_path):
     assert s["band_ratio"] <= 2.0 and s["outside"] <= 0.07 and 0.85 < s["rms_z"] < 1.15, s
     truth = scored(live_run(tmp_path, "sim-3d", 1, "packing"))
     assert truth["summary"]["model_adequate"] is True and truth["outside"] <= 0.07
+    assert_quoted("model.md", band_row("sim-3d", "P1 (SDVES)", 1, s))
+    assert_quoted("model.md", band_row("sim-3d", "the packing (no fit)", 1, truth)
+                  .rsplit("|", 2)[0] + "| — |")
 
 
 def test_adequacy_flags_another_protocol_early_on_the_lab_rig(tmp_path):
@@ -129,6 +141,7 @@ def test_adequacy_flags_another_protocol_early_on_the_lab_rig(tmp_path):
     assert summary["model_extrapolation"] is True and summary["model_adequate"] is False
     assert summary["model_inadequate_first_flagged"] - s["t0"] < 27.5
     assert summary["model_inadequate_residual_sigma"] > 4
+    assert_quoted("model.md", band_row("sim-3d-lab", "P1 (SDVES)", 4, s))
 
 
 def test_stress_controlled_fits_recover_the_2d_packing_over_seeds(tmp_path):

@@ -96,6 +96,8 @@ def test_one_sdves_set_does_not_serve_protocols_1_4_and_5(lab_runs):
                                  f"(P5)")
     assert_quoted("lab-rigs.md", f"(the joint fit of all three: {joint_[0]} σ, {joint_[1]} σ, "
                                  f"{joint_[2]} σ)")
+    assert_quoted("model.md", f"(P1, P4 and P5 of seed 7: {cv[0]} σ, {cv[1]} σ, {cv[2]} σ; "
+                              f"docs/lab-rigs.md)")
 
 
 def _peaks(t, u, F, height):
