@@ -11,7 +11,9 @@ their own tests (tests/test_lab_rigs.py, tests/test_honest_bands.py).
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
+import re
 
 import numpy as np
 import pytest
@@ -94,3 +96,39 @@ def test_the_main_jobs_data_file(tmp_path):
     size = (out / "data.bin").stat().st_size
     assert_quoted("run-format.md", f"| P1 | {rows:,} × {columns} | {size / 1e6:.1f} MB |"
                   .replace(",", " "))
+
+
+@pytest.mark.slow
+def test_the_offset_fit_of_the_main_jobs_run(tmp_path):
+    """docs/model.md: SDVES fitted to the main job's run (all six parameters free) with the
+    force offset and without it — the fitted offset, the truth's distance in standard
+    errors, and the residual mean the fit without an offset warns about."""
+    from app.cli import main
+
+    truth = models.preset("1a")
+    run = tmp_path / "p1"
+    assert main(["run", "p1", "--rig", "sim-3d", "--seed", "0", "--out", str(run),
+                 "--no-figure"]) == 0
+    fits = {}
+    for name, extra in (("with", []), ("without", ["--no-offset"])):
+        assert main(["fit", str(run), "--model", "sdves", "--no-figure", "--out",
+                     str(tmp_path / name), *extra]) == 0
+        fits[name] = json.loads((tmp_path / name / "fit.json").read_text())["models"]["sdves"]
+
+    def z(fit, p):
+        return abs(fit["params"][p] - getattr(truth, p)) / fit["stderr"][p]
+    with_, without = fits["with"], fits["without"]
+    offset = with_["offsets"][0]
+    viscous = max(z(with_, p) for p in ("c", "tau", "w"))
+    assert_quoted("model.md", f"(fitted {offset['value'] * 1e6:.0f} µN ± "
+                              f"{offset['stderr'] * 1e6:.1f} µN) the truth (set 1a) is within "
+                              f"{z(with_, 'a'):.1f}σ in a, {z(with_, 'k'):.1f}σ in k, "
+                              f"{viscous:.1f}σ in c, τ and w, {z(with_, 'b'):.1f}σ in b; "
+                              f"without it a is off by {z(without, 'a'):.0f}σ, k by "
+                              f"{z(without, 'k'):.0f}σ and c by {z(without, 'c'):.1f}σ")
+    mean = re.search(r"residual mean of trace p1 is (\S+) N \((\S+) standard errors\)",
+                     " ".join(without["warnings"]))
+    assert mean, without["warnings"]
+    micro = f"{float(mean[1]) * 1e6:.0f}".replace("-", "−")      # the doc's minus sign
+    assert_quoted("model.md", f"the residual mean ({micro} µN) is "
+                              f"{abs(float(mean[2])):.0f} standard errors from 0")

@@ -275,3 +275,23 @@ def test_report_has_the_hard_cases_part(report):
     assert sum(1 for name in HARD_REGIMES if any(r.startswith(f"| {name}") for r in rows)) \
         == len(HARD_REGIMES)
     assert (out / "numerics_hard.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_docs_quote_the_orders_and_errors_the_report_measures(hard):
+    """docs/model.md quotes part 1b: the short memory's orders and where they change, the
+    errors at h ≈ 1 ms (benign case) and at 16 ms and h ≈ τ (τ = 1 ms)."""
+    from tests.doc_quotes import assert_quoted
+
+    short = next(v for k, v in hard.items() if k.startswith("τ → 0"))
+    benign = next(v for k, v in hard.items() if k.startswith("benign"))
+    tau = short["params"]["tau"]
+
+    def err_at(r, h):
+        return min(r["rows"], key=lambda x: abs(math.log(x["h"] / h)))["err"]
+
+    assert_quoted("model.md", f"order {short['coarse']:.2f} for h ≫ τ, {short['fine']:.2f} for "
+                              f"h ≪ τ, the change near h ≈ {short['changes_at'] / tau:.1f} τ")
+    mantissa, exponent = f"{err_at(benign, 1e-3):.1e}".split("e")
+    assert_quoted("model.md", f"the error is {mantissa}e{int(exponent)} of max|F| at h = 1 ms")
+    assert_quoted("model.md", f"{100 * err_at(short, 0.016):.1f} % of max|F| at h = 16 ms, "
+                              f"{100 * err_at(short, tau):.1f} % at h = τ")
