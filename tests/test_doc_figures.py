@@ -132,3 +132,28 @@ def test_the_offset_fit_of_the_main_jobs_run(tmp_path):
     micro = f"{float(mean[1]) * 1e6:.0f}".replace("-", "−")      # the doc's minus sign
     assert_quoted("model.md", f"the residual mean ({micro} µN) is "
                               f"{abs(float(mean[2])):.0f} standard errors from 0")
+
+
+@pytest.mark.slow
+def test_the_loop_energy_analysis_of_a_simulated_protocol_5(tmp_path, capsys):
+    """docs/model.md: `softrig analyze` of Protocol 5 on sim-3d — the loops left out by
+    kind, the loops used, their range and the power law's exponent."""
+    from app.cli import main
+
+    run = tmp_path / "p5"
+    assert main(["run", "p5", "--rig", "sim-3d", "--out", str(run), "--no-figure"]) == 0
+    capsys.readouterr()
+    assert main(["analyze", str(run)]) == 0
+    out = capsys.readouterr().out
+    law = re.search(r"power law \(data\): W ∝ strain_max\^α, α = (\S+) ± (\S+) \(weighted "
+                    r"linear-scale fit over (\d+) closed in-contact loop\(s\), strain_max "
+                    r"(\S+)–(\S+) %; left out: (\d+) loop not closed, (\d+) the plate was off "
+                    r"the packing for most of the loop, (\d+) negative dissipation, (\d+) "
+                    r"final unloading ramp\)", out)
+    assert law, out
+    cycles = re.search(r"dissipation per cycle \(∮F du\), (\d+) cycle\(s\)", out)[1]
+    alpha, se, used, lo, hi, opened, off, negative, final = law.groups()
+    assert_quoted("model.md", f"{cycles} cycles, {opened} open, {final} final ramp, {off} out "
+                              f"of contact (1–2 %), {negative} with negative dissipation "
+                              f"(2.5 %), {used} used over {lo}–{hi} %: α = {float(alpha):.2f} "
+                              f"± {float(se):.2f}")
