@@ -142,6 +142,10 @@ def test_adequacy_flags_another_protocol_early_on_the_lab_rig(tmp_path):
     assert summary["model_inadequate_first_flagged"] - s["t0"] < 27.5
     assert summary["model_inadequate_residual_sigma"] > 4
     assert_quoted("model.md", band_row("sim-3d-lab", "P1 (SDVES)", 4, s))
+    assert_quoted("model.md", f"| sim-3d-lab | SDVES fit of P1 | P4 | "
+                              f"{summary['model_inadequate_first_flagged'] - s['t0']:.1f} s | "
+                              f"{summary['model_inadequate_since'] - s['t0']:.1f} s | "
+                              f"{summary['model_inadequate_residual_sigma']:.1f} σ |")
 
 
 def test_stress_controlled_fits_recover_the_2d_packing_over_seeds(tmp_path):
