@@ -15,6 +15,7 @@ from models.fit import Trace, fit_model, noise_sigma
 from models.fitting.discrepancy import estimate
 from models.prediction import FittedModel, input_noise_sd
 from models.sensitivities import sensitivity
+from tests.doc_quotes import assert_quoted
 
 
 def ar1(n, rho, sd, rng):
@@ -130,6 +131,15 @@ def test_noise_level_of_the_simulated_load_cell_within_3_percent():
     for b in blocks:
         running.add(b.values)
     assert running.sigma == pytest.approx(truth, rel=0.03)
+    # docs/model.md quotes these figures: the truth, the estimate, and a MAD of second
+    # differences (the earlier estimator), low on quantised data
+    d2 = np.diff(F, 2)
+    mad = 1.4826 * float(np.median(np.abs(d2 - np.median(d2)))) / math.sqrt(6.0)
+    assert_quoted("model.md", f"the measurement error is {truth * 1e3:.3f} mN rms, and "
+                              f"`noise_sigma` (a clipped RMS of second differences) reads "
+                              f"{noise_sigma(F) * 1e3:.3f} mN on it — a MAD of second "
+                              f"differences, as before, read {mad * 1e3:.3f} mN, "
+                              f"{100 * (1 - mad / truth):.0f} % low on quantised data")
 
 
 def test_input_noise_through_the_elastic_law():
