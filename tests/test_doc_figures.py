@@ -157,3 +157,35 @@ def test_the_loop_energy_analysis_of_a_simulated_protocol_5(tmp_path, capsys):
                               f"of contact (1–2 %), {negative} with negative dissipation "
                               f"(2.5 %), {used} used over {lo}–{hi} %: α = {float(alpha):.2f} "
                               f"± {float(se):.2f}")
+
+
+def _viscous_window_cut(t: np.ndarray, u: np.ndarray, p: models.SDVESParams, i: int) -> float:
+    """The viscous force (N) at sample ``i`` with the memory window cut at the first sample
+    (the other history convention): 2c/τ²·(u/u_c)^b·∫ (u_i − u(α)) e^{w(α − t_i + τ)/τ} dα
+    over [max(t_i − τ, t_0), t_i], by the trapezoid rule on the samples (an independent
+    quadrature, not the kernel)."""
+    lo = int(np.searchsorted(t, t[i] - p.tau))
+    a = t[lo:i + 1]
+    g = (u[i] - u[lo:i + 1]) * np.exp(p.w * (a - t[i] + p.tau) / p.tau)
+    return 2.0 * p.c / p.tau ** 2 * (max(u[i], 0.0) / p.u_c) ** p.b * float(np.trapezoid(g, a))
+
+
+@pytest.mark.slow
+def test_the_two_history_conventions_on_protocol_3():
+    """docs/model.md: on Protocol 3 with set 3c the viscous force at the force peak with
+    u_before held since forever (softrig) against the window cut at the first sample, and
+    the two conventions' peak forces."""
+    proto, p = protocols.standard(3), models.preset("3c")
+    t = np.arange(0.0, proto.duration, 0.02)
+    u = proto.setpoint(t) * proto.height
+    force, viscous = models.sdves_force(t, u, p, u_before=0.0, return_viscous=True)
+    peak = int(np.argmax(force))
+    elastic = p.k * np.maximum(u, 0.0) ** p.a
+    around = np.unique(np.concatenate([np.arange(0, t.shape[0], 50),
+                                       np.arange(max(0, peak - 2000),
+                                                 min(t.shape[0], peak + 2000), 5)]))
+    cut_peak = max(elastic[j] + _viscous_window_cut(t, u, p, j) for j in around)
+    ratio = viscous[peak] / _viscous_window_cut(t, u, p, peak)
+    assert_quoted("model.md", f"viscous force at the force peak is {ratio:.1f} times larger")
+    assert_quoted("model.md", f"the total peak force differs by {force[peak] / cut_peak:.1f}× "
+                              f"on Protocol 3 ({force[peak]:.4f} N against {cut_peak:.4f} N)")
