@@ -28,6 +28,7 @@ rig's capabilities and travel, the disk space for the data. Units SI throughout.
 from __future__ import annotations
 
 import bisect
+import functools
 import math
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
@@ -78,6 +79,16 @@ class Reading:
     clipped: np.ndarray | None = None
     health: StageHealth | None = None
     sensor: str = ""
+
+    @functools.cached_property
+    def extremes(self) -> tuple[float, float]:
+        """(smallest, largest) value — both NaN when a value is NaN, (inf, −inf) for no
+        values — computed once for every check of the reading: a check whose limits hold
+        for both goes on without looking at each value."""
+        v = self.values
+        if v.shape[0] == 0:
+            return math.inf, -math.inf
+        return float(v.min()), float(v.max())
 
 
 @dataclass(frozen=True)
@@ -143,6 +154,10 @@ class FiniteReadings(_Passive):
         self._last_bad = False
 
     def check(self, reading: Reading) -> Trip | None:
+        low, high = reading.extremes
+        if math.isfinite(low) and math.isfinite(high):      # every value finite
+            self._last_bad = False
+            return None
         bad = ~np.isfinite(reading.values)
         if not bad.any():
             self._last_bad = False
@@ -171,6 +186,10 @@ class MeasurableRange(_Passive):
         self.quantity, self.sensor, self.low, self.high = quantity, sensor, low, high
 
     def check(self, reading: Reading) -> Trip | None:
+        low, high = reading.extremes
+        if self.low < low and high < self.high and (reading.clipped is None
+                                                    or not reading.clipped.any()):
+            return None
         v = reading.values
         out = (v >= self.high) | (v <= self.low)
         if reading.clipped is not None:
@@ -197,6 +216,9 @@ class UpperLimit(_Passive):
         self.magnitude, self.tolerance = magnitude, tolerance
 
     def check(self, reading: Reading) -> Trip | None:
+        low, high = reading.extremes
+        if (max(-low, high) if self.magnitude else high) <= self.limit + self.tolerance:
+            return None
         v = np.abs(reading.values) if self.magnitude else reading.values
         return _limit_trip(self, reading, v > self.limit + self.tolerance, ">")
 
@@ -209,6 +231,8 @@ class LowerLimit(_Passive):
         self.name, self.quantity, self.limit, self.tolerance = name, quantity, limit, tolerance
 
     def check(self, reading: Reading) -> Trip | None:
+        if reading.extremes[0] >= self.limit - self.tolerance:
+            return None
         return _limit_trip(self, reading, reading.values < self.limit - self.tolerance, "<")
 
 
@@ -503,6 +527,9 @@ class TravelWindow(_Passive):
         self.low, self.high = low, high
 
     def check(self, reading: Reading) -> Trip | None:
+        low, high = reading.extremes
+        if self.low <= low and high <= self.high:
+            return None
         v = reading.values
         out = (v < self.low) | (v > self.high)
         if not out.any():
