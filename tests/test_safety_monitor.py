@@ -34,6 +34,7 @@ from protocols.engine.safety import (
     SafetyMonitor,
     StageHealthy,
     StuckReadings,
+    TravelWindow,
     UpperLimit,
     frozen_reading_check,
     reads_in_run,
@@ -49,6 +50,28 @@ def _reading(values, t0=0.0, dt=0.01, quantity="force", **kw):
 
 
 # ------------------------------------------------------------------------------ the checks
+def test_a_nan_or_inf_beside_an_out_of_range_value_is_still_seen():
+    """The checks go on at once only when a reading's smallest and largest values hold: a NaN
+    makes both NaN and an inf is not finite, so each value is looked at — the value past the
+    limit beside them trips, and so does the inf; an empty reading trips nothing."""
+    nan_and_over = _reading([0.1, np.nan, 5.0, 0.2])
+    assert UpperLimit("max_force", "force", 1.0, magnitude=True).check(nan_and_over).t == \
+        pytest.approx(0.02)
+    assert UpperLimit("max_force", "force", 1.0).check(_reading([np.nan, -5.0, 3.0])).value \
+        == 3.0
+    assert MeasurableRange("force", "cell", -2.0, 2.0).check(
+        _reading([np.nan, 2.5])).check == "saturated"
+    assert FiniteReadings("force", "cell").check(_reading([0.1, np.inf])).check == \
+        "sensor_fault"
+    assert TravelWindow(0.0, 0.05).check(
+        _reading([np.nan, 0.06], quantity="position")).check == "travel"
+    empty = _reading([])
+    assert empty.extremes == (math.inf, -math.inf)
+    for check in (UpperLimit("max_force", "force", 1.0), FiniteReadings("force", "cell"),
+                  MeasurableRange("force", "cell", -2.0, 2.0), TravelWindow(0.0, 0.05)):
+        assert check.check(empty) is None
+
+
 def test_bad_readings_fail_closed_with_a_bounded_tolerance():
     strict = FiniteReadings("force", "load cell")
     assert strict.check(_reading([0.1, 0.2])) is None
