@@ -439,12 +439,10 @@ def _print_summary(proto: Protocol, res: RunResult, no_figure: bool = False,
     if res.folder is not None and not no_figure and res.summary.samples:
         from app.services.figure_worker import FigureError
 
-        fig = None
-        if worker is not None:
-            try:
-                fig = worker.draw(res.folder)
-            except FigureError:
-                fig = None
+        try:
+            fig = worker.draw(res.folder) if worker is not None else None
+        except FigureError:
+            fig = None
         if fig is None:
             from app.services.figures import run_figure
 

@@ -155,11 +155,9 @@ class FiniteReadings(_Passive):
 
     def check(self, reading: Reading) -> Trip | None:
         low, high = reading.extremes
-        if math.isfinite(low) and math.isfinite(high):      # every value finite
-            self._last_bad = False
-            return None
-        bad = ~np.isfinite(reading.values)
-        if not bad.any():
+        bad = None if math.isfinite(low) and math.isfinite(high) \
+            else ~np.isfinite(reading.values)        # None: every value finite
+        if bad is None or not bad.any():
             self._last_bad = False
             return None
         run = bad[1:] & bad[:-1]
@@ -217,10 +215,11 @@ class UpperLimit(_Passive):
 
     def check(self, reading: Reading) -> Trip | None:
         low, high = reading.extremes
-        if (max(-low, high) if self.magnitude else high) <= self.limit + self.tolerance:
+        bound = self.limit + self.tolerance
+        if (max(-low, high) if self.magnitude else high) <= bound:
             return None
         v = np.abs(reading.values) if self.magnitude else reading.values
-        return _limit_trip(self, reading, v > self.limit + self.tolerance, ">")
+        return _limit_trip(self, reading, v > bound, ">")
 
 
 class LowerLimit(_Passive):
