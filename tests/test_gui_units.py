@@ -59,10 +59,12 @@ def _force_units_shown(w) -> set[str]:
     preview = w.protocol_panel.preview.bottom.getAxis("left").labelText
     prediction = w.protocol_panel.prediction_label.text()       # "peak force 158 mN, …"
     summary = w.run_panel.summary.toPlainText()                 # "  peak force   158 mN"
+    warning = w.protocol_panel.warnings_label.text()            # "tensile force (-5.03 mN)"
     return {reading.split()[-1], re.search(r"\((m?N)\)", axis).group(1),
             re.search(r"\((m?N)\)", preview).group(1),
             re.search(r"peak force \S+ (m?N)", prediction).group(1),
-            re.search(r"peak force\s+\S+ (m?N)", summary).group(1)}
+            re.search(r"peak force\s+\S+ (m?N)", summary).group(1),
+            re.search(r"tensile force \(\S+ (m?N)\)", warning).group(1)}
 
 
 def test_one_force_unit_across_the_window_chosen_in_the_view_menu(window, qtbot):

@@ -548,7 +548,7 @@ class ProtocolPanel(QtWidgets.QGroupBox):
                     f"{100 * pred['minimum']:.3g} %, final {100 * pred['final']:.3g} %")
         self.prediction_label.setText(f"{text}; duration {fmt_duration(pred['duration'])}")
         warnings = prediction_warnings(pred, proto, self.rig.limits if self.rig else
-                                       SafetyLimits())
+                                       SafetyLimits(), force_unit=self.preview.units.force)
         self.warnings_label.setText("\n".join(f"⚠ {w}" for w in warnings))
         self.warnings_label.setVisible(bool(warnings))
         self._no_prediction()               # in: Start may go (and checks it)

@@ -149,21 +149,26 @@ def predict(protocol: Protocol, params: SDVESParams, settings: RigSettings,
 
 def prediction_warnings(pred: Mapping[str, Any], protocol: Protocol, limits: SafetyLimits,
                         max_force: float | None = None,
-                        max_strain: float | None = None) -> list[str]:
+                        max_strain: float | None = None, force_unit: str = "N") -> list[str]:
     """Plain-language warnings about a prediction: a safety limit the run would trip, a
-    tensile force (the plate may lose contact), a strain beyond the rig's limit."""
+    tensile force (the plate may lose contact), a strain beyond the rig's limit; forces in
+    ``force_unit`` ("N" or "mN")."""
+    from .run_summary import fmt_figure
+
     out: list[str] = []
     if pred["quantity"] == "force":
         limit = max_force if max_force is not None else limits.max_force
+        peak = fmt_figure(pred["peak"], force_unit, 4)
         if limit is not None and pred["peak"] > float(limit):
-            out.append(f"predicted peak force {pred['peak']:.4g} N exceeds the rig's "
-                       f"max_force {float(limit):.4g} N: the run would trip")
+            out.append(f"predicted peak force {peak} exceeds the rig's max_force "
+                       f"{fmt_figure(float(limit), force_unit, 4)}: the run would trip")
         elif limit is not None and pred["peak"] > 0.8 * float(limit):
-            out.append(f"predicted peak force {pred['peak']:.4g} N is within 20 % of "
-                       f"max_force {float(limit):.4g} N")
+            out.append(f"predicted peak force {peak} is within 20 % of max_force "
+                       f"{fmt_figure(float(limit), force_unit, 4)}")
         if pred["minimum"] < 0:
-            out.append(f"the model predicts a tensile force ({pred['minimum']:.3g} N) while "
-                       f"unloading: the plate may lose contact")
+            out.append(f"the model predicts a tensile force "
+                       f"({fmt_figure(pred['minimum'], force_unit, 3)}) while unloading: the "
+                       f"plate may lose contact")
     else:
         limit = max_strain if max_strain is not None else limits.max_strain
         if limit is not None and pred["peak"] > float(limit):
