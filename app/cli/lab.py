@@ -84,8 +84,6 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     jobs = default_jobs() if args.jobs is None else args.jobs
     t0 = time.perf_counter()
     where = args.scheduler or f"{jobs} local worker process{'es' if jobs > 1 else ''}"
-    print(f"sweep of {args.protocol} on {args.rig}: {len(sweep.points)} points on {where} "
-          f"→ {out}")
 
     def progress(done: int, total: int, row: dict, skipped: bool) -> None:
         what = "done earlier" if skipped else f"{row['status']} in {row['wall_time']:.1f} s"
@@ -98,9 +96,12 @@ def cmd_sweep(args: argparse.Namespace) -> int:
             signal.signal(sig, lambda n, f: os._exit(128 + n))
         raise SweepInterrupted(signum, 0, len(sweep.points))
 
-    previous = {sig: signal.signal(sig, interrupted)
-                for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)}
-    try:
+    previous: dict[int, Any] = {}
+    try:   # a signal between two of these installs is already the sweep's
+        for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
+            previous[sig] = signal.signal(sig, interrupted)
+        print(f"sweep of {args.protocol} on {args.rig}: {len(sweep.points)} points on "
+              f"{where} → {out}", flush=True)
         executor = make_executor(jobs, args.scheduler)
         try:
             rows = run_sweep(sweep, executor, progress)
