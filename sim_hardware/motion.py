@@ -63,11 +63,11 @@ class Trajectory:
         that piece's scalars; otherwise each time looks its piece up (vectorised). Both give
         the same numbers: the same formula on the same values."""
         times = np.asarray(times, dtype=float)
-        if self.forgotten_before > -math.inf and times.size and \
-                float(times.min()) < self.forgotten_before:
+        span = _span(times)
+        if span is not None and span[0] < self.forgotten_before:
             raise ValueError(f"positions before t = {self.forgotten_before:g} s were "
                              f"forgotten (keep the history to ask for them)")
-        piece = self._common_piece(times)
+        piece = None if span is None else self._common_piece(*span)
         if piece is not None:
             t0, x0, v0, acc = piece
             dt = times - t0 if math.isfinite(t0) else np.zeros_like(times)
@@ -80,13 +80,10 @@ class Trajectory:
             dt = np.where(np.isfinite(t0), times - t0, 0.0)
         return x0 + v0 * dt + 0.5 * acc * dt * dt
 
-    def _common_piece(self, times: np.ndarray) -> tuple[float, float, float, float] | None:
-        """The piece every one of ``times`` (s) lies in; None when they span several pieces,
-        hold a NaN or are empty."""
-        span = _span(times)
-        if span is None:
-            return None
-        first, last = span
+    def _common_piece(self, first: float, last: float
+                      ) -> tuple[float, float, float, float] | None:
+        """The piece every time from ``first`` to ``last`` (s) lies in; None when they span
+        several pieces."""
         if self._starts is None:
             self._starts = [piece[0] for piece in self._pieces]
         i = max(bisect.bisect_right(self._starts, first) - 1, 0)

@@ -408,7 +408,7 @@ def test_noise_sigma_estimates_white_noise():
 def test_noise_sigma_median_is_np_median_to_the_bit(n):
     """noise_sigma's own median equals np.median exactly: odd and even counts, ties
     (quantised data), a NaN anywhere, ±inf."""
-    from models.fitting.traces import _median
+    from models.fitting.traces import median_1d
 
     rng = np.random.default_rng(n)
     cases = [rng.standard_normal(n), np.round(3 * rng.standard_normal(n)) / 3, np.ones(n)]
@@ -418,7 +418,7 @@ def test_noise_sigma_median_is_np_median_to_the_bit(n):
     with_inf[0], with_inf[-1] = np.inf, -np.inf
     with np.errstate(invalid="ignore"):   # inf + -inf in the middle of two: NaN, both ways
         for x in [*cases, with_nan, with_inf]:
-            np.testing.assert_array_equal(_median(x), np.median(x))
+            np.testing.assert_array_equal(median_1d(x), np.median(x))
 
 
 def test_bad_input_raises_clear_errors():

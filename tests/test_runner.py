@@ -286,6 +286,23 @@ def test_dry_run_predicts_and_flags_limits():
     assert pred.would_trip and pred.trip.check in ("max_force", "predicted_force")
 
 
+def test_a_closed_event_queue_hands_out_what_it_holds_then_never_waits():
+    """The CLI's progress loop ends when the run's thread closes its queue: the events put
+    before still come out in order, and then ``get`` returns None at once — with no
+    timeout it would block for ever (the loop used to sit out its 0.1 s timeout after the
+    last event of every run)."""
+    from protocols.engine.events import EventQueue, SafeStateStarted
+
+    q = EventQueue()
+    first, second = SafeStateStarted(t=1.0), SafeStateStarted(t=2.0)
+    q.put(first)
+    q.put(second)
+    assert not q.closed
+    q.close()
+    assert q.closed and q.get(timeout=None) is first and q.get(timeout=None) is second
+    assert q.get(timeout=None) is None and len(q) == 0
+
+
 def test_contact_search_finds_the_packing():
     rig = build_rig("sim-3d", overrides=SLOW_RATE)
     rig.config["experiment"].pop("contact_position")

@@ -96,7 +96,7 @@ def cmd_sweep(args: argparse.Namespace) -> int:
             signal.signal(sig, lambda n, f: os._exit(128 + n))
         raise SweepInterrupted(signum, 0, len(sweep.points))
 
-    previous: dict[int, Any] = {}
+    previous: dict[signal.Signals, Any] = {}
     try:   # a signal between two of these installs is already the sweep's
         for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
             previous[sig] = signal.signal(sig, interrupted)

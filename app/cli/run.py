@@ -350,10 +350,12 @@ def _with_progress(proto: Protocol, work: Callable[[], T], events: EventQueue,
             result["r"] = work()
         except BaseException as exc:  # noqa: BLE001 - re-raised on the main thread below
             result["error"] = exc
+        finally:
+            events.close()     # the loop below learns it at once, not at its next timeout
 
     thread = threading.Thread(target=worker, daemon=True)
     thread.start()
-    while thread.is_alive() or len(events):
+    while not events.closed or len(events):
         event = events.get(timeout=0.1)
         if event is not None:
             progress.handle(event)

@@ -39,6 +39,7 @@ import numpy as np
 
 from core.geometry import log_strain_from_displacement
 from models.fitting.discrepancy import Discrepancy
+from models.fitting.traces import median_1d
 
 from .adequacy import AdequacyMonitor
 from .band_score import BandScore, NoiseEstimate
@@ -157,8 +158,8 @@ class FittedLiveModel:
         share the error of the input interpolated between them (:mod:`app.services.adequacy`)."""
         steps = np.diff(np.concatenate([[self._t_last], t]))
         self._t_last = float(t[-1])
-        steps = np.where(np.isfinite(steps) & (steps > 0), steps, np.nan)
-        step = float(np.nanmedian(steps)) if np.isfinite(steps).any() else math.nan
+        steps = steps[np.isfinite(steps) & (steps > 0)]
+        step = median_1d(steps) if steps.shape[0] else math.nan
         n = t.shape[0]
         shared = min(1.0, step / self._span) if self._span > 0 and math.isfinite(step) \
             else 1.0

@@ -142,9 +142,9 @@ def noise_sigma(y: npt.ArrayLike, order: int = 2) -> float:
     if y.shape[0] < 5:
         return 1.0
     d2 = np.diff(y, order)
-    dev = d2 - _median(d2)
+    dev = d2 - median_1d(d2)
     dev2 = dev * dev
-    s = 1.4826 * _median(np.abs(dev))
+    s = 1.4826 * median_1d(np.abs(dev))
     if not s > 0:
         s = math.sqrt(float(np.mean(dev2)))
     for _ in range(2):
@@ -169,10 +169,11 @@ _DIFF_VARIANCE = {2: 6.0, 3: 20.0}
 CLIP = 5.0
 
 
-def _median(x: np.ndarray) -> float:
+def median_1d(x: np.ndarray) -> float:
     """``np.median(x)`` to the bit for a non-empty 1-d float array (NaN when x holds one),
     without its generic machinery, which costs more than the partition itself on the short
-    chunks the live band score estimates the noise of: the middle order statistics by one
+    chunks the live band score estimates the noise of (and imports numpy.ma, a tenth of a
+    second in a fresh process): the middle order statistics by one
     partition (which also puts the largest value, a NaN if any, last), their mean."""
     n = x.shape[0]
     half = n // 2

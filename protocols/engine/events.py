@@ -154,6 +154,7 @@ class EventQueue:
     def __init__(self, maxlen: int = 10000) -> None:
         self._items: collections.deque[Event] = collections.deque(maxlen=maxlen)
         self._cond = threading.Condition()
+        self._closed = False
         self.dropped = 0
 
     def put(self, event: Event) -> None:
@@ -164,10 +165,24 @@ class EventQueue:
             self._cond.notify_all()
 
     def get(self, timeout: float | None = None) -> Event | None:
+        """The oldest event, waiting up to ``timeout`` s for one — not at all once the
+        producer has said it is done (:meth:`close`); None when there is none."""
         with self._cond:
-            if not self._items:
+            if not self._items and not self._closed:
                 self._cond.wait(timeout)
             return self._items.popleft() if self._items else None
+
+    def close(self) -> None:
+        """The producer puts no more events: a waiting :meth:`get` returns at once."""
+        with self._cond:
+            self._closed = True
+            self._cond.notify_all()
+
+    @property
+    def closed(self) -> bool:
+        """True once :meth:`close` was called."""
+        with self._cond:
+            return self._closed
 
     def __len__(self) -> int:
         with self._cond:

@@ -86,9 +86,13 @@ class Reading:
         values — computed once for every check of the reading: a check whose limits hold
         for both goes on without looking at each value."""
         v = self.values
-        if v.shape[0] == 0:
+        n = v.shape[0]
+        if n == 0:
             return math.inf, -math.inf
-        return float(v.min()), float(v.max())
+        if n == 1:       # a stage poll: numpy's reductions cost more than the whole check
+            x = float(v[0])
+            return x, x
+        return float(np.minimum.reduce(v)), float(np.maximum.reduce(v))
 
 
 @dataclass(frozen=True)
@@ -109,6 +113,11 @@ class CommandedMotion:
     def position(self, t: np.ndarray) -> np.ndarray:
         """Where the plate should be at times ``t`` on a constant-velocity path (m)."""
         step = np.clip((t - self.t0) * self.velocity, 0.0, abs(self.target - self.x0))
+        return self.x0 + math.copysign(1.0, self.target - self.x0) * step
+
+    def position_at(self, t: float) -> float:
+        """:meth:`position` at one time ``t`` (s), the same arithmetic on Python floats (m)."""
+        step = min(max((t - self.t0) * self.velocity, 0.0), abs(self.target - self.x0))
         return self.x0 + math.copysign(1.0, self.target - self.x0) * step
 
 
@@ -465,24 +474,35 @@ class PredictedForce:
         return max(self.usual_read,
                    doubling * math.log2((close - base) / (level - base)) / self.QUIET_SAFETY)
 
-    def _remember(self, t: np.ndarray, f: np.ndarray) -> None:
-        """Keep the newest chunk's end and smallest |force| (for :meth:`quiet_time`)."""
-        magnitude = np.abs(f)
-        low = float(magnitude.min())
+    def _remember(self, t: np.ndarray, f: np.ndarray,
+                  extremes: tuple[float, float] | None = None) -> None:
+        """Keep the newest chunk's end and smallest |force| (for :meth:`quiet_time`);
+        ``extremes``: the (smallest, largest) of ``f`` when known."""
+        if extremes is not None and (extremes[0] >= 0.0 or extremes[1] <= 0.0):
+            low, high = sorted((abs(extremes[0]), abs(extremes[1])))   # one sign: |f| too
+        else:
+            magnitude = np.abs(f)
+            low, high = float(magnitude.min()), float(magnitude.max())
         while self._low_f and self._low_f[-1] >= low:
             del self._low_t[-1], self._low_f[-1]
         self._low_t.append(float(t[-1]))
         self._low_f.append(low)
         self._base = min(self._base, low)
         self._newest = float(t[-1])
-        self._level = float(magnitude.max())
+        self._level = high
 
     def check(self, reading: Reading) -> Trip | None:
-        good = np.isfinite(reading.values) & (reading.t >= self._since)
-        t, f = reading.t[good], reading.values[good]
+        extremes: tuple[float, float] | None = reading.extremes
+        if extremes is not None and math.isfinite(extremes[0]) and \
+                math.isfinite(extremes[1]) and float(reading.t[0]) >= self._since:
+            t, f = reading.t, reading.values      # every sample finite and of this motion
+        else:
+            good = np.isfinite(reading.values) & (reading.t >= self._since)
+            t, f = reading.t[good], reading.values[good]
+            extremes = None
         if t.shape[0] == 0:
             return None
-        self._remember(t, f)
+        self._remember(t, f, extremes)
         self._t.append(t)
         self._f.append(f)
         self._held += t.shape[0]
@@ -582,6 +602,9 @@ class FollowingError:
         motion = self._motion
         if motion is None:
             return None
+        if reading.values.shape[0] == 1 and abs(float(reading.values[0]) - motion.position_at(
+                float(reading.t[0]))) <= self._allowance:
+            return None      # a stage poll on its path (a NaN goes on below, as ever)
         err = np.abs(reading.values - motion.position(reading.t))
         off = err > self._allowance
         if not off.any():
