@@ -72,6 +72,36 @@ def test_a_nan_or_inf_beside_an_out_of_range_value_is_still_seen():
         assert check.check(empty) is None
 
 
+def test_the_fast_paths_decide_as_the_sample_by_sample_checks_do():
+    """A one-sample reading (a stage poll) and a finite, one-sign force chunk take shortcuts;
+    each must give what the sample-by-sample arithmetic gives: the commanded path at one
+    time (to the bit), the following-error verdict, a NaN poll's verdict, and the
+    predictive trip's memory (the chunk's smallest and largest |force|)."""
+    rng = np.random.default_rng(7)
+    motion = CommandedMotion(t0=2.0, x0=0.010, target=0.004, velocity=1e-4)
+    for t in np.concatenate([rng.uniform(0.0, 80.0, 200), [2.0, 62.0, 1e9]]):
+        assert motion.position_at(float(t)) == motion.position(np.array([t]))[0]
+    follow = FollowingError(tolerance=1e-5)
+    follow.commanded(motion)
+    for t, off in ((10.0, 0.9e-5), (10.0, 1.1e-5), (70.0, -1.1e-5)):
+        x = motion.position_at(t) + off
+        one = follow.check(_reading([x], t0=t, quantity="position"))
+        two = follow.check(_reading([x, x], t0=t, dt=0.0, quantity="position"))
+        assert (one is None) == (two is None) == (abs(off) <= 1e-5)
+    assert follow.check(_reading([np.nan], t0=10.0, quantity="position")) is None
+    for values in (rng.uniform(0.2, 0.9, 30), -rng.uniform(0.2, 0.9, 30),
+                   rng.uniform(-0.5, 0.9, 30), np.array([0.0, 0.3, 0.0])):
+        fast, slow = PredictedForce(1.0, 0.02, 0.1), PredictedForce(1.0, 0.02, 0.1)
+        fast.commanded(motion)
+        slow.commanded(motion)
+        reading = _reading(values, t0=5.0)
+        fast._remember(reading.t, reading.values, reading.extremes)
+        slow._remember(reading.t, reading.values)
+        assert (fast._low_f, fast._level, fast._base) == (slow._low_f, slow._level,
+                                                          slow._base)
+        assert fast._level == float(np.abs(values).max())
+
+
 def test_bad_readings_fail_closed_with_a_bounded_tolerance():
     strict = FiniteReadings("force", "load cell")
     assert strict.check(_reading([0.1, 0.2])) is None
