@@ -11,8 +11,9 @@ in pip's isolated build environment, where only numpy, numba and setuptools are 
 the application layer's dependencies are not.
 
 The exports, their signatures, the source hash and the target CPU come from
-:mod:`models._kernels` (x86-64-v2 on x86-64: pycc's default generic x86-64 lacks SSE4.1's
-rounding and blend instructions and made the SDVES kernel a quarter slower). Each
+:mod:`models._kernels` (x86-64-v3 on x86-64: pycc's default generic x86-64 lacks SSE4.1's
+rounding and blend instructions and made the SDVES kernel a quarter slower; AVX2's
+three-operand forms take another 5-7 % off). Each
 export is compiled from its Python source (the JIT dispatcher's ``py_func``, no copy) with the
 numba options of its JIT version that change the arithmetic carried over: pycc's compiler
 otherwise uses numba's default ``error_model="python"`` (a float division by zero raises
