@@ -28,10 +28,9 @@ rig's capabilities and travel, the disk space for the data. Units SI throughout.
 from __future__ import annotations
 
 import bisect
-import functools
 import math
 from collections.abc import Iterable, Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Protocol as TypingProtocol
 
 import numpy as np
@@ -80,19 +79,26 @@ class Reading:
     health: StageHealth | None = None
     sensor: str = ""
 
-    @functools.cached_property
+    _extremes: tuple[float, float] | None = field(default=None, init=False, repr=False,
+                                                  compare=False)
+
+    @property
     def extremes(self) -> tuple[float, float]:
         """(smallest, largest) value — both NaN when a value is NaN, (inf, −inf) for no
         values — computed once for every check of the reading: a check whose limits hold
-        for both goes on without looking at each value."""
-        v = self.values
-        n = v.shape[0]
-        if n == 0:
-            return math.inf, -math.inf
-        if n == 1:       # a stage poll: numpy's reductions cost more than the whole check
-            x = float(v[0])
-            return x, x
-        return float(np.minimum.reduce(v)), float(np.maximum.reduce(v))
+        for both goes on without looking at each value. (Cached by hand: Python 3.11's
+        ``functools.cached_property`` takes a lock on every first access.)"""
+        if self._extremes is None:
+            v = self.values
+            n = v.shape[0]
+            if n == 0:
+                self._extremes = math.inf, -math.inf
+            elif n == 1:   # a stage poll: numpy's reductions cost more than the whole check
+                x = float(v[0])
+                self._extremes = x, x
+            else:
+                self._extremes = float(np.minimum.reduce(v)), float(np.maximum.reduce(v))
+        return self._extremes
 
 
 @dataclass(frozen=True)
@@ -339,7 +345,7 @@ class StuckReadings(_Passive):
         if v.shape[0] == 0:
             return None
         n = v.shape[0]
-        changes = np.flatnonzero(v[1:] != v[:-1])   # reading i+1 differs from reading i
+        changes = np.nonzero(v[1:] != v[:-1])[0]   # reading i+1 differs from reading i
         if float(v[0]) != self._last:
             self._run = 0
         self._last = float(v[-1])
