@@ -498,17 +498,16 @@ class PredictedForce:
         self._level = high
 
     def check(self, reading: Reading) -> Trip | None:
-        extremes: tuple[float, float] | None = reading.extremes
-        if extremes is not None and math.isfinite(extremes[0]) and \
-                math.isfinite(extremes[1]) and float(reading.t[0]) >= self._since:
-            t, f = reading.t, reading.values      # every sample finite and of this motion
+        low, high = reading.extremes
+        known: tuple[float, float] | None = None
+        if math.isfinite(low) and math.isfinite(high) and float(reading.t[0]) >= self._since:
+            t, f, known = reading.t, reading.values, (low, high)   # all finite, this motion's
         else:
             good = np.isfinite(reading.values) & (reading.t >= self._since)
             t, f = reading.t[good], reading.values[good]
-            extremes = None
         if t.shape[0] == 0:
             return None
-        self._remember(t, f, extremes)
+        self._remember(t, f, known)
         self._t.append(t)
         self._f.append(f)
         self._held += t.shape[0]
