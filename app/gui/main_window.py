@@ -55,6 +55,7 @@ from .history_panel import HistoryPanel
 from .manual_panel import ManualPanel
 from .model_panel import ModelPanel, live_fit_settings
 from .plots import FIT_COLUMNS, LivePlots, derived_columns
+from .processes import start_fork_server
 from .protocol_panel import ProtocolPanel
 from .queue_panel import QueuePanel
 from .queue_run import QueueRun, entry_outcome, entry_spec, queue_state
@@ -164,6 +165,7 @@ class MainWindow(QtWidgets.QMainWindow):
         self._readings_version = -1
         self._text_shown_at = -math.inf      # wall time the readings were last rewritten
         self._fit_store_source: ColumnStore | None = None   # the data the fit going on is of
+        start_fork_server()       # before any thread or widget: the children's fork server
         self.tasks = BackgroundTasks(workers=2, parent=self)
         self.tasks.done.connect(self._task_done)
         self.tasks.warm_up()

@@ -7,7 +7,8 @@ import multiprocessing
 import multiprocessing.context
 import os
 
-__all__ = ["PRELOAD", "BACKGROUND_NICE", "process_context", "lower_priority"]
+__all__ = ["PRELOAD", "BACKGROUND_NICE", "process_context", "start_fork_server",
+           "lower_priority"]
 
 
 #: modules the worker processes' fork server imports once (each worker then starts with them)
@@ -39,3 +40,15 @@ def process_context() -> multiprocessing.context.ForkServerContext:
     ctx = multiprocessing.get_context("forkserver")
     ctx.set_forkserver_preload(PRELOAD)
     return ctx
+
+
+def start_fork_server() -> None:
+    """Start the fork server of :func:`process_context` now, from the calling thread (the
+    GUI thread, before the window is built). Every child process is then forked by the
+    server, so the GUI process itself never forks again — in particular not from a task
+    thread while Qt builds widgets on the GUI thread (the test suite once died of SIGABRT
+    in a widget's constructor while a task thread was starting the server)."""
+    from multiprocessing import forkserver
+
+    process_context()            # the server's preload
+    forkserver.ensure_running()
