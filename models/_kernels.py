@@ -97,8 +97,9 @@ DEPENDS = ("_phi.py", "_codes.py", "_blocks.py", "build_kernels.py")
 _HERE = Path(__file__).resolve().parent
 
 #: the x86-64 micro-architecture level the AOT module is compiled for (AVX2, FMA, BMI2: x86-64
-#: processors since about 2013-2015, Haswell and Zen; the SDVES kernel runs 5-7 % faster than
-#: at x86-64-v2, whose SSE4.2 every processor since about 2009 has), and the /proc/cpuinfo
+#: processors since about 2013-2015, Haswell and Zen; the SDVES kernel runs about 6 % faster
+#: on a uniform clock than at x86-64-v2, whose SSE4.2 every processor since about 2009 has,
+#: and 0-3 % on a non-uniform grid), and the /proc/cpuinfo
 #: flags it needs; a CPU that lacks one gets the JIT kernels, compiled for it
 X86_TARGET = "x86-64-v3"
 X86_TARGET_FLAGS = ("cx16", "lahf_lm", "popcnt", "pni", "ssse3", "sse4_1", "sse4_2",

@@ -12,8 +12,8 @@ the application layer's dependencies are not.
 
 The exports, their signatures, the source hash and the target CPU come from
 :mod:`models._kernels` (x86-64-v3 on x86-64: pycc's default generic x86-64 lacks SSE4.1's
-rounding and blend instructions and made the SDVES kernel a quarter slower; AVX2's
-three-operand forms take another 5-7 % off). Each
+rounding and blend instructions and made the SDVES kernel a quarter slower; x86-64-v3 takes
+about 6 % more off on a uniform clock). Each
 export is compiled from its Python source (the JIT dispatcher's ``py_func``, no copy) with the
 numba options of its JIT version that change the arithmetic carried over: pycc's compiler
 otherwise uses numba's default ``error_model="python"`` (a float division by zero raises

@@ -24,6 +24,7 @@ from protocols.runs import protocol_of_run
 from .live_fit import LIVE_FIT_MAX_SAMPLES, fit_snapshot
 from .live_model import FittedLiveModel
 from .model_source import default_preset, packing_params, resolve_model
+from .run_summary import fmt_figure
 
 if TYPE_CHECKING:
     from drivers.rig import Rig
@@ -153,8 +154,6 @@ def prediction_warnings(pred: Mapping[str, Any], protocol: Protocol, limits: Saf
     """Plain-language warnings about a prediction: a safety limit the run would trip, a
     tensile force (the plate may lose contact), a strain beyond the rig's limit; forces in
     ``force_unit`` ("N" or "mN")."""
-    from .run_summary import fmt_figure
-
     out: list[str] = []
     if pred["quantity"] == "force":
         limit = max_force if max_force is not None else limits.max_force
