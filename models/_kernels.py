@@ -92,7 +92,7 @@ EXPORTS: tuple[Export, ...] = (
 
 #: source files the compiled code depends on besides the exports' own modules (inlined
 #: helpers, return codes, the build script that sets the compiler options)
-DEPENDS = ("_phi.py", "_codes.py", "_blocks.py", "build_kernels.py")
+DEPENDS = ("_phi.py", "_codes.py", "_blocks.py", "_powers.py", "build_kernels.py")
 
 _HERE = Path(__file__).resolve().parent
 

@@ -35,7 +35,11 @@ the inverse) and appends the knot. Both directions run through the one loop ``_a
 is one function (inlined into ``run``) because numba reference-counts array arguments of every
 call, which would cost more than the arithmetic. It is inlined three times with constant
 flags, so each copy carries only its own branches: the inverse, the forward model on any
-grid, and the forward model on a uniform clock.
+grid, and the forward model on a uniform clock. The forward copies leave J in ``out`` and
+turn it into the force every ``FORCE_CHUNK`` samples in a pass of their own
+(:func:`_write_forces`), whose power loops are compiled per exponent form; with the powers'
+branches in the loop it ran about a fifth slower. What the loop carries from one sample to
+the next is kept to a few values (the rest lives in memory), so that it fits the registers.
 
 Uniform-step path. A block whose every step h lies within ``_step_tolerance`` of the first,
 h0 (a clock t0 + i·dt as recorded: its steps differ by a few ulps of t), takes the per-step
@@ -59,6 +63,7 @@ import numpy as np
 from ._blocks import check_block, drop_knots
 from ._codes import FORWARD, NEED_ROOM, OK
 from ._phi import exp_inline, phi12_psi
+from ._powers import fast_pow, powers_into
 
 #: unsigned array indices: numba then omits the wrap-around of negative indices (every index
 #: here is >= 0), a fifth of the loop's time
@@ -70,38 +75,6 @@ def make_state(cap):
     """Fresh state: knot arrays and the anchor-weight table (8, cap), and the integer state
     ist (see module docstring)."""
     return np.empty((8, cap)), np.zeros(6, dtype=np.int64)
-
-
-@nb.njit(cache=True, error_model="numpy")
-def fast_pow(x, p, p_int, p_half):
-    """x**p for x > 0; repeated multiplication (and one sqrt) when p = p_int + p_half/2."""
-    if p_int >= 0:
-        # the common small powers unrolled, multiplied in the order of the loop below
-        if p_int <= 4:
-            if p_int == 0:
-                r = 1.0
-            elif p_int == 1:
-                r = x
-            elif p_int == 2:
-                r = x * x
-            elif p_int == 3:
-                r = x * (x * x)
-            else:
-                x2 = x * x
-                r = x2 * x2
-            return r * math.sqrt(x) if p_half else r
-        r = 1.0
-        base = x
-        n = p_int
-        while n > 0:
-            if n & 1:
-                r *= base
-            base *= base
-            n >>= 1
-        if p_half:
-            r *= math.sqrt(x)
-        return r
-    return math.exp(p * math.log(x))
 
 
 @nb.njit(cache=True, error_model="numpy")
@@ -202,6 +175,32 @@ def solve_displacement(target, u_prev, alpha, beta, k, a, cv, b, a_int, a_half, 
     return 0.0
 
 
+#: samples per chunk whose forces the forward loop writes at once (:func:`_write_forces`)
+FORCE_CHUNK = 256
+
+
+@nb.njit(cache=True, error_model="numpy")
+def _write_forces(x, out, out_visc, lo, hi, k, a, a_int, a_half, visc_scale, inv_uc, b,
+                  b_int, b_half, ua, ub):
+    """Turn the memory terms J (m·s², as the forward loop leaves them in out[lo:hi]) into the
+    force k u^a + visc_scale (u/u_c)^b J (N; 0 where u <= 0), and its viscous part into
+    out_visc[lo:hi] when out_visc is as long as out. x: the displacement (m); ua, ub: scratch
+    of at least hi − lo samples for the two powers. A pass of its own, so the powers' loops
+    are compiled per exponent form (:func:`models._powers.powers_into`) and the force is the
+    same arithmetic as in the loop, to the bit."""
+    powers_into(x, lo, hi, 1.0, a, a_int, a_half, ua)
+    powers_into(x, lo, hi, inv_uc, b, b_int, b_half, ub)
+    want_visc = out_visc.shape[0] == out.shape[0]
+    for i in range(lo, hi):
+        m = U64(i - lo)
+        contact = x[U64(i)] > 0.0
+        fv = visc_scale * ub[m] * out[U64(i)] if contact else 0.0
+        fe = k * ua[m] if contact else 0.0
+        out[U64(i)] = fe + fv
+        if want_visc:
+            out_visc[U64(i)] = fv
+
+
 #: Uniform-step path: the largest step deviation allowed, relative to the nominal step (a
 #: first-order expansion of the step factors then errs by < 2⁻⁵⁶ relative, see _step_tolerance)
 STEP_TOL_MAX = 2.0 ** -20
@@ -253,7 +252,7 @@ def run(f, ist, t, x, out, out_visc, pf, pi):
     """Validate a block, then advance the model over it.
 
     pf = [a, k, c, tau, w, b, u_c, u_before, u_start] (floats),
-    pi = [a_int, a_half, b_int, b_half, mode, start, uniform_path] (ints; see ``fast_pow``
+    pi = [a_int, a_half, b_int, b_half, mode, start, uniform_path] (ints; see models._powers
     for the powers; ``uniform_path`` 0 keeps uniform blocks on the general path, for tests;
     without it the uniform path is taken where it applies).
     mode FORWARD: x is displacement (m), out receives the force (N).
@@ -314,9 +313,13 @@ def _advance(f, ist, t, x, out, out_visc, pf, pi, forward, h0):
     f1, f2, fs = phi12_psi(y0)
     c1_0, c2_0, sk_0 = h0 * fs, h0 * f2, h0 * f1
     c1_d, c2_d, sk_d = y0 * fs + f2, (y0 - 1.0) * f2 + 1.0, 1.0 + y0 * f1
-    # ... and two entries (A, B) of the window start's partial-segment factors
-    hpa = hpb = -math.inf
-    wsa = w2a = wsa_d = w2a_d = wsb = w2b = wsb_d = w2b_d = 0.0
+    # scratch: the forward path's two powers of a chunk (_write_forces), and two entries A, B
+    # of the window start's partial-segment factors (pc = [hp, h ψ, h φ2, their derivatives
+    # in h] of A, then of B), kept in memory: as ten loop-carried values they would crowd
+    # the registers of the whole loop (that cost 15 % of its time)
+    scratch = np.empty(2 * FORCE_CHUNK + 10)
+    ua, ub, pc = scratch[:FORCE_CHUNK], scratch[FORCE_CHUNK:2 * FORCE_CHUNK], scratch[-10:]
+    pc[0] = pc[5] = -math.inf
     n_tab = ist[5]
     if uniform and n_tab == 0:
         TD[0], TE[0], n_tab = 0.0, 1.0, 1     # offset 0: the anchor itself
@@ -331,13 +334,22 @@ def _advance(f, ist, t, x, out, out_visc, pf, pi, forward, h0):
     t_last = u_last = q_last = 0.0
     if nk > 0:
         t_last, u_last, q_last = T[U64(nk - 1)], U[U64(nk - 1)], Q[U64(nk - 1)]
+    # forward: the loop leaves J in out[done:i], turned into forces a chunk at a time
+    done = start
     for i in range(start, n):
+        if forward and i - done == FORCE_CHUNK:
+            _write_forces(x, out, out_visc, done, i, k, a, a_int, a_half, visc_scale, inv_uc,
+                          b, b_int, b_half, ua, ub)
+            done = i
         # ---- room for up to two more knots: drop what lies before the previous block
         if nk + 2 > cap:
             nk, c0, j, p0 = drop_knots(f, 6, p0, nk), c0 - p0, j - p0, 0
             if 2 * (nk + 2) > cap:  # more than half full after compaction: grow
                 ist[0], ist[1], ist[2], ist[3] = nk, p0, c0, j
                 ist[5] = 0          # the caller's regrowth moves the rows: drop the table
+                if forward:
+                    _write_forces(x, out, out_visc, done, i, k, a, a_int, a_half, visc_scale,
+                                  inv_uc, b, b_int, b_half, ua, ub)
                 return NEED_ROOM, i
         last = nk - 1
         ti = t[U64(i)]
@@ -403,21 +415,22 @@ def _advance(f, ist, t, x, out, out_visc, pf, pi, forward, h0):
             hp = T[ju] - s
             up = U[ju] - (U[ju] - U[jm]) * (hp / (T[ju] - T[jm]))
             # partial segment [s, T_j]: hp ψ(−λ hp) and hp φ2(−λ hp)
-            if uniform and abs(hp - hpa) <= tol:
-                wsp = wsa + (hp - hpa) * wsa_d
-                w2p = w2a + (hp - hpa) * w2a_d
-            elif uniform and abs(hp - hpb) <= tol:
-                wsp = wsb + (hp - hpb) * wsb_d
-                w2p = w2b + (hp - hpb) * w2b_d
+            if uniform and abs(hp - pc[0]) <= tol:
+                wsp = pc[1] + (hp - pc[0]) * pc[3]
+                w2p = pc[2] + (hp - pc[0]) * pc[4]
+            elif uniform and abs(hp - pc[5]) <= tol:
+                wsp = pc[6] + (hp - pc[5]) * pc[8]
+                w2p = pc[7] + (hp - pc[5]) * pc[9]
             else:
                 yp = -lam * hp
                 g1, g2, gs = phi12_psi(yp)
                 wsp = hp * gs
                 w2p = hp * g2
                 if uniform:   # the new entry becomes A, A becomes B
-                    hpb, wsb, w2b, wsb_d, w2b_d = hpa, wsa, w2a, wsa_d, w2a_d
-                    hpa, wsa, w2a = hp, wsp, w2p
-                    wsa_d, w2a_d = yp * gs + g2, (yp - 1.0) * g2 + 1.0
+                    for m in range(5):
+                        pc[m + 5] = pc[m]
+                    pc[0], pc[1], pc[2] = hp, wsp, w2p
+                    pc[3], pc[4] = yp * gs + g2, (yp - 1.0) * g2 + 1.0
             part = ((up - r) * wsp + (U[ju] - r) * w2p) * E[ju] + Q[ju]
             hist = q_last + part + c1 * (u_last - r) * en
             beta = tphi1w - ew * c2
@@ -460,20 +473,22 @@ def _advance(f, ist, t, x, out, out_visc, pf, pi, forward, h0):
             q_last = q_last + si_n * en
             Q[nu] = q_last
             nk += 1
-        # ---- outputs
-        if ui > 0.0:
-            # J = alpha0 + beta (u − uref): the difference first keeps round-off relative to
-            # the variation of u, not to u itself
-            fv = visc_scale * fast_pow(ui * inv_uc, b, b_int, b_half) * \
-                (alpha0 + beta * (ui - uref))
-            fe = k * fast_pow(ui, a, a_int, a_half)
-        else:
-            fv = 0.0
-            fe = 0.0
+        # ---- outputs. J = alpha0 + beta (u − uref): the difference first keeps round-off
+        # relative to the variation of u, not to u itself
         t_last, u_last = ti, ui
-        out[U64(i)] = fe + fv if forward else ui
-        if want_visc:
-            out_visc[U64(i)] = fv
+        if forward:
+            out[U64(i)] = alpha0 + beta * (ui - uref)     # the force: _write_forces
+        else:
+            out[U64(i)] = ui
+            if want_visc:
+                fv = 0.0
+                if ui > 0.0:
+                    fv = visc_scale * fast_pow(ui * inv_uc, b, b_int, b_half) * \
+                        (alpha0 + beta * (ui - uref))
+                out_visc[U64(i)] = fv
+    if forward:
+        _write_forces(x, out, out_visc, done, n, k, a, a_int, a_half, visc_scale, inv_uc, b,
+                      b_int, b_half, ua, ub)
     ist[0], ist[1], ist[2], ist[3] = nk, p0, c0, j
     ist[5] = n_tab
     if started:

@@ -67,7 +67,8 @@ from ._codes import (
     SENS_ROWS_INVERSE,
 )
 from ._phi import chi, phi12_psi
-from ._sdves_kernel import fast_pow, solve_displacement
+from ._powers import fast_pow
+from ._sdves_kernel import solve_displacement
 
 #: Order of the sensitivity columns (SDVESParams' fields).
 PARAMS = ("a", "k", "c", "tau", "w", "b", "u_c")

@@ -218,3 +218,53 @@ def test_loader_falls_back_to_jit_on_a_cpu_below_the_aot_target(monkeypatch, tmp
     assert chosen.name == "jit" and "sse4_2" in chosen.reason
     fake.write_text(f"processor\t: 0\nflags\t\t: fpu sse sse2 {flags} sse4_2\n")
     assert _kernels._cpu_lacks_target() is None
+
+
+#: every form of the force laws' exponents: the multiples of 1/2 the power loops are
+#: compiled for (0 … 4.5), one repeated-squaring power (6.5) and a general one (2.3)
+EXPONENTS = (0.0, 0.5, 1.0, 1.5, 2.0, 2.5, 3.0, 3.5, 4.0, 4.5, 6.5, 2.3)
+
+
+def _streamed(params, t, u, cuts):
+    """(F, F_visc) of an SDVESStream pushed the blocks t[cuts[i]:cuts[i+1]]."""
+    stream = SDVESStream(params, u_before=float(u[0]))
+    parts = [stream.push(t[i:j], u[i:j], return_viscous=True) for i, j in zip(cuts, cuts[1:])]
+    return np.concatenate([p[0] for p in parts]), np.concatenate([p[1] for p in parts])
+
+
+@pytest.mark.parametrize("exponent", EXPONENTS)
+def test_every_exponent_form_gives_the_force_law_to_a_few_ulps(exponent):
+    """The forward kernel writes its forces a chunk at a time, with one loop per exponent
+    form: against mpmath's powers, the elastic force k u^a (c = 0) and the viscous part's
+    (u/u_c)^b (its memory term from the b = 0 run, which has no power) agree to 4 ulps
+    (times 1 + |a ln u| for the general power, which rounds a·ln u), on
+    a trace that leaves contact (u <= 0: no force) and crosses the chunk and regrowth
+    boundaries (1300 samples, a window of 600), in one batch and in a stream of odd
+    blocks."""
+    t = np.arange(1300) * 0.05
+    u = 1e-3 * np.sin(t / 9.0) + 2e-4          # negative from t ≈ 29 s to 55 s
+    contact = u > 0
+    assert not contact.all() and contact.any()
+    base = preset("1a").replace(tau=30.0)
+    memory = sdves_force(t, u, base.replace(b=0.0), return_viscous=True)[1]
+    a_law = base.replace(a=max(exponent, 0.5), c=0.0)  # a > 0; no viscous part
+    b_law = base.replace(b=exponent)
+    with mp.workdps(30):
+        elastic = np.array([float(a_law.k * mp.mpf(x) ** mp.mpf(a_law.a)) for x in u[contact]])
+        viscous = np.array([float(mp.mpf(m) * (mp.mpf(x) / mp.mpf(b_law.u_c))
+                                  ** mp.mpf(exponent))
+                            for m, x in zip(memory[contact], u[contact])])
+    ulp = np.finfo(float).eps
+    # e^{a ln u} for an a that is no multiple of 1/2 carries the rounding of a·ln u
+    general = 2 * exponent != round(2 * exponent)
+    amplification = 1 + np.abs(a_law.a * np.log(u[contact])) if general else 1.0
+    cuts = np.cumsum([0, 7, 300, 1, 256, 513, 223])
+    for how, run in (("batch", lambda p: sdves_force(t, u, p, return_viscous=True)),
+                     ("stream", lambda p: _streamed(p, t, u, cuts))):
+        f, fv = run(a_law)
+        fb, fvb = run(b_law)
+        assert np.all(f[~contact] == 0.0) and np.all(fvb[~contact] == 0.0), how
+        err = np.max(np.abs(f[contact] - elastic) / np.abs(elastic) / amplification)
+        assert err <= 4 * ulp, (how, err / ulp)
+        err = np.max(np.abs(fvb[contact] - viscous)) / np.max(np.abs(viscous))
+        assert err <= 4 * ulp, (how, err / ulp)
