@@ -35,6 +35,7 @@ from pathlib import Path
 import numpy as np
 
 from core.jsonio import to_jsonable, write_json
+from core.version import VERSION
 
 from .runfile import FINAL_STATUSES, HEADER_SIZE, MAGIC, RunFile, encode_header, open_run  # noqa: F401
 
@@ -55,15 +56,6 @@ def _reserve_space(path: Path, size: int) -> None:
 #: Rows of a run read whole by :func:`read_run` before it refuses (8 GB of 9-column records
 #: would not fit); longer runs are read with :meth:`RunFile.reduce` / :meth:`RunFile.scan`.
 READ_RUN_MAX_ROWS = 50_000_000
-
-
-def _software_version() -> str:
-    try:
-        from importlib.metadata import version
-
-        return version("softrig")
-    except Exception:  # noqa: BLE001 - not installed: running from a checkout
-        return "unknown"
 
 
 def _jsonable_lenient(obj: dict) -> dict:
@@ -153,7 +145,7 @@ class Recorder:
         self.columns = list(columns)
         self.metadata = _jsonable_lenient(
             {**metadata, "status": "running", "reason": "",
-             "software_version": _software_version(), "python": platform.python_version(),
+             "software_version": VERSION, "python": platform.python_version(),
              "started_at": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
              "columns": [{"name": n, "unit": u} for n, u in self.columns]})
         self._data = DataWriter(self.folder / "data.bin", self.columns, header_extra)

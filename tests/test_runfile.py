@@ -413,3 +413,15 @@ def test_export_to_a_pipe_writes_into_it_and_never_replaces_it(tmp_path):
     assert stat.S_ISFIFO(os.stat(fifo).st_mode)
     lines = got[0].decode().splitlines()
     assert lines[0].startswith("time [s]") and len(lines) == 1 + data.shape[0]
+
+
+def test_a_run_records_the_installed_softrig_version(tmp_path):
+    """metadata.json's software_version is the version pip installed (the package metadata,
+    which pyproject.toml takes from core/version.py), without importlib.metadata at run
+    time."""
+    from importlib.metadata import version
+
+    make_run(tmp_path / "run")
+    meta = json.loads((tmp_path / "run" / "metadata.json").read_text())
+    assert meta["software_version"] == version("softrig")
+    assert re.fullmatch(r"\d+\.\d+\.\d+", meta["software_version"])

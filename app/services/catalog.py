@@ -106,14 +106,13 @@ def _signature(folder: Path) -> str:
 def _epoch(text: Any) -> float | None:
     if not isinstance(text, str):
         return None
+    # ISO 8601 as the recorder writes it (%Y-%m-%dT%H:%M:%S%z), or without an offset (local
+    # time); fromisoformat reads both (strptime's first call costs 0.03 s of a run's end)
     try:
-        return _dt.datetime.strptime(text, "%Y-%m-%dT%H:%M:%S%z").timestamp()
+        when = _dt.datetime.fromisoformat(text)
     except ValueError:
-        try:
-            when = _dt.datetime.fromisoformat(text)
-        except ValueError:
-            return None
-        return (when if when.tzinfo else when.astimezone()).timestamp()
+        return None
+    return (when if when.tzinfo else when.astimezone()).timestamp()
 
 
 def _number(value: Any) -> float | None:
