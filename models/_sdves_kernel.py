@@ -182,7 +182,7 @@ FORCE_CHUNK = 256
 @nb.njit(cache=True, error_model="numpy")
 def _write_forces(x, out, out_visc, lo, hi, k, a, a_int, a_half, visc_scale, inv_uc, b,
                   b_int, b_half, ua, ub):
-    """Turn the memory terms J (m·s², as the forward loop leaves them in out[lo:hi]) into the
+    """Turn the memory terms J (m·s, as the forward loop leaves them in out[lo:hi]) into the
     force k u^a + visc_scale (u/u_c)^b J (N; 0 where u <= 0), and its viscous part into
     out_visc[lo:hi] when out_visc is as long as out. x: the displacement (m); ua, ub: scratch
     of at least hi − lo samples for the two powers. A pass of its own, so the powers' loops

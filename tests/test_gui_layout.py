@@ -41,10 +41,9 @@ def unclipped(button: QtWidgets.QAbstractButton) -> bool:
     return button.width() >= button.sizeHint().width() - 1
 
 
-def test_every_action_is_visible_and_whole_at_1366x768(window, qtbot):
-    w = window
-    qtbot.wait(300)                        # the docks settle their sizes
-    assert (w.width(), w.height()) == SCREEN
+def layout_problems(w) -> list[str]:
+    """What is wrong with the window's default layout: an action not wholly visible or with
+    clipped text, or a dock whose form scrolls."""
     rp, pp, mp = w.run_panel, w.protocol_panel, w.model_panel
     actions = {"EMERGENCY STOP": w.stop_button, "Start": rp.start_button,
                "Pause": rp.pause_button, "Abort": rp.abort_button,
@@ -59,12 +58,26 @@ def test_every_action_is_visible_and_whole_at_1366x768(window, qtbot):
                 + ("not wholly visible" if not whole(button, w) else "clipped text")
                 for name, button in actions.items()
                 if not (whole(button, w) and unclipped(button))]
-    assert not problems, problems
     for name, dock in w.docks.items():     # no form of the default layout scrolls
         area = dock.widget()
         if isinstance(area, QtWidgets.QScrollArea) and not dock.visibleRegion().isEmpty():
             bar = area.verticalScrollBar()
-            assert bar is None or bar.maximum() == 0, f"the {name} dock scrolls"
+            if bar is not None and bar.maximum() != 0:
+                problems.append(f"the {name} dock scrolls by {bar.maximum()} px")
+    return problems
+
+
+def test_every_action_is_visible_and_whole_at_1366x768(window, qtbot):
+    """Once the docks have settled their sizes (they do so over a few event-loop turns after
+    the window is shown, later on a loaded machine), every action is whole and visible and
+    no dock scrolls; a layout that never gets there fails with what is wrong."""
+    w = window
+    assert (w.width(), w.height()) == SCREEN
+    try:
+        qtbot.waitUntil(lambda: not layout_problems(w), timeout=10_000)
+    except qtbot.TimeoutError:
+        pass
+    assert not layout_problems(w), layout_problems(w)
 
 
 def test_a_long_run_summary_and_banner_keep_the_window_on_the_screen(window, qtbot):

@@ -807,8 +807,11 @@ class LivePlots(QtWidgets.QWidget):
         raise KeyError(f"no curve {label!r} in plot {panel!r}")
 
 
-#: px: the protocol preview's least (and preferred) height; it grows into the room left
-PREVIEW_MIN_HEIGHT = 130
+#: px: the protocol preview's least (and preferred) height; it grows into the room left.
+#: Room for a line and a half of text more than the panel needs at 1366×768: the left dock's
+#: width, and so the labels' wrapping, varies by a few px with the readings shown while it
+#: settles (with 130 the form scrolled by 3 px when the description took a third line)
+PREVIEW_MIN_HEIGHT = 108
 
 
 class PreviewPlot(pg.GraphicsLayoutWidget):
