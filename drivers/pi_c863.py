@@ -116,6 +116,11 @@ BUSY_BYTE = 0xB0
 
 REFERENCE_METHODS = ("FRF", "FNL", "FPL")
 MAX_REPLY_BYTES = 65536
+#: s: the least write timeout of the port. A command of a few bytes is taken by the port at
+#: once; pyserial also reports a timeout when the write call as a whole took longer (the
+#: process descheduled on a loaded machine, the bytes written all the same), which with the
+#: reply timeout of a fast rig (0.2 s) failed a connect now and then
+MIN_WRITE_TIMEOUT = 1.0
 
 
 def error_for_code(code: int, *, device: str = "", context: str = "") -> DeviceError:
@@ -345,6 +350,8 @@ class C863Stage(Stage):
         self.baudrate = baudrate
         self.rtscts = bool(rtscts)
         self.timeout = timeout
+        #: s: how long a write may block (the port not taking the bytes: flow control)
+        self.write_timeout = max(timeout, MIN_WRITE_TIMEOUT)
         self.address = address
         self.axis = axis
         self.axis_sign = int(axis_sign)
@@ -410,7 +417,8 @@ class C863Stage(Stage):
                                     bytesize=serial.EIGHTBITS, parity=serial.PARITY_NONE,
                                     stopbits=serial.STOPBITS_ONE, rtscts=self.rtscts,
                                     timeout=min(self.timeout, 0.05),
-                                    write_timeout=self.timeout, exclusive=self.exclusive)
+                                    write_timeout=self.write_timeout,
+                                    exclusive=self.exclusive)
             except _SERIAL_ERRORS + (ValueError,) as exc:
                 raise ConnectionLost(f"cannot open serial port {self.port!r}: {exc}",
                                      device=self.name) from exc
@@ -1094,7 +1102,7 @@ class C863Stage(Stage):
             yield
         except serial.SerialTimeoutException as exc:
             self._resync_needed = True
-            raise DeviceTimeout(f"{what}: write timed out after {self.timeout} s",
+            raise DeviceTimeout(f"{what}: write timed out after {self.write_timeout} s",
                                 device=self.name) from exc
         except _SERIAL_ERRORS as exc:
             self._lost()

@@ -203,7 +203,12 @@ def test_settings_reach_the_port(fake):
     fake.expect(*connect_script())
     make_stage(fake, baudrate=38400, rtscts=True, timeout=0.3)
     assert fake.kwargs["baudrate"] == 38400 and fake.kwargs["rtscts"] is True
-    assert fake.kwargs["write_timeout"] == 0.3
+    # a write may block for the reply timeout, but never less than a second (pyserial counts
+    # a descheduled process's time against it)
+    assert fake.kwargs["write_timeout"] == 1.0
+    fake.expect(*connect_script())
+    make_stage(fake, timeout=2.5)
+    assert fake.kwargs["write_timeout"] == 2.5
 
 
 def test_negative_axis_sign_maps_limits(fake):
