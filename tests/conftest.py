@@ -40,3 +40,19 @@ def pytest_xdist_auto_num_workers(config) -> int:
     """Workers for ``-n auto``: the CPUs this process may use, plus one (see above)."""
     cpus = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
     return (cpus or 1) + 1
+
+
+#: test modules whose tests spend most of their time waiting on processes of their own (an
+#: X server, the GUI driven by xdotool): run first, so their chain of ~100 s overlaps the
+#: rest of the suite rather than trailing it (at the end of the collection they finished
+#: 20–25 s after everything else)
+FIRST_MODULES = ("test_gui_x11.py",)
+
+
+def pytest_collection_modifyitems(config, items) -> None:
+    """Move the tests of :data:`FIRST_MODULES` to the front, each module kept whole and in
+    its own order (module fixtures are set up once); the same order on every worker."""
+    first = [item for item in items if item.path.name in FIRST_MODULES]
+    if first:
+        rest = [item for item in items if item.path.name not in FIRST_MODULES]
+        items[:] = first + rest
