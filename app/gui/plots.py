@@ -808,9 +808,9 @@ class LivePlots(QtWidgets.QWidget):
 
 
 #: px: the protocol preview's least (and preferred) height; it grows into the room left.
-#: Room for a line and a half of text more than the panel needs at 1366×768: the left dock's
-#: width, and so the labels' wrapping, varies by a few px with the readings shown while it
-#: settles (with 130 the form scrolled by 3 px when the description took a third line)
+#: Room for a line and a half of text more than the panel needs at 1366×768: the left dock
+#: comes out a few px narrower on some starts, the description then wraps to a third line
+#: (with 130 the form scrolled by 3 px then)
 PREVIEW_MIN_HEIGHT = 108
 
 
