@@ -346,6 +346,7 @@ def _advance(f, ist, t, x, out, out_visc, pf, pi, forward, h0):
             nk, c0, j, p0 = drop_knots(f, 6, p0, nk), c0 - p0, j - p0, 0
             if 2 * (nk + 2) > cap:  # more than half full after compaction: grow
                 ist[0], ist[1], ist[2], ist[3] = nk, p0, c0, j
+                ist[4] = 2 if started else ist[4]   # the resumed call goes on from u_last
                 ist[5] = 0          # the caller's regrowth moves the rows: drop the table
                 if forward:
                     _write_forces(x, out, out_visc, done, i, k, a, a_int, a_half, visc_scale,

@@ -141,6 +141,7 @@ def run(f, ist, t, x, out, sens, cov, sd, pf, pi):
             nk, c0, j, p0 = drop_knots(f, rows, p0, nk), c0 - p0, j - p0, 0
             if 2 * (nk + 2) > cap:
                 ist[0], ist[1], ist[2], ist[3] = nk, p0, c0, j
+                ist[4] = 2 if started else ist[4]   # the resumed call goes on from U[last]
                 return NEED_ROOM, i
         last = nk - 1
         ti = t[i]

@@ -5,7 +5,9 @@ import numpy as np
 import pytest
 
 import models
-from models import PRESETS, DisplacementStream, displacement_from_force, sdves_force
+from models import PRESETS, DisplacementStream, displacement_from_force, preset, sdves_force
+from models._codes import INVERSE
+from models.sdves import KernelRun
 
 
 def nonuniform(rng, n, mean_dt):
@@ -153,3 +155,20 @@ def test_forward_force_from_a_step_in_strain_overshoots_and_undershoots():
     assert F[on + int(2 * p.tau / 0.1)] == pytest.approx(el_hi, rel=1e-9)
     assert F[off] < el_lo                                    # undershoot
     assert F[off + int(2 * p.tau / 0.1)] == pytest.approx(el_lo, rel=1e-9)
+
+
+def test_the_inverse_does_not_depend_on_the_state_it_starts_with():
+    """A state too small for the first block makes the kernel stop for room part-way and
+    resume: the sample it resumes at goes on from the displacement before it, as in one
+    pass (it went on from ``u_start`` when the first block was cut, off in the last bits)."""
+    p = preset("1a").replace(tau=30.0)
+    t = np.arange(400) * 0.5
+    u = 1e-3 * (1.2 + np.sin(t / 7.0))
+    F = sdves_force(t, u, p)
+    outs = []
+    for cap in (8, 4096):
+        run = KernelRun(p, u_before=float(u[0]), u_start=float(u[0]), cap=cap)
+        out = np.empty_like(t)
+        run.advance(INVERSE, t, F, out, np.empty(0), ("t", "F"))
+        outs.append(out)
+    np.testing.assert_array_equal(outs[0], outs[1])
